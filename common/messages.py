@@ -1,0 +1,727 @@
+"""Typed wire messages of comply: frozen dataclasses with a strict msgpack codec.
+
+Every payload on the wire is one msgpack map whose keys are the field names. Five header keys
+are in every payload: ``v`` (schema version, :data:`SCHEMA_VERSION`), ``type`` (the class's
+tag, e.g. ``"state"``), ``seq`` (publisher's sequence number), ``t_sim`` (sim time [s]) and
+``t_wall`` (wall clock, Unix time [s]). Float arrays travel as msgpack ``bin`` holding exactly
+``8 * n`` bytes of little-endian float64 (``<f8``); ``bench/bench_codec.py`` measured this
+against lists of floats (see ``docs/protocol.md``).
+
+Validation is the same whether a message is built in a service or decoded from the wire: a
+malformed message raises :class:`InvalidMessage` (a :class:`~common.errors.MessageError`) naming
+the message type and field, e.g. ``state.q: expected 7 float64 values (56 bytes), got 48
+bytes``. Under no input does :meth:`Message.decode` or :func:`decode_any` raise anything else.
+
+Arrays in a message are read-only float64 arrays of their declared length. Construction copies
+the caller's data (a later change to the caller's array does not change the message). Decoding
+does not copy: msgpack already copied each ``bin`` into a fresh immutable ``bytes`` object, and
+the array is a read-only view of that object, never of the receive buffer.
+
+Adding a message type::
+
+    @message("score")
+    class Score(Message):
+        tick: Tick                          # state tick the score was computed for
+        log_likelihood: float               # log p(F | v) under the sum rule [-]
+        per_model: Annotated[np.ndarray, Vec(3)]
+
+A field's wire rule comes from its annotation: ``int``, ``float``, ``bool`` and ``str`` get
+:class:`Int`, :class:`Float`, :class:`Bool` and :class:`Str` with default bounds; use
+``Annotated[T, Spec(...)]`` for bounds, allowed values, string lengths and array lengths.
+The decorator makes the class a frozen, slotted, keyword-only dataclass, compiles its codec once
+and registers the tag for :func:`decode_any`. Methods of a message class must not use
+zero-argument ``super()`` (slotted dataclasses are re-created by the decorator).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import re
+import types
+import typing
+from collections import Counter
+from collections.abc import Callable, Mapping
+from typing import Annotated, Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+
+from common.errors import MessageError
+
+SCHEMA_VERSION = 1
+"""Version of the wire schema; a decoder rejects every other value of ``v``."""
+
+MAX_PAYLOAD_BYTES = 1 << 20
+"""Largest payload any decoder looks at [bytes]; larger input is rejected before unpacking."""
+
+_MAX_STR_BYTES = 1 << 16  # longest msgpack str accepted by the unpacker [bytes]
+_MAX_MAP_LEN = 64  # most keys in one payload (no message has more fields)
+_MAX_ARRAY_LEN = 4096  # longest msgpack array; no message uses lists yet
+
+_INT64_MIN = -(1 << 63)
+_INT64_MAX = (1 << 63) - 1
+
+_HEADER_KEYS = ("v", "type")  # wire keys that are not dataclass fields
+
+
+class Reason(enum.StrEnum):
+    """Why a message was rejected: the key :class:`DecodeStats` counts by."""
+
+    NOT_BYTES = "not_bytes"
+    TOO_LARGE = "too_large"
+    MALFORMED = "malformed"  # invalid msgpack, invalid UTF-8, forbidden ext type, limits
+    TRUNCATED = "truncated"
+    TRAILING = "trailing"  # bytes after the one msgpack object
+    NOT_MAP = "not_map"
+    MISSING_FIELD = "missing_field"
+    UNKNOWN_FIELD = "unknown_field"
+    WRONG_TYPE = "wrong_type"
+    VERSION = "version"
+    TYPE_TAG = "type_tag"
+    LENGTH = "length"
+    NON_FINITE = "non_finite"
+    OUT_OF_RANGE = "out_of_range"
+
+
+class InvalidMessage(MessageError):
+    """A message failed validation, at construction or on decode.
+
+    reason: machine-readable category, for counting.
+    """
+
+    def __init__(self, reason: Reason, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
+class _FieldInvalid(Exception):
+    """Raised by a field spec; the codec adds the ``<type>.<field>:`` prefix."""
+
+    def __init__(self, reason: Reason, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
+# --------------------------------------------------------------------------- field specs
+
+
+class Spec:
+    """Wire rule of one field: how it is checked, and how it travels.
+
+    Subclasses implement :meth:`check` (a value given at construction: normalise to the stored
+    Python value, or raise ``_FieldInvalid``) and may override :meth:`from_wire` (a value
+    from msgpack) and ``to_wire`` (stored value → msgpack value; ``None`` means unchanged).
+    """
+
+    __slots__ = ()
+    to_wire: Callable[[Any], Any] | None = None
+
+    def check(self, value: Any) -> Any:
+        raise NotImplementedError
+
+    def from_wire(self, value: Any) -> Any:
+        return self.check(value)
+
+    def describe(self) -> str:
+        """One line for documentation and error messages."""
+        raise NotImplementedError
+
+
+def _type_name(value: Any) -> str:
+    if isinstance(value, bytes):
+        return "bin"
+    return type(value).__name__
+
+
+class Int(Spec):
+    """A signed integer in ``[ge, le]`` (default: the int64 range). ``bool`` is not an int."""
+
+    __slots__ = ("ge", "le")
+
+    def __init__(self, ge: int = _INT64_MIN, le: int = _INT64_MAX) -> None:
+        self.ge = ge
+        self.le = le
+
+    def check(self, value: Any) -> int:
+        if type(value) is not int:
+            if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+                raise _FieldInvalid(Reason.WRONG_TYPE, f"expected int, got {_type_name(value)}")
+            value = int(value)
+        if not self.ge <= value <= self.le:
+            raise _FieldInvalid(Reason.OUT_OF_RANGE, f"{value} is outside [{self.ge}, {self.le}]")
+        return value
+
+    def describe(self) -> str:
+        lo = "" if self.ge == _INT64_MIN else f" ≥ {self.ge}"
+        hi = "" if self.le == _INT64_MAX else f" ≤ {self.le}"
+        return f"int{lo}{hi}"
+
+
+class Float(Spec):
+    """A finite float in ``[ge, le]`` (default: unbounded). An int is accepted and converted."""
+
+    __slots__ = ("ge", "le")
+
+    def __init__(self, ge: float = -math.inf, le: float = math.inf) -> None:
+        self.ge = ge
+        self.le = le
+
+    def check(self, value: Any) -> float:
+        if type(value) is not float:
+            if isinstance(value, bool | np.bool_) or not isinstance(
+                value, int | float | np.integer | np.floating
+            ):
+                raise _FieldInvalid(Reason.WRONG_TYPE, f"expected float, got {_type_name(value)}")
+            try:
+                value = float(value)
+            except OverflowError:
+                raise _FieldInvalid(Reason.OUT_OF_RANGE, "integer too large for a float") from None
+        if not math.isfinite(value):
+            raise _FieldInvalid(Reason.NON_FINITE, f"{value} is not finite")
+        if not self.ge <= value <= self.le:
+            raise _FieldInvalid(Reason.OUT_OF_RANGE, f"{value} is outside [{self.ge}, {self.le}]")
+        return value
+
+    def describe(self) -> str:
+        lo = "" if self.ge == -math.inf else f" ≥ {self.ge}"
+        hi = "" if self.le == math.inf else f" ≤ {self.le}"
+        return f"finite float{lo}{hi}"
+
+
+class Bool(Spec):
+    """A boolean (msgpack ``true``/``false``; ints are not booleans)."""
+
+    __slots__ = ()
+
+    def check(self, value: Any) -> bool:
+        if type(value) is not bool:
+            if not isinstance(value, np.bool_):
+                raise _FieldInvalid(Reason.WRONG_TYPE, f"expected bool, got {_type_name(value)}")
+            value = bool(value)
+        return value
+
+    def describe(self) -> str:
+        return "bool"
+
+
+class Str(Spec):
+    """A string of at most ``max_len`` characters, optionally one of ``choices``."""
+
+    __slots__ = ("choices", "max_len")
+
+    def __init__(self, max_len: int = 1000, choices: tuple[str, ...] | None = None) -> None:
+        self.max_len = max_len
+        self.choices = None if choices is None else tuple(choices)
+
+    def check(self, value: Any) -> str:
+        if type(value) is not str:
+            if not isinstance(value, str):
+                raise _FieldInvalid(Reason.WRONG_TYPE, f"expected str, got {_type_name(value)}")
+            value = str.__str__(value)  # a str subclass (an enum member) travels as plain str
+        if self.choices is not None:
+            if value not in self.choices:
+                allowed = ", ".join(repr(c) for c in self.choices)
+                raise _FieldInvalid(Reason.OUT_OF_RANGE, f"{value!r} is not one of {allowed}")
+        elif len(value) > self.max_len:
+            raise _FieldInvalid(
+                Reason.OUT_OF_RANGE, f"{len(value)} characters, at most {self.max_len} allowed"
+            )
+        return value
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            return "str, one of " + ", ".join(f'"{c}"' for c in self.choices)
+        return f"str, ≤ {self.max_len} chars"
+
+
+_SMALL_ARRAY = 32  # up to this length a Python finiteness check beats a numpy ufunc call
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    if a.size <= _SMALL_ARRAY:
+        return all(map(math.isfinite, a.tolist()))
+    return bool(np.isfinite(a).all())
+
+
+def _non_finite(a: np.ndarray) -> _FieldInvalid:
+    i = int(np.flatnonzero(~np.isfinite(a))[0])
+    return _FieldInvalid(Reason.NON_FINITE, f"non-finite value {a[i]} at index {i}")
+
+
+class Vec(Spec):
+    """A read-only float64 array of shape ``(n,)``, all finite; ``bin`` of ``8 * n`` bytes.
+
+    At construction a list, tuple or numeric ndarray is accepted and copied.
+    """
+
+    __slots__ = ("n", "nbytes")
+
+    def __init__(self, n: int) -> None:
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"Vec length must be a positive int, got {n!r}")
+        self.n = n
+        self.nbytes = 8 * n
+
+    @staticmethod
+    def to_wire(value: np.ndarray) -> bytes:
+        return value.tobytes()
+
+    def _expected(self) -> str:
+        return f"expected {self.n} float64 values ({self.nbytes} bytes)"
+
+    def check(self, value: Any) -> np.ndarray:
+        if isinstance(value, np.ndarray):
+            if value.dtype.kind not in "fiu":
+                raise _FieldInvalid(Reason.WRONG_TYPE, f"{self._expected()}, got {value.dtype}")
+        elif isinstance(value, list | tuple):
+            for x in value:
+                if isinstance(x, bool | np.bool_) or not isinstance(
+                    x, int | float | np.integer | np.floating
+                ):
+                    raise _FieldInvalid(
+                        Reason.WRONG_TYPE, f"{self._expected()}, got an element {_type_name(x)}"
+                    )
+        else:
+            raise _FieldInvalid(Reason.WRONG_TYPE, f"{self._expected()}, got {_type_name(value)}")
+        try:
+            a = np.array(value, dtype="<f8")
+        except (OverflowError, ValueError, TypeError) as e:
+            raise _FieldInvalid(Reason.WRONG_TYPE, f"{self._expected()}: {e}") from None
+        if a.shape != (self.n,):
+            raise _FieldInvalid(Reason.LENGTH, f"{self._expected()}, got shape {a.shape}")
+        if not _all_finite(a):
+            raise _non_finite(a)
+        a.flags.writeable = False
+        return a
+
+    def from_wire(self, value: Any) -> np.ndarray:
+        if type(value) is not bytes:
+            raise _FieldInvalid(
+                Reason.WRONG_TYPE, f"{self._expected()} as msgpack bin, got {_type_name(value)}"
+            )
+        if len(value) != self.nbytes:
+            raise _FieldInvalid(Reason.LENGTH, f"{self._expected()}, got {len(value)} bytes")
+        # A view of the immutable bytes object msgpack created: read-only, owns its memory.
+        a = np.frombuffer(value, dtype="<f8")
+        if not _all_finite(a):
+            raise _non_finite(a)
+        return a
+
+    def describe(self) -> str:
+        return f"float64[{self.n}], bin of {self.nbytes} bytes <f8"
+
+
+# Shorthands for field annotations.
+Tick = Annotated[int, Int(ge=0)]
+Vec3 = Annotated[np.ndarray, Vec(3)]
+Vec4 = Annotated[np.ndarray, Vec(4)]
+Vec6 = Annotated[np.ndarray, Vec(6)]
+Vec7 = Annotated[np.ndarray, Vec(7)]
+
+_DEFAULT_SPECS: dict[Any, Spec] = {int: Int(), float: Float(), bool: Bool(), str: Str()}
+
+
+# --------------------------------------------------------------------------- msgpack
+
+
+def _unpack(data: Any, what: str) -> dict[Any, Any]:
+    """Bytes → one msgpack map, or InvalidMessage. ``what`` names the expected type."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise InvalidMessage(Reason.NOT_BYTES, f"{what}: expected bytes, got {_type_name(data)}")
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise InvalidMessage(
+            Reason.TOO_LARGE, f"{what}: payload of {len(data)} bytes, limit {MAX_PAYLOAD_BYTES}"
+        )
+    try:
+        obj = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_str_len=_MAX_STR_BYTES,
+            max_bin_len=MAX_PAYLOAD_BYTES,
+            max_array_len=_MAX_ARRAY_LEN,
+            max_map_len=_MAX_MAP_LEN,
+            max_ext_len=0,  # no ext types on the wire (this also refuses msgpack timestamps)
+        )
+    except msgpack.ExtraData:
+        raise InvalidMessage(Reason.TRAILING, f"{what}: trailing bytes after the map") from None
+    except Exception as e:  # msgpack raises ValueError subclasses, UnicodeDecodeError, ...
+        text = str(e) or type(e).__name__
+        reason = Reason.TRUNCATED if "incomplete input" in text else Reason.MALFORMED
+        kind = "truncated" if reason is Reason.TRUNCATED else "invalid"
+        raise InvalidMessage(reason, f"{what}: {kind} msgpack ({text})") from None
+    if type(obj) is not dict:
+        raise InvalidMessage(
+            Reason.NOT_MAP, f"{what}: payload is not a msgpack map (got {_type_name(obj)})"
+        )
+    return obj
+
+
+def _pack(obj: dict[str, Any]) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+# --------------------------------------------------------------------------- messages
+
+
+class _Codec:
+    """Per-class field table, compiled once by :func:`message`."""
+
+    __slots__ = ("check_all", "fields", "keyset", "names", "tag", "to_wire")
+
+    def __init__(self, tag: str, fields: list[tuple[str, Spec]], check_all: bool) -> None:
+        self.tag = tag
+        self.fields = tuple(fields)
+        self.names = tuple(name for name, _ in fields)
+        self.keyset = frozenset((*_HEADER_KEYS, *self.names))
+        self.to_wire = tuple((name, spec.to_wire) for name, spec in fields if spec.to_wire)
+        self.check_all = check_all  # the class defines a cross-field check()
+
+
+def _wrap(tag: str, name: str, e: _FieldInvalid) -> InvalidMessage:
+    return InvalidMessage(e.reason, f"{tag}.{name}: {e}")
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Message:
+    """Base of every wire message: the header fields present in every payload.
+
+    seq: sequence number of the publisher, counts up from 0 per publisher and key.
+    t_sim: sim time [s] (robot time on a real robot) the content refers to.
+    t_wall: wall clock when the message was built, Unix time [s].
+    """
+
+    TAG: ClassVar[str] = ""
+    _codec: ClassVar[_Codec]
+
+    seq: Annotated[int, Int(ge=0)]
+    t_sim: Annotated[float, Float(ge=0.0)]
+    t_wall: Annotated[float, Float(ge=0.0)]
+
+    def __post_init__(self) -> None:
+        codec = type(self).__dict__.get("_codec")
+        if codec is None:
+            raise TypeError(f"{type(self).__name__} is not a registered message: use @message")
+        for name, spec in codec.fields:
+            try:
+                value = spec.check(getattr(self, name))
+            except _FieldInvalid as e:
+                raise _wrap(codec.tag, name, e) from None
+            object.__setattr__(self, name, value)
+        if codec.check_all:
+            self.check()
+
+    def check(self) -> None:
+        """Cross-field rules of a message class; raise :class:`InvalidMessage`. Default: none."""
+
+    def encode(self) -> bytes:
+        """The msgpack payload of this message."""
+        codec = self._codec
+        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": codec.tag}
+        for name in codec.names:
+            d[name] = getattr(self, name)
+        for name, to_wire in codec.to_wire:
+            d[name] = to_wire(d[name])
+        return _pack(d)
+
+    @classmethod
+    def decode(cls: type[_M], data: bytes) -> _M:
+        """Decode and validate a payload of this class; raise :class:`InvalidMessage` only."""
+        if cls is Message:
+            return decode_any(data)  # type: ignore[return-value]
+        codec = cls.__dict__.get("_codec")
+        if codec is None:
+            raise TypeError(f"{cls.__name__} is not a registered message: use @message")
+        return _decode_map(cls, codec, _unpack(data, codec.tag))
+
+    def __eq__(self, other: object) -> bool:
+        # dataclass eq compares arrays with ==, whose truth value is ambiguous.
+        if type(other) is not type(self):
+            return NotImplemented
+        for name in self._codec.names:
+            a, b = getattr(self, name), getattr(other, name)
+            if isinstance(a, np.ndarray):
+                if not np.array_equal(a, b):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]  # arrays are not hashable
+
+    def to_dict(self) -> dict[str, Any]:
+        """Header and fields as Python values (arrays as lists), e.g. for JSON or logs."""
+        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self._codec.tag}
+        for name in self._codec.names:
+            value = getattr(self, name)
+            d[name] = value.tolist() if isinstance(value, np.ndarray) else value
+        return d
+
+
+_M = TypeVar("_M", bound=Message)
+
+_REGISTRY: dict[str, type[Message]] = {}
+MESSAGE_TYPES: Mapping[str, type[Message]] = types.MappingProxyType(_REGISTRY)
+"""Every registered message class by its type tag."""
+
+_TAG = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+def _spec_of(cls_name: str, name: str, hint: Any) -> Spec:
+    if typing.get_origin(hint) is Annotated:
+        specs = [m for m in hint.__metadata__ if isinstance(m, Spec)]
+        if len(specs) != 1:
+            raise TypeError(f"{cls_name}.{name}: Annotated[...] needs exactly one Spec")
+        return specs[0]
+    spec = _DEFAULT_SPECS.get(hint)
+    if spec is None:
+        raise TypeError(
+            f"{cls_name}.{name}: no wire rule for {hint!r}; use int, float, bool, str or "
+            "Annotated[..., Int/Float/Bool/Str/Vec(...)]"
+        )
+    return spec
+
+
+def message(tag: str) -> Callable[[type], type]:
+    """Class decorator: make a :class:`Message` subclass a wire message with type tag ``tag``."""
+    if not isinstance(tag, str) or not _TAG.match(tag):
+        raise ValueError(f"message tag {tag!r}: use lowercase letters, digits and '_'")
+
+    def wrap(cls: type) -> type:
+        if not issubclass(cls, Message):
+            raise TypeError(f"{cls.__name__} must derive from Message")
+        if tag in _REGISTRY:
+            raise TypeError(f"message tag {tag!r} is already used by {_REGISTRY[tag].__name__}")
+        dc = dataclasses.dataclass(frozen=True, slots=True, kw_only=True, eq=False)(cls)
+        hints = typing.get_type_hints(dc, include_extras=True)
+        fields = []
+        for f in dataclasses.fields(dc):
+            if f.name in _HEADER_KEYS:
+                raise TypeError(f"{cls.__name__}.{f.name}: name reserved for the header")
+            fields.append((f.name, _spec_of(cls.__name__, f.name, hints[f.name])))
+        dc.TAG = tag
+        dc._codec = _Codec(tag, fields, check_all=dc.check is not Message.check)
+        _REGISTRY[tag] = dc
+        return dc
+
+    return wrap
+
+
+def _decode_map(cls: type[_M], codec: _Codec, m: dict[Any, Any]) -> _M:
+    tag = codec.tag
+    if m.keys() != codec.keyset:
+        _reject_keys(tag, codec, m)
+    v = m["v"]
+    if type(v) is not int or v != SCHEMA_VERSION:
+        raise InvalidMessage(
+            Reason.VERSION, f"{tag}: schema version {v!r}, this build speaks {SCHEMA_VERSION}"
+        )
+    if m["type"] != tag:
+        raise InvalidMessage(Reason.TYPE_TAG, f"{tag}: payload has type {m['type']!r}")
+    obj = object.__new__(cls)
+    for name, spec in codec.fields:
+        try:
+            value = spec.from_wire(m[name])
+        except _FieldInvalid as e:
+            raise _wrap(tag, name, e) from None
+        object.__setattr__(obj, name, value)
+    if codec.check_all:
+        obj.check()
+    return obj
+
+
+def _reject_keys(tag: str, codec: _Codec, m: dict[Any, Any]) -> typing.NoReturn:
+    # Version and tag first: a message of another schema or type is expected to differ in keys.
+    if "v" in m and m["v"] != SCHEMA_VERSION:
+        raise InvalidMessage(
+            Reason.VERSION, f"{tag}: schema version {m['v']!r}, this build speaks {SCHEMA_VERSION}"
+        )
+    if "type" in m and m["type"] != tag:
+        raise InvalidMessage(Reason.TYPE_TAG, f"{tag}: payload has type {m['type']!r}")
+    missing = [k for k in (*_HEADER_KEYS, *codec.names) if k not in m]
+    if missing:
+        raise InvalidMessage(Reason.MISSING_FIELD, f"{tag}: missing field(s) {', '.join(missing)}")
+    unknown = sorted(repr(k) for k in m if k not in codec.keyset)
+    raise InvalidMessage(Reason.UNKNOWN_FIELD, f"{tag}: unknown field(s) {', '.join(unknown)}")
+
+
+def decode_any(data: bytes) -> Message:
+    """Decode a payload of any registered type, dispatching on its ``type`` tag."""
+    m = _unpack(data, "message")
+    tag = m.get("type")
+    cls = _REGISTRY.get(tag) if type(tag) is str else None
+    if cls is None:
+        if "v" in m and m["v"] != SCHEMA_VERSION:
+            raise InvalidMessage(
+                Reason.VERSION,
+                f"message: schema version {m['v']!r}, this build speaks {SCHEMA_VERSION}",
+            )
+        known = ", ".join(sorted(_REGISTRY))
+        raise InvalidMessage(
+            Reason.TYPE_TAG if "type" in m else Reason.MISSING_FIELD,
+            f"message: unknown type {tag!r} (known: {known})",
+        )
+    return _decode_map(cls, cls._codec, m)
+
+
+# --------------------------------------------------------------------------- counting
+
+
+@dataclasses.dataclass
+class DecodeStats:
+    """Counts decoded and rejected messages of one subscription; a service keeps running.
+
+    ok: messages decoded.
+    rejected: rejected messages by :class:`Reason`.
+    last_error: text of the last rejection ("" if none).
+    """
+
+    ok: int = 0
+    rejected: Counter[Reason] = dataclasses.field(default_factory=Counter)
+    last_error: str = ""
+
+    def decode(self, cls: type[_M], data: bytes) -> _M | None:
+        """``cls.decode(data)``, counted; None if the message was rejected."""
+        try:
+            msg = cls.decode(data)
+        except InvalidMessage as e:
+            self.count_rejected(e)
+            return None
+        self.ok += 1
+        return msg
+
+    def count_rejected(self, error: InvalidMessage) -> None:
+        """Count one rejection (for callers that decode themselves)."""
+        self.rejected[error.reason] += 1
+        self.last_error = str(error)
+
+    @property
+    def total_rejected(self) -> int:
+        """Rejected messages, all reasons."""
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain counters, e.g. for a status message or a log line."""
+        return {
+            "ok": self.ok,
+            "rejected": {str(k): n for k, n in sorted(self.rejected.items())},
+            "last_error": self.last_error,
+        }
+
+
+# --------------------------------------------------------------------------- the messages
+
+MODES: tuple[str, ...] = ("normal", "adaptive", "recovery")
+"""Controller modes the supervisor can request."""
+
+EPISODE_EVENTS: tuple[str, ...] = ("start", "disturbance_start", "disturbance_end", "end")
+"""Kinds of :class:`EpisodeEvent`."""
+
+
+@message("state")
+class State(Message):
+    """Robot bridge → controller, every control tick (1 kHz); key ``Keys.state``.
+
+    tick: control tick index, ``t_sim = tick * dt``.
+    q: joint positions [rad]  # (7,)
+    dq: joint velocities [rad/s]  # (7,)
+    tau_measured: joint torques actually applied / measured [N·m]  # (7,)
+    p_world_tool: tool point position in the world frame [m]  # (3,)
+    quat_world_tool: tool orientation in the world frame, unit quaternion (w, x, y, z)  # (4,)
+    v_world_tool: twist of the tool at the tool point, world frame,
+        (vx, vy, vz, wx, wy, wz) [m/s, rad/s]  # (6,)
+    wrench_tool: wrench exerted by the environment on the tool, tool frame at the tool point,
+        (fx, fy, fz, mx, my, mz) [N, N·m]  # (6,)
+    contact: the tool touches the surface (or an obstacle).
+    held: the bridge is holding (damped gravity compensation) because the last command was
+        stale; ``tau_measured`` is then the hold torque, not the controller's.
+    """
+
+    tick: Tick
+    q: Vec7
+    dq: Vec7
+    tau_measured: Vec7
+    p_world_tool: Vec3
+    quat_world_tool: Vec4
+    v_world_tool: Vec6
+    wrench_tool: Vec6
+    contact: bool
+    held: bool
+
+
+@message("command")
+class Command(Message):
+    """Controller → robot bridge, one per :class:`State`; key ``Keys.command``.
+
+    tick: the state tick this command was computed for.
+    tau: joint torque command, after the controller's clamps [N·m]  # (7,)
+    """
+
+    tick: Tick
+    tau: Vec7
+
+
+@message("mode")
+class Mode(Message):
+    """Supervisor → controller, on change and periodically; key ``Keys.mode``.
+
+    mode: "normal" (stiff, task force), "adaptive" (compliant), or "recovery" (stiffness
+        ramping back up).
+    effective_tick: state tick from which the controller applies the mode.
+    cause: why the supervisor chose this mode, free text for logs.
+    """
+
+    mode: Annotated[str, Str(choices=MODES)]
+    effective_tick: Tick
+    cause: Annotated[str, Str(max_len=200)] = ""
+
+
+@message("episode")
+class EpisodeEvent(Message):
+    """Robot bridge → anyone, when it happens; key ``Keys.episode``.
+
+    event: "start", "disturbance_start", "disturbance_end" or "end".
+    tick: state tick at which the event happened.
+    scenario: scenario name.
+    detail: e.g. the disturbance kind ("collision", "drag", ...); "" for start / end.
+    index: index of the disturbance in the scenario's list, -1 for start / end.
+    """
+
+    event: Annotated[str, Str(choices=EPISODE_EVENTS)]
+    tick: Tick
+    scenario: Annotated[str, Str(max_len=200)]
+    detail: Annotated[str, Str(max_len=200)] = ""
+    index: Annotated[int, Int(ge=-1)] = -1
+
+
+__all__ = [
+    "EPISODE_EVENTS",
+    "MAX_PAYLOAD_BYTES",
+    "MESSAGE_TYPES",
+    "MODES",
+    "SCHEMA_VERSION",
+    "Bool",
+    "Command",
+    "DecodeStats",
+    "EpisodeEvent",
+    "Float",
+    "Int",
+    "InvalidMessage",
+    "Message",
+    "Mode",
+    "Reason",
+    "Spec",
+    "State",
+    "Str",
+    "Tick",
+    "Vec",
+    "Vec3",
+    "Vec4",
+    "Vec6",
+    "Vec7",
+    "decode_any",
+    "message",
+]

@@ -1,0 +1,171 @@
+"""Zenoh sessions, loop-friendly subscribers and liveliness tokens.
+
+Configuration, in order of precedence:
+1. an explicit Zenoh config file (``--zenoh-config FILE`` of every service),
+2. the file named by ``ZENOH_CONFIG``,
+3. the embedded default: peer mode, multicast scouting off, connected to the local comply router
+   at ``COMPLY_ZENOH_CONNECT`` (default ``tcp/127.0.0.1:7447``), listening on loopback only.
+
+The launcher starts that router (``comply router``) and sets ``COMPLY_ZENOH_CONNECT`` for the
+services it starts, so several stacks can run side by side on one machine on different ports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import zenoh
+
+from common.errors import TransportError
+from common.keys import Keys
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ENV_CONNECT = "COMPLY_ZENOH_CONNECT"
+ENV_CONFIG = "ZENOH_CONFIG"
+
+
+def _from_file(path: str | os.PathLike) -> zenoh.Config:
+    p = Path(path)
+    if not p.is_file():
+        raise TransportError(f"Zenoh config file {str(p)!r} does not exist")
+    try:
+        return zenoh.Config.from_file(str(p))
+    except Exception as exc:  # zenoh raises its own ZError with the parser's message
+        raise TransportError(f"Zenoh config file {str(p)!r} is invalid: {exc}") from exc
+
+
+def embedded_config(endpoint: str | None = None) -> zenoh.Config:
+    """Peer-mode config connected to the local router, loopback only, no multicast."""
+    endpoint = endpoint or os.environ.get(ENV_CONNECT, DEFAULT_ENDPOINT)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def router_config(listen: str = DEFAULT_ENDPOINT) -> zenoh.Config:
+    """Config of the embedded comply router: router mode on ``listen``, no multicast."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("listen/endpoints", json.dumps([listen]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def load_config(config_file: str | None = None) -> zenoh.Config:
+    """The Zenoh config a service uses (explicit file, ``ZENOH_CONFIG``, or embedded)."""
+    if config_file:
+        return _from_file(config_file)
+    if os.environ.get(ENV_CONFIG):
+        return _from_file(os.environ[ENV_CONFIG])
+    return embedded_config()
+
+
+def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
+    """Open a Zenoh session; raises TransportError with the reason if it cannot."""
+    try:
+        return zenoh.open(config if config is not None else load_config())
+    except Exception as exc:
+        raise TransportError(f"cannot open a Zenoh session: {exc}") from exc
+
+
+class Inbox:
+    """A subscriber whose samples wait in a bounded ring; the loop polls it.
+
+    Zenoh's RingChannel keeps the newest ``capacity`` payloads and drops the oldest, so a slow
+    reader never blocks a publisher and never reads stale backlog. Payloads are returned as
+    ``bytes``; decoding (and counting bad messages) is the caller's job.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int = 64) -> None:
+        self.key = key
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+
+    def try_recv(self) -> bytes | None:
+        """The oldest waiting payload, or None at once if there is none."""
+        sample = self._sub.try_recv()
+        return None if sample is None else sample.payload.to_bytes()
+
+    def drain(self) -> list[bytes]:
+        """All waiting payloads, oldest first."""
+        out = []
+        while (p := self.try_recv()) is not None:
+            out.append(p)
+        return out
+
+    def recv(self, timeout_s: float, poll_s: float = 20e-6) -> bytes | None:
+        """Wait up to ``timeout_s`` [s] for a payload; None on time-out.
+
+        Polls with short sleeps: Zenoh's blocking ``recv`` cannot time out, and a loop must be
+        able to notice that its input went stale.
+        """
+        deadline = time.perf_counter() + timeout_s
+        while True:
+            sample = self._sub.try_recv()
+            if sample is not None:
+                return sample.payload.to_bytes()
+            if time.perf_counter() >= deadline:
+                return None
+            time.sleep(poll_s)
+
+    def close(self) -> None:
+        """Undeclare the subscriber."""
+        self._sub.undeclare()
+
+
+def declare_alive(session: zenoh.Session, keys: Keys, service: str) -> zenoh.LivelinessToken:
+    """Declare the liveliness token of ``service``; it vanishes when the process dies."""
+    return session.liveliness().declare_token(keys.alive(service))
+
+
+def alive_services(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> set[str]:
+    """Names of the services whose liveliness tokens are currently visible."""
+    names = set()
+    for reply in session.liveliness().get(keys.alive_all, timeout=timeout_s):
+        if reply.ok is not None:
+            name = keys.service_of_alive(str(reply.ok.key_expr))
+            if name:
+                names.add(name)
+    return names
+
+
+def wait_for_services(
+    session: zenoh.Session,
+    keys: Keys,
+    services: set[str] | list[str],
+    timeout_s: float,
+    on_wait: Callable[[set[str]], None] | None = None,
+) -> None:
+    """Block until every named service's liveliness token is visible.
+
+    Raises TransportError naming the missing services after ``timeout_s`` [s].
+    """
+    wanted = set(services)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        missing = wanted - alive_services(session, keys, timeout_s=0.5)
+        if not missing:
+            return
+        if time.monotonic() >= deadline:
+            raise TransportError(
+                f"services not alive after {timeout_s:.0f} s: {', '.join(sorted(missing))}"
+            )
+        if on_wait:
+            on_wait(missing)
+        time.sleep(0.05)
+
+
+def wait_for_subscriber(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """Wait until ``publisher`` has a matching subscriber; False on time-out."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True

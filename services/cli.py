@@ -1,0 +1,146 @@
+"""The ``comply`` command line: one subcommand per service and per user task."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+DEMO_SCENARIO = REPO / "deploy" / "scenarios" / "demo.toml"
+
+
+def _service(name: str):
+    """The module of a service process (imported lazily: each pulls heavy dependencies)."""
+    import importlib
+
+    modules = {
+        "sim": "services.sim.service",
+        "controller": "services.controller.service",
+        "router": "services.router",
+    }
+    return importlib.import_module(modules[name])
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from common.scenario import validate_files
+
+    return validate_files(args.files)
+
+
+def _parse_services(text: str, scenario: str) -> dict[str, list[str]]:
+    from services.launcher.launcher import SERVICE_ORDER
+
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    unknown = [n for n in names if n not in SERVICE_ORDER]
+    if unknown:
+        raise SystemExit(
+            f"comply up: unknown service(s) {', '.join(unknown)}; "
+            f"allowed: {', '.join(SERVICE_ORDER)}"
+        )
+    built = {"sim", "controller"}
+    missing = [n for n in names if n not in built]
+    if missing:
+        raise SystemExit(f"comply up: service(s) {', '.join(missing)} are not built yet")
+    plan: dict[str, list[str]] = {}
+    for n in names:
+        if n == "sim":
+            plan[n] = ["--scenario", scenario]
+        else:
+            plan[n] = []
+    return plan
+
+
+def _up(args: argparse.Namespace) -> int:
+    from common.errors import ComplyError
+    from common.scenario import load_scenario
+    from services.launcher.launcher import LaunchPlan, run
+
+    try:
+        scenario = load_scenario(args.scenario)  # fail before any process starts
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    services = _parse_services(args.services, args.scenario)
+    if "controller" in services:
+        services["controller"] += ["--push-n", repr(scenario.task.force_n)]
+    plan = LaunchPlan(
+        services=services,
+        robot=args.robot,
+        prefix=args.prefix,
+        zenoh_config=args.zenoh_config,
+        port=args.port,
+    )
+    code, launcher = run(plan)
+    for line in launcher.lines_of("sim"):
+        if line.startswith("EPISODE "):
+            summary = json.loads(line[len("EPISODE ") :])
+            print("\nepisode summary")
+            for k, v in summary.items():
+                print(f"  {k:<24} {v}")
+    return code
+
+
+def _demo(args: argparse.Namespace) -> int:
+    args.scenario = str(DEMO_SCENARIO)
+    return _up(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``comply``."""
+    parser = argparse.ArgumentParser(prog="comply", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("validate", help="check scenario files; exit 1 naming the first bad key")
+    p.add_argument("files", nargs="*", help="scenario TOML files")
+    p.set_defaults(func=_validate)
+
+    def launch_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--services",
+            default="sim,controller",
+            help="comma-separated services to start (default: sim,controller)",
+        )
+        p.add_argument("--robot", default="panda")
+        p.add_argument("--prefix", default="comply")
+        p.add_argument(
+            "--zenoh-config",
+            default=None,
+            help="Zenoh config for every service instead of the embedded router",
+        )
+        p.add_argument(
+            "--port",
+            type=int,
+            default=0,
+            help="loopback port of the embedded router (default: a free one)",
+        )
+
+    p = sub.add_parser("up", help="start the services as processes and run one episode")
+    p.add_argument("--scenario", default=str(DEMO_SCENARIO), help="scenario TOML file")
+    launch_args(p)
+    p.set_defaults(func=_up)
+
+    p = sub.add_parser("demo", help="the main job: the demo episode with every built service")
+    launch_args(p)
+    p.set_defaults(func=_demo)
+
+    for name, text in (
+        ("sim", "run the simulator / robot bridge alone"),
+        ("controller", "run the controller service alone"),
+        ("router", "run the embedded Zenoh router"),
+    ):
+        p = sub.add_parser(name, help=text)
+        _service(name).add_arguments(p)
+        p.set_defaults(func=lambda a, n=name: _service(n).main(a))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``comply`` console script."""
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

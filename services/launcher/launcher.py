@@ -1,0 +1,214 @@
+"""``comply up``: every service as its own OS process on this machine, over Zenoh.
+
+Starts the embedded Zenoh router (unless a Zenoh config is given), then each service as
+``python -m services <name> ...``, prefixes and streams their output, waits until every
+liveliness token is seen, and ends them all — on Ctrl-C, when the episode ends (the sim exits),
+or when any service dies. Children get PR_SET_PDEATHSIG so they die with the launcher even if it
+is killed with SIGKILL: no orphan processes.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from common.errors import ComplyError
+from common.keys import Keys
+from common.transport import ENV_CONFIG, ENV_CONNECT, load_config, open_session, wait_for_services
+
+SERVICE_ORDER = ("sim", "controller", "predictor", "supervisor", "recorder")
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def free_port() -> int:
+    """A TCP port on loopback that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    """One started process and the thread that streams its output."""
+
+    name: str
+    proc: subprocess.Popen
+    lines: list[str] = field(default_factory=list)
+    thread: threading.Thread | None = None
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    """What ``comply up`` starts.
+
+    services: service names with their extra command-line arguments.
+    robot / prefix: key layout shared by all services.
+    zenoh_config: a Zenoh config file for all services; None = embedded router on ``port``.
+    port: loopback port of the embedded router (0 = pick a free one).
+    start_timeout_s: how long to wait for every liveliness token [s].
+    """
+
+    services: dict[str, list[str]]
+    robot: str = "panda"
+    prefix: str = "comply"
+    zenoh_config: str | None = None
+    port: int = 0
+    start_timeout_s: float = 60.0
+    quiet: bool = False
+
+
+class Launcher:
+    """Starts, watches and stops the processes of one :class:`LaunchPlan`."""
+
+    def __init__(self, plan: LaunchPlan, out=sys.stdout) -> None:
+        self.plan = plan
+        self.out = out
+        self.children: list[Child] = []
+        self._lock = threading.Lock()
+        self.env = dict(os.environ)
+        self.env["PYTHONUNBUFFERED"] = "1"
+        if plan.zenoh_config:
+            self.env[ENV_CONFIG] = os.path.abspath(plan.zenoh_config)
+        else:
+            self.port = plan.port or free_port()
+            self.env[ENV_CONNECT] = f"tcp/127.0.0.1:{self.port}"
+            self.env.pop(ENV_CONFIG, None)
+
+    def _print(self, text: str) -> None:
+        with self._lock:
+            print(text, file=self.out, flush=True)
+
+    def _stream(self, child: Child) -> None:
+        width = max(len(n) for n in (*SERVICE_ORDER, "router"))
+        for raw in child.proc.stdout:
+            line = raw.rstrip("\n")
+            child.lines.append(line)
+            if not self.plan.quiet or not line.startswith(" "):
+                self._print(f"[{child.name:<{width}}] {line}")
+
+    def _start(self, name: str, argv: list[str]) -> Child:
+        cmd = [sys.executable, "-m", "services", name, *argv]
+        proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env=self.env,
+            preexec_fn=_die_with_parent,
+        )
+        child = Child(name, proc)
+        child.thread = threading.Thread(target=self._stream, args=(child,), daemon=True)
+        child.thread.start()
+        self.children.append(child)
+        return child
+
+    def start(self) -> None:
+        """Start the router and every service; wait for all liveliness tokens."""
+        plan = self.plan
+        common = ["--robot", plan.robot, "--prefix", plan.prefix]
+        if not plan.zenoh_config:
+            self._start("router", ["--listen", self.env[ENV_CONNECT]])
+            time.sleep(0.3)
+        for name in sorted(plan.services, key=SERVICE_ORDER.index):
+            self._start(name, [*plan.services[name], *common])
+        keys = Keys(robot=plan.robot, prefix=plan.prefix)
+        saved = dict(os.environ)
+        os.environ.update(self.env)
+        try:
+            session = open_session(load_config())
+        finally:
+            os.environ.clear()
+            os.environ.update(saved)
+        try:
+            deadline = time.monotonic() + plan.start_timeout_s
+            while True:
+                dead = [c for c in self.children if c.proc.poll() is not None]
+                if dead:
+                    raise ComplyError(
+                        f"{dead[0].name} exited with code {dead[0].proc.returncode} during start-up"
+                    )
+                try:
+                    wait_for_services(session, keys, set(plan.services), timeout_s=1.0)
+                    break
+                except ComplyError:
+                    if time.monotonic() > deadline:
+                        raise
+            self._print(f"[launcher] all alive: {', '.join(sorted(plan.services))}")
+        finally:
+            session.close()
+
+    def wait(self, until_exit: str = "sim") -> int:
+        """Wait for ``until_exit`` to end (the episode) or any service to fail; exit code."""
+        while True:
+            for c in self.children:
+                code = c.proc.poll()
+                if code is None:
+                    continue
+                if c.name == until_exit and code == 0:
+                    return 0
+                self._print(f"[launcher] {c.name} exited with code {code}")
+                return code if code else 1
+            time.sleep(0.05)
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        """SIGINT every child (services first, router last), then SIGTERM, then SIGKILL."""
+        order = [c for c in self.children if c.name != "router"]
+        order += [c for c in self.children if c.name == "router"]
+        for group in (
+            order[:-1] if order and order[-1].name == "router" else order,
+            [c for c in order if c.name == "router"],
+        ):
+            for c in group:
+                if c.proc.poll() is None:
+                    c.proc.send_signal(signal.SIGINT)
+            deadline = time.monotonic() + grace_s
+            for c in group:
+                try:
+                    c.proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    c.proc.terminate()
+                    try:
+                        c.proc.wait(2.0)
+                    except subprocess.TimeoutExpired:
+                        c.proc.kill()
+                        c.proc.wait()
+        for c in self.children:
+            if c.thread:
+                c.thread.join(timeout=2.0)
+
+    def lines_of(self, name: str) -> list[str]:
+        """Everything a service printed so far."""
+        return [line for c in self.children if c.name == name for line in c.lines]
+
+
+def run(plan: LaunchPlan, out=sys.stdout, until_exit: str = "sim") -> tuple[int, Launcher]:
+    """Start, wait for the episode's end (or Ctrl-C), stop; returns (exit code, launcher)."""
+    launcher = Launcher(plan, out)
+    code = 1
+    try:
+        launcher.start()
+        code = launcher.wait(until_exit)
+    except KeyboardInterrupt:
+        launcher._print("[launcher] interrupted, stopping services")
+        code = 130
+    except ComplyError as exc:
+        launcher._print(f"[launcher] error: {exc}")
+        code = 1
+    finally:
+        launcher.stop()
+    return code, launcher

@@ -1,0 +1,115 @@
+"""Scheduled disturbances of a scenario, applied to the simulated world.
+
+Each disturbance is active on [at_s, at_s + duration_s). Obstacles (collision, block) are mocap
+bodies parked below the scene that are moved onto the wiping path when they start — ahead of the
+tool, where the pattern will be ``lead_s`` later, and never into the sponge itself. A drag is an
+external force on the tool body with a smooth rise and fall. Losing contact lowers the surface;
+a friction change sets the surface geoms' sliding friction.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from common.pattern import pattern_uv
+from services.sim.world import PARK_POS, World
+
+# Clearance between an obstacle and the sponge footprint when the obstacle appears [m].
+APPEAR_CLEARANCE_M = 0.01
+
+
+def _footprint_radius(size_xy: tuple[float, float]) -> float:
+    return 0.5 * float(np.hypot(*size_xy))
+
+
+class DisturbanceSchedule:
+    """Starts, drives and ends the disturbances of one scenario, tick by tick.
+
+    ``step(t_s)`` is called before each physics step; it returns the list of (event, index)
+    transitions that happened at this tick: ``("disturbance_start", i)`` or
+    ``("disturbance_end", i)``.
+    """
+
+    def __init__(self, world: World, scenario) -> None:
+        self.world = world
+        self.scenario = scenario
+        self.active = [False] * len(scenario.disturbances)
+        self._surface_home = world.data.mocap_pos[world.surface_mocap].copy()
+        self._friction_home = world.model.geom_friction[list(world.surface_geoms), 0].copy()
+
+    def step(self, t_s: float) -> list[tuple[str, int]]:
+        """Apply the disturbances at sim time ``t_s`` [s]; returns the transitions."""
+        events = []
+        for i, dist in enumerate(self.scenario.disturbances):
+            now = dist.active(t_s)
+            if now and not self.active[i]:
+                self._start(i, dist, t_s)
+                events.append(("disturbance_start", i))
+            elif not now and self.active[i]:
+                self._end(i, dist)
+                events.append(("disturbance_end", i))
+            self.active[i] = now
+            if now and dist.kind == "drag":
+                self._drag(dist, t_s)
+        return events
+
+    # -- per kind ------------------------------------------------------------------------------
+
+    def _start(self, i: int, dist, t_s: float) -> None:
+        w = self.world
+        if dist.kind in ("collision", "block"):
+            pos, quat = self._placement(dist, t_s)
+            mocap = w.obstacle_mocap[f"obstacle_{i}"]
+            w.data.mocap_pos[mocap] = pos
+            w.data.mocap_quat[mocap] = quat
+        elif dist.kind == "lose_contact":
+            n = w.geometry.R_world_surface[:, 2]
+            w.data.mocap_pos[w.surface_mocap] = self._surface_home - dist.drop_m * n
+        elif dist.kind == "friction":
+            w.model.geom_friction[list(w.surface_geoms), 0] = dist.friction
+
+    def _end(self, i: int, dist) -> None:
+        w = self.world
+        if dist.kind in ("collision", "block"):
+            w.data.mocap_pos[w.obstacle_mocap[f"obstacle_{i}"]] = PARK_POS
+        elif dist.kind == "lose_contact":
+            w.data.mocap_pos[w.surface_mocap] = self._surface_home
+        elif dist.kind == "friction":
+            w.model.geom_friction[list(w.surface_geoms), 0] = self._friction_home
+        elif dist.kind == "drag":
+            w.data.xfrc_applied[w.tool_body, :] = 0.0
+
+    def _drag(self, dist, t_s: float) -> None:
+        """Force on the tool body: the drag's magnitude profile along its direction."""
+        force = dist.magnitude_n(t_s) * np.asarray(dist.direction, dtype=float)
+        self.world.data.xfrc_applied[self.world.tool_body, :3] = force
+        self.world.data.xfrc_applied[self.world.tool_body, 3:] = 0.0
+
+    def _placement(self, dist, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """World pose of an appearing obstacle: on the path ahead of the tool, clear of it."""
+        w = self.world
+        task = self.scenario.task
+        geo = w.geometry
+        tool_pos = w.data.site_xpos[w.tool_site].copy()
+        sponge = w.tool.sponge_size_m
+        obstacle_r = _footprint_radius((dist.size_m, dist.size_m))
+        min_dist = _footprint_radius(sponge[:2]) + obstacle_r + APPEAR_CLEARANCE_M
+        # Walk along the path from t + lead_s until the obstacle no longer overlaps the sponge.
+        uv = pattern_uv(task.pattern, task.size_m, 0.0)
+        for k in range(400):
+            t = t_s + dist.lead_s + 0.01 * k * task.period_s
+            uv = pattern_uv(task.pattern, task.size_m, 2 * np.pi * t / task.period_s)
+            p = geo.point_world(uv)
+            if np.linalg.norm(p - tool_pos) >= min_dist:
+                break
+        p = geo.point_world(uv)
+        n = geo.normal_world(uv)
+        # Orientation: obstacle z along the surface normal, x along the surface frame's x.
+        x = geo.R_world_surface[:, 0]
+        x = x - n * (x @ n)
+        x /= np.linalg.norm(x)
+        R = np.column_stack([x, np.cross(n, x), n])
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, R.flatten())
+        return p, quat

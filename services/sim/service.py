@@ -1,0 +1,257 @@
+"""The sim service: the simulated robot on the bridge protocol (``state`` out, ``command`` in).
+
+lockstep: tick k+1 is simulated only after the command for tick k arrived, so a run is
+    reproducible from (scenario, seed) and runs as fast as the pipeline allows.
+realtime: wall-clock paced at 1 kHz; the newest command is applied; a command older than the
+    watchdog makes the bridge hold (damped gravity compensation) instead of letting the arm fall.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import ComplyError
+from common.messages import Command, DecodeStats, EpisodeEvent, State
+from common.scenario import load_scenario
+from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
+from services.common_loop import (
+    StopFlag,
+    add_common_arguments,
+    percentiles_us,
+    session_and_keys,
+    setup_logging,
+)
+from services.sim.bridge import RobotState, SimRobot
+
+
+@dataclass(frozen=True)
+class SimServiceConfig:
+    """Timing of the bridge.
+
+    await_services: services whose liveliness the bridge waits for before the first tick.
+    start_timeout_s: how long to wait for them [s].
+    resend_after_s: lockstep: re-publish the state if no command came for this long [s].
+    max_stall_s: lockstep: give up the episode after waiting this long for one command [s].
+    watchdog_ticks: realtime: hold when the newest command is older than this many ticks.
+    """
+
+    await_services: tuple[str, ...] = ("controller",)
+    start_timeout_s: float = 60.0
+    resend_after_s: float = 1.0
+    max_stall_s: float = 30.0
+    watchdog_ticks: int = 20
+
+
+def state_message(s: RobotState, seq: int) -> State:
+    """The wire message of a robot state."""
+    return State(
+        seq=seq,
+        t_sim=s.t_sim,
+        t_wall=time.time(),
+        tick=s.tick,
+        q=s.q,
+        dq=s.dq,
+        tau_measured=s.tau_measured,
+        p_world_tool=s.p_world_tool,
+        quat_world_tool=s.quat_world_tool,
+        v_world_tool=s.v_world_tool,
+        wrench_tool=s.wrench_tool,
+        contact=s.contact,
+        held=s.held,
+    )
+
+
+class SimService:
+    """Runs one scenario episode on Zenoh."""
+
+    def __init__(self, scenario, session, keys, config: SimServiceConfig, log) -> None:
+        self.scenario = scenario
+        self.config = config
+        self.log = log
+        self.keys = keys
+        self.session = session
+        self.robot = SimRobot(scenario)
+        self.pub_state = session.declare_publisher(keys.state, express=True)
+        self.pub_episode = session.declare_publisher(keys.episode)
+        self.commands = Inbox(session, keys.command, capacity=256)
+        self.stats = DecodeStats()
+        self.seq = 0
+        self.episode_seq = 0
+        self.held_ticks = 0
+        self.periods_s: list[float] = []
+        self.normal_force_n: list[float] = []
+
+    def _publish_episode(self, event: str, detail: str = "", index: int = -1) -> None:
+        msg = EpisodeEvent(
+            seq=self.episode_seq,
+            t_sim=self.robot.t_sim,
+            t_wall=time.time(),
+            event=event,
+            tick=self.robot.tick,
+            scenario=self.scenario.name,
+            detail=detail,
+            index=index,
+        )
+        self.episode_seq += 1
+        self.pub_episode.put(msg.encode())
+
+    def _publish_state(self) -> State:
+        s = self.robot.state()
+        msg = state_message(s, self.seq)
+        self.seq += 1
+        self.pub_state.put(msg.encode())
+        self.normal_force_n.append(-s.wrench_tool[2])
+        return msg
+
+    def _decode(self, payload: bytes) -> Command | None:
+        cmd = self.stats.decode(Command, payload)
+        if cmd is None and self.stats.total_rejected % 100 == 1:
+            self.log.warning(
+                "rejected command (%d so far): %s", self.stats.total_rejected, self.stats.last_error
+            )
+        return cmd
+
+    def _step(self, tau: np.ndarray | None) -> None:
+        for event, index in self.robot.step(tau):
+            kind = self.scenario.disturbances[index].kind
+            self.log.info("t=%.3f s %s %d (%s)", self.robot.t_sim, event, index, kind)
+            self._publish_episode(event, kind, index)
+        self.held_ticks += int(self.robot.held)
+
+    def start(self, stop: StopFlag) -> bool:
+        """Wait for the awaited services and for a subscriber of ``state``."""
+        cfg = self.config
+        if cfg.await_services:
+            self.log.info("waiting for %s", ", ".join(cfg.await_services))
+            wait_for_services(self.session, self.keys, cfg.await_services, cfg.start_timeout_s)
+        if not wait_for_subscriber(self.pub_state, cfg.start_timeout_s):
+            self.log.error("nobody subscribes to %s", self.keys.state)
+            return False
+        self._publish_episode("start")
+        return not stop
+
+    def run_lockstep(self, n_ticks: int, stop: StopFlag) -> bool:
+        """Lockstep episode; False if the controller stalled past ``max_stall_s``."""
+        cfg = self.config
+        for _ in range(n_ticks):
+            if stop:
+                return False
+            msg = self._publish_state()
+            waited = 0.0
+            while True:
+                payload = self.commands.recv(cfg.resend_after_s)
+                if payload is None:
+                    waited += cfg.resend_after_s
+                    if waited >= cfg.max_stall_s or stop:
+                        self.log.error("no command for tick %d after %.0f s", msg.tick, waited)
+                        return False
+                    self.pub_state.put(msg.encode())  # lost or late: ask again
+                    continue
+                cmd = self._decode(payload)
+                if cmd is not None and cmd.tick == msg.tick:
+                    break
+            self._step(cmd.tau)
+        return True
+
+    def run_realtime(self, n_ticks: int, stop: StopFlag) -> bool:
+        """Wall-clock paced episode at 1 / dt."""
+        dt = self.robot.dt_s
+        latest: Command | None = None
+        t_next = time.perf_counter()
+        t_prev = None
+        for _ in range(n_ticks):
+            if stop:
+                return False
+            t_next += dt
+            now = time.perf_counter()
+            if t_next > now:
+                time.sleep(t_next - now)
+            now = time.perf_counter()
+            if t_prev is not None:
+                self.periods_s.append(now - t_prev)
+            t_prev = now
+            msg = self._publish_state()
+            for payload in self.commands.drain():
+                cmd = self._decode(payload)
+                if cmd is not None and (latest is None or cmd.tick > latest.tick):
+                    latest = cmd
+            fresh = latest is not None and msg.tick - latest.tick <= self.config.watchdog_ticks
+            self._step(latest.tau if fresh else None)
+        return True
+
+    def summary(self, wall_s: float) -> dict:
+        """Episode figures printed at the end (and read by tests)."""
+        f = np.asarray(self.normal_force_n)
+        out = {
+            "scenario": self.scenario.name,
+            "mode": self.scenario.mode,
+            "ticks": self.robot.tick,
+            "sim_s": round(self.robot.t_sim, 3),
+            "wall_s": round(wall_s, 3),
+            "realtime_factor": round(self.robot.t_sim / wall_s, 3) if wall_s > 0 else None,
+            "held_ticks": self.held_ticks,
+            "commands_rejected": self.stats.total_rejected,
+            "normal_force_last_1s_n": round(float(f[-1000:].mean()), 4) if f.size else None,
+        }
+        if self.periods_s:
+            p = np.asarray(self.periods_s)
+            out["period"] = {k: round(v, 1) for k, v in percentiles_us(p).items()}
+            out["period"]["over_2ms"] = int(np.sum(p > 0.002))
+        return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``comply sim``."""
+    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default=None,
+        help="override the scenario's mode",
+    )
+    parser.add_argument(
+        "--await",
+        dest="await_services",
+        default="controller",
+        help="comma-separated services to wait for before the first tick ('' = none)",
+    )
+    add_common_arguments(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the bridge alone for one episode; exit 0 when it completed."""
+    log = setup_logging("sim")
+    stop = StopFlag()
+    try:
+        scenario = load_scenario(args.scenario)
+        session, keys = session_and_keys(args)
+    except ComplyError as exc:
+        log.error("%s", exc)
+        return 2
+    mode = args.mode or scenario.mode
+    awaited = tuple(s for s in args.await_services.split(",") if s)
+    config = SimServiceConfig(await_services=awaited)
+    token = declare_alive(session, keys, "sim")
+    try:
+        service = SimService(scenario, session, keys, config, log)
+        if not service.start(stop):
+            return 1
+        n_ticks = round(scenario.duration_s / service.robot.dt_s)
+        log.info("episode %r: %d ticks, %s", scenario.name, n_ticks, mode)
+        t0 = time.perf_counter()
+        run = service.run_lockstep if mode == "lockstep" else service.run_realtime
+        completed = run(n_ticks, stop)
+        service._publish_episode("end", "completed" if completed else "aborted")
+        print("EPISODE " + json.dumps(service.summary(time.perf_counter() - t0)), flush=True)
+        return 0 if completed else 1
+    except ComplyError as exc:
+        log.error("%s", exc)
+        return 1
+    finally:
+        token.undeclare()
+        session.close()
