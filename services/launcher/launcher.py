@@ -59,6 +59,7 @@ class LaunchPlan:
     robot / prefix: key layout shared by all services.
     zenoh_config: a Zenoh config file for all services; None = embedded router on ``port``.
     port: loopback port of the embedded router (0 = pick a free one).
+    start_router: start the embedded router on ``port``; False when one already listens there.
     start_timeout_s: how long to wait for every liveliness token [s].
     """
 
@@ -67,8 +68,8 @@ class LaunchPlan:
     prefix: str = "comply"
     zenoh_config: str | None = None
     port: int = 0
+    start_router: bool = True
     start_timeout_s: float = 60.0
-    quiet: bool = False
 
 
 class Launcher:
@@ -97,8 +98,7 @@ class Launcher:
         for raw in child.proc.stdout:
             line = raw.rstrip("\n")
             child.lines.append(line)
-            if not self.plan.quiet or not line.startswith(" "):
-                self._print(f"[{child.name:<{width}}] {line}")
+            self._print(f"[{child.name:<{width}}] {line}")
 
     def _start(self, name: str, argv: list[str]) -> Child:
         cmd = [sys.executable, "-m", "services", name, *argv]
@@ -121,11 +121,13 @@ class Launcher:
         """Start the router and every service; wait for all liveliness tokens."""
         plan = self.plan
         common = ["--robot", plan.robot, "--prefix", plan.prefix]
-        if not plan.zenoh_config:
-            self._start("router", ["--listen", self.env[ENV_CONNECT]])
+        if not plan.zenoh_config and plan.start_router:
+            router = self._start("router", ["--listen", self.env[ENV_CONNECT]])
+            self._print(f"[launcher] router pid {router.proc.pid} on {self.env[ENV_CONNECT]}")
             time.sleep(0.3)
         for name in sorted(plan.services, key=SERVICE_ORDER.index):
-            self._start(name, [*plan.services[name], *common])
+            child = self._start(name, [*plan.services[name], *common])
+            self._print(f"[launcher] {name} pid {child.proc.pid}")
         keys = Keys(robot=plan.robot, prefix=plan.prefix)
         saved = dict(os.environ)
         os.environ.update(self.env)

@@ -1,0 +1,237 @@
+"""The deployed form: services as real OS processes over Zenoh, started by the launcher."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.keys import Keys
+from common.messages import State
+from common.transport import open_session, router_config
+from services.launcher.launcher import Launcher, LaunchPlan, free_port, run
+
+pytestmark = pytest.mark.processes
+REPO = Path(__file__).resolve().parent.parent
+
+SHORT = """
+name = "short"
+duration_s = {duration}
+seed = {seed}
+mode = "{mode}"
+[surface]
+shape = "flat"
+[task]
+force_n = 10.0
+"""
+
+
+def _scenario(tmp_path: Path, duration: float = 1.0, seed: int = 0, mode: str = "lockstep"):
+    path = tmp_path / f"short_{seed}_{mode}.toml"
+    path.write_text(SHORT.format(duration=duration, seed=seed, mode=mode))
+    return path
+
+
+class StateTap:
+    """A Zenoh router in this test process that also records every state payload."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.session = open_session(router_config(f"tcp/127.0.0.1:{self.port}"))
+        self.payloads: list[bytes] = []
+        self._sub = self.session.declare_subscriber(
+            Keys().state, lambda s: self.payloads.append(s.payload.to_bytes())
+        )
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()
+
+
+def _plan(scenario: Path, port: int, **kw) -> LaunchPlan:
+    return LaunchPlan(
+        services={"sim": ["--scenario", str(scenario)], "controller": []},
+        port=port,
+        start_router=False,
+        **kw,
+    )
+
+
+def _record(scenario: Path) -> list[State]:
+    tap = StateTap()
+    try:
+        code, launcher = run(_plan(scenario, tap.port), out=io.StringIO())
+        assert code == 0, "\n".join(launcher.lines_of("sim") + launcher.lines_of("controller"))
+        time.sleep(0.2)
+    finally:
+        tap.close()
+    return [State.decode(p) for p in tap.payloads]
+
+
+ARRAYS = (
+    "q",
+    "dq",
+    "tau_measured",
+    "p_world_tool",
+    "quat_world_tool",
+    "v_world_tool",
+    "wrench_tool",
+)
+
+
+def _fields(s: State) -> tuple:
+    """Everything of a state but its wall-clock stamp."""
+    return (s.seq, s.t_sim, s.tick, s.contact, s.held, *(getattr(s, f).tobytes() for f in ARRAYS))
+
+
+def test_lockstep_runs_are_bit_identical(tmp_path):
+    scenario = _scenario(tmp_path, duration=1.0, seed=3)
+    a, b = _record(scenario), _record(scenario)
+    assert len(a) == len(b) == 1000  # one state per tick, none lost, none repeated
+    assert [s.tick for s in a] == list(range(1000))
+    assert [_fields(s) for s in a] == [_fields(s) for s in b]
+    # The hold controller pressed the sponge: the stream is not trivially constant.
+    assert a[-1].contact and -a[-1].wrench_tool[2] > 5.0
+
+
+def test_a_different_seed_changes_the_stream(tmp_path):
+    a = _record(_scenario(tmp_path, duration=0.3, seed=1))
+    b = _record(_scenario(tmp_path, duration=0.3, seed=2))
+    assert len(a) == len(b) == 300
+    assert not np.array_equal(a[-1].wrench_tool, b[-1].wrench_tool)
+
+
+def test_realtime_bridge_holds_without_commands(tmp_path):
+    """No controller at all: every tick is held and the arm does not fall."""
+    scenario = _scenario(tmp_path, duration=1.0, mode="realtime")
+    tap = StateTap()
+    try:
+        env = dict(os.environ, COMPLY_ZENOH_CONNECT=f"tcp/127.0.0.1:{tap.port}")
+        proc = subprocess.run(
+            [sys.executable, "-m", "services", "sim", "--scenario", str(scenario), "--await", ""],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 0, proc.stderr
+        time.sleep(0.2)
+    finally:
+        tap.close()
+    states = [State.decode(p) for p in tap.payloads]
+    assert len(states) == 1000
+    assert all(s.held for s in states[1:])  # tick 0 is before any command could be late
+    drop = states[0].p_world_tool[2] - min(s.p_world_tool[2] for s in states)
+    assert drop < 0.005, f"the held arm sank {drop * 1e3:.1f} mm"
+
+
+def _pids(launcher: Launcher) -> list[int]:
+    return [c.proc.pid for c in launcher.children]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    # A zombie still answers kill(0); it has exited all the same.
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+def test_a_crashing_service_stops_everything(tmp_path):
+    scenario = _scenario(tmp_path, duration=120.0)
+    plan = LaunchPlan(services={"sim": ["--scenario", str(scenario)], "controller": []})
+    launcher = Launcher(plan, out=io.StringIO())
+    try:
+        launcher.start()
+        controller = next(c for c in launcher.children if c.name == "controller")
+        time.sleep(0.5)
+        controller.proc.send_signal(signal.SIGKILL)
+        t0 = time.monotonic()
+        code = launcher.wait()
+        assert code != 0
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        launcher.stop()
+    assert all(_gone(pid) for pid in _pids(launcher))
+
+
+def test_killing_the_launcher_leaves_no_orphans(tmp_path):
+    scenario = _scenario(tmp_path, duration=120.0)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services", "up", "--scenario", str(scenario)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    pids: list[int] = []
+    lines: list[str] = []
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+            if "] " in line and " pid " in line and line.startswith("[launcher]"):
+                pids.append(int(line.split(" pid ")[1].split()[0]))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 60
+    while not any("all alive" in line for line in lines):
+        assert time.monotonic() < deadline, "".join(lines)
+        assert proc.poll() is None, "".join(lines)
+        time.sleep(0.05)
+    assert len(pids) == 3  # router, sim, controller
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while not all(_gone(pid) for pid in pids):
+        assert time.monotonic() < deadline, f"orphans left: {[p for p in pids if not _gone(p)]}"
+        time.sleep(0.05)
+
+
+def test_comply_validate_cli(tmp_path):
+    good = REPO / "deploy" / "scenarios" / "flat.toml"
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[surface]\nshape = "cube"\n')
+    ok = subprocess.run(
+        [sys.executable, "-m", "services", "validate", str(good)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert ok.returncode == 0, ok.stderr
+    fail = subprocess.run(
+        [sys.executable, "-m", "services", "validate", str(good), str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert fail.returncode == 1
+    assert "[surface].shape" in fail.stderr + fail.stdout
+    assert "half_circle" in fail.stderr + fail.stdout  # the allowed values are listed
+
+
+def test_comply_up_rejects_a_bad_scenario_before_starting_anything(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration_s = -1.0\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "up", "--scenario", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "duration_s" in proc.stderr
+    assert "pid" not in proc.stdout
