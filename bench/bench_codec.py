@@ -1,6 +1,6 @@
 """Codec bench: how float arrays travel in a State message, and what the real codec costs.
 
-Run: ``.venv/bin/python -m bench.bench_codec [--iterations N]``.
+Run: ``.venv/bin/python -m bench.bench_codec [--quick] [--iterations N]``.
 
 Part 1 compares two wire encodings of the State arrays (7+7+7+3+4+6+6 = 40 float64) with the
 same header and scalars, both with the length and finiteness checks a decoder needs:
@@ -193,11 +193,12 @@ def run(iterations: int = 50000) -> dict[str, dict[str, float]]:
     return rows
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--iterations", type=int, default=50000)
-    args = parser.parse_args()
-    rows = run(args.iterations)
+    parser.add_argument("--quick", action="store_true", help="short run (5000 iterations)")
+    parser.add_argument("--iterations", type=int, default=None, help="calls timed per row")
+    args = parser.parse_args(argv)
+    rows = run(args.iterations or (5000 if args.quick else 50000))
     print(f"{'row':<22} {'p50 [us]':>9} {'p99 [us]':>9} {'payload [B]':>12}")
     for row, r in rows.items():
         print(f"{row:<22} {r['p50_us']:>9.1f} {r['p99_us']:>9.1f} {int(r['bytes']):>12}")

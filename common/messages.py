@@ -159,8 +159,30 @@ class Int(Spec):
         return f"int{lo}{hi}"
 
 
+_EXACT_INT = 1 << 53  # every int in [-2**53, 2**53] is exactly a float64; beyond, some are not
+
+
+def _exact_float(i: int) -> float:
+    """``float(i)`` if that is exactly ``i``; else raise (float64 would round it silently)."""
+    try:
+        f = float(i)
+    except OverflowError:
+        raise _FieldInvalid(Reason.OUT_OF_RANGE, "integer too large for a float64") from None
+    if int(f) != i:
+        raise _FieldInvalid(
+            Reason.OUT_OF_RANGE,
+            f"integer {i} is not exactly representable as a float64 (it would round to {f!r});"
+            " send a float",
+        )
+    return f
+
+
 class Float(Spec):
-    """A finite float in ``[ge, le]`` (default: unbounded). An int is accepted and converted."""
+    """A finite float in ``[ge, le]`` (default: unbounded).
+
+    An int is accepted and converted if float64 holds it exactly (always for ``|i| ≤ 2**53``);
+    an int that would be rounded is rejected, so a decoded value is always the value sent.
+    """
 
     __slots__ = ("ge", "le")
 
@@ -174,10 +196,11 @@ class Float(Spec):
                 value, int | float | np.integer | np.floating
             ):
                 raise _FieldInvalid(Reason.WRONG_TYPE, f"expected float, got {_type_name(value)}")
-            try:
+            if isinstance(value, int | np.integer):
+                value = int(value)
+                value = float(value) if -_EXACT_INT <= value <= _EXACT_INT else _exact_float(value)
+            else:
                 value = float(value)
-            except OverflowError:
-                raise _FieldInvalid(Reason.OUT_OF_RANGE, "integer too large for a float") from None
         if not math.isfinite(value):
             raise _FieldInvalid(Reason.NON_FINITE, f"{value} is not finite")
         if not self.ge <= value <= self.le:
@@ -272,9 +295,12 @@ class Vec(Spec):
         return f"expected {self.n} float64 values ({self.nbytes} bytes)"
 
     def check(self, value: Any) -> np.ndarray:
+        big_ints = False  # an int element beyond ±2**53, which float64 may round
         if isinstance(value, np.ndarray):
             if value.dtype.kind not in "fiu":
                 raise _FieldInvalid(Reason.WRONG_TYPE, f"{self._expected()}, got {value.dtype}")
+            if value.dtype.kind in "iu" and value.size:
+                big_ints = bool(np.any(value > _EXACT_INT) or np.any(value < -_EXACT_INT))
         elif isinstance(value, list | tuple):
             for x in value:
                 if isinstance(x, bool | np.bool_) or not isinstance(
@@ -283,6 +309,8 @@ class Vec(Spec):
                     raise _FieldInvalid(
                         Reason.WRONG_TYPE, f"{self._expected()}, got an element {_type_name(x)}"
                     )
+                if isinstance(x, int | np.integer) and not -_EXACT_INT <= x <= _EXACT_INT:
+                    big_ints = True
         else:
             raise _FieldInvalid(Reason.WRONG_TYPE, f"{self._expected()}, got {_type_name(value)}")
         try:
@@ -293,8 +321,21 @@ class Vec(Spec):
             raise _FieldInvalid(Reason.LENGTH, f"{self._expected()}, got shape {a.shape}")
         if not _all_finite(a):
             raise _non_finite(a)
+        if big_ints:
+            self._check_exact(value, a)
         a.flags.writeable = False
         return a
+
+    @staticmethod
+    def _check_exact(value: Any, a: np.ndarray) -> None:
+        # Rare path: compare each int element with its float64 in exact Python arithmetic.
+        for i, x in enumerate(value.tolist() if isinstance(value, np.ndarray) else value):
+            if isinstance(x, int | np.integer) and int(x) != int(a[i]):
+                raise _FieldInvalid(
+                    Reason.OUT_OF_RANGE,
+                    f"element {i}: integer {int(x)} is not exactly representable as a float64"
+                    f" (it would round to {float(a[i])!r}); send floats",
+                )
 
     def from_wire(self, value: Any) -> np.ndarray:
         if type(value) is not bytes:
@@ -697,11 +738,90 @@ class EpisodeEvent(Message):
     index: Annotated[int, Int(ge=-1)] = -1
 
 
+PATTERN_NAMES: tuple[str, ...] = ("circle", "line", "figure8", "zigzag")
+"""Wiping patterns a :class:`Task` can ask for (``common.pattern.PATTERNS``)."""
+
+
+@message("task")
+class Task(Message):
+    """Supervisor → controller, at episode start and then at 1 Hz; key ``Keys.task``.
+
+    The wiping task of one episode: a periodic pattern in the tangent plane of the surface at the
+    anchor, and the target force profile F(t) = force_n − force_amplitude_n·sin(2πt/period_s)
+    with t the time since wiping started.
+
+    episode: episode name (the scenario's), to tell tasks of successive episodes apart.
+    pattern: one of "circle", "line", "figure8", "zigzag".
+    size_m: pattern size [m] (circle diameter, line length, figure-8 / zig-zag width).
+    period_s: one loop of the pattern [s].
+    force_n, force_amplitude_n: target force profile [N].
+    settle_s: time from the first state to the start of the motion, spent pressing [s].
+    anchor_world: the pattern's start point on the surface, world frame [m]  # (3,)
+    quat_world_task: orientation of the task frame in world (w, x, y, z): x, y span the
+        tangent plane, z is the surface normal pointing out of the surface  # (4,)
+    """
+
+    episode: Annotated[str, Str(max_len=200)]
+    pattern: Annotated[str, Str(choices=PATTERN_NAMES)]
+    size_m: Annotated[float, Float(ge=0.0, le=1.0)]
+    period_s: Annotated[float, Float(ge=0.1, le=600.0)]
+    force_n: Annotated[float, Float(ge=0.0, le=100.0)]
+    force_amplitude_n: Annotated[float, Float(ge=0.0, le=100.0)]
+    settle_s: Annotated[float, Float(ge=0.0, le=60.0)]
+    anchor_world: Vec3
+    quat_world_task: Vec4
+
+
+@message("telemetry")
+class Telemetry(Message):
+    """Controller → predictor, recorder; one per control tick; key ``Keys.telemetry``.
+
+    tick: the state tick this telemetry belongs to (the command of the same tick).
+    mode: the controller's mode ("normal", "adaptive", "recovery").
+    phase: pattern phase in loops since wiping started (0 before; grows by 1 per period).
+    f_target_n: target force along the target direction [N].
+    f_measured_n: measured contact force along the target direction [N].
+    n_target_world: target force direction: unit surface normal estimate, world frame  # (3,)
+    v_tool: twist of the tool in the tool frame (vx, vy, vz, wx, wy, wz) [m/s, rad/s]  # (6,)
+    wrench_tool: the state's wrench, tool frame (fx, fy, fz, mx, my, mz) [N, N·m]  # (6,)
+    p_ref_world: reference position of the impedance law [m]  # (3,)
+    p_path_world: the VMP path point of the current phase on the surface plane [m]  # (3,)
+    pose_error: impedance pose error (p_ref − p, log(R_ref Rᵀ)) in world [m, rad]  # (6,)
+    stiffness_scale: adaptation factor of all adaptive parameters, 1 = full, 0 = compliant.
+    k_trans_n_per_m: current translational stiffness K_c [N/m].
+    kp_force: current proportional gain of the force PID [m/s/N].
+    friction_mu: online estimate of the friction coefficient.
+    tau_computed: torque the control law computed [N·m]  # (7,)
+    tau_applied: torque sent after the torque guard's clamps [N·m]  # (7,)
+    compute_us: controller compute time of this tick [µs].
+    """
+
+    tick: Tick
+    mode: Annotated[str, Str(choices=MODES)]
+    phase: Annotated[float, Float(ge=0.0)]
+    f_target_n: float
+    f_measured_n: float
+    n_target_world: Vec3
+    v_tool: Vec6
+    wrench_tool: Vec6
+    p_ref_world: Vec3
+    p_path_world: Vec3
+    pose_error: Vec6
+    stiffness_scale: Annotated[float, Float(ge=0.0, le=1.0)]
+    k_trans_n_per_m: Annotated[float, Float(ge=0.0)]
+    kp_force: Annotated[float, Float(ge=0.0)]
+    friction_mu: Annotated[float, Float(ge=0.0)]
+    tau_computed: Vec7
+    tau_applied: Vec7
+    compute_us: Annotated[float, Float(ge=0.0)]
+
+
 __all__ = [
     "EPISODE_EVENTS",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
     "MODES",
+    "PATTERN_NAMES",
     "SCHEMA_VERSION",
     "Bool",
     "Command",
@@ -716,6 +836,8 @@ __all__ = [
     "Spec",
     "State",
     "Str",
+    "Task",
+    "Telemetry",
     "Tick",
     "Vec",
     "Vec3",

@@ -101,6 +101,18 @@ class SurfaceGeometry:
         local = np.stack([uv[..., 0], uv[..., 1], self.height(uv[..., 0])], axis=-1)
         return np.asarray(self.center_world) + local @ self.R_world_surface.T
 
+    def task_frame(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tangent frame at offset ``uv`` (2,): ``(point (3,), R_world_task (3, 3))``.
+
+        Columns of R: x along the surface frame's x projected on the tangent plane, y = z × x,
+        z the outward normal. The wiping task's frame, and (flipped) the tool's start pose.
+        """
+        n = self.normal_world(uv)
+        x = self.R_world_surface[:, 0]
+        x = x - n * (x @ n)
+        x = x / np.linalg.norm(x)
+        return self.point_world(uv), np.column_stack([x, np.cross(n, x), n])
+
     def normal_world(self, uv: np.ndarray) -> np.ndarray:
         """Unit outward surface normals in world at offsets ``uv`` (..., 2) → (..., 3)."""
         uv = np.asarray(uv, dtype=float)

@@ -141,10 +141,12 @@ def wait_for_services(
     services: set[str] | list[str],
     timeout_s: float,
     on_wait: Callable[[set[str]], None] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> None:
     """Block until every named service's liveliness token is visible.
 
-    Raises TransportError naming the missing services after ``timeout_s`` [s].
+    Raises TransportError naming the missing services after ``timeout_s`` [s], or at once when
+    ``stop()`` becomes true (the process is asked to end while it waits).
     """
     wanted = set(services)
     deadline = time.monotonic() + timeout_s
@@ -156,16 +158,20 @@ def wait_for_services(
             raise TransportError(
                 f"services not alive after {timeout_s:.0f} s: {', '.join(sorted(missing))}"
             )
+        if stop is not None and stop():
+            raise TransportError(f"stopped while waiting for {', '.join(sorted(missing))}")
         if on_wait:
             on_wait(missing)
         time.sleep(0.05)
 
 
-def wait_for_subscriber(publisher: zenoh.Publisher, timeout_s: float) -> bool:
-    """Wait until ``publisher`` has a matching subscriber; False on time-out."""
+def wait_for_subscriber(
+    publisher: zenoh.Publisher, timeout_s: float, stop: Callable[[], bool] | None = None
+) -> bool:
+    """Wait until ``publisher`` has a matching subscriber; False on time-out or ``stop()``."""
     deadline = time.monotonic() + timeout_s
     while not publisher.matching_status.matching:
-        if time.monotonic() >= deadline:
+        if time.monotonic() >= deadline or (stop is not None and stop()):
             return False
         time.sleep(0.01)
     return True

@@ -18,6 +18,7 @@ def _service(name: str):
     modules = {
         "sim": "services.sim.service",
         "controller": "services.controller.service",
+        "supervisor": "services.supervisor.service",
         "router": "services.router",
     }
     return importlib.import_module(modules[name])
@@ -29,7 +30,7 @@ def _validate(args: argparse.Namespace) -> int:
     return validate_files(args.files)
 
 
-def _parse_services(text: str, scenario: str) -> dict[str, list[str]]:
+def _parse_services(text: str, scenario: str, controller: str) -> dict[str, list[str]]:
     from services.launcher.launcher import SERVICE_ORDER
 
     names = [s.strip() for s in text.split(",") if s.strip()]
@@ -39,17 +40,17 @@ def _parse_services(text: str, scenario: str) -> dict[str, list[str]]:
             f"comply up: unknown service(s) {', '.join(unknown)}; "
             f"allowed: {', '.join(SERVICE_ORDER)}"
         )
-    built = {"sim", "controller"}
+    built = {"sim", "controller", "supervisor"}
     missing = [n for n in names if n not in built]
     if missing:
         raise SystemExit(f"comply up: service(s) {', '.join(missing)} are not built yet")
-    plan: dict[str, list[str]] = {}
-    for n in names:
-        if n == "sim":
-            plan[n] = ["--scenario", scenario]
-        else:
-            plan[n] = []
-    return plan
+    others = ",".join(n for n in names if n != "sim")
+    args = {
+        "sim": ["--scenario", scenario, "--await", others],
+        "controller": ["--controller", controller],
+        "supervisor": ["--scenario", scenario],
+    }
+    return {n: args[n] for n in names}
 
 
 def _up(args: argparse.Namespace) -> int:
@@ -62,9 +63,8 @@ def _up(args: argparse.Namespace) -> int:
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    services = _parse_services(args.services, args.scenario)
-    if "controller" in services:
-        services["controller"] += ["--push-n", repr(scenario.task.force_n)]
+    del scenario  # validated; every service loads it itself
+    services = _parse_services(args.services, args.scenario, args.controller)
     plan = LaunchPlan(
         services=services,
         robot=args.robot,
@@ -99,8 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
     def launch_args(p: argparse.ArgumentParser) -> None:
         p.add_argument(
             "--services",
-            default="sim,controller",
-            help="comma-separated services to start (default: sim,controller)",
+            default="sim,controller,supervisor",
+            help="comma-separated services to start (default: sim,controller,supervisor)",
+        )
+        p.add_argument(
+            "--controller",
+            default="adaptive",
+            choices=("hold", "adaptive", "fixed_stiff", "fixed_compliant"),
+            help="control law of the controller service (default adaptive)",
         )
         p.add_argument("--robot", default="panda")
         p.add_argument("--prefix", default="comply")
@@ -128,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, text in (
         ("sim", "run the simulator / robot bridge alone"),
         ("controller", "run the controller service alone"),
+        ("supervisor", "run the supervisor alone (task and mode)"),
         ("router", "run the embedded Zenoh router"),
     ):
         p = sub.add_parser(name, help=text)

@@ -31,6 +31,7 @@ from common.messages import (
     Reason,
     State,
     Str,
+    Task,
     Vec,
     decode_any,
     message,
@@ -61,7 +62,40 @@ def _state(**over: Any) -> State:
     return State(**kw)
 
 
-EXAMPLES: dict[type[Message], Message] = {
+def _example_value(spec: messages.Spec, i: int) -> Any:
+    """A valid, unremarkable value of one field; ``i`` (field index) makes fields differ.
+
+    Floats and arrays get non-round values inside the bounds, so a round trip exercises all
+    mantissa bits; a new Spec subclass needs a case here (and in ``_field_strategy``).
+    """
+    if isinstance(spec, Int):
+        return min(max(i + 1, spec.ge), spec.le)
+    if isinstance(spec, Float):
+        if math.isfinite(spec.ge) and math.isfinite(spec.le):
+            return spec.ge + (spec.le - spec.ge) * 0.3125
+        if math.isfinite(spec.ge):
+            return spec.ge + 1.1 * (i + 1)
+        if math.isfinite(spec.le):
+            return spec.le - 1.1 * (i + 1)
+        return -0.7 * (i + 1)
+    if isinstance(spec, Bool):
+        return i % 2 == 0
+    if isinstance(spec, Str):
+        return spec.choices[i % len(spec.choices)] if spec.choices else "example"[: spec.max_len]
+    if isinstance(spec, Vec):
+        return np.linspace(-1.0, 1.0, spec.n) / 3.0 + 0.1 * i
+    raise AssertionError(f"no example value for {spec!r}: add a case to _example_value")
+
+
+def derived_example(cls: type[Message]) -> Message:
+    """An instance of ``cls`` with every field (defaults included) set from its spec."""
+    return cls(
+        **{name: _example_value(spec, i) for i, (name, spec) in enumerate(cls._codec.fields)}
+    )  # type: ignore[call-arg]
+
+
+# Hand-written where a realistic message reads better; every other class gets derived_example.
+_EXPLICIT: dict[type[Message], Message] = {
     State: _state(),
     Command: Command(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=np.arange(7.0)),
     Mode: Mode(seq=3, t_sim=1.5, t_wall=1.7e9, mode="adaptive", effective_tick=1500, cause="x"),
@@ -75,12 +109,38 @@ EXAMPLES: dict[type[Message], Message] = {
         detail="collision",
         index=0,
     ),
+    Task: Task(
+        seq=0,
+        t_sim=0.0,
+        t_wall=1.7e9,
+        episode="slope-sine",
+        pattern="figure8",
+        size_m=0.12,
+        period_s=4.0,
+        force_n=10.0,
+        force_amplitude_n=2.5,
+        settle_s=1.0,
+        anchor_world=(0.5, 0.0, 0.2),
+        quat_world_task=(0.9961946980917455, 0.0, 0.08715574274765817, 0.0),  # 10° about y
+    ),
+}
+EXAMPLES: dict[type[Message], Message] = {
+    c: _EXPLICIT.get(c) or derived_example(c) for c in CLASSES
 }
 
 
 def test_every_registered_class_has_an_example() -> None:
     assert set(EXAMPLES) == set(CLASSES)
-    assert {c.TAG for c in CLASSES} == {"state", "command", "mode", "episode"}
+    assert {"state", "command", "mode", "episode", "task", "telemetry"} <= {c.TAG for c in CLASSES}
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.TAG)
+def test_derived_example_round_trips(cls: type[Message]) -> None:
+    # Also for classes with an explicit example: the derivation must cover every spec in use.
+    msg = derived_example(cls)
+    back = cls.decode(msg.encode())
+    _assert_bit_identical(msg, back)
+    assert decode_any(msg.encode()) == msg
 
 
 # --------------------------------------------------------------------------- strategies
@@ -319,6 +379,25 @@ def test_decode_accepts_int_for_float() -> None:
     m = _wire_map(EXAMPLES[State])
     s = State.decode(_pack({**m, "t_sim": 7}))
     assert type(s.t_sim) is float and s.t_sim == 7.0
+    s = State.decode(_pack({**m, "t_sim": 1 << 53}))  # the largest run of exact ints ends here
+    assert s.t_sim == float(1 << 53)
+    s = State.decode(_pack({**m, "t_sim": (1 << 64) - 2048}))  # big, but a float64 exactly
+    assert int(s.t_sim) == (1 << 64) - 2048
+
+
+@pytest.mark.parametrize("value", [(1 << 53) + 1, (1 << 64) - 1, np.uint64((1 << 64) - 1)])
+def test_int_that_float64_would_round_is_rejected(value: Any) -> None:
+    # Found by test_field_retyped: 2**53 + 1 was accepted into t_sim and became 2**53.
+    text = f"integer {int(value)} is not exactly representable as a float64"
+    m = _wire_map(EXAMPLES[State])
+    e = _rejected(State.decode, _pack({**m, "t_sim": int(value)}))
+    assert e.reason is Reason.OUT_OF_RANGE and str(e).startswith(f"state.t_sim: {text}")
+    with pytest.raises(InvalidMessage, match=rf"^state\.t_wall: {text}") as info:
+        _state(t_wall=value)
+    assert info.value.reason is Reason.OUT_OF_RANGE
+    for tau in ([0, value, 0, 0, 0, 0, 0], np.array([0, value, 0, 0, 0, 0, 0], dtype=np.uint64)):
+        with pytest.raises(InvalidMessage, match=rf"^command\.tau: element 1: {text}"):
+            Command(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=tau)
 
 
 # A header announcing more data than the payload holds: msgpack checks the limit or the length.
@@ -360,8 +439,8 @@ def test_decode_any_dispatch_and_unknown_type() -> None:
     for cls, msg in EXAMPLES.items():
         back = decode_any(msg.encode())
         assert type(back) is cls and back == msg
-    e = _rejected(decode_any, _pack({"v": 1, "type": "telemetry", "seq": 0}))
-    assert e.reason is Reason.TYPE_TAG and "unknown type 'telemetry'" in str(e)
+    e = _rejected(decode_any, _pack({"v": 1, "type": "no_such_type", "seq": 0}))
+    assert e.reason is Reason.TYPE_TAG and "unknown type 'no_such_type'" in str(e)
     assert "state" in str(e)
     e = _rejected(decode_any, _pack({"v": 2, "type": "nope"}))
     assert e.reason is Reason.VERSION
@@ -548,7 +627,13 @@ def test_declaring_a_new_message(scratch_registry: None) -> None:
 
 def test_protocol_doc_lists_every_message_and_field() -> None:
     doc = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
+    header = {"seq", "t_sim", "t_wall"}  # documented once, in the header table
     for cls in CLASSES:
-        assert f"`{cls.TAG}`" in doc, cls.TAG
+        heading = f"### `{cls.__name__}` — type `{cls.TAG}`"
+        assert heading in doc, heading
+        # The class's own section, up to the next heading: a field named elsewhere does not count.
+        section = doc.split(heading, 1)[1].split("\n#", 1)[0]
         for name in cls._codec.names:
-            assert f"`{name}`" in doc, (cls.TAG, name)
+            if name not in header:
+                assert f"\n| `{name}` |" in section, (cls.TAG, name)
+        assert f"| `{cls.__name__}` | yes |" in doc, f"{cls.TAG}: key table row not marked built"

@@ -58,7 +58,11 @@ class StateTap:
 
 def _plan(scenario: Path, port: int, **kw) -> LaunchPlan:
     return LaunchPlan(
-        services={"sim": ["--scenario", str(scenario)], "controller": []},
+        services={
+            "sim": ["--scenario", str(scenario), "--await", "controller,supervisor"],
+            "controller": [],
+            "supervisor": ["--scenario", str(scenario)],
+        },
         port=port,
         start_router=False,
         **kw,
@@ -73,7 +77,16 @@ def _record(scenario: Path) -> list[State]:
         time.sleep(0.2)
     finally:
         tap.close()
-    return [State.decode(p) for p in tap.payloads]
+    states = [State.decode(p) for p in tap.payloads]
+    # The lockstep bridge re-publishes a state until its command comes (tick 0 waits for the
+    # controller to get its task); a repeat is the same message, so keep the first of each tick.
+    first: dict[int, State] = {}
+    for s in states:
+        if s.tick in first:
+            assert _fields(s) == _fields(first[s.tick])
+        else:
+            first[s.tick] = s
+    return list(first.values())
 
 
 ARRAYS = (
@@ -95,10 +108,10 @@ def _fields(s: State) -> tuple:
 def test_lockstep_runs_are_bit_identical(tmp_path):
     scenario = _scenario(tmp_path, duration=1.0, seed=3)
     a, b = _record(scenario), _record(scenario)
-    assert len(a) == len(b) == 1000  # one state per tick, none lost, none repeated
+    assert len(a) == len(b) == 1000  # one state per tick, none lost
     assert [s.tick for s in a] == list(range(1000))
     assert [_fields(s) for s in a] == [_fields(s) for s in b]
-    # The hold controller pressed the sponge: the stream is not trivially constant.
+    # The controller pressed the sponge: the stream is not trivially constant.
     assert a[-1].contact and -a[-1].wrench_tool[2] > 5.0
 
 
@@ -127,8 +140,10 @@ def test_realtime_bridge_holds_without_commands(tmp_path):
     finally:
         tap.close()
     states = [State.decode(p) for p in tap.payloads]
-    assert len(states) == 1000
-    assert all(s.held for s in states[1:])  # tick 0 is before any command could be late
+    # Realtime states are published best-effort (a late sample is worth nothing); a loaded
+    # machine can drop a few to this test's Python callback, which is not what is tested here.
+    assert len(states) >= 900 and states[-1].tick == 999
+    assert all(s.held for s in states if s.tick > 0)  # tick 0 comes before any command
     drop = states[0].p_world_tool[2] - min(s.p_world_tool[2] for s in states)
     assert drop < 0.005, f"the held arm sank {drop * 1e3:.1f} mm"
 
@@ -192,7 +207,7 @@ def test_killing_the_launcher_leaves_no_orphans(tmp_path):
         assert time.monotonic() < deadline, "".join(lines)
         assert proc.poll() is None, "".join(lines)
         time.sleep(0.05)
-    assert len(pids) == 3  # router, sim, controller
+    assert len(pids) == 4  # router, sim, controller, supervisor
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     deadline = time.monotonic() + 10

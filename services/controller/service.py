@@ -1,8 +1,14 @@
 """The controller service: one command per state, never blocking on anything else.
 
 Receives ``state``, computes the controller's torque, passes it through the torque guard
-(limits, rate, NaN) and publishes ``command`` stamped with the state's tick. A state that comes
-twice (the lockstep bridge asking again) gets the same command again, not a second integration.
+(limits, rate, NaN) and publishes ``command`` stamped with the state's tick, and (for the
+force-impedance controllers) ``telemetry`` of the same tick. A state that comes twice (the
+lockstep bridge asking again) gets the same command again, not a second integration.
+
+It answers no state before it has a ``Task``: in lockstep the bridge then simply waits, so runs
+stay reproducible; in realtime the bridge holds. ``mode`` messages apply at their
+``effective_tick``; if they stop coming for ``mode_timeout_s`` after the first one, the
+controller goes compliant (adaptive mode) on its own and says why.
 """
 
 from __future__ import annotations
@@ -10,9 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass
+
+import numpy as np
 
 from common.errors import ComplyError
-from common.messages import Command, DecodeStats, State
+from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
 from common.robot import RobotModel
 from common.transport import Inbox, declare_alive
 from services.common_loop import (
@@ -22,23 +31,192 @@ from services.common_loop import (
     session_and_keys,
     setup_logging,
 )
+from services.controller.force_impedance import (
+    CONTROLLERS,
+    ControllerConfig,
+    ForceImpedanceController,
+    task_spec_from_message,
+)
 from services.controller.hold import HoldConfig, HoldController
 from services.controller.safety import TorqueGuard
 
-CONTROLLERS = ("hold",)
+KINDS = ("hold", *CONTROLLERS)
 DT_S = 0.001
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Timing of the controller service.
+
+    state_timeout_s: poll period while no state comes [s] (also how often stop is checked).
+    mode_timeout_s: after the first mode message, go compliant if none came for this long [s].
+    """
+
+    state_timeout_s: float = 0.2
+    mode_timeout_s: float = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply controller``."""
-    parser.add_argument("--controller", choices=CONTROLLERS, default="hold")
     parser.add_argument(
-        "--push-n",
-        type=float,
-        default=10.0,
-        help="hold controller: pressing force along the tool z axis [N]",
+        "--controller",
+        choices=KINDS,
+        default="adaptive",
+        help="control law (default adaptive); hold only presses and holds",
     )
     add_common_arguments(parser)
+
+
+class ControllerService:
+    """The state → command loop around one control law."""
+
+    def __init__(self, kind: str, session, keys, log, config: ServiceConfig = ServiceConfig()):
+        self.kind = kind
+        self.log = log
+        self.config = config
+        self.model = RobotModel()
+        self.guard = TorqueGuard(self.model.limits.tau_max, self.model.limits.dtau_max, DT_S)
+        self.states = Inbox(session, keys.state, capacity=8)
+        self.tasks = Inbox(session, keys.task, capacity=4)
+        self.modes = Inbox(session, keys.mode, capacity=32)
+        self.pub_command = session.declare_publisher(keys.command, express=True)
+        self.pub_telemetry = session.declare_publisher(keys.telemetry, express=True)
+        self.stats = {"state": DecodeStats(), "task": DecodeStats(), "mode": DecodeStats()}
+        self.law: HoldController | ForceImpedanceController | None = None
+        self.task: Task | None = None
+        self.pending_modes: list[Mode] = []
+        self.last_mode_wall: float | None = None
+        self.failsafe = False
+        self.seq = 0
+        self.last_tick = -1
+        self.last_payload = b""
+        self.compute_s: list[float] = []
+
+    # -- inputs that are not the state ---------------------------------------------------------
+
+    def _poll_task(self) -> None:
+        for payload in self.tasks.drain():
+            task = self.stats["task"].decode(Task, payload)
+            if task is None:
+                self.log.warning("rejected task: %s", self.stats["task"].last_error)
+                continue
+            if self.task is not None and task.episode == self.task.episode:
+                continue  # the periodic repeat of the task in force
+            self.task = task
+            if self.kind == "hold":
+                self.law = HoldController(self.model, HoldConfig(push_n=task.force_n))
+            else:
+                self.law = ForceImpedanceController(
+                    self.model, task_spec_from_message(task), ControllerConfig(), kind=self.kind
+                )
+            self.log.info(
+                "task %r: %s %.3f m every %.1f s at %.1f N",
+                task.episode,
+                task.pattern,
+                task.size_m,
+                task.period_s,
+                task.force_n,
+            )
+
+    def _poll_modes(self, state: State) -> None:
+        for payload in self.modes.drain():
+            mode = self.stats["mode"].decode(Mode, payload)
+            if mode is None:
+                self.log.warning("rejected mode: %s", self.stats["mode"].last_error)
+                continue
+            self.last_mode_wall = time.monotonic()
+            self.pending_modes.append(mode)
+        if not isinstance(self.law, ForceImpedanceController):
+            self.pending_modes.clear()
+            return
+        due = [m for m in self.pending_modes if m.effective_tick <= state.tick]
+        self.pending_modes = [m for m in self.pending_modes if m.effective_tick > state.tick]
+        for m in due:
+            if self.failsafe:
+                break
+            if m.mode != self.law.mode:
+                self.log.info("t=%.3f s mode %s (%s)", state.t_sim, m.mode, m.cause)
+            self.law.set_mode(m.mode, state.t_sim)
+        stale = (
+            self.last_mode_wall is not None
+            and time.monotonic() - self.last_mode_wall > self.config.mode_timeout_s
+        )
+        if stale and not self.failsafe:
+            self.failsafe = True
+            self.log.warning("no mode for %.1f s: going compliant", self.config.mode_timeout_s)
+            self.law.set_mode("adaptive", state.t_sim)
+        elif not stale and self.failsafe:
+            self.failsafe = False
+            self.log.info("modes are back: following the supervisor again")
+
+    # -- one state -----------------------------------------------------------------------------
+
+    def handle(self, payload: bytes) -> None:
+        """Answer one state payload with a command (and telemetry)."""
+        state = self.stats["state"].decode(State, payload)
+        if state is None:
+            self.log.warning("rejected state: %s", self.stats["state"].last_error)
+            return
+        if state.tick == self.last_tick:
+            self.pub_command.put(self.last_payload)
+            return
+        self._poll_task()
+        if self.law is None:
+            return  # no task yet: the bridge waits (lockstep) or holds (realtime)
+        self._poll_modes(state)
+        t0 = time.perf_counter()
+        out = None
+        if isinstance(self.law, ForceImpedanceController):
+            out = self.law.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+            tau = out.tau
+        else:
+            tau = self.law.torque(state.q, state.dq)
+        applied = self.guard.apply(tau, fallback=self.model.gravity(state.q))
+        compute_s = time.perf_counter() - t0
+        self.compute_s.append(compute_s)
+        now = time.time()
+        cmd = Command(seq=self.seq, t_sim=state.t_sim, t_wall=now, tick=state.tick, tau=applied)
+        self.last_payload, self.last_tick = cmd.encode(), state.tick
+        self.pub_command.put(self.last_payload)
+        if out is not None:
+            tau_computed = tau if np.all(np.isfinite(tau)) else applied
+            self.pub_telemetry.put(
+                Telemetry(
+                    seq=self.seq,
+                    t_sim=state.t_sim,
+                    t_wall=now,
+                    tick=state.tick,
+                    mode=self.law.mode,
+                    phase=out.phase,
+                    f_target_n=out.f_target_n,
+                    f_measured_n=out.f_measured_n,
+                    n_target_world=out.n_target_world,
+                    v_tool=out.v_tool,
+                    wrench_tool=state.wrench_tool,
+                    p_ref_world=out.p_ref_world,
+                    p_path_world=out.p_path_world,
+                    pose_error=out.pose_error,
+                    stiffness_scale=out.stiffness_scale,
+                    k_trans_n_per_m=out.k_trans_n_per_m,
+                    kp_force=out.kp_force,
+                    friction_mu=out.friction_mu,
+                    tau_computed=tau_computed,
+                    tau_applied=applied,
+                    compute_us=compute_s * 1e6,
+                ).encode()
+            )
+        self.seq += 1
+
+    def summary(self) -> dict:
+        """Figures printed when the service stops."""
+        return {
+            "controller": self.kind,
+            "commands": self.seq,
+            "compute": {k: round(v, 1) for k, v in percentiles_us(self.compute_s).items()},
+            "inputs": {k: v.as_dict() for k, v in self.stats.items()},
+            "nonfinite": self.guard.nonfinite,
+            "clamped": self.guard.clamped,
+        }
 
 
 def main(args: argparse.Namespace) -> int:
@@ -46,56 +224,26 @@ def main(args: argparse.Namespace) -> int:
     log = setup_logging("controller")
     stop = StopFlag()
     try:
-        model = RobotModel()
-        controller = HoldController(model, HoldConfig(push_n=args.push_n))
         session, keys = session_and_keys(args)
+        service = ControllerService(args.controller, session, keys, log)
     except ComplyError as exc:
         log.error("%s", exc)
         return 2
-    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, DT_S)
-    states = Inbox(session, keys.state, capacity=8)
-    pub = session.declare_publisher(keys.command, express=True)
-    stats = DecodeStats()
     token = declare_alive(session, keys, "controller")
     log.info("controller %r serving %s", args.controller, keys.command)
-    seq, last_tick, last_payload = 0, -1, b""
-    compute_s: list[float] = []
-    idle_s = 0.0
+    waited = 0.0
     try:
         while not stop:
-            payload = states.recv(timeout_s=0.5)
+            payload = service.states.recv(timeout_s=service.config.state_timeout_s)
             if payload is None:
-                idle_s += 0.5
-                if idle_s in (5.0, 60.0):
-                    log.warning("no state for %.0f s", idle_s)
+                waited += service.config.state_timeout_s
+                if abs(waited - 10.0) < 1e-6:
+                    log.warning("no state for 10 s")
                 continue
-            idle_s = 0.0
-            state = stats.decode(State, payload)
-            if state is None:
-                log.warning("rejected state: %s", stats.last_error)
-                continue
-            if state.tick == last_tick:
-                pub.put(last_payload)
-                continue
-            t0 = time.perf_counter()
-            tau = controller.torque(state.q, state.dq)
-            applied = guard.apply(tau, fallback=model.gravity(state.q))
-            compute_s.append(time.perf_counter() - t0)
-            cmd = Command(
-                seq=seq, t_sim=state.t_sim, t_wall=time.time(), tick=state.tick, tau=applied
-            )
-            last_payload, last_tick = cmd.encode(), state.tick
-            pub.put(last_payload)
-            seq += 1
+            waited = 0.0
+            service.handle(payload)
     finally:
-        summary = {
-            "commands": seq,
-            "compute": {k: round(v, 1) for k, v in percentiles_us(compute_s).items()},
-            "states": stats.as_dict(),
-            "nonfinite": guard.nonfinite,
-            "clamped": guard.clamped,
-        }
-        print("CONTROLLER " + json.dumps(summary), flush=True)
+        print("CONTROLLER " + json.dumps(service.summary()), flush=True)
         token.undeclare()
         session.close()
     return 0

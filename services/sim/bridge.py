@@ -14,6 +14,7 @@ import numpy as np
 
 from common.pattern import pattern_uv
 from common.robot import N_JOINTS, RobotModel
+from common.spatial import cross3
 from services.sim.disturbances import DisturbanceSchedule
 from services.sim.world import WorldConfig, build_world
 
@@ -51,26 +52,31 @@ class RobotState:
     held: bool
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (np.cross costs ~15 µs, this ~2 µs)."""
-    return np.array(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
-
-
 def start_pose(geometry, task) -> tuple[np.ndarray, np.ndarray]:
     """Tool pose at the pattern's start: on the surface, z into it, x along the surface x.
 
     Returns ``(p_world_tool (3,), R_world_tool (3, 3))``.
     """
-    uv0 = pattern_uv(task.pattern, task.size_m, 0.0)
-    n = geometry.normal_world(uv0)
-    x = geometry.R_world_surface[:, 0]
-    x = x - n * (x @ n)
-    x /= np.linalg.norm(x)
-    z = -n
-    R = np.column_stack([x, np.cross(z, x), z])
-    return geometry.point_world(uv0), R
+    p, R_task = geometry.task_frame(pattern_uv(task.pattern, task.size_m, 0.0))
+    # Tool z into the surface, x along the task's x: a half turn about the task's x axis.
+    return p, R_task * np.array([1.0, -1.0, -1.0])
+
+
+def bridging_gap(geometry, u0: float, half_length_m: float) -> float:
+    """How far [m] the surface rises above a flat face laid tangent to it at local x = ``u0``.
+
+    The face is ``2 * half_length_m`` long along the surface's local x (the profile is uniform
+    along y). 0 on flat and convex patches; > 0 where the surface curves up into the face: the
+    half-cylinder's walls, the wave where it curves up. A rigid sponge at the start point rests on
+    those high points, this far above the point itself.
+    """
+    theta = float(np.arctan(geometry.slope(u0)))
+    t = np.array([np.cos(theta), np.sin(theta)])  # face direction in the profile plane (x, z)
+    n = np.array([-np.sin(theta), np.cos(theta)])  # outward surface normal at u0
+    x = u0 + np.linspace(-2.0 * half_length_m, 2.0 * half_length_m, 801)
+    d = np.stack([x - u0, geometry.height(x) - geometry.height(u0)], axis=-1)  # (K, 2)
+    under = np.abs(d @ t) <= half_length_m  # surface points in the face's shadow
+    return max(0.0, float(np.max((d @ n)[under])))
 
 
 class SimRobot:
@@ -105,10 +111,16 @@ class SimRobot:
         return self.tick * self.dt_s
 
     def _reset(self) -> None:
-        """Place the arm by IK with the sponge just above the pattern's start point."""
+        """Place the arm by IK with the sponge just above the pattern's start point.
+
+        The gap is measured from the surface's highest point under the sponge, so a flat sponge
+        on a curved surface does not start with its edges inside it.
+        """
         w = self.world
         p, R = start_pose(w.geometry, self.scenario.task)
-        p = p - R[:, 2] * self.config.start_clearance_m
+        u0 = float(pattern_uv(self.scenario.task.pattern, self.scenario.task.size_m, 0.0)[0])
+        lift = bridging_gap(w.geometry, u0, 0.5 * w.tool.sponge_size_m[0])
+        p = p - R[:, 2] * (self.config.start_clearance_m + lift)
         q0 = RobotModel(w.tool).inverse_kinematics(p, R)
         mujoco.mj_resetData(self._m, self._d)
         self._d.qpos[w.qpos_adr] = q0
@@ -152,9 +164,9 @@ class SimRobot:
         # wrench on the tool, about the measuring frame's origin.
         weight_ft = R_ft.T @ self._tool_weight_world
         f_env = -raw_f - weight_ft
-        m_env = -raw_m - _cross(self._tool_com_ft, weight_ft)
+        m_env = -raw_m - cross3(self._tool_com_ft, weight_ft)
         # Shift the moment to the tool point, (0, 0, L) in the measuring frame.
-        m_tool = m_env - _cross(self._r_ft_tool, f_env)
+        m_tool = m_env - cross3(self._r_ft_tool, f_env)
         wrench = np.concatenate([f_env, m_tool]) + self.rng.standard_normal(6) * self._noise_std
 
         quat = np.zeros(4)

@@ -3,8 +3,9 @@
 Each disturbance is active on [at_s, at_s + duration_s). Obstacles (collision, block) are mocap
 bodies parked below the scene that are moved onto the wiping path when they start — ahead of the
 tool, where the pattern will be ``lead_s`` later, and never into the sponge itself. A drag is an
-external force on the tool body with a smooth rise and fall. Losing contact lowers the surface;
-a friction change sets the surface geoms' sliding friction.
+external force on the tool body with a smooth rise and fall. Losing contact drops the surface at
+once and raises it back smoothly before the window ends; a friction change sets the surface
+geoms' sliding friction.
 """
 
 from __future__ import annotations
@@ -13,14 +14,28 @@ import mujoco
 import numpy as np
 
 from common.pattern import pattern_uv
-from services.sim.world import PARK_POS, World
+from services.sim.world import PARK_POS, World, obstacle_footprint_radius
 
 # Clearance between an obstacle and the sponge footprint when the obstacle appears [m].
 APPEAR_CLEARANCE_M = 0.01
+# A dropped surface rises back over the last this-many seconds of its window (at most half of
+# it), starting and stopping smoothly: jumping back in one tick would pass it through a tool that
+# followed it down, stopping abruptly would throw the tool off.
+SURFACE_RETURN_S = 0.5
 
 
 def _footprint_radius(size_xy: tuple[float, float]) -> float:
     return 0.5 * float(np.hypot(*size_xy))
+
+
+def min_clearance_m(world: World, dist) -> float:
+    """Least distance [m] between the tool point and an obstacle's origin when it appears.
+
+    The sponge's and the obstacle's footprint circles plus APPEAR_CLEARANCE_M: farther apart,
+    the two cannot overlap.
+    """
+    sponge = world.tool.sponge_size_m
+    return _footprint_radius(sponge[:2]) + obstacle_footprint_radius(dist) + APPEAR_CLEARANCE_M
 
 
 class DisturbanceSchedule:
@@ -52,6 +67,8 @@ class DisturbanceSchedule:
             self.active[i] = now
             if now and dist.kind == "drag":
                 self._drag(dist, t_s)
+            if now and dist.kind == "lose_contact":
+                self._lower_surface(dist, t_s)
         return events
 
     # -- per kind ------------------------------------------------------------------------------
@@ -63,9 +80,6 @@ class DisturbanceSchedule:
             mocap = w.obstacle_mocap[f"obstacle_{i}"]
             w.data.mocap_pos[mocap] = pos
             w.data.mocap_quat[mocap] = quat
-        elif dist.kind == "lose_contact":
-            n = w.geometry.R_world_surface[:, 2]
-            w.data.mocap_pos[w.surface_mocap] = self._surface_home - dist.drop_m * n
         elif dist.kind == "friction":
             w.model.geom_friction[list(w.surface_geoms), 0] = dist.friction
 
@@ -80,6 +94,15 @@ class DisturbanceSchedule:
         elif dist.kind == "drag":
             w.data.xfrc_applied[w.tool_body, :] = 0.0
 
+    def _lower_surface(self, dist, t_s: float) -> None:
+        """Surface drop_m below home along its normal, rising back smoothly at the window's end."""
+        w = self.world
+        rise_s = min(SURFACE_RETURN_S, 0.5 * dist.duration_s)
+        x = min(1.0, (dist.end_s - t_s) / rise_s)  # 1 while down, → 0 at end_s
+        depth = dist.drop_m * x * x * (3.0 - 2.0 * x)
+        n = w.geometry.R_world_surface[:, 2]
+        w.data.mocap_pos[w.surface_mocap] = self._surface_home - depth * n
+
     def _drag(self, dist, t_s: float) -> None:
         """Force on the tool body: the drag's magnitude profile along its direction."""
         force = dist.magnitude_n(t_s) * np.asarray(dist.direction, dtype=float)
@@ -92,17 +115,23 @@ class DisturbanceSchedule:
         task = self.scenario.task
         geo = w.geometry
         tool_pos = w.data.site_xpos[w.tool_site].copy()
-        sponge = w.tool.sponge_size_m
-        obstacle_r = _footprint_radius((dist.size_m, dist.size_m))
-        min_dist = _footprint_radius(sponge[:2]) + obstacle_r + APPEAR_CLEARANCE_M
+        min_dist = min_clearance_m(w, dist)
         # Walk along the path from t + lead_s until the obstacle no longer overlaps the sponge.
-        uv = pattern_uv(task.pattern, task.size_m, 0.0)
+        far_uv, far_dist = None, -1.0
         for k in range(400):
             t = t_s + dist.lead_s + 0.01 * k * task.period_s
             uv = pattern_uv(task.pattern, task.size_m, 2 * np.pi * t / task.period_s)
-            p = geo.point_world(uv)
-            if np.linalg.norm(p - tool_pos) >= min_dist:
+            d = float(np.linalg.norm(geo.point_world(uv) - tool_pos))
+            if d >= min_dist:
                 break
+            if d > far_dist:
+                far_uv, far_dist = uv, d
+        else:
+            # No path point is clear (the obstacle is about as large as the pattern): put it
+            # beside the path, out from the tool through the path point farthest from it.
+            uv_tool = (geo.R_world_surface.T @ (tool_pos - np.asarray(geo.center_world)))[:2]
+            away = far_uv - uv_tool
+            uv = uv_tool + away / max(float(np.linalg.norm(away)), 1e-9) * min_dist
         p = geo.point_world(uv)
         n = geo.normal_world(uv)
         # Orientation: obstacle z along the surface normal, x along the surface frame's x.

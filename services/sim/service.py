@@ -35,14 +35,15 @@ class SimServiceConfig:
 
     await_services: services whose liveliness the bridge waits for before the first tick.
     start_timeout_s: how long to wait for them [s].
-    resend_after_s: lockstep: re-publish the state if no command came for this long [s].
+    resend_after_s: lockstep: re-publish the state if no command came for this long [s] (the
+        controller answers nothing before it has a task).
     max_stall_s: lockstep: give up the episode after waiting this long for one command [s].
     watchdog_ticks: realtime: hold when the newest command is older than this many ticks.
     """
 
     await_services: tuple[str, ...] = ("controller",)
     start_timeout_s: float = 60.0
-    resend_after_s: float = 1.0
+    resend_after_s: float = 0.2
     max_stall_s: float = 30.0
     watchdog_ticks: int = 20
 
@@ -128,9 +129,16 @@ class SimService:
         cfg = self.config
         if cfg.await_services:
             self.log.info("waiting for %s", ", ".join(cfg.await_services))
-            wait_for_services(self.session, self.keys, cfg.await_services, cfg.start_timeout_s)
-        if not wait_for_subscriber(self.pub_state, cfg.start_timeout_s):
-            self.log.error("nobody subscribes to %s", self.keys.state)
+            wait_for_services(
+                self.session,
+                self.keys,
+                cfg.await_services,
+                cfg.start_timeout_s,
+                stop=lambda: bool(stop),
+            )
+        if not wait_for_subscriber(self.pub_state, cfg.start_timeout_s, stop=lambda: bool(stop)):
+            if not stop:
+                self.log.error("nobody subscribes to %s", self.keys.state)
             return False
         self._publish_episode("start")
         return not stop

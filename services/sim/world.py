@@ -34,6 +34,7 @@ ENV_CONTYPE, ENV_CONAFFINITY = 0, 2
 
 SURFACE_BODY = "surface"
 PARK_POS = np.array([0.0, 0.0, -5.0])  # where idle obstacle bodies wait, far below the scene
+HAND_FINGER_RADIUS_M = 0.009  # the block's finger capsules
 
 
 @dataclass(frozen=True)
@@ -41,17 +42,21 @@ class WorldConfig:
     """Physics settings of the simulated world.
 
     dt_s: physics and control period [s]; the bridge publishes one state per step.
-    sponge_solref: MuJoCo (timeconst [s], dampratio) of the sponge contact: soft but critically
-        damped, so 10–20 N presses the sponge a few mm without bouncing.
+    sponge_solref: MuJoCo (timeconst [s], dampratio) of the sponge contact, critically damped.
     sponge_solimp: MuJoCo impedance (dmin, dmax, width [m], mid, power) of the sponge contact.
+        MuJoCo's defaults make a nearly hard contact (µm penetration): with the arm's light
+        distal links the sponge then hops at ~150 Hz as soon as it slides with friction, and a
+        stiffer sponge (~2 mm at 10 N) still rocks onto an edge, toggling corner contacts (±1 N
+        square wave). These values give a sponge that compresses ~4 mm at 10 N (~2.5 kN/m)
+        and slides flat and smoothly.
     sponge_friction: sliding friction of the sponge geom; MuJoCo takes the max of the two geoms,
         so it is kept low and the surface's scenario friction governs.
     hfield_cell_m: resolution of the curved surfaces' height fields along x [m].
     """
 
     dt_s: float = 0.001
-    sponge_solref: tuple[float, float] = (0.01, 1.0)
-    sponge_solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.004, 0.5, 2.0)
+    sponge_solref: tuple[float, float] = (0.05, 1.0)
+    sponge_solimp: tuple[float, float, float, float, float] = (0.05, 0.2, 0.01, 0.5, 2.0)
     sponge_friction: float = 0.01
     hfield_cell_m: float = 0.002
 
@@ -153,6 +158,20 @@ def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, cel
     return body
 
 
+def obstacle_footprint_radius(dist) -> float:
+    """Radius [m] about an obstacle body's origin of a circle that holds its whole footprint.
+
+    dist: a collision or block disturbance; the shapes are those :func:`_add_obstacles` builds.
+    """
+    if dist.kind == "collision":
+        return 0.5 * float(np.hypot(dist.size_m, dist.size_m))
+    w = dist.size_m
+    palm = float(np.hypot(w / 2, 0.45 * w))
+    # The fingers reach past the palm along +x: tip at 1.1 w, outermost finger at 0.3 w.
+    fingers = float(np.hypot(1.1 * w + HAND_FINGER_RADIUS_M, 0.3 * w + HAND_FINGER_RADIUS_M))
+    return max(palm, fingers)
+
+
 def _add_obstacles(spec: mujoco.MjSpec, disturbances) -> None:
     """One parked mocap body per collision / block disturbance; moved in when it starts."""
     for i, dist in enumerate(disturbances):
@@ -179,8 +198,8 @@ def _add_obstacles(spec: mujoco.MjSpec, disturbances) -> None:
                 y = (-0.3 + 0.2 * k) * w
                 body.add_geom(
                     type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                    size=[0.009, 0.3 * w],
-                    pos=[w / 2 + 0.3 * w, y, 0.009],
+                    size=[HAND_FINGER_RADIUS_M, 0.3 * w],
+                    pos=[w / 2 + 0.3 * w, y, HAND_FINGER_RADIUS_M],
                     quat=[0.7071068, 0, 0.7071068, 0],
                     **skin,
                 )
@@ -217,7 +236,7 @@ def build_world(
     sponge.friction = [config.sponge_friction, 0.005, 0.0001]
     sponge.condim = 4  # sliding and torsional friction, as a flat sponge has
     sponge.rgba = [0.95, 0.85, 0.2, 1.0]
-    sponge.priority = 1  # its solref/solimp govern its contacts
+    sponge.solmix = 1000.0  # its solref/solimp govern its contacts; friction: max of the pair
 
     tool_body = spec.body(TOOL_BODY)
     tool_body.add_site(name="ft_site", pos=[0, 0, 0])

@@ -1,0 +1,384 @@
+"""Round-trip bench: State out, Command back, between two OS processes over Zenoh.
+
+Run: ``.venv/bin/python -m bench.bench_roundtrip [--quick] [--trips N]``.
+
+The bench process starts the embedded router (``python -m services router``) on a free loopback
+port and an echo process (this module with ``--echo``), both connected with
+:func:`~common.transport.embedded_config`, as the launcher connects the services. The bench
+process plays the sim in lockstep: it encodes a real :class:`~common.messages.State` for tick k,
+publishes it (express, as the sim does) and waits for the :class:`~common.messages.Command` of
+tick k; the echo process plays the controller: it waits for a State, decodes it, builds and
+encodes a Command for that tick and publishes it. One round trip is timed from before
+``State.encode`` to after ``Command.decode`` of the matching tick; trips run back to back.
+
+Waiting strategies, used by both processes in a block:
+  inbox  ``Inbox.recv(timeout)``: try_recv, else sleep 20 µs and try again (the services now)
+  block  ``subscriber.recv()`` on a RingChannel: blocks in Zenoh, cannot time out
+  spin   ``subscriber.try_recv()`` in a busy loop: one core per waiting process
+  queue  a Python callback subscriber putting payloads into a ``queue.SimpleQueue``, waited on
+         with ``get(timeout)``: blocking with a time-out (not in common/transport.py)
+Blocks of trips alternate between the strategies (inbox, block, spin, queue, inbox, ...), so a
+change in the machine's load hits every strategy alike; each block redeclares its subscribers
+on both sides and starts with untimed warm-up trips.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import zenoh
+
+from bench.stats import load_average, percentiles_us
+from common.keys import Keys
+from common.messages import Command, State
+from common.transport import Inbox, embedded_config, open_session, wait_for_subscriber
+from services.launcher.launcher import free_port
+
+STRATEGIES = ("inbox", "block", "spin", "queue")
+KEYS = Keys(robot="roundtrip", prefix="bench")
+STRIDE = 1_000_000  # tick = block * STRIDE + i: the tick tells the echo process the block
+WARMUP_TRIPS = 100
+RESEND_S = 0.05  # warm-up: publish the state again if no command came (subscriber not ready)
+STALL_S = 20.0  # give up if no trip completes for this long (a process died)
+SLEEP_PROBE_S = 20e-6  # the poll period of Inbox.recv
+
+Wait = Callable[[float | None], bytes | None]
+
+
+class Waiter:
+    """One strategy's subscriber on ``key``; ``wait(timeout_s)`` returns a payload or None.
+
+    ``timeout_s`` None means "as the strategy waits in the timed trips"; a number bounds the wait
+    (the warm-up trips, whose first state may arrive before the other side subscribed).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, strategy: str, capacity: int) -> None:
+        self.strategy = strategy
+        self._inbox: Inbox | None = None
+        self._sub = None
+        self._queue: queue.SimpleQueue[bytes] | None = None
+        if strategy == "inbox":
+            self._inbox = Inbox(session, key, capacity=capacity)
+        elif strategy in ("block", "spin"):
+            self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        elif strategy == "queue":
+            q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+            self._queue = q
+            self._sub = session.declare_subscriber(key, lambda s: q.put(s.payload.to_bytes()))
+        else:
+            raise ValueError(f"strategy {strategy!r}: allowed {', '.join(STRATEGIES)}")
+        self.wait = self._wait_function()
+
+    def _wait_function(self) -> Wait:
+        inbox, sub, q = self._inbox, self._sub, self._queue
+        clock = time.perf_counter
+
+        def try_until(deadline: float) -> bytes | None:
+            while (s := sub.try_recv()) is None:
+                if clock() >= deadline:
+                    return None
+            return s.payload.to_bytes()
+
+        if self.strategy == "inbox":
+            return lambda timeout_s: inbox.recv(1.0 if timeout_s is None else timeout_s)
+        if self.strategy == "block":
+
+            def block(timeout_s: float | None) -> bytes | None:
+                if timeout_s is None:
+                    return sub.recv().payload.to_bytes()
+                deadline = clock() + timeout_s
+                while (s := sub.try_recv()) is None:  # warm-up only: recv() cannot time out
+                    if clock() >= deadline:
+                        return None
+                    time.sleep(SLEEP_PROBE_S)
+                return s.payload.to_bytes()
+
+            return block
+        if self.strategy == "spin":
+            return lambda timeout_s: try_until(clock() + (1.0 if timeout_s is None else timeout_s))
+
+        def from_queue(timeout_s: float | None) -> bytes | None:
+            try:
+                return q.get(timeout=1.0 if timeout_s is None else timeout_s)
+            except queue.Empty:
+                return None
+
+        return from_queue
+
+    def drain(self) -> None:
+        """Drop what is waiting (commands of earlier blocks)."""
+        while self.wait(0.0) is not None:
+            pass
+
+    def close(self) -> None:
+        if self._inbox is not None:
+            self._inbox.close()
+        else:
+            self._sub.undeclare()
+
+
+def _state(tick: int, rng: np.random.Generator) -> State:
+    """A State as the sim publishes it, with random joint values."""
+    v = rng.standard_normal(40)
+    return State(
+        seq=tick,
+        t_sim=tick * 1e-3,
+        t_wall=time.time(),
+        tick=tick,
+        q=v[0:7],
+        dq=v[7:14],
+        tau_measured=v[14:21],
+        p_world_tool=v[21:24],
+        quat_world_tool=np.array([1.0, 0.0, 0.0, 0.0]),
+        v_world_tool=v[24:30],
+        wrench_tool=v[30:36],
+        contact=True,
+        held=False,
+    )
+
+
+# --------------------------------------------------------------------------- echo process
+
+
+def echo(endpoint: str, schedule: list[str], trips: int) -> int:
+    """The controller side: answer every State with a Command, block after block."""
+    session = open_session(embedded_config(endpoint))
+    pub = session.declare_publisher(KEYS.command, express=True)
+    tau = np.zeros(7)
+    seq = 0
+    cpu: list[dict[str, float]] = []
+    for block, strategy in enumerate(schedule):
+        waiter = Waiter(session, KEYS.state, strategy, capacity=8)  # the controller's capacity
+        last = block * STRIDE + WARMUP_TRIPS + trips - 1
+        c0, w0 = time.process_time(), time.perf_counter()
+        while True:
+            payload = waiter.wait(None)
+            if payload is None:
+                continue  # Inbox.recv timed out: keep waiting, as the controller does
+            state = State.decode(payload)
+            cmd = Command(seq=seq, t_sim=state.t_sim, t_wall=time.time(), tick=state.tick, tau=tau)
+            pub.put(cmd.encode())
+            seq += 1
+            if state.tick == last:
+                break
+        cpu.append({"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - w0})
+        waiter.close()
+    print("ECHO " + json.dumps(cpu), flush=True)
+    session.close()
+    return 0
+
+
+# --------------------------------------------------------------------------- bench process
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _spawn(argv: list[str], quiet: bool = False) -> subprocess.Popen:
+    """A child process that dies with this one; ``quiet`` drops its output."""
+    return subprocess.Popen(
+        [sys.executable, *argv],
+        stdout=subprocess.DEVNULL if quiet else subprocess.PIPE,
+        stderr=subprocess.DEVNULL if quiet else None,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        preexec_fn=_die_with_parent,
+    )
+
+
+def _wait_for_port(port: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"router not listening on port {port}") from None
+            time.sleep(0.05)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def sleep_overshoot(samples: int = 2000) -> dict[str, float]:
+    """How long ``time.sleep(20 µs)`` really takes [µs]: the poll period of Inbox.recv."""
+    clock = time.perf_counter_ns
+    out = []
+    for _ in range(samples):
+        t0 = clock()
+        time.sleep(SLEEP_PROBE_S)
+        out.append(clock() - t0)
+    return percentiles_us(out)
+
+
+def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATEGIES) -> dict:
+    """Round trips per strategy; returns ``{strategy: {p50_us, p99_us, max_us, n, ...}}``."""
+    per_block = -(-trips // blocks)
+    schedule = [s for _ in range(blocks) for s in strategies]
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = _spawn(["-m", "services", "router", "--listen", endpoint], quiet=True)
+    echo_proc = None
+    progress = [time.monotonic()]
+    done = threading.Event()
+
+    def watchdog() -> None:  # a blocking recv cannot time out: kill the peers if it hangs
+        while not done.wait(1.0):
+            if time.monotonic() - progress[0] > STALL_S:
+                print(f"bench_roundtrip: no trip for {STALL_S:.0f} s, stopping", file=sys.stderr)
+                for p in (echo_proc, router):
+                    if p is not None and p.poll() is None:
+                        p.kill()
+                os._exit(1)
+
+    threading.Thread(target=watchdog, daemon=True).start()
+    samples: dict[str, list[int]] = {s: [] for s in strategies}
+    cpu_a: dict[str, list[float]] = {s: [] for s in strategies}
+    cpu_b: dict[str, list[float]] = {s: [] for s in strategies}
+    try:
+        _wait_for_port(port, 10.0)
+        session = open_session(embedded_config(endpoint))
+        pub = session.declare_publisher(KEYS.state, express=True)
+        echo_proc = _spawn(
+            [
+                "-m",
+                "bench.bench_roundtrip",
+                "--echo",
+                "--endpoint",
+                endpoint,
+                "--schedule",
+                ",".join(schedule),
+                "--trips",
+                str(per_block),
+            ]
+        )
+        if not wait_for_subscriber(pub, 30.0):
+            raise RuntimeError("the echo process did not subscribe to the state")
+        rng = np.random.default_rng(0)
+        clock = time.perf_counter_ns
+        for block, strategy in enumerate(schedule):
+            waiter = Waiter(session, KEYS.command, strategy, capacity=256)  # the sim's capacity
+            waiter.drain()
+            base = block * STRIDE
+            for i in range(WARMUP_TRIPS):  # untimed; the echo side may still be subscribing
+                msg = _state(base + i, rng)
+                while True:
+                    pub.put(msg.encode())
+                    deadline = time.perf_counter() + RESEND_S
+                    got = False
+                    while (left := deadline - time.perf_counter()) > 0:
+                        payload = waiter.wait(left)
+                        if payload is not None and Command.decode(payload).tick == msg.tick:
+                            got = True
+                            break
+                    if got:
+                        break
+            progress[0] = time.monotonic()
+            wait = waiter.wait
+            times = samples[strategy]
+            c0, w0 = time.process_time(), time.perf_counter()
+            for i in range(WARMUP_TRIPS, WARMUP_TRIPS + per_block):
+                msg = _state(base + i, rng)
+                t0 = clock()
+                pub.put(msg.encode())
+                while True:
+                    payload = wait(None)
+                    if payload is not None and Command.decode(payload).tick == msg.tick:
+                        break
+                times.append(clock() - t0)
+                progress[0] = time.monotonic()
+            cpu_a[strategy].append((time.process_time() - c0) / (time.perf_counter() - w0))
+            waiter.close()
+        out, _ = echo_proc.communicate(timeout=30.0)
+        echo_cpu = json.loads(next(ln for ln in out.splitlines() if ln.startswith("ECHO "))[5:])
+        for strategy, c in zip(schedule, echo_cpu, strict=True):
+            cpu_b[strategy].append(c["cpu_s"] / c["wall_s"])
+        session.close()
+    finally:
+        done.set()
+        if echo_proc is not None:
+            _stop(echo_proc)
+        _stop(router)
+
+    rows: dict[str, dict[str, float]] = {}
+    for s in strategies:
+        a = np.asarray(samples[s])
+        rows[s] = {
+            **percentiles_us(a),
+            "over_2ms": int(np.sum(a > 2_000_000)),
+            "cpu_a": float(np.mean(cpu_a[s])),
+            "cpu_b": float(np.mean(cpu_b[s])),
+        }
+    rows["time.sleep(20 us)"] = sleep_overshoot()
+    return rows
+
+
+def format_rows(rows: dict[str, dict[str, float]]) -> str:
+    """The result table as text."""
+    lines = [
+        f"{'strategy':<18} {'p50 [us]':>9} {'p99 [us]':>9} {'max [us]':>9} {'n':>6} "
+        f"{'>2 ms':>6} {'cpu A':>6} {'cpu B':>6}"
+    ]
+    for name, r in rows.items():
+        line = (
+            f"{name:<18} {r['p50_us']:>9.1f} {r['p99_us']:>9.1f} {r['max_us']:>9.0f} "
+            f"{int(r['n']):>6}"
+        )
+        if "over_2ms" in r:
+            line += f" {r['over_2ms']:>6} {r['cpu_a']:>6.0%} {r['cpu_b']:>6.0%}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short run (1000 trips each)")
+    parser.add_argument("--trips", type=int, default=None, help="timed trips per strategy")
+    parser.add_argument(
+        "--strategies",
+        default=",".join(STRATEGIES),
+        help=f"comma-separated, from {', '.join(STRATEGIES)}",
+    )
+    parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    parser.add_argument("--schedule", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.echo:
+        return echo(args.endpoint, args.schedule.split(","), args.trips)
+    strategies = tuple(s for s in args.strategies.split(",") if s)
+    unknown = [s for s in strategies if s not in STRATEGIES]
+    if unknown:
+        parser.error(f"unknown strategy {', '.join(unknown)}; allowed: {', '.join(STRATEGIES)}")
+    trips = args.trips or (1000 if args.quick else 5000)
+    blocks = 2 if args.quick else 5
+    print(
+        f"bench_roundtrip: {trips} trips per strategy in {blocks} blocks, "
+        f"load average {load_average()}"
+    )
+    print(format_rows(run(trips, blocks, strategies)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

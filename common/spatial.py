@@ -1,0 +1,18 @@
+"""Small 3-D vector helpers for the 1 kHz loops (numpy's generic versions cost ~15 µs a call)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b for two 3-vectors."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    """v / |v|, or v itself when |v| < 1e-12."""
+    n = float(np.sqrt(v @ v))
+    return v / n if n > 1e-12 else v

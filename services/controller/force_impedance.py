@@ -1,0 +1,331 @@
+"""The adaptive force-impedance controller (paper, "Adaptive Force Impedance Control").
+
+Velocity sources, all in world frame at the tool point:
+- V_VMP: the VMP pattern velocity in the task's tangent plane, plus a proportional pull back onto
+  the path (``k_track``) so that a displaced tool returns to the pattern;
+- V_f: PID on the force error along the estimated surface normal n̂ (target profile F_d(t));
+- V_r: PID turning the tool's z axis onto −n̂, so the force is applied perpendicular to the
+  surface; n̂ comes from the measured force corrected for friction (online estimate of μ);
+- V_t: PID on the contact moment about the tool's x and y axes (target profile, default zero).
+
+V_d = V_VMP + V_f + V_r + V_t feeds the impedance law (:mod:`impedance`) and the inverse dynamics
+τ = Jᵀ F_m + C q̇ + g + N τ_null. Every adaptable parameter (K_c, D_c, M_c, the PID gains and the
+pattern speed) follows the adaptation law (:mod:`adaptive`) switched by the supervisor's modes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import pinocchio as pin
+
+from common.errors import ConfigError
+from common.pattern import pattern_uv
+from common.robot import N_JOINTS, RobotModel
+from common.spatial import cross3, unit
+from services.controller.adaptive import AdaptationLaw, scaled
+from services.controller.impedance import ReferencePose, impedance_wrench
+from services.controller.pid import PID, FrictionEstimator
+from services.controller.vmp import VMP
+
+CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Every gain of the force-impedance controller, at its maximum (normal mode).
+
+    Impedance (the robot's stiffness while wiping):
+    k_trans_n_per_m, k_rot_nm_per_rad: K_c, translational / rotational.
+    d_trans_ns_per_m, d_rot_nms_per_rad: D_c.
+    m_trans_kg, m_rot_kgm2: M_c (acts on the rate of the velocity error; 0 = off).
+    d_floor_fraction: share of D_c kept when compliant, so a released arm is still damped (the
+        paper lets every parameter reach 0; a real arm should not float undamped).
+
+    Velocity sources:
+    kp_force, ki_force, kd_force: force PID [m/s per N, per N·s, per N/s].
+    force_velocity_limit_m_s: bound of V_f (also the approach speed before contact).
+    kp_dir, ki_dir: force-direction PID [rad/s per rad, per rad·s].
+    kp_torque: contact-moment PID [rad/s per N·m].
+    k_track_per_s: pull back onto the VMP path [1/s]; track_velocity_limit_m_s bounds it.
+    n_filter_s: time constant of the surface-normal estimate [s].
+    contact_force_n: force above which the measured direction is trusted [N].
+
+    Adaptation and posture:
+    drop_s: max → 0 in adaptive mode [s]; recover_s: 0 → max in recovery mode [s].
+    compliant_fraction: impedance share used by the ``fixed_compliant`` baseline.
+    null_stiffness_nm_per_rad, null_damping_nms_per_rad: posture control in the null space.
+    vmp_kernels: kernels of the pattern's VMP.
+    """
+
+    k_trans_n_per_m: float = 2000.0
+    k_rot_nm_per_rad: float = 60.0
+    d_trans_ns_per_m: float = 90.0
+    d_rot_nms_per_rad: float = 3.0
+    m_trans_kg: float = 0.0
+    m_rot_kgm2: float = 0.0
+    d_floor_fraction: float = 0.1
+    kp_force: float = 0.01
+    ki_force: float = 0.05
+    kd_force: float = 0.0
+    force_velocity_limit_m_s: float = 0.05
+    kp_dir: float = 4.0
+    ki_dir: float = 0.0
+    kp_torque: float = 0.5
+    k_track_per_s: float = 4.0
+    track_velocity_limit_m_s: float = 0.05
+    n_filter_s: float = 0.03
+    contact_force_n: float = 1.0
+    drop_s: float = 0.25
+    recover_s: float = 3.0
+    compliant_fraction: float = 0.1
+    null_stiffness_nm_per_rad: float = 5.0
+    null_damping_nms_per_rad: float = 1.0
+    vmp_kernels: int = 40
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not np.isfinite(v) or v < 0:
+                raise ConfigError(f"controller.{f.name} = {v!r} must be finite and >= 0")
+        for name in ("d_floor_fraction", "compliant_fraction"):
+            if getattr(self, name) > 1:
+                raise ConfigError(f"controller.{name} must be in [0, 1]")
+        if self.drop_s <= 0 or self.recover_s <= 0:
+            raise ConfigError("controller.drop_s and controller.recover_s must be > 0")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """The wiping task as the controller uses it (from a ``Task`` message).
+
+    anchor_world: (3,) pattern start on the surface [m]; R_world_task: (3, 3) tangent plane
+    axes x, y and outward normal z.
+    """
+
+    pattern: str
+    size_m: float
+    period_s: float
+    force_n: float
+    force_amplitude_n: float
+    settle_s: float
+    anchor_world: np.ndarray
+    R_world_task: np.ndarray
+
+    def target_force_n(self, phase: float) -> float:
+        """F_d at pattern phase ``phase`` [loops]: force_n − amplitude·sin(2π·phase)."""
+        return self.force_n - self.force_amplitude_n * np.sin(2.0 * np.pi * phase)
+
+
+@dataclass
+class Output:
+    """What one tick computed: the torque and the telemetry fields."""
+
+    tau: np.ndarray  # (7,) [N·m]
+    phase: float
+    f_target_n: float
+    f_measured_n: float
+    n_target_world: np.ndarray  # (3,)
+    v_tool: np.ndarray  # (6,) tool frame
+    p_ref_world: np.ndarray  # (3,)
+    p_path_world: np.ndarray  # (3,)
+    pose_error: np.ndarray  # (6,)
+    stiffness_scale: float
+    k_trans_n_per_m: float
+    kp_force: float
+    friction_mu: float
+
+
+@dataclass
+class ForceImpedanceController:
+    """One instance per episode; ``step`` once per control tick."""
+
+    model: RobotModel
+    task: TaskSpec
+    config: ControllerConfig = ControllerConfig()
+    kind: str = "adaptive"
+    dt_s: float = 0.001
+    law: AdaptationLaw = field(init=False)
+    phase: float = field(init=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        if self.kind not in CONTROLLERS:
+            raise ConfigError(
+                f"controller {self.kind!r} is not allowed; allowed: {', '.join(CONTROLLERS)}"
+            )
+        cfg, task = self.config, self.task
+        self.law = AdaptationLaw(drop_s=cfg.drop_s, recover_s=cfg.recover_s)
+        x = np.linspace(0.0, 1.0, 8 * cfg.vmp_kernels, endpoint=False)
+        self.vmp = VMP(2, n_kernels=cfg.vmp_kernels, periodic=True).fit(
+            x, pattern_uv(task.pattern, task.size_m, 2.0 * np.pi * x)
+        )
+        self.ref = ReferencePose()
+        self.pid_force = PID(
+            cfg.kp_force,
+            cfg.ki_force,
+            cfg.kd_force,
+            dim=1,
+            integral_limit=20.0,
+            output_limit=cfg.force_velocity_limit_m_s,
+        )
+        self.pid_dir = PID(cfg.kp_dir, cfg.ki_dir, dim=3, integral_limit=0.5, output_limit=1.0)
+        self.pid_torque = PID(cfg.kp_torque, dim=2, output_limit=0.5)
+        self.friction = FrictionEstimator()
+        self.n_world = task.R_world_task[:, 2].copy()  # outward surface normal estimate
+        self._t_start: float | None = None
+        self._q0: np.ndarray | None = None
+        self._e_v_prev = np.zeros(6)
+        self._de_v = np.zeros(6)
+        self._tau_zero = np.zeros(2)
+
+    # -- modes ---------------------------------------------------------------------------------
+
+    def set_mode(self, mode: str, t_s: float) -> None:
+        """Apply a supervisor mode at time ``t_s`` [s]; baselines ignore modes."""
+        if self.kind != "adaptive" or mode == self.law.mode:
+            return
+        if mode == "recovery" and self._q0 is not None:
+            # Restart from where the arm is: no pose error, no stale integrals.
+            self.ref.reset(self._p, self._R)
+            self.pid_force.reset()
+            self.pid_dir.reset()
+            self.pid_torque.reset()
+        self.law.set_mode(mode, t_s)
+
+    @property
+    def mode(self) -> str:
+        """The mode in force."""
+        return self.law.mode
+
+    # -- one tick ------------------------------------------------------------------------------
+
+    def _scales(self, t_s: float) -> tuple[float, float]:
+        """(impedance factor, velocity-source factor) for this tick."""
+        if self.kind == "fixed_stiff":
+            return 1.0, 1.0
+        if self.kind == "fixed_compliant":
+            return self.config.compliant_fraction, 1.0
+        s = self.law.update(t_s)
+        return s, s
+
+    def step(self, t_s: float, q: np.ndarray, dq: np.ndarray, wrench_tool: np.ndarray) -> Output:
+        """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (7,), F/T (6,)."""
+        cfg, task, model, dt = self.config, self.task, self.model, self.dt_s
+        pin_model, pin_data = model.model, model.data
+        pin.computeJointJacobians(pin_model, pin_data, q)
+        pin.updateFramePlacements(pin_model, pin_data)
+        T = pin_data.oMf[model.tool_id]
+        p, R = T.translation.copy(), T.rotation.copy()
+        J = pin.getFrameJacobian(pin_model, pin_data, model.tool_id, pin.LOCAL_WORLD_ALIGNED)
+        nle = pin.nonLinearEffects(pin_model, pin_data, q, dq)
+        self._p, self._R = p, R
+        if self._q0 is None:
+            self._q0, self._t_start = q.copy(), t_s
+            self.ref.reset(p, R)
+        v = J @ dq  # (6,) world
+        k_imp, k_src = self._scales(t_s)
+
+        # Pattern phase: advances after the settling time, at the adapted speed.
+        if t_s - self._t_start >= task.settle_s:
+            self.phase += k_src * dt / task.period_s
+        f_target = task.target_force_n(self.phase)
+
+        # Measured force (environment on tool) in world, and the surface normal estimate.
+        f_world = R @ wrench_tool[:3]
+        R_t = task.R_world_task
+        v_lin = v[:3]
+        v_tan = v_lin - self.n_world * (v_lin @ self.n_world)
+        speed = float(np.sqrt(v_tan @ v_tan))
+        f_n = float(f_world @ self.n_world)
+        mu = self.friction.mu
+        if f_n > cfg.contact_force_n:
+            # Friction on the tool opposes its sliding: f = N·n − μN·v̂, so N·n = f + μN·v̂.
+            n_meas = f_world + (mu * f_n / speed) * v_tan if speed > 1e-4 else f_world
+            a = dt / (cfg.n_filter_s + dt)
+            self.n_world = unit(self.n_world + a * (unit(n_meas) - self.n_world))
+            f_t = f_world - self.n_world * (f_world @ self.n_world)
+            mu = self.friction.update(f_n, float(np.sqrt(f_t @ f_t)), speed)
+        n = self.n_world
+        f_measured = float(f_world @ n)
+
+        # V_VMP: pattern velocity in the tangent plane + pull back onto the path.
+        uv = self.vmp.position(self.phase)[0]
+        duv = self.vmp.velocity(self.phase, k_src / task.period_s)[0]
+        p_path = task.anchor_world + R_t[:, :2] @ uv
+        e_path = p_path - p
+        e_path -= R_t[:, 2] * (e_path @ R_t[:, 2])  # the normal is the force task's
+        v_track = cfg.k_track_per_s * e_path
+        n_track = float(np.sqrt(v_track @ v_track))
+        if n_track > cfg.track_velocity_limit_m_s:
+            v_track *= cfg.track_velocity_limit_m_s / n_track
+        v_vmp = R_t[:, :2] @ duv + k_src * v_track
+        # V_f: pressing harder means moving along −n.
+        v_f = -self.pid_force.update(np.array([f_target - f_measured]), dt, k_src)[0] * n
+        # V_r: turn the tool's z onto −n (rotation vector z × z_d, |·| = sin of the angle).
+        z_tool = R[:, 2]
+        e_dir = cross3(z_tool, -n)
+        w_r = self.pid_dir.update(e_dir, dt, k_src)
+        # V_t: yield to contact moments about the tool's x, y (target profile zero).
+        w_t = R[:, :2] @ self.pid_torque.update(wrench_tool[3:5] - self._tau_zero, dt, k_src)
+        v_d = np.concatenate([v_vmp + v_f, w_r + w_t])
+
+        e_x = self.ref.integrate(v_d, dt, p, R)
+        e_v = v_d - v
+        a = dt / (0.005 + dt)
+        self._de_v += a * ((e_v - self._e_v_prev) / dt - self._de_v)
+        self._e_v_prev = e_v
+        k_t = scaled(cfg.k_trans_n_per_m, k_imp)
+        k_r = scaled(cfg.k_rot_nm_per_rad, k_imp)
+        floor = cfg.d_floor_fraction
+        d_t = scaled(cfg.d_trans_ns_per_m, k_imp, floor * cfg.d_trans_ns_per_m)
+        d_r = scaled(cfg.d_rot_nms_per_rad, k_imp, floor * cfg.d_rot_nms_per_rad)
+        K = np.array([k_t, k_t, k_t, k_r, k_r, k_r])
+        D = np.array([d_t, d_t, d_t, d_r, d_r, d_r])
+        M = np.repeat([scaled(cfg.m_trans_kg, k_imp), scaled(cfg.m_rot_kgm2, k_imp)], 3)
+        F_m = impedance_wrench(e_x, e_v, self._de_v, K, D, M)
+
+        # Null-space posture: pull towards the start posture without disturbing the tool.
+        JJt = J @ J.T + 1e-6 * np.eye(6)
+        J_pinv_T = np.linalg.solve(JJt, J)  # (6, 7) = (J⁺)ᵀ
+        tau_null = (
+            cfg.null_stiffness_nm_per_rad * (self._q0 - q) - cfg.null_damping_nms_per_rad * dq
+        )
+        tau_null -= J.T @ (J_pinv_T @ tau_null)
+        tau = J.T @ F_m + nle + tau_null
+
+        Rt = R.T
+        return Output(
+            tau=tau,
+            phase=self.phase,
+            f_target_n=f_target,
+            f_measured_n=f_measured,
+            n_target_world=n.copy(),
+            v_tool=np.concatenate([Rt @ v[:3], Rt @ v[3:]]),
+            p_ref_world=self.ref.p.copy(),
+            p_path_world=p_path,
+            pose_error=e_x,
+            stiffness_scale=k_imp,
+            k_trans_n_per_m=k_t,
+            kp_force=cfg.kp_force * k_src,
+            friction_mu=mu,
+        )
+
+
+def task_spec_from_message(msg) -> TaskSpec:
+    """The controller's view of a ``Task`` message."""
+    quat = np.asarray(msg.quat_world_task, dtype=float)
+    R = pin.Quaternion(quat[0], quat[1], quat[2], quat[3]).normalized().toRotationMatrix()
+    return TaskSpec(
+        pattern=msg.pattern,
+        size_m=msg.size_m,
+        period_s=msg.period_s,
+        force_n=msg.force_n,
+        force_amplitude_n=msg.force_amplitude_n,
+        settle_s=msg.settle_s,
+        anchor_world=np.asarray(msg.anchor_world, dtype=float).copy(),
+        R_world_task=R,
+    )
+
+
+__all__ = ["CONTROLLERS", "N_JOINTS", "ControllerConfig", "ForceImpedanceController", "TaskSpec"]

@@ -1,0 +1,99 @@
+"""PID controllers producing velocity sources, and the online friction estimate.
+
+In the paper's framework every force task is a velocity source: a PID on a force (or direction,
+or torque) error whose output is a velocity added to the VMP's (V_d = V_VMP + V_f + V_r + V_t).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class PID:
+    """Discrete PID on a vector error, with a filtered derivative and a clamped integral.
+
+    kp, ki, kd: gains (units: output per error, per error·s, per error/s).
+    dim: size of the error vector.
+    derivative_tau_s: first-order filter time constant of the derivative [s] (force signals are
+        noisy; the raw difference would amplify sensor noise by 1/dt).
+    integral_limit: bound of the integral state, per component, in output units / ki.
+    output_limit: bound of the output's norm (0 = none).
+    """
+
+    kp: float
+    ki: float = 0.0
+    kd: float = 0.0
+    dim: int = 1
+    derivative_tau_s: float = 0.01
+    integral_limit: float = np.inf
+    output_limit: float = 0.0
+    integral: np.ndarray = field(init=False)
+    _prev: np.ndarray | None = field(init=False, default=None)
+    _deriv: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.integral = np.zeros(self.dim)
+        self._deriv = np.zeros(self.dim)
+
+    def reset(self) -> None:
+        """Forget the integral and the derivative history."""
+        self.integral[:] = 0.0
+        self._deriv[:] = 0.0
+        self._prev = None
+
+    def update(self, error: np.ndarray, dt_s: float, scale: float = 1.0) -> np.ndarray:
+        """Output for ``error`` after ``dt_s`` [s]; ``scale`` multiplies all three gains.
+
+        The integral keeps accumulating the error (bounded) but enters the output scaled, so a
+        gain ramp-down also ramps the integral's action down instead of freezing it.
+        """
+        e = np.asarray(error, dtype=float)
+        self.integral = np.clip(self.integral + e * dt_s, -self.integral_limit, self.integral_limit)
+        if self._prev is not None:
+            a = dt_s / (self.derivative_tau_s + dt_s)
+            self._deriv += a * ((e - self._prev) / dt_s - self._deriv)
+        self._prev = e.copy()
+        out = scale * (self.kp * e + self.ki * self.integral + self.kd * self._deriv)
+        if self.output_limit > 0.0:
+            n = float(np.sqrt(out @ out))
+            if n > self.output_limit:
+                out *= self.output_limit / n
+        return out
+
+
+@dataclass
+class FrictionEstimator:
+    """Online linear regression |F_t| = μ·F_n through the origin, with exponential forgetting.
+
+    forgetting: weight kept per update (0.999 at 1 kHz ≈ a 1 s memory).
+    mu_init: prior μ, with ``prior_weight`` [N²] of confidence.
+    min_normal_n / min_speed_m_s: update only while pressing and sliding.
+    """
+
+    forgetting: float = 0.999
+    mu_init: float = 0.3
+    prior_weight: float = 10.0
+    min_normal_n: float = 2.0
+    min_speed_m_s: float = 0.005
+    _sxy: float = field(init=False)
+    _sxx: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._sxx = self.prior_weight
+        self._sxy = self.prior_weight * self.mu_init
+
+    @property
+    def mu(self) -> float:
+        """Current estimate of the sliding friction coefficient."""
+        return max(self._sxy / self._sxx, 0.0)
+
+    def update(self, f_normal_n: float, f_tangential_n: float, speed_m_s: float) -> float:
+        """Add one sample (normal force, tangential force magnitude [N], sliding speed)."""
+        if f_normal_n >= self.min_normal_n and speed_m_s >= self.min_speed_m_s:
+            lam = self.forgetting
+            self._sxx = lam * self._sxx + f_normal_n * f_normal_n
+            self._sxy = lam * self._sxy + f_normal_n * f_tangential_n
+        return self.mu

@@ -1,0 +1,150 @@
+"""Via-points Movement Primitive (VMP, Zhou et al. 2019): y(x) = h(x) + f(x).
+
+x ∈ [0, 1] is the canonical phase. The elementary trajectory h(x) is piecewise linear through
+the start, the goal and any inserted via-points' residuals; the shape modulation
+f(x) = Σᵢ ψᵢ(x) wᵢ / Σᵢ ψᵢ(x) is a normalised Gaussian-kernel model fitted to a demonstration.
+Both parts are differentiable, so a VMP gives target position and velocity.
+
+For periodic motions (wiping loops) the kernels are von Mises bumps on the circle, so f is
+periodic in x with period 1, and h is the anchor: start = goal. Translating the anchor moves the
+whole pattern. Inserting a via-point (x_v, y_v) changes h only, so that y(x_v) = y_v exactly while
+the learned shape is kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.errors import ConfigError
+
+
+@dataclass
+class VMP:
+    """A VMP over ``dim`` dimensions.
+
+    n_kernels: number of Gaussian kernels of f.
+    periodic: von Mises kernels (f periodic in x) instead of Gaussians on [0, 1].
+    width: kernel width relative to the spacing of the centres (1 = neighbours overlap at ~60 %).
+    ridge: Tikhonov regularisation of the weight fit.
+    """
+
+    dim: int
+    n_kernels: int = 30
+    periodic: bool = False
+    width: float = 1.0
+    ridge: float = 1e-8
+    centers: np.ndarray = field(init=False)  # (K,)
+    weights: np.ndarray = field(init=False)  # (K, dim)
+    # Elementary trajectory: knots (x, h(x)) sorted by x; start and goal at x = 0 and 1.
+    h_x: np.ndarray = field(init=False)  # (n,)
+    h_y: np.ndarray = field(init=False)  # (n, dim)
+
+    def __post_init__(self) -> None:
+        if self.dim < 1 or self.n_kernels < 2:
+            raise ConfigError(
+                f"VMP needs dim >= 1 and n_kernels >= 2, got {self.dim}, {self.n_kernels}"
+            )
+        k = self.n_kernels
+        self.centers = np.arange(k) / k if self.periodic else np.linspace(0.0, 1.0, k)
+        spacing = 1.0 / k if self.periodic else 1.0 / (k - 1)
+        sigma = self.width * spacing
+        # von Mises concentration with the same local width as a Gaussian of std sigma.
+        self._kappa = 1.0 / (2.0 * np.pi * sigma) ** 2
+        self._inv_var = 1.0 / sigma**2
+        self.weights = np.zeros((k, self.dim))
+        self.h_x = np.array([0.0, 1.0])
+        self.h_y = np.zeros((2, self.dim))
+
+    # -- kernels -------------------------------------------------------------------------------
+
+    def _psi(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised kernel activations and their x-derivatives, both (N, K)."""
+        d = x[:, None] - self.centers[None, :]
+        if self.periodic:
+            a = 2.0 * np.pi * d
+            psi = np.exp(self._kappa * (np.cos(a) - 1.0))
+            dpsi = psi * (-self._kappa * 2.0 * np.pi * np.sin(a))
+        else:
+            psi = np.exp(-0.5 * self._inv_var * d * d)
+            dpsi = psi * (-self._inv_var * d)
+        s = psi.sum(axis=1, keepdims=True)
+        ds = dpsi.sum(axis=1, keepdims=True)
+        phi = psi / s
+        dphi = (dpsi * s - psi * ds) / (s * s)
+        return phi, dphi
+
+    def _wrap(self, x: np.ndarray | float) -> np.ndarray:
+        x = np.atleast_1d(np.asarray(x, dtype=float))
+        return np.mod(x, 1.0) if self.periodic else np.clip(x, 0.0, 1.0)
+
+    # -- elementary trajectory -----------------------------------------------------------------
+
+    def _h(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """h(x) (N, dim) and dh/dx (N, dim), piecewise linear through the knots."""
+        idx = np.clip(np.searchsorted(self.h_x, x, side="right") - 1, 0, len(self.h_x) - 2)
+        x0, x1 = self.h_x[idx], self.h_x[idx + 1]
+        slope = (self.h_y[idx + 1] - self.h_y[idx]) / (x1 - x0)[:, None]
+        return self.h_y[idx] + slope * (x - x0)[:, None], slope
+
+    # -- learning ------------------------------------------------------------------------------
+
+    def fit(self, x: np.ndarray, y: np.ndarray) -> VMP:
+        """Learn from a demonstration: phases ``x`` (N,) in [0, 1], positions ``y`` (N, dim).
+
+        The start and goal of h are the demonstration's first and last points (for a periodic
+        VMP both are its first point); f is fitted by regularised least squares to y − h.
+        """
+        x = self._wrap(x)
+        y = np.asarray(y, dtype=float).reshape(len(x), self.dim)
+        start = y[0]
+        goal = y[0] if self.periodic else y[-1]
+        self.h_x = np.array([0.0, 1.0])
+        self.h_y = np.stack([start, goal])
+        h, _ = self._h(x)
+        phi, _ = self._psi(x)
+        A = phi.T @ phi + self.ridge * np.eye(self.n_kernels)
+        self.weights = np.linalg.solve(A, phi.T @ (y - h))
+        return self
+
+    def insert_via_point(self, x_v: float, y_v: np.ndarray) -> None:
+        """Make the trajectory pass exactly through ``y_v`` (dim,) at phase ``x_v``.
+
+        At x = 0 or 1 this moves the start or the goal; for a periodic VMP both ends stay equal.
+        """
+        x_v = float(self._wrap(x_v)[0])
+        y_v = np.asarray(y_v, dtype=float).reshape(self.dim)
+        f_v = self._f(np.array([x_v]))[0][0]
+        target = y_v - f_v
+        ends = (0.0, 1.0) if self.periodic and x_v in (0.0, 1.0) else ()
+        for x_end in ends:
+            self.h_y[np.searchsorted(self.h_x, x_end)] = target
+        if ends:
+            return
+        i = int(np.searchsorted(self.h_x, x_v))
+        if i < len(self.h_x) and np.isclose(self.h_x[i], x_v):
+            self.h_y[i] = target
+        else:
+            self.h_x = np.insert(self.h_x, i, x_v)
+            self.h_y = np.insert(self.h_y, i, target, axis=0)
+
+    def translate(self, offset: np.ndarray) -> None:
+        """Move the whole motion by ``offset`` (dim,): the anchor translation of the paper."""
+        self.h_y = self.h_y + np.asarray(offset, dtype=float).reshape(1, self.dim)
+
+    # -- evaluation ----------------------------------------------------------------------------
+
+    def _f(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi, dphi = self._psi(x)
+        return phi @ self.weights, dphi @ self.weights
+
+    def position(self, x: np.ndarray | float) -> np.ndarray:
+        """y(x), shape (N, dim) for N phases (N = 1 for a scalar)."""
+        xw = self._wrap(x)
+        return self._h(xw)[0] + self._f(xw)[0]
+
+    def velocity(self, x: np.ndarray | float, dx_dt: float) -> np.ndarray:
+        """dy/dt = (dh/dx + df/dx)·dx/dt, shape (N, dim); ``dx_dt`` in [1/s]."""
+        xw = self._wrap(x)
+        return (self._h(xw)[1] + self._f(xw)[1]) * dx_dt

@@ -1,0 +1,69 @@
+"""The supervisor service (so far: the task and the mode, no anomaly detection yet).
+
+Publishes the scenario's ``Task`` when it starts and then at 1 Hz (a controller that starts
+late still gets it), and the mode ``normal`` at 2 Hz: the supervisor is the only writer of
+``mode``. Detection, the mode machine and episodes come with the supervisor issue.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from common.errors import ComplyError
+from common.messages import Mode
+from common.scenario import load_scenario
+from common.transport import declare_alive
+from services.common_loop import StopFlag, add_common_arguments, session_and_keys, setup_logging
+from services.supervisor.task import task_message
+
+TASK_PERIOD_S = 1.0
+MODE_PERIOD_S = 0.5
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``comply supervisor``."""
+    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    add_common_arguments(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Publish task and mode until SIGINT / SIGTERM."""
+    log = setup_logging("supervisor")
+    stop = StopFlag()
+    try:
+        scenario = load_scenario(args.scenario)
+        session, keys = session_and_keys(args)
+    except ComplyError as exc:
+        log.error("%s", exc)
+        return 2
+    pub_task = session.declare_publisher(keys.task)
+    pub_mode = session.declare_publisher(keys.mode)
+    token = declare_alive(session, keys, "supervisor")
+    log.info("supervising %r", scenario.name)
+    seq_task = seq_mode = 0
+    next_task = next_mode = time.monotonic()
+    try:
+        while not stop:
+            now = time.monotonic()
+            if now >= next_task:
+                pub_task.put(task_message(scenario, seq_task).encode())
+                seq_task += 1
+                next_task = now + TASK_PERIOD_S
+            if now >= next_mode:
+                mode = Mode(
+                    seq=seq_mode,
+                    t_sim=0.0,
+                    t_wall=time.time(),
+                    mode="normal",
+                    effective_tick=0,
+                    cause="no anomaly detection yet",
+                )
+                pub_mode.put(mode.encode())
+                seq_mode += 1
+                next_mode = now + MODE_PERIOD_S
+            time.sleep(0.01)
+    finally:
+        token.undeclare()
+        session.close()
+    return 0

@@ -1,0 +1,471 @@
+"""The simulated robot in-process: F/T acceptance, every surface, every disturbance, bad commands,
+determinism.
+
+The hold controller (through the torque guard, as the controller service runs it) presses the
+sponge onto the surface; it holds the tool still, which is what these checks need. Runs are short:
+1.5–3 s of sim time at a 1 ms tick.
+"""
+
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from common.pattern import pattern_uv
+from common.robot import N_JOINTS, RobotModel
+from common.scenario import load_scenario, scenario_from_dict
+from services.controller.hold import HoldConfig, HoldController
+from services.controller.safety import TorqueGuard
+from services.sim.bridge import RobotConfig, RobotState, SimRobot
+from services.sim.disturbances import SURFACE_RETURN_S, min_clearance_m
+from services.sim.world import PARK_POS, build_world, obstacle_footprint_radius
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "deploy" / "scenarios"
+SHAPES = ("flat", "slope", "step", "half_circle", "wave")
+NOISE_FREE = RobotConfig(ft_noise_n=0.0, ft_noise_nm=0.0)
+
+
+@pytest.fixture(scope="module")
+def robot() -> RobotModel:
+    return RobotModel()
+
+
+@dataclass
+class Run:
+    """States and disturbance events of a run, indexed by the tick the step was made at."""
+
+    sim: SimRobot
+    controller: HoldController
+    states: list[RobotState] = field(default_factory=list)
+    events: dict[int, list[tuple[str, int]]] = field(default_factory=dict)
+
+    def array(self, name: str) -> np.ndarray:
+        """One state field over the run, shape (ticks, ...)."""
+        return np.array([getattr(s, name) for s in self.states])
+
+
+def run_hold(sim: SimRobot, robot: RobotModel, ticks: int, push_n: float, each=None) -> Run:
+    """Step ``sim`` ``ticks`` times under the hold controller, calling ``each(sim, tick)``."""
+    controller = HoldController(robot, HoldConfig(push_n=push_n))
+    guard = TorqueGuard(robot.limits.tau_max, robot.limits.dtau_max, sim.dt_s)
+    out = Run(sim, controller)
+    state = sim.state()
+    for _ in range(ticks):
+        tick = sim.tick
+        tau = guard.apply(controller.torque(state.q, state.dq), fallback=robot.gravity(state.q))
+        events = sim.step(tau)
+        if events:
+            out.events[tick] = events
+        state = sim.state()
+        out.states.append(state)
+        if each is not None:
+            each(sim, tick)
+    return out
+
+
+def ticks_for(sim: SimRobot, seconds: float) -> int:
+    return round(seconds / sim.dt_s)
+
+
+def _mat(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z)."""
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, quat)
+    return R.reshape(3, 3)
+
+
+# --- F/T acceptance ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("push_n", [10.0, 15.0])
+@pytest.mark.parametrize("shape", ["flat", "slope"])
+def test_ft_normal_force_equals_the_push(robot, shape, push_n):
+    sim = SimRobot(load_scenario(SCENARIOS / f"{shape}.toml"))
+    run = run_hold(sim, robot, ticks_for(sim, 2.5), push_n)
+    last = slice(-ticks_for(sim, 0.5), None)
+    wrench = run.array("wrench_tool")[last]  # (K, 6) environment on tool, tool frame
+    assert run.array("contact")[last].all()
+    # The environment pushes back along -z of the tool (z points into the surface).
+    normal_n = -wrench[:, 2].mean()
+    assert normal_n == pytest.approx(push_n, rel=0.02)
+    # Steady: what varies is the sensor noise (0.05 N), not a bouncing contact.
+    assert wrench[:, 2].std() < 0.1
+    # In the world, the force points out of the surface along its normal ...
+    state = run.states[-1]
+    f_world = _mat(state.quat_world_tool) @ wrench[:, :3].mean(axis=0)
+    n = sim.world.geometry.normal_world(np.zeros(2))
+    assert f_world @ n == pytest.approx(push_n, rel=0.02)
+    # ... and the tangential rest is small: static friction holding the tool where it touched
+    # down (~1 mm off the hold point: a pure normal push also accelerates the arm sideways
+    # through its off-diagonal inertia) against the hold's tangential spring, which it mirrors.
+    f_t = f_world - n * (f_world @ n)
+    ctl = run.controller
+    P_t = np.eye(3) - np.outer(n, n)
+    spring = ctl.config.stiffness_n_per_m * P_t @ (ctl.p0 - state.p_world_tool)
+    np.testing.assert_allclose(f_t, -spring, atol=0.1)
+    assert np.linalg.norm(f_t) < 0.2 * push_n
+    assert np.linalg.norm(f_t) < sim.scenario.surface.friction * normal_n  # inside the cone
+
+
+@pytest.mark.parametrize(
+    "surface",
+    [
+        {"shape": "flat"},
+        {"shape": "slope", "angle_deg": 30.0},
+        {"shape": "slope", "angle_deg": -30.0},
+    ],
+    ids=["flat", "slope+30", "slope-30"],
+)
+def test_ft_reads_zero_in_free_air(robot, surface):
+    """The tool's weight is compensated at any sensor orientation: in free air, noise only."""
+    scenario = scenario_from_dict({"duration_s": 3.0, "surface": surface})
+    sim = SimRobot(scenario, robot_config=NOISE_FREE)
+    run = run_hold(sim, robot, ticks_for(sim, 0.5), push_n=0.0)
+    assert not run.array("contact").any()
+    wrench = run.array("wrench_tool")
+    # Uncompensated, the sensor would read the tool's weight, about 1.5 N.
+    assert sim.world.tool.tool_mass_kg * 9.81 > 1.0
+    assert np.abs(wrench[:, :3]).max() < 1e-3
+    assert np.abs(wrench[:, 3:]).max() < 1e-4
+    # Held by the bridge instead of the controller: the same.
+    for _ in range(50):
+        sim.step(None)
+        assert np.abs(sim.state().wrench_tool).max() < 1e-3
+
+
+def test_ft_noise_is_white_with_the_configured_std(robot):
+    sim = SimRobot(scenario_from_dict({"duration_s": 3.0}))
+    wrench = run_hold(sim, robot, 1000, push_n=0.0).array("wrench_tool")
+    cfg = sim.config
+    np.testing.assert_allclose(wrench[:, :3].std(axis=0), cfg.ft_noise_n, rtol=0.15)
+    np.testing.assert_allclose(wrench[:, 3:].std(axis=0), cfg.ft_noise_nm, rtol=0.15)
+    assert np.abs(wrench[:, :3].mean(axis=0)).max() < 5 * cfg.ft_noise_n / np.sqrt(1000)
+
+
+# --- Every surface ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_world_surface_matches_the_analytic_profile(shape):
+    """Ray casts onto the compiled MuJoCo surface land on SurfaceGeometry's points."""
+    world = build_world(load_scenario(SCENARIOS / f"{shape}.toml"))
+    m, d, geo = world.model, world.data, world.geometry
+    mujoco.mj_forward(m, d)
+    down = np.array([0.0, 0.0, -1.0])
+    geom = np.zeros(1, np.int32)
+    for u in np.linspace(-0.2, 0.2, 21):
+        if shape == "step" and abs(u) < 0.005:
+            continue  # the edge itself
+        for v in (-0.1, 0.0, 0.1):
+            p = geo.point_world(np.array([u, v]))
+            dist = mujoco.mj_ray(m, d, p - 0.1 * down, down, None, True, -1, geom)
+            assert geom[0] in world.surface_geoms
+            assert dist - 0.1 == pytest.approx(0.0, abs=1e-5)  # hfield cells are 2 mm
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_every_shape_runs_with_the_sponge_pressed_on(robot, shape):
+    scenario = load_scenario(SCENARIOS / f"{shape}.toml")
+    sim = SimRobot(scenario)
+    start = sim.state()
+    # The start pose keeps a gap, also under a flat sponge on a curved surface.
+    assert not start.contact
+    run = run_hold(sim, robot, ticks_for(sim, 1.5), scenario.task.force_n)
+    last = run.states[-1]
+    assert run.array("contact")[-100:].all()
+    assert last.tick == ticks_for(sim, 1.5)
+    assert last.t_sim == pytest.approx(last.tick * sim.dt_s)
+    shapes = {
+        "q": (N_JOINTS,),
+        "dq": (N_JOINTS,),
+        "tau_measured": (N_JOINTS,),
+        "p_world_tool": (3,),
+        "quat_world_tool": (4,),
+        "v_world_tool": (6,),
+        "wrench_tool": (6,),
+    }
+    for f in fields(RobotState):
+        value = getattr(last, f.name)
+        if f.name in shapes:
+            assert value.shape == shapes[f.name] and value.dtype == np.float64, f.name
+            assert np.all(np.isfinite(run.array(f.name))), f.name
+    assert isinstance(last.contact, bool) and isinstance(last.held, bool)
+    assert not run.array("held").any()
+    norms = np.linalg.norm(run.array("quat_world_tool"), axis=1)
+    np.testing.assert_allclose(norms, 1.0, atol=1e-12)
+
+    geo = sim.world.geometry
+    start_point = geo.point_world(pattern_uv(scenario.task.pattern, scenario.task.size_m, 0.0))
+    # Within a few mm: the sponge compresses under the push, and its flat 9 cm face bridges the
+    # half-cylinder's trough and the wave's curve (~4–5 mm above the start point itself).
+    assert np.linalg.norm(last.p_world_tool - start_point) < 0.008
+    # The sponge rests on the surface: the highest surface point under its face is at the face,
+    # pressed in by the sponge's compression (a few mm at 10 N).
+    u, v = np.meshgrid(np.linspace(-0.1, 0.1, 201), np.linspace(-0.06, 0.06, 13))
+    points = geo.point_world(np.stack([u, v], axis=-1).reshape(-1, 2))  # (K, 3)
+    s = (points - last.p_world_tool) @ _mat(last.quat_world_tool)  # (K, 3) in the tool frame
+    sx, sy = (0.5 * x for x in sim.world.tool.sponge_size_m[:2])
+    under = (np.abs(s[:, 0]) <= sx) & (np.abs(s[:, 1]) <= sy)
+    assert -0.008 < s[under, 2].min() < 0.0005
+    normal_n = -run.array("wrench_tool")[-300:, 2].mean()
+    assert normal_n == pytest.approx(scenario.task.force_n, rel=0.03)
+
+
+# --- Every disturbance ------------------------------------------------------------------------
+
+AT_S, DURATION_S, EPISODE_S = 1.0, 1.0, 3.0
+
+
+def disturbed(kind: str, **keys) -> SimRobot:
+    return SimRobot(
+        scenario_from_dict(
+            {
+                "duration_s": EPISODE_S,
+                "disturbances": [
+                    {"kind": kind, "at_s": AT_S, "duration_s": DURATION_S, **keys},
+                ],
+            }
+        )
+    )
+
+
+def windows(sim: SimRobot) -> tuple[slice, slice, slice]:
+    """Tick ranges (state indices) before, during and after the disturbance."""
+    a, b = ticks_for(sim, AT_S), ticks_for(sim, AT_S + DURATION_S)
+    return slice(0, a), slice(a, b), slice(b, None)
+
+
+def assert_events_at_the_window(run: Run) -> None:
+    a, b = ticks_for(run.sim, AT_S), ticks_for(run.sim, AT_S + DURATION_S)
+    assert run.events == {a: [("disturbance_start", 0)], b: [("disturbance_end", 0)]}
+
+
+@pytest.mark.parametrize("kind", ["collision", "block"])
+def test_obstacle_appears_beside_the_sponge_on_the_path(robot, kind):
+    sim = disturbed(kind)
+    w = sim.world
+    mocap = w.obstacle_mocap["obstacle_0"]
+    obstacle_geoms = {
+        g for g in range(w.model.ngeom) if w.model.body_mocapid[w.model.geom_bodyid[g]] == mocap
+    }
+    pos, touching, ray_hits = [], [], []
+    down = np.array([0.0, 0.0, -1.0])
+
+    def record(sim, tick):
+        d = sim.world.data
+        pos.append(d.mocap_pos[mocap].copy())
+        pairs = d.contact.geom[: d.ncon]
+        touching.append(
+            any(set(pair) & w.robot_geoms and set(pair) & obstacle_geoms for pair in pairs)
+        )
+        geom = np.zeros(1, np.int32)
+        mujoco.mj_ray(w.model, d, d.mocap_pos[mocap] - 0.1 * down, down, None, True, -1, geom)
+        ray_hits.append(int(geom[0]) in obstacle_geoms)
+
+    run = run_hold(sim, robot, ticks_for(sim, EPISODE_S), 10.0, each=record)
+    assert_events_at_the_window(run)
+    before, during, after = windows(sim)
+    pos = np.array(pos)
+    np.testing.assert_array_equal(pos[before], np.tile(PARK_POS, (before.stop, 1)))
+    np.testing.assert_array_equal(pos[after], np.tile(PARK_POS, (len(pos) - after.start, 1)))
+    placed = pos[during]
+    np.testing.assert_array_equal(placed, np.tile(placed[0], (len(placed), 1)))  # it stays put
+    p = placed[0]
+    dist = sim.scenario.disturbances[0]
+    # On the surface (flat at the centre's height) ...
+    assert p[2] == pytest.approx(sim.scenario.surface.center_m[2], abs=1e-9)
+    # ... clear of the sponge: footprint circles apart, and no robot geom ever touches it ...
+    tool = run.states[during.start - 1].p_world_tool
+    assert np.linalg.norm(p - tool) >= min_clearance_m(w, dist) - 1e-9
+    assert not any(touching)
+    # ... and reaching the path: some path point lies under the obstacle's footprint.
+    task = sim.scenario.task
+    path = w.geometry.point_world(
+        pattern_uv(task.pattern, task.size_m, np.linspace(0, 2 * np.pi, 721))
+    )
+    assert np.linalg.norm(path - p, axis=1).min() <= obstacle_footprint_radius(dist)
+    # Visible: a ray from above hits the obstacle while it is there, the surface once it is gone.
+    assert all(ray_hits[during])
+    geom = np.zeros(1, np.int32)
+    mujoco.mj_ray(w.model, w.data, p - 0.1 * down, down, None, True, -1, geom)
+    assert int(geom[0]) in w.surface_geoms
+    # The held tool did not move.
+    assert np.linalg.norm(run.states[-1].p_world_tool - tool) < 0.001
+
+
+def test_drag_pulls_the_tool_and_lets_go(robot):
+    sim = disturbed("drag", direction=[0.0, 1.0, 0.0], force_n=30.0, ramp_s=0.1)
+    run = run_hold(sim, robot, ticks_for(sim, EPISODE_S), 10.0)
+    assert_events_at_the_window(run)
+    before, during, _ = windows(sim)
+    p = run.array("p_world_tool")  # (T, 3)
+    home = p[before][-100:].mean(axis=0)
+    top = slice(during.start + ticks_for(sim, 0.4), during.stop - ticks_for(sim, 0.1))
+    dy = p[top, 1] - home[1]
+    # 30 N against the 1500 N/m tangential stiffness (less what friction holds): ~2 cm along +y.
+    assert np.all(dy > 0.01) and np.all(dy < 0.03)
+    assert np.abs(p[top, 0] - home[0]).max() < 0.003
+    # The sensor sees the pull (environment on tool): along +y in the world.
+    R = np.array([_mat(s.quat_world_tool) for s in run.states[top]])  # (K, 3, 3)
+    f_world = np.einsum("kij,kj->ki", R, run.array("wrench_tool")[top, :3])
+    assert 20.0 < f_world[:, 1].mean() < 35.0
+    # After: back at the start, pressing again.
+    np.testing.assert_allclose(p[-ticks_for(sim, 0.5) :].mean(axis=0), home, atol=0.002)
+    assert run.array("contact")[-ticks_for(sim, 0.5) :].all()
+    np.testing.assert_array_equal(sim.world.data.xfrc_applied[sim.world.tool_body], 0.0)
+
+
+def test_lose_contact_drops_the_surface_and_brings_it_back(robot):
+    sim = disturbed("lose_contact", drop_m=0.05)
+    w = sim.world
+    surface = []
+    run = run_hold(
+        sim,
+        robot,
+        ticks_for(sim, EPISODE_S),
+        10.0,
+        each=lambda sim, tick: surface.append(w.data.mocap_pos[w.surface_mocap].copy()),
+    )
+    assert_events_at_the_window(run)
+    before, during, after = windows(sim)
+    surface = np.array(surface)
+    home = np.asarray(sim.scenario.surface.center_m)
+    contact = run.array("contact")
+    assert contact[before][-100:].all()
+    # The drop is sudden: the first state of the window is already out of contact.
+    np.testing.assert_allclose(surface[during.start], home - [0, 0, 0.05], atol=1e-12)
+    assert not contact[during.start : during.start + ticks_for(sim, 0.3)].any()
+    # It comes back smoothly (smoothstep: peak speed 1.5 drop / rise time), not in one jump.
+    rise = np.abs(np.diff(surface[during.start :, 2]))
+    assert rise.max() < 1.5 * 0.05 / SURFACE_RETURN_S * sim.dt_s + 1e-12
+    np.testing.assert_array_equal(surface[after], np.tile(home, (len(surface) - after.start, 1)))
+    # The surface lifts the tool back without slamming into it (a one-tick return: ~500 N).
+    returning = slice(during.stop - ticks_for(sim, SURFACE_RETURN_S), None)
+    assert np.abs(run.array("wrench_tool")[returning, :3]).max() < 40.0
+    # Back on top of the surface (not pushed through it), pressing with the set force again.
+    last = slice(-ticks_for(sim, 0.5), None)
+    assert contact[last].all()
+    p = run.array("p_world_tool")
+    np.testing.assert_allclose(p[last], np.tile(p[during.start - 1], (-last.start, 1)), atol=0.002)
+    assert -run.array("wrench_tool")[last, 2].mean() == pytest.approx(10.0, rel=0.05)
+
+
+def test_friction_change_sets_and_restores_the_surface_friction(robot):
+    sim = disturbed("friction", friction=1.5)
+    w = sim.world
+    geoms = list(w.surface_geoms)
+    mu, mu_contact = [], []
+
+    def record(sim, tick):
+        d = sim.world.data
+        mu.append(w.model.geom_friction[geoms, 0].copy())
+        # What the physics uses: the sliding friction of the sponge's contacts (nan: none).
+        sponge = [i for i in range(d.ncon) if w.sponge_geom in d.contact.geom[i]]
+        mu_contact.append(d.contact.friction[sponge[0], 0] if sponge else np.nan)
+
+    run = run_hold(sim, robot, ticks_for(sim, EPISODE_S), 10.0, each=record)
+    assert_events_at_the_window(run)
+    before, during, after = windows(sim)
+    mu = np.array(mu)  # (T, n_geoms)
+    assert sim.scenario.surface.friction == 0.5
+    np.testing.assert_array_equal(mu[before], 0.5)
+    np.testing.assert_array_equal(mu[during], 1.5)
+    np.testing.assert_array_equal(mu[after], 0.5)
+    assert run.array("contact")[-100:].all()
+    # The sponge's contacts take the surface's value (the sponge's own is low on purpose).
+    mu_contact = np.array(mu_contact)
+    assert np.all(run.array("contact") == ~np.isnan(mu_contact))
+    np.testing.assert_array_equal(mu_contact[before][-100:], 0.5)
+    np.testing.assert_array_equal(mu_contact[during][1:], 1.5)
+    np.testing.assert_array_equal(mu_contact[after][1:], 0.5)
+
+
+# --- Torque commands --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "tau",
+    [
+        None,
+        np.full(N_JOINTS, np.nan),
+        np.array([0, 0, np.inf, 0, 0, 0, 0.0]),
+        np.array([0, 0, 0, 0, 0, 0, -np.inf]),
+        np.zeros(N_JOINTS - 1),
+        np.zeros(N_JOINTS + 1),
+        np.zeros((1, N_JOINTS)),
+        np.zeros((N_JOINTS, 1)),
+    ],
+    ids=["none", "nan", "inf", "-inf", "short", "long", "row", "column"],
+)
+def test_bad_commands_make_the_bridge_hold(robot, tau):
+    sim = SimRobot(load_scenario(SCENARIOS / "flat.toml"))
+    run_hold(sim, robot, 20, 10.0)  # moving a little, so the hold has velocity to damp
+    w, d = sim.world, sim.world.data
+    sim.state()  # refreshes qfrc_bias at the current state, as before every step
+    hold = np.clip(
+        d.qfrc_bias[w.dof_adr] - sim.config.hold_damping_nms * d.qvel[w.dof_adr],
+        -w.tau_max,
+        w.tau_max,
+    )
+    sim.step(tau)
+    state = sim.state()
+    assert state.held
+    assert np.all(np.isfinite(d.ctrl))
+    np.testing.assert_array_equal(d.ctrl, hold)
+    np.testing.assert_array_equal(state.tau_measured, hold)
+    # A good command ends the hold.
+    sim.step(robot.gravity(state.q))
+    assert not sim.state().held
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_finite_commands_are_clipped_to_the_torque_limits(sign):
+    sim = SimRobot(load_scenario(SCENARIOS / "flat.toml"))
+    w = sim.world
+    tau = sign * np.array([500.0, 10, 500, -10, 50, 1, -50])
+    sim.step(tau)
+    state = sim.state()
+    expected = np.clip(tau, -w.tau_max, w.tau_max)
+    np.testing.assert_array_equal(w.data.ctrl, expected)
+    np.testing.assert_array_equal(state.tau_measured, expected)
+    assert not state.held
+    np.testing.assert_array_equal(w.tau_max, [87, 87, 87, 87, 12, 12, 12])
+
+
+# --- Determinism ------------------------------------------------------------------------------
+
+
+def deterministic_run(robot: RobotModel, seed: int) -> Run:
+    scenario = scenario_from_dict(
+        {
+            "duration_s": 3.0,
+            "seed": seed,
+            "disturbances": [
+                {"kind": "drag", "at_s": 0.2, "duration_s": 0.2, "direction": [1, 1, 0]}
+            ],
+        }
+    )
+    return run_hold(SimRobot(scenario), robot, 500, 10.0)
+
+
+def test_same_scenario_and_seed_give_bit_identical_states(robot):
+    a, b = deterministic_run(robot, 7), deterministic_run(robot, 7)
+    assert a.events == b.events
+    assert len(a.states) == len(b.states) == 500
+    for sa, sb in zip(a.states, b.states, strict=True):
+        for f in fields(RobotState):
+            assert np.array_equal(getattr(sa, f.name), getattr(sb, f.name)), (sa.tick, f.name)
+    # The run did something worth comparing: contact, then the drag.
+    assert a.array("contact").any() and a.events
+
+
+def test_another_seed_changes_only_the_sensor_noise(robot):
+    a, b = deterministic_run(robot, 7), deterministic_run(robot, 8)
+    wa, wb = a.array("wrench_tool"), b.array("wrench_tool")
+    assert np.all(np.any(wa != wb, axis=1))  # different noise at every tick
+    assert np.abs(wa - wb).max() < 1.0  # ... of the sensor's size
+    # The hold controller ignores the F/T reading, so the physics is the same.
+    np.testing.assert_array_equal(a.array("q"), b.array("q"))
