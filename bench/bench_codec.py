@@ -41,6 +41,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from bench.stats import OtherLoad, load_average
 from common.messages import SCHEMA_VERSION, State, decode_any
 
 ARRAYS = {
@@ -198,10 +199,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="short run (5000 iterations)")
     parser.add_argument("--iterations", type=int, default=None, help="calls timed per row")
     args = parser.parse_args(argv)
-    rows = run(args.iterations or (5000 if args.quick else 50000))
+    iterations = args.iterations or (5000 if args.quick else 50000)
+    print(f"bench_codec: {iterations} iterations per row, load average {load_average()}")
+    load = OtherLoad().start()
+    rows = run(iterations)
     print(f"{'row':<22} {'p50 [us]':>9} {'p99 [us]':>9} {'payload [B]':>12}")
     for row, r in rows.items():
         print(f"{row:<22} {r['p50_us']:>9.1f} {r['p99_us']:>9.1f} {int(r['bytes']):>12}")
+    print(load.text())
 
 
 if __name__ == "__main__":

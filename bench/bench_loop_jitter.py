@@ -5,6 +5,9 @@ Run: ``.venv/bin/python -m bench.bench_loop_jitter [--quick] [--duration S]``.
 floor     the pacing loop of ``SimService.run_realtime`` (sleep until the next deadline on
           ``time.perf_counter``, then measure the period) doing no work, in this process: what
           the machine and the OS give a sleeping 1 kHz Python loop.
+floor, slack 1 ns
+          the same with this thread's timer slack set to 1 ns (``prctl(PR_SET_TIMERSLACK)``);
+          by default Linux lets a sleep end up to 50 µs late.
 pipeline  router, sim (``--mode realtime``, flat surface, 10 N), controller (``--controller``,
           default the project's default ``adaptive``) and supervisor (it sends the task the
           controller needs) as separate OS processes over Zenoh, started by
@@ -13,11 +16,12 @@ pipeline  router, sim (``--mode realtime``, flat surface, 10 N), controller (``-
           drains commands and steps MuJoCo. The bench process subscribes to the states as an
           observer (a callback that stores the payload) to tell the held ticks apart.
 
-One run measures both: half of the floor before the pipeline's episode and half after it, so a
-change in the machine's load shows up in both. Reported: period p50 / p99 / max, the share of
-periods over 2 ms, the ratio pipeline / floor, the held ticks (the bridge held because no
-command had arrived yet, at the start, or because the newest one was older than the watchdog's
-20 ticks, after it) and the controller's compute time (its ``CONTROLLER`` line).
+One run measures all three: half of each floor before the pipeline's episode and half after
+it, so a change in the machine's load shows up in every row. Reported: period p50 / p99 / max,
+the share of periods over 2 ms, the ratio pipeline / floor (default slack), the held ticks (the
+bridge held because no command had arrived yet, at the start, or because the newest one was
+older than the watchdog's 20 ticks, after it) and the controller's compute time (its
+``CONTROLLER`` line).
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.stats import load_average, percentiles_us
+from bench.osutil import set_timer_slack_ns
+from bench.stats import OtherLoad, load_average, percentiles_us
 from common.errors import ComplyError
 from common.keys import Keys
 from common.messages import State
@@ -60,8 +65,19 @@ force_amplitude_n = 0.0
 """
 
 
-def floor_periods(n_ticks: int, dt_s: float = DT_S) -> np.ndarray:
-    """Periods [s] of the sim's pacing loop doing no work, ``n_ticks - 1`` of them."""
+def floor_periods(n_ticks: int, dt_s: float = DT_S, slack_ns: int = 0) -> np.ndarray:
+    """Periods [s] of the sim's pacing loop doing no work, ``n_ticks - 1`` of them.
+
+    slack_ns: timer slack of this thread during the loop [ns]; 0 keeps Linux's default (50 µs).
+    """
+    set_timer_slack_ns(slack_ns)
+    try:
+        return _pace(n_ticks, dt_s)
+    finally:
+        set_timer_slack_ns(0)
+
+
+def _pace(n_ticks: int, dt_s: float) -> np.ndarray:
     # The same statements as SimService.run_realtime, minus the tick's work.
     periods: list[float] = []
     t_next = time.perf_counter()
@@ -155,16 +171,15 @@ def _summary(lines: list[str], tag: str) -> dict | None:
 def run_bench(duration_s: float = 20.0, controller: str = "adaptive") -> dict[str, dict]:
     """Floor (half before, half after) and one pipeline episode of ``duration_s`` [s] each."""
     n_half = round(duration_s / DT_S / 2)
-    before = floor_periods(n_half)
+    floor = [floor_periods(n_half)]
+    floor_slack = [floor_periods(n_half, slack_ns=1)]
     episode, summary, held = pipeline_episode(duration_s, controller)
-    after = floor_periods(n_half)
-    floor = np.concatenate([before, after])
+    floor_slack.append(floor_periods(n_half, slack_ns=1))
+    floor.append(floor_periods(n_half))
     rows: dict[str, dict] = {}
-    rows["floor"] = {
-        **percentiles_us(floor * 1e9),
-        "over_2ms": int(np.sum(floor > 0.002)),
-        "held": None,
-    }
+    for name, parts in (("floor", floor), ("floor, slack 1 ns", floor_slack)):
+        p = np.concatenate(parts)
+        rows[name] = {**percentiles_us(p * 1e9), "over_2ms": int(np.sum(p > 0.002)), "held": None}
     period = episode["period"]
     ticks = episode["ticks"]
     rows["pipeline"] = {
@@ -195,7 +210,7 @@ def format_rows(rows: dict[str, dict]) -> str:
         f"{'loop':<18} {'p50 [us]':>9} {'p99 [us]':>9} {'max [us]':>9} {'n':>6} "
         f"{'>2 ms':>10} {'held':>11}"
     ]
-    for name in ("floor", "pipeline"):
+    for name in ("floor", "floor, slack 1 ns", "pipeline"):
         r = rows[name]
         over = f"{r['over_2ms']} ({r['over_2ms'] / r['n']:.2%})"
         held = "" if r["held"] is None else f"{r['held_ticks']} ({r['held']:.2%})"
@@ -235,9 +250,13 @@ def main(argv: list[str] | None = None) -> None:
     duration_s = args.duration or (5.0 if args.quick else 20.0)
     print(
         f"bench_loop_jitter: {duration_s:g} s floor and {duration_s:g} s pipeline at 1 kHz, "
-        f"load average {load_average()}"
+        f"load average {load_average()}",
+        flush=True,
     )
-    print(format_rows(run_bench(duration_s, args.controller)))
+    load = OtherLoad().start()
+    rows = run_bench(duration_s, args.controller)
+    print(format_rows(rows))
+    print(load.text())
 
 
 if __name__ == "__main__":

@@ -12,12 +12,16 @@ encodes a Command for that tick and publishes it. One round trip is timed from b
 ``State.encode`` to after ``Command.decode`` of the matching tick; trips run back to back.
 
 Waiting strategies, used by both processes in a block:
-  inbox  ``Inbox.recv(timeout)``: try_recv, else sleep 20 µs and try again (the services now)
-  block  ``subscriber.recv()`` on a RingChannel: blocks in Zenoh, cannot time out
-  spin   ``subscriber.try_recv()`` in a busy loop: one core per waiting process
-  queue  a Python callback subscriber putting payloads into a ``queue.SimpleQueue``, waited on
-         with ``get(timeout)``: blocking with a time-out (not in common/transport.py)
-Blocks of trips alternate between the strategies (inbox, block, spin, queue, inbox, ...), so a
+  inbox        ``Inbox.recv(timeout)``: try_recv, else sleep 20 µs and try again (the services
+               now); Linux adds up to the thread's timer slack (50 µs) to every sleep
+  inbox-slack  the same with the timer slack of the waiting thread set to 1 ns
+               (``prctl(PR_SET_TIMERSLACK)``) for the block, then restored
+  block        ``subscriber.recv()`` on a RingChannel: blocks in Zenoh, cannot time out
+  spin         ``subscriber.try_recv()`` in a busy loop: one core per waiting process
+  queue        a Python callback subscriber putting payloads into a ``queue.SimpleQueue``,
+               waited on with ``get(timeout)``: blocking with a time-out
+Only ``inbox`` is in common/transport.py; the others are candidates. Blocks of trips alternate
+between the strategies (inbox, inbox-slack, block, spin, queue, inbox, ...), so a
 change in the machine's load hits every strategy alike; each block redeclares its subscribers
 on both sides and starts with untimed warm-up trips.
 """
@@ -25,7 +29,6 @@ on both sides and starts with untimed warm-up trips.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import queue
@@ -40,13 +43,14 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from bench.stats import load_average, percentiles_us
+from bench.osutil import die_with_parent, set_timer_slack_ns
+from bench.stats import OtherLoad, load_average, percentiles_us
 from common.keys import Keys
 from common.messages import Command, State
 from common.transport import Inbox, embedded_config, open_session, wait_for_subscriber
 from services.launcher.launcher import free_port
 
-STRATEGIES = ("inbox", "block", "spin", "queue")
+STRATEGIES = ("inbox", "inbox-slack", "block", "spin", "queue")
 KEYS = Keys(robot="roundtrip", prefix="bench")
 STRIDE = 1_000_000  # tick = block * STRIDE + i: the tick tells the echo process the block
 WARMUP_TRIPS = 100
@@ -69,8 +73,9 @@ class Waiter:
         self._inbox: Inbox | None = None
         self._sub = None
         self._queue: queue.SimpleQueue[bytes] | None = None
-        if strategy == "inbox":
+        if strategy in ("inbox", "inbox-slack"):
             self._inbox = Inbox(session, key, capacity=capacity)
+            set_timer_slack_ns(1 if strategy == "inbox-slack" else 0)
         elif strategy in ("block", "spin"):
             self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         elif strategy == "queue":
@@ -91,7 +96,7 @@ class Waiter:
                     return None
             return s.payload.to_bytes()
 
-        if self.strategy == "inbox":
+        if self._inbox is not None:
             return lambda timeout_s: inbox.recv(1.0 if timeout_s is None else timeout_s)
         if self.strategy == "block":
 
@@ -125,6 +130,7 @@ class Waiter:
     def close(self) -> None:
         if self._inbox is not None:
             self._inbox.close()
+            set_timer_slack_ns(0)
         else:
             self._sub.undeclare()
 
@@ -183,10 +189,6 @@ def echo(endpoint: str, schedule: list[str], trips: int) -> int:
 # --------------------------------------------------------------------------- bench process
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
 def _spawn(argv: list[str], quiet: bool = False) -> subprocess.Popen:
     """A child process that dies with this one; ``quiet`` drops its output."""
     return subprocess.Popen(
@@ -195,7 +197,7 @@ def _spawn(argv: list[str], quiet: bool = False) -> subprocess.Popen:
         stderr=subprocess.DEVNULL if quiet else None,
         stdin=subprocess.DEVNULL,
         text=True,
-        preexec_fn=_die_with_parent,
+        preexec_fn=die_with_parent,
     )
 
 
@@ -253,7 +255,7 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
                 os._exit(1)
 
     threading.Thread(target=watchdog, daemon=True).start()
-    samples: dict[str, list[int]] = {s: [] for s in strategies}
+    samples: dict[str, list[list[int]]] = {s: [] for s in strategies}  # per block
     cpu_a: dict[str, list[float]] = {s: [] for s in strategies}
     cpu_b: dict[str, list[float]] = {s: [] for s in strategies}
     try:
@@ -296,7 +298,8 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
                         break
             progress[0] = time.monotonic()
             wait = waiter.wait
-            times = samples[strategy]
+            times: list[int] = []
+            samples[strategy].append(times)
             c0, w0 = time.process_time(), time.perf_counter()
             for i in range(WARMUP_TRIPS, WARMUP_TRIPS + per_block):
                 msg = _state(base + i, rng)
@@ -323,9 +326,10 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
 
     rows: dict[str, dict[str, float]] = {}
     for s in strategies:
-        a = np.asarray(samples[s])
+        a = np.concatenate(samples[s])
         rows[s] = {
             **percentiles_us(a),
+            "block_p50_us": [percentiles_us(b)["p50_us"] for b in samples[s]],
             "over_2ms": int(np.sum(a > 2_000_000)),
             "cpu_a": float(np.mean(cpu_a[s])),
             "cpu_b": float(np.mean(cpu_b[s])),
@@ -338,7 +342,7 @@ def format_rows(rows: dict[str, dict[str, float]]) -> str:
     """The result table as text."""
     lines = [
         f"{'strategy':<18} {'p50 [us]':>9} {'p99 [us]':>9} {'max [us]':>9} {'n':>6} "
-        f"{'>2 ms':>6} {'cpu A':>6} {'cpu B':>6}"
+        f"{'>2 ms':>6} {'cpu A':>6} {'cpu B':>6}  p50 of each block [us]"
     ]
     for name, r in rows.items():
         line = (
@@ -346,7 +350,8 @@ def format_rows(rows: dict[str, dict[str, float]]) -> str:
             f"{int(r['n']):>6}"
         )
         if "over_2ms" in r:
-            line += f" {r['over_2ms']:>6} {r['cpu_a']:>6.0%} {r['cpu_b']:>6.0%}"
+            blocks = " ".join(f"{x:.0f}" for x in r["block_p50_us"])
+            line += f" {r['over_2ms']:>6} {r['cpu_a']:>6.0%} {r['cpu_b']:>6.0%}  {blocks}"
         lines.append(line)
     return "\n".join(lines)
 
@@ -374,9 +379,13 @@ def main(argv: list[str] | None = None) -> int:
     blocks = 2 if args.quick else 5
     print(
         f"bench_roundtrip: {trips} trips per strategy in {blocks} blocks, "
-        f"load average {load_average()}"
+        f"load average {load_average()}",
+        flush=True,
     )
-    print(format_rows(run(trips, blocks, strategies)))
+    load = OtherLoad().start()
+    rows = run(trips, blocks, strategies)
+    print(format_rows(rows))
+    print(load.text())
     return 0
 
 

@@ -31,7 +31,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from bench.stats import load_average, percentiles_us
+from bench.stats import OtherLoad, load_average, percentiles_us
 from common.robot import RobotModel
 from common.scenario import load_scenario
 from services.controller.hold import HoldConfig, HoldController
@@ -203,8 +203,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ticks", type=int, default=None, help="timed ticks per row")
     args = parser.parse_args(argv)
     ticks = args.ticks or (2000 if args.quick else 20000)
-    print(f"bench_sim_step: {ticks} ticks per world, load average {load_average()}")
-    print(format_rows(run(ticks, torque_iterations=min(ticks, 5000))))
+    print(f"bench_sim_step: {ticks} ticks per world, load average {load_average()}", flush=True)
+    load = OtherLoad().start()
+    rows = run(ticks, torque_iterations=min(ticks, 5000))
+    print(format_rows(rows))
+    print(load.text())
 
 
 if __name__ == "__main__":

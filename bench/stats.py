@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 
@@ -24,3 +25,40 @@ def percentiles_us(samples_ns: list[int] | np.ndarray) -> dict[str, float]:
 def load_average() -> str:
     """The 1 / 5 / 15 min load averages, printed with every table to judge the noise."""
     return " / ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def _busy_s() -> float:
+    """CPU time all processes of the machine spent busy since boot [s], all cores summed."""
+    with open("/proc/stat") as f:
+        fields = [int(x) for x in f.readline().split()[1:]]
+    user, nice, system, _idle, _iowait, irq, softirq, steal = fields[:8]
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_s() -> float:
+    """CPU time of this process and of its waited-for children [s]."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+class OtherLoad:
+    """How much of the machine other processes used while a bench ran.
+
+    ``start()`` before the bench, ``share()`` after it (when every child has been waited for):
+    CPU time of everything but this process and its children, as a share of all cores over the
+    elapsed time. Load averages lag by minutes; this covers exactly the measured interval.
+    """
+
+    def start(self) -> OtherLoad:
+        self._t0, self._busy0, self._own0 = time.monotonic(), _busy_s(), _own_s()
+        return self
+
+    def share(self) -> float:
+        """Share of all cores [0, 1] used by other processes since ``start()``."""
+        elapsed = time.monotonic() - self._t0
+        others = (_busy_s() - self._busy0) - (_own_s() - self._own0)
+        return max(0.0, others) / (elapsed * (os.cpu_count() or 1))
+
+    def text(self) -> str:
+        """One line for the bench's output."""
+        return f"other processes used {self.share():.0%} of {os.cpu_count()} cores during the run"

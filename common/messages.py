@@ -756,7 +756,8 @@ class Task(Message):
     period_s: one loop of the pattern [s].
     force_n, force_amplitude_n: target force profile [N].
     settle_s: time from the first state to the start of the motion, spent pressing [s].
-    anchor_world: the pattern's start point on the surface, world frame [m]  # (3,)
+    anchor_world: the pattern's centre on the surface (the wiping area's centre), world
+        frame [m]  # (3,)
     quat_world_task: orientation of the task frame in world (w, x, y, z): x, y span the
         tangent plane, z is the surface normal pointing out of the surface  # (4,)
     """

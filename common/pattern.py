@@ -2,9 +2,10 @@
 
 A pattern maps the phase φ = 2π·t / period_s to an offset (u, v) [m] from the anchor, in the
 tangent plane of the surface at the anchor (u along the surface's local x, v along its local y).
-Every pattern passes through (0, 0) at φ = 0 so an episode starts at the anchor, and repeats with
-period 2π. The controller fits its VMP to these points; the sim uses them to place obstacles on
-the path, the evaluation to measure path error.
+Every pattern is centred on the anchor — the wiping area's centre — so it covers the area evenly
+(the circle crosses a step at the centre twice per loop), and repeats with period 2π. An episode
+starts at the pattern's point at φ = 0. The controller fits its VMP to these points, the sim
+places obstacles on the path with them, and the evaluation measures path error against them.
 """
 
 from __future__ import annotations
@@ -27,8 +28,7 @@ def pattern_uv(pattern: str, size_m: float, phase_rad: np.ndarray | float) -> np
     phi = np.asarray(phase_rad, dtype=float)
     half = 0.5 * size_m
     if pattern == "circle":
-        # Circle through the anchor, centred at (-r, 0).
-        u, v = half * (np.cos(phi) - 1.0), half * np.sin(phi)
+        u, v = half * np.cos(phi), half * np.sin(phi)
     elif pattern == "line":
         u, v = half * np.sin(phi), np.zeros_like(phi)
     elif pattern == "figure8":

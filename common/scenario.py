@@ -266,14 +266,19 @@ class Surface:
         "center_m is the bottom of the trough.",
     )
     amplitude_m: float = _key(
-        0.02,
+        0.01,
         lo=0.0,
         hi=0.05,
         doc="`wave`: amplitude of a sine wave along world x, "
         "z = amplitude_m·sin(2π(x − center x)/wavelength_m).",
     )
     wavelength_m: float = _key(
-        0.2, lo=0.05, hi=2.0, doc="`wave`: wavelength of the sine wave along world x."
+        0.3,
+        lo=0.05,
+        hi=2.0,
+        doc="`wave`: wavelength of the sine wave along world x. With the default amplitude the "
+        "troughs' radius of curvature (23 cm) exceeds the sponge's (13.5 cm), so the rigid sponge "
+        "can follow the surface; sharper waves are allowed but make it bridge the troughs.",
     )
     friction: float = _key(
         0.5, lo=0.05, hi=2.0, doc="Sliding friction coefficient between tool and surface."
@@ -282,7 +287,7 @@ class Surface:
         (0.5, 0.0, 0.2),
         lo=(-1.0, -1.0, 0.0),
         hi=(1.0, 1.0, 0.8),
-        doc="World position of the wiping area's center, on the surface; the path starts here.",
+        doc="World position of the wiping area's center, on the surface; the path is centred here.",
     )
 
     def __post_init__(self) -> None:

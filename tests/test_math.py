@@ -20,8 +20,15 @@ CENTER = (0.5, 0.0, 0.2)
 
 
 @pytest.mark.parametrize("pattern", PATTERNS)
-def test_pattern_starts_at_the_anchor(pattern):
-    np.testing.assert_allclose(pattern_uv(pattern, 0.1, 0.0), [0.0, 0.0], atol=1e-15)
+def test_pattern_is_centred_on_the_anchor(pattern):
+    uv = pattern_uv(pattern, 0.1, np.linspace(0.0, 2.0 * np.pi, 4000, endpoint=False))
+    np.testing.assert_allclose(uv.mean(axis=0), [0.0, 0.0], atol=1e-12)
+
+
+def test_pattern_start_points():
+    np.testing.assert_allclose(pattern_uv("circle", 0.1, 0.0), [0.05, 0.0], atol=1e-15)
+    for pattern in ("line", "figure8", "zigzag"):
+        np.testing.assert_allclose(pattern_uv(pattern, 0.1, 0.0), [0.0, 0.0], atol=1e-15)
 
 
 @pytest.mark.parametrize("pattern", PATTERNS)

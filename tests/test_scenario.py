@@ -88,8 +88,8 @@ def test_an_empty_file_gives_the_defaults(tmp_path: Path):
         angle_deg=15.0,
         step_height_m=0.02,
         radius_m=0.25,
-        amplitude_m=0.02,
-        wavelength_m=0.2,
+        amplitude_m=0.01,
+        wavelength_m=0.3,
         friction=0.5,
         center_m=(0.5, 0.0, 0.2),
     )

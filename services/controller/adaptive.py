@@ -39,6 +39,8 @@ class AdaptationLaw:
                 f"adaptation times must be > 0 s, got drop_s={self.drop_s}, "
                 f"recover_s={self.recover_s}"
             )
+        if self.mode not in MODES:
+            raise ConfigError(f"mode {self.mode!r} is not allowed; allowed: {', '.join(MODES)}")
 
     def set_mode(self, mode: str, t_s: float) -> None:
         """Switch to ``mode`` at time ``t_s`` [s]; the ramp starts from the current value."""

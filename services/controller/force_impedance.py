@@ -100,7 +100,7 @@ class ControllerConfig:
 class TaskSpec:
     """The wiping task as the controller uses it (from a ``Task`` message).
 
-    anchor_world: (3,) pattern start on the surface [m]; R_world_task: (3, 3) tangent plane
+    anchor_world: (3,) pattern centre on the surface [m]; R_world_task: (3, 3) tangent plane
     axes x, y and outward normal z.
     """
 
@@ -178,6 +178,7 @@ class ForceImpedanceController:
         self._e_v_prev = np.zeros(6)
         self._de_v = np.zeros(6)
         self._tau_zero = np.zeros(2)
+        self._wrench_last = np.zeros(6)  # last finite F/T sample, (6,) tool frame
 
     # -- modes ---------------------------------------------------------------------------------
 
@@ -185,8 +186,9 @@ class ForceImpedanceController:
         """Apply a supervisor mode at time ``t_s`` [s]; baselines ignore modes."""
         if self.kind != "adaptive" or mode == self.law.mode:
             return
-        if mode == "recovery" and self._q0 is not None:
-            # Restart from where the arm is: no pose error, no stale integrals.
+        if mode == "recovery" and self._q0 is not None and self.law.update(t_s) <= 0.0:
+            # Restart from where the released arm is: no pose error, no stale integrals. Not
+            # mid-ramp: the arm still holds K·e_x there, and dropping it would step the torque.
             self.ref.reset(self._p, self._R)
             self.pid_force.reset()
             self.pid_dir.reset()
@@ -212,6 +214,11 @@ class ForceImpedanceController:
     def step(self, t_s: float, q: np.ndarray, dq: np.ndarray, wrench_tool: np.ndarray) -> Output:
         """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (7,), F/T (6,)."""
         cfg, task, model, dt = self.config, self.task, self.model, self.dt_s
+        # A non-finite F/T sample would stay in the PID, filter and reference states for good:
+        # hold the last finite one instead.
+        if np.all(np.isfinite(wrench_tool)):
+            self._wrench_last = np.array(wrench_tool, dtype=float)
+        wrench_tool = self._wrench_last
         pin_model, pin_data = model.model, model.data
         pin.computeJointJacobians(pin_model, pin_data, q)
         pin.updateFramePlacements(pin_model, pin_data)

@@ -46,6 +46,11 @@ class VMP:
             raise ConfigError(
                 f"VMP needs dim >= 1 and n_kernels >= 2, got {self.dim}, {self.n_kernels}"
             )
+        # width = 0 divides by zero and NaN would silently give NaN trajectories.
+        if not (np.isfinite(self.width) and self.width > 0 and self.ridge >= 0):
+            raise ConfigError(
+                f"VMP needs finite width > 0 and ridge >= 0, got {self.width}, {self.ridge}"
+            )
         k = self.n_kernels
         self.centers = np.arange(k) / k if self.periodic else np.linspace(0.0, 1.0, k)
         spacing = 1.0 / k if self.periodic else 1.0 / (k - 1)

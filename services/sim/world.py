@@ -231,6 +231,10 @@ def build_world(
     for g in spec.geoms:
         g.contype, g.conaffinity = ROBOT_CONTYPE, ROBOT_CONAFFINITY
     sponge = spec.geom(SPONGE_GEOM)
+    # The URDF's sponge box, rounded: an ellipsoid with the box's half-extents. Its smooth bottom
+    # gives one contact patch that slides continuously, where a box against a height field or a
+    # box's corners against a plane switch contact sets and chatter.
+    sponge.type = mujoco.mjtGeom.mjGEOM_ELLIPSOID
     sponge.solref = list(config.sponge_solref)
     sponge.solimp = list(config.sponge_solimp)
     sponge.friction = [config.sponge_friction, 0.005, 0.0001]

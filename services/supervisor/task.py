@@ -8,17 +8,16 @@ import mujoco
 import numpy as np
 
 from common.messages import Task
-from common.pattern import pattern_uv
 from common.surface import SurfaceGeometry
 
 SETTLE_S = 1.0  # pressing time before the motion starts [s]
 
 
 def task_message(scenario, seq: int, t_sim: float = 0.0, settle_s: float = SETTLE_S) -> Task:
-    """The ``Task`` message of ``scenario``: its pattern anchored at the surface's centre."""
+    """The ``Task`` message of ``scenario``: its pattern centred on the surface's centre."""
     geo = SurfaceGeometry.from_scenario(scenario.surface)
     task = scenario.task
-    anchor, R = geo.task_frame(pattern_uv(task.pattern, task.size_m, 0.0))
+    anchor, R = geo.task_frame(np.zeros(2))
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, R.flatten())
     return Task(

@@ -1,0 +1,551 @@
+"""The force-impedance controller: its parts against closed forms, the whole in closed loop.
+
+Parts: the PID velocity sources and the friction estimate, the paper's adaptation laws, the
+impedance law and its reference pose. Whole: the adaptive controller wiping on the flat scenario
+in the in-process simulator, through the torque guard as the controller service runs it.
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from common.errors import ConfigError
+from common.messages import Telemetry
+from common.robot import N_JOINTS, RobotModel
+from common.scenario import load_scenario
+from services.controller.adaptive import AdaptationLaw, scaled
+from services.controller.force_impedance import (
+    ControllerConfig,
+    ForceImpedanceController,
+    Output,
+    task_spec_from_message,
+)
+from services.controller.impedance import ReferencePose, impedance_wrench
+from services.controller.pid import PID, FrictionEstimator
+from services.controller.safety import TorqueGuard
+from services.sim.bridge import SimRobot
+from services.supervisor.task import task_message
+
+ROOT = Path(__file__).resolve().parent.parent
+FLAT = load_scenario(ROOT / "deploy" / "scenarios" / "flat.toml")
+CFG = ControllerConfig()
+K_MAX = CFG.k_trans_n_per_m
+DT_S = 0.001
+
+
+# --- PID --------------------------------------------------------------------------------------
+
+
+def test_pid_proportional():
+    pid = PID(kp=2.5, dim=3)
+    np.testing.assert_allclose(pid.update(np.array([1.0, -2.0, 0.4]), DT_S), [2.5, -5.0, 1.0])
+
+
+def test_pid_integral_of_a_constant_is_a_ramp():
+    pid = PID(kp=0.0, ki=0.5)
+    for n in range(1, 201):
+        out = pid.update(np.array([2.0]), 0.01)
+        # ∫ 2 dt over n steps of 0.01 s (the integral includes the current sample).
+        assert out[0] == pytest.approx(0.5 * 2.0 * n * 0.01, rel=1e-12)
+
+
+def test_pid_filtered_derivative_of_a_ramp_converges_to_its_slope():
+    tau_s, slope = 0.01, 3.0
+    pid = PID(kp=0.0, kd=1.0, derivative_tau_s=tau_s)
+    a = DT_S / (tau_s + DT_S)
+    outs = [pid.update(np.array([slope * n * DT_S]), DT_S)[0] for n in range(200)]
+    # No history on the first sample; then a first-order filter of the constant raw slope.
+    expected = [slope * (1.0 - (1.0 - a) ** n) for n in range(200)]
+    np.testing.assert_allclose(outs, expected, rtol=1e-9, atol=1e-12)
+    assert outs[-1] == pytest.approx(slope, rel=1e-6)  # 200 ms = 20 τ
+
+
+def test_pid_scale_multiplies_the_output_and_the_integral_keeps_accumulating():
+    full, half = PID(1.0, 2.0, 0.1, dim=2), PID(1.0, 2.0, 0.1, dim=2)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        e = rng.standard_normal(2)
+        np.testing.assert_allclose(
+            half.update(e, DT_S, 0.3), 0.3 * full.update(e, DT_S), rtol=1e-12
+        )
+    # Scale 0: no output, but the integral still integrates (a ramp-down does not freeze it).
+    before = full.integral.copy()
+    np.testing.assert_array_equal(full.update(np.array([1.0, -1.0]), DT_S, 0.0), [0.0, 0.0])
+    np.testing.assert_allclose(full.integral, before + np.array([DT_S, -DT_S]))
+
+
+def test_pid_integral_is_clamped_per_component():
+    pid = PID(kp=0.0, ki=2.0, dim=2, integral_limit=0.5)
+    for _ in range(1000):
+        out = pid.update(np.array([10.0, -10.0]), DT_S)
+    np.testing.assert_allclose(pid.integral, [0.5, -0.5])
+    np.testing.assert_allclose(out, [1.0, -1.0])
+    # No wind-up: the error reversing moves the integral off the bound at once.
+    pid.update(np.array([-10.0, 10.0]), DT_S)
+    np.testing.assert_allclose(pid.integral, [0.49, -0.49])
+
+
+def test_pid_output_norm_is_clamped_keeping_its_direction():
+    pid = PID(kp=1.0, dim=3, output_limit=1.0)
+    np.testing.assert_allclose(pid.update(np.array([3.0, 4.0, 0.0]), DT_S), [0.6, 0.8, 0.0])
+    np.testing.assert_allclose(pid.update(np.array([0.3, 0.4, 0.0]), DT_S), [0.3, 0.4, 0.0])
+
+
+def test_pid_reset_forgets_the_integral_and_the_derivative():
+    used, fresh = PID(1.0, 1.0, 0.5), PID(1.0, 1.0, 0.5)
+    for n in range(100):
+        used.update(np.array([np.sin(0.1 * n)]), DT_S)
+    used.reset()
+    for n in range(20):
+        e = np.array([0.2 * n])
+        np.testing.assert_array_equal(used.update(e, DT_S), fresh.update(e, DT_S))
+
+
+# --- FrictionEstimator ------------------------------------------------------------------------
+
+
+def sliding_samples(mu: float, n: int, seed: int = 0) -> list[tuple[float, float, float]]:
+    """(normal force, tangential force magnitude, speed) of a sponge sliding with friction μ."""
+    rng = np.random.default_rng(seed)
+    f_n = rng.uniform(3.0, 15.0, n)
+    f_t = mu * f_n + 0.05 * rng.standard_normal(n)
+    return list(zip(f_n, f_t, rng.uniform(0.01, 0.1, n), strict=True))
+
+
+def test_friction_estimate_converges_to_the_true_mu():
+    est = FrictionEstimator()
+    for sample in sliding_samples(0.45, 5000):
+        mu = est.update(*sample)
+    assert mu == pytest.approx(0.45, abs=3e-3)
+    # Forgetting: it follows a change of surface within a few memory lengths (1 s each).
+    for sample in sliding_samples(0.2, 5000, seed=1):
+        mu = est.update(*sample)
+    assert mu == pytest.approx(0.2, abs=5e-3)
+
+
+def test_friction_estimate_ignores_samples_without_pressing_or_sliding():
+    est = FrictionEstimator()
+    mu0 = est.mu
+    assert mu0 == est.mu_init
+    for f_n, f_t, speed in [(1.0, 5.0, 0.05), (0.0, 3.0, 0.1), (10.0, 8.0, 0.001), (10.0, 8.0, 0)]:
+        assert est.update(f_n, f_t, speed) == mu0
+    for sample in sliding_samples(0.6, 3000):
+        est.update(*sample)
+    mu = est.mu
+    assert est.update(1.5, 100.0, 0.05) == mu  # below min_normal_n
+    assert est.update(20.0, 100.0, 0.0) == mu  # sticking, not sliding
+
+
+# --- AdaptationLaw ----------------------------------------------------------------------------
+
+
+def test_normal_mode_holds_the_maximum():
+    law = AdaptationLaw()
+    for t in (0.0, 1.0, 100.0):
+        assert law.update(t) == 1.0
+    assert law.at_max
+
+
+def test_adaptive_mode_is_the_papers_linear_drop():
+    # K(t) = max(K(t0) − α(t − t0), 0), α = K_max / drop_s, from K(t0) = K_max.
+    law = AdaptationLaw(drop_s=0.25, recover_s=3.0)
+    law.set_mode("adaptive", 2.0)
+    assert law.mode == "adaptive"
+    alpha = K_MAX / 0.25
+    for t in (2.0, 2.05, 2.1, 2.2, 2.25, 2.3, 5.0):
+        expected = max(K_MAX - alpha * (t - 2.0), 0.0)
+        assert scaled(K_MAX, law.update(t)) == pytest.approx(expected, abs=1e-9)
+    assert not law.at_max
+
+
+def test_recovery_mode_is_the_papers_linear_rise():
+    # K(t) = min(K(t0) + β(t − t0), K_max), β = K_max / recover_s, from K(t0) = 0.
+    law = AdaptationLaw(drop_s=0.25, recover_s=3.0)
+    law.set_mode("adaptive", 0.0)
+    law.set_mode("recovery", 1.0)
+    assert law.mode == "recovery"
+    beta = K_MAX / 3.0
+    for t in (1.0, 1.5, 2.5, 3.9, 4.0, 4.5, 10.0):
+        expected = min(0.0 + beta * (t - 1.0), K_MAX)
+        assert scaled(K_MAX, law.update(t)) == pytest.approx(expected, abs=1e-9)
+    assert law.at_max
+    assert law.mode == "recovery"  # only the supervisor declares "normal" again
+
+
+def test_switching_mid_ramp_starts_the_new_ramp_from_the_current_value():
+    law = AdaptationLaw(drop_s=0.25, recover_s=3.0)
+    law.set_mode("adaptive", 0.0)
+    law.set_mode("recovery", 0.1)  # t0 = 0.1 s, K(t0) = 1 − 0.1 / 0.25 = 0.6
+    assert law.update(0.1) == pytest.approx(0.6, abs=1e-12)
+    assert law.update(0.4) == pytest.approx(0.6 + 0.3 / 3.0, abs=1e-12)
+    law.set_mode("adaptive", 0.4)  # re-entry: t0 = 0.4 s, K(t0) = 0.7
+    assert law.update(0.4) == pytest.approx(0.7, abs=1e-12)
+    assert law.update(0.5) == pytest.approx(0.7 - 0.1 / 0.25, abs=1e-12)
+    assert law.update(0.575) == pytest.approx(0.0, abs=1e-12)
+    assert law.update(0.6) == 0.0
+
+
+def test_setting_the_same_mode_again_does_not_restart_the_ramp():
+    law = AdaptationLaw(drop_s=0.25)
+    law.set_mode("adaptive", 0.0)
+    law.set_mode("adaptive", 0.1)
+    assert law.update(0.2) == pytest.approx(1.0 - 0.2 / 0.25, abs=1e-12)
+
+
+def test_normal_mode_is_the_maximum_at_once():
+    law = AdaptationLaw()
+    law.set_mode("adaptive", 0.0)
+    law.update(1.0)
+    law.set_mode("normal", 1.0)
+    assert law.scale == 1.0
+    assert law.update(1.0) == 1.0
+
+
+def test_scaled_goes_from_the_floor_to_the_maximum():
+    assert scaled(90.0, 0.0, 9.0) == 9.0
+    assert scaled(90.0, 1.0, 9.0) == 90.0
+    assert scaled(90.0, 0.5, 9.0) == pytest.approx(49.5)
+
+
+def test_bad_mode_names_the_allowed_ones():
+    law = AdaptationLaw()
+    with pytest.raises(ConfigError, match=r"'panic'.*allowed: normal, adaptive, recovery"):
+        law.set_mode("panic", 0.0)
+    with pytest.raises(ConfigError, match=r"'panic'.*allowed: normal, adaptive, recovery"):
+        AdaptationLaw(mode="panic")
+
+
+@pytest.mark.parametrize(
+    "drop_s, recover_s", [(0.0, 3.0), (0.25, 0.0), (-1.0, 3.0), (0.25, -3.0), (np.nan, 3.0)]
+)
+def test_bad_adaptation_times_raise(drop_s, recover_s):
+    with pytest.raises(ConfigError, match=r"must be > 0 s"):
+        AdaptationLaw(drop_s=drop_s, recover_s=recover_s)
+
+
+# --- impedance law ----------------------------------------------------------------------------
+
+
+def test_impedance_step_response_is_the_critically_damped_closed_form():
+    # A unit point mass per axis pulled to a unit step of the reference: m ẍ = K(1 − x) + D(0 − ẋ).
+    # With K = ω², D = 2ω: x(t) = 1 − (1 + ωt)·e^(−ωt).
+    omega = np.array([2.0, 5.0, 10.0, 3.0, 7.0, 20.0])  # (6,) [rad/s], one per axis
+    K, D, M = omega**2, 2.0 * omega, np.zeros(6)
+    zero = np.zeros(6)
+
+    def accel(x, v):
+        return impedance_wrench(1.0 - x, zero - v, zero, K, D, M)  # / m = 1 kg
+
+    dt, n = 1e-3, 2000
+    x, v = np.zeros(6), np.zeros(6)
+    worst = 0.0
+    for i in range(1, n + 1):  # RK4
+        k1x, k1v = v, accel(x, v)
+        k2x, k2v = v + 0.5 * dt * k1v, accel(x + 0.5 * dt * k1x, v + 0.5 * dt * k1v)
+        k3x, k3v = v + 0.5 * dt * k2v, accel(x + 0.5 * dt * k2x, v + 0.5 * dt * k2v)
+        k4x, k4v = v + dt * k3v, accel(x + dt * k3x, v + dt * k3v)
+        x = x + dt / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
+        v = v + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        t = i * dt
+        worst = max(worst, np.abs(x - (1.0 - (1.0 + omega * t) * np.exp(-omega * t))).max())
+    assert worst < 1e-6
+    assert np.all(x < 1.0)  # critically damped: no overshoot
+
+
+def test_impedance_signs_and_units():
+    K = np.array([2000.0] * 3 + [60.0] * 3)  # [N/m], [N·m/rad]
+    D = np.array([90.0] * 3 + [3.0] * 3)  # [N·s/m], [N·m·s/rad]
+    M = np.array([2.0] * 3 + [0.1] * 3)  # [kg], [kg·m²]
+    zero = np.zeros(6)
+    e = np.array([0.01, -0.002, 0.0, 0.1, 0.0, -0.05])  # [m, rad]
+    # Reference ahead of the tool → force towards it: 1 cm at 2000 N/m is 20 N.
+    np.testing.assert_allclose(
+        impedance_wrench(e, zero, zero, K, D, M), [20.0, -4.0, 0.0, 6.0, 0.0, -3.0]
+    )
+    np.testing.assert_allclose(impedance_wrench(zero, e, zero, K, D, M), D * e)
+    np.testing.assert_allclose(impedance_wrench(zero, zero, e, K, D, M), M * e)
+    np.testing.assert_array_equal(impedance_wrench(zero, zero, zero, K, D, M), zero)
+
+
+def rodrigues(w: np.ndarray) -> np.ndarray:
+    """exp of the rotation vector ``w`` (3,), by Rodrigues' formula (independent of pinocchio)."""
+    theta = float(np.linalg.norm(w))
+    k = w / theta
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * Kx @ Kx
+
+
+def test_reference_pose_integrates_a_constant_twist_exactly():
+    p0 = np.array([0.5, 0.1, 0.3])
+    R0 = rodrigues(np.array([0.1, 2.0, -0.3]))
+    twist = np.array([0.02, -0.01, 0.03, 0.3, -0.2, 0.5])  # (6,) [m/s, rad/s], world
+    ref = ReferencePose(max_error_m=np.inf, max_error_rad=np.inf)
+    ref.reset(p0, R0)
+    n, dt = 1000, DT_S
+    for _ in range(n):
+        e = ref.integrate(twist, dt, p0, R0)  # the tool stays at the start
+    T = n * dt
+    np.testing.assert_allclose(ref.p, p0 + twist[:3] * T, atol=1e-12)
+    np.testing.assert_allclose(ref.R, rodrigues(twist[3:] * T) @ R0, atol=1e-12)
+    np.testing.assert_allclose(ref.R, pin.exp3(twist[3:] * T) @ R0, atol=1e-12)
+    np.testing.assert_allclose(e, twist * T, atol=1e-12)
+
+
+def test_reference_pose_reset_gives_no_error():
+    ref = ReferencePose()
+    p, R = np.array([0.4, 0.0, 0.2]), rodrigues(np.array([3.0, 0.1, 0.0]))
+    ref.reset(p, R)
+    np.testing.assert_allclose(ref.integrate(np.zeros(6), DT_S, p, R), np.zeros(6), atol=1e-12)
+
+
+def test_reference_pose_error_is_clamped_without_wind_up():
+    p, R = np.array([0.4, 0.0, 0.2]), np.eye(3)
+    ref = ReferencePose(max_error_m=0.01, max_error_rad=0.1)
+    ref.reset(p, R)
+    twist = np.array([0.03, 0.04, 0.0, 0.0, 0.0, 0.2])
+    for _ in range(1000):  # blocked tool: 5 cm and 0.2 rad of reference motion
+        e = ref.integrate(twist, DT_S, p, R)
+    np.testing.assert_allclose(e[:3], [0.006, 0.008, 0.0], atol=1e-12)  # along the twist, 1 cm
+    np.testing.assert_allclose(e[3:], [0.0, 0.0, 0.1], atol=1e-12)
+    np.testing.assert_allclose(ref.p, p + e[:3], atol=1e-15)  # the reference waits for the tool
+    # Reversing, the error shrinks at once instead of unwinding the excess first.
+    e = ref.integrate(-twist, DT_S, p, R)
+    np.testing.assert_allclose(e[:3], [0.006 - 0.03e-3, 0.008 - 0.04e-3, 0.0], atol=1e-12)
+    np.testing.assert_allclose(e[3:], [0.0, 0.0, 0.1 - 0.2e-3], atol=1e-12)
+
+
+# --- controller configuration -----------------------------------------------------------------
+
+
+def flat_task():
+    return task_spec_from_message(task_message(FLAT, 0))
+
+
+def test_unknown_controller_names_the_allowed_ones():
+    with pytest.raises(ConfigError, match=r"'pd'.*allowed: adaptive, fixed_stiff, fixed_compliant"):
+        ForceImpedanceController(RobotModel(), flat_task(), kind="pd")
+
+
+@pytest.mark.parametrize(
+    "kwargs, key",
+    [
+        ({"k_trans_n_per_m": -1.0}, "k_trans_n_per_m"),
+        ({"kp_force": np.nan}, "kp_force"),
+        ({"compliant_fraction": 1.5}, "compliant_fraction"),
+        ({"drop_s": 0.0}, "drop_s"),
+    ],
+)
+def test_bad_controller_config_names_the_key(kwargs, key):
+    with pytest.raises(ConfigError, match=key):
+        ControllerConfig(**kwargs)
+
+
+# --- closed loop on the flat scenario ---------------------------------------------------------
+
+WIPE_TICKS = 3000  # 1 s pressing (settle), then 2 s of wiping
+ADAPT_TICK = WIPE_TICKS  # supervisor says "adaptive" at 3.0 s
+RECOVER_TICK = ADAPT_TICK + 400  # and "recovery" 400 ms later, once fully compliant
+RECOVER_TICKS = round(CFG.recover_s / DT_S)
+END_TICK = RECOVER_TICK + RECOVER_TICKS + 200
+SWITCH_WINDOW = 500  # ticks after a switch in which the torque must stay continuous
+
+
+@dataclass
+class Episode:
+    """One closed-loop run: the controller's outputs and the guard's view, per tick."""
+
+    controller: ForceImpedanceController
+    guard: TorqueGuard
+    outputs: list[Output] = field(default_factory=list)
+    modes: list[str] = field(default_factory=list)
+    tau_applied: list[np.ndarray] = field(default_factory=list)
+    clamped: list[int] = field(default_factory=list)  # guard.clamped after each tick
+    nonfinite: list[int] = field(default_factory=list)  # guard.nonfinite after each tick
+
+    def array(self, name: str) -> np.ndarray:
+        """One Output field over the run, shape (ticks, ...)."""
+        return np.array([getattr(o, name) for o in self.outputs])
+
+
+def run_flat(kind: str, ticks: int, switches=None, nan_ticks=()) -> Episode:
+    """Wipe on the flat scenario for ``ticks``, applying ``switches`` {tick: mode}.
+
+    As the controller service does it: modes due at a tick are set before that tick's step, and
+    every torque goes through the torque guard with gravity as the fallback.
+    """
+    switches = switches or {}
+    sim = SimRobot(FLAT)
+    model = RobotModel()
+    controller = ForceImpedanceController(model, flat_task(), CFG, kind=kind, dt_s=sim.dt_s)
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    run = Episode(controller, guard)
+    state = sim.state()
+    for tick in range(ticks):
+        if tick in switches:
+            controller.set_mode(switches[tick], state.t_sim)
+        wrench = np.full(6, np.nan) if tick in nan_ticks else state.wrench_tool
+        out = controller.step(state.t_sim, state.q, state.dq, wrench)
+        tau = guard.apply(out.tau, fallback=model.gravity(state.q))
+        run.outputs.append(out)
+        run.modes.append(controller.mode)
+        run.tau_applied.append(tau)
+        run.clamped.append(guard.clamped)
+        run.nonfinite.append(guard.nonfinite)
+        sim.step(tau)
+        state = sim.state()
+    return run
+
+
+@pytest.fixture(scope="module")
+def adaptive_run() -> Episode:
+    return run_flat("adaptive", END_TICK, {ADAPT_TICK: "adaptive", RECOVER_TICK: "recovery"})
+
+
+def test_force_rmse_over_a_normal_phase_is_within_half_a_newton(adaptive_run):
+    window = slice(1500, ADAPT_TICK)  # wiping, 0.5 s after settling, until the switch
+    assert set(adaptive_run.modes[window]) == {"normal"}
+    err = adaptive_run.array("f_measured_n")[window] - adaptive_run.array("f_target_n")[window]
+    assert np.sqrt(np.mean(err**2)) <= 0.5
+    assert adaptive_run.array("phase")[ADAPT_TICK - 1] > 0.4  # it did wipe (0.5 loop in 2 s)
+
+
+def test_adaptive_mode_drops_the_stiffness_to_2_percent_within_300_ms(adaptive_run):
+    k = adaptive_run.array("k_trans_n_per_m")
+    assert np.all(k[:ADAPT_TICK] == K_MAX)
+    assert k[ADAPT_TICK + 300] <= 0.02 * K_MAX
+    drop = k[ADAPT_TICK:RECOVER_TICK]
+    assert np.all(np.diff(drop) <= 0.0)
+    assert set(adaptive_run.modes[ADAPT_TICK:RECOVER_TICK]) == {"adaptive"}
+    assert adaptive_run.array("kp_force")[ADAPT_TICK + 300] == 0.0  # the PIDs drop with it
+
+
+def test_recovery_mode_raises_the_stiffness_monotonically_back_to_max(adaptive_run):
+    k = adaptive_run.array("k_trans_n_per_m")[RECOVER_TICK:]
+    assert np.all(np.diff(k) >= 0.0)
+    # The paper's law in the loop: K = β·(t − t0), β = K_max / recover_s, from K(t0) = 0.
+    n = np.arange(len(k))
+    np.testing.assert_allclose(k, np.minimum(K_MAX * n * DT_S / CFG.recover_s, K_MAX), atol=1e-6)
+    assert k[RECOVER_TICKS - 2] < K_MAX
+    assert np.all(k[RECOVER_TICKS + 1 :] == K_MAX)
+    assert set(adaptive_run.modes[RECOVER_TICK:]) == {"recovery"}
+    assert adaptive_run.controller.law.at_max
+
+
+@pytest.mark.parametrize("switch_tick", [ADAPT_TICK, RECOVER_TICK], ids=["adaptive", "recovery"])
+def test_no_torque_rate_clamp_at_a_mode_switch(adaptive_run, switch_tick):
+    window = slice(switch_tick - 1, switch_tick + SWITCH_WINDOW)
+    clamped = adaptive_run.clamped[window]
+    assert clamped[0] == clamped[-1], "the torque guard clamped after the mode switch"
+    tau = adaptive_run.array("tau")[window]  # (T, 7) as computed
+    step_max = adaptive_run.guard.dtau_max * DT_S  # (7,) [N·m per tick]
+    assert np.all(np.abs(np.diff(tau, axis=0)) <= step_max)
+    np.testing.assert_array_equal(np.array(adaptive_run.tau_applied[window]), tau)
+
+
+def test_recovery_from_mid_ramp_keeps_the_torque_continuous():
+    # Adaptive for 100 ms (stiffness at 60 %), recovery, adaptive again, recovery again.
+    switches = {2000: "adaptive", 2100: "recovery", 2400: "adaptive", 2500: "recovery"}
+    run = run_flat("adaptive", 2800, switches)
+    assert run.clamped[-1] == run.clamped[1999] == 0
+    k = run.array("k_trans_n_per_m")
+    assert k[2100] == pytest.approx(0.6 * K_MAX)
+    assert k[2500] == pytest.approx((0.6 + 0.3 / CFG.recover_s - 0.1 / CFG.drop_s) * K_MAX)
+    assert np.all(run.array("f_measured_n")[2000:] > 3.0)  # never lets go of the surface
+
+
+def test_fixed_stiff_ignores_modes():
+    run = run_flat("fixed_stiff", 2500, {1500: "adaptive", 1800: "recovery"})
+    np.testing.assert_array_equal(run.array("k_trans_n_per_m"), K_MAX)
+    np.testing.assert_array_equal(run.array("stiffness_scale"), 1.0)
+    np.testing.assert_array_equal(run.array("kp_force"), CFG.kp_force)
+    assert set(run.modes) == {"normal"}
+
+
+def test_fixed_compliant_runs_at_the_compliant_fraction():
+    run = run_flat("fixed_compliant", 2500, {1500: "adaptive", 1800: "recovery"})
+    k = run.array("k_trans_n_per_m")
+    np.testing.assert_allclose(k, CFG.compliant_fraction * K_MAX, rtol=1e-12)
+    np.testing.assert_array_equal(run.array("kp_force"), CFG.kp_force)  # PIDs stay at full gain
+    assert set(run.modes) == {"normal"}
+    assert run.clamped[-1] == 0
+
+
+# --- outputs ----------------------------------------------------------------------------------
+
+SHAPES = {
+    "tau": (N_JOINTS,),
+    "n_target_world": (3,),
+    "v_tool": (6,),
+    "p_ref_world": (3,),
+    "p_path_world": (3,),
+    "pose_error": (6,),
+}
+
+
+def test_outputs_are_finite_and_shaped(adaptive_run):
+    for name, shape in SHAPES.items():
+        values = adaptive_run.array(name)
+        assert values.shape == (END_TICK, *shape), name
+        assert np.all(np.isfinite(values)), name
+    for name in ("phase", "f_target_n", "f_measured_n", "stiffness_scale", "kp_force"):
+        assert np.all(np.isfinite(adaptive_run.array(name))), name
+    np.testing.assert_allclose(np.linalg.norm(adaptive_run.array("n_target_world"), axis=1), 1.0)
+    scale = adaptive_run.array("stiffness_scale")
+    assert np.all((scale >= 0.0) & (scale <= 1.0))
+    assert np.all(np.diff(adaptive_run.array("phase")) >= 0.0)
+    assert 0.0 <= adaptive_run.array("friction_mu").min()
+
+
+@pytest.mark.parametrize("tick", [0, ADAPT_TICK + 300, END_TICK - 1])
+def test_outputs_make_a_valid_telemetry_message(adaptive_run, tick):
+    out = adaptive_run.outputs[tick]
+    msg = Telemetry(
+        seq=tick,
+        t_sim=tick * DT_S,
+        t_wall=0.0,
+        tick=tick,
+        mode=adaptive_run.modes[tick],
+        phase=out.phase,
+        f_target_n=out.f_target_n,
+        f_measured_n=out.f_measured_n,
+        n_target_world=out.n_target_world,
+        v_tool=out.v_tool,
+        wrench_tool=np.zeros(6),
+        p_ref_world=out.p_ref_world,
+        p_path_world=out.p_path_world,
+        pose_error=out.pose_error,
+        stiffness_scale=out.stiffness_scale,
+        k_trans_n_per_m=out.k_trans_n_per_m,
+        kp_force=out.kp_force,
+        friction_mu=out.friction_mu,
+        tau_computed=out.tau,
+        tau_applied=adaptive_run.tau_applied[tick],
+        compute_us=1.0,
+    )
+    assert Telemetry.decode(msg.encode()).k_trans_n_per_m == out.k_trans_n_per_m
+
+
+def test_a_nan_wrench_never_reaches_the_arm_and_does_not_stick():
+    nan_ticks = {1500, *range(1700, 1710)}  # one dropped F/T sample, then a 10 ms burst
+    run = run_flat("adaptive", 2000, nan_ticks=nan_ticks)
+    applied = np.array(run.tau_applied)  # (T, 7)
+    assert np.all(np.isfinite(applied))
+    # The controller's state is not poisoned: its torque is finite again right after.
+    tau = run.array("tau")
+    after = [t for t in range(1500, 2000) if t not in nan_ticks]
+    assert np.all(np.isfinite(tau[after]))
+    assert run.nonfinite[-1] <= len(nan_ticks)
+    assert np.all(np.abs(np.diff(applied, axis=0)) <= run.guard.dtau_max * DT_S + 1e-12)
+
+
+def test_guard_falls_back_on_a_nonfinite_computed_torque():
+    model = RobotModel()
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, DT_S)
+    first = guard.apply(np.full(N_JOINTS, 0.5), fallback=np.zeros(N_JOINTS))
+    bad = np.full(N_JOINTS, 0.5)
+    bad[3] = np.nan
+    np.testing.assert_array_equal(guard.apply(bad, fallback=np.zeros(N_JOINTS)), first)
+    assert guard.nonfinite == 1
