@@ -83,8 +83,27 @@ def _up(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    args.scenario = str(DEMO_SCENARIO)
-    return _up(args)
+    """The demo episode over Zenoh, its logs streamed, then its evaluation."""
+    from services.launcher.episode import print_evaluation, run_eval
+
+    print(f"comply demo: {DEMO_SCENARIO.relative_to(REPO)} with the {args.controller} controller")
+    code, result = run_eval(
+        str(DEMO_SCENARIO), args.controller, robot=args.robot, prefix=args.prefix
+    )
+    if result is None:
+        return code
+    out = REPO / "runs" / "demo" / "evaluation.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print_evaluation(result)
+    print(f"\nevaluation written to {out.relative_to(REPO)}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from services.launcher.episode import main as eval_main
+
+    return eval_main(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,8 +146,29 @@ def build_parser() -> argparse.ArgumentParser:
     launch_args(p)
     p.set_defaults(func=_up)
 
+    p = sub.add_parser("eval", help="run one episode over Zenoh and print its evaluation (JSON)")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument(
+        "--controller",
+        default="adaptive",
+        choices=("hold", "adaptive", "fixed_stiff", "fixed_compliant"),
+    )
+    p.add_argument("--json", default=None, help="also write the evaluation to this file")
+    p.add_argument("--verbose", action="store_true", help="stream the services' logs")
+    p.set_defaults(func=_eval)
+
+    p = sub.add_parser("report", help="markdown table of `comply eval` JSON files")
+    p.add_argument("files", nargs="+", help="evaluation JSON files")
+    p.set_defaults(func=lambda a: __import__("services.launcher.report", fromlist=["main"]).main(a))
+
     p = sub.add_parser("demo", help="the main job: the demo episode with every built service")
-    launch_args(p)
+    p.add_argument(
+        "--controller",
+        default="adaptive",
+        choices=("hold", "adaptive", "fixed_stiff", "fixed_compliant"),
+    )
+    p.add_argument("--robot", default="panda")
+    p.add_argument("--prefix", default="comply")
     p.set_defaults(func=_demo)
 
     for name, text in (

@@ -163,7 +163,10 @@ def test_world_surface_matches_the_analytic_profile(shape):
             p = geo.point_world(np.array([u, v]))
             dist = mujoco.mj_ray(m, d, p - 0.1 * down, down, None, True, -1, geom)
             assert geom[0] in world.surface_geoms
-            assert dist - 0.1 == pytest.approx(0.0, abs=1e-5)  # hfield cells are 2 mm
+            # Curved shapes are chains of 1 cm chords (in x): the chord's sagitta over the
+            # half-cylinder's 53° walls is ~0.2 mm vertically; planar shapes are exact.
+            tol = 3e-4 if shape in ("half_circle", "wave") else 1e-5
+            assert dist - 0.1 == pytest.approx(0.0, abs=tol)
 
 
 @pytest.mark.parametrize("shape", SHAPES)

@@ -51,6 +51,7 @@ class ControllerConfig:
     k_track_per_s: pull back onto the VMP path [1/s]; track_velocity_limit_m_s bounds it.
     n_filter_s: time constant of the surface-normal estimate [s].
     contact_force_n: force above which the measured direction is trusted [N].
+    press_margin_n: the impedance's pressing pose error is capped at (F_d + margin) / K_c [N].
 
     Adaptation and posture:
     drop_s: max → 0 in adaptive mode [s]; recover_s: 0 → max in recovery mode [s].
@@ -77,6 +78,7 @@ class ControllerConfig:
     track_velocity_limit_m_s: float = 0.05
     n_filter_s: float = 0.03
     contact_force_n: float = 1.0
+    press_margin_n: float = 5.0
     drop_s: float = 0.25
     recover_s: float = 3.0
     compliant_fraction: float = 0.1
@@ -183,8 +185,16 @@ class ForceImpedanceController:
     # -- modes ---------------------------------------------------------------------------------
 
     def set_mode(self, mode: str, t_s: float) -> None:
-        """Apply a supervisor mode at time ``t_s`` [s]; baselines ignore modes."""
-        if self.kind != "adaptive" or mode == self.law.mode:
+        """Apply a supervisor mode at time ``t_s`` [s]; baselines ignore modes.
+
+        ``normal`` while the parameters are below max is taken as ``recovery``: the loop owner
+        never jumps the stiffness, whatever it is asked.
+        """
+        if self.kind != "adaptive":
+            return
+        if mode == "normal" and self.law.update(t_s) < 1.0:
+            mode = "recovery"
+        if mode == self.law.mode:
             return
         if mode == "recovery" and self._q0 is not None and self.law.update(t_s) <= 0.0:
             # Restart from where the released arm is: no pose error, no stale integrals. Not
@@ -257,8 +267,7 @@ class ForceImpedanceController:
         f_measured = float(f_world @ n)
 
         # V_VMP: pattern velocity in the tangent plane + pull back onto the path.
-        uv = self.vmp.position(self.phase)[0]
-        duv = self.vmp.velocity(self.phase, k_src / task.period_s)[0]
+        uv, duv = self.vmp.evaluate(self.phase, k_src / task.period_s)
         p_path = task.anchor_world + R_t[:, :2] @ uv
         e_path = p_path - p
         e_path -= R_t[:, 2] * (e_path @ R_t[:, 2])  # the normal is the force task's
@@ -278,11 +287,19 @@ class ForceImpedanceController:
         v_d = np.concatenate([v_vmp + v_f, w_r + w_t])
 
         e_x = self.ref.integrate(v_d, dt, p, R)
+        k_t = scaled(cfg.k_trans_n_per_m, k_imp)
+        # The pressing part of the pose error may not ask for more than the target force plus
+        # a margin: while the stiffness is low the force source keeps moving the reference into
+        # the surface, and recovering stiffness would then press far too hard.
+        e_press = -float(e_x[:3] @ n)
+        limit = (f_target + cfg.press_margin_n) / max(k_t, 1e-9)
+        if e_press > limit:
+            e_x[:3] += (e_press - limit) * n
+            self.ref.p = p + e_x[:3]
         e_v = v_d - v
         a = dt / (0.005 + dt)
         self._de_v += a * ((e_v - self._e_v_prev) / dt - self._de_v)
         self._e_v_prev = e_v
-        k_t = scaled(cfg.k_trans_n_per_m, k_imp)
         k_r = scaled(cfg.k_rot_nm_per_rad, k_imp)
         floor = cfg.d_floor_fraction
         d_t = scaled(cfg.d_trans_ns_per_m, k_imp, floor * cfg.d_trans_ns_per_m)

@@ -51,7 +51,8 @@ class PID:
         gain ramp-down also ramps the integral's action down instead of freezing it.
         """
         e = np.asarray(error, dtype=float)
-        self.integral = np.clip(self.integral + e * dt_s, -self.integral_limit, self.integral_limit)
+        lim = self.integral_limit  # np.minimum/maximum: np.clip costs ~5 µs a call
+        self.integral = np.minimum(np.maximum(self.integral + e * dt_s, -lim), lim)
         if self._prev is not None:
             a = dt_s / (self.derivative_tau_s + dt_s)
             self._deriv += a * ((e - self._prev) / dt_s - self._deriv)

@@ -153,3 +153,22 @@ class VMP:
         """dy/dt = (dh/dx + df/dx)·dx/dt, shape (N, dim); ``dx_dt`` in [1/s]."""
         xw = self._wrap(x)
         return (self._h(xw)[1] + self._f(xw)[1]) * dx_dt
+
+    def evaluate(self, x: float, dx_dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(y (dim,), dy/dt (dim,))`` at one phase: the 1 kHz path, kernels computed once."""
+        x = float(x) % 1.0 if self.periodic else min(max(float(x), 0.0), 1.0)
+        d = x - self.centers  # (K,)
+        if self.periodic:
+            a = (2.0 * np.pi) * d
+            psi = np.exp(self._kappa * (np.cos(a) - 1.0))
+            dpsi = psi * ((-2.0 * np.pi * self._kappa) * np.sin(a))
+        else:
+            psi = np.exp((-0.5 * self._inv_var) * d * d)
+            dpsi = psi * (-self._inv_var * d)
+        s, ds = psi.sum(), dpsi.sum()
+        f = (psi @ self.weights) / s
+        df = (dpsi @ self.weights - f * ds) / s
+        hx = self.h_x
+        i = min(max(int(np.searchsorted(hx, x, side="right")) - 1, 0), len(hx) - 2)
+        slope = (self.h_y[i + 1] - self.h_y[i]) / (hx[i + 1] - hx[i])
+        return self.h_y[i] + slope * (x - hx[i]) + f, (slope + df) * dx_dt

@@ -51,14 +51,14 @@ class WorldConfig:
         and slides flat and smoothly.
     sponge_friction: sliding friction of the sponge geom; MuJoCo takes the max of the two geoms,
         so it is kept low and the surface's scenario friction governs.
-    hfield_cell_m: resolution of the curved surfaces' height fields along x [m].
+    surface_segment_m: length of the chords that make up the curved surfaces [m].
     """
 
     dt_s: float = 0.001
     sponge_solref: tuple[float, float] = (0.05, 1.0)
     sponge_solimp: tuple[float, float, float, float, float] = (0.05, 0.2, 0.01, 0.5, 2.0)
     sponge_friction: float = 0.01
-    hfield_cell_m: float = 0.002
+    surface_segment_m: float = 0.01
 
 
 @dataclass
@@ -93,7 +93,7 @@ def _mujoco_urdf(tool: ToolSpec) -> str:
     return urdf.replace("</robot>", extra + "</robot>")
 
 
-def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, cell_m: float):
+def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, segment_m: float):
     """Add the mocap body of the surface and its geoms, built from the analytic profile."""
     R = geo.R_world_surface
     quat = np.zeros(4)
@@ -133,28 +133,30 @@ def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, cel
             **common,
         )
     else:
+        # Curved profiles as a chain of thin boxes, each the chord of one segment of h(x).
+        # (A MuJoCo height field was tried first: its per-prism contacts flip the contact
+        # normal and friction direction at ~100+ Hz under a sliding sponge — force RMSE ~1.4 N
+        # against ~0.5 N on the chain.)
         ext_x = geo.half_extent_x_m
-        ncol = round(2 * ext_x / cell_m) + 1
-        nrow = 11
-        x = np.linspace(-ext_x, ext_x, ncol)
-        z = geo.height(x)
-        z_min, z_max = float(z.min()), float(z.max())
-        span = max(z_max - z_min, 1e-6)
-        elev = np.tile((z - z_min) / span, (nrow, 1))  # (nrow, ncol), rows along y
-        spec.add_hfield(
-            name="surface_hfield",
-            size=[ext_x, ext, span, thick],
-            nrow=nrow,
-            ncol=ncol,
-            userdata=elev.flatten().tolist(),
-        )
-        body.add_geom(
-            name="surface_0",
-            type=mujoco.mjtGeom.mjGEOM_HFIELD,
-            hfieldname="surface_hfield",
-            pos=[0, 0, z_min],
-            **common,
-        )
+        n = max(2, round(2 * ext_x / segment_m))
+        xs = np.linspace(-ext_x, ext_x, n + 1)
+        zs = geo.height(xs)
+        for i in range(n):
+            dx, dz = xs[i + 1] - xs[i], zs[i + 1] - zs[i]
+            angle = float(np.arctan2(dz, dx))
+            normal = np.array([-np.sin(angle), 0.0, np.cos(angle)])
+            center = np.array([(xs[i] + xs[i + 1]) / 2, 0.0, (zs[i] + zs[i + 1]) / 2])
+            quat = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(quat, np.array([0.0, 1.0, 0.0]), -angle)
+            # 2 % longer than the chord so neighbours overlap and leave no gap at the seams.
+            body.add_geom(
+                name=f"surface_{i}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[0.51 * float(np.hypot(dx, dz)), ext, thick],
+                pos=center - thick * normal,
+                quat=quat,
+                **common,
+            )
     return body
 
 
@@ -259,7 +261,7 @@ def build_world(
     )
 
     geo = SurfaceGeometry.from_scenario(scenario.surface)
-    _add_surface(spec, geo, scenario.surface.friction, config.hfield_cell_m)
+    _add_surface(spec, geo, scenario.surface.friction, config.surface_segment_m)
     _add_obstacles(spec, scenario.disturbances)
     spec.worldbody.add_light(pos=[0.5, 0, 2.0], dir=[0, 0, -1])
 
