@@ -13,8 +13,9 @@ pipeline  router, sim (``--mode realtime``, flat surface, 10 N), controller (``-
           controller needs) as separate OS processes over Zenoh, started by
           :class:`services.launcher.launcher.Launcher`; the period figures are the sim's own
           (its ``EPISODE`` line), measured by the same pacing code while it publishes states,
-          drains commands and steps MuJoCo. The bench process subscribes to the states as an
-          observer (a callback that stores the payload) to tell the held ticks apart.
+          drains commands and steps MuJoCo. The bench starts the router itself and subscribes
+          to the states as an observer (a callback that stores the payload) before the services
+          start, to tell the held ticks at the start from watchdog misses later.
 
 One run measures all three: half of each floor before the pipeline's episode and half after
 it, so a change in the machine's load shows up in every row. Reported: period p50 / p99 / max,
@@ -35,13 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.osutil import set_timer_slack_ns
+from bench.osutil import set_timer_slack_ns, start_router, stop
 from bench.stats import OtherLoad, load_average, percentiles_us
-from common.errors import ComplyError
 from common.keys import Keys
 from common.messages import State
 from common.transport import embedded_config, open_session
-from services.launcher.launcher import Launcher, LaunchPlan
+from services.launcher.launcher import Launcher, LaunchPlan, free_port, run
 
 DT_S = 0.001
 PUSH_N = 10.0
@@ -96,6 +96,34 @@ def _pace(n_ticks: int, dt_s: float) -> np.ndarray:
 
 def pipeline_episode(duration_s: float, controller: str) -> tuple[dict, dict, dict]:
     """One realtime episode of the pipeline; returns its EPISODE, CONTROLLER and held figures."""
+    port = free_port()
+    router = start_router(port)  # started here so that the observer subscribes before the sim
+    try:
+        session = open_session(embedded_config(f"tcp/127.0.0.1:{port}"))
+        payloads: list[bytes] = []  # decoded afterwards: the observer's callback stays cheap
+        sub = session.declare_subscriber(
+            Keys().state, lambda sample: payloads.append(sample.payload.to_bytes())
+        )
+        try:
+            code, launcher, log = _launch(duration_s, controller, port)
+        finally:
+            sub.undeclare()
+            session.close()
+    finally:
+        stop(router)
+    episode = _summary(launcher.lines_of("sim"), "EPISODE ")
+    summary = _summary(launcher.lines_of("controller"), "CONTROLLER ")
+    if code != 0 or episode is None:
+        raise RuntimeError(f"the realtime episode failed (exit code {code}):\n{log}")
+    held = {}
+    for p in payloads:
+        state = State.decode(p)
+        held[state.tick] = state.held
+    return episode, summary or {}, _held_figures(held, episode)
+
+
+def _launch(duration_s: float, controller: str, port: int) -> tuple[int, Launcher, str]:
+    """Start sim, controller and supervisor on the router at ``port``; run one episode."""
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         path = Path(tmp) / "realtime.toml"
         path.write_text(SCENARIO.format(duration_s=float(duration_s), force_n=PUSH_N))
@@ -105,41 +133,13 @@ def pipeline_episode(duration_s: float, controller: str) -> tuple[dict, dict, di
                 "sim": [*scenario, "--mode", "realtime", "--await", "controller,supervisor"],
                 "controller": ["--controller", controller],
                 "supervisor": scenario,
-            }
+            },
+            port=port,
+            start_router=False,
         )
-        log = io.StringIO()
-        launcher = Launcher(plan, out=log)
-        held: dict[int, bool] = {}
-        code = 1
-        try:
-            launcher.start()
-            code = _observe_held(launcher, held)
-        except ComplyError as exc:
-            raise RuntimeError(f"the pipeline did not start: {exc}\n{log.getvalue()}") from exc
-        finally:
-            launcher.stop()
-    episode = _summary(launcher.lines_of("sim"), "EPISODE ")
-    summary = _summary(launcher.lines_of("controller"), "CONTROLLER ")
-    if code != 0 or episode is None:
-        raise RuntimeError(f"the realtime episode failed (exit code {code}):\n{log.getvalue()}")
-    return episode, summary or {}, _held_figures(held, episode)
-
-
-def _observe_held(launcher: Launcher, held: dict[int, bool]) -> int:
-    """Record the ``held`` flag of every state until the episode ends; the sim's exit code."""
-    # The sim may tick before this subscriber is declared: the first ticks can be missing.
-    session = open_session(embedded_config(f"tcp/127.0.0.1:{launcher.port}"))
-    payloads: list[bytes] = []
-    sub = session.declare_subscriber(Keys().state, lambda s: payloads.append(s.payload.to_bytes()))
-    try:
-        code = launcher.wait("sim")
-    finally:
-        sub.undeclare()
-        session.close()
-    for p in payloads:  # decoded afterwards: the observer's callback stays cheap
-        state = State.decode(p)
-        held[state.tick] = state.held
-    return code
+        out = io.StringIO()
+        code, launcher = run(plan, out=out)
+    return code, launcher, out.getvalue()
 
 
 def _held_figures(held: dict[int, bool], episode: dict) -> dict:

@@ -32,9 +32,6 @@ import argparse
 import json
 import os
 import queue
-import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -43,7 +40,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from bench.osutil import die_with_parent, set_timer_slack_ns
+from bench.osutil import set_timer_slack_ns, spawn, start_router, stop
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.keys import Keys
 from common.messages import Command, State
@@ -189,40 +186,6 @@ def echo(endpoint: str, schedule: list[str], trips: int) -> int:
 # --------------------------------------------------------------------------- bench process
 
 
-def _spawn(argv: list[str], quiet: bool = False) -> subprocess.Popen:
-    """A child process that dies with this one; ``quiet`` drops its output."""
-    return subprocess.Popen(
-        [sys.executable, *argv],
-        stdout=subprocess.DEVNULL if quiet else subprocess.PIPE,
-        stderr=subprocess.DEVNULL if quiet else None,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        preexec_fn=die_with_parent,
-    )
-
-
-def _wait_for_port(port: int, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"router not listening on port {port}") from None
-            time.sleep(0.05)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def sleep_overshoot(samples: int = 2000) -> dict[str, float]:
     """How long ``time.sleep(20 µs)`` really takes [µs]: the poll period of Inbox.recv."""
     clock = time.perf_counter_ns
@@ -240,7 +203,7 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
     schedule = [s for _ in range(blocks) for s in strategies]
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = _spawn(["-m", "services", "router", "--listen", endpoint], quiet=True)
+    router = start_router(port)
     echo_proc = None
     progress = [time.monotonic()]
     done = threading.Event()
@@ -259,10 +222,9 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
     cpu_a: dict[str, list[float]] = {s: [] for s in strategies}
     cpu_b: dict[str, list[float]] = {s: [] for s in strategies}
     try:
-        _wait_for_port(port, 10.0)
         session = open_session(embedded_config(endpoint))
         pub = session.declare_publisher(KEYS.state, express=True)
-        echo_proc = _spawn(
+        echo_proc = spawn(
             [
                 "-m",
                 "bench.bench_roundtrip",
@@ -321,8 +283,8 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
     finally:
         done.set()
         if echo_proc is not None:
-            _stop(echo_proc)
-        _stop(router)
+            stop(echo_proc)
+        stop(router)
 
     rows: dict[str, dict[str, float]] = {}
     for s in strategies:

@@ -5,18 +5,22 @@ Run: ``.venv/bin/python -m bench.bench_sim_step [--quick] [--ticks N]``.
 Rows, measured in one run, interleaved in blocks of ticks so that a change in the machine's load
 hits every row alike:
   mj_step <surface>          bare ``mujoco.mj_step`` of the world (no bridge code around it)
+  mj_forward <surface>       bare ``mujoco.mj_forward`` right after it (state() starts with one)
   SimRobot.step <surface>    ``SimRobot.step(tau)``: disturbances, checks, clip, mj_step
   SimRobot.state <surface>   ``SimRobot.state()``: mj_forward, F/T wrench, twist, copies
   step+state <surface>       one bridge tick, the sum of the two
 surfaces: ``free air`` (flat world with the surface parked far below: no contact), ``flat`` and
-``wave`` (the sponge pressing 10 N on the plane / on the height field). Torques come from
+``wave`` (the sponge pressing 10 N on the plane / on the wave of ``deploy/scenarios/wave.toml``,
+built by ``services/sim/world.py``). The ``contact`` column is the share of timed ticks in which
+the sponge touched the surface. Torques come from
 :class:`~services.controller.hold.HoldController` and are computed outside the timed part.
 
-The controller's compute, ``HoldController.torque`` on the same inputs, in three settings:
+The controller's compute, ``HoldController.torque`` on the same inputs, in four settings:
   hot            called back to back (what an isolated micro-benchmark sees)
   after sim tick interleaved with a SimRobot tick in this process (caches shared with MuJoCo)
   after 0.5 ms sleep / spin   called once after waiting 0.5 ms, sleeping or busy-spinning: the
                  controller service's situation, which waits for the next state between calls
+The garbage collector is off while timing, as in the codec bench.
 """
 
 from __future__ import annotations
@@ -69,8 +73,11 @@ class _Case:
             t0 = clock()
             mujoco.mj_step(m, d)
             t1 = clock()
+            mujoco.mj_forward(m, d)  # what SimRobot.state() starts with
+            t2 = clock()
             if timed:
                 self.step_ns.append(t1 - t0)
+                self.state_ns.append(t2 - t1)
                 self.contact_ticks += robot._contact()
             return
         s = self._last_state
@@ -166,6 +173,10 @@ def run(ticks: int = 20000, torque_iterations: int = 5000) -> dict[str, dict[str
         contact = case.contact_ticks / len(case.step_ns)
         if case.bare:
             rows[f"mj_step {case.surface}"] = {**percentiles_us(case.step_ns), "contact": contact}
+            rows[f"mj_forward {case.surface}"] = {
+                **percentiles_us(case.state_ns),
+                "contact": contact,
+            }
     for case in cases:
         if case.bare:
             continue

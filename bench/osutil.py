@@ -1,9 +1,13 @@
-"""Linux process settings the benches compare or need (prctl through libc)."""
+"""Processes of the benches: children that die with the bench, the router, timer slack."""
 
 from __future__ import annotations
 
 import ctypes
 import signal
+import socket
+import subprocess
+import sys
+import time
 
 _PR_SET_PDEATHSIG = 1
 _PR_SET_TIMERSLACK = 29
@@ -31,3 +35,41 @@ def timer_slack_ns() -> int:
 def die_with_parent() -> None:
     """Ask the kernel to SIGTERM this process when its parent dies (a ``preexec_fn``)."""
     _libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+
+def spawn(argv: list[str], quiet: bool = False) -> subprocess.Popen:
+    """``python argv...`` as a child that dies with this process; ``quiet`` drops its output."""
+    return subprocess.Popen(
+        [sys.executable, *argv],
+        stdout=subprocess.DEVNULL if quiet else subprocess.PIPE,
+        stderr=subprocess.DEVNULL if quiet else None,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        preexec_fn=die_with_parent,
+    )
+
+
+def start_router(port: int, timeout_s: float = 10.0) -> subprocess.Popen:
+    """The embedded router (``python -m services router``) on loopback ``port``, listening."""
+    proc = spawn(["-m", "services", "router", "--listen", f"tcp/127.0.0.1:{port}"], quiet=True)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return proc
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                stop(proc)
+                raise RuntimeError(f"the router did not listen on port {port}") from None
+            time.sleep(0.05)
+
+
+def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGINT, then SIGKILL after ``grace_s`` [s]; waits for the process."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    proc.wait()
