@@ -7,6 +7,7 @@ contract in :mod:`common`.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import signal
 import sys
@@ -16,6 +17,25 @@ import numpy as np
 
 from common.keys import Keys
 from common.transport import load_config, open_session
+
+_PR_SET_PDEATHSIG = 1
+_PR_SET_TIMERSLACK = 29
+_libc = ctypes.CDLL("libc.so.6", use_errno=True)
+# Wake-up slack of the loops' sleeps [ns]. Linux adds up to 50 µs by default, and a 20 µs poll
+# then sleeps ~100 µs here (bench/bench_roundtrip.py: 1 ns slack cut the state→command round
+# trip p50 by 10–22 % and the 1 kHz floor's p99 by 4–13 %, for some more CPU).
+LOOP_TIMER_SLACK_NS = 1
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to SIGTERM this process when its parent dies (a ``preexec_fn``)."""
+    _libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+
+def set_timer_slack_ns(ns: int) -> None:
+    """Set the calling thread's timer slack [ns] (0 restores the default 50 µs)."""
+    if _libc.prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_TIMERSLACK) failed")
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,7 +50,11 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def setup_logging(service: str) -> logging.Logger:
-    """Line-buffered logging to stderr; the launcher prefixes lines with the service name."""
+    """Line-buffered logging to stderr (the launcher prefixes lines with the service name).
+
+    Also sets the loop thread's timer slack: every service calls this first on its main thread.
+    """
+    set_timer_slack_ns(LOOP_TIMER_SLACK_NS)
     logging.basicConfig(
         level=logging.INFO,
         format="%(asctime)s.%(msecs)03d %(levelname)s %(message)s",

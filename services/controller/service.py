@@ -72,6 +72,7 @@ class ControllerService:
 
     def __init__(self, kind: str, session, keys, log, config: ServiceConfig = ServiceConfig()):
         self.kind = kind
+        self.session, self.keys = session, keys
         self.log = log
         self.config = config
         self.model = RobotModel()
@@ -94,29 +95,45 @@ class ControllerService:
 
     # -- inputs that are not the state ---------------------------------------------------------
 
+    def fetch_task(self, timeout_s: float) -> bool:
+        """Ask the supervisor for the task in force (a query); True if one came."""
+        try:
+            replies = self.session.get(self.keys.task, timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is not None:
+                    self._take_task(reply.ok.payload.to_bytes())
+        except Exception as exc:  # zenoh raises its own errors for an unreachable router
+            self.log.warning("task query failed: %s", exc)
+        return self.task is not None
+
+    def _take_task(self, payload: bytes) -> None:
+        task = self.stats["task"].decode(Task, payload)
+        if task is None:
+            self.log.warning("rejected task: %s", self.stats["task"].last_error)
+            return
+        if self.task is not None and task.episode == self.task.episode:
+            return  # the periodic repeat of the task in force
+        self.task = task
+        if self.kind == "hold":
+            self.law = HoldController(self.model, HoldConfig(push_n=task.force_n))
+        else:
+            self.law = ForceImpedanceController(
+                self.model, task_spec_from_message(task), ControllerConfig(), kind=self.kind
+            )
+        self.log.info(
+            "task %r: %s %.3f m every %.1f s at %.1f N",
+            task.episode,
+            task.pattern,
+            task.size_m,
+            task.period_s,
+            task.force_n,
+        )
+
     def _poll_task(self) -> None:
         for payload in self.tasks.drain():
-            task = self.stats["task"].decode(Task, payload)
-            if task is None:
-                self.log.warning("rejected task: %s", self.stats["task"].last_error)
-                continue
-            if self.task is not None and task.episode == self.task.episode:
-                continue  # the periodic repeat of the task in force
-            self.task = task
-            if self.kind == "hold":
-                self.law = HoldController(self.model, HoldConfig(push_n=task.force_n))
-            else:
-                self.law = ForceImpedanceController(
-                    self.model, task_spec_from_message(task), ControllerConfig(), kind=self.kind
-                )
-            self.log.info(
-                "task %r: %s %.3f m every %.1f s at %.1f N",
-                task.episode,
-                task.pattern,
-                task.size_m,
-                task.period_s,
-                task.force_n,
-            )
+            self._take_task(payload)
+        if self.law is None:
+            self.fetch_task(timeout_s=0.05)
 
     def _poll_modes(self, state: State) -> None:
         for payload in self.modes.drain():
@@ -229,6 +246,10 @@ def main(args: argparse.Namespace) -> int:
     except ComplyError as exc:
         log.error("%s", exc)
         return 2
+    # Ask for the task before saying we are alive, so the bridge rarely waits or holds for it.
+    deadline = time.monotonic() + 2.0
+    while not service.fetch_task(timeout_s=0.2) and time.monotonic() < deadline and not stop:
+        time.sleep(0.05)
     token = declare_alive(session, keys, "controller")
     log.info("controller %r serving %s", args.controller, keys.command)
     waited = 0.0
@@ -241,6 +262,9 @@ def main(args: argparse.Namespace) -> int:
                     log.warning("no state for 10 s")
                 continue
             waited = 0.0
+            # Answer the newest state only: after a stall, older ones are worth nothing.
+            for newer in service.states.drain():
+                payload = newer
             service.handle(payload)
     finally:
         print("CONTROLLER " + json.dumps(service.summary()), flush=True)

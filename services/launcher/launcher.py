@@ -9,7 +9,6 @@ is killed with SIGKILL: no orphan processes.
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import socket
@@ -22,16 +21,9 @@ from dataclasses import dataclass, field
 from common.errors import ComplyError
 from common.keys import Keys
 from common.transport import ENV_CONFIG, ENV_CONNECT, load_config, open_session, wait_for_services
+from services.common_loop import die_with_parent
 
 SERVICE_ORDER = ("sim", "controller", "predictor", "supervisor", "recorder")
-_PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
 
 
 def free_port() -> int:
@@ -109,7 +101,7 @@ class Launcher:
             stdin=subprocess.DEVNULL,
             text=True,
             env=self.env,
-            preexec_fn=_die_with_parent,
+            preexec_fn=die_with_parent,
         )
         child = Child(name, proc)
         child.thread = threading.Thread(target=self._stream, args=(child,), daemon=True)

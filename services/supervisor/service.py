@@ -1,8 +1,9 @@
 """The supervisor service (so far: the task and the mode, no anomaly detection yet).
 
-Publishes the scenario's ``Task`` when it starts and then at 1 Hz (a controller that starts
-late still gets it), and the mode ``normal`` at 2 Hz: the supervisor is the only writer of
-``mode``. Detection, the mode machine and episodes come with the supervisor issue.
+Publishes the scenario's ``Task`` when it starts and then at 1 Hz, and answers queries on the
+task key with it (a controller that starts late asks instead of waiting for the next repeat);
+publishes the mode ``normal`` at 2 Hz: the supervisor is the only writer of ``mode``.
+Detection, the mode machine and episodes come with the supervisor issue.
 """
 
 from __future__ import annotations
@@ -39,6 +40,12 @@ def main(args: argparse.Namespace) -> int:
         return 2
     pub_task = session.declare_publisher(keys.task)
     pub_mode = session.declare_publisher(keys.mode)
+    task_payload = task_message(scenario, 0).encode()
+
+    def answer_task(query) -> None:
+        query.reply(keys.task, task_payload)
+
+    queryable = session.declare_queryable(keys.task, answer_task)
     token = declare_alive(session, keys, "supervisor")
     log.info("supervising %r", scenario.name)
     seq_task = seq_mode = 0
@@ -64,6 +71,7 @@ def main(args: argparse.Namespace) -> int:
                 next_mode = now + MODE_PERIOD_S
             time.sleep(0.01)
     finally:
+        queryable.undeclare()
         token.undeclare()
         session.close()
     return 0
