@@ -261,8 +261,12 @@ class ForceImpedanceController:
             n_meas = f_world + (mu * f_n / speed) * v_tan if speed > 1e-4 else f_world
             a = dt / (cfg.n_filter_s + dt)
             self.n_world = unit(self.n_world + a * (unit(n_meas) - self.n_world))
-            f_t = f_world - self.n_world * (f_world @ self.n_world)
-            mu = self.friction.update(f_n, float(np.sqrt(f_t @ f_t)), speed)
+            # Friction opposes the sliding velocity: only the force against v̂ is friction. The
+            # rest of the tangential force (a lagging normal estimate on a curved surface, a
+            # step's riser) would otherwise be regressed as friction and bias n̂ in turn.
+            if speed > 1e-4:
+                f_against = -float(f_world @ v_tan) / speed
+                mu = self.friction.update(f_n, max(f_against, 0.0), speed)
         n = self.n_world
         f_measured = float(f_world @ n)
 
@@ -278,9 +282,13 @@ class ForceImpedanceController:
         v_vmp = R_t[:, :2] @ duv + k_src * v_track
         # V_f: pressing harder means moving along −n.
         v_f = -self.pid_force.update(np.array([f_target - f_measured]), dt, k_src)[0] * n
-        # V_r: turn the tool's z onto −n (rotation vector z × z_d, |·| = sin of the angle).
+        # V_r: turn the tool's z onto −n (rotation vector z × z_d, |·| = sin of the angle), and
+        # keep its x on the task's x about z. Without the yaw term, tilting back and forth
+        # while circling on a curved surface turns the tool about z a little every loop (the
+        # holonomy of the tilts) until the wrist runs out of range.
         z_tool = R[:, 2]
-        e_dir = cross3(z_tool, -n)
+        x_des = R_t[:, 0] - z_tool * (R_t[:, 0] @ z_tool)
+        e_dir = cross3(z_tool, -n) + float(cross3(R[:, 0], unit(x_des)) @ z_tool) * z_tool
         w_r = self.pid_dir.update(e_dir, dt, k_src)
         # V_t: yield to contact moments about the tool's x, y (target profile zero).
         w_t = R[:, :2] @ self.pid_torque.update(wrench_tool[3:5] - self._tau_zero, dt, k_src)
