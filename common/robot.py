@@ -10,9 +10,9 @@ and damping are set from :class:`JointSpec` in both.
 Frames (all right-handed):
 - ``world``: the robot base frame (``panda_link0``), z up.
 - ``flange``: ``panda_link8``, z out of the flange.
-- ``ft_sensor``: the measuring frame of the F/T sensor, between sensor body and tool, z along the
-  flange z.
-- ``tool``: the tool point, centre of the sponge's contact face, axes parallel to ``ft_sensor``;
+- ``tool_body``: the measuring frame of the F/T sensor (the origin of the tool link, between
+  sensor body and tool), z along the flange z.
+- ``tool``: the tool point, centre of the sponge's contact face, axes parallel to ``tool_body``;
   z points out of the sponge into the surface.
 """
 
@@ -30,7 +30,6 @@ from common.errors import ConfigError
 N_JOINTS = 7
 ARM_JOINTS = tuple(f"panda_joint{i + 1}" for i in range(N_JOINTS))
 FLANGE_FRAME = "panda_link8"
-FT_FRAME = "ft_sensor"
 TOOL_FRAME = "tool"
 TOOL_BODY = "tool_body"
 FT_BODY = "ft_body"
@@ -69,7 +68,7 @@ class ToolSpec:
 
     @property
     def tool_com_ft(self) -> np.ndarray:
-        """Centre of mass of the carried tool in the ``ft_sensor`` frame [m], shape (3,)."""
+        """Centre of mass of the carried tool in the measuring (``tool_body``) frame [m], (3,)."""
         z_holder = self.holder_size_m[2] / 2
         z_sponge = self.holder_size_m[2] + self.sponge_size_m[2] / 2
         z = (self.holder_mass_kg * z_holder + self.sponge_mass_kg * z_sponge) / self.tool_mass_kg
@@ -241,7 +240,6 @@ class RobotModel:
         self.model.armature = np.array(joints.armature, dtype=float)
         self.data = self.model.createData()
         self.tool_id = self.model.getFrameId(TOOL_FRAME)
-        self.ft_id = self.model.getFrameId(FT_FRAME) if self.model.existFrame(FT_FRAME) else None
         self.limits = Limits(
             q_min=self.model.lowerPositionLimit.copy(),
             q_max=self.model.upperPositionLimit.copy(),

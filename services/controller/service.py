@@ -250,6 +250,11 @@ def main(args: argparse.Namespace) -> int:
     deadline = time.monotonic() + 2.0
     while not service.fetch_task(timeout_s=0.2) and time.monotonic() < deadline and not stop:
         time.sleep(0.05)
+    if service.task is None:
+        log.warning(
+            "no task on %s yet (is the supervisor running?); answering no state until one comes",
+            keys.task,
+        )
     token = declare_alive(session, keys, "controller")
     log.info("controller %r serving %s", args.controller, keys.command)
     waited = 0.0
