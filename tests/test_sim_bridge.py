@@ -280,9 +280,11 @@ def test_obstacle_appears_beside_the_sponge_on_the_path(robot, kind):
     dist = sim.scenario.disturbances[0]
     # On the surface (flat at the centre's height) ...
     assert p[2] == pytest.approx(sim.scenario.surface.center_m[2], abs=1e-9)
-    # ... clear of the sponge: footprint circles apart, and no robot geom ever touches it ...
+    # ... clear of the sponge along the line between them, and no robot geom ever touches it ...
     tool = run.states[during.start - 1].p_world_tool
-    assert np.linalg.norm(p - tool) >= min_clearance_m(w, dist) - 1e-9
+    rel = (w.geometry.R_world_surface.T @ (p - tool))[:2]
+    u = rel / np.linalg.norm(rel)
+    assert np.linalg.norm(rel) >= min_clearance_m(w, dist, u) - 1e-9
     assert not any(touching)
     # ... and reaching the path: some path point lies under the obstacle's footprint.
     task = sim.scenario.task

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from common.pattern import pattern_uv
-from services.sim.world import PARK_POS, World, obstacle_footprint_radius
+from services.sim.world import PARK_POS, World
 
 # Clearance between an obstacle and the sponge footprint when the obstacle appears [m].
 APPEAR_CLEARANCE_M = 0.01
@@ -24,18 +24,19 @@ APPEAR_CLEARANCE_M = 0.01
 SURFACE_RETURN_S = 0.5
 
 
-def _footprint_radius(size_xy: tuple[float, float]) -> float:
-    return 0.5 * float(np.hypot(*size_xy))
+def min_clearance_m(world: World, dist, direction: np.ndarray) -> float:
+    """Least distance [m] from the tool point to an appearing obstacle's origin along ``direction``.
 
-
-def min_clearance_m(world: World, dist) -> float:
-    """Least distance [m] between the tool point and an obstacle's origin when it appears.
-
-    The sponge's and the obstacle's footprint circles plus APPEAR_CLEARANCE_M: farther apart,
-    the two cannot overlap.
+    direction: unit vector (2,) in the surface frame's x-y plane, from the tool to the obstacle.
+    The sponge (axes along the surface frame's) reaches a|u_x| + b|u_y| towards it; a collision
+    box (axes along the surface frame's too) reaches s/2·(|u_x| + |u_y|) back towards the tool;
+    a hand, turned so that its fingers point along ``direction``, reaches back only by half its
+    palm. Plus APPEAR_CLEARANCE_M: farther apart along that line, the two do not overlap.
     """
-    sponge = world.tool.sponge_size_m
-    return _footprint_radius(sponge[:2]) + obstacle_footprint_radius(dist) + APPEAR_CLEARANCE_M
+    u = np.abs(np.asarray(direction, dtype=float))
+    a, b = 0.5 * world.tool.sponge_size_m[0], 0.5 * world.tool.sponge_size_m[1]
+    reach = 0.5 * dist.size_m * (u[0] + u[1]) if dist.kind == "collision" else 0.5 * dist.size_m
+    return a * u[0] + b * u[1] + reach + APPEAR_CLEARANCE_M
 
 
 class DisturbanceSchedule:
@@ -115,27 +116,31 @@ class DisturbanceSchedule:
         task = self.scenario.task
         geo = w.geometry
         tool_pos = w.data.site_xpos[w.tool_site].copy()
-        min_dist = min_clearance_m(w, dist)
+        uv_tool = (geo.R_world_surface.T @ (tool_pos - np.asarray(geo.center_world)))[:2]
         # Walk along the path from t + lead_s until the obstacle no longer overlaps the sponge.
-        far_uv, far_dist = None, -1.0
+        far_uv, far_margin = None, -np.inf
         for k in range(400):
             t = t_s + dist.lead_s + 0.01 * k * task.period_s
             uv = pattern_uv(task.pattern, task.size_m, 2 * np.pi * t / task.period_s)
-            d = float(np.linalg.norm(geo.point_world(uv) - tool_pos))
-            if d >= min_dist:
+            rel = uv - uv_tool
+            d = float(np.linalg.norm(rel))
+            margin = d - min_clearance_m(w, dist, rel / max(d, 1e-9))
+            if margin >= 0.0:
                 break
-            if d > far_dist:
-                far_uv, far_dist = uv, d
+            if margin > far_margin:
+                far_uv, far_margin = uv, margin
         else:
-            # No path point is clear (the obstacle is about as large as the pattern): put it
-            # beside the path, out from the tool through the path point farthest from it.
-            uv_tool = (geo.R_world_surface.T @ (tool_pos - np.asarray(geo.center_world)))[:2]
+            # No path point is clear (the obstacle is about as large as the pattern): push it
+            # out from the tool through the best path point until it is.
             away = far_uv - uv_tool
-            uv = uv_tool + away / max(float(np.linalg.norm(away)), 1e-9) * min_dist
+            u = away / max(float(np.linalg.norm(away)), 1e-9)
+            uv = uv_tool + u * min_clearance_m(w, dist, u)
         p = geo.point_world(uv)
         n = geo.normal_world(uv)
-        # Orientation: obstacle z along the surface normal, x along the surface frame's x.
-        x = geo.R_world_surface[:, 0]
+        # Orientation: z along the surface normal; x along the surface frame's x for a box, for
+        # a hand along the line from the tool (fingers pointing away from it).
+        rel = uv - uv_tool
+        x = geo.R_world_surface[:, :2] @ (rel if dist.kind == "block" else np.array([1.0, 0.0]))
         x = x - n * (x @ n)
         x /= np.linalg.norm(x)
         R = np.column_stack([x, np.cross(n, x), n])
