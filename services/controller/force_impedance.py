@@ -22,7 +22,7 @@ import pinocchio as pin
 
 from common.errors import ConfigError
 from common.pattern import pattern_uv
-from common.robot import N_JOINTS, RobotModel
+from common.robot import RobotModel
 from common.spatial import cross3, unit
 from services.controller.adaptive import AdaptationLaw, scaled
 from services.controller.impedance import ReferencePose, impedance_wrench
@@ -360,4 +360,10 @@ def task_spec_from_message(msg) -> TaskSpec:
     )
 
 
-__all__ = ["CONTROLLERS", "N_JOINTS", "ControllerConfig", "ForceImpedanceController", "TaskSpec"]
+__all__ = [
+    "CONTROLLERS",
+    "ControllerConfig",
+    "ForceImpedanceController",
+    "TaskSpec",
+    "task_spec_from_message",
+]
