@@ -1,0 +1,84 @@
+"""Episode metrics (services/supervisor/evaluation.py) and `comply eval` over real processes."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+from common.pattern import pattern_uv
+from common.scenario import scenario_from_dict
+from services.launcher.episode import run_eval
+from services.supervisor.evaluation import EvalConfig, normal_mask, path_distance_m, rms
+
+
+def _scenario(disturbances=(), duration_s=10.0):
+    return scenario_from_dict(
+        {"name": "e", "duration_s": duration_s, "disturbances": list(disturbances)}
+    )
+
+
+def test_normal_mask_excludes_warmup_disturbances_and_their_recovery():
+    sc = _scenario([{"kind": "drag", "at_s": 4.0, "duration_s": 1.0}])
+    t = np.arange(0.0, 10.0, 0.5)
+    mask = normal_mask(t, sc.disturbances, EvalConfig(warmup_s=2.0, after_disturbance_s=3.0))
+    expected = (t >= 2.0) & ~((t >= 4.0) & (t < 8.0))
+    np.testing.assert_array_equal(mask, expected)
+
+
+def test_normal_mask_also_follows_the_mode():
+    t = np.array([3.0, 4.0, 5.0])
+    modes = np.array(["normal", "adaptive", "normal"])
+    np.testing.assert_array_equal(normal_mask(t, (), EvalConfig(), modes), [True, False, True])
+
+
+def test_path_distance_is_the_in_plane_distance_to_the_circle():
+    sc = _scenario()
+    anchor, R = np.array([0.5, 0.0, 0.2]), np.eye(3)
+    r = 0.5 * sc.task.size_m
+    # On the circle, 1 cm outside it, 2 cm inside it, and 5 cm above a path point (the normal
+    # direction belongs to the force task, so it does not count).
+    on = anchor + np.r_[pattern_uv("circle", sc.task.size_m, 0.7), 0.0]
+    out = anchor + np.array([r + 0.01, 0.0, 0.0])
+    inside = anchor + np.array([0.0, r - 0.02, 0.0])
+    above = on + np.array([0.0, 0.0, 0.05])
+    d = path_distance_m(np.stack([on, out, inside, above]), sc.task, anchor, R, samples=20000)
+    np.testing.assert_allclose(d, [0.0, 0.01, 0.02, 0.0], atol=2e-5)
+
+
+def test_rms():
+    assert rms(np.array([3.0, -4.0])) == pytest.approx(np.sqrt(12.5))
+    assert rms(np.array([])) is None
+
+
+@pytest.mark.processes
+def test_comply_eval_over_processes(tmp_path):
+    path = tmp_path / "short.toml"
+    path.write_text('name = "short"\nduration_s = 3.0\n')
+    code, result = run_eval(str(path), "adaptive", out=io.StringIO())
+    assert code == 0
+    json.dumps(result)  # plain types only
+    for key in (
+        "scenario",
+        "seed",
+        "mode",
+        "duration_s",
+        "force_rmse_n",
+        "path_rmse_m",
+        "peak_contact_force_n",
+        "false_alarms",
+        "events",
+        "stiffness_drop_ms",
+        "resumed",
+        "loop",
+        "realtime_factor",
+        "models",
+    ):
+        assert key in result
+    assert result["samples"]["states"] == result["samples"]["telemetry"] == 3000
+    # One second of wiping after the warm-up: pressing at 10 N on the path.
+    assert result["force_rmse_n"] < 0.5
+    assert result["path_rmse_m"] < 0.005
+    assert 5.0 < result["peak_contact_force_n"] < 40.0
