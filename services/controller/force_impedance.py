@@ -261,12 +261,17 @@ class ForceImpedanceController:
             n_meas = f_world + (mu * f_n / speed) * v_tan if speed > 1e-4 else f_world
             a = dt / (cfg.n_filter_s + dt)
             self.n_world = unit(self.n_world + a * (unit(n_meas) - self.n_world))
-            # Friction opposes the sliding velocity: only the force against v̂ is friction. The
-            # rest of the tangential force (a lagging normal estimate on a curved surface, a
-            # step's riser) would otherwise be regressed as friction and bias n̂ in turn.
+            # The regression sample must not depend on μ̂ itself: with n̂ corrected by μ̂, an
+            # overestimate tilts n̂ forward, which shows more force against the motion, which
+            # raises μ̂ (on the half-cylinder it crept from 0.75 to 1.1 against a true 0.5).
+            # Isotropic friction acts along −v̂ only, so f splits exactly into a normal part
+            # f − (f·v̂)v̂ and the friction −(f·v̂)v̂.
             if speed > 1e-4:
                 f_against = -float(f_world @ v_tan) / speed
-                mu = self.friction.update(f_n, max(f_against, 0.0), speed)
+                f_normal = f_world + f_against * (v_tan / speed)
+                mu = self.friction.update(
+                    float(np.sqrt(f_normal @ f_normal)), max(f_against, 0.0), speed
+                )
         n = self.n_world
         f_measured = float(f_world @ n)
 
