@@ -12,9 +12,12 @@ import logging
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
+from common.errors import ComplyError
 from common.keys import Keys
 from common.transport import load_config, open_session
 
@@ -81,6 +84,36 @@ class StopFlag:
 
     def __bool__(self) -> bool:
         return self._event.is_set()
+
+
+@dataclass
+class ServiceStart:
+    """What every service process has once it started: log, stop flag, session, keys, scenario."""
+
+    log: logging.Logger
+    stop: StopFlag
+    session: zenoh.Session
+    keys: Keys
+    scenario: object | None  # the loaded scenario, for services started with ``--scenario``
+
+
+def start_service(name: str, args: argparse.Namespace) -> ServiceStart | None:
+    """Logging, signals, the scenario (if ``args.scenario``) and the Zenoh session of a service.
+
+    Returns None after logging the error when the scenario or the session cannot be had; the
+    caller then exits with code 2.
+    """
+    from common.scenario import load_scenario
+
+    log = setup_logging(name)
+    stop = StopFlag()
+    try:
+        scenario = load_scenario(args.scenario) if getattr(args, "scenario", None) else None
+        session, keys = session_and_keys(args)
+    except ComplyError as exc:
+        log.error("%s", exc)
+        return None
+    return ServiceStart(log, stop, session, keys, scenario)
 
 
 def session_and_keys(args: argparse.Namespace):

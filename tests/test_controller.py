@@ -13,7 +13,7 @@ import pinocchio as pin
 import pytest
 
 from common.errors import ConfigError
-from common.messages import Telemetry
+from common.messages import State, Telemetry
 from common.robot import N_JOINTS, RobotModel
 from common.scenario import load_scenario
 from services.controller.adaptive import AdaptationLaw, scaled
@@ -26,6 +26,7 @@ from services.controller.force_impedance import (
 from services.controller.impedance import ReferencePose, impedance_wrench
 from services.controller.pid import PID, FrictionEstimator
 from services.controller.safety import TorqueGuard
+from services.controller.service import telemetry_message
 from services.sim.bridge import SimRobot
 from services.supervisor.task import task_message
 
@@ -502,28 +503,23 @@ def test_outputs_are_finite_and_shaped(adaptive_run):
 @pytest.mark.parametrize("tick", [0, ADAPT_TICK + 300, END_TICK - 1])
 def test_outputs_make_a_valid_telemetry_message(adaptive_run, tick):
     out = adaptive_run.outputs[tick]
-    msg = Telemetry(
+    state = State(
         seq=tick,
         t_sim=tick * DT_S,
         t_wall=0.0,
         tick=tick,
-        mode=adaptive_run.modes[tick],
-        phase=out.phase,
-        f_target_n=out.f_target_n,
-        f_measured_n=out.f_measured_n,
-        n_target_world=out.n_target_world,
-        v_tool=out.v_tool,
+        q=np.zeros(7),
+        dq=np.zeros(7),
+        tau_measured=np.zeros(7),
+        p_world_tool=np.zeros(3),
+        quat_world_tool=[1.0, 0, 0, 0],
+        v_world_tool=np.zeros(6),
         wrench_tool=np.zeros(6),
-        p_ref_world=out.p_ref_world,
-        p_path_world=out.p_path_world,
-        pose_error=out.pose_error,
-        stiffness_scale=out.stiffness_scale,
-        k_trans_n_per_m=out.k_trans_n_per_m,
-        kp_force=out.kp_force,
-        friction_mu=out.friction_mu,
-        tau_computed=out.tau,
-        tau_applied=adaptive_run.tau_applied[tick],
-        compute_us=1.0,
+        contact=True,
+        held=False,
+    )
+    msg = telemetry_message(
+        out, state, adaptive_run.modes[tick], adaptive_run.tau_applied[tick], 1e-6, tick, 0.0
     )
     assert Telemetry.decode(msg.encode()).k_trans_n_per_m == out.k_trans_n_per_m
 

@@ -24,17 +24,12 @@ from common.errors import ComplyError
 from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
 from common.robot import RobotModel
 from common.transport import Inbox, declare_alive
-from services.common_loop import (
-    StopFlag,
-    add_common_arguments,
-    percentiles_us,
-    session_and_keys,
-    setup_logging,
-)
+from services.common_loop import add_common_arguments, percentiles_us, start_service
 from services.controller.force_impedance import (
     CONTROLLERS,
     ControllerConfig,
     ForceImpedanceController,
+    Output,
     task_spec_from_message,
 )
 from services.controller.hold import HoldConfig, HoldController
@@ -65,6 +60,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="control law (default adaptive); hold only presses and holds",
     )
     add_common_arguments(parser)
+
+
+def telemetry_message(
+    out: Output,
+    state: State,
+    mode: str,
+    tau_applied: np.ndarray,
+    compute_s: float,
+    seq: int,
+    t_wall: float,
+) -> Telemetry:
+    """The ``Telemetry`` of one tick: the controller's output, the state it answered, the guard.
+
+    A non-finite computed torque (the guard replaced it) is logged as the applied one: a wire
+    message carries no NaN.
+    """
+    tau = out.tau if np.all(np.isfinite(out.tau)) else tau_applied
+    return Telemetry(
+        seq=seq,
+        t_sim=state.t_sim,
+        t_wall=t_wall,
+        tick=state.tick,
+        mode=mode,
+        phase=out.phase,
+        f_target_n=out.f_target_n,
+        f_measured_n=out.f_measured_n,
+        n_target_world=out.n_target_world,
+        v_tool=out.v_tool,
+        wrench_tool=state.wrench_tool,
+        p_ref_world=out.p_ref_world,
+        p_path_world=out.p_path_world,
+        pose_error=out.pose_error,
+        stiffness_scale=out.stiffness_scale,
+        k_trans_n_per_m=out.k_trans_n_per_m,
+        kp_force=out.kp_force,
+        friction_mu=out.friction_mu,
+        tau_computed=tau,
+        tau_applied=tau_applied,
+        compute_us=compute_s * 1e6,
+    )
 
 
 class ControllerService:
@@ -196,32 +231,8 @@ class ControllerService:
         self.last_payload, self.last_tick = cmd.encode(), state.tick
         self.pub_command.put(self.last_payload)
         if out is not None:
-            tau_computed = tau if np.all(np.isfinite(tau)) else applied
-            self.pub_telemetry.put(
-                Telemetry(
-                    seq=self.seq,
-                    t_sim=state.t_sim,
-                    t_wall=now,
-                    tick=state.tick,
-                    mode=self.law.mode,
-                    phase=out.phase,
-                    f_target_n=out.f_target_n,
-                    f_measured_n=out.f_measured_n,
-                    n_target_world=out.n_target_world,
-                    v_tool=out.v_tool,
-                    wrench_tool=state.wrench_tool,
-                    p_ref_world=out.p_ref_world,
-                    p_path_world=out.p_path_world,
-                    pose_error=out.pose_error,
-                    stiffness_scale=out.stiffness_scale,
-                    k_trans_n_per_m=out.k_trans_n_per_m,
-                    kp_force=out.kp_force,
-                    friction_mu=out.friction_mu,
-                    tau_computed=tau_computed,
-                    tau_applied=applied,
-                    compute_us=compute_s * 1e6,
-                ).encode()
-            )
+            msg = telemetry_message(out, state, self.law.mode, applied, compute_s, self.seq, now)
+            self.pub_telemetry.put(msg.encode())
         self.seq += 1
 
     def summary(self) -> dict:
@@ -238,10 +249,11 @@ class ControllerService:
 
 def main(args: argparse.Namespace) -> int:
     """Serve commands until SIGINT / SIGTERM."""
-    log = setup_logging("controller")
-    stop = StopFlag()
+    started = start_service("controller", args)
+    if started is None:
+        return 2
+    log, stop, session, keys = started.log, started.stop, started.session, started.keys
     try:
-        session, keys = session_and_keys(args)
         service = ControllerService(args.controller, session, keys, log)
     except ComplyError as exc:
         log.error("%s", exc)

@@ -17,15 +17,8 @@ import numpy as np
 
 from common.errors import ComplyError
 from common.messages import Command, DecodeStats, EpisodeEvent, State
-from common.scenario import load_scenario
 from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
-from services.common_loop import (
-    StopFlag,
-    add_common_arguments,
-    percentiles_us,
-    session_and_keys,
-    setup_logging,
-)
+from services.common_loop import StopFlag, add_common_arguments, percentiles_us, start_service
 from services.sim.bridge import RobotState, SimRobot
 
 
@@ -233,14 +226,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run the bridge alone for one episode; exit 0 when it completed."""
-    log = setup_logging("sim")
-    stop = StopFlag()
-    try:
-        scenario = load_scenario(args.scenario)
-        session, keys = session_and_keys(args)
-    except ComplyError as exc:
-        log.error("%s", exc)
+    started = start_service("sim", args)
+    if started is None:
         return 2
+    log, stop, session, keys, scenario = (
+        started.log,
+        started.stop,
+        started.session,
+        started.keys,
+        started.scenario,
+    )
     mode = args.mode or scenario.mode
     awaited = tuple(s for s in args.await_services.split(",") if s)
     config = SimServiceConfig(await_services=awaited)

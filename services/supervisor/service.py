@@ -11,11 +11,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from common.errors import ComplyError
 from common.messages import Mode
-from common.scenario import load_scenario
 from common.transport import declare_alive
-from services.common_loop import StopFlag, add_common_arguments, session_and_keys, setup_logging
+from services.common_loop import add_common_arguments, start_service
 from services.supervisor.task import task_message
 
 TASK_PERIOD_S = 1.0
@@ -30,14 +28,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Publish task and mode until SIGINT / SIGTERM."""
-    log = setup_logging("supervisor")
-    stop = StopFlag()
-    try:
-        scenario = load_scenario(args.scenario)
-        session, keys = session_and_keys(args)
-    except ComplyError as exc:
-        log.error("%s", exc)
+    started = start_service("supervisor", args)
+    if started is None:
         return 2
+    log, stop, session, keys, scenario = (
+        started.log,
+        started.stop,
+        started.session,
+        started.keys,
+        started.scenario,
+    )
     pub_task = session.declare_publisher(keys.task)
     pub_mode = session.declare_publisher(keys.mode)
     task_payload = task_message(scenario, 0).encode()
