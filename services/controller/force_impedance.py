@@ -263,7 +263,7 @@ class ForceImpedanceController:
             self.n_world = unit(self.n_world + a * (unit(n_meas) - self.n_world))
             # The regression sample must not depend on μ̂ itself: with n̂ corrected by μ̂, an
             # overestimate tilts n̂ forward, which shows more force against the motion, which
-            # raises μ̂ (on the half-cylinder it crept from 0.75 to 1.1 against a true 0.5).
+            # raises μ̂ (seen on the half-cylinder).
             # Isotropic friction acts along −v̂ only, so f splits exactly into a normal part
             # f − (f·v̂)v̂ and the friction −(f·v̂)v̂.
             if speed > 1e-4:

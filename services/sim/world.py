@@ -45,10 +45,9 @@ class WorldConfig:
     sponge_solref: MuJoCo (timeconst [s], dampratio) of the sponge contact, critically damped.
     sponge_solimp: MuJoCo impedance (dmin, dmax, width [m], mid, power) of the sponge contact.
         MuJoCo's defaults make a nearly hard contact (µm penetration): with the arm's light
-        distal links the sponge then hops at ~150 Hz as soon as it slides with friction, and a
-        stiffer sponge (~2 mm at 10 N) still rocks onto an edge, toggling corner contacts (±1 N
-        square wave). These values give a sponge that compresses ~4 mm at 10 N (~2.5 kN/m)
-        and slides flat and smoothly.
+        distal links the sponge then hops as soon as it slides with friction, and a somewhat
+        stiffer sponge still rocks onto an edge. These values give a sponge that compresses a
+        few mm at 10 N and slides flat and smoothly (seen in development, not benchmarked).
     sponge_friction: sliding friction of the sponge geom; MuJoCo takes the max of the two geoms,
         so it is kept low and the surface's scenario friction governs.
     surface_segment_m: length of the chords that make up the curved surfaces [m].
@@ -135,8 +134,8 @@ def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, seg
     else:
         # Curved profiles as a chain of thin boxes, each the chord of one segment of h(x).
         # (A MuJoCo height field was tried first: its per-prism contacts flip the contact
-        # normal and friction direction at ~100+ Hz under a sliding sponge — force RMSE ~1.4 N
-        # against ~0.5 N on the chain.)
+        # normal and friction direction under a sliding sponge, and force tracking was
+        # several times worse than on the chain.)
         ext_x = geo.half_extent_x_m
         n = max(2, round(2 * ext_x / segment_m))
         xs = np.linspace(-ext_x, ext_x, n + 1)
