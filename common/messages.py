@@ -354,6 +354,94 @@ class Vec(Spec):
         return f"float64[{self.n}], bin of {self.nbytes} bytes <f8"
 
 
+class VarVec(Spec):
+    """A read-only float64 array of shape ``(n,)`` with ``lo ≤ n ≤ hi``, all finite.
+
+    Travels like :class:`Vec` (``bin`` of ``8 * n`` bytes ``<f8``); for per-model lists.
+    """
+
+    __slots__ = ("hi", "lo")
+
+    def __init__(self, lo: int = 0, hi: int = 64) -> None:
+        self.lo = lo
+        self.hi = hi
+
+    to_wire = staticmethod(Vec.to_wire)
+
+    def _expected(self) -> str:
+        return f"expected {self.lo}..{self.hi} float64 values"
+
+    def _check_len(self, n: int) -> None:
+        if not self.lo <= n <= self.hi:
+            raise _FieldInvalid(Reason.LENGTH, f"{self._expected()}, got {n}")
+
+    def check(self, value: Any) -> np.ndarray:
+        try:
+            n = len(value)
+        except TypeError:
+            raise _FieldInvalid(
+                Reason.WRONG_TYPE, f"{self._expected()}, got {_type_name(value)}"
+            ) from None
+        self._check_len(n)
+        if n == 0:
+            a = np.zeros(0, dtype="<f8")
+            a.flags.writeable = False
+            return a
+        return Vec(n).check(value)
+
+    def from_wire(self, value: Any) -> np.ndarray:
+        if type(value) is not bytes:
+            raise _FieldInvalid(
+                Reason.WRONG_TYPE, f"{self._expected()} as msgpack bin, got {_type_name(value)}"
+            )
+        if len(value) % 8:
+            raise _FieldInvalid(Reason.LENGTH, f"{len(value)} bytes is not a whole float64 count")
+        self._check_len(len(value) // 8)
+        a = np.frombuffer(value, dtype="<f8")
+        if not _all_finite(a):
+            raise _non_finite(a)
+        return a
+
+    def describe(self) -> str:
+        return f"float64[{self.lo}..{self.hi}], bin <f8"
+
+
+class StrList(Spec):
+    """A tuple of ``lo..hi`` strings of at most ``max_len`` characters (msgpack array)."""
+
+    __slots__ = ("hi", "lo", "max_len")
+
+    def __init__(self, lo: int = 0, hi: int = 64, max_len: int = 200) -> None:
+        self.lo = lo
+        self.hi = hi
+        self.max_len = max_len
+
+    @staticmethod
+    def to_wire(value: tuple[str, ...]) -> list[str]:
+        return list(value)
+
+    def check(self, value: Any) -> tuple[str, ...]:
+        if not isinstance(value, list | tuple):
+            raise _FieldInvalid(
+                Reason.WRONG_TYPE, f"expected a list of str, got {_type_name(value)}"
+            )
+        if not self.lo <= len(value) <= self.hi:
+            raise _FieldInvalid(
+                Reason.LENGTH, f"expected {self.lo}..{self.hi} strings, got {len(value)}"
+            )
+        item = Str(max_len=self.max_len)
+        out = []
+        for i, x in enumerate(value):
+            try:
+                out.append(item.check(x))
+            except _FieldInvalid as e:
+                raise _FieldInvalid(e.reason, f"element {i}: {e}") from None
+        return tuple(out)
+
+    def describe(self) -> str:
+        return f"list of {self.lo}..{self.hi} str (≤ {self.max_len} chars)"
+
+
 # Shorthands for field annotations.
 Tick = Annotated[int, Int(ge=0)]
 Vec3 = Annotated[np.ndarray, Vec(3)]
@@ -817,6 +905,46 @@ class Telemetry(Message):
     compute_us: Annotated[float, Float(ge=0.0)]
 
 
+@message("score")
+class Score(Message):
+    """Predictor → supervisor, recorder: one per scoring tick; key ``Keys.score``.
+
+    The paper's score is log p(F | V): the log-probability of the observed force window under
+    the mixture the models predict from the velocity window, combined over models by the sum
+    rule (``common.forcemodel.sumrule``). Physical units: log-density of a 3-D force [log N⁻³],
+    summed over the window's L samples.
+
+    tick: telemetry tick of the window's newest sample.
+    models: the models that scored this window, ``name@version``, in a fixed order.
+    weights: sum-rule weight of each model, summing to 1  # (n_models,)
+    per_model: each model's window log-likelihood  # (n_models,)
+    combined: log Σ_m w_m p_m(F | V), the score the supervisor integrates.
+    f_measured_tool: newest window sample of the measured tool-frame force [N]  # (3,)
+    f_mean_tool: predicted mean of that sample, models mixed by their posterior weight [N]  # (3,)
+    f_sigma_tool: predicted standard deviation of that sample [N]  # (3,)
+    compute_us: time to score this window, all models [µs].
+    """
+
+    tick: Tick
+    models: Annotated[tuple, StrList(lo=1, hi=16)]
+    weights: Annotated[np.ndarray, VarVec(lo=1, hi=16)]
+    per_model: Annotated[np.ndarray, VarVec(lo=1, hi=16)]
+    combined: float
+    f_measured_tool: Vec3
+    f_mean_tool: Vec3
+    f_sigma_tool: Vec3
+    compute_us: Annotated[float, Float(ge=0.0)]
+
+    def check(self) -> None:
+        n = len(self.models)
+        if self.weights.size != n or self.per_model.size != n:
+            raise InvalidMessage(
+                Reason.LENGTH,
+                f"score: {n} models but {self.weights.size} weights and "
+                f"{self.per_model.size} per-model scores",
+            )
+
+
 __all__ = [
     "EPISODE_EVENTS",
     "MAX_PAYLOAD_BYTES",
@@ -834,12 +962,15 @@ __all__ = [
     "Message",
     "Mode",
     "Reason",
+    "Score",
     "Spec",
     "State",
     "Str",
+    "StrList",
     "Task",
     "Telemetry",
     "Tick",
+    "VarVec",
     "Vec",
     "Vec3",
     "Vec4",

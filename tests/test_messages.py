@@ -62,6 +62,10 @@ def _state(**over: Any) -> State:
     return State(**kw)
 
 
+def _var_len(spec: messages.VarVec | messages.StrList) -> int:
+    return min(max(spec.lo, 2), spec.hi)
+
+
 def _example_value(spec: messages.Spec, i: int) -> Any:
     """A valid, unremarkable value of one field; ``i`` (field index) makes fields differ.
 
@@ -84,6 +88,11 @@ def _example_value(spec: messages.Spec, i: int) -> Any:
         return spec.choices[i % len(spec.choices)] if spec.choices else "example"[: spec.max_len]
     if isinstance(spec, Vec):
         return np.linspace(-1.0, 1.0, spec.n) / 3.0 + 0.1 * i
+    # Variable-length fields of one message share one length (cross-field checks need it).
+    if isinstance(spec, messages.VarVec):
+        return np.linspace(-1.0, 1.0, _var_len(spec)) / 3.0 + 0.1 * i
+    if isinstance(spec, messages.StrList):
+        return tuple(f"item{k}"[: spec.max_len] for k in range(_var_len(spec)))
     raise AssertionError(f"no example value for {spec!r}: add a case to _example_value")
 
 
@@ -161,6 +170,13 @@ def _field_strategy(spec: messages.Spec) -> st.SearchStrategy[Any]:
     if isinstance(spec, Vec):
         finite = st.floats(allow_nan=False, allow_infinity=False)
         return st.lists(finite, min_size=spec.n, max_size=spec.n).map(np.array)
+    if isinstance(spec, messages.VarVec):
+        finite = st.floats(allow_nan=False, allow_infinity=False)
+        n = _var_len(spec)
+        return st.lists(finite, min_size=n, max_size=n).map(np.array)
+    if isinstance(spec, messages.StrList):
+        n = _var_len(spec)
+        return st.lists(st.text(max_size=spec.max_len), min_size=n, max_size=n).map(tuple)
     raise AssertionError(f"no strategy for {spec!r}")
 
 
@@ -637,3 +653,29 @@ def test_protocol_doc_lists_every_message_and_field() -> None:
             if name not in header:
                 assert f"\n| `{name}` |" in section, (cls.TAG, name)
         assert f"| `{cls.__name__}` | yes |" in doc, f"{cls.TAG}: key table row not marked built"
+
+
+def test_score_lengths_must_agree() -> None:
+    good = EXAMPLES[messages.Score]
+    m = _wire_map(good)
+    m["per_model"] = np.zeros(3).tobytes()
+    e = _rejected(messages.Score.decode, _pack(m))
+    assert e.reason is Reason.LENGTH and "3 per-model" in str(e)
+
+
+def test_var_vec_rejects_partial_float_and_too_many() -> None:
+    m = _wire_map(EXAMPLES[messages.Score])
+    m["weights"] = b"\x00" * 12
+    assert _rejected(messages.Score.decode, _pack(m)).reason is Reason.LENGTH
+    m["weights"] = np.zeros(17).tobytes()
+    e = _rejected(messages.Score.decode, _pack(m))
+    assert e.reason is Reason.LENGTH and "score.weights" in str(e)
+    m["weights"] = np.array([0.5, np.nan]).tobytes()
+    assert _rejected(messages.Score.decode, _pack(m)).reason is Reason.NON_FINITE
+
+
+def test_str_list_rejects_non_strings() -> None:
+    m = _wire_map(EXAMPLES[messages.Score])
+    m["models"] = ["a@v1", 3]
+    e = _rejected(messages.Score.decode, _pack(m))
+    assert e.reason is Reason.WRONG_TYPE and "element 1" in str(e)

@@ -1,0 +1,138 @@
+"""Bi-GRU + mixture density network over a window of tool-frame velocities.
+
+For a window of L samples of the tool-frame twist v (L, 6) the network outputs, at every step of
+the window, a K-component Gaussian mixture with diagonal covariance over the tool-frame force
+f (L, 3) (paper, eq. "NLL"). Inputs and outputs are normalised inside the model with constants
+fitted on the training data and stored with the weights, so callers always pass and receive
+physical units [m/s, rad/s, N].
+
+The log-density is reported in physical units: log p(f) = log p_n((f − μ_f)/σ_f) − Σ log σ_f.
+That makes scores of models with different normalisations comparable, which the sum rule needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
+
+from common.errors import ModelError
+
+_LOG_SIGMA_MIN = math.log(1e-3)  # in normalised units: σ ≥ 0.1 % of the training spread
+_LOG_SIGMA_MAX = math.log(1e2)
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Architecture of one force model.
+
+    input_dim: features per sample (default 6: the tool-frame twist vx, vy, vz, wx, wy, wz).
+    output_dim: predicted features per sample (default 3: the tool-frame force fx, fy, fz).
+    hidden: GRU hidden units per direction.
+    layers: stacked GRU layers.
+    components: K, Gaussians in the mixture.
+    window: L, samples per window (paper: 20).
+    """
+
+    input_dim: int = 6
+    output_dim: int = 3
+    hidden: int = 64
+    layers: int = 2
+    components: int = 5
+    window: int = 20
+
+    def __post_init__(self) -> None:
+        limits = {
+            "input_dim": (1, 64),
+            "output_dim": (1, 16),
+            "hidden": (1, 1024),
+            "layers": (1, 8),
+            "components": (1, 64),
+            "window": (2, 1000),
+        }
+        for name, (lo, hi) in limits.items():
+            v = getattr(self, name)
+            if type(v) is not int or not lo <= v <= hi:
+                raise ModelError(f"architecture.{name} = {v!r}: expected an int in [{lo}, {hi}]")
+
+    def as_dict(self) -> dict:
+        """Plain values for the manifest."""
+        return asdict(self)
+
+
+class ForceNet(nn.Module):
+    """The network. Call :meth:`log_prob`, :meth:`window_score` or :meth:`predict`.
+
+    Buffers ``in_mean``, ``in_std`` (input_dim,) and ``out_mean``, ``out_std`` (output_dim,) hold
+    the normalisation; they travel in the safetensors file with the weights.
+    """
+
+    def __init__(self, config: NetConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.gru = nn.GRU(
+            c.input_dim, c.hidden, num_layers=c.layers, batch_first=True, bidirectional=True
+        )
+        # Per step and component: a mixture logit, D means and D log-sigmas.
+        self.head = nn.Linear(2 * c.hidden, c.components * (1 + 2 * c.output_dim))
+        self.register_buffer("in_mean", torch.zeros(c.input_dim))
+        self.register_buffer("in_std", torch.ones(c.input_dim))
+        self.register_buffer("out_mean", torch.zeros(c.output_dim))
+        self.register_buffer("out_std", torch.ones(c.output_dim))
+
+    def set_normalisation(self, v: torch.Tensor, f: torch.Tensor) -> None:
+        """Fit the normalisation on training samples v (N, input_dim) and f (N, output_dim).
+
+        A feature that never varies gets std 1 (it carries no information, and dividing by a
+        tiny spread would turn noise into huge inputs)."""
+        with torch.no_grad():
+            for x, mean, std in ((v, self.in_mean, self.in_std), (f, self.out_mean, self.out_std)):
+                m, s = x.mean(dim=0), x.std(dim=0)
+                mean.copy_(m)
+                std.copy_(torch.where(s > 1e-6, s, torch.ones_like(s)))
+
+    def mixture(self, v: torch.Tensor) -> MixtureSameFamily:
+        """Mixture over the *normalised* force at each step; v (B, L, input_dim) physical."""
+        c = self.config
+        h, _ = self.gru((v - self.in_mean) / self.in_std)  # (B, L, 2H)
+        out = self.head(h)  # (B, L, K·(1 + 2D))
+        k, d = c.components, c.output_dim
+        logits = out[..., :k]
+        mu = out[..., k : k + k * d].reshape(*out.shape[:-1], k, d)
+        log_sigma = out[..., k + k * d :].reshape(*out.shape[:-1], k, d)
+        log_sigma = log_sigma.clamp(_LOG_SIGMA_MIN, _LOG_SIGMA_MAX)
+        comp = Independent(Normal(mu, log_sigma.exp()), 1)
+        return MixtureSameFamily(Categorical(logits=logits), comp)
+
+    def log_prob(self, v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """log p(f_t | v window) per step (B, L), physical units [log 1/N³ for 3-D force].
+
+        v: (B, L, input_dim) [m/s, rad/s]; f: (B, L, output_dim) [N].
+        """
+        mix = self.mixture(v)
+        f_n = (f - self.out_mean) / self.out_std
+        return mix.log_prob(f_n) - torch.log(self.out_std).sum()
+
+    def window_score(self, v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """The paper's score: log-probability of the whole force window (B,), Σ over steps."""
+        return self.log_prob(v, f).sum(dim=-1)
+
+    def predict(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and standard deviation (B, L, output_dim) of the predicted force [N]."""
+        mix = self.mixture(v)
+        mean = mix.mean * self.out_std + self.out_mean
+        std = mix.variance.sqrt() * self.out_std
+        return mean, std
+
+
+def nll_loss(net: ForceNet, v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """Training loss: mean negative log-likelihood per step (the paper's NLL, averaged).
+
+    Averaged over steps rather than summed so the learning rate does not depend on the batch
+    size or the window length; the minimiser is the same.
+    """
+    return -net.log_prob(v, f).mean()

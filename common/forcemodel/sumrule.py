@@ -1,0 +1,63 @@
+"""The sum rule: several models' window log-likelihoods combined into one score.
+
+p(F | V) = Σ_m w_m p_m(F | V), so log p = logsumexp_m(log w_m + log p_m) (paper, "sum rule of
+the probability"). Weights are normalised to sum to 1; a set of one model scores exactly as that
+model. With uniform weights a window that any one model finds probable is probable: a model
+trained on recovery data keeps the robot from getting stuck in recovery (paper, Fig. 5).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from common.errors import ModelError
+
+
+def normalised_weights(weights: Sequence[float] | None, n: int) -> np.ndarray:
+    """Weights (n,) summing to 1; None → uniform. Negative or non-finite weights are errors."""
+    if n < 1:
+        raise ModelError("the sum rule needs at least one model")
+    if weights is None:
+        return np.full(n, 1.0 / n)
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (n,):
+        raise ModelError(f"{w.size} weights given for {n} models")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ModelError(f"weights must be finite, ≥ 0 and not all 0; got {w.tolist()}")
+    return w / w.sum()
+
+
+def combine(log_likelihoods: Sequence[float], weights: Sequence[float] | None = None) -> float:
+    """log Σ_m w_m exp(ℓ_m), computed stably (logsumexp); weights as :func:`normalised_weights`.
+
+    A model with weight 0 does not contribute; if every ℓ is −inf the result is −inf.
+    """
+    ll = np.asarray(log_likelihoods, dtype=float)
+    w = normalised_weights(weights, ll.size)
+    if ll.size == 1:
+        return float(ll[0])  # exactly the model's own score, no log(1) rounding
+    with np.errstate(divide="ignore"):
+        a = ll + np.log(w)
+    top = np.max(a)
+    if not math.isfinite(top):
+        return float(top)
+    return float(top + math.log(np.sum(np.exp(a - top))))
+
+
+def mixture_weights(log_likelihoods: Sequence[float], weights: Sequence[float] | None = None):
+    """Posterior weight of each model given the window, (n,): w_m p_m / Σ w p.
+
+    Used to combine the models' predicted force mean and σ into the band the recorder plots.
+    """
+    ll = np.asarray(log_likelihoods, dtype=float)
+    w = normalised_weights(weights, ll.size)
+    with np.errstate(divide="ignore"):
+        a = ll + np.log(w)
+    top = np.max(a)
+    if not math.isfinite(top):
+        return w
+    e = np.exp(a - top)
+    return e / e.sum()
