@@ -923,6 +923,10 @@ class Score(Message):
     f_mean_tool: predicted mean of that sample, models mixed by their posterior weight [N]  # (3,)
     f_sigma_tool: predicted standard deviation of that sample [N]  # (3,)
     compute_us: time to score this window, all models [µs].
+    references: each model's calibrated normal-score reference from its manifest (the window
+        score that held-out normal data stays above), or empty when a model has none  # (n,)
+    controller_mode, stiffness_scale: the controller's mode and adaptation factor at ``tick``
+        (from the same telemetry), so the supervisor sees when recovery has finished.
     """
 
     tick: Tick
@@ -934,6 +938,9 @@ class Score(Message):
     f_mean_tool: Vec3
     f_sigma_tool: Vec3
     compute_us: Annotated[float, Float(ge=0.0)]
+    references: Annotated[np.ndarray, VarVec(lo=0, hi=16)] = ()
+    controller_mode: Annotated[str, Str(choices=MODES)] = "normal"
+    stiffness_scale: Annotated[float, Float(ge=0.0, le=1.0)] = 1.0
 
     def check(self) -> None:
         n = len(self.models)
@@ -943,6 +950,40 @@ class Score(Message):
                 f"score: {n} models but {self.weights.size} weights and "
                 f"{self.per_model.size} per-model scores",
             )
+        if self.references.size not in (0, n):
+            raise InvalidMessage(
+                Reason.LENGTH, f"score: {n} models but {self.references.size} references"
+            )
+
+
+@message("status")
+class Status(Message):
+    """Supervisor → anyone, one per score it decided on (and 2 Hz while idle); key
+    ``Keys.status``.
+
+    In lockstep the robot bridge waits at every decision tick for the status of that tick, so
+    the mode a score causes applies from the very next tick whatever the compute speed.
+
+    tick: the score tick this decision belongs to (the newest telemetry tick scored).
+    mode: the mode in force after this decision.
+    score: the combined score decided on (log-likelihood, ``Score.combined``).
+    reference: the normal-score reference the deficit is measured from.
+    abnormal_score: the paper's abnormal score after this score (≤ 0) [log-likelihood·s].
+    threshold: the abnormal score below which the supervisor goes adaptive (< 0).
+    detecting: scores are arriving and being judged (False while fail-safe or idle).
+    failsafe: the supervisor holds the robot compliant because the predictor is gone or silent.
+    cause: the reason of the last transition, for logs.
+    """
+
+    tick: Tick
+    mode: Annotated[str, Str(choices=MODES)]
+    score: float
+    reference: float
+    abnormal_score: Annotated[float, Float(le=0.0)]
+    threshold: Annotated[float, Float(le=0.0)]
+    detecting: bool
+    failsafe: bool
+    cause: Annotated[str, Str(max_len=200)] = ""
 
 
 __all__ = [
@@ -965,6 +1006,7 @@ __all__ = [
     "Score",
     "Spec",
     "State",
+    "Status",
     "Str",
     "StrList",
     "Task",
