@@ -746,7 +746,13 @@ class DecodeStats:
 MODES: tuple[str, ...] = ("normal", "adaptive", "recovery")
 """Controller modes the supervisor can request."""
 
-EPISODE_EVENTS: tuple[str, ...] = ("start", "disturbance_start", "disturbance_end", "end")
+EPISODE_EVENTS: tuple[str, ...] = (
+    "start",
+    "disturbance_start",
+    "disturbance_onset",
+    "disturbance_end",
+    "end",
+)
 """Kinds of :class:`EpisodeEvent`."""
 
 
@@ -812,7 +818,8 @@ class Mode(Message):
 class EpisodeEvent(Message):
     """Robot bridge → anyone, when it happens; key ``Keys.episode``.
 
-    event: "start", "disturbance_start", "disturbance_end" or "end".
+    event: "start", "disturbance_start", "disturbance_onset" (it first acts on the robot: an
+        obstacle's first contact; the start for the other kinds), "disturbance_end" or "end".
     tick: state tick at which the event happened.
     scenario: scenario name.
     detail: e.g. the disturbance kind ("collision", "drag", ...); "" for start / end.

@@ -82,3 +82,71 @@ def test_comply_eval_over_processes(tmp_path):
     assert result["force_rmse_n"] < 0.5
     assert result["path_rmse_m"] < 0.005
     assert 5.0 < result["peak_contact_force_n"] < 40.0
+
+
+def _timeline(segments, dt=0.001):
+    """Telemetry arrays from (duration_s, mode, scale_start, scale_end) segments."""
+    t, modes, scale = [], [], []
+    t0 = 0.0
+    for dur, mode, s0, s1 in segments:
+        n = round(dur / dt)
+        t.extend(t0 + dt * np.arange(n))
+        modes.extend([mode] * n)
+        scale.extend(np.linspace(s0, s1, n))
+        t0 += n * dt
+    return np.array(t), np.array(modes), np.array(scale)
+
+
+def test_disturbance_events_from_a_timeline() -> None:
+    from common.scenario import scenario_from_dict
+    from services.supervisor.evaluation import disturbance_events
+
+    sc = scenario_from_dict(
+        {
+            "name": "x",
+            "duration_s": 30.0,
+            "disturbances": [
+                {"kind": "collision", "at_s": 10.0, "duration_s": 2.0},
+                {"kind": "drag", "at_s": 20.0, "duration_s": 2.0},
+            ],
+        }
+    )
+    t, modes, scale = _timeline(
+        [
+            (5.0, "normal", 1, 1),
+            (0.2, "adaptive", 1, 0.2),  # false alarm at 5.0 s
+            (4.98, "normal", 1, 1),
+            # collision: onset 10.10 s, detected 10.18 s, compliant 0.25 s later
+            (0.25, "adaptive", 1.0, 0.0),
+            (1.77, "adaptive", 0.0, 0.0),
+            (3.0, "recovery", 0.0, 1.0),
+            (5.8, "normal", 1, 1),
+            (4.0, "adaptive", 1.0, 0.0),  # the drag, from 20.0 s: never recovered
+        ]
+    )
+    out = disturbance_events(sc.disturbances, {0: 10.10}, t, modes, scale)
+    e0, e1 = out["events"]
+    assert e0["detected_s"] == pytest.approx(10.18, abs=1e-9)
+    assert e0["latency_ms"] == pytest.approx(80.0, abs=0.01)
+    # linspace(1, 0, 250): the first sample ≤ 0.02 is number 245 (1 − 245/249 = 0.016).
+    assert e0["compliant_s"] == pytest.approx(10.18 + 0.245, abs=1e-9)
+    assert e0["resumed_s"] == pytest.approx(15.2, abs=2e-3)
+    assert e1["detected_s"] == pytest.approx(20.0, abs=1e-9)
+    assert e1["latency_ms"] == pytest.approx(0.0, abs=0.01)  # no onset given: from at_s
+    assert e1["resumed_s"] is None
+    assert out["false_alarms"] == 1 and out["false_alarm_s"] == [5.0]
+    assert out["resumed"] is False
+    assert out["stiffness_drop_ms"] == pytest.approx(245.0, abs=0.05)
+
+
+def test_a_missed_disturbance_has_no_detection() -> None:
+    from common.scenario import scenario_from_dict
+    from services.supervisor.evaluation import disturbance_events
+
+    sc = scenario_from_dict(
+        {"name": "x", "duration_s": 10.0, "disturbances": [{"kind": "block", "at_s": 3.0}]}
+    )
+    t, modes, scale = _timeline([(10.0, "normal", 1, 1)])
+    out = disturbance_events(sc.disturbances, {}, t, modes, scale)
+    assert out["events"][0]["detected_s"] is None and out["events"][0]["latency_ms"] is None
+    assert out["false_alarms"] == 0 and out["resumed"] is True

@@ -43,14 +43,24 @@ class DisturbanceSchedule:
     """Starts, drives and ends the disturbances of one scenario, tick by tick.
 
     ``step(t_s)`` is called before each physics step; it returns the list of (event, index)
-    transitions that happened at this tick: ``("disturbance_start", i)`` or
-    ``("disturbance_end", i)``.
+    transitions that happened at this tick: ``("disturbance_start", i)``,
+    ``("disturbance_onset", i)`` or ``("disturbance_end", i)``. The onset is when the
+    disturbance first acts on the robot: the first contact of an obstacle with the robot (it
+    appears ahead of the tool, clear of it), and the start itself for the other kinds. Detection
+    latencies are measured from the onset.
     """
 
     def __init__(self, world: World, scenario) -> None:
         self.world = world
         self.scenario = scenario
         self.active = [False] * len(scenario.disturbances)
+        self.onset = [False] * len(scenario.disturbances)
+        m = world.model
+        self._obstacle_body = {
+            i: m.body(f"obstacle_{i}").id
+            for i, d in enumerate(scenario.disturbances)
+            if d.kind in ("collision", "block")
+        }
         self._surface_home = world.data.mocap_pos[world.surface_mocap].copy()
         self._friction_home = world.model.geom_friction[list(world.surface_geoms), 0].copy()
 
@@ -62,6 +72,13 @@ class DisturbanceSchedule:
             if now and not self.active[i]:
                 self._start(i, dist, t_s)
                 events.append(("disturbance_start", i))
+                self.onset[i] = False
+                if i not in self._obstacle_body:
+                    self.onset[i] = True
+                    events.append(("disturbance_onset", i))
+            elif now and not self.onset[i] and self._touches_robot(i):
+                self.onset[i] = True
+                events.append(("disturbance_onset", i))
             elif not now and self.active[i]:
                 self._end(i, dist)
                 events.append(("disturbance_end", i))
@@ -71,6 +88,16 @@ class DisturbanceSchedule:
             if now and dist.kind == "lose_contact":
                 self._lower_surface(dist, t_s)
         return events
+
+    def _touches_robot(self, i: int) -> bool:
+        """Obstacle i is in contact with anything but the surface (the arm or the sponge)."""
+        d, m = self.world.data, self.world.model
+        body = self._obstacle_body[i]
+        if not d.ncon:
+            return False
+        g = d.contact.geom[: d.ncon]  # (ncon, 2)
+        b = m.geom_bodyid[g]  # (ncon, 2)
+        return bool(np.any(b == body))
 
     # -- per kind ------------------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.errors import ComplyError
-from common.messages import Command, DecodeStats, EpisodeEvent, State
+from common.messages import Command, DecodeStats, EpisodeEvent, State, Status
 from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
 from services.common_loop import StopFlag, add_common_arguments, percentiles_us, start_service
 from services.sim.bridge import RobotState, SimRobot
@@ -32,6 +32,10 @@ class SimServiceConfig:
         controller answers nothing before it has a task).
     max_stall_s: lockstep: give up the episode after waiting this long for one command [s].
     watchdog_ticks: realtime: hold when the newest command is older than this many ticks.
+    decision_every_ticks: lockstep: at every tick that is a multiple of this, wait for the
+        supervisor's ``Status`` of that tick before simulating the next (0 = never; set it to
+        the predictor's scoring period). Only while the supervisor reports it is detecting.
+    decision_timeout_s: lockstep: go on without a decision after waiting this long [s].
     """
 
     await_services: tuple[str, ...] = ("controller",)
@@ -39,6 +43,8 @@ class SimServiceConfig:
     resend_after_s: float = 0.2
     max_stall_s: float = 30.0
     watchdog_ticks: int = 20
+    decision_every_ticks: int = 0
+    decision_timeout_s: float = 2.0
 
 
 def state_message(s: RobotState, seq: int) -> State:
@@ -74,6 +80,12 @@ class SimService:
         self.pub_episode = session.declare_publisher(keys.episode)
         self.commands = Inbox(session, keys.command, capacity=256)
         self.stats = DecodeStats()
+        self.statuses = Inbox(session, keys.status, capacity=256)
+        self.status_stats = DecodeStats()
+        self.decisions_live = False  # the supervisor is detecting: wait for its decisions
+        self.decision_tick = -1  # newest decided tick seen
+        self.decision_waits = 0
+        self.decision_timeouts = 0
         self.seq = 0
         self.episode_seq = 0
         self.held_ticks = 0
@@ -136,6 +148,41 @@ class SimService:
         self._publish_episode("start")
         return not stop
 
+    def _poll_statuses(self) -> None:
+        for payload in self.statuses.drain():
+            st = self.status_stats.decode(Status, payload)
+            if st is None:
+                continue
+            live = st.detecting and not st.failsafe
+            if live != self.decisions_live:
+                self.log.info(
+                    "t=%.3f s %s for supervisor decisions (status of tick %d)",
+                    self.robot.t_sim,
+                    "waiting" if live else "no longer waiting",
+                    st.tick,
+                )
+            self.decisions_live = live
+            self.decision_tick = max(self.decision_tick, st.tick)
+
+    def _await_decision(self, tick: int, stop: StopFlag) -> None:
+        """Lockstep barrier: the supervisor's status of ``tick`` (or a time-out)."""
+        self._poll_statuses()
+        if not self.decisions_live or self.decision_tick >= tick:
+            return
+        self.decision_waits += 1
+        deadline = time.monotonic() + self.config.decision_timeout_s
+        while self.decisions_live and self.decision_tick < tick and not stop:
+            if time.monotonic() > deadline:
+                self.decision_timeouts += 1
+                self.log.warning(
+                    "no supervisor decision for tick %d after %.1f s: going on",
+                    tick,
+                    self.config.decision_timeout_s,
+                )
+                return
+            time.sleep(20e-6)
+            self._poll_statuses()
+
     def run_lockstep(self, n_ticks: int, stop: StopFlag) -> bool:
         """Lockstep episode; False if the controller stalled past ``max_stall_s``."""
         cfg = self.config
@@ -156,6 +203,9 @@ class SimService:
                 cmd = self._decode(payload)
                 if cmd is not None and cmd.tick == msg.tick:
                     break
+            every = cfg.decision_every_ticks
+            if every and msg.tick % every == 0:
+                self._await_decision(msg.tick, stop)
             self._step(cmd.tau)
         return True
 
@@ -197,6 +247,8 @@ class SimService:
             "realtime_factor": round(self.robot.t_sim / wall_s, 3) if wall_s > 0 else None,
             "held_ticks": self.held_ticks,
             "commands_rejected": self.stats.total_rejected,
+            "decision_waits": self.decision_waits,
+            "decision_timeouts": self.decision_timeouts,
             "normal_force_last_1s_n": round(float(f[-1000:].mean()), 4) if f.size else None,
         }
         if self.periods_s:
@@ -221,6 +273,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="controller",
         help="comma-separated services to wait for before the first tick ('' = none)",
     )
+    parser.add_argument(
+        "--decision-every",
+        type=int,
+        default=0,
+        help="lockstep: wait for the supervisor's decision every N ticks (the predictor's "
+        "scoring period; default 0 = never)",
+    )
     add_common_arguments(parser)
 
 
@@ -238,7 +297,10 @@ def main(args: argparse.Namespace) -> int:
     )
     mode = args.mode or scenario.mode
     awaited = tuple(s for s in args.await_services.split(",") if s)
-    config = SimServiceConfig(await_services=awaited)
+    if args.decision_every < 0:
+        log.error("--decision-every must be ≥ 0 ticks, got %d", args.decision_every)
+        return 2
+    config = SimServiceConfig(await_services=awaited, decision_every_ticks=args.decision_every)
     token = declare_alive(session, keys, "sim")
     try:
         service = SimService(scenario, session, keys, config, log)

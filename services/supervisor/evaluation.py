@@ -26,11 +26,14 @@ class EvalConfig:
     warmup_s: time from the episode start excluded from normal phases [s].
     after_disturbance_s: time after a disturbance's end still excluded [s].
     path_samples: points on the closed path for the nearest-point distance.
+    detect_after_s: a switch to adaptive up to this long after a disturbance's end still
+        counts as its detection [s] (a lost contact is noticed when the surface comes back).
     """
 
     warmup_s: float = 2.0
     after_disturbance_s: float = 5.0
     path_samples: int = 2000
+    detect_after_s: float = 0.5
 
 
 def normal_mask(
@@ -83,4 +86,97 @@ def percentiles(values: np.ndarray) -> dict[str, float | None]:
         "p50": float(np.percentile(v, 50)),
         "p99": float(np.percentile(v, 99)),
         "max": float(v.max()),
+    }
+
+
+COMPLIANT_SCALE = 0.02  # stiffness ≤ 2 % of max counts as compliant (paper, Fig. 7)
+FULL_SCALE = 0.999  # stiffness back at max
+
+
+@dataclass(frozen=True)
+class ModeSwitch:
+    """The controller entering ``mode`` at telemetry time ``t_s`` [s]."""
+
+    t_s: float
+    mode: str
+
+
+def mode_switches(t_s: np.ndarray, modes: np.ndarray) -> list[ModeSwitch]:
+    """Where the controller's applied mode (telemetry, (N,)) changes; the first sample's mode
+    counts as a switch only if it is not ``normal``."""
+    out = []
+    prev = "normal"
+    for t, m in zip(np.asarray(t_s, dtype=float), modes, strict=True):
+        if m != prev:
+            out.append(ModeSwitch(float(t), str(m)))
+            prev = m
+    return out
+
+
+def _first(t_s: np.ndarray, mask: np.ndarray, after_s: float) -> float | None:
+    idx = np.flatnonzero(mask & (t_s >= after_s))
+    return float(t_s[idx[0]]) if idx.size else None
+
+
+def disturbance_events(
+    disturbances,
+    onsets_s: dict[int, float],
+    t_s: np.ndarray,
+    modes: np.ndarray,
+    stiffness_scale: np.ndarray,
+    config: EvalConfig = EvalConfig(),
+) -> dict:
+    """Events, false alarms and recovery of one episode, from the controller's telemetry.
+
+    disturbances: the scenario's list; onsets_s: index → time it first acted on the robot (the
+    sim's ``disturbance_onset``; falls back to ``at_s``); t_s, modes, stiffness_scale (N,):
+    telemetry time, applied mode and adaptation factor.
+
+    - detected_s: first switch to ``adaptive`` in [at_s, end_s + detect_after_s); latency_ms
+      from the onset.
+    - compliant_s: first time from detection on with stiffness ≤ 2 % of max.
+    - resumed_s: first time from the disturbance's end on in mode ``normal`` at full
+      stiffness.
+    - false alarms: switches to ``adaptive`` outside every [at_s, end_s + after_disturbance_s).
+    """
+    t = np.asarray(t_s, dtype=float)
+    modes = np.asarray(modes)
+    scale = np.asarray(stiffness_scale, dtype=float)
+    to_adaptive = [s.t_s for s in mode_switches(t, modes) if s.mode == "adaptive"]
+    events = []
+    for i, d in enumerate(disturbances):
+        onset = onsets_s.get(i)
+        hits = [x for x in to_adaptive if d.at_s <= x < d.end_s + config.detect_after_s]
+        detected = hits[0] if hits else None
+        ref = onset if onset is not None else d.at_s
+        compliant = None if detected is None else _first(t, scale <= COMPLIANT_SCALE, detected)
+        resumed = _first(t, (modes == "normal") & (scale >= FULL_SCALE), d.end_s)
+        events.append(
+            {
+                "kind": d.kind,
+                "at_s": d.at_s,
+                "onset_s": onset,
+                "end_s": d.end_s,
+                "detected_s": detected,
+                "latency_ms": None if detected is None else round((detected - ref) * 1e3, 1),
+                "compliant_s": compliant,
+                "stiffness_drop_ms": None
+                if compliant is None
+                else round((compliant - detected) * 1e3, 1),
+                "resumed_s": resumed,
+            }
+        )
+    false = [
+        x
+        for x in to_adaptive
+        if not any(d.at_s <= x < d.end_s + config.after_disturbance_s for d in disturbances)
+    ]
+    drops = [e["stiffness_drop_ms"] for e in events if e["stiffness_drop_ms"] is not None]
+    resumed = bool(len(t) and modes[-1] == "normal" and scale[-1] >= FULL_SCALE)
+    return {
+        "events": events,
+        "false_alarms": len(false),
+        "false_alarm_s": [round(x, 3) for x in false],
+        "stiffness_drop_ms": float(np.median(drops)) if drops else None,
+        "resumed": resumed,
     }

@@ -1,33 +1,194 @@
-"""The supervisor service (so far: the task and the mode, no anomaly detection yet).
+"""The supervisor service: task, anomaly detection, the mode machine, fail-safe.
 
-Publishes the scenario's ``Task`` when it starts and then at 1 Hz, and answers queries on the
-task key with it (a controller that starts late asks instead of waiting for the next repeat);
-publishes the mode ``normal`` at 2 Hz: the supervisor is the only writer of ``mode``.
-Detection, the mode machine and episodes come with the supervisor issue.
+- Publishes the scenario's ``Task`` at start and then periodically, and answers queries on
+  the task key with it (a controller that starts late asks instead of waiting).
+- Judges every ``Score`` of the predictor: the abnormal score (``abnormal.py``) drives the mode
+  machine (``modes.py``). A transition is published as a ``Mode`` that takes effect at the tick
+  after the score's, with its cause; every decision is published as a ``Status`` (in lockstep
+  the robot bridge waits for it, so the effect lands on the next tick).
+- Fail-safe: once a predictor has been seen, if its liveliness token vanishes or scores stop for
+  ``score_deadline_s``, the robot is held compliant (``adaptive``) and the status says why.
+  Without any predictor the supervisor keeps ``normal`` and says it is not detecting.
+The supervisor is the only writer of ``mode``.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
-from common.messages import Mode
-from common.transport import declare_alive
+import zenoh
+
+from common.config import load_toml
+from common.errors import ComplyError
+from common.messages import DecodeStats, Mode, Score, Status
+from common.transport import Inbox, declare_alive
 from services.common_loop import add_common_arguments, start_service
+from services.supervisor.abnormal import combined_reference
+from services.supervisor.config import SupervisorConfig
+from services.supervisor.modes import ModeMachine, Transition
 from services.supervisor.task import task_message
 
-TASK_PERIOD_S = 1.0
-MODE_PERIOD_S = 0.5
+IDLE_S = 0.0005  # sleep of the loop when nothing arrived [s]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply supervisor``."""
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument("--config", default=None, help="supervisor config TOML (default: built in)")
+    parser.add_argument(
+        "--threshold", type=float, default=None, help="abnormal-score threshold (overrides config)"
+    )
     add_common_arguments(parser)
 
 
+class Supervisor:
+    """Decisions on scores; publishing is done by the caller-supplied publishers."""
+
+    def __init__(self, config: SupervisorConfig, session: zenoh.Session, keys, log) -> None:
+        self.config = config
+        self.log = log
+        self.keys = keys
+        self.machine = ModeMachine(config.modes, config.detector)
+        self.pub_mode = session.declare_publisher(keys.mode)
+        self.pub_status = session.declare_publisher(keys.status, express=True)
+        self.scores = Inbox(session, keys.score, capacity=1024)
+        self.stats = DecodeStats()
+        self.seq_mode = self.seq_status = 0
+        self.effective_tick = 0
+        self.last_tick = 0
+        self.last_t_sim = 0.0
+        self.cause = "start"
+        self.failsafe = False
+        self.predictor_seen = False
+        self.predictor_alive = False
+        self.last_score_wall: float | None = None
+        self.no_reference_logged = False
+        self.transitions: list[Transition] = []
+        self._liveliness = session.liveliness().declare_subscriber(
+            keys.alive("predictor"), self._on_liveliness, history=True
+        )
+
+    def _on_liveliness(self, sample) -> None:
+        # Runs on Zenoh's thread: only flags; the loop acts on them.
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.predictor_alive = alive
+        if alive:
+            self.predictor_seen = True
+
+    def publish_mode(self) -> None:
+        """The mode in force (on change, and periodically)."""
+        msg = Mode(
+            seq=self.seq_mode,
+            t_sim=self.last_t_sim,
+            t_wall=time.time(),
+            mode=self.machine.mode,
+            effective_tick=self.effective_tick,
+            cause=self.cause[:200],
+        )
+        self.seq_mode += 1
+        self.pub_mode.put(msg.encode())
+
+    def _publish_status(self, score: float, reference: float, detecting: bool) -> None:
+        a = self.machine.abnormal
+        msg = Status(
+            seq=self.seq_status,
+            t_sim=self.last_t_sim,
+            t_wall=time.time(),
+            tick=self.last_tick,
+            mode=self.machine.mode,
+            score=score if math.isfinite(score) else -1e300,
+            reference=reference if math.isfinite(reference) else 0.0,
+            abnormal_score=min(a.value, 0.0),
+            threshold=a.config.threshold,
+            detecting=detecting,
+            failsafe=self.failsafe,
+            cause=self.cause[:200],
+        )
+        self.seq_status += 1
+        self.pub_status.put(msg.encode())
+
+    def _transition(self, tr: Transition, tick: int) -> None:
+        self.transitions.append(tr)
+        self.cause = tr.cause
+        self.effective_tick = tick + 1
+        self.log.info(
+            "t=%.3f s tick %d: %s → %s (%s)", tr.t_s, tick, tr.from_mode, tr.to_mode, tr.cause
+        )
+        self.publish_mode()
+
+    def _reference(self, score: Score) -> float | None:
+        det = self.config.detector
+        if det.reference is not None:
+            return det.reference
+        if score.references.size != len(score.models):
+            return None
+        return (
+            combined_reference(score.references.tolist(), score.weights.tolist())
+            + det.reference_offset
+        )
+
+    def on_score(self, payload: bytes) -> None:
+        """Judge one score payload."""
+        score = self.stats.decode(Score, payload)
+        if score is None:
+            self.log.warning("rejected score: %s", self.stats.last_error)
+            return
+        self.predictor_seen = True
+        self.last_score_wall = time.monotonic()
+        self.last_tick, self.last_t_sim = score.tick, score.t_sim
+        if self.failsafe:
+            self.failsafe = False
+            self.cause = "scores are back"
+            self.log.info("scores are back: judging again (from %s)", self.machine.mode)
+        reference = self._reference(score)
+        if reference is None:
+            if not self.no_reference_logged:
+                self.log.error(
+                    "models %s carry no calibrated reference and none is configured "
+                    "(detector.reference): not detecting",
+                    ", ".join(score.models),
+                )
+                self.no_reference_logged = True
+            self._publish_status(score.combined, math.nan, detecting=False)
+            return
+        tr = self.machine.step(score.t_sim, score.combined, reference, score.stiffness_scale)
+        if tr is not None:
+            self._transition(tr, score.tick)
+        self._publish_status(score.combined, reference, detecting=True)
+
+    def check_failsafe(self) -> None:
+        """Go compliant when the predictor vanished or its scores stopped."""
+        if self.failsafe or not self.predictor_seen:
+            return
+        why = None
+        if not self.predictor_alive and self.predictor_seen and self.last_score_wall is not None:
+            why = "predictor's liveliness token vanished"
+        elif (
+            self.last_score_wall is not None
+            and time.monotonic() - self.last_score_wall > self.config.score_deadline_s
+        ):
+            why = f"no score for {self.config.score_deadline_s:g} s"
+        if why is None:
+            return
+        self.failsafe = True
+        self.log.warning("fail-safe: %s; holding the robot compliant", why)
+        tr = self.machine.force("adaptive", self.last_t_sim, f"fail-safe: {why}")
+        if tr is not None:
+            self._transition(tr, self.last_tick)
+        else:
+            self.cause = f"fail-safe: {why}"
+        self._publish_status(math.nan, math.nan, detecting=False)
+
+    def close(self) -> None:
+        """Undeclare subscriptions."""
+        self._liveliness.undeclare()
+        self.scores.close()
+
+
 def main(args: argparse.Namespace) -> int:
-    """Publish task and mode until SIGINT / SIGTERM."""
+    """Publish the task, judge scores and publish modes until SIGINT / SIGTERM."""
     started = start_service("supervisor", args)
     if started is None:
         return 2
@@ -38,8 +199,18 @@ def main(args: argparse.Namespace) -> int:
         started.keys,
         started.scenario,
     )
+    try:
+        config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
+        if args.threshold is not None:
+            from dataclasses import replace
+
+            config = replace(config, detector=replace(config.detector, threshold=args.threshold))
+    except ComplyError as exc:
+        log.error("%s", exc)
+        session.close()
+        return 2
+    sup = Supervisor(config, session, keys, log)
     pub_task = session.declare_publisher(keys.task)
-    pub_mode = session.declare_publisher(keys.mode)
     task_payload = task_message(scenario, 0).encode()
 
     def answer_task(query) -> None:
@@ -47,30 +218,37 @@ def main(args: argparse.Namespace) -> int:
 
     queryable = session.declare_queryable(keys.task, answer_task)
     token = declare_alive(session, keys, "supervisor")
-    log.info("supervising %r", scenario.name)
-    seq_task = seq_mode = 0
+    log.info(
+        "supervising %r: threshold %g, horizon %g s",
+        scenario.name,
+        config.detector.threshold,
+        config.detector.horizon_s,
+    )
+    seq_task = 0
     next_task = next_mode = time.monotonic()
     try:
         while not stop:
+            payloads = sup.scores.drain()
+            for p in payloads:
+                sup.on_score(p)
+            sup.check_failsafe()
             now = time.monotonic()
             if now >= next_task:
                 pub_task.put(task_message(scenario, seq_task).encode())
                 seq_task += 1
-                next_task = now + TASK_PERIOD_S
+                next_task = now + config.task_period_s
             if now >= next_mode:
-                mode = Mode(
-                    seq=seq_mode,
-                    t_sim=0.0,
-                    t_wall=time.time(),
-                    mode="normal",
-                    effective_tick=0,
-                    cause="no anomaly detection yet",
-                )
-                pub_mode.put(mode.encode())
-                seq_mode += 1
-                next_mode = now + MODE_PERIOD_S
-            time.sleep(0.01)
+                sup.publish_mode()
+                next_mode = now + config.mode_period_s
+            if not payloads:
+                time.sleep(IDLE_S)
     finally:
+        log.info(
+            "transitions: %d; scores rejected: %d",
+            len(sup.transitions),
+            sup.stats.total_rejected,
+        )
+        sup.close()
         queryable.undeclare()
         token.undeclare()
         session.close()

@@ -1,0 +1,117 @@
+"""The supervisor's mode machine: normal → adaptive → recovery → normal.
+
+- normal → adaptive: the abnormal score crosses the threshold.
+- adaptive → recovery: the situation looks normal again — every score of the last ``calm_s``
+  had no deficit — after at least ``hold_s`` compliant. If it never looks normal while
+  compliant (one model, trained on stiff wiping only, finds every compliant window improbable)
+  the machine probes recovery after ``probe_s``: recovery then either succeeds or is cut short
+  by a new anomaly. This is how a single model leaves the robot stuck in recovery (paper, Fig.
+  5), and a second model trained on that data lets it resume.
+- recovery → normal: the controller reports its parameters back at max (stiffness scale 1).
+- recovery → adaptive: a new anomaly during recovery.
+
+The abnormal score starts from 0 at every transition, so the evidence that caused one transition
+is not counted again for the next. No anomaly is judged before ``ignore_before_s`` (settling and
+the first approach are not wiping). Pure logic over (time, score, deficit): no Zenoh here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from common.errors import ConfigError
+from services.supervisor.abnormal import AbnormalConfig, AbnormalScore
+
+
+@dataclass(frozen=True)
+class ModeConfig:
+    """Timing of the mode machine.
+
+    hold_s: least time in adaptive before recovery may start [s].
+    calm_s: adaptive → recovery once no score had a deficit for this long [s].
+    probe_s: adaptive → recovery after this long even if it never looked calm [s].
+    full_scale: recovery → normal when the controller's stiffness scale reaches this [-].
+    ignore_before_s: no detection before this sim time (settling, approach) [s].
+    """
+
+    hold_s: float = 0.5
+    calm_s: float = 0.3
+    probe_s: float = 2.0
+    full_scale: float = 0.999
+    ignore_before_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("hold_s", "calm_s", "probe_s", "ignore_before_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"modes.{name} = {v}: must be a finite time ≥ 0 s")
+        if self.probe_s < self.hold_s:
+            raise ConfigError(f"modes.probe_s = {self.probe_s} must be ≥ hold_s = {self.hold_s}")
+        if not 0 < self.full_scale <= 1:
+            raise ConfigError(f"modes.full_scale = {self.full_scale}: must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One mode change: at score time ``t_s`` [s], from → to, and why."""
+
+    t_s: float
+    from_mode: str
+    to_mode: str
+    cause: str
+
+
+class ModeMachine:
+    """Feed it every score with :meth:`step`; it returns a :class:`Transition` or None."""
+
+    def __init__(self, modes: ModeConfig, detector: AbnormalConfig) -> None:
+        self.config = modes
+        self.abnormal = AbnormalScore(detector)
+        self.mode = "normal"
+        self._since_s = 0.0  # time the current mode began
+        self._calm_since_s: float | None = None  # start of the current run of no-deficit scores
+
+    def _go(self, to: str, t_s: float, cause: str) -> Transition:
+        tr = Transition(t_s, self.mode, to, cause)
+        self.mode = to
+        self._since_s = t_s
+        self._calm_since_s = None
+        self.abnormal.reset(t_s)
+        return tr
+
+    def force(self, to: str, t_s: float, cause: str) -> Transition | None:
+        """An external transition (fail-safe); None if already in ``to``."""
+        return None if to == self.mode else self._go(to, t_s, cause)
+
+    def step(
+        self, t_s: float, score: float, reference: float, stiffness_scale: float
+    ) -> Transition | None:
+        """Judge one score of time ``t_s`` [s] (combined log-likelihood vs ``reference``).
+
+        ``stiffness_scale`` is the controller's adaptation factor at that time (1 = full).
+        """
+        a = self.abnormal
+        if t_s < self.config.ignore_before_s:
+            a.reset(t_s)
+            return None
+        a.update(score, reference, t_s)
+        if a.deficit > 0:
+            self._calm_since_s = None
+        elif self._calm_since_s is None:
+            self._calm_since_s = t_s
+        cfg = self.config
+        if self.mode in ("normal", "recovery") and a.abnormal:
+            return self._go(
+                "adaptive", t_s, f"abnormal score {a.value:.2f} < {a.config.threshold:g}"
+            )
+        if self.mode == "adaptive":
+            held = t_s - self._since_s
+            calm = self._calm_since_s is not None and t_s - self._calm_since_s >= cfg.calm_s
+            if held >= cfg.hold_s and calm:
+                return self._go("recovery", t_s, f"normal again for {cfg.calm_s:g} s")
+            if held >= cfg.probe_s:
+                return self._go("recovery", t_s, f"probing recovery after {held:.1f} s compliant")
+        if self.mode == "recovery" and stiffness_scale >= cfg.full_scale:
+            return self._go("normal", t_s, "parameters back at max")
+        return None

@@ -1,0 +1,174 @@
+"""The abnormal score and the mode machine (services/supervisor/abnormal.py, modes.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.errors import ConfigError
+from services.supervisor.abnormal import (
+    AbnormalConfig,
+    AbnormalScore,
+    combined_reference,
+)
+from services.supervisor.modes import ModeConfig, ModeMachine
+
+DT = 0.01  # scoring period of these tests [s]
+REF = 10.0
+
+
+def test_abnormal_score_matches_the_formula_step_by_step() -> None:
+    cfg = AbnormalConfig(threshold=-1.0, horizon_s=0.5)
+    a = AbnormalScore(cfg)
+    rng = np.random.default_rng(0)
+    scores = rng.normal(REF, 5.0, size=200)
+    expect, t_prev = 0.0, None
+    for k, s in enumerate(scores):
+        t = k * DT
+        got = a.update(float(s), REF, t)
+        if t_prev is not None:
+            expect = expect * math.exp(-(t - t_prev) / 0.5) - max(0.0, REF - s) * (t - t_prev)
+        t_prev = t
+        assert got == pytest.approx(expect, rel=1e-12, abs=1e-12)
+        assert got <= 0.0
+
+
+def test_abnormal_score_does_not_drift_on_normal_scores() -> None:
+    """Scores at or above the reference for a long time: A stays exactly 0."""
+    a = AbnormalScore(AbnormalConfig())
+    rng = np.random.default_rng(1)
+    for k in range(100_000):
+        a.update(REF + abs(rng.normal(0, 3)), REF, k * DT)
+    assert a.value == 0.0 and not a.abnormal
+
+
+def test_rare_small_deficits_decay_instead_of_accumulating() -> None:
+    """One deficit of 5 every 2 s for 1000 s stays bounded near a single dip (no drift)."""
+    cfg = AbnormalConfig(threshold=-1.0, horizon_s=0.5)
+    a = AbnormalScore(cfg)
+    low = []
+    for k in range(100_000):
+        s = REF - 5.0 if k % 200 == 0 else REF + 1.0
+        low.append(a.update(s, REF, k * DT))
+    # The bound is the geometric sum of one dip per 2 s decaying with τ = 0.5 s.
+    assert min(low) >= -5.0 * DT / (1 - math.exp(-2.0 / 0.5)) - 1e-12
+    assert not a.abnormal
+
+
+def test_a_severe_drop_crosses_the_threshold_at_the_first_score() -> None:
+    a = AbnormalScore(AbnormalConfig(threshold=-2.0))
+    a.update(REF, REF, 0.0)
+    a.update(REF - 500.0, REF, 1 / 30)
+    assert a.abnormal
+
+
+def test_combined_reference_is_normal_if_any_model_is() -> None:
+    refs, w = [5.0, -20.0], [0.5, 0.5]
+    r = combined_reference(refs, w)
+    assert r == pytest.approx(min(5 + math.log(0.5), -20 + math.log(0.5)))
+    # Model 1 at its reference, model 2 hopeless: the sum-rule score is still above r.
+    combined = math.log(0.5 * math.exp(5.0) + 0.5 * math.exp(-1e3))
+    assert combined >= r
+    assert combined_reference([3.0], [1.0]) == 3.0
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{"threshold": 0.0}, {"threshold": math.nan}, {"horizon_s": 0.0}, {"reference": math.inf}],
+)
+def test_abnormal_config_rejects_bad_values(kw) -> None:
+    with pytest.raises(ConfigError, match="detector"):
+        AbnormalConfig(**kw)
+
+
+def test_mode_config_rejects_bad_values() -> None:
+    with pytest.raises(ConfigError, match="probe_s"):
+        ModeConfig(hold_s=3.0, probe_s=1.0)
+    with pytest.raises(ConfigError, match="full_scale"):
+        ModeConfig(full_scale=0.0)
+
+
+class Run:
+    """Feeds a machine with scores at DT and a simple controller model of the scale."""
+
+    def __init__(self, **mode_kw) -> None:
+        self.m = ModeMachine(
+            ModeConfig(ignore_before_s=0.0, **mode_kw), AbnormalConfig(threshold=-1.0)
+        )
+        self.t = 0.0
+        self.scale = 1.0
+        self.log: list[tuple[float, str, str]] = []
+
+    def feed(self, seconds: float, score: float, recover_s: float = 1.0) -> None:
+        for _ in range(round(seconds / DT)):
+            self.t += DT
+            tr = self.m.step(self.t, score, REF, self.scale)
+            if tr is not None:
+                self.log.append((round(tr.t_s, 4), tr.from_mode, tr.to_mode))
+            if self.m.mode == "adaptive":
+                self.scale = max(self.scale - DT / 0.25, 0.0)
+            elif self.m.mode == "recovery":
+                self.scale = min(self.scale + DT / recover_s, 1.0)
+            else:
+                self.scale = 1.0
+
+    @property
+    def path(self) -> list[str]:
+        return [to for _, _, to in self.log]
+
+
+def test_every_transition_in_order() -> None:
+    r = Run()
+    r.feed(1.0, REF + 1)
+    assert r.path == []
+    r.feed(0.05, REF - 500)  # collision
+    assert r.path == ["adaptive"] and r.log[0][0] == pytest.approx(1.01)
+    r.feed(1.0, REF + 1)  # calm again
+    assert r.path == ["adaptive", "recovery"]
+    t_recovery = r.log[1][0]
+    assert t_recovery - r.log[0][0] >= 0.5 - 1e-9  # hold_s
+    r.feed(2.0, REF + 1)
+    assert r.path == ["adaptive", "recovery", "normal"]
+    assert r.log[2][0] - t_recovery == pytest.approx(1.0, abs=2 * DT)  # the controller's ramp
+
+
+def test_recovery_re_enters_adaptive_on_a_new_anomaly() -> None:
+    r = Run()
+    r.feed(0.1, REF - 500)
+    r.feed(0.8, REF + 1)
+    assert r.path == ["adaptive", "recovery"]
+    r.feed(0.1, REF - 500)
+    assert r.path == ["adaptive", "recovery", "adaptive"]
+    r.feed(3.0, REF + 1)
+    assert r.path[-1] == "normal"
+
+
+def test_never_calm_probes_recovery_and_gets_stuck() -> None:
+    """One model that finds every compliant window improbable: the robot cycles between
+    adaptive and recovery and never resumes (paper, Fig. 5, one model)."""
+    r = Run()
+    r.feed(0.1, REF - 500)
+    for _ in range(5):
+        r.feed(2.5, REF - 100)  # still abnormal while compliant or ramping
+    assert "normal" not in r.path
+    assert r.path.count("recovery") >= 2
+    assert all(a != b for a, b in zip(r.path, r.path[1:], strict=False))
+
+
+def test_mild_short_dip_is_ignored_but_a_sustained_one_is_not() -> None:
+    r = Run()
+    r.feed(0.03, REF - 20)  # 3 scores 20 below: A = −0.4 after decay, above −1
+    assert r.path == []
+    r.feed(1.0, REF + 1)
+    r.feed(1.0, REF - 20)  # sustained
+    assert r.path[:1] == ["adaptive"]
+
+
+def test_nothing_is_judged_before_ignore_before_s() -> None:
+    m = ModeMachine(ModeConfig(ignore_before_s=2.0), AbnormalConfig(threshold=-1.0))
+    for k in range(150):
+        assert m.step(k * DT, REF - 1e4, REF, 1.0) is None
+    assert m.mode == "normal" and m.abnormal.value == 0.0
+    assert m.step(2.0, REF - 1e4, REF, 1.0).to_mode == "adaptive"
