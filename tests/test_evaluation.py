@@ -120,7 +120,7 @@ def test_disturbance_events_from_a_timeline() -> None:
             (0.25, "adaptive", 1.0, 0.0),
             (1.77, "adaptive", 0.0, 0.0),
             (3.0, "recovery", 0.0, 1.0),
-            (5.8, "normal", 1, 1),
+            (4.8, "normal", 1, 1),
             (4.0, "adaptive", 1.0, 0.0),  # the drag, from 20.0 s: never recovered
         ]
     )
