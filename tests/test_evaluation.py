@@ -121,7 +121,8 @@ def test_disturbance_events_from_a_timeline() -> None:
             (1.77, "adaptive", 0.0, 0.0),
             (3.0, "recovery", 0.0, 1.0),
             (4.8, "normal", 1, 1),
-            (4.0, "adaptive", 1.0, 0.0),  # the drag, from 20.0 s: never recovered
+            (0.25, "adaptive", 1.0, 0.0),  # the drag, from 20.0 s: never recovered
+            (3.75, "adaptive", 0.0, 0.0),
         ]
     )
     out = disturbance_events(sc.disturbances, {0: 10.10}, t, modes, scale)
