@@ -19,6 +19,7 @@ def _service(name: str):
         "sim": "services.sim.service",
         "controller": "services.controller.service",
         "supervisor": "services.supervisor.service",
+        "predictor": "services.predictor.service",
         "router": "services.router",
     }
     return importlib.import_module(modules[name])
@@ -30,7 +31,9 @@ def _validate(args: argparse.Namespace) -> int:
     return validate_files(args.files)
 
 
-def _parse_services(text: str, scenario: str, controller: str) -> dict[str, list[str]]:
+def _parse_services(
+    text: str, scenario: str, controller: str, models: str = ""
+) -> dict[str, list[str]]:
     from services.launcher.launcher import SERVICE_ORDER
 
     names = [s.strip() for s in text.split(",") if s.strip()]
@@ -40,7 +43,7 @@ def _parse_services(text: str, scenario: str, controller: str) -> dict[str, list
             f"comply up: unknown service(s) {', '.join(unknown)}; "
             f"allowed: {', '.join(SERVICE_ORDER)}"
         )
-    built = {"sim", "controller", "supervisor"}
+    built = {"sim", "controller", "supervisor", "predictor"}
     missing = [n for n in names if n not in built]
     if missing:
         raise SystemExit(f"comply up: service(s) {', '.join(missing)} are not built yet")
@@ -49,6 +52,7 @@ def _parse_services(text: str, scenario: str, controller: str) -> dict[str, list
         "sim": ["--scenario", scenario, "--await", others],
         "controller": ["--controller", controller],
         "supervisor": ["--scenario", scenario],
+        "predictor": ["--models", models, "--models-dir", str(REPO / "models")],
     }
     return {n: args[n] for n in names}
 
@@ -64,7 +68,7 @@ def _up(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     del scenario  # validated; every service loads it itself
-    services = _parse_services(args.services, args.scenario, args.controller)
+    services = _parse_services(args.services, args.scenario, args.controller, args.models)
     plan = LaunchPlan(
         services=services,
         robot=args.robot,
@@ -140,6 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
             default=0,
             help="loopback port of the embedded router (default: a free one)",
         )
+        p.add_argument(
+            "--models",
+            default="",
+            help="models the predictor serves when --services has it: name or name@vN, "
+            "comma-separated, from models/ (default: none until `comply models load`)",
+        )
 
     p = sub.add_parser("up", help="start the services as processes and run one episode")
     p.add_argument("--scenario", default=str(DEMO_SCENARIO), help="scenario TOML file")
@@ -171,10 +181,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="comply")
     p.set_defaults(func=_demo)
 
+    p = sub.add_parser(
+        "models", help="list, load or unload the running predictor's models (hot-swap)"
+    )
+    __import__("services.predictor.client", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(
+        func=lambda a: __import__("services.predictor.client", fromlist=["main"]).main(a)
+    )
+
     for name, text in (
         ("sim", "run the simulator / robot bridge alone"),
         ("controller", "run the controller service alone"),
         ("supervisor", "run the supervisor alone (task and mode)"),
+        ("predictor", "run the predictor alone (force models → scores, models queryable)"),
         ("router", "run the embedded Zenoh router"),
     ):
         p = sub.add_parser(name, help=text)

@@ -1,0 +1,232 @@
+"""The predictor's configuration: one frozen dataclass, from command-line arguments or TOML.
+
+Every key is a field of :class:`PredictorConfig`. A TOML file (``--config FILE``) holds the same
+keys at top level; command-line options given explicitly override the file. Validation runs in
+``__post_init__`` and raises :class:`~common.errors.ConfigError` naming the key and what it
+accepts, e.g. ``predictor.rate_hz = 0: expected a number in (0, 1000] Hz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from common.errors import ConfigError
+
+MAX_MODELS = 16
+"""Most models in one set (the ``Score`` message carries at most 16)."""
+
+_REF = re.compile(r"^[A-Za-z0-9_\-]{1,64}(@v[1-9][0-9]{0,5})?$")
+
+
+def check_ref(ref: object, key: str = "ref") -> str:
+    """A model reference ``name`` or ``name@vN``; ConfigError naming ``key`` otherwise."""
+    if not isinstance(ref, str) or not _REF.match(ref):
+        raise ConfigError(
+            f"{key} = {ref!r}: expected 'name' or 'name@vN' (name: 1–64 letters, digits, "
+            "'_' or '-'; N: a version number)"
+        )
+    return ref
+
+
+def _number(key: str, value: object, lo: float, hi: float, unit: str, lo_open: bool) -> float:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if ok:
+        value = float(value)
+        ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        bracket = "(" if lo_open else "["
+        raise ConfigError(
+            f"predictor.{key} = {value!r}: expected a number in {bracket}{lo:g}, {hi:g}] {unit}"
+        )
+    return value
+
+
+def _integer(key: str, value: object, lo: int, hi: int) -> int:
+    if type(value) is not int or not lo <= value <= hi:
+        raise ConfigError(f"predictor.{key} = {value!r}: expected an int in [{lo}, {hi}]")
+    return value
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """What the predictor serves and how often it scores.
+
+    models: model references served from the start, ``name`` (newest version) or
+        ``name@vN``, at most 16, one per name. Empty: serve nothing until a ``load`` request
+        (no score is published meanwhile).
+    models_dir: the model repository ``<dir>/<name>/<version>/``.
+    rate_hz: scoring rate [Hz] (paper: 30). The predictor scores every telemetry tick with
+        ``tick % score_every_ticks == 0``, so lockstep runs score the same ticks every time.
+    weights: sum-rule weight per model, in the order of ``models`` (normalised to sum 1);
+        None = uniform.
+    watch: poll ``models_dir`` and load a newer version of a served name by itself.
+    watch_period_s: how often the watch looks [s].
+    dt_s: the control tick the telemetry comes at [s]; model sample periods must be whole
+        multiples of it.
+    inbox_capacity: telemetry messages that can wait for the loop (4 s at 1 kHz): windows need
+        every tick, so a model load that holds the loop back must not lose any.
+    max_fill_ticks: a gap of up to this many missing ticks is forward-filled; a longer one
+        starts a new window history (the buffer is reset).
+    max_lag_ticks: the loop is *behind* when the newest waiting telemetry is more than this
+        many ticks past a due tick; such a due tick is skipped (counted) unless it is the
+        newest due one. Within the lag every due tick is scored, so a short stall (a model
+        load, a busy machine) costs no score.
+    swap_timeout_s: a ``load`` / ``unload`` / ``weights`` request fails if its set has not
+        taken effect this long after it was handed to the loop [s].
+    idle_swap_s: with no telemetry for this long [s] a waiting set is swapped in at once (there
+        is no tick boundary to wait for); also the loop's poll period while idle.
+    nonfinite_log_every: a non-finite score (or a rejected telemetry message) is logged the
+        first time and then once per this many.
+    """
+
+    models: tuple[str, ...] = ()
+    models_dir: str = "models"
+    rate_hz: float = 30.0
+    weights: tuple[float, ...] | None = None
+    watch: bool = False
+    watch_period_s: float = 2.0
+    dt_s: float = 0.001
+    inbox_capacity: int = 4096
+    max_fill_ticks: int = 100
+    max_lag_ticks: int = 100
+    swap_timeout_s: float = 5.0
+    idle_swap_s: float = 0.05
+    nonfinite_log_every: int = 100
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.models, tuple | list):
+            raise ConfigError(f"predictor.models = {self.models!r}: expected a list of refs")
+        refs = tuple(check_ref(r, "predictor.models[]") for r in self.models)
+        object.__setattr__(self, "models", refs)
+        if len(refs) > MAX_MODELS:
+            raise ConfigError(f"predictor.models: {len(refs)} models, at most {MAX_MODELS}")
+        names = [r.partition("@")[0] for r in refs]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ConfigError(
+                f"predictor.models: {', '.join(dup)} listed twice; the predictor serves one "
+                "version per name"
+            )
+        if not isinstance(self.models_dir, str | Path) or not str(self.models_dir):
+            raise ConfigError(f"predictor.models_dir = {self.models_dir!r}: expected a path")
+        object.__setattr__(self, "models_dir", str(self.models_dir))
+        _number("dt_s", self.dt_s, 0.0, 0.1, "s", lo_open=True)
+        rate = _number("rate_hz", self.rate_hz, 0.0, 1.0 / self.dt_s, "Hz", lo_open=True)
+        object.__setattr__(self, "rate_hz", rate)
+        if self.weights is not None:
+            if not isinstance(self.weights, tuple | list):
+                raise ConfigError(f"predictor.weights = {self.weights!r}: expected a list")
+            w = tuple(_number("weights[]", x, 0.0, 1e9, "", lo_open=False) for x in self.weights)
+            if len(w) != len(refs):
+                raise ConfigError(
+                    f"predictor.weights: {len(w)} weights for {len(refs)} models; give one "
+                    "per model, in the order of models"
+                )
+            if w and sum(w) <= 0:
+                raise ConfigError("predictor.weights: all 0; at least one must be > 0")
+            object.__setattr__(self, "weights", w)
+        if type(self.watch) is not bool:
+            raise ConfigError(f"predictor.watch = {self.watch!r}: expected true or false")
+        _number("watch_period_s", self.watch_period_s, 0.0, 3600.0, "s", lo_open=True)
+        _integer("inbox_capacity", self.inbox_capacity, 16, 1 << 20)
+        _integer("max_fill_ticks", self.max_fill_ticks, 0, 100_000)
+        _integer("max_lag_ticks", self.max_lag_ticks, 0, 1_000_000)
+        _number("swap_timeout_s", self.swap_timeout_s, 0.0, 600.0, "s", lo_open=True)
+        _number("idle_swap_s", self.idle_swap_s, 0.0, 10.0, "s", lo_open=True)
+        _integer("nonfinite_log_every", self.nonfinite_log_every, 1, 1 << 30)
+
+    @property
+    def score_every_ticks(self) -> int:
+        """Scoring period in control ticks, ``round(1 / (rate_hz · dt_s))`` (30 Hz → 33)."""
+        return max(1, round(1.0 / (self.rate_hz * self.dt_s)))
+
+    @property
+    def models_path(self) -> Path:
+        """``models_dir`` as a path."""
+        return Path(self.models_dir)
+
+
+KEYS: tuple[str, ...] = tuple(f.name for f in fields(PredictorConfig))
+"""Every key a predictor TOML file may hold."""
+
+
+def config_from_mapping(data: dict[str, Any], source: str = "<dict>") -> PredictorConfig:
+    """A config from plain values (a parsed TOML file); unknown keys are an error."""
+    unknown = sorted(k for k in data if k not in KEYS)
+    if unknown:
+        raise ConfigError(
+            f"{source}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(KEYS)}"
+        )
+    values = dict(data)
+    for key in ("models", "weights"):
+        if isinstance(values.get(key), list):
+            values[key] = tuple(values[key])
+    try:
+        return PredictorConfig(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """The top-level table of a predictor TOML file (not yet validated)."""
+    p = Path(path)
+    try:
+        with p.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such predictor config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+
+
+def _split(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``comply predictor`` (each overrides the same key of ``--config``)."""
+    parser.add_argument("--config", default=None, help="predictor TOML file (keys: see docs)")
+    parser.add_argument(
+        "--models",
+        default=None,
+        help="comma-separated models to serve, name or name@vN (default: none)",
+    )
+    parser.add_argument("--models-dir", default=None, help="model repository (default models)")
+    parser.add_argument("--rate-hz", type=float, default=None, help="scoring rate (default 30)")
+    parser.add_argument(
+        "--weights", default=None, help="comma-separated sum-rule weights (default uniform)"
+    )
+    parser.add_argument(
+        "--watch",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="load newer versions of served models from the repository by themselves",
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> PredictorConfig:
+    """The config of ``comply predictor``: the ``--config`` file, then explicit options."""
+    data = load_config_file(args.config) if args.config else {}
+    source = f"{args.config} with the command line" if args.config else "command line"
+    if args.models is not None:
+        data["models"] = _split(args.models)
+    if args.models_dir is not None:
+        data["models_dir"] = args.models_dir
+    if args.rate_hz is not None:
+        data["rate_hz"] = args.rate_hz
+    if args.weights is not None:
+        try:
+            data["weights"] = [float(x) for x in _split(args.weights)]
+        except ValueError:
+            raise ConfigError(
+                f"--weights {args.weights!r}: expected comma-separated numbers"
+            ) from None
+    if args.watch is not None:
+        data["watch"] = args.watch
+    return config_from_mapping(data, source)

@@ -1,0 +1,304 @@
+"""A set of served force models and how it scores one window (no Zenoh, no threads).
+
+A :class:`ModelSet` is immutable: a hot-swap builds a new set beside the served one and the
+scoring loop replaces its reference at a tick boundary (``services/predictor/stream.py``).
+Scoring one window, for each model m of the set:
+
+- its window (L_m, 9) from the newest L_m·S_m ticks of the buffer
+  (:func:`common.forcemodel.windows.window_of_recent`, the one window definition);
+- ℓ_m = log p_m(F | V), the window's log-likelihood (``ForceNet.window_score``) [log N⁻³];
+- the predicted mean μ_m and σ_m of the newest sample (``ForceNet.predict``) [N].
+
+Then the sum rule ``combine(ℓ, w)``, and the models' newest-sample predictions mixed by their
+posterior weight π = ``mixture_weights(ℓ, w)``: mean Σ π_m μ_m and total variance
+Σ π_m (σ_m² + μ_m²) − mean². The network runs once per model and window: log-likelihood,
+mean and σ all come from that one mixture (``model_window``; a test keeps it equal to
+``window_score`` and ``predict``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from common.errors import ModelError
+from common.forcemodel.net import ForceNet
+from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES, LoadedModel
+from common.forcemodel.sumrule import combine, mixture_weights, normalised_weights
+from common.forcemodel.windows import sample_ticks, window_of_recent
+from services.predictor.buffer import F_COLS, ROW_WIDTH, V_COLS
+from services.predictor.config import MAX_MODELS
+
+REFERENCE_METRIC = "score_reference"
+"""Manifest ``metrics`` key of a model's calibrated normal window score (``Score.references``)."""
+
+
+@dataclass(frozen=True)
+class ServedModel:
+    """One model as the predictor serves it.
+
+    name, version: where it lives in the repository (``ref`` = ``name@version``).
+    net: the network, eval mode, gradients off.
+    window: L, samples per window.
+    stride_ticks: S, control ticks per sample (its sample period / dt).
+    sample_period_s: the manifest's sample period [s].
+    loaded_tick: the due tick from which it served; None until its set took effect, and for
+        a model that took effect while no telemetry came (at start-up or idle).
+    score_reference: the calibrated normal window score of the manifest
+        (``metrics.score_reference`` [log N⁻³]), None if it has none; sent in
+        ``Score.references`` when every model of the set has one.
+    """
+
+    name: str
+    version: str
+    net: ForceNet
+    window: int
+    stride_ticks: int
+    sample_period_s: float
+    loaded_tick: int | None = None
+    score_reference: float | None = None
+
+    @property
+    def ref(self) -> str:
+        """``name@version``."""
+        return f"{self.name}@{self.version}"
+
+    @property
+    def need_ticks(self) -> int:
+        """Ticks of history one window takes, L·S."""
+        return self.window * self.stride_ticks
+
+
+def served_model(loaded: LoadedModel, dt_s: float) -> ServedModel:
+    """A loaded, validated model checked against what the predictor feeds it.
+
+    Raises ModelError if the model's inputs / outputs are not the telemetry's tool-frame twist
+    and force, or its sample period is not a whole number of ticks of ``dt_s`` [s].
+    """
+    info = loaded.info
+    if info.inputs != INPUT_FEATURES or info.outputs != OUTPUT_FEATURES:
+        raise ModelError(
+            f"{info.ref}: inputs {list(info.inputs)} / outputs {list(info.outputs)}; the "
+            f"predictor feeds {list(INPUT_FEATURES)} (v_tool) and predicts "
+            f"{list(OUTPUT_FEATURES)} (wrench_tool[:3])"
+        )
+    stride = sample_ticks(info.sample_period_s, dt_s)
+    metrics = info.manifest.get("metrics")
+    reference = metrics.get(REFERENCE_METRIC) if isinstance(metrics, dict) else None
+    if reference is not None and (
+        isinstance(reference, bool)
+        or not isinstance(reference, int | float)
+        or not math.isfinite(reference)
+    ):
+        raise ModelError(f"{info.ref}: metrics.{REFERENCE_METRIC} = {reference!r} is not finite")
+    return ServedModel(
+        name=info.name,
+        version=info.version,
+        net=loaded.net,
+        window=info.config.window,
+        stride_ticks=stride,
+        sample_period_s=info.sample_period_s,
+        score_reference=None if reference is None else float(reference),
+    )
+
+
+def model_window(
+    net: ForceNet, v_tool: np.ndarray, f_tool: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """One model on one window: (ℓ, μ, σ) with one forward pass of the network.
+
+    v_tool: the window's twist samples (L, 6) [m/s, rad/s]; f_tool: force samples (L, 3) [N].
+    Returns the window log-likelihood Σ_t log p(f_t | V) [log N⁻³] (``net.window_score``)
+    and the predicted mean and standard deviation of the newest sample (3,) [N]
+    (``net.predict``), in float64. A network whose output is not finite gives NaN.
+    """
+    v = torch.from_numpy(np.ascontiguousarray(v_tool, dtype=np.float32))[None]  # (1, L, 6)
+    f = torch.from_numpy(np.ascontiguousarray(f_tool, dtype=np.float32))[None]  # (1, L, 3)
+    with torch.no_grad():
+        try:
+            mix = net.mixture(v)
+        except ValueError:  # torch.distributions refuses non-finite parameters
+            nan = np.full(3, np.nan)
+            return math.nan, nan, nan.copy()
+        # The physical-unit conversions of ForceNet.log_prob and ForceNet.predict.
+        log_p = mix.log_prob((f - net.out_mean) / net.out_std) - torch.log(net.out_std).sum()
+        mean = mix.mean[0, -1] * net.out_std + net.out_mean  # (3,)
+        sigma = mix.variance[0, -1].sqrt() * net.out_std  # (3,)
+    return float(log_p.sum()), mean.double().numpy(), sigma.double().numpy()
+
+
+@dataclass(frozen=True)
+class SetScore:
+    """A set's score of one window.
+
+    per_model: each model's window log-likelihood [log N⁻³]  # (n,)
+    combined: the sum rule over them [log N⁻³].
+    f_measured_tool: newest window sample of the measured force, at the first model's sample
+        period [N]  # (3,)
+    f_mean_tool, f_sigma_tool: mixed predicted mean and σ of the newest sample [N]  # (3,)
+    """
+
+    per_model: np.ndarray
+    combined: float
+    f_measured_tool: np.ndarray
+    f_mean_tool: np.ndarray
+    f_sigma_tool: np.ndarray
+
+    @property
+    def finite(self) -> bool:
+        """True if every number is finite (only finite scores are published)."""
+        return bool(
+            math.isfinite(self.combined)
+            and np.all(np.isfinite(self.per_model))
+            and np.all(np.isfinite(self.f_measured_tool))
+            and np.all(np.isfinite(self.f_mean_tool))
+            and np.all(np.isfinite(self.f_sigma_tool))
+        )
+
+
+@dataclass(frozen=True)
+class ModelSet:
+    """The models served together and their sum-rule weights (normalised to sum 1).
+
+    models: at most 16, one per name, in a fixed order (the order of the score messages).
+    weights: one per model, normalised on construction; empty for the empty set.
+    """
+
+    models: tuple[ServedModel, ...] = ()
+    weights: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if len(self.models) > MAX_MODELS:
+            raise ModelError(f"a set holds at most {MAX_MODELS} models, got {len(self.models)}")
+        names = [m.name for m in self.models]
+        if len(set(names)) != len(names):
+            raise ModelError(f"one version per name in a set, got {', '.join(self.refs)}")
+        if not self.models:
+            if self.weights:
+                raise ModelError("weights given for an empty set")
+            return
+        w = normalised_weights(list(self.weights) if self.weights else None, len(self.models))
+        object.__setattr__(self, "weights", tuple(float(x) for x in w))
+
+    @property
+    def refs(self) -> tuple[str, ...]:
+        """``name@version`` of every model, in order."""
+        return tuple(m.ref for m in self.models)
+
+    @property
+    def references(self) -> tuple[float, ...]:
+        """Every model's ``score_reference``, or () if any model has none."""
+        refs = tuple(m.score_reference for m in self.models)
+        return () if any(r is None for r in refs) else refs
+
+    @property
+    def need_ticks(self) -> int:
+        """Ticks of history the set needs, max L·S (0 for the empty set)."""
+        return max((m.need_ticks for m in self.models), default=0)
+
+    def __len__(self) -> int:
+        return len(self.models)
+
+    def get(self, name: str) -> ServedModel | None:
+        """The served model of ``name``, or None."""
+        return next((m for m in self.models if m.name == name), None)
+
+    def score(self, rows: np.ndarray) -> SetScore:
+        """Score the newest window of every model; rows (≥ need_ticks, 9), oldest first.
+
+        rows: the newest ticks of the buffer: v_tool (6) then f_tool (3) per tick.
+        """
+        if not self.models:
+            raise ModelError("the empty set scores nothing")
+        if rows.ndim != 2 or rows.shape[1] != ROW_WIDTH or rows.shape[0] < self.need_ticks:
+            raise ValueError(f"expected ≥ {self.need_ticks} rows of {ROW_WIDTH}, got {rows.shape}")
+        n = len(self.models)
+        per_model = np.empty(n)
+        means = np.empty((n, 3))
+        sigmas = np.empty((n, 3))
+        f_newest = None
+        for i, m in enumerate(self.models):
+            window = window_of_recent(rows[-m.need_ticks :], m.window, m.stride_ticks)  # (L, 9)
+            per_model[i], means[i], sigmas[i] = model_window(
+                m.net, window[:, V_COLS], window[:, F_COLS]
+            )
+            if f_newest is None:
+                f_newest = window[-1, F_COLS]
+        combined = combine(per_model, self.weights)
+        f_mean, f_sigma = mix_predictions(per_model, self.weights, means, sigmas)
+        return SetScore(per_model, combined, f_newest, f_mean, f_sigma)
+
+    # -- new sets from this one (hot-swap) ------------------------------------------------------
+
+    def with_model(self, model: ServedModel, weights: Sequence[float] | None = None) -> ModelSet:
+        """This set with ``model`` added, or replacing the served version of its name.
+
+        A replacement keeps its place and its weight. An added model goes last with the weight
+        of an average model of this set (1/n before normalising), so the ratios of the others
+        stay. ``weights`` (one per model of the new set, in its order) overrides both.
+        """
+        models = list(self.models)
+        raw = list(self.weights)
+        at = next((i for i, m in enumerate(models) if m.name == model.name), None)
+        if at is None:
+            models.append(model)
+            raw.append(1.0 / len(self.models) if self.models else 1.0)
+        else:
+            models[at] = model
+        return ModelSet(tuple(models), tuple(weights) if weights is not None else tuple(raw))
+
+    def without(self, name: str) -> ModelSet:
+        """This set without the model of ``name`` (the others' weights renormalised)."""
+        keep = [i for i, m in enumerate(self.models) if m.name != name]
+        return ModelSet(tuple(self.models[i] for i in keep), tuple(self.weights[i] for i in keep))
+
+    def with_weights(self, weights: Sequence[float]) -> ModelSet:
+        """The same models with new weights, one per model in order."""
+        return ModelSet(self.models, tuple(weights))
+
+    def took_effect(self, previous: ModelSet, tick: int | None) -> ModelSet:
+        """The set with ``loaded_tick = tick`` on every model ``previous`` did not serve."""
+        served = {m.ref: m.loaded_tick for m in previous.models}
+        models = tuple(
+            dataclasses.replace(m, loaded_tick=served.get(m.ref, tick)) for m in self.models
+        )
+        return ModelSet(models, self.weights)
+
+
+def mix_predictions(
+    per_model: np.ndarray, weights: Sequence[float], means: np.ndarray, sigmas: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mixture mean and σ of the models' newest-sample predictions, (3,) each [N].
+
+    per_model: window log-likelihoods (n,); means, sigmas: (n, 3). Each model is weighted by
+    its posterior π_m ∝ w_m p_m(F | V); the variance is the total variance of the mixture.
+    """
+    pi = mixture_weights(per_model, weights)  # (n,)
+    mean = pi @ means  # (3,)
+    second = pi @ (sigmas**2 + means**2)  # (3,)
+    return mean, np.sqrt(np.maximum(second - mean**2, 0.0))
+
+
+def warm_up(model: ServedModel, rows: np.ndarray | None = None) -> None:
+    """Run ``model`` on a zero window and on ``rows`` (the current real ticks, if any).
+
+    rows: the newest ticks (n, 9), oldest first; with fewer than L·S the oldest is repeated.
+    Raises ModelError if an output is not finite: such a model is never served.
+    """
+    zeros = np.zeros((model.window, 3))
+    trials = [("a zero window", np.zeros((model.window, 6)), zeros)]
+    if rows is not None and rows.shape[0] > 0:
+        need = model.need_ticks
+        if rows.shape[0] < need:
+            rows = np.concatenate([np.repeat(rows[:1], need - rows.shape[0], axis=0), rows])
+        w = window_of_recent(rows[-need:], model.window, model.stride_ticks)  # (L, 9)
+        trials.append(("the current window", w[:, V_COLS], w[:, F_COLS]))
+    for what, v, f in trials:
+        ll, mean, sigma = model_window(model.net, v, f)
+        if not (math.isfinite(ll) and np.all(np.isfinite(mean)) and np.all(np.isfinite(sigma))):
+            raise ModelError(f"{model.ref}: non-finite output on {what} (log-likelihood {ll})")

@@ -1,0 +1,244 @@
+"""Telemetry in, scores out: the tick buffer, the scoring schedule and the set swap.
+
+No Zenoh here: the service decodes telemetry and publishes what :meth:`ScoringStream.feed`
+returns; tests feed it messages directly.
+
+Schedule. Every telemetry tick with ``tick % score_every_ticks == 0`` is *due*. A due tick is
+scored once every model of the set has a full window (L·S consecutive ticks since the buffer's
+last reset). Lockstep runs therefore score the same ticks every time. When the loop falls behind
+(the newest waiting telemetry is more than ``max_lag_ticks`` past a due tick) it scores only the
+newest due tick of what is waiting and counts the older ones as ``skipped_behind``; due ticks
+within the lag are all scored, in order. Due ticks inside a forward-filled gap count as
+``skipped_gap``.
+
+Swap. Another thread (the models queryable) hands over a new immutable :class:`ModelSet` with
+:meth:`offer`. The loop takes it at its next due tick, before scoring it, as soon as the buffer
+holds the new set's full window (the old set serves until then, so no due tick goes unscored),
+and that tick is the swap's ``effective_tick``. With no telemetry coming there is no tick
+boundary: :meth:`on_idle` swaps at once and the effective tick is None.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.messages import Score, Telemetry
+from services.predictor.buffer import ROW_WIDTH, Push, TickBuffer
+from services.predictor.config import PredictorConfig
+from services.predictor.scorer import ModelSet
+
+COMPUTE_SAMPLES = 100_000
+"""Scoring times kept for the exit summary (the newest ones)."""
+
+
+@dataclass
+class SwapTicket:
+    """One handed-over set; ``done`` is set when it took effect or was superseded / cancelled.
+
+    model_set: the set to serve.
+    applied: it took effect.
+    effective_tick: the first tick scored with it; None if it took effect while idle.
+    """
+
+    model_set: ModelSet
+    done: threading.Event = field(default_factory=threading.Event)
+    applied: bool = False
+    effective_tick: int | None = None
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` [s]; True if the set took effect."""
+        self.done.wait(timeout_s)
+        return self.applied
+
+
+@dataclass
+class StreamCounters:
+    """What the stream did, for the exit summary."""
+
+    telemetry: int = 0  # messages fed
+    published: int = 0  # scores returned for publishing
+    skipped_behind: int = 0  # due ticks not scored because a newer one was waiting
+    skipped_gap: int = 0  # due ticks that were forward-filled, not received
+    nonfinite: int = 0  # scores not published: a non-finite number
+    not_full: int = 0  # due ticks before the set had a full window
+    no_models: int = 0  # due ticks while the set was empty
+    swaps: int = 0
+
+
+def row_of(msg: Telemetry) -> np.ndarray:
+    """The buffer row of one telemetry message: v_tool (6) then wrench_tool[:3] (3)."""
+    row = np.empty(ROW_WIDTH)
+    row[:6] = msg.v_tool
+    row[6:] = msg.wrench_tool[:3]
+    return row
+
+
+class ScoringStream:
+    """The predictor's scoring loop state. ``feed`` runs on one thread; ``offer``,
+    ``snapshot`` and ``reserve`` may be called from another."""
+
+    def __init__(
+        self,
+        config: PredictorConfig,
+        model_set: ModelSet,
+        log: logging.Logger | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.config = config
+        self.every = config.score_every_ticks
+        self.log = log or logging.getLogger("predictor")
+        self.clock = clock
+        self._set = model_set
+        self.buffer = TickBuffer(max(model_set.need_ticks, 1), config.max_fill_ticks)
+        self._lock = threading.Lock()
+        self._pending: SwapTicket | None = None
+        self.counters = StreamCounters()
+        self.compute_s: deque[float] = deque(maxlen=COMPUTE_SAMPLES)
+        self.seq = 0
+
+    @property
+    def model_set(self) -> ModelSet:
+        """The set served now."""
+        return self._set
+
+    # -- the other thread's side --------------------------------------------------------------
+
+    def reserve(self, need_ticks: int) -> None:
+        """Grow the buffer to hold ``need_ticks`` [ticks] (before a longer model arrives)."""
+        with self._lock:
+            self.buffer.reserve(need_ticks)
+
+    def snapshot(self, n: int) -> np.ndarray:
+        """A copy of up to ``n`` newest rows (k, 9), oldest first (for a model's warm-up)."""
+        with self._lock:
+            return self.buffer.recent(min(n, self.buffer.count))
+
+    def offer(self, model_set: ModelSet) -> SwapTicket:
+        """Hand over a set to serve from the next due tick; a waiting older offer is dropped."""
+        ticket = SwapTicket(model_set)
+        with self._lock:
+            self.buffer.reserve(model_set.need_ticks)
+            if self._pending is not None:
+                self._pending.done.set()  # superseded, not applied
+            self._pending = ticket
+        return ticket
+
+    def cancel(self, ticket: SwapTicket) -> bool:
+        """Withdraw ``ticket`` if it has not taken effect; True if it had (too late)."""
+        with self._lock:
+            if self._pending is ticket:
+                self._pending = None
+                ticket.done.set()
+            return ticket.applied
+
+    # -- the loop's side ----------------------------------------------------------------------
+
+    def _take_pending(self, tick: int | None) -> None:
+        with self._lock:
+            ticket = self._pending
+            if ticket is None:
+                return
+            if tick is not None and ticket.model_set.need_ticks > self.buffer.count:
+                return  # the old set serves until the new one's window is full
+            self._pending = None
+        self._set = ticket.model_set.took_effect(self._set, tick)
+        ticket.effective_tick = tick
+        ticket.applied = True
+        self.counters.swaps += 1
+        ticket.done.set()
+        self.log.info("serving %s from tick %s", ", ".join(self._set.refs) or "no model", tick)
+
+    def on_idle(self) -> None:
+        """No telemetry is coming: a waiting set takes effect at once."""
+        self._take_pending(None)
+
+    def feed(self, batch: Sequence[Telemetry]) -> list[Score]:
+        """Consume telemetry in tick order; the scores to publish, oldest first."""
+        if not batch:
+            return []
+        last = self.buffer.last_tick
+        newest_due = None
+        for i, msg in enumerate(batch):
+            if msg.tick != last and msg.tick % self.every == 0:
+                newest_due = i
+            last = msg.tick
+        newest_tick = batch[-1].tick
+        scores = []
+        for i, msg in enumerate(batch):
+            self.counters.telemetry += 1
+            prev = self.buffer.last_tick
+            with self._lock:
+                outcome = self.buffer.push(msg.tick, row_of(msg))
+            if outcome is Push.DUPLICATE:
+                continue
+            if outcome is Push.FILLED:
+                first_missing = prev + 1
+                due_missing = (msg.tick - 1) // self.every - (first_missing - 1) // self.every
+                self.counters.skipped_gap += due_missing
+            if msg.tick % self.every != 0:
+                continue
+            lag = newest_tick - msg.tick  # < 0 if a new episode starts later in the batch
+            if i != newest_due and not 0 <= lag <= self.config.max_lag_ticks:
+                self.counters.skipped_behind += 1
+                continue
+            score = self._score_due(msg)
+            if score is not None:
+                scores.append(score)
+        return scores
+
+    def _score_due(self, msg: Telemetry) -> Score | None:
+        self._take_pending(msg.tick)
+        model_set = self._set
+        if not model_set.models:
+            self.counters.no_models += 1
+            return None
+        if self.buffer.count < model_set.need_ticks:
+            self.counters.not_full += 1
+            return None
+        t0 = self.clock()
+        with self._lock:
+            rows = self.buffer.recent(model_set.need_ticks)  # (max L·S, 9)
+        result = model_set.score(rows)
+        compute_s = self.clock() - t0
+        self.compute_s.append(compute_s)
+        if not result.finite:
+            self.counters.nonfinite += 1
+            n = self.counters.nonfinite
+            if n == 1 or n % self.config.nonfinite_log_every == 0:
+                self.log.warning(
+                    "tick %d: non-finite score from %s (per model %s, combined %s), not "
+                    "published; %d so far",
+                    msg.tick,
+                    ", ".join(model_set.refs),
+                    result.per_model.tolist(),
+                    result.combined,
+                    n,
+                )
+            return None
+        score = Score(
+            seq=self.seq,
+            t_sim=msg.t_sim,
+            t_wall=time.time(),
+            tick=msg.tick,
+            models=model_set.refs,
+            weights=np.asarray(model_set.weights),
+            per_model=result.per_model,
+            combined=result.combined,
+            f_measured_tool=result.f_measured_tool,
+            f_mean_tool=result.f_mean_tool,
+            f_sigma_tool=result.f_sigma_tool,
+            compute_us=compute_s * 1e6,
+            references=np.asarray(model_set.references, dtype=float),
+            controller_mode=msg.mode,
+            stiffness_scale=msg.stiffness_scale,
+        )
+        self.seq += 1
+        self.counters.published += 1
+        return score
