@@ -521,3 +521,21 @@ def test_config_validation_names_the_key():
         config_from_mapping({"rate": 30}, "p.toml")
     c = config_from_mapping({"models": ["a", "b@v2"], "weights": [1, 3], "rate_hz": 50})
     assert c.models == ("a", "b@v2") and c.weights == (1.0, 3.0) and c.score_every_ticks == 20
+
+
+def test_config_from_toml_and_command_line(tmp_path):
+    import argparse
+
+    from services.predictor.config import add_arguments, config_from_args
+
+    path = tmp_path / "predictor.toml"
+    path.write_text('models = ["a", "b@v2"]\nweights = [1, 1]\nrate_hz = 20\nmax_lag_ticks = 7\n')
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    c = config_from_args(parser.parse_args(["--config", str(path), "--rate-hz", "50"]))
+    assert c.models == ("a", "b@v2") and c.rate_hz == 50.0 and c.max_lag_ticks == 7
+    c = config_from_args(parser.parse_args(["--models", "x", "--watch"]))
+    assert c.models == ("x",) and c.watch and c.weights is None
+    path.write_text("rate_hz = -1\n")
+    with pytest.raises(ConfigError, match=r"predictor.toml: predictor.rate_hz = -1"):
+        config_from_args(parser.parse_args(["--config", str(path)]))

@@ -213,7 +213,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> PredictorConfig:
     """The config of ``comply predictor``: the ``--config`` file, then explicit options."""
     data = load_config_file(args.config) if args.config else {}
-    source = f"{args.config} with the command line" if args.config else "command line"
+    given = [args.models, args.models_dir, args.rate_hz, args.weights, args.watch]
+    if not args.config:
+        source = "command line"
+    elif any(v is not None for v in given):
+        source = f"{args.config} with the command-line options"
+    else:
+        source = str(args.config)
     if args.models is not None:
         data["models"] = _split(args.models)
     if args.models_dir is not None:
