@@ -16,7 +16,13 @@ import time
 
 from bench.stats import load_average
 
-BENCHES = ("bench_codec", "bench_sim_step", "bench_roundtrip", "bench_loop_jitter")
+BENCHES = (
+    "bench_codec",
+    "bench_sim_step",
+    "bench_roundtrip",
+    "bench_loop_jitter",
+    "bench_training",
+)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -110,6 +110,24 @@ def _eval(args: argparse.Namespace) -> int:
     return eval_main(args)
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from services.launcher.collect import main as collect_main
+
+    return collect_main(args)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from common.forcemodel.train import main as train_main
+
+    return train_main(args)
+
+
+def _model_eval(args: argparse.Namespace) -> int:
+    from common.forcemodel.evaluate import main as model_eval_main
+
+    return model_eval_main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``comply``."""
     parser = argparse.ArgumentParser(prog="comply", description=__doc__)
@@ -166,6 +184,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the evaluation to this file")
     p.add_argument("--verbose", action="store_true", help="stream the services' logs")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser(
+        "collect", help="run episodes over Zenoh and save their telemetry as Parquet datasets"
+    )
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    p.add_argument("--out", required=True, help="directory for <scenario>-s<seed>.parquet")
+    p.add_argument(
+        "--controller",
+        default="fixed_stiff",
+        choices=("hold", "adaptive", "fixed_stiff", "fixed_compliant"),
+        help="control law (default fixed_stiff: the paper collects normal data stiffly)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="seed of the first episode (default: scenario's)"
+    )
+    p.add_argument("--robot", default="panda")
+    p.add_argument("--prefix", default="comply")
+    p.add_argument("--verbose", action="store_true", help="stream the services' logs")
+    p.set_defaults(func=_collect)
+
+    p = sub.add_parser("train", help="train a force predictive model on datasets")
+    __import__("common.forcemodel.train", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser(
+        "model-eval", help="offline metrics of force models on datasets (NLL, coverage, AUC)"
+    )
+    __import__("common.forcemodel.evaluate", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(func=_model_eval)
 
     p = sub.add_parser("report", help="markdown table of `comply eval` JSON files")
     p.add_argument("files", nargs="+", help="evaluation JSON files")

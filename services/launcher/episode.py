@@ -17,7 +17,7 @@ import numpy as np
 
 from common.keys import Keys
 from common.messages import DecodeStats, State, Telemetry
-from common.scenario import load_scenario
+from common.scenario import Scenario, load_scenario
 from common.transport import open_session, router_config
 from services.controller.force_impedance import task_spec_from_message
 from services.launcher.launcher import LaunchPlan, free_port, run
@@ -146,14 +146,34 @@ def evaluate(
     }
 
 
-def run_eval(
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """The decoded streams of one episode run over Zenoh.
+
+    scenario: the scenario the services ran (as loaded from the path they were given).
+    controller: the controller service's control law.
+    states: one :class:`State` per tick, in arrival order (the first copy of each tick).
+    telemetry: one :class:`Telemetry` per tick, likewise.
+    summary: the sim's ``EPISODE`` summary line, parsed, or None if it printed none.
+    rejected_messages: recorded payloads that failed to decode.
+    """
+
+    scenario: Scenario
+    controller: str
+    states: list[State]
+    telemetry: list[Telemetry]
+    summary: dict | None
+    rejected_messages: int
+
+
+def run_episode(
     scenario_path: str,
     controller: str = "adaptive",
     out=sys.stdout,
     robot: str = "panda",
     prefix: str = "comply",
-) -> tuple[int, dict | None]:
-    """Run and evaluate one episode; returns (exit code, evaluation or None)."""
+) -> tuple[int, EpisodeRecord | None]:
+    """Run one episode with every service as a process; returns (exit code, record or None)."""
     scenario = load_scenario(scenario_path)
     keys = Keys(robot=robot, prefix=prefix)
     tap = Tap(keys)
@@ -185,8 +205,22 @@ def run_eval(
     telemetry = _first_per_tick(
         m for p in tap.payloads["telemetry"] if (m := stats.decode(Telemetry, p)) is not None
     )
-    result = evaluate(scenario, controller, states, telemetry, summary)
-    result["rejected_messages"] = stats.total_rejected
+    return 0, EpisodeRecord(scenario, controller, states, telemetry, summary, stats.total_rejected)
+
+
+def run_eval(
+    scenario_path: str,
+    controller: str = "adaptive",
+    out=sys.stdout,
+    robot: str = "panda",
+    prefix: str = "comply",
+) -> tuple[int, dict | None]:
+    """Run and evaluate one episode; returns (exit code, evaluation or None)."""
+    code, record = run_episode(scenario_path, controller, out=out, robot=robot, prefix=prefix)
+    if record is None:
+        return code, None
+    result = evaluate(record.scenario, controller, record.states, record.telemetry, record.summary)
+    result["rejected_messages"] = record.rejected_messages
     return 0, result
 
 

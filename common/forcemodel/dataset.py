@@ -1,0 +1,457 @@
+"""Episode datasets: the controller's telemetry of one episode as one Parquet file, and the
+training windows cut from such files.
+
+Schema (:data:`SCHEMA_VERSION` 1): one row per control tick, ticks strictly increasing.
+
+========================  =======  ================================================================
+column                    type     meaning
+========================  =======  ================================================================
+tick                      int64    control tick index (``Telemetry.tick``)
+t_s                       float64  sim time of the tick [s]
+mode                      string   controller mode: "normal", "adaptive" or "recovery"
+phase                     float64  pattern phase in loops since wiping started
+vx, vy, vz                float64  tool twist, linear part, tool frame [m/s] (``Telemetry.v_tool``)
+wx, wy, wz                float64  tool twist, angular part, tool frame [rad/s]
+fx, fy, fz                float64  wrench on the tool, force, tool frame [N] (``wrench_tool``)
+mx, my, mz                float64  wrench on the tool, moment, tool frame [N·m]
+f_target_n                float64  target force along the target direction [N]
+f_measured_n              float64  measured force along the target direction [N]
+stiffness_scale           float64  adaptation factor, 1 = full stiffness, 0 = compliant
+contact                   bool     the tool touches something (``State.contact`` of the same tick);
+                                   null where that state was not recorded
+disturbance               string   kind of the scenario disturbance whose window
+                                   [at_s, at_s + duration_s) contains t_s; "" if none
+normal                    bool     the tick lies in a normal phase
+                                   (``services.supervisor.evaluation.normal_mask``: after the
+                                   warm-up, outside every disturbance and its recovery, mode normal)
+========================  =======  ================================================================
+
+File metadata (Parquet key-value metadata, key ``comply.dataset``, a JSON object):
+``schema_version``, ``scenario`` (``common.scenario.scenario_to_dict``), ``scenario_name``,
+``scenario_path`` (the file the episode was started from), ``seed``, ``controller``, ``dt_s``
+(control period [s]), ``created_utc``, ``git_commit`` (of comply, or null), and optionally
+``rejected_messages``.
+
+Windows follow :mod:`common.forcemodel.windows` (:func:`~common.forcemodel.windows.windows_at`),
+the one window definition training and serving share.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from dataclasses import dataclass, fields
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from common.errors import ComplyError
+from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES
+from common.forcemodel.windows import windows_at
+
+SCHEMA_VERSION = 1
+META_KEY = b"comply.dataset"
+
+_F64, _STR, _BOOL = pa.float64(), pa.string(), pa.bool_()
+SCHEMA = pa.schema(
+    [
+        ("tick", pa.int64()),
+        ("t_s", _F64),
+        ("mode", _STR),
+        ("phase", _F64),
+        *((name, _F64) for name in ("vx", "vy", "vz", "wx", "wy", "wz")),
+        *((name, _F64) for name in ("fx", "fy", "fz", "mx", "my", "mz")),
+        ("f_target_n", _F64),
+        ("f_measured_n", _F64),
+        ("stiffness_scale", _F64),
+        ("contact", _BOOL),
+        ("disturbance", _STR),
+        ("normal", _BOOL),
+    ]
+)
+"""The columns every dataset file has, in this order (see the module docstring)."""
+
+COLUMNS: tuple[str, ...] = tuple(SCHEMA.names)
+_NULLABLE = {"contact"}
+META_KEYS = ("schema_version", "scenario", "scenario_name", "scenario_path", "seed")
+META_KEYS += ("controller", "dt_s", "created_utc", "git_commit")
+
+
+class DatasetError(ComplyError):
+    """A dataset file is missing, not Parquet, or does not follow the schema."""
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One episode's rows and metadata.
+
+    table: the rows, with exactly :data:`SCHEMA`.
+    meta: the file metadata (see the module docstring).
+    name: where it came from, for messages (a file name, or a label for data built in memory).
+    """
+
+    table: pa.Table
+    meta: dict
+    name: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        _check_table(self.table, self.name)
+        _check_meta(self.meta, self.name)
+
+    def __len__(self) -> int:
+        return self.table.num_rows
+
+    @property
+    def dt_s(self) -> float:
+        """Control period [s]."""
+        return float(self.meta["dt_s"])
+
+    def column(self, name: str) -> np.ndarray:
+        """One column as numpy: int64 / float64 / bool / str arrays.
+
+        ``contact`` comes as float64 (1.0, 0.0, NaN where the state was not recorded).
+        """
+        if name not in COLUMNS:
+            raise DatasetError(f"{self.name}: no column {name!r}; columns: {', '.join(COLUMNS)}")
+        col = self.table.column(name)
+        if name == "contact":
+            return np.array([np.nan if x is None else float(x) for x in col.to_pylist()])
+        if pa.types.is_string(col.type):
+            return np.asarray(col.to_pylist(), dtype=str)
+        return col.to_numpy()
+
+    def features(self, names: tuple[str, ...]) -> np.ndarray:
+        """Columns stacked as float64 (N, len(names)), e.g. :data:`INPUT_FEATURES`."""
+        return np.stack([self.column(n).astype(np.float64) for n in names], axis=1)
+
+
+def _check_table(table: pa.Table, name: str) -> None:
+    have = set(table.schema.names)
+    missing = [c for c in COLUMNS if c not in have]
+    if missing:
+        raise DatasetError(
+            f"{name}: missing column(s) {', '.join(missing)}; a dataset has {', '.join(COLUMNS)}"
+        )
+    for field in SCHEMA:
+        got = table.schema.field(field.name).type
+        if got != field.type:
+            raise DatasetError(f"{name}: column {field.name!r} is {got}, expected {field.type}")
+        if field.name not in _NULLABLE and table.column(field.name).null_count:
+            raise DatasetError(f"{name}: column {field.name!r} has null values")
+    tick = table.column("tick").to_numpy()
+    if tick.size > 1 and not np.all(np.diff(tick) > 0):
+        raise DatasetError(f"{name}: ticks must be strictly increasing")
+    for c in ("t_s", *INPUT_FEATURES, *OUTPUT_FEATURES):
+        if not np.all(np.isfinite(table.column(c).to_numpy())):
+            raise DatasetError(f"{name}: column {c!r} has non-finite values")
+
+
+def _check_meta(meta: dict, name: str) -> None:
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{name}: metadata must be a JSON object")
+    missing = [k for k in META_KEYS if k not in meta]
+    if missing:
+        raise DatasetError(f"{name}: metadata misses {', '.join(missing)}")
+    if meta["schema_version"] != SCHEMA_VERSION:
+        raise DatasetError(
+            f"{name}: schema_version {meta['schema_version']!r}; this comply reads "
+            f"version {SCHEMA_VERSION}"
+        )
+    dt = meta["dt_s"]
+    if not isinstance(dt, int | float) or not (math.isfinite(dt) and 0 < dt <= 1):
+        raise DatasetError(f"{name}: metadata dt_s = {dt!r} must be in (0, 1] s")
+
+
+def disturbance_labels(t_s: np.ndarray, disturbances) -> np.ndarray:
+    """Kind (N,) of the disturbance whose window [at_s, at_s + duration_s) holds each time.
+
+    "" outside every window; where windows overlap the later one in the scenario wins.
+    """
+    t = np.asarray(t_s, dtype=float)
+    out = np.full(t.shape, "", dtype=object)
+    for d in disturbances:
+        out[(t >= d.at_s) & (t < d.end_s)] = d.kind
+    return out.astype(str)
+
+
+def git_commit(repo: Path | None = None) -> str | None:
+    """The comply checkout's HEAD commit (with ``+dirty`` if files changed), or None."""
+    repo = repo or Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        )
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def make_meta(
+    scenario_dict: dict,
+    *,
+    scenario_path: str,
+    controller: str,
+    dt_s: float,
+    extra: dict | None = None,
+) -> dict:
+    """File metadata for an episode of ``scenario_dict`` (``scenario_to_dict``)."""
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "scenario": scenario_dict,
+        "scenario_name": scenario_dict["name"],
+        "scenario_path": scenario_path,
+        "seed": scenario_dict["seed"],
+        "controller": controller,
+        "dt_s": dt_s,
+        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "git_commit": git_commit(),
+        **(extra or {}),
+    }
+
+
+def table_from_columns(columns: dict[str, np.ndarray | list]) -> pa.Table:
+    """A table with exactly :data:`SCHEMA` from per-column arrays (all of the same length)."""
+    missing = [c for c in COLUMNS if c not in columns]
+    if missing:
+        raise DatasetError(f"missing column(s) {', '.join(missing)}")
+    extra = sorted(set(columns) - set(COLUMNS))
+    if extra:
+        raise DatasetError(f"unknown column(s) {', '.join(extra)}; allowed: {', '.join(COLUMNS)}")
+    arrays = []
+    for field in SCHEMA:
+        values = columns[field.name]
+        if field.name == "contact":
+            values = [None if v is None else bool(v) for v in values]
+        try:
+            arrays.append(pa.array(values, type=field.type))
+        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, ValueError) as e:
+            raise DatasetError(f"column {field.name!r}: {e}") from None
+    try:
+        return pa.Table.from_arrays(arrays, schema=SCHEMA)
+    except pa.ArrowInvalid as e:
+        raise DatasetError(f"columns of different lengths ({e})") from None
+
+
+def write_dataset(path: str | Path, dataset: Dataset) -> Path:
+    """Write ``dataset`` as one Parquet file (zstd); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {META_KEY: json.dumps(dataset.meta).encode()}
+    table = dataset.table.replace_schema_metadata(meta)
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(table, tmp, compression="zstd")
+    tmp.replace(path)
+    return path
+
+
+def read_dataset(path: str | Path) -> Dataset:
+    """Read and validate one dataset file; :class:`DatasetError` names what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such dataset file")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise DatasetError(f"{path}: not a readable Parquet file ({e})") from None
+    raw = (table.schema.metadata or {}).get(META_KEY)
+    if raw is None:
+        raise DatasetError(f"{path}: no {META_KEY.decode()!r} metadata: not a comply dataset")
+    try:
+        meta = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: metadata is not valid JSON ({e})") from None
+    return Dataset(table.replace_schema_metadata(None), meta, name=str(path))
+
+
+# --------------------------------------------------------------------------- windows
+
+
+def eligible_ends(ticks: np.ndarray, select: np.ndarray, span: int) -> np.ndarray:
+    """Rows (bool, (N,)) that can end a window of ``span`` ticks.
+
+    A row qualifies when it and the ``span − 1`` rows before it are all selected and their
+    ticks are consecutive (no tick missing in between).
+    """
+    ticks = np.asarray(ticks, dtype=np.int64)
+    good = np.asarray(select, dtype=bool)
+    n = ticks.size
+    idx = np.arange(n)
+    brk = np.ones(n, dtype=bool)
+    brk[1:] = ticks[1:] != ticks[:-1] + 1
+    # First row of the run of selected, consecutive rows that row i belongs to.
+    marker = np.where(~good, idx + 1, np.where(brk, idx, 0))
+    first = np.maximum.accumulate(marker) if n else marker
+    return good & (idx - first + 1 >= span)
+
+
+def window_ends(
+    dataset: Dataset,
+    *,
+    span: int,
+    hop_ticks: int,
+    select: np.ndarray | None = None,
+) -> np.ndarray:
+    """Row indices (B,) of the window ends: eligible rows (:func:`eligible_ends`) whose tick is
+    a multiple of ``hop_ticks``, so ends of every dataset and model lie on one grid."""
+    if hop_ticks < 1:
+        raise DatasetError(f"hop_ticks = {hop_ticks}: expected an int ≥ 1")
+    ticks = dataset.column("tick")
+    sel = np.ones(len(dataset), dtype=bool) if select is None else np.asarray(select, bool)
+    ok = eligible_ends(ticks, sel, span) & (ticks % hop_ticks == 0)
+    return np.flatnonzero(ok)
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Windows of velocity and force, float32.
+
+    v: tool-frame twist samples [m/s, rad/s]  # (B, L, 6)
+    f: tool-frame force samples [N]  # (B, L, 3)
+    source: index of the dataset each window comes from  # (B,)
+    end_tick: tick of each window's newest tick  # (B,)
+    """
+
+    v: np.ndarray
+    f: np.ndarray
+    source: np.ndarray
+    end_tick: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.v.shape[0])
+
+
+def cut_windows(
+    dataset: Dataset, ends: np.ndarray, window: int, stride: int, source: int = 0
+) -> Windows:
+    """The windows of ``dataset`` ending at rows ``ends`` (via ``windows_at``)."""
+    ends = np.asarray(ends, dtype=np.int64)
+    v = windows_at(dataset.features(INPUT_FEATURES), ends, window, stride)  # (B, L, 6)
+    f = windows_at(dataset.features(OUTPUT_FEATURES), ends, window, stride)  # (B, L, 3)
+    return Windows(
+        v.astype(np.float32),
+        f.astype(np.float32),
+        np.full(ends.size, source, dtype=np.int64),
+        dataset.column("tick")[ends],
+    )
+
+
+def _concat(parts: list[Windows], window: int) -> Windows:
+    if not parts:
+        return Windows(
+            np.zeros((0, window, len(INPUT_FEATURES)), np.float32),
+            np.zeros((0, window, len(OUTPUT_FEATURES)), np.float32),
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+        )
+    return Windows(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Windows)))
+
+
+@dataclass(frozen=True)
+class Split:
+    """Training and validation windows that share no tick of any episode.
+
+    method: "episodes" (whole episodes held out) or "time_blocks" (one episode cut into blocks).
+    val_datasets: names of the held-out episodes ("episodes"), else [].
+    val_blocks: tick ranges [start, stop) of the held-out blocks ("time_blocks"), else [].
+    """
+
+    train: Windows
+    val: Windows
+    method: str
+    val_datasets: list[str]
+    val_blocks: list[tuple[int, int]]
+
+    def describe(self) -> dict:
+        """Plain values for a manifest."""
+        return {
+            "method": self.method,
+            "train_windows": len(self.train),
+            "val_windows": len(self.val),
+            "val_datasets": self.val_datasets,
+            "val_blocks": [list(b) for b in self.val_blocks],
+        }
+
+
+def split_windows(
+    datasets: list[Dataset],
+    *,
+    window: int,
+    stride: int,
+    hop_ticks: int,
+    val_fraction: float,
+    seed: int,
+    blocks: int = 10,
+) -> Split:
+    """Normal windows of ``datasets``, split into training and validation without leakage.
+
+    Only windows whose every tick is ``normal`` and consecutive are used (:func:`window_ends`,
+    span L·S ticks). With ≥ 2 datasets whole episodes are held out: round(val_fraction · n),
+    at least 1 and at most n − 1, drawn with ``seed``. With one dataset its tick range is cut
+    into ``blocks`` equal blocks and round(val_fraction · blocks) (≥ 1) of them, drawn with
+    ``seed``, are validation; a window belongs to the block of its newest tick, and where the
+    split changes between two blocks no window touches the first L·S ticks of the later block,
+    so one window's length of unused ticks separates training and validation.
+    """
+    if not datasets:
+        raise DatasetError("no datasets given")
+    if not 0.0 < val_fraction < 1.0:
+        raise DatasetError(f"val_fraction = {val_fraction}: expected a float in (0, 1)")
+    span = window * stride
+    rng = np.random.default_rng(seed)
+    ends = [
+        window_ends(ds, span=span, hop_ticks=hop_ticks, select=ds.column("normal"))
+        for ds in datasets
+    ]
+    if len(datasets) >= 2:
+        n = len(datasets)
+        n_val = min(n - 1, max(1, round(val_fraction * n)))
+        val = set(rng.choice(n, size=n_val, replace=False).tolist())
+        parts = {
+            s: [
+                cut_windows(ds, e, window, stride, i)
+                for i, (ds, e) in enumerate(zip(datasets, ends, strict=True))
+                if (i in val) == (s == "val")
+            ]
+            for s in ("train", "val")
+        }
+        return Split(
+            _concat(parts["train"], window),
+            _concat(parts["val"], window),
+            "episodes",
+            [datasets[i].name for i in sorted(val)],
+            [],
+        )
+    ds, e = datasets[0], ends[0]
+    if blocks < 2:
+        raise DatasetError(f"blocks = {blocks}: expected an int ≥ 2")
+    ticks = ds.column("tick")
+    edges = np.linspace(ticks[0], ticks[-1] + 1, blocks + 1).round().astype(np.int64)
+    n_val = min(blocks - 1, max(1, round(val_fraction * blocks)))
+    is_val = np.zeros(blocks, dtype=bool)
+    is_val[rng.choice(blocks, size=n_val, replace=False)] = True
+    end_ticks = ticks[e]
+    block = np.clip(np.searchsorted(edges, end_ticks, side="right") - 1, 0, blocks - 1)
+    first_tick = end_ticks - (span - 1)
+    changed = np.zeros(blocks, dtype=bool)
+    changed[1:] = is_val[1:] != is_val[:-1]
+    keep = ~changed[block] | (first_tick >= edges[block] + span)
+    in_val = is_val[block]
+    return Split(
+        cut_windows(ds, e[keep & ~in_val], window, stride),
+        cut_windows(ds, e[keep & in_val], window, stride),
+        "time_blocks",
+        [],
+        [(int(edges[b]), int(edges[b + 1])) for b in np.flatnonzero(is_val)],
+    )

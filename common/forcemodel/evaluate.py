@@ -1,0 +1,249 @@
+"""Offline metrics of force models on episode datasets: ``comply model-eval``.
+
+For each dataset, windows end every ``hop_ticks`` ticks (on the tick grid of
+``dataset.window_ends``); a window spans L·S consecutive ticks of the model with the longest
+span, and every model scores the window of its own L and S ending at the same tick.
+
+- normal window: every tick of its span is ``normal``.
+- positive window of disturbance kind k: its newest tick lies inside a disturbance of kind k
+  (``disturbance`` column == k, i.e. t ∈ [at_s, at_s + duration_s)); older ticks of the span
+  may precede the disturbance. Windows ending in the recovery after a disturbance are neither
+  normal nor positive and are not used.
+
+Metrics:
+- ``nll_per_step``: mean over normal windows of −log p per window step [nats; the density of
+  the 3-D force in N⁻³], per model (``ForceNet.log_prob``) and for the sum rule
+  (−combined window score / L, when all models have the same L).
+- ``coverage_3sigma``: share of normal windows whose newest measured force sample lies within
+  mean ± 3σ of the prediction (``ForceNet.predict``), per axis fx, fy, fz, and ``all`` for the
+  three at once. The sum rule's prediction mixes the models with their posterior weights
+  (``sumrule.mixture_weights``): mean Σπμ, variance Σπ(σ² + μ²) − mean².
+- ``auc``: per disturbance kind, the ROC AUC of the sum-rule window score (``window_score``
+  combined by ``sumrule.combine``) separating normal windows (negatives) from positive windows:
+  the probability that a random positive window scores lower than a random normal one, ties
+  counting one half (rank formula, average ranks for ties). 1 is perfect, 0.5 is chance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import ComplyError
+
+AXES = ("fx", "fy", "fz")
+
+
+def coverage_3sigma(mean: np.ndarray, std: np.ndarray, f: np.ndarray) -> dict[str, float | None]:
+    """Share of samples with |f − mean| ≤ 3σ, per axis and jointly; all (B, 3) [N]."""
+    if f.shape[0] == 0:
+        return {**dict.fromkeys(AXES), "all": None}
+    inside = np.abs(f - mean) <= 3.0 * std  # (B, 3)
+    out: dict[str, float | None] = {a: float(inside[:, i].mean()) for i, a in enumerate(AXES)}
+    out["all"] = float(inside.all(axis=1).mean())
+    return out
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of ``x`` (n,), tied values sharing the mean of their ranks."""
+    x = np.asarray(x, dtype=float)
+    order = np.argsort(x, kind="mergesort")
+    xs = x[order]
+    # Start index of each run of equal values in the sorted order.
+    starts = np.flatnonzero(np.r_[True, xs[1:] != xs[:-1]])
+    counts = np.diff(np.r_[starts, xs.size])
+    mean_rank = starts + (counts + 1) / 2.0  # 1-based mean rank of each run
+    ranks = np.empty(x.size)
+    ranks[order] = np.repeat(mean_rank, counts)
+    return ranks
+
+
+def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float | None:
+    """P(a random positive value > a random negative value) + ½ P(equal); None if either is
+    empty. Mann–Whitney: (R₊ − n₊(n₊ + 1)/2) / (n₊ n₋), R₊ the sum of the positives' ranks."""
+    pos, neg = np.asarray(positive, float), np.asarray(negative, float)
+    if pos.size == 0 or neg.size == 0:
+        return None
+    ranks = average_ranks(np.concatenate([pos, neg]))
+    r_pos = ranks[: pos.size].sum()
+    return float((r_pos - pos.size * (pos.size + 1) / 2.0) / (pos.size * neg.size))
+
+
+def _model_outputs(net, v: np.ndarray, f: np.ndarray, batch: int = 2048):
+    """Window scores (B,), per-step NLL sums (B,), newest-sample mean and σ (B, 3)."""
+    import torch
+
+    scores, means, stds = [], [], []
+    with torch.no_grad():
+        for i in range(0, v.shape[0], batch):
+            vt, ft = torch.from_numpy(v[i : i + batch]), torch.from_numpy(f[i : i + batch])
+            scores.append(net.window_score(vt, ft).double().numpy())
+            m, s = net.predict(vt)
+            means.append(m[:, -1].double().numpy())
+            stds.append(s[:, -1].double().numpy())
+    return np.concatenate(scores), np.concatenate(means), np.concatenate(stds)
+
+
+def score_dataset(models, dataset, *, hop_ticks: int = 10, weights=None) -> dict:
+    """Metrics of ``models`` (``LoadedModel`` list) on one dataset, as the module docstring."""
+    from common.forcemodel.dataset import cut_windows, window_ends
+    from common.forcemodel.sumrule import combine, mixture_weights
+    from common.forcemodel.windows import sample_ticks
+
+    strides = [sample_ticks(m.info.sample_period_s, dataset.dt_s) for m in models]
+    lengths = [m.info.config.window for m in models]
+    span = max(L * s for L, s in zip(lengths, strides, strict=True))
+    normal = dataset.column("normal")
+    dist = dataset.column("disturbance")
+    ends_all = window_ends(dataset, span=span, hop_ticks=hop_ticks)
+    ends_normal = set(window_ends(dataset, span=span, hop_ticks=hop_ticks, select=normal).tolist())
+    is_normal = np.array([e in ends_normal for e in ends_all.tolist()], dtype=bool)
+    kinds = sorted({k for k in dist.tolist() if k})
+    is_pos = {k: dist[ends_all] == k for k in kinds}
+    use = is_normal | np.any([is_pos[k] for k in kinds], axis=0) if kinds else is_normal
+    ends, is_normal = ends_all[use], is_normal[use]
+    is_pos = {k: p[use] for k, p in is_pos.items()}
+    refs = [m.info.ref for m in models]
+    per_model, means, stds, f_new = [], [], [], []
+    for m, L, s in zip(models, lengths, strides, strict=True):
+        w = cut_windows(dataset, ends, L, s)
+        sc, mu, sd = _model_outputs(m.net, w.v, w.f)
+        per_model.append(sc)
+        means.append(mu)
+        stds.append(sd)
+        f_new.append(w.f[:, -1].astype(np.float64))  # newest sample, the model's own S
+    ll = np.stack(per_model, axis=1)  # (B, M)
+    combined = np.array([combine(row, weights) for row in ll])  # (B,)
+    post = np.array([mixture_weights(row, weights) for row in ll])  # (B, M)
+    mu = np.stack(means, axis=1)  # (B, M, 3)
+    sd = np.stack(stds, axis=1)  # (B, M, 3)
+    mix_mean = np.einsum("bm,bmd->bd", post, mu)
+    mix_var = np.einsum("bm,bmd->bd", post, sd**2 + mu**2) - mix_mean**2
+    mix_std = np.sqrt(np.maximum(mix_var, 0.0))
+
+    nll: dict[str, float | None] = {}
+    cov: dict[str, dict] = {}
+    n_norm = int(is_normal.sum())
+    for j, (ref, L) in enumerate(zip(refs, lengths, strict=True)):
+        nll[ref] = float(-ll[is_normal, j].mean() / L) if n_norm else None
+        cov[ref] = coverage_3sigma(mu[is_normal, j], sd[is_normal, j], f_new[j][is_normal])
+    if len(models) > 1:
+        nll["combined"] = (
+            float(-combined[is_normal].mean() / lengths[0])
+            if n_norm and len(set(lengths)) == 1
+            else None
+        )
+        # Mixing predictions needs one newest sample: the same sample period for every model.
+        cov["combined"] = (
+            coverage_3sigma(mix_mean[is_normal], mix_std[is_normal], f_new[0][is_normal])
+            if len(set(strides)) == 1
+            else dict.fromkeys((*AXES, "all"))
+        )
+    auc = {k: roc_auc(-combined[is_pos[k]], -combined[is_normal]) for k in kinds}
+    return {
+        "dataset": Path(dataset.name).name,
+        "scenario": dataset.meta["scenario_name"],
+        "seed": dataset.meta["seed"],
+        "windows": {"normal": n_norm, **{k: int(is_pos[k].sum()) for k in kinds}},
+        "nll_per_step": nll,
+        "coverage_3sigma": cov,
+        "auc": auc,
+        "score_normal": _quantiles(combined[is_normal]),
+        "score_disturbance": {k: _quantiles(combined[is_pos[k]]) for k in kinds},
+    }
+
+
+def _quantiles(x: np.ndarray) -> dict[str, float | None]:
+    if x.size == 0:
+        return {"p1": None, "p50": None, "p99": None}
+    p1, p50, p99 = np.percentile(x, [1, 50, 99])
+    return {"p1": float(p1), "p50": float(p50), "p99": float(p99)}
+
+
+def evaluate_models(
+    refs: list[str],
+    dataset_paths: list[str],
+    *,
+    models_dir: str | Path = "models",
+    hop_ticks: int = 10,
+    threads: int = 1,
+) -> dict:
+    """Load ``refs`` (``name`` or ``name@version``) and score every dataset file."""
+    import torch
+
+    from common.forcemodel.dataset import read_dataset
+    from common.forcemodel.repository import load_model, resolve
+
+    torch.set_num_threads(threads)
+    models = [load_model(resolve(Path(models_dir), r)) for r in refs]
+    results = [score_dataset(models, read_dataset(p), hop_ticks=hop_ticks) for p in dataset_paths]
+    return {
+        "models": [m.info.ref for m in models],
+        "hop_ticks": hop_ticks,
+        "datasets": results,
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.2f} %"
+
+
+def print_table(report: dict, out=None) -> None:
+    """A markdown table: one row per dataset, the sum rule's (or the single model's) figures."""
+    out = out or sys.stdout
+    key = "combined" if len(report["models"]) > 1 else report["models"][0]
+    print(f"models {', '.join(report['models'])}, hop {report['hop_ticks']} ticks\n", file=out)
+    print(
+        "| dataset | normal windows | NLL/step | 3σ fx | 3σ fy | 3σ fz | 3σ all | AUC |",
+        file=out,
+    )
+    print("|---|---|---|---|---|---|---|---|", file=out)
+    for r in report["datasets"]:
+        c = r["coverage_3sigma"][key]
+        n = r["nll_per_step"].get(key)
+        auc = ", ".join(f"{k} {v:.3f}" for k, v in r["auc"].items() if v is not None) or "—"
+        print(
+            f"| {r['dataset']} | {r['windows']['normal']} | "
+            f"{'—' if n is None else f'{n:.3f}'} | {_pct(c['fx'])} | {_pct(c['fy'])} | "
+            f"{_pct(c['fz'])} | {_pct(c['all'])} | {auc} |",
+            file=out,
+        )
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``comply model-eval``."""
+    p.add_argument("models", help="comma-separated models: name (newest) or name@version")
+    p.add_argument("datasets", nargs="+", help="dataset Parquet files (comply collect)")
+    p.add_argument("--models-dir", default="models", help="model repository (default models)")
+    p.add_argument("--hop-ticks", type=int, default=10, help="ticks between window ends")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--json", default=None, help="also write the full report to this file")
+
+
+def main(args: argparse.Namespace) -> int:
+    """``comply model-eval``."""
+    refs = [r.strip() for r in args.models.split(",") if r.strip()]
+    try:
+        if not refs:
+            raise ComplyError("no model given")
+        if args.hop_ticks < 1:
+            raise ComplyError(f"--hop-ticks {args.hop_ticks}: expected an int ≥ 1")
+        report = evaluate_models(
+            refs,
+            args.datasets,
+            models_dir=args.models_dir,
+            hop_ticks=args.hop_ticks,
+            threads=args.threads,
+        )
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    print_table(report)
+    return 0

@@ -1,0 +1,382 @@
+"""Training a force predictive model on episode datasets (paper, "Learning Force Predictive
+Models"): minimise the NLL of the tool-frame force windows given the velocity windows.
+
+Procedure (:func:`train`): normal windows of the datasets (``dataset.split_windows``: every tick
+normal and consecutive, ends every ``hop_ticks`` ticks) split into training and validation
+without leakage; the model's normalisation fitted on all training samples; Adam on
+``net.nll_loss`` in shuffled mini-batches; after every epoch the validation NLL, and early
+stopping that restores the weights of the best validation epoch. Deterministic for a given
+seed and thread count (``torch.manual_seed``, a seeded ``numpy.random.Generator`` and
+``torch.Generator``).
+
+``comply train DATASET... --name NAME`` trains and writes ``models/<name>/<version>/``.
+
+torch and pyarrow are imported inside the functions: ``comply``'s argument parser imports this
+module for :func:`add_arguments`, and every ``comply`` command would otherwise pay for them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from common.errors import ComplyError, ConfigError, ModelError
+
+if TYPE_CHECKING:
+    from common.forcemodel.dataset import Dataset, Split, Windows
+    from common.forcemodel.net import ForceNet, NetConfig
+
+
+def _opt(default: Any, doc: str, lo: float | None = None, hi: float | None = None):
+    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run; each field's ``doc`` says why it exists
+    (``comply train --help`` shows them). Validated on construction: a :class:`ConfigError`
+    names the key and its allowed range."""
+
+    epochs: int = _opt(60, "most epochs to run; early stopping usually ends sooner", 1, 10_000)
+    batch_size: int = _opt(256, "windows per Adam step", 1, 65_536)
+    learning_rate: float = _opt(1e-3, "Adam step size", 1e-6, 1.0)
+    weight_decay: float = _opt(0.0, "Adam L2 weight decay (the paper allows overfitting)", 0.0, 1.0)
+    patience: int = _opt(
+        8, "stop after this many epochs without a better validation NLL", 1, 10_000
+    )
+    hop_ticks: int = _opt(
+        10, "control ticks between successive window ends (10 ticks = 10 ms)", 1, 100_000
+    )
+    val_fraction: float = _opt(
+        0.2, "share of episodes (≥ 2 datasets) or time blocks (1 dataset) held out", 0.01, 0.9
+    )
+    blocks: int = _opt(10, "time blocks one dataset is cut into for the split", 2, 1000)
+    seed: int = _opt(0, "seed of the weights, the split and the batch order", 0, 2**32 - 1)
+    threads: int = _opt(
+        1,
+        "torch CPU threads (torch.set_num_threads); 1 because on a small machine shared with "
+        "the 1 kHz services more threads wait on each other (bench/bench_training.py)",
+        1,
+        256,
+    )
+    grad_clip_norm: float = _opt(
+        5.0,
+        "largest gradient norm per step: keeps a few improbable windows from blowing up "
+        "the mixture early in training",
+        1e-3,
+        1e6,
+    )
+    hidden: int = _opt(64, "GRU hidden units per direction (NetConfig.hidden)", 1, 1024)
+    layers: int = _opt(2, "stacked GRU layers (NetConfig.layers)", 1, 8)
+    components: int = _opt(5, "Gaussians in the mixture (NetConfig.components)", 1, 64)
+    window: int = _opt(20, "samples per window, L (NetConfig.window; paper: 20)", 2, 1000)
+    sample_period_s: float = _opt(
+        0.033,
+        "period of the window's samples [s]: 33 ticks at 1 kHz ≈ the paper's 30 Hz",
+        1e-4,
+        10.0,
+    )
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v, lo, hi = getattr(self, f.name), f.metadata["lo"], f.metadata["hi"]
+            want = type(f.default)
+            ok_type = type(v) is want or (want is float and type(v) is int)
+            if not ok_type or not (lo <= v <= hi) or (want is float and not math.isfinite(v)):
+                kind = "an int" if want is int else "a number"
+                raise ConfigError(f"train.{f.name} = {v!r}: expected {kind} in [{lo}, {hi}]")
+        self.net_config()  # architecture limits of the model itself
+
+    def net_config(self) -> NetConfig:
+        """The architecture (input: the 6-D tool twist, output: the 3-D tool force)."""
+        from common.forcemodel.net import NetConfig
+
+        try:
+            return NetConfig(
+                hidden=self.hidden,
+                layers=self.layers,
+                components=self.components,
+                window=self.window,
+            )
+        except ModelError as e:
+            raise ConfigError(str(e)) from None
+
+    def as_dict(self) -> dict:
+        """Plain values for the manifest."""
+        return asdict(self)
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns.
+
+    net: the trained model, best validation weights, in eval mode.
+    metrics: summary (see :func:`train`).
+    history: one dict per epoch (epoch 0 = before training): train / val NLL per step, seconds.
+    split: the windows and how they were split.
+    """
+
+    net: ForceNet
+    metrics: dict
+    history: list[dict]
+    split: Split
+
+
+def _batches(n: int, size: int):
+    for i in range(0, n, size):
+        yield slice(i, min(n, i + size))
+
+
+def mean_nll(net: ForceNet, w: Windows, batch: int = 2048) -> float:
+    """Mean NLL per step [nats] of ``net`` over the windows ``w`` (no gradients)."""
+    import torch
+
+    if len(w) == 0:
+        return float("nan")
+    total = 0.0
+    with torch.no_grad():
+        for s in _batches(len(w), batch):
+            v, f = torch.from_numpy(w.v[s]), torch.from_numpy(w.f[s])
+            total += float(-net.log_prob(v, f).sum())
+    return total / (len(w) * w.v.shape[1])
+
+
+def predict_newest(net: ForceNet, v: np.ndarray, batch: int = 2048):
+    """Predicted mean and σ (B, 3) [N] of each window's newest sample; v (B, L, 6)."""
+    import torch
+
+    means, stds = [], []
+    with torch.no_grad():
+        for s in _batches(v.shape[0], batch):
+            m, sd = net.predict(torch.from_numpy(v[s]))
+            means.append(m[:, -1].numpy())
+            stds.append(sd[:, -1].numpy())
+    if not means:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(means).astype(np.float64), np.concatenate(stds).astype(np.float64)
+
+
+def train(
+    datasets: list[Dataset], config: TrainConfig | None = None, progress: bool = True
+) -> TrainResult:
+    """Train one model on ``datasets`` (default config: ``TrainConfig()``).
+
+    metrics: ``initial_val_nll_per_step`` (before the first step), ``train_nll_per_step`` and
+    ``val_nll_per_step`` (best weights, eval mode, mean NLL per window step in nats: the
+    log-density of the 3-D force in N⁻³), ``best_epoch``, ``epochs_run``,
+    ``seconds_per_epoch`` (mean over the epochs run), ``seconds_total``, ``windows``
+    (train / val counts), ``split`` and ``val_coverage_3sigma`` (share of validation windows
+    whose newest force sample lies within mean ± 3σ, per axis and all three at once).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from common.forcemodel.dataset import split_windows
+    from common.forcemodel.evaluate import coverage_3sigma
+    from common.forcemodel.net import ForceNet, nll_loss
+    from common.forcemodel.windows import sample_ticks
+
+    config = config or TrainConfig()
+    t_start = time.perf_counter()
+    if not datasets:
+        raise ComplyError("train: no datasets given")
+    dts = {ds.dt_s for ds in datasets}
+    if len(dts) != 1:
+        raise ComplyError(f"train: datasets have different control periods {sorted(dts)} s")
+    stride = sample_ticks(config.sample_period_s, dts.pop())
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    split = split_windows(
+        datasets,
+        window=config.window,
+        stride=stride,
+        hop_ticks=config.hop_ticks,
+        val_fraction=config.val_fraction,
+        seed=config.seed,
+        blocks=config.blocks,
+    )
+    if len(split.train) == 0 or len(split.val) == 0:
+        raise ComplyError(
+            f"train: {len(split.train)} training and {len(split.val)} validation windows; a "
+            f"window needs {config.window * stride} consecutive normal ticks"
+        )
+    net = ForceNet(config.net_config())
+    v_train, f_train = torch.from_numpy(split.train.v), torch.from_numpy(split.train.f)
+    net.set_normalisation(v_train.reshape(-1, v_train.shape[-1]), f_train.reshape(-1, 3))
+    opt = torch.optim.Adam(
+        net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    gen = torch.Generator().manual_seed(config.seed)
+
+    net.eval()
+    initial_val = mean_nll(net, split.val)
+    history = [{"epoch": 0, "train_nll": None, "val_nll": initial_val, "seconds": 0.0}]
+    best = (initial_val, 0, {k: v.clone() for k, v in net.state_dict().items()})
+    bar = tqdm(
+        range(1, config.epochs + 1),
+        desc="train",
+        unit="epoch",
+        file=sys.stderr,
+        disable=not progress,
+    )
+    for epoch in bar:
+        t0 = time.perf_counter()
+        net.train()
+        order = torch.randperm(len(split.train), generator=gen)
+        total = 0.0
+        for s in _batches(len(order), config.batch_size):
+            idx = order[s]
+            loss = nll_loss(net, v_train[idx], f_train[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip_norm)
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        net.eval()
+        val = mean_nll(net, split.val)
+        train_nll = total / len(order)
+        history.append(
+            {
+                "epoch": epoch,
+                "train_nll": train_nll,
+                "val_nll": val,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+        if val < best[0]:
+            best = (val, epoch, {k: v.clone() for k, v in net.state_dict().items()})
+        bar.set_postfix(train=f"{train_nll:.3f}", val=f"{val:.3f}", best=best[1])
+        if not math.isfinite(train_nll):
+            raise ComplyError(f"train: the training NLL became {train_nll} in epoch {epoch}")
+        if epoch - best[1] >= config.patience:
+            break
+    bar.close()
+    net.load_state_dict(best[2])
+    net.eval()
+    mean, std = predict_newest(net, split.val.v)
+    epoch_s = [h["seconds"] for h in history[1:]]
+    metrics = {
+        "initial_val_nll_per_step": initial_val,
+        "train_nll_per_step": mean_nll(net, split.train),
+        "val_nll_per_step": best[0],
+        "best_epoch": best[1],
+        "epochs_run": len(epoch_s),
+        "seconds_per_epoch": float(np.mean(epoch_s)),
+        "seconds_total": time.perf_counter() - t_start,
+        "windows": {"train": len(split.train), "val": len(split.val)},
+        "split": split.describe(),
+        "val_coverage_3sigma": coverage_3sigma(mean, std, split.val.f[:, -1].astype(np.float64)),
+    }
+    return TrainResult(net, metrics, history, split)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``comply train``: the datasets, the model's name and every TrainConfig field."""
+    p.add_argument("datasets", nargs="+", help="dataset Parquet files (comply collect)")
+    p.add_argument("--name", required=True, help="model name: models/<name>/<next version>/")
+    p.add_argument("--models-dir", default="models", help="model repository (default models)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for f in fields(TrainConfig):
+        p.add_argument(
+            _flag(f.name),
+            type=type(f.default),
+            default=None,
+            help=f"{f.metadata['doc']} (default {f.default})",
+        )
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The TrainConfig of parsed ``comply train`` arguments (unset options keep defaults)."""
+    given = {f.name: getattr(args, f.name) for f in fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in given.items() if v is not None})
+
+
+def canonical_command(args: argparse.Namespace) -> str:
+    """A ``comply train`` command line equivalent to ``args``: datasets, name, repository and
+    every option that differs from its default."""
+    parts = ["comply", "train", *args.datasets, "--name", args.name]
+    if args.models_dir != "models":
+        parts += ["--models-dir", args.models_dir]
+    for f in fields(TrainConfig):
+        v = getattr(args, f.name)
+        if v is not None and v != f.default:
+            parts += [_flag(f.name), str(v)]
+    return shlex.join(parts)
+
+
+def describe_datasets(paths: list[str], datasets: list[Dataset]) -> list[dict]:
+    """What the manifest records of each training dataset."""
+    out = []
+    for path, ds in zip(paths, datasets, strict=True):
+        out.append(
+            {
+                "file": Path(path).name,
+                "path": str(path),
+                "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+                "scenario": ds.meta["scenario_name"],
+                "seed": ds.meta["seed"],
+                "controller": ds.meta["controller"],
+                "rows": len(ds),
+                "normal_rows": int(np.sum(ds.column("normal"))),
+            }
+        )
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    """``comply train``."""
+    from common.forcemodel.dataset import read_dataset
+    from common.forcemodel.repository import check_name, save_model
+
+    try:
+        check_name(args.name)
+        config = config_from_args(args)
+        datasets = [read_dataset(p) for p in args.datasets]
+        print(
+            f"training {args.name!r} on {len(datasets)} dataset(s), "
+            f"{sum(len(d) for d in datasets)} rows",
+            flush=True,
+        )
+        result = train(datasets, config, progress=not args.no_progress)
+        training = {
+            "datasets": describe_datasets(args.datasets, datasets),
+            "scenarios": sorted({d.meta["scenario_name"] for d in datasets}),
+            "windows": result.metrics["windows"],
+            "split": result.metrics["split"],
+            "config": config.as_dict(),
+            "command": canonical_command(args),
+            "argv": sys.argv,
+            "history": result.history,
+        }
+        metrics = {k: v for k, v in result.metrics.items() if k != "split"}
+        where = save_model(
+            Path(args.models_dir),
+            args.name,
+            result.net,
+            sample_period_s=config.sample_period_s,
+            training=training,
+            metrics=metrics,
+        )
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {where}")
+    print(json.dumps(metrics, indent=2))
+    return 0

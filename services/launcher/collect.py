@@ -1,0 +1,189 @@
+"""``comply collect``: run episodes over Zenoh as ``comply eval`` does and save their telemetry
+as datasets (``common.forcemodel.dataset``), one Parquet file per episode.
+
+Episode k runs the scenario with seed SEED0 + k. The sim and the supervisor take the seed only
+from the scenario file they are given, so each episode gets a copy of the scenario with the
+seed replaced, written as TOML to a temporary directory under the output directory and deleted
+after the run; the dataset's metadata keeps the original scenario path.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import ComplyError
+from common.forcemodel.dataset import (
+    Dataset,
+    disturbance_labels,
+    make_meta,
+    table_from_columns,
+    write_dataset,
+)
+from common.scenario import Scenario, load_scenario, scenario_from_dict, scenario_to_dict
+from services.launcher.episode import EpisodeRecord, run_episode
+from services.supervisor.evaluation import EvalConfig, normal_mask
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ComplyError(f"cannot write the non-finite value {value} as TOML")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ComplyError(f"cannot write {type(value).__name__} as TOML")
+
+
+def scenario_toml(data: dict) -> str:
+    """TOML text of a scenario dict (``scenario_to_dict``): scalars, [surface], [task],
+    [[disturbances]]. Loading it gives back the same scenario."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)]
+    for table in ("surface", "task"):
+        lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in data[table].items()]
+    for d in data.get("disturbances", []):
+        lines += ["", "[[disturbances]]"] + [f"{k} = {_toml_value(v)}" for k, v in d.items()]
+    return "\n".join(lines) + "\n"
+
+
+def with_seed(scenario: Scenario, seed: int) -> dict:
+    """The scenario as a dict with its seed replaced (validated)."""
+    data = scenario_to_dict(scenario)
+    data["seed"] = seed
+    scenario_from_dict(data)  # fails here, naming the key, if the seed is out of range
+    return data
+
+
+def episode_dataset(
+    record: EpisodeRecord,
+    *,
+    scenario_path: str,
+    config: EvalConfig = EvalConfig(),
+) -> Dataset:
+    """The dataset of one recorded episode: a row per telemetry tick, sorted by tick."""
+    tel = sorted(record.telemetry, key=lambda m: m.tick)
+    if not tel:
+        raise ComplyError(f"{record.scenario.name}: the episode produced no telemetry")
+    contact = {s.tick: bool(s.contact) for s in record.states}
+    tick = np.array([m.tick for m in tel], dtype=np.int64)
+    t_s = np.array([m.t_sim for m in tel])
+    modes = np.array([m.mode for m in tel])
+    v_tool = np.array([m.v_tool for m in tel]).reshape(-1, 6)  # (N, 6)
+    wrench_tool = np.array([m.wrench_tool for m in tel]).reshape(-1, 6)  # (N, 6)
+    moving = tick > 0
+    dt_s = float(np.median(t_s[moving] / tick[moving])) if moving.any() else 0.001
+    dt_s = round(dt_s, 9)
+    if np.max(np.abs(t_s - tick * dt_s)) > 1e-6:
+        raise ComplyError(f"{record.scenario.name}: telemetry times are not tick · {dt_s} s")
+    columns = {
+        "tick": tick,
+        "t_s": t_s,
+        "mode": modes.tolist(),
+        "phase": np.array([m.phase for m in tel]),
+        **{n: v_tool[:, i] for i, n in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))},
+        **{n: wrench_tool[:, i] for i, n in enumerate(("fx", "fy", "fz", "mx", "my", "mz"))},
+        "f_target_n": np.array([m.f_target_n for m in tel]),
+        "f_measured_n": np.array([m.f_measured_n for m in tel]),
+        "stiffness_scale": np.array([m.stiffness_scale for m in tel]),
+        "contact": [contact.get(int(k)) for k in tick],
+        "disturbance": disturbance_labels(t_s, record.scenario.disturbances).tolist(),
+        "normal": normal_mask(t_s, record.scenario.disturbances, config, modes),
+    }
+    meta = make_meta(
+        scenario_to_dict(record.scenario),
+        scenario_path=scenario_path,
+        controller=record.controller,
+        dt_s=dt_s,
+        extra={
+            "rejected_messages": record.rejected_messages,
+            "states_missing": int(sum(int(k) not in contact for k in tick)),
+            "eval_config": {
+                "warmup_s": config.warmup_s,
+                "after_disturbance_s": config.after_disturbance_s,
+            },
+        },
+    )
+    return Dataset(table_from_columns(columns), meta, name=f"{record.scenario.name}")
+
+
+def collect(
+    scenario_path: str,
+    episodes: int,
+    out_dir: str | Path,
+    *,
+    controller: str = "fixed_stiff",
+    seed0: int | None = None,
+    out=sys.stdout,
+    log=None,
+    robot: str = "panda",
+    prefix: str = "comply",
+) -> tuple[int, list[Path]]:
+    """Run ``episodes`` episodes with seeds seed0, seed0 + 1, ... (default: the scenario's).
+
+    Writes ``out_dir/<scenario>-s<seed>.parquet`` per episode and prints one line per file.
+    Returns (exit code, files written); stops at the first failed episode.
+    """
+    from tqdm import tqdm
+
+    scenario = load_scenario(scenario_path)
+    if episodes < 1:
+        raise ComplyError(f"--episodes {episodes}: expected an int ≥ 1")
+    first = scenario.seed if seed0 is None else seed0
+    datas = [with_seed(scenario, first + k) for k in range(episodes)]  # validate every seed
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    bar = tqdm(datas, desc=f"collect {scenario.name}", unit="episode", file=sys.stderr)
+    for data in bar:
+        bar.set_postfix(seed=data["seed"])
+        episode_log = io.StringIO() if log is None else log
+        with tempfile.TemporaryDirectory(dir=out_dir, prefix=".scenario-") as tmp:
+            path = Path(tmp) / f"{scenario.name}-s{data['seed']}.toml"
+            path.write_text(scenario_toml(data))
+            code, record = run_episode(
+                str(path), controller, out=episode_log, robot=robot, prefix=prefix
+            )
+        if record is None:
+            if log is None:
+                print(episode_log.getvalue(), file=sys.stderr)
+            bar.close()
+            print(f"error: episode with seed {data['seed']} failed (exit {code})", file=sys.stderr)
+            return code or 1, written
+        ds = episode_dataset(record, scenario_path=str(scenario_path))
+        target = write_dataset(out_dir / f"{scenario.name}-s{data['seed']}.parquet", ds)
+        written.append(target)
+        normal = int(np.sum(ds.column("normal")))
+        bar.write(f"{target}: {len(ds)} rows, {normal} normal", file=out)
+    bar.close()
+    return 0, written
+
+
+def main(args) -> int:
+    """``comply collect``."""
+    try:
+        code, _ = collect(
+            args.scenario,
+            args.episodes,
+            args.out,
+            controller=args.controller,
+            seed0=args.seed,
+            log=sys.stdout if args.verbose else None,
+            robot=args.robot,
+            prefix=args.prefix,
+        )
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return code

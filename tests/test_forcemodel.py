@@ -1,0 +1,266 @@
+"""Force model core: the net's density, the shared window definition, the sum rule, the model
+repository's validation, and the offline metrics (common/forcemodel/)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from common.errors import ModelError
+from common.forcemodel.evaluate import average_ranks, coverage_3sigma, roc_auc
+from common.forcemodel.net import ForceNet, NetConfig
+from common.forcemodel.repository import (
+    MANIFEST_FILE,
+    WEIGHTS_FILE,
+    load_model,
+    resolve,
+    save_model,
+    sha256_of,
+)
+from common.forcemodel.sumrule import combine
+from common.forcemodel.windows import window_of_recent, windows_at
+
+# --------------------------------------------------------------------------- NetConfig
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("hidden", 0), ("layers", 9), ("components", "5"), ("window", 1), ("input_dim", True)],
+)
+def test_net_config_rejects_bad_values_naming_the_key_and_range(key, value):
+    with pytest.raises(ModelError, match=rf"architecture\.{key} = .*expected an int in \["):
+        NetConfig(**{key: value})
+
+
+# --------------------------------------------------------------------------- ForceNet density
+
+
+def _tiny_net(output_dim: int = 3, seed: int = 0) -> ForceNet:
+    torch.manual_seed(seed)
+    net = ForceNet(NetConfig(output_dim=output_dim, hidden=4, layers=1, components=3, window=4))
+    g = torch.Generator().manual_seed(seed + 1)
+    v = torch.randn(200, 6, generator=g) * torch.tensor([0.1, 0.2, 0.01, 0.5, 0.3, 0.2]) + 0.05
+    f = torch.randn(200, output_dim, generator=g) * 4.0 + 10.0  # out_std ≈ 4: correction ≠ 0
+    net.set_normalisation(v, f)
+    with torch.no_grad():  # larger head weights: components that differ visibly
+        net.head.weight.mul_(3.0)
+    net.eval()
+    return net
+
+
+def test_log_prob_equals_a_direct_mixture_computation_in_physical_units():
+    net = _tiny_net()
+    c = net.config
+    g = torch.Generator().manual_seed(7)
+    v = torch.randn(5, c.window, 6, generator=g) * 0.1
+    f = torch.randn(5, c.window, 3, generator=g) * 3.0 + 10.0
+    with torch.no_grad():
+        h, _ = net.gru((v - net.in_mean) / net.in_std)
+        out = net.head(h)  # (B, L, K(1 + 2D))
+        k, d = c.components, c.output_dim
+        logits = out[..., :k]
+        mu = out[..., k : k + k * d].reshape(5, c.window, k, d)
+        sigma = (
+            out[..., k + k * d :]
+            .reshape(5, c.window, k, d)
+            .clamp(math.log(1e-3), math.log(1e2))
+            .exp()
+        )
+        f_n = (f - net.out_mean) / net.out_std
+        per_comp = torch.distributions.Normal(mu, sigma).log_prob(f_n[..., None, :]).sum(-1)
+        direct = torch.logsumexp(torch.log_softmax(logits, -1) + per_comp, -1)
+        direct = direct - torch.log(net.out_std).sum()  # density of f, not of f_n
+        got = net.log_prob(v, f)
+    assert got.shape == (5, c.window)
+    assert torch.log(net.out_std).sum() > 1.0  # the correction is not negligible here
+    torch.testing.assert_close(got, direct, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(net.window_score(v, f), direct.sum(-1), rtol=1e-5, atol=1e-4)
+
+
+def test_log_prob_integrates_to_one_over_the_physical_force():
+    """exp(log_prob) is a density in N⁻¹ (1-D output): its integral over f is 1."""
+    net = _tiny_net(output_dim=1)
+    v = torch.randn(1, net.config.window, 6, generator=torch.Generator().manual_seed(3)) * 0.1
+    grid = torch.linspace(-60.0, 80.0, 40001)  # f [N]; out_std ≈ 4 N, mixture well inside
+    with torch.no_grad():
+        lp = net.log_prob(v.expand(grid.numel(), -1, -1), grid[:, None, None].expand(-1, 4, 1))
+    integral = torch.trapezoid(lp.exp().double(), grid.double(), dim=0)  # (L,)
+    torch.testing.assert_close(integral, torch.ones_like(integral), rtol=0, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- windows
+
+
+@pytest.mark.parametrize(("window", "stride"), [(20, 33), (4, 1), (3, 7)])
+def test_windows_at_equals_window_of_recent(window, stride):
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(window * stride + 500, 5))
+    ends = np.array([window * stride - 1, window * stride + 17, x.shape[0] - 1])
+    batch = windows_at(x, ends, window, stride)  # (3, L, 5)
+    for b, e in enumerate(ends):
+        recent = x[e - window * stride + 1 : e + 1]
+        np.testing.assert_allclose(batch[b], window_of_recent(recent, window, stride), atol=1e-12)
+
+
+def test_windows_at_rejects_ends_without_a_full_history():
+    x = np.zeros((100, 2))
+    assert windows_at(x, np.array([8, 99]), 3, 3).shape == (2, 3, 2)  # L·S − 1 = 8: the first
+    for bad in (7, 100):
+        with pytest.raises(ValueError, match="outside the data"):
+            windows_at(x, np.array([bad]), 3, 3)
+
+
+# --------------------------------------------------------------------------- sum rule
+
+
+def test_combine_equals_the_direct_log_sum_exp():
+    ll = [-3.2, -1.1, -7.5]
+    w = [0.2, 0.5, 0.3]
+    direct = math.log(sum(wi * math.exp(li) for wi, li in zip(w, ll, strict=True)))
+    assert combine(ll, w) == pytest.approx(direct, rel=1e-12)
+    uniform = math.log(sum(math.exp(li) for li in ll) / 3)
+    assert combine(ll) == pytest.approx(uniform, rel=1e-12)
+
+
+def test_combine_is_stable_for_very_negative_scores_and_exact_for_one_model():
+    ll = [-5000.0, -5001.0]
+    assert combine(ll) == pytest.approx(-5000.0 + math.log((1 + math.exp(-1.0)) / 2), rel=1e-12)
+    assert combine([-123.456789]) == -123.456789  # exactly, not approximately
+    assert combine([-123.456789], [4.0]) == -123.456789
+
+
+# --------------------------------------------------------------------------- repository
+
+
+@pytest.fixture
+def saved(tmp_path: Path) -> tuple[Path, ForceNet]:
+    net = _tiny_net()
+    d = save_model(
+        tmp_path, "tiny", net, sample_period_s=0.033, training={"x": 1}, metrics={"val": -1.0}
+    )
+    return d, net
+
+
+def _manifest(d: Path) -> dict:
+    return json.loads((d / MANIFEST_FILE).read_text())
+
+
+def _write_manifest(d: Path, m: dict) -> None:
+    (d / MANIFEST_FILE).write_text(json.dumps(m))
+
+
+def _rewrite_weights(d: Path, blob: bytes) -> None:
+    """Replace the weights and fix the manifest's sha256 so only a later check can object."""
+    (d / WEIGHTS_FILE).write_bytes(blob)
+    m = _manifest(d)
+    m["weights"]["sha256"] = sha256_of(blob)
+    m["weights"]["bytes"] = len(blob)
+    _write_manifest(d, m)
+
+
+def test_save_load_round_trip_gives_identical_outputs(saved):
+    d, net = saved
+    loaded = load_model(resolve(d.parent.parent, "tiny"))
+    assert loaded.info.ref == "tiny@v1"
+    assert loaded.info.manifest["metrics"] == {"val": -1.0}
+    v = torch.randn(3, 4, 6) * 0.1
+    f = torch.randn(3, 4, 3) + 10.0
+    # Parameters without gradients, like the loaded ones: torch's GRU then takes the same
+    # kernel on both sides and the results are bit-identical (with gradients on they differ
+    # by ~1e-6).
+    net.requires_grad_(False)
+    with torch.no_grad():
+        assert torch.equal(loaded.net.log_prob(v, f), net.log_prob(v, f))
+        m1, s1 = loaded.net.predict(v)
+        m0, s0 = net.predict(v)
+    assert torch.equal(m1, m0) and torch.equal(s1, s0)
+    for k, t in net.state_dict().items():
+        assert torch.equal(loaded.net.state_dict()[k], t), k
+
+
+def test_truncated_weights_are_rejected(saved):
+    d, _ = saved
+    _rewrite_weights(d, (d / WEIGHTS_FILE).read_bytes()[:-100])
+    with pytest.raises(ModelError, match="not a valid safetensors file"):
+        load_model(d)
+
+
+def test_altered_weights_fail_the_sha256(saved):
+    d, _ = saved
+    blob = bytearray((d / WEIGHTS_FILE).read_bytes())
+    blob[-1] ^= 0x01
+    (d / WEIGHTS_FILE).write_bytes(bytes(blob))
+    with pytest.raises(ModelError, match=r"sha256 .* does not match"):
+        load_model(d)
+
+
+def test_manifest_architecture_that_does_not_match_the_tensors_is_rejected(saved):
+    d, _ = saved
+    m = _manifest(d)
+    m["architecture"]["hidden"] = 5
+    _write_manifest(d, m)
+    with pytest.raises(ModelError, match=r"tensor 'gru\..*' has shape .* architecture needs"):
+        load_model(d)
+
+
+def test_a_nan_weight_is_rejected_even_with_a_matching_sha(saved):
+    d, _ = saved
+    tensors = st_load((d / WEIGHTS_FILE).read_bytes())
+    tensors["head.bias"][1] = float("nan")
+    _rewrite_weights(d, st_save(tensors, metadata={"format": "comply.force_model"}))
+    with pytest.raises(ModelError, match=r"tensor 'head\.bias' has 1 non-finite value"):
+        load_model(d)
+
+
+@pytest.mark.parametrize("key", ["sample_period_s", "inputs", "weights", "architecture"])
+def test_a_missing_manifest_key_is_named(saved, key):
+    d, _ = saved
+    m = _manifest(d)
+    del m[key]
+    _write_manifest(d, m)
+    with pytest.raises(ModelError, match=f"missing key '{key}'"):
+        load_model(d)
+
+
+def test_normalisation_in_the_manifest_must_match_the_weights(saved):
+    d, _ = saved
+    m = _manifest(d)
+    m["normalisation"]["out_std"][0] *= 1.01
+    _write_manifest(d, m)
+    with pytest.raises(ModelError, match=r"normalisation\.out_std differs"):
+        load_model(d)
+
+
+# --------------------------------------------------------------------------- offline metrics
+
+
+def test_roc_auc_equals_the_pairwise_definition_with_ties():
+    rng = np.random.default_rng(1)
+    pos = rng.integers(0, 6, size=40).astype(float) + 1.0  # many ties, shifted up
+    neg = rng.integers(0, 6, size=55).astype(float)
+    pairs = pos[:, None] - neg[None, :]
+    direct = (np.sum(pairs > 0) + 0.5 * np.sum(pairs == 0)) / pairs.size
+    assert roc_auc(pos, neg) == pytest.approx(direct, abs=1e-12)
+    assert roc_auc(np.array([2.0, 3.0]), np.array([0.0, 1.0])) == 1.0
+    assert roc_auc(np.array([0.0]), np.array([1.0])) == 0.0
+    assert roc_auc(np.array([1.0, 1.0]), np.array([1.0])) == 0.5
+    assert roc_auc(np.array([]), neg) is None
+
+
+def test_average_ranks_share_ties():
+    np.testing.assert_array_equal(average_ranks(np.array([3.0, 1.0, 3.0, 2.0])), [3.5, 1, 3.5, 2])
+
+
+def test_coverage_counts_per_axis_and_jointly():
+    mean = np.zeros((4, 3))
+    std = np.ones((4, 3))
+    f = np.array([[0, 0, 0], [3.0, 0, 0], [3.01, 0, 0], [0, -4, 2.9]])
+    c = coverage_3sigma(mean, std, f)
+    assert c == {"fx": 0.75, "fy": 0.75, "fz": 1.0, "all": 0.5}

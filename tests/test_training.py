@@ -1,0 +1,162 @@
+"""Training (common/forcemodel/train.py) end to end on synthetic data where the force depends on
+the velocity, ``comply train`` writing a model the repository accepts, and ``comply model-eval``
+on it (common/forcemodel/evaluate.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.errors import ConfigError
+from common.forcemodel.dataset import Dataset, make_meta, table_from_columns, write_dataset
+from common.forcemodel.evaluate import evaluate_models
+from common.forcemodel.repository import load_model, resolve
+from common.forcemodel.train import TrainConfig, predict_newest, train
+from services.cli import main as comply
+
+TINY = {
+    "epochs": 25,
+    "batch_size": 64,
+    "learning_rate": 0.01,
+    "patience": 6,
+    "hop_ticks": 5,
+    "threads": 1,
+    "hidden": 8,
+    "layers": 1,
+    "components": 2,
+    "window": 5,
+    "sample_period_s": 0.005,
+}
+NOISE_N = 0.2
+
+
+def _episode(seed: int, n: int = 8000, bump: tuple[int, int] | None = None) -> Dataset:
+    """f_z = 10 + 20·v_x + noise; ``bump`` adds 5 N to f_z on ticks [lo, hi), a "collision"."""
+    rng = np.random.default_rng(seed)
+    tick = np.arange(n, dtype=np.int64)
+    t = tick * 0.001
+    phase = 2 * np.pi * t / (1.7 + 0.2 * seed)
+    vx, vy = 0.05 * np.sin(phase), 0.05 * np.cos(phase)
+    fz = 10.0 + 20.0 * vx + rng.normal(0.0, NOISE_N, n)
+    dist = np.full(n, "", dtype=object)
+    normal = np.ones(n, dtype=bool)
+    if bump is not None:
+        fz[bump[0] : bump[1]] += 5.0
+        dist[bump[0] : bump[1]] = "collision"
+        normal[bump[0] : bump[1] + 500] = False
+    zeros = np.zeros(n)
+    cols = {
+        "tick": tick,
+        "t_s": t,
+        "mode": ["normal"] * n,
+        "phase": t / 2.0,
+        "vx": vx,
+        "vy": vy,
+        "vz": rng.normal(0, 1e-3, n),
+        "wx": zeros,
+        "wy": zeros,
+        "wz": zeros,
+        "fx": rng.normal(0.0, NOISE_N, n),
+        "fy": rng.normal(0.0, NOISE_N, n),
+        "fz": fz,
+        "mx": zeros,
+        "my": zeros,
+        "mz": zeros,
+        "f_target_n": np.full(n, 10.0),
+        "f_measured_n": fz,
+        "stiffness_scale": np.ones(n),
+        "contact": [True] * n,
+        "disturbance": dist.astype(str).tolist(),
+        "normal": normal,
+    }
+    meta = make_meta(
+        {"name": "synthetic", "seed": seed}, scenario_path="-", controller="none", dt_s=0.001
+    )
+    return Dataset(table_from_columns(cols), meta, name=f"synthetic-s{seed}")
+
+
+@pytest.fixture(scope="module")
+def trained():
+    datasets = [_episode(0), _episode(1)]
+    config = TrainConfig(**TINY)
+    return datasets, config, train(datasets, config, progress=False)
+
+
+def test_training_lowers_the_validation_nll_and_learns_the_velocity_dependence(trained):
+    _, config, result = trained
+    m = result.metrics
+    assert m["val_nll_per_step"] < m["initial_val_nll_per_step"] - 1.0
+    assert m["windows"]["train"] > 1000 and m["windows"]["val"] > 1000
+    assert m["split"]["method"] == "episodes"
+    assert result.history[m["best_epoch"]]["val_nll"] == m["val_nll_per_step"]
+    assert 1 <= m["epochs_run"] <= config.epochs
+    # The predicted mean of f_z follows 10 + 20·v_x: a model blind to v would miss by the
+    # signal's spread, 20 · 0.05 / √2 ≈ 0.71 N.
+    val = result.split.val
+    mean, std = predict_newest(result.net, val.v)
+    truth = 10.0 + 20.0 * val.v[:, -1, 0]
+    rms = float(np.sqrt(np.mean((mean[:, 2] - truth) ** 2)))
+    assert rms < 0.1, rms
+    # σ of a 5-tick mean of the noise: 0.2 / √5 ≈ 0.089 N; the model learns about that.
+    assert 0.05 < float(np.median(std[:, 2])) < 0.15
+    cov = m["val_coverage_3sigma"]
+    assert cov["fz"] > 0.95 and cov["all"] > 0.9
+
+
+def test_training_is_deterministic_for_a_seed(trained):
+    datasets, config, result = trained
+    again = train(datasets, config, progress=False)
+    assert again.metrics["val_nll_per_step"] == result.metrics["val_nll_per_step"]
+    for k, v in result.net.state_dict().items():
+        assert torch.equal(again.net.state_dict()[k], v), k
+
+
+def test_train_config_names_the_bad_key():
+    with pytest.raises(ConfigError, match=r"train\.batch_size = 0: expected an int in \[1, "):
+        TrainConfig(batch_size=0)
+    with pytest.raises(ConfigError, match=r"train\.learning_rate = 'x'"):
+        TrainConfig(learning_rate="x")
+    with pytest.raises(ConfigError, match=r"train\.sample_period_s = nan"):
+        TrainConfig(sample_period_s=float("nan"))
+
+
+def test_comply_train_writes_a_loadable_model_and_model_eval_scores_it(
+    trained, tmp_path: Path, capsys
+):
+    datasets, _, result = trained
+    files = [str(write_dataset(tmp_path / f"{d.name}.parquet", d)) for d in datasets]
+    models = tmp_path / "models"
+    argv = ["train", *files, "--name", "tiny", "--models-dir", str(models), "--no-progress"]
+    for k, v in TINY.items():
+        argv += ["--" + k.replace("_", "-"), str(v)]
+    assert comply(argv) == 0
+    assert "wrote" in capsys.readouterr().out
+    loaded = load_model(resolve(models, "tiny"))
+    manifest = loaded.info.manifest
+    assert manifest["metrics"]["val_nll_per_step"] == result.metrics["val_nll_per_step"]
+    assert manifest["sample_period_s"] == 0.005
+    assert manifest["architecture"]["hidden"] == 8
+    t = manifest["training"]
+    assert [d["file"] for d in t["datasets"]] == ["synthetic-s0.parquet", "synthetic-s1.parquet"]
+    assert len(t["datasets"][0]["sha256"]) == 64 and t["scenarios"] == ["synthetic"]
+    assert t["config"]["components"] == 2 and t["command"].startswith("comply train ")
+    assert "--hidden 8" in t["command"] and "--window 5" in t["command"]
+    assert "--threads" not in t["command"]  # the default (1): left out
+
+    # Offline evaluation: a held-out episode with a 5 N "collision" on f_z.
+    test = write_dataset(tmp_path / "test.parquet", _episode(7, bump=(5000, 5600)))
+    report = evaluate_models(["tiny"], [str(test)], models_dir=models, hop_ticks=5, threads=1)
+    r = report["datasets"][0]
+    assert report["models"] == ["tiny@v1"]
+    assert r["windows"]["collision"] == 120  # ends on the 5-tick grid in [5000, 5600)
+    assert r["auc"]["collision"] > 0.95
+    assert r["coverage_3sigma"]["tiny@v1"]["fz"] > 0.95
+    out = tmp_path / "eval.json"
+    assert comply(["model-eval", "tiny", str(test), "--models-dir", str(models), "--hop-ticks",
+                   "5", "--threads", "1", "--json", str(out)]) == 0  # fmt: skip
+    assert json.loads(out.read_text())["datasets"][0]["auc"] == r["auc"]
+    assert "| test.parquet |" in capsys.readouterr().out
