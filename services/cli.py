@@ -20,6 +20,7 @@ def _service(name: str):
         "controller": "services.controller.service",
         "supervisor": "services.supervisor.service",
         "predictor": "services.predictor.service",
+        "recorder": "services.recorder.service",
         "router": "services.router",
     }
     return importlib.import_module(modules[name])
@@ -43,7 +44,7 @@ def _parse_services(
             f"comply up: unknown service(s) {', '.join(unknown)}; "
             f"allowed: {', '.join(SERVICE_ORDER)}"
         )
-    built = {"sim", "controller", "supervisor", "predictor"}
+    built = {"sim", "controller", "supervisor", "predictor", "recorder"}
     missing = [n for n in names if n not in built]
     if missing:
         raise SystemExit(f"comply up: service(s) {', '.join(missing)} are not built yet")
@@ -52,6 +53,7 @@ def _parse_services(
         "sim": ["--scenario", scenario, "--await", others],
         "controller": ["--controller", controller],
         "supervisor": ["--scenario", scenario],
+        "recorder": ["--scenario", scenario],
         "predictor": ["--models", models, "--models-dir", str(REPO / "models")],
     }
     return {n: args[n] for n in names}
@@ -68,7 +70,13 @@ def _up(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     del scenario  # validated; every service loads it itself
+    if (args.viewer or args.connect) and "recorder" not in args.services.split(","):
+        args.services += ",recorder"
     services = _parse_services(args.services, args.scenario, args.controller, args.models)
+    if args.viewer and "recorder" in services:
+        services["recorder"] += ["--spawn"]
+    elif args.connect and "recorder" in services:
+        services["recorder"] += ["--connect", args.connect]
     plan = LaunchPlan(
         services=services,
         robot=args.robot,
@@ -172,6 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("up", help="start the services as processes and run one episode")
     p.add_argument("--scenario", default=str(DEMO_SCENARIO), help="scenario TOML file")
     launch_args(p)
+    p.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also run the recorder and watch live in a native Rerun viewer it starts",
+    )
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="also run the recorder and stream to this Rerun viewer "
+        "(e.g. rerun+http://127.0.0.1:9876/proxy)",
+    )
     p.set_defaults(func=_up)
 
     p = sub.add_parser("eval", help="run one episode over Zenoh and print its evaluation (JSON)")
@@ -237,11 +257,20 @@ def build_parser() -> argparse.ArgumentParser:
         func=lambda a: __import__("services.predictor.client", fromlist=["main"]).main(a)
     )
 
+    p = sub.add_parser("view", help="open a recording in the Rerun viewer (--web: browser)")
+    __import__("services.recorder.viewer", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(func=lambda a: __import__("services.recorder.viewer", fromlist=["main"]).main(a))
+
+    p = sub.add_parser("plot", help="PNG figures of a recording's panels (RUN/plots/)")
+    __import__("services.recorder.plot", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(func=lambda a: __import__("services.recorder.plot", fromlist=["main"]).main(a))
+
     for name, text in (
         ("sim", "run the simulator / robot bridge alone"),
         ("controller", "run the controller service alone"),
         ("supervisor", "run the supervisor alone (task and mode)"),
         ("predictor", "run the predictor alone (force models → scores, models queryable)"),
+        ("recorder", "run the recorder alone (comply/** into runs/<episode>/recording.rrd)"),
         ("router", "run the embedded Zenoh router"),
     ):
         p = sub.add_parser(name, help=text)

@@ -1,0 +1,190 @@
+"""``comply plot RUN``: the blueprint's panels as PNG figures, read back from the .rrd file.
+
+Writes ``runs/RUN/plots/<panel>.png`` for every panel of
+:data:`~services.recorder.blueprint.PANELS` that has data, ``modes.png`` (the state tracks) and
+``overview.png`` (all of them stacked on one time axis, the paper's Fig. 7 layout, disturbances
+shaded). The data come from the recording itself
+(:func:`~services.recorder.readback.read_tracks`), so a figure shows what the viewer shows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import ComplyError
+from services.recorder.blueprint import PANELS, STATE_TRACKS, Panel
+from services.recorder.mapping import MODE_COLORS
+from services.recorder.readback import Track, read_tracks
+from services.recorder.recording_id import resolve_recording
+
+_LABELS = {
+    "/control/force/target": "target",
+    "/control/force/measured": "measured (1 kHz)",
+    "/predictor/force/measured": "measured (window)",
+    "/predictor/force/mean": "predicted mean",
+    "/predictor/score/combined": "sum rule",
+    "/supervisor/abnormal_score": "abnormal score",
+    "/supervisor/threshold": "threshold",
+    "/control/stiffness_scale": "stiffness scale",
+    "/control/mode_marker": "mode change",
+    "/episode/marker": "disturbance event",
+}
+_COLORS = {
+    "/control/force/target": "tab:green",
+    "/control/force/measured": "tab:blue",
+    "/predictor/force/measured": "black",
+    "/predictor/force/mean": "tab:orange",
+    "/predictor/score/combined": "black",
+    "/supervisor/threshold": "tab:red",
+}
+_MARKERS = ("/control/mode_marker", "/episode/marker")
+
+
+def _matches(entity: str, pattern: str) -> bool:
+    if pattern.endswith("/**"):
+        return entity.startswith(pattern[:-2])
+    return fnmatch.fnmatchcase(entity, pattern)
+
+
+def panel_tracks(panel: Panel, tracks: dict[str, Track]) -> list[Track]:
+    """The scalar tracks of a panel, in the panel's order."""
+    out = []
+    for pattern in panel.contents:
+        out += [
+            t
+            for key, t in sorted(tracks.items())
+            if "#" not in key and _matches(t.entity, pattern) and t not in out
+        ]
+    return out
+
+
+def _label(t: Track) -> str:
+    return _LABELS.get(t.entity, t.entity.rsplit("/", 1)[-1])
+
+
+def _draw_panel(ax, panel: Panel, tracks: dict[str, Track]) -> bool:
+    series = panel_tracks(panel, tracks)
+    band = {t.entity.rsplit("/", 1)[-1]: t for t in series if "3sigma" in t.entity}
+    if {"upper_3sigma", "lower_3sigma"} <= band.keys():
+        up, lo = band["upper_3sigma"], band["lower_3sigma"]
+        ax.fill_between(up.t_s, lo.values, up.values, color="tab:orange", alpha=0.25, lw=0,
+                        label="predicted ± 3σ")  # fmt: skip
+    for t in series:
+        if "3sigma" in t.entity:
+            continue
+        values = np.asarray(t.values, dtype=float)
+        if t.entity in _MARKERS:
+            ax.plot(t.t_s, values, "D", ms=5, color="tab:purple", label=_label(t))
+            continue
+        ax.plot(t.t_s, values, lw=1.0, color=_COLORS.get(t.entity), label=_label(t))
+    ax.set_title(panel.title, fontsize=10, loc="left")
+    ax.set_ylabel(panel.y_label, fontsize=9)
+    ax.grid(alpha=0.3)
+    if series:
+        ax.legend(fontsize=7, loc="upper right", ncols=2)
+    return bool(series)
+
+
+def _spans(track: Track, t_end: float) -> list[tuple[float, float, str]]:
+    """(start, end, state) of each state of a state track; "" states are gaps."""
+    out = []
+    starts = [*track.t_s.tolist(), t_end]
+    for i, state in enumerate(track.values):
+        if state:
+            out.append((float(starts[i]), float(starts[i + 1]), state))
+    return out
+
+
+def _draw_states(ax, tracks: dict[str, Track], t_end: float) -> bool:
+    lanes = [
+        t
+        for key, t in sorted(tracks.items())
+        if key.endswith("#state") and any(_matches(t.entity, p) for p in STATE_TRACKS)
+    ]
+    for row, lane in enumerate(lanes):
+        for t0, t1, state in _spans(lane, t_end):
+            mode = state if state in MODE_COLORS else None
+            color = np.array(MODE_COLORS[mode]) / 255 if mode else (0.55, 0.55, 0.55)
+            ax.barh(row, t1 - t0, left=t0, height=0.8, color=color, edgecolor="white", lw=0.5)
+            ax.text(t0, row, f" {state}", va="center", fontsize=7)
+    ax.set_yticks(range(len(lanes)), [lane.entity for lane in lanes], fontsize=7)
+    ax.set_title("Modes and disturbances", fontsize=10, loc="left")
+    ax.set_xlabel("sim time [s]")
+    return bool(lanes)
+
+
+def plot_run(rrd: Path, out_dir: Path | None = None) -> list[Path]:
+    """Write the PNG figures of one recording; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tracks = read_tracks(rrd)
+    out_dir = out_dir or rrd.parent / "plots"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_end = max((float(t.t_s[-1]) for t in tracks.values() if len(t)), default=0.0)
+    written = []
+    for panel in PANELS:
+        fig, ax = plt.subplots(figsize=(10, 3))
+        if _draw_panel(ax, panel, tracks):
+            ax.set_xlabel("sim time [s]")
+            fig.tight_layout()
+            written.append(out_dir / f"{panel.key}.png")
+            fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
+    fig, ax = plt.subplots(figsize=(10, 2.2))
+    if _draw_states(ax, tracks, t_end):
+        fig.tight_layout()
+        written.append(out_dir / "modes.png")
+        fig.savefig(written[-1], dpi=120)
+    plt.close(fig)
+
+    shown = [p for p in PANELS if panel_tracks(p, tracks)]
+    heights = [3 if p.key == "force" else 2 for p in shown] + [1.5]
+    fig, axes = plt.subplots(
+        len(shown) + 1, 1, figsize=(11, sum(heights) * 1.1), sharex=True,
+        gridspec_kw={"height_ratios": heights},
+    )  # fmt: skip
+    disturbances = [
+        span
+        for key, t in tracks.items()
+        if key.startswith("/episode/disturbance/") and key.endswith("#state")
+        for span in _spans(t, t_end)
+    ]
+    for ax, panel in zip(axes, shown, strict=False):
+        _draw_panel(ax, panel, tracks)
+        for t0, t1, _ in disturbances:
+            ax.axvspan(t0, t1, color="0.5", alpha=0.12, lw=0)
+    _draw_states(axes[-1], tracks, t_end)
+    fig.suptitle(f"{rrd.parent.name}: {rrd.name}", fontsize=11)
+    fig.tight_layout()
+    written.append(out_dir / "overview.png")
+    fig.savefig(written[-1], dpi=120)
+    plt.close(fig)
+    return written
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``comply plot``."""
+    parser.add_argument("run", help="run name (runs/RUN/recording.rrd), run folder or .rrd file")
+    parser.add_argument("--runs", default="runs", help="runs folder (default runs)")
+    parser.add_argument("--out", default=None, help="figure folder (default: RUN/plots)")
+
+
+def main(args: argparse.Namespace) -> int:
+    """``comply plot``."""
+    try:
+        rrd = resolve_recording(args.run, args.runs)
+        paths = plot_run(rrd, Path(args.out) if args.out else None)
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(p)
+    return 0

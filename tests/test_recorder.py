@@ -1,0 +1,461 @@
+"""The recorder: mapping and recording ids as plain functions; a real episode recorded by the
+recorder as its own process, read back from the .rrd file."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.keys import Keys
+from common.messages import EpisodeEvent, Mode, Score, State, Status, Telemetry
+from common.robot import Q_READY
+from common.transport import open_session, router_config
+from services.launcher.launcher import LaunchPlan, free_port, run
+from services.recorder.mapping import (
+    MAPPINGS,
+    STATE_VECTORS,
+    TELEMETRY_SCALARS,
+    TELEMETRY_VECTORS,
+    MapContext,
+    keep_new,
+    map_generic,
+)
+from services.recorder.readback import has_blueprint, read_tracks, recording_ids, row_counts
+from services.recorder.recording_id import recording_id, resolve_recording, wall_stamp
+
+REPO = Path(__file__).resolve().parent.parent
+DT = 0.001
+
+SCENARIO = """
+name = "recorded"
+duration_s = {duration}
+seed = 0
+mode = "lockstep"
+[surface]
+shape = "flat"
+[task]
+force_n = 10.0
+[[disturbances]]
+kind = "collision"
+at_s = {at}
+duration_s = 0.4
+size_m = 0.04
+lead_s = 0.3
+"""
+
+JUNK_KEY = "comply/panda/test/junk"
+
+
+# --------------------------------------------------------------------------- plain functions
+
+
+def _state(tick: int) -> State:
+    z = np.zeros(7)
+    return State(
+        seq=tick,
+        t_sim=tick * DT,
+        t_wall=1.0,
+        tick=tick,
+        q=Q_READY,
+        dq=z,
+        tau_measured=z,
+        p_world_tool=[0.5, 0.0, 0.2],
+        quat_world_tool=[0.0, 1.0, 0.0, 0.0],
+        v_world_tool=np.zeros(6),
+        wrench_tool=[0.0, 0.0, -10.0, 0.0, 0.0, 0.0],
+        contact=True,
+        held=False,
+    )
+
+
+def _telemetry(tick: int, mode: str) -> Telemetry:
+    z3, z6, z7 = np.zeros(3), np.zeros(6), np.zeros(7)
+    return Telemetry(
+        seq=tick,
+        t_sim=tick * DT,
+        t_wall=1.0,
+        tick=tick,
+        mode=mode,
+        phase=0.0,
+        f_target_n=10.0,
+        f_measured_n=9.0,
+        n_target_world=[0.0, 0.0, 1.0],
+        v_tool=z6,
+        wrench_tool=z6,
+        p_ref_world=z3,
+        p_path_world=z3,
+        pose_error=z6,
+        stiffness_scale=0.5,
+        k_trans_n_per_m=1000.0,
+        kp_force=0.03,
+        friction_mu=0.5,
+        tau_computed=z7,
+        tau_applied=z7,
+        compute_us=100.0,
+    )
+
+
+def _by_entity(batches) -> dict:
+    return {b.entity: b for b in batches if hasattr(b, "t_s")}
+
+
+def test_repeated_states_are_dropped_and_counted():
+    ctx = MapContext()
+    msgs = [_state(0), _state(0), _state(1), _state(1), _state(2)]
+    kept = keep_new(MAPPINGS["state"], msgs, ctx)
+    assert [m.tick for m in kept] == [0, 1, 2]
+    assert ctx.repeats["state"] == 2
+    assert keep_new(MAPPINGS["state"], [_state(2), _state(3)], ctx)[0].tick == 3
+
+
+def test_state_mapping_logs_every_field_on_both_timelines():
+    ctx = MapContext()
+    out = _by_entity(MAPPINGS["state"].fn([_state(k) for k in range(66)], ctx))
+    for entity, _, names in STATE_VECTORS:
+        assert out[entity].values.shape == (66, len(names))
+        np.testing.assert_array_equal(out[entity].tick, np.arange(66))
+        np.testing.assert_allclose(out[entity].t_s, np.arange(66) * DT)
+    assert out["/state/contact"].values.tolist() == [1.0] * 66
+    # The scene is decimated: 30 Hz at 1 kHz is every 33rd tick.
+    assert out["/world/tool/force"].tick.tolist() == [0, 33]
+    np.testing.assert_allclose(out["/world/tool/force"].vectors[0], [0.0, 0.0, 0.1], atol=1e-12)
+
+
+def test_mode_transitions_become_a_state_track_with_markers():
+    ctx = MapContext()
+    msgs = [_telemetry(k, "normal" if k < 3 else "adaptive") for k in range(6)]
+    out = _by_entity(MAPPINGS["telemetry"].fn(msgs, ctx))
+    assert out["/control/mode"].states == ("normal", "adaptive")
+    assert out["/control/mode"].tick.tolist() == [0, 3]
+    assert out["/control/mode_marker"].values.tolist() == [0.5, 0.5]
+    for entity, _ in TELEMETRY_SCALARS:
+        assert len(out[entity]) == 6
+    for entity, _, names in TELEMETRY_VECTORS:
+        assert out[entity].values.shape == (6, len(names))
+    more = _by_entity(MAPPINGS["telemetry"].fn([_telemetry(6, "adaptive")], ctx))
+    assert "/control/mode" not in more  # no transition, no row
+
+
+def test_score_maps_per_model_and_the_fig7_force_band():
+    score = Score(
+        seq=0,
+        t_sim=1.0,
+        t_wall=1.0,
+        tick=1000,
+        models=("normal@1", "recovery@2"),
+        weights=[0.25, 0.75],
+        per_model=[-10.0, -30.0],
+        combined=-12.0,
+        f_measured_tool=[0.0, 0.0, -10.0],
+        f_mean_tool=[0.0, 0.0, -9.0],
+        f_sigma_tool=[0.1, 0.1, 0.5],
+        compute_us=5.0,
+    )
+    out = _by_entity(MAPPINGS["score"].fn([score], MapContext()))
+    assert out["/predictor/score/normal_1"].values.tolist() == [-10.0]
+    assert out["/predictor/score/recovery_2"].values.tolist() == [-30.0]
+    assert out["/predictor/weight/recovery_2"].values.tolist() == [0.75]
+    assert out["/predictor/score/combined"].values.tolist() == [-12.0]
+    # The pressing force along the tool's z: −f_z, and the band mean ± 3σ.
+    assert out["/predictor/force/measured"].values.tolist() == [10.0]
+    assert out["/predictor/force/mean"].values.tolist() == [9.0]
+    assert out["/predictor/force/upper_3sigma"].values.tolist() == [10.5]
+    assert out["/predictor/force/lower_3sigma"].values.tolist() == [7.5]
+
+
+def test_status_sentinel_score_is_a_gap_and_repeats_are_dropped():
+    def status(tick, score, cause):
+        return Status(
+            seq=tick,
+            t_sim=tick * DT,
+            t_wall=1.0,
+            tick=tick,
+            mode="normal",
+            score=score,
+            reference=-5.0,
+            abnormal_score=-1.0,
+            threshold=-100.0,
+            detecting=True,
+            failsafe=False,
+            cause=cause,
+        )
+
+    ctx = MapContext()
+    sent = [status(1, -1e300, "a"), status(1, -1e300, "a"), status(2, -3.0, "b")]
+    msgs = keep_new(MAPPINGS["status"], sent, ctx)
+    assert len(msgs) == 2 and ctx.repeats["status"] == 1
+    out = _by_entity(MAPPINGS["status"].fn(msgs, ctx))
+    assert math.isnan(out["/supervisor/score"].values[0])
+    assert out["/supervisor/threshold"].values.tolist() == [-100.0, -100.0]
+    assert len(out["/supervisor/log"]) == 2  # one line per cause change
+
+
+def test_supervisor_mode_sits_at_its_effective_tick():
+    m = Mode(seq=0, t_sim=0.5, t_wall=1.0, mode="adaptive", effective_tick=1234, cause="x")
+    out = _by_entity(MAPPINGS["mode"].fn([m], MapContext()))
+    assert out["/supervisor/mode"].states == ("adaptive",)
+    assert out["/supervisor/mode"].tick.tolist() == [1234]
+    assert out["/supervisor/mode"].t_s.tolist() == [pytest.approx(1.234)]
+
+
+def test_a_type_without_mapping_is_logged_field_by_field():
+    m = Mode(seq=0, t_sim=0.25, t_wall=1.0, mode="adaptive", effective_tick=3, cause="x")
+    out = _by_entity(map_generic([m], MapContext()))
+    assert out["/mode/effective_tick"].values.tolist() == [3.0]
+    assert out["/mode/mode"].texts == ("mode: adaptive",)
+    assert out["/mode/mode"].tick.tolist() == [250]  # no tick field: round(t_sim / dt)
+
+
+def test_recording_id_is_the_same_for_the_same_start_event():
+    t = 1797091749.0660381
+    assert recording_id("demo", t) == recording_id("demo", t) == "demo-20261212T160909.066Z"
+    assert recording_id("a b/c", t).startswith("a_b_c-")
+    assert wall_stamp(t + 0.001) != wall_stamp(t)
+
+
+def test_resolve_recording_names_what_it_looked_for(tmp_path):
+    from common.errors import ConfigError
+
+    (tmp_path / "r1").mkdir()
+    (tmp_path / "r1" / "recording.rrd").write_bytes(b"")
+    assert resolve_recording("r1", tmp_path) == tmp_path / "r1" / "recording.rrd"
+    with pytest.raises(ConfigError, match="nope"):
+        resolve_recording("nope", tmp_path)
+
+
+# --------------------------------------------------------------------------- a real episode
+
+
+@dataclass
+class Recorded:
+    """One episode run with the recorder as a process, and what the test saw on the wire."""
+
+    rrd: Path
+    summary: dict
+    start: EpisodeEvent
+    state_ticks: set[int]
+    telemetry_ticks: set[int]
+    junk_sent: int
+    n_ticks: int
+    scenario: Path
+
+
+class Tap:
+    """A router in the test process that records state, telemetry and episode payloads and
+    can publish junk on a comply key."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.session = open_session(router_config(f"tcp/127.0.0.1:{self.port}"))
+        self.payloads: dict[str, list[bytes]] = {"state": [], "telemetry": [], "episode": []}
+        keys = Keys()
+        self._subs = [
+            self.session.declare_subscriber(getattr(keys, name), self._append(name))
+            for name in self.payloads
+        ]
+        self.junk = self.session.declare_publisher(JUNK_KEY)
+
+    def _append(self, name):
+        store = self.payloads[name]
+        return lambda s: store.append(s.payload.to_bytes())
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _junk_payloads() -> list[bytes]:
+    good = _state(0).encode()
+    return [b"\x93\x01garbage", good[:-5], good.replace(b"\xa1v\x01", b"\xa1v\x02", 1)]
+
+
+def lossless_zenoh_config(path: Path, router_port: int) -> Path:
+    """The embedded default (peer, loopback, no multicast), but publishers wait 50 ms, not 1 ms,
+    before they drop a sample for a peer whose link queue is full.
+
+    With Zenoh's default (1 ms) a 1 kHz express publisher on a loaded 2-core machine drops
+    samples to some subscribers though nobody stalls (``docs/recorder.md``, "Losses"); the
+    recorder counts them as sequence gaps. This test checks the recorder loses nothing itself.
+    """
+    conf = {
+        "mode": "peer",
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{router_port}"]},
+        "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "link": {"tx": {"queue": {"congestion_control": {"drop": {"wait_before_drop": 50000}}}}}
+        },
+    }
+    path.write_text(json.dumps(conf, indent=2))
+    return path
+
+
+def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Recorded:
+    """Run a lockstep episode with sim, controller, supervisor and recorder as processes."""
+    scenario = tmp / "recorded.toml"
+    scenario.write_text(SCENARIO.format(duration=duration_s, at=at_s))
+    runs = tmp / "runs"
+    tap = Tap()
+    plan = LaunchPlan(
+        zenoh_config=str(lossless_zenoh_config(tmp / "zenoh.json5", tap.port)),
+        services={
+            "sim": ["--scenario", str(scenario), "--await", "controller,supervisor,recorder"],
+            "controller": [],
+            "supervisor": ["--scenario", str(scenario)],
+            "recorder": ["--out", str(runs), "--scenario", str(scenario)],
+        },
+        start_router=False,
+    )
+    stop = threading.Event()
+    sent = [0]
+
+    def publish_junk() -> None:
+        payloads = _junk_payloads()
+        while not stop.wait(0.05):
+            tap.junk.put(payloads[sent[0] % len(payloads)])
+            sent[0] += 1
+
+    junk = threading.Thread(target=publish_junk, daemon=True)
+    junk.start()
+    try:
+        code, launcher = run(plan, out=io.StringIO())
+        assert code == 0, "\n".join(launcher.lines_of("sim") + launcher.lines_of("recorder"))
+    finally:
+        stop.set()
+        junk.join()
+        tap.close()
+    log = "\n".join(launcher.lines_of("recorder"))
+    rrd = runs / "recorded" / "recording.rrd"
+    assert rrd.is_file(), log
+    summary = json.loads((rrd.parent / "recording.json").read_text())
+    starts = [e for p in tap.payloads["episode"] if (e := EpisodeEvent.decode(p)).event == "start"]
+    return Recorded(
+        rrd=rrd,
+        summary=summary,
+        start=starts[0],
+        state_ticks={State.decode(p).tick for p in tap.payloads["state"]},
+        telemetry_ticks={Telemetry.decode(p).tick for p in tap.payloads["telemetry"]},
+        junk_sent=sent[0],
+        n_ticks=round(duration_s / DT),
+        scenario=scenario,
+    )
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Recorded:
+    return record_episode(tmp_path_factory.mktemp("recorder"))
+
+
+@pytest.mark.processes
+def test_rerun_verifies_the_file(recorded):
+    from services.recorder.viewer import rerun_binary
+
+    proc = subprocess.run(
+        [str(rerun_binary()), "rrd", "verify", str(recorded.rrd)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert not (recorded.rrd.parent / "recording.rrd.part").exists()
+
+
+@pytest.mark.processes
+def test_every_state_and_telemetry_signal_has_every_tick(recorded):
+    n = recorded.n_ticks
+    assert recorded.state_ticks == set(range(n))  # what the sim published
+    tracks = read_tracks(recorded.rrd)
+    state_entities = [e for e, _, _ in STATE_VECTORS] + ["/state/contact", "/state/held"]
+    telemetry_entities = [e for e, _ in TELEMETRY_SCALARS] + [e for e, _, _ in TELEMETRY_VECTORS]
+    for entity in [*state_entities, "/command/tau"]:
+        t = tracks[entity]
+        assert t.tick.tolist() == list(range(n)), entity  # no drop, no repeat, in order
+        np.testing.assert_allclose(t.t_s, np.arange(n) * DT, atol=1e-9)
+    for entity in telemetry_entities:
+        assert set(tracks[entity].tick.tolist()) == recorded.telemetry_ticks, entity
+        assert len(tracks[entity]) == len(recorded.telemetry_ticks), entity
+    assert len(recorded.telemetry_ticks) >= n - 1  # the controller answered (nearly) every tick
+    assert recorded.summary["messages"]["state"] == n
+    assert recorded.summary["seq_gaps"] == {}
+    assert recorded.summary["mapping_errors"] == {}
+
+
+@pytest.mark.processes
+def test_the_file_holds_every_row_the_recorder_sent(recorded):
+    counts = row_counts(recorded.rrd)
+    assert counts == recorded.summary["rows"]
+    every = 33  # 30 Hz scene at 1 kHz
+    n_frames = len(range(0, recorded.n_ticks, every))
+    for link in (*(f"panda_link{i}" for i in range(8)), "ft_body", "tool_body"):
+        assert counts[f"/world/robot/{link}"] == n_frames, link
+    assert counts["/world/tool/force"] == n_frames
+
+
+@pytest.mark.processes
+def test_episode_events_modes_and_the_obstacle_are_recorded(recorded):
+    tracks = read_tracks(recorded.rrd)
+    events = tracks["/episode/events#text"].values
+    assert events[0] == "start"
+    assert any(e.startswith("disturbance_start collision") for e in events)
+    assert any(e.startswith("disturbance_end collision") for e in events)
+    assert events[-1] == "end completed"
+    lane = tracks["/episode/disturbance/0#state"]
+    assert lane.values[0] == "collision" and lane.values[-1] == ""
+    assert abs(lane.tick[0] - round(1.2 / DT)) <= 1  # the sim stamps the tick after its step
+    assert tracks["/control/mode#state"].values[0] == "normal"
+    assert tracks["/supervisor/mode#state"].values[0] == "normal"
+    counts = row_counts(recorded.rrd)
+    assert counts["/world/obstacles/0"] == 2  # appears, is cleared
+
+
+@pytest.mark.processes
+def test_one_recording_id_derived_from_the_start_and_a_blueprint(recorded):
+    expected = recording_id(recorded.start.scenario, recorded.start.t_wall)
+    assert recording_ids(recorded.rrd) == [("comply", expected)]
+    assert recorded.summary["recording_id"] == expected
+    assert has_blueprint(recorded.rrd)
+
+
+@pytest.mark.processes
+def test_malformed_payloads_are_counted_and_recording_goes_on(recorded):
+    rejected = recorded.summary["rejected_by_key"].get(JUNK_KEY, 0)
+    assert recorded.junk_sent > 0
+    assert 1 <= rejected <= recorded.junk_sent
+    reasons = recorded.summary["decode"]["rejected"]
+    assert set(reasons) <= {"malformed", "truncated", "version", "trailing"}
+    assert recorded.summary["end"] == "completed"
+
+
+@pytest.mark.processes
+def test_comply_plot_writes_the_panels(recorded, tmp_path):
+    from argparse import Namespace
+
+    from services.recorder.plot import main
+
+    assert main(Namespace(run=str(recorded.rrd), runs="runs", out=str(tmp_path))) == 0
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"force.png", "adaptation.png", "stiffness.png", "modes.png", "overview.png"} <= names
+    assert (tmp_path / "overview.png").stat().st_size > 10_000
+
+
+def test_recorder_cli_lists_its_options():
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "recorder", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr
+    for option in ("--out", "--recording-id", "--connect", "--spawn", "--scenario"):
+        assert option in proc.stdout
