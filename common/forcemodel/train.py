@@ -54,6 +54,14 @@ class TrainConfig:
     patience: int = _opt(
         8, "stop after this many epochs without a better validation NLL", 1, 10_000
     )
+    lr_halve_after: int = _opt(
+        3,
+        "halve the learning rate after this many epochs without a better validation NLL "
+        "(0: never); the mixture's σ keeps shrinking long after the mean is learnt, and a "
+        "constant rate makes the validation NLL jump between epochs",
+        0,
+        10_000,
+    )
     hop_ticks: int = _opt(
         10, "control ticks between successive window ends (10 ticks = 10 ms)", 1, 100_000
     )
@@ -220,8 +228,17 @@ def train(
 
     net.eval()
     initial_val = mean_nll(net, split.val)
-    history = [{"epoch": 0, "train_nll": None, "val_nll": initial_val, "seconds": 0.0}]
+    history = [
+        {
+            "epoch": 0,
+            "train_nll": None,
+            "val_nll": initial_val,
+            "learning_rate": config.learning_rate,
+            "seconds": 0.0,
+        }
+    ]
     best = (initial_val, 0, {k: v.clone() for k, v in net.state_dict().items()})
+    since_halved = 0  # epochs without a better validation NLL since the last change of rate
     bar = tqdm(
         range(1, config.epochs + 1),
         desc="train",
@@ -250,11 +267,19 @@ def train(
                 "epoch": epoch,
                 "train_nll": train_nll,
                 "val_nll": val,
+                "learning_rate": opt.param_groups[0]["lr"],
                 "seconds": time.perf_counter() - t0,
             }
         )
         if val < best[0]:
             best = (val, epoch, {k: v.clone() for k, v in net.state_dict().items()})
+            since_halved = 0
+        else:
+            since_halved += 1
+            if config.lr_halve_after and since_halved >= config.lr_halve_after:
+                for group in opt.param_groups:
+                    group["lr"] *= 0.5
+                since_halved = 0
         bar.set_postfix(train=f"{train_nll:.3f}", val=f"{val:.3f}", best=best[1])
         if not math.isfinite(train_nll):
             raise ComplyError(f"train: the training NLL became {train_nll} in epoch {epoch}")
