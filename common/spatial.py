@@ -16,3 +16,20 @@ def unit(v: np.ndarray) -> np.ndarray:
     """v / |v|, or v itself when |v| < 1e-12."""
     n = float(np.sqrt(v @ v))
     return v / n if n > 1e-12 else v
+
+
+def turn_towards(a: np.ndarray, b: np.ndarray, max_angle_rad: float) -> np.ndarray:
+    """Unit vector a turned towards unit vector b by at most ``max_angle_rad`` [rad].
+
+    Returns b itself when the angle between them is within the limit, and a when they are
+    exactly opposite (no unique plane to turn in).
+    """
+    c = float(a @ b)
+    if c >= np.cos(max_angle_rad):
+        return b
+    axis = cross3(a, b)
+    s = float(np.sqrt(axis @ axis))
+    if s < 1e-12:
+        return a
+    k = axis / s  # unit axis ⟂ a
+    return a * np.cos(max_angle_rad) + cross3(k, a) * np.sin(max_angle_rad)

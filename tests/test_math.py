@@ -303,3 +303,27 @@ def test_hold_torque_pulls_back_a_tangential_displacement(robot):
     wrench = np.linalg.pinv(robot.tool_jacobian(q).T) @ tau  # (6,) the commanded wrench
     assert wrench[0] == pytest.approx(-ctl.config.stiffness_n_per_m * 1e-3, rel=0.02)
     assert abs(wrench[2]) < 0.05 * abs(wrench[0])
+
+
+_unit3 = hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)).filter(
+    lambda v: np.linalg.norm(v) > 0.1
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_unit3, _unit3, st.floats(1e-4, 3.0))
+def test_turn_towards_turns_by_at_most_the_limit_in_the_plane_of_a_and_b(a, b, limit):
+    from common.spatial import turn_towards
+
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    angle_ab = float(np.arccos(np.clip(a @ b, -1, 1)))
+    r = turn_towards(a, b, limit)
+    assert np.linalg.norm(r) == pytest.approx(1.0, abs=1e-12)
+    turned = float(np.arccos(np.clip(r @ a, -1, 1)))
+    if angle_ab <= limit:
+        np.testing.assert_array_equal(r, b)
+    elif angle_ab < np.pi - 1e-6:
+        assert turned == pytest.approx(limit, abs=1e-7)
+        # r lies between a and b on their great circle: angle(a, r) + angle(r, b) = angle(a, b)
+        rest = float(np.arccos(np.clip(r @ b, -1, 1)))
+        assert turned + rest == pytest.approx(angle_ab, abs=1e-7)

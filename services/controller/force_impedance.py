@@ -23,13 +23,16 @@ import pinocchio as pin
 from common.errors import ConfigError
 from common.pattern import pattern_uv
 from common.robot import RobotModel
-from common.spatial import cross3, unit
+from common.spatial import cross3, turn_towards, unit
 from services.controller.adaptive import AdaptationLaw, scaled
 from services.controller.impedance import ReferencePose, impedance_wrench
 from services.controller.pid import PID, FrictionEstimator
 from services.controller.vmp import VMP
 
 CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
+
+
+SLIDE_CONE_SIN = 0.866  # sin 60°: a velocity over 60° out of the tangent plane is not sliding
 
 
 @dataclass(frozen=True)
@@ -45,11 +48,21 @@ class ControllerConfig:
 
     Velocity sources:
     kp_force, ki_force, kd_force: force PID [m/s per N, per N·s, per N/s].
-    force_velocity_limit_m_s: bound of V_f (also the approach speed before contact).
+    force_velocity_limit_m_s: bound of V_f in contact [m/s]: how fast the tool may follow
+        the surface along its normal (a 2 cm step crossed in 0.15 s needs 0.13 m/s).
+    approach_speed_m_s: bound of V_f while the measured force is below ``contact_force_n``
+        (the approach before the first contact, or after losing it) [m/s].
+    contact_ramp_s: time for the bound of V_f to move between the two [s].
     kp_dir, ki_dir: force-direction PID [rad/s per rad, per rad·s].
     kp_torque: contact-moment PID [rad/s per N·m].
     k_track_per_s: pull back onto the VMP path [1/s]; track_velocity_limit_m_s bounds it.
     n_filter_s: time constant of the surface-normal estimate [s].
+    max_tilt_deg: the surface-normal estimate stays within this angle of the task's normal
+        [deg]. A flat sponge cannot wipe a surface steeper than that relative to the task
+        plane; at an edge (a step's riser) the contact force points along the edge's normal,
+        and following it tilted the tool by up to 65° at every crossing.
+    cop_filter_s: time constant of the centre-of-pressure estimate (from the F/T moments) that
+        gives the sliding velocity of the contact [s].
     contact_force_n: force above which the measured direction is trusted [N].
     press_margin_n: the impedance's pressing pose error is capped at (F_d + margin) / K_c [N].
 
@@ -70,13 +83,17 @@ class ControllerConfig:
     kp_force: float = 0.03
     ki_force: float = 0.05
     kd_force: float = 0.0
-    force_velocity_limit_m_s: float = 0.05
+    force_velocity_limit_m_s: float = 0.15
+    approach_speed_m_s: float = 0.05
+    contact_ramp_s: float = 0.3
     kp_dir: float = 2.0
     ki_dir: float = 0.0
     kp_torque: float = 0.5
     k_track_per_s: float = 4.0
     track_velocity_limit_m_s: float = 0.05
     n_filter_s: float = 0.1
+    max_tilt_deg: float = 30.0
+    cop_filter_s: float = 0.02
     contact_force_n: float = 1.0
     press_margin_n: float = 5.0
     drop_s: float = 0.25
@@ -94,8 +111,11 @@ class ControllerConfig:
         for name in ("d_floor_fraction", "compliant_fraction"):
             if getattr(self, name) > 1:
                 raise ConfigError(f"controller.{name} must be in [0, 1]")
-        if self.drop_s <= 0 or self.recover_s <= 0:
-            raise ConfigError("controller.drop_s and controller.recover_s must be > 0")
+        for name in ("drop_s", "recover_s", "contact_ramp_s"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"controller.{name} must be > 0 s")
+        if not 0 < self.max_tilt_deg <= 90:
+            raise ConfigError(f"controller.max_tilt_deg = {self.max_tilt_deg} must be in (0, 90]")
 
 
 @dataclass(frozen=True)
@@ -181,6 +201,25 @@ class ForceImpedanceController:
         self._de_v = np.zeros(6)
         self._tau_zero = np.zeros(2)
         self._wrench_last = np.zeros(6)  # last finite F/T sample, (6,) tool frame
+        sponge = self.model.tool.sponge_size_m
+        self._sponge_half_m = (0.5 * sponge[0], 0.5 * sponge[1])
+        self._cop_tool = np.zeros(3)  # filtered centre of pressure, tool frame [m]
+        self._contact_ramp = 0.0  # 0 approaching … 1 in contact: blends the bound of V_f
+        self._max_tilt_rad = float(np.radians(cfg.max_tilt_deg))
+
+    def _centre_of_pressure_tool(self, wrench_tool: np.ndarray) -> np.ndarray:
+        """Centre of pressure (3,) in the tool frame [m], on the sponge's bottom plane (z = 0).
+
+        A force f applied at r = (x, y, 0) gives the moment m = r × f about the tool point, so
+        x = −m_y / f_z and y = m_x / f_z; bounded to the sponge's footprint.
+        """
+        fz = wrench_tool[2]
+        if abs(fz) < 2.0 * self.config.contact_force_n:  # moments / a tiny force: noise
+            return np.zeros(3)
+        hx, hy = self._sponge_half_m
+        x = min(max(-wrench_tool[4] / fz, -hx), hx)
+        y = min(max(wrench_tool[3] / fz, -hy), hy)
+        return np.array([x, y, 0.0])
 
     # -- modes ---------------------------------------------------------------------------------
 
@@ -251,24 +290,43 @@ class ForceImpedanceController:
         # Measured force (environment on tool) in world, and the surface normal estimate.
         f_world = R @ wrench_tool[:3]
         R_t = task.R_world_task
-        v_lin = v[:3]
-        v_tan = v_lin - self.n_world * (v_lin @ self.n_world)
-        speed = float(np.sqrt(v_tan @ v_tan))
+        # Sliding velocity where the sponge touches: the tool point's velocity plus ω × r,
+        # r the centre of pressure from the measured moments. Its direction depends on
+        # measurements only, not on the normal or friction estimates, so neither feeds back on
+        # itself through it. (Projecting the tool point's velocity on the plane ⟂ n̂ instead
+        # makes the loop marginal: a forward tilt δ of n̂ adds N·sin δ of apparent friction,
+        # and μ̂ drifted to 2× the true value on the half-cylinder, tilting n̂ further.)
+        a_cop = dt / (cfg.cop_filter_s + dt)
+        self._cop_tool += a_cop * (self._centre_of_pressure_tool(wrench_tool) - self._cop_tool)
+        v_slide = v[:3] + cross3(v[3:], R @ self._cop_tool)
+        speed = float(np.sqrt(v_slide @ v_slide))
         f_n = float(f_world @ self.n_world)
         mu = self.friction.mu
+        # Sliding means moving mostly along the surface: while approaching or lifting off the
+        # motion is along the normal and is no evidence of friction (n̂ serves only as this
+        # coarse gate, 60° from the tangent plane).
+        if speed > 1e-4 and abs(float(v_slide @ self.n_world)) > SLIDE_CONE_SIN * speed:
+            speed = 0.0
         if f_n > cfg.contact_force_n:
             # Friction on the tool opposes its sliding: f = N·n − μN·v̂, so N·n = f + μN·v̂.
-            n_meas = f_world + (mu * f_n / speed) * v_tan if speed > 1e-4 else f_world
+            n_meas = f_world + (mu * f_n / speed) * v_slide if speed > 1e-4 else f_world
             a = dt / (cfg.n_filter_s + dt)
-            self.n_world = unit(self.n_world + a * (unit(n_meas) - self.n_world))
+            self.n_world = turn_towards(
+                R_t[:, 2],
+                unit(self.n_world + a * (unit(n_meas) - self.n_world)),
+                self._max_tilt_rad,
+            )
             # The regression sample must not depend on μ̂ itself: with n̂ corrected by μ̂, an
             # overestimate tilts n̂ forward, which shows more force against the motion, which
             # raises μ̂ (seen on the half-cylinder).
             # Isotropic friction acts along −v̂ only, so f splits exactly into a normal part
             # f − (f·v̂)v̂ and the friction −(f·v̂)v̂.
-            if speed > 1e-4:
-                f_against = -float(f_world @ v_tan) / speed
-                f_normal = f_world + f_against * (v_tan / speed)
+            # Learn μ only while the pattern runs (the tool slides on purpose; an impact on
+            # landing spins the tool and shows force "against" a contact velocity that is no
+            # sliding: μ̂ jumped to 3.8 on the half-cylinder's landing).
+            if speed > 1e-4 and self.phase > 0.0:
+                f_against = -float(f_world @ v_slide) / speed
+                f_normal = f_world + f_against * (v_slide / speed)
                 mu = self.friction.update(
                     float(np.sqrt(f_normal @ f_normal)), max(f_against, 0.0), speed
                 )
@@ -286,7 +344,21 @@ class ForceImpedanceController:
             v_track *= cfg.track_velocity_limit_m_s / n_track
         v_vmp = R_t[:, :2] @ duv + k_src * v_track
         # V_f: pressing harder means moving along −n.
-        v_f = -self.pid_force.update(np.array([f_target - f_measured]), dt, k_src)[0] * n
+        # Before contact the force error only says "go down": the integral would wind up over
+        # the whole approach and kick at the landing, so it integrates in contact only. The
+        # bound of V_f rises from the approach speed to the in-contact limit over
+        # ``contact_ramp_s`` once in contact (and falls back the same way without it), so it
+        # never steps.
+        in_contact = f_measured >= cfg.contact_force_n
+        step = dt / cfg.contact_ramp_s
+        self._contact_ramp = min(max(self._contact_ramp + (step if in_contact else -step), 0), 1)
+        v_f_n = self.pid_force.update(
+            np.array([f_target - f_measured]), dt, k_src, integrate=in_contact
+        )[0]
+        bound = cfg.approach_speed_m_s + self._contact_ramp * (
+            cfg.force_velocity_limit_m_s - cfg.approach_speed_m_s
+        )
+        v_f = -min(max(v_f_n, -bound), bound) * n
         # V_r: turn the tool's z onto −n (rotation vector z × z_d, |·| = sin of the angle), and
         # keep its x on the task's x about z. Without the yaw term, tilting back and forth
         # while circling on a curved surface turns the tool about z a little every loop (the

@@ -44,15 +44,21 @@ class PID:
         self._deriv[:] = 0.0
         self._prev = None
 
-    def update(self, error: np.ndarray, dt_s: float, scale: float = 1.0) -> np.ndarray:
+    def update(
+        self, error: np.ndarray, dt_s: float, scale: float = 1.0, integrate: bool = True
+    ) -> np.ndarray:
         """Output for ``error`` after ``dt_s`` [s]; ``scale`` multiplies all three gains.
+
+        ``integrate=False`` holds the integral (conditional integration: the caller's anti-windup
+        while the output cannot act, e.g. a force loop before contact).
 
         The integral keeps accumulating the error (bounded) but enters the output scaled, so a
         gain ramp-down also ramps the integral's action down instead of freezing it.
         """
         e = np.asarray(error, dtype=float)
         lim = self.integral_limit  # np.minimum/maximum: np.clip costs ~5 µs a call
-        self.integral = np.minimum(np.maximum(self.integral + e * dt_s, -lim), lim)
+        if integrate:
+            self.integral = np.minimum(np.maximum(self.integral + e * dt_s, -lim), lim)
         if self._prev is not None:
             a = dt_s / (self.derivative_tau_s + dt_s)
             self._deriv += a * ((e - self._prev) / dt_s - self._deriv)
@@ -72,6 +78,8 @@ class FrictionEstimator:
     forgetting: weight kept per update (0.999 at 1 kHz ≈ a 1 s memory).
     mu_init: prior μ, with ``prior_weight`` [N²] of confidence.
     min_normal_n / min_speed_m_s: update only while pressing and sliding.
+    max_ratio: a sample with more tangential than ``max_ratio`` × normal force is not sliding
+        friction (an edge or an obstacle pushing against the motion) and is skipped.
     """
 
     forgetting: float = 0.999
@@ -79,6 +87,7 @@ class FrictionEstimator:
     prior_weight: float = 10.0
     min_normal_n: float = 2.0
     min_speed_m_s: float = 0.005
+    max_ratio: float = 1.5
     _sxy: float = field(init=False)
     _sxx: float = field(init=False)
 
@@ -93,7 +102,11 @@ class FrictionEstimator:
 
     def update(self, f_normal_n: float, f_tangential_n: float, speed_m_s: float) -> float:
         """Add one sample (normal force, tangential force magnitude [N], sliding speed)."""
-        if f_normal_n >= self.min_normal_n and speed_m_s >= self.min_speed_m_s:
+        if (
+            f_normal_n >= self.min_normal_n
+            and speed_m_s >= self.min_speed_m_s
+            and f_tangential_n <= self.max_ratio * f_normal_n
+        ):
             lam = self.forgetting
             self._sxx = lam * self._sxx + f_normal_n * f_normal_n
             self._sxy = lam * self._sxy + f_normal_n * f_tangential_n
