@@ -99,8 +99,13 @@ def _demo(args: argparse.Namespace) -> int:
     from services.launcher.episode import print_evaluation, run_eval
 
     print(f"comply demo: {DEMO_SCENARIO.relative_to(REPO)} with the {args.controller} controller")
+    record_dir = None if args.no_record else str(REPO / "runs")
     code, result = run_eval(
-        str(DEMO_SCENARIO), args.controller, robot=args.robot, prefix=args.prefix
+        str(DEMO_SCENARIO),
+        args.controller,
+        robot=args.robot,
+        prefix=args.prefix,
+        record_dir=record_dir,
     )
     if result is None:
         return code
@@ -109,6 +114,8 @@ def _demo(args: argparse.Namespace) -> int:
     out.write_text(json.dumps(result, indent=2) + "\n")
     print_evaluation(result)
     print(f"\nevaluation written to {out.relative_to(REPO)}")
+    if record_dir is not None:
+        print("recording written to runs/demo/recording.rrd: `comply view demo [--web]`")
     return 0
 
 
@@ -203,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", default=None, help="also write the evaluation to this file")
     p.add_argument("--verbose", action="store_true", help="stream the services' logs")
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="DIR",
+        help="also record the episode into DIR/<scenario>/recording.rrd (the recorder service)",
+    )
     p.set_defaults(func=_eval)
 
     p = sub.add_parser(
@@ -247,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--robot", default="panda")
     p.add_argument("--prefix", default="comply")
+    p.add_argument("--no-record", action="store_true", help="do not record runs/demo/recording.rrd")
     p.set_defaults(func=_demo)
 
     p = sub.add_parser(

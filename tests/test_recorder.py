@@ -459,3 +459,34 @@ def test_recorder_cli_lists_its_options():
     assert proc.returncode == 0, proc.stderr
     for option in ("--out", "--recording-id", "--connect", "--spawn", "--scenario"):
         assert option in proc.stdout
+
+
+def test_recordings_from_two_processes_merge_into_one(tmp_path):
+    """Two sinks (two machines) with the id of the same start event merge into one recording."""
+    from services.recorder.batches import Scalars
+    from services.recorder.sink import RecordingSink
+    from services.recorder.viewer import rerun_binary
+
+    rid = recording_id("demo", 1797091749.066)
+    for name in ("a", "b"):
+        sink = RecordingSink(rid, tmp_path / f"{name}.rrd")
+        t = np.arange(5) * DT
+        sink.send(Scalars(f"/{name}/x", t, np.arange(5), np.ones(5)))
+        sink.close()
+    merged = tmp_path / "merged.rrd"
+    proc = subprocess.run(
+        [
+            str(rerun_binary()),
+            "rrd",
+            "merge",
+            "-o",
+            str(merged),
+            *(str(tmp_path / f"{n}.rrd") for n in "ab"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert recording_ids(merged) == [("comply", rid)]
+    assert {"/a/x", "/b/x"} <= set(read_tracks(merged))

@@ -172,17 +172,25 @@ def run_episode(
     out=sys.stdout,
     robot: str = "panda",
     prefix: str = "comply",
+    record_dir: str | None = None,
 ) -> tuple[int, EpisodeRecord | None]:
-    """Run one episode with every service as a process; returns (exit code, record or None)."""
+    """Run one episode with every service as a process; returns (exit code, record or None).
+
+    record_dir: also run the recorder, writing ``<record_dir>/<scenario>/recording.rrd``.
+    """
     scenario = load_scenario(scenario_path)
     keys = Keys(robot=robot, prefix=prefix)
     tap = Tap(keys)
+    services = {
+        "sim": ["--scenario", scenario_path, "--await", "controller,supervisor"],
+        "controller": ["--controller", controller],
+        "supervisor": ["--scenario", scenario_path],
+    }
+    if record_dir is not None:
+        services["sim"][-1] += ",recorder"
+        services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
     plan = LaunchPlan(
-        services={
-            "sim": ["--scenario", scenario_path, "--await", "controller,supervisor"],
-            "controller": ["--controller", controller],
-            "supervisor": ["--scenario", scenario_path],
-        },
+        services=services,
         robot=robot,
         prefix=prefix,
         port=tap.port,
@@ -214,9 +222,15 @@ def run_eval(
     out=sys.stdout,
     robot: str = "panda",
     prefix: str = "comply",
+    record_dir: str | None = None,
 ) -> tuple[int, dict | None]:
-    """Run and evaluate one episode; returns (exit code, evaluation or None)."""
-    code, record = run_episode(scenario_path, controller, out=out, robot=robot, prefix=prefix)
+    """Run and evaluate one episode; returns (exit code, evaluation or None).
+
+    record_dir: also record the episode with the recorder (see :func:`run_episode`).
+    """
+    code, record = run_episode(
+        scenario_path, controller, out=out, robot=robot, prefix=prefix, record_dir=record_dir
+    )
     if record is None:
         return code, None
     result = evaluate(record.scenario, controller, record.states, record.telemetry, record.summary)
@@ -266,7 +280,7 @@ def main(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     log = sys.stdout if args.verbose else io.StringIO()
-    code, result = run_eval(args.scenario, args.controller, out=log)
+    code, result = run_eval(args.scenario, args.controller, out=log, record_dir=args.record)
     if result is None:
         if not args.verbose:
             print(log.getvalue(), file=sys.stderr)
