@@ -315,6 +315,7 @@ def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Rec
             "recorder": ["--out", str(runs), "--scenario", str(scenario)],
         },
         start_router=False,
+        start_timeout_s=180.0,  # every service imports torch & co.: slow on a loaded machine
     )
     stop = threading.Event()
     sent = [0]
@@ -490,3 +491,14 @@ def test_recordings_from_two_processes_merge_into_one(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert recording_ids(merged) == [("comply", rid)]
     assert {"/a/x", "/b/x"} <= set(read_tracks(merged))
+
+
+@pytest.mark.processes
+def test_the_web_viewer_copy_keeps_every_row_and_the_blueprint(recorded, tmp_path):
+    from services.recorder.viewer import optimize_rrd
+
+    served = optimize_rrd(recorded.rrd, tmp_path / "served.rrd")
+    assert row_counts(served) == row_counts(recorded.rrd)
+    assert has_blueprint(served)
+    assert recording_ids(served) == recording_ids(recorded.rrd)
+    assert served.stat().st_size < recorded.rrd.stat().st_size

@@ -96,7 +96,7 @@ def blueprint() -> rrb.Blueprint:
         rrb.StateTimelineView(
             name="Modes and disturbances", origin="/", contents=list(STATE_TRACKS), time_view=axis
         ),
-        row_shares=[3, 2, 2, 2, 2, 2],
+        row_shares=[3, 2, 2, 2, 2, 3],
     )
     scene = rrb.Spatial3DView(name="Arm, sponge, surface, tool path", origin="/world")
     details = rrb.Tabs(

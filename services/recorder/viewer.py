@@ -2,7 +2,9 @@
 
 The web viewer is Rerun's own (``rerun --serve-web``): an HTTP server for the viewer's page
 and a gRPC server that streams the recording to it, both bound to 127.0.0.1 only. To look at
-it from another machine, forward the two ports (``ssh -L``) instead of binding wider.
+it from another machine, forward the two ports (``ssh -L``) instead of binding wider. The web
+viewer is served a compacted copy of the recording (:func:`optimize_rrd`), which it loads much
+faster; the recording itself is left as written.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from urllib.parse import quote
@@ -68,6 +71,24 @@ def web_url(web_port: int, grpc_port: int) -> str:
     """The address that opens the web viewer on the recording served at ``grpc_port``."""
     proxy = quote(f"rerun+http://{LOOPBACK}:{grpc_port}/proxy", safe="")
     return f"http://{LOOPBACK}:{web_port}/?url={proxy}"
+
+
+def optimize_rrd(src: Path, dst: Path, timeout_s: float = 120.0) -> Path:
+    """Compact a recording's chunks into ``dst`` (``rerun rrd optimize``); returns ``dst``.
+
+    The recorder writes one small chunk per entity and flush (2637 chunks for a 2-s episode);
+    compacted (158 chunks, about half the bytes, same rows and blueprint) the web viewer loads
+    it many times faster. Raises ComplyError if rerun fails.
+    """
+    proc = subprocess.run(
+        [str(rerun_binary()), "rrd", "optimize", str(src), "-o", str(dst)],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    if proc.returncode != 0:
+        raise ComplyError(f"rerun rrd optimize {src} failed: {proc.stderr.strip()[-500:]}")
+    return dst
 
 
 def serve_web(
@@ -136,16 +157,22 @@ def main(args: argparse.Namespace) -> int:
     """``comply view``."""
     try:
         path = resolve_recording(args.run, args.runs)
-        if not args.web:
-            return subprocess.call([str(rerun_binary()), str(path)])
-        proc, url = serve_web(path, args.web_port, args.grpc_port, quiet=True)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"serving {path}\nopen {url}\n(Ctrl-C stops the server)", flush=True)
-    try:
-        return proc.wait()
-    except KeyboardInterrupt:
-        return 0
-    finally:
-        stop_server(proc)
+    if not args.web:
+        return subprocess.call([str(rerun_binary()), str(path)])
+    with tempfile.TemporaryDirectory(prefix="comply-view-") as tmp:
+        try:
+            served = optimize_rrd(path, Path(tmp) / path.name)
+            proc, url = serve_web(served, args.web_port, args.grpc_port, quiet=True)
+        except ComplyError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"serving {path}\nopen {url}\n(Ctrl-C stops the server)", flush=True)
+        try:
+            return proc.wait()
+        except KeyboardInterrupt:
+            return 0
+        finally:
+            stop_server(proc)
