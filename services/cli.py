@@ -143,6 +143,49 @@ def _model_eval(args: argparse.Namespace) -> int:
     return model_eval_main(args)
 
 
+def detection_args(p: argparse.ArgumentParser) -> None:
+    """Options choosing how an episode detects anomalies (``comply eval``, ``comply demo``)."""
+    from services.launcher.episode import DEFAULT_DETECTION, DETECTORS
+
+    d = DEFAULT_DETECTION
+    p.add_argument(
+        "--detector",
+        default=d.detector,
+        choices=DETECTORS,
+        help=f"bigru: predictor + supervisor; none: no detection (default {d.detector})",
+    )
+    p.add_argument(
+        "--models",
+        default=d.models,
+        help=f"the predictor's models, name[@version],... (default {d.models})",
+    )
+    p.add_argument(
+        "--models-dir", default=d.models_dir, help=f"model repository (default {d.models_dir})"
+    )
+    p.add_argument(
+        "--rate-hz", type=float, default=d.rate_hz, help=f"scoring rate (default {d.rate_hz:g})"
+    )
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="abnormal-score threshold (default: the supervisor's config)",
+    )
+
+
+def detection_from_args(args: argparse.Namespace):
+    """The :class:`~services.launcher.episode.Detection` of parsed ``detection_args``."""
+    from services.launcher.episode import Detection
+
+    return Detection(
+        detector=args.detector,
+        models=args.models,
+        models_dir=args.models_dir,
+        rate_hz=args.rate_hz,
+        threshold=args.threshold,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``comply``."""
     parser = argparse.ArgumentParser(prog="comply", description=__doc__)
@@ -216,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="also record the episode into DIR/<scenario>/recording.rrd (the recorder service)",
     )
+    detection_args(p)
     p.set_defaults(func=_eval)
 
     p = sub.add_parser(

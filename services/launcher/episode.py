@@ -1,8 +1,11 @@
 """``comply eval``: run one episode with every service as a process and evaluate it.
 
-The evaluating process hosts the Zenoh router itself and records ``state`` and ``telemetry``
-from the first tick on; the services connect to it as they would to the embedded
-router. After the episode the streams are decoded and turned into the metrics of DESIGN.md.
+The evaluating process hosts the Zenoh router itself and records ``state``, ``telemetry``,
+``score``, ``status``, ``mode`` and the sim's episode events from the first tick on; the
+services connect to it as they would to the embedded router. With a detector the predictor
+scores the telemetry with the given models and the supervisor switches modes; in lockstep the
+sim waits for each decision. After the episode the streams are decoded and turned into the
+metrics of DESIGN.md.
 """
 
 from __future__ import annotations
@@ -16,19 +19,78 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.keys import Keys
-from common.messages import DecodeStats, State, Telemetry
+from common.messages import DecodeStats, EpisodeEvent, Mode, Score, State, Status, Telemetry
 from common.scenario import Scenario, load_scenario
 from common.transport import open_session, router_config
 from services.controller.force_impedance import task_spec_from_message
 from services.launcher.launcher import LaunchPlan, free_port, run
 from services.supervisor.evaluation import (
     EvalConfig,
+    disturbance_events,
     normal_mask,
     path_distance_m,
     percentiles,
     rms,
 )
 from services.supervisor.task import task_message
+
+RECORDED = ("state", "telemetry", "score", "status", "mode", "episode")
+"""The keys (``Keys`` attributes) an evaluation records."""
+
+DETECTORS = ("bigru", "none")
+"""``bigru``: the predictor with Bi-GRU + MDN models and the supervisor's abnormal score;
+``none``: no predictor, the supervisor keeps ``normal`` (controller-only runs)."""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """How an episode detects anomalies.
+
+    detector: one of :data:`DETECTORS`.
+    models: the predictor's models, ``name`` or ``name@version``, comma-separated.
+    models_dir: the model repository.
+    rate_hz: the predictor's scoring rate [Hz]; the lockstep sim waits for a decision every
+        ``round(1000 / rate_hz)`` ticks.
+    threshold: the supervisor's abnormal-score threshold (None: its config's).
+    """
+
+    detector: str = "bigru"
+    models: str = "wipe"
+    models_dir: str = "models"
+    rate_hz: float = 30.0
+    threshold: float | None = None
+
+    def __post_init__(self) -> None:
+        from common.errors import ConfigError
+
+        if self.detector not in DETECTORS:
+            raise ConfigError(
+                f"detector {self.detector!r} is not allowed; allowed: {', '.join(DETECTORS)}"
+            )
+        if not 0 < self.rate_hz <= 1000:
+            raise ConfigError(f"rate_hz = {self.rate_hz}: must be in (0, 1000] Hz")
+
+    @property
+    def every_ticks(self) -> int:
+        """Scoring / decision period in 1 kHz ticks."""
+        return max(1, round(1000.0 / self.rate_hz))
+
+
+NO_DETECTION = Detection(detector="none")
+DEFAULT_DETECTION = Detection()
+"""What ``comply eval`` and ``comply demo`` use unless told otherwise: the shipped models."""
+
+
+def check_models(detection: Detection) -> None:
+    """Fail before any process starts if a model of ``detection`` is not in the repository."""
+    from pathlib import Path
+
+    from common.forcemodel.repository import resolve
+
+    if detection.detector != "bigru":
+        return
+    for ref in detection.models.split(","):
+        resolve(Path(detection.models_dir), ref.strip())
 
 
 @dataclass
@@ -43,7 +105,7 @@ class Tap:
         self.session = open_session(router_config(f"tcp/127.0.0.1:{self.port}"))
         self._lock = threading.Lock()
         self._subs = []
-        for name in ("state", "telemetry"):
+        for name in RECORDED:
             self.payloads[name] = []
             key = getattr(self.keys, name)
             self._subs.append(self.session.declare_subscriber(key, self._append(name)))
@@ -80,8 +142,13 @@ def evaluate(
     telemetry,
     episode_summary: dict | None,
     config: EvalConfig = EvalConfig(),
+    onsets_s: dict[int, float] | None = None,
 ) -> dict:
-    """The evaluation dictionary of one episode from its decoded streams."""
+    """The evaluation dictionary of one episode from its decoded streams.
+
+    onsets_s: disturbance index → sim time it first acted on the robot (the sim's
+    ``disturbance_onset`` events); detection latencies are measured from it.
+    """
     spec = task_spec_from_message(task_message(scenario, 0))
     t_state = np.array([s.t_sim for s in states])
     p_tool = np.array([s.p_world_tool for s in states]).reshape(-1, 3)
@@ -121,20 +188,14 @@ def evaluate(
         )
         if state_mask.any()
         else None,
-        "false_alarms": None,  # no detector yet (supervisor issue)
-        "events": [
-            {
-                "kind": d.kind,
-                "at_s": d.at_s,
-                "detected_s": None,
-                "latency_ms": None,
-                "compliant_s": None,
-                "resumed_s": None,
-            }
-            for d in scenario.disturbances
-        ],
-        "stiffness_drop_ms": None,
-        "resumed": None,
+        **disturbance_events(
+            scenario.disturbances,
+            onsets_s or {},
+            t_tel,
+            modes,
+            np.array([m.stiffness_scale for m in telemetry]),
+            config,
+        ),
         "loop": loop,
         "realtime_factor": summary.get("realtime_factor"),
         "samples": {
@@ -156,6 +217,9 @@ class EpisodeRecord:
     telemetry: one :class:`Telemetry` per tick, likewise.
     summary: the sim's ``EPISODE`` summary line, parsed, or None if it printed none.
     rejected_messages: recorded payloads that failed to decode.
+    scores, statuses, modes, episode_events: the predictor's scores, the supervisor's
+        decisions and modes, the sim's episode events, in arrival order.
+    detection: how anomalies were detected.
     """
 
     scenario: Scenario
@@ -164,6 +228,40 @@ class EpisodeRecord:
     telemetry: list[Telemetry]
     summary: dict | None
     rejected_messages: int
+    scores: list[Score] = field(default_factory=list)
+    statuses: list[Status] = field(default_factory=list)
+    modes: list[Mode] = field(default_factory=list)
+    episode_events: list[EpisodeEvent] = field(default_factory=list)
+    detection: Detection = NO_DETECTION
+
+    def onsets_s(self) -> dict[int, float]:
+        """Disturbance index → sim time of its ``disturbance_onset``."""
+        return {e.index: e.t_sim for e in self.episode_events if e.event == "disturbance_onset"}
+
+
+def episode_services(
+    scenario_path: str, controller: str, detection: Detection
+) -> dict[str, list[str]]:
+    """The services of one episode (without the recorder) with their arguments."""
+    services = {
+        "sim": ["--scenario", scenario_path, "--await", "controller,supervisor"],
+        "controller": ["--controller", controller],
+        "supervisor": ["--scenario", scenario_path],
+    }
+    if detection.detector == "bigru":
+        services["sim"][-1] += ",predictor"
+        services["sim"] += ["--decision-every", str(detection.every_ticks)]
+        services["predictor"] = [
+            "--models",
+            detection.models,
+            "--models-dir",
+            detection.models_dir,
+            "--rate-hz",
+            repr(detection.rate_hz),
+        ]
+        if detection.threshold is not None:
+            services["supervisor"] += ["--threshold", repr(detection.threshold)]
+    return services
 
 
 def run_episode(
@@ -173,19 +271,17 @@ def run_episode(
     robot: str = "panda",
     prefix: str = "comply",
     record_dir: str | None = None,
+    detection: Detection = NO_DETECTION,
 ) -> tuple[int, EpisodeRecord | None]:
     """Run one episode with every service as a process; returns (exit code, record or None).
 
     record_dir: also run the recorder, writing ``<record_dir>/<scenario>/recording.rrd``.
+    detection: the predictor's models and rate, or :data:`NO_DETECTION`.
     """
     scenario = load_scenario(scenario_path)
     keys = Keys(robot=robot, prefix=prefix)
     tap = Tap(keys)
-    services = {
-        "sim": ["--scenario", scenario_path, "--await", "controller,supervisor"],
-        "controller": ["--controller", controller],
-        "supervisor": ["--scenario", scenario_path],
-    }
+    services = episode_services(scenario_path, controller, detection)
     if record_dir is not None:
         services["sim"][-1] += ",recorder"
         services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
@@ -213,7 +309,58 @@ def run_episode(
     telemetry = _first_per_tick(
         m for p in tap.payloads["telemetry"] if (m := stats.decode(Telemetry, p)) is not None
     )
-    return 0, EpisodeRecord(scenario, controller, states, telemetry, summary, stats.total_rejected)
+
+    def decoded(name, cls):
+        return [m for p in tap.payloads[name] if (m := stats.decode(cls, p)) is not None]
+
+    return 0, EpisodeRecord(
+        scenario,
+        controller,
+        states,
+        telemetry,
+        summary,
+        stats.total_rejected,
+        scores=decoded("score", Score),
+        statuses=decoded("status", Status),
+        modes=decoded("mode", Mode),
+        episode_events=decoded("episode", EpisodeEvent),
+        detection=detection,
+    )
+
+
+def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) -> dict:
+    """The evaluation of a recorded episode: DESIGN.md's metrics plus the detection's."""
+    result = evaluate(
+        record.scenario,
+        record.controller,
+        record.states,
+        record.telemetry,
+        record.summary,
+        config,
+        onsets_s=record.onsets_s(),
+    )
+    result["rejected_messages"] = record.rejected_messages
+    d = record.detection
+    result["detector"] = d.detector
+    result["models"] = sorted({m for s in record.scores for m in s.models})
+    if d.detector != "none":
+        compute = np.array([s.compute_us for s in record.scores])
+        result["predictor"] = {
+            "rate_hz": d.rate_hz,
+            "scores": len(record.scores),
+            "compute_us": percentiles(compute),
+        }
+        thresholds = sorted({st.threshold for st in record.statuses})
+        result["threshold"] = thresholds[0] if len(thresholds) == 1 else thresholds
+        result["failsafe_decisions"] = sum(st.failsafe for st in record.statuses)
+        a = [st.abnormal_score for st in record.statuses if st.detecting]
+        result["min_abnormal_score"] = float(min(a)) if a else None
+        result["transitions"] = [
+            {"t_s": round(m.effective_tick * 1e-3, 3), "mode": m.mode, "cause": m.cause}
+            for prev, m in zip([None, *record.modes], record.modes, strict=False)
+            if prev is None or m.mode != prev.mode
+        ]
+    return result
 
 
 def run_eval(
@@ -223,19 +370,24 @@ def run_eval(
     robot: str = "panda",
     prefix: str = "comply",
     record_dir: str | None = None,
+    detection: Detection = NO_DETECTION,
 ) -> tuple[int, dict | None]:
     """Run and evaluate one episode; returns (exit code, evaluation or None).
 
     record_dir: also record the episode with the recorder (see :func:`run_episode`).
     """
     code, record = run_episode(
-        scenario_path, controller, out=out, robot=robot, prefix=prefix, record_dir=record_dir
+        scenario_path,
+        controller,
+        out=out,
+        robot=robot,
+        prefix=prefix,
+        record_dir=record_dir,
+        detection=detection,
     )
     if record is None:
         return code, None
-    result = evaluate(record.scenario, controller, record.states, record.telemetry, record.summary)
-    result["rejected_messages"] = record.rejected_messages
-    return 0, result
+    return 0, evaluate_record(record)
 
 
 def print_evaluation(result: dict, out=sys.stdout) -> None:
@@ -261,8 +413,20 @@ def print_evaluation(result: dict, out=sys.stdout) -> None:
         ),
         ("realtime factor", num(result["realtime_factor"], ".2f")),
     ]
+    if result.get("detector", "none") != "none":
+        rows.append(("models", ", ".join(result["models"]) or "—"))
+        rows.append(("false alarms", str(result["false_alarms"])))
+        rows.append(("stiffness drop (median)", f"{num(result['stiffness_drop_ms'], '.0f')} ms"))
+        rows.append(("resumed at the end", str(result["resumed"])))
     for e in result["events"]:
-        det = "not detected (no detector yet)" if e["detected_s"] is None else f"{e['detected_s']}"
+        if e["detected_s"] is None:
+            det = "not detected" if result.get("detector", "none") != "none" else "no detector"
+        else:
+            det = (
+                f"detected {e['detected_s']:.3f} s, {num(e['latency_ms'], '.0f')} ms after "
+                f"onset; compliant after {num(e['stiffness_drop_ms'], '.0f')} ms; resumed "
+                + ("—" if e["resumed_s"] is None else f"{e['resumed_s']:.2f} s")
+            )
         rows.append((f"{e['kind']} at {e['at_s']:.1f} s", det))
     width = max(len(k) for k, _ in rows)
     print("\nevaluation", file=out)
@@ -273,14 +437,24 @@ def print_evaluation(result: dict, out=sys.stdout) -> None:
 def main(args) -> int:
     """``comply eval``."""
     from common.errors import ComplyError
+    from services.cli import detection_from_args
 
     try:
         load_scenario(args.scenario)
+        detection = detection_from_args(args)
+        check_models(detection)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        if "no model" in str(exc):
+            print(
+                "hint: train the models (see models/README.md) or pass --detector none",
+                file=sys.stderr,
+            )
         return 2
     log = sys.stdout if args.verbose else io.StringIO()
-    code, result = run_eval(args.scenario, args.controller, out=log, record_dir=args.record)
+    code, result = run_eval(
+        args.scenario, args.controller, out=log, record_dir=args.record, detection=detection
+    )
     if result is None:
         if not args.verbose:
             print(log.getvalue(), file=sys.stderr)
