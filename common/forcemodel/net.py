@@ -35,6 +35,11 @@ class NetConfig:
     layers: stacked GRU layers.
     components: K, Gaussians in the mixture.
     window: L, samples per window (paper: 20).
+    sigma_floor_n: least standard deviation of every predicted force component [N] (0 = none).
+        A simulated F/T signal averaged over a sample period is nearly noise-free (σ ≈ 0.01 N
+        on flat), and a model that believes it assigns any small, harmless deviation — a
+        surface it was not trained on — a hopeless likelihood; no real F/T sensor and force
+        loop repeats to better than a few tenths of a newton. Stored in the manifest.
     """
 
     input_dim: int = 6
@@ -43,6 +48,7 @@ class NetConfig:
     layers: int = 2
     components: int = 5
     window: int = 20
+    sigma_floor_n: float = 0.0
 
     def __post_init__(self) -> None:
         limits = {
@@ -57,6 +63,9 @@ class NetConfig:
             v = getattr(self, name)
             if type(v) is not int or not lo <= v <= hi:
                 raise ModelError(f"architecture.{name} = {v!r}: expected an int in [{lo}, {hi}]")
+        f = self.sigma_floor_n
+        if isinstance(f, bool) or not isinstance(f, int | float) or not 0 <= f <= 100:
+            raise ModelError(f"architecture.sigma_floor_n = {f!r}: expected a number in [0, 100] N")
 
     def as_dict(self) -> dict:
         """Plain values for the manifest."""
@@ -105,6 +114,10 @@ class ForceNet(nn.Module):
         mu = out[..., k : k + k * d].reshape(*out.shape[:-1], k, d)
         log_sigma = out[..., k + k * d :].reshape(*out.shape[:-1], k, d)
         log_sigma = log_sigma.clamp(_LOG_SIGMA_MIN, _LOG_SIGMA_MAX)
+        if c.sigma_floor_n > 0:
+            # σ_phys = out_std · exp(log σ) ≥ floor  ⇔  log σ ≥ log(floor / out_std)
+            floor = torch.log(c.sigma_floor_n / self.out_std)  # (D,)
+            log_sigma = torch.maximum(log_sigma, floor)
         comp = Independent(Normal(mu, log_sigma.exp()), 1)
         return MixtureSameFamily(Categorical(logits=logits), comp)
 

@@ -42,6 +42,7 @@ OUTPUT_FEATURES = ("fx", "fy", "fz")
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _VERSION = re.compile(r"^v([1-9][0-9]{0,5})$")
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std")
+_OPTIONAL_ARCH = {"sigma_floor_n"}  # added in format version 1 later; default 0 (no floor)
 
 
 @dataclass(frozen=True)
@@ -224,10 +225,12 @@ def read_manifest(model_dir: Path) -> ModelInfo:
     if arch.pop("type", None) != "bigru_mdn" or arch.pop("covariance", None) != "diagonal":
         raise ModelError(f"{path}: architecture must be type 'bigru_mdn', covariance 'diagonal'")
     fields = set(NetConfig.__dataclass_fields__)
-    if set(arch) != fields:
+    missing = fields - set(arch) - _OPTIONAL_ARCH
+    if set(arch) - fields or missing:
         raise ModelError(
             f"{path}: architecture keys {sorted(arch)}; expected type, covariance, "
             + ", ".join(sorted(fields))
+            + f" ({', '.join(sorted(_OPTIONAL_ARCH))} optional)"
         )
     config = NetConfig(**arch)
     inputs = tuple(_need(m, "inputs", list))
