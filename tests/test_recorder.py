@@ -9,6 +9,7 @@ import math
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -502,3 +503,36 @@ def test_the_web_viewer_copy_keeps_every_row_and_the_blueprint(recorded, tmp_pat
     assert has_blueprint(served)
     assert recording_ids(served) == recording_ids(recorded.rrd)
     assert served.stat().st_size < recorded.rrd.stat().st_size
+
+
+def test_connect_streams_the_same_rows_to_a_viewer(tmp_path):
+    """``--connect URL``: a gRPC sink beside the file; a headless rerun server saves what comes."""
+    import socket
+
+    from services.recorder.batches import Scalars, Texts
+    from services.recorder.sink import RecordingSink
+    from services.recorder.viewer import free_port, rerun_binary, stop_server
+
+    port = free_port()
+    saved = tmp_path / "received.rrd"
+    cmd = [str(rerun_binary()), "--bind", "127.0.0.1", "--port", str(port), "--save", str(saved)]
+    server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline and server.poll() is None
+                time.sleep(0.1)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        sink = RecordingSink("connect-test", tmp_path / "file.rrd", grpc_url=url)
+        t, k = np.arange(50) * DT, np.arange(50)
+        sink.send_all([Scalars("/x", t, k, np.ones(50)), Texts("/log", t[:2], k[:2], ("a", "b"))])
+        sink.close()
+        time.sleep(0.5)
+    finally:
+        stop_server(server)
+    assert row_counts(saved) == row_counts(tmp_path / "file.rrd") == {"/x": 50, "/log": 2}
+    assert recording_ids(saved) == [("comply", "connect-test")]

@@ -56,6 +56,10 @@ class RecordingSink:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.recording_id = recording_id
         self.rows: Counter[str] = Counter()  # temporal rows sent per entity
+        # Time columns of the batch being sent, by the identity of its arrays: the entities of
+        # one message type share them, and building them is a third of the sink's cost.
+        # (Only within send_all, whose item list keeps the arrays, and so their ids, alive.)
+        self._times: dict[tuple[int, int], list[rr.TimeColumn]] | None = None
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         # Rows are placed on sim_time / tick only; the wall-clock timelines of rr.log would
         # differ between machines and runs.
@@ -84,8 +88,22 @@ class RecordingSink:
 
     def send_all(self, items) -> None:
         """Log every batch of an iterable."""
-        for item in items:
-            self.send(item)
+        items = list(items)
+        self._times = {}
+        try:
+            for item in items:
+                self.send(item)
+        finally:
+            self._times = None
+
+    def _indexes(self, batch: b.Rows) -> list[rr.TimeColumn]:
+        if self._times is None:
+            return _indexes(batch)
+        key = (id(batch.t_s), id(batch.tick))
+        cols = self._times.get(key)
+        if cols is None:
+            cols = self._times[key] = _indexes(batch)
+        return cols
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Flush everything to the file (and viewer) and close it; the file is then complete."""
@@ -99,33 +117,33 @@ class RecordingSink:
 
     def _scalars(self, x: b.Scalars) -> None:
         self.rec.send_columns(
-            x.entity, indexes=_indexes(x), columns=rr.Scalars.columns(scalars=x.values)
+            x.entity, indexes=self._indexes(x), columns=rr.Scalars.columns(scalars=x.values)
         )
 
     def _texts(self, x: b.Texts) -> None:
         cols = rr.TextLog.columns(text=list(x.texts), level=[x.level] * len(x))
-        self.rec.send_columns(x.entity, indexes=_indexes(x), columns=cols)
+        self.rec.send_columns(x.entity, indexes=self._indexes(x), columns=cols)
 
     def _states(self, x: b.States) -> None:
         cols = rr.StateChange.columns(state=list(x.states))
-        self.rec.send_columns(x.entity, indexes=_indexes(x), columns=cols)
+        self.rec.send_columns(x.entity, indexes=self._indexes(x), columns=cols)
 
     def _poses(self, x: b.Poses) -> None:
         cols = rr.Transform3D.columns(translation=x.translation, quaternion=x.quat_xyzw)
-        self.rec.send_columns(x.entity, indexes=_indexes(x), columns=cols)
+        self.rec.send_columns(x.entity, indexes=self._indexes(x), columns=cols)
 
     def _points(self, x: b.Points) -> None:
         n = len(x)
         cols = rr.Points3D.columns(
             positions=x.points, colors=[list(x.color)] * n, radii=[x.radius_m] * n
         )
-        self.rec.send_columns(x.entity, indexes=_indexes(x), columns=cols)
+        self.rec.send_columns(x.entity, indexes=self._indexes(x), columns=cols)
 
     def _arrows(self, x: b.Arrows) -> None:
         cols = rr.Arrows3D.columns(
             origins=x.origins, vectors=x.vectors, colors=[list(x.color)] * len(x)
         )
-        self.rec.send_columns(x.entity, indexes=_indexes(x), columns=cols)
+        self.rec.send_columns(x.entity, indexes=self._indexes(x), columns=cols)
 
     def _strips(self, x: b.Strips) -> None:
         for i, strip in enumerate(x.strips):
