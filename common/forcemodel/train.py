@@ -88,6 +88,13 @@ class TrainConfig:
     layers: int = _opt(2, "stacked GRU layers (NetConfig.layers)", 1, 8)
     components: int = _opt(5, "Gaussians in the mixture (NetConfig.components)", 1, 64)
     window: int = _opt(20, "samples per window, L (NetConfig.window; paper: 20)", 2, 1000)
+    sigma_floor_n: float = _opt(
+        0.0,
+        "least σ of each predicted force component [N] (NetConfig.sigma_floor_n; 0 = none): "
+        "a model should not be surer than a real F/T sensor and force loop repeat",
+        0.0,
+        100.0,
+    )
     sample_period_s: float = _opt(
         0.033,
         "period of the window's samples [s]: 33 ticks at 1 kHz ≈ the paper's 30 Hz",
@@ -115,6 +122,7 @@ class TrainConfig:
                 layers=self.layers,
                 components=self.components,
                 window=self.window,
+                sigma_floor_n=self.sigma_floor_n,
             )
         except ModelError as e:
             raise ConfigError(str(e)) from None
@@ -290,6 +298,7 @@ def train(
     net.eval()
     mean, std = predict_newest(net, split.val.v)
     epoch_s = [h["seconds"] for h in history[1:]]
+    val_scores = window_scores(net, split.val)
     metrics = {
         "initial_val_nll_per_step": initial_val,
         "train_nll_per_step": mean_nll(net, split.train),
@@ -301,8 +310,32 @@ def train(
         "windows": {"train": len(split.train), "val": len(split.val)},
         "split": split.describe(),
         "val_coverage_3sigma": coverage_3sigma(mean, std, split.val.f[:, -1].astype(np.float64)),
+        # The supervisor's reference (Score.references): the window score held-out normal
+        # data stays above, the SCORE_REFERENCE_QUANTILE quantile of validation window scores.
+        "score_reference": float(np.quantile(val_scores, SCORE_REFERENCE_QUANTILE)),
+        "score_reference_quantile": SCORE_REFERENCE_QUANTILE,
+        "val_window_score": {
+            q: float(np.quantile(val_scores, x))
+            for q, x in (("min", 0.0), ("p01", 0.01), ("p50", 0.5), ("max", 1.0))
+        },
     }
     return TrainResult(net, metrics, history, split)
+
+
+SCORE_REFERENCE_QUANTILE = 0.001
+"""Quantile of held-out normal window scores taken as a model's normal-score reference."""
+
+
+def window_scores(net: ForceNet, w: Windows, batch: int = 2048) -> np.ndarray:
+    """The paper's window score log p(F | V) of every window in ``w`` (B,) [log N⁻³]."""
+    import torch
+
+    out = []
+    with torch.no_grad():
+        for s in _batches(len(w), batch):
+            v, f = torch.from_numpy(w.v[s]), torch.from_numpy(w.f[s])
+            out.append(net.window_score(v, f).numpy())
+    return np.concatenate(out).astype(np.float64)
 
 
 # --------------------------------------------------------------------------- command line
