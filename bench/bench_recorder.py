@@ -17,7 +17,8 @@ CPU       the recorder process's user + system time (``/proc/<pid>/stat``, all i
           Python loop, Zenoh, Rerun's encoder and file writer) over the episode, as a share of
           one core; also the largest share over one 1-s window. Sampled from the first state to
           the sim's exit; start-up (imports, the arm model) and the final close are not in it.
-close     from the stop signal to the recorder's exit: last flush, footer, rename.
+close     from the stop signal (SIGINT, as the launcher sends when the sim has exited) to the
+          recorder's exit: the last samples, flush, footer, rename.
 recorded  states in the file against the sim's ticks, and the messages the recorder counted
           as lost before it (sequence gaps: Zenoh dropped them, see docs/recorder.md).
 
@@ -35,6 +36,7 @@ import argparse
 import io
 import json
 import os
+import signal
 import tempfile
 import time
 from pathlib import Path
@@ -103,6 +105,7 @@ def record_episode(duration_s: float, flush_s: float, scene_hz: float = 30.0) ->
                     str(scene_hz),
                 ],
             },
+            start_timeout_s=180.0,  # every service imports torch & co.: slow on a busy machine
         )
         out = io.StringIO()
         launcher = Launcher(plan, out=out)
@@ -120,10 +123,12 @@ def record_episode(duration_s: float, flush_s: float, scene_hz: float = 30.0) ->
                 t_prev, c_prev = t, c
             t1, c1 = time.monotonic(), cpu_s(rec)
             code = sim.returncode
-        finally:
             t_stop = time.monotonic()
-            launcher.stop(grace_s=30.0)
+            procs["recorder"].send_signal(signal.SIGINT)  # what the launcher's stop sends
+            procs["recorder"].wait(60.0)
             close_s = time.monotonic() - t_stop
+        finally:
+            launcher.stop(grace_s=30.0)
         if code != 0:
             raise RuntimeError(f"the realtime episode failed (exit code {code}):\n{out.getvalue()}")
         folder = runs / "bench-recorder"

@@ -8,7 +8,8 @@ screen shows the controller-mode state track in the blueprint's colour for "norm
 screenshot is saved to ``docs/img/viewer.png``.
 
 Needs ``pip install -e '.[browser]'`` and ``apt-get install chromium``; skips without them.
-About a minute on this 2-core machine.
+Marked ``browser`` (``-m "not browser"`` leaves it out): it records a 2-s episode and waits up to
+75 s for the viewer; on this 2-core machine, busy with other sessions' jobs, it took 4–6 min.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--disable-quic",
 ]
-LOAD_TIMEOUT_S = 75.0  # the viewer renders in software: ~25 s on this machine when idle
+LOAD_TIMEOUT_S = 75.0  # the viewer renders in software (SwiftShader)
 
 
 LANE_ALPHA = 0.785  # the state timeline draws a lane's colour at this opacity over white

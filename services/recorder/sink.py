@@ -57,7 +57,7 @@ class RecordingSink:
         self.recording_id = recording_id
         self.rows: Counter[str] = Counter()  # temporal rows sent per entity
         # Time columns of the batch being sent, by the identity of its arrays: the entities of
-        # one message type share them, and building them is a third of the sink's cost.
+        # one message type share them, so they are built once per type and flush.
         # (Only within send_all, whose item list keeps the arrays, and so their ids, alive.)
         self._times: dict[tuple[int, int], list[rr.TimeColumn]] | None = None
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)

@@ -76,9 +76,9 @@ def web_url(web_port: int, grpc_port: int) -> str:
 def optimize_rrd(src: Path, dst: Path, timeout_s: float = 120.0) -> Path:
     """Compact a recording's chunks into ``dst`` (``rerun rrd optimize``); returns ``dst``.
 
-    The recorder writes one small chunk per entity and flush (2637 chunks for a 2-s episode);
-    compacted (158 chunks, about half the bytes, same rows and blueprint) the web viewer loads
-    it many times faster. Raises ComplyError if rerun fails.
+    The recorder writes one small chunk per entity and flush; compacted into few large chunks
+    (same rows and blueprint, fewer bytes) the web viewer loads it much faster. Raises
+    ComplyError if rerun fails.
     """
     proc = subprocess.run(
         [str(rerun_binary()), "rrd", "optimize", str(src), "-o", str(dst)],
