@@ -505,6 +505,7 @@ def test_the_web_viewer_copy_keeps_every_row_and_the_blueprint(recorded, tmp_pat
     assert served.stat().st_size < recorded.rrd.stat().st_size
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server's saved stream
 def test_connect_streams_the_same_rows_to_a_viewer(tmp_path):
     """``--connect URL``: a gRPC sink beside the file; a headless rerun server saves what comes."""
     import socket
@@ -536,3 +537,74 @@ def test_connect_streams_the_same_rows_to_a_viewer(tmp_path):
         stop_server(server)
     assert row_counts(saved) == row_counts(tmp_path / "file.rrd") == {"/x": 50, "/log": 2}
     assert recording_ids(saved) == [("comply", "connect-test")]
+
+
+class FakeSink:
+    """Stands in for the Rerun sink: keeps what it is sent, writes an empty file on close."""
+
+    def __init__(self, rid, path, name, properties, start_wall_s) -> None:
+        self.recording_id, self.path, self.items = rid, Path(path), []
+        self.rows: dict[str, int] = {}
+
+    def send_all(self, items) -> None:
+        for item in items:
+            self.items.append(item)
+            if hasattr(item, "t_s"):
+                self.rows[item.entity] = self.rows.get(item.entity, 0) + len(item)
+
+    def close(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_bytes(b"")
+
+
+def _recorder(tmp_path, **kw):
+    import logging
+
+    from services.recorder.service import Recorder, RecorderConfig
+
+    sinks: list[FakeSink] = []
+
+    def open_sink(*args):
+        sinks.append(FakeSink(*args))
+        return sinks[-1]
+
+    config = RecorderConfig(out_dir=tmp_path, late_start_s=1.0, **kw)
+    return Recorder(config, open_sink, logging.getLogger("test")), sinks
+
+
+def _event(event: str, tick: int, t_wall: float = 100.0) -> bytes:
+    return EpisodeEvent(
+        seq=tick, t_sim=tick * DT, t_wall=t_wall, event=event, tick=tick, scenario="ep"
+    ).encode()
+
+
+def test_an_episode_opens_at_start_and_closes_after_the_end(tmp_path):
+    rec, sinks = _recorder(tmp_path)
+    rec.handle("k", _state(0).encode(), 0.0)  # before the start: kept, recorded with it
+    rec.handle("k", _event("start", 0), 0.0)
+    assert sinks[0].recording_id == recording_id("ep", 100.0)
+    for k in range(1, 5):
+        rec.handle("k", _state(k).encode(), 0.01 * k)
+    rec.handle("k", b"\x00junk", 0.05)
+    rec.handle("k", _event("end", 5), 0.06)
+    rec.poll(0.1)
+    assert rec.episode is not None  # lingers for late samples
+    rec.handle("k", _state(5).encode(), 0.2)
+    rec.poll(0.7)
+    assert rec.episode is None
+    summary = json.loads((tmp_path / "ep" / "recording.json").read_text())
+    assert summary["messages"]["state"] == 6 and summary["end"] == "end"  # (no detail given)
+    assert summary["rejected_by_key"] == {"k": 1}
+    assert sinks[0].rows["/state/q"] == 6
+    assert (tmp_path / "ep" / "recording.rrd").is_file()
+    assert not (tmp_path / "ep" / "recording.rrd.part").exists()
+
+
+def test_a_late_recorder_records_without_a_start(tmp_path):
+    rec, sinks = _recorder(tmp_path)
+    for k in range(100, 103):
+        rec.handle("k", _state(k).encode(), 0.5 * (k - 100))
+        rec.poll(0.5 * (k - 100))
+    assert len(sinks) == 1 and sinks[0].recording_id.startswith("late-")
+    rec.close_episode("stopped")
+    assert sinks[0].rows["/state/q"] == 3
