@@ -6,9 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup demo test lint bench results clean
 
-# The controller table of docs/results.md: every surface, constant and sine force, adaptive
-# controller without disturbances, and the three controllers side by side on flat and slope.
+# The controller table of docs/results.md: every surface, constant and sine force, each with the
+# adaptive controller (no disturbances) and the two baselines side by side; two episodes at a time.
 SURFACES := flat slope step half_circle wave
+CONTROLLERS := adaptive fixed_stiff fixed_compliant
 RESULTS := runs/results
 
 setup: $(STAMP)
@@ -36,12 +37,9 @@ bench: setup
 
 results: setup
 	mkdir -p $(RESULTS)
-	for s in $(SURFACES); do for v in "" _sine; do \
-	  $(BIN)/comply eval deploy/scenarios/$$s$$v.toml --json $(RESULTS)/$$s$$v-adaptive.json >/dev/null || exit 1; \
-	done; done
-	for s in flat slope_sine; do for c in fixed_stiff fixed_compliant; do \
-	  $(BIN)/comply eval deploy/scenarios/$$s.toml --controller $$c --json $(RESULTS)/$$s-$$c.json >/dev/null || exit 1; \
-	done; done
+	for s in $(SURFACES); do for v in "" _sine; do for c in $(CONTROLLERS); do \
+	  echo "$$s$$v $$c"; done; done; done | xargs -P 2 -n 2 sh -c \
+	  '$(BIN)/comply eval deploy/scenarios/$$0.toml --controller $$1 --detector none --json $(RESULTS)/$$0-$$1.json >/dev/null || exit 255'
 	$(BIN)/comply report $(RESULTS)/*.json
 
 clean:
