@@ -96,9 +96,24 @@ def _up(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     """The demo episode over Zenoh, its logs streamed, then its evaluation."""
-    from services.launcher.episode import print_evaluation, run_eval
+    from common.errors import ComplyError
+    from services.launcher.episode import check_models, print_evaluation, run_eval
 
-    print(f"comply demo: {DEMO_SCENARIO.relative_to(REPO)} with the {args.controller} controller")
+    detection = detection_from_args(args)
+    try:
+        check_models(detection)
+    except ComplyError as exc:
+        print(f"error: {exc}\nhint: see models/README.md, or --detector none", file=sys.stderr)
+        return 2
+    what = (
+        f"models {detection.models} at {detection.rate_hz:g} Hz"
+        if detection.detector != "none"
+        else "no detector"
+    )
+    print(
+        f"comply demo: {DEMO_SCENARIO.relative_to(REPO)} with the {args.controller} controller, "
+        f"{what}; every service is its own process over Zenoh"
+    )
     record_dir = None if args.no_record else str(REPO / "runs")
     code, result = run_eval(
         str(DEMO_SCENARIO),
@@ -106,6 +121,7 @@ def _demo(args: argparse.Namespace) -> int:
         robot=args.robot,
         prefix=args.prefix,
         record_dir=record_dir,
+        detection=detection,
     )
     if result is None:
         return code
@@ -305,6 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="panda")
     p.add_argument("--prefix", default="comply")
     p.add_argument("--no-record", action="store_true", help="do not record runs/demo/recording.rrd")
+    detection_args(p)
     p.set_defaults(func=_demo)
 
     p = sub.add_parser(
