@@ -1,7 +1,7 @@
 """``comply plot RUN``: the blueprint's panels as PNG figures, read back from the .rrd file.
 
 Writes ``runs/RUN/plots/<panel>.png`` for every panel of
-:data:`~services.recorder.blueprint.PANELS` that has data, ``modes.png`` (the state tracks) and
+:data:`~services.recorder.panels.PANELS` that has data, ``modes.png`` (the state tracks) and
 ``overview.png`` (all of them stacked on one time axis, the paper's Fig. 7 layout, disturbances
 shaded). The data come from the recording itself
 (:func:`~services.recorder.readback.read_tracks`), so a figure shows what the viewer shows.
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import ComplyError
-from services.recorder.blueprint import PANELS, STATE_TRACKS, Panel
 from services.recorder.mapping import MODE_COLORS
+from services.recorder.panels import PANELS, STATE_TRACKS, Panel
 from services.recorder.readback import Track, read_tracks
 from services.recorder.recording_id import resolve_recording
 
