@@ -455,7 +455,7 @@ def test_recorder_cli_lists_its_options():
         [sys.executable, "-m", "services", "recorder", "--help"],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # the comply parser imports every service (torch & co.): slow when busy
         cwd=REPO,
     )
     assert proc.returncode == 0, proc.stderr
