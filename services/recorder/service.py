@@ -59,7 +59,11 @@ class RecorderConfig:
     recording_id: Rerun recording id to use instead of the one derived from the episode.
     grpc_url: also stream every recording to this Rerun viewer, or None.
     mapping: sampling of what is logged (scene rate, ...).
-    flush_s: batching period: every entity is sent once per period [s].
+    flush_s: batching period: every entity is sent at most once per period [s].
+    min_rows: a flush waits until some type has this many new messages, or ``max_flush_s``
+        passed: in a lockstep episode slower than real time, chunks stay as large as at 1 kHz
+        realtime (fewer, larger chunks make a smaller file).
+    max_flush_s: longest time between two flushes [s].
     linger_s: after the episode's "end", keep recording late samples this long [s].
     late_start_s: with no "start" event, begin recording once states flowed this long [s].
     ring_capacity: payloads the Zenoh ring holds between two drains (1 kHz state, telemetry
@@ -73,6 +77,8 @@ class RecorderConfig:
     grpc_url: str | None = None
     mapping: MappingConfig = field(default_factory=MappingConfig)
     flush_s: float = 0.1
+    min_rows: int = 100
+    max_flush_s: float = 1.0
     linger_s: float = 0.5
     late_start_s: float = 2.0
     ring_capacity: int = 1 << 16
@@ -136,6 +142,7 @@ class Recorder:
         self.episode: Episode | None = None
         self.closed_runs: list[Path] = []
         self.next_flush = 0.0
+        self.last_flush = 0.0
 
     # -- input ---------------------------------------------------------------------------------
 
@@ -228,7 +235,7 @@ class Recorder:
             pending.append(start)
         for m in pending:
             self._add(ep, m)
-        self.next_flush = now
+        self.next_flush = self.last_flush = now
 
     def close_episode(self, end: str) -> Path | None:
         """Flush, finish the file and write ``recording.json``; returns the .rrd path."""
@@ -290,6 +297,7 @@ class Recorder:
         """Map and send everything pending of the open episode."""
         ep = self.episode
         self.next_flush = now + self.config.flush_s
+        self.last_flush = now
         if ep is None or not ep.pending:
             return
         pending, ep.pending = ep.pending, {}
@@ -313,9 +321,11 @@ class Recorder:
 
     def poll(self, now: float) -> None:
         """Periodic work: flush when due, close after the end's linger, start late."""
-        if now >= self.next_flush:
-            self.flush(now)
         ep = self.episode
+        if now >= self.next_flush and ep is not None:
+            most = max((len(v) for v in ep.pending.values()), default=0)
+            if most >= self.config.min_rows or now - self.last_flush >= self.config.max_flush_s:
+                self.flush(now)
         if ep is not None and ep.close_at is not None and now >= ep.close_at:
             self.close_episode("end")
         if (
