@@ -159,16 +159,17 @@ def _model_eval(args: argparse.Namespace) -> int:
     return model_eval_main(args)
 
 
-def detection_args(p: argparse.ArgumentParser) -> None:
-    """Options choosing how an episode detects anomalies (``comply eval``, ``comply demo``)."""
+def detection_args(p: argparse.ArgumentParser, default_detector: str | None = None) -> None:
+    """Options choosing how an episode detects anomalies (eval, demo, collect)."""
     from services.launcher.episode import DEFAULT_DETECTION, DETECTORS
 
     d = DEFAULT_DETECTION
+    detector = default_detector or d.detector
     p.add_argument(
         "--detector",
-        default=d.detector,
+        default=detector,
         choices=DETECTORS,
-        help=f"bigru: predictor + supervisor; none: no detection (default {d.detector})",
+        help=f"bigru: predictor + supervisor; none: no detection (default {detector})",
     )
     p.add_argument(
         "--models",
@@ -296,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="panda")
     p.add_argument("--prefix", default="comply")
     p.add_argument("--verbose", action="store_true", help="stream the services' logs")
+    detection_args(p, default_detector="none")
     p.set_defaults(func=_collect)
 
     p = sub.add_parser("train", help="train a force predictive model on datasets")

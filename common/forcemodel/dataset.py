@@ -384,6 +384,24 @@ class Split:
         }
 
 
+SELECTIONS = ("normal", "misbehaviour")
+"""Which rows a model is trained on: ``normal`` wiping (the ``normal`` column), or
+``misbehaviour`` — the robot compliant or recovering (mode ``adaptive`` / ``recovery``) while no
+disturbance acts, the data the paper collects when the robot stops in recovery or without any
+interference, to train another model."""
+
+
+def selection_mask(dataset: Dataset, select: str) -> np.ndarray:
+    """Boolean mask (N,) of the rows of ``dataset`` that :data:`SELECTIONS` ``select`` means."""
+    if select == "normal":
+        return np.asarray(dataset.column("normal"), dtype=bool)
+    if select == "misbehaviour":
+        modes = np.asarray(dataset.column("mode"))
+        quiet = np.asarray(dataset.column("disturbance")) == ""
+        return (modes != "normal") & quiet
+    raise DatasetError(f"select = {select!r}; allowed: {', '.join(SELECTIONS)}")
+
+
 def split_windows(
     datasets: list[Dataset],
     *,
@@ -393,6 +411,7 @@ def split_windows(
     val_fraction: float,
     seed: int,
     blocks: int = 10,
+    select: str = "normal",
 ) -> Split:
     """Normal windows of ``datasets``, split into training and validation without leakage.
 
@@ -411,7 +430,7 @@ def split_windows(
     span = window * stride
     rng = np.random.default_rng(seed)
     ends = [
-        window_ends(ds, span=span, hop_ticks=hop_ticks, select=ds.column("normal"))
+        window_ends(ds, span=span, hop_ticks=hop_ticks, select=selection_mask(ds, select))
         for ds in datasets
     ]
     if len(datasets) >= 2:

@@ -95,6 +95,15 @@ class TrainConfig:
         0.0,
         100.0,
     )
+    select: str = field(
+        default="normal",
+        metadata={
+            "doc": "rows to train on: normal (normal wiping) or misbehaviour (compliant or "
+            "recovering while no disturbance acts: the paper's second model)",
+            "lo": None,
+            "hi": None,
+        },
+    )
     sample_period_s: float = _opt(
         0.033,
         "period of the window's samples [s]: 33 ticks at 1 kHz ≈ the paper's 30 Hz",
@@ -103,7 +112,13 @@ class TrainConfig:
     )
 
     def __post_init__(self) -> None:
+        from common.forcemodel.dataset import SELECTIONS
+
+        if self.select not in SELECTIONS:
+            raise ConfigError(f"train.select = {self.select!r}; allowed: {', '.join(SELECTIONS)}")
         for f in fields(self):
+            if f.name == "select":
+                continue
             v, lo, hi = getattr(self, f.name), f.metadata["lo"], f.metadata["hi"]
             want = type(f.default)
             ok_type = type(v) is want or (want is float and type(v) is int)
@@ -220,6 +235,7 @@ def train(
         val_fraction=config.val_fraction,
         seed=config.seed,
         blocks=config.blocks,
+        select=config.select,
     )
     if len(split.train) == 0 or len(split.val) == 0:
         raise ComplyError(

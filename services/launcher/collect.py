@@ -129,8 +129,12 @@ def collect(
     log=None,
     robot: str = "panda",
     prefix: str = "comply",
+    detection=None,
 ) -> tuple[int, list[Path]]:
     """Run ``episodes`` episodes with seeds seed0, seed0 + 1, ... (default: the scenario's).
+
+    detection: a :class:`~services.launcher.episode.Detection` to run the predictor and the
+    supervisor (the data of an adaptive robot, e.g. for a second model); None: no detection.
 
     Writes ``out_dir/<scenario>-s<seed>.parquet`` per episode and prints one line per file.
     Returns (exit code, files written); stops at the first failed episode.
@@ -153,7 +157,12 @@ def collect(
             path = Path(tmp) / f"{scenario.name}-s{data['seed']}.toml"
             path.write_text(scenario_toml(data))
             code, record = run_episode(
-                str(path), controller, out=episode_log, robot=robot, prefix=prefix
+                str(path),
+                controller,
+                out=episode_log,
+                robot=robot,
+                prefix=prefix,
+                **({} if detection is None else {"detection": detection}),
             )
         if record is None:
             if log is None:
@@ -172,6 +181,8 @@ def collect(
 
 def main(args) -> int:
     """``comply collect``."""
+    from services.cli import detection_from_args
+
     try:
         code, _ = collect(
             args.scenario,
@@ -182,6 +193,7 @@ def main(args) -> int:
             log=sys.stdout if args.verbose else None,
             robot=args.robot,
             prefix=args.prefix,
+            detection=detection_from_args(args),
         )
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -44,7 +44,7 @@ class SimServiceConfig:
     max_stall_s: float = 30.0
     watchdog_ticks: int = 20
     decision_every_ticks: int = 0
-    decision_timeout_s: float = 2.0
+    decision_timeout_s: float = 10.0
 
 
 def state_message(s: RobotState, seq: int) -> State:

@@ -29,6 +29,9 @@ class SupervisorConfig:
     modes: timing of the mode machine.
     score_deadline_s: fail-safe when, after scores started, none came for this long (wall
         clock) [s]; also when the predictor's liveliness token vanishes.
+    lockstep_score_deadline_s: the same in lockstep episodes [s]: there the robot bridge
+        waits for every decision, so a slow predictor stalls the simulation instead of letting
+        the robot run unsupervised, and a loaded machine must not trip the fail-safe.
     task_period_s: the task is re-published this often [s].
     mode_period_s: the mode in force is re-published this often [s] (the controller goes
         compliant on its own when modes stop: keep this well under its ``mode_timeout_s``).
@@ -37,11 +40,17 @@ class SupervisorConfig:
     detector: AbnormalConfig = field(default_factory=AbnormalConfig)
     modes: ModeConfig = field(default_factory=ModeConfig)
     score_deadline_s: float = 0.5
+    lockstep_score_deadline_s: float = 5.0
     task_period_s: float = 1.0
     mode_period_s: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("score_deadline_s", "task_period_s", "mode_period_s"):
+        for name in (
+            "score_deadline_s",
+            "lockstep_score_deadline_s",
+            "task_period_s",
+            "mode_period_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 60):
                 raise ConfigError(f"{name} = {v}: must be in (0, 60] s")

@@ -32,14 +32,16 @@ class ModeConfig:
     calm_s: adaptive → recovery once no score had a deficit for this long [s].
     probe_s: adaptive → recovery after this long even if it never looked calm [s].
     full_scale: recovery → normal when the controller's stiffness scale reaches this [-].
-    ignore_before_s: no detection before this sim time (settling, approach) [s].
+    ignore_before_s: no detection before this sim time [s]: settling and the approach are
+        not wiping, and a window reaches back L·S (0.66 s) — the training data's windows start
+        after the evaluation's 2 s warm-up, so they end after 2.66 s.
     """
 
     hold_s: float = 0.5
     calm_s: float = 0.3
     probe_s: float = 2.0
     full_scale: float = 0.999
-    ignore_before_s: float = 2.0
+    ignore_before_s: float = 3.0
 
     def __post_init__(self) -> None:
         for name in ("hold_s", "calm_s", "probe_s", "ignore_before_s"):

@@ -46,8 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class Supervisor:
     """Decisions on scores; publishing is done by the caller-supplied publishers."""
 
-    def __init__(self, config: SupervisorConfig, session: zenoh.Session, keys, log) -> None:
+    def __init__(
+        self, config: SupervisorConfig, session: zenoh.Session, keys, log, lockstep: bool = False
+    ) -> None:
         self.config = config
+        self.deadline_s = (
+            config.lockstep_score_deadline_s if lockstep else config.score_deadline_s
+        )
         self.log = log
         self.keys = keys
         self.machine = ModeMachine(config.modes, config.detector)
@@ -167,9 +172,9 @@ class Supervisor:
             why = "predictor's liveliness token vanished"
         elif (
             self.last_score_wall is not None
-            and time.monotonic() - self.last_score_wall > self.config.score_deadline_s
+            and time.monotonic() - self.last_score_wall > self.deadline_s
         ):
-            why = f"no score for {self.config.score_deadline_s:g} s"
+            why = f"no score for {self.deadline_s:g} s"
         if why is None:
             return
         self.failsafe = True
@@ -209,7 +214,7 @@ def main(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         session.close()
         return 2
-    sup = Supervisor(config, session, keys, log)
+    sup = Supervisor(config, session, keys, log, lockstep=scenario.mode == "lockstep")
     pub_task = session.declare_publisher(keys.task)
     task_payload = task_message(scenario, 0).encode()
 
