@@ -111,7 +111,8 @@ def _draw_states(ax, tracks: dict[str, Track], t_end: float) -> bool:
             mode = state if state in MODE_COLORS else None
             color = np.array(MODE_COLORS[mode]) / 255 if mode else (0.55, 0.55, 0.55)
             ax.barh(row, t1 - t0, left=t0, height=0.8, color=color, edgecolor="white", lw=0.5)
-            ax.text(t0, row, f" {state}", va="center", fontsize=7)
+            if t1 - t0 > 0.04 * t_end:  # no label on a sliver (it would overlap the next)
+                ax.text(t0, row, f" {state}", va="center", fontsize=7)
     ax.set_yticks(range(len(lanes)), [lane.entity for lane in lanes], fontsize=7)
     ax.set_title("Modes and disturbances", fontsize=10, loc="left")
     ax.set_xlabel("sim time [s]")
