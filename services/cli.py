@@ -11,19 +11,22 @@ REPO = Path(__file__).resolve().parent.parent
 DEMO_SCENARIO = REPO / "deploy" / "scenarios" / "demo.toml"
 
 
+SERVICE_MODULES = {
+    "sim": "services.sim.service",
+    "controller": "services.controller.service",
+    "supervisor": "services.supervisor.service",
+    "predictor": "services.predictor.service",
+    "recorder": "services.recorder.service",
+    "router": "services.router",
+}
+"""Each service process's module (``add_arguments`` and ``main``)."""
+
+
 def _service(name: str):
     """The module of a service process (imported lazily: each pulls heavy dependencies)."""
     import importlib
 
-    modules = {
-        "sim": "services.sim.service",
-        "controller": "services.controller.service",
-        "supervisor": "services.supervisor.service",
-        "predictor": "services.predictor.service",
-        "recorder": "services.recorder.service",
-        "router": "services.router",
-    }
-    return importlib.import_module(modules[name])
+    return importlib.import_module(SERVICE_MODULES[name])
 
 
 def _validate(args: argparse.Namespace) -> int:
