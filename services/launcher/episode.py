@@ -239,6 +239,13 @@ class EpisodeRecord:
         return {e.index: e.t_sim for e in self.episode_events if e.event == "disturbance_onset"}
 
 
+def _also_await(services: dict[str, list[str]], name: str) -> None:
+    """Make the sim wait for service ``name``'s liveliness before its first tick."""
+    sim = services["sim"]
+    i = sim.index("--await") + 1
+    sim[i] = f"{sim[i]},{name}"
+
+
 def episode_services(
     scenario_path: str, controller: str, detection: Detection
 ) -> dict[str, list[str]]:
@@ -249,7 +256,7 @@ def episode_services(
         "supervisor": ["--scenario", scenario_path],
     }
     if detection.detector == "bigru":
-        services["sim"][-1] += ",predictor"
+        _also_await(services, "predictor")
         services["sim"] += ["--decision-every", str(detection.every_ticks)]
         services["predictor"] = [
             "--models",
@@ -283,7 +290,7 @@ def run_episode(
     tap = Tap(keys)
     services = episode_services(scenario_path, controller, detection)
     if record_dir is not None:
-        services["sim"][-1] += ",recorder"
+        _also_await(services, "recorder")
         services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
     plan = LaunchPlan(
         services=services,
