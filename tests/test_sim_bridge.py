@@ -242,8 +242,21 @@ def windows(sim: SimRobot) -> tuple[slice, slice, slice]:
 
 
 def assert_events_at_the_window(run: Run) -> None:
+    """Start and end at the window's edges, and one onset inside it: at the start itself for
+    a disturbance that acts at once, at the first contact for an obstacle."""
     a, b = ticks_for(run.sim, AT_S), ticks_for(run.sim, AT_S + DURATION_S)
-    assert run.events == {a: [("disturbance_start", 0)], b: [("disturbance_end", 0)]}
+    edges = {
+        t: [e for e in evs if e[0] != "disturbance_onset"] for t, evs in run.events.items()
+    }
+    assert {t: e for t, e in edges.items() if e} == {
+        a: [("disturbance_start", 0)],
+        b: [("disturbance_end", 0)],
+    }
+    onsets = [t for t, evs in run.events.items() for e in evs if e[0] == "disturbance_onset"]
+    assert len(onsets) <= 1 and all(a <= t < b for t in onsets)
+    kind = run.sim.scenario.disturbances[0].kind
+    if kind not in ("collision", "block"):
+        assert onsets == [a]
 
 
 @pytest.mark.parametrize("kind", ["collision", "block"])
