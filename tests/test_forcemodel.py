@@ -14,7 +14,12 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from common.errors import ModelError
-from common.forcemodel.evaluate import average_ranks, coverage_3sigma, roc_auc
+from common.forcemodel.evaluate import (
+    average_ranks,
+    coverage_3sigma,
+    roc_auc,
+    standardised_rms,
+)
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import (
     MANIFEST_FILE,
@@ -264,3 +269,14 @@ def test_coverage_counts_per_axis_and_jointly():
     f = np.array([[0, 0, 0], [3.0, 0, 0], [3.01, 0, 0], [0, -4, 2.9]])
     c = coverage_3sigma(mean, std, f)
     assert c == {"fx": 0.75, "fy": 0.75, "fz": 1.0, "all": 0.5}
+
+
+def test_standardised_rms_is_one_for_samples_of_the_predicted_gaussian():
+    rng = np.random.default_rng(2)
+    mean = rng.normal(size=(200_000, 3))
+    std = np.array([0.5, 2.0, 10.0]) * np.ones((200_000, 3))
+    f = mean + std * rng.normal(size=(200_000, 3))
+    z = standardised_rms(mean, std, f)
+    assert all(abs(z[a] - 1.0) < 0.01 for a in ("fx", "fy", "fz"))  # standard error 0.0016
+    half = standardised_rms(mean, 2.0 * std, f)  # σ twice too wide
+    assert all(abs(half[a] - 0.5) < 0.005 for a in ("fx", "fy", "fz"))

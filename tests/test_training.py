@@ -73,9 +73,12 @@ def _episode(seed: int, n: int = 8000, bump: tuple[int, int] | None = None) -> D
         "disturbance": dist.astype(str).tolist(),
         "normal": normal,
     }
-    meta = make_meta(
-        {"name": "synthetic", "seed": seed}, scenario_path="-", controller="none", dt_s=0.001
-    )
+    scenario = {"name": "synthetic", "seed": seed, "disturbances": []}
+    if bump is not None:
+        scenario["disturbances"] = [
+            {"kind": "collision", "at_s": bump[0] / 1000, "duration_s": (bump[1] - bump[0]) / 1000}
+        ]
+    meta = make_meta(scenario, scenario_path="-", controller="none", dt_s=0.001)
     return Dataset(table_from_columns(cols), meta, name=f"synthetic-s{seed}")
 
 
@@ -155,6 +158,13 @@ def test_comply_train_writes_a_loadable_model_and_model_eval_scores_it(
     assert r["windows"]["collision"] == 120  # ends on the 5-tick grid in [5000, 5600)
     assert r["auc"]["collision"] > 0.95
     assert r["coverage_3sigma"]["tiny@v1"]["fz"] > 0.95
+    # Normal windows: before the bump and from 500 ticks after it; "before" keeps the first part.
+    before = evaluate_models(
+        ["tiny"], [str(test)], models_dir=models, hop_ticks=5, threads=1, normal_scope="before"
+    )["datasets"][0]
+    n_before = len(range(25, 5000, 5))  # ends on the grid from the first full window (tick 24)
+    assert before["windows"]["normal"] == n_before < r["windows"]["normal"]
+    assert before["windows"]["collision"] == 120
     out = tmp_path / "eval.json"
     assert comply(["model-eval", "tiny", str(test), "--models-dir", str(models), "--hop-ticks",
                    "5", "--threads", "1", "--json", str(out)]) == 0  # fmt: skip

@@ -4,7 +4,8 @@ For each dataset, windows end every ``hop_ticks`` ticks (on the tick grid of
 ``dataset.window_ends``); a window spans L·S consecutive ticks of the model with the longest
 span, and every model scores the window of its own L and S ending at the same tick.
 
-- normal window: every tick of its span is ``normal``.
+- normal window: every tick of its span is ``normal`` (with ``normal_scope="before"`` also:
+  it ends before the dataset's first disturbance starts).
 - positive window of disturbance kind k: its newest tick lies inside a disturbance of kind k
   (``disturbance`` column == k, i.e. t ∈ [at_s, at_s + duration_s)); older ticks of the span
   may precede the disturbance. Windows ending in the recovery after a disturbance are neither
@@ -18,6 +19,9 @@ Metrics:
   mean ± 3σ of the prediction (``ForceNet.predict``), per axis fx, fy, fz, and ``all`` for the
   three at once. The sum rule's prediction mixes the models with their posterior weights
   (``sumrule.mixture_weights``): mean Σπμ, variance Σπ(σ² + μ²) − mean².
+- ``z_rms``: per model and axis, the RMS of (f − mean) / σ over the same samples: 1 for a
+  calibrated Gaussian, below 1 when σ is wider than the errors.
+- ``sigma_p50_n``: per model and axis, the median predicted σ of those samples [N].
 - ``auc``: per disturbance kind, the ROC AUC of the sum-rule window score (``window_score``
   combined by ``sumrule.combine``) separating normal windows (negatives) from positive windows:
   the probability that a random positive window scores lower than a random normal one, ties
@@ -46,6 +50,15 @@ def coverage_3sigma(mean: np.ndarray, std: np.ndarray, f: np.ndarray) -> dict[st
     out: dict[str, float | None] = {a: float(inside[:, i].mean()) for i, a in enumerate(AXES)}
     out["all"] = float(inside.all(axis=1).mean())
     return out
+
+
+def standardised_rms(mean: np.ndarray, std: np.ndarray, f: np.ndarray) -> dict[str, float | None]:
+    """RMS of (f − mean) / σ per axis; all (B, 3). 1 for a calibrated Gaussian, < 1 when σ is
+    wider than the errors (under-confident), > 1 when narrower."""
+    if f.shape[0] == 0:
+        return dict.fromkeys(AXES)
+    z = (f - mean) / std  # (B, 3)
+    return {a: float(np.sqrt(np.mean(z[:, i] ** 2))) for i, a in enumerate(AXES)}
 
 
 def average_ranks(x: np.ndarray) -> np.ndarray:
@@ -88,8 +101,19 @@ def _model_outputs(net, v: np.ndarray, f: np.ndarray, batch: int = 2048):
     return np.concatenate(scores), np.concatenate(means), np.concatenate(stds)
 
 
-def score_dataset(models, dataset, *, hop_ticks: int = 10, weights=None) -> dict:
-    """Metrics of ``models`` (``LoadedModel`` list) on one dataset, as the module docstring."""
+NORMAL_SCOPES = ("all", "before")
+
+
+def score_dataset(
+    models, dataset, *, hop_ticks: int = 10, weights=None, normal_scope: str = "all"
+) -> dict:
+    """Metrics of ``models`` (``LoadedModel`` list) on one dataset, as the module docstring.
+
+    normal_scope: "all" — every normal window; "before" — only normal windows that end before
+        the dataset's first disturbance starts (the state before anything happened).
+    """
+    if normal_scope not in NORMAL_SCOPES:
+        raise ComplyError(f"normal_scope {normal_scope!r}: allowed {', '.join(NORMAL_SCOPES)}")
     from common.forcemodel.dataset import cut_windows, window_ends
     from common.forcemodel.sumrule import combine, mixture_weights
     from common.forcemodel.windows import sample_ticks
@@ -98,6 +122,9 @@ def score_dataset(models, dataset, *, hop_ticks: int = 10, weights=None) -> dict
     lengths = [m.info.config.window for m in models]
     span = max(L * s for L, s in zip(lengths, strides, strict=True))
     normal = dataset.column("normal")
+    starts = [d["at_s"] for d in dataset.meta.get("scenario", {}).get("disturbances", [])]
+    if normal_scope == "before" and starts:
+        normal = normal & (dataset.column("t_s") < min(starts))
     dist = dataset.column("disturbance")
     ends_all = window_ends(dataset, span=span, hop_ticks=hop_ticks)
     ends_normal = set(window_ends(dataset, span=span, hop_ticks=hop_ticks, select=normal).tolist())
@@ -127,10 +154,16 @@ def score_dataset(models, dataset, *, hop_ticks: int = 10, weights=None) -> dict
 
     nll: dict[str, float | None] = {}
     cov: dict[str, dict] = {}
+    z_rms: dict[str, dict] = {}
+    sigma: dict[str, dict] = {}
     n_norm = int(is_normal.sum())
     for j, (ref, L) in enumerate(zip(refs, lengths, strict=True)):
         nll[ref] = float(-ll[is_normal, j].mean() / L) if n_norm else None
         cov[ref] = coverage_3sigma(mu[is_normal, j], sd[is_normal, j], f_new[j][is_normal])
+        z_rms[ref] = standardised_rms(mu[is_normal, j], sd[is_normal, j], f_new[j][is_normal])
+        sigma[ref] = {
+            a: float(np.median(sd[is_normal, j, i])) if n_norm else None for i, a in enumerate(AXES)
+        }
     if len(models) > 1:
         nll["combined"] = (
             float(-combined[is_normal].mean() / lengths[0])
@@ -148,9 +181,12 @@ def score_dataset(models, dataset, *, hop_ticks: int = 10, weights=None) -> dict
         "dataset": Path(dataset.name).name,
         "scenario": dataset.meta["scenario_name"],
         "seed": dataset.meta["seed"],
+        "normal_scope": normal_scope,
         "windows": {"normal": n_norm, **{k: int(is_pos[k].sum()) for k in kinds}},
         "nll_per_step": nll,
         "coverage_3sigma": cov,
+        "z_rms": z_rms,
+        "sigma_p50_n": sigma,
         "auc": auc,
         "score_normal": _quantiles(combined[is_normal]),
         "score_disturbance": {k: _quantiles(combined[is_pos[k]]) for k in kinds},
@@ -171,6 +207,7 @@ def evaluate_models(
     models_dir: str | Path = "models",
     hop_ticks: int = 10,
     threads: int = 1,
+    normal_scope: str = "all",
 ) -> dict:
     """Load ``refs`` (``name`` or ``name@version``) and score every dataset file."""
     import torch
@@ -180,10 +217,14 @@ def evaluate_models(
 
     torch.set_num_threads(threads)
     models = [load_model(resolve(Path(models_dir), r)) for r in refs]
-    results = [score_dataset(models, read_dataset(p), hop_ticks=hop_ticks) for p in dataset_paths]
+    results = [
+        score_dataset(models, read_dataset(p), hop_ticks=hop_ticks, normal_scope=normal_scope)
+        for p in dataset_paths
+    ]
     return {
         "models": [m.info.ref for m in models],
         "hop_ticks": hop_ticks,
+        "normal_scope": normal_scope,
         "datasets": results,
     }
 
@@ -196,20 +237,27 @@ def print_table(report: dict, out=None) -> None:
     """A markdown table: one row per dataset, the sum rule's (or the single model's) figures."""
     out = out or sys.stdout
     key = "combined" if len(report["models"]) > 1 else report["models"][0]
-    print(f"models {', '.join(report['models'])}, hop {report['hop_ticks']} ticks\n", file=out)
     print(
-        "| dataset | normal windows | NLL/step | 3σ fx | 3σ fy | 3σ fz | 3σ all | AUC |",
+        f"models {', '.join(report['models'])}, hop {report['hop_ticks']} ticks, normal windows: "
+        f"{report['normal_scope']}\n",
         file=out,
     )
-    print("|---|---|---|---|---|---|---|---|", file=out)
+    print(
+        "| dataset | normal windows | NLL/step | 3σ fx | 3σ fy | 3σ fz | 3σ all "
+        "| z RMS fx / fy / fz | AUC |",
+        file=out,
+    )
+    print("|---|---|---|---|---|---|---|---|---|", file=out)
     for r in report["datasets"]:
         c = r["coverage_3sigma"][key]
         n = r["nll_per_step"].get(key)
+        zs = r["z_rms"].get(key, {})
+        z = " / ".join("—" if zs.get(a) is None else f"{zs[a]:.2f}" for a in AXES) if zs else "—"
         auc = ", ".join(f"{k} {v:.3f}" for k, v in r["auc"].items() if v is not None) or "—"
         print(
             f"| {r['dataset']} | {r['windows']['normal']} | "
             f"{'—' if n is None else f'{n:.3f}'} | {_pct(c['fx'])} | {_pct(c['fy'])} | "
-            f"{_pct(c['fz'])} | {_pct(c['all'])} | {auc} |",
+            f"{_pct(c['fz'])} | {_pct(c['all'])} | {z} | {auc} |",
             file=out,
         )
 
@@ -220,6 +268,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("datasets", nargs="+", help="dataset Parquet files (comply collect)")
     p.add_argument("--models-dir", default="models", help="model repository (default models)")
     p.add_argument("--hop-ticks", type=int, default=10, help="ticks between window ends")
+    p.add_argument(
+        "--normal-scope",
+        choices=NORMAL_SCOPES,
+        default="all",
+        help="normal windows to use: all (default) or only those before the first disturbance",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--json", default=None, help="also write the full report to this file")
 
@@ -238,6 +292,7 @@ def main(args: argparse.Namespace) -> int:
             models_dir=args.models_dir,
             hop_ticks=args.hop_ticks,
             threads=args.threads,
+            normal_scope=args.normal_scope,
         )
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
