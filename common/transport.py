@@ -38,6 +38,21 @@ def _from_file(path: str | os.PathLike) -> zenoh.Config:
         raise TransportError(f"Zenoh config file {str(p)!r} is invalid: {exc}") from exc
 
 
+# How long a publisher waits for room in a full transmit queue before dropping a sample [µs].
+# Zenoh's default of 1 ms lost 0.1–5 % of the 1 kHz state / telemetry between processes on this
+# loaded 2-core machine (bench/bench_recorder.py: 2.8 % at 1 ms, none at 50 ms); 20 ms keeps
+# every sample there while bounding how long a realtime loop can be held by a stuck peer.
+WAIT_BEFORE_DROP_US = 20_000
+
+
+def _common(conf: zenoh.Config) -> None:
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        str(WAIT_BEFORE_DROP_US),
+    )
+
+
 def embedded_config(endpoint: str | None = None) -> zenoh.Config:
     """Peer-mode config connected to the local router, loopback only, no multicast."""
     endpoint = endpoint or os.environ.get(ENV_CONNECT, DEFAULT_ENDPOINT)
@@ -45,7 +60,7 @@ def embedded_config(endpoint: str | None = None) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    _common(conf)
     return conf
 
 
@@ -54,7 +69,7 @@ def router_config(listen: str = DEFAULT_ENDPOINT) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("router"))
     conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    _common(conf)
     return conf
 
 

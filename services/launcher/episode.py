@@ -55,7 +55,7 @@ class Detection:
     """
 
     detector: str = "bigru"
-    models: str = "wipe"
+    models: str = "wipe,recovery"
     models_dir: str = "models"
     rate_hz: float = 30.0
     threshold: float | None = None
