@@ -22,6 +22,7 @@ BENCHES = (
     "bench_roundtrip",
     "bench_loop_jitter",
     "bench_training",
+    "bench_scoring",
 )
 
 

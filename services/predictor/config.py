@@ -80,7 +80,10 @@ class PredictorConfig:
     swap_timeout_s: a ``load`` / ``unload`` / ``weights`` request fails if its set has not
         taken effect this long after it was handed to the loop [s].
     idle_swap_s: with no telemetry for this long [s] a waiting set is swapped in at once (there
-        is no tick boundary to wait for); also the loop's poll period while idle.
+        is no tick boundary to wait for).
+    poll_s: sleep between two looks at the telemetry inbox [s]. Telemetry comes every 1 ms and
+        a score is due every 33; a 20 µs poll (the 1 kHz services') costs about 30 % of a core
+        on this machine doing nothing, 200 µs about 4 % (``bench/README.md``).
     nonfinite_log_every: a non-finite score (or a rejected telemetry message) is logged the
         first time and then once per this many.
     """
@@ -97,6 +100,7 @@ class PredictorConfig:
     max_lag_ticks: int = 100
     swap_timeout_s: float = 5.0
     idle_swap_s: float = 0.05
+    poll_s: float = 0.0002
     nonfinite_log_every: int = 100
 
     def __post_init__(self) -> None:
@@ -139,6 +143,7 @@ class PredictorConfig:
         _integer("max_lag_ticks", self.max_lag_ticks, 0, 1_000_000)
         _number("swap_timeout_s", self.swap_timeout_s, 0.0, 600.0, "s", lo_open=True)
         _number("idle_swap_s", self.idle_swap_s, 0.0, 10.0, "s", lo_open=True)
+        _number("poll_s", self.poll_s, 0.0, 0.01, "s", lo_open=True)
         _integer("nonfinite_log_every", self.nonfinite_log_every, 1, 1 << 30)
 
     @property

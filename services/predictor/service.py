@@ -147,7 +147,7 @@ def main(args: argparse.Namespace) -> int:
         log.warning("no model configured: %s", EMPTY_WARNING)
     try:
         while not stop:
-            payload = inbox.recv(timeout_s=config.idle_swap_s)
+            payload = inbox.recv(timeout_s=config.idle_swap_s, poll_s=config.poll_s)
             if payload is None:
                 stream.on_idle()
                 continue
