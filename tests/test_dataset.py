@@ -3,6 +3,7 @@ window selection and the train / validation split."""
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -238,3 +239,35 @@ def test_disturbance_labels_use_half_open_windows():
     sc = scenario_from_dict(SCENARIO)
     labels = disturbance_labels(np.array([2.999, 3.0, 3.499, 3.5]), sc.disturbances)
     assert labels.tolist() == ["", "drag", "drag", ""]
+
+
+# --------------------------------------------------------------------------- comply collect
+
+
+@pytest.mark.processes
+def test_collect_runs_episodes_over_zenoh_with_consecutive_seeds(tmp_path: Path):
+    from services.launcher.collect import collect
+
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(
+        'name = "short"\nduration_s = 2.5\nseed = 0\n[surface]\nshape = "flat"\n'
+        '[[disturbances]]\nkind = "drag"\nat_s = 2.2\nduration_s = 0.2\n'
+    )
+    out = tmp_path / "data"
+    lines = io.StringIO()
+    code, files = collect(str(scenario), 2, out, seed0=7, out=lines)
+    assert code == 0
+    assert [f.name for f in files] == ["short-s7.parquet", "short-s8.parquet"]
+    assert not list(out.glob(".scenario-*"))  # the seeded copies are gone
+    for f, seed in zip(files, (7, 8), strict=True):
+        ds = read_dataset(f)
+        assert ds.meta["seed"] == seed and ds.meta["scenario"]["seed"] == seed
+        assert ds.meta["scenario_path"] == str(scenario) and ds.meta["controller"] == "fixed_stiff"
+        assert 2400 <= len(ds) <= 2500 and ds.dt_s == 0.001
+        t, normal = ds.column("t_s"), ds.column("normal")
+        np.testing.assert_array_equal(normal, (t >= 2.0) & (t < 2.2))  # warm-up, then the drag
+        assert set(ds.column("disturbance")[(t >= 2.2) & (t < 2.4)]) == {"drag"}
+        assert f"{f}: {len(ds)} rows, {int(normal.sum())} normal" in lines.getvalue()
+    # The sensor noise follows the seed: the two episodes differ.
+    a, b = (read_dataset(f).column("fz")[:2000] for f in files)
+    assert not np.array_equal(a, b)
