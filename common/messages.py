@@ -954,12 +954,13 @@ class Score(Message):
         if self.weights.size != n or self.per_model.size != n:
             raise InvalidMessage(
                 Reason.LENGTH,
-                f"score: {n} models but {self.weights.size} weights and "
+                f"score.models: {n} models but {self.weights.size} weights and "
                 f"{self.per_model.size} per-model scores",
             )
         if self.references.size not in (0, n):
             raise InvalidMessage(
-                Reason.LENGTH, f"score: {n} models but {self.references.size} references"
+                Reason.LENGTH,
+                f"score.references: {self.references.size} references for {n} models",
             )
 
 
