@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -24,12 +26,12 @@ def turn_towards(a: np.ndarray, b: np.ndarray, max_angle_rad: float) -> np.ndarr
     Returns b itself when the angle between them is within the limit, and a when they are
     exactly opposite (no unique plane to turn in).
     """
-    c = float(a @ b)
-    if c >= np.cos(max_angle_rad):
+    cos_max, sin_max = math.cos(max_angle_rad), math.sin(max_angle_rad)
+    if float(a @ b) >= cos_max:
         return b
     axis = cross3(a, b)
     s = float(np.sqrt(axis @ axis))
     if s < 1e-12:
         return a
     k = axis / s  # unit axis ⟂ a
-    return a * np.cos(max_angle_rad) + cross3(k, a) * np.sin(max_angle_rad)
+    return a * cos_max + cross3(k, a) * sin_max

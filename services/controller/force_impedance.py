@@ -316,14 +316,10 @@ class ForceImpedanceController:
                 unit(self.n_world + a * (unit(n_meas) - self.n_world)),
                 self._max_tilt_rad,
             )
-            # The regression sample must not depend on μ̂ itself: with n̂ corrected by μ̂, an
-            # overestimate tilts n̂ forward, which shows more force against the motion, which
-            # raises μ̂ (seen on the half-cylinder).
-            # Isotropic friction acts along −v̂ only, so f splits exactly into a normal part
-            # f − (f·v̂)v̂ and the friction −(f·v̂)v̂.
-            # Learn μ only while the pattern runs (the tool slides on purpose; an impact on
-            # landing spins the tool and shows force "against" a contact velocity that is no
-            # sliding: μ̂ jumped to 3.8 on the half-cylinder's landing).
+            # Isotropic friction acts along −v̂ only, so f splits into a normal part f − (f·v̂)v̂
+            # and the friction −(f·v̂)v̂: the sample depends on neither μ̂ nor n̂. Learn μ only
+            # while the pattern runs (an impact on landing spins the tool and shows force
+            # "against" a contact velocity that is no sliding: μ̂ jumped to 3.8 there).
             if speed > 1e-4 and self.phase > 0.0:
                 f_against = -float(f_world @ v_slide) / speed
                 f_normal = f_world + f_against * (v_slide / speed)
