@@ -12,7 +12,7 @@ import logging
 import signal
 import sys
 import threading
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
@@ -86,9 +86,11 @@ class StopFlag:
         return self._event.is_set()
 
 
-@dataclass
-class ServiceStart:
-    """What every service process has once it started: log, stop flag, session, keys, scenario."""
+class ServiceStart(NamedTuple):
+    """What every service process has once it started: log, stop flag, session, keys, scenario.
+
+    A tuple, so a service can unpack it: ``log, stop, session, keys, scenario = started``.
+    """
 
     log: logging.Logger
     stop: StopFlag

@@ -80,7 +80,10 @@ class SimService:
         self.pub_episode = session.declare_publisher(keys.episode)
         self.commands = Inbox(session, keys.command, capacity=256)
         self.stats = DecodeStats()
-        self.statuses = Inbox(session, keys.status, capacity=256)
+        # Only a bridge that waits for decisions listens to the supervisor's status.
+        self.statuses = (
+            Inbox(session, keys.status, capacity=256) if config.decision_every_ticks else None
+        )
         self.status_stats = DecodeStats()
         self.decisions_live = False  # the supervisor is detecting: wait for its decisions
         self.decision_tick = -1  # newest decided tick seen
@@ -288,13 +291,7 @@ def main(args: argparse.Namespace) -> int:
     started = start_service("sim", args)
     if started is None:
         return 2
-    log, stop, session, keys, scenario = (
-        started.log,
-        started.stop,
-        started.session,
-        started.keys,
-        started.scenario,
-    )
+    log, stop, session, keys, scenario = started
     mode = args.mode or scenario.mode
     awaited = tuple(s for s in args.await_services.split(",") if s)
     if args.decision_every < 0:
