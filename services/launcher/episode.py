@@ -13,7 +13,6 @@ from __future__ import annotations
 import io
 import json
 import sys
-import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,13 +66,15 @@ class Detection:
             raise ConfigError(
                 f"detector {self.detector!r} is not allowed; allowed: {', '.join(DETECTORS)}"
             )
-        if not 0 < self.rate_hz <= 1000:
-            raise ConfigError(f"rate_hz = {self.rate_hz}: must be in (0, 1000] Hz")
+        _ = self.every_ticks  # the predictor's config validates the rate
 
     @property
     def every_ticks(self) -> int:
-        """Scoring / decision period in 1 kHz ticks."""
-        return max(1, round(1000.0 / self.rate_hz))
+        """Scoring / decision period in control ticks: the predictor's own, so the sim waits
+        at exactly the ticks it scores."""
+        from services.predictor.config import PredictorConfig
+
+        return PredictorConfig(rate_hz=self.rate_hz).score_every_ticks
 
 
 NO_DETECTION = Detection(detector="none")
@@ -103,7 +104,6 @@ class Tap:
 
     def __post_init__(self) -> None:
         self.session = open_session(router_config(f"tcp/127.0.0.1:{self.port}"))
-        self._lock = threading.Lock()
         self._subs = []
         for name in RECORDED:
             self.payloads[name] = []

@@ -15,8 +15,8 @@ The supervisor is the only writer of ``mode``.
 from __future__ import annotations
 
 import argparse
-import math
 import time
+from dataclasses import replace
 
 import zenoh
 
@@ -50,9 +50,7 @@ class Supervisor:
         self, config: SupervisorConfig, session: zenoh.Session, keys, log, lockstep: bool = False
     ) -> None:
         self.config = config
-        self.deadline_s = (
-            config.lockstep_score_deadline_s if lockstep else config.score_deadline_s
-        )
+        self.deadline_s = config.lockstep_score_deadline_s if lockstep else config.score_deadline_s
         self.log = log
         self.keys = keys
         self.machine = ModeMachine(config.modes, config.detector)
@@ -64,6 +62,8 @@ class Supervisor:
         self.effective_tick = 0
         self.last_tick = 0
         self.last_t_sim = 0.0
+        self.last_score = 0.0  # combined score and reference of the last decision, for Status
+        self.last_reference = 0.0
         self.cause = "start"
         self.failsafe = False
         self.predictor_seen = False
@@ -95,7 +95,8 @@ class Supervisor:
         self.seq_mode += 1
         self.pub_mode.put(msg.encode())
 
-    def _publish_status(self, score: float, reference: float, detecting: bool) -> None:
+    def _publish_status(self, detecting: bool) -> None:
+        """The decision on the last score (or the fail-safe), with the last score's values."""
         a = self.machine.abnormal
         msg = Status(
             seq=self.seq_status,
@@ -103,8 +104,8 @@ class Supervisor:
             t_wall=time.time(),
             tick=self.last_tick,
             mode=self.machine.mode,
-            score=score if math.isfinite(score) else -1e300,
-            reference=reference if math.isfinite(reference) else 0.0,
+            score=self.last_score,
+            reference=self.last_reference,
             abnormal_score=min(a.value, 0.0),
             threshold=a.config.threshold,
             detecting=detecting,
@@ -142,7 +143,7 @@ class Supervisor:
             return
         self.predictor_seen = True
         self.last_score_wall = time.monotonic()
-        self.last_tick, self.last_t_sim = score.tick, score.t_sim
+        self.last_tick, self.last_t_sim, self.last_score = score.tick, score.t_sim, score.combined
         if self.failsafe:
             self.failsafe = False
             self.cause = "scores are back"
@@ -156,19 +157,20 @@ class Supervisor:
                     ", ".join(score.models),
                 )
                 self.no_reference_logged = True
-            self._publish_status(score.combined, math.nan, detecting=False)
+            self._publish_status(detecting=False)
             return
+        self.last_reference = reference
         tr = self.machine.step(score.t_sim, score.combined, reference, score.stiffness_scale)
         if tr is not None:
             self._transition(tr, score.tick)
-        self._publish_status(score.combined, reference, detecting=True)
+        self._publish_status(detecting=True)
 
     def check_failsafe(self) -> None:
         """Go compliant when the predictor vanished or its scores stopped."""
         if self.failsafe or not self.predictor_seen:
             return
         why = None
-        if not self.predictor_alive and self.predictor_seen and self.last_score_wall is not None:
+        if not self.predictor_alive and self.last_score_wall is not None:
             why = "predictor's liveliness token vanished"
         elif (
             self.last_score_wall is not None
@@ -184,7 +186,7 @@ class Supervisor:
             self._transition(tr, self.last_tick)
         else:
             self.cause = f"fail-safe: {why}"
-        self._publish_status(math.nan, math.nan, detecting=False)
+        self._publish_status(detecting=False)
 
     def close(self) -> None:
         """Undeclare subscriptions."""
@@ -197,18 +199,10 @@ def main(args: argparse.Namespace) -> int:
     started = start_service("supervisor", args)
     if started is None:
         return 2
-    log, stop, session, keys, scenario = (
-        started.log,
-        started.stop,
-        started.session,
-        started.keys,
-        started.scenario,
-    )
+    log, stop, session, keys, scenario = started
     try:
         config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
         if args.threshold is not None:
-            from dataclasses import replace
-
             config = replace(config, detector=replace(config.detector, threshold=args.threshold))
     except ComplyError as exc:
         log.error("%s", exc)
