@@ -273,6 +273,17 @@ def _non_finite(a: np.ndarray) -> _FieldInvalid:
     return _FieldInvalid(Reason.NON_FINITE, f"non-finite value {a[i]} at index {i}")
 
 
+def _finite_view(value: bytes) -> np.ndarray:
+    """The float64 values of a msgpack ``bin``, all finite.
+
+    A view of the immutable bytes object msgpack created: read-only, owns its memory.
+    """
+    a = np.frombuffer(value, dtype="<f8")
+    if not _all_finite(a):
+        raise _non_finite(a)
+    return a
+
+
 class Vec(Spec):
     """A read-only float64 array of shape ``(n,)``, all finite; ``bin`` of ``8 * n`` bytes.
 
@@ -344,11 +355,7 @@ class Vec(Spec):
             )
         if len(value) != self.nbytes:
             raise _FieldInvalid(Reason.LENGTH, f"{self._expected()}, got {len(value)} bytes")
-        # A view of the immutable bytes object msgpack created: read-only, owns its memory.
-        a = np.frombuffer(value, dtype="<f8")
-        if not _all_finite(a):
-            raise _non_finite(a)
-        return a
+        return _finite_view(value)
 
     def describe(self) -> str:
         return f"float64[{self.n}], bin of {self.nbytes} bytes <f8"
@@ -397,10 +404,7 @@ class VarVec(Spec):
         if len(value) % 8:
             raise _FieldInvalid(Reason.LENGTH, f"{len(value)} bytes is not a whole float64 count")
         self._check_len(len(value) // 8)
-        a = np.frombuffer(value, dtype="<f8")
-        if not _all_finite(a):
-            raise _non_finite(a)
-        return a
+        return _finite_view(value)
 
     def describe(self) -> str:
         return f"float64[{self.lo}..{self.hi}], bin <f8"
