@@ -30,10 +30,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common.keys import Keys
 from common.messages import DecodeStats, EpisodeEvent, InvalidMessage, Message, decode_any
-from common.transport import declare_alive, load_config, open_session
-from services.common_loop import StopFlag, add_common_arguments, setup_logging
+from common.transport import declare_alive
+from services.common_loop import add_common_arguments, start_service
 from services.recorder.mapping import (
     MAPPINGS,
     MapContext,
@@ -391,21 +390,15 @@ def _config(args: argparse.Namespace, grpc_url: str | None) -> RecorderConfig:
 def main(args: argparse.Namespace) -> int:
     """Record every episode until SIGINT / SIGTERM."""
     from common.errors import ComplyError
-    from common.scenario import load_scenario
     from services.recorder.blueprint import blueprint
     from services.recorder.scene import ArmScene
     from services.recorder.sink import RecordingSink
     from services.recorder.viewer import spawn_viewer
 
-    log = setup_logging("recorder")
-    stop = StopFlag()
-    try:
-        scenario = load_scenario(args.scenario) if args.scenario else None
-        keys = Keys(robot=args.robot, prefix=args.prefix)
-        session = open_session(load_config(args.zenoh_config))
-    except ComplyError as exc:
-        log.error("%s", exc)
+    started = start_service("recorder", args)
+    if started is None:
         return 2
+    log, stop, session, keys, scenario = started
     try:
         grpc_url = spawn_viewer() if args.spawn else args.connect
         config = _config(args, grpc_url)
