@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.config import from_dict
 from common.errors import ConfigError, MessageError, ModelError
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import load_model, save_model
@@ -20,7 +21,7 @@ from common.forcemodel.sumrule import combine, mixture_weights
 from common.forcemodel.windows import window_of_recent, windows_at
 from common.messages import Telemetry
 from services.predictor.buffer import Push, TickBuffer
-from services.predictor.config import PredictorConfig, config_from_mapping
+from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import ModelAdmin, load_served
 from services.predictor.requests import ModelsRequest, parse_reply, parse_request
 from services.predictor.scorer import ModelSet, model_window, served_model, warm_up
@@ -517,9 +518,9 @@ def test_config_validation_names_the_key():
     for kw, text in cases:
         with pytest.raises(ConfigError, match=text):
             PredictorConfig(**kw)
-    with pytest.raises(ConfigError, match="allowed: models, models_dir"):
-        config_from_mapping({"rate": 30}, "p.toml")
-    c = config_from_mapping({"models": ["a", "b@v2"], "weights": [1, 3], "rate_hz": 50})
+    with pytest.raises(ConfigError, match=r"unknown key rate; allowed .*rate_hz"):
+        from_dict(PredictorConfig, {"rate": 30})
+    c = from_dict(PredictorConfig, {"models": ["a", "b@v2"], "weights": [1, 3], "rate_hz": 50})
     assert c.models == ("a", "b@v2") and c.weights == (1.0, 3.0) and c.score_every_ticks == 20
 
 
@@ -536,6 +537,19 @@ def test_config_from_toml_and_command_line(tmp_path):
     assert c.models == ("a", "b@v2") and c.rate_hz == 50.0 and c.max_lag_ticks == 7
     c = config_from_args(parser.parse_args(["--models", "x", "--watch"]))
     assert c.models == ("x",) and c.watch and c.weights is None
-    path.write_text("rate_hz = -1\n")
-    with pytest.raises(ConfigError, match=r"predictor.toml: predictor.rate_hz = -1"):
-        config_from_args(parser.parse_args(["--config", str(path)]))
+    with_options = r"predictor.toml with the command-line options: .*weights"
+    with pytest.raises(ConfigError, match=with_options):
+        config_from_args(parser.parse_args(["--config", str(path), "--models", "a"]))
+    for text, error in (
+        ("rate_hz = -1\n", r"predictor.toml: predictor.rate_hz = -1"),
+        ("rate = 30\n", r"predictor.toml: unknown key rate"),
+        ('rate_hz = "fast"\n', r"predictor.toml: rate_hz: expected a number"),
+        ("rate_hz = \n", r"predictor.toml: invalid TOML"),
+    ):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=error):
+            config_from_args(parser.parse_args(["--config", str(path)]))
+    with pytest.raises(ConfigError, match="no such config file"):
+        config_from_args(parser.parse_args(["--config", str(tmp_path / "none.toml")]))
+    with pytest.raises(ConfigError, match=r"command line: predictor\.rate_hz"):
+        config_from_args(parser.parse_args(["--rate-hz", "0"]))

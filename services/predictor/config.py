@@ -1,7 +1,8 @@
 """The predictor's configuration: one frozen dataclass, from command-line arguments or TOML.
 
 Every key is a field of :class:`PredictorConfig`. A TOML file (``--config FILE``) holds the same
-keys at top level; command-line options given explicitly override the file. Validation runs in
+keys at top level and is read by :func:`common.config.load_toml` (it must be valid on its own);
+command-line options given explicitly override the file. Validation runs in
 ``__post_init__`` and raises :class:`~common.errors.ConfigError` naming the key and what it
 accepts, e.g. ``predictor.rate_hz = 0: expected a number in (0, 1000] Hz``.
 """
@@ -11,11 +12,11 @@ from __future__ import annotations
 import argparse
 import math
 import re
-import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from common.config import load_toml
 from common.errors import ConfigError
 
 MAX_MODELS = 16
@@ -157,39 +158,6 @@ class PredictorConfig:
         return Path(self.models_dir)
 
 
-KEYS: tuple[str, ...] = tuple(f.name for f in fields(PredictorConfig))
-"""Every key a predictor TOML file may hold."""
-
-
-def config_from_mapping(data: dict[str, Any], source: str = "<dict>") -> PredictorConfig:
-    """A config from plain values (a parsed TOML file); unknown keys are an error."""
-    unknown = sorted(k for k in data if k not in KEYS)
-    if unknown:
-        raise ConfigError(
-            f"{source}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(KEYS)}"
-        )
-    values = dict(data)
-    for key in ("models", "weights"):
-        if isinstance(values.get(key), list):
-            values[key] = tuple(values[key])
-    try:
-        return PredictorConfig(**values)
-    except ConfigError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
-
-
-def load_config_file(path: str | Path) -> dict[str, Any]:
-    """The top-level table of a predictor TOML file (not yet validated)."""
-    p = Path(path)
-    try:
-        with p.open("rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such predictor config file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-
-
 def _split(text: str) -> list[str]:
     return [s.strip() for s in text.split(",") if s.strip()]
 
@@ -216,28 +184,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> PredictorConfig:
-    """The config of ``comply predictor``: the ``--config`` file, then explicit options."""
-    data = load_config_file(args.config) if args.config else {}
-    given = [args.models, args.models_dir, args.rate_hz, args.weights, args.watch]
-    if not args.config:
-        source = "command line"
-    elif any(v is not None for v in given):
-        source = f"{args.config} with the command-line options"
-    else:
-        source = str(args.config)
+    """The config of ``comply predictor``: the ``--config`` file, then explicit options.
+
+    Errors name the file (or the command line) and the key.
+    """
+    config = load_toml(PredictorConfig, args.config) if args.config else PredictorConfig()
+    overrides: dict[str, Any] = {}
     if args.models is not None:
-        data["models"] = _split(args.models)
+        overrides["models"] = tuple(_split(args.models))
     if args.models_dir is not None:
-        data["models_dir"] = args.models_dir
+        overrides["models_dir"] = args.models_dir
     if args.rate_hz is not None:
-        data["rate_hz"] = args.rate_hz
+        overrides["rate_hz"] = args.rate_hz
     if args.weights is not None:
         try:
-            data["weights"] = [float(x) for x in _split(args.weights)]
+            overrides["weights"] = tuple(float(x) for x in _split(args.weights))
         except ValueError:
             raise ConfigError(
                 f"--weights {args.weights!r}: expected comma-separated numbers"
             ) from None
     if args.watch is not None:
-        data["watch"] = args.watch
-    return config_from_mapping(data, source)
+        overrides["watch"] = args.watch
+    if not overrides:
+        return config
+    source = f"{args.config} with the command-line options" if args.config else "command line"
+    try:
+        return replace(config, **overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
