@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import ctypes
-import signal
-import socket
 import subprocess
 import sys
-import time
 
+from common.errors import ComplyError
 from services.common_loop import die_with_parent, set_timer_slack_ns
+from services.recorder.viewer import stop_server as stop
+from services.recorder.viewer import wait_listening
 
 __all__ = [
     "die_with_parent",
@@ -44,26 +44,14 @@ def spawn(argv: list[str], quiet: bool = False) -> subprocess.Popen:
 
 
 def start_router(port: int, timeout_s: float = 10.0) -> subprocess.Popen:
-    """The embedded router (``python -m services router``) on loopback ``port``, listening."""
+    """The embedded router (``python -m services router``) on loopback ``port``, listening.
+
+    Raises ComplyError if it exits or does not listen within ``timeout_s`` [s].
+    """
     proc = spawn(["-m", "services", "router", "--listen", f"tcp/127.0.0.1:{port}"], quiet=True)
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return proc
-        except OSError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                stop(proc)
-                raise RuntimeError(f"the router did not listen on port {port}") from None
-            time.sleep(0.05)
-
-
-def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """SIGINT, then SIGKILL after ``grace_s`` [s]; waits for the process."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    proc.wait()
+    try:
+        wait_listening(port, proc, timeout_s, "the router")
+    except ComplyError:
+        stop(proc)
+        raise
+    return proc

@@ -508,25 +508,16 @@ def test_the_web_viewer_copy_keeps_every_row_and_the_blueprint(recorded, tmp_pat
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the server's saved stream
 def test_connect_streams_the_same_rows_to_a_viewer(tmp_path):
     """``--connect URL``: a gRPC sink beside the file; a headless rerun server saves what comes."""
-    import socket
-
     from services.recorder.batches import Scalars, Texts
     from services.recorder.sink import RecordingSink
-    from services.recorder.viewer import free_port, rerun_binary, stop_server
+    from services.recorder.viewer import rerun_binary, stop_server, wait_listening
 
     port = free_port()
     saved = tmp_path / "received.rrd"
     cmd = [str(rerun_binary()), "--bind", "127.0.0.1", "--port", str(port), "--save", str(saved)]
     server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-                break
-            except OSError:
-                assert time.monotonic() < deadline and server.poll() is None
-                time.sleep(0.1)
+        wait_listening(port, server, 30.0, "the rerun server")
         url = f"rerun+http://127.0.0.1:{port}/proxy"
         sink = RecordingSink("connect-test", tmp_path / "file.rrd", grpc_url=url)
         t, k = np.arange(50) * DT, np.arange(50)

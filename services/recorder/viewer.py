@@ -21,6 +21,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from common.errors import ComplyError, ConfigError
+from services.launcher.launcher import free_port
 from services.recorder.recording_id import resolve_recording
 
 LOOPBACK = "127.0.0.1"
@@ -45,14 +46,14 @@ def rerun_binary() -> Path:
     return Path(found)
 
 
-def free_port() -> int:
-    """A TCP port on loopback that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((LOOPBACK, 0))
-        return s.getsockname()[1]
+def wait_listening(
+    port: int, proc: subprocess.Popen, timeout_s: float, what: str = "the rerun viewer server"
+) -> None:
+    """Wait until ``proc`` accepts TCP connections on loopback ``port``.
 
-
-def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> None:
+    Raises ComplyError naming ``what`` if the process exits first or does not listen within
+    ``timeout_s`` [s].
+    """
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -61,10 +62,10 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> None
         except OSError:
             pass
         if proc.poll() is not None:
-            raise ComplyError(f"the rerun viewer server exited with code {proc.returncode}")
+            raise ComplyError(f"{what} exited with code {proc.returncode}")
         if time.monotonic() > deadline:
-            raise ComplyError(f"the rerun viewer server did not listen on port {port}")
-        time.sleep(0.1)
+            raise ComplyError(f"{what} did not listen on port {port}")
+        time.sleep(0.05)
 
 
 def web_url(web_port: int, grpc_port: int) -> str:
@@ -114,8 +115,8 @@ def serve_web(
     out = subprocess.DEVNULL if quiet else None
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=out)
     try:
-        _wait_listening(web_port, proc, timeout_s)
-        _wait_listening(grpc_port, proc, timeout_s)
+        wait_listening(web_port, proc, timeout_s)
+        wait_listening(grpc_port, proc, timeout_s)
     except ComplyError:
         stop_server(proc)
         raise
@@ -123,7 +124,8 @@ def serve_web(
 
 
 def stop_server(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """SIGINT (what rerun's server stops on), then SIGKILL after ``grace_s`` [s]."""
+    """SIGINT (what rerun's server and comply's processes stop on), then SIGKILL after
+    ``grace_s`` [s]; waits for the process."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
