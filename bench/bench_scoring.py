@@ -48,6 +48,7 @@ import torch
 from bench.bench_loop_jitter import floor_periods
 from bench.osutil import spawn
 from bench.stats import OtherLoad, load_average, percentiles_us
+from bench.synthetic import synthetic_telemetry
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import load_model, save_model
 from common.messages import DecodeStats, Telemetry
@@ -79,32 +80,9 @@ def default_models(root: Path, n: int) -> ModelSet:
 def telemetry(tick: int) -> Telemetry:
     """A synthetic telemetry message of one tick (a circle at 10 N)."""
     t = tick * DT_S
-    z3, z7 = np.zeros(3), np.zeros(7)
     v = np.array([0.08 * np.cos(t), 0.08 * np.sin(t), 0.0, 0.0, 0.0, 0.1])
     f = np.array([0.5 * np.sin(t), 0.5 * np.cos(t), -10.0 + 0.3 * np.sin(7 * t), 0, 0, 0])
-    return Telemetry(
-        seq=tick,
-        t_sim=t,
-        t_wall=0.0,
-        tick=tick,
-        mode="normal",
-        phase=0.0,
-        f_target_n=10.0,
-        f_measured_n=-f[2],
-        n_target_world=np.array([0.0, 0.0, 1.0]),
-        v_tool=v,
-        wrench_tool=f,
-        p_ref_world=z3,
-        p_path_world=z3,
-        pose_error=np.zeros(6),
-        stiffness_scale=1.0,
-        k_trans_n_per_m=1000.0,
-        kp_force=0.03,
-        friction_mu=0.5,
-        tau_computed=z7,
-        tau_applied=z7,
-        compute_us=1.0,
-    )
+    return synthetic_telemetry(tick, v, f, dt_s=DT_S)
 
 
 # --------------------------------------------------------------------------- part 1

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from bench.synthetic import synthetic_telemetry
 from common.config import from_dict
 from common.errors import ConfigError, MessageError, ModelError
 from common.forcemodel.net import ForceNet, NetConfig
@@ -74,32 +75,10 @@ def rows_of(ticks: np.ndarray) -> np.ndarray:
     return np.concatenate([v, f], axis=1)
 
 
-def telemetry(tick: int, row: np.ndarray | None = None) -> Telemetry:
-    row = rows_of(np.array([tick]))[0] if row is None else row
-    z3, z7 = np.zeros(3), np.zeros(7)
-    return Telemetry(
-        seq=tick,
-        t_sim=tick * DT_S,
-        t_wall=0.0,
-        tick=tick,
-        mode="normal",
-        phase=0.0,
-        f_target_n=10.0,
-        f_measured_n=10.0,
-        n_target_world=np.array([0.0, 0.0, 1.0]),
-        v_tool=row[:6],
-        wrench_tool=np.concatenate([row[6:], z3]),
-        p_ref_world=z3,
-        p_path_world=z3,
-        pose_error=np.zeros(6),
-        stiffness_scale=1.0,
-        k_trans_n_per_m=1000.0,
-        kp_force=0.03,
-        friction_mu=0.5,
-        tau_computed=z7,
-        tau_applied=z7,
-        compute_us=1.0,
-    )
+def telemetry(tick: int) -> Telemetry:
+    """The telemetry of ``tick`` carrying its row of :func:`rows_of`."""
+    row = rows_of(np.array([tick]))[0]
+    return synthetic_telemetry(tick, row[:6], np.concatenate([row[6:], np.zeros(3)]), dt_s=DT_S)
 
 
 def feed_each(stream: ScoringStream, ticks) -> list:

@@ -24,6 +24,7 @@ import zenoh
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from bench.synthetic import synthetic_telemetry
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import FORMAT, save_model, sha256_of
 from common.keys import Keys
@@ -81,32 +82,9 @@ def _nan_weight(root: Path) -> Path:
 
 def _telemetry(tick: int) -> Telemetry:
     t = tick * 1e-3
-    z3, z7 = np.zeros(3), np.zeros(7)
     v = 0.05 * np.sin(2 * np.pi * t * np.arange(1, 7) / 4.0)
     f = np.array([np.sin(t), np.cos(t), -10.0 + np.sin(3 * t), 0.0, 0.0, 0.0])
-    return Telemetry(
-        seq=tick,
-        t_sim=t,
-        t_wall=time.time(),
-        tick=tick,
-        mode="normal",
-        phase=0.0,
-        f_target_n=10.0,
-        f_measured_n=-f[2],
-        n_target_world=np.array([0.0, 0.0, 1.0]),
-        v_tool=v,
-        wrench_tool=f,
-        p_ref_world=z3,
-        p_path_world=z3,
-        pose_error=np.zeros(6),
-        stiffness_scale=1.0,
-        k_trans_n_per_m=1000.0,
-        kp_force=0.03,
-        friction_mu=0.5,
-        tau_computed=z7,
-        tau_applied=z7,
-        compute_us=1.0,
-    )
+    return synthetic_telemetry(tick, v, f, t_wall=time.time())
 
 
 class Publisher:
