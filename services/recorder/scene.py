@@ -42,45 +42,18 @@ PATH_LIFT_M = 0.002  # the planned path is drawn this far above the surface, to 
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """Rotation matrix (3, 3) of a quaternion (w, x, y, z), normalised first (Pinocchio's)."""
+    import pinocchio as pin
+
+    w, x, y, z = np.asarray(q, dtype=float)
+    return pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (3, 3) (Shepperd's method)."""
-    R = np.asarray(R, dtype=float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
+    """Unit quaternion (x, y, z, w), Rerun's order, of a rotation matrix (3, 3) (Pinocchio's)."""
+    import pinocchio as pin
 
-
-def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z) → rotation matrix (3, 3)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
+    return np.array(pin.Quaternion(np.asarray(R, dtype=float)).normalized().coeffs())
 
 
 def _floats(text: str | None, n: int) -> tuple[float, ...]:
@@ -120,7 +93,7 @@ class ArmScene:
                 origin = col.find("origin")
                 xyz = np.array(_floats(origin.get("xyz") if origin is not None else None, 3))
                 rpy = _floats(origin.get("rpy") if origin is not None else None, 3)
-                quat = matrix_to_quat_xyzw(_rpy_matrix(rpy))
+                quat = matrix_to_quat_xyzw(self._pin.rpy.rpyToMatrix(*rpy))
                 geom = col.find("geometry")[0]
                 name = col.get("name") or f"collision_{j}"
                 if geom.tag == "mesh":
@@ -157,9 +130,9 @@ class ArmScene:
         for k in range(n):
             pin.framesForwardKinematics(model, data, q[k])
             for i, fid in enumerate(self._frame_ids):
-                T = data.oMf[fid]
-                trans[i, k] = T.translation
-                quats[i, k] = matrix_to_quat_xyzw(T.rotation)
+                xyz_quat = pin.SE3ToXYZQUAT(data.oMf[fid])  # x, y, z, qx, qy, qz, qw
+                trans[i, k] = xyz_quat[:3]
+                quats[i, k] = xyz_quat[3:]
         return {link: (trans[i], quats[i]) for i, link in enumerate(self.links)}
 
 
