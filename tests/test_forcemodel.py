@@ -14,11 +14,13 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from common.errors import ModelError
+from common.forcemodel.dataset import Windows
 from common.forcemodel.evaluate import (
     average_ranks,
     coverage_3sigma,
     roc_auc,
     standardised_rms,
+    window_outputs,
 )
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import (
@@ -244,6 +246,24 @@ def test_normalisation_in_the_manifest_must_match_the_weights(saved):
 
 
 # --------------------------------------------------------------------------- offline metrics
+
+
+def test_window_outputs_equal_the_nets_window_score_and_predict():
+    """The one-pass helper of training and model-eval gives what ForceNet's own methods give."""
+    net = _tiny_net()
+    g = torch.Generator().manual_seed(5)
+    v = torch.randn(7, net.config.window, 6, generator=g) * 0.1
+    f = torch.randn(7, net.config.window, 3, generator=g) * 3.0 + 10.0
+    w = Windows(v.numpy(), f.numpy(), np.zeros(7, np.int64), np.arange(7))
+    scores, mean, std = window_outputs(net, w, batch=3)  # batches of 3, 3 and 1 windows
+    with torch.no_grad():
+        m, s = net.predict(v)
+        np.testing.assert_allclose(scores, net.window_score(v, f).numpy(), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(mean, m[:, -1].numpy(), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(std, s[:, -1].numpy(), rtol=1e-6, atol=1e-6)
+    assert scores.dtype == mean.dtype == np.float64 and mean.shape == (7, 3)
+    empty = window_outputs(net, Windows(w.v[:0], w.f[:0], w.source[:0], w.end_tick[:0]))
+    assert [a.shape for a in empty] == [(0,), (0, 3), (0, 3)]
 
 
 def test_roc_auc_equals_the_pairwise_definition_with_ties():

@@ -13,9 +13,9 @@ import torch
 
 from common.errors import ConfigError
 from common.forcemodel.dataset import Dataset, make_meta, table_from_columns, write_dataset
-from common.forcemodel.evaluate import evaluate_models
+from common.forcemodel.evaluate import evaluate_models, window_outputs
 from common.forcemodel.repository import load_model, resolve
-from common.forcemodel.train import TrainConfig, predict_newest, train
+from common.forcemodel.train import TrainConfig, train
 from services.cli import main as comply
 
 TINY = {
@@ -100,7 +100,7 @@ def test_training_lowers_the_validation_nll_and_learns_the_velocity_dependence(t
     # The predicted mean of f_z follows 10 + 20·v_x: a model blind to v would miss by the
     # signal's spread, 20 · 0.05 / √2 ≈ 0.71 N.
     val = result.split.val
-    mean, std = predict_newest(result.net, val.v)
+    _, mean, std = window_outputs(result.net, val)
     truth = 10.0 + 20.0 * val.v[:, -1, 0]
     rms = float(np.sqrt(np.mean((mean[:, 2] - truth) ** 2)))
     assert rms < 0.1, rms

@@ -86,18 +86,26 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float | None:
     return float((r_pos - pos.size * (pos.size + 1) / 2.0) / (pos.size * neg.size))
 
 
-def _model_outputs(net, v: np.ndarray, f: np.ndarray, batch: int = 2048):
-    """Window scores (B,), per-step NLL sums (B,), newest-sample mean and σ (B, 3)."""
+def window_outputs(net, w, batch: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each window's score log p(F | V) (B,) [log N⁻³] and the predicted mean and σ of its
+    newest force sample (B, D) [N], float64; ``w`` a :class:`~common.forcemodel.dataset.Windows`.
+
+    One pass of the network per batch: ``ForceNet.window_score`` and ``ForceNet.predict`` would
+    each run it, so this applies their physical-unit conversions to one ``ForceNet.mixture``, as
+    the predictor's ``scorer.model_window`` does for a single window (a test keeps them equal).
+    """
     import torch
 
-    scores, means, stds = [], [], []
+    d = net.config.output_dim
+    scores, means, stds = [np.zeros(0)], [np.zeros((0, d))], [np.zeros((0, d))]
     with torch.no_grad():
-        for i in range(0, v.shape[0], batch):
-            vt, ft = torch.from_numpy(v[i : i + batch]), torch.from_numpy(f[i : i + batch])
-            scores.append(net.window_score(vt, ft).double().numpy())
-            m, s = net.predict(vt)
-            means.append(m[:, -1].double().numpy())
-            stds.append(s[:, -1].double().numpy())
+        for i in range(0, len(w), batch):
+            v, f = torch.from_numpy(w.v[i : i + batch]), torch.from_numpy(w.f[i : i + batch])
+            mix = net.mixture(v)
+            log_p = mix.log_prob((f - net.out_mean) / net.out_std) - torch.log(net.out_std).sum()
+            scores.append(log_p.sum(dim=-1).double().numpy())
+            means.append((mix.mean[:, -1] * net.out_std + net.out_mean).double().numpy())
+            stds.append((mix.variance[:, -1].sqrt() * net.out_std).double().numpy())
     return np.concatenate(scores), np.concatenate(means), np.concatenate(stds)
 
 
@@ -138,7 +146,7 @@ def score_dataset(
     per_model, means, stds, f_new = [], [], [], []
     for m, L, s in zip(models, lengths, strides, strict=True):
         w = cut_windows(dataset, ends, L, s)
-        sc, mu, sd = _model_outputs(m.net, w.v, w.f)
+        sc, mu, sd = window_outputs(m.net, w)
         per_model.append(sc)
         means.append(mu)
         stds.append(sd)

@@ -168,33 +168,14 @@ def _batches(n: int, size: int):
         yield slice(i, min(n, i + size))
 
 
-def mean_nll(net: ForceNet, w: Windows, batch: int = 2048) -> float:
-    """Mean NLL per step [nats] of ``net`` over the windows ``w`` (no gradients)."""
-    import torch
+def mean_nll(net: ForceNet, w: Windows) -> float:
+    """Mean NLL per step [nats] of ``net`` over the windows ``w`` (no gradients); NaN if none."""
+    from common.forcemodel.evaluate import window_outputs
 
     if len(w) == 0:
         return float("nan")
-    total = 0.0
-    with torch.no_grad():
-        for s in _batches(len(w), batch):
-            v, f = torch.from_numpy(w.v[s]), torch.from_numpy(w.f[s])
-            total += float(-net.log_prob(v, f).sum())
-    return total / (len(w) * w.v.shape[1])
-
-
-def predict_newest(net: ForceNet, v: np.ndarray, batch: int = 2048):
-    """Predicted mean and σ (B, 3) [N] of each window's newest sample; v (B, L, 6)."""
-    import torch
-
-    means, stds = [], []
-    with torch.no_grad():
-        for s in _batches(v.shape[0], batch):
-            m, sd = net.predict(torch.from_numpy(v[s]))
-            means.append(m[:, -1].numpy())
-            stds.append(sd[:, -1].numpy())
-    if not means:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    return np.concatenate(means).astype(np.float64), np.concatenate(stds).astype(np.float64)
+    scores, _, _ = window_outputs(net, w)
+    return float(-scores.mean() / w.v.shape[1])
 
 
 def train(
@@ -213,7 +194,7 @@ def train(
     from tqdm import tqdm
 
     from common.forcemodel.dataset import split_windows
-    from common.forcemodel.evaluate import coverage_3sigma
+    from common.forcemodel.evaluate import coverage_3sigma, window_outputs
     from common.forcemodel.net import ForceNet, nll_loss
     from common.forcemodel.windows import sample_ticks
 
@@ -312,9 +293,8 @@ def train(
     bar.close()
     net.load_state_dict(best[2])
     net.eval()
-    mean, std = predict_newest(net, split.val.v)
+    val_scores, mean, std = window_outputs(net, split.val)
     epoch_s = [h["seconds"] for h in history[1:]]
-    val_scores = window_scores(net, split.val)
     metrics = {
         "initial_val_nll_per_step": initial_val,
         "train_nll_per_step": mean_nll(net, split.train),
@@ -340,18 +320,6 @@ def train(
 
 SCORE_REFERENCE_QUANTILE = 0.001
 """Quantile of held-out normal window scores taken as a model's normal-score reference."""
-
-
-def window_scores(net: ForceNet, w: Windows, batch: int = 2048) -> np.ndarray:
-    """The paper's window score log p(F | V) of every window in ``w`` (B,) [log N⁻³]."""
-    import torch
-
-    out = []
-    with torch.no_grad():
-        for s in _batches(len(w), batch):
-            v, f = torch.from_numpy(w.v[s]), torch.from_numpy(w.f[s])
-            out.append(net.window_score(v, f).numpy())
-    return np.concatenate(out).astype(np.float64)
 
 
 # --------------------------------------------------------------------------- command line
