@@ -396,6 +396,9 @@ def test_requests_are_validated_strictly():
         (msgpack.packb({"v": 1, "op": "load"}), "needs ref"),
         (msgpack.packb({"v": 1, "op": "unload", "ref": "a", "weights": [1]}), "takes no"),
         (msgpack.packb({"v": 1, "op": "load", "ref": "a/b"}), "name@vN"),
+        (msgpack.packb({"v": 1, "op": "load", "ref": 5}), "ref = 5: expected 'name'"),
+        (msgpack.packb({"v": 1, "op": "weights", "weights": "1,2"}), "expected a list"),
+        (msgpack.packb({"v": 1, "op": 3}), "op 3 is not one of"),
         (msgpack.packb({"v": 1, "op": "weights", "weights": [1, -1]}), "negative"),
         (msgpack.packb({"v": 1, "op": "weights", "weights": [float("nan")]}), "finite"),
     ]

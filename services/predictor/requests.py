@@ -133,17 +133,8 @@ def parse_request(payload: bytes | None) -> ModelsRequest:
         raise MessageError(
             f"request: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(REQUEST_KEYS)}"
         )
-    op = m.get("op")
-    if not isinstance(op, str) or op not in OPS:
-        raise MessageError(f"request: op {op!r} is not one of {', '.join(OPS)}")
-    ref = m.get("ref")
-    if ref is not None and not isinstance(ref, str):
-        raise MessageError(f"request: ref must be a str, got {type(ref).__name__}")
-    weights = m.get("weights")
-    if weights is not None and not isinstance(weights, list):
-        raise MessageError(f"request: weights must be a list, got {type(weights).__name__}")
-    try:
-        return ModelsRequest(op, ref, tuple(weights) if weights is not None else None)
+    try:  # ModelsRequest checks op, ref and weights
+        return ModelsRequest(m.get("op"), m.get("ref"), m.get("weights"))
     except MessageError as exc:
         raise MessageError(f"request: {exc}") from None
 
