@@ -116,16 +116,15 @@ def request_of(args: argparse.Namespace) -> ModelsRequest:
 
 def main(args: argparse.Namespace) -> int:
     """``comply models ...``: one request, its reply printed; exit 0 / 1 / 2."""
-    from common.transport import load_config, open_session
+    from services.common_loop import session_and_keys
 
     try:
         request = request_of(args)
     except MessageError as exc:
         print(f"comply models: {exc}", file=sys.stderr)
         return 2
-    keys = Keys(robot=args.robot, prefix=args.prefix)
     try:
-        session = open_session(load_config(args.zenoh_config))
+        session, keys = session_and_keys(args)
     except ComplyError as exc:
         print(f"comply models: {exc}", file=sys.stderr)
         return 2
