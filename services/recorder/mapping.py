@@ -477,7 +477,7 @@ def map_task(msgs: list[Task], ctx: MapContext) -> list:
         )
     )
     doc = Document("/task", f"# Task\n\n| | |\n|---|---|\n{rows}\n")
-    return [doc, *scene_statics(m, ctx.scenario)]
+    return [doc, *scene_statics(m, ctx.geometry)]
 
 
 def map_episode(msgs: list[EpisodeEvent], ctx: MapContext) -> list:
@@ -526,7 +526,7 @@ def _obstacle(m: EpisodeEvent, t_s: float, ctx: MapContext):
     dist = ctx.scenario.disturbances[m.index]
     tool = ctx.scene.robot.tool if ctx.scene is not None else ToolSpec()
     task = ctx.scenario.task
-    return estimate_obstacle(dist, t_s, ctx.last_p_tool, ctx.geometry, task, tool).boxes
+    return estimate_obstacle(dist, t_s, ctx.last_p_tool, ctx.geometry, task, tool)
 
 
 # --------------------------------------------------------------------------- generic

@@ -11,7 +11,6 @@ flat patch in the task frame. Frames: everything is in the world frame (``panda_
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,7 +36,6 @@ SURFACE_COLOR: RGB = (191, 184, 166)
 PATH_COLOR: RGB = (40, 120, 220)
 COLLISION_COLOR: RGB = (217, 89, 51)
 HAND_COLOR: RGB = (242, 194, 158)
-SURFACE_HALF_EXTENT_M = 0.3  # the sim's surface patch (SurfaceGeometry.half_extent_m)
 PATH_LIFT_M = 0.002  # the planned path is drawn this far above the surface, to stay visible
 
 
@@ -161,7 +159,7 @@ def surface_mesh(geo: SurfaceGeometry, n_x: int = 121) -> tuple[np.ndarray, np.n
 
 def task_patch(anchor_world: np.ndarray, R_world_task: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A flat square patch in the task frame's tangent plane, when the surface is not known."""
-    h = SURFACE_HALF_EXTENT_M
+    h = SurfaceGeometry.half_extent_m  # the sim's patch
     corners = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
     return np.asarray(anchor_world) + corners @ R_world_task.T, np.array([[0, 1, 2], [0, 2, 3]])
 
@@ -182,10 +180,12 @@ def planned_path(
     return np.asarray(anchor_world) + local @ R_world_task.T
 
 
-def scene_statics(task, scenario=None) -> list[Static]:
-    """Surface and planned path of a task (a :class:`common.messages.Task`)."""
+def scene_statics(task, geo: SurfaceGeometry | None = None) -> list[Static]:
+    """Surface and planned path of a task (a :class:`common.messages.Task`).
+
+    geo: the scenario's surface; None draws a flat patch in the task frame.
+    """
     R_task = quat_wxyz_to_matrix(task.quat_world_task)
-    geo = SurfaceGeometry.from_scenario(scenario.surface) if scenario is not None else None
     if geo is not None:
         vertices, triangles = surface_mesh(geo)
     else:
@@ -197,26 +197,18 @@ def scene_statics(task, scenario=None) -> list[Static]:
     ]
 
 
-@dataclass(frozen=True)
-class ObstacleEstimate:
-    """Where the recorder draws an appearing obstacle: an estimate, see :func:`estimate_obstacle`.
-
-    The sim places the obstacle (``services/sim/disturbances.py``) but publishes only the event,
-    not the pose; the recorder follows the same rule with the tool position it last saw.
-    """
-
-    boxes: BoxSet
-
-
 def estimate_obstacle(
     dist, t_s: float, p_world_tool: np.ndarray, geo: SurfaceGeometry, task, tool: ToolSpec
-) -> ObstacleEstimate:
+) -> BoxSet:
     """Estimated pose of a collision box or a block hand appearing at sim time ``t_s`` [s].
+
+    The sim places the obstacle (``services/sim/disturbances.py``) but publishes only the event,
+    not the pose; the recorder follows the sim's rule, simplified, with the tool position it last
+    saw: the first point of the path from ``t_s + lead_s`` on that is clear of the sponge by the
+    two footprints' circumscribed radii plus 1 cm.
 
     dist: the scenario's disturbance (``kind`` "collision" or "block", ``size_m``, ``lead_s``).
     task: the scenario's task section (pattern, size_m, period_s).
-    The rule of the sim, simplified: the first point of the path from ``t_s + lead_s`` on that is
-    clear of the sponge by the two footprints' circumscribed radii plus 1 cm.
     """
     uv_tool = (geo.R_world_surface.T @ (np.asarray(p_world_tool) - geo.center_world))[:2]
     sponge_r = 0.5 * float(np.hypot(tool.sponge_size_m[0], tool.sponge_size_m[1]))
@@ -242,4 +234,4 @@ def estimate_obstacle(
         half, offset = np.array([0.8 * w, 0.45 * w, 0.0125]), np.array([0.3 * w, 0.0, 0.0125])
         color = HAND_COLOR
     center = geo.point_world(uv) + R @ offset
-    return ObstacleEstimate(BoxSet(center[None], half[None], matrix_to_quat_xyzw(R)[None], color))
+    return BoxSet(center[None], half[None], matrix_to_quat_xyzw(R)[None], color)
