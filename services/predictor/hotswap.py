@@ -198,8 +198,9 @@ class ModelAdmin:
     def watch_once(self) -> list[str]:
         """Load the newest version of every served name if it is newer; the refs loaded."""
         loaded = []
+        available = self._available()
         for m in self.stream.model_set.models:
-            versions = self._available().get(m.name, [])
+            versions = available.get(m.name, [])
             if not versions:
                 continue
             newest = versions[-1]
