@@ -21,6 +21,7 @@ from common.forcemodel.repository import load_model, save_model
 from common.forcemodel.sumrule import combine, mixture_weights
 from common.forcemodel.windows import window_of_recent, windows_at
 from common.messages import Telemetry
+from services.predictor import hotswap
 from services.predictor.buffer import Push, TickBuffer
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import ModelAdmin, load_served
@@ -425,7 +426,7 @@ class Idler:
         self.thread.join()
 
 
-def test_admin_load_replace_unload_and_refuse(tmp_path):
+def test_admin_load_replace_unload_and_refuse(tmp_path, monkeypatch):
     save(tmp_path, "a")
     config = PredictorConfig(models=("a",), models_dir=str(tmp_path))
     stream = ScoringStream(config, ModelSet((load_served(config, "a", None),)))
@@ -442,6 +443,12 @@ def test_admin_load_replace_unload_and_refuse(tmp_path):
         assert [m["weight"] for m in r["models"]] == [0.5, 0.5]
         r = parse_reply(admin.handle(ModelsRequest("weights", weights=(3, 1)).encode()))
         assert [m["weight"] for m in r["models"]] == [0.75, 0.25]
+        # The served version again ("a" is a@v2, the newest): nothing is loaded or changed.
+        with monkeypatch.context() as mp:
+            mp.setattr(hotswap, "load_served", lambda *a: pytest.fail("loaded again"))
+            r = parse_reply(admin.handle(ModelsRequest("load", ref="a").encode()))
+        assert r["ok"] and "a@v2 is already served" in r["warning"]
+        assert r["effective_tick"] is None and [m["weight"] for m in r["models"]] == [0.75, 0.25]
         # A manifest naming another architecture than its tensors: refused, set unchanged.
         bad = save(tmp_path, "b", seed=2)  # b@v2
         manifest = json.loads((bad / "manifest.json").read_text())

@@ -165,11 +165,12 @@ class ModelAdmin:
     def load(self, ref: str, weights: tuple[float, ...] | None = None) -> tuple[int | None, str]:
         """Load ``ref`` and serve it (replacing the served version of its name)."""
         t0 = time.perf_counter()
-        model = load_served(self.config, ref, self.stream)
+        path = resolve(self.config.models_path, ref)  # <root>/<name>/<version>
         current = self.stream.model_set
-        served = current.get(model.name)
-        if served is not None and served.version == model.version and weights is None:
-            return None, f"{model.ref} is already served; nothing changed"
+        served = current.get(path.parent.name)
+        if served is not None and served.version == path.name and weights is None:
+            return None, f"{served.ref} is already served; nothing changed"
+        model = load_served(self.config, f"{path.parent.name}@{path.name}", self.stream)
         new = current.with_model(model, weights)
         tick = self._swap(new)
         replaced = f" (replaced {served.ref})" if served is not None else ""
