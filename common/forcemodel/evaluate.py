@@ -122,7 +122,7 @@ def score_dataset(
     """
     if normal_scope not in NORMAL_SCOPES:
         raise ComplyError(f"normal_scope {normal_scope!r}: allowed {', '.join(NORMAL_SCOPES)}")
-    from common.forcemodel.dataset import cut_windows, window_ends
+    from common.forcemodel.dataset import cut_windows, eligible_ends, window_ends
     from common.forcemodel.sumrule import combine, mixture_weights
     from common.forcemodel.windows import sample_ticks
 
@@ -134,14 +134,12 @@ def score_dataset(
     if normal_scope == "before" and starts:
         normal = normal & (dataset.column("t_s") < min(starts))
     dist = dataset.column("disturbance")
-    ends_all = window_ends(dataset, span=span, hop_ticks=hop_ticks)
-    ends_normal = set(window_ends(dataset, span=span, hop_ticks=hop_ticks, select=normal).tolist())
-    is_normal = np.array([e in ends_normal for e in ends_all.tolist()], dtype=bool)
-    kinds = sorted({k for k in dist.tolist() if k})
-    is_pos = {k: dist[ends_all] == k for k in kinds}
-    use = is_normal | np.any([is_pos[k] for k in kinds], axis=0) if kinds else is_normal
-    ends, is_normal = ends_all[use], is_normal[use]
-    is_pos = {k: p[use] for k, p in is_pos.items()}
+    kinds = sorted(set(dist.tolist()) - {""})
+    ends = window_ends(dataset, span=span, hop_ticks=hop_ticks)
+    is_normal = eligible_ends(dataset.column("tick"), normal, span)[ends]
+    use = is_normal | (dist[ends] != "")  # normal, or positive for some kind
+    ends, is_normal = ends[use], is_normal[use]
+    is_pos = {k: dist[ends] == k for k in kinds}
     refs = [m.info.ref for m in models]
     per_model, means, stds, f_new = [], [], [], []
     for m, L, s in zip(models, lengths, strides, strict=True):
