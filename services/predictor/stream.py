@@ -62,7 +62,6 @@ class SwapTicket:
 class StreamCounters:
     """What the stream did, for the exit summary."""
 
-    telemetry: int = 0  # messages fed
     published: int = 0  # scores returned for publishing
     skipped_behind: int = 0  # due ticks not scored because a newer one was waiting
     skipped_gap: int = 0  # due ticks that were forward-filled, not received
@@ -96,7 +95,7 @@ class ScoringStream:
         self.log = log or logging.getLogger("predictor")
         self.clock = clock
         self._set = model_set
-        self.buffer = TickBuffer(max(model_set.need_ticks, 1), config.max_fill_ticks)
+        self.buffer = TickBuffer(model_set.need_ticks, config.max_fill_ticks)  # ≥ 1 row
         self._lock = threading.Lock()
         self._pending: SwapTicket | None = None
         self.counters = StreamCounters()
@@ -172,7 +171,6 @@ class ScoringStream:
         newest_tick = batch[-1].tick
         scores = []
         for i, msg in enumerate(batch):
-            self.counters.telemetry += 1
             prev = self.buffer.last_tick
             with self._lock:
                 outcome = self.buffer.push(msg.tick, row_of(msg))
