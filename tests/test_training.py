@@ -4,6 +4,7 @@ on it (common/forcemodel/evaluate.py)."""
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -13,8 +14,9 @@ import torch
 
 from common.errors import ConfigError
 from common.forcemodel.dataset import Dataset, make_meta, table_from_columns, write_dataset
-from common.forcemodel.evaluate import evaluate_models, window_outputs
-from common.forcemodel.repository import load_model, resolve
+from common.forcemodel.evaluate import evaluate_models, print_table, score_dataset, window_outputs
+from common.forcemodel.net import ForceNet
+from common.forcemodel.repository import load_model, resolve, save_model
 from common.forcemodel.train import TrainConfig, train
 from services.cli import main as comply
 
@@ -170,3 +172,20 @@ def test_comply_train_writes_a_loadable_model_and_model_eval_scores_it(
                    "5", "--threads", "1", "--json", str(out)]) == 0  # fmt: skip
     assert json.loads(out.read_text())["datasets"][0]["auc"] == r["auc"]
     assert "| test.parquet |" in capsys.readouterr().out
+
+
+def test_model_eval_of_a_dataset_without_a_usable_window_reports_no_figures(tmp_path: Path):
+    config = TrainConfig(**TINY)
+    for name in ("a", "b"):
+        save_model(tmp_path, name, ForceNet(config.net_config()), sample_period_s=0.005,
+                   training={}, metrics={})  # fmt: skip
+    models = [load_model(resolve(tmp_path, n)) for n in ("a", "b")]
+    short = _episode(0, n=20)  # shorter than one window's 25 ticks
+    r = score_dataset(models, short, hop_ticks=5)
+    assert r["windows"] == {"normal": 0}
+    assert r["nll_per_step"] == {"a@v1": None, "b@v1": None, "combined": None}
+    assert r["coverage_3sigma"]["combined"]["all"] is None and r["auc"] == {}
+    out = io.StringIO()
+    print_table({"models": ["a@v1", "b@v1"], "hop_ticks": 5, "normal_scope": "all",
+                 "datasets": [r]}, out)  # fmt: skip
+    assert "| synthetic-s0 | 0 | — |" in out.getvalue()

@@ -151,7 +151,7 @@ def score_dataset(
         f_new.append(w.f[:, -1].astype(np.float64))  # newest sample, the model's own S
     ll = np.stack(per_model, axis=1)  # (B, M)
     combined = np.array([combine(row, weights) for row in ll])  # (B,)
-    post = np.array([mixture_weights(row, weights) for row in ll])  # (B, M)
+    post = np.array([mixture_weights(row, weights) for row in ll]).reshape(ll.shape)  # (B, M)
     mu = np.stack(means, axis=1)  # (B, M, 3)
     sd = np.stack(stds, axis=1)  # (B, M, 3)
     mix_mean = np.einsum("bm,bmd->bd", post, mu)
