@@ -1,10 +1,10 @@
 """From decoded messages to recorder batches: one small mapping per message type.
 
-Each :class:`Mapping` names a message type's tag, the tick a message sits at on the ``tick``
-timeline, how repeats are told apart, and a function from a list of messages (one flush's worth,
-in arrival order) to :mod:`batches <services.recorder.batches>`. Adding a message type means
-adding one function and one entry of :data:`MAPPINGS`; a registered type without an entry is
-logged field by field by :func:`map_generic` under ``/<tag>/<field>``.
+Each :class:`Mapping` names a message type's tag, how repeats are told apart, and a function
+from a list of messages (one flush's worth, in arrival order) to
+:mod:`batches <services.recorder.batches>`, which places them on the timelines. Adding a
+message type means adding one function and one entry of :data:`MAPPINGS`; a registered type
+without an entry is logged field by field by :func:`map_generic` under ``/<tag>/<field>``.
 
 Entity paths (see ``docs/recorder.md`` for the full list):
 
@@ -135,7 +135,6 @@ class MapContext:
     last_mode: str | None = None
     last_status_cause: str | None = None
     last_f_target_n: float = 0.0
-    last_stiffness: float = 1.0
     last_p_tool: np.ndarray | None = None
     path: list[np.ndarray] = field(default_factory=list)  # tool positions at the scene rate
     next_path_tick: int = 0
@@ -156,8 +155,7 @@ class Mapping:
 
     tag: the message type's tag.
     fn: messages (one flush, arrival order, repeats removed) → batches.
-    tick: the message's position on the ``tick`` timeline.
-    monotonic: keep only messages whose tick is newer than the last kept one (the lockstep
+    monotonic: keep only messages whose ``tick`` is newer than the last kept one (the lockstep
         bridge re-publishes a state until it is answered; the controller repeats its command).
     key: otherwise, a message equal to the previous one under ``key`` is a repeat (periodic
         re-publication of an unchanged task or mode); None keeps every message.
@@ -165,7 +163,6 @@ class Mapping:
 
     tag: str
     fn: Callable[[list, MapContext], list]
-    tick: Callable[[Message], int]
     monotonic: bool = False
     key: Callable[[Message], object] | None = None
 
@@ -176,11 +173,10 @@ def keep_new(mapping: Mapping, msgs: list[Message], ctx: MapContext) -> list[Mes
     tag = mapping.tag
     for m in msgs:
         if mapping.monotonic:
-            t = mapping.tick(m)
-            if t <= ctx.last_tick.get(tag, -1):
+            if m.tick <= ctx.last_tick.get(tag, -1):
                 ctx.repeats[tag] += 1
                 continue
-            ctx.last_tick[tag] = t
+            ctx.last_tick[tag] = m.tick
         elif mapping.key is not None:
             k = mapping.key(m)
             if tag in ctx.last_key and ctx.last_key[tag] == k:
@@ -212,10 +208,6 @@ def _series(entity: str, t_s, ticks, msgs, name: str) -> Scalars:
     return Scalars(entity, t_s, ticks, _column(msgs, name))
 
 
-def _select(t_s: np.ndarray, ticks: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, ...]:
-    return t_s[mask], ticks[mask]
-
-
 def _tick_of(m: Message) -> int:
     return m.tick
 
@@ -245,7 +237,7 @@ def map_state(msgs: list[State], ctx: MapContext) -> list:
     if not mask.any():
         return out
     frames = [m for m, keep in zip(msgs, mask, strict=True) if keep]
-    ft, fk = _select(t_s, ticks, mask)
+    ft, fk = t_s[mask], ticks[mask]
     if ctx.scene is not None:
         for link, (trans, quat) in ctx.scene.poses(np.stack([m.q for m in frames])).items():
             out.append(Poses(ctx.scene.entity(link), ft, fk, trans, quat))
@@ -324,10 +316,9 @@ def map_telemetry(msgs: list[Telemetry], ctx: MapContext) -> list:
         texts = tuple(f"controller mode: {m}" for m in modes)
         out.append(Texts("/control/mode_log", ct, ck, texts))
     ctx.last_f_target_n = msgs[-1].f_target_n
-    ctx.last_stiffness = msgs[-1].stiffness_scale
     mask = ticks % ctx.config.scene_every_ticks == 0
     if mask.any():
-        ft, fk = _select(t_s, ticks, mask)
+        ft, fk = t_s[mask], ticks[mask]
         frames = [m for m, keep in zip(msgs, mask, strict=True) if keep]
         out.append(
             Points(
@@ -430,10 +421,6 @@ def map_status(msgs: list[Status], ctx: MapContext) -> list:
     return out
 
 
-def _mode_tick(m: Mode) -> int:
-    return m.effective_tick
-
-
 def map_mode(msgs: list[Mode], ctx: MapContext) -> list:
     """The mode the supervisor requests, as a state track from its effective tick."""
     ticks = np.array([m.effective_tick for m in msgs], dtype=np.int64)
@@ -509,15 +496,7 @@ def map_episode(msgs: list[EpisodeEvent], ctx: MapContext) -> list:
 
 def _is_obstacle(m: EpisodeEvent, ctx: MapContext) -> bool:
     s = ctx.scenario
-    return (
-        s is not None
-        and 0 <= m.index < len(s.disturbances)
-        and m.detail
-        in (
-            "collision",
-            "block",
-        )
-    )
+    return s is not None and 0 <= m.index < len(s.disturbances) and m.detail in OBSTACLE_KINDS
 
 
 def _obstacle(m: EpisodeEvent, t_s: float, ctx: MapContext):
@@ -527,6 +506,9 @@ def _obstacle(m: EpisodeEvent, t_s: float, ctx: MapContext):
     tool = ctx.scene.robot.tool if ctx.scene is not None else ToolSpec()
     task = ctx.scenario.task
     return estimate_obstacle(dist, t_s, ctx.last_p_tool, ctx.geometry, task, tool)
+
+
+OBSTACLE_KINDS = ("collision", "block")
 
 
 # --------------------------------------------------------------------------- generic
@@ -578,10 +560,6 @@ def _generic_tick(dt_s: float) -> Callable[[Message], int]:
 # --------------------------------------------------------------------------- the table
 
 
-def _task_tick(m: Task) -> int:
-    return round(m.t_sim / MappingConfig.dt_s)
-
-
 def _status_key(m: Status) -> tuple:
     return (m.tick, m.mode, m.abnormal_score, m.detecting, m.failsafe, m.cause)
 
@@ -593,27 +571,27 @@ def _mode_key(m: Mode) -> tuple:
 MAPPINGS: dict[str, Mapping] = {
     m.tag: m
     for m in (
-        Mapping("state", map_state, _tick_of, monotonic=True),
-        Mapping("command", map_command, _tick_of, monotonic=True),
-        Mapping("telemetry", map_telemetry, _tick_of, monotonic=True),
-        Mapping("score", map_score, _tick_of, monotonic=True),
-        Mapping("status", map_status, _tick_of, key=_status_key),
-        Mapping("mode", map_mode, _mode_tick, key=_mode_key),
-        Mapping("task", map_task, _task_tick, key=_task_key),
-        Mapping("episode", map_episode, _tick_of),
+        Mapping("state", map_state, monotonic=True),
+        Mapping("command", map_command, monotonic=True),
+        Mapping("telemetry", map_telemetry, monotonic=True),
+        Mapping("score", map_score, monotonic=True),
+        Mapping("status", map_status, key=_status_key),
+        Mapping("mode", map_mode, key=_mode_key),
+        Mapping("task", map_task, key=_task_key),
+        Mapping("episode", map_episode),
     )
 }
 """The mapping of every message type with its own; processed in this order at each flush
 (the state first: the episode's markers and obstacles use the newest force and tool position)."""
 
 
-def mapping_for(tag: str, config: MappingConfig = MappingConfig()) -> Mapping:
+def mapping_for(tag: str) -> Mapping:
     """The mapping of a tag: its own, or the generic one for a registered type without one."""
     if tag in MAPPINGS:
         return MAPPINGS[tag]
     if tag not in MESSAGE_TYPES:
         raise KeyError(f"no message type {tag!r}")
-    return Mapping(tag, map_generic, _generic_tick(config.dt_s))
+    return Mapping(tag, map_generic)
 
 
 def styles() -> list:

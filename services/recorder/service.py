@@ -304,7 +304,7 @@ class Recorder:
         wall = time.time()
         for tag in order:
             try:
-                mapping = mapping_for(tag, self.config.mapping)
+                mapping = mapping_for(tag)
                 msgs = keep_new(mapping, pending[tag], ep.ctx)
                 if not msgs:
                     continue
