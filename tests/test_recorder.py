@@ -173,29 +173,31 @@ def test_score_maps_per_model_and_the_fig7_force_band():
     assert out["/predictor/force/lower_3sigma"].values.tolist() == [7.5]
 
 
-def test_status_sentinel_score_is_a_gap_and_repeats_are_dropped():
-    def status(tick, score, cause):
+def test_status_reference_is_a_gap_while_not_detecting_and_repeats_are_dropped():
+    def status(tick, detecting, cause):
         return Status(
             seq=tick,
             t_sim=tick * DT,
             t_wall=1.0,
             tick=tick,
             mode="normal",
-            score=score,
+            score=-3.0,
             reference=-5.0,
             abnormal_score=-1.0,
             threshold=-100.0,
-            detecting=True,
+            detecting=detecting,
             failsafe=False,
             cause=cause,
         )
 
     ctx = MapContext()
-    sent = [status(1, -1e300, "a"), status(1, -1e300, "a"), status(2, -3.0, "b")]
+    sent = [status(1, False, "a"), status(1, False, "a"), status(2, True, "b")]
     msgs = keep_new(MAPPINGS["status"], sent, ctx)
     assert len(msgs) == 2 and ctx.repeats["status"] == 1
     out = _by_entity(MAPPINGS["status"].fn(msgs, ctx))
-    assert math.isnan(out["/supervisor/score"].values[0])
+    reference = out["/supervisor/reference"].values
+    assert math.isnan(reference[0]) and reference[1] == -5.0
+    assert out["/supervisor/score"].values.tolist() == [-3.0, -3.0]
     assert out["/supervisor/threshold"].values.tolist() == [-100.0, -100.0]
     assert len(out["/supervisor/log"]) == 2  # one line per cause change
 

@@ -88,8 +88,6 @@ THRESHOLD: RGB = (214, 39, 40)
 DISTURBANCE: RGB = (127, 127, 127)
 TOOL_PATH: RGB = (230, 60, 60)
 
-SCORE_SENTINEL = -1e299  # the supervisor publishes -1e300 for "no finite score"
-
 
 def entity_part(name: str) -> str:
     """A free-form name (a model's ``name@version``) as one entity path segment."""
@@ -391,14 +389,12 @@ def map_score(msgs: list[Score], ctx: MapContext) -> list:
 def map_status(msgs: list[Status], ctx: MapContext) -> list:
     """The supervisor's decisions: abnormal score and its threshold, score, flags, causes."""
     t_s, ticks = _times(msgs, _tick_of)
-    score = _column(msgs, "score")
-    score[score <= SCORE_SENTINEL] = math.nan
     detecting = _column(msgs, "detecting")
     reference = np.where(detecting > 0, _column(msgs, "reference"), math.nan)
     out: list = [
         _series("/supervisor/abnormal_score", t_s, ticks, msgs, "abnormal_score"),
         _series("/supervisor/threshold", t_s, ticks, msgs, "threshold"),
-        Scalars("/supervisor/score", t_s, ticks, score),
+        _series("/supervisor/score", t_s, ticks, msgs, "score"),
         Scalars("/supervisor/reference", t_s, ticks, reference),
         Scalars("/supervisor/detecting", t_s, ticks, detecting),
         _series("/supervisor/failsafe", t_s, ticks, msgs, "failsafe"),
