@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import threading
 import time
 from pathlib import Path
@@ -258,7 +259,10 @@ def test_scores_every_due_tick_once_the_window_is_full(tmp_path):
     assert s.models == ("a@v1",) and s.t_sim == pytest.approx(0.010) and s.compute_us > 0
     # The same ticks again (a lockstep re-run) score bit-identically.
     again = feed_each(stream_of(tmp_path / "x"), range(60))
-    assert [s.tick for s in again] == [s.tick for s in scores]
+    assert [(s.tick, s.combined) for s in again] == [(s.tick, s.combined) for s in scores]
+    for s, a in zip(scores, again, strict=True):
+        np.testing.assert_array_equal(a.f_mean_tool, s.f_mean_tool)
+        np.testing.assert_array_equal(a.f_sigma_tool, s.f_sigma_tool)
 
 
 def test_score_equals_the_set_on_the_buffered_window(tmp_path):
@@ -470,7 +474,7 @@ def test_admin_load_replace_unload_and_refuse(tmp_path, monkeypatch):
         idler.stop()
 
 
-def test_watch_loads_a_newer_version(tmp_path):
+def test_watch_loads_a_newer_version(tmp_path, caplog):
     save(tmp_path, "a")
     config = PredictorConfig(models=("a",), models_dir=str(tmp_path), watch=True)
     stream = ScoringStream(config, ModelSet((load_served(config, "a", None),)))
@@ -483,7 +487,10 @@ def test_watch_loads_a_newer_version(tmp_path):
         assert stream.model_set.refs == ("a@v2",)
         bad = save(tmp_path, "a", seed=2)
         (bad / "model.safetensors").write_bytes(b"")
-        assert admin.watch_once() == [] and admin.watch_once() == []  # tried once
+        with caplog.at_level(logging.WARNING, logger="predictor"):
+            assert admin.watch_once() == [] and admin.watch_once() == []
+        tried = [r for r in caplog.records if r.getMessage().startswith("watch: a@v3 not loaded")]
+        assert len(tried) == 1  # tried once, not again at the next look
         assert stream.model_set.refs == ("a@v2",)
     finally:
         idler.stop()
