@@ -153,6 +153,7 @@ def scorer_child(rate_hz: float, n_models: int, duration_s: float, poll_s: float
     gc.collect()
     gc.freeze()  # the pre-encoded payloads are the bench's, not the service's: never scan them
     start, skipped0 = stream.counters.published, stream.counters.skipped_behind
+    timed0 = len(stream.compute_s)  # one per window scored, published or not
     print("ready", flush=True)
     cpu0 = time.process_time()
     t0 = time.perf_counter()
@@ -179,7 +180,7 @@ def scorer_child(rate_hz: float, n_models: int, duration_s: float, poll_s: float
         "skipped_behind": c.skipped_behind - skipped0,
         "max_batch": max_lag,
         "cpu_share": (time.process_time() - cpu0) / wall,
-        "score": percentiles_us(np.asarray(stream.compute_s)[start:] * 1e9),
+        "score": percentiles_us(np.asarray(stream.compute_s)[timed0:] * 1e9),
     }
 
 
