@@ -285,20 +285,21 @@ def mix_predictions(
 
 
 def warm_up(model: ServedModel, rows: np.ndarray | None = None) -> None:
-    """Run ``model`` on a zero window and on ``rows`` (the current real ticks, if any).
+    """Score ``model`` alone on a zero window and on ``rows`` (the current real ticks, if any).
 
     rows: the newest ticks (n, 9), oldest first; with fewer than L·S the oldest is repeated.
     Raises ModelError if an output is not finite: such a model is never served.
     """
-    zeros = np.zeros((model.window, 3))
-    trials = [("a zero window", np.zeros((model.window, 6)), zeros)]
+    need = model.need_ticks
+    trials = [("a zero window", np.zeros((need, ROW_WIDTH)))]
     if rows is not None and rows.shape[0] > 0:
-        need = model.need_ticks
         if rows.shape[0] < need:
             rows = np.concatenate([np.repeat(rows[:1], need - rows.shape[0], axis=0), rows])
-        w = window_of_recent(rows[-need:], model.window, model.stride_ticks)  # (L, 9)
-        trials.append(("the current window", w[:, V_COLS], w[:, F_COLS]))
-    for what, v, f in trials:
-        ll, mean, sigma = model_window(model.net, v, f)
-        if not (math.isfinite(ll) and np.all(np.isfinite(mean)) and np.all(np.isfinite(sigma))):
-            raise ModelError(f"{model.ref}: non-finite output on {what} (log-likelihood {ll})")
+        trials.append(("the current window", rows[-need:]))
+    alone = ModelSet((model,))
+    for what, trial in trials:
+        result = alone.score(trial)
+        if not result.finite:
+            raise ModelError(
+                f"{model.ref}: non-finite output on {what} (log-likelihood {result.combined})"
+            )
