@@ -19,7 +19,7 @@ import pytest
 from common.keys import Keys
 from common.messages import EpisodeEvent, Mode, Score, State, Status, Telemetry
 from common.robot import Q_READY
-from common.transport import open_session, router_config
+from services.launcher.episode import Tap
 from services.launcher.launcher import LaunchPlan, free_port, run
 from services.recorder.mapping import (
     MAPPINGS,
@@ -252,55 +252,9 @@ class Recorded:
     scenario: Path
 
 
-class Tap:
-    """A router in the test process that records state, telemetry and episode payloads and
-    can publish junk on a comply key."""
-
-    def __init__(self) -> None:
-        self.port = free_port()
-        self.session = open_session(router_config(f"tcp/127.0.0.1:{self.port}"))
-        self.payloads: dict[str, list[bytes]] = {"state": [], "telemetry": [], "episode": []}
-        keys = Keys()
-        self._subs = [
-            self.session.declare_subscriber(getattr(keys, name), self._append(name))
-            for name in self.payloads
-        ]
-        self.junk = self.session.declare_publisher(JUNK_KEY)
-
-    def _append(self, name):
-        store = self.payloads[name]
-        return lambda s: store.append(s.payload.to_bytes())
-
-    def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-        self.session.close()
-
-
 def _junk_payloads() -> list[bytes]:
     good = _state(0).encode()
     return [b"\x93\x01garbage", good[:-5], good.replace(b"\xa1v\x01", b"\xa1v\x02", 1)]
-
-
-def lossless_zenoh_config(path: Path, router_port: int) -> Path:
-    """The embedded default (peer, loopback, no multicast), but publishers wait 50 ms, not 1 ms,
-    before they drop a sample for a peer whose link queue is full.
-
-    With Zenoh's default (1 ms) a 1 kHz express publisher on a loaded 2-core machine drops
-    samples to some subscribers though nobody stalls (``docs/recorder.md``, "Losses"); the
-    recorder counts them as sequence gaps. This test checks the recorder loses nothing itself.
-    """
-    conf = {
-        "mode": "peer",
-        "connect": {"endpoints": [f"tcp/127.0.0.1:{router_port}"]},
-        "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {
-            "link": {"tx": {"queue": {"congestion_control": {"drop": {"wait_before_drop": 50000}}}}}
-        },
-    }
-    path.write_text(json.dumps(conf, indent=2))
-    return path
 
 
 def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Recorded:
@@ -308,9 +262,10 @@ def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Rec
     scenario = tmp / "recorded.toml"
     scenario.write_text(SCENARIO.format(duration=duration_s, at=at_s))
     runs = tmp / "runs"
-    tap = Tap()
+    tap = Tap(Keys())  # the router the services connect to, recording what they publish
+    junk_pub = tap.session.declare_publisher(JUNK_KEY)
     plan = LaunchPlan(
-        zenoh_config=str(lossless_zenoh_config(tmp / "zenoh.json5", tap.port)),
+        port=tap.port,
         services={
             "sim": ["--scenario", str(scenario), "--await", "controller,supervisor,recorder"],
             "controller": [],
@@ -326,7 +281,7 @@ def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Rec
     def publish_junk() -> None:
         payloads = _junk_payloads()
         while not stop.wait(0.05):
-            tap.junk.put(payloads[sent[0] % len(payloads)])
+            junk_pub.put(payloads[sent[0] % len(payloads)])
             sent[0] += 1
 
     junk = threading.Thread(target=publish_junk, daemon=True)
