@@ -11,9 +11,10 @@ windows and the network, not on the values, so no simulation is needed.
 
 Rows, measured in one run, the variants interleaved epoch by epoch so that a change in the
 machine's load hits every row alike:
-  threads T   one training epoch (shuffled Adam steps over every training window, batch 256,
-              the default net: Bi-GRU 2 × 64, 5 components) with ``torch.set_num_threads(T)``,
-              and the validation pass that follows it (``train.mean_nll``)
+  threads T   one training epoch (``train.train_epoch``, as ``comply train`` runs it: shuffled
+              Adam steps over every training window, batch 256, the default net: Bi-GRU
+              2 × 64, 5 components) with ``torch.set_num_threads(T)``, and the validation
+              pass that follows it (``train.mean_nll``)
 Each variant trains its own net from the same seed; the first epoch of each is a warm-up and
 not counted.
 """
@@ -28,8 +29,9 @@ import torch
 
 from bench.stats import OtherLoad, load_average
 from common.forcemodel.dataset import Dataset, make_meta, split_windows, table_from_columns
-from common.forcemodel.net import ForceNet, nll_loss
-from common.forcemodel.train import TrainConfig, mean_nll
+from common.forcemodel.net import ForceNet
+from common.forcemodel.train import TrainConfig, mean_nll, train_epoch
+from common.forcemodel.windows import sample_ticks
 
 DT_S = 0.001
 
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     split = split_windows(
         [synthetic_episode(s) for s in range(episodes)],
         window=cfg.window,
-        stride=33,
+        stride=sample_ticks(cfg.sample_period_s, DT_S),
         hop_ticks=cfg.hop_ticks,
         val_fraction=cfg.val_fraction,
         seed=cfg.seed,
@@ -110,15 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         for t, (net, opt, gen, train_s, val_s) in variants.items():
             torch.set_num_threads(t)
             t0 = time.perf_counter()
-            net.train()
-            order = torch.randperm(len(split.train), generator=gen)
-            for i in range(0, len(order), cfg.batch_size):
-                idx = order[i : i + cfg.batch_size]
-                loss = nll_loss(net, v[idx], f[idx])
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip_norm)
-                opt.step()
+            train_epoch(net, opt, v, f, gen, cfg)
             t1 = time.perf_counter()
             net.eval()
             mean_nll(net, split.val)

@@ -163,9 +163,26 @@ class TrainResult:
     split: Split
 
 
-def _batches(n: int, size: int):
-    for i in range(0, n, size):
-        yield slice(i, min(n, i + size))
+def train_epoch(net: ForceNet, opt, v, f, generator, config: TrainConfig) -> float:
+    """One epoch: Adam steps ``opt`` over every training window (tensors v (B, L, 6), f (B, L, 3))
+    in batches of ``config.batch_size`` in an order drawn from ``generator``, the gradient norm
+    clipped at ``config.grad_clip_norm``; returns the epoch's mean training NLL per step."""
+    import torch
+
+    from common.forcemodel.net import nll_loss
+
+    net.train()
+    order = torch.randperm(len(v), generator=generator)
+    total = 0.0
+    for i in range(0, len(order), config.batch_size):
+        idx = order[i : i + config.batch_size]
+        loss = nll_loss(net, v[idx], f[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip_norm)
+        opt.step()
+        total += float(loss.detach()) * len(idx)
+    return total / len(order)
 
 
 def mean_nll(net: ForceNet, w: Windows) -> float:
@@ -195,7 +212,7 @@ def train(
 
     from common.forcemodel.dataset import split_windows
     from common.forcemodel.evaluate import coverage_3sigma, window_outputs
-    from common.forcemodel.net import ForceNet, nll_loss
+    from common.forcemodel.net import ForceNet
     from common.forcemodel.windows import sample_ticks
 
     config = config or TrainConfig()
@@ -253,20 +270,9 @@ def train(
     )
     for epoch in bar:
         t0 = time.perf_counter()
-        net.train()
-        order = torch.randperm(len(split.train), generator=gen)
-        total = 0.0
-        for s in _batches(len(order), config.batch_size):
-            idx = order[s]
-            loss = nll_loss(net, v_train[idx], f_train[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip_norm)
-            opt.step()
-            total += float(loss.detach()) * len(idx)
+        train_nll = train_epoch(net, opt, v_train, f_train, gen, config)
         net.eval()
         val = mean_nll(net, split.val)
-        train_nll = total / len(order)
         history.append(
             {
                 "epoch": epoch,
