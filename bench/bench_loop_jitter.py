@@ -47,8 +47,8 @@ DT_S = 0.001
 PUSH_N = 10.0
 
 SCENARIO = """\
-# Written by bench/bench_loop_jitter.py: flat table, constant 10 N, realtime.
-name = "bench-loop-jitter"
+# Written by bench/bench_loop_jitter.py's realtime_scenario: flat table, constant force, realtime.
+name = "{name}"
 duration_s = {duration_s}
 seed = 0
 mode = "realtime"
@@ -63,6 +63,14 @@ period_s = 4.0
 force_n = {force_n}
 force_amplitude_n = 0.0
 """
+
+
+def realtime_scenario(name: str, duration_s: float, force_n: float = PUSH_N) -> str:
+    """The benches' realtime scenario text: flat table, circle, constant ``force_n`` [N].
+
+    A bench may append ``[[disturbances]]`` tables.
+    """
+    return SCENARIO.format(name=name, duration_s=float(duration_s), force_n=force_n)
 
 
 def floor_periods(n_ticks: int, dt_s: float = DT_S, slack_ns: int = 0) -> np.ndarray:
@@ -111,8 +119,8 @@ def pipeline_episode(duration_s: float, controller: str) -> tuple[dict, dict, di
             session.close()
     finally:
         stop(router)
-    episode = _summary(launcher.lines_of("sim"), "EPISODE ")
-    summary = _summary(launcher.lines_of("controller"), "CONTROLLER ")
+    episode = summary_line(launcher.lines_of("sim"), "EPISODE ")
+    summary = summary_line(launcher.lines_of("controller"), "CONTROLLER ")
     if code != 0 or episode is None:
         raise RuntimeError(f"the realtime episode failed (exit code {code}):\n{log}")
     held = {}
@@ -126,7 +134,7 @@ def _launch(duration_s: float, controller: str, port: int) -> tuple[int, Launche
     """Start sim, controller and supervisor on the router at ``port``; run one episode."""
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         path = Path(tmp) / "realtime.toml"
-        path.write_text(SCENARIO.format(duration_s=float(duration_s), force_n=PUSH_N))
+        path.write_text(realtime_scenario("bench-loop-jitter", duration_s))
         scenario = ["--scenario", str(path)]
         plan = LaunchPlan(
             services={
@@ -161,7 +169,8 @@ def _held_figures(held: dict[int, bool], episode: dict) -> dict:
     }
 
 
-def _summary(lines: list[str], tag: str) -> dict | None:
+def summary_line(lines: list[str], tag: str) -> dict | None:
+    """The JSON of a service's first output line that starts with ``tag``, or None."""
     for line in lines:
         if line.startswith(tag):
             return json.loads(line[len(tag) :])

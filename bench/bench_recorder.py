@@ -25,9 +25,11 @@ recorded  states in the file against the sim's ticks, and the messages the recor
 losses    (``--part losses``) what Zenoh's congestion control does to a 1 kHz stream: a
           publisher process puts 8000 express samples of 600 B at 1 kHz, a subscriber process
           (a ring, drained every 1 ms) counts what arrives, both peers of the embedded config
-          on a router. Once with Zenoh's default ``wait_before_drop`` (1 ms: a sample for a link
-          whose queue is still full after 1 ms is dropped), once with 50 ms, interleaved over
-          ``--rounds`` rounds. Nothing stalls the subscriber on purpose.
+          on a router. The publisher's ``wait_before_drop`` once at Zenoh's default (1 ms: a
+          sample for a link whose queue is still full after 1 ms is dropped), once at 50 ms,
+          interleaved over ``--rounds`` rounds; the subscriber and the router keep the
+          embedded config's (``common.transport.WAIT_BEFORE_DROP_US``). Nothing stalls the
+          subscriber on purpose.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.bench_loop_jitter import realtime_scenario, summary_line
 from bench.osutil import spawn, start_router, stop
 from bench.stats import OtherLoad, load_average
 from services.launcher.launcher import Launcher, LaunchPlan, free_port
@@ -50,23 +53,7 @@ from services.launcher.launcher import Launcher, LaunchPlan, free_port
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 AWAIT = "controller,supervisor,recorder"  # the sim starts once all three are alive
 
-SCENARIO = """\
-# Written by bench/bench_recorder.py: flat table, constant 10 N, realtime, one collision.
-name = "bench-recorder"
-duration_s = {duration_s}
-seed = 0
-mode = "realtime"
-
-[surface]
-shape = "flat"
-
-[task]
-pattern = "circle"
-size_m = 0.10
-period_s = 4.0
-force_n = 10.0
-force_amplitude_n = 0.0
-
+COLLISION = """
 [[disturbances]]
 kind = "collision"
 at_s = {at_s}
@@ -87,7 +74,8 @@ def record_episode(duration_s: float, flush_s: float, scene_hz: float = 30.0) ->
     """One realtime episode with the recorder; its lag, CPU and counts."""
     with tempfile.TemporaryDirectory(prefix="bench-recorder-") as tmp:
         path = Path(tmp) / "realtime.toml"
-        path.write_text(SCENARIO.format(duration_s=float(duration_s), at_s=duration_s / 2))
+        scenario_text = realtime_scenario("bench-recorder", duration_s)
+        path.write_text(scenario_text + COLLISION.format(at_s=duration_s / 2))
         runs = Path(tmp) / "runs"
         scenario = ["--scenario", str(path)]
         plan = LaunchPlan(
@@ -133,7 +121,7 @@ def record_episode(duration_s: float, flush_s: float, scene_hz: float = 30.0) ->
             raise RuntimeError(f"the realtime episode failed (exit code {code}):\n{out.getvalue()}")
         folder = runs / "bench-recorder"
         summary = json.loads((folder / "recording.json").read_text())
-        episode = _summary(launcher.lines_of("sim"), "EPISODE ")
+        episode = summary_line(launcher.lines_of("sim"), "EPISODE ")
         return {
             "flush_s": flush_s,
             "lag_ms": summary["lag_ms"],
@@ -146,13 +134,6 @@ def record_episode(duration_s: float, flush_s: float, scene_hz: float = 30.0) ->
             "seq_gaps": summary["seq_gaps"],
             "file_mb": (folder / "recording.rrd").stat().st_size / 1e6,
         }
-
-
-def _summary(lines: list[str], tag: str) -> dict | None:
-    for line in lines:
-        if line.startswith(tag):
-            return json.loads(line[len(tag) :])
-    return None
 
 
 def format_rows(rows: list[dict]) -> str:
