@@ -18,7 +18,6 @@ module for :func:`add_arguments`, and every ``comply`` command would otherwise p
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import shlex
@@ -95,14 +94,10 @@ class TrainConfig:
         0.0,
         100.0,
     )
-    select: str = field(
-        default="normal",
-        metadata={
-            "doc": "rows to train on: normal (normal wiping) or misbehaviour (compliant or "
-            "recovering while no disturbance acts: the paper's second model)",
-            "lo": None,
-            "hi": None,
-        },
+    select: str = _opt(
+        "normal",
+        "rows to train on: normal (normal wiping) or misbehaviour (compliant or recovering "
+        "while no disturbance acts: the paper's second model)",
     )
     sample_period_s: float = _opt(
         0.033,
@@ -371,13 +366,15 @@ def canonical_command(args: argparse.Namespace) -> str:
 
 def describe_datasets(paths: list[str], datasets: list[Dataset]) -> list[dict]:
     """What the manifest records of each training dataset."""
+    from common.forcemodel.repository import sha256_of
+
     out = []
     for path, ds in zip(paths, datasets, strict=True):
         out.append(
             {
                 "file": Path(path).name,
                 "path": str(path),
-                "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+                "sha256": sha256_of(Path(path).read_bytes()),
                 "scenario": ds.meta["scenario_name"],
                 "seed": ds.meta["seed"],
                 "controller": ds.meta["controller"],
