@@ -165,6 +165,18 @@ class Mapping:
     key: Callable[[Message], object] | None = None
 
 
+_HEADER_FIELDS = frozenset(f.name for f in dataclasses.fields(Message))  # seq, t_sim, t_wall
+
+
+def _content(m: Message) -> tuple:
+    """Every field of a message but the header, arrays as bytes: equal for a re-publication."""
+    return tuple(
+        v.tobytes() if isinstance(v := getattr(m, f.name), np.ndarray) else v
+        for f in dataclasses.fields(m)
+        if f.name not in _HEADER_FIELDS
+    )
+
+
 def keep_new(mapping: Mapping, msgs: list[Message], ctx: MapContext) -> list[Message]:
     """The messages of ``msgs`` that are not repeats; counts the repeats in ``ctx.repeats``."""
     out = []
@@ -432,20 +444,6 @@ def map_mode(msgs: list[Mode], ctx: MapContext) -> list:
 # --------------------------------------------------------------------------- task, episode
 
 
-def _task_key(m: Task) -> tuple:
-    return (
-        m.episode,
-        m.pattern,
-        m.size_m,
-        m.period_s,
-        m.force_n,
-        m.force_amplitude_n,
-        m.settle_s,
-        m.anchor_world.tobytes(),
-        m.quat_world_task.tobytes(),
-    )
-
-
 def map_task(msgs: list[Task], ctx: MapContext) -> list:
     """The task as a document, and the surface and planned path it implies (statics)."""
     m = msgs[-1]
@@ -536,9 +534,6 @@ def map_generic(msgs: list[Message], ctx: MapContext) -> list:
     return out
 
 
-_HEADER_FIELDS = frozenset(f.name for f in dataclasses.fields(Message))
-
-
 def _text(value) -> str:
     if isinstance(value, np.ndarray):
         return str(np.round(value, 6).tolist())
@@ -556,14 +551,6 @@ def _generic_tick(dt_s: float) -> Callable[[Message], int]:
 # --------------------------------------------------------------------------- the table
 
 
-def _status_key(m: Status) -> tuple:
-    return (m.tick, m.mode, m.abnormal_score, m.detecting, m.failsafe, m.cause)
-
-
-def _mode_key(m: Mode) -> tuple:
-    return (m.mode, m.effective_tick, m.cause)
-
-
 MAPPINGS: dict[str, Mapping] = {
     m.tag: m
     for m in (
@@ -571,9 +558,9 @@ MAPPINGS: dict[str, Mapping] = {
         Mapping("command", map_command, monotonic=True),
         Mapping("telemetry", map_telemetry, monotonic=True),
         Mapping("score", map_score, monotonic=True),
-        Mapping("status", map_status, key=_status_key),
-        Mapping("mode", map_mode, key=_mode_key),
-        Mapping("task", map_task, key=_task_key),
+        Mapping("status", map_status, key=_content),
+        Mapping("mode", map_mode, key=_content),
+        Mapping("task", map_task, key=_content),
         Mapping("episode", map_episode),
     )
 }
