@@ -17,7 +17,7 @@ from common.forcemodel.dataset import Dataset, make_meta, table_from_columns, wr
 from common.forcemodel.evaluate import evaluate_models, print_table, score_dataset, window_outputs
 from common.forcemodel.net import ForceNet
 from common.forcemodel.repository import load_model, resolve, save_model
-from common.forcemodel.train import TrainConfig, train
+from common.forcemodel.train import TrainConfig, mean_nll, train
 from services.cli import main as comply
 
 TINY = {
@@ -97,8 +97,11 @@ def test_training_lowers_the_validation_nll_and_learns_the_velocity_dependence(t
     assert m["val_nll_per_step"] < m["initial_val_nll_per_step"] - 1.0
     assert m["windows"]["train"] > 1000 and m["windows"]["val"] > 1000
     assert m["split"]["method"] == "episodes"
-    assert result.history[m["best_epoch"]]["val_nll"] == m["val_nll_per_step"]
-    assert 1 <= m["epochs_run"] <= config.epochs
+    # Early stopping ran past the best epoch, and the net returned has that epoch's weights:
+    # its validation NLL, computed again, is the best one, not the last epoch's.
+    assert m["best_epoch"] < m["epochs_run"] <= config.epochs
+    assert mean_nll(result.net, result.split.val) == m["val_nll_per_step"]
+    assert result.history[-1]["val_nll"] != m["val_nll_per_step"]
     # The predicted mean of f_z follows 10 + 20·v_x: a model blind to v would miss by the
     # signal's spread, 20 · 0.05 / √2 ≈ 0.71 N.
     val = result.split.val
