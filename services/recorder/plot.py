@@ -17,32 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import ComplyError
-from services.recorder.mapping import MODE_COLORS
+from services.recorder.batches import SeriesStyle
+from services.recorder.mapping import MODE_COLORS, styles
 from services.recorder.panels import PANELS, STATE_TRACKS, Panel
 from services.recorder.readback import Track, read_tracks
 from services.recorder.recording_id import resolve_recording
 
-_LABELS = {
-    "/control/force/target": "target",
-    "/control/force/measured": "measured (1 kHz)",
-    "/predictor/force/measured": "measured (window)",
-    "/predictor/force/mean": "predicted mean",
-    "/predictor/score/combined": "sum rule",
-    "/supervisor/abnormal_score": "abnormal score",
-    "/supervisor/threshold": "threshold",
-    "/control/stiffness_scale": "stiffness scale",
-    "/control/mode_marker": "mode change",
-    "/episode/marker": "disturbance event",
-}
-_COLORS = {
-    "/control/force/target": "tab:green",
-    "/control/force/measured": "tab:blue",
-    "/predictor/force/measured": "black",
-    "/predictor/force/mean": "tab:orange",
-    "/predictor/score/combined": "black",
-    "/supervisor/threshold": "tab:red",
-}
-_MARKERS = ("/control/mode_marker", "/episode/marker")
+_STYLES = {s.entity: s for s in styles() if isinstance(s, SeriesStyle)}
+"""The recorder's names and colours of the series (what the viewer shows), by entity."""
 
 
 def _matches(entity: str, pattern: str) -> bool:
@@ -64,7 +46,20 @@ def panel_tracks(panel: Panel, tracks: dict[str, Track]) -> list[Track]:
 
 
 def _label(t: Track) -> str:
-    return _LABELS.get(t.entity, t.entity.rsplit("/", 1)[-1])
+    style = _STYLES.get(t.entity)
+    if style is not None and len(style.names) == 1:
+        return style.names[0]
+    return t.entity.rsplit("/", 1)[-1]
+
+
+def _rgb(color) -> tuple[float, float, float]:
+    return tuple(c / 255 for c in color)
+
+
+def _color(t: Track):
+    """The series' colour in the recording, or None (matplotlib's next one)."""
+    style = _STYLES.get(t.entity)
+    return _rgb(style.colors[0]) if style is not None and style.colors else None
 
 
 def _draw_panel(ax, panel: Panel, tracks: dict[str, Track]) -> bool:
@@ -72,16 +67,17 @@ def _draw_panel(ax, panel: Panel, tracks: dict[str, Track]) -> bool:
     band = {t.entity.rsplit("/", 1)[-1]: t for t in series if "3sigma" in t.entity}
     if {"upper_3sigma", "lower_3sigma"} <= band.keys():
         up, lo = band["upper_3sigma"], band["lower_3sigma"]
-        ax.fill_between(up.t_s, lo.values, up.values, color="tab:orange", alpha=0.25, lw=0,
+        ax.fill_between(up.t_s, lo.values, up.values, color=_color(up), alpha=0.5, lw=0,
                         label="predicted ± 3σ")  # fmt: skip
     for t in series:
         if "3sigma" in t.entity:
             continue
         values = np.asarray(t.values, dtype=float)
-        if t.entity in _MARKERS:
-            ax.plot(t.t_s, values, "D", ms=5, color="tab:purple", label=_label(t))
+        style = _STYLES.get(t.entity)
+        if style is not None and style.points:
+            ax.plot(t.t_s, values, "D", ms=5, color=_color(t), label=_label(t))
             continue
-        ax.plot(t.t_s, values, lw=1.0, color=_COLORS.get(t.entity), label=_label(t))
+        ax.plot(t.t_s, values, lw=1.0, color=_color(t), label=_label(t))
     ax.set_title(panel.title, fontsize=10, loc="left")
     ax.set_ylabel(panel.y_label, fontsize=9)
     ax.grid(alpha=0.3)
@@ -109,7 +105,7 @@ def _draw_states(ax, tracks: dict[str, Track], t_end: float) -> bool:
     for row, lane in enumerate(lanes):
         for t0, t1, state in _spans(lane, t_end):
             mode = state if state in MODE_COLORS else None
-            color = np.array(MODE_COLORS[mode]) / 255 if mode else (0.55, 0.55, 0.55)
+            color = _rgb(MODE_COLORS[mode]) if mode else (0.55, 0.55, 0.55)
             ax.barh(row, t1 - t0, left=t0, height=0.8, color=color, edgecolor="white", lw=0.5)
             if t1 - t0 > 0.04 * t_end:  # no label on a sliver (it would overlap the next)
                 ax.text(t0, row, f" {state}", va="center", fontsize=7)
