@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import io
 import json
+import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +30,7 @@ from common.forcemodel.dataset import (
 )
 from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES
 from common.forcemodel.windows import windows_at
-from common.scenario import scenario_from_dict, scenario_to_dict
+from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 
 SCENARIO = {
     "name": "synthetic",
@@ -242,6 +244,15 @@ def test_disturbance_labels_use_half_open_windows():
 
 
 # --------------------------------------------------------------------------- comply collect
+
+
+@pytest.mark.parametrize("path", sorted(Path("deploy/scenarios").glob("*.toml")), ids=str)
+def test_seeded_scenario_copy_loads_as_the_scenario_with_that_seed(path: Path):
+    from services.launcher.collect import scenario_toml, with_seed
+
+    scenario = load_scenario(path)
+    text = scenario_toml(with_seed(scenario, 12345))
+    assert scenario_from_dict(tomllib.loads(text)) == replace(scenario, seed=12345)
 
 
 @pytest.mark.processes

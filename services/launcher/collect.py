@@ -32,6 +32,7 @@ from services.supervisor.evaluation import EvalConfig, normal_mask
 
 
 def _toml_value(value: object) -> str:
+    """One TOML value: bool, int, finite float, string, array or inline table."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
@@ -44,18 +45,16 @@ def _toml_value(value: object) -> str:
         return json.dumps(value)  # a JSON string is a valid TOML basic string
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
     raise ComplyError(f"cannot write {type(value).__name__} as TOML")
 
 
 def scenario_toml(data: dict) -> str:
-    """TOML text of a scenario dict (``scenario_to_dict``): scalars, [surface], [task],
-    [[disturbances]]. Loading it gives back the same scenario."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)]
-    for table in ("surface", "task"):
-        lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in data[table].items()]
-    for d in data.get("disturbances", []):
-        lines += ["", "[[disturbances]]"] + [f"{k} = {_toml_value(v)}" for k, v in d.items()]
-    return "\n".join(lines) + "\n"
+    """TOML text of a scenario dict (``scenario_to_dict``), one top-level key per line, tables
+    inline (``surface = {...}``, ``disturbances = [{...}, ...]``). Loading it gives back the
+    same scenario."""
+    return "".join(f"{k} = {_toml_value(v)}\n" for k, v in data.items())
 
 
 def with_seed(scenario: Scenario, seed: int) -> dict:
