@@ -184,4 +184,3 @@ class Document:
 
 
 Static = SeriesStyle | StateStyle | MeshFile | Mesh | StaticBoxes | Cylinders | Strip | Document
-Temporal = Scalars | Texts | States | Poses | Points | Arrows | Strips | Boxes

@@ -135,11 +135,9 @@ class Recorder:
         self.scene = scene
         self.scenario = scenario
         self.stats = DecodeStats()  # over the recorder's whole life
-        self.rejected_keys: Counter[str] = Counter()
         self.waiting: deque[Message] = deque(maxlen=config.max_waiting)
         self.first_state_wall: float | None = None
         self.episode: Episode | None = None
-        self.closed_runs: list[Path] = []
         self.next_flush = 0.0
         self.last_flush = 0.0
 
@@ -169,7 +167,6 @@ class Recorder:
 
     def _reject(self, key: str, error: InvalidMessage) -> None:
         self.stats.count_rejected(error)
-        self.rejected_keys[key] += 1
         if self.episode is not None:
             self.episode.stats.count_rejected(error)
             self.episode.rejected_keys[key] += 1
@@ -252,7 +249,6 @@ class Recorder:
         tmp = ep.folder / "recording.json.part"
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         os.replace(tmp, ep.folder / "recording.json")
-        self.closed_runs.append(final)
         self.log.info(
             "closed %s (%s): %d states, %d telemetry, %d rejected",
             final,
