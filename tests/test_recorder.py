@@ -249,7 +249,6 @@ class Recorded:
     telemetry_ticks: set[int]
     junk_sent: int
     n_ticks: int
-    scenario: Path
 
 
 def _junk_payloads() -> list[bytes]:
@@ -306,7 +305,6 @@ def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Rec
         telemetry_ticks={Telemetry.decode(p).tick for p in tap.payloads["telemetry"]},
         junk_sent=sent[0],
         n_ticks=round(duration_s / DT),
-        scenario=scenario,
     )
 
 
