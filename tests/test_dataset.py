@@ -255,6 +255,14 @@ def test_seeded_scenario_copy_loads_as_the_scenario_with_that_seed(path: Path):
     assert scenario_from_dict(tomllib.loads(text)) == replace(scenario, seed=12345)
 
 
+def test_seeded_scenario_copy_keeps_any_name():
+    from services.launcher.collect import scenario_toml, with_seed
+
+    scenario = scenario_from_dict({"name": 'wipe "🧽" \\ é\t\x7f'})
+    text = scenario_toml(with_seed(scenario, 1))
+    assert scenario_from_dict(tomllib.loads(text)).name == scenario.name
+
+
 @pytest.mark.processes
 def test_collect_runs_episodes_over_zenoh_with_consecutive_seeds(tmp_path: Path):
     from services.launcher.collect import collect

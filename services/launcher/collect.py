@@ -42,7 +42,9 @@ def _toml_value(value: object) -> str:
             raise ComplyError(f"cannot write the non-finite value {value} as TOML")
         return repr(value)
     if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
+        # A JSON string is a TOML basic string once DEL, which JSON leaves bare, is escaped
+        # (ensure_ascii would write characters beyond U+FFFF as surrogate pairs TOML rejects).
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, dict):
@@ -154,7 +156,7 @@ def collect(
         episode_log = io.StringIO() if log is None else log
         with tempfile.TemporaryDirectory(dir=out_dir, prefix=".scenario-") as tmp:
             path = Path(tmp) / f"{scenario.name}-s{data['seed']}.toml"
-            path.write_text(scenario_toml(data))
+            path.write_text(scenario_toml(data), encoding="utf-8")  # as tomllib reads
             code, record = run_episode(
                 str(path),
                 controller,
