@@ -437,17 +437,10 @@ def split_windows(
         n = len(datasets)
         n_val = min(n - 1, max(1, round(val_fraction * n)))
         val = set(rng.choice(n, size=n_val, replace=False).tolist())
-        parts = {
-            s: [
-                cut_windows(ds, e, window, stride, i)
-                for i, (ds, e) in enumerate(zip(datasets, ends, strict=True))
-                if (i in val) == (s == "val")
-            ]
-            for s in ("train", "val")
-        }
+        cut = [cut_windows(ds, ends[i], window, stride, i) for i, ds in enumerate(datasets)]
         return Split(
-            _concat(parts["train"], window),
-            _concat(parts["val"], window),
+            _concat([w for i, w in enumerate(cut) if i not in val], window),
+            _concat([w for i, w in enumerate(cut) if i in val], window),
             "episodes",
             [datasets[i].name for i in sorted(val)],
             [],
