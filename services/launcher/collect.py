@@ -77,7 +77,8 @@ def episode_dataset(
     tel = sorted(record.telemetry, key=lambda m: m.tick)
     if not tel:
         raise ComplyError(f"{record.scenario.name}: the episode produced no telemetry")
-    contact = {s.tick: bool(s.contact) for s in record.states}
+    contact_of = {s.tick: bool(s.contact) for s in record.states}
+    contact = [contact_of.get(m.tick) for m in tel]  # None: that tick's state was not recorded
     tick = np.array([m.tick for m in tel], dtype=np.int64)
     t_s = np.array([m.t_sim for m in tel])
     modes = np.array([m.mode for m in tel])
@@ -98,7 +99,7 @@ def episode_dataset(
         "f_target_n": np.array([m.f_target_n for m in tel]),
         "f_measured_n": np.array([m.f_measured_n for m in tel]),
         "stiffness_scale": np.array([m.stiffness_scale for m in tel]),
-        "contact": [contact.get(int(k)) for k in tick],
+        "contact": contact,
         "disturbance": disturbance_labels(t_s, record.scenario.disturbances).tolist(),
         "normal": normal_mask(t_s, record.scenario.disturbances, config, modes),
     }
@@ -109,7 +110,7 @@ def episode_dataset(
         dt_s=dt_s,
         extra={
             "rejected_messages": record.rejected_messages,
-            "states_missing": int(sum(int(k) not in contact for k in tick)),
+            "states_missing": contact.count(None),
             "eval_config": {
                 "warmup_s": config.warmup_s,
                 "after_disturbance_s": config.after_disturbance_s,
