@@ -978,8 +978,9 @@ class Status(Message):
 
     tick: the score tick this decision belongs to (the newest telemetry tick scored).
     mode: the mode in force after this decision.
-    score: the combined score decided on (log-likelihood, ``Score.combined``).
-    reference: the normal-score reference the deficit is measured from.
+    score: the relative score decided on: the models' window log-likelihoods, each relative to
+        its reference, combined by the sum rule (``supervisor.abnormal.relative_score``).
+    reference: the level the deficit is measured from (``detector.reference_offset``).
     abnormal_score: the paper's abnormal score after this score (≤ 0) [log-likelihood·s].
     threshold: the abnormal score below which the supervisor goes adaptive (< 0).
     detecting: scores are arriving and being judged (False while fail-safe or idle).

@@ -108,11 +108,10 @@ def _demo(args: argparse.Namespace) -> int:
     except ComplyError as exc:
         print(f"error: {exc}\nhint: see models/README.md, or --detector none", file=sys.stderr)
         return 2
-    what = (
-        f"models {detection.models} at {detection.rate_hz:g} Hz"
-        if detection.detector != "none"
-        else "no detector"
-    )
+    what = {
+        "bigru": f"models {detection.models} at {detection.rate_hz:g} Hz",
+        "force_threshold": f"the force_threshold baseline ({detection.force_threshold_n:g} N)",
+    }.get(detection.detector, "no detector")
     print(
         f"comply demo: {DEMO_SCENARIO.relative_to(REPO)} with the {args.controller} controller, "
         f"{what}; every service is its own process over Zenoh"
@@ -172,7 +171,10 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         "--detector",
         default=detector,
         choices=DETECTORS,
-        help=f"bigru: predictor + supervisor; none: no detection (default {detector})",
+        help=(
+            "bigru: the Bi-GRU models; force_threshold: the |F - F_d| baseline; none: no "
+            f"detection (default {detector})"
+        ),
     )
     p.add_argument(
         "--models",
@@ -191,6 +193,12 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         default=None,
         help="abnormal-score threshold (default: the supervisor's config)",
     )
+    p.add_argument(
+        "--force-threshold-n",
+        type=float,
+        default=d.force_threshold_n,
+        help=f"threshold of --detector force_threshold [N] (default {d.force_threshold_n:g})",
+    )
 
 
 def detection_from_args(args: argparse.Namespace):
@@ -203,6 +211,7 @@ def detection_from_args(args: argparse.Namespace):
         models_dir=args.models_dir,
         rate_hz=args.rate_hz,
         threshold=args.threshold,
+        force_threshold_n=args.force_threshold_n,
     )
 
 
@@ -312,6 +321,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     __import__("common.forcemodel.evaluate", fromlist=["add_arguments"]).add_arguments(p)
     p.set_defaults(func=_model_eval)
+
+    p = sub.add_parser(
+        "replay",
+        help="replay the detector on recorded datasets: latencies, false alarms, calibration",
+    )
+    __import__("services.supervisor.replay", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(
+        func=lambda a: __import__("services.supervisor.replay", fromlist=["main"]).main(a)
+    )
+
+    p = sub.add_parser(
+        "learn",
+        help="the paper's learning procedure: normal data → model 1, adaptive rounds, more models",
+    )
+    __import__("services.launcher.learn", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(func=lambda a: __import__("services.launcher.learn", fromlist=["main"]).main(a))
 
     p = sub.add_parser("report", help="markdown table of `comply eval` JSON files")
     p.add_argument("files", nargs="+", help="evaluation JSON files")

@@ -70,17 +70,18 @@ def served(root: Path, name: str, **kw):
 
 
 def rows_of(ticks: np.ndarray) -> np.ndarray:
-    """Deterministic per-tick rows (n, 9) of a smooth motion and its force."""
+    """Deterministic per-tick rows (n, ROW_WIDTH) of a smooth motion and its force: v_tool,
+    f_tool, then the force along the target (−f_z, as ``synthetic_telemetry``) and 10 N."""
     t = ticks[:, None] * DT_S
     v = 0.05 * np.sin(2 * np.pi * t * np.arange(1, 7) / 3.0)  # (n, 6)
     f = np.concatenate([np.sin(t), np.cos(t), -10 + np.sin(5 * t)], axis=1)  # (n, 3)
-    return np.concatenate([v, f], axis=1)
+    return np.concatenate([v, f, -f[:, 2:], np.full_like(t, 10.0)], axis=1)
 
 
 def telemetry(tick: int) -> Telemetry:
     """The telemetry of ``tick`` carrying its row of :func:`rows_of`."""
     row = rows_of(np.array([tick]))[0]
-    return synthetic_telemetry(tick, row[:6], np.concatenate([row[6:], np.zeros(3)]), dt_s=DT_S)
+    return synthetic_telemetry(tick, row[:6], np.concatenate([row[6:9], np.zeros(3)]), dt_s=DT_S)
 
 
 def feed_each(stream: ScoringStream, ticks) -> list:
@@ -157,9 +158,9 @@ def test_buffer_reserve_keeps_rows_across_the_wrap():
 def test_model_window_is_window_score_and_predict(tmp_path):
     m = served(tmp_path, "a", window=6)
     w = window_of_recent(rows_of(np.arange(12)), 6, 2)  # (6, 9)
-    ll, mean, sigma = model_window(m.net, w[:, :6], w[:, 6:])
+    ll, mean, sigma = model_window(m.net, w[:, :6], w[:, 6:9])
     v = torch.tensor(w[None, :, :6], dtype=torch.float32)
-    f = torch.tensor(w[None, :, 6:], dtype=torch.float32)
+    f = torch.tensor(w[None, :, 6:9], dtype=torch.float32)
     with torch.no_grad():
         want = float(m.net.window_score(v, f)[0])
         p_mean, p_std = m.net.predict(v)
@@ -173,11 +174,11 @@ def test_one_model_set_scores_exactly_as_the_model(tmp_path):
     rows = rows_of(np.arange(100, 110))  # L·S = 10
     s = ModelSet((m,)).score(rows)
     w = window_of_recent(rows, 5, 2)
-    ll, mean, sigma = model_window(m.net, w[:, :6], w[:, 6:])
+    ll, mean, sigma = model_window(m.net, w[:, :6], w[:, 6:9])
     assert s.combined == s.per_model[0] == ll
     np.testing.assert_array_equal(s.f_mean_tool, mean)
     np.testing.assert_allclose(s.f_sigma_tool, sigma, rtol=1e-12)
-    np.testing.assert_array_equal(s.f_measured_tool, w[-1, 6:])
+    np.testing.assert_array_equal(s.f_measured_tool, w[-1, 6:9])
 
 
 def test_set_score_is_window_score_and_sum_rule(tmp_path):
@@ -195,7 +196,7 @@ def test_set_score_is_window_score_and_sum_rule(tmp_path):
     for m in (a, b, c):
         w = windows_at(x, np.array([end]), m.window, m.stride_ticks)[0]  # (L, 9)
         v = torch.tensor(w[None, :, :6], dtype=torch.float32)
-        f = torch.tensor(w[None, :, 6:], dtype=torch.float32)
+        f = torch.tensor(w[None, :, 6:9], dtype=torch.float32)
         with torch.no_grad():
             per.append(float(m.net.window_score(v, f)[0]))
             mean, std = m.net.predict(v)
@@ -207,7 +208,7 @@ def test_set_score_is_window_score_and_sum_rule(tmp_path):
     var = sum(p * (sd**2 + mu**2) for p, (mu, sd) in zip(pi, preds, strict=True)) - mean**2
     np.testing.assert_allclose(s.f_mean_tool, mean, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(s.f_sigma_tool, np.sqrt(var), rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(s.f_measured_tool, windows_at(x, np.array([end]), 4, 3)[0, -1, 6:])
+    np.testing.assert_allclose(s.f_measured_tool, windows_at(x, np.array([end]), 4, 3)[0, -1, 6:9])
 
 
 def test_set_edits(tmp_path):
@@ -549,3 +550,47 @@ def test_config_from_toml_and_command_line(tmp_path):
         config_from_args(parser.parse_args(["--config", str(tmp_path / "none.toml")]))
     with pytest.raises(ConfigError, match=r"command line: predictor\.rate_hz"):
         config_from_args(parser.parse_args(["--rate-hz", "0"]))
+
+
+# --- the force_threshold baseline --------------------------------------------------------------
+
+
+def test_force_threshold_baseline_scores_the_force_error_against_its_threshold():
+    from services.predictor.baseline import SAMPLE_TICKS
+    from services.supervisor.abnormal import relative_score
+
+    config = PredictorConfig(models=("force_threshold",), force_threshold_n=5.0)
+    m = load_served(config, "force_threshold", None)
+    assert (m.ref, m.window, m.stride_ticks, m.score_reference) == (
+        "force_threshold@builtin",
+        1,
+        SAMPLE_TICKS,
+        -5.0,
+    )
+    rows = rows_of(np.arange(100))
+    rows[-SAMPLE_TICKS:, 9] = 10.0 + np.linspace(6.0, 8.0, SAMPLE_TICKS)  # measured 16…18 N
+    s = ModelSet((m,)).score(rows)
+    assert s.per_model.tolist() == pytest.approx([-7.0])  # mean error over the sample
+    # The supervisor's relative score: threshold − |e| < 0, a deficit of 2 N.
+    assert relative_score(s.per_model.tolist(), [m.score_reference], [1.0]) == pytest.approx(-2.0)
+    rows[-SAMPLE_TICKS:, 9] = 10.0 - 4.0  # 4 N under the target: within the threshold
+    s = ModelSet((m,)).score(rows)
+    assert relative_score(s.per_model.tolist(), [m.score_reference], [1.0]) == pytest.approx(1.0)
+    np.testing.assert_array_equal(s.f_mean_tool, rows[-SAMPLE_TICKS:, 6:9].mean(axis=0))
+    np.testing.assert_array_equal(s.f_sigma_tool, np.zeros(3))
+
+
+def test_force_threshold_baseline_config_is_validated():
+    with pytest.raises(ConfigError, match="force_threshold_n"):
+        PredictorConfig(force_threshold_n=0.0)
+    with pytest.raises(ConfigError, match="force_threshold_n"):
+        PredictorConfig(force_threshold_n=float("nan"))
+
+
+def test_force_threshold_baseline_streams_scores_like_a_model():
+    config = PredictorConfig(models=("force_threshold",), rate_hz=100.0, force_threshold_n=5.0)
+    stream = ScoringStream(config, ModelSet((load_served(config, "force_threshold", None),)))
+    scores = feed_each(stream, range(0, 41))
+    assert [s.tick for s in scores] == [10, 20, 30, 40]
+    assert all(s.models == ("force_threshold@builtin",) for s in scores)
+    assert all(s.references.tolist() == [-5.0] for s in scores)

@@ -11,7 +11,7 @@ from common.errors import ConfigError
 from services.supervisor.abnormal import (
     AbnormalConfig,
     AbnormalScore,
-    combined_reference,
+    relative_score,
 )
 from services.supervisor.modes import ModeConfig, ModeMachine
 
@@ -64,14 +64,43 @@ def test_a_severe_drop_crosses_the_threshold_at_the_first_score() -> None:
     assert a.abnormal
 
 
-def test_combined_reference_is_normal_if_any_model_is() -> None:
-    refs, w = [5.0, -20.0], [0.5, 0.5]
-    r = combined_reference(refs, w)
-    assert r == pytest.approx(min(5 + math.log(0.5), -20 + math.log(0.5)))
-    # Model 1 at its reference, model 2 hopeless: the sum-rule score is still above r.
-    combined = math.log(0.5 * math.exp(5.0) + 0.5 * math.exp(-1e3))
-    assert combined >= r
-    assert combined_reference([3.0], [1.0]) == 3.0
+def test_relative_score_is_normal_if_any_model_is() -> None:
+    refs, w = [5.0, -300.0], [0.5, 0.5]
+    # Model 1 at its reference, model 2 hopeless: no deficit.
+    assert relative_score([5.0, -1e4], refs, w) == pytest.approx(0.0)
+    # Model 2, the broad one, at its reference: no deficit either, though its raw
+    # log-likelihood is 305 nats below model 1's reference.
+    assert relative_score([-1e4, -300.0], refs, w) == pytest.approx(0.0)
+    # Both 10 nats below their references: a deficit of 10 − log 2.
+    assert relative_score([-5.0, -310.0], refs, w) == pytest.approx(-10.0 + math.log(2.0))
+
+
+def test_relative_score_sees_the_sharp_model_drop_that_a_broad_model_hides() -> None:
+    # A collision: the sharp model drops 20 nats below its reference; the broad recovery model
+    # still gives the window a likelihood far above the sharp model's reference.
+    refs, w = [-55.0, -300.0], [0.5, 0.5]
+    ll = [-75.0, -500.0]
+    assert relative_score(ll, refs, w) == pytest.approx(-20.0, abs=1e-6)
+    # The plain sum rule against the loosest reference saw nothing (the old formula).
+    combined = math.log(0.5 * math.exp(ll[0]) + 0.5 * math.exp(ll[1]))
+    assert combined > min(r + math.log(0.5) for r in refs)
+
+
+def test_relative_score_weights_are_relative_to_the_largest() -> None:
+    refs = [0.0, 0.0]
+    # The low-weight model alone at its reference leaves a deficit of log(w_max / w).
+    assert relative_score([0.0, -1e4], refs, [0.2, 0.8]) == pytest.approx(math.log(0.25))
+    assert relative_score([-1e4, 0.0], refs, [0.2, 0.8]) == pytest.approx(0.0)
+    assert relative_score([3.0], [1.0], [1.0]) == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [([1.0], [1.0, 2.0], [1.0]), ([], [], []), ([1.0, 2.0], [0.0, 0.0], [0.0, 0.0])],
+)
+def test_relative_score_rejects_mismatched_inputs(args) -> None:
+    with pytest.raises(ConfigError):
+        relative_score(*args)
 
 
 @pytest.mark.parametrize(
@@ -172,3 +201,48 @@ def test_nothing_is_judged_before_ignore_before_s() -> None:
         assert m.step(k * DT, REF - 1e4, REF, 1.0) is None
     assert m.mode == "normal" and m.abnormal.value == 0.0
     assert m.step(2.0, REF - 1e4, REF, 1.0).to_mode == "adaptive"
+
+
+# --- the detector replayed on recorded scores --------------------------------------------------
+
+
+def test_replay_counts_alarms_resets_and_reports_the_lowest_normal_abnormal_score() -> None:
+    from services.supervisor.replay import ScoreTrace, replay_trace
+
+    t = np.arange(0.0, 10.0, 0.01)
+    rel = np.zeros_like(t)
+    rel[(t >= 3.995) & (t < 4.045)] = -10.0  # a mild dip in normal wiping: A reaches −0.5
+    rel[(t >= 7.995) & (t < 8.495)] = -150.0  # a disturbance: −1.5, then −3 < −2
+    trace = ScoreTrace(t, rel[:, None], rel)
+    rep = replay_trace(
+        trace,
+        AbnormalConfig(threshold=-2.0, horizon_s=1.0),
+        ignore_before_s=3.0,
+        windows_s=[(7.99, 9.5)],
+    )
+    assert rep.alarms_s[0] == pytest.approx(8.01)  # the second score of the disturbance
+    assert len(rep.alarms_s) > 1  # A restarts from 0 after each alarm and crosses again
+    assert all(7.99 <= a < 8.5 for a in rep.alarms_s)
+    assert -0.6 < rep.min_normal < -0.4  # the dip, outside the disturbance window
+
+
+def test_learn_verdict_names_what_went_wrong() -> None:
+    from services.launcher.learn import verdict
+
+    ok = {
+        "events": [{"kind": "collision", "at_s": 10.0, "detected_s": 10.03, "resumed_s": 15.0}],
+        "false_alarms": 0,
+        "resumed": True,
+    }
+    assert verdict(ok) == []
+    stuck = {
+        "events": [{"kind": "drag", "at_s": 30.0, "detected_s": 30.1, "resumed_s": None}],
+        "false_alarms": 2,
+        "false_alarm_s": [12.0, 18.5],
+        "resumed": False,
+    }
+    problems = verdict(stuck)
+    assert any("stuck" in p for p in problems)
+    assert any("2 detection(s) without interference (12.0, 18.5 s)" in p for p in problems)
+    missed = {"events": [{"kind": "block", "at_s": 20.0, "detected_s": None, "resumed_s": 25.0}]}
+    assert verdict(missed) == ["block at 20 s not detected"]

@@ -30,7 +30,8 @@ File metadata (Parquet key-value metadata, key ``comply.dataset``, a JSON object
 ``schema_version``, ``scenario`` (``common.scenario.scenario_to_dict``), ``scenario_name``,
 ``scenario_path`` (the file the episode was started from), ``seed``, ``controller``, ``dt_s``
 (control period [s]), ``created_utc``, ``git_commit`` (of comply, or null), and optionally
-``rejected_messages``.
+``rejected_messages``, ``states_missing`` and ``onsets_s`` (disturbance index, as a string, →
+sim time the disturbance first acted on the robot: the sim's ``disturbance_onset``).
 
 Windows follow :mod:`common.forcemodel.windows` (:func:`~common.forcemodel.windows.windows_at`),
 the one window definition training and serving share.

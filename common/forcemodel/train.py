@@ -385,39 +385,60 @@ def describe_datasets(paths: list[str], datasets: list[Dataset]) -> list[dict]:
     return out
 
 
-def main(args: argparse.Namespace) -> int:
-    """``comply train``."""
+def fit_and_save(
+    paths: list[str],
+    name: str,
+    config: TrainConfig,
+    *,
+    models_dir: str | Path = "models",
+    command: str,
+    progress: bool = True,
+) -> tuple[Path, dict]:
+    """Train ``name`` on the dataset files ``paths`` and save it as the next version in
+    ``models_dir``; returns (its directory, its metrics). ``command``: the equivalent command
+    line, recorded in the manifest."""
     from common.forcemodel.dataset import read_dataset
     from common.forcemodel.repository import check_name, save_model
 
+    check_name(name)
+    datasets = [read_dataset(p) for p in paths]
+    print(
+        f"training {name!r} on {len(datasets)} dataset(s), {sum(len(d) for d in datasets)} rows",
+        flush=True,
+    )
+    result = train(datasets, config, progress=progress)
+    training = {
+        "datasets": describe_datasets(paths, datasets),
+        "scenarios": sorted({d.meta["scenario_name"] for d in datasets}),
+        "windows": result.metrics["windows"],
+        "split": result.metrics["split"],
+        "config": config.as_dict(),
+        "command": command,
+        "argv": sys.argv,
+        "history": result.history,
+    }
+    metrics = {k: v for k, v in result.metrics.items() if k != "split"}
+    where = save_model(
+        Path(models_dir),
+        name,
+        result.net,
+        sample_period_s=config.sample_period_s,
+        training=training,
+        metrics=metrics,
+    )
+    return where, metrics
+
+
+def main(args: argparse.Namespace) -> int:
+    """``comply train``."""
     try:
-        check_name(args.name)
-        config = config_from_args(args)
-        datasets = [read_dataset(p) for p in args.datasets]
-        print(
-            f"training {args.name!r} on {len(datasets)} dataset(s), "
-            f"{sum(len(d) for d in datasets)} rows",
-            flush=True,
-        )
-        result = train(datasets, config, progress=not args.no_progress)
-        training = {
-            "datasets": describe_datasets(args.datasets, datasets),
-            "scenarios": sorted({d.meta["scenario_name"] for d in datasets}),
-            "windows": result.metrics["windows"],
-            "split": result.metrics["split"],
-            "config": config.as_dict(),
-            "command": canonical_command(args),
-            "argv": sys.argv,
-            "history": result.history,
-        }
-        metrics = {k: v for k, v in result.metrics.items() if k != "split"}
-        where = save_model(
-            Path(args.models_dir),
+        where, metrics = fit_and_save(
+            list(args.datasets),
             args.name,
-            result.net,
-            sample_period_s=config.sample_period_s,
-            training=training,
-            metrics=metrics,
+            config_from_args(args),
+            models_dir=args.models_dir,
+            command=canonical_command(args),
+            progress=not args.no_progress,
         )
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -111,6 +111,8 @@ def episode_dataset(
         extra={
             "rejected_messages": record.rejected_messages,
             "states_missing": contact.count(None),
+            # disturbance index (as a string: JSON keys) → sim time it first acted on the robot
+            "onsets_s": {str(i): t for i, t in sorted(record.onsets_s().items())},
             "eval_config": {
                 "warmup_s": config.warmup_s,
                 "after_disturbance_s": config.after_disturbance_s,

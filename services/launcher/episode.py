@@ -36,9 +36,11 @@ from services.supervisor.task import task_message
 RECORDED = ("state", "telemetry", "score", "status", "mode", "episode")
 """The keys (``Keys`` attributes) an evaluation records."""
 
-DETECTORS = ("bigru", "none")
+DETECTORS = ("bigru", "force_threshold", "none")
 """``bigru``: the predictor with Bi-GRU + MDN models and the supervisor's abnormal score;
-``none``: no predictor, the supervisor keeps ``normal`` (controller-only runs)."""
+``force_threshold``: the baseline, |F − F_d| over a threshold (``services/predictor/baseline.py``)
+through the same predictor and supervisor; ``none``: no predictor, the supervisor keeps
+``normal`` (controller-only runs)."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +52,9 @@ class Detection:
     models_dir: the model repository.
     rate_hz: the predictor's scoring rate [Hz]; the lockstep sim waits for a decision every
         ``round(1000 / rate_hz)`` ticks.
-    threshold: the supervisor's abnormal-score threshold (None: its config's).
+    threshold: the supervisor's abnormal-score threshold (None: its config's; for
+        ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``).
+    force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
     """
 
     detector: str = "bigru"
@@ -58,6 +62,7 @@ class Detection:
     models_dir: str = "models"
     rate_hz: float = 30.0
     threshold: float | None = None
+    force_threshold_n: float = 5.0
 
     def __post_init__(self) -> None:
         from common.errors import ConfigError
@@ -255,19 +260,27 @@ def episode_services(
         "controller": ["--controller", controller],
         "supervisor": ["--scenario", scenario_path],
     }
-    if detection.detector == "bigru":
+    if detection.detector in ("bigru", "force_threshold"):
         _also_await(services, "predictor")
         services["sim"] += ["--decision-every", str(detection.every_ticks)]
+        baseline = detection.detector == "force_threshold"
         services["predictor"] = [
             "--models",
-            detection.models,
+            "force_threshold" if baseline else detection.models,
             "--models-dir",
             detection.models_dir,
             "--rate-hz",
             repr(detection.rate_hz),
+            "--force-threshold-n",
+            repr(detection.force_threshold_n),
         ]
-        if detection.threshold is not None:
-            services["supervisor"] += ["--threshold", repr(detection.threshold)]
+        threshold = detection.threshold
+        if threshold is None and baseline:
+            from services.predictor.baseline import SUPERVISOR_THRESHOLD
+
+            threshold = SUPERVISOR_THRESHOLD
+        if threshold is not None:
+            services["supervisor"] += ["--threshold", repr(threshold)]
     return services
 
 

@@ -1,9 +1,10 @@
 """The recent per-tick inputs of the models: a ring buffer over consecutive control ticks.
 
-Each row is one telemetry tick: the tool-frame twist ``v_tool`` (6) [m/s, rad/s] then the
-tool-frame force ``wrench_tool[:3]`` (3) [N]. The windows the models see are built from the
-newest rows by :func:`common.forcemodel.windows.window_of_recent`, which needs one row per tick
-with no hole, so the buffer keeps the ticks consecutive:
+Each row is one telemetry tick: the tool-frame twist ``v_tool`` (6) [m/s, rad/s], the
+tool-frame force ``wrench_tool[:3]`` (3) [N], then ``f_measured_n`` and ``f_target_n`` [N].
+The windows the models see are built from the newest rows by
+:func:`common.forcemodel.windows.window_of_recent`, which needs one row per tick with no hole,
+so the buffer keeps the ticks consecutive:
 
 - a repeated tick (a lockstep bridge asks again) keeps the first row: a repeat is the same
   state, and counting it twice would shift every window;
@@ -18,10 +19,13 @@ from enum import Enum
 
 import numpy as np
 
-ROW_WIDTH = 9
-"""Columns of a row: v_tool (6) then the force f_tool (3)."""
+ROW_WIDTH = 11
+"""Columns of a row: v_tool (6), the force f_tool (3), then the force along the target
+direction, measured and target (``f_measured_n``, ``f_target_n``: the ``force_threshold``
+baseline's input)."""
 V_COLS = slice(0, 6)
 F_COLS = slice(6, 9)
+E_COLS = slice(9, 11)
 
 
 class Push(Enum):

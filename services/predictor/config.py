@@ -60,7 +60,9 @@ class PredictorConfig:
 
     models: model references served from the start, ``name`` (newest version) or
         ``name@vN``, at most 16, one per name. Empty: serve nothing until a ``load`` request
-        (no score is published meanwhile).
+        (no score is published meanwhile). ``force_threshold`` is the built-in baseline
+        (``services/predictor/baseline.py``), not a file of the repository.
+    force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
     models_dir: the model repository ``<dir>/<name>/<version>/``.
     rate_hz: scoring rate [Hz] (paper: 30). The predictor scores every telemetry tick with
         ``tick % score_every_ticks == 0``, so lockstep runs score the same ticks every time.
@@ -92,6 +94,7 @@ class PredictorConfig:
     models: tuple[str, ...] = ()
     models_dir: str = "models"
     rate_hz: float = 30.0
+    force_threshold_n: float = 5.0
     weights: tuple[float, ...] | None = None
     watch: bool = False
     watch_period_s: float = 2.0
@@ -124,6 +127,7 @@ class PredictorConfig:
         _number("dt_s", self.dt_s, 0.0, 0.1, "s", lo_open=True)
         rate = _number("rate_hz", self.rate_hz, 0.0, 1.0 / self.dt_s, "Hz", lo_open=True)
         object.__setattr__(self, "rate_hz", rate)
+        _number("force_threshold_n", self.force_threshold_n, 0.0, 1000.0, "N", lo_open=True)
         if self.weights is not None:
             if not isinstance(self.weights, tuple | list):
                 raise ConfigError(f"predictor.weights = {self.weights!r}: expected a list")
@@ -173,6 +177,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--models-dir", default=None, help="model repository (default models)")
     parser.add_argument("--rate-hz", type=float, default=None, help="scoring rate (default 30)")
     parser.add_argument(
+        "--force-threshold-n",
+        type=float,
+        default=None,
+        help="threshold of the force_threshold baseline on |F - F_d| (default 5 N)",
+    )
+    parser.add_argument(
         "--weights", default=None, help="comma-separated sum-rule weights (default uniform)"
     )
     parser.add_argument(
@@ -196,6 +206,8 @@ def config_from_args(args: argparse.Namespace) -> PredictorConfig:
         overrides["models_dir"] = args.models_dir
     if args.rate_hz is not None:
         overrides["rate_hz"] = args.rate_hz
+    if getattr(args, "force_threshold_n", None) is not None:
+        overrides["force_threshold_n"] = args.force_threshold_n
     if args.weights is not None:
         try:
             overrides["weights"] = tuple(float(x) for x in _split(args.weights))

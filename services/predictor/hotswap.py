@@ -26,6 +26,7 @@ from typing import Any
 from common.errors import ComplyError, MessageError, ModelError
 from common.forcemodel.repository import list_models, load_model, read_manifest, resolve
 from common.forcemodel.windows import sample_ticks
+from services.predictor import baseline
 from services.predictor.config import PredictorConfig
 from services.predictor.requests import ModelsRequest, encode_reply, parse_request
 from services.predictor.scorer import ModelSet, ServedModel, served_model, warm_up
@@ -53,6 +54,20 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
     stream: the running loop, whose buffer grows to the model's window and whose current ticks
     are the warm-up's real window; None at start-up (zero window only).
     """
+    if baseline.is_baseline(ref):
+        model = ServedModel(
+            name=baseline.NAME,
+            version=baseline.VERSION,
+            net=baseline.ForceThreshold(config.force_threshold_n),
+            window=1,
+            stride_ticks=baseline.SAMPLE_TICKS,
+            sample_period_s=baseline.SAMPLE_TICKS * config.dt_s,
+            score_reference=-config.force_threshold_n,
+        )
+        if stream is not None:
+            stream.reserve(model.need_ticks)
+        warm_up(model, stream.snapshot(model.need_ticks) if stream is not None else None)
+        return model
     path = resolve(config.models_path, ref)
     info = read_manifest(path)
     need = info.config.window * sample_ticks(info.sample_period_s, config.dt_s)
@@ -165,12 +180,16 @@ class ModelAdmin:
     def load(self, ref: str, weights: tuple[float, ...] | None = None) -> tuple[int | None, str]:
         """Load ``ref`` and serve it (replacing the served version of its name)."""
         t0 = time.perf_counter()
-        path = resolve(self.config.models_path, ref)  # <root>/<name>/<version>
+        if baseline.is_baseline(ref):
+            name, version = baseline.NAME, baseline.VERSION
+        else:
+            path = resolve(self.config.models_path, ref)  # <root>/<name>/<version>
+            name, version = path.parent.name, path.name
         current = self.stream.model_set
-        served = current.get(path.parent.name)
-        if served is not None and served.version == path.name and weights is None:
+        served = current.get(name)
+        if served is not None and served.version == version and weights is None:
             return None, f"{served.ref} is already served; nothing changed"
-        model = load_served(self.config, f"{path.parent.name}@{path.name}", self.stream)
+        model = load_served(self.config, f"{name}@{version}", self.stream)
         new = current.with_model(model, weights)
         tick = self._swap(new)
         replaced = f" (replaced {served.ref})" if served is not None else ""
@@ -202,7 +221,7 @@ class ModelAdmin:
         available = self._available()
         for m in self.stream.model_set.models:
             versions = available.get(m.name, [])
-            if not versions:
+            if not versions or baseline.is_baseline(m.name):
                 continue
             newest = versions[-1]
             ref = f"{m.name}@{newest}"

@@ -4,7 +4,7 @@ A :class:`ModelSet` is immutable: a hot-swap builds a new set beside the served 
 scoring loop replaces its reference at a tick boundary (``services/predictor/stream.py``).
 Scoring one window, for each model m of the set:
 
-- its window (L_m, 9) from the newest L_m·S_m ticks of the buffer
+- its window (L_m, ROW_WIDTH) from the newest L_m·S_m ticks of the buffer
   (:func:`common.forcemodel.windows.window_of_recent`, the one window definition);
 - ℓ_m = log p_m(F | V), the window's log-likelihood (``ForceNet.window_score``) [log N⁻³];
 - the predicted mean μ_m and σ_m of the newest sample (``ForceNet.predict``) [N].
@@ -31,7 +31,8 @@ from common.forcemodel.net import ForceNet
 from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES, LoadedModel
 from common.forcemodel.sumrule import combine, mixture_weights, normalised_weights
 from common.forcemodel.windows import sample_ticks, window_of_recent
-from services.predictor.buffer import F_COLS, ROW_WIDTH, V_COLS
+from services.predictor.baseline import ForceThreshold
+from services.predictor.buffer import E_COLS, F_COLS, ROW_WIDTH, V_COLS
 from services.predictor.config import MAX_MODELS
 
 REFERENCE_METRIC = "score_reference"
@@ -43,7 +44,8 @@ class ServedModel:
     """One model as the predictor serves it.
 
     name, version: where it lives in the repository (``ref`` = ``name@version``).
-    net: the network, eval mode, gradients off.
+    net: the network, eval mode, gradients off; or the built-in ``force_threshold`` baseline
+        (``services/predictor/baseline.py``).
     window: L, samples per window.
     stride_ticks: S, control ticks per sample (its sample period / dt).
     sample_period_s: the manifest's sample period [s].
@@ -56,7 +58,7 @@ class ServedModel:
 
     name: str
     version: str
-    net: ForceNet
+    net: ForceNet | ForceThreshold
     window: int
     stride_ticks: int
     sample_period_s: float
@@ -209,9 +211,9 @@ class ModelSet:
         return next((m for m in self.models if m.name == name), None)
 
     def score(self, rows: np.ndarray) -> SetScore:
-        """Score the newest window of every model; rows (≥ need_ticks, 9), oldest first.
+        """Score the newest window of every model; rows (≥ need_ticks, ROW_WIDTH), oldest first.
 
-        rows: the newest ticks of the buffer: v_tool (6) then f_tool (3) per tick.
+        rows: the newest ticks of the buffer (``buffer.ROW_WIDTH`` columns per tick).
         """
         if not self.models:
             raise ModelError("the empty set scores nothing")
@@ -223,10 +225,16 @@ class ModelSet:
         sigmas = np.empty((n, 3))
         f_newest = None
         for i, m in enumerate(self.models):
-            window = window_of_recent(rows[-m.need_ticks :], m.window, m.stride_ticks)  # (L, 9)
-            per_model[i], means[i], sigmas[i] = model_window(
-                m.net, window[:, V_COLS], window[:, F_COLS]
-            )
+            window = window_of_recent(rows[-m.need_ticks :], m.window, m.stride_ticks)  # (L, 11)
+            if isinstance(m.net, ForceThreshold):
+                f_measured, f_target = window[-1, E_COLS]
+                per_model[i], means[i], sigmas[i] = m.net.window(
+                    window[-1, F_COLS], f_measured, f_target
+                )
+            else:
+                per_model[i], means[i], sigmas[i] = model_window(
+                    m.net, window[:, V_COLS], window[:, F_COLS]
+                )
             if f_newest is None:
                 f_newest = window[-1, F_COLS]
         combined = combine(per_model, self.weights)
@@ -287,7 +295,8 @@ def mix_predictions(
 def warm_up(model: ServedModel, rows: np.ndarray | None = None) -> None:
     """Score ``model`` alone on a zero window and on ``rows`` (the current real ticks, if any).
 
-    rows: the newest ticks (n, 9), oldest first; with fewer than L·S the oldest is repeated.
+    rows: the newest ticks (n, ROW_WIDTH), oldest first; with fewer than L·S the oldest is
+    repeated.
     Raises ModelError if an output is not finite: such a model is never served.
     """
     need = model.need_ticks

@@ -72,10 +72,13 @@ class StreamCounters:
 
 
 def row_of(msg: Telemetry) -> np.ndarray:
-    """The buffer row of one telemetry message: v_tool (6) then wrench_tool[:3] (3)."""
+    """The buffer row of one telemetry message: v_tool (6), wrench_tool[:3] (3),
+    f_measured_n, f_target_n."""
     row = np.empty(ROW_WIDTH)
     row[:6] = msg.v_tool
-    row[6:] = msg.wrench_tool[:3]
+    row[6:9] = msg.wrench_tool[:3]
+    row[9] = msg.f_measured_n
+    row[10] = msg.f_target_n
     return row
 
 
@@ -115,7 +118,7 @@ class ScoringStream:
             self.buffer.reserve(need_ticks)
 
     def snapshot(self, n: int) -> np.ndarray:
-        """A copy of up to ``n`` newest rows (k, 9), oldest first (for a model's warm-up)."""
+        """A copy of up to ``n`` newest rows (k, ROW_WIDTH), oldest first (model warm-up)."""
         with self._lock:
             return self.buffer.recent(min(n, self.buffer.count))
 
@@ -202,7 +205,7 @@ class ScoringStream:
             return None
         t0 = self.clock()
         with self._lock:
-            rows = self.buffer.recent(model_set.need_ticks)  # (max L·S, 9)
+            rows = self.buffer.recent(model_set.need_ticks)  # (max L·S, ROW_WIDTH)
         result = model_set.score(rows)
         compute_s = self.clock() - t0
         self.compute_s.append(compute_s)

@@ -19,9 +19,18 @@ Why this form:
 - The threshold θ < 0 is on a scale we calibrate: normal episodes give min A ≈ 0; θ is chosen
   with a wide margin below the lowest A seen on normal data (docs/results.md).
 
-With several models the reference of the combined score is r = min_m (r_m + log w_m): if any one
-model finds the window normal (s_m ≥ r_m) then log Σ w p ≥ log w_m + s_m ≥ r, so there is no
-deficit — the sum rule's "normal if any model says so" (paper, Fig. 5).
+With several models, each is judged against its own reference before they are combined by the
+sum rule (the "relative score"):
+
+    s_k = log Σ_m (w_m / max w) · exp(ℓ_m − r_m)      ℓ_m: model m's window log-likelihood
+
+and the deficit is measured from 0: d_k = max(0, −s_k). If any model of the largest weight
+finds the window normal (ℓ_m ≥ r_m), then s_k ≥ 0 and there is no deficit — the sum rule's
+"normal if any model says so" (paper, Fig. 5). Each model's likelihood is divided by the
+likelihood it gives a normal window: models trained on different situations have scales tens
+or hundreds of nats apart (a model of stiff wiping is sharp, a model of recovery is broad), and
+a plain sum-rule score compared with the loosest model's reference would hide a collision
+that the sharp model sees at once.
 """
 
 from __future__ import annotations
@@ -33,11 +42,30 @@ from dataclasses import dataclass
 from common.errors import ConfigError
 
 
-def combined_reference(references: Sequence[float], weights: Sequence[float]) -> float:
-    """Reference of the sum-rule score: min_m (r_m + log w_m); weights sum to 1."""
-    if len(references) != len(weights) or not references:
-        raise ConfigError(f"{len(references)} references for {len(weights)} models")
-    return min(r + math.log(w) for r, w in zip(references, weights, strict=True) if w > 0)
+def relative_score(
+    log_likelihoods: Sequence[float], references: Sequence[float], weights: Sequence[float]
+) -> float:
+    """s = log Σ_m (w_m / max w) · exp(ℓ_m − r_m): the sum rule over the models' likelihoods,
+    each relative to its normal reference (module docstring). ≥ 0 when a model of the largest
+    weight is at or above its reference."""
+    n = len(log_likelihoods)
+    if not n or len(references) != n or len(weights) != n:
+        raise ConfigError(
+            f"{n} scores, {len(references)} references and {len(weights)} weights: one each "
+            "per model"
+        )
+    w_max = max(weights)
+    if not (math.isfinite(w_max) and w_max > 0):
+        raise ConfigError(f"weights {list(weights)}: need a finite weight > 0")
+    terms = [
+        math.log(w / w_max) + ll - r
+        for ll, r, w in zip(log_likelihoods, references, weights, strict=True)
+        if w > 0
+    ]
+    top = max(terms)
+    if not math.isfinite(top):
+        return top
+    return top + math.log(sum(math.exp(t - top) for t in terms))
 
 
 @dataclass(frozen=True)
@@ -47,10 +75,10 @@ class AbnormalConfig:
     threshold: the supervisor goes adaptive when the abnormal score drops below this (< 0)
         [log-likelihood · s]. Calibrated on normal data (docs/results.md).
     horizon_s: τ, the time constant with which past deficits are forgotten [s].
-    reference: the normal-score reference r when the models carry none (or to override them)
-        [log-likelihood]; None = use the models' references (``Score.references``).
-    reference_offset: added to the models' reference (negative = more tolerant)
-        [log-likelihood].
+    reference: one normal-score reference r for every model, when the models carry none (or
+        to override theirs) [log-likelihood]; None = each model's own (``Score.references``).
+    reference_offset: the deficit is measured from this relative score instead of 0
+        (negative = more tolerant) [log-likelihood].
     """
 
     threshold: float = -2.0

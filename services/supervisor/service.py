@@ -21,11 +21,11 @@ from dataclasses import replace
 import zenoh
 
 from common.config import load_toml
-from common.errors import ComplyError
+from common.errors import ComplyError, ConfigError
 from common.messages import DecodeStats, Mode, Score, Status
 from common.transport import Inbox, declare_alive
 from services.common_loop import add_common_arguments, start_service
-from services.supervisor.abnormal import combined_reference
+from services.supervisor.abnormal import relative_score
 from services.supervisor.config import SupervisorConfig
 from services.supervisor.modes import ModeMachine, Transition
 from services.supervisor.task import task_message
@@ -62,7 +62,7 @@ class Supervisor:
         self.effective_tick = 0
         self.last_tick = 0
         self.last_t_sim = 0.0
-        self.last_score = 0.0  # combined score and reference of the last decision, for Status
+        self.last_score = 0.0  # relative score and its reference of the last decision, for Status
         self.last_reference = 0.0
         self.cause = "start"
         self.failsafe = False
@@ -124,16 +124,21 @@ class Supervisor:
         )
         self.publish_mode()
 
-    def _reference(self, score: Score) -> float | None:
+    def _relative(self, score: Score) -> float | None:
+        """The relative score of ``score`` (``abnormal.relative_score``), None without
+        references."""
         det = self.config.detector
         if det.reference is not None:
-            return det.reference
-        if score.references.size != len(score.models):
+            refs = [det.reference] * len(score.models)
+        elif score.references.size == len(score.models) and len(score.models):
+            refs = score.references.tolist()
+        else:
             return None
-        return (
-            combined_reference(score.references.tolist(), score.weights.tolist())
-            + det.reference_offset
-        )
+        try:
+            return relative_score(score.per_model.tolist(), refs, score.weights.tolist())
+        except ConfigError as exc:  # e.g. every weight 0: judged as no reference
+            self.log.warning("score of tick %d not judged: %s", score.tick, exc)
+            return None
 
     def on_score(self, payload: bytes) -> None:
         """Judge one score payload."""
@@ -143,13 +148,13 @@ class Supervisor:
             return
         self.predictor_seen = True
         self.last_score_wall = time.monotonic()
-        self.last_tick, self.last_t_sim, self.last_score = score.tick, score.t_sim, score.combined
+        self.last_tick, self.last_t_sim = score.tick, score.t_sim
         if self.failsafe:
             self.failsafe = False
             self.cause = "scores are back"
             self.log.info("scores are back: judging again (from %s)", self.machine.mode)
-        reference = self._reference(score)
-        if reference is None:
+        relative = self._relative(score)
+        if relative is None:
             if not self.no_reference_logged:
                 self.log.error(
                     "models %s carry no calibrated reference and none is configured "
@@ -159,8 +164,9 @@ class Supervisor:
                 self.no_reference_logged = True
             self._publish_status(detecting=False)
             return
-        self.last_reference = reference
-        tr = self.machine.step(score.t_sim, score.combined, reference, score.stiffness_scale)
+        self.last_score = relative
+        self.last_reference = self.config.detector.reference_offset
+        tr = self.machine.step(score.t_sim, relative, self.last_reference, score.stiffness_scale)
         if tr is not None:
             self._transition(tr, score.tick)
         self._publish_status(detecting=True)

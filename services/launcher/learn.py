@@ -1,0 +1,291 @@
+"""``comply learn``: the paper's learning procedure as one command.
+
+1. Run every *normal* scenario with high stiffness (``fixed_stiff``, no detection) and collect
+   its telemetry; train model 1 (``--name``, default ``wipe``) on the normal windows.
+2. Run every *disturbed* scenario with the adaptive controller and the models learned so far
+   (predictor + supervisor, lockstep), recording each episode for the Rerun timeline.
+3. If the robot misbehaved — a disturbance not detected, the task not resumed at full stiffness
+   after a disturbance ("stuck in recovery"), or a detection with no interference ("stopping
+   without external interference", a false alarm) — train another model
+   (``--extra-name``, default ``recovery``; ``recovery2``, ... in later rounds) on the windows
+   where it misbehaved (``--select misbehaviour``: compliant or recovering outside every
+   disturbance), add it to the set and go back to 2; stop when every episode passes or after
+   ``--rounds`` rounds.
+
+Each round's episodes are new episodes with the grown set (the predictor of a running episode
+takes a new model through the models queryable; see ``comply models``). The work directory
+keeps every dataset, recording and evaluation; collected normal datasets are reused when the
+command runs again, so it continues where it stopped. The report (``learn.json``) lists each
+round's models and per-episode verdict: round 1 with model 1 alone against round 2 with models
+1 + 2 is the paper's Fig. 5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from common.errors import ComplyError
+from common.forcemodel.train import TrainConfig, fit_and_save
+from common.scenario import load_scenario
+
+SHIPPED_TRAINING = {"sigma_floor_n": 1.0, "hop_ticks": 30, "epochs": 25}
+"""Training options of the shipped models (``models/README.md``): learn's defaults."""
+
+
+@dataclass(frozen=True)
+class LearnPlan:
+    """What ``comply learn`` runs.
+
+    normal: scenario files of normal wiping for model 1 (their disturbances, if any, are
+        dropped: model 1 learns only stiff, undisturbed wiping).
+    disturbed: scenario files the adaptive robot must pass.
+    episodes: seeds per normal scenario (the scenario's seed, +1, ...).
+    name, extra_name: model 1's name; the name of the models added in later rounds.
+    models_dir: the model repository new versions go to.
+    work_dir: datasets, recordings, evaluations and the report.
+    rounds: most adaptive rounds.
+    rate_hz, threshold: the predictor's scoring rate and the supervisor's threshold (None:
+        its config's).
+    train: the training options (model 1 selects normal windows, the others misbehaviour).
+    """
+
+    normal: tuple[str, ...]
+    disturbed: tuple[str, ...]
+    episodes: int = 2
+    name: str = "wipe"
+    extra_name: str = "recovery"
+    models_dir: str = "models"
+    work_dir: str = "runs/learn"
+    rounds: int = 3
+    rate_hz: float = 100.0
+    threshold: float | None = None
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(**SHIPPED_TRAINING))
+
+    def __post_init__(self) -> None:
+        if not self.normal:
+            raise ComplyError("learn: give at least one normal scenario (--normal)")
+        if not self.disturbed:
+            raise ComplyError("learn: give at least one disturbed scenario")
+        if self.episodes < 1 or self.rounds < 1:
+            raise ComplyError(
+                f"learn: --episodes {self.episodes} and --rounds {self.rounds} must be ≥ 1"
+            )
+        for path in (*self.normal, *self.disturbed):
+            load_scenario(path)  # every file valid before anything runs
+
+
+def verdict(evaluation: dict) -> list[str]:
+    """What went wrong in one evaluated episode (empty: it passed)."""
+    problems = []
+    for e in evaluation.get("events", []):
+        if e["detected_s"] is None:
+            problems.append(f"{e['kind']} at {e['at_s']:g} s not detected")
+        if e["resumed_s"] is None:
+            problems.append(f"not resumed at full stiffness after the {e['kind']} (stuck)")
+    if evaluation.get("false_alarms"):
+        times = ", ".join(f"{t:.1f}" for t in evaluation.get("false_alarm_s", []))
+        problems.append(
+            f"{evaluation['false_alarms']} detection(s) without interference ({times} s)"
+        )
+    if not evaluation.get("resumed", True):
+        problems.append("not back at full stiffness at the end")
+    return list(dict.fromkeys(problems))
+
+
+def _normal_dataset(path: str, seed: int, out_dir: Path, out) -> Path:
+    """The stiff, undisturbed dataset of scenario ``path`` with ``seed`` (reused if present)."""
+    from services.launcher.collect import collect, scenario_toml, with_seed
+
+    scenario = load_scenario(path)
+    target = out_dir / f"{scenario.name}-s{seed}.parquet"
+    if target.exists():
+        print(f"reusing {target}", file=out)
+        return target
+    data = with_seed(scenario, seed)
+    data["disturbances"] = []
+    clean = out_dir / ".scenarios" / f"{scenario.name}.toml"
+    clean.parent.mkdir(parents=True, exist_ok=True)
+    clean.write_text(scenario_toml(data), encoding="utf-8")
+    code, written = collect(str(clean), 1, out_dir, controller="fixed_stiff", seed0=seed, out=out)
+    if code != 0 or not written:
+        raise ComplyError(f"learn: collecting {path} (seed {seed}) failed (exit {code})")
+    return written[0]
+
+
+def _train(paths: list[Path], name: str, config: TrainConfig, plan: LearnPlan, out) -> str:
+    """Train and save ``name``; returns its ``name@version``."""
+    command = shlex.join(
+        ["comply", "train", *map(str, paths), "--name", name, "--models-dir", plan.models_dir]
+        + [
+            f"--{k.replace('_', '-')}={v}"
+            for k, v in asdict(config).items()
+            if v != getattr(TrainConfig(), k)
+        ]
+    )
+    where, metrics = fit_and_save(
+        [str(p) for p in paths], name, config, models_dir=plan.models_dir, command=command
+    )
+    ref = f"{where.parent.name}@{where.name}"
+    print(
+        f"trained {ref}: val NLL/step {metrics.get('val_nll_per_step'):.3f}, reference "
+        f"{metrics.get('score_reference'):.1f}",
+        file=out,
+    )
+    return ref
+
+
+def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
+    """Run every disturbed scenario with ``models``; their evaluations and dataset files."""
+    from common.forcemodel.dataset import write_dataset
+    from services.launcher.collect import episode_dataset
+    from services.launcher.episode import Detection, evaluate_record, run_episode
+
+    round_dir = Path(plan.work_dir) / f"round{k}"
+    round_dir.mkdir(parents=True, exist_ok=True)
+    detection = Detection(
+        detector="bigru",
+        models=",".join(models),
+        models_dir=plan.models_dir,
+        rate_hz=plan.rate_hz,
+        threshold=plan.threshold,
+    )
+    results = []
+    for path in plan.disturbed:
+        name = load_scenario(path).name
+        print(f"round {k}: {name} with {', '.join(models)}", file=out, flush=True)
+        code, record = run_episode(
+            path, "adaptive", out=out, record_dir=str(round_dir), detection=detection
+        )
+        if record is None:
+            raise ComplyError(f"learn: round {k}, episode {path} failed (exit {code})")
+        evaluation = evaluate_record(record)
+        problems = verdict(evaluation)
+        data = write_dataset(
+            round_dir / f"{name}.parquet", episode_dataset(record, scenario_path=path)
+        )
+        (round_dir / f"{name}.json").write_text(json.dumps(evaluation, indent=2) + "\n")
+        line = "passed" if not problems else "; ".join(problems)
+        print(f"round {k}: {name}: {line}", file=out, flush=True)
+        results.append(
+            {
+                "scenario": name,
+                "passed": not problems,
+                "problems": problems,
+                "dataset": str(data),
+                "recording": str(round_dir / name / "recording.rrd"),
+                "events": evaluation["events"],
+                "false_alarms": evaluation["false_alarms"],
+                "resumed": evaluation["resumed"],
+                "force_rmse_n": evaluation["force_rmse_n"],
+            }
+        )
+    return results
+
+
+def _misbehaviour_rows(path: str) -> int:
+    from common.forcemodel.dataset import read_dataset, selection_mask
+
+    return int(selection_mask(read_dataset(path), "misbehaviour").sum())
+
+
+def learn(plan: LearnPlan, out=sys.stdout) -> dict:
+    """Run the procedure of the module docstring; returns the report (also ``learn.json``)."""
+    work = Path(plan.work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    report: dict = {"plan": {**asdict(plan), "train": asdict(plan.train)}, "rounds": []}
+
+    def save() -> None:
+        (work / "learn.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+
+    normal_dir = work / "normal"
+    normal_dir.mkdir(exist_ok=True)
+    files = []
+    for path in plan.normal:
+        first = load_scenario(path).seed
+        files += [_normal_dataset(path, first + i, normal_dir, out) for i in range(plan.episodes)]
+    models = [_train(files, plan.name, replace(plan.train, select="normal"), plan, out)]
+    report["model_1"] = {"ref": models[0], "datasets": [str(f) for f in files]}
+    save()
+    for k in range(1, plan.rounds + 1):
+        results = _round(k, models, plan, out)
+        report["rounds"].append({"round": k, "models": list(models), "episodes": results})
+        save()
+        failed = [r for r in results if not r["passed"]]
+        if not failed:
+            print(f"learn: every episode passed in round {k} with {', '.join(models)}", file=out)
+            report["passed"] = True
+            save()
+            return report
+        if k == plan.rounds:
+            break
+        data = [r["dataset"] for r in failed if _misbehaviour_rows(r["dataset"]) > 0]
+        if not data:
+            print(
+                "learn: the robot failed but never misbehaved outside a disturbance; no data "
+                "for another model",
+                file=out,
+            )
+            break
+        name = plan.extra_name if k == 1 else f"{plan.extra_name}{k}"
+        models.append(
+            _train(
+                [Path(d) for d in data], name, replace(plan.train, select="misbehaviour"), plan, out
+            )
+        )
+        save()
+    report["passed"] = False
+    save()
+    print(f"learn: not every episode passed after {len(report['rounds'])} round(s)", file=out)
+    return report
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("disturbed", nargs="+", help="scenario files the adaptive robot must pass")
+    p.add_argument(
+        "--normal", nargs="+", required=True, help="scenario files of normal wiping (model 1)"
+    )
+    p.add_argument("--episodes", type=int, default=2, help="seeds per normal scenario (2)")
+    p.add_argument("--name", default="wipe", help="model 1's name (wipe)")
+    p.add_argument("--extra-name", default="recovery", help="name of later models (recovery)")
+    p.add_argument("--models-dir", default="models", help="model repository (models)")
+    p.add_argument("--work-dir", default="runs/learn", help="datasets, recordings, report")
+    p.add_argument("--rounds", type=int, default=3, help="most adaptive rounds (3)")
+    p.add_argument("--rate-hz", type=float, default=100.0, help="scoring rate (100)")
+    p.add_argument("--threshold", type=float, default=None, help="supervisor threshold")
+    p.add_argument("--epochs", type=int, default=SHIPPED_TRAINING["epochs"], help="epochs (25)")
+    p.add_argument(
+        "--sigma-floor-n",
+        type=float,
+        default=SHIPPED_TRAINING["sigma_floor_n"],
+        help="σ floor (1 N)",
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        plan = LearnPlan(
+            normal=tuple(args.normal),
+            disturbed=tuple(args.disturbed),
+            episodes=args.episodes,
+            name=args.name,
+            extra_name=args.extra_name,
+            models_dir=args.models_dir,
+            work_dir=args.work_dir,
+            rounds=args.rounds,
+            rate_hz=args.rate_hz,
+            threshold=args.threshold,
+            train=TrainConfig(
+                **{**SHIPPED_TRAINING, "epochs": args.epochs, "sigma_floor_n": args.sigma_floor_n}
+            ),
+        )
+        report = learn(plan)
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"report: {Path(plan.work_dir) / 'learn.json'}")
+    return 0 if report.get("passed") else 1

@@ -1,0 +1,67 @@
+"""The ``force_threshold`` baseline: an anomaly when |F − F_d| exceeds a threshold.
+
+The detector the Bi-GRU models are compared with (issue 5): no learning, one number. It is
+served by the predictor as a built-in model, so everything downstream — the ``Score`` message,
+the supervisor's relative score and abnormal score, hot-swap, the recorder — treats it like a
+trained model:
+
+- the ref ``force_threshold`` (version ``builtin``) in the predictor's ``models``; its threshold
+  is the predictor's ``force_threshold_n`` (``--force-threshold-n``, default 5 N);
+- one sample per window, the mean of the force error e = f_measured − f_target along the
+  target direction over the newest :data:`SAMPLE_TICKS` ticks (10 ms: the 1 kHz sensor noise
+  averaged, a collision seen at once);
+- its "log-likelihood" ℓ = −|e| [N] and its reference r = −threshold, so the supervisor's
+  relative score ℓ − r = threshold − |e| has a deficit exactly when |e| exceeds the threshold,
+  and the abnormal score integrates the excess [N·s]. Its scale is newtons, not nats: run it
+  with an abnormal-score threshold near 0 (``comply eval --detector force_threshold`` uses
+  :data:`SUPERVISOR_THRESHOLD`: any excess above 0.1 N held for one 10-ms score triggers).
+- it predicts nothing: the "predicted" mean is the measured force and σ is 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import ModelError
+
+NAME = "force_threshold"
+SAMPLE_TICKS = 10
+SUPERVISOR_THRESHOLD = -1e-3
+"""Abnormal-score threshold [N·s] for this baseline: 0.1 N of excess over one 10-ms score."""
+
+
+@dataclass(frozen=True)
+class ForceThreshold:
+    """The baseline's "network": scores a window of buffer rows (see the module docstring).
+
+    threshold_n: |F − F_d| above this is abnormal [N].
+    """
+
+    threshold_n: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.threshold_n) and self.threshold_n > 0):
+            raise ModelError(f"{NAME}: threshold {self.threshold_n!r} N must be a number > 0")
+
+    @property
+    def reference(self) -> float:
+        """r = −threshold [N]."""
+        return -self.threshold_n
+
+    def window(
+        self, f_tool: np.ndarray, f_measured_n: float, f_target_n: float
+    ) -> tuple[float, np.ndarray, np.ndarray]:
+        """(ℓ, μ, σ) of one window: ℓ = −|f_measured − f_target| [N]; μ = f_tool (3,), σ = 0."""
+        mean = np.asarray(f_tool, dtype=float).copy()
+        return -abs(float(f_measured_n) - float(f_target_n)), mean, np.zeros(3)
+
+
+VERSION = "builtin"
+
+
+def is_baseline(ref: str) -> bool:
+    """``ref`` names the built-in baseline (``force_threshold``, or with its version)."""
+    return ref in (NAME, f"{NAME}@{VERSION}")
