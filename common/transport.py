@@ -28,14 +28,41 @@ ENV_CONNECT = "COMPLY_ZENOH_CONNECT"
 ENV_CONFIG = "ZENOH_CONFIG"
 
 
+TLS_FILE_KEYS = (
+    "root_ca_certificate",
+    "listen_certificate",
+    "listen_private_key",
+    "connect_certificate",
+    "connect_private_key",
+)
+"""The file paths of a Zenoh config's ``transport/link/tls`` section (deploy/zenoh/)."""
+
+
+def check_tls_files(conf: zenoh.Config, source: str) -> None:
+    """Raise TransportError naming the key and path of a TLS file that does not exist.
+
+    Zenoh itself only fails to connect (or, with retries, waits forever) without saying which
+    certificate is missing.
+    """
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    for key in TLS_FILE_KEYS:
+        path = tls.get(key)
+        if path is not None and not Path(path).is_file():
+            raise TransportError(
+                f"Zenoh config {source}: transport/link/tls/{key} {path!r} does not exist"
+            )
+
+
 def _from_file(path: str | os.PathLike) -> zenoh.Config:
     p = Path(path)
     if not p.is_file():
         raise TransportError(f"Zenoh config file {str(p)!r} does not exist")
     try:
-        return zenoh.Config.from_file(str(p))
+        conf = zenoh.Config.from_file(str(p))
     except Exception as exc:  # zenoh raises its own ZError with the parser's message
         raise TransportError(f"Zenoh config file {str(p)!r} is invalid: {exc}") from exc
+    check_tls_files(conf, repr(str(p)))
+    return conf
 
 
 # How long a publisher waits for room in a full transmit queue before dropping a sample [µs].
