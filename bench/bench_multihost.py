@@ -1,0 +1,605 @@
+"""Three hosts on one machine: network namespaces, one Zenoh router each, TLS and access control.
+
+Run (as root): ``.venv/bin/python -m bench.bench_multihost [--quick] [--trips N] [--blocks B]``.
+
+The testbed (:class:`Testbed`, also used by ``tests/test_multihost.py``) builds what
+``deploy/README.md`` describes for three machines, inside this one:
+
+- network namespaces ``<tag>-robot``, ``<tag>-compute`` and ``<tag>-operator``, each with a veth
+  ``eth0`` (10.77.0.1, .2, .3 /24) plugged into a Linux bridge in a fourth namespace
+  ``<tag>-sw`` (the switch; it has no address). No address is added outside these namespaces.
+  :meth:`Testbed.cut` pulls one host's cable (``ip link set <veth> down`` on the switch side);
+- test certificates from ``deploy/zenoh/make-test-certs.sh`` in a temporary directory;
+- the committed configs of ``deploy/zenoh/<host>/`` rendered for it: the certificate directory
+  and the host names ``comply-<host>`` replaced (:func:`render`), nothing else;
+- one router per namespace: ``python -m services router --zenoh-config <host>/router.json5``.
+
+The bench measures the round trip of a 486-byte payload (a State's size), one at a time, from
+a ``ping`` process with the controller's identity (it publishes on ``comply/pingbench/command``)
+to a ``pong`` process with the predictor's identity (it answers on
+``comply/pingbench/predictor/score``), for three paths, interleaved in blocks:
+
+  loopback   both in the robot namespace over the embedded default (peer mode, plain TCP, a
+             ``comply router --listen tcp/127.0.0.1:...``): what ``comply up`` uses
+  one host   both in the robot namespace through its router (client mode, TLS, access control)
+  two hosts  ping on robot, pong on compute: client → router → router → client, TLS on each hop
+
+One way ≈ half the round trip. Every process polls with ``Inbox.recv`` (20 µs polls, 1 ns timer
+slack), as the services do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+DEPLOY = REPO / "deploy" / "zenoh"
+CERTS_SCRIPT = DEPLOY / "make-test-certs.sh"
+CERTS_PLACEHOLDER = "/etc/comply/certs"
+HOSTS = ("robot", "compute", "operator")
+ADDRESSES = {"robot": "10.77.0.1", "compute": "10.77.0.2", "operator": "10.77.0.3"}
+"""The testbed's host addresses: only inside its namespaces, on its own bridge."""
+PREFIX_LEN = 24
+SERVICE_CONFIGS = {
+    "sim": "robot/sim.json5",
+    "controller": "robot/controller.json5",
+    "predictor": "compute/predictor.json5",
+    "supervisor": "operator/supervisor.json5",
+    "recorder": "operator/recorder.json5",
+}
+"""Each service identity's committed Zenoh config (it connects to ``tls/localhost:7447``)."""
+PING_ROBOT = "pingbench"
+PAYLOAD_BYTES = 486
+
+
+class TestbedError(RuntimeError):
+    """The namespaces, certificates or routers of the testbed could not be set up."""
+
+
+def unavailable() -> str | None:
+    """Why the testbed cannot be built on this machine, or None."""
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    for tool, pkg in (("ip", "iproute2"), ("openssl", "openssl")):
+        if shutil.which(tool) is None:
+            return f"{tool} not found (apt-get install {pkg})"
+    return None
+
+
+def make_certs(out_dir: Path, clients: tuple[str, ...] = ()) -> Path:
+    """Test certificates for the testbed's addresses (and extra client CNs) in ``out_dir``."""
+    sans = [f"{h}=IP:{a}" for h, a in ADDRESSES.items()]
+    extra = [x for c in clients for x in ("--client", c)]
+    r = subprocess.run(
+        ["bash", str(CERTS_SCRIPT), str(out_dir), *sans, *extra],
+        capture_output=True,
+        text=True,
+    )
+    if r.returncode != 0:
+        raise TestbedError(f"{CERTS_SCRIPT.name} failed: {r.stderr.strip()}")
+    return out_dir
+
+
+def render(
+    src: Path, dst: Path, certs: Path, hosts: dict[str, str], replace: dict[str, str] | None = None
+) -> Path:
+    """Write ``src`` to ``dst`` with the certificate directory and host names substituted.
+
+    hosts: ``comply-<host>`` → address; replace: further literal substitutions (tests).
+    """
+    text = src.read_text().replace(CERTS_PLACEHOLDER, str(certs))
+    for host, addr in hosts.items():
+        text = text.replace(f"comply-{host}", addr)
+    for a, b in (replace or {}).items():
+        if a not in text:
+            raise TestbedError(f"render {src}: {a!r} not in the file")
+        text = text.replace(a, b)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_text(text)
+    return dst
+
+
+def _ip(*args: str) -> None:
+    r = subprocess.run(["ip", *args], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise TestbedError(f"ip {' '.join(args)}: {r.stderr.strip()}")
+
+
+def _die_with_parent() -> None:
+    from services.common_loop import die_with_parent
+
+    die_with_parent()
+
+
+class Testbed:
+    """Three namespaced hosts on a bridge, their certificates, configs and routers.
+
+    ``with Testbed(workdir) as tb:`` builds everything and starts the routers; leaving the block
+    ends every process it started and deletes its namespaces. ``clients``: extra certificate
+    CNs (e.g. a rogue one).
+    """
+
+    def __init__(self, workdir: Path, clients: tuple[str, ...] = ()) -> None:
+        self.workdir = Path(workdir)
+        self.tag = f"cmh{secrets.token_hex(2)}"
+        self.ns = {h: f"{self.tag}-{h}" for h in HOSTS}
+        self.switch = f"{self.tag}-sw"
+        self.veth = {h: f"v{self.tag[3:]}{h[0]}" for h in HOSTS}  # switch side, ≤ 15 chars
+        self.certs = self.workdir / "certs"
+        self.configs = self.workdir / "zenoh"
+        self.clients = clients
+        self.procs: list[subprocess.Popen] = []
+        self.routers: dict[str, subprocess.Popen] = {}
+
+    # -- namespaces -------------------------------------------------------------------------
+    def up(self) -> None:
+        """Create the namespaces, the bridge and the cables; certificates and configs."""
+        _ip("netns", "add", self.switch)
+        for h in HOSTS:
+            _ip("netns", "add", self.ns[h])
+        _ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
+        _ip("-n", self.switch, "link", "set", "br0", "up")
+        for h in HOSTS:
+            ns, veth = self.ns[h], self.veth[h]
+            _ip("link", "add", veth, "netns", self.switch, "type", "veth", "peer", "name", "eth0",
+                "netns", ns)  # fmt: skip
+            _ip("-n", self.switch, "link", "set", veth, "master", "br0")
+            _ip("-n", self.switch, "link", "set", veth, "up")
+            _ip("-n", ns, "addr", "add", f"{ADDRESSES[h]}/{PREFIX_LEN}", "dev", "eth0")
+            _ip("-n", ns, "link", "set", "eth0", "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        make_certs(self.certs, self.clients)
+        for h in HOSTS:
+            render(DEPLOY / h / "router.json5", self.configs / h / "router.json5", self.certs,
+                   ADDRESSES)  # fmt: skip
+        for name in (*SERVICE_CONFIGS, *self.clients):
+            self.service_config(name)
+
+    def down(self) -> None:
+        """End every process started here and delete the namespaces (and so the veths)."""
+        for p in reversed(self.procs):
+            stop_process(p)
+        for ns in (*self.ns.values(), self.switch):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+    def __enter__(self) -> Testbed:
+        try:
+            self.up()
+            self.start_routers()
+        except BaseException:
+            self.down()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.down()
+
+    def cut(self, host: str) -> None:
+        """Pull ``host``'s cable: its veth on the switch goes down."""
+        _ip("-n", self.switch, "link", "set", self.veth[host], "down")
+
+    def restore(self, host: str) -> None:
+        """Plug ``host``'s cable back in."""
+        _ip("-n", self.switch, "link", "set", self.veth[host], "up")
+
+    # -- configs and processes --------------------------------------------------------------
+    def service_config(self, identity: str) -> Path:
+        """The client config of ``identity`` (a service, or an extra client CN), rendered.
+
+        It connects to ``tls/localhost:7447``, the router of whichever namespace runs it.
+        """
+        dst = self.configs / "clients" / f"{identity}.json5"
+        if dst.is_file():
+            return dst
+        if identity in SERVICE_CONFIGS:
+            return render(DEPLOY / SERVICE_CONFIGS[identity], dst, self.certs, ADDRESSES)
+        cert = f"{CERTS_PLACEHOLDER}/recorder"
+        return render(
+            DEPLOY / SERVICE_CONFIGS["recorder"],
+            dst,
+            self.certs,
+            ADDRESSES,
+            {f"{cert}.pem": f"{self.certs}/{identity}.pem",
+             f"{cert}-key.pem": f"{self.certs}/{identity}-key.pem"},
+        )  # fmt: skip
+
+    def spawn(
+        self, host: str, argv: list[str], stdout=subprocess.PIPE, env: dict | None = None
+    ) -> subprocess.Popen:
+        """``python argv...`` inside ``host``'s namespace, dying with this process."""
+        full_env = {k: v for k, v in os.environ.items() if k not in ("ZENOH_CONFIG",)}
+        full_env.pop("COMPLY_ZENOH_CONNECT", None)
+        full_env["PYTHONUNBUFFERED"] = "1"
+        full_env.update(env or {})
+        proc = subprocess.Popen(
+            ["ip", "netns", "exec", self.ns[host], sys.executable, *argv],
+            stdout=stdout,
+            stderr=subprocess.STDOUT if stdout is subprocess.PIPE else stdout,
+            stdin=subprocess.PIPE,
+            text=True,
+            cwd=REPO,
+            env=full_env,
+            preexec_fn=_die_with_parent,
+        )
+        self.procs.append(proc)
+        return proc
+
+    def start_routers(self, timeout_s: float = 30.0) -> None:
+        """One router per host, each listening before this returns."""
+        for h in HOSTS:
+            cfg = self.configs / h / "router.json5"
+            self.routers[h] = self.spawn(
+                h, ["-m", "services", "router", "--zenoh-config", str(cfg)],
+                stdout=subprocess.DEVNULL,
+            )  # fmt: skip
+        deadline = time.monotonic() + timeout_s
+        for h in HOSTS:
+            while not self._listening(h):
+                if self.routers[h].poll() is not None:
+                    raise TestbedError(
+                        f"the router of {h} exited with {self.routers[h].returncode}"
+                    )
+                if time.monotonic() > deadline:
+                    raise TestbedError(f"the router of {h} does not listen after {timeout_s:g} s")
+                time.sleep(0.1)
+
+    def _listening(self, host: str) -> bool:
+        r = subprocess.run(
+            ["ip", "netns", "exec", self.ns[host], "ss", "-Hltn", "sport = :7447"],
+            capture_output=True,
+            text=True,
+        )
+        if r.returncode != 0:  # no ss: give the router a moment instead
+            time.sleep(1.0)
+            return True
+        return bool(r.stdout.strip())
+
+
+def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGINT, then SIGTERM, then SIGKILL; waits."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            try:
+                proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+class LineReader:
+    """The lines a child prints, collected by a thread; wait for one that matches."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
+        self.lines: list[str] = []
+        self._q: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for raw in self.proc.stdout:
+            line = raw.rstrip("\n")
+            self.lines.append(line)
+            self._q.put(line)
+        self._q.put(None)
+
+    def next_json(self, timeout_s: float) -> dict | None:
+        """The next line that is a JSON object, or None on time-out or end of output."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                line = self._q.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                return None
+            if line is None:
+                return None
+            if line.startswith("{"):
+                try:
+                    return json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+
+
+# -- ping / pong ----------------------------------------------------------------------------
+def _open(zenoh_config: str | None):
+    from common.transport import load_config, open_session
+
+    return open_session(load_config(zenoh_config))
+
+
+def pong_main(args: argparse.Namespace) -> int:
+    """Answer every payload on ``<robot>/command`` with the same bytes on ``predictor/score``."""
+    from common.keys import Keys
+    from common.transport import Inbox, declare_alive
+    from services.common_loop import StopFlag, set_timer_slack_ns
+
+    set_timer_slack_ns(1)
+    stop = StopFlag()
+    keys = Keys(robot=args.robot)
+    session = _open(args.zenoh_config)
+    pub = session.declare_publisher(keys.score, express=True)
+    inbox = Inbox(session, keys.command, capacity=64)
+    token = declare_alive(session, keys, "predictor")
+    print(json.dumps({"pong": "ready"}), flush=True)
+    while not stop:
+        p = inbox.recv(0.2)
+        if p is not None:
+            pub.put(p)
+    token.undeclare()
+    inbox.close()
+    session.close()
+    return 0
+
+
+def ping_main(args: argparse.Namespace) -> int:
+    """Read ``N`` lines on stdin; for each, time N round trips and print their ns as JSON."""
+    from common.keys import Keys
+    from common.transport import Inbox, declare_alive, wait_for_services
+    from services.common_loop import set_timer_slack_ns
+
+    set_timer_slack_ns(1)
+    keys = Keys(robot=args.robot)
+    session = _open(args.zenoh_config)
+    pub = session.declare_publisher(keys.command, express=True)
+    inbox = Inbox(session, keys.score, capacity=64)
+    token = declare_alive(session, keys, "controller")
+    wait_for_services(session, keys, {"predictor"}, timeout_s=30.0)
+    seq = 0
+    pad = bytes(PAYLOAD_BYTES - 8)
+
+    def trip(timeout_s: float) -> int | None:
+        nonlocal seq
+        seq += 1
+        mine = seq.to_bytes(8, "little")
+        t0 = time.perf_counter_ns()
+        pub.put(mine + pad)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            p = inbox.recv(max(0.0, deadline - time.monotonic()))
+            if p is not None and p[:8] == mine:
+                return time.perf_counter_ns() - t0
+        return None
+
+    # The first trips wait for the routes to settle (declarations travel ahead of data).
+    deadline = time.monotonic() + 30.0
+    while trip(0.5) is None:
+        if time.monotonic() > deadline:
+            print(json.dumps({"error": "no pong within 30 s"}), flush=True)
+            return 1
+    print(json.dumps({"ping": "ready"}), flush=True)
+    for line in sys.stdin:
+        n = int(line)
+        for _ in range(min(20, n)):  # warm-up, untimed
+            trip(1.0)
+        rtts, lost = [], 0
+        for _ in range(n):
+            r = trip(1.0)
+            if r is None:
+                lost += 1
+            else:
+                rtts.append(r)
+            time.sleep(0.0005)
+        print(json.dumps({"rtt_ns": rtts, "lost": lost}), flush=True)
+    token.undeclare()
+    inbox.close()
+    session.close()
+    return 0
+
+
+def tap_main(args: argparse.Namespace) -> int:
+    """Record an episode's messages where this process runs; print what a test waits for.
+
+    Records (receive wall time, payload) of every key ``comply eval`` records
+    (``services.launcher.episode.RECORDED``). Prints one JSON line when it is subscribed
+    (``{"tap": "ready"}``), and then on each episode event, every 500 telemetry ticks, each
+    change of the controller's mode or of its compliance (stiffness ≤ 2 %), each change of the
+    supervisor's fail-safe flag and the first score after a pause of 0.5 s. After the episode's
+    ``end`` (or on SIGINT / SIGTERM) it writes the recording to ``--out`` (msgpack: key → list
+    of [wall, payload]) and prints ``{"dump": path}``.
+    """
+    import msgpack
+
+    from common.keys import Keys
+    from common.messages import DecodeStats, EpisodeEvent, Status, Telemetry
+    from services.common_loop import StopFlag
+    from services.launcher.episode import RECORDED
+
+    stop = StopFlag()
+    keys = Keys(robot=args.robot)
+    session = _open(args.zenoh_config)
+    store: dict[str, list] = {name: [] for name in RECORDED}
+    lock = threading.Lock()
+    stats = DecodeStats()
+    seen = {"mode": None, "compliant": None, "failsafe": None, "score_wall": 0.0}
+    ended = threading.Event()
+
+    def say(**kw) -> None:
+        with lock:
+            print(json.dumps(kw), flush=True)
+
+    def on(name: str):
+        rows = store[name]
+
+        def callback(sample) -> None:
+            wall = time.time()
+            payload = sample.payload.to_bytes()
+            rows.append((wall, payload))
+            if name == "telemetry":
+                m = stats.decode(Telemetry, payload)
+                if m is None:
+                    return
+                compliant = m.stiffness_scale <= 0.02
+                if m.tick % 500 == 0:
+                    say(tick=m.tick, wall=wall)
+                if m.mode != seen["mode"] or compliant != seen["compliant"]:
+                    seen["mode"], seen["compliant"] = m.mode, compliant
+                    say(mode=m.mode, compliant=compliant, tick=m.tick, wall=wall,
+                        stiffness=m.stiffness_scale)  # fmt: skip
+            elif name == "status":
+                m = stats.decode(Status, payload)
+                if m is not None and m.failsafe != seen["failsafe"]:
+                    seen["failsafe"] = m.failsafe
+                    say(failsafe=m.failsafe, tick=m.tick, wall=wall, cause=m.cause)
+            elif name == "score":
+                if wall - seen["score_wall"] > 0.5:
+                    say(score="resumed", wall=wall)
+                seen["score_wall"] = wall
+            elif name == "episode":
+                m = stats.decode(EpisodeEvent, payload)
+                if m is not None:
+                    say(episode=m.event, tick=m.tick, detail=m.detail, wall=wall)
+                    if m.event == "end":
+                        ended.set()
+
+        return callback
+
+    subs = [session.declare_subscriber(getattr(keys, n), on(n)) for n in RECORDED]
+    say(tap="ready")
+    while not stop and not ended.wait(0.05):
+        pass
+    time.sleep(0.5)  # the last messages of the episode
+    for s in subs:
+        s.undeclare()
+    with lock:
+        Path(args.out).write_bytes(msgpack.packb(store, use_bin_type=True))
+    say(dump=args.out)
+    session.close()
+    return 0
+
+
+PATHS = ("loopback", "one host", "two hosts")
+PATH_TEXT = {
+    "loopback": "loopback: embedded default (peers, plain TCP, no router hop)",
+    "one host": "one host through its router (client mode, TLS, access control)",
+    "two hosts": "robot → compute: two routers (client, router, router, client; TLS)",
+}
+
+
+def _pair(tb: Testbed, path: str, port: int) -> tuple[subprocess.Popen, LineReader]:
+    """Start the pong and ping processes of ``path``; the ping's reader once it is ready."""
+    me = ["-m", "bench.bench_multihost"]
+    robot = ["--robot", f"{PING_ROBOT}{PATHS.index(path)}"]
+    if path == "loopback":
+        env = {"COMPLY_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
+        tb.spawn("robot", ["-m", "services", "router", "--listen", env["COMPLY_ZENOH_CONNECT"]],
+                 stdout=subprocess.DEVNULL)  # fmt: skip
+        time.sleep(0.5)
+        pong = tb.spawn("robot", [*me, "pong", *robot], env=env)
+        ping = tb.spawn("robot", [*me, "ping", *robot], env=env)
+    else:
+        pong_host = "robot" if path == "one host" else "compute"
+        pong = tb.spawn(pong_host, [*me, "pong", *robot, "--zenoh-config",
+                                    str(tb.service_config("predictor"))])  # fmt: skip
+        ping = tb.spawn("robot", [*me, "ping", *robot, "--zenoh-config",
+                                  str(tb.service_config("controller"))])  # fmt: skip
+    LineReader(pong)
+    reader = LineReader(ping)
+    ready = reader.next_json(60.0)
+    if not ready or ready.get("ping") != "ready":
+        raise TestbedError(f"ping over {path} not ready: {ready} {reader.lines[-5:]}")
+    return ping, reader
+
+
+def measure(tb: Testbed, trips: int, blocks: int) -> dict[str, dict]:
+    """Round trips of every path, interleaved in ``blocks`` blocks; percentiles per path."""
+    from bench.stats import percentiles_us
+
+    pairs = {p: _pair(tb, p, 7460 + i) for i, p in enumerate(PATHS)}
+    rtts: dict[str, list[int]] = {p: [] for p in PATHS}
+    lost = dict.fromkeys(PATHS, 0)
+    per_block = max(1, trips // blocks)
+    for _ in range(blocks):
+        for p in PATHS:
+            ping, reader = pairs[p]
+            ping.stdin.write(f"{per_block}\n")
+            ping.stdin.flush()
+            res = reader.next_json(120.0)
+            if res is None or "rtt_ns" not in res:
+                raise TestbedError(f"ping over {p} gave no result: {reader.lines[-5:]}")
+            rtts[p] += res["rtt_ns"]
+            lost[p] += res["lost"]
+    for ping, _ in pairs.values():
+        ping.stdin.close()
+    return {
+        p: {"rtt": percentiles_us(rtts[p]), "one_way_p50_us": float(np.median(rtts[p])) / 2e3,
+            "lost": lost[p]}
+        for p in PATHS
+    }  # fmt: skip
+
+
+def bench_main(args: argparse.Namespace) -> int:
+    """Build the testbed, measure the three paths, print the table."""
+    from bench.stats import OtherLoad, load_average
+
+    why = unavailable()
+    if why:
+        print(f"bench_multihost: skipped: {why}")
+        return 0
+    trips = args.trips or (400 if args.quick else 3000)
+    blocks = args.blocks or (2 if args.quick else 6)
+    print(
+        f"bench_multihost: {trips} round trips of {PAYLOAD_BYTES} B per path in {blocks} "
+        f"blocks; load average {load_average()}",
+        flush=True,
+    )
+    other = OtherLoad()
+    other.start()
+    with tempfile.TemporaryDirectory(prefix="comply-multihost-") as tmp, Testbed(Path(tmp)) as tb:
+        result = measure(tb, trips, blocks)
+    print("\n| path | RTT p50 / p99 [µs] | one way ≈ RTT/2, p50 [µs] | lost |")
+    print("|---|---|---|---|")
+    for p, r in result.items():
+        rtt = r["rtt"]
+        print(
+            f"| {PATH_TEXT[p]} | {rtt['p50_us']:.0f} / {rtt['p99_us']:.0f} "
+            f"| {r['one_way_p50_us']:.0f} | {r['lost']} |"
+        )
+    print(f"\nother processes used {other.share():.0%} of the CPU during the run")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="role")
+    for role in ("ping", "pong", "tap"):
+        p = sub.add_parser(role, help=f"the {role} process (started by the bench or a test)")
+        p.add_argument("--robot", default=PING_ROBOT if role != "tap" else "panda")
+        p.add_argument("--zenoh-config", default=None)
+        if role == "tap":
+            p.add_argument("--out", required=True, help="file for the recording (msgpack)")
+    parser.add_argument("--quick", action="store_true", help="short run (400 trips per path)")
+    parser.add_argument("--trips", type=int, default=0, help="round trips per path")
+    parser.add_argument("--blocks", type=int, default=0, help="interleaved blocks")
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    args = parser.parse_args(argv)
+    if args.role == "ping":
+        return ping_main(args)
+    if args.role == "pong":
+        return pong_main(args)
+    if args.role == "tap":
+        return tap_main(args)
+    return bench_main(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
