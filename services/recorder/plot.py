@@ -167,18 +167,77 @@ def plot_run(rrd: Path, out_dir: Path | None = None) -> list[Path]:
     return written
 
 
+COMPARE_PANELS = ("abnormal", "adaptation")
+"""What ``comply plot A B --compare`` stacks per run (the paper's Fig. 5: does it resume?)."""
+
+
+def plot_compare(rrds: list[Path], labels: list[str], out: Path) -> Path:
+    """One figure of several runs on one time axis: per run, the abnormal score, the
+    stiffness scale and the mode lanes (disturbances shaded); returns ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [p for p in PANELS if p.key in COMPARE_PANELS]
+    rows = len(panels) + 1
+    fig, axes = plt.subplots(
+        rows * len(rrds), 1, figsize=(11, 1.9 * rows * len(rrds)), sharex=True, squeeze=False
+    )
+    for k, (rrd, label) in enumerate(zip(rrds, labels, strict=True)):
+        tracks = read_tracks(rrd)
+        t_end = max((float(t.t_s[-1]) for t in tracks.values() if len(t)), default=0.0)
+        shaded = [
+            span
+            for key, t in tracks.items()
+            if key.startswith("/episode/disturbance/") and key.endswith("#state")
+            for span in _spans(t, t_end)
+        ]
+        for j, panel in enumerate(panels):
+            ax = axes[k * rows + j, 0]
+            _draw_panel(ax, panel, tracks)
+            ax.set_title(f"{label} — {panel.title}", fontsize=10, loc="left")
+            for t0, t1, _ in shaded:
+                ax.axvspan(t0, t1, color="0.5", alpha=0.12, lw=0)
+        ax = axes[k * rows + rows - 1, 0]
+        _draw_states(ax, tracks, t_end)
+        ax.set_title(f"{label} — modes and disturbances", fontsize=10, loc="left")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply plot``."""
-    parser.add_argument("run", help="run name (runs/RUN/recording.rrd), run folder or .rrd file")
+    parser.add_argument(
+        "run", nargs="+", help="run name (runs/RUN/recording.rrd), run folder or .rrd file"
+    )
     parser.add_argument("--runs", default="runs", help="runs folder (default runs)")
     parser.add_argument("--out", default=None, help="figure folder (default: RUN/plots)")
+    parser.add_argument(
+        "--compare",
+        default=None,
+        metavar="PNG",
+        help="one figure of every RUN stacked (abnormal score, stiffness scale, modes)",
+    )
+    parser.add_argument("--labels", default=None, help="comma-separated labels for --compare")
 
 
 def main(args: argparse.Namespace) -> int:
     """``comply plot``."""
     try:
-        rrd = resolve_recording(args.run, args.runs)
-        paths = plot_run(rrd, Path(args.out) if args.out else None)
+        rrds = [resolve_recording(r, args.runs) for r in args.run]
+        if args.compare:
+            labels = args.labels.split(",") if args.labels else [r.parent.name for r in rrds]
+            if len(labels) != len(rrds):
+                raise ComplyError(f"--labels: {len(labels)} labels for {len(rrds)} runs")
+            paths = [plot_compare(rrds, labels, Path(args.compare))]
+        else:
+            if len(rrds) != 1:
+                raise ComplyError("give one RUN, or several with --compare PNG")
+            paths = plot_run(rrds[0], Path(args.out) if args.out else None)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
