@@ -192,3 +192,40 @@ def test_model_eval_of_a_dataset_without_a_usable_window_reports_no_figures(tmp_
     print_table({"models": ["a@v1", "b@v1"], "hop_ticks": 5, "normal_scope": "all",
                  "datasets": [r]}, out)  # fmt: skip
     assert "| synthetic-s0 | 0 | — |" in out.getvalue()
+
+
+def test_a_linear_velocity_model_trains_saves_and_is_served_on_the_linear_twist(tmp_path: Path):
+    from common.forcemodel.repository import INPUT_SETS
+    from services.predictor.scorer import ModelSet, model_window, served_model
+
+    datasets = [_episode(0, n=3000), _episode(1, n=3000)]
+    config = TrainConfig(**{**TINY, "epochs": 3, "inputs": "linear"})
+    result = train(datasets, config, progress=False)
+    assert result.net.config.input_dim == 3 and result.split.train.v.shape[-1] == 3
+    where = save_model(
+        tmp_path, "lin", result.net, sample_period_s=config.sample_period_s,
+        training={}, metrics={}, inputs=INPUT_SETS["linear"],
+    )  # fmt: skip
+    loaded = load_model(where)
+    assert loaded.info.inputs == ("vx", "vy", "vz")
+    served = served_model(loaded, 0.001)
+    assert served.input_cols == (0, 1, 2)
+    rows = np.random.default_rng(0).normal(size=(served.need_ticks, 11))
+    s = ModelSet((served,)).score(rows)
+    w = rows.reshape(served.window, served.stride_ticks, -1).mean(axis=1)
+    ll, _, _ = model_window(loaded.net, w[:, :3], w[:, 6:9])
+    assert s.per_model[0] == pytest.approx(ll)
+    with pytest.raises(ConfigError, match="train.inputs = 'angular'"):
+        TrainConfig(inputs="angular")
+
+
+def test_the_repository_rejects_a_model_of_unknown_inputs(tmp_path: Path):
+    from common.errors import ModelError
+
+    net = ForceNet(TrainConfig(**TINY).net_config())
+    where = save_model(
+        tmp_path, "odd", net, sample_period_s=0.005, training={}, metrics={},
+        inputs=("vx", "vy", "vz", "wx", "wy", "fz"),
+    )  # fmt: skip
+    with pytest.raises(ModelError, match=r"inputs \['vx', 'vy', 'vz', 'wx', 'wy', 'fz'\]"):
+        load_model(where)

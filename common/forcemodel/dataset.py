@@ -334,11 +334,17 @@ class Windows:
 
 
 def cut_windows(
-    dataset: Dataset, ends: np.ndarray, window: int, stride: int, source: int = 0
+    dataset: Dataset,
+    ends: np.ndarray,
+    window: int,
+    stride: int,
+    source: int = 0,
+    inputs: tuple[str, ...] = INPUT_FEATURES,
 ) -> Windows:
-    """The windows of ``dataset`` ending at rows ``ends`` (via ``windows_at``)."""
+    """The windows of ``dataset`` ending at rows ``ends`` (via ``windows_at``); ``inputs``: the
+    velocity columns (default the whole tool twist)."""
     ends = np.asarray(ends, dtype=np.int64)
-    v = windows_at(dataset.features(INPUT_FEATURES), ends, window, stride)  # (B, L, 6)
+    v = windows_at(dataset.features(inputs), ends, window, stride)  # (B, L, len(inputs))
     f = windows_at(dataset.features(OUTPUT_FEATURES), ends, window, stride)  # (B, L, 3)
     return Windows(
         v.astype(np.float32),
@@ -413,6 +419,7 @@ def split_windows(
     seed: int,
     blocks: int = 10,
     select: str = "normal",
+    inputs: tuple[str, ...] = INPUT_FEATURES,
 ) -> Split:
     """Normal windows of ``datasets``, split into training and validation without leakage.
 
@@ -438,7 +445,9 @@ def split_windows(
         n = len(datasets)
         n_val = min(n - 1, max(1, round(val_fraction * n)))
         val = set(rng.choice(n, size=n_val, replace=False).tolist())
-        cut = [cut_windows(ds, ends[i], window, stride, i) for i, ds in enumerate(datasets)]
+        cut = [
+            cut_windows(ds, ends[i], window, stride, i, inputs) for i, ds in enumerate(datasets)
+        ]
         return Split(
             _concat([w for i, w in enumerate(cut) if i not in val], window),
             _concat([w for i, w in enumerate(cut) if i in val], window),
@@ -462,8 +471,8 @@ def split_windows(
     keep = ~changed[block] | (first_tick >= edges[block] + span)
     in_val = is_val[block]
     return Split(
-        cut_windows(ds, e[keep & ~in_val], window, stride),
-        cut_windows(ds, e[keep & in_val], window, stride),
+        cut_windows(ds, e[keep & ~in_val], window, stride, inputs=inputs),
+        cut_windows(ds, e[keep & in_val], window, stride, inputs=inputs),
         "time_blocks",
         [],
         [(int(edges[b]), int(edges[b + 1])) for b in np.flatnonzero(is_val)],

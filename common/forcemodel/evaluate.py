@@ -143,7 +143,7 @@ def score_dataset(
     refs = [m.info.ref for m in models]
     per_model, means, stds, f_new = [], [], [], []
     for m, L, s in zip(models, lengths, strides, strict=True):
-        w = cut_windows(dataset, ends, L, s)
+        w = cut_windows(dataset, ends, L, s, inputs=m.info.inputs)
         sc, mu, sd = window_outputs(m.net, w)
         per_model.append(sc)
         means.append(mu)

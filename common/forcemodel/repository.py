@@ -36,6 +36,9 @@ MANIFEST_FILE = "manifest.json"
 
 INPUT_FEATURES = ("vx", "vy", "vz", "wx", "wy", "wz")
 """Default inputs: the tool-frame twist of the telemetry (``v_tool``) [m/s, rad/s]."""
+INPUT_SETS = {"twist": INPUT_FEATURES, "linear": INPUT_FEATURES[:3]}
+"""The inputs a model may take, by name: the whole tool twist, or its linear part only (a model
+that does not see the tool's rotation cannot be surprised by a curved surface's)."""
 OUTPUT_FEATURES = ("fx", "fy", "fz")
 """Default outputs: the tool-frame force of the telemetry (``wrench_tool[:3]``) [N]."""
 
@@ -235,6 +238,11 @@ def read_manifest(model_dir: Path) -> ModelInfo:
     config = NetConfig(**arch)
     inputs = tuple(_need(m, "inputs", list))
     outputs = tuple(_need(m, "outputs", list))
+    if inputs not in INPUT_SETS.values():
+        raise ModelError(
+            f"{path}: inputs {list(inputs)}; allowed: "
+            + "; ".join(f"{list(v)} ({k})" for k, v in INPUT_SETS.items())
+        )
     if len(inputs) != config.input_dim or len(outputs) != config.output_dim:
         raise ModelError(
             f"{path}: {len(inputs)} inputs / {len(outputs)} outputs named, architecture has "

@@ -99,6 +99,11 @@ class TrainConfig:
         "rows to train on: normal (normal wiping) or misbehaviour (compliant or recovering "
         "while no disturbance acts: the paper's second model)",
     )
+    inputs: str = _opt(
+        "twist",
+        "velocity the model sees: twist (the 6-D tool twist) or linear (its linear part: no "
+        "surprise at the tool's rotation on curved surfaces)",
+    )
     sample_period_s: float = _opt(
         0.033,
         "period of the window's samples [s]: 33 ticks at 1 kHz ≈ the paper's 30 Hz",
@@ -108,11 +113,14 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         from common.forcemodel.dataset import SELECTIONS
+        from common.forcemodel.repository import INPUT_SETS
 
         if self.select not in SELECTIONS:
             raise ConfigError(f"train.select = {self.select!r}; allowed: {', '.join(SELECTIONS)}")
+        if self.inputs not in INPUT_SETS:
+            raise ConfigError(f"train.inputs = {self.inputs!r}; allowed: {', '.join(INPUT_SETS)}")
         for f in fields(self):
-            if f.name == "select":
+            if f.name in ("select", "inputs"):
                 continue
             v, lo, hi = getattr(self, f.name), f.metadata["lo"], f.metadata["hi"]
             want = type(f.default)
@@ -122,12 +130,20 @@ class TrainConfig:
                 raise ConfigError(f"train.{f.name} = {v!r}: expected {kind} in [{lo}, {hi}]")
         self.net_config()  # architecture limits of the model itself
 
+    @property
+    def input_features(self) -> tuple[str, ...]:
+        """The dataset columns of ``inputs``."""
+        from common.forcemodel.repository import INPUT_SETS
+
+        return INPUT_SETS[self.inputs]
+
     def net_config(self) -> NetConfig:
-        """The architecture (input: the 6-D tool twist, output: the 3-D tool force)."""
+        """The architecture (input: the velocity of ``inputs``, output: the 3-D tool force)."""
         from common.forcemodel.net import NetConfig
 
         try:
             return NetConfig(
+                input_dim=len(self.input_features),
                 hidden=self.hidden,
                 layers=self.layers,
                 components=self.components,
@@ -229,6 +245,7 @@ def train(
         seed=config.seed,
         blocks=config.blocks,
         select=config.select,
+        inputs=config.input_features,
     )
     if len(split.train) == 0 or len(split.val) == 0:
         raise ComplyError(
@@ -425,6 +442,7 @@ def fit_and_save(
         sample_period_s=config.sample_period_s,
         training=training,
         metrics=metrics,
+        inputs=config.input_features,
     )
     return where, metrics
 

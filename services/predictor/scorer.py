@@ -54,6 +54,8 @@ class ServedModel:
     score_reference: the calibrated normal window score of the manifest
         (``metrics.score_reference`` [log N⁻³]), None if it has none; sent in
         ``Score.references`` when every model of the set has one.
+    input_cols: the columns of ``v_tool`` the model takes (its manifest's ``inputs``: all six,
+        or the linear part 0, 1, 2).
     """
 
     name: str
@@ -64,6 +66,7 @@ class ServedModel:
     sample_period_s: float
     loaded_tick: int | None = None
     score_reference: float | None = None
+    input_cols: tuple[int, ...] = tuple(range(6))
 
     @property
     def ref(self) -> str:
@@ -83,10 +86,10 @@ def served_model(loaded: LoadedModel, dt_s: float) -> ServedModel:
     and force, or its sample period is not a whole number of ticks of ``dt_s`` [s].
     """
     info = loaded.info
-    if info.inputs != INPUT_FEATURES or info.outputs != OUTPUT_FEATURES:
+    if not set(info.inputs) <= set(INPUT_FEATURES) or info.outputs != OUTPUT_FEATURES:
         raise ModelError(
             f"{info.ref}: inputs {list(info.inputs)} / outputs {list(info.outputs)}; the "
-            f"predictor feeds {list(INPUT_FEATURES)} (v_tool) and predicts "
+            f"predictor feeds components of {list(INPUT_FEATURES)} (v_tool) and predicts "
             f"{list(OUTPUT_FEATURES)} (wrench_tool[:3])"
         )
     stride = sample_ticks(info.sample_period_s, dt_s)
@@ -106,6 +109,7 @@ def served_model(loaded: LoadedModel, dt_s: float) -> ServedModel:
         stride_ticks=stride,
         sample_period_s=info.sample_period_s,
         score_reference=None if reference is None else float(reference),
+        input_cols=tuple(INPUT_FEATURES.index(c) for c in info.inputs),
     )
 
 
@@ -232,9 +236,8 @@ class ModelSet:
                     window[-1, F_COLS], f_measured, f_target
                 )
             else:
-                per_model[i], means[i], sigmas[i] = model_window(
-                    m.net, window[:, V_COLS], window[:, F_COLS]
-                )
+                v = window[:, V_COLS][:, list(m.input_cols)]
+                per_model[i], means[i], sigmas[i] = model_window(m.net, v, window[:, F_COLS])
             if f_newest is None:
                 f_newest = window[-1, F_COLS]
         combined = combine(per_model, self.weights)

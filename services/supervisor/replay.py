@@ -68,7 +68,7 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
     ends = np.flatnonzero(ok & (ticks % every_ticks == 0))
     per_model = []
     for m, s in zip(models, strides, strict=True):
-        w = cut_windows(dataset, ends, m.info.config.window, s)
+        w = cut_windows(dataset, ends, m.info.config.window, s, inputs=m.info.inputs)
         per_model.append(window_outputs(m.net, w)[0])
     ll = np.stack(per_model, axis=1)  # (B, M)
     w = list(normalised_weights(weights, len(models)))
