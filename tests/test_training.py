@@ -215,7 +215,7 @@ def test_a_linear_velocity_model_trains_saves_and_is_served_on_the_linear_twist(
     w = rows.reshape(served.window, served.stride_ticks, -1).mean(axis=1)
     ll, _, _ = model_window(loaded.net, w[:, :3], w[:, 6:9])
     assert s.per_model[0] == pytest.approx(ll)
-    with pytest.raises(ConfigError, match="train.inputs = 'angular'"):
+    with pytest.raises(ConfigError, match=r"train\.inputs = 'angular'"):
         TrainConfig(inputs="angular")
 
 
