@@ -399,7 +399,10 @@ def test_comply_plot_writes_the_panels(recorded, tmp_path):
 
     from services.recorder.plot import main
 
-    assert main(Namespace(run=str(recorded.rrd), runs="runs", out=str(tmp_path))) == 0
+    args = Namespace(
+        run=[str(recorded.rrd)], runs="runs", out=str(tmp_path), compare=None, labels=None
+    )
+    assert main(args) == 0
     names = {p.name for p in tmp_path.iterdir()}
     assert {"force.png", "adaptation.png", "stiffness.png", "modes.png", "overview.png"} <= names
     assert (tmp_path / "overview.png").stat().st_size > 10_000
