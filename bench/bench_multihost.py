@@ -133,6 +133,8 @@ class Testbed:
     CNs (e.g. a rogue one).
     """
 
+    __test__ = False  # not a pytest class despite its name
+
     def __init__(self, workdir: Path, clients: tuple[str, ...] = ()) -> None:
         self.workdir = Path(workdir)
         self.tag = f"cmh{secrets.token_hex(2)}"

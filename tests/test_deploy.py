@@ -184,6 +184,22 @@ def test_compose_pins_the_installed_zenoh():
     assert images == [version]
 
 
+def test_compose_structure_without_a_parser():
+    """What can be checked without PyYAML or compose (neither is a project dependency)."""
+    text = COMPOSE.read_text()
+    services_block = text.split("\nservices:\n", 1)[1]
+    names = re.findall(r"^  ([a-z]+):$", services_block, re.M)
+    assert names == ["zenoh", *("sim", "controller", "predictor", "supervisor", "recorder")]
+    anchor = text.split("x-service: &service", 1)[1].split("\nservices:", 1)[0]
+    for needle in ("build: .", "condition: service_healthy", "./models:/opt/comply/models",
+                   "./runs:/opt/comply/runs", "ZENOH_CONFIG:"):  # fmt: skip
+        assert needle in anchor, needle
+    assert services_block.count("<<: *service") == len(SERVICES)
+    controller = services_block.split("  controller:\n", 1)[1].split("\n  predictor:", 1)[0]
+    assert "SYS_NICE" in controller and "rtprio:" in controller
+    assert "healthcheck:" in services_block.split("  sim:", 1)[0]
+
+
 def test_compose_config():
     cmd = _compose_binary()
     if cmd is None:
