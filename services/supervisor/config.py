@@ -40,7 +40,7 @@ class SupervisorConfig:
     detector: AbnormalConfig = field(default_factory=AbnormalConfig)
     modes: ModeConfig = field(default_factory=ModeConfig)
     score_deadline_s: float = 0.5
-    lockstep_score_deadline_s: float = 5.0
+    lockstep_score_deadline_s: float = 30.0
     task_period_s: float = 1.0
     mode_period_s: float = 0.5
 
