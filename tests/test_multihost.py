@@ -1,0 +1,305 @@
+"""Three hosts on one machine: an episode across Zenoh routers, a cut cable, a hot-swap.
+
+Network namespaces joined through a bridge (``bench/bench_multihost.py``'s :class:`Testbed`),
+one router per namespace from the committed ``deploy/zenoh/<host>/router.json5`` (TLS with
+client certificates, access control), every service with its committed client config:
+
+  robot     sim (lockstep) + controller
+  compute   predictor (wipe@v1 at start)
+  operator  supervisor + recorder, the test's tap, and ``comply models`` with the supervisor's
+            identity
+
+The test loads recovery@v2 into the predictor from the operator host through the models
+queryable, runs a short episode with a collision, checks that the collision is detected across
+the hosts, then pulls the compute host's cable: the supervisor must go fail-safe and the
+controller compliant within the supervisor's lockstep score deadline; with the cable back, the
+scores come back and the controller leaves the compliant mode. Per-hop latencies of the
+episode (receive wall time against the sender's ``t_wall``, one clock) are printed.
+
+Needs root and iproute2 (skips otherwise, saying which).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from bench.bench_multihost import LineReader, Testbed, stop_process, unavailable
+from common.messages import DecodeStats, EpisodeEvent, Mode, Score, State, Status, Telemetry
+from common.scenario import load_scenario
+from services.launcher.episode import (
+    Detection,
+    EpisodeRecord,
+    _first_per_tick,
+    evaluate_record,
+)
+from services.sim.service import SimServiceConfig
+from services.supervisor.config import SupervisorConfig
+
+pytestmark = pytest.mark.processes
+REPO = Path(__file__).resolve().parent.parent
+WHY = unavailable()
+
+SCENARIO = """
+name = "multihost"
+duration_s = 11.0
+seed = 0
+mode = "lockstep"
+[surface]
+shape = "flat"
+[task]
+pattern = "circle"
+size_m = 0.10
+period_s = 4.0
+force_n = 10.0
+[[disturbances]]
+kind = "collision"
+at_s = 3.2
+duration_s = 1.0
+size_m = 0.04
+lead_s = 0.3
+"""
+DETECTION = Detection(detector="bigru", models="wipe@v1,recovery@v2", rate_hz=30.0)
+CUT_AFTER_TICK = 5000  # the collision is over (4.2 s) and judged
+DECISION_TIMEOUT_S = SimServiceConfig().decision_timeout_s
+LEASE_S = 2.0  # transport/link/tx/lease of deploy/zenoh/*/router.json5
+DEADLINE_S = SupervisorConfig().lockstep_score_deadline_s
+"""The supervisor's fail-safe deadline in lockstep [s]; the liveliness token usually goes first
+(router lease 2 s)."""
+
+
+class Waiter:
+    """The tap's JSON lines, consumed in order, with the ones already seen kept."""
+
+    def __init__(self, reader: LineReader) -> None:
+        self.reader = reader
+        self.events: list[dict] = []
+
+    def last(self, key: str):
+        """The latest value of ``key`` among the lines seen, or None."""
+        return next((e[key] for e in reversed(self.events) if key in e), None)
+
+    def until(self, pred, timeout_s: float, what: str) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            ev = self.reader.next_json(max(0.0, deadline - time.monotonic()))
+            if ev is None:
+                break
+            self.events.append(ev)
+            if pred(ev):
+                return ev
+        tail = "\n".join(json.dumps(e) for e in self.events[-15:])
+        raise AssertionError(f"no {what} within {timeout_s:g} s; the tap's last lines:\n{tail}")
+
+
+def _models(tmp: Path) -> Path:
+    out = tmp / "models"
+    for ref in ("wipe/v1", "recovery/v2"):
+        shutil.copytree(REPO / "models" / ref, out / ref)
+    return out
+
+
+def _record(dump: Path, scenario_path: Path) -> tuple[EpisodeRecord, dict[str, list]]:
+    """The tap's recording as an EpisodeRecord, and the receive wall times per key."""
+    raw = msgpack.unpackb(dump.read_bytes(), raw=False)
+    stats = DecodeStats()
+
+    def decoded(name, cls):
+        return [(w, m) for w, p in raw[name] if (m := stats.decode(cls, p)) is not None]
+
+    rows = {
+        "state": decoded("state", State),
+        "telemetry": decoded("telemetry", Telemetry),
+        "score": decoded("score", Score),
+        "status": decoded("status", Status),
+        "mode": decoded("mode", Mode),
+        "episode": decoded("episode", EpisodeEvent),
+    }
+    record = EpisodeRecord(
+        load_scenario(scenario_path),
+        "adaptive",
+        _first_per_tick(m for _, m in rows["state"]),
+        _first_per_tick(m for _, m in rows["telemetry"]),
+        None,
+        stats.total_rejected,
+        scores=[m for _, m in rows["score"]],
+        statuses=[m for _, m in rows["status"]],
+        modes=[m for _, m in rows["mode"]],
+        episode_events=[m for _, m in rows["episode"]],
+        detection=DETECTION,
+    )
+    return record, rows
+
+
+def _hops_ms(rows: dict[str, list]) -> dict[str, tuple[float, float, int]]:
+    """p50 / p99 [ms] and count of each hop, from the senders' t_wall to the next stage."""
+    by_tick = {
+        name: {m.tick: (w, m.t_wall) for w, m in rows[name]} for name in ("telemetry", "score")
+    }
+    hops = {
+        # receive time at the operator host against the sender's clock (one machine, one clock)
+        "state: robot → operator": [w - m.t_wall for w, m in rows["state"]],
+        "telemetry: robot → operator": [w - m.t_wall for w, m in rows["telemetry"]],
+        "score: compute → operator": [w - m.t_wall for w, m in rows["score"]],
+        # one stage to the next: the hop plus the receiver's work
+        "telemetry (robot) → score (compute), incl. scoring": [
+            m.t_wall - by_tick["telemetry"][m.tick][1]
+            for _, m in rows["score"]
+            if m.tick in by_tick["telemetry"]
+        ],
+        "score (compute) → status (operator), incl. decision": [
+            m.t_wall - by_tick["score"][m.tick][1]
+            for _, m in rows["status"]
+            if m.tick in by_tick["score"] and m.detecting
+        ],
+    }
+    return {
+        k: (float(np.percentile(v, 50)) * 1e3, float(np.percentile(v, 99)) * 1e3, len(v))
+        for k, v in hops.items()
+        if v
+    }
+
+
+@pytest.mark.skipif(WHY is not None, reason=f"multi-host testbed: {WHY}")
+def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
+    scenario = tmp_path / "multihost.toml"
+    scenario.write_text(SCENARIO)
+    models = _models(tmp_path)
+    dump = tmp_path / "tap.msgpack"
+    with Testbed(tmp_path) as tb:
+        cfg = {n: str(tb.service_config(n)) for n in ("sim", "controller", "predictor",
+                                                       "supervisor", "recorder")}  # fmt: skip
+        svc = [sys.executable, "-m", "services"]
+        tap = tb.spawn("operator", ["-m", "bench.bench_multihost", "tap", "--out", str(dump),
+                                    "--zenoh-config", cfg["recorder"]])  # fmt: skip
+        waiter = Waiter(LineReader(tap))
+        waiter.until(lambda e: e.get("tap") == "ready", 60, "tap ready")
+        procs = {
+            "predictor": tb.spawn("compute", ["-m", "services", "predictor", "--models",
+                                              "wipe@v1", "--models-dir", str(models),
+                                              "--rate-hz", "30", "--zenoh-config",
+                                              cfg["predictor"]]),
+            "supervisor": tb.spawn("operator", ["-m", "services", "supervisor", "--scenario",
+                                                str(scenario), "--zenoh-config",
+                                                cfg["supervisor"]]),
+            "recorder": tb.spawn("operator", ["-m", "services", "recorder", "--scenario",
+                                              str(scenario), "--out", str(tmp_path / "runs"),
+                                              "--zenoh-config", cfg["recorder"]]),
+            "controller": tb.spawn("robot", ["-m", "services", "controller", "--zenoh-config",
+                                             cfg["controller"]]),
+        }  # fmt: skip
+        readers = {n: LineReader(p) for n, p in procs.items()}
+        try:
+            # Hot-swap across hosts: the operator loads a model into the compute host's
+            # predictor through the models queryable, with `comply models`.
+            load = subprocess.run(
+                ["ip", "netns", "exec", tb.ns["operator"], *svc, "models", "load", "recovery@v2",
+                 "--json", "--timeout", "120", "--zenoh-config", cfg["supervisor"]],
+                capture_output=True, text=True, cwd=REPO, timeout=300,
+            )  # fmt: skip
+            assert load.returncode == 0, load.stdout + load.stderr
+            reply = json.loads(load.stdout)
+            assert [m["ref"] for m in reply["models"]] == ["wipe@v1", "recovery@v2"]
+
+            sim = tb.spawn("robot", ["-m", "services", "sim", "--scenario", str(scenario),
+                                     "--await", "controller,supervisor,predictor,recorder",
+                                     "--decision-every", str(DETECTION.every_ticks),
+                                     "--zenoh-config", cfg["sim"]])  # fmt: skip
+            readers["sim"] = LineReader(sim)
+            waiter.until(lambda e: e.get("episode") == "start", 120, "episode start")
+            waiter.until(
+                lambda e: e.get("tick", 0) >= CUT_AFTER_TICK, 400, f"tick {CUT_AFTER_TICK}"
+            )
+            # Cut while the controller is stiff, if it is or becomes so within 20 s (after the
+            # collision it may cycle between compliant and recovering for a while).
+            if waiter.last("compliant"):
+                with contextlib.suppress(AssertionError):
+                    waiter.until(lambda e: e.get("compliant") is False, 20, "stiffness")
+            stiff_at_cut = waiter.last("compliant") is False
+
+            t_cut = time.time()
+            tb.cut("compute")
+            if waiter.last("failsafe") is True:  # it already was (a flapping link under load)
+                failsafe = {"wall": t_cut, "cause": "fail-safe before the cut"}
+            else:
+                failsafe = waiter.until(lambda e: e.get("failsafe") is True, 30, "fail-safe")
+            if not waiter.last("compliant"):
+                waiter.until(lambda e: e.get("compliant") is True, 30, "compliance")
+            became = max(
+                e["wall"] for e in waiter.events if e.get("compliant") is True
+            )  # the last change to compliant
+            to_failsafe_s = failsafe["wall"] - t_cut
+            to_compliant_s = max(became, failsafe["wall"]) - t_cut
+            print(
+                f"\ncable of compute cut (controller {'stiff' if stiff_at_cut else 'compliant'} "
+                f"then): fail-safe after {to_failsafe_s:.2f} s ({failsafe['cause']}), "
+                f"controller compliant after {to_compliant_s:.2f} s"
+            )
+            assert to_failsafe_s <= DEADLINE_S + 1.0
+            # In lockstep the controller acts only on states, and the sim, waiting for the
+            # decision of the tick it reached, sends the next one once the fail-safe status
+            # arrives or after its 10 s decision time-out: in sim time the robot is compliant
+            # from the first tick after the cut (checked on the recording below); in wall time
+            # within that time-out, the lease and some slack for this loaded machine.
+            assert to_compliant_s <= DECISION_TIMEOUT_S + LEASE_S + 3.0
+
+            time.sleep(1.0)
+            t_restore = time.time()
+            tb.restore("compute")
+            back = waiter.until(lambda e: e.get("failsafe") is False, 60, "scores back")
+            resumed = waiter.until(
+                lambda e: e.get("compliant") is False and e["wall"] > back["wall"],
+                120,
+                "the controller leaving compliance after the cable came back",
+            )
+            print(
+                f"cable back: scores judged again after {back['wall'] - t_restore:.2f} s, "
+                f"controller {resumed['mode']} (stiffness rising) after "
+                f"{resumed['wall'] - t_restore:.2f} s"
+            )
+            waiter.until(lambda e: "dump" in e, 300, "episode end and the tap's recording")
+            sim.wait(30)
+            assert sim.returncode == 0, "\n".join(readers["sim"].lines[-20:])
+        except AssertionError as exc:
+            for p in procs.values():
+                stop_process(p)
+            logs = "\n".join(f"--- {n}\n" + "\n".join(r.lines[-30:]) for n, r in readers.items())
+            raise AssertionError(f"{exc}\n{logs}") from None
+        finally:
+            for p in procs.values():
+                stop_process(p)
+    for name, p in procs.items():
+        assert p.returncode == 0, f"{name}: " + "\n".join(readers[name].lines[-20:])
+
+    record, rows = _record(dump, scenario)
+    result = evaluate_record(record)
+    assert result["rejected_messages"] == 0
+    (event,) = result["events"]
+    assert event["kind"] == "collision" and event["detected_s"] is not None, result["events"]
+    assert result["models"] == ["recovery@v2", "wipe@v1"]
+    # The first ticks computed after the cut's decision barrier are compliant-bound already.
+    tick_cut = max(m.tick for _, m in rows["telemetry"] if m.t_wall <= t_cut)
+    barrier = (tick_cut // DETECTION.every_ticks + 1) * DETECTION.every_ticks  # sim waits there
+    after_cut = [m.mode for m in record.telemetry if barrier < m.tick <= barrier + 50]
+    assert after_cut and set(after_cut) == {"adaptive"}, after_cut
+    scores_after = [s for s in record.scores if s.t_sim * 1e3 > CUT_AFTER_TICK]
+    assert scores_after, "no score after the cable came back"
+    assert (tmp_path / "runs" / "multihost" / "recording.rrd").is_file()
+
+    print(
+        f"collision detected {event['latency_ms']:.0f} ms after onset (sim time), "
+        f"compliant {event['stiffness_drop_ms']} ms later"
+    )
+    print("per-hop latency, wall clock [ms]: p50 / p99 (n)")
+    for hop, (p50, p99, n) in _hops_ms(rows).items():
+        print(f"  {hop:<55} {p50:7.2f} / {p99:7.2f}  ({n})")
+        assert np.isfinite(p50)
