@@ -11,8 +11,9 @@ client certificates, access control), every service with its committed client co
 
 The test loads recovery@v2 into the predictor from the operator host through the models
 queryable, runs a short episode with a collision, checks that the collision is detected across
-the hosts, then pulls the compute host's cable: the supervisor must go fail-safe and the
-controller compliant within the supervisor's lockstep score deadline; with the cable back, the
+the hosts, then pulls the compute host's cable: the supervisor must go fail-safe within the
+routers' lease (plus slack) and the controller compliant from the first tick simulated after
+the cut (in wall time within the sim's decision time-out); with the cable back, the
 scores come back and the controller leaves the compliant mode. Per-hop latencies of the
 episode (receive wall time against the sender's ``t_wall``, one clock) are printed.
 
@@ -73,8 +74,8 @@ CUT_AFTER_TICK = 5000  # the collision is over (4.2 s) and judged
 DECISION_TIMEOUT_S = SimServiceConfig().decision_timeout_s
 LEASE_S = 2.0  # transport/link/tx/lease of deploy/zenoh/*/router.json5
 DEADLINE_S = SupervisorConfig().lockstep_score_deadline_s
-"""The supervisor's fail-safe deadline in lockstep [s]; the liveliness token usually goes first
-(router lease 2 s)."""
+"""The supervisor's fail-safe deadline on silent scores in lockstep [s]; a cut cable is noticed
+sooner, when the predictor's liveliness token vanishes after the routers' 2 s lease."""
 
 
 class Waiter:
@@ -244,7 +245,8 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
                 f"then): fail-safe after {to_failsafe_s:.2f} s ({failsafe['cause']}), "
                 f"controller compliant after {to_compliant_s:.2f} s"
             )
-            assert to_failsafe_s <= DEADLINE_S + 1.0
+            # Through the lease (the predictor's token vanishes), well before the score deadline.
+            assert to_failsafe_s <= min(DEADLINE_S, LEASE_S + 4.0)
             # In lockstep the controller acts only on states, and the sim, waiting for the
             # decision of the tick it reached, sends the next one once the fail-safe status
             # arrives or after its 10 s decision time-out: in sim time the robot is compliant
