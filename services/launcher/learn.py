@@ -44,6 +44,8 @@ class LearnPlan:
     normal: scenario files of normal wiping for model 1 (their disturbances, if any, are
         dropped: model 1 learns only stiff, undisturbed wiping).
     disturbed: scenario files the adaptive robot must pass.
+    start_models: models already learned (``name@version``): step 1 is skipped and the rounds
+        start from these (to continue an earlier run).
     episodes: seeds per normal scenario (the scenario's seed, +1, ...).
     name, extra_name: model 1's name; the name of the models added in later rounds.
     models_dir: the model repository new versions go to.
@@ -56,19 +58,20 @@ class LearnPlan:
 
     normal: tuple[str, ...]
     disturbed: tuple[str, ...]
+    start_models: tuple[str, ...] = ()
     episodes: int = 2
     name: str = "wipe"
     extra_name: str = "recovery"
     models_dir: str = "models"
     work_dir: str = "runs/learn"
     rounds: int = 3
-    rate_hz: float = 100.0
+    rate_hz: float = 30.0
     threshold: float | None = None
     train: TrainConfig = field(default_factory=lambda: TrainConfig(**SHIPPED_TRAINING))
 
     def __post_init__(self) -> None:
-        if not self.normal:
-            raise ComplyError("learn: give at least one normal scenario (--normal)")
+        if not self.normal and not self.start_models:
+            raise ComplyError("learn: give normal scenarios (--normal) or --start-models")
         if not self.disturbed:
             raise ComplyError("learn: give at least one disturbed scenario")
         if self.episodes < 1 or self.rounds < 1:
@@ -202,14 +205,20 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
     def save() -> None:
         (work / "learn.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
 
-    normal_dir = work / "normal"
-    normal_dir.mkdir(exist_ok=True)
-    files = []
-    for path in plan.normal:
-        first = load_scenario(path).seed
-        files += [_normal_dataset(path, first + i, normal_dir, out) for i in range(plan.episodes)]
-    models = [_train(files, plan.name, replace(plan.train, select="normal"), plan, out)]
-    report["model_1"] = {"ref": models[0], "datasets": [str(f) for f in files]}
+    if plan.start_models:
+        models = list(plan.start_models)
+        report["model_1"] = {"ref": models[0], "given": True}
+    else:
+        normal_dir = work / "normal"
+        normal_dir.mkdir(exist_ok=True)
+        files = []
+        for path in plan.normal:
+            first = load_scenario(path).seed
+            files += [
+                _normal_dataset(path, first + i, normal_dir, out) for i in range(plan.episodes)
+            ]
+        models = [_train(files, plan.name, replace(plan.train, select="normal"), plan, out)]
+        report["model_1"] = {"ref": models[0], "datasets": [str(f) for f in files]}
     save()
     for k in range(1, plan.rounds + 1):
         results = _round(k, models, plan, out)
@@ -247,15 +256,21 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("disturbed", nargs="+", help="scenario files the adaptive robot must pass")
     p.add_argument(
-        "--normal", nargs="+", required=True, help="scenario files of normal wiping (model 1)"
+        "--normal", nargs="+", default=(), help="scenario files of normal wiping (model 1)"
     )
+    p.add_argument(
+        "--start-models",
+        default=None,
+        help="name@version,... already learned: skip model 1 and start the rounds from these",
+    )
+    p.add_argument("--inputs", default="twist", choices=("twist", "linear"), help="model inputs")
     p.add_argument("--episodes", type=int, default=2, help="seeds per normal scenario (2)")
     p.add_argument("--name", default="wipe", help="model 1's name (wipe)")
     p.add_argument("--extra-name", default="recovery", help="name of later models (recovery)")
     p.add_argument("--models-dir", default="models", help="model repository (models)")
     p.add_argument("--work-dir", default="runs/learn", help="datasets, recordings, report")
     p.add_argument("--rounds", type=int, default=3, help="most adaptive rounds (3)")
-    p.add_argument("--rate-hz", type=float, default=100.0, help="scoring rate (100)")
+    p.add_argument("--rate-hz", type=float, default=30.0, help="scoring rate (30)")
     p.add_argument("--threshold", type=float, default=None, help="supervisor threshold")
     p.add_argument("--epochs", type=int, default=SHIPPED_TRAINING["epochs"], help="epochs (25)")
     p.add_argument(
@@ -271,6 +286,7 @@ def main(args: argparse.Namespace) -> int:
         plan = LearnPlan(
             normal=tuple(args.normal),
             disturbed=tuple(args.disturbed),
+            start_models=tuple(r.strip() for r in (args.start_models or "").split(",") if r),
             episodes=args.episodes,
             name=args.name,
             extra_name=args.extra_name,
@@ -280,7 +296,12 @@ def main(args: argparse.Namespace) -> int:
             rate_hz=args.rate_hz,
             threshold=args.threshold,
             train=TrainConfig(
-                **{**SHIPPED_TRAINING, "epochs": args.epochs, "sigma_floor_n": args.sigma_floor_n}
+                **{
+                    **SHIPPED_TRAINING,
+                    "epochs": args.epochs,
+                    "sigma_floor_n": args.sigma_floor_n,
+                    "inputs": args.inputs,
+                }
             ),
         )
         report = learn(plan)

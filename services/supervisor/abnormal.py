@@ -81,7 +81,7 @@ class AbnormalConfig:
         (negative = more tolerant) [log-likelihood].
     """
 
-    threshold: float = -2.0
+    threshold: float = -0.1
     horizon_s: float = 1.0
     reference: float | None = None
     reference_offset: float = 0.0

@@ -149,10 +149,13 @@ class Supervisor:
         self.predictor_seen = True
         self.last_score_wall = time.monotonic()
         self.last_tick, self.last_t_sim = score.tick, score.t_sim
-        if self.failsafe:
-            self.failsafe = False
+        if self.failsafe and self.predictor_alive:  # scores from a predictor without its
+            self.failsafe = False  # token (a link flapping) do not end the fail-safe
             self.cause = "scores are back"
             self.log.info("scores are back: judging again (from %s)", self.machine.mode)
+        if self.failsafe:  # held compliant until the predictor is alive again
+            self._publish_status(detecting=False)
+            return
         relative = self._relative(score)
         if relative is None:
             if not self.no_reference_logged:
