@@ -7,8 +7,8 @@
 3. If the robot misbehaved — a disturbance not detected, the task not resumed at full stiffness
    after a disturbance ("stuck in recovery"), or a detection with no interference ("stopping
    without external interference", a false alarm) — train another model
-   (``--extra-name``, default ``recovery``; ``recovery2``, ... in later rounds) on the windows
-   where it misbehaved (``--select misbehaviour``: compliant or recovering outside every
+   (``--extra-name``, default ``recovery``; ``recovery2``, ... when the set has that name) on
+   the windows where it misbehaved (``--select misbehaviour``: compliant or recovering outside every
    disturbance), add it to the set and go back to 2; stop when every episode passes or after
    ``--rounds`` rounds.
 
@@ -240,7 +240,12 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
                 file=out,
             )
             break
-        name = plan.extra_name if k == 1 else f"{plan.extra_name}{k}"
+        taken = {m.partition("@")[0] for m in models}
+        name = next(
+            n
+            for n in (plan.extra_name, *(f"{plan.extra_name}{i}" for i in range(2, 100)))
+            if n not in taken
+        )
         models.append(
             _train(
                 [Path(d) for d in data], name, replace(plan.train, select="misbehaviour"), plan, out
