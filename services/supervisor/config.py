@@ -4,7 +4,7 @@ Example::
 
     score_deadline_s = 0.5
     [detector]
-    threshold = -2.0
+    threshold = -0.1
     horizon_s = 1.0
     [modes]
     hold_s = 0.5
