@@ -19,6 +19,7 @@ from bench.stats import load_average
 BENCHES = (
     "bench_codec",
     "bench_sim_step",
+    "bench_controller",
     "bench_roundtrip",
     "bench_loop_jitter",
     "bench_training",
