@@ -83,12 +83,23 @@ FIG7 = (
     "/predictor/force/upper_3sigma",
     "/predictor/force/lower_3sigma",
     "/predictor/score/combined",
-    "/predictor/score/wipe_v1",
-    "/predictor/score/recovery_v2",
     "/supervisor/abnormal_score",
     "/supervisor/threshold",
 )
-"""The Fig. 7 series beyond the controller's own: what a run without a predictor leaves empty."""
+"""The Fig. 7 series beyond the controller's own: what a run without a predictor leaves empty
+(and one score series per served model, :func:`_model_series`)."""
+
+
+def _model_series() -> tuple[str, ...]:
+    """The score entity of each model DETECTION serves (the repository's newest versions)."""
+    from common.forcemodel.repository import resolve
+    from services.recorder.mapping import entity_part
+
+    out = []
+    for name in DETECTION.models.split(","):
+        d = resolve(Path(DETECTION.models_dir), name)
+        out.append(f"/predictor/score/{entity_part(f'{d.parent.name}@{d.name}')}")
+    return tuple(out)
 
 
 LANE_ALPHA = 0.785  # the state timeline draws a lane's colour at this opacity over white
@@ -150,7 +161,7 @@ def _check_fig7_data(rrd: Path) -> None:
     assert messages.get("score", 0) >= 100, messages  # 30 Hz from the first window (0.66 s) on
     assert messages["status"] >= messages["score"]  # a decision on every score
     tracks = read_tracks(rrd)
-    for entity in FIG7:  # a row per score (predictor), per decision (supervisor)
+    for entity in FIG7 + _model_series():  # a row per score (predictor), per decision
         per = "score" if entity.startswith("/predictor/") else "status"
         assert len(tracks[entity]) == messages[per], entity
     mean = tracks["/predictor/force/mean"].values
