@@ -175,7 +175,7 @@ def _hops_ms(rows: dict[str, list]) -> dict[str, tuple[float, float, int]]:
 @pytest.mark.skipif(WHY is not None, reason=f"multi-host testbed: {WHY}")
 @pytest.mark.xfail(
     strict=False,
-    reason="after the cut the supervisor's fail-safe is sometimes ~12 s late (3 of 4 runs on "
+    reason="after the cut the supervisor's fail-safe is sometimes ~12 s late (3 of 5 runs on "
     "2026-12-12 evening, 2 of 3 before): its loop seems stalled by a put towards the cut "
     "host; cause not found (deploy/README.md, 'What happens when a cable is pulled')",
 )
