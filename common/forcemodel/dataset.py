@@ -445,9 +445,7 @@ def split_windows(
         n = len(datasets)
         n_val = min(n - 1, max(1, round(val_fraction * n)))
         val = set(rng.choice(n, size=n_val, replace=False).tolist())
-        cut = [
-            cut_windows(ds, ends[i], window, stride, i, inputs) for i, ds in enumerate(datasets)
-        ]
+        cut = [cut_windows(ds, ends[i], window, stride, i, inputs) for i, ds in enumerate(datasets)]
         return Split(
             _concat([w for i, w in enumerate(cut) if i not in val], window),
             _concat([w for i, w in enumerate(cut) if i in val], window),
