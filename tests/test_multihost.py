@@ -175,9 +175,11 @@ def _hops_ms(rows: dict[str, list]) -> dict[str, tuple[float, float, int]]:
 @pytest.mark.skipif(WHY is not None, reason=f"multi-host testbed: {WHY}")
 @pytest.mark.xfail(
     strict=False,
-    reason="after the cut the supervisor's fail-safe is sometimes ~12 s late (3 of 5 runs on "
-    "2026-12-12 evening, 2 of 3 before): its loop seems stalled by a put towards the cut "
-    "host; cause not found (deploy/README.md, 'What happens when a cable is pulled')",
+    reason="after the cut the fail-safe reaches the robot host ~10 s late in 5 of 10 runs "
+    "(2026-12-12): the supervisor goes fail-safe on time (lease, ~2 s) and its loop is not "
+    "held up, but its status and mode reach the sim and controller only after the sim's 10 s "
+    "decision time-out — operator → robot traffic seems routed through the cut compute host "
+    "until the routers re-route (deploy/README.md, 'What happens when a cable is pulled')",
 )
 def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
     scenario = tmp_path / "multihost.toml"

@@ -203,6 +203,10 @@ class Supervisor:
         self.scores.close()
 
 
+HELD_UP_S = 1.0
+"""A turn of the loop later than this is logged: the fail-safe deadline cannot act meanwhile."""
+
+
 def main(args: argparse.Namespace) -> int:
     """Publish the task, judge scores and publish modes until SIGINT / SIGTERM."""
     started = start_service("supervisor", args)
@@ -233,9 +237,13 @@ def main(args: argparse.Namespace) -> int:
         config.detector.horizon_s,
     )
     seq_task = 0
-    next_task = next_mode = time.monotonic()
+    next_task = next_mode = last_turn = time.monotonic()
     try:
         while not stop:
+            turn = time.monotonic()
+            if turn - last_turn > HELD_UP_S:  # a put that blocked, a starved process
+                log.warning("loop held up for %.2f s", turn - last_turn)
+            last_turn = turn
             payloads = sup.scores.drain()
             for p in payloads:
                 sup.on_score(p)
