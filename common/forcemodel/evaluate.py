@@ -109,6 +109,33 @@ def window_outputs(net, w, batch: int = 2048) -> tuple[np.ndarray, np.ndarray, n
     return np.concatenate(scores), np.concatenate(means), np.concatenate(stds)
 
 
+def window_span(models, dt_s: float) -> tuple[list[int], int]:
+    """Each model's sample period in ticks, and the ticks of history the longest window needs."""
+    from common.forcemodel.windows import sample_ticks
+
+    strides = [sample_ticks(m.info.sample_period_s, dt_s) for m in models]
+    span = max(m.info.config.window * s for m, s in zip(models, strides, strict=True))
+    return strides, span
+
+
+def models_on_windows(models, dataset, ends: np.ndarray):
+    """Every model (``LoadedModel`` list) on the windows of ``dataset`` ending at rows ``ends``:
+    window log-likelihoods (B, M), predicted mean and σ of the newest sample (B, M, 3) and each
+    model's newest measured force sample (a list of (B, 3), at its own sample period)."""
+    from common.forcemodel.dataset import cut_windows
+
+    strides, _ = window_span(models, dataset.dt_s)
+    per_model, means, stds, f_new = [], [], [], []
+    for m, stride in zip(models, strides, strict=True):
+        w = cut_windows(dataset, ends, m.info.config.window, stride, inputs=m.info.inputs)
+        sc, mu, sd = window_outputs(m.net, w)
+        per_model.append(sc)
+        means.append(mu)
+        stds.append(sd)
+        f_new.append(w.f[:, -1].astype(np.float64))
+    return np.stack(per_model, axis=1), np.stack(means, axis=1), np.stack(stds, axis=1), f_new
+
+
 NORMAL_SCOPES = ("all", "before")
 
 
@@ -122,13 +149,11 @@ def score_dataset(
     """
     if normal_scope not in NORMAL_SCOPES:
         raise ComplyError(f"normal_scope {normal_scope!r}: allowed {', '.join(NORMAL_SCOPES)}")
-    from common.forcemodel.dataset import cut_windows, eligible_ends, window_ends
+    from common.forcemodel.dataset import eligible_ends, window_ends
     from common.forcemodel.sumrule import combine, mixture_weights
-    from common.forcemodel.windows import sample_ticks
 
-    strides = [sample_ticks(m.info.sample_period_s, dataset.dt_s) for m in models]
+    strides, span = window_span(models, dataset.dt_s)
     lengths = [m.info.config.window for m in models]
-    span = max(L * s for L, s in zip(lengths, strides, strict=True))
     normal = dataset.column("normal")
     starts = [d["at_s"] for d in dataset.meta.get("scenario", {}).get("disturbances", [])]
     if normal_scope == "before" and starts:
@@ -141,19 +166,9 @@ def score_dataset(
     ends, is_normal = ends[use], is_normal[use]
     is_pos = {k: dist[ends] == k for k in kinds}
     refs = [m.info.ref for m in models]
-    per_model, means, stds, f_new = [], [], [], []
-    for m, L, s in zip(models, lengths, strides, strict=True):
-        w = cut_windows(dataset, ends, L, s, inputs=m.info.inputs)
-        sc, mu, sd = window_outputs(m.net, w)
-        per_model.append(sc)
-        means.append(mu)
-        stds.append(sd)
-        f_new.append(w.f[:, -1].astype(np.float64))  # newest sample, the model's own S
-    ll = np.stack(per_model, axis=1)  # (B, M)
+    ll, mu, sd, f_new = models_on_windows(models, dataset, ends)  # newest: each model's own S
     combined = np.array([combine(row, weights) for row in ll])  # (B,)
     post = np.array([mixture_weights(row, weights) for row in ll]).reshape(ll.shape)  # (B, M)
-    mu = np.stack(means, axis=1)  # (B, M, 3)
-    sd = np.stack(stds, axis=1)  # (B, M, 3)
     mix_mean = np.einsum("bm,bmd->bd", post, mu)
     mix_var = np.einsum("bm,bmd->bd", post, sd**2 + mu**2) - mix_mean**2
     mix_std = np.sqrt(np.maximum(mix_var, 0.0))

@@ -55,25 +55,25 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
     are the warm-up's real window; None at start-up (zero window only).
     """
     if baseline.is_baseline(ref):
+        threshold = baseline.ForceThreshold(config.force_threshold_n)
         model = ServedModel(
             name=baseline.NAME,
             version=baseline.VERSION,
-            net=baseline.ForceThreshold(config.force_threshold_n),
+            net=threshold,
             window=1,
             stride_ticks=baseline.SAMPLE_TICKS,
             sample_period_s=baseline.SAMPLE_TICKS * config.dt_s,
-            score_reference=-config.force_threshold_n,
+            score_reference=threshold.reference,
         )
-        if stream is not None:
-            stream.reserve(model.need_ticks)
-        warm_up(model, stream.snapshot(model.need_ticks) if stream is not None else None)
-        return model
-    path = resolve(config.models_path, ref)
-    info = read_manifest(path)
-    need = info.config.window * sample_ticks(info.sample_period_s, config.dt_s)
+        need = model.need_ticks
+    else:
+        path = resolve(config.models_path, ref)
+        info = read_manifest(path)
+        need = info.config.window * sample_ticks(info.sample_period_s, config.dt_s)
     if stream is not None:
-        stream.reserve(need)
-    model = served_model(load_model(path), config.dt_s)
+        stream.reserve(need)  # before the (slow) load, so the window fills meanwhile
+    if not baseline.is_baseline(ref):
+        model = served_model(load_model(path), config.dt_s)
     warm_up(model, stream.snapshot(need) if stream is not None else None)
     return model
 

@@ -22,6 +22,7 @@ an alarm is what the *stiff* robot did, not what the compliant one would have do
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -54,23 +55,15 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
     reference: one reference for every model instead of their calibrated
     ``metrics.score_reference`` (needed if one has none).
     """
-    from common.forcemodel.dataset import cut_windows, eligible_ends
-    from common.forcemodel.evaluate import window_outputs
+    from common.forcemodel.dataset import window_ends
+    from common.forcemodel.evaluate import models_on_windows, window_span
     from common.forcemodel.sumrule import normalised_weights
-    from common.forcemodel.windows import sample_ticks
 
     if every_ticks < 1:
         raise ComplyError(f"every_ticks = {every_ticks}: expected an int ≥ 1")
-    strides = [sample_ticks(m.info.sample_period_s, dataset.dt_s) for m in models]
-    span = max(m.info.config.window * s for m, s in zip(models, strides, strict=True))
-    ticks = dataset.column("tick")
-    ok = eligible_ends(ticks, np.ones(len(dataset), dtype=bool), span)
-    ends = np.flatnonzero(ok & (ticks % every_ticks == 0))
-    per_model = []
-    for m, s in zip(models, strides, strict=True):
-        w = cut_windows(dataset, ends, m.info.config.window, s, inputs=m.info.inputs)
-        per_model.append(window_outputs(m.net, w)[0])
-    ll = np.stack(per_model, axis=1)  # (B, M)
+    _, span = window_span(models, dataset.dt_s)
+    ends = window_ends(dataset, span=span, hop_ticks=every_ticks)  # the predictor's due ticks
+    ll = models_on_windows(models, dataset, ends)[0]  # (B, M)
     w = list(normalised_weights(weights, len(models)))
     if reference is None:
         refs = [(m.info.manifest.get("metrics") or {}).get("score_reference") for m in models]
@@ -216,7 +209,7 @@ def main(args: argparse.Namespace) -> int:
         )
         if v is not None
     }
-    detector = AbnormalConfig(**{**sup.detector.__dict__, **overrides})
+    detector = dataclasses.replace(sup.detector, **overrides)
     pred = PredictorConfig(**({} if args.rate_hz is None else {"rate_hz": args.rate_hz}))
     refs = [r.strip() for r in args.models.split(",") if r.strip()]
     models = [load_model(resolve(Path(args.models_dir), r)) for r in refs]
