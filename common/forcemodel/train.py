@@ -368,15 +368,15 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(**{k: v for k, v in given.items() if v is not None})
 
 
-def canonical_command(args: argparse.Namespace) -> str:
-    """A ``comply train`` command line equivalent to ``args``: datasets, name, repository and
-    every option that differs from its default."""
-    parts = ["comply", "train", *args.datasets, "--name", args.name]
-    if args.models_dir != "models":
-        parts += ["--models-dir", args.models_dir]
+def train_command(datasets, name: str, models_dir: str | Path, config: TrainConfig) -> str:
+    """The ``comply train`` command line that trains ``name`` on ``datasets`` with ``config``:
+    datasets, name, repository and every option that differs from its default."""
+    parts = ["comply", "train", *map(str, datasets), "--name", name]
+    if str(models_dir) != "models":
+        parts += ["--models-dir", str(models_dir)]
     for f in fields(TrainConfig):
-        v = getattr(args, f.name)
-        if v is not None and v != f.default:
+        v = getattr(config, f.name)
+        if v != f.default:
             parts += [_flag(f.name), str(v)]
     return shlex.join(parts)
 
@@ -450,12 +450,13 @@ def fit_and_save(
 def main(args: argparse.Namespace) -> int:
     """``comply train``."""
     try:
+        config = config_from_args(args)
         where, metrics = fit_and_save(
             list(args.datasets),
             args.name,
-            config_from_args(args),
+            config,
             models_dir=args.models_dir,
-            command=canonical_command(args),
+            command=train_command(args.datasets, args.name, args.models_dir, config),
             progress=not args.no_progress,
         )
     except ComplyError as exc:

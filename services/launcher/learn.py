@@ -24,13 +24,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from common.errors import ComplyError
-from common.forcemodel.train import TrainConfig, fit_and_save
+from common.forcemodel.train import TrainConfig, fit_and_save, train_command
 from common.scenario import load_scenario
 
 SHIPPED_TRAINING = {"sigma_floor_n": 1.0, "hop_ticks": 30, "epochs": 25}
@@ -122,14 +121,7 @@ def _normal_dataset(path: str, seed: int, out_dir: Path, out) -> Path:
 
 def _train(paths: list[Path], name: str, config: TrainConfig, plan: LearnPlan, out) -> str:
     """Train and save ``name``; returns its ``name@version``."""
-    command = shlex.join(
-        ["comply", "train", *map(str, paths), "--name", name, "--models-dir", plan.models_dir]
-        + [
-            f"--{k.replace('_', '-')}={v}"
-            for k, v in asdict(config).items()
-            if v != getattr(TrainConfig(), k)
-        ]
-    )
+    command = train_command(paths, name, plan.models_dir, config)
     where, metrics = fit_and_save(
         [str(p) for p in paths], name, config, models_dir=plan.models_dir, command=command
     )
