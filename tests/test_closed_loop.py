@@ -22,27 +22,15 @@ pytestmark = pytest.mark.processes
 REPO = Path(__file__).resolve().parent.parent
 MODELS = str(REPO / "models")
 
+# The defaults of docs/scenarios.md: lockstep, seed 0, flat table, a 10-cm circle every 4 s at
+# 10 N, a 4-cm box placed 0.3 s ahead of the tool.
 COLLISION = """
 name = "closed_loop"
 duration_s = 14.0
-seed = 0
-mode = "lockstep"
-
-[surface]
-shape = "flat"
-
-[task]
-pattern = "circle"
-size_m = 0.10
-period_s = 4.0
-force_n = 10.0
-
 [[disturbances]]
 kind = "collision"
 at_s = 5.0
 duration_s = 1.5
-size_m = 0.04
-lead_s = 0.3
 """
 
 

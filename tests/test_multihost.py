@@ -49,24 +49,15 @@ pytestmark = pytest.mark.processes
 REPO = Path(__file__).resolve().parent.parent
 WHY = unavailable()
 
+# The defaults of docs/scenarios.md: lockstep, seed 0, flat table, a 10-cm circle every 4 s at
+# 10 N, a 4-cm box placed 0.3 s ahead of the tool.
 SCENARIO = """
 name = "multihost"
 duration_s = 11.0
-seed = 0
-mode = "lockstep"
-[surface]
-shape = "flat"
-[task]
-pattern = "circle"
-size_m = 0.10
-period_s = 4.0
-force_n = 10.0
 [[disturbances]]
 kind = "collision"
 at_s = 3.2
 duration_s = 1.0
-size_m = 0.04
-lead_s = 0.3
 """
 DETECTION = Detection(detector="bigru", models="wipe@v1,recovery@v2", rate_hz=30.0)
 CUT_AFTER_TICK = 5000  # the collision is over (4.2 s) and judged

@@ -53,24 +53,15 @@ VIEWPORT = {"width": 1600, "height": 1000}  # the docs' picture: seven panels an
 
 # deploy/scenarios/flat_collision.toml, shortened: the window is full (20 × 33 ms) long before
 # the box appears, and 3 s are left to detect it, go compliant and start to recover.
+# The defaults of docs/scenarios.md: lockstep, seed 0, flat table, a 10-cm circle every 4 s at
+# 10 N, a 4-cm box placed 0.3 s ahead of the tool.
 SCENARIO = """
 name = "viewer"
 duration_s = 6.0
-seed = 0
-mode = "lockstep"
-[surface]
-shape = "flat"
-[task]
-pattern = "circle"
-size_m = 0.10
-period_s = 4.0
-force_n = 10.0
 [[disturbances]]
 kind = "collision"
 at_s = 2.5
 duration_s = 1.5
-size_m = 0.04
-lead_s = 0.3
 """
 # The supervisor's lockstep fail-safe (no score for 5 s of wall time) tripped before the box in
 # 2 of 4 runs on this 2-core machine at load 30: a starved predictor, and a picture of the
