@@ -213,7 +213,7 @@ def test_replay_counts_alarms_resets_and_reports_the_lowest_normal_abnormal_scor
     rel = np.zeros_like(t)
     rel[(t >= 3.995) & (t < 4.045)] = -10.0  # a mild dip in normal wiping: A reaches −0.5
     rel[(t >= 7.995) & (t < 8.495)] = -150.0  # a disturbance: −1.5, then −3 < −2
-    trace = ScoreTrace(t, rel[:, None], rel)
+    trace = ScoreTrace(t, rel)
     rep = replay_trace(
         trace,
         AbnormalConfig(threshold=-2.0, horizon_s=1.0),

@@ -40,12 +40,11 @@ from services.supervisor.evaluation import EvalConfig
 class ScoreTrace:
     """The predictor's scores of one dataset, as the supervisor judges them.
 
-    t_s: sim time of each scored tick (B,); per_model: each model's window log-likelihood
-    (B, M) [log N⁻³]; relative: the relative score (``abnormal.relative_score``) (B,).
+    t_s: sim time of each scored tick (B,); relative: the relative score
+    (``abnormal.relative_score``) of the models' window log-likelihoods there (B,).
     """
 
     t_s: np.ndarray
-    per_model: np.ndarray
     relative: np.ndarray
 
 
@@ -76,15 +75,14 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
     else:
         refs = [reference] * len(models)
     rel = np.array([relative_score(row, refs, w) for row in ll])
-    return ScoreTrace(dataset.column("t_s")[ends], ll, rel)
+    return ScoreTrace(dataset.column("t_s")[ends], rel)
 
 
 @dataclass(frozen=True)
 class Replay:
-    """The abnormal score over one trace: its values (B,), the alarms [s] and the lowest A
-    reached before the first alarm, outside every disturbance window (the normal part)."""
+    """The abnormal score over one trace: the alarms [s] and the lowest A reached outside every
+    disturbance window (the normal part; A restarts from 0 after each alarm)."""
 
-    abnormal: np.ndarray
     alarms_s: list[float]
     min_normal: float
 
@@ -99,20 +97,19 @@ def replay_trace(
     """Run the abnormal score over ``trace``; an alarm resets it. ``windows_s``: (start, end)
     of every disturbance window, excluded from ``min_normal``."""
     a = AbnormalScore(detector)
-    values = np.zeros(trace.t_s.size)
     alarms: list[float] = []
     lowest = 0.0
-    for i, (t, s) in enumerate(zip(trace.t_s, trace.relative, strict=True)):
+    for t, s in zip(trace.t_s, trace.relative, strict=True):
         if t < ignore_before_s:
             a.reset(float(t))
             continue
-        values[i] = a.update(float(s), detector.reference_offset, float(t))
+        value = a.update(float(s), detector.reference_offset, float(t))
         if not any(lo <= t < hi for lo, hi in windows_s):
-            lowest = min(lowest, values[i])
+            lowest = min(lowest, value)
         if a.abnormal:
             alarms.append(float(t))
             a.reset(float(t))
-    return Replay(values, alarms, lowest)
+    return Replay(alarms, lowest)
 
 
 def replay_dataset(
