@@ -186,6 +186,22 @@ def test_never_calm_probes_recovery_and_gets_stuck() -> None:
     assert all(a != b for a, b in zip(r.path, r.path[1:], strict=False))
 
 
+def test_uninterruptible_recovery_runs_to_full_stiffness_and_normal_is_judged_again() -> None:
+    """modes.interrupt_recovery = false (comply learn's collection episodes): the same scores
+    that cycle the default machine let the robot reach normal, where they are judged again."""
+    r = Run(interrupt_recovery=False)
+    r.feed(0.1, REF - 500)
+    for _ in range(2):
+        r.feed(2.5, REF - 100)
+    assert r.path[:4] == ["adaptive", "recovery", "normal", "adaptive"]
+    assert r.log[2][0] - r.log[1][0] == pytest.approx(1.0, abs=2 * DT)  # the whole ramp
+
+
+def test_mode_config_interrupt_recovery_must_be_a_bool() -> None:
+    with pytest.raises(ConfigError, match="interrupt_recovery"):
+        ModeConfig(interrupt_recovery="no")
+
+
 def test_mild_short_dip_is_ignored_but_a_sustained_one_is_not() -> None:
     r = Run()
     r.feed(0.03, REF - 20)  # 3 scores 20 below: A = −0.4 after decay, above −1

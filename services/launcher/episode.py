@@ -55,6 +55,8 @@ class Detection:
     threshold: the supervisor's abnormal-score threshold (None: its config's; for
         ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``).
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
+    supervisor_config: a supervisor config TOML (``comply supervisor --config``); None: its
+        defaults.
     """
 
     detector: str = "bigru"
@@ -63,6 +65,7 @@ class Detection:
     rate_hz: float = 30.0
     threshold: float | None = None
     force_threshold_n: float = 5.0
+    supervisor_config: str | None = None
 
     def __post_init__(self) -> None:
         from common.errors import ConfigError
@@ -281,6 +284,8 @@ def episode_services(
             threshold = SUPERVISOR_THRESHOLD
         if threshold is not None:
             services["supervisor"] += ["--threshold", repr(threshold)]
+    if detection.supervisor_config is not None:
+        services["supervisor"] += ["--config", detection.supervisor_config]
     return services
 
 

@@ -10,7 +10,11 @@
    (``--extra-name``, default ``recovery``; ``recovery2``, ... when the set has that name) on
    the windows where it misbehaved (``--select misbehaviour``: compliant or recovering outside every
    disturbance), add it to the set and go back to 2; stop when every episode passes or after
-   ``--rounds`` rounds.
+   ``--rounds`` rounds. The judged episodes cut every recovery short (the models find it
+   abnormal after a fraction of a second, so the data never shows the tool pressing again), so
+   each failed scenario is also run once more with recovery not interruptible
+   (``modes.interrupt_recovery = false``): that episode's whole recoveries join the new model's
+   training data.
 
 Each round's episodes are new episodes with the grown set (the predictor of a running episode
 takes a new model through the models queryable; see ``comply models``). The work directory
@@ -134,21 +138,27 @@ def _train(paths: list[Path], name: str, config: TrainConfig, plan: LearnPlan, o
     return ref
 
 
-def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
-    """Run every disturbed scenario with ``models``; their evaluations and dataset files."""
-    from common.forcemodel.dataset import write_dataset
-    from services.launcher.collect import episode_dataset
-    from services.launcher.episode import Detection, evaluate_record, run_episode
+def _detection(models: list[str], plan: LearnPlan):
+    from services.launcher.episode import Detection
 
-    round_dir = Path(plan.work_dir) / f"round{k}"
-    round_dir.mkdir(parents=True, exist_ok=True)
-    detection = Detection(
+    return Detection(
         detector="bigru",
         models=",".join(models),
         models_dir=plan.models_dir,
         rate_hz=plan.rate_hz,
         threshold=plan.threshold,
     )
+
+
+def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
+    """Run every disturbed scenario with ``models``; their evaluations and dataset files."""
+    from common.forcemodel.dataset import write_dataset
+    from services.launcher.collect import episode_dataset
+    from services.launcher.episode import evaluate_record, run_episode
+
+    round_dir = Path(plan.work_dir) / f"round{k}"
+    round_dir.mkdir(parents=True, exist_ok=True)
+    detection = _detection(models, plan)
     results = []
     for path in plan.disturbed:
         name = load_scenario(path).name
@@ -169,6 +179,7 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
         results.append(
             {
                 "scenario": name,
+                "path": path,
                 "passed": not problems,
                 "problems": problems,
                 "dataset": str(data),
@@ -180,6 +191,36 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
             }
         )
     return results
+
+
+COLLECT_SUPERVISOR = "[modes]\ninterrupt_recovery = false\n"
+"""The supervisor config of the recovery-collection episodes: every recovery runs to the end."""
+
+
+def _collect_recoveries(k: int, models: list[str], paths: list[str], plan: LearnPlan, out):
+    """Run ``paths`` again with uninterruptible recovery; their dataset files."""
+    from common.forcemodel.dataset import write_dataset
+    from services.launcher.collect import episode_dataset
+    from services.launcher.episode import run_episode
+
+    round_dir = Path(plan.work_dir) / f"round{k}"
+    config = round_dir / "collect-supervisor.toml"
+    config.write_text(COLLECT_SUPERVISOR, encoding="utf-8")
+    detection = replace(_detection(models, plan), supervisor_config=str(config))
+    files = []
+    for path in paths:
+        name = load_scenario(path).name
+        print(f"round {k}: {name}: collecting whole recoveries", file=out, flush=True)
+        code, record = run_episode(path, "adaptive", out=out, detection=detection)
+        if record is None:
+            raise ComplyError(f"learn: round {k}, collecting {path} failed (exit {code})")
+        files.append(
+            write_dataset(
+                round_dir / f"{name}-recoveries.parquet",
+                episode_dataset(record, scenario_path=path),
+            )
+        )
+    return files
 
 
 def _misbehaviour_rows(path: str) -> int:
@@ -224,7 +265,14 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
             return report
         if k == plan.rounds:
             break
-        data = [r["dataset"] for r in failed if _misbehaviour_rows(r["dataset"]) > 0]
+        collected = _collect_recoveries(k, models, [r["path"] for r in failed], plan, out)
+        report["rounds"][-1]["collected"] = [str(c) for c in collected]
+        save()
+        data = [
+            d
+            for d in (*(r["dataset"] for r in failed), *map(str, collected))
+            if _misbehaviour_rows(d) > 0
+        ]
         if not data:
             print(
                 "learn: the robot failed but never misbehaved outside a disturbance; no data "

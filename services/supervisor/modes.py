@@ -8,7 +8,8 @@
   by a new anomaly. This is how a single model leaves the robot stuck in recovery (paper, Fig.
   5), and a second model trained on that data lets it resume.
 - recovery → normal: the controller reports its parameters back at max (stiffness scale 1).
-- recovery → adaptive: a new anomaly during recovery.
+- recovery → adaptive: a new anomaly during recovery (unless ``interrupt_recovery`` is off, as
+  when ``comply learn`` collects the data of whole recoveries).
 
 The abnormal score starts from 0 at every transition, so the evidence that caused one transition
 is not counted again for the next. No anomaly is judged before ``ignore_before_s`` (settling and
@@ -35,6 +36,10 @@ class ModeConfig:
     ignore_before_s: no detection before this sim time [s]: settling and the approach are
         not wiping, and a window reaches back L·S (0.66 s) — the training data's windows start
         after the evaluation's 2 s warm-up, so they end after 2.66 s.
+    interrupt_recovery: recovery → adaptive on a new anomaly (the default). False lets every
+        recovery run to full stiffness whatever the scores say: ``comply learn`` collects the
+        data of whole recoveries that way, which the judged episodes cut short (a model of
+        stiff wiping finds a recovery abnormal within a fraction of a second).
     """
 
     hold_s: float = 0.5
@@ -42,6 +47,7 @@ class ModeConfig:
     probe_s: float = 2.0
     full_scale: float = 0.999
     ignore_before_s: float = 3.0
+    interrupt_recovery: bool = True
 
     def __post_init__(self) -> None:
         for name in ("hold_s", "calm_s", "probe_s", "ignore_before_s"):
@@ -52,6 +58,10 @@ class ModeConfig:
             raise ConfigError(f"modes.probe_s = {self.probe_s} must be ≥ hold_s = {self.hold_s}")
         if not 0 < self.full_scale <= 1:
             raise ConfigError(f"modes.full_scale = {self.full_scale}: must be in (0, 1]")
+        if not isinstance(self.interrupt_recovery, bool):
+            raise ConfigError(
+                f"modes.interrupt_recovery = {self.interrupt_recovery!r}: must be true or false"
+            )
 
 
 @dataclass(frozen=True)
@@ -103,7 +113,8 @@ class ModeMachine:
         elif self._calm_since_s is None:
             self._calm_since_s = t_s
         cfg = self.config
-        if self.mode in ("normal", "recovery") and a.abnormal:
+        judged = ("normal", "recovery") if cfg.interrupt_recovery else ("normal",)
+        if self.mode in judged and a.abnormal:
             return self._go(
                 "adaptive", t_s, f"abnormal score {a.value:.2f} < {a.config.threshold:g}"
             )
