@@ -3,6 +3,7 @@ repository's validation, and the offline metrics (common/forcemodel/)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -31,7 +32,7 @@ from common.forcemodel.repository import (
     save_model,
     sha256_of,
 )
-from common.forcemodel.sumrule import combine
+from common.forcemodel.sumrule import combine, weights_in_mode
 from common.forcemodel.windows import window_of_recent, windows_at
 
 # --------------------------------------------------------------------------- NetConfig
@@ -134,6 +135,26 @@ def test_combine_equals_the_direct_log_sum_exp():
     assert combine(ll, w) == pytest.approx(direct, rel=1e-12)
     uniform = math.log(sum(math.exp(li) for li in ll) / 3)
     assert combine(ll) == pytest.approx(uniform, rel=1e-12)
+
+
+def test_weights_in_mode_zero_the_models_that_never_saw_the_mode():
+    modes = [("normal",), ("adaptive", "recovery"), None]
+    np.testing.assert_allclose(weights_in_mode([0.5, 0.3, 0.2], modes, "normal"), [5 / 7, 0, 2 / 7])
+    np.testing.assert_allclose(weights_in_mode([0.5, 0.3, 0.2], modes, "recovery"), [0, 0.6, 0.4])
+    # nobody saw the mode: every model judges, with its own weight
+    np.testing.assert_allclose(weights_in_mode([3.0, 1.0], modes[:2], "odd"), [0.75, 0.25])
+    with pytest.raises(ModelError, match="mode lists"):
+        weights_in_mode([1.0], modes, "normal")
+
+
+def test_manifest_select_gives_the_model_its_modes(saved):
+    info = load_model(saved[0]).info
+    assert info.modes is None  # its training says nothing about a selection
+    manifest = dict(info.manifest, training={"config": {"select": "normal"}})
+    assert dataclasses.replace(info, manifest=manifest).modes == ("normal",)
+    manifest = dict(info.manifest, training={"config": {"select": "misbehaviour"}})
+    assert dataclasses.replace(info, manifest=manifest).modes == ("adaptive", "recovery")
+    assert dataclasses.replace(info, manifest=dict(info.manifest, training=[1])).modes is None
 
 
 def test_combine_is_stable_for_very_negative_scores_and_exact_for_one_model():

@@ -211,6 +211,25 @@ def test_set_score_is_window_score_and_sum_rule(tmp_path):
     np.testing.assert_allclose(s.f_measured_tool, windows_at(x, np.array([end]), 4, 3)[0, -1, 6:9])
 
 
+def test_a_model_judges_only_the_modes_it_was_trained_in(tmp_path):
+    """A model of compliant / recovering data (modes adaptive, recovery) gets weight 0 in a
+    normal window; where no model has seen the mode, every model judges."""
+    wipe = dataclasses.replace(served(tmp_path, "a", seed=1), modes=("normal",))
+    rec = dataclasses.replace(served(tmp_path, "b", seed=2), modes=("adaptive", "recovery"))
+    model_set = ModelSet((wipe, rec))
+    rows = rows_of(np.arange(100, 120))
+    everyone = model_set.score(rows)
+    normal = model_set.score(rows, "normal")
+    recovering = model_set.score(rows, "recovery")
+    np.testing.assert_array_equal(normal.per_model, everyone.per_model)
+    np.testing.assert_array_equal(normal.weights, [1.0, 0.0])
+    assert normal.combined == pytest.approx(everyone.per_model[0], rel=1e-12)
+    np.testing.assert_array_equal(recovering.weights, [0.0, 1.0])
+    assert recovering.combined == pytest.approx(everyone.per_model[1], rel=1e-12)
+    only_wipe = ModelSet((wipe,)).score(rows, "adaptive")  # nobody saw it: wipe judges
+    np.testing.assert_array_equal(only_wipe.weights, [1.0])
+
+
 def test_set_edits(tmp_path):
     a1 = served(tmp_path, "a")
     b = served(tmp_path, "b")

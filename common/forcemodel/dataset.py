@@ -398,6 +398,11 @@ disturbance acts, the data the paper collects when the robot stops in recovery o
 interference, to train another model."""
 
 
+SELECTION_MODES = {"normal": ("normal",), "misbehaviour": ("adaptive", "recovery")}
+"""The controller modes of the rows each selection takes: the situations a model trained on it
+has seen, and so the modes in which the predictor lets it judge (``sumrule.weights_in_mode``)."""
+
+
 def selection_mask(dataset: Dataset, select: str) -> np.ndarray:
     """Boolean mask (N,) of the rows of ``dataset`` that :data:`SELECTIONS` ``select`` means."""
     if select == "normal":

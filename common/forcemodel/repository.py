@@ -72,6 +72,18 @@ class ModelInfo:
         """``name@version``, how the predictor and the score messages name the model."""
         return f"{self.name}@{self.version}"
 
+    @property
+    def modes(self) -> tuple[str, ...] | None:
+        """The controller modes of its training windows (from ``training.config.select``,
+        :data:`common.forcemodel.dataset.SELECTION_MODES`); None if the manifest does not say
+        (the model then judges in every mode)."""
+        from common.forcemodel.dataset import SELECTION_MODES
+
+        training = self.manifest.get("training")
+        config = training.get("config") if isinstance(training, dict) else None
+        select = config.get("select") if isinstance(config, dict) else None
+        return SELECTION_MODES.get(select) if isinstance(select, str) else None
+
 
 @dataclass(frozen=True)
 class LoadedModel:

@@ -3,7 +3,8 @@
 p(F | V) = Σ_m w_m p_m(F | V), so log p = logsumexp_m(log w_m + log p_m) (paper, "sum rule of
 the probability"). Weights are normalised to sum to 1; a set of one model scores exactly as that
 model. With uniform weights a window that any one model finds probable is probable: a model
-trained on recovery data keeps the robot from getting stuck in recovery (paper, Fig. 5).
+trained on recovery data keeps the robot from getting stuck in recovery (paper, Fig. 5). Each
+model judges only the controller modes it was trained in (:func:`weights_in_mode`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,29 @@ def normalised_weights(weights: Sequence[float] | None, n: int) -> np.ndarray:
     if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
         raise ModelError(f"weights must be finite, ≥ 0 and not all 0; got {w.tolist()}")
     return w / w.sum()
+
+
+def weights_in_mode(
+    weights: Sequence[float], model_modes: Sequence[Sequence[str] | None], mode: str
+) -> np.ndarray:
+    """The weights (n,) of the models that judge a window taken in controller mode ``mode``.
+
+    A model judges the modes of its training windows (``model_modes[m]``; None: every mode): a
+    model trained on compliant and recovering data describes those situations only, and in
+    stiff wiping it would accept what the model of stiff wiping rightly finds abnormal (a broad
+    recovery model made a collision's detection 240 ms late instead of 9 ms, docs/results.md).
+    The others get weight 0. If no model has seen ``mode``, every model judges (one model of
+    stiff wiping then judges recovery too: the paper's Fig. 5, stuck in recovery). The result is
+    renormalised to sum 1.
+    """
+    w = np.asarray(weights, dtype=float)
+    if len(model_modes) != w.size:
+        raise ModelError(f"{len(model_modes)} mode lists for {w.size} weights")
+    judges = np.array([modes is None or mode in modes for modes in model_modes], dtype=bool)
+    gated = np.where(judges, w, 0.0)
+    if gated.sum() <= 0:
+        return normalised_weights(list(w), w.size)
+    return gated / gated.sum()
 
 
 def combine(log_likelihoods: Sequence[float], weights: Sequence[float] | None = None) -> float:

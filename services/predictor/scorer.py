@@ -9,11 +9,12 @@ Scoring one window, for each model m of the set:
 - ℓ_m = log p_m(F | V), the window's log-likelihood (``ForceNet.window_score``) [log N⁻³];
 - the predicted mean μ_m and σ_m of the newest sample (``ForceNet.predict``) [N].
 
-Then the sum rule ``combine(ℓ, w)``, and the models' newest-sample predictions mixed by their
-posterior weight π = ``mixture_weights(ℓ, w)``: mean Σ π_m μ_m and total variance
-Σ π_m (σ_m² + μ_m²) − mean². The network runs once per model and window: log-likelihood,
-mean and σ all come from that one mixture (``model_window``; a test keeps it equal to
-``window_score`` and ``predict``).
+Then the sum rule ``combine(ℓ, w)`` over the models that judge the window's controller mode
+(``sumrule.weights_in_mode``: a model judges the modes it was trained in), and the models'
+newest-sample predictions mixed by their posterior weight π = ``mixture_weights(ℓ, w)``:
+mean Σ π_m μ_m and total variance Σ π_m (σ_m² + μ_m²) − mean². The network runs once per
+model and window: log-likelihood, mean and σ all come from that one mixture (``model_window``;
+a test keeps it equal to ``window_score`` and ``predict``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,12 @@ import torch
 from common.errors import ModelError
 from common.forcemodel.net import ForceNet
 from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES, LoadedModel
-from common.forcemodel.sumrule import combine, mixture_weights, normalised_weights
+from common.forcemodel.sumrule import (
+    combine,
+    mixture_weights,
+    normalised_weights,
+    weights_in_mode,
+)
 from common.forcemodel.windows import sample_ticks, window_of_recent
 from services.predictor.baseline import ForceThreshold
 from services.predictor.buffer import E_COLS, F_COLS, ROW_WIDTH, V_COLS
@@ -56,6 +62,7 @@ class ServedModel:
         ``Score.references`` when every model of the set has one.
     input_cols: the columns of ``v_tool`` the model takes (its manifest's ``inputs``: all six,
         or the linear part 0, 1, 2).
+    modes: the controller modes in which it judges (``ModelInfo.modes``); None: every mode.
     """
 
     name: str
@@ -67,6 +74,7 @@ class ServedModel:
     loaded_tick: int | None = None
     score_reference: float | None = None
     input_cols: tuple[int, ...] = tuple(range(6))
+    modes: tuple[str, ...] | None = None
 
     @property
     def ref(self) -> str:
@@ -110,6 +118,7 @@ def served_model(loaded: LoadedModel, dt_s: float) -> ServedModel:
         sample_period_s=info.sample_period_s,
         score_reference=None if reference is None else float(reference),
         input_cols=tuple(INPUT_FEATURES.index(c) for c in info.inputs),
+        modes=info.modes,
     )
 
 
@@ -147,6 +156,8 @@ class SetScore:
     f_measured_tool: newest window sample of the measured force, at the first model's sample
         period [N]  # (3,)
     f_mean_tool, f_sigma_tool: mixed predicted mean and σ of the newest sample [N]  # (3,)
+    weights: the sum-rule weights this window was judged with: the set's, 0 for the models
+        that do not judge its controller mode, renormalised  # (n,)
     """
 
     per_model: np.ndarray
@@ -154,6 +165,7 @@ class SetScore:
     f_measured_tool: np.ndarray
     f_mean_tool: np.ndarray
     f_sigma_tool: np.ndarray
+    weights: np.ndarray
 
     @property
     def finite(self) -> bool:
@@ -214,10 +226,11 @@ class ModelSet:
         """The served model of ``name``, or None."""
         return next((m for m in self.models if m.name == name), None)
 
-    def score(self, rows: np.ndarray) -> SetScore:
+    def score(self, rows: np.ndarray, mode: str | None = None) -> SetScore:
         """Score the newest window of every model; rows (≥ need_ticks, ROW_WIDTH), oldest first.
 
         rows: the newest ticks of the buffer (``buffer.ROW_WIDTH`` columns per tick).
+        mode: the controller mode at the newest tick; None: every model judges.
         """
         if not self.models:
             raise ModelError("the empty set scores nothing")
@@ -240,9 +253,14 @@ class ModelSet:
                 per_model[i], means[i], sigmas[i] = model_window(m.net, v, window[:, F_COLS])
             if f_newest is None:
                 f_newest = window[-1, F_COLS]
-        combined = combine(per_model, self.weights)
-        f_mean, f_sigma = mix_predictions(per_model, self.weights, means, sigmas)
-        return SetScore(per_model, combined, f_newest, f_mean, f_sigma)
+        w = (
+            np.asarray(self.weights)
+            if mode is None
+            else weights_in_mode(self.weights, [m.modes for m in self.models], mode)
+        )
+        combined = combine(per_model, w)
+        f_mean, f_sigma = mix_predictions(per_model, w, means, sigmas)
+        return SetScore(per_model, combined, f_newest, f_mean, f_sigma, w)
 
     # -- new sets from this one (hot-swap) ------------------------------------------------------
 

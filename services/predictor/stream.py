@@ -206,7 +206,7 @@ class ScoringStream:
         t0 = self.clock()
         with self._lock:
             rows = self.buffer.recent(model_set.need_ticks)  # (max L·S, ROW_WIDTH)
-        result = model_set.score(rows)
+        result = model_set.score(rows, msg.mode)
         compute_s = self.clock() - t0
         self.compute_s.append(compute_s)
         if not result.finite:
@@ -229,7 +229,7 @@ class ScoringStream:
             t_wall=time.time(),
             tick=msg.tick,
             models=model_set.refs,
-            weights=np.asarray(model_set.weights),
+            weights=result.weights,
             per_model=result.per_model,
             combined=result.combined,
             f_measured_tool=result.f_measured_tool,

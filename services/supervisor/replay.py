@@ -56,7 +56,7 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
     """
     from common.forcemodel.dataset import window_ends
     from common.forcemodel.evaluate import models_on_windows, window_span
-    from common.forcemodel.sumrule import normalised_weights
+    from common.forcemodel.sumrule import normalised_weights, weights_in_mode
 
     if every_ticks < 1:
         raise ComplyError(f"every_ticks = {every_ticks}: expected an int ≥ 1")
@@ -74,7 +74,15 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
             )
     else:
         refs = [reference] * len(models)
-    rel = np.array([relative_score(row, refs, w) for row in ll])
+    # The predictor's weights of each window: the models that judge its controller mode.
+    model_modes = [m.info.modes for m in models]
+    modes = np.asarray(dataset.column("mode"))[ends]
+    rel = np.array(
+        [
+            relative_score(row, refs, list(weights_in_mode(w, model_modes, str(mode))))
+            for row, mode in zip(ll, modes, strict=True)
+        ]
+    )
     return ScoreTrace(dataset.column("t_s")[ends], rel)
 
 
