@@ -137,14 +137,18 @@ def test_combine_equals_the_direct_log_sum_exp():
     assert combine(ll) == pytest.approx(uniform, rel=1e-12)
 
 
-def test_weights_in_mode_zero_the_models_that_never_saw_the_mode():
+def test_weights_in_mode_zero_the_models_that_never_saw_the_window_modes():
     modes = [("normal",), ("adaptive", "recovery"), None]
-    np.testing.assert_allclose(weights_in_mode([0.5, 0.3, 0.2], modes, "normal"), [5 / 7, 0, 2 / 7])
-    np.testing.assert_allclose(weights_in_mode([0.5, 0.3, 0.2], modes, "recovery"), [0, 0.6, 0.4])
-    # nobody saw the mode: every model judges, with its own weight
-    np.testing.assert_allclose(weights_in_mode([3.0, 1.0], modes[:2], "odd"), [0.75, 0.25])
+    w = [0.5, 0.3, 0.2]
+    np.testing.assert_allclose(weights_in_mode(w, modes, {"normal"}), [5 / 7, 0, 2 / 7])
+    np.testing.assert_allclose(weights_in_mode(w, modes, {"recovery"}), [0, 0.6, 0.4])
+    np.testing.assert_allclose(weights_in_mode(w, modes, {"adaptive", "recovery"}), [0, 0.6, 0.4])
+    np.testing.assert_allclose(weights_in_mode(w, modes, {"recovery", "normal"}), [0, 0, 1])
+    # nobody covers the window: every model judges, with its own weight
+    np.testing.assert_allclose(weights_in_mode([3.0, 1.0], modes[:2], {"normal", "recovery"}),
+                               [0.75, 0.25])  # fmt: skip
     with pytest.raises(ModelError, match="mode lists"):
-        weights_in_mode([1.0], modes, "normal")
+        weights_in_mode([1.0], modes, {"normal"})
 
 
 def test_manifest_select_gives_the_model_its_modes(saved):

@@ -21,9 +21,9 @@ from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import load_model, save_model
 from common.forcemodel.sumrule import combine, mixture_weights
 from common.forcemodel.windows import window_of_recent, windows_at
-from common.messages import Telemetry
+from common.messages import MODES, Telemetry
 from services.predictor import hotswap
-from services.predictor.buffer import Push, TickBuffer
+from services.predictor.buffer import MODE_COL, Push, TickBuffer
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import ModelAdmin, load_served
 from services.predictor.requests import ModelsRequest, parse_reply, parse_request
@@ -71,11 +71,12 @@ def served(root: Path, name: str, **kw):
 
 def rows_of(ticks: np.ndarray) -> np.ndarray:
     """Deterministic per-tick rows (n, ROW_WIDTH) of a smooth motion and its force: v_tool,
-    f_tool, then the force along the target (−f_z, as ``synthetic_telemetry``) and 10 N."""
+    f_tool, then the force along the target (−f_z, as ``synthetic_telemetry``), 10 N, and the
+    mode normal."""
     t = ticks[:, None] * DT_S
     v = 0.05 * np.sin(2 * np.pi * t * np.arange(1, 7) / 3.0)  # (n, 6)
     f = np.concatenate([np.sin(t), np.cos(t), -10 + np.sin(5 * t)], axis=1)  # (n, 3)
-    return np.concatenate([v, f, -f[:, 2:], np.full_like(t, 10.0)], axis=1)
+    return np.concatenate([v, f, -f[:, 2:], np.full_like(t, 10.0), np.zeros_like(t)], axis=1)
 
 
 def telemetry(tick: int) -> Telemetry:
@@ -213,20 +214,24 @@ def test_set_score_is_window_score_and_sum_rule(tmp_path):
 
 def test_a_model_judges_only_the_modes_it_was_trained_in(tmp_path):
     """A model of compliant / recovering data (modes adaptive, recovery) gets weight 0 in a
-    normal window; where no model has seen the mode, every model judges."""
+    normal window, the model of stiff wiping in a window reaching into a recovery; where no
+    model covers the window's modes, every model judges."""
     wipe = dataclasses.replace(served(tmp_path, "a", seed=1), modes=("normal",))
     rec = dataclasses.replace(served(tmp_path, "b", seed=2), modes=("adaptive", "recovery"))
     model_set = ModelSet((wipe, rec))
-    rows = rows_of(np.arange(100, 120))
-    everyone = model_set.score(rows)
-    normal = model_set.score(rows, "normal")
-    recovering = model_set.score(rows, "recovery")
-    np.testing.assert_array_equal(normal.per_model, everyone.per_model)
-    np.testing.assert_array_equal(normal.weights, [1.0, 0.0])
-    assert normal.combined == pytest.approx(everyone.per_model[0], rel=1e-12)
-    np.testing.assert_array_equal(recovering.weights, [0.0, 1.0])
-    assert recovering.combined == pytest.approx(everyone.per_model[1], rel=1e-12)
-    only_wipe = ModelSet((wipe,)).score(rows, "adaptive")  # nobody saw it: wipe judges
+    normal = rows_of(np.arange(100, 120))
+    recovering = normal.copy()
+    recovering[:, MODE_COL] = MODES.index("recovery")
+    back = recovering.copy()
+    back[-3:, MODE_COL] = MODES.index("normal")  # recovery → normal 3 ticks ago
+    s_normal, s_rec, s_back = (model_set.score(r) for r in (normal, recovering, back))
+    np.testing.assert_array_equal(s_normal.per_model, s_rec.per_model)  # same v, f
+    np.testing.assert_array_equal(s_normal.weights, [1.0, 0.0])
+    assert s_normal.combined == pytest.approx(s_normal.per_model[0], rel=1e-12)
+    np.testing.assert_array_equal(s_rec.weights, [0.0, 1.0])
+    assert s_rec.combined == pytest.approx(s_normal.per_model[1], rel=1e-12)
+    np.testing.assert_array_equal(s_back.weights, [0.5, 0.5])  # nobody covers both: all judge
+    only_wipe = ModelSet((wipe,)).score(recovering)  # nobody saw recovery: wipe judges
     np.testing.assert_array_equal(only_wipe.weights, [1.0])
 
 

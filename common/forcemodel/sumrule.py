@@ -10,7 +10,7 @@ model judges only the controller modes it was trained in (:func:`weights_in_mode
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import numpy as np
 
@@ -32,22 +32,28 @@ def normalised_weights(weights: Sequence[float] | None, n: int) -> np.ndarray:
 
 
 def weights_in_mode(
-    weights: Sequence[float], model_modes: Sequence[Sequence[str] | None], mode: str
+    weights: Sequence[float],
+    model_modes: Sequence[Collection[str] | None],
+    window_modes: Collection[str],
 ) -> np.ndarray:
-    """The weights (n,) of the models that judge a window taken in controller mode ``mode``.
+    """The weights (n,) of the models that judge a window whose ticks were taken in the
+    controller modes ``window_modes``.
 
-    A model judges the modes of its training windows (``model_modes[m]``; None: every mode): a
-    model trained on compliant and recovering data describes those situations only, and in
-    stiff wiping it would accept what the model of stiff wiping rightly finds abnormal (a broad
-    recovery model made a collision's detection 240 ms late instead of 9 ms, docs/results.md).
-    The others get weight 0. If no model has seen ``mode``, every model judges (one model of
-    stiff wiping then judges recovery too: the paper's Fig. 5, stuck in recovery). The result is
-    renormalised to sum 1.
+    A model judges a window all of whose modes it was trained in (``model_modes[m]``, the modes
+    of its training windows, each of which lies in one selection; None: every mode). A model
+    trained on compliant and recovering data describes those situations only, and in stiff
+    wiping it would accept what the model of stiff wiping rightly finds abnormal (a broad
+    recovery model made a collision's detection 240 ms late instead of 9 ms, docs/results.md);
+    the model of stiff wiping does not judge a window that still reaches into a recovery. The
+    others get weight 0. If no model covers the window's modes, every model judges (one model
+    of stiff wiping then judges recovery too: the paper's Fig. 5, stuck in recovery; a window
+    across recovery → normal is judged by all). The result is renormalised to sum 1.
     """
     w = np.asarray(weights, dtype=float)
     if len(model_modes) != w.size:
         raise ModelError(f"{len(model_modes)} mode lists for {w.size} weights")
-    judges = np.array([modes is None or mode in modes for modes in model_modes], dtype=bool)
+    need = set(window_modes)
+    judges = np.array([modes is None or need <= set(modes) for modes in model_modes], dtype=bool)
     gated = np.where(judges, w, 0.0)
     if gated.sum() <= 0:
         return normalised_weights(list(w), w.size)

@@ -1,7 +1,8 @@
 """The recent per-tick inputs of the models: a ring buffer over consecutive control ticks.
 
 Each row is one telemetry tick: the tool-frame twist ``v_tool`` (6) [m/s, rad/s], the
-tool-frame force ``wrench_tool[:3]`` (3) [N], then ``f_measured_n`` and ``f_target_n`` [N].
+tool-frame force ``wrench_tool[:3]`` (3) [N], then ``f_measured_n`` and ``f_target_n`` [N],
+then the controller's mode as its index in ``common.messages.MODES``.
 The windows the models see are built from the newest rows by
 :func:`common.forcemodel.windows.window_of_recent`, which needs one row per tick with no hole,
 so the buffer keeps the ticks consecutive:
@@ -19,13 +20,15 @@ from enum import Enum
 
 import numpy as np
 
-ROW_WIDTH = 11
+ROW_WIDTH = 12
 """Columns of a row: v_tool (6), the force f_tool (3), then the force along the target
 direction, measured and target (``f_measured_n``, ``f_target_n``: the ``force_threshold``
-baseline's input)."""
+baseline's input), then the controller mode's index in ``MODES`` (which models judge the
+window: ``sumrule.weights_in_mode``)."""
 V_COLS = slice(0, 6)
 F_COLS = slice(6, 9)
 E_COLS = slice(9, 11)
+MODE_COL = 11
 
 
 class Push(Enum):
@@ -45,7 +48,7 @@ class TickBuffer:
     """
 
     def __init__(self, capacity: int, max_fill_ticks: int) -> None:
-        self._data = np.zeros((max(1, capacity), ROW_WIDTH))  # (capacity, 9)
+        self._data = np.zeros((max(1, capacity), ROW_WIDTH))  # (capacity, ROW_WIDTH)
         self._head = 0  # index of the next write
         self.count = 0  # valid consecutive rows, ≤ capacity
         self.last_tick: int | None = None

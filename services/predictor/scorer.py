@@ -9,7 +9,7 @@ Scoring one window, for each model m of the set:
 - ℓ_m = log p_m(F | V), the window's log-likelihood (``ForceNet.window_score``) [log N⁻³];
 - the predicted mean μ_m and σ_m of the newest sample (``ForceNet.predict``) [N].
 
-Then the sum rule ``combine(ℓ, w)`` over the models that judge the window's controller mode
+Then the sum rule ``combine(ℓ, w)`` over the models that judge the window's controller modes
 (``sumrule.weights_in_mode``: a model judges the modes it was trained in), and the models'
 newest-sample predictions mixed by their posterior weight π = ``mixture_weights(ℓ, w)``:
 mean Σ π_m μ_m and total variance Σ π_m (σ_m² + μ_m²) − mean². The network runs once per
@@ -37,8 +37,9 @@ from common.forcemodel.sumrule import (
     weights_in_mode,
 )
 from common.forcemodel.windows import sample_ticks, window_of_recent
+from common.messages import MODES
 from services.predictor.baseline import ForceThreshold
-from services.predictor.buffer import E_COLS, F_COLS, ROW_WIDTH, V_COLS
+from services.predictor.buffer import E_COLS, F_COLS, MODE_COL, ROW_WIDTH, V_COLS
 from services.predictor.config import MAX_MODELS
 
 REFERENCE_METRIC = "score_reference"
@@ -157,7 +158,7 @@ class SetScore:
         period [N]  # (3,)
     f_mean_tool, f_sigma_tool: mixed predicted mean and σ of the newest sample [N]  # (3,)
     weights: the sum-rule weights this window was judged with: the set's, 0 for the models
-        that do not judge its controller mode, renormalised  # (n,)
+        that do not judge its controller modes, renormalised  # (n,)
     """
 
     per_model: np.ndarray
@@ -226,11 +227,11 @@ class ModelSet:
         """The served model of ``name``, or None."""
         return next((m for m in self.models if m.name == name), None)
 
-    def score(self, rows: np.ndarray, mode: str | None = None) -> SetScore:
+    def score(self, rows: np.ndarray) -> SetScore:
         """Score the newest window of every model; rows (≥ need_ticks, ROW_WIDTH), oldest first.
 
-        rows: the newest ticks of the buffer (``buffer.ROW_WIDTH`` columns per tick).
-        mode: the controller mode at the newest tick; None: every model judges.
+        rows: the newest ticks of the buffer (``buffer.ROW_WIDTH`` columns per tick). The
+        controller modes of the newest ``need_ticks`` rows decide which models judge.
         """
         if not self.models:
             raise ModelError("the empty set scores nothing")
@@ -253,10 +254,9 @@ class ModelSet:
                 per_model[i], means[i], sigmas[i] = model_window(m.net, v, window[:, F_COLS])
             if f_newest is None:
                 f_newest = window[-1, F_COLS]
-        w = (
-            np.asarray(self.weights)
-            if mode is None
-            else weights_in_mode(self.weights, [m.modes for m in self.models], mode)
+        codes = np.unique(rows[-self.need_ticks :, MODE_COL]).astype(int)
+        w = weights_in_mode(
+            self.weights, [m.modes for m in self.models], [MODES[c] for c in codes]
         )
         combined = combine(per_model, w)
         f_mean, f_sigma = mix_predictions(per_model, w, means, sigmas)

@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import Score, Telemetry
-from services.predictor.buffer import ROW_WIDTH, Push, TickBuffer
+from common.messages import MODES, Score, Telemetry
+from services.predictor.buffer import MODE_COL, ROW_WIDTH, Push, TickBuffer
 from services.predictor.config import PredictorConfig
 from services.predictor.scorer import ModelSet
 
@@ -79,6 +79,7 @@ def row_of(msg: Telemetry) -> np.ndarray:
     row[6:9] = msg.wrench_tool[:3]
     row[9] = msg.f_measured_n
     row[10] = msg.f_target_n
+    row[MODE_COL] = MODES.index(msg.mode)
     return row
 
 
@@ -206,7 +207,7 @@ class ScoringStream:
         t0 = self.clock()
         with self._lock:
             rows = self.buffer.recent(model_set.need_ticks)  # (max L·S, ROW_WIDTH)
-        result = model_set.score(rows, msg.mode)
+        result = model_set.score(rows)
         compute_s = self.clock() - t0
         self.compute_s.append(compute_s)
         if not result.finite:

@@ -74,13 +74,15 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
             )
     else:
         refs = [reference] * len(models)
-    # The predictor's weights of each window: the models that judge its controller mode.
+    # The predictor's weights of each window: the models that judge its controller modes.
     model_modes = [m.info.modes for m in models]
-    modes = np.asarray(dataset.column("mode"))[ends]
+    modes = np.asarray(dataset.column("mode"))
     rel = np.array(
         [
-            relative_score(row, refs, list(weights_in_mode(w, model_modes, str(mode))))
-            for row, mode in zip(ll, modes, strict=True)
+            relative_score(
+                row, refs, list(weights_in_mode(w, model_modes, set(modes[e - span + 1 : e + 1])))
+            )
+            for row, e in zip(ll, ends, strict=True)
         ]
     )
     return ScoreTrace(dataset.column("t_s")[ends], rel)
