@@ -404,6 +404,18 @@ class Drag(Disturbance):
         hi=2.0,
         doc="Rise and fall time of the force (linear ramps); at most half of duration_s.",
     )
+    hand_stiffness_n_per_m: float = _key(
+        0.0,
+        lo=0.0,
+        hi=1e5,
+        doc="0: the force is prescribed (force_n along direction, with the ramps). > 0: a hand "
+        "grabs the tool where it is at at_s and walks away along direction at hand_speed_m_s, "
+        "pulling with this stiffness times its lead over the tool, at most force_n (ramped): "
+        "the interaction force then depends on how much the arm yields.",
+    )
+    hand_speed_m_s: float = _key(
+        0.2, lo=0.0, hi=2.0, doc="Speed of the hand along direction (hand_stiffness_n_per_m > 0)."
+    )
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -425,6 +437,25 @@ class Drag(Disturbance):
         rise = (t_s - self.at_s) / self.ramp_s
         fall = (self.end_s - t_s) / self.ramp_s
         return self.force_n * min(1.0, rise, fall)
+
+    def force_at(self, t_s: float, grab_world, p_tool_world):
+        """The drag's force on the tool [N] (3,) at ``t_s`` [s], world frame.
+
+        grab_world: where the tool was at ``at_s`` (the hand's grip) [m] (3,);
+        p_tool_world: where it is now [m] (3,). Prescribed (``hand_stiffness_n_per_m = 0``):
+        ``magnitude_n`` along ``direction``. A hand: k·(grip + direction·v·(t − at_s) − p),
+        its magnitude at most ``magnitude_n`` (the ramps let go of it smoothly at the end).
+        """
+        import numpy as np
+
+        d = np.asarray(self.direction, dtype=float)
+        cap = self.magnitude_n(t_s)
+        if self.hand_stiffness_n_per_m == 0.0:
+            return cap * d
+        hand = np.asarray(grab_world, float) + d * self.hand_speed_m_s * (t_s - self.at_s)
+        f = self.hand_stiffness_n_per_m * (hand - np.asarray(p_tool_world, float))
+        norm = float(np.linalg.norm(f))
+        return f if norm <= cap else f * (cap / norm)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -5,6 +5,7 @@ import math
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -403,6 +404,29 @@ def test_drag_magnitude_ramps_up_holds_and_ramps_down():
     assert drag.magnitude_n(1.9) == pytest.approx(10.0)
     assert drag.magnitude_n(2.0) == 0.0
     assert Drag(at_s=0.0, ramp_s=0.0).magnitude_n(0.0) == 30.0
+
+
+def test_drag_force_prescribed_or_a_hand_capped_at_force_n():
+    pull = Drag(at_s=1.0, duration_s=1.0, force_n=20.0, ramp_s=0.2, direction=(0.0, 0.6, 0.8))
+    np.testing.assert_allclose(pull.force_at(1.5, np.zeros(3), np.ones(3)), [0, 12, 16])
+    hand = Drag(
+        at_s=1.0,
+        duration_s=1.0,
+        force_n=20.0,
+        ramp_s=0.2,
+        direction=(0.0, 0.0, 1.0),
+        hand_stiffness_n_per_m=1000.0,
+        hand_speed_m_s=0.1,
+    )
+    grip = np.array([0.5, 0.0, 0.2])
+    # 0.5 s later the hand is 5 cm above the grip; the tool followed 4 cm: 10 N.
+    np.testing.assert_allclose(
+        hand.force_at(1.5, grip, grip + np.array([0, 0, 0.04])), [0, 0, 10.0]
+    )
+    # The tool stayed: 50 N asked, capped at 20 N; in the ramps at the ramped force.
+    np.testing.assert_allclose(hand.force_at(1.5, grip, grip), [0, 0, 20.0])
+    np.testing.assert_allclose(hand.force_at(1.9, grip, grip), [0, 0, 10.0])
+    assert not np.any(hand.force_at(2.0, grip, grip))
 
 
 def test_validate_files_reports_each_file(tmp_path: Path):

@@ -245,9 +245,7 @@ def assert_events_at_the_window(run: Run) -> None:
     """Start and end at the window's edges, and one onset inside it: at the start itself for
     a disturbance that acts at once, at the first contact for an obstacle."""
     a, b = ticks_for(run.sim, AT_S), ticks_for(run.sim, AT_S + DURATION_S)
-    edges = {
-        t: [e for e in evs if e[0] != "disturbance_onset"] for t, evs in run.events.items()
-    }
+    edges = {t: [e for e in evs if e[0] != "disturbance_onset"] for t, evs in run.events.items()}
     assert {t: e for t, e in edges.items() if e} == {
         a: [("disturbance_start", 0)],
         b: [("disturbance_end", 0)],
@@ -334,6 +332,29 @@ def test_drag_pulls_the_tool_and_lets_go(robot):
     np.testing.assert_allclose(p[-ticks_for(sim, 0.5) :].mean(axis=0), home, atol=0.002)
     assert run.array("contact")[-ticks_for(sim, 0.5) :].all()
     np.testing.assert_array_equal(sim.world.data.xfrc_applied[sim.world.tool_body], 0.0)
+
+
+def test_a_hand_drag_pulls_less_the_more_the_arm_yields(robot):
+    """A hand (spring to a grip walking away) against the hold controller: its force stays
+    under force_n, grows with the hand's lead, and the sim reports it and the tool's travel."""
+    soft = dict(direction=[0.0, 1.0, 0.0], force_n=30.0, ramp_s=0.1, hand_speed_m_s=0.05)
+    sim = disturbed("drag", hand_stiffness_n_per_m=300.0, **soft)
+    run = run_hold(sim, robot, ticks_for(sim, EPISODE_S), 10.0)
+    assert_events_at_the_window(run)
+    (drag,) = sim.disturbances.drags()
+    # The hand walks 0.05 m/s · DURATION_S; the hold's 1500 N/m (plus friction) keeps the tool
+    # within a fraction of that, so the spring's force is about 300 N/m · the walk's lead.
+    walk = 0.05 * DURATION_S
+    assert 0.0 < drag["max_displacement_m"] < walk / 2
+    assert 0.2 * 300.0 * walk / 2 < drag["mean_force_n"] < 300.0 * walk
+    assert drag["peak_force_n"] <= 30.0 + 1e-9
+    # A stiffer hand on the same arm is capped at force_n.
+    stiff = disturbed("drag", hand_stiffness_n_per_m=5000.0, **soft)
+    run_hold(stiff, robot, ticks_for(stiff, EPISODE_S), 10.0)
+    (capped,) = stiff.disturbances.drags()
+    assert capped["peak_force_n"] == pytest.approx(30.0, rel=1e-6)
+    assert capped["mean_force_n"] > drag["mean_force_n"]
+    np.testing.assert_array_equal(stiff.world.data.xfrc_applied[stiff.world.tool_body], 0.0)
 
 
 def test_lose_contact_drops_the_surface_and_brings_it_back(robot):

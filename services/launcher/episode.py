@@ -25,6 +25,7 @@ from services.controller.force_impedance import task_spec_from_message
 from services.launcher.launcher import LaunchPlan, free_port, run
 from services.supervisor.evaluation import (
     EvalConfig,
+    add_interaction,
     disturbance_events,
     normal_mask,
     path_distance_m,
@@ -182,6 +183,15 @@ def evaluate(
     if "period" in summary:
         loop["period_us"] = summary["period"]
         loop["held_ticks"] = summary.get("held_ticks")
+    events = disturbance_events(
+        scenario.disturbances,
+        onsets_s or {},
+        t_tel,
+        modes,
+        np.array([m.stiffness_scale for m in telemetry]),
+        config,
+    )
+    add_interaction(events["events"], summary.get("drags"))
     return {
         "scenario": scenario.name,
         "seed": scenario.seed,
@@ -196,14 +206,7 @@ def evaluate(
         )
         if state_mask.any()
         else None,
-        **disturbance_events(
-            scenario.disturbances,
-            onsets_s or {},
-            t_tel,
-            modes,
-            np.array([m.stiffness_scale for m in telemetry]),
-            config,
-        ),
+        **events,
         "loop": loop,
         "realtime_factor": summary.get("realtime_factor"),
         "samples": {

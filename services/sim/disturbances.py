@@ -3,7 +3,8 @@
 Each disturbance is active on [at_s, at_s + duration_s). Obstacles (collision, block) are mocap
 bodies parked below the scene that are moved onto the wiping path when they start — ahead of the
 tool, where the pattern will be ``lead_s`` later, and never into the sponge itself. A drag is an
-external force on the tool body with a smooth rise and fall. Losing contact drops the surface at
+external force on the tool body with a smooth rise and fall: prescribed, or a hand's spring
+pull towards a grip that walks away (``Drag.force_at``). Losing contact drops the surface at
 once and raises it back smoothly before the window ends; a friction change sets the surface
 geoms' sliding friction.
 """
@@ -62,6 +63,8 @@ class DisturbanceSchedule:
             if d.kind in ("collision", "block")
         }
         self._surface_home = world.data.mocap_pos[world.surface_mocap].copy()
+        self._grip: dict[int, np.ndarray] = {}  # drag index → tool point when it began
+        self._drag_stats: dict[int, list[float]] = {}
         self._friction_home = world.model.geom_friction[list(world.surface_geoms), 0].copy()
 
     def step(self, t_s: float) -> list[tuple[str, int]]:
@@ -84,7 +87,7 @@ class DisturbanceSchedule:
                 events.append(("disturbance_end", i))
             self.active[i] = now
             if now and dist.kind == "drag":
-                self._drag(dist, t_s)
+                self._drag(i, dist, t_s)
             if now and dist.kind == "lose_contact":
                 self._lower_surface(dist, t_s)
         return events
@@ -131,11 +134,36 @@ class DisturbanceSchedule:
         n = w.geometry.R_world_surface[:, 2]
         w.data.mocap_pos[w.surface_mocap] = self._surface_home - depth * n
 
-    def _drag(self, dist, t_s: float) -> None:
-        """Force on the tool body: the drag's magnitude profile along its direction."""
-        force = dist.magnitude_n(t_s) * np.asarray(dist.direction, dtype=float)
-        self.world.data.xfrc_applied[self.world.tool_body, :3] = force
-        self.world.data.xfrc_applied[self.world.tool_body, 3:] = 0.0
+    def _drag(self, i: int, dist, t_s: float) -> None:
+        """Force on the tool body (``Drag.force_at``, from the tool point's motion); its size
+        and the tool's distance from the grip are kept for the episode summary
+        (:meth:`drags`)."""
+        w = self.world
+        p_tool = w.data.site_xpos[w.tool_site].copy()
+        grip = self._grip.setdefault(i, p_tool)
+        force = dist.force_at(t_s, grip, p_tool)
+        w.data.xfrc_applied[w.tool_body, :3] = force
+        w.data.xfrc_applied[w.tool_body, 3:] = 0.0
+        stats = self._drag_stats.setdefault(i, [0.0, 0, 0.0, 0.0])  # Σ|F|, n, max|F|, max dist
+        size = float(np.linalg.norm(force))
+        stats[0] += size
+        stats[1] += 1
+        stats[2] = max(stats[2], size)
+        stats[3] = max(stats[3], float(np.linalg.norm(p_tool - grip)))
+
+    def drags(self) -> list[dict]:
+        """Per drag that acted: the force it applied [N] (mean, peak over its window) and how
+        far the tool went from where it was grabbed [m] (the interaction while dragged)."""
+        return [
+            {
+                "index": i,
+                "mean_force_n": round(s[0] / s[1], 4),
+                "peak_force_n": round(s[2], 4),
+                "max_displacement_m": round(s[3], 5),
+            }
+            for i, s in sorted(self._drag_stats.items())
+            if s[1]
+        ]
 
     def _placement(self, dist, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """World pose of an appearing obstacle: on the path ahead of the tool, clear of it."""

@@ -253,6 +253,7 @@ class SimService:
             "decision_waits": self.decision_waits,
             "decision_timeouts": self.decision_timeouts,
             "normal_force_last_1s_n": round(float(f[-1000:].mean()), 4) if f.size else None,
+            "drags": self.robot.disturbances.drags(),
         }
         if self.periods_s:
             p = np.asarray(self.periods_s)

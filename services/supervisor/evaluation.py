@@ -118,6 +118,21 @@ def _first(t_s: np.ndarray, mask: np.ndarray, after_s: float) -> float | None:
     return float(t_s[idx[0]]) if idx.size else None
 
 
+def add_interaction(events: list[dict], drags: list[dict] | None) -> None:
+    """Put the sim's drag figures (its ``EPISODE`` summary's ``drags``) into the drag events:
+    ``interaction_force_n`` (mean force of the drag on the tool over its window),
+    ``peak_interaction_force_n`` and ``max_displacement_m`` (how far the tool went from where
+    it was grabbed); None where the summary has none (a sim on another host)."""
+    by_index = {d["index"]: d for d in drags or []}
+    for i, e in enumerate(events):
+        if e["kind"] != "drag":
+            continue
+        d = by_index.get(i, {})
+        e["interaction_force_n"] = d.get("mean_force_n")
+        e["peak_interaction_force_n"] = d.get("peak_force_n")
+        e["max_displacement_m"] = d.get("max_displacement_m")
+
+
 def disturbance_events(
     disturbances,
     onsets_s: dict[int, float],
