@@ -196,6 +196,7 @@ def test_model_eval_of_a_dataset_without_a_usable_window_reports_no_figures(tmp_
 
 def test_a_linear_velocity_model_trains_saves_and_is_served_on_the_linear_twist(tmp_path: Path):
     from common.forcemodel.repository import INPUT_SETS
+    from services.predictor.buffer import MODE_COL, ROW_WIDTH
     from services.predictor.scorer import ModelSet, model_window, served_model
 
     datasets = [_episode(0, n=3000), _episode(1, n=3000)]
@@ -210,7 +211,8 @@ def test_a_linear_velocity_model_trains_saves_and_is_served_on_the_linear_twist(
     assert loaded.info.inputs == ("vx", "vy", "vz")
     served = served_model(loaded, 0.001)
     assert served.input_cols == (0, 1, 2)
-    rows = np.random.default_rng(0).normal(size=(served.need_ticks, 11))
+    rows = np.random.default_rng(0).normal(size=(served.need_ticks, ROW_WIDTH))
+    rows[:, MODE_COL] = 0  # normal
     s = ModelSet((served,)).score(rows)
     w = rows.reshape(served.window, served.stride_ticks, -1).mean(axis=1)
     ll, _, _ = model_window(loaded.net, w[:, :3], w[:, 6:9])
@@ -229,3 +231,11 @@ def test_the_repository_rejects_a_model_of_unknown_inputs(tmp_path: Path):
     )  # fmt: skip
     with pytest.raises(ModelError, match=r"inputs \['vx', 'vy', 'vz', 'wx', 'wy', 'fz'\]"):
         load_model(where)
+
+
+def test_input_noise_is_per_feature_in_physical_units():
+    np.testing.assert_array_equal(TrainConfig().input_noise(), [0.005] * 3 + [0.05] * 3)
+    lin = TrainConfig(inputs="linear", input_noise_m_s=0.01)
+    np.testing.assert_array_equal(lin.input_noise(), [0.01] * 3)
+    with pytest.raises(ConfigError, match="input_noise_rad_s"):
+        TrainConfig(input_noise_rad_s=-1.0)

@@ -110,6 +110,22 @@ class TrainConfig:
         1e-4,
         10.0,
     )
+    input_noise_m_s: float = _opt(
+        0.005,
+        "std of Gaussian noise added to each linear-velocity input sample while training "
+        "[m/s] (0 = none): the model may not read the force from velocity differences "
+        "smaller than this",
+        0.0,
+        1.0,
+    )
+    input_noise_rad_s: float = _opt(
+        0.05,
+        "the same for each angular-velocity input [rad/s]: stiff wiping turns the tool by "
+        "a few mrad/s only, and a model trained without it predicted a 6 N different force "
+        "from 0.01–0.03 rad/s more rotation after a recovery (docs/forcemodel.md)",
+        0.0,
+        10.0,
+    )
 
     def __post_init__(self) -> None:
         from common.forcemodel.dataset import SELECTIONS
@@ -136,6 +152,15 @@ class TrainConfig:
         from common.forcemodel.repository import INPUT_SETS
 
         return INPUT_SETS[self.inputs]
+
+    def input_noise(self) -> np.ndarray:
+        """Training noise std per input feature (its order), [m/s] or [rad/s]."""
+        return np.array(
+            [
+                self.input_noise_rad_s if name.startswith("w") else self.input_noise_m_s
+                for name in self.input_features
+            ]
+        )
 
     def net_config(self) -> NetConfig:
         """The architecture (input: the velocity of ``inputs``, output: the 3-D tool force)."""
@@ -175,19 +200,25 @@ class TrainResult:
 
 
 def train_epoch(net: ForceNet, opt, v, f, generator, config: TrainConfig) -> float:
-    """One epoch: Adam steps ``opt`` over every training window (tensors v (B, L, 6), f (B, L, 3))
-    in batches of ``config.batch_size`` in an order drawn from ``generator``, the gradient norm
-    clipped at ``config.grad_clip_norm``; returns the epoch's mean training NLL per step."""
+    """One epoch: Adam steps ``opt`` over every training window (tensors v (B, L, D), f (B, L, 3))
+    in batches of ``config.batch_size`` in an order drawn from ``generator``, each batch's
+    velocities with fresh noise of ``config.input_noise()`` (the validation windows stay
+    clean), the gradient norm clipped at ``config.grad_clip_norm``; returns the epoch's mean
+    training NLL per step (on the noisy inputs)."""
     import torch
 
     from common.forcemodel.net import nll_loss
 
     net.train()
     order = torch.randperm(len(v), generator=generator)
+    noise = torch.as_tensor(config.input_noise(), dtype=v.dtype)  # (D,)
     total = 0.0
     for i in range(0, len(order), config.batch_size):
         idx = order[i : i + config.batch_size]
-        loss = nll_loss(net, v[idx], f[idx])
+        v_batch = v[idx]
+        if bool(torch.any(noise > 0)):
+            v_batch = v_batch + noise * torch.randn(v_batch.shape, generator=generator)
+        loss = nll_loss(net, v_batch, f[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip_norm)
