@@ -234,7 +234,7 @@ def test_the_repository_rejects_a_model_of_unknown_inputs(tmp_path: Path):
 
 
 def test_input_noise_is_per_feature_in_physical_units():
-    np.testing.assert_array_equal(TrainConfig().input_noise(), [0.005] * 3 + [0.05] * 3)
+    np.testing.assert_array_equal(TrainConfig().input_noise(), [0.0] * 3 + [0.05] * 3)
     lin = TrainConfig(inputs="linear", input_noise_m_s=0.01)
     np.testing.assert_array_equal(lin.input_noise(), [0.01] * 3)
     with pytest.raises(ConfigError, match="input_noise_rad_s"):

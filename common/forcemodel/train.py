@@ -111,10 +111,11 @@ class TrainConfig:
         10.0,
     )
     input_noise_m_s: float = _opt(
-        0.005,
+        0.0,
         "std of Gaussian noise added to each linear-velocity input sample while training "
         "[m/s] (0 = none): the model may not read the force from velocity differences "
-        "smaller than this",
+        "smaller than this. Off by default: the linear velocity carries the pattern, and "
+        "5 mm/s made the collision's detection slower (docs/results.md)",
         0.0,
         1.0,
     )
@@ -122,7 +123,7 @@ class TrainConfig:
         0.05,
         "the same for each angular-velocity input [rad/s]: stiff wiping turns the tool by "
         "a few mrad/s only, and a model trained without it predicted a 6 N different force "
-        "from 0.01–0.03 rad/s more rotation after a recovery (docs/forcemodel.md)",
+        "from 0.01–0.03 rad/s more rotation after a recovery (docs/results.md)",
         0.0,
         10.0,
     )
