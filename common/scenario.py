@@ -409,12 +409,19 @@ class Drag(Disturbance):
         lo=0.0,
         hi=1e5,
         doc="0: the force is prescribed (force_n along direction, with the ramps). > 0: a hand "
-        "grabs the tool where it is at at_s and walks away along direction at hand_speed_m_s, "
-        "pulling with this stiffness times its lead over the tool, at most force_n (ramped): "
-        "the interaction force then depends on how much the arm yields.",
+        "grabs the tool where it is at at_s and moves hand_travel_m along direction at "
+        "hand_speed_m_s, pulling with this stiffness times its lead over the tool, at most "
+        "force_n (ramped): the interaction force then depends on how much the arm yields.",
     )
     hand_speed_m_s: float = _key(
         0.2, lo=0.0, hi=2.0, doc="Speed of the hand along direction (hand_stiffness_n_per_m > 0)."
+    )
+    hand_travel_m: float = _key(
+        0.1,
+        lo=0.0,
+        hi=1.0,
+        doc="How far the hand moves from the grip before it holds still "
+        "(hand_stiffness_n_per_m > 0).",
     )
 
     def __post_init__(self) -> None:
@@ -443,8 +450,9 @@ class Drag(Disturbance):
 
         grab_world: where the tool was at ``at_s`` (the hand's grip) [m] (3,);
         p_tool_world: where it is now [m] (3,). Prescribed (``hand_stiffness_n_per_m = 0``):
-        ``magnitude_n`` along ``direction``. A hand: k·(grip + direction·v·(t − at_s) − p),
-        its magnitude at most ``magnitude_n`` (the ramps let go of it smoothly at the end).
+        ``magnitude_n`` along ``direction``. A hand: k·(grip + direction·s − p) with
+        s = min(v·(t − at_s), travel), its magnitude at most ``magnitude_n`` (the ramps let go
+        of it smoothly at the end).
         """
         import numpy as np
 
@@ -452,7 +460,8 @@ class Drag(Disturbance):
         cap = self.magnitude_n(t_s)
         if self.hand_stiffness_n_per_m == 0.0:
             return cap * d
-        hand = np.asarray(grab_world, float) + d * self.hand_speed_m_s * (t_s - self.at_s)
+        s = min(self.hand_speed_m_s * (t_s - self.at_s), self.hand_travel_m)
+        hand = np.asarray(grab_world, float) + d * s
         f = self.hand_stiffness_n_per_m * (hand - np.asarray(p_tool_world, float))
         norm = float(np.linalg.norm(f))
         return f if norm <= cap else f * (cap / norm)

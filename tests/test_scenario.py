@@ -1,5 +1,6 @@
 """Scenario files: the shipped files load; defaults, round trip, one clear error per mistake."""
 
+import dataclasses
 import io
 import math
 from pathlib import Path
@@ -427,6 +428,9 @@ def test_drag_force_prescribed_or_a_hand_capped_at_force_n():
     np.testing.assert_allclose(hand.force_at(1.5, grip, grip), [0, 0, 20.0])
     np.testing.assert_allclose(hand.force_at(1.9, grip, grip), [0, 0, 10.0])
     assert not np.any(hand.force_at(2.0, grip, grip))
+    # It stops after hand_travel_m: 1 cm of lead, 10 N, however late.
+    short = dataclasses.replace(hand, hand_travel_m=0.01)
+    np.testing.assert_allclose(short.force_at(1.7, grip, grip), [0, 0, 10.0])
 
 
 def test_validate_files_reports_each_file(tmp_path: Path):

@@ -262,3 +262,13 @@ def test_learn_verdict_names_what_went_wrong() -> None:
     assert any("2 detection(s) without interference (12.0, 18.5 s)" in p for p in problems)
     missed = {"events": [{"kind": "block", "at_s": 20.0, "detected_s": None, "resumed_s": 25.0}]}
     assert verdict(missed) == ["block at 20 s not detected"]
+
+
+def test_an_episode_passes_its_supervisor_config_on() -> None:
+    from services.launcher.episode import Detection, episode_services
+
+    plain = episode_services("s.toml", "adaptive", Detection())
+    assert "--config" not in plain["supervisor"]
+    given = episode_services("s.toml", "adaptive", Detection(supervisor_config="sup.toml"))
+    i = given["supervisor"].index("--config")
+    assert given["supervisor"][i + 1] == "sup.toml"
