@@ -137,16 +137,17 @@ def test_combine_equals_the_direct_log_sum_exp():
     assert combine(ll) == pytest.approx(uniform, rel=1e-12)
 
 
-def test_weights_in_mode_zero_the_models_that_never_saw_the_window_modes():
-    modes = [("normal",), ("adaptive", "recovery"), None]
+def test_weights_in_mode_zero_the_models_that_do_not_judge_the_window():
+    modes = [None, ("adaptive", "recovery"), None]  # normal wiping, recovery, no selection
     w = [0.5, 0.3, 0.2]
+    # stiff wiping: the recovery model does not judge
     np.testing.assert_allclose(weights_in_mode(w, modes, {"normal"}), [5 / 7, 0, 2 / 7])
-    np.testing.assert_allclose(weights_in_mode(w, modes, {"recovery"}), [0, 0.6, 0.4])
-    np.testing.assert_allclose(weights_in_mode(w, modes, {"adaptive", "recovery"}), [0, 0.6, 0.4])
-    np.testing.assert_allclose(weights_in_mode(w, modes, {"recovery", "normal"}), [0, 0, 1])
-    # nobody covers the window: every model judges, with its own weight
-    np.testing.assert_allclose(weights_in_mode([3.0, 1.0], modes[:2], {"normal", "recovery"}),
-                               [0.75, 0.25])  # fmt: skip
+    # any window reaching into adaptive or recovery: every model judges
+    np.testing.assert_allclose(weights_in_mode(w, modes, {"recovery"}), w)
+    np.testing.assert_allclose(weights_in_mode(w, modes, {"recovery", "normal"}), w)
+    # nobody judges: every model does, with its own weight
+    only_rec = [("adaptive", "recovery"), ("recovery",)]
+    np.testing.assert_allclose(weights_in_mode([3.0, 1.0], only_rec, {"normal"}), [0.75, 0.25])
     with pytest.raises(ModelError, match="mode lists"):
         weights_in_mode([1.0], modes, {"normal"})
 
@@ -155,7 +156,7 @@ def test_manifest_select_gives_the_model_its_modes(saved):
     info = load_model(saved[0]).info
     assert info.modes is None  # its training says nothing about a selection
     manifest = dict(info.manifest, training={"config": {"select": "normal"}})
-    assert dataclasses.replace(info, manifest=manifest).modes == ("normal",)
+    assert dataclasses.replace(info, manifest=manifest).modes is None  # judges everywhere
     manifest = dict(info.manifest, training={"config": {"select": "misbehaviour"}})
     assert dataclasses.replace(info, manifest=manifest).modes == ("adaptive", "recovery")
     assert dataclasses.replace(info, manifest=dict(info.manifest, training=[1])).modes is None

@@ -212,27 +212,24 @@ def test_set_score_is_window_score_and_sum_rule(tmp_path):
     np.testing.assert_allclose(s.f_measured_tool, windows_at(x, np.array([end]), 4, 3)[0, -1, 6:9])
 
 
-def test_a_model_judges_only_the_modes_it_was_trained_in(tmp_path):
+def test_a_recovery_model_does_not_judge_stiff_wiping(tmp_path):
     """A model of compliant / recovering data (modes adaptive, recovery) gets weight 0 in a
-    normal window, the model of stiff wiping in a window reaching into a recovery; where no
-    model covers the window's modes, every model judges."""
-    wipe = dataclasses.replace(served(tmp_path, "a", seed=1), modes=("normal",))
+    window whose ticks are all normal; in a window reaching into a recovery every model
+    judges, the model of normal wiping (modes None) everywhere."""
+    wipe = served(tmp_path, "a", seed=1)
     rec = dataclasses.replace(served(tmp_path, "b", seed=2), modes=("adaptive", "recovery"))
     model_set = ModelSet((wipe, rec))
     normal = rows_of(np.arange(100, 120))
-    recovering = normal.copy()
-    recovering[:, MODE_COL] = MODES.index("recovery")
-    back = recovering.copy()
-    back[-3:, MODE_COL] = MODES.index("normal")  # recovery → normal 3 ticks ago
-    s_normal, s_rec, s_back = (model_set.score(r) for r in (normal, recovering, back))
-    np.testing.assert_array_equal(s_normal.per_model, s_rec.per_model)  # same v, f
+    back = normal.copy()
+    back[:-3, MODE_COL] = MODES.index("recovery")  # recovery → normal 3 ticks ago
+    s_normal, s_back = model_set.score(normal), model_set.score(back)
+    np.testing.assert_array_equal(s_normal.per_model, s_back.per_model)  # same v, f
     np.testing.assert_array_equal(s_normal.weights, [1.0, 0.0])
     assert s_normal.combined == pytest.approx(s_normal.per_model[0], rel=1e-12)
-    np.testing.assert_array_equal(s_rec.weights, [0.0, 1.0])
-    assert s_rec.combined == pytest.approx(s_normal.per_model[1], rel=1e-12)
-    np.testing.assert_array_equal(s_back.weights, [0.5, 0.5])  # nobody covers both: all judge
-    only_wipe = ModelSet((wipe,)).score(recovering)  # nobody saw recovery: wipe judges
-    np.testing.assert_array_equal(only_wipe.weights, [1.0])
+    np.testing.assert_array_equal(s_back.weights, [0.5, 0.5])
+    assert s_back.combined == pytest.approx(combine(s_back.per_model, [0.5, 0.5]), rel=1e-12)
+    only_rec = ModelSet((rec,)).score(normal)  # nobody judges stiff wiping: rec does
+    np.testing.assert_array_equal(only_rec.weights, [1.0])
 
 
 def test_set_edits(tmp_path):

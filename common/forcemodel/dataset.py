@@ -398,9 +398,16 @@ disturbance acts, the data the paper collects when the robot stops in recovery o
 interference, to train another model."""
 
 
-SELECTION_MODES = {"normal": ("normal",), "misbehaviour": ("adaptive", "recovery")}
-"""The controller modes of the rows each selection takes: the situations a model trained on it
-has seen, and so the modes in which the predictor lets it judge (``sumrule.weights_in_mode``)."""
+SELECTION_MODES: dict[str, tuple[str, ...] | None] = {
+    "normal": None,
+    "misbehaviour": ("adaptive", "recovery"),
+}
+"""The windows a model trained on each selection judges (``sumrule.weights_in_mode``): those
+with a tick in one of these controller modes; None: every window. A model of normal (stiff)
+wiping judges everywhere — stiff wiping is what a recovery must come back to, so in any mode a
+window like it is normal; a model of the robot compliant or recovering judges only windows
+that reach into those modes, never stiff wiping, where it would accept what the model of
+normal wiping rightly rejects."""
 
 
 def selection_mask(dataset: Dataset, select: str) -> np.ndarray:

@@ -74,9 +74,9 @@ class ModelInfo:
 
     @property
     def modes(self) -> tuple[str, ...] | None:
-        """The controller modes of its training windows (from ``training.config.select``,
-        :data:`common.forcemodel.dataset.SELECTION_MODES`); None if the manifest does not say
-        (the model then judges in every mode)."""
+        """The controller modes of the windows it judges (from ``training.config.select``,
+        :data:`common.forcemodel.dataset.SELECTION_MODES`); None: every window (also when the
+        manifest does not say)."""
         from common.forcemodel.dataset import SELECTION_MODES
 
         training = self.manifest.get("training")

@@ -39,21 +39,22 @@ def weights_in_mode(
     """The weights (n,) of the models that judge a window whose ticks were taken in the
     controller modes ``window_modes``.
 
-    A model judges a window all of whose modes it was trained in (``model_modes[m]``, the modes
-    of its training windows, each of which lies in one selection; None: every mode). A model
-    trained on compliant and recovering data describes those situations only, and in stiff
-    wiping it would accept what the model of stiff wiping rightly finds abnormal (a broad
-    recovery model made a collision's detection 240 ms late instead of 9 ms, docs/results.md);
-    the model of stiff wiping does not judge a window that still reaches into a recovery. The
-    others get weight 0. If no model covers the window's modes, every model judges (one model
-    of stiff wiping then judges recovery too: the paper's Fig. 5, stuck in recovery; a window
-    across recovery → normal is judged by all). The result is renormalised to sum 1.
+    A model judges a window with a tick in one of its modes (``model_modes[m]``,
+    :data:`common.forcemodel.dataset.SELECTION_MODES` of its training selection; None: every
+    window). So in stiff wiping (every tick normal) a model trained on compliant and
+    recovering data does not judge: it is broad and accepted what the model of stiff wiping
+    rightly finds abnormal (it made a collision's detection 240 ms late instead of 9 ms,
+    docs/results.md); in a window that reaches into adaptive or recovery every model judges.
+    The others get weight 0; if no model judges, every model does. The result is
+    renormalised to sum 1.
     """
     w = np.asarray(weights, dtype=float)
     if len(model_modes) != w.size:
         raise ModelError(f"{len(model_modes)} mode lists for {w.size} weights")
-    need = set(window_modes)
-    judges = np.array([modes is None or need <= set(modes) for modes in model_modes], dtype=bool)
+    have = set(window_modes)
+    judges = np.array(
+        [modes is None or bool(have & set(modes)) for modes in model_modes], dtype=bool
+    )
     gated = np.where(judges, w, 0.0)
     if gated.sum() <= 0:
         return normalised_weights(list(w), w.size)
