@@ -140,6 +140,32 @@ def test_disturbance_events_from_a_timeline() -> None:
     assert out["stiffness_drop_ms"] == pytest.approx(245.0, abs=0.05)
 
 
+def test_resuming_only_after_the_next_disturbance_does_not_count_for_the_first() -> None:
+    from common.scenario import scenario_from_dict
+    from services.supervisor.evaluation import disturbance_events
+
+    sc = scenario_from_dict(
+        {
+            "name": "x",
+            "duration_s": 30.0,
+            "disturbances": [
+                {"kind": "collision", "at_s": 10.0, "duration_s": 2.0},
+                {"kind": "block", "at_s": 20.0, "duration_s": 2.0},
+            ],
+        }
+    )
+    t, modes, scale = _timeline(
+        [
+            (10.1, "normal", 1, 1),
+            (14.9, "adaptive", 0.0, 0.0),  # compliant from the collision through the block
+            (5.0, "normal", 1, 1),  # back at 25 s
+        ]
+    )
+    first, second = disturbance_events(sc.disturbances, {}, t, modes, scale)["events"]
+    assert first["resumed_s"] is None
+    assert second["resumed_s"] == pytest.approx(25.0, abs=2e-3)
+
+
 def test_a_missed_disturbance_has_no_detection() -> None:
     from common.scenario import scenario_from_dict
     from services.supervisor.evaluation import disturbance_events

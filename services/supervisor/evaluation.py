@@ -12,6 +12,7 @@ Pure functions over arrays: they know nothing of Zenoh. Definitions:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,8 +114,10 @@ def mode_switches(t_s: np.ndarray, modes: np.ndarray) -> list[ModeSwitch]:
     return out
 
 
-def _first(t_s: np.ndarray, mask: np.ndarray, after_s: float) -> float | None:
-    idx = np.flatnonzero(mask & (t_s >= after_s))
+def _first(
+    t_s: np.ndarray, mask: np.ndarray, after_s: float, before_s: float = math.inf
+) -> float | None:
+    idx = np.flatnonzero(mask & (t_s >= after_s) & (t_s < before_s))
     return float(t_s[idx[0]]) if idx.size else None
 
 
@@ -151,7 +154,7 @@ def disturbance_events(
       from the onset.
     - compliant_s: first time from detection on with stiffness ≤ 2 % of max.
     - resumed_s: first time from the disturbance's end on in mode ``normal`` at full
-      stiffness.
+      stiffness, before the next disturbance starts (None: not resumed in between).
     - false alarms: switches to ``adaptive`` outside every [at_s, end_s + after_disturbance_s).
     """
     t = np.asarray(t_s, dtype=float)
@@ -165,7 +168,10 @@ def disturbance_events(
         detected = hits[0] if hits else None
         ref = onset if onset is not None else d.at_s
         compliant = None if detected is None else _first(t, scale <= COMPLIANT_SCALE, detected)
-        resumed = _first(t, (modes == "normal") & (scale >= FULL_SCALE), d.end_s)
+        later = [x.at_s for x in disturbances if x.at_s >= d.end_s]
+        resumed = _first(
+            t, (modes == "normal") & (scale >= FULL_SCALE), d.end_s, min(later, default=math.inf)
+        )
         events.append(
             {
                 "kind": d.kind,
