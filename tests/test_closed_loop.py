@@ -38,7 +38,7 @@ duration_s = 1.5
 def collision_run(tmp_path_factory):
     path = tmp_path_factory.mktemp("closed_loop") / "closed_loop.toml"
     path.write_text(COLLISION)
-    detection = Detection(detector="bigru", models="wipe,recovery", models_dir=MODELS)
+    detection = Detection(detector="bigru", models_dir=MODELS)  # the shipped set
     code, result = run_eval(str(path), "adaptive", out=io.StringIO(), detection=detection)
     assert code == 0, result
     return result

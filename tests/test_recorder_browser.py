@@ -1,7 +1,7 @@
 """The recorder's web viewer in headless Chromium: a real run's recording, shown in its blueprint.
 
 Records a lockstep episode as ``comply eval --detector bigru --record`` runs it (sim,
-controller, predictor with the shipped models ``wipe,recovery``, supervisor and recorder, each
+controller, predictor with the shipped models, supervisor and recorder, each
 its own process; a collision on a flat table), checks that the Fig. 7 entities hold data,
 serves the .rrd as ``comply view --web`` does (compacted; Rerun's web viewer and gRPC server on
 127.0.0.1), opens the page in Debian's Chromium through Playwright (software WebGL) and checks
@@ -67,7 +67,7 @@ duration_s = 1.5
 # 2 of 4 runs on this 2-core machine at load 30: a starved predictor, and a picture of the
 # fail-safe instead of the detection. The picture is of the detection, so the test waits longer.
 SUPERVISOR = "lockstep_score_deadline_s = 60.0\n"
-DETECTION = Detection(detector="bigru", models="wipe,recovery", models_dir=str(REPO / "models"))
+DETECTION = Detection(detector="bigru", models_dir=str(REPO / "models"))  # the shipped set
 FIG7 = (
     "/predictor/force/measured",
     "/predictor/force/mean",

@@ -61,7 +61,7 @@ class Detection:
     """
 
     detector: str = "bigru"
-    models: str = "wipe,recovery"
+    models: str = "wipe,recovery,recovery2"
     models_dir: str = "models"
     rate_hz: float = 30.0
     threshold: float | None = None
