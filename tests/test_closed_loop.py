@@ -57,11 +57,6 @@ def test_a_collision_is_detected_and_the_robot_goes_compliant(collision_run):
     assert "recovery" in modes  # it tried to come back
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="each recovery is judged abnormal when the tool touches the surface again "
-    "(docs/results.md, 'The paper's learning procedure'): the robot cycles instead of resuming",
-)
 def test_after_the_collision_the_task_resumes_at_full_stiffness(collision_run):
     result = collision_run
     (event,) = result["events"]
