@@ -456,6 +456,14 @@ def print_evaluation(result: dict, out=sys.stdout) -> None:
                 + ("—" if e["resumed_s"] is None else f"{e['resumed_s']:.2f} s")
             )
         rows.append((f"{e['kind']} at {e['at_s']:.1f} s", det))
+        if e.get("interaction_force_n") is not None:
+            rows.append(
+                (
+                    "  pulled with",
+                    f"{e['interaction_force_n']:.1f} N mean, "
+                    f"{e['peak_interaction_force_n']:.1f} N peak",
+                )
+            )
     width = max(len(k) for k, _ in rows)
     print("\nevaluation", file=out)
     for k, v in rows:
