@@ -272,3 +272,12 @@ def test_an_episode_passes_its_supervisor_config_on() -> None:
     given = episode_services("s.toml", "adaptive", Detection(supervisor_config="sup.toml"))
     i = given["supervisor"].index("--config")
     assert given["supervisor"][i + 1] == "sup.toml"
+
+
+def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:
+    m = ModeMachine(ModeConfig(ignore_before_s=0.0), AbnormalConfig(threshold=-1.0))
+    m.step(0.0, REF + 1, REF, 1.0)
+    tr = m.step(DT, REF - 500, REF, 1.0)
+    assert tr is not None and tr.to_mode == "adaptive"
+    assert tr.abnormal_score == pytest.approx(-500 * DT) and tr.abnormal_score < -1.0
+    assert m.abnormal.value == 0.0  # restarted for the next decision

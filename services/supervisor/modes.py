@@ -66,12 +66,14 @@ class ModeConfig:
 
 @dataclass(frozen=True)
 class Transition:
-    """One mode change: at score time ``t_s`` [s], from → to, and why."""
+    """One mode change: at score time ``t_s`` [s], from → to, and why; ``abnormal_score``:
+    the abnormal score it was decided on (A restarts from 0 right after)."""
 
     t_s: float
     from_mode: str
     to_mode: str
     cause: str
+    abnormal_score: float = 0.0
 
 
 class ModeMachine:
@@ -85,7 +87,7 @@ class ModeMachine:
         self._calm_since_s: float | None = None  # start of the current run of no-deficit scores
 
     def _go(self, to: str, t_s: float, cause: str) -> Transition:
-        tr = Transition(t_s, self.mode, to, cause)
+        tr = Transition(t_s, self.mode, to, cause, self.abnormal.value)
         self.mode = to
         self._since_s = t_s
         self._calm_since_s = None

@@ -95,9 +95,11 @@ class Supervisor:
         self.seq_mode += 1
         self.pub_mode.put(msg.encode())
 
-    def _publish_status(self, detecting: bool) -> None:
-        """The decision on the last score (or the fail-safe), with the last score's values."""
+    def _publish_status(self, detecting: bool, decided: Transition | None = None) -> None:
+        """The decision on the last score (or the fail-safe), with the last score's values;
+        at a transition its abnormal score is the one the transition was decided on."""
         a = self.machine.abnormal
+        value = a.value if decided is None else decided.abnormal_score
         msg = Status(
             seq=self.seq_status,
             t_sim=self.last_t_sim,
@@ -106,7 +108,7 @@ class Supervisor:
             mode=self.machine.mode,
             score=self.last_score,
             reference=self.last_reference,
-            abnormal_score=min(a.value, 0.0),
+            abnormal_score=min(value, 0.0),
             threshold=a.config.threshold,
             detecting=detecting,
             failsafe=self.failsafe,
@@ -172,7 +174,7 @@ class Supervisor:
         tr = self.machine.step(score.t_sim, relative, self.last_reference, score.stiffness_scale)
         if tr is not None:
             self._transition(tr, score.tick)
-        self._publish_status(detecting=True)
+        self._publish_status(detecting=True, decided=tr)
 
     def check_failsafe(self) -> None:
         """Go compliant when the predictor vanished or its scores stopped."""
