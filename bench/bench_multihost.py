@@ -26,11 +26,22 @@ to a ``pong`` process with the predictor's identity (it answers on
 
 One way ≈ half the round trip. Every process polls with ``Inbox.recv`` (20 µs polls, 1 ns timer
 slack), as the services do.
+
+``python -m bench.bench_multihost cut [--host compute] [--runs N] [--no-user-timeout]`` pulls a
+cable instead (no MuJoCo; deploy/README.md, "What happens when a cable is pulled"): on the robot
+host a ``sim`` identity publishes a 486-byte state at 1 kHz, a ``controller`` identity receives it
+and answers each with a 700-byte telemetry (the robot's own loop, through its router); the
+``predictor`` on compute subscribes the telemetry and holds its liveliness token; the
+``supervisor`` on operator publishes a status at 30 Hz to the controller and receives the states.
+5 s after start the host's cable is cut; for 16 s each receiver notes the pauses over 0.2 s in its
+streams and when the predictor's token vanished. ``--no-user-timeout`` runs the routers with
+``--tcp-user-timeout-ms 0`` (Zenoh's own behaviour).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import queue
@@ -62,6 +73,8 @@ SERVICE_CONFIGS = {
     "recorder": "operator/recorder.json5",
 }
 """Each service identity's committed Zenoh config (it connects to ``tls/localhost:7447``)."""
+ROUTER_LOG_ENV = "COMPLY_TESTBED_ROUTER_LOG"
+"""Set to a ``RUST_LOG`` filter to keep the routers' logs (:meth:`Testbed.start_routers`)."""
 PING_ROBOT = "pingbench"
 PAYLOAD_BYTES = 486
 
@@ -130,13 +143,16 @@ class Testbed:
 
     ``with Testbed(workdir) as tb:`` builds everything and starts the routers; leaving the block
     ends every process it started and deletes its namespaces. ``clients``: extra certificate
-    CNs (e.g. a rogue one).
+    CNs (e.g. a rogue one); ``router_args``: more arguments for every ``comply router``.
     """
 
     __test__ = False  # not a pytest class despite its name
 
-    def __init__(self, workdir: Path, clients: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, workdir: Path, clients: tuple[str, ...] = (), router_args: tuple[str, ...] = ()
+    ) -> None:
         self.workdir = Path(workdir)
+        self.router_args = router_args
         self.tag = f"cmh{secrets.token_hex(2)}"
         self.ns = {h: f"{self.tag}-{h}" for h in HOSTS}
         self.switch = f"{self.tag}-sw"
@@ -241,13 +257,26 @@ class Testbed:
         return proc
 
     def start_routers(self, timeout_s: float = 30.0) -> None:
-        """One router per host, each listening before this returns."""
+        """One router per host, each listening before this returns.
+
+        With ``COMPLY_TESTBED_ROUTER_LOG`` set (a ``RUST_LOG`` filter, e.g.
+        ``zenoh=debug,zenoh_transport=debug``) each router's output, Zenoh's own log included,
+        is kept in ``<workdir>/logs/router-<host>.log``; otherwise it is discarded.
+        """
+        rust_log = os.environ.get(ROUTER_LOG_ENV)
         for h in HOSTS:
             cfg = self.configs / h / "router.json5"
+            out, env = subprocess.DEVNULL, None
+            if rust_log:
+                (self.workdir / "logs").mkdir(exist_ok=True)
+                out = open(self.workdir / "logs" / f"router-{h}.log", "w")
+                env = {"RUST_LOG": rust_log}
             self.routers[h] = self.spawn(
-                h, ["-m", "services", "router", "--zenoh-config", str(cfg)],
-                stdout=subprocess.DEVNULL,
+                h, ["-m", "services", "router", "--zenoh-config", str(cfg), *self.router_args],
+                stdout=out, env=env,
             )  # fmt: skip
+            if out is not subprocess.DEVNULL:
+                out.close()  # the router has its own copy
         deadline = time.monotonic() + timeout_s
         for h in HOSTS:
             while not self._listening(h):
@@ -547,6 +576,131 @@ def measure(tb: Testbed, trips: int, blocks: int) -> dict[str, dict]:
     }  # fmt: skip
 
 
+# -- a cut cable, without MuJoCo ------------------------------------------------------------
+CUT_ROLES = {
+    "sim": "robot",
+    "controller": "robot",
+    "predictor": "compute",
+    "supervisor": "operator",
+}
+"""The reproducer's processes (their identities' configs) and their hosts."""
+
+
+def cut_peer_main(args: argparse.Namespace) -> int:
+    """One process of ``cut``: publish / receive as ``args.identity``; report on SIGINT.
+
+    Prints ``{"ready": identity}`` once subscribed, and on SIGINT / SIGTERM one JSON line with the
+    receive wall times of its streams and the wall times its subscriber on the predictor's token
+    saw the token vanish.
+    """
+    from common.keys import Keys
+    from services.common_loop import StopFlag
+
+    stop = StopFlag()
+    keys = Keys(robot=args.robot)
+    session = _open(args.zenoh_config)
+    me = args.identity
+    arrivals: dict[str, list[float]] = {}
+    vanished: list[float] = []
+    subs = []
+
+    def note(name: str):
+        rows = arrivals.setdefault(name, [])
+        return lambda sample: rows.append(time.time())
+
+    def on_token(sample) -> None:
+        if str(sample.kind).endswith("DELETE"):
+            vanished.append(time.time())
+
+    token = session.liveliness().declare_token(keys.alive(me))
+    if me in ("controller", "supervisor"):
+        subs.append(
+            session.liveliness().declare_subscriber(keys.alive("predictor"), on_token, history=True)
+        )
+    if me == "controller":
+        telemetry = session.declare_publisher(keys.telemetry)
+        states = arrivals.setdefault("state", [])
+        pad = bytes(700)
+
+        def on_state(sample) -> None:
+            states.append(time.time())
+            telemetry.put(pad)
+
+        subs.append(session.declare_subscriber(keys.state, on_state))
+        subs.append(session.declare_subscriber(keys.status, note("status")))
+    elif me == "predictor":
+        subs.append(session.declare_subscriber(keys.telemetry, note("telemetry")))
+    elif me == "supervisor":
+        subs.append(session.declare_subscriber(keys.state, note("state")))
+    # the publishers: key, payload size [B], period [s]
+    stream = {"sim": (keys.state, 486, 1e-3), "supervisor": (keys.status, 200, 1 / 30)}.get(me)
+    print(json.dumps({"ready": me}), flush=True)
+    if stream is None:
+        while not stop:
+            time.sleep(0.05)
+    else:
+        pub, payload, period = session.declare_publisher(stream[0]), bytes(stream[1]), stream[2]
+        t0, n = time.perf_counter(), 0
+        while not stop:
+            n += 1
+            pub.put(payload)
+            time.sleep(max(0.0, t0 + n * period - time.perf_counter()))
+    print(json.dumps({"identity": me, "arrivals": arrivals, "vanished": vanished}), flush=True)
+    for sub in subs:
+        sub.undeclare()
+    token.undeclare()
+    session.close()
+    return 0
+
+
+def _pauses(times: list[float], t_cut: float, over_s: float = 0.2) -> list[list[float]]:
+    """[start after the cut, length] [s] of each pause over ``over_s`` from 1 s before the cut."""
+    t = [x for x in times if x >= t_cut - 1.0]
+    return [
+        [round(a - t_cut, 2), round(b - a, 2)] for a, b in itertools.pairwise(t) if b - a > over_s
+    ]
+
+
+def cut_main(args: argparse.Namespace) -> int:
+    """Build the testbed, start the reproducer's processes, cut ``--host``; one line per run."""
+    why = unavailable()
+    if why:
+        print(f"bench_multihost cut: skipped: {why}")
+        return 0
+    router_args = ("--tcp-user-timeout-ms", "0") if args.no_user_timeout else ()
+    for run in range(args.runs):
+        with (
+            tempfile.TemporaryDirectory(prefix="comply-cut-") as tmp,
+            Testbed(Path(tmp), router_args=router_args) as tb,
+        ):
+            procs = {
+                me: tb.spawn(host, ["-m", "bench.bench_multihost", "cutpeer", me,
+                                    "--zenoh-config", str(tb.service_config(me))])
+                for me, host in CUT_ROLES.items()
+            }  # fmt: skip
+            readers = {me: LineReader(p) for me, p in procs.items()}
+            for me, reader in readers.items():
+                ready = reader.next_json(60.0)
+                if not ready or ready.get("ready") != me:
+                    raise TestbedError(f"cut: {me} not ready: {ready} {reader.lines[-5:]}")
+            time.sleep(5.0)
+            t_cut = time.time()
+            tb.cut(args.host)
+            time.sleep(16.0)
+            for p in procs.values():
+                p.send_signal(signal.SIGINT)
+            report = {"run": run + 1, "cut": args.host, "user_timeout": not args.no_user_timeout}
+            for me, reader in readers.items():
+                res = reader.next_json(30.0) or {}
+                for name, times in res.get("arrivals", {}).items():
+                    report[f"{me}: {name} pauses"] = _pauses(times, t_cut)
+                if me in ("controller", "supervisor"):
+                    gone = [round(t - t_cut, 2) for t in res.get("vanished", [])]
+                    report[f"{me}: predictor token gone after"] = gone[0] if gone else None
+        print(json.dumps(report), flush=True)
+    return 0
+
+
 def bench_main(args: argparse.Namespace) -> int:
     """Build the testbed, measure the three paths, print the table."""
     from bench.stats import OtherLoad, load_average
@@ -589,6 +743,15 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--zenoh-config", default=None)
         if role == "tap":
             p.add_argument("--out", required=True, help="file for the recording (msgpack)")
+    p = sub.add_parser("cutpeer", help="a process of the cut reproducer (started by cut)")
+    p.add_argument("identity", choices=tuple(CUT_ROLES))
+    p.add_argument("--robot", default="cut")
+    p.add_argument("--zenoh-config", default=None)
+    p = sub.add_parser("cut", help="pull a host's cable under load; the pauses it causes")
+    p.add_argument("--host", choices=HOSTS, default="compute", help="whose cable (compute)")
+    p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--no-user-timeout", action="store_true",
+                   help="routers with --tcp-user-timeout-ms 0 (Zenoh's own behaviour)")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="short run (400 trips per path)")
     parser.add_argument("--trips", type=int, default=0, help="round trips per path")
     parser.add_argument("--blocks", type=int, default=0, help="interleaved blocks")
@@ -600,6 +763,10 @@ def main(argv: list[str] | None = None) -> int:
         return pong_main(args)
     if args.role == "tap":
         return tap_main(args)
+    if args.role == "cutpeer":
+        return cut_peer_main(args)
+    if args.role == "cut":
+        return cut_main(args)
     return bench_main(args)
 
 

@@ -10,10 +10,12 @@ eclipse-zenoh.
 
 from __future__ import annotations
 
+import argparse
 import importlib.metadata
 import json
 import re
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -25,6 +27,7 @@ from bench.bench_multihost import ADDRESSES, CERTS_SCRIPT, HOSTS, SERVICE_CONFIG
 from bench.bench_multihost import render as render_config
 from common.errors import TransportError
 from common.transport import load_config
+from services import router
 
 REPO = Path(__file__).resolve().parent.parent
 ZENOH_DIR = REPO / "deploy" / "zenoh"
@@ -45,6 +48,52 @@ def certs(tmp_path_factory) -> Path:
     if shutil.which("openssl") is None:
         pytest.skip("openssl not found (apt-get install openssl)")
     return make_certs(tmp_path_factory.mktemp("certs"), clients=("rogue",))
+
+
+def _user_timeout(sock: socket.socket) -> int:
+    return sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT)
+
+
+def test_dead_peer_guard_sets_the_tcp_user_timeout():
+    """`comply router` gives its TCP sockets a user timeout (deploy/README.md, cable pulled)."""
+    listener = socket.create_server(("127.0.0.1", 0))
+    dialled = socket.create_connection(listener.getsockname())
+    accepted, _ = listener.accept()
+    unix_a, unix_b = socket.socketpair()  # not TCP: left alone
+    socks = [listener, dialled, accepted, unix_a, unix_b]
+    try:
+        assert _user_timeout(dialled) == 0  # the kernel's default: retransmit for ~15 min
+        guard = router.DeadPeerGuard(1500)
+        guard.scan()
+        assert [_user_timeout(s) for s in (listener, dialled, accepted)] == [1500] * 3
+        dialled.sendall(b"x")  # the scan closed only its duplicates
+        assert accepted.recv(1) == b"x"
+        late = socket.create_connection(listener.getsockname())
+        late_accepted, _ = listener.accept()
+        socks += [late, late_accepted]
+        assert _user_timeout(late_accepted) == 1500  # inherited from the listener at once
+        assert _user_timeout(late) == 0  # dialled after the scan: set at the next one
+        guard.scan()
+        assert _user_timeout(late) == 1500
+    finally:
+        for sock in socks:
+            sock.close()
+
+
+@pytest.mark.parametrize("host", HOSTS)
+def test_router_user_timeout_is_below_the_lease(host):
+    """3/4 of the lease: the kernel drops a silent peer before Zenoh's lease closes the link."""
+    conf = _parse(ZENOH_DIR / host / "router.json5")
+    deployed = argparse.Namespace(zenoh_config="router.json5", tcp_user_timeout_ms=None)
+    assert (
+        router._user_timeout_ms(deployed, conf)
+        == 1500
+        == _json(conf, "transport/link/tx/lease") * 3 // 4
+    )
+    embedded = argparse.Namespace(zenoh_config=None, tcp_user_timeout_ms=None)
+    assert router._user_timeout_ms(embedded, conf) == 0  # loopback only: left alone
+    deployed.tcp_user_timeout_ms = 0
+    assert router._user_timeout_ms(deployed, conf) == 0  # off on request
 
 
 @pytest.mark.parametrize("host", HOSTS)

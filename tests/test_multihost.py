@@ -11,13 +11,17 @@ client certificates, access control), every service with its committed client co
 
 The test loads recovery@v2 into the predictor from the operator host through the models
 queryable, runs a short episode with a collision, checks that the collision is detected across
-the hosts, then pulls the compute host's cable: the supervisor must go fail-safe within the
-routers' lease (plus slack) and the controller compliant from the first tick simulated after
-the cut (in wall time within the sim's decision time-out); with the cable back, the
-scores come back and the controller leaves the compliant mode. Per-hop latencies of the
-episode (receive wall time against the sender's ``t_wall``, one clock) are printed.
+the hosts, then pulls the compute host's cable: the supervisor must go fail-safe and the
+controller become compliant within the routers' lease plus 1.5 s of wall time (far inside the
+sim's 10 s decision time-out: the compliance comes with the fail-safe status, not with the
+time-out), and the controller is compliant from the first tick simulated after the cut; with
+the cable back, the scores come back and the controller leaves the compliant mode. Per-hop
+latencies of the episode (receive wall time against the sender's ``t_wall``, one clock) are
+printed.
 
-Needs root and iproute2 (skips otherwise, saying which).
+Needs root and iproute2 (skips otherwise, saying which). ``COMPLY_TESTBED_ROUTER_LOG=zenoh=debug``
+keeps the routers' logs in the test's tmp dir (``logs/router-<host>.log``); the cut's wall time
+is printed to match them.
 """
 
 from __future__ import annotations
@@ -63,12 +67,17 @@ DETECTION = Detection(detector="bigru", models="wipe@v1,recovery@v2", rate_hz=30
 CUT_AFTER_TICK = 5000  # the collision is over (4.2 s) and judged
 DECISION_TIMEOUT_S = SimServiceConfig().decision_timeout_s
 LEASE_S = 2.0  # transport/link/tx/lease of deploy/zenoh/*/router.json5
+CUT_SLACK_S = 1.5
+"""After the cut, fail-safe and compliance within LEASE_S + CUT_SLACK_S [s] of wall time: the
+routers drop the compute host after the lease (the kernel after 3/4 of it: ``comply router``'s
+TCP user timeout), the predictor's liveliness token vanishes, the supervisor's fail-safe status
+reaches the robot host."""
 DEADLINE_S = 4.0
 """The operator's supervisor deadline on silent scores in lockstep [s] (its config below: the
-default, 30 s, is for one loaded machine). The supervisor keeps its own deadline because the
-predictor's liveliness token vanishes only when the routers notice the cut: after the 2 s lease
-in most runs, but 10–12 s late in some (cause not found; bench/README.md)."""
+default, 30 s, is for one loaded machine): a second way to the fail-safe, should the token
+linger."""
 SUPERVISOR_CONFIG = f"lockstep_score_deadline_s = {DEADLINE_S}\n"
+SHUTDOWN_GRACE_S = 20.0  # SIGINT → exit, before SIGTERM
 
 
 class Waiter:
@@ -164,14 +173,6 @@ def _hops_ms(rows: dict[str, list]) -> dict[str, tuple[float, float, int]]:
 
 
 @pytest.mark.skipif(WHY is not None, reason=f"multi-host testbed: {WHY}")
-@pytest.mark.xfail(
-    strict=False,
-    reason="after the cut the fail-safe reaches the robot host ~10 s late in 5 of 10 runs "
-    "(2026-12-12): the supervisor goes fail-safe on time (lease, ~2 s) and its loop is not "
-    "held up, but its status and mode reach the sim and controller only after the sim's 10 s "
-    "decision time-out — operator → robot traffic seems routed through the cut compute host "
-    "until the routers re-route (deploy/README.md, 'What happens when a cable is pulled')",
-)
 def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
     scenario = tmp_path / "multihost.toml"
     scenario.write_text(SCENARIO)
@@ -244,19 +245,22 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
             to_failsafe_s = failsafe["wall"] - t_cut
             to_compliant_s = max(became, failsafe["wall"]) - t_cut
             print(
-                f"\ncable of compute cut (controller {'stiff' if stiff_at_cut else 'compliant'} "
-                f"then): fail-safe after {to_failsafe_s:.2f} s ({failsafe['cause']}), "
-                f"controller compliant after {to_compliant_s:.2f} s"
+                f"\ncable of compute cut at {t_cut:.3f} (controller "
+                f"{'stiff' if stiff_at_cut else 'compliant'} then): fail-safe after "
+                f"{to_failsafe_s:.2f} s ({failsafe['cause']}), controller compliant after "
+                f"{to_compliant_s:.2f} s"
             )
-            # Through the lease (the predictor's token vanishes) or, at the latest, the
-            # supervisor's own deadline on silent scores (plus its check and some slack).
-            assert to_failsafe_s <= DEADLINE_S + 1.5
+            # The routers drop the compute host within the lease, the predictor's token
+            # vanishes, the supervisor goes fail-safe (not only by its own 4 s deadline).
+            assert to_failsafe_s <= LEASE_S + CUT_SLACK_S
             # In lockstep the controller acts only on states, and the sim, waiting for the
             # decision of the tick it reached, sends the next one once the fail-safe status
-            # arrives or after its 10 s decision time-out: in sim time the robot is compliant
+            # arrives (or after its 10 s decision time-out): in sim time the robot is compliant
             # from the first tick after the cut (checked on the recording below); in wall time
-            # within that time-out, the lease and some slack for this loaded machine.
-            assert to_compliant_s <= DECISION_TIMEOUT_S + LEASE_S + 3.0
+            # within the lease and slack, so the fail-safe status reached the robot host at
+            # once, not the time-out.
+            assert LEASE_S + CUT_SLACK_S < DECISION_TIMEOUT_S
+            assert to_compliant_s <= LEASE_S + CUT_SLACK_S
 
             time.sleep(1.0)
             t_restore = time.time()
@@ -282,7 +286,9 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
             raise AssertionError(f"{exc}\n{logs}") from None
         finally:
             for p in procs.values():
-                stop_process(p)
+                # A clean exit is asserted below: give each time to finish on a loaded machine
+                # (the recorder once needed more than 5 s at a load of 23).
+                stop_process(p, grace_s=SHUTDOWN_GRACE_S)
     for name, p in procs.items():
         assert p.returncode == 0, f"{name}: " + "\n".join(readers[name].lines[-20:])
 
