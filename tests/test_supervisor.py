@@ -281,3 +281,17 @@ def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:
     assert tr is not None and tr.to_mode == "adaptive"
     assert tr.abnormal_score == pytest.approx(-500 * DT) and tr.abnormal_score < -1.0
     assert m.abnormal.value == 0.0  # restarted for the next decision
+
+
+def test_learns_collection_config_is_a_supervisor_config_with_uninterruptible_recovery(
+    tmp_path,
+) -> None:
+    from common.config import load_toml
+    from services.launcher.learn import COLLECT_SUPERVISOR
+    from services.supervisor.config import SupervisorConfig
+
+    path = tmp_path / "collect.toml"
+    path.write_text(COLLECT_SUPERVISOR)
+    config = load_toml(SupervisorConfig, path)
+    assert config.modes.interrupt_recovery is False
+    assert config.detector == SupervisorConfig().detector  # judged as in the rounds otherwise
