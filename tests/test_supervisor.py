@@ -295,3 +295,15 @@ def test_learns_collection_config_is_a_supervisor_config_with_uninterruptible_re
     config = load_toml(SupervisorConfig, path)
     assert config.modes.interrupt_recovery is False
     assert config.detector == SupervisorConfig().detector  # judged as in the rounds otherwise
+
+
+def test_replay_names_a_missing_model_instead_of_failing(tmp_path, capsys) -> None:
+    import argparse
+
+    from services.supervisor import replay
+
+    parser = argparse.ArgumentParser()
+    replay.add_arguments(parser)
+    args = parser.parse_args(["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path)])
+    assert replay.main(args) == 2
+    assert "no model 'nosuch'" in capsys.readouterr().err

@@ -198,6 +198,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    """``comply replay``: a bad model, dataset or option is an error message and exit 2."""
+    try:
+        return _main(args)
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args: argparse.Namespace) -> int:
     import torch
 
     from common.forcemodel.dataset import read_dataset
