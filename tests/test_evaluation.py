@@ -97,21 +97,22 @@ def _timeline(segments, dt=0.001):
     return np.array(t), np.array(modes), np.array(scale)
 
 
-def test_disturbance_events_from_a_timeline() -> None:
+def _events(duration_s, disturbances, segments, onsets_s=None) -> dict:
+    """``disturbance_events`` of a scenario with ``disturbances`` and a ``_timeline``."""
     from common.scenario import scenario_from_dict
     from services.supervisor.evaluation import disturbance_events
 
-    sc = scenario_from_dict(
-        {
-            "name": "x",
-            "duration_s": 30.0,
-            "disturbances": [
-                {"kind": "collision", "at_s": 10.0, "duration_s": 2.0},
-                {"kind": "drag", "at_s": 20.0, "duration_s": 2.0},
-            ],
-        }
-    )
-    t, modes, scale = _timeline(
+    sc = scenario_from_dict({"name": "x", "duration_s": duration_s, "disturbances": disturbances})
+    return disturbance_events(sc.disturbances, onsets_s or {}, *_timeline(segments))
+
+
+def test_disturbance_events_from_a_timeline() -> None:
+    out = _events(
+        30.0,
+        [
+            {"kind": "collision", "at_s": 10.0, "duration_s": 2.0},
+            {"kind": "drag", "at_s": 20.0, "duration_s": 2.0},
+        ],
         [
             (5.0, "normal", 1, 1),
             (0.2, "adaptive", 1, 0.2),  # false alarm at 5.0 s
@@ -123,9 +124,9 @@ def test_disturbance_events_from_a_timeline() -> None:
             (4.8, "normal", 1, 1),
             (0.25, "adaptive", 1.0, 0.0),  # the drag, from 20.0 s: never recovered
             (3.75, "adaptive", 0.0, 0.0),
-        ]
+        ],
+        {0: 10.10},
     )
-    out = disturbance_events(sc.disturbances, {0: 10.10}, t, modes, scale)
     e0, e1 = out["events"]
     assert e0["detected_s"] == pytest.approx(10.18, abs=1e-9)
     assert e0["latency_ms"] == pytest.approx(80.0, abs=0.01)
@@ -141,39 +142,23 @@ def test_disturbance_events_from_a_timeline() -> None:
 
 
 def test_resuming_only_after_the_next_disturbance_does_not_count_for_the_first() -> None:
-    from common.scenario import scenario_from_dict
-    from services.supervisor.evaluation import disturbance_events
-
-    sc = scenario_from_dict(
-        {
-            "name": "x",
-            "duration_s": 30.0,
-            "disturbances": [
-                {"kind": "collision", "at_s": 10.0, "duration_s": 2.0},
-                {"kind": "block", "at_s": 20.0, "duration_s": 2.0},
-            ],
-        }
-    )
-    t, modes, scale = _timeline(
+    first, second = _events(
+        30.0,
+        [
+            {"kind": "collision", "at_s": 10.0, "duration_s": 2.0},
+            {"kind": "block", "at_s": 20.0, "duration_s": 2.0},
+        ],
         [
             (10.1, "normal", 1, 1),
             (14.9, "adaptive", 0.0, 0.0),  # compliant from the collision through the block
             (5.0, "normal", 1, 1),  # back at 25 s
-        ]
-    )
-    first, second = disturbance_events(sc.disturbances, {}, t, modes, scale)["events"]
+        ],
+    )["events"]
     assert first["resumed_s"] is None
     assert second["resumed_s"] == pytest.approx(25.0, abs=2e-3)
 
 
 def test_a_missed_disturbance_has_no_detection() -> None:
-    from common.scenario import scenario_from_dict
-    from services.supervisor.evaluation import disturbance_events
-
-    sc = scenario_from_dict(
-        {"name": "x", "duration_s": 10.0, "disturbances": [{"kind": "block", "at_s": 3.0}]}
-    )
-    t, modes, scale = _timeline([(10.0, "normal", 1, 1)])
-    out = disturbance_events(sc.disturbances, {}, t, modes, scale)
+    out = _events(10.0, [{"kind": "block", "at_s": 3.0}], [(10.0, "normal", 1, 1)])
     assert out["events"][0]["detected_s"] is None and out["events"][0]["latency_ms"] is None
     assert out["false_alarms"] == 0 and out["resumed"] is True
