@@ -290,3 +290,22 @@ def test_collect_runs_episodes_over_zenoh_with_consecutive_seeds(tmp_path: Path)
     # The sensor noise follows the seed: the two episodes differ.
     a, b = (read_dataset(f).column("fz")[:2000] for f in files)
     assert not np.array_equal(a, b)
+
+
+def test_offline_evaluation_weighs_each_window_as_the_predictor_does():
+    """model-eval and replay use ``judging_weights``: the recovery model gets weight 0 in a
+    window whose ticks are all normal, both models judge a window reaching into recovery."""
+    from types import SimpleNamespace
+
+    from common.forcemodel.evaluate import judging_weights
+
+    def model(modes):
+        cfg = SimpleNamespace(window=20)
+        return SimpleNamespace(info=SimpleNamespace(modes=modes, sample_period_s=0.01, config=cfg))
+
+    modes = ["normal"] * 3000 + ["recovery"] * 1000 + ["normal"] * 2000
+    ds = _dataset(mode=modes)  # windows span 20 · 10 = 200 ticks
+    w = judging_weights(
+        [model(None), model(("adaptive", "recovery"))], ds, np.array([2999, 3100, 4150, 4250])
+    )
+    np.testing.assert_array_equal(w, [[1, 0], [0.5, 0.5], [0.5, 0.5], [1, 0]])

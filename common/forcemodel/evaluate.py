@@ -136,6 +136,21 @@ def models_on_windows(models, dataset, ends: np.ndarray):
     return np.stack(per_model, axis=1), np.stack(means, axis=1), np.stack(stds, axis=1), f_new
 
 
+def judging_weights(models, dataset, ends: np.ndarray, weights=None) -> np.ndarray:
+    """The sum-rule weights (B, M) of each window ending at rows ``ends``, as the predictor
+    applies them: ``sumrule.weights_in_mode`` over the controller modes of the ticks the set's
+    longest window spans."""
+    from common.forcemodel.sumrule import normalised_weights, weights_in_mode
+
+    _, span = window_span(models, dataset.dt_s)
+    w = normalised_weights(weights, len(models))
+    model_modes = [m.info.modes for m in models]
+    modes = np.asarray(dataset.column("mode"))
+    return np.array(
+        [weights_in_mode(w, model_modes, set(modes[e - span + 1 : e + 1])) for e in ends]
+    ).reshape(len(ends), len(models))
+
+
 NORMAL_SCOPES = ("all", "before")
 
 
@@ -167,8 +182,11 @@ def score_dataset(
     is_pos = {k: dist[ends] == k for k in kinds}
     refs = [m.info.ref for m in models]
     ll, mu, sd, f_new = models_on_windows(models, dataset, ends)  # newest: each model's own S
-    combined = np.array([combine(row, weights) for row in ll])  # (B,)
-    post = np.array([mixture_weights(row, weights) for row in ll]).reshape(ll.shape)  # (B, M)
+    w = judging_weights(models, dataset, ends, weights)  # (B, M), as the predictor's
+    combined = np.array([combine(row, wk) for row, wk in zip(ll, w, strict=True)])  # (B,)
+    post = np.array([mixture_weights(row, wk) for row, wk in zip(ll, w, strict=True)]).reshape(
+        ll.shape
+    )  # (B, M)
     mix_mean = np.einsum("bm,bmd->bd", post, mu)
     mix_var = np.einsum("bm,bmd->bd", post, sd**2 + mu**2) - mix_mean**2
     mix_std = np.sqrt(np.maximum(mix_var, 0.0))

@@ -55,15 +55,14 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
     ``metrics.score_reference`` (needed if one has none).
     """
     from common.forcemodel.dataset import window_ends
-    from common.forcemodel.evaluate import models_on_windows, window_span
-    from common.forcemodel.sumrule import normalised_weights, weights_in_mode
+    from common.forcemodel.evaluate import judging_weights, models_on_windows, window_span
 
     if every_ticks < 1:
         raise ComplyError(f"every_ticks = {every_ticks}: expected an int ≥ 1")
     _, span = window_span(models, dataset.dt_s)
     ends = window_ends(dataset, span=span, hop_ticks=every_ticks)  # the predictor's due ticks
     ll = models_on_windows(models, dataset, ends)[0]  # (B, M)
-    w = list(normalised_weights(weights, len(models)))
+    w = judging_weights(models, dataset, ends, weights)  # the predictor's weights, (B, M)
     if reference is None:
         refs = [(m.info.manifest.get("metrics") or {}).get("score_reference") for m in models]
         if any(r is None for r in refs):
@@ -74,17 +73,7 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
             )
     else:
         refs = [reference] * len(models)
-    # The predictor's weights of each window: the models that judge its controller modes.
-    model_modes = [m.info.modes for m in models]
-    modes = np.asarray(dataset.column("mode"))
-    rel = np.array(
-        [
-            relative_score(
-                row, refs, list(weights_in_mode(w, model_modes, set(modes[e - span + 1 : e + 1])))
-            )
-            for row, e in zip(ll, ends, strict=True)
-        ]
-    )
+    rel = np.array([relative_score(r, refs, list(wk)) for r, wk in zip(ll, w, strict=True)])
     return ScoreTrace(dataset.column("t_s")[ends], rel)
 
 
