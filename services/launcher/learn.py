@@ -150,11 +150,24 @@ def _detection(models: list[str], plan: LearnPlan):
     )
 
 
-def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
-    """Run every disturbed scenario with ``models``; their evaluations and dataset files."""
+def _episode(path: str, detection, dataset: Path, out, what: str, record_dir=None):
+    """One adaptive episode of scenario ``path``: its record, and its dataset written to
+    ``dataset``; ComplyError naming ``what`` if it fails."""
     from common.forcemodel.dataset import write_dataset
     from services.launcher.collect import episode_dataset
-    from services.launcher.episode import evaluate_record, run_episode
+    from services.launcher.episode import run_episode
+
+    code, record = run_episode(
+        path, "adaptive", out=out, record_dir=record_dir, detection=detection
+    )
+    if record is None:
+        raise ComplyError(f"learn: {what} {path} failed (exit {code})")
+    return record, write_dataset(dataset, episode_dataset(record, scenario_path=path))
+
+
+def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
+    """Run every disturbed scenario with ``models``; their evaluations and dataset files."""
+    from services.launcher.episode import evaluate_record
 
     round_dir = Path(plan.work_dir) / f"round{k}"
     round_dir.mkdir(parents=True, exist_ok=True)
@@ -163,16 +176,12 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
     for path in plan.disturbed:
         name = load_scenario(path).name
         print(f"round {k}: {name} with {', '.join(models)}", file=out, flush=True)
-        code, record = run_episode(
-            path, "adaptive", out=out, record_dir=str(round_dir), detection=detection
-        )
-        if record is None:
-            raise ComplyError(f"learn: round {k}, episode {path} failed (exit {code})")
+        record, data = _episode(
+            path, detection, round_dir / f"{name}.parquet", out, f"round {k}, episode",
+            record_dir=str(round_dir),
+        )  # fmt: skip
         evaluation = evaluate_record(record)
         problems = verdict(evaluation)
-        data = write_dataset(
-            round_dir / f"{name}.parquet", episode_dataset(record, scenario_path=path)
-        )
         (round_dir / f"{name}.json").write_text(json.dumps(evaluation, indent=2) + "\n")
         line = "passed" if not problems else "; ".join(problems)
         print(f"round {k}: {name}: {line}", file=out, flush=True)
@@ -199,10 +208,6 @@ COLLECT_SUPERVISOR = "[modes]\ninterrupt_recovery = false\n"
 
 def _collect_recoveries(k: int, models: list[str], paths: list[str], plan: LearnPlan, out):
     """Run ``paths`` again with uninterruptible recovery; their dataset files."""
-    from common.forcemodel.dataset import write_dataset
-    from services.launcher.collect import episode_dataset
-    from services.launcher.episode import run_episode
-
     round_dir = Path(plan.work_dir) / f"round{k}"
     config = round_dir / "collect-supervisor.toml"
     config.write_text(COLLECT_SUPERVISOR, encoding="utf-8")
@@ -211,15 +216,8 @@ def _collect_recoveries(k: int, models: list[str], paths: list[str], plan: Learn
     for path in paths:
         name = load_scenario(path).name
         print(f"round {k}: {name}: collecting whole recoveries", file=out, flush=True)
-        code, record = run_episode(path, "adaptive", out=out, detection=detection)
-        if record is None:
-            raise ComplyError(f"learn: round {k}, collecting {path} failed (exit {code})")
-        files.append(
-            write_dataset(
-                round_dir / f"{name}-recoveries.parquet",
-                episode_dataset(record, scenario_path=path),
-            )
-        )
+        dataset = round_dir / f"{name}-recoveries.parquet"
+        files.append(_episode(path, detection, dataset, out, f"round {k}, collecting")[1])
     return files
 
 
