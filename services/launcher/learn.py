@@ -36,7 +36,7 @@ from common.errors import ComplyError
 from common.forcemodel.train import TrainConfig, fit_and_save, train_command
 from common.scenario import load_scenario
 
-SHIPPED_TRAINING = {"sigma_floor_n": 1.0, "hop_ticks": 30, "epochs": 25}
+SHIPPED_TRAINING = {"sigma_floor_n": 3.0, "hop_ticks": 30, "epochs": 25}
 """Training options of the shipped models (``models/README.md``): learn's defaults."""
 
 
@@ -320,7 +320,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--sigma-floor-n",
         type=float,
         default=SHIPPED_TRAINING["sigma_floor_n"],
-        help="σ floor (1 N)",
+        help="σ floor [N] (3, as the shipped models)",
     )
 
 
