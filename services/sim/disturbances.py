@@ -11,6 +11,8 @@ geoms' sliding friction.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
@@ -23,6 +25,24 @@ APPEAR_CLEARANCE_M = 0.01
 # it), starting and stopping smoothly: jumping back in one tick would pass it through a tool that
 # followed it down, stopping abruptly would throw the tool off.
 SURFACE_RETURN_S = 0.5
+
+
+@dataclass
+class DragRecord:
+    """One drag as it acted: where it grabbed the tool point [m] (3,), and per tick the size of
+    its force [N] and the tool's distance from the grip [m]."""
+
+    grip: np.ndarray
+    force_sum_n: float = 0.0
+    ticks: int = 0
+    peak_force_n: float = 0.0
+    max_distance_m: float = 0.0
+
+    def add(self, force_n: float, distance_m: float) -> None:
+        self.force_sum_n += force_n
+        self.ticks += 1
+        self.peak_force_n = max(self.peak_force_n, force_n)
+        self.max_distance_m = max(self.max_distance_m, distance_m)
 
 
 def min_clearance_m(world: World, dist, direction: np.ndarray) -> float:
@@ -63,8 +83,7 @@ class DisturbanceSchedule:
             if d.kind in ("collision", "block")
         }
         self._surface_home = world.data.mocap_pos[world.surface_mocap].copy()
-        self._grip: dict[int, np.ndarray] = {}  # drag index → tool point when it began
-        self._drag_stats: dict[int, list[float]] = {}
+        self._drags: dict[int, DragRecord] = {}  # drag index → its grip and figures
         self._friction_home = world.model.geom_friction[list(world.surface_geoms), 0].copy()
 
     def step(self, t_s: float) -> list[tuple[str, int]]:
@@ -140,16 +159,11 @@ class DisturbanceSchedule:
         (:meth:`drags`)."""
         w = self.world
         p_tool = w.data.site_xpos[w.tool_site].copy()
-        grip = self._grip.setdefault(i, p_tool)
-        force = dist.force_at(t_s, grip, p_tool)
+        rec = self._drags.setdefault(i, DragRecord(p_tool))
+        force = dist.force_at(t_s, rec.grip, p_tool)
         w.data.xfrc_applied[w.tool_body, :3] = force
         w.data.xfrc_applied[w.tool_body, 3:] = 0.0
-        stats = self._drag_stats.setdefault(i, [0.0, 0, 0.0, 0.0])  # Σ|F|, n, max|F|, max dist
-        size = float(np.linalg.norm(force))
-        stats[0] += size
-        stats[1] += 1
-        stats[2] = max(stats[2], size)
-        stats[3] = max(stats[3], float(np.linalg.norm(p_tool - grip)))
+        rec.add(float(np.linalg.norm(force)), float(np.linalg.norm(p_tool - rec.grip)))
 
     def drags(self) -> list[dict]:
         """Per drag that acted: the force it applied [N] (mean, peak over its window) and how
@@ -157,12 +171,11 @@ class DisturbanceSchedule:
         return [
             {
                 "index": i,
-                "mean_force_n": round(s[0] / s[1], 4),
-                "peak_force_n": round(s[2], 4),
-                "max_displacement_m": round(s[3], 5),
+                "mean_force_n": round(r.force_sum_n / r.ticks, 4),
+                "peak_force_n": round(r.peak_force_n, 4),
+                "max_displacement_m": round(r.max_distance_m, 5),
             }
-            for i, s in sorted(self._drag_stats.items())
-            if s[1]
+            for i, r in sorted(self._drags.items())
         ]
 
     def _placement(self, dist, t_s: float) -> tuple[np.ndarray, np.ndarray]:
