@@ -920,15 +920,16 @@ class Telemetry(Message):
 class Score(Message):
     """Predictor → supervisor, recorder: one per scoring tick; key ``Keys.score``.
 
-    The paper's score is log p(F | V): the log-probability of the observed force window under
-    the mixture the models predict from the velocity window, combined over models by the sum
-    rule (``common.forcemodel.sumrule``). Physical units: log-density of a 3-D force [log N⁻³],
-    summed over the window's L samples.
+    The paper's score is log p(F | V): the log-probability of the observed force under the
+    mixture the models predict from the velocity window, combined over models by the sum rule
+    (``common.forcemodel.sumrule``). Physical units: log-density of a 3-D force [log N⁻³],
+    summed over the window's judged samples (the newest ``score_samples`` of the predictor's
+    config; all L for the paper's window score).
 
     tick: telemetry tick of the window's newest sample.
     models: the models that scored this window, ``name@version``, in a fixed order.
     weights: sum-rule weight of each model, summing to 1  # (n_models,)
-    per_model: each model's window log-likelihood  # (n_models,)
+    per_model: each model's log-likelihood of the window's judged samples  # (n_models,)
     combined: log Σ_m w_m p_m(F | V), the score the supervisor integrates.
     f_measured_tool: newest window sample of the measured tool-frame force [N]  # (3,)
     f_mean_tool: predicted mean of that sample, models mixed by their posterior weight [N]  # (3,)

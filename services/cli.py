@@ -188,6 +188,13 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         "--rate-hz", type=float, default=d.rate_hz, help=f"scoring rate (default {d.rate_hz:g})"
     )
     p.add_argument(
+        "--score-samples",
+        type=int,
+        default=d.score_samples,
+        help="newest samples of each window the models judge, 0 = the whole window (the "
+        f"paper's window score) (default {d.score_samples})",
+    )
+    p.add_argument(
         "--threshold",
         type=float,
         default=None,
@@ -198,6 +205,11 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         type=float,
         default=d.force_threshold_n,
         help=f"threshold of --detector force_threshold [N] (default {d.force_threshold_n:g})",
+    )
+    p.add_argument(
+        "--supervisor-config",
+        default=None,
+        help="supervisor config TOML ([detector] threshold, reference_offset, ...; [modes] ...)",
     )
 
 
@@ -210,8 +222,10 @@ def detection_from_args(args: argparse.Namespace):
         models=args.models,
         models_dir=args.models_dir,
         rate_hz=args.rate_hz,
+        score_samples=args.score_samples,
         threshold=args.threshold,
         force_threshold_n=args.force_threshold_n,
+        supervisor_config=args.supervisor_config,
     )
 
 

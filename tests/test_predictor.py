@@ -170,6 +170,57 @@ def test_model_window_is_window_score_and_predict(tmp_path):
     np.testing.assert_allclose(sigma, p_std[0, -1].numpy(), rtol=1e-6, atol=1e-6)
 
 
+def test_judging_the_newest_samples_sums_their_log_likelihoods(tmp_path):
+    m = served(tmp_path, "a", window=6)
+    w = window_of_recent(rows_of(np.arange(12)), 6, 2)  # (6, 9)
+    v = torch.tensor(w[None, :, :6], dtype=torch.float32)
+    f = torch.tensor(w[None, :, 6:9], dtype=torch.float32)
+    with torch.no_grad():
+        steps = m.net.log_prob(v, f)[0].double().numpy()  # (6,)
+    for k in (1, 2, 6):
+        ll, _, _ = model_window(m.net, w[:, :6], w[:, 6:9], samples=k)
+        assert ll == pytest.approx(steps[-k:].sum(), rel=1e-6, abs=1e-5)
+    whole, _, _ = model_window(m.net, w[:, :6], w[:, 6:9], samples=0)
+    assert whole == pytest.approx(steps.sum(), rel=1e-6, abs=1e-5)
+    assert whole < model_window(m.net, w[:, :6], w[:, 6:9], samples=1)[0]  # fewer terms
+    with pytest.raises(ModelError, match="samples = 7"):
+        model_window(m.net, w[:, :6], w[:, 6:9], samples=7)
+
+
+def test_a_served_model_takes_the_reference_of_its_judged_samples(tmp_path):
+    table = [-2.0, -4.0, -6.5, -9.0]
+    metrics = {"score_reference": -9.0, "score_reference_by_samples": table}
+    path = save(tmp_path, "a", metrics=metrics)
+    loaded = load_model(path)
+    assert [served_model(loaded, DT_S, k).score_reference for k in (0, 1, 3, 4)] == [
+        -9.0,
+        -2.0,
+        -6.5,
+        -9.0,
+    ]
+    rows = rows_of(np.arange(100, 108))
+    one = ModelSet((served_model(loaded, DT_S, 1),)).score(rows)
+    all_ = ModelSet((served_model(loaded, DT_S, 0),)).score(rows)
+    assert one.combined > all_.combined  # one step of log-likelihood, not four
+    with pytest.raises(ModelError, match="score_samples = 5"):
+        served_model(loaded, DT_S, 5)
+    # A model trained before the table: its whole-window reference only, so it cannot be
+    # served judging fewer samples (a silent fallback would judge against the wrong scale).
+    old = load_model(save(tmp_path, "b", metrics={"score_reference": -9.0}))
+    assert served_model(old, DT_S, 0).score_reference == -9.0
+    with pytest.raises(ModelError, match="none for score_samples = 1"):
+        served_model(old, DT_S, 1)
+    bad = load_model(save(tmp_path, "c", metrics={"score_reference_by_samples": [-1.0, -2.0]}))
+    with pytest.raises(ModelError, match="list of 4 numbers"):
+        served_model(bad, DT_S, 1)
+    nan = load_model(
+        save(tmp_path, "d", metrics={"score_reference_by_samples": [-1.0, float("nan"), 0, 0]})
+    )
+    with pytest.raises(ModelError, match=r"score_reference_by_samples\[1\]"):
+        served_model(nan, DT_S, 2)
+    assert served_model(load_model(save(tmp_path, "e")), DT_S, 1).score_reference is None
+
+
 def test_one_model_set_scores_exactly_as_the_model(tmp_path):
     m = served(tmp_path, "a", window=5)
     rows = rows_of(np.arange(100, 110))  # L·S = 10
@@ -532,6 +583,8 @@ def test_config_validation_names_the_key():
         ({"models": ("a b",)}, "name@vN"),
         ({"max_fill_ticks": -1}, "max_fill_ticks"),
         ({"watch": "yes"}, "watch"),
+        ({"score_samples": -1}, r"score_samples = -1: expected an int"),
+        ({"score_samples": 1.5}, "score_samples"),
     ]
     for kw, text in cases:
         with pytest.raises(ConfigError, match=text):
@@ -554,7 +607,8 @@ def test_config_from_toml_and_command_line(tmp_path):
     c = config_from_args(parser.parse_args(["--config", str(path), "--rate-hz", "50"]))
     assert c.models == ("a", "b@v2") and c.rate_hz == 50.0 and c.max_lag_ticks == 7
     c = config_from_args(parser.parse_args(["--models", "x", "--watch"]))
-    assert c.models == ("x",) and c.watch and c.weights is None
+    assert c.models == ("x",) and c.watch and c.weights is None and c.score_samples == 1
+    assert config_from_args(parser.parse_args(["--score-samples", "0"])).score_samples == 0
     with_options = r"predictor.toml with the command-line options: .*weights"
     with pytest.raises(ConfigError, match=with_options):
         config_from_args(parser.parse_args(["--config", str(path), "--models", "a"]))

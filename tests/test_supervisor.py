@@ -272,6 +272,12 @@ def test_an_episode_passes_its_supervisor_config_on() -> None:
     given = episode_services("s.toml", "adaptive", Detection(supervisor_config="sup.toml"))
     i = given["supervisor"].index("--config")
     assert given["supervisor"][i + 1] == "sup.toml"
+    i = plain["predictor"].index("--score-samples")
+    assert plain["predictor"][i + 1] == "1" and "--reference-offset" not in plain["supervisor"]
+    # The force_threshold baseline: |F − F_d| over its threshold, no tolerance beyond it.
+    base = episode_services("s.toml", "adaptive", Detection(detector="force_threshold"))
+    i = base["supervisor"].index("--reference-offset")
+    assert float(base["supervisor"][i + 1]) == 0.0
 
 
 def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:

@@ -14,7 +14,13 @@ import torch
 
 from common.errors import ConfigError
 from common.forcemodel.dataset import Dataset, make_meta, table_from_columns, write_dataset
-from common.forcemodel.evaluate import evaluate_models, print_table, score_dataset, window_outputs
+from common.forcemodel.evaluate import (
+    evaluate_models,
+    print_table,
+    score_dataset,
+    window_log_probs,
+    window_outputs,
+)
 from common.forcemodel.net import ForceNet
 from common.forcemodel.repository import load_model, resolve, save_model
 from common.forcemodel.train import TrainConfig, mean_nll, train
@@ -32,6 +38,7 @@ TINY = {
     "components": 2,
     "window": 5,
     "sample_period_s": 0.005,
+    "inputs": "twist",  # the tool twist only; the commanded force: its own test below
 }
 NOISE_N = 0.2
 
@@ -113,6 +120,19 @@ def test_training_lowers_the_validation_nll_and_learns_the_velocity_dependence(t
     assert 0.05 < float(np.median(std[:, 2])) < 0.15
     cov = m["val_coverage_3sigma"]
     assert cov["fz"] > 0.95 and cov["all"] > 0.9
+
+
+def test_training_calibrates_a_reference_per_judged_samples_count(trained):
+    _, config, result = trained
+    m = result.metrics
+    table = m["score_reference_by_samples"]
+    assert len(table) == config.window
+    assert table[-1] == pytest.approx(m["score_reference"], rel=1e-9)  # all L samples
+    # The same quantile of the newest k steps' log-likelihood on the validation windows.
+    steps = window_log_probs(result.net, result.split.val)[0]  # (B, L)
+    for k in (1, 3):
+        want = np.quantile(steps[:, -k:].sum(axis=1), m["score_reference_quantile"])
+        assert table[k - 1] == pytest.approx(want, rel=1e-9)
 
 
 def test_training_is_deterministic_for_a_seed(trained):
@@ -221,6 +241,58 @@ def test_a_linear_velocity_model_trains_saves_and_is_served_on_the_linear_twist(
         TrainConfig(inputs="angular")
 
 
+def _profile_episode(seed: int, n: int = 8000) -> Dataset:
+    """``_episode`` with a commanded force 10 + 5·sin(2π t / 2.3 s) that f_z follows; the motion
+    does not tell the phase of the profile (another period)."""
+    import pyarrow as pa
+
+    ds = _episode(seed, n)
+    target = 10.0 + 5.0 * np.sin(2 * np.pi * ds.column("t_s") / 2.3 + seed)
+    fz = ds.column("fz") - 10.0 + target
+    table = ds.table
+    for name, values in (("f_target_n", target), ("fz", fz), ("f_measured_n", fz)):
+        table = table.set_column(table.column_names.index(name), name, pa.array(values))
+    return Dataset(table, ds.meta, ds.name)
+
+
+def test_a_model_given_the_commanded_force_learns_a_profile_the_motion_does_not_show(
+    tmp_path: Path,
+):
+    from common.forcemodel.repository import INPUT_SETS
+    from services.predictor.buffer import MODE_COL, ROW_WIDTH
+    from services.predictor.scorer import ModelSet, model_window, served_model
+
+    datasets = [_profile_episode(0), _profile_episode(1)]
+    with_target = train(datasets, TrainConfig(**{**TINY, "inputs": "twist_target"}), False)
+    motion_only = train(datasets, TrainConfig(**TINY), False)
+    assert with_target.net.config.input_dim == 7
+    # The profile spans ±5 N: guessed from the motion, f_z is predicted to about its spread;
+    # with the command, to the noise (0.2 N per tick, ~0.09 N per 5-tick sample).
+    val = with_target.split.val
+    _, mean, _ = window_outputs(with_target.net, val)
+    rms_target = float(np.sqrt(np.mean((mean[:, 2] - val.f[:, -1, 2]) ** 2)))
+    _, mean, _ = window_outputs(motion_only.net, motion_only.split.val)
+    rms_motion = float(np.sqrt(np.mean((mean[:, 2] - motion_only.split.val.f[:, -1, 2]) ** 2)))
+    assert rms_target < 0.5 < 2.0 < rms_motion, (rms_target, rms_motion)
+    # Served: the predictor feeds the commanded force from column 10 of its rows.
+    where = save_model(
+        tmp_path, "tt", with_target.net, sample_period_s=TINY["sample_period_s"],
+        training={}, metrics={}, inputs=INPUT_SETS["twist_target"],
+    )  # fmt: skip
+    loaded = load_model(where)
+    served = served_model(loaded, 0.001)
+    assert served.input_cols == (0, 1, 2, 3, 4, 5, 10)
+    rows = np.random.default_rng(0).normal(size=(served.need_ticks, ROW_WIDTH))
+    rows[:, MODE_COL] = 0  # normal
+    s = ModelSet((served,)).score(rows)
+    w = rows.reshape(served.window, served.stride_ticks, -1).mean(axis=1)
+    ll, _, _ = model_window(loaded.net, w[:, [0, 1, 2, 3, 4, 5, 10]], w[:, 6:9])
+    assert s.per_model[0] == pytest.approx(ll)
+    np.testing.assert_array_equal(
+        TrainConfig(inputs="twist_target").input_noise(), [0.0] * 3 + [0.05] * 3 + [0.0]
+    )
+
+
 def test_the_repository_rejects_a_model_of_unknown_inputs(tmp_path: Path):
     from common.errors import ModelError
 
@@ -234,7 +306,9 @@ def test_the_repository_rejects_a_model_of_unknown_inputs(tmp_path: Path):
 
 
 def test_input_noise_is_per_feature_in_physical_units():
-    np.testing.assert_array_equal(TrainConfig().input_noise(), [0.0] * 3 + [0.05] * 3)
+    np.testing.assert_array_equal(TrainConfig().input_noise(), [0.0] * 4)  # linear_target
+    twist = TrainConfig(inputs="twist")
+    np.testing.assert_array_equal(twist.input_noise(), [0.0] * 3 + [0.05] * 3)
     lin = TrainConfig(inputs="linear", input_noise_m_s=0.01)
     np.testing.assert_array_equal(lin.input_noise(), [0.01] * 3)
     with pytest.raises(ConfigError, match="input_noise_rad_s"):

@@ -86,27 +86,42 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float | None:
     return float((r_pos - pos.size * (pos.size + 1) / 2.0) / (pos.size * neg.size))
 
 
-def window_outputs(net, w, batch: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each window's score log p(F | V) (B,) [log N⁻³] and the predicted mean and σ of its
-    newest force sample (B, D) [N], float64; ``w`` a :class:`~common.forcemodel.dataset.Windows`.
+def window_log_probs(net, w, batch: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each window's per-step log p(f_t | V) (B, L) [log N⁻³] and the predicted mean and σ of
+    its newest force sample (B, D) [N], float64; ``w``: a
+    :class:`~common.forcemodel.dataset.Windows`.
 
-    One pass of the network per batch: ``ForceNet.window_score`` and ``ForceNet.predict`` would
+    One pass of the network per batch: ``ForceNet.log_prob`` and ``ForceNet.predict`` would
     each run it, so this applies their physical-unit conversions to one ``ForceNet.mixture``, as
     the predictor's ``scorer.model_window`` does for a single window (a test keeps them equal).
     """
     import torch
 
-    d = net.config.output_dim
-    scores, means, stds = [np.zeros(0)], [np.zeros((0, d))], [np.zeros((0, d))]
+    d, length = net.config.output_dim, net.config.window
+    steps, means, stds = [np.zeros((0, length))], [np.zeros((0, d))], [np.zeros((0, d))]
     with torch.no_grad():
         for i in range(0, len(w), batch):
             v, f = torch.from_numpy(w.v[i : i + batch]), torch.from_numpy(w.f[i : i + batch])
             mix = net.mixture(v)
             log_p = mix.log_prob((f - net.out_mean) / net.out_std) - torch.log(net.out_std).sum()
-            scores.append(log_p.sum(dim=-1).double().numpy())
+            steps.append(log_p.double().numpy())
             means.append((mix.mean[:, -1] * net.out_std + net.out_mean).double().numpy())
             stds.append((mix.variance[:, -1].sqrt() * net.out_std).double().numpy())
-    return np.concatenate(scores), np.concatenate(means), np.concatenate(stds)
+    return np.concatenate(steps), np.concatenate(means), np.concatenate(stds)
+
+
+def window_outputs(
+    net, w, batch: int = 2048, samples: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each window's score (B,) — Σ log p(f_t | V) over its judged steps, the newest
+    ``samples`` (0: all, the paper's window score; ``net.judged_score``) [log N⁻³] — and the
+    predicted mean and σ of its newest force sample (B, D) [N] (:func:`window_log_probs`)."""
+    import torch
+
+    from common.forcemodel.net import judged_score
+
+    steps, means, stds = window_log_probs(net, w, batch)
+    return judged_score(torch.from_numpy(steps), samples).numpy(), means, stds
 
 
 def window_span(models, dt_s: float) -> tuple[list[int], int]:
@@ -118,17 +133,18 @@ def window_span(models, dt_s: float) -> tuple[list[int], int]:
     return strides, span
 
 
-def models_on_windows(models, dataset, ends: np.ndarray):
+def models_on_windows(models, dataset, ends: np.ndarray, samples: int = 0):
     """Every model (``LoadedModel`` list) on the windows of ``dataset`` ending at rows ``ends``:
-    window log-likelihoods (B, M), predicted mean and σ of the newest sample (B, M, 3) and each
-    model's newest measured force sample (a list of (B, 3), at its own sample period)."""
+    scores (B, M) — log-likelihoods of the newest ``samples`` of each window, 0: the whole
+    window —, predicted mean and σ of the newest sample (B, M, 3) and each model's newest
+    measured force sample (a list of (B, 3), at its own sample period)."""
     from common.forcemodel.dataset import cut_windows
 
     strides, _ = window_span(models, dataset.dt_s)
     per_model, means, stds, f_new = [], [], [], []
     for m, stride in zip(models, strides, strict=True):
         w = cut_windows(dataset, ends, m.info.config.window, stride, inputs=m.info.inputs)
-        sc, mu, sd = window_outputs(m.net, w)
+        sc, mu, sd = window_outputs(m.net, w, samples=samples)
         per_model.append(sc)
         means.append(mu)
         stds.append(sd)

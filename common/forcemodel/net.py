@@ -130,9 +130,10 @@ class ForceNet(nn.Module):
         f_n = (f - self.out_mean) / self.out_std
         return mix.log_prob(f_n) - torch.log(self.out_std).sum()
 
-    def window_score(self, v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-        """The paper's score: log-probability of the whole force window (B,), Σ over steps."""
-        return self.log_prob(v, f).sum(dim=-1)
+    def window_score(self, v: torch.Tensor, f: torch.Tensor, samples: int = 0) -> torch.Tensor:
+        """The score (B,): Σ of log p(f_t | V) over the judged steps (:func:`judged_score`);
+        ``samples = 0`` is the paper's, the whole force window."""
+        return judged_score(self.log_prob(v, f), samples)
 
     def predict(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and standard deviation (B, L, output_dim) of the predicted force [N]."""
@@ -140,6 +141,20 @@ class ForceNet(nn.Module):
         mean = mix.mean * self.out_std + self.out_mean
         std = mix.variance.sqrt() * self.out_std
         return mean, std
+
+
+def judged_score(step_log_p: torch.Tensor, samples: int = 0) -> torch.Tensor:
+    """Σ of the per-step log-likelihoods ``step_log_p`` (..., L) over the judged steps: the
+    newest ``samples`` of the window, all L when ``samples`` is 0 (the paper's window score).
+
+    The network sees the whole velocity window either way; judging only the newest samples
+    counts each force sample once as the window slides by one sample period, instead of L
+    times with predictions from every position in the window (``docs/supervisor.md``).
+    """
+    length = step_log_p.shape[-1]
+    if not 0 <= samples <= length:
+        raise ModelError(f"samples = {samples}: expected 0 (whole window) to {length}")
+    return step_log_p[..., -samples if samples else 0 :].sum(dim=-1)
 
 
 def nll_loss(net: ForceNet, v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:

@@ -36,9 +36,18 @@ MANIFEST_FILE = "manifest.json"
 
 INPUT_FEATURES = ("vx", "vy", "vz", "wx", "wy", "wz")
 """Default inputs: the tool-frame twist of the telemetry (``v_tool``) [m/s, rad/s]."""
-INPUT_SETS = {"twist": INPUT_FEATURES, "linear": INPUT_FEATURES[:3]}
-"""The inputs a model may take, by name: the whole tool twist, or its linear part only (a model
-that does not see the tool's rotation cannot be surprised by a curved surface's)."""
+TARGET_FEATURE = "f_target_n"
+"""The commanded force along the target direction (telemetry ``f_target_n``) [N]."""
+INPUT_SETS = {
+    "twist": INPUT_FEATURES,
+    "linear": INPUT_FEATURES[:3],
+    "twist_target": (*INPUT_FEATURES, TARGET_FEATURE),
+    "linear_target": (*INPUT_FEATURES[:3], TARGET_FEATURE),
+}
+"""The inputs a model may take, by name: the whole tool twist; its linear part only (a model
+that does not see the tool's rotation cannot be surprised by a curved surface's); or the twist
+and the commanded force (a model that knows the force profile need not guess it from the
+motion: wiping with a constant and with a sine force move the same way)."""
 OUTPUT_FEATURES = ("fx", "fy", "fz")
 """Default outputs: the tool-frame force of the telemetry (``wrench_tool[:3]``) [N]."""
 
@@ -83,6 +92,41 @@ class ModelInfo:
         config = training.get("config") if isinstance(training, dict) else None
         select = config.get("select") if isinstance(config, dict) else None
         return SELECTION_MODES.get(select) if isinstance(select, str) else None
+
+    def score_reference(self, samples: int = 0) -> float | None:
+        """The calibrated normal-score reference for scores over the newest ``samples`` of a
+        window (0: the whole window), from ``metrics.score_reference_by_samples`` (or
+        ``metrics.score_reference`` for the whole window); None if the manifest has none.
+
+        Raises ModelError if ``samples`` exceeds the window or the stored value is not a finite
+        number.
+        """
+        length = self.config.window
+        if not 0 <= samples <= length:
+            raise ModelError(
+                f"{self.ref}: score_samples = {samples}, its window has {length} samples"
+            )
+        metrics = self.manifest.get("metrics")
+        metrics = metrics if isinstance(metrics, dict) else {}
+        table = metrics.get("score_reference_by_samples")
+        k = samples or length
+        if table is not None and not (isinstance(table, list) and len(table) == length):
+            raise ModelError(
+                f"{self.ref}: metrics.score_reference_by_samples must be a list of {length} "
+                "numbers, one per judged-samples count"
+            )
+        if table is not None:
+            value, key = table[k - 1], f"metrics.score_reference_by_samples[{k - 1}]"
+        elif k == length:
+            value, key = metrics.get("score_reference"), "metrics.score_reference"
+        else:
+            return None
+        if value is None:
+            return None
+        finite = isinstance(value, int | float) and math.isfinite(value)
+        if isinstance(value, bool) or not finite:
+            raise ModelError(f"{self.ref}: {key} = {value!r} is not a finite number")
+        return float(value)
 
 
 @dataclass(frozen=True)

@@ -100,9 +100,12 @@ class TrainConfig:
         "while no disturbance acts: the paper's second model)",
     )
     inputs: str = _opt(
-        "twist",
-        "velocity the model sees: twist (the 6-D tool twist) or linear (its linear part: no "
-        "surprise at the tool's rotation on curved surfaces)",
+        "linear_target",
+        "what the model sees: linear_target (the tool's linear velocity and the commanded "
+        "force f_target_n: the force profile need not be guessed from the motion, and the "
+        "tool's rotation on a curved surface does not surprise it; docs/forcemodel.md), "
+        "twist_target (the 6-D twist and the commanded force), twist (the twist only: the "
+        "paper's) or linear (the linear velocity only)",
     )
     sample_period_s: float = _opt(
         0.033,
@@ -155,13 +158,10 @@ class TrainConfig:
         return INPUT_SETS[self.inputs]
 
     def input_noise(self) -> np.ndarray:
-        """Training noise std per input feature (its order), [m/s] or [rad/s]."""
-        return np.array(
-            [
-                self.input_noise_rad_s if name.startswith("w") else self.input_noise_m_s
-                for name in self.input_features
-            ]
-        )
+        """Training noise std per input feature (its order), [m/s] or [rad/s]; none on the
+        commanded force (the controller's own number, known exactly)."""
+        std = {"v": self.input_noise_m_s, "w": self.input_noise_rad_s}
+        return np.array([std.get(name[0], 0.0) for name in self.input_features])
 
     def net_config(self) -> NetConfig:
         """The architecture (input: the velocity of ``inputs``, output: the 3-D tool force)."""
@@ -254,7 +254,7 @@ def train(
     from tqdm import tqdm
 
     from common.forcemodel.dataset import split_windows
-    from common.forcemodel.evaluate import coverage_3sigma, window_outputs
+    from common.forcemodel.evaluate import coverage_3sigma, window_log_probs
     from common.forcemodel.net import ForceNet
     from common.forcemodel.windows import sample_ticks
 
@@ -343,7 +343,10 @@ def train(
     bar.close()
     net.load_state_dict(best[2])
     net.eval()
-    val_scores, mean, std = window_outputs(net, split.val)
+    val_steps, mean, std = window_log_probs(net, split.val)
+    val_scores = val_steps.sum(axis=1)
+    # Σ of the newest k steps, k = 1..L: the score of each judged-samples setting.
+    newest = np.cumsum(val_steps[:, ::-1], axis=1)  # (B, L), column k−1: newest k
     epoch_s = [h["seconds"] for h in history[1:]]
     metrics = {
         "initial_val_nll_per_step": initial_val,
@@ -360,6 +363,11 @@ def train(
         # data stays above, the SCORE_REFERENCE_QUANTILE quantile of validation window scores.
         "score_reference": float(np.quantile(val_scores, SCORE_REFERENCE_QUANTILE)),
         "score_reference_quantile": SCORE_REFERENCE_QUANTILE,
+        # The same quantile of the score of the newest k samples only, k = 1..L (the
+        # predictor's score_samples; entry L is score_reference).
+        "score_reference_by_samples": [
+            float(x) for x in np.quantile(newest, SCORE_REFERENCE_QUANTILE, axis=0)
+        ],
         "val_window_score": {
             q: float(np.quantile(val_scores, x))
             for q, x in (("min", 0.0), ("p01", 0.01), ("p50", 0.5), ("max", 1.0))

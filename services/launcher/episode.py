@@ -53,6 +53,7 @@ class Detection:
     models_dir: the model repository.
     rate_hz: the predictor's scoring rate [Hz]; the lockstep sim waits for a decision every
         ``round(1000 / rate_hz)`` ticks.
+    score_samples: the predictor's judged samples per window (the newest k; 0: all).
     threshold: the supervisor's abnormal-score threshold (None: its config's; for
         ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``).
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
@@ -61,9 +62,10 @@ class Detection:
     """
 
     detector: str = "bigru"
-    models: str = "wipe,recovery,recovery2"
+    models: str = "wipe,recovery"
     models_dir: str = "models"
     rate_hz: float = 30.0
+    score_samples: int = 1
     threshold: float | None = None
     force_threshold_n: float = 5.0
     supervisor_config: str | None = None
@@ -75,7 +77,9 @@ class Detection:
             raise ConfigError(
                 f"detector {self.detector!r} is not allowed; allowed: {', '.join(DETECTORS)}"
             )
-        _ = self.every_ticks  # the predictor's config validates the rate
+        from services.predictor.config import PredictorConfig
+
+        PredictorConfig(rate_hz=self.rate_hz, score_samples=self.score_samples)  # validates
 
     @property
     def every_ticks(self) -> int:
@@ -277,14 +281,21 @@ def episode_services(
             detection.models_dir,
             "--rate-hz",
             repr(detection.rate_hz),
+            "--score-samples",
+            str(detection.score_samples),
             "--force-threshold-n",
             repr(detection.force_threshold_n),
         ]
         threshold = detection.threshold
-        if threshold is None and baseline:
-            from services.predictor.baseline import SUPERVISOR_THRESHOLD
+        if baseline:
+            from services.predictor.baseline import (
+                SUPERVISOR_REFERENCE_OFFSET,
+                SUPERVISOR_THRESHOLD,
+            )
 
-            threshold = SUPERVISOR_THRESHOLD
+            if threshold is None:
+                threshold = SUPERVISOR_THRESHOLD
+            services["supervisor"] += ["--reference-offset", repr(SUPERVISOR_REFERENCE_OFFSET)]
         if threshold is not None:
             services["supervisor"] += ["--threshold", repr(threshold)]
     if detection.supervisor_config is not None:
@@ -375,6 +386,7 @@ def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) ->
         compute = np.array([s.compute_us for s in record.scores])
         result["predictor"] = {
             "rate_hz": d.rate_hz,
+            "score_samples": d.score_samples,
             "scores": len(record.scores),
             "compute_us": percentiles(compute),
         }

@@ -36,7 +36,7 @@ from common.errors import ComplyError
 from common.forcemodel.train import TrainConfig, fit_and_save, train_command
 from common.scenario import load_scenario
 
-SHIPPED_TRAINING = {"sigma_floor_n": 3.0, "hop_ticks": 30, "epochs": 25}
+SHIPPED_TRAINING = {"sigma_floor_n": 3.0, "hop_ticks": 30, "epochs": 25, "inputs": "linear_target"}
 """Training options of the shipped models (``models/README.md``): learn's defaults."""
 
 
@@ -54,8 +54,8 @@ class LearnPlan:
     models_dir: the model repository new versions go to.
     work_dir: datasets, recordings, evaluations and the report.
     rounds: most adaptive rounds.
-    rate_hz, threshold: the predictor's scoring rate and the supervisor's threshold (None:
-        its config's).
+    rate_hz, score_samples, threshold: the predictor's scoring rate and judged samples per
+        window, and the supervisor's threshold (None: its config's).
     train: the training options (model 1 selects normal windows, the others misbehaviour).
     """
 
@@ -69,6 +69,7 @@ class LearnPlan:
     work_dir: str = "runs/learn"
     rounds: int = 3
     rate_hz: float = 30.0
+    score_samples: int = 1
     threshold: float | None = None
     train: TrainConfig = field(default_factory=lambda: TrainConfig(**SHIPPED_TRAINING))
 
@@ -146,6 +147,7 @@ def _detection(models: list[str], plan: LearnPlan):
         models=",".join(models),
         models_dir=plan.models_dir,
         rate_hz=plan.rate_hz,
+        score_samples=plan.score_samples,
         threshold=plan.threshold,
     )
 
@@ -306,7 +308,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="name@version,... already learned: skip model 1 and start the rounds from these",
     )
-    p.add_argument("--inputs", default="twist", choices=("twist", "linear"), help="model inputs")
+    from common.forcemodel.repository import INPUT_SETS
+
+    p.add_argument(
+        "--inputs",
+        default=SHIPPED_TRAINING["inputs"],
+        choices=tuple(INPUT_SETS),
+        help=f"model inputs ({SHIPPED_TRAINING['inputs']}, as the shipped models)",
+    )
     p.add_argument("--episodes", type=int, default=2, help="seeds per normal scenario (2)")
     p.add_argument("--name", default="wipe", help="model 1's name (wipe)")
     p.add_argument("--extra-name", default="recovery", help="name of later models (recovery)")
@@ -314,6 +323,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--work-dir", default="runs/learn", help="datasets, recordings, report")
     p.add_argument("--rounds", type=int, default=3, help="most adaptive rounds (3)")
     p.add_argument("--rate-hz", type=float, default=30.0, help="scoring rate (30)")
+    p.add_argument(
+        "--score-samples", type=int, default=1, help="judged samples per window, 0 = all (1)"
+    )
     p.add_argument("--threshold", type=float, default=None, help="supervisor threshold")
     p.add_argument("--epochs", type=int, default=SHIPPED_TRAINING["epochs"], help="epochs (25)")
     p.add_argument(
@@ -337,6 +349,7 @@ def main(args: argparse.Namespace) -> int:
             work_dir=args.work_dir,
             rounds=args.rounds,
             rate_hz=args.rate_hz,
+            score_samples=args.score_samples,
             threshold=args.threshold,
             train=TrainConfig(
                 **{

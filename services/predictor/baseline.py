@@ -14,7 +14,8 @@ trained model:
   relative score ℓ − r = threshold − |e| has a deficit exactly when |e| exceeds the threshold,
   and the abnormal score integrates the excess [N·s]. Its scale is newtons, not nats: run it
   with an abnormal-score threshold near 0 (``comply eval --detector force_threshold`` uses
-  :data:`SUPERVISOR_THRESHOLD`: any excess above 0.1 N held for one 10-ms score triggers).
+  :data:`SUPERVISOR_THRESHOLD`: any excess above 0.1 N held for one 10-ms score triggers, and
+  no tolerance beyond the threshold, :data:`SUPERVISOR_REFERENCE_OFFSET`).
 - it predicts nothing: the "predicted" mean is the measured force and σ is 0.
 """
 
@@ -31,6 +32,8 @@ NAME = "force_threshold"
 SAMPLE_TICKS = 10
 SUPERVISOR_THRESHOLD = -1e-3
 """Abnormal-score threshold [N·s] for this baseline: 0.1 N of excess over one 10-ms score."""
+SUPERVISOR_REFERENCE_OFFSET = 0.0
+"""The supervisor's tolerance for this baseline [N]: none, the threshold is the tolerance."""
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,8 @@ V_COLS = slice(0, 6)
 F_COLS = slice(6, 9)
 E_COLS = slice(9, 11)
 MODE_COL = 11
+INPUT_COLUMNS = {"vx": 0, "vy": 1, "vz": 2, "wx": 3, "wy": 4, "wz": 5, "f_target_n": 10}
+"""The row column of each model input feature (``common.forcemodel.repository.INPUT_SETS``)."""
 
 
 class Push(Enum):

@@ -66,6 +66,10 @@ class PredictorConfig:
     models_dir: the model repository ``<dir>/<name>/<version>/``.
     rate_hz: scoring rate [Hz] (paper: 30). The predictor scores every telemetry tick with
         ``tick % score_every_ticks == 0``, so lockstep runs score the same ticks every time.
+    score_samples: the newest samples of each model's window whose log-likelihood is the score
+        (the network always sees the whole window); 0 = all L, the paper's window score. Each
+        model's reference must be calibrated for it (``metrics.score_reference_by_samples``).
+        Default 1: each force sample is judged once, when it arrives (``docs/supervisor.md``).
     weights: sum-rule weight per model, in the order of ``models`` (normalised to sum 1);
         None = uniform.
     watch: poll ``models_dir`` and load a newer version of a served name by itself.
@@ -95,6 +99,7 @@ class PredictorConfig:
     models_dir: str = "models"
     rate_hz: float = 30.0
     force_threshold_n: float = 5.0
+    score_samples: int = 1
     weights: tuple[float, ...] | None = None
     watch: bool = False
     watch_period_s: float = 2.0
@@ -128,6 +133,7 @@ class PredictorConfig:
         rate = _number("rate_hz", self.rate_hz, 0.0, 1.0 / self.dt_s, "Hz", lo_open=True)
         object.__setattr__(self, "rate_hz", rate)
         _number("force_threshold_n", self.force_threshold_n, 0.0, 1000.0, "N", lo_open=True)
+        _integer("score_samples", self.score_samples, 0, 10_000)
         if self.weights is not None:
             if not isinstance(self.weights, tuple | list):
                 raise ConfigError(f"predictor.weights = {self.weights!r}: expected a list")
@@ -183,6 +189,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="threshold of the force_threshold baseline on |F - F_d| (default 5 N)",
     )
     parser.add_argument(
+        "--score-samples",
+        type=int,
+        default=None,
+        help="newest samples of each window that are judged, 0 = the whole window (default 1)",
+    )
+    parser.add_argument(
         "--weights", default=None, help="comma-separated sum-rule weights (default uniform)"
     )
     parser.add_argument(
@@ -206,6 +218,8 @@ def config_from_args(args: argparse.Namespace) -> PredictorConfig:
         overrides["models_dir"] = args.models_dir
     if args.rate_hz is not None:
         overrides["rate_hz"] = args.rate_hz
+    if getattr(args, "score_samples", None) is not None:
+        overrides["score_samples"] = args.score_samples
     if getattr(args, "force_threshold_n", None) is not None:
         overrides["force_threshold_n"] = args.force_threshold_n
     if args.weights is not None:

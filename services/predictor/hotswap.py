@@ -73,7 +73,7 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
     if stream is not None:
         stream.reserve(need)  # before the (slow) load, so the window fills meanwhile
     if not baseline.is_baseline(ref):
-        model = served_model(load_model(path), config.dt_s)
+        model = served_model(load_model(path), config.dt_s, config.score_samples)
     warm_up(model, stream.snapshot(need) if stream is not None else None)
     return model
 

@@ -6,7 +6,9 @@ Scoring one window, for each model m of the set:
 
 - its window (L_m, ROW_WIDTH) from the newest L_m·S_m ticks of the buffer
   (:func:`common.forcemodel.windows.window_of_recent`, the one window definition);
-- ℓ_m = log p_m(F | V), the window's log-likelihood (``ForceNet.window_score``) [log N⁻³];
+- ℓ_m = Σ log p_m(f_t | V) over the window's judged samples, the newest ``score_samples``
+  (the predictor's config; 0: all L, the paper's window score) (``ForceNet.window_score``)
+  [log N⁻³];
 - the predicted mean μ_m and σ_m of the newest sample (``ForceNet.predict``) [N].
 
 Then the sum rule ``combine(ℓ, w)`` over the models that judge the window's controller modes
@@ -28,8 +30,8 @@ import numpy as np
 import torch
 
 from common.errors import ModelError
-from common.forcemodel.net import ForceNet
-from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES, LoadedModel
+from common.forcemodel.net import ForceNet, judged_score
+from common.forcemodel.repository import OUTPUT_FEATURES, LoadedModel
 from common.forcemodel.sumrule import (
     combine,
     mixture_weights,
@@ -39,11 +41,8 @@ from common.forcemodel.sumrule import (
 from common.forcemodel.windows import sample_ticks, window_of_recent
 from common.messages import MODES
 from services.predictor.baseline import ForceThreshold
-from services.predictor.buffer import E_COLS, F_COLS, MODE_COL, ROW_WIDTH, V_COLS
+from services.predictor.buffer import E_COLS, F_COLS, INPUT_COLUMNS, MODE_COL, ROW_WIDTH
 from services.predictor.config import MAX_MODELS
-
-REFERENCE_METRIC = "score_reference"
-"""Manifest ``metrics`` key of a model's calibrated normal window score (``Score.references``)."""
 
 
 @dataclass(frozen=True)
@@ -58,12 +57,13 @@ class ServedModel:
     sample_period_s: the manifest's sample period [s].
     loaded_tick: the due tick from which it served; None until its set took effect, and for
         a model that took effect while no telemetry came (at start-up or idle).
-    score_reference: the calibrated normal window score of the manifest
-        (``metrics.score_reference`` [log N⁻³]), None if it has none; sent in
+    score_reference: the calibrated normal score of the manifest for ``score_samples``
+        (``ModelInfo.score_reference`` [log N⁻³]), None if it has none; sent in
         ``Score.references`` when every model of the set has one.
-    input_cols: the columns of ``v_tool`` the model takes (its manifest's ``inputs``: all six,
-        or the linear part 0, 1, 2).
+    input_cols: the buffer-row columns of the model's inputs, in its manifest's order
+        (``buffer.INPUT_COLUMNS``: the twist 0–5, the commanded force 10).
     modes: the controller modes in which it judges (``ModelInfo.modes``); None: every mode.
+    score_samples: the newest samples of its window that are judged (0: all).
     """
 
     name: str
@@ -76,6 +76,7 @@ class ServedModel:
     score_reference: float | None = None
     input_cols: tuple[int, ...] = tuple(range(6))
     modes: tuple[str, ...] | None = None
+    score_samples: int = 0
 
     @property
     def ref(self) -> str:
@@ -88,28 +89,30 @@ class ServedModel:
         return self.window * self.stride_ticks
 
 
-def served_model(loaded: LoadedModel, dt_s: float) -> ServedModel:
+def served_model(loaded: LoadedModel, dt_s: float, score_samples: int = 0) -> ServedModel:
     """A loaded, validated model checked against what the predictor feeds it.
 
+    score_samples: the newest samples of each window that are judged (0: the whole window).
     Raises ModelError if the model's inputs / outputs are not the telemetry's tool-frame twist
-    and force, or its sample period is not a whole number of ticks of ``dt_s`` [s].
+    and force, its sample period is not a whole number of ticks of ``dt_s`` [s], its window is
+    shorter than ``score_samples``, or it has a reference for the whole window but none for
+    ``score_samples`` (a model trained before references per judged-samples count were kept).
     """
     info = loaded.info
-    if not set(info.inputs) <= set(INPUT_FEATURES) or info.outputs != OUTPUT_FEATURES:
+    if not set(info.inputs) <= set(INPUT_COLUMNS) or info.outputs != OUTPUT_FEATURES:
         raise ModelError(
             f"{info.ref}: inputs {list(info.inputs)} / outputs {list(info.outputs)}; the "
-            f"predictor feeds components of {list(INPUT_FEATURES)} (v_tool) and predicts "
-            f"{list(OUTPUT_FEATURES)} (wrench_tool[:3])"
+            f"predictor feeds components of {list(INPUT_COLUMNS)} (v_tool, f_target_n) and "
+            f"predicts {list(OUTPUT_FEATURES)} (wrench_tool[:3])"
         )
     stride = sample_ticks(info.sample_period_s, dt_s)
-    metrics = info.manifest.get("metrics")
-    reference = metrics.get(REFERENCE_METRIC) if isinstance(metrics, dict) else None
-    if reference is not None and (
-        isinstance(reference, bool)
-        or not isinstance(reference, int | float)
-        or not math.isfinite(reference)
-    ):
-        raise ModelError(f"{info.ref}: metrics.{REFERENCE_METRIC} = {reference!r} is not finite")
+    reference = info.score_reference(score_samples)
+    if reference is None and info.score_reference(0) is not None:
+        raise ModelError(
+            f"{info.ref}: its manifest has a normal-score reference for the whole window but "
+            f"none for score_samples = {score_samples} (metrics.score_reference_by_samples); "
+            "retrain it, or serve it with score_samples = 0"
+        )
     return ServedModel(
         name=info.name,
         version=info.version,
@@ -117,19 +120,21 @@ def served_model(loaded: LoadedModel, dt_s: float) -> ServedModel:
         window=info.config.window,
         stride_ticks=stride,
         sample_period_s=info.sample_period_s,
-        score_reference=None if reference is None else float(reference),
-        input_cols=tuple(INPUT_FEATURES.index(c) for c in info.inputs),
+        score_reference=reference,
+        input_cols=tuple(INPUT_COLUMNS[c] for c in info.inputs),
         modes=info.modes,
+        score_samples=score_samples,
     )
 
 
 def model_window(
-    net: ForceNet, v_tool: np.ndarray, f_tool: np.ndarray
+    net: ForceNet, v_tool: np.ndarray, f_tool: np.ndarray, samples: int = 0
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """One model on one window: (ℓ, μ, σ) with one forward pass of the network.
 
     v_tool: the window's twist samples (L, 6) [m/s, rad/s]; f_tool: force samples (L, 3) [N].
-    Returns the window log-likelihood Σ_t log p(f_t | V) [log N⁻³] (``net.window_score``)
+    Returns the score Σ_t log p(f_t | V) over the newest ``samples`` steps (0: all)
+    [log N⁻³] (``net.window_score``)
     and the predicted mean and standard deviation of the newest sample (3,) [N]
     (``net.predict``), in float64. A network whose output is not finite gives NaN.
     """
@@ -145,7 +150,8 @@ def model_window(
         log_p = mix.log_prob((f - net.out_mean) / net.out_std) - torch.log(net.out_std).sum()
         mean = mix.mean[0, -1] * net.out_std + net.out_mean  # (3,)
         sigma = mix.variance[0, -1].sqrt() * net.out_std  # (3,)
-    return float(log_p.sum()), mean.double().numpy(), sigma.double().numpy()
+    score = float(judged_score(log_p[0], samples))
+    return score, mean.double().numpy(), sigma.double().numpy()
 
 
 @dataclass(frozen=True)
@@ -250,14 +256,14 @@ class ModelSet:
                     window[-1, F_COLS], f_measured, f_target
                 )
             else:
-                v = window[:, V_COLS][:, list(m.input_cols)]
-                per_model[i], means[i], sigmas[i] = model_window(m.net, v, window[:, F_COLS])
+                v = window[:, list(m.input_cols)]
+                per_model[i], means[i], sigmas[i] = model_window(
+                    m.net, v, window[:, F_COLS], m.score_samples
+                )
             if f_newest is None:
                 f_newest = window[-1, F_COLS]
         codes = np.unique(rows[-self.need_ticks :, MODE_COL]).astype(int)
-        w = weights_in_mode(
-            self.weights, [m.modes for m in self.models], [MODES[c] for c in codes]
-        )
+        w = weights_in_mode(self.weights, [m.modes for m in self.models], [MODES[c] for c in codes])
         combined = combine(per_model, w)
         f_mean, f_sigma = mix_predictions(per_model, w, means, sigmas)
         return SetScore(per_model, combined, f_newest, f_mean, f_sigma, w)

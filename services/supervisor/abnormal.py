@@ -1,36 +1,44 @@
 """The abnormal score: the paper's time integral of the score, made not to drift.
 
-The paper integrates the score (a window log-likelihood) over time and goes adaptive when the
-integral drops below an empirical threshold (−1000 on its scale). A plain integral of a
-log-likelihood drifts without bound in normal operation (its sign and size depend on the
-model's units), so we integrate only the *deficit* of the score below a reference calibrated
-on normal data, and forget the past with a time constant (the horizon):
+The paper integrates the score (a log-likelihood of the force given the velocity window) over
+time and goes adaptive when the integral drops below an empirical threshold (−1000 on its
+scale). A plain integral of a log-likelihood drifts without bound in normal operation (its
+sign and size depend on the model's units), so we integrate only the *deficit* of the score
+below a reference calibrated on normal data, less a tolerance, and forget the past with a time
+constant (the horizon):
 
-    d_k = max(0, r − s_k)                      deficit of score s_k below the reference r
+    d_k = max(0, (r + o) − s_k)                deficit of score s_k below the reference r + o
     A_k = A_{k−1} · exp(−Δt_k / τ) − d_k · Δt_k   abnormal score, A ≤ 0  [log-likelihood · s]
 
+The score s_k is the log-likelihood of the newest judged samples of the window (the
+predictor's ``score_samples``, default 1: each force sample is counted once, when it arrives;
+``docs/supervisor.md``), r a low quantile of held-out normal scores of the same statistic.
+
 Why this form:
-- In normal operation s_k ≥ r almost always (r is a low quantile of held-out normal scores),
-  so A stays at 0 instead of drifting; rare small deficits decay away with τ.
-- It keeps the paper's point of integrating: one short, mild dip (a bump in the surface) adds
-  only d·Δt and does not trigger; a sustained or a severe drop does. Because the score is a
-  log-likelihood, a collision makes d large at once (a 10σ force in one window sample costs
-  ~50 per axis), so A crosses the threshold at the first abnormal score.
+- In normal operation s_k ≥ r almost always, so A stays at 0 instead of drifting; rare small
+  deficits decay away with τ.
+- o (``reference_offset``, ≤ 0) is a tolerance beyond the calibrated reference: a model that
+  predicts its training data to within hundredths of its σ floor has r barely below a perfect
+  prediction; o = −½ lets a deviation of one σ floor on one axis (½ nat) pass.
+- It keeps the paper's point of integrating: one short, mild dip adds only d·Δt and does not
+  trigger; a sustained or a severe drop does. Because the score is a log-likelihood, a
+  collision makes d large at once (a 10σ force costs ~50 nats per axis), so A crosses the
+  threshold at the first abnormal score.
 - The threshold θ < 0 is on a scale we calibrate: normal episodes give min A ≈ 0; θ is chosen
   with a wide margin below the lowest A seen on normal data (docs/results.md).
 
 With several models, each is judged against its own reference before they are combined by the
 sum rule (the "relative score"):
 
-    s_k = log Σ_m (w_m / max w) · exp(ℓ_m − r_m)      ℓ_m: model m's window log-likelihood
+    s_k = log Σ_m (w_m / max w) · exp(ℓ_m − r_m)      ℓ_m: model m's score
 
-and the deficit is measured from 0: d_k = max(0, −s_k). If any model of the largest weight
-finds the window normal (ℓ_m ≥ r_m), then s_k ≥ 0 and there is no deficit — the sum rule's
-"normal if any model says so" (paper, Fig. 5). Each model's likelihood is divided by the
-likelihood it gives a normal window: models trained on different situations have scales tens
-or hundreds of nats apart (a model of stiff wiping is sharp, a model of recovery is broad), and
-a plain sum-rule score compared with the loosest model's reference would hide a collision
-that the sharp model sees at once.
+and the deficit is measured from the tolerance: d_k = max(0, o − s_k). If any model of the
+largest weight finds the window normal (ℓ_m ≥ r_m), then s_k ≥ 0 and there is no deficit —
+the sum rule's "normal if any model says so" (paper, Fig. 5). Each model's likelihood is
+divided by the likelihood it gives a normal window: models trained on different situations
+have scales tens or hundreds of nats apart (a model of stiff wiping is sharp, a model of
+recovery is broad), and a plain sum-rule score compared with the loosest model's reference
+would hide a collision that the sharp model sees at once.
 """
 
 from __future__ import annotations
@@ -77,14 +85,15 @@ class AbnormalConfig:
     horizon_s: τ, the time constant with which past deficits are forgotten [s].
     reference: one normal-score reference r for every model, when the models carry none (or
         to override theirs) [log-likelihood]; None = each model's own (``Score.references``).
-    reference_offset: the deficit is measured from this relative score instead of 0
-        (negative = more tolerant) [log-likelihood].
+    reference_offset: o, the deficit is measured from this relative score instead of 0
+        (negative = more tolerant; −½: a deviation of one σ floor on one axis is normal)
+        [log-likelihood].
     """
 
-    threshold: float = -0.1
+    threshold: float = -0.01
     horizon_s: float = 1.0
     reference: float | None = None
-    reference_offset: float = 0.0
+    reference_offset: float = -0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.threshold) and self.threshold < 0):

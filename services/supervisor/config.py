@@ -4,7 +4,8 @@ Example::
 
     score_deadline_s = 0.5
     [detector]
-    threshold = -0.1
+    threshold = -0.01
+    reference_offset = -0.5
     horizon_s = 1.0
     [modes]
     hold_s = 0.5

@@ -48,11 +48,15 @@ class ScoreTrace:
     relative: np.ndarray
 
 
-def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=None) -> ScoreTrace:
+def score_trace(
+    models, dataset, *, every_ticks: int, weights=None, reference=None, samples: int = 0
+) -> ScoreTrace:
     """Scores of ``models`` (``LoadedModel`` list) at every scoring tick of ``dataset``.
 
-    reference: one reference for every model instead of their calibrated
-    ``metrics.score_reference`` (needed if one has none).
+    samples: the newest samples of each window that are judged (the predictor's
+        ``score_samples``; 0: the whole window).
+    reference: one reference for every model instead of their calibrated ones
+        (``ModelInfo.score_reference``; needed if one has none).
     """
     from common.forcemodel.dataset import window_ends
     from common.forcemodel.evaluate import judging_weights, models_on_windows, window_span
@@ -61,15 +65,15 @@ def score_trace(models, dataset, *, every_ticks: int, weights=None, reference=No
         raise ComplyError(f"every_ticks = {every_ticks}: expected an int ≥ 1")
     _, span = window_span(models, dataset.dt_s)
     ends = window_ends(dataset, span=span, hop_ticks=every_ticks)  # the predictor's due ticks
-    ll = models_on_windows(models, dataset, ends)[0]  # (B, M)
+    ll = models_on_windows(models, dataset, ends, samples)[0]  # (B, M)
     w = judging_weights(models, dataset, ends, weights)  # the predictor's weights, (B, M)
     if reference is None:
-        refs = [(m.info.manifest.get("metrics") or {}).get("score_reference") for m in models]
+        refs = [m.info.score_reference(samples) for m in models]
         if any(r is None for r in refs):
             missing = [m.info.ref for m, r in zip(models, refs, strict=True) if r is None]
             raise ComplyError(
-                f"{', '.join(missing)}: no metrics.score_reference in the manifest; give "
-                "--reference"
+                f"{', '.join(missing)}: no normal-score reference for score_samples = "
+                f"{samples} in the manifest; give --reference"
             )
     else:
         refs = [reference] * len(models)
@@ -118,12 +122,18 @@ def replay_dataset(
     *,
     every_ticks: int,
     weights=None,
+    samples: int = 0,
     ignore_before_s: float = 3.0,
     eval_config: EvalConfig = EvalConfig(),
 ) -> dict:
     """Detections, latencies and false alarms the detector would have had on ``dataset``."""
     trace = score_trace(
-        models, dataset, every_ticks=every_ticks, weights=weights, reference=detector.reference
+        models,
+        dataset,
+        every_ticks=every_ticks,
+        weights=weights,
+        reference=detector.reference,
+        samples=samples,
     )
     dists = dataset.meta.get("scenario", {}).get("disturbances", [])
     onsets = {int(k): float(v) for k, v in (dataset.meta.get("onsets_s") or {}).items()}
@@ -172,11 +182,17 @@ def _normal_seconds(t_s: np.ndarray, windows, ignore_before_s: float) -> float:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("datasets", nargs="+", help="episode dataset files (.parquet)")
     p.add_argument(
-        "--models", default="wipe,recovery,recovery2", help="name or name@version, comma-separated"
+        "--models", default="wipe,recovery", help="name or name@version, comma-separated"
     )
     p.add_argument("--models-dir", default="models", help="the model repository")
     p.add_argument(
         "--rate-hz", type=float, default=None, help="scoring rate (default: predictor's)"
+    )
+    p.add_argument(
+        "--score-samples",
+        type=int,
+        default=None,
+        help="newest samples of each window judged, 0 = whole window (default: predictor's)",
     )
     p.add_argument("--threshold", type=float, default=None, help="θ (default: supervisor's)")
     p.add_argument("--horizon-s", type=float, default=None, help="τ (default: supervisor's)")
@@ -215,7 +231,13 @@ def _main(args: argparse.Namespace) -> int:
         if v is not None
     }
     detector = dataclasses.replace(sup.detector, **overrides)
-    pred = PredictorConfig(**({} if args.rate_hz is None else {"rate_hz": args.rate_hz}))
+    pred = PredictorConfig(
+        **{
+            k: v
+            for k, v in (("rate_hz", args.rate_hz), ("score_samples", args.score_samples))
+            if v is not None
+        }
+    )
     refs = [r.strip() for r in args.models.split(",") if r.strip()]
     models = [load_model(resolve(Path(args.models_dir), r)) for r in refs]
     reports = []
@@ -225,6 +247,7 @@ def _main(args: argparse.Namespace) -> int:
             read_dataset(path),
             detector,
             every_ticks=pred.score_every_ticks,
+            samples=pred.score_samples,
             ignore_before_s=sup.modes.ignore_before_s,
         )
         reports.append(rep)
@@ -239,6 +262,7 @@ def _main(args: argparse.Namespace) -> int:
     result = {
         "models": [m.info.ref for m in models],
         "rate_hz": pred.rate_hz,
+        "score_samples": pred.score_samples,
         "detector": detector.__dict__,
         "datasets": reports,
     }

@@ -40,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threshold", type=float, default=None, help="abnormal-score threshold (overrides config)"
     )
+    parser.add_argument(
+        "--reference-offset",
+        type=float,
+        default=None,
+        help="tolerance the deficit is measured from (overrides detector.reference_offset)",
+    )
     add_common_arguments(parser)
 
 
@@ -217,8 +223,16 @@ def main(args: argparse.Namespace) -> int:
     log, stop, session, keys, scenario = started
     try:
         config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
-        if args.threshold is not None:
-            config = replace(config, detector=replace(config.detector, threshold=args.threshold))
+        overrides = {
+            k: v
+            for k, v in (
+                ("threshold", args.threshold),
+                ("reference_offset", getattr(args, "reference_offset", None)),
+            )
+            if v is not None
+        }
+        if overrides:
+            config = replace(config, detector=replace(config.detector, **overrides))
     except ComplyError as exc:
         log.error("%s", exc)
         session.close()
@@ -233,9 +247,10 @@ def main(args: argparse.Namespace) -> int:
     queryable = session.declare_queryable(keys.task, answer_task)
     token = declare_alive(session, keys, "supervisor")
     log.info(
-        "supervising %r: threshold %g, horizon %g s",
+        "supervising %r: threshold %g, reference offset %g, horizon %g s",
         scenario.name,
         config.detector.threshold,
+        config.detector.reference_offset,
         config.detector.horizon_s,
     )
     seq_task = 0
