@@ -45,9 +45,10 @@ INPUT_SETS = {
     "linear_target": (*INPUT_FEATURES[:3], TARGET_FEATURE),
 }
 """The inputs a model may take, by name: the whole tool twist; its linear part only (a model
-that does not see the tool's rotation cannot be surprised by a curved surface's); or the twist
-and the commanded force (a model that knows the force profile need not guess it from the
-motion: wiping with a constant and with a sine force move the same way)."""
+that does not see the tool's rotation cannot be surprised by a curved surface's); either with
+the commanded force (a model that knows the force profile need not guess it from the motion:
+wiping with a constant and with a sine force move the same way). ``linear_target`` is the
+default of ``comply train`` (``docs/forcemodel.md``)."""
 OUTPUT_FEATURES = ("fx", "fy", "fz")
 """Default outputs: the tool-frame force of the telemetry (``wrench_tool[:3]``) [N]."""
 

@@ -158,7 +158,8 @@ def model_window(
 class SetScore:
     """A set's score of one window.
 
-    per_model: each model's window log-likelihood [log N⁻³]  # (n,)
+    per_model: each model's score, the log-likelihood of its window's judged samples
+        [log N⁻³]  # (n,)
     combined: the sum rule over them [log N⁻³].
     f_measured_tool: newest window sample of the measured force, at the first model's sample
         period [N]  # (3,)
@@ -310,7 +311,7 @@ def mix_predictions(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mixture mean and σ of the models' newest-sample predictions, (3,) each [N].
 
-    per_model: window log-likelihoods (n,); means, sigmas: (n, 3). Each model is weighted by
+    per_model: the models' scores (n,); means, sigmas: (n, 3). Each model is weighted by
     its posterior π_m ∝ w_m p_m(F | V); the variance is the total variance of the mixture.
     """
     pi = mixture_weights(per_model, weights)  # (n,)
