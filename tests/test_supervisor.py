@@ -313,3 +313,29 @@ def test_replay_names_a_missing_model_instead_of_failing(tmp_path, capsys) -> No
     args = parser.parse_args(["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path)])
     assert replay.main(args) == 2
     assert "no model 'nosuch'" in capsys.readouterr().err
+
+
+def test_the_supervisors_command_line_overrides_its_config_file(tmp_path) -> None:
+    import argparse
+
+    from common.errors import ConfigError
+    from services.supervisor.service import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--scenario", "s.toml"]
+    default = config_from_args(parser.parse_args(base))
+    assert (default.detector.threshold, default.detector.reference_offset) == (-0.01, -0.5)
+    path = tmp_path / "sup.toml"
+    path.write_text("[detector]\nthreshold = -0.2\nreference_offset = -1.0\nhorizon_s = 2.0\n")
+    from_file = config_from_args(parser.parse_args([*base, "--config", str(path)]))
+    assert (from_file.detector.threshold, from_file.detector.reference_offset) == (-0.2, -1.0)
+    both = config_from_args(
+        parser.parse_args([*base, "--config", str(path), "--reference-offset", "0"])
+    )
+    assert both.detector.reference_offset == 0.0 and both.detector.threshold == -0.2
+    assert both.detector.horizon_s == 2.0  # the rest of the file stays
+    with pytest.raises(ConfigError, match="threshold"):
+        config_from_args(parser.parse_args([*base, "--threshold", "0.5"]))
+    with pytest.raises(ConfigError, match="reference_offset"):
+        config_from_args(parser.parse_args([*base, "--reference-offset", "nan"]))

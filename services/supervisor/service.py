@@ -215,6 +215,23 @@ HELD_UP_S = 1.0
 """A turn of the loop later than this is logged: the fail-safe deadline cannot act meanwhile."""
 
 
+def config_from_args(args: argparse.Namespace) -> SupervisorConfig:
+    """The ``--config`` file (or the defaults), then ``--threshold`` and ``--reference-offset``
+    over its ``[detector]``; ConfigError naming the key if a value is not allowed."""
+    config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
+    overrides = {
+        k: v
+        for k, v in (
+            ("threshold", args.threshold),
+            ("reference_offset", getattr(args, "reference_offset", None)),
+        )
+        if v is not None
+    }
+    if overrides:
+        config = replace(config, detector=replace(config.detector, **overrides))
+    return config
+
+
 def main(args: argparse.Namespace) -> int:
     """Publish the task, judge scores and publish modes until SIGINT / SIGTERM."""
     started = start_service("supervisor", args)
@@ -222,17 +239,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     log, stop, session, keys, scenario = started
     try:
-        config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
-        overrides = {
-            k: v
-            for k, v in (
-                ("threshold", args.threshold),
-                ("reference_offset", getattr(args, "reference_offset", None)),
-            )
-            if v is not None
-        }
-        if overrides:
-            config = replace(config, detector=replace(config.detector, **overrides))
+        config = config_from_args(args)
     except ComplyError as exc:
         log.error("%s", exc)
         session.close()
