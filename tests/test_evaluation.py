@@ -158,6 +158,29 @@ def test_resuming_only_after_the_next_disturbance_does_not_count_for_the_first()
     assert second["resumed_s"] == pytest.approx(25.0, abs=2e-3)
 
 
+def test_a_stiff_robot_off_the_surface_has_not_resumed() -> None:
+    from common.scenario import scenario_from_dict
+    from services.supervisor.evaluation import disturbance_events
+
+    sc = scenario_from_dict(
+        {"name": "x", "duration_s": 20.0, "disturbances": [{"kind": "drag", "at_s": 5.0}]}
+    )
+    t, modes, scale = _timeline(
+        [(5.0, "normal", 1, 1), (5.0, "adaptive", 0.0, 0.0), (10.0, "normal", 1, 1)]
+    )
+    contact = t < 5.0  # thrown off the table: back at full stiffness from 10 s, in the air
+    assert disturbance_events(sc.disturbances, {}, t, modes, scale)["events"][0][
+        "resumed_s"
+    ] == pytest.approx(10.0, abs=2e-3)  # contact not known: not required
+    off = disturbance_events(sc.disturbances, {}, t, modes, scale, contact=contact)
+    assert off["events"][0]["resumed_s"] is None
+    contact |= t >= 13.5  # it lands at 13.5 s
+    on = disturbance_events(sc.disturbances, {}, t, modes, scale, contact=contact)
+    assert on["events"][0]["resumed_s"] == pytest.approx(13.5, abs=2e-3)
+    with pytest.raises(ValueError, match="contact has"):
+        disturbance_events(sc.disturbances, {}, t, modes, scale, contact=contact[:-1])
+
+
 def test_a_missed_disturbance_has_no_detection() -> None:
     out = _events(10.0, [{"kind": "block", "at_s": 3.0}], [(10.0, "normal", 1, 1)])
     assert out["events"][0]["detected_s"] is None and out["events"][0]["latency_ms"] is None

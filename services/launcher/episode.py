@@ -187,6 +187,7 @@ def evaluate(
     if "period" in summary:
         loop["period_us"] = summary["period"]
         loop["held_ticks"] = summary.get("held_ticks")
+    contact_at = {s.tick: bool(s.contact) for s in states}
     events = disturbance_events(
         scenario.disturbances,
         onsets_s or {},
@@ -194,6 +195,9 @@ def evaluate(
         modes,
         np.array([m.stiffness_scale for m in telemetry]),
         config,
+        # A tick whose state was not recorded does not count as wiping; without any state
+        # (nothing recorded) contact is not known and not required.
+        np.array([contact_at.get(m.tick, False) for m in telemetry]) if states else None,
     )
     add_interaction(events["events"], summary.get("drags"))
     return {

@@ -143,23 +143,30 @@ def disturbance_events(
     modes: np.ndarray,
     stiffness_scale: np.ndarray,
     config: EvalConfig = EvalConfig(),
+    contact: np.ndarray | None = None,
 ) -> dict:
     """Events, false alarms and recovery of one episode, from the controller's telemetry.
 
     disturbances: the scenario's list; onsets_s: index → time it first acted on the robot (the
     sim's ``disturbance_onset``; falls back to ``at_s``); t_s, modes, stiffness_scale (N,):
-    telemetry time, applied mode and adaptation factor.
+    telemetry time, applied mode and adaptation factor; contact (N,): whether the sponge
+    touched the surface at each of those ticks (``State.contact``; None: not known).
 
     - detected_s: first switch to ``adaptive`` in [at_s, end_s + detect_after_s); latency_ms
       from the onset.
     - compliant_s: first time from detection on with stiffness ≤ 2 % of max.
     - resumed_s: first time from the disturbance's end on in mode ``normal`` at full
-      stiffness, before the next disturbance starts (None: not resumed in between).
+      stiffness and, if ``contact`` is given, with the sponge on the surface — wiping again,
+      not stiff in the air — before the next disturbance starts (None: not resumed in
+      between).
     - false alarms: switches to ``adaptive`` outside every [at_s, end_s + after_disturbance_s).
     """
     t = np.asarray(t_s, dtype=float)
     modes = np.asarray(modes)
     scale = np.asarray(stiffness_scale, dtype=float)
+    wiping = np.ones(t.shape, dtype=bool) if contact is None else np.asarray(contact, dtype=bool)
+    if wiping.shape != t.shape:
+        raise ValueError(f"contact has {wiping.shape} samples for {t.shape} telemetry times")
     to_adaptive = [s.t_s for s in mode_switches(t, modes) if s.mode == "adaptive"]
     events = []
     for i, d in enumerate(disturbances):
@@ -170,7 +177,10 @@ def disturbance_events(
         compliant = None if detected is None else _first(t, scale <= COMPLIANT_SCALE, detected)
         later = [x.at_s for x in disturbances if x.at_s >= d.end_s]
         resumed = _first(
-            t, (modes == "normal") & (scale >= FULL_SCALE), d.end_s, min(later, default=math.inf)
+            t,
+            (modes == "normal") & (scale >= FULL_SCALE) & wiping,
+            d.end_s,
+            min(later, default=math.inf),
         )
         events.append(
             {
