@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import torch
 
@@ -135,6 +136,32 @@ def test_training_calibrates_a_reference_per_judged_samples_count(trained):
         assert table[k - 1] == pytest.approx(want, rel=1e-9)
 
 
+def test_model_eval_lists_the_normal_samples_farthest_from_the_prediction(trained, tmp_path):
+    from common.forcemodel.evaluate import worst_samples
+
+    _, config, result = trained
+    where = save_model(
+        tmp_path, "m", result.net, sample_period_s=config.sample_period_s, training={},
+        metrics={}, inputs=("vx", "vy", "vz", "wx", "wy", "wz"),
+    )  # fmt: skip
+    # A 3 N bump on f_z in normal wiping (no disturbance label): the worst samples are there.
+    ds = _episode(5, bump=(4000, 4050))
+    table = ds.table.set_column(
+        ds.table.column_names.index("normal"), "normal", pa.array(np.ones(len(ds), bool))
+    )
+    ds = Dataset(table, ds.meta, ds.name)
+    r = score_dataset([load_model(where)], ds, hop_ticks=5, worst=3)
+    (rows,) = r["worst"].values()
+    assert len(rows) == 3 and all(3.8 <= w["t_s"] <= 4.1 for w in rows), rows
+    assert all(w["error_n"][2] > 1.0 and w["z"][2] > 0 for w in rows)
+    assert score_dataset([load_model(where)], ds, hop_ticks=5)["worst"] == {}
+    # Ranked by Σ z²; the figures are the sample's error and z per axis.
+    mean, std = np.zeros((3, 3)), np.ones((3, 3))
+    f = np.array([[0.0, 0.0, 1.0], [3.0, 0.0, 0.0], [0.0, -2.0, 0.0]])
+    got = worst_samples(np.arange(3.0), np.zeros(3), mean, std, f, 2)
+    assert [w["t_s"] for w in got] == [1.0, 2.0] and got[1]["z"] == [0.0, -2.0, 0.0]
+
+
 def test_training_is_deterministic_for_a_seed(trained):
     datasets, config, result = trained
     again = train(datasets, config, progress=False)
@@ -244,8 +271,6 @@ def test_a_linear_velocity_model_trains_saves_and_is_served_on_the_linear_twist(
 def _profile_episode(seed: int, n: int = 8000) -> Dataset:
     """``_episode`` with a commanded force 10 + 5·sin(2π t / 2.3 s) that f_z follows; the motion
     does not tell the phase of the profile (another period)."""
-    import pyarrow as pa
-
     ds = _episode(seed, n)
     target = 10.0 + 5.0 * np.sin(2 * np.pi * ds.column("t_s") / 2.3 + seed)
     fz = ds.column("fz") - 10.0 + target

@@ -26,6 +26,9 @@ Metrics:
   combined by ``sumrule.combine``) separating normal windows (negatives) from positive windows:
   the probability that a random positive window scores lower than a random normal one, ties
   counting one half (rank formula, average ranks for ties). 1 is perfect, 0.5 is chance.
+- ``worst`` (``worst`` > 0): per model, the normal windows whose newest sample is farthest
+  from the prediction (largest Σ z² over the axes), with their time, pattern phase, error
+  f − mean [N] and z per axis: where a model's normal spread comes from.
 """
 
 from __future__ import annotations
@@ -170,8 +173,29 @@ def judging_weights(models, dataset, ends: np.ndarray, weights=None) -> np.ndarr
 NORMAL_SCOPES = ("all", "before")
 
 
+def worst_samples(t_s, phase, mean, std, f, count: int) -> list[dict]:
+    """The ``count`` samples of largest Σ z² (z = (f − mean) / σ per axis); all (B,) or (B, 3)."""
+    z = (f - mean) / std
+    order = np.argsort(-(z**2).sum(axis=1))[:count]
+    return [
+        {
+            "t_s": round(float(t_s[i]), 3),
+            "phase": round(float(phase[i]), 3),
+            "error_n": [round(float(x), 2) for x in f[i] - mean[i]],
+            "z": [round(float(x), 2) for x in z[i]],
+        }
+        for i in order
+    ]
+
+
 def score_dataset(
-    models, dataset, *, hop_ticks: int = 10, weights=None, normal_scope: str = "all"
+    models,
+    dataset,
+    *,
+    hop_ticks: int = 10,
+    weights=None,
+    normal_scope: str = "all",
+    worst: int = 0,
 ) -> dict:
     """Metrics of ``models`` (``LoadedModel`` list) on one dataset, as the module docstring.
 
@@ -245,6 +269,19 @@ def score_dataset(
         "auc": auc,
         "score_normal": _quantiles(combined[is_normal]),
         "score_disturbance": {k: _quantiles(combined[is_pos[k]]) for k in kinds},
+        "worst": {
+            ref: worst_samples(
+                dataset.column("t_s")[ends][is_normal],
+                dataset.column("phase")[ends][is_normal],
+                mu[is_normal, j],
+                sd[is_normal, j],
+                f_new[j][is_normal],
+                worst,
+            )
+            for j, ref in enumerate(refs)
+        }
+        if worst > 0
+        else {},
     }
 
 
@@ -263,6 +300,7 @@ def evaluate_models(
     hop_ticks: int = 10,
     threads: int = 1,
     normal_scope: str = "all",
+    worst: int = 0,
 ) -> dict:
     """Load ``refs`` (``name`` or ``name@version``) and score every dataset file."""
     import torch
@@ -273,7 +311,9 @@ def evaluate_models(
     torch.set_num_threads(threads)
     models = [load_model(resolve(Path(models_dir), r)) for r in refs]
     results = [
-        score_dataset(models, read_dataset(p), hop_ticks=hop_ticks, normal_scope=normal_scope)
+        score_dataset(
+            models, read_dataset(p), hop_ticks=hop_ticks, normal_scope=normal_scope, worst=worst
+        )
         for p in dataset_paths
     ]
     return {
@@ -315,6 +355,17 @@ def print_table(report: dict, out=None) -> None:
             f"{_pct(c['fz'])} | {_pct(c['all'])} | {z} | {auc} |",
             file=out,
         )
+    for r in report["datasets"]:
+        for ref, rows in r.get("worst", {}).items():
+            print(f"\n{r['dataset']}, {ref}: normal samples farthest from the prediction", file=out)
+            for w in rows:
+                err = " ".join(f"{x:+.2f}" for x in w["error_n"])
+                z = " ".join(f"{x:+.2f}" for x in w["z"])
+                print(
+                    f"  t {w['t_s']:7.3f} s  phase {w['phase']:6.3f}  f − mean [{err}] N  "
+                    f"z [{z}]",
+                    file=out,
+                )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -329,6 +380,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="all",
         help="normal windows to use: all (default) or only those before the first disturbance",
     )
+    p.add_argument(
+        "--worst",
+        type=int,
+        default=0,
+        help="also list this many normal samples farthest from each model's prediction",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--json", default=None, help="also write the full report to this file")
 
@@ -341,6 +398,8 @@ def main(args: argparse.Namespace) -> int:
             raise ComplyError("no model given")
         if args.hop_ticks < 1:
             raise ComplyError(f"--hop-ticks {args.hop_ticks}: expected an int ≥ 1")
+        if args.worst < 0:
+            raise ComplyError(f"--worst {args.worst}: expected an int ≥ 0")
         report = evaluate_models(
             refs,
             args.datasets,
@@ -348,6 +407,7 @@ def main(args: argparse.Namespace) -> int:
             hop_ticks=args.hop_ticks,
             threads=args.threads,
             normal_scope=args.normal_scope,
+            worst=args.worst,
         )
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
