@@ -128,12 +128,15 @@ def test_training_calibrates_a_reference_per_judged_samples_count(trained):
     m = result.metrics
     table = m["score_reference_by_samples"]
     assert len(table) == config.window
-    assert table[-1] == pytest.approx(m["score_reference"], rel=1e-9)  # all L samples
     # The same quantile of the newest k steps' log-likelihood on the validation windows.
     steps = window_log_probs(result.net, result.split.val)[0]  # (B, L)
-    for k in (1, 3):
+    for k in (1, 3, config.window):
         want = np.quantile(steps[:, -k:].sum(axis=1), m["score_reference_quantile"])
         assert table[k - 1] == pytest.approx(want, rel=1e-9)
+    # The whole window's is the reference the manifest has always had.
+    assert m["score_reference"] == pytest.approx(
+        np.quantile(window_outputs(result.net, result.split.val)[0], 0.001), rel=1e-9
+    )
 
 
 def test_model_eval_lists_the_normal_samples_farthest_from_the_prediction(trained, tmp_path):

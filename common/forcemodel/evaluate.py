@@ -119,12 +119,10 @@ def window_outputs(
     """Each window's score (B,) — Σ log p(f_t | V) over its judged steps, the newest
     ``samples`` (0: all, the paper's window score; ``net.judged_score``) [log N⁻³] — and the
     predicted mean and σ of its newest force sample (B, D) [N] (:func:`window_log_probs`)."""
-    import torch
-
     from common.forcemodel.net import judged_score
 
     steps, means, stds = window_log_probs(net, w, batch)
-    return judged_score(torch.from_numpy(steps), samples).numpy(), means, stds
+    return judged_score(steps, samples), means, stds
 
 
 def window_span(models, dt_s: float) -> tuple[list[int], int]:

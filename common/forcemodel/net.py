@@ -143,9 +143,10 @@ class ForceNet(nn.Module):
         return mean, std
 
 
-def judged_score(step_log_p: torch.Tensor, samples: int = 0) -> torch.Tensor:
+def judged_score(step_log_p, samples: int = 0):
     """Σ of the per-step log-likelihoods ``step_log_p`` (..., L) over the judged steps: the
     newest ``samples`` of the window, all L when ``samples`` is 0 (the paper's window score).
+    A torch tensor or a numpy array; the result is of the same kind.
 
     The network sees the whole velocity window either way; judging only the newest samples
     counts each force sample once as the window slides by one sample period, instead of L
@@ -154,7 +155,7 @@ def judged_score(step_log_p: torch.Tensor, samples: int = 0) -> torch.Tensor:
     length = step_log_p.shape[-1]
     if not 0 <= samples <= length:
         raise ModelError(f"samples = {samples}: expected 0 (whole window) to {length}")
-    return step_log_p[..., -samples if samples else 0 :].sum(dim=-1)
+    return step_log_p[..., -samples if samples else 0 :].sum(-1)
 
 
 def nll_loss(net: ForceNet, v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:

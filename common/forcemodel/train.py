@@ -344,9 +344,11 @@ def train(
     net.load_state_dict(best[2])
     net.eval()
     val_steps, mean, std = window_log_probs(net, split.val)
-    val_scores = val_steps.sum(axis=1)
-    # Σ of the newest k steps, k = 1..L: the score of each judged-samples setting.
+    # Σ of the newest k steps, k = 1..L: the score of each judged-samples setting; the last
+    # column is the whole window's.
     newest = np.cumsum(val_steps[:, ::-1], axis=1)  # (B, L), column k−1: newest k
+    references = [float(x) for x in np.quantile(newest, SCORE_REFERENCE_QUANTILE, axis=0)]
+    val_scores = newest[:, -1]
     epoch_s = [h["seconds"] for h in history[1:]]
     metrics = {
         "initial_val_nll_per_step": initial_val,
@@ -361,13 +363,11 @@ def train(
         "val_coverage_3sigma": coverage_3sigma(mean, std, split.val.f[:, -1].astype(np.float64)),
         # The supervisor's reference (Score.references): the window score held-out normal
         # data stays above, the SCORE_REFERENCE_QUANTILE quantile of validation window scores.
-        "score_reference": float(np.quantile(val_scores, SCORE_REFERENCE_QUANTILE)),
+        "score_reference": references[-1],
         "score_reference_quantile": SCORE_REFERENCE_QUANTILE,
         # The same quantile of the score of the newest k samples only, k = 1..L (the
         # predictor's score_samples; entry L is score_reference).
-        "score_reference_by_samples": [
-            float(x) for x in np.quantile(newest, SCORE_REFERENCE_QUANTILE, axis=0)
-        ],
+        "score_reference_by_samples": references,
         "val_window_score": {
             q: float(np.quantile(val_scores, x))
             for q, x in (("min", 0.0), ("p01", 0.01), ("p50", 0.5), ("max", 1.0))

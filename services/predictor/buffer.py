@@ -27,9 +27,14 @@ baseline's input), then the controller mode's index in ``MODES`` (which models j
 window: ``sumrule.weights_in_mode``)."""
 V_COLS = slice(0, 6)
 F_COLS = slice(6, 9)
-E_COLS = slice(9, 11)
+F_MEASURED_COL = 9
+F_TARGET_COL = 10
+E_COLS = slice(F_MEASURED_COL, F_TARGET_COL + 1)
 MODE_COL = 11
-INPUT_COLUMNS = {"vx": 0, "vy": 1, "vz": 2, "wx": 3, "wy": 4, "wz": 5, "f_target_n": 10}
+INPUT_COLUMNS = {
+    **{name: i for i, name in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))},
+    "f_target_n": F_TARGET_COL,
+}
 """The row column of each model input feature (``common.forcemodel.repository.INPUT_SETS``)."""
 
 

@@ -30,7 +30,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.messages import MODES, Score, Telemetry
-from services.predictor.buffer import MODE_COL, ROW_WIDTH, Push, TickBuffer
+from services.predictor.buffer import (
+    F_COLS,
+    F_MEASURED_COL,
+    F_TARGET_COL,
+    MODE_COL,
+    ROW_WIDTH,
+    V_COLS,
+    Push,
+    TickBuffer,
+)
 from services.predictor.config import PredictorConfig
 from services.predictor.scorer import ModelSet
 
@@ -75,10 +84,10 @@ def row_of(msg: Telemetry) -> np.ndarray:
     """The buffer row of one telemetry message: v_tool (6), wrench_tool[:3] (3),
     f_measured_n, f_target_n."""
     row = np.empty(ROW_WIDTH)
-    row[:6] = msg.v_tool
-    row[6:9] = msg.wrench_tool[:3]
-    row[9] = msg.f_measured_n
-    row[10] = msg.f_target_n
+    row[V_COLS] = msg.v_tool
+    row[F_COLS] = msg.wrench_tool[:3]
+    row[F_MEASURED_COL] = msg.f_measured_n
+    row[F_TARGET_COL] = msg.f_target_n
     row[MODE_COL] = MODES.index(msg.mode)
     return row
 
