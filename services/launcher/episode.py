@@ -23,6 +23,7 @@ from common.scenario import Scenario, load_scenario
 from common.transport import open_session, router_config
 from services.controller.force_impedance import task_spec_from_message
 from services.launcher.launcher import LaunchPlan, free_port, run
+from services.predictor.config import SHIPPED_MODELS, PredictorConfig
 from services.supervisor.evaluation import (
     EvalConfig,
     add_interaction,
@@ -62,10 +63,10 @@ class Detection:
     """
 
     detector: str = "bigru"
-    models: str = "wipe,recovery"
+    models: str = SHIPPED_MODELS
     models_dir: str = "models"
-    rate_hz: float = 30.0
-    score_samples: int = 1
+    rate_hz: float = PredictorConfig.rate_hz
+    score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
     force_threshold_n: float = 5.0
     supervisor_config: str | None = None
@@ -77,16 +78,12 @@ class Detection:
             raise ConfigError(
                 f"detector {self.detector!r} is not allowed; allowed: {', '.join(DETECTORS)}"
             )
-        from services.predictor.config import PredictorConfig
-
         PredictorConfig(rate_hz=self.rate_hz, score_samples=self.score_samples)  # validates
 
     @property
     def every_ticks(self) -> int:
         """Scoring / decision period in control ticks: the predictor's own, so the sim waits
         at exactly the ticks it scores."""
-        from services.predictor.config import PredictorConfig
-
         return PredictorConfig(rate_hz=self.rate_hz).score_every_ticks
 
 

@@ -35,6 +35,7 @@ from pathlib import Path
 from common.errors import ComplyError
 from common.forcemodel.train import TrainConfig, fit_and_save, train_command
 from common.scenario import load_scenario
+from services.predictor.config import PredictorConfig
 
 SHIPPED_TRAINING = {"sigma_floor_n": 3.0, "hop_ticks": 30, "epochs": 25, "inputs": "linear_target"}
 """Training options of the shipped models (``models/README.md``): learn's defaults."""
@@ -68,8 +69,8 @@ class LearnPlan:
     models_dir: str = "models"
     work_dir: str = "runs/learn"
     rounds: int = 3
-    rate_hz: float = 30.0
-    score_samples: int = 1
+    rate_hz: float = PredictorConfig.rate_hz
+    score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
     train: TrainConfig = field(default_factory=lambda: TrainConfig(**SHIPPED_TRAINING))
 
@@ -324,7 +325,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rounds", type=int, default=3, help="most adaptive rounds (3)")
     p.add_argument("--rate-hz", type=float, default=30.0, help="scoring rate (30)")
     p.add_argument(
-        "--score-samples", type=int, default=1, help="judged samples per window, 0 = all (1)"
+        "--score-samples",
+        type=int,
+        default=PredictorConfig.score_samples,
+        help=f"judged samples per window, 0 = all ({PredictorConfig.score_samples})",
     )
     p.add_argument("--threshold", type=float, default=None, help="supervisor threshold")
     p.add_argument("--epochs", type=int, default=SHIPPED_TRAINING["epochs"], help="epochs (25)")

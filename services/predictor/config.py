@@ -21,6 +21,10 @@ from common.errors import ConfigError
 
 MAX_MODELS = 16
 """Most models in one set (the ``Score`` message carries at most 16)."""
+SHIPPED_MODELS = "wipe,recovery"
+"""The detection set ``comply eval``, ``demo``, ``learn``'s rounds and ``replay`` use unless told
+otherwise: the newest version of each shipped name (``models/README.md``). The predictor itself
+serves nothing unless given ``models``."""
 
 _REF = re.compile(r"^[A-Za-z0-9_\-]{1,64}(@v[1-9][0-9]{0,5})?$")
 

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import ComplyError
+from services.predictor.config import SHIPPED_MODELS, PredictorConfig
 from services.supervisor.abnormal import AbnormalConfig, AbnormalScore, relative_score
 from services.supervisor.evaluation import EvalConfig
 
@@ -182,7 +183,7 @@ def _normal_seconds(t_s: np.ndarray, windows, ignore_before_s: float) -> float:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("datasets", nargs="+", help="episode dataset files (.parquet)")
     p.add_argument(
-        "--models", default="wipe,recovery", help="name or name@version, comma-separated"
+        "--models", default=SHIPPED_MODELS, help="name or name@version, comma-separated"
     )
     p.add_argument("--models-dir", default="models", help="the model repository")
     p.add_argument(
@@ -216,7 +217,6 @@ def _main(args: argparse.Namespace) -> int:
 
     from common.forcemodel.dataset import read_dataset
     from common.forcemodel.repository import load_model, resolve
-    from services.predictor.config import PredictorConfig
     from services.supervisor.config import SupervisorConfig
 
     torch.set_num_threads(1)
