@@ -201,7 +201,10 @@ def test_a_served_model_takes_the_reference_of_its_judged_samples(tmp_path):
     rows = rows_of(np.arange(100, 108))
     one = ModelSet((served_model(loaded, DT_S, 1),)).score(rows)
     all_ = ModelSet((served_model(loaded, DT_S, 0),)).score(rows)
-    assert one.combined > all_.combined  # one step of log-likelihood, not four
+    w = window_of_recent(rows, 4, 2)
+    for scored, k in ((one, 1), (all_, 0)):  # the set scores with the model's judged samples
+        assert scored.per_model[0] == model_window(loaded.net, w[:, :6], w[:, 6:9], samples=k)[0]
+    assert one.combined != all_.combined
     with pytest.raises(ModelError, match="score_samples = 5"):
         served_model(loaded, DT_S, 5)
     # A model trained before the table: its whole-window reference only, so it cannot be
