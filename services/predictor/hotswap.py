@@ -54,7 +54,8 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
     stream: the running loop, whose buffer grows to the model's window and whose current ticks
     are the warm-up's real window; None at start-up (zero window only).
     """
-    if baseline.is_baseline(ref):
+    builtin = baseline.is_baseline(ref)
+    if builtin:
         threshold = baseline.ForceThreshold(config.force_threshold_n)
         model = ServedModel(
             name=baseline.NAME,
@@ -72,7 +73,7 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
         need = info.config.window * sample_ticks(info.sample_period_s, config.dt_s)
     if stream is not None:
         stream.reserve(need)  # before the (slow) load, so the window fills meanwhile
-    if not baseline.is_baseline(ref):
+    if not builtin:
         model = served_model(load_model(path), config.dt_s, config.score_samples)
     warm_up(model, stream.snapshot(need) if stream is not None else None)
     return model
