@@ -24,6 +24,7 @@ BENCHES = (
     "bench_loop_jitter",
     "bench_training",
     "bench_scoring",
+    "bench_lockstep",
 )
 
 

@@ -13,7 +13,9 @@ services it starts, so several stacks can run side by side on one machine on dif
 from __future__ import annotations
 
 import json
+import math
 import os
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -117,6 +119,49 @@ def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
         raise TransportError(f"cannot open a Zenoh session: {exc}") from exc
 
 
+BACKOFF_AFTER_S = 0.002
+"""A wait longer than this is not the next 1 kHz message [s]: the loop sleeps longer."""
+ENV_IDLE_POLL = "COMPLY_IDLE_POLL_S"
+
+
+def _idle_poll_s(default_s: float = 0.0002) -> float:
+    """``COMPLY_IDLE_POLL_S`` if it is a time in (0, 10 ms], else ``default_s`` (a bad value
+    is reported on stderr, not fatal: it only tunes how often an idle loop looks)."""
+    raw = os.environ.get(ENV_IDLE_POLL, "")
+    if not raw:
+        return default_s
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not 0.0 < value <= 0.01:
+        print(
+            f"warning: {ENV_IDLE_POLL} = {raw!r} is not a time in (0, 0.01] s; using "
+            f"{default_s} s",
+            file=sys.stderr,
+        )
+        return default_s
+    return value
+
+
+IDLE_POLL_S = _idle_poll_s()
+"""Sleep between looks once a wait is past ``BACKOFF_AFTER_S`` [s] (default 200 µs; the
+environment variable ``COMPLY_IDLE_POLL_S`` sets it). In a lockstep episode the sim and the
+controller wait for the predictor at every decision tick; polling every 20 µs there took CPU
+from the scoring on 2 cores (``bench/bench_lockstep.py``)."""
+
+
+def poll_sleep_s(
+    waited_s: float,
+    poll_s: float,
+    backoff_after_s: float = BACKOFF_AFTER_S,
+    idle_poll_s: float = IDLE_POLL_S,
+) -> float:
+    """Sleep before the next look at an input after waiting ``waited_s`` [s]: ``poll_s`` at
+    first, ``max(poll_s, idle_poll_s)`` once the wait is past ``backoff_after_s``."""
+    return poll_s if waited_s < backoff_after_s else max(poll_s, idle_poll_s)
+
+
 class Inbox:
     """A subscriber whose samples wait in a bounded ring; the loop polls it.
 
@@ -141,20 +186,29 @@ class Inbox:
             out.append(p)
         return out
 
-    def recv(self, timeout_s: float, poll_s: float = 20e-6) -> bytes | None:
+    def recv(
+        self,
+        timeout_s: float,
+        poll_s: float = 20e-6,
+        backoff_after_s: float = BACKOFF_AFTER_S,
+        idle_poll_s: float = IDLE_POLL_S,
+    ) -> bytes | None:
         """Wait up to ``timeout_s`` [s] for a payload; None on time-out.
 
         Polls with short sleeps: Zenoh's blocking ``recv`` cannot time out, and a loop must be
-        able to notice that its input went stale.
+        able to notice that its input went stale. The sleeps are ``poll_s`` for the first
+        ``backoff_after_s`` of the wait, then ``idle_poll_s`` (:func:`poll_sleep_s`).
         """
-        deadline = time.perf_counter() + timeout_s
+        start = time.perf_counter()
+        deadline = start + timeout_s
         while True:
             sample = self._sub.try_recv()
             if sample is not None:
                 return sample.payload.to_bytes()
-            if time.perf_counter() >= deadline:
+            now = time.perf_counter()
+            if now >= deadline:
                 return None
-            time.sleep(poll_s)
+            time.sleep(poll_sleep_s(now - start, poll_s, backoff_after_s, idle_poll_s))
 
     def close(self) -> None:
         """Undeclare the subscriber."""

@@ -140,7 +140,7 @@ def model_window(
     """
     v = torch.from_numpy(np.ascontiguousarray(v_tool, dtype=np.float32))[None]  # (1, L, 6)
     f = torch.from_numpy(np.ascontiguousarray(f_tool, dtype=np.float32))[None]  # (1, L, 3)
-    with torch.no_grad():
+    with torch.inference_mode():  # no autograd bookkeeping at all
         try:
             mix = net.mixture(v)
         except ValueError:  # torch.distributions refuses non-finite parameters

@@ -17,7 +17,13 @@ import numpy as np
 
 from common.errors import ComplyError
 from common.messages import Command, DecodeStats, EpisodeEvent, State, Status
-from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
+from common.transport import (
+    Inbox,
+    declare_alive,
+    poll_sleep_s,
+    wait_for_services,
+    wait_for_subscriber,
+)
 from services.common_loop import StopFlag, add_common_arguments, percentiles_us, start_service
 from services.sim.bridge import RobotState, SimRobot
 
@@ -173,9 +179,11 @@ class SimService:
         if not self.decisions_live or self.decision_tick >= tick:
             return
         self.decision_waits += 1
-        deadline = time.monotonic() + self.config.decision_timeout_s
+        start = time.monotonic()
+        deadline = start + self.config.decision_timeout_s
         while self.decisions_live and self.decision_tick < tick and not stop:
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 self.decision_timeouts += 1
                 self.log.warning(
                     "no supervisor decision for tick %d after %.1f s: going on",
@@ -183,7 +191,7 @@ class SimService:
                     self.config.decision_timeout_s,
                 )
                 return
-            time.sleep(20e-6)
+            time.sleep(poll_sleep_s(now - start, 20e-6))
             self._poll_statuses()
 
     def run_lockstep(self, n_ticks: int, stop: StopFlag) -> bool:
