@@ -117,6 +117,8 @@ def test_mode_config_rejects_bad_values() -> None:
         ModeConfig(hold_s=3.0, probe_s=1.0)
     with pytest.raises(ConfigError, match="full_scale"):
         ModeConfig(full_scale=0.0)
+    with pytest.raises(ConfigError, match="contact_force_n.*force"):
+        ModeConfig(contact_force_n=-1.0)
 
 
 class Run:
@@ -128,12 +130,13 @@ class Run:
         )
         self.t = 0.0
         self.scale = 1.0
+        self.pressing_n = 10.0  # the sponge on the surface
         self.log: list[tuple[float, str, str]] = []
 
     def feed(self, seconds: float, score: float, recover_s: float = 1.0) -> None:
         for _ in range(round(seconds / DT)):
             self.t += DT
-            tr = self.m.step(self.t, score, REF, self.scale)
+            tr = self.m.step(self.t, score, REF, self.scale, self.pressing_n)
             if tr is not None:
                 self.log.append((round(tr.t_s, 4), tr.from_mode, tr.to_mode))
             if self.m.mode == "adaptive":
@@ -161,6 +164,30 @@ def test_every_transition_in_order() -> None:
     r.feed(2.0, REF + 1)
     assert r.path == ["adaptive", "recovery", "normal"]
     assert r.log[2][0] - t_recovery == pytest.approx(1.0, abs=2 * DT)  # the controller's ramp
+
+
+def test_recovery_ends_only_with_the_sponge_on_the_surface() -> None:
+    """Full stiffness with the tool in the air (a drag threw it off) is still recovery; the
+    first score that presses with at least contact_force_n is normal."""
+    r = Run()
+    r.feed(0.1, REF - 500)
+    r.feed(0.8, REF + 1)
+    assert r.path == ["adaptive", "recovery"]
+    r.pressing_n = 0.5  # below the default 1 N
+    r.feed(2.0, REF + 1)
+    assert r.path == ["adaptive", "recovery"] and r.scale == 1.0
+    t_contact = r.t
+    r.pressing_n = 1.0
+    r.feed(2 * DT, REF + 1)
+    assert r.path[-1] == "normal" and r.log[-1][0] == pytest.approx(t_contact + DT)
+
+
+def test_contact_force_zero_ends_recovery_at_full_stiffness_anywhere() -> None:
+    r = Run(contact_force_n=0.0)
+    r.pressing_n = -3.0  # pulled away from the surface
+    r.feed(0.1, REF - 500)
+    r.feed(3.0, REF + 1)
+    assert r.path == ["adaptive", "recovery", "normal"]
 
 
 def test_recovery_re_enters_adaptive_on_a_new_anomaly() -> None:

@@ -7,7 +7,10 @@
   the machine probes recovery after ``probe_s``: recovery then either succeeds or is cut short
   by a new anomaly. This is how a single model leaves the robot stuck in recovery (paper, Fig.
   5), and a second model trained on that data lets it resume.
-- recovery → normal: the controller reports its parameters back at max (stiffness scale 1).
+- recovery → normal: the controller reports its parameters back at max (stiffness scale 1)
+  and the sponge presses on the surface again (``contact_force_n``). A tool that a drag threw
+  off the surface comes back at full stiffness at the controller's approach speed; that
+  approach is not stiff wiping, and the model of stiff wiping would find it abnormal.
 - recovery → adaptive: a new anomaly during recovery (unless ``interrupt_recovery`` is off, as
   when ``comply learn`` collects the data of whole recoveries).
 
@@ -33,6 +36,8 @@ class ModeConfig:
     calm_s: adaptive → recovery once no score had a deficit for this long [s].
     probe_s: adaptive → recovery after this long even if it never looked calm [s].
     full_scale: recovery → normal when the controller's stiffness scale reaches this [-].
+    contact_force_n: ... and the measured normal force (the pressing force of the score's
+        newest sample) is at least this [N]; 0: the parameters alone decide.
     ignore_before_s: no detection before this sim time [s]: settling and the approach are
         not wiping, and a window reaches back L·S (0.66 s) — the training data's windows start
         after the evaluation's 2 s warm-up, so they end after 2.66 s.
@@ -46,14 +51,16 @@ class ModeConfig:
     calm_s: float = 0.3
     probe_s: float = 2.0
     full_scale: float = 0.999
+    contact_force_n: float = 1.0
     ignore_before_s: float = 3.0
     interrupt_recovery: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("hold_s", "calm_s", "probe_s", "ignore_before_s"):
+        for name in ("hold_s", "calm_s", "probe_s", "ignore_before_s", "contact_force_n"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"modes.{name} = {v}: must be a finite time ≥ 0 s")
+                unit = "force ≥ 0 N" if name == "contact_force_n" else "time ≥ 0 s"
+                raise ConfigError(f"modes.{name} = {v}: must be a finite {unit}")
         if self.probe_s < self.hold_s:
             raise ConfigError(f"modes.probe_s = {self.probe_s} must be ≥ hold_s = {self.hold_s}")
         if not 0 < self.full_scale <= 1:
@@ -99,11 +106,17 @@ class ModeMachine:
         return None if to == self.mode else self._go(to, t_s, cause)
 
     def step(
-        self, t_s: float, score: float, reference: float, stiffness_scale: float
+        self,
+        t_s: float,
+        score: float,
+        reference: float,
+        stiffness_scale: float,
+        pressing_n: float = math.inf,
     ) -> Transition | None:
         """Judge one score of time ``t_s`` [s] (combined log-likelihood vs ``reference``).
 
-        ``stiffness_scale`` is the controller's adaptation factor at that time (1 = full).
+        ``stiffness_scale`` is the controller's adaptation factor at that time (1 = full);
+        ``pressing_n`` the force with which the sponge presses on the surface then [N].
         """
         a = self.abnormal
         if t_s < self.config.ignore_before_s:
@@ -128,5 +141,6 @@ class ModeMachine:
             if held >= cfg.probe_s:
                 return self._go("recovery", t_s, f"probing recovery after {held:.1f} s compliant")
         if self.mode == "recovery" and stiffness_scale >= cfg.full_scale:
-            return self._go("normal", t_s, "parameters back at max")
+            if cfg.contact_force_n == 0 or pressing_n >= cfg.contact_force_n:
+                return self._go("normal", t_s, "parameters back at max, in contact")
         return None

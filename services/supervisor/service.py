@@ -177,7 +177,11 @@ class Supervisor:
             return
         self.last_score = relative
         self.last_reference = self.config.detector.reference_offset
-        tr = self.machine.step(score.t_sim, relative, self.last_reference, score.stiffness_scale)
+        # The tool frame's z points into the surface: the surface pushes the sponge along −z.
+        pressing_n = -float(score.f_measured_tool[2])
+        tr = self.machine.step(
+            score.t_sim, relative, self.last_reference, score.stiffness_scale, pressing_n
+        )
         if tr is not None:
             self._transition(tr, score.tick)
         self._publish_status(detecting=True, decided=tr)
