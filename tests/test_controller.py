@@ -337,11 +337,28 @@ def test_unknown_controller_names_the_allowed_ones():
         ({"kp_force": np.nan}, "kp_force"),
         ({"compliant_fraction": 1.5}, "compliant_fraction"),
         ({"drop_s": 0.0}, "drop_s"),
+        ({"approach_near_m": 0.0}, "approach_near_m.*> 0 m"),
     ],
 )
 def test_bad_controller_config_names_the_key(kwargs, key):
     with pytest.raises(ConfigError, match=key):
         ControllerConfig(**kwargs)
+
+
+def test_approach_is_fast_far_above_the_task_plane_and_slow_near_it():
+    cfg = ControllerConfig(
+        approach_speed_m_s=0.05, far_approach_speed_m_s=0.2, approach_near_m=0.05
+    )
+    c = ForceImpedanceController(RobotModel(), flat_task(), cfg)
+    speeds = [c._approach_speed(h) for h in (-0.01, 0.0, 0.05, 0.075, 0.1, 1.0)]
+    assert speeds == pytest.approx([0.05, 0.05, 0.05, 0.125, 0.2, 0.2])
+    # A far speed below the near one never speeds the landing up.
+    slow = ForceImpedanceController(
+        RobotModel(),
+        flat_task(),
+        ControllerConfig(approach_speed_m_s=0.05, far_approach_speed_m_s=0.01),
+    )
+    assert slow._approach_speed(1.0) == 0.05
 
 
 # --- closed loop on the flat scenario ---------------------------------------------------------

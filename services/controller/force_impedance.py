@@ -52,6 +52,11 @@ class ControllerConfig:
         the surface along its normal (a 2 cm step crossed in 0.15 s needs 0.13 m/s).
     approach_speed_m_s: bound of V_f while the measured force is below ``contact_force_n``
         (the approach before the first contact, or after losing it) [m/s].
+    far_approach_speed_m_s: that bound while the tool is more than 2·``approach_near_m``
+        above the task's plane (the Task's anchor and normal), e.g. after a drag threw the
+        arm off the surface [m/s]; between ``approach_near_m`` and twice that it blends
+        linearly down to ``approach_speed_m_s``, so the landing is as slow as the first one.
+    approach_near_m: height above the task plane below which the approach is slow [m].
     contact_ramp_s: time for the bound of V_f to move between the two [s].
     kp_dir, ki_dir: force-direction PID [rad/s per rad, per rad·s].
     kp_torque: contact-moment PID [rad/s per N·m].
@@ -85,6 +90,8 @@ class ControllerConfig:
     kd_force: float = 0.0
     force_velocity_limit_m_s: float = 0.15
     approach_speed_m_s: float = 0.05
+    far_approach_speed_m_s: float = 0.2
+    approach_near_m: float = 0.05
     contact_ramp_s: float = 0.3
     kp_dir: float = 2.0
     ki_dir: float = 0.0
@@ -111,9 +118,10 @@ class ControllerConfig:
         for name in ("d_floor_fraction", "compliant_fraction"):
             if getattr(self, name) > 1:
                 raise ConfigError(f"controller.{name} must be in [0, 1]")
-        for name in ("drop_s", "recover_s", "contact_ramp_s"):
+        for name in ("drop_s", "recover_s", "contact_ramp_s", "approach_near_m"):
             if getattr(self, name) <= 0:
-                raise ConfigError(f"controller.{name} must be > 0 s")
+                unit = "m" if name.endswith("_m") else "s"
+                raise ConfigError(f"controller.{name} must be > 0 {unit}")
         if not 0 < self.max_tilt_deg <= 90:
             raise ConfigError(f"controller.max_tilt_deg = {self.max_tilt_deg} must be in (0, 90]")
 
@@ -220,6 +228,14 @@ class ForceImpedanceController:
         x = min(max(-wrench_tool[4] / fz, -hx), hx)
         y = min(max(wrench_tool[3] / fz, -hy), hy)
         return np.array([x, y, 0.0])
+
+    def _approach_speed(self, height_m: float) -> float:
+        """Bound of V_f without contact at ``height_m`` above the task plane [m/s]."""
+        cfg = self.config
+        near, slow = cfg.approach_near_m, cfg.approach_speed_m_s
+        fast = max(cfg.far_approach_speed_m_s, slow)
+        blend = min(max((height_m - near) / near, 0.0), 1.0)
+        return slow + blend * (fast - slow)
 
     # -- modes ---------------------------------------------------------------------------------
 
@@ -351,9 +367,8 @@ class ForceImpedanceController:
         v_f_n = self.pid_force.update(
             np.array([f_target - f_measured]), dt, k_src, integrate=in_contact
         )[0]
-        bound = cfg.approach_speed_m_s + self._contact_ramp * (
-            cfg.force_velocity_limit_m_s - cfg.approach_speed_m_s
-        )
+        approach = self._approach_speed(float((p - task.anchor_world) @ R_t[:, 2]))
+        bound = approach + self._contact_ramp * (cfg.force_velocity_limit_m_s - approach)
         v_f = -min(max(v_f_n, -bound), bound) * n
         # V_r: turn the tool's z onto −n (rotation vector z × z_d, |·| = sin of the angle), and
         # keep its x on the task's x about z. Without the yaw term, tilting back and forth
