@@ -182,6 +182,14 @@ def test_recovery_ends_only_with_the_sponge_on_the_surface() -> None:
     assert r.path[-1] == "normal" and r.log[-1][0] == pytest.approx(t_contact + DT)
 
 
+def test_a_light_task_needs_only_half_its_smallest_target_force() -> None:
+    modes, detector = ModeConfig(), AbnormalConfig()
+    assert ModeMachine(modes, detector).contact_force_n == 1.0
+    assert ModeMachine(modes, detector, min_target_force_n=5.0).contact_force_n == 1.0
+    assert ModeMachine(modes, detector, min_target_force_n=0.8).contact_force_n == 0.4
+    assert ModeMachine(modes, detector, min_target_force_n=-2.0).contact_force_n == 0.0
+
+
 def test_contact_force_zero_ends_recovery_at_full_stiffness_anywhere() -> None:
     r = Run(contact_force_n=0.0)
     r.pressing_n = -3.0  # pulled away from the surface

@@ -37,7 +37,8 @@ class ModeConfig:
     probe_s: adaptive → recovery after this long even if it never looked calm [s].
     full_scale: recovery → normal when the controller's stiffness scale reaches this [-].
     contact_force_n: ... and the measured normal force (the pressing force of the score's
-        newest sample) is at least this [N]; 0: the parameters alone decide.
+        newest sample) is at least this [N], or half the task's smallest target force if that
+        is less (a task that presses lightly); 0: the parameters alone decide.
     ignore_before_s: no detection before this sim time [s]: settling and the approach are
         not wiping, and a window reaches back L·S (0.66 s) — the training data's windows start
         after the evaluation's 2 s warm-up, so they end after 2.66 s.
@@ -86,8 +87,14 @@ class Transition:
 class ModeMachine:
     """Feed it every score with :meth:`step`; it returns a :class:`Transition` or None."""
 
-    def __init__(self, modes: ModeConfig, detector: AbnormalConfig) -> None:
+    def __init__(
+        self, modes: ModeConfig, detector: AbnormalConfig, min_target_force_n: float | None = None
+    ) -> None:
+        """``min_target_force_n``: the task's smallest target force [N], if known."""
         self.config = modes
+        self.contact_force_n = modes.contact_force_n
+        if min_target_force_n is not None:
+            self.contact_force_n = min(self.contact_force_n, 0.5 * max(min_target_force_n, 0.0))
         self.abnormal = AbnormalScore(detector)
         self.mode = "normal"
         self._since_s = 0.0  # time the current mode began
@@ -141,6 +148,6 @@ class ModeMachine:
             if held >= cfg.probe_s:
                 return self._go("recovery", t_s, f"probing recovery after {held:.1f} s compliant")
         if self.mode == "recovery" and stiffness_scale >= cfg.full_scale:
-            if cfg.contact_force_n == 0 or pressing_n >= cfg.contact_force_n:
+            if self.contact_force_n == 0 or pressing_n >= self.contact_force_n:
                 return self._go("normal", t_s, "parameters back at max, in contact")
         return None

@@ -53,13 +53,19 @@ class Supervisor:
     """Decisions on scores; publishing is done by the caller-supplied publishers."""
 
     def __init__(
-        self, config: SupervisorConfig, session: zenoh.Session, keys, log, lockstep: bool = False
+        self,
+        config: SupervisorConfig,
+        session: zenoh.Session,
+        keys,
+        log,
+        lockstep: bool = False,
+        min_target_force_n: float | None = None,
     ) -> None:
         self.config = config
         self.deadline_s = config.lockstep_score_deadline_s if lockstep else config.score_deadline_s
         self.log = log
         self.keys = keys
-        self.machine = ModeMachine(config.modes, config.detector)
+        self.machine = ModeMachine(config.modes, config.detector, min_target_force_n)
         self.pub_mode = session.declare_publisher(keys.mode)
         self.pub_status = session.declare_publisher(keys.status, express=True)
         self.scores = Inbox(session, keys.score, capacity=1024)
@@ -248,7 +254,15 @@ def main(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         session.close()
         return 2
-    sup = Supervisor(config, session, keys, log, lockstep=scenario.mode == "lockstep")
+    task = scenario.task
+    sup = Supervisor(
+        config,
+        session,
+        keys,
+        log,
+        lockstep=scenario.mode == "lockstep",
+        min_target_force_n=task.force_n - task.force_amplitude_n,
+    )
     pub_task = session.declare_publisher(keys.task)
     task_payload = task_message(scenario, 0).encode()
 
