@@ -98,8 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     rounds = 1 if args.quick else max(1, args.rounds)
     duration = 12.0 if args.quick else args.duration
-    print(f"bench_lockstep: {rounds} round(s) of a {duration:g}-s episode per variant; "
-          f"load average {load_average()}")
+    print(
+        f"bench_lockstep: {rounds} round(s) of a {duration:g}-s episode per variant; "
+        f"load average {load_average()}"
+    )
     load = OtherLoad().start()
     runs: dict[str, list[dict]] = {name: [] for name, _ in VARIANTS}
     with tempfile.TemporaryDirectory(prefix="bench_lockstep-") as tmp:
@@ -108,9 +110,10 @@ def main(argv: list[str] | None = None) -> int:
             for name, value in VARIANTS:
                 r = run_once(scenario, value, Path(tmp) / f"eval-{k}-{value}.json")
                 runs[name].append(r)
+                p50 = r["predictor"]["compute_us"]["p50"]
                 print(
-                    f"  round {k + 1} {name:>7}: score p50 {r['predictor']['compute_us']['p50']:.0f}"
-                    f" µs, realtime factor {r['realtime_factor']:.3f}, wall {r['wall_s']:.1f} s",
+                    f"  round {k + 1} {name:>7}: score p50 {p50:.0f} µs, realtime factor "
+                    f"{r['realtime_factor']:.3f}, wall {r['wall_s']:.1f} s",
                     flush=True,
                 )
     rows = {name: summarise(rs) for name, rs in runs.items()}
@@ -127,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         f"wall {sa['wall_s'] / sb['wall_s']:.2f}"
     )
     same = len(sa["detections"] | sb["detections"]) == 1
-    print("detections: " + ("the same in every run" if same else f"DIFFER: {sa['detections']} "
-                            f"vs {sb['detections']}"))
+    print(
+        "detections: "
+        + ("the same in every run" if same else f"DIFFER: {sa['detections']} vs {sb['detections']}")
+    )
     print(load.text())
     return 0 if same else 1
 

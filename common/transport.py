@@ -136,8 +136,7 @@ def _idle_poll_s(default_s: float = 0.0002) -> float:
         value = math.nan
     if not 0.0 < value <= 0.01:
         print(
-            f"warning: {ENV_IDLE_POLL} = {raw!r} is not a time in (0, 0.01] s; using "
-            f"{default_s} s",
+            f"warning: {ENV_IDLE_POLL} = {raw!r} is not a time in (0, 0.01] s; using {default_s} s",
             file=sys.stderr,
         )
         return default_s

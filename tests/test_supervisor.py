@@ -117,7 +117,7 @@ def test_mode_config_rejects_bad_values() -> None:
         ModeConfig(hold_s=3.0, probe_s=1.0)
     with pytest.raises(ConfigError, match="full_scale"):
         ModeConfig(full_scale=0.0)
-    with pytest.raises(ConfigError, match="contact_force_n.*force"):
+    with pytest.raises(ConfigError, match=r"contact_force_n.*force"):
         ModeConfig(contact_force_n=-1.0)
 
 
