@@ -5,6 +5,7 @@ impedance law and its reference pose. Whole: the adaptive controller wiping on t
 in the in-process simulator, through the torque guard as the controller service runs it.
 """
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -361,6 +362,15 @@ def test_approach_is_fast_far_above_the_task_plane_and_slow_near_it():
     assert slow._approach_speed(1.0) == 0.05
 
 
+def test_return_over_the_path_is_fast_far_above_the_task_plane_and_slow_near_it():
+    cfg = ControllerConfig(
+        track_velocity_limit_m_s=0.05, far_approach_speed_m_s=0.2, approach_near_m=0.05
+    )
+    c = ForceImpedanceController(RobotModel(), flat_task(), cfg)
+    limits = [c._track_limit(h) for h in (-0.01, 0.0, 0.05, 0.075, 0.1, 1.0)]
+    assert limits == pytest.approx([0.05, 0.05, 0.05, 0.125, 0.2, 0.2])
+
+
 # --- closed loop on the flat scenario ---------------------------------------------------------
 
 WIPE_TICKS = 3000  # 1 s pressing (settle), then 2 s of wiping
@@ -461,6 +471,36 @@ def test_no_torque_rate_clamp_at_a_mode_switch(adaptive_run, switch_tick):
     step_max = adaptive_run.guard.dtau_max * DT_S  # (7,) [N·m per tick]
     assert np.all(np.abs(np.diff(tau, axis=0)) <= step_max)
     np.testing.assert_array_equal(np.array(adaptive_run.tau_applied[window]), tau)
+
+
+def test_a_drag_far_above_the_surface_teaches_the_estimates_nothing():
+    # flat_drag's 30 N pull from 2.0 s, compliant from 2.065 s as the supervisor decided in
+    # that episode: the arm is thrown up, and the sensor reads the pull as a pressing force.
+    scenario = load_scenario(ROOT / "deploy" / "scenarios" / "flat_drag.toml")
+    drag = dataclasses.replace(scenario.disturbances[0], at_s=2.0)
+    scenario = dataclasses.replace(scenario, disturbances=(drag,))
+    sim = SimRobot(scenario)
+    model = RobotModel()
+    task = task_spec_from_message(task_message(scenario, 0))
+    controller = ForceImpedanceController(model, task, CFG, kind="adaptive", dt_s=sim.dt_s)
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    state = sim.state()
+    far, mu, n = [], [], []
+    for tick in range(4500):
+        if tick == 2065:
+            controller.set_mode("adaptive", state.t_sim)
+        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+        height = float((controller._p - task.anchor_world) @ task.R_world_task[:, 2])
+        far.append(height >= 2.0 * CFG.approach_near_m)
+        mu.append(out.friction_mu)
+        n.append(out.n_target_world)
+        sim.step(guard.apply(out.tau, fallback=model.gravity(state.q)))
+        state = sim.state()
+    far, mu, n = np.array(far), np.array(mu), np.array(n)
+    first = int(np.argmax(far))
+    assert far[first:].all() and far.sum() > 1500, "the drag did not throw the arm up"
+    assert np.all(mu[first:] == mu[first - 1])
+    assert np.all(n[first:] == n[first - 1])
 
 
 def test_recovery_from_mid_ramp_keeps_the_torque_continuous():

@@ -60,7 +60,9 @@ class ControllerConfig:
     contact_ramp_s: time for the bound of V_f to move between the two [s].
     kp_dir, ki_dir: force-direction PID [rad/s per rad, per rad·s].
     kp_torque: contact-moment PID [rad/s per N·m].
-    k_track_per_s: pull back onto the VMP path [1/s]; track_velocity_limit_m_s bounds it.
+    k_track_per_s: pull back onto the VMP path [1/s]; track_velocity_limit_m_s bounds it
+        [m/s], and without contact that bound blends up to ``far_approach_speed_m_s`` with the
+        height above the task plane, as V_f's does.
     n_filter_s: time constant of the surface-normal estimate [s].
     max_tilt_deg: the surface-normal estimate stays within this angle of the task's normal
         [deg]. A flat sponge cannot wipe a surface steeper than that relative to the task
@@ -229,13 +231,25 @@ class ForceImpedanceController:
         y = min(max(wrench_tool[3] / fz, -hy), hy)
         return np.array([x, y, 0.0])
 
+    def _far_blend(self, height_m: float) -> float:
+        """0 up to ``approach_near_m`` above the task plane, 1 from twice that, linear between."""
+        near = self.config.approach_near_m
+        return min(max((height_m - near) / near, 0.0), 1.0)
+
     def _approach_speed(self, height_m: float) -> float:
         """Bound of V_f without contact at ``height_m`` above the task plane [m/s]."""
         cfg = self.config
-        near, slow = cfg.approach_near_m, cfg.approach_speed_m_s
+        slow = cfg.approach_speed_m_s
         fast = max(cfg.far_approach_speed_m_s, slow)
-        blend = min(max((height_m - near) / near, 0.0), 1.0)
-        return slow + blend * (fast - slow)
+        return slow + self._far_blend(height_m) * (fast - slow)
+
+    def _track_limit(self, height_m: float) -> float:
+        """Bound of the pull back onto the path without contact at ``height_m`` [m/s]: in free
+        air far above the task plane the tool returns over its path as fast as it descends."""
+        cfg = self.config
+        slow = cfg.track_velocity_limit_m_s
+        fast = max(cfg.far_approach_speed_m_s, slow)
+        return slow + self._far_blend(height_m) * (fast - slow)
 
     # -- modes ---------------------------------------------------------------------------------
 
@@ -306,6 +320,7 @@ class ForceImpedanceController:
         # Measured force (environment on tool) in world, and the surface normal estimate.
         f_world = R @ wrench_tool[:3]
         R_t = task.R_world_task
+        height = float((p - task.anchor_world) @ R_t[:, 2])  # above the task plane [m]
         # Sliding velocity where the sponge touches: the tool point's velocity plus ω × r,
         # r the centre of pressure from the measured moments. Its direction depends on
         # measurements only, not on the normal or friction estimates, so neither feeds back on
@@ -323,7 +338,10 @@ class ForceImpedanceController:
         # coarse gate, 60° from the tangent plane).
         if speed > 1e-4 and abs(float(v_slide @ self.n_world)) > SLIDE_CONE_SIN * speed:
             speed = 0.0
-        if f_n > cfg.contact_force_n:
+        # The surface lies near the task plane: a force measured far above it (twice
+        # ``approach_near_m``) is something else pulling (a drag threw the arm 1.27 m up, the
+        # estimates learned μ̂ = 0.05 from its 30 N, and the tool landed tilted by 15°).
+        if f_n > cfg.contact_force_n and height < 2.0 * cfg.approach_near_m:
             # Friction on the tool opposes its sliding: f = N·n − μN·v̂, so N·n = f + μN·v̂.
             n_meas = f_world + (mu * f_n / speed) * v_slide if speed > 1e-4 else f_world
             a = dt / (cfg.n_filter_s + dt)
@@ -350,10 +368,15 @@ class ForceImpedanceController:
         p_path = task.anchor_world + R_t[:, :2] @ uv
         e_path = p_path - p
         e_path -= R_t[:, 2] * (e_path @ R_t[:, 2])  # the normal is the force task's
+        # In contact (the ramp of V_f's bound, below) the pull back is the slow one whatever
+        # the height, so a tall surface is never wiped at the free-air speed.
+        track_limit = cfg.track_velocity_limit_m_s + (1.0 - self._contact_ramp) * (
+            self._track_limit(height) - cfg.track_velocity_limit_m_s
+        )
         v_track = cfg.k_track_per_s * e_path
         n_track = float(np.sqrt(v_track @ v_track))
-        if n_track > cfg.track_velocity_limit_m_s:
-            v_track *= cfg.track_velocity_limit_m_s / n_track
+        if n_track > track_limit:
+            v_track *= track_limit / n_track
         v_vmp = R_t[:, :2] @ duv + k_src * v_track
         # V_f: pressing harder means moving along −n.
         # Before contact the force error only says "go down": the integral would wind up over
@@ -367,7 +390,7 @@ class ForceImpedanceController:
         v_f_n = self.pid_force.update(
             np.array([f_target - f_measured]), dt, k_src, integrate=in_contact
         )[0]
-        approach = self._approach_speed(float((p - task.anchor_world) @ R_t[:, 2]))
+        approach = self._approach_speed(height)
         bound = approach + self._contact_ramp * (cfg.force_velocity_limit_m_s - approach)
         v_f = -min(max(v_f_n, -bound), bound) * n
         # V_r: turn the tool's z onto −n (rotation vector z × z_d, |·| = sin of the angle), and
