@@ -360,8 +360,7 @@ def print_table(report: dict, out=None) -> None:
                 err = " ".join(f"{x:+.2f}" for x in w["error_n"])
                 z = " ".join(f"{x:+.2f}" for x in w["z"])
                 print(
-                    f"  t {w['t_s']:7.3f} s  phase {w['phase']:6.3f}  f − mean [{err}] N  "
-                    f"z [{z}]",
+                    f"  t {w['t_s']:7.3f} s  phase {w['phase']:6.3f}  f − mean [{err}] N  z [{z}]",
                     file=out,
                 )
 

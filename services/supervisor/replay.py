@@ -182,9 +182,7 @@ def _normal_seconds(t_s: np.ndarray, windows, ignore_before_s: float) -> float:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("datasets", nargs="+", help="episode dataset files (.parquet)")
-    p.add_argument(
-        "--models", default=SHIPPED_MODELS, help="name or name@version, comma-separated"
-    )
+    p.add_argument("--models", default=SHIPPED_MODELS, help="name or name@version, comma-separated")
     p.add_argument("--models-dir", default="models", help="the model repository")
     p.add_argument(
         "--rate-hz", type=float, default=None, help="scoring rate (default: predictor's)"
