@@ -346,29 +346,14 @@ def test_bad_controller_config_names_the_key(kwargs, key):
         ControllerConfig(**kwargs)
 
 
-def test_approach_is_fast_far_above_the_task_plane_and_slow_near_it():
-    cfg = ControllerConfig(
-        approach_speed_m_s=0.05, far_approach_speed_m_s=0.2, approach_near_m=0.05
-    )
+def test_free_air_bounds_are_fast_far_above_the_task_plane_and_slow_near_it():
+    # One blend for the approach along the normal and the pull back onto the path.
+    cfg = ControllerConfig(far_approach_speed_m_s=0.2, approach_near_m=0.05)
     c = ForceImpedanceController(RobotModel(), flat_task(), cfg)
-    speeds = [c._approach_speed(h) for h in (-0.01, 0.0, 0.05, 0.075, 0.1, 1.0)]
+    speeds = [c._free_air_bound(0.05, c._far_blend(h)) for h in (-0.01, 0.0, 0.05, 0.075, 0.1, 1.0)]
     assert speeds == pytest.approx([0.05, 0.05, 0.05, 0.125, 0.2, 0.2])
     # A far speed below the near one never speeds the landing up.
-    slow = ForceImpedanceController(
-        RobotModel(),
-        flat_task(),
-        ControllerConfig(approach_speed_m_s=0.05, far_approach_speed_m_s=0.01),
-    )
-    assert slow._approach_speed(1.0) == 0.05
-
-
-def test_return_over_the_path_is_fast_far_above_the_task_plane_and_slow_near_it():
-    cfg = ControllerConfig(
-        track_velocity_limit_m_s=0.05, far_approach_speed_m_s=0.2, approach_near_m=0.05
-    )
-    c = ForceImpedanceController(RobotModel(), flat_task(), cfg)
-    limits = [c._track_limit(h) for h in (-0.01, 0.0, 0.05, 0.075, 0.1, 1.0)]
-    assert limits == pytest.approx([0.05, 0.05, 0.05, 0.125, 0.2, 0.2])
+    assert c._free_air_bound(0.3, 1.0) == 0.3
 
 
 # --- closed loop on the flat scenario ---------------------------------------------------------

@@ -232,24 +232,17 @@ class ForceImpedanceController:
         return np.array([x, y, 0.0])
 
     def _far_blend(self, height_m: float) -> float:
-        """0 up to ``approach_near_m`` above the task plane, 1 from twice that, linear between."""
+        """How far into free air ``height_m`` above the task plane is: 0 up to
+        ``approach_near_m``, 1 from twice that, linear between."""
         near = self.config.approach_near_m
         return min(max((height_m - near) / near, 0.0), 1.0)
 
-    def _approach_speed(self, height_m: float) -> float:
-        """Bound of V_f without contact at ``height_m`` above the task plane [m/s]."""
-        cfg = self.config
-        slow = cfg.approach_speed_m_s
-        fast = max(cfg.far_approach_speed_m_s, slow)
-        return slow + self._far_blend(height_m) * (fast - slow)
-
-    def _track_limit(self, height_m: float) -> float:
-        """Bound of the pull back onto the path without contact at ``height_m`` [m/s]: in free
-        air far above the task plane the tool returns over its path as fast as it descends."""
-        cfg = self.config
-        slow = cfg.track_velocity_limit_m_s
-        fast = max(cfg.far_approach_speed_m_s, slow)
-        return slow + self._far_blend(height_m) * (fast - slow)
+    def _free_air_bound(self, slow_m_s: float, far: float) -> float:
+        """A speed bound that is ``slow_m_s`` near the surface and rises to
+        ``far_approach_speed_m_s`` (never below ``slow_m_s``) as ``far`` (:meth:`_far_blend`)
+        goes from 0 to 1: the approach along the normal and the pull back onto the path."""
+        fast = max(self.config.far_approach_speed_m_s, slow_m_s)
+        return slow_m_s + far * (fast - slow_m_s)
 
     # -- modes ---------------------------------------------------------------------------------
 
@@ -320,7 +313,7 @@ class ForceImpedanceController:
         # Measured force (environment on tool) in world, and the surface normal estimate.
         f_world = R @ wrench_tool[:3]
         R_t = task.R_world_task
-        height = float((p - task.anchor_world) @ R_t[:, 2])  # above the task plane [m]
+        far = self._far_blend(float((p - task.anchor_world) @ R_t[:, 2]))  # height → [0, 1]
         # Sliding velocity where the sponge touches: the tool point's velocity plus ω × r,
         # r the centre of pressure from the measured moments. Its direction depends on
         # measurements only, not on the normal or friction estimates, so neither feeds back on
@@ -338,10 +331,10 @@ class ForceImpedanceController:
         # coarse gate, 60° from the tangent plane).
         if speed > 1e-4 and abs(float(v_slide @ self.n_world)) > SLIDE_CONE_SIN * speed:
             speed = 0.0
-        # The surface lies near the task plane: a force measured far above it (twice
-        # ``approach_near_m``) is something else pulling (a drag threw the arm 1.27 m up, the
-        # estimates learned μ̂ = 0.05 from its 30 N, and the tool landed tilted by 15°).
-        if f_n > cfg.contact_force_n and height < 2.0 * cfg.approach_near_m:
+        # The surface lies near the task plane: a force measured in free air (twice
+        # ``approach_near_m`` above it) is something else pulling (a drag threw the arm 1.27 m
+        # up, the estimates learned μ̂ = 0.05 from its 30 N, and the tool landed tilted by 15°).
+        if f_n > cfg.contact_force_n and far < 1.0:
             # Friction on the tool opposes its sliding: f = N·n − μN·v̂, so N·n = f + μN·v̂.
             n_meas = f_world + (mu * f_n / speed) * v_slide if speed > 1e-4 else f_world
             a = dt / (cfg.n_filter_s + dt)
@@ -370,8 +363,8 @@ class ForceImpedanceController:
         e_path -= R_t[:, 2] * (e_path @ R_t[:, 2])  # the normal is the force task's
         # In contact (the ramp of V_f's bound, below) the pull back is the slow one whatever
         # the height, so a tall surface is never wiped at the free-air speed.
-        track_limit = cfg.track_velocity_limit_m_s + (1.0 - self._contact_ramp) * (
-            self._track_limit(height) - cfg.track_velocity_limit_m_s
+        track_limit = self._free_air_bound(
+            cfg.track_velocity_limit_m_s, (1.0 - self._contact_ramp) * far
         )
         v_track = cfg.k_track_per_s * e_path
         n_track = float(np.sqrt(v_track @ v_track))
@@ -390,7 +383,7 @@ class ForceImpedanceController:
         v_f_n = self.pid_force.update(
             np.array([f_target - f_measured]), dt, k_src, integrate=in_contact
         )[0]
-        approach = self._approach_speed(height)
+        approach = self._free_air_bound(cfg.approach_speed_m_s, far)
         bound = approach + self._contact_ramp * (cfg.force_velocity_limit_m_s - approach)
         v_f = -min(max(v_f_n, -bound), bound) * n
         # V_r: turn the tool's z onto −n (rotation vector z × z_d, |·| = sin of the angle), and
