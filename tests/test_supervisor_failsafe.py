@@ -53,7 +53,8 @@ def _until(cond, timeout_s: float = 5.0) -> bool:
 
 @pytest.fixture
 def net():
-    """(supervisor, predictor session, published modes) on a router of their own."""
+    """(supervisor, predictor session, score publisher, published modes) on a router of their
+    own."""
     port = free_port()
     router = open_session(router_config(f"tcp/127.0.0.1:{port}"))
     sup_session = open_session(embedded_config(f"tcp/127.0.0.1:{port}"))
@@ -82,15 +83,21 @@ def _deliver(sup: Supervisor, pub, tick: int) -> None:
     sup.on_score(payload)
 
 
+def _live_predictor(sup: Supervisor, pred_session, pub):
+    """Declare the predictor alive and let it deliver its first score; returns its token."""
+    token = declare_alive(pred_session, KEYS, "predictor")
+    assert _until(lambda: sup.predictor_alive), "the supervisor never saw the predictor"
+    _deliver(sup, pub, 5000)
+    return token
+
+
 def _failsafe_mode(modes: list[Mode], why: str) -> bool:
     return any(m.mode == "adaptive" and m.cause == f"fail-safe: {why}" for m in modes)
 
 
 def test_scores_that_stop_past_the_deadline_hold_the_robot_compliant(net):
     sup, pred_session, pub, modes = net
-    token = declare_alive(pred_session, KEYS, "predictor")
-    assert _until(lambda: sup.predictor_alive), "the supervisor never saw the predictor"
-    _deliver(sup, pub, 5000)
+    token = _live_predictor(sup, pred_session, pub)
     sup.check_failsafe()
     assert not sup.failsafe and sup.machine.mode == "normal"  # within the deadline
 
@@ -108,9 +115,7 @@ def test_scores_that_stop_past_the_deadline_hold_the_robot_compliant(net):
 
 def test_a_vanished_predictor_holds_the_robot_compliant_until_it_is_back(net):
     sup, pred_session, pub, modes = net
-    token = declare_alive(pred_session, KEYS, "predictor")
-    assert _until(lambda: sup.predictor_alive), "the supervisor never saw the predictor"
-    _deliver(sup, pub, 5000)
+    token = _live_predictor(sup, pred_session, pub)
 
     token.undeclare()
     assert _until(lambda: not sup.predictor_alive), "the token's removal never arrived"
