@@ -258,6 +258,14 @@ class Surface:
         doc="`step`: height of a step across the wiping area, perpendicular to world x at the "
         "center: the side towards +x is higher by step_height_m (the paper's threshold).",
     )
+    step_run_m: float = _key(
+        0.08,
+        lo=0.0,
+        hi=0.2,
+        doc="`step`: horizontal length of the riser, centred on the step's line; it rises along "
+        "half a cosine, tangent to both treads. 0: a vertical riser, a wall for the rigid sponge "
+        "(docs/results.md).",
+    )
     radius_m: float = _key(
         0.25,
         lo=0.1,

@@ -30,6 +30,8 @@ class SurfaceGeometry:
     center_world: (3,) the wiping area's centre on the surface [m].
     angle_rad: slope tilt about world y (only ``slope``) [rad].
     step_height_m, radius_m, amplitude_m, wavelength_m: shape parameters [m].
+    step_run_m: horizontal length of the step's riser [m], centred on x = 0; the riser rises as
+        h·(1 − cos(π(x/run + 1/2)))/2 (tangent to both treads). 0: a vertical riser.
     half_extent_m: half side of the square surface patch [m].
     """
 
@@ -37,6 +39,7 @@ class SurfaceGeometry:
     center_world: tuple[float, float, float]
     angle_rad: float = 0.0
     step_height_m: float = 0.02
+    step_run_m: float = 0.08
     radius_m: float = 0.25
     amplitude_m: float = 0.02
     wavelength_m: float = 0.2
@@ -54,6 +57,7 @@ class SurfaceGeometry:
             center_world=tuple(surface.center_m),
             angle_rad=np.deg2rad(surface.angle_deg) if surface.shape == "slope" else 0.0,
             step_height_m=surface.step_height_m,
+            step_run_m=surface.step_run_m,
             radius_m=surface.radius_m,
             amplitude_m=surface.amplitude_m,
             wavelength_m=surface.wavelength_m,
@@ -78,17 +82,27 @@ class SurfaceGeometry:
         if self.shape in ("flat", "slope"):
             return np.zeros_like(x)
         if self.shape == "step":
-            return np.where(x >= 0.0, self.step_height_m, 0.0)
+            if self.step_run_m <= 0.0:
+                return np.where(x >= 0.0, self.step_height_m, 0.0)
+            s = np.clip(x / self.step_run_m + 0.5, 0.0, 1.0)
+            return 0.5 * self.step_height_m * (1.0 - np.cos(np.pi * s))
         if self.shape == "half_circle":
             r = self.radius_m
             return r - np.sqrt(np.maximum(r * r - x * x, 0.0))
         return self.amplitude_m * np.sin(2.0 * np.pi * x / self.wavelength_m)
 
     def slope(self, x_m: np.ndarray | float) -> np.ndarray:
-        """dh/dx at local x (0 on the step's flat parts)."""
+        """dh/dx at local x (0 on the step's treads and, for a vertical riser, everywhere)."""
         x = np.asarray(x_m, dtype=float)
-        if self.shape in ("flat", "slope", "step"):
+        if self.shape in ("flat", "slope"):
             return np.zeros_like(x)
+        if self.shape == "step":
+            run = self.step_run_m
+            if run <= 0.0:
+                return np.zeros_like(x)
+            s = x / run + 0.5
+            inside = (s > 0.0) & (s < 1.0)
+            return np.where(inside, 0.5 * np.pi * self.step_height_m / run * np.sin(np.pi * s), 0.0)
         if self.shape == "half_circle":
             r = self.radius_m
             return x / np.sqrt(np.maximum(r * r - x * x, 1e-12))
@@ -105,9 +119,14 @@ class SurfaceGeometry:
         """Tangent frame at offset ``uv`` (2,): ``(point (3,), R_world_task (3, 3))``.
 
         Columns of R: x along the surface frame's x projected on the tangent plane, y = z × x,
-        z the outward normal. The wiping task's frame, and (flipped) the tool's start pose.
+        z the outward normal. The wiping task's frame, and (flipped) the tool's start pose. On the
+        step z is the treads' normal also on a rounded riser: the riser is a feature the pattern
+        crosses, not the plane it lies in (at its middle it is tilted up to 57° for a 2-cm run).
         """
-        n = self.normal_world(uv)
+        if self.shape == "step":
+            n = self.R_world_surface[:, 2]
+        else:
+            n = self.normal_world(uv)
         x = self.R_world_surface[:, 0]
         x = x - n * (x @ n)
         x = x / np.linalg.norm(x)

@@ -71,7 +71,8 @@ GEOMETRIES = {
     "flat": geometry("flat"),
     "slope": geometry("slope", angle_rad=np.deg2rad(15.0)),
     "slope_negative": geometry("slope", angle_rad=np.deg2rad(-20.0)),
-    "step": geometry("step", step_height_m=0.02),
+    "step": geometry("step", step_height_m=0.02, step_run_m=0.0),
+    "step_rounded": geometry("step", step_height_m=0.02, step_run_m=0.04),
     "half_circle": geometry("half_circle", radius_m=0.25),
     "wave": geometry("wave", amplitude_m=0.02, wavelength_m=0.2),
 }
@@ -89,8 +90,10 @@ def test_unknown_shape_names_the_allowed_ones():
 @pytest.mark.parametrize("name", GEOMETRIES)
 def test_normals_are_unit_outward_and_perpendicular_to_the_surface(name):
     geo = GEOMETRIES[name]
-    # Away from the step's edge, where the surface has no tangent.
+    # Away from the step's edge, where the surface has no tangent, and from the rounded riser's
+    # ends, where the curvature jumps (a central difference there is only first-order exact).
     u = np.concatenate([np.linspace(-0.2, -0.005, 40), np.linspace(0.005, 0.2, 40)])
+    u = u[np.abs(np.abs(u) - 0.02) > 1e-3]
     uv = np.stack([u, np.full_like(u, 0.03)], axis=-1)  # (K, 2)
     n = geo.normal_world(uv)  # (K, 3)
     np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
@@ -108,8 +111,10 @@ def test_normals_are_unit_outward_and_perpendicular_to_the_surface(name):
 def test_the_center_is_on_the_surface():
     for geo in GEOMETRIES.values():
         p = geo.point_world(np.array([0.0, 0.0]))
-        if geo.shape == "step":  # x = 0 belongs to the upper side
+        if geo.shape == "step" and geo.step_run_m == 0.0:  # x = 0 belongs to the upper side
             np.testing.assert_allclose(p, np.add(CENTER, [0, 0, geo.step_height_m]))
+        elif geo.shape == "step":  # halfway up the rounded riser
+            np.testing.assert_allclose(p, np.add(CENTER, [0, 0, geo.step_height_m / 2]))
         else:
             np.testing.assert_allclose(p, CENTER, atol=1e-15)
 
@@ -122,6 +127,29 @@ def test_step_height():
     # +x is the higher side, uniform along y.
     p = geo.point_world(np.array([[0.1, -0.2], [0.1, 0.2], [-0.1, 0.0]]))
     np.testing.assert_allclose(p[:, 2], [0.22, 0.22, 0.2])
+
+
+def test_a_rounded_riser_rises_smoothly_from_tread_to_tread():
+    geo = GEOMETRIES["step_rounded"]  # 2 cm over a 4 cm run
+    x = np.linspace(-0.1, 0.1, 2001)
+    h, s = geo.height(x), geo.slope(x)
+    treads = np.abs(x) >= 0.02
+    np.testing.assert_array_equal(h[treads], np.where(x[treads] > 0, 0.02, 0.0))
+    np.testing.assert_array_equal(s[treads], 0.0)
+    assert np.all(np.diff(h) >= 0.0)
+    # The slope is the height's derivative, continuous at the treads (no kink to catch on), and
+    # steepest halfway: π h / (2 run).
+    np.testing.assert_allclose(s[1:-1], np.gradient(h, x)[1:-1], atol=2e-3)
+    assert s.max() == pytest.approx(np.pi * 0.02 / (2 * 0.04), rel=1e-6)
+    assert geo.slope(np.array([-0.02 + 1e-6, 0.02 - 1e-6])) == pytest.approx([0.0, 0.0], abs=1e-3)
+
+
+@pytest.mark.parametrize("name", ["step", "step_rounded"])
+def test_the_steps_task_frame_lies_in_its_treads(name):
+    geo = GEOMETRIES[name]
+    anchor, R = geo.task_frame(np.zeros(2))
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-15)  # not tilted by the riser's slope
+    np.testing.assert_allclose(anchor, geo.point_world(np.zeros(2)))
 
 
 def test_half_circle_is_a_circle_of_its_radius():

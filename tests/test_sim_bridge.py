@@ -169,6 +169,26 @@ def test_world_surface_matches_the_analytic_profile(shape):
             assert dist - 0.1 == pytest.approx(0.0, abs=tol)
 
 
+@pytest.mark.parametrize("run_m", [0.0, 0.04, 0.08])
+def test_a_step_is_built_as_its_analytic_profile(run_m):
+    """Ray casts across the riser (vertical, or a cosine over run_m) land on h(x)."""
+    scenario = scenario_from_dict(
+        {"surface": {"shape": "step", "step_height_m": 0.02, "step_run_m": run_m}}
+    )
+    world = build_world(scenario)
+    m, d, geo = world.model, world.data, world.geometry
+    mujoco.mj_forward(m, d)
+    down = np.array([0.0, 0.0, -1.0])
+    geom = np.zeros(1, np.int32)
+    for u in np.linspace(-0.05, 0.05, 61):  # the riser and both treads next to it
+        if run_m == 0.0 and abs(u) < 1e-3:
+            continue  # the vertical edge itself
+        p = geo.point_world(np.array([u, 0.05]))
+        dist = mujoco.mj_ray(m, d, p - 0.1 * down, down, None, True, -1, geom)
+        assert geom[0] in world.surface_geoms
+        assert dist - 0.1 == pytest.approx(0.0, abs=1e-4)  # 16 chords: sagitta < 0.05 mm
+
+
 @pytest.mark.parametrize("shape", SHAPES)
 def test_every_shape_runs_with_the_sponge_pressed_on(robot, shape):
     scenario = load_scenario(SCENARIOS / f"{shape}.toml")

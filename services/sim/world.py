@@ -114,7 +114,7 @@ def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, seg
             pos=[0, 0, -thick],
             **common,
         )
-    elif geo.shape == "step":
+    elif geo.shape == "step" and geo.step_run_m <= 0.0:
         half = ext / 2
         body.add_geom(
             name="surface_0",
@@ -132,15 +132,21 @@ def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, seg
             **common,
         )
     else:
-        # Curved profiles as a chain of thin boxes, each the chord of one segment of h(x).
+        # Curved profiles and a rounded riser as a chain of thin boxes, each the chord of one
+        # segment of h(x).
         # (A MuJoCo height field was tried first: its per-prism contacts flip the contact
         # normal and friction direction under a sliding sponge, and force tracking was
         # several times worse than on the chain.)
         ext_x = geo.half_extent_x_m
         n = max(2, round(2 * ext_x / segment_m))
         xs = np.linspace(-ext_x, ext_x, n + 1)
+        if geo.shape == "step":
+            # A rounded riser: 16 chords across it, however short it is, and the treads' chords.
+            run = geo.step_run_m
+            riser = np.linspace(-run / 2, run / 2, 17)
+            xs = np.union1d(xs[np.abs(xs) > run / 2 + 1e-9], riser)
         zs = geo.height(xs)
-        for i in range(n):
+        for i in range(len(xs) - 1):
             dx, dz = xs[i + 1] - xs[i], zs[i + 1] - zs[i]
             angle = float(np.arctan2(dz, dx))
             normal = np.array([-np.sin(angle), 0.0, np.cos(angle)])
