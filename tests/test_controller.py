@@ -356,6 +356,28 @@ def test_free_air_bounds_are_fast_far_above_the_task_plane_and_slow_near_it():
     assert c._free_air_bound(0.3, 1.0) == 0.3
 
 
+@pytest.mark.parametrize("height_m, speed_m_s", [(0.3, 0.2), (0.02, 0.05)])
+def test_the_pull_back_onto_the_path_is_fast_only_far_above_the_task_plane(height_m, speed_m_s):
+    # The tool held still 10 cm beside the path's start point (along the task's x, across the
+    # pattern's velocity there), height_m above the task plane, no contact: the reference, which
+    # integrates V_d, moves towards the path at the free-air bound of that height.
+    state = SimRobot(FLAT).state()
+    model = RobotModel()
+    task = flat_task()
+    probe = ForceImpedanceController(model, task, CFG)
+    probe.step(0.0, state.q, np.zeros(N_JOINTS), np.zeros(6))
+    p_tool, R_t = probe._p, task.R_world_task
+    start_uv = np.array([0.5 * task.size_m, 0.0])  # the circle's point at phase 0
+    path_start = p_tool + 0.10 * R_t[:, 0] - height_m * R_t[:, 2]
+    task = dataclasses.replace(task, anchor_world=path_start - R_t[:, :2] @ start_uv)
+    c = ForceImpedanceController(model, task, CFG)
+    refs = [
+        c.step(k * DT_S, state.q, np.zeros(N_JOINTS), np.zeros(6)).p_ref_world for k in range(41)
+    ]
+    along_x = (refs[40] - refs[0]) @ R_t[:, 0] / (40 * DT_S)
+    assert along_x == pytest.approx(speed_m_s, rel=1e-3)
+
+
 # --- closed loop on the flat scenario ---------------------------------------------------------
 
 WIPE_TICKS = 3000  # 1 s pressing (settle), then 2 s of wiping
