@@ -507,7 +507,32 @@ def test_a_drag_far_above_the_surface_teaches_the_estimates_nothing():
     first = int(np.argmax(far))
     assert far[first:].all() and far.sum() > 1500, "the drag did not throw the arm up"
     assert np.all(mu[first:] == mu[first - 1])
-    assert np.all(n[first:] == n[first - 1])
+    # n̂ learns nothing up there; it may only relax towards the task's normal (free air).
+    tilt = np.arccos(np.clip(n[first - 1 :] @ task.R_world_task[:, 2], -1.0, 1.0))
+    assert np.all(np.diff(tilt) <= 1e-12)
+
+
+@pytest.mark.parametrize("relax_s", [0.5, 0.0])
+def test_without_contact_the_normal_estimate_relaxes_to_the_tasks_normal(relax_s):
+    # n̂ tilted 20° (as a drag's pull leaves it), the tool in free air: it returns to the
+    # task's normal with the time constant n_relax_s, or stays put with 0.
+    state = SimRobot(FLAT).state()
+    task = flat_task()
+    cfg = dataclasses.replace(CFG, n_relax_s=relax_s)
+    c = ForceImpedanceController(RobotModel(), task, cfg)
+    z = task.R_world_task[:, 2]
+    tilted = np.cos(np.radians(20.0)) * z + np.sin(np.radians(20.0)) * task.R_world_task[:, 0]
+    c.step(0.0, state.q, np.zeros(N_JOINTS), np.zeros(6))
+    c.n_world = tilted.copy()
+    ticks = 500  # one time constant of the default
+    for k in range(1, ticks + 1):
+        out = c.step(k * DT_S, state.q, np.zeros(N_JOINTS), np.zeros(6))
+    tilt = np.degrees(np.arccos(np.clip(out.n_target_world @ z, -1.0, 1.0)))
+    if relax_s == 0.0:
+        assert tilt == pytest.approx(20.0, abs=1e-9)
+    else:  # the chord shrinks by e^-1 (the angle almost so at 20°)
+        chord = np.linalg.norm(out.n_target_world - z) / np.linalg.norm(tilted - z)
+        assert chord == pytest.approx(np.exp(-ticks * DT_S / relax_s), rel=0.02)
 
 
 def test_recovery_from_mid_ramp_keeps_the_torque_continuous():

@@ -64,6 +64,10 @@ class ControllerConfig:
         [m/s], and without contact that bound blends up to ``far_approach_speed_m_s`` with the
         height above the task plane, as V_f's does.
     n_filter_s: time constant of the surface-normal estimate [s].
+    n_relax_s: without a contact force the normal estimate relaxes towards the task's normal
+        with this time constant [s] (0: it keeps its last value). Free air holds no evidence
+        about the surface, and a drag's pull read as contact tilts the estimate to
+        ``max_tilt_deg``; kept, the tool landed 26° tilted after a drag on the wave.
     max_tilt_deg: the surface-normal estimate stays within this angle of the task's normal
         [deg]. A flat sponge cannot wipe a surface steeper than that relative to the task
         plane; at an edge (a step's riser) the contact force points along the edge's normal,
@@ -101,6 +105,7 @@ class ControllerConfig:
     k_track_per_s: float = 4.0
     track_velocity_limit_m_s: float = 0.05
     n_filter_s: float = 0.1
+    n_relax_s: float = 0.5
     max_tilt_deg: float = 30.0
     cop_filter_s: float = 0.02
     contact_force_n: float = 1.0
@@ -353,6 +358,9 @@ class ForceImpedanceController:
                 mu = self.friction.update(
                     float(np.sqrt(f_normal @ f_normal)), max(f_against, 0.0), speed
                 )
+        elif f_n <= cfg.contact_force_n and cfg.n_relax_s > 0.0:
+            a = dt / (cfg.n_relax_s + dt)
+            self.n_world = unit(self.n_world + a * (R_t[:, 2] - self.n_world))
         n = self.n_world
         f_measured = float(f_world @ n)
 
