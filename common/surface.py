@@ -91,6 +91,14 @@ class SurfaceGeometry:
             return r - np.sqrt(np.maximum(r * r - x * x, 0.0))
         return self.amplitude_m * np.sin(2.0 * np.pi * x / self.wavelength_m)
 
+    def profile_x(self, xs: np.ndarray) -> np.ndarray:
+        """Sample points (sorted) for a polyline of h(x): ``xs`` (sorted, (K,)) with the points
+        inside a rounded riser replaced by 16 equal chords across it, however short it is."""
+        run = self.step_run_m
+        if self.shape != "step" or run <= 0.0:
+            return xs
+        return np.union1d(xs[np.abs(xs) > run / 2 + 1e-9], np.linspace(-run / 2, run / 2, 17))
+
     def slope(self, x_m: np.ndarray | float) -> np.ndarray:
         """dh/dx at local x (0 on the step's treads and, for a vertical riser, everywhere)."""
         x = np.asarray(x_m, dtype=float)

@@ -144,6 +144,16 @@ def test_a_rounded_riser_rises_smoothly_from_tread_to_tread():
     assert geo.slope(np.array([-0.02 + 1e-6, 0.02 - 1e-6])) == pytest.approx([0.0, 0.0], abs=1e-3)
 
 
+def test_profile_samples_cut_a_rounded_riser_into_16_chords():
+    xs = np.linspace(-0.3, 0.3, 61)  # 1 cm apart
+    out = GEOMETRIES["step_rounded"].profile_x(xs)  # riser on [-2, 2] cm
+    inside = out[np.abs(out) <= 0.02]
+    np.testing.assert_allclose(inside, np.linspace(-0.02, 0.02, 17))
+    np.testing.assert_array_equal(out[np.abs(out) > 0.02], xs[np.abs(xs) > 0.02 + 1e-9])
+    for name in ("step", "wave"):  # no rounded riser: the samples as given
+        assert GEOMETRIES[name].profile_x(xs) is xs
+
+
 @pytest.mark.parametrize("name", ["step", "step_rounded"])
 def test_the_steps_task_frame_lies_in_its_treads(name):
     geo = GEOMETRIES[name]

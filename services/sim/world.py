@@ -139,12 +139,7 @@ def _add_surface(spec: mujoco.MjSpec, geo: SurfaceGeometry, friction: float, seg
         # several times worse than on the chain.)
         ext_x = geo.half_extent_x_m
         n = max(2, round(2 * ext_x / segment_m))
-        xs = np.linspace(-ext_x, ext_x, n + 1)
-        if geo.shape == "step":
-            # A rounded riser: 16 chords across it, however short it is, and the treads' chords.
-            run = geo.step_run_m
-            riser = np.linspace(-run / 2, run / 2, 17)
-            xs = np.union1d(xs[np.abs(xs) > run / 2 + 1e-9], riser)
+        xs = geo.profile_x(np.linspace(-ext_x, ext_x, n + 1))
         zs = geo.height(xs)
         for i in range(len(xs) - 1):
             dx, dz = xs[i + 1] - xs[i], zs[i + 1] - zs[i]
