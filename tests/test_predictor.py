@@ -27,13 +27,21 @@ from services.predictor.buffer import MODE_COL, Push, TickBuffer
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import ModelAdmin, load_served
 from services.predictor.requests import ModelsRequest, parse_reply, parse_request
-from services.predictor.scorer import ModelSet, model_window, served_model, warm_up
+from services.predictor.scorer import (
+    ModelSet,
+    model_window,
+    schedule_warning,
+    served_model,
+    warm_up,
+)
 from services.predictor.stream import ScoringStream
 
 DT_S = 0.001
 
 
 # --------------------------------------------------------------------------- helpers
+
+REFS = {"score_reference": -9.0, "score_reference_by_samples": [-2.0, -4.0, -6.5, -9.0]}
 
 
 def make_net(window: int = 4, seed: int = 0, hidden: int = 8) -> ForceNet:
@@ -222,6 +230,18 @@ def test_a_served_model_takes_the_reference_of_its_judged_samples(tmp_path):
     with pytest.raises(ModelError, match=r"score_reference_by_samples\[1\]"):
         served_model(nan, DT_S, 2)
     assert served_model(load_model(save(tmp_path, "e")), DT_S, 1).score_reference is None
+
+
+def test_a_scoring_period_longer_than_the_judged_samples_is_warned_about(tmp_path):
+    # Samples of 10 ticks, the newest judged: scores every 10 ticks or closer judge every
+    # tick of force; every 33 (30 Hz) leave 23 ticks of each period unjudged.
+    loaded = load_model(save(tmp_path, "a", period_s=0.010, metrics=REFS))
+    one = served_model(loaded, DT_S, 1)
+    assert schedule_warning(one, 10) == "" and schedule_warning(one, 5) == ""
+    warning = schedule_warning(one, 33)
+    assert "23 of every 33 ticks of force are never judged" in warning and "a@v1" in warning
+    assert schedule_warning(served_model(loaded, DT_S, 4), 33) == ""  # 40 ticks judged
+    assert schedule_warning(served_model(loaded, DT_S, 0), 330) == ""  # the whole window
 
 
 def test_one_model_set_scores_exactly_as_the_model(tmp_path):
@@ -517,6 +537,8 @@ def test_admin_load_replace_unload_and_refuse(tmp_path, monkeypatch):
         save(tmp_path, "b")
         r = parse_reply(admin.handle(ModelsRequest("load", ref="a@v2").encode()))
         assert r["ok"] and [m["ref"] for m in r["models"]] == ["a@v2"]
+        # Its 2-tick samples, one judged, at the default 30 Hz: loaded, with the warning.
+        assert "31 of every 33 ticks of force are never judged" in r["warning"]
         assert r["available"] == {"a": ["v1", "v2"], "b": ["v1"]}
         r = parse_reply(admin.handle(ModelsRequest("load", ref="b").encode()))
         assert [m["ref"] for m in r["models"]] == ["a@v2", "b@v1"]

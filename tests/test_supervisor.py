@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from common.errors import ConfigError
+from common.errors import ComplyError, ConfigError
 from services.supervisor.abnormal import (
     AbnormalConfig,
     AbnormalScore,
@@ -374,3 +374,25 @@ def test_the_supervisors_command_line_overrides_its_config_file(tmp_path) -> Non
         config_from_args(parser.parse_args([*base, "--threshold", "0.5"]))
     with pytest.raises(ConfigError, match="reference_offset"):
         config_from_args(parser.parse_args([*base, "--reference-offset", "nan"]))
+
+
+def test_learn_passes_the_sample_period_and_window_to_every_model_it_trains() -> None:
+    import argparse
+
+    from common.forcemodel.train import TrainConfig
+    from services.launcher.learn import add_arguments, plan_from_args
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    demo = "deploy/scenarios/demo.toml"
+    default = plan_from_args(p.parse_args([demo, "--start-models", "wipe@v5"]))
+    assert (default.train.sample_period_s, default.train.window) == (
+        TrainConfig.sample_period_s,
+        TrainConfig.window,
+    )
+    args = [demo, "--start-models", "wipe@v5", "--sample-period-s", "0.01", "--window", "40"]
+    plan = plan_from_args(p.parse_args([*args, "--rate-hz", "100"]))
+    assert (plan.train.sample_period_s, plan.train.window, plan.rate_hz) == (0.01, 40, 100.0)
+    assert plan.train.sigma_floor_n == 3.0 and plan.train.hop_ticks == 30  # the shipped options
+    with pytest.raises(ComplyError, match="window"):
+        plan_from_args(p.parse_args([demo, "--start-models", "wipe@v5", "--window", "1"]))

@@ -323,7 +323,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models-dir", default="models", help="model repository (models)")
     p.add_argument("--work-dir", default="runs/learn", help="datasets, recordings, report")
     p.add_argument("--rounds", type=int, default=3, help="most adaptive rounds (3)")
-    p.add_argument("--rate-hz", type=float, default=30.0, help="scoring rate (30)")
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=PredictorConfig.rate_hz,
+        help=f"scoring rate ({PredictorConfig.rate_hz:g} Hz)",
+    )
     p.add_argument(
         "--score-samples",
         type=int,
@@ -338,32 +343,52 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=SHIPPED_TRAINING["sigma_floor_n"],
         help="σ floor [N] (3, as the shipped models)",
     )
+    p.add_argument(
+        "--sample-period-s",
+        type=float,
+        default=TrainConfig.sample_period_s,
+        help=f"period of the models' samples [s] ({TrainConfig.sample_period_s:g}, as the "
+        "shipped models); with one judged sample, score once per sample (--rate-hz)",
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        default=TrainConfig.window,
+        help=f"samples per window ({TrainConfig.window}, as the shipped models)",
+    )
+
+
+def plan_from_args(args: argparse.Namespace) -> LearnPlan:
+    """The LearnPlan of parsed ``comply learn`` arguments; ComplyError if one is invalid."""
+    return LearnPlan(
+        normal=tuple(args.normal),
+        disturbed=tuple(args.disturbed),
+        start_models=tuple(r.strip() for r in (args.start_models or "").split(",") if r),
+        episodes=args.episodes,
+        name=args.name,
+        extra_name=args.extra_name,
+        models_dir=args.models_dir,
+        work_dir=args.work_dir,
+        rounds=args.rounds,
+        rate_hz=args.rate_hz,
+        score_samples=args.score_samples,
+        threshold=args.threshold,
+        train=TrainConfig(
+            **{
+                **SHIPPED_TRAINING,
+                "epochs": args.epochs,
+                "sigma_floor_n": args.sigma_floor_n,
+                "inputs": args.inputs,
+                "sample_period_s": args.sample_period_s,
+                "window": args.window,
+            }
+        ),
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     try:
-        plan = LearnPlan(
-            normal=tuple(args.normal),
-            disturbed=tuple(args.disturbed),
-            start_models=tuple(r.strip() for r in (args.start_models or "").split(",") if r),
-            episodes=args.episodes,
-            name=args.name,
-            extra_name=args.extra_name,
-            models_dir=args.models_dir,
-            work_dir=args.work_dir,
-            rounds=args.rounds,
-            rate_hz=args.rate_hz,
-            score_samples=args.score_samples,
-            threshold=args.threshold,
-            train=TrainConfig(
-                **{
-                    **SHIPPED_TRAINING,
-                    "epochs": args.epochs,
-                    "sigma_floor_n": args.sigma_floor_n,
-                    "inputs": args.inputs,
-                }
-            ),
-        )
+        plan = plan_from_args(args)
         report = learn(plan)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -29,7 +29,13 @@ from common.forcemodel.windows import sample_ticks
 from services.predictor import baseline
 from services.predictor.config import PredictorConfig
 from services.predictor.requests import ModelsRequest, encode_reply, parse_request
-from services.predictor.scorer import ModelSet, ServedModel, served_model, warm_up
+from services.predictor.scorer import (
+    ModelSet,
+    ServedModel,
+    schedule_warning,
+    served_model,
+    warm_up,
+)
 from services.predictor.stream import ScoringStream
 
 EMPTY_WARNING = (
@@ -201,7 +207,10 @@ class ModelAdmin:
             (time.perf_counter() - t0) * 1e3,
             tick,
         )
-        return tick, ""
+        warning = schedule_warning(model, self.stream.every)
+        if warning:
+            self.log.warning("%s", warning)
+        return tick, warning
 
     def _swap(self, new: ModelSet) -> int | None:
         ticket = self.stream.offer(new)

@@ -127,6 +127,27 @@ def served_model(loaded: LoadedModel, dt_s: float, score_samples: int = 0) -> Se
     )
 
 
+def schedule_warning(model: ServedModel, every_ticks: int) -> str:
+    """What a scoring period of ``every_ticks`` ticks leaves unjudged of ``model``'s force
+    ("" if nothing).
+
+    A score judges the newest ``score_samples`` = k samples of its window, the force of the
+    last k·S ticks (S: the model's sample period in ticks). Scores at most k·S ticks apart
+    judge every tick (closer ones judge sliding means, each weighted by the time between
+    scores); further apart, the ticks in between reach no judged sample, and a short
+    disturbance can fall there.
+    """
+    k, covered = model.score_samples, model.score_samples * model.stride_ticks
+    if k == 0 or every_ticks <= covered:
+        return ""
+    return (
+        f"{model.ref}: scores come every {every_ticks} ticks but judge only the newest "
+        f"{covered} ({k} sample(s) of {model.stride_ticks} ticks): {every_ticks - covered} of "
+        f"every {every_ticks} ticks of force are never judged; score every "
+        f"{model.stride_ticks} ticks (rate_hz) or judge more samples (score_samples)"
+    )
+
+
 def model_window(
     net: ForceNet, v_tool: np.ndarray, f_tool: np.ndarray, samples: int = 0
 ) -> tuple[float, np.ndarray, np.ndarray]:

@@ -28,7 +28,7 @@ from services.common_loop import add_common_arguments, percentiles_us, start_ser
 from services.predictor import config as predictor_config
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import EMPTY_WARNING, ModelAdmin, load_served
-from services.predictor.scorer import ModelSet
+from services.predictor.scorer import ModelSet, schedule_warning
 from services.predictor.stream import ScoringStream
 
 ADMIN_POLL_S = 0.01
@@ -145,6 +145,9 @@ def main(args: argparse.Namespace) -> int:
         )
     else:
         log.warning("no model configured: %s", EMPTY_WARNING)
+    for m in model_set.models:
+        if warning := schedule_warning(m, stream.every):
+            log.warning("%s", warning)
     try:
         while not stop:
             payload = inbox.recv(timeout_s=config.idle_swap_s, poll_s=config.poll_s)
