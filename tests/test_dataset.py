@@ -228,6 +228,26 @@ def test_split_in_time_blocks_leaves_a_window_of_unused_ticks_between_train_and_
         assert not any(lo <= e < hi for lo, hi in split.val_blocks)
 
 
+def test_two_episodes_are_split_in_time_blocks_each_not_one_held_out():
+    # comply learn's recovery models: a judged episode and one with whole recoveries. Held out
+    # whole, one of the two would be validated on a situation its training never saw.
+    sets = [_dataset(seed=s, n=20000, normal=np.arange(20000) >= 300) for s in range(2)]
+    split = split_windows(sets, window=5, stride=33, hop_ticks=10, val_fraction=0.2, seed=3)
+    assert split.method == "time_blocks" and len(split.val_blocks) == 4  # 2 of 10 per episode
+    assert split.val_datasets == [sets[0].name] * 2 + [sets[1].name] * 2
+    for part in (split.train, split.val):
+        assert set(part.source.tolist()) == {0, 1}  # both episodes in both parts
+    for src, e in zip(split.val.source, split.val.end_tick, strict=True):
+        mine = [b for b, n in zip(split.val_blocks, split.val_datasets, strict=True)
+                if n == sets[src].name]  # fmt: skip
+        assert any(lo <= e < hi for lo, hi in mine)
+    # At 0.4 one whole episode of the two is held out, as with more episodes.
+    assert (
+        split_windows(sets, window=5, stride=33, hop_ticks=10, val_fraction=0.4, seed=3).method
+        == "episodes"
+    )
+
+
 def test_split_arguments_are_checked():
     with pytest.raises(DatasetError, match="no datasets"):
         split_windows([], window=5, stride=33, hop_ticks=10, val_fraction=0.2, seed=0)

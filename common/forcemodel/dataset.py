@@ -369,8 +369,10 @@ def _concat(parts: list[Windows], window: int) -> Windows:
 class Split:
     """Training and validation windows that share no tick of any episode.
 
-    method: "episodes" (whole episodes held out) or "time_blocks" (one episode cut into blocks).
-    val_datasets: names of the held-out episodes ("episodes"), else [].
+    method: "episodes" (whole episodes held out) or "time_blocks" (each episode cut into
+        blocks).
+    val_datasets: names of the held-out episodes ("episodes"); of the dataset of each held-out
+        block ("time_blocks").
     val_blocks: tick ranges [start, stop) of the held-out blocks ("time_blocks"), else [].
     """
 
@@ -436,12 +438,16 @@ def split_windows(
     """Normal windows of ``datasets``, split into training and validation without leakage.
 
     Only windows whose every tick is ``normal`` and consecutive are used (:func:`window_ends`,
-    span L·S ticks). With ≥ 2 datasets whole episodes are held out: round(val_fraction · n),
-    at least 1 and at most n − 1, drawn with ``seed``. With one dataset its tick range is cut
-    into ``blocks`` equal blocks and round(val_fraction · blocks) (≥ 1) of them, drawn with
-    ``seed``, are validation; a window belongs to the block of its newest tick, and where the
-    split changes between two blocks no window touches the first L·S ticks of the later block,
-    so one window's length of unused ticks separates training and validation.
+    span L·S ticks). If val_fraction of the n datasets is at least one (round(val_fraction · n)
+    ≥ 1), whole episodes are held out: that many, at most n − 1, drawn with ``seed``.
+    Otherwise (one dataset, or two at the default 0.2) each dataset's tick range is cut into
+    ``blocks`` equal blocks and round(val_fraction · blocks) (≥ 1) of each dataset's, drawn
+    with ``seed``, are validation: holding out one of two episodes would validate on a
+    situation the training never saw (``comply learn``'s recovery models, trained on a judged
+    episode and one with whole recoveries, never improved on their initial weights that way).
+    A window belongs to the block of its newest tick, and where the split changes between two
+    blocks no window touches the first L·S ticks of the later block, so one window's length of
+    unused ticks separates training and validation.
     """
     if not datasets:
         raise DatasetError("no datasets given")
@@ -453,9 +459,9 @@ def split_windows(
         window_ends(ds, span=span, hop_ticks=hop_ticks, select=selection_mask(ds, select))
         for ds in datasets
     ]
-    if len(datasets) >= 2:
-        n = len(datasets)
-        n_val = min(n - 1, max(1, round(val_fraction * n)))
+    n = len(datasets)
+    if n >= 2 and round(val_fraction * n) >= 1:
+        n_val = min(n - 1, round(val_fraction * n))
         val = set(rng.choice(n, size=n_val, replace=False).tolist())
         cut = [cut_windows(ds, ends[i], window, stride, i, inputs) for i, ds in enumerate(datasets)]
         return Split(
@@ -465,25 +471,31 @@ def split_windows(
             [datasets[i].name for i in sorted(val)],
             [],
         )
-    ds, e = datasets[0], ends[0]
     if blocks < 2:
         raise DatasetError(f"blocks = {blocks}: expected an int ≥ 2")
-    ticks = ds.column("tick")
+    train, val, names, ranges = [], [], [], []
+    for i, (ds, e) in enumerate(zip(datasets, ends, strict=True)):
+        keep, in_val, held = _time_blocks(ds.column("tick"), e, span, blocks, val_fraction, rng)
+        train.append(cut_windows(ds, e[keep & ~in_val], window, stride, i, inputs))
+        val.append(cut_windows(ds, e[keep & in_val], window, stride, i, inputs))
+        names += [ds.name] * len(held)
+        ranges += held
+    return Split(_concat(train, window), _concat(val, window), "time_blocks", names, ranges)
+
+
+def _time_blocks(ticks, ends, span: int, blocks: int, val_fraction: float, rng):
+    """One dataset's time-block split (see :func:`split_windows`): which window ends are kept
+    and which of them are validation (boolean masks over ``ends``), and the held-out blocks'
+    tick ranges [start, stop)."""
     edges = np.linspace(ticks[0], ticks[-1] + 1, blocks + 1).round().astype(np.int64)
     n_val = min(blocks - 1, max(1, round(val_fraction * blocks)))
     is_val = np.zeros(blocks, dtype=bool)
     is_val[rng.choice(blocks, size=n_val, replace=False)] = True
-    end_ticks = ticks[e]
+    end_ticks = ticks[ends]
     block = np.clip(np.searchsorted(edges, end_ticks, side="right") - 1, 0, blocks - 1)
     first_tick = end_ticks - (span - 1)
     changed = np.zeros(blocks, dtype=bool)
     changed[1:] = is_val[1:] != is_val[:-1]
     keep = ~changed[block] | (first_tick >= edges[block] + span)
-    in_val = is_val[block]
-    return Split(
-        cut_windows(ds, e[keep & ~in_val], window, stride, inputs=inputs),
-        cut_windows(ds, e[keep & in_val], window, stride, inputs=inputs),
-        "time_blocks",
-        [],
-        [(int(edges[b]), int(edges[b + 1])) for b in np.flatnonzero(is_val)],
-    )
+    held = [(int(edges[b]), int(edges[b + 1])) for b in np.flatnonzero(is_val)]
+    return keep, is_val[block], held
