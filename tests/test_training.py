@@ -92,10 +92,14 @@ def _episode(seed: int, n: int = 8000, bump: tuple[int, int] | None = None) -> D
     return Dataset(table_from_columns(cols), meta, name=f"synthetic-s{seed}")
 
 
+HOLD_OUT_ONE = {"val_fraction": 0.5}
+"""Half of the fixture's two episodes: one held out whole (at 0.2 each is cut in time blocks)."""
+
+
 @pytest.fixture(scope="module")
 def trained():
     datasets = [_episode(0), _episode(1)]
-    config = TrainConfig(**TINY)
+    config = TrainConfig(**TINY, **HOLD_OUT_ONE)
     return datasets, config, train(datasets, config, progress=False)
 
 
@@ -189,7 +193,7 @@ def test_comply_train_writes_a_loadable_model_and_model_eval_scores_it(
     files = [str(write_dataset(tmp_path / f"{d.name}.parquet", d)) for d in datasets]
     models = tmp_path / "models"
     argv = ["train", *files, "--name", "tiny", "--models-dir", str(models), "--no-progress"]
-    for k, v in TINY.items():
+    for k, v in {**TINY, **HOLD_OUT_ONE}.items():
         argv += ["--" + k.replace("_", "-"), str(v)]
     assert comply(argv) == 0
     assert "wrote" in capsys.readouterr().out
