@@ -299,6 +299,31 @@ def test_learn_verdict_names_what_went_wrong() -> None:
     assert verdict(missed) == ["block at 20 s not detected"]
 
 
+def test_learn_notes_detections_slower_than_the_papers_70_ms() -> None:
+    from services.launcher.learn import slow_detections, verdict
+
+    events = [
+        {"kind": "collision", "latency_ms": 9.0, "detected_s": 10.6, "resumed_s": 15.7},
+        {"kind": "block", "latency_ms": 103.0, "detected_s": 20.9, "resumed_s": 24.4},
+        {"kind": "drag", "latency_ms": 70.0, "detected_s": 30.1, "resumed_s": 35.9},
+        {
+            "kind": "friction",
+            "at_s": 25.0,
+            "latency_ms": None,
+            "detected_s": None,
+            "resumed_s": 25.0,
+        },
+    ]
+    evaluation = {"events": events, "false_alarms": 0, "resumed": True}
+    assert slow_detections(evaluation) == ["block seen 103 ms after its onset (over 70 ms)"]
+    assert slow_detections(evaluation, limit_ms=5) == [
+        "collision seen 9 ms after its onset (over 5 ms)",
+        "block seen 103 ms after its onset (over 5 ms)",
+        "drag seen 70 ms after its onset (over 5 ms)",
+    ]
+    assert verdict(evaluation) == ["friction at 25 s not detected"]  # slow is not a failure
+
+
 def test_an_episode_passes_its_supervisor_config_on() -> None:
     from services.launcher.episode import Detection, episode_services
 

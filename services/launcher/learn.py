@@ -20,8 +20,9 @@ Each round's episodes are new episodes with the grown set (the predictor of a ru
 takes a new model through the models queryable; see ``comply models``). The work directory
 keeps every dataset, recording and evaluation; collected normal datasets are reused when the
 command runs again, so it continues where it stopped. The report (``learn.json``) lists each
-round's models and per-episode verdict: round 1 with model 1 alone against round 2 with models
-1 + 2 is the paper's Fig. 5.
+round's models and per-episode verdict (and, noted but not a failure, the detections slower
+than the paper's 70 ms: another model cannot make the model of stiff wiping see sooner): round
+1 with model 1 alone against round 2 with models 1 + 2 is the paper's Fig. 5.
 """
 
 from __future__ import annotations
@@ -85,6 +86,21 @@ class LearnPlan:
             )
         for path in (*self.normal, *self.disturbed):
             load_scenario(path)  # every file valid before anything runs
+
+
+PAPER_LATENCY_MS = 70.0
+"""The paper's detection latency [ms]; a slower detection is reported by :func:`slow_detections`
+(not a failure of the procedure: another model cannot make the stiff-wiping model see sooner)."""
+
+
+def slow_detections(evaluation: dict, limit_ms: float = PAPER_LATENCY_MS) -> list[str]:
+    """The disturbances of one evaluated episode detected more than ``limit_ms`` after their
+    onset, e.g. ``"block seen 103 ms after its onset (over 70 ms)"``."""
+    return [
+        f"{e['kind']} seen {e['latency_ms']:.0f} ms after its onset (over {limit_ms:g} ms)"
+        for e in evaluation.get("events", [])
+        if e.get("latency_ms") is not None and e["latency_ms"] > limit_ms
+    ]
 
 
 def verdict(evaluation: dict) -> list[str]:
@@ -186,7 +202,10 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
         evaluation = evaluate_record(record)
         problems = verdict(evaluation)
         (round_dir / f"{name}.json").write_text(json.dumps(evaluation, indent=2) + "\n")
+        slow = slow_detections(evaluation)
         line = "passed" if not problems else "; ".join(problems)
+        if slow:
+            line += f" (note: {'; '.join(slow)})"
         print(f"round {k}: {name}: {line}", file=out, flush=True)
         results.append(
             {
@@ -194,6 +213,7 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
                 "path": path,
                 "passed": not problems,
                 "problems": problems,
+                "slow_detections": slow,
                 "dataset": str(data),
                 "recording": str(round_dir / name / "recording.rrd"),
                 "events": evaluation["events"],
