@@ -124,13 +124,14 @@ def session_and_keys(args: argparse.Namespace):
     return open_session(load_config(args.zenoh_config)), keys
 
 
-def percentiles_us(samples_s: list[float] | np.ndarray) -> dict[str, float]:
-    """p50 / p99 / max of durations given in seconds, in microseconds."""
+def percentiles_us(samples_s: list[float] | np.ndarray) -> dict[str, float | None]:
+    """p50 / p99 / max of durations given in seconds, in microseconds, rounded to 0.1 µs;
+    None each if there are none (the services' summary lines are strict JSON: no NaN)."""
     a = np.asarray(samples_s, dtype=float) * 1e6
     if a.size == 0:
-        return {"p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
+        return {"p50_us": None, "p99_us": None, "max_us": None}
     return {
-        "p50_us": float(np.percentile(a, 50)),
-        "p99_us": float(np.percentile(a, 99)),
-        "max_us": float(a.max()),
+        "p50_us": round(float(np.percentile(a, 50)), 1),
+        "p99_us": round(float(np.percentile(a, 99)), 1),
+        "max_us": round(float(a.max()), 1),
     }

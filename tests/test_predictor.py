@@ -694,3 +694,13 @@ def test_force_threshold_baseline_streams_scores_like_a_model():
     assert [s.tick for s in scores] == [10, 20, 30, 40]
     assert all(s.models == ("force_threshold@builtin",) for s in scores)
     assert all(s.references.tolist() == [-5.0] for s in scores)
+
+
+def test_the_services_timing_summary_is_strict_json_also_without_samples():
+    from services.common_loop import percentiles_us
+
+    none = percentiles_us([])
+    assert none == {"p50_us": None, "p99_us": None, "max_us": None}
+    json.dumps(none, allow_nan=False)  # was NaN: not JSON for other readers of the line
+    some = percentiles_us([0.001, 0.002, 0.003])
+    assert some["p50_us"] == 2000.0 and some["max_us"] == 3000.0

@@ -240,7 +240,7 @@ class ControllerService:
         return {
             "controller": self.kind,
             "commands": self.seq,
-            "compute": {k: round(v, 1) for k, v in percentiles_us(self.compute_s).items()},
+            "compute": percentiles_us(self.compute_s),
             "inputs": {k: v.as_dict() for k, v in self.stats.items()},
             "nonfinite": self.guard.nonfinite,
             "clamped": self.guard.clamped,

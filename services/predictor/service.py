@@ -100,7 +100,7 @@ def summary(
         "no_models": c.no_models,
         "swaps": c.swaps,
         "buffer": stream.buffer.counters(),
-        "compute": {k: round(v, 1) for k, v in percentiles_us(list(stream.compute_s)).items()},
+        "compute": percentiles_us(list(stream.compute_s)),
         "requests": admin.summary(),
     }
 
@@ -171,14 +171,14 @@ def main(args: argparse.Namespace) -> int:
         c = figures["compute"]
         log.info(
             "published %d scores, skipped %d (behind) + %d (gaps), %d non-finite, "
-            "%d telemetry rejected; scoring p50 %.0f µs, p99 %.0f µs",
+            "%d telemetry rejected; scoring p50 %s µs, p99 %s µs",
             figures["scores_published"],
             figures["skipped_behind"],
             figures["skipped_gap"],
             figures["nonfinite"],
             stats.total_rejected,
-            c["p50_us"],
-            c["p99_us"],
+            "n/a" if c["p50_us"] is None else f"{c['p50_us']:.0f}",
+            "n/a" if c["p99_us"] is None else f"{c['p99_us']:.0f}",
         )
         print("PREDICTOR " + json.dumps(figures), flush=True)
         token.undeclare()

@@ -265,7 +265,7 @@ class SimService:
         }
         if self.periods_s:
             p = np.asarray(self.periods_s)
-            out["period"] = {k: round(v, 1) for k, v in percentiles_us(p).items()}
+            out["period"] = percentiles_us(p)
             out["period"]["over_2ms"] = int(np.sum(p > 0.002))
         return out
 
