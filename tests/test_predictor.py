@@ -241,7 +241,8 @@ def test_a_scoring_period_longer_than_the_judged_samples_is_warned_about(tmp_pat
     warning = schedule_warning(one, 33)
     assert "23 of every 33 ticks of force are never judged" in warning and "a@v1" in warning
     assert schedule_warning(served_model(loaded, DT_S, 4), 33) == ""  # 40 ticks judged
-    assert schedule_warning(served_model(loaded, DT_S, 0), 330) == ""  # the whole window
+    whole = served_model(loaded, DT_S, 0)  # the whole window: 4 samples, 40 ticks
+    assert schedule_warning(whole, 40) == "" and "1 of every 41" in schedule_warning(whole, 41)
 
 
 def test_one_model_set_scores_exactly_as_the_model(tmp_path):
@@ -667,6 +668,8 @@ def test_force_threshold_baseline_scores_the_force_error_against_its_threshold()
         SAMPLE_TICKS,
         -5.0,
     )
+    # One 10-tick sample: scored every 33 ticks (30 Hz) it leaves 23 unjudged; every 10 none.
+    assert "23 of every 33 ticks" in schedule_warning(m, 33) and not schedule_warning(m, 10)
     rows = rows_of(np.arange(100))
     rows[-SAMPLE_TICKS:, 9] = 10.0 + np.linspace(6.0, 8.0, SAMPLE_TICKS)  # measured 16…18 N
     s = ModelSet((m,)).score(rows)

@@ -9,7 +9,8 @@ trained model:
   is the predictor's ``force_threshold_n`` (``--force-threshold-n``, default 5 N);
 - one sample per window, the mean of the force error e = f_measured − f_target along the
   target direction over the newest :data:`SAMPLE_TICKS` ticks (10 ms: the 1 kHz sensor noise
-  averaged, a collision seen at once);
+  averaged, a collision seen at once); at the default 30 Hz that leaves 23 of every 33 ticks
+  unjudged, and the predictor says so (``scorer.schedule_warning``);
 - its "log-likelihood" ℓ = −|e| [N] and its reference r = −threshold, so the supervisor's
   relative score ℓ − r = threshold − |e| has a deficit exactly when |e| exceeds the threshold,
   and the abnormal score integrates the excess [N·s]. Its scale is newtons, not nats: run it

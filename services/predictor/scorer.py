@@ -131,14 +131,16 @@ def schedule_warning(model: ServedModel, every_ticks: int) -> str:
     """What a scoring period of ``every_ticks`` ticks leaves unjudged of ``model``'s force
     ("" if nothing).
 
-    A score judges the newest ``score_samples`` = k samples of its window, the force of the
-    last k·S ticks (S: the model's sample period in ticks). Scores at most k·S ticks apart
-    judge every tick (closer ones judge sliding means, each weighted by the time between
+    A score judges the newest k samples of its window (``score_samples``; 0: all L), the force
+    of the last k·S ticks (S: the model's sample period in ticks). Scores at most k·S ticks
+    apart judge every tick (closer ones judge sliding means, each weighted by the time between
     scores); further apart, the ticks in between reach no judged sample, and a short
-    disturbance can fall there.
+    disturbance can fall there (e.g. the ``force_threshold`` baseline, one 10-tick sample,
+    scored every 33 ticks at 30 Hz).
     """
-    k, covered = model.score_samples, model.score_samples * model.stride_ticks
-    if k == 0 or every_ticks <= covered:
+    k = model.score_samples or model.window
+    covered = k * model.stride_ticks
+    if every_ticks <= covered:
         return ""
     return (
         f"{model.ref}: scores come every {every_ticks} ticks but judge only the newest "
