@@ -93,10 +93,13 @@ class SurfaceGeometry:
 
     def profile_x(self, xs: np.ndarray) -> np.ndarray:
         """Sample points (sorted) for a polyline of h(x): ``xs`` (sorted, (K,)) with the points
-        inside a rounded riser replaced by 16 equal chords across it, however short it is."""
-        run = self.step_run_m
-        if self.shape != "step" or run <= 0.0:
+        inside a rounded riser replaced by 16 equal chords across it, however short it is, and
+        a vertical riser given its edge (two points 1 nm apart at x = 0)."""
+        if self.shape != "step":
             return xs
+        run = self.step_run_m
+        if run <= 0.0:
+            return np.union1d(xs[xs != 0.0], [-1e-9, 0.0])
         return np.union1d(xs[np.abs(xs) > run / 2 + 1e-9], np.linspace(-run / 2, run / 2, 17))
 
     def slope(self, x_m: np.ndarray | float) -> np.ndarray:

@@ -150,8 +150,13 @@ def test_profile_samples_cut_a_rounded_riser_into_16_chords():
     inside = out[np.abs(out) <= 0.02]
     np.testing.assert_allclose(inside, np.linspace(-0.02, 0.02, 17))
     np.testing.assert_array_equal(out[np.abs(out) > 0.02], xs[np.abs(xs) > 0.02 + 1e-9])
-    for name in ("step", "wave"):  # no rounded riser: the samples as given
-        assert GEOMETRIES[name].profile_x(xs) is xs
+    assert GEOMETRIES["wave"].profile_x(xs) is xs  # no riser: the samples as given
+    step = GEOMETRIES["step"]
+    vertical = step.profile_x(xs)  # its edge: two points at x = 0, one on each tread
+    edge = vertical[np.abs(vertical) < 0.005]
+    np.testing.assert_array_equal(edge, [-1e-9, 0.0])
+    assert step.height(edge).tolist() == [0.0, step.step_height_m]
+    assert vertical.size == xs.size + 1 and np.all(np.diff(vertical) > 0)
 
 
 @pytest.mark.parametrize("name", ["step", "step_rounded"])

@@ -142,8 +142,6 @@ def surface_mesh(geo: SurfaceGeometry, n_x: int = 121) -> tuple[np.ndarray, np.n
     """
     ext_x, ext_y = geo.half_extent_x_m, geo.half_extent_m
     xs = geo.profile_x(np.linspace(-ext_x, ext_x, n_x))
-    if geo.shape == "step" and geo.step_run_m <= 0.0:
-        xs = np.sort(np.concatenate([xs[xs != 0.0], [-1e-9, 0.0]]))
     zs = geo.height(xs)
     local = np.concatenate(
         [np.stack([xs, np.full_like(xs, y), zs], axis=1) for y in (-ext_y, ext_y)]
