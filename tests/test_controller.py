@@ -512,6 +512,31 @@ def test_a_drag_far_above_the_surface_teaches_the_estimates_nothing():
     assert np.all(np.diff(tilt) <= 1e-12)
 
 
+def test_a_lines_reversals_do_not_tilt_the_normal_estimate_on_a_flat_table():
+    # flat_line: 10-cm strokes every 4 s; the sponge slows down to each reversal and rubs with
+    # less than μN there. Correcting for the full μN tilted n̂ by up to 21° before each one.
+    scenario = load_scenario(ROOT / "deploy" / "scenarios" / "flat_line.toml")
+    sim = SimRobot(scenario)
+    model = RobotModel()
+    task = task_spec_from_message(task_message(scenario, 0))
+    controller = ForceImpedanceController(model, task, CFG, kind="fixed_stiff", dt_s=sim.dt_s)
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    state = sim.state()
+    tilt, phase = [], []
+    for _ in range(7000):  # 1 s settling, then 1.5 loops: three reversals
+        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+        tilt.append(
+            np.degrees(np.arccos(np.clip(out.n_target_world @ task.R_world_task[:, 2], -1, 1)))
+        )
+        phase.append(out.phase)
+        sim.step(guard.apply(out.tau, fallback=model.gravity(state.q)))
+        state = sim.state()
+    tilt, phase = np.array(tilt), np.array(phase)
+    assert phase[-1] > 1.3
+    assert tilt[phase > 0.1].max() < 6.0
+    assert controller.friction.mu == pytest.approx(0.5, abs=0.05)  # the table's μ
+
+
 @pytest.mark.parametrize("relax_s", [0.5, 0.0])
 def test_without_contact_the_normal_estimate_relaxes_to_the_tasks_normal(relax_s):
     # n̂ tilted 20° (as a drag's pull leaves it), the tool in free air: it returns to the

@@ -74,6 +74,12 @@ class ControllerConfig:
         and following it tilted the tool by up to 65° at every crossing.
     cop_filter_s: time constant of the centre-of-pressure estimate (from the F/T moments) that
         gives the sliding velocity of the contact [s].
+    slip_speed_m_s: sliding speed from which friction is the full μN [m/s]. Slower, friction
+        is taken to grow linearly with the speed (a regularised Coulomb law; the simulated
+        sponge rubs with 0.12 N per N of pressing at 5–10 mm/s, 0.29 at 10–20, 0.47–0.49 from
+        20 mm/s up), in the surface-normal estimate's friction correction, and μ is learned
+        only from faster sliding. With the full μN at any speed n̂ tilted by up to 21° before
+        each reversal of a line on a flat table.
     contact_force_n: force above which the measured direction is trusted [N].
     press_margin_n: the impedance's pressing pose error is capped at (F_d + margin) / K_c [N].
 
@@ -108,6 +114,7 @@ class ControllerConfig:
     n_relax_s: float = 0.5
     max_tilt_deg: float = 30.0
     cop_filter_s: float = 0.02
+    slip_speed_m_s: float = 0.02
     contact_force_n: float = 1.0
     press_margin_n: float = 5.0
     drop_s: float = 0.25
@@ -208,7 +215,7 @@ class ForceImpedanceController:
         )
         self.pid_dir = PID(cfg.kp_dir, cfg.ki_dir, dim=3, integral_limit=0.5, output_limit=1.0)
         self.pid_torque = PID(cfg.kp_torque, dim=2, output_limit=0.5)
-        self.friction = FrictionEstimator()
+        self.friction = FrictionEstimator(min_speed_m_s=cfg.slip_speed_m_s)
         self.n_world = task.R_world_task[:, 2].copy()  # outward surface normal estimate
         self._t_start: float | None = None
         self._q0: np.ndarray | None = None
@@ -340,8 +347,10 @@ class ForceImpedanceController:
         # ``approach_near_m`` above it) is something else pulling (a drag threw the arm 1.27 m
         # up, the estimates learned μ̂ = 0.05 from its 30 N, and the tool landed tilted by 15°).
         if f_n > cfg.contact_force_n and far < 1.0:
-            # Friction on the tool opposes its sliding: f = N·n − μN·v̂, so N·n = f + μN·v̂.
-            n_meas = f_world + (mu * f_n / speed) * v_slide if speed > 1e-4 else f_world
+            # Friction on the tool opposes its sliding: f = N·n − F_t·v̂, so N·n = f + F_t·v̂,
+            # F_t = μN·min(1, speed / slip speed).
+            slip = min(1.0, speed / cfg.slip_speed_m_s) if cfg.slip_speed_m_s > 0.0 else 1.0
+            n_meas = f_world + (slip * mu * f_n / speed) * v_slide if speed > 1e-4 else f_world
             a = dt / (cfg.n_filter_s + dt)
             self.n_world = turn_towards(
                 R_t[:, 2],
