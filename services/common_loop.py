@@ -67,8 +67,20 @@ def setup_logging(service: str) -> logging.Logger:
     return logging.getLogger(service)
 
 
+TERM_EXIT_S = 5
+"""After SIGTERM a service has this long to shut down before the kernel ends it [s]."""
+
+
 class StopFlag:
-    """Set by SIGINT / SIGTERM; loops check it between ticks and shut down cleanly."""
+    """Set by SIGINT / SIGTERM; loops check it between ticks and shut down cleanly.
+
+    SIGINT is the launcher's graceful stop, which escalates by itself (SIGTERM after its grace,
+    SIGKILL 2 s later). SIGTERM is also what the kernel sends when the launcher dies
+    (``die_with_parent``), and then nobody escalates: a shutdown that hangs (a session closing
+    towards a router that died at the same moment) would leave an orphan. So SIGTERM also arms
+    ``alarm(TERM_EXIT_S)``: SIGALRM has no handler, and its default action ends the process
+    even if the main thread is stuck in native code holding the GIL.
+    """
 
     def __init__(self) -> None:
         self._event = threading.Event()
@@ -76,6 +88,10 @@ class StopFlag:
         signal.signal(signal.SIGTERM, self._handle)
 
     def _handle(self, signum, frame) -> None:
+        if signum == signal.SIGTERM:
+            pending = signal.alarm(TERM_EXIT_S)
+            if pending:  # a second SIGTERM does not push the bound back
+                signal.alarm(pending)
         self._event.set()
 
     def set(self) -> None:

@@ -216,6 +216,35 @@ def test_killing_the_launcher_leaves_no_orphans(tmp_path):
         time.sleep(0.05)
 
 
+_HUNG_SHUTDOWN = """
+import time
+from services.common_loop import StopFlag
+stop = StopFlag()
+print("ready", flush=True)
+while not stop:
+    time.sleep(0.01)
+print("stopping", flush=True)
+time.sleep(60)  # a shutdown that hangs
+"""
+
+
+def test_sigterm_bounds_a_hung_shutdown():
+    # What the kernel sends a service when the launcher dies (PR_SET_PDEATHSIG); nobody
+    # escalates after it, so the service must end by itself even if its shutdown hangs.
+    from services.common_loop import TERM_EXIT_S
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HUNG_SHUTDOWN], stdout=subprocess.PIPE, text=True, cwd=REPO
+    )
+    assert proc.stdout.readline().strip() == "ready"
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.stdout.readline().strip() == "stopping"
+    code = proc.wait(timeout=TERM_EXIT_S + 5)
+    assert code == -signal.SIGALRM
+    assert TERM_EXIT_S - 0.5 < time.monotonic() - t0 < TERM_EXIT_S + 2
+
+
 def test_comply_validate_cli(tmp_path):
     good = REPO / "deploy" / "scenarios" / "flat.toml"
     bad = tmp_path / "bad.toml"

@@ -4,7 +4,8 @@ Starts the embedded Zenoh router (unless a Zenoh config is given), then each ser
 ``python -m services <name> ...``, prefixes and streams their output, waits until every
 liveliness token is seen, and ends them all — on Ctrl-C, when the episode ends (the sim exits),
 or when any service dies. Children get PR_SET_PDEATHSIG so they die with the launcher even if it
-is killed with SIGKILL: no orphan processes.
+is killed with SIGKILL: no orphan processes (the SIGTERM it sends them bounds their shutdown to
+``common_loop.TERM_EXIT_S``, since nobody escalates after it).
 """
 
 from __future__ import annotations
