@@ -76,8 +76,9 @@ class StopFlag:
 
     SIGINT is the launcher's graceful stop, which escalates by itself (SIGTERM after its grace,
     SIGKILL 2 s later). SIGTERM is also what the kernel sends when the launcher dies
-    (``die_with_parent``), and then nobody escalates: a shutdown that hangs (a session closing
-    towards a router that died at the same moment) would leave an orphan. So SIGTERM also arms
+    (``die_with_parent``), and then nobody escalates: a shutdown that hangs would leave an
+    orphan (seen once in a CI run: one service still alive 10 s after the launcher's kill -9;
+    where it hung is not known). So SIGTERM also arms
     ``alarm(TERM_EXIT_S)``: SIGALRM has no handler, and its default action ends the process
     even if the main thread is stuck in native code holding the GIL.
     """
