@@ -480,29 +480,37 @@ def test_no_torque_rate_clamp_at_a_mode_switch(adaptive_run, switch_tick):
     np.testing.assert_array_equal(np.array(adaptive_run.tau_applied[window]), tau)
 
 
+def drive(scenario, kind: str, ticks: int, switches=None):
+    """Sim and controller in this process, the torque through the guard as the service does;
+    yields ``(controller, task, output)`` every tick, after the controller's step."""
+    switches = switches or {}
+    sim = SimRobot(scenario)
+    model = RobotModel()
+    task = task_spec_from_message(task_message(scenario, 0))
+    controller = ForceImpedanceController(model, task, CFG, kind=kind, dt_s=sim.dt_s)
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    state = sim.state()
+    for tick in range(ticks):
+        if tick in switches:
+            controller.set_mode(switches[tick], state.t_sim)
+        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+        yield controller, task, out
+        sim.step(guard.apply(out.tau, fallback=model.gravity(state.q)))
+        state = sim.state()
+
+
 def test_a_drag_far_above_the_surface_teaches_the_estimates_nothing():
     # flat_drag's 30 N pull from 2.0 s, compliant from 2.065 s as the supervisor decided in
     # that episode: the arm is thrown up, and the sensor reads the pull as a pressing force.
     scenario = load_scenario(ROOT / "deploy" / "scenarios" / "flat_drag.toml")
     drag = dataclasses.replace(scenario.disturbances[0], at_s=2.0)
     scenario = dataclasses.replace(scenario, disturbances=(drag,))
-    sim = SimRobot(scenario)
-    model = RobotModel()
-    task = task_spec_from_message(task_message(scenario, 0))
-    controller = ForceImpedanceController(model, task, CFG, kind="adaptive", dt_s=sim.dt_s)
-    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
-    state = sim.state()
     far, mu, n = [], [], []
-    for tick in range(4500):
-        if tick == 2065:
-            controller.set_mode("adaptive", state.t_sim)
-        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+    for controller, task, out in drive(scenario, "adaptive", 4500, {2065: "adaptive"}):
         height = float((controller._p - task.anchor_world) @ task.R_world_task[:, 2])
         far.append(height >= 2.0 * CFG.approach_near_m)
         mu.append(out.friction_mu)
         n.append(out.n_target_world)
-        sim.step(guard.apply(out.tau, fallback=model.gravity(state.q)))
-        state = sim.state()
     far, mu, n = np.array(far), np.array(mu), np.array(n)
     first = int(np.argmax(far))
     assert far[first:].all() and far.sum() > 1500, "the drag did not throw the arm up"
@@ -516,25 +524,17 @@ def test_a_lines_reversals_do_not_tilt_the_normal_estimate_on_a_flat_table():
     # flat_line: 10-cm strokes every 4 s; the sponge slows down to each reversal and rubs with
     # less than μN there. Correcting for the full μN tilted n̂ by up to 21° before each one.
     scenario = load_scenario(ROOT / "deploy" / "scenarios" / "flat_line.toml")
-    sim = SimRobot(scenario)
-    model = RobotModel()
-    task = task_spec_from_message(task_message(scenario, 0))
-    controller = ForceImpedanceController(model, task, CFG, kind="fixed_stiff", dt_s=sim.dt_s)
-    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
-    state = sim.state()
     tilt, phase = [], []
-    for _ in range(7000):  # 1 s settling, then 1.5 loops: three reversals
-        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+    # 1 s settling, then 1.5 loops: three reversals
+    for _, task, out in drive(scenario, "fixed_stiff", 7000):
         tilt.append(
             np.degrees(np.arccos(np.clip(out.n_target_world @ task.R_world_task[:, 2], -1, 1)))
         )
         phase.append(out.phase)
-        sim.step(guard.apply(out.tau, fallback=model.gravity(state.q)))
-        state = sim.state()
     tilt, phase = np.array(tilt), np.array(phase)
     assert phase[-1] > 1.3
     assert tilt[phase > 0.1].max() < 6.0
-    assert controller.friction.mu == pytest.approx(0.5, abs=0.05)  # the table's μ
+    assert out.friction_mu == pytest.approx(0.5, abs=0.05)  # the table's μ
 
 
 @pytest.mark.parametrize("relax_s", [0.5, 0.0])
