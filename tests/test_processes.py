@@ -212,8 +212,26 @@ def test_killing_the_launcher_leaves_no_orphans(tmp_path):
     proc.wait()
     deadline = time.monotonic() + 10
     while not all(_gone(pid) for pid in pids):
-        assert time.monotonic() < deadline, f"orphans left: {[p for p in pids if not _gone(p)]}"
+        assert time.monotonic() < deadline, "orphans left:\n" + "\n".join(
+            _describe(p) for p in pids if not _gone(p)
+        )
         time.sleep(0.05)
+
+
+def _describe(pid: int) -> str:
+    """A live process for a failure message: its command line, state and where each of its
+    threads waits in the kernel (what a hung shutdown would need to be found)."""
+    proc = Path(f"/proc/{pid}")
+    try:
+        cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        state = (proc / "stat").read_text().split()[2]
+        waits = sorted(
+            f"{(t / 'comm').read_text().strip()}:{(t / 'wchan').read_text().strip() or '-'}"
+            for t in (proc / "task").iterdir()
+        )
+    except OSError as exc:
+        return f"pid {pid}: {exc}"
+    return f"pid {pid} [{state}] {cmd.strip()}; threads {', '.join(waits)}"
 
 
 _HUNG_SHUTDOWN = """
