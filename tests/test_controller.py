@@ -128,6 +128,16 @@ def test_friction_estimate_converges_to_the_true_mu():
     assert mu == pytest.approx(0.2, abs=5e-3)
 
 
+def test_friction_force_is_full_from_the_slip_speed_and_linear_below_it():
+    est = FrictionEstimator(mu_init=0.5, min_speed_m_s=0.02)
+    assert est.force(10.0, 0.05) == pytest.approx(5.0)
+    assert est.force(10.0, 0.02) == pytest.approx(5.0)
+    assert est.force(10.0, 0.01) == pytest.approx(2.5)
+    assert est.force(10.0, 0.0) == 0.0
+    coulomb = FrictionEstimator(mu_init=0.5, min_speed_m_s=0.0)
+    assert coulomb.force(10.0, 1e-6) == pytest.approx(5.0)
+
+
 def test_friction_estimate_ignores_samples_without_pressing_or_sliding():
     est = FrictionEstimator()
     mu0 = est.mu

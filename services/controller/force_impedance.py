@@ -348,9 +348,9 @@ class ForceImpedanceController:
         # up, the estimates learned μ̂ = 0.05 from its 30 N, and the tool landed tilted by 15°).
         if f_n > cfg.contact_force_n and far < 1.0:
             # Friction on the tool opposes its sliding: f = N·n − F_t·v̂, so N·n = f + F_t·v̂,
-            # F_t = μN·min(1, speed / slip speed).
-            slip = min(1.0, speed / cfg.slip_speed_m_s) if cfg.slip_speed_m_s > 0.0 else 1.0
-            n_meas = f_world + (slip * mu * f_n / speed) * v_slide if speed > 1e-4 else f_world
+            # F_t the estimator's regularised Coulomb law (full μ̂N from the slip speed up).
+            f_t = self.friction.force(f_n, speed)
+            n_meas = f_world + (f_t / speed) * v_slide if speed > 1e-4 else f_world
             a = dt / (cfg.n_filter_s + dt)
             self.n_world = turn_towards(
                 R_t[:, 2],

@@ -100,6 +100,16 @@ class FrictionEstimator:
         """Current estimate of the sliding friction coefficient."""
         return max(self._sxy / self._sxx, 0.0)
 
+    def force(self, f_normal_n: float, speed_m_s: float) -> float:
+        """The friction force's magnitude [N] the estimate predicts: μ̂·F_n from ``min_speed_m_s``
+        up, growing linearly with the speed below it (a regularised Coulomb law: slower sliding
+        rubs with less, which is also why μ is not learned there); the full μ̂·F_n at any speed
+        when ``min_speed_m_s`` is 0."""
+        if self.min_speed_m_s <= 0.0:
+            return self.mu * f_normal_n
+        slip = min(1.0, max(speed_m_s, 0.0) / self.min_speed_m_s)
+        return slip * self.mu * f_normal_n
+
     def update(self, f_normal_n: float, f_tangential_n: float, speed_m_s: float) -> float:
         """Add one sample (normal force, tangential force magnitude [N], sliding speed)."""
         if (
