@@ -19,6 +19,7 @@ from common.robot import N_JOINTS, RobotModel
 from common.scenario import load_scenario
 from services.controller.adaptive import AdaptationLaw, scaled
 from services.controller.force_impedance import (
+    MAX_ELAPSED_TICKS,
     ControllerConfig,
     ForceImpedanceController,
     Output,
@@ -477,6 +478,38 @@ def test_recovery_mode_raises_the_stiffness_monotonically_back_to_max(adaptive_r
     assert np.all(k[RECOVER_TICKS + 1 :] == K_MAX)
     assert set(adaptive_run.modes[RECOVER_TICK:]) == {"recovery"}
     assert adaptive_run.controller.law.at_max
+
+
+def test_a_controller_that_sees_every_other_state_keeps_the_clock(adaptive_run):
+    # A realtime controller that falls behind answers the newest state only: here it sees every
+    # second tick and the bridge applies each command for two ticks. Each step integrates the
+    # 2 ms that passed, so the pattern keeps the schedule the disturbances are placed by (one
+    # period per step ran it at half speed) and the force is tracked as well as at 1 kHz.
+    sim = SimRobot(FLAT)
+    model = RobotModel()
+    controller = ForceImpedanceController(model, flat_task(), CFG, dt_s=sim.dt_s)
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    err = []
+    for tick in range(0, ADAPT_TICK, 2):
+        state = sim.state()
+        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+        if tick >= 1500:
+            err.append(out.f_measured_n - out.f_target_n)
+        tau = guard.apply(out.tau, fallback=model.gravity(state.q))
+        sim.step(tau)
+        sim.step(tau)
+    every_tick = adaptive_run.array("phase")[ADAPT_TICK - 2]  # the same state's tick
+    # the same to a period: the step at which wiping starts integrates the tick before it too
+    assert abs(out.phase - every_tick) <= 1.5 * DT_S / FLAT.task.period_s
+    assert out.phase > 0.4
+    assert np.sqrt(np.mean(np.square(err))) <= 0.5
+
+
+def test_a_stall_is_integrated_as_at_most_the_watchdog_s_periods():
+    c = ForceImpedanceController(RobotModel(), flat_task(), CFG, dt_s=DT_S)
+    assert [c._elapsed_s(t) for t in (5.0, 5.001, 5.003, 5.003, 6.0)] == pytest.approx(
+        [DT_S, DT_S, 2 * DT_S, DT_S, MAX_ELAPSED_TICKS * DT_S]
+    )
 
 
 @pytest.mark.parametrize("switch_tick", [ADAPT_TICK, RECOVER_TICK], ids=["adaptive", "recovery"])

@@ -33,6 +33,10 @@ CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
 
 
 SLIDE_CONE_SIN = 0.866  # sin 60°: a velocity over 60° out of the tangent plane is not sliding
+MAX_ELAPSED_TICKS = 20
+"""The longest time one ``step`` integrates over, in control periods: the bridge's watchdog
+(20 ticks by default) holds the robot after that many missed commands anyway, and integrating
+a long stall in one step would jump the reference pose and the PID integrals."""
 
 
 @dataclass(frozen=True)
@@ -218,6 +222,7 @@ class ForceImpedanceController:
         self.friction = FrictionEstimator(min_speed_m_s=cfg.slip_speed_m_s)
         self.n_world = task.R_world_task[:, 2].copy()  # outward surface normal estimate
         self._t_start: float | None = None
+        self._t_last: float | None = None  # sim time of the previous step [s]
         self._q0: np.ndarray | None = None
         self._e_v_prev = np.zeros(6)
         self._de_v = np.zeros(6)
@@ -295,9 +300,30 @@ class ForceImpedanceController:
         s = self.law.update(t_s)
         return s, s
 
+    def _elapsed_s(self, t_s: float) -> float:
+        """The time this step integrates over [s]: ``dt_s`` times the control periods since the
+        previous step, at least one and at most ``MAX_ELAPSED_TICKS``.
+
+        A realtime loop that fell behind answers the newest state only (the service drops the
+        older ones), so a step may come two or more periods after the last one; integrating
+        one period then ran the pattern, the reference pose, the filters and the PID integrals
+        slower than the clock (the pattern fell behind the plan the disturbances are placed
+        by). In lockstep every step is one period: exactly ``dt_s``, as before.
+        """
+        n = 1 if self._t_last is None else round((t_s - self._t_last) / self.dt_s)
+        self._t_last = t_s
+        if n <= 1:
+            return self.dt_s
+        return min(n, MAX_ELAPSED_TICKS) * self.dt_s
+
     def step(self, t_s: float, q: np.ndarray, dq: np.ndarray, wrench_tool: np.ndarray) -> Output:
-        """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (7,), F/T (6,)."""
-        cfg, task, model, dt = self.config, self.task, self.model, self.dt_s
+        """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (7,), F/T (6,).
+
+        Called once per control period; if periods were skipped, it integrates over the time
+        that passed since the previous call (:meth:`_elapsed_s`).
+        """
+        cfg, task, model = self.config, self.task, self.model
+        dt = self._elapsed_s(t_s)
         # A non-finite F/T sample would stay in the PID, filter and reference states for good:
         # hold the last finite one instead.
         if np.all(np.isfinite(wrench_tool)):
