@@ -421,11 +421,29 @@ def test_gaps_are_filled_and_counted_and_a_new_episode_restarts(tmp_path):
     stream = stream_of(tmp_path, max_fill_ticks=10)
     feed_each(stream, range(20))
     scores = feed_each(stream, [27, 28, 29, 30])  # 20..26 missing, due 20 and 25 in the gap
-    assert stream.buffer.filled == 7 and stream.counters.skipped_gap == 2
-    assert [s.tick for s in scores] == [30]
+    # the gap's two due multiples score once, at the first tick received after them
+    assert stream.buffer.filled == 7 and stream.counters.skipped_gap == 1
+    assert [s.tick for s in scores] == [27, 30]
+    assert stream.model_set.score(stream.buffer.recent(8)).combined == scores[-1].combined
     scores = feed_each(stream, range(0, 16))  # backwards: a new episode
     assert stream.buffer.resets == 1
     assert [s.tick for s in scores] == [10, 15]
+
+
+def test_a_controller_answering_every_other_state_is_still_scored_every_period(tmp_path):
+    # A realtime controller that falls behind sends telemetry for every second tick only: a due
+    # multiple it skipped is scored at the next tick received, its window ending on real data.
+    stream = stream_of(tmp_path)  # every 5 ticks, window 8 ticks
+    odd = list(range(1, 80, 2))
+    scores = feed_each(stream, odd)
+    assert [s.tick for s in scores] == [11, 15, 21, 25, 31, 35, 41, 45, 51, 55, 61, 65, 71, 75]
+    assert stream.counters.skipped_gap == 0 and stream.counters.not_full == 1  # tick 5
+    # The window of tick 21 (ticks 14..21) ends with tick 21's row; each even tick is a copy
+    # of the odd one before it.
+    stream = stream_of(tmp_path / "x")
+    got = feed_each(stream, [t for t in odd if t <= 21])[-1]
+    want = stream.model_set.score(rows_of(np.array([13, 15, 15, 17, 17, 19, 19, 21])))
+    assert got.tick == 21 and got.combined == want.combined
 
 
 def test_empty_set_publishes_nothing(tmp_path):

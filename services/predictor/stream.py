@@ -3,13 +3,19 @@
 No Zenoh here: the service decodes telemetry and publishes what :meth:`ScoringStream.feed`
 returns; tests feed it messages directly.
 
-Schedule. Every telemetry tick with ``tick % score_every_ticks == 0`` is *due*. A due tick is
-scored once every model of the set has a full window (L·S consecutive ticks since the buffer's
-last reset). Lockstep runs therefore score the same ticks every time. When the loop falls behind
-(the newest waiting telemetry is more than ``max_lag_ticks`` past a due tick) it scores only the
+Schedule. Every ``score_every_ticks`` (E) ticks a score is due: a received telemetry tick is
+*due* when a multiple of E lies between the previous received tick (exclusive) and it
+(inclusive) — with every tick received, exactly the ticks with ``tick % E == 0``, so lockstep
+runs score the same ticks every time. A realtime controller that falls behind answers the
+newest state only and sends no telemetry for the ticks it dropped: the multiple of E may be
+one of them, and the window is then scored at the first tick received after it (its newest
+row real data, not a forward-filled copy); with every other tick dropped, scoring a due
+multiple only lost half the scores. A gap that spans several multiples scores once, and the
+others count as ``skipped_gap``. A due tick is scored once every model of the set has a full
+window (L·S consecutive ticks since the buffer's last reset). When the loop falls behind (the
+newest waiting telemetry is more than ``max_lag_ticks`` past a due tick) it scores only the
 newest due tick of what is waiting and counts the older ones as ``skipped_behind``; due ticks
-within the lag are all scored, in order. Due ticks inside a forward-filled gap count as
-``skipped_gap``.
+within the lag are all scored, in order.
 
 Swap. Another thread (the models queryable) hands over a new immutable :class:`ModelSet` with
 :meth:`offer`. The loop takes it at its next due tick, before scoring it, as soon as the buffer
@@ -73,7 +79,7 @@ class StreamCounters:
 
     published: int = 0  # scores returned for publishing
     skipped_behind: int = 0  # due ticks not scored because a newer one was waiting
-    skipped_gap: int = 0  # due ticks that were forward-filled, not received
+    skipped_gap: int = 0  # due multiples not scored: a gap spanned more than one (scored once)
     nonfinite: int = 0  # scores not published: a non-finite number
     not_full: int = 0  # due ticks before the set had a full window
     no_models: int = 0  # due ticks while the set was empty
@@ -171,6 +177,14 @@ class ScoringStream:
         """No telemetry is coming: a waiting set takes effect at once."""
         self._take_pending(None)
 
+    def _dues(self, prev: int | None, tick: int) -> int:
+        """Multiples of E in (prev, tick]: the scores due at received ``tick`` after ``prev``,
+        the previous received tick (None, the same or a later one: a new history, where only
+        a multiple itself is due)."""
+        if prev is None or tick <= prev:
+            return int(tick % self.every == 0)
+        return tick // self.every - prev // self.every
+
     def feed(self, batch: Sequence[Telemetry]) -> list[Score]:
         """Consume telemetry in tick order; the scores to publish, oldest first."""
         if not batch:
@@ -178,7 +192,7 @@ class ScoringStream:
         last = self.buffer.last_tick
         newest_due = None
         for i, msg in enumerate(batch):
-            if msg.tick != last and msg.tick % self.every == 0:
+            if msg.tick != last and self._dues(last, msg.tick):
                 newest_due = i
             last = msg.tick
         newest_tick = batch[-1].tick
@@ -189,12 +203,10 @@ class ScoringStream:
                 outcome = self.buffer.push(msg.tick, row_of(msg))
             if outcome is Push.DUPLICATE:
                 continue
-            if outcome is Push.FILLED:
-                first_missing = prev + 1
-                due_missing = (msg.tick - 1) // self.every - (first_missing - 1) // self.every
-                self.counters.skipped_gap += due_missing
-            if msg.tick % self.every != 0:
+            dues = self._dues(prev, msg.tick)
+            if dues == 0:
                 continue
+            self.counters.skipped_gap += dues - 1  # a gap over several multiples scores once
             lag = newest_tick - msg.tick  # < 0 if a new episode starts later in the batch
             if i != newest_due and not 0 <= lag <= self.config.max_lag_ticks:
                 self.counters.skipped_behind += 1
