@@ -13,7 +13,8 @@ running the robot again:
 Scoring follows the predictor exactly on a dataset with every tick (lockstep): a window at every
 tick with ``tick % every_ticks == 0`` whose history is complete
 (:func:`common.forcemodel.windows.windows_at`, the one window definition; a live predictor
-missing a multiple's telemetry scores the next tick instead, ``services.predictor.stream``), each model's window log-likelihood, and the supervisor's relative score
+missing a multiple's telemetry scores the next tick instead, ``services.predictor.stream``),
+each model's window log-likelihood, and the supervisor's relative score
 (:func:`services.supervisor.abnormal.relative_score`). The abnormal score is the supervisor's
 (:class:`services.supervisor.abnormal.AbnormalScore`). Only normal mode is replayed: an alarm is
 counted and A starts again from 0, as the mode machine does at a transition, but the data after
