@@ -424,7 +424,9 @@ def test_gaps_are_filled_and_counted_and_a_new_episode_restarts(tmp_path):
     # the gap's two due multiples score once, at the first tick received after them
     assert stream.buffer.filled == 7 and stream.counters.skipped_gap == 1
     assert [s.tick for s in scores] == [27, 30]
-    assert stream.model_set.score(stream.buffer.recent(8)).combined == scores[-1].combined
+    # tick 27's window: 20..26 are copies of 19, then 27 itself
+    want = stream.model_set.score(rows_of(np.array([19] * 7 + [27])))
+    assert scores[0].combined == want.combined
     scores = feed_each(stream, range(0, 16))  # backwards: a new episode
     assert stream.buffer.resets == 1
     assert [s.tick for s in scores] == [10, 15]

@@ -179,9 +179,9 @@ class ScoringStream:
 
     def _dues(self, prev: int | None, tick: int) -> int:
         """Multiples of E in (prev, tick]: the scores due at received ``tick`` after ``prev``,
-        the previous received tick (None, the same or a later one: a new history, where only
-        a multiple itself is due)."""
-        if prev is None or tick <= prev:
+        the previous received tick (0 for a repeat of it; None or a later one: a new history,
+        where only a multiple itself is due)."""
+        if prev is None or tick < prev:
             return int(tick % self.every == 0)
         return tick // self.every - prev // self.every
 
@@ -192,7 +192,7 @@ class ScoringStream:
         last = self.buffer.last_tick
         newest_due = None
         for i, msg in enumerate(batch):
-            if msg.tick != last and self._dues(last, msg.tick):
+            if self._dues(last, msg.tick):
                 newest_due = i
             last = msg.tick
         newest_tick = batch[-1].tick
