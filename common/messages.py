@@ -259,6 +259,7 @@ class Str(Spec):
         return f"str, ≤ {self.max_len} chars"
 
 
+_F8 = np.dtype("<f8")
 _SMALL_ARRAY = 32  # up to this length a Python finiteness check beats a numpy ufunc call
 
 
@@ -306,6 +307,13 @@ class Vec(Spec):
         return f"expected {self.n} float64 values ({self.nbytes} bytes)"
 
     def check(self, value: Any) -> np.ndarray:
+        if type(value) is np.ndarray and value.dtype == _F8 and value.shape == (self.n,):
+            # The common case (a service's own float64 array): copy, check, freeze.
+            a = value.copy()
+            if not _all_finite(a):
+                raise _non_finite(a)
+            a.flags.writeable = False
+            return a
         big_ints = False  # an int element beyond ±2**53, which float64 may round
         if isinstance(value, np.ndarray):
             if value.dtype.kind not in "fiu":

@@ -97,6 +97,21 @@ def test_pid_output_norm_is_clamped_keeping_its_direction():
     np.testing.assert_allclose(pid.update(np.array([0.3, 0.4, 0.0]), DT_S), [0.3, 0.4, 0.0])
 
 
+def test_pid_rejects_an_error_of_the_wrong_size():
+    with pytest.raises(ValueError, match="2 components, expected 3"):
+        PID(kp=1.0, dim=3).update(np.zeros(2), DT_S)
+
+
+def test_the_null_space_solve_is_numpy_s_to_the_bit():
+    from services.controller.force_impedance import _solve
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        J = rng.standard_normal((6, 7))
+        A = J @ J.T + 1e-6 * np.eye(6)
+        np.testing.assert_array_equal(_solve(A, J), np.linalg.solve(A, J))
+
+
 def test_pid_reset_forgets_the_integral_and_the_derivative():
     used, fresh = PID(1.0, 1.0, 0.5), PID(1.0, 1.0, 0.5)
     for n in range(100):

@@ -282,6 +282,33 @@ def test_guard_never_sends_nonfinite_even_with_a_nonfinite_fallback():
     np.testing.assert_array_equal(out, 0.0)
 
 
+def test_guard_computes_a_callable_fallback_only_when_it_needs_one():
+    calls = []
+
+    def gravity():
+        calls.append(1)
+        return np.full(N_JOINTS, 0.25)
+
+    g = guard()
+    np.testing.assert_array_equal(g.apply(np.full(N_JOINTS, np.nan), gravity), 0.25)
+    assert calls == [1]
+    g.apply(np.zeros(N_JOINTS), gravity)
+    g.apply(np.full(N_JOINTS, np.nan), gravity)  # the previous command replaces it now
+    assert calls == [1] and g.nonfinite == 2
+
+
+def test_guard_rejects_a_torque_of_the_wrong_length():
+    with pytest.raises(ValueError, match="6 values, expected 7"):
+        guard().apply(np.zeros(6), np.zeros(N_JOINTS))
+
+
+def test_guard_output_is_not_its_memory_of_the_previous_command():
+    g = guard()
+    out = g.apply(np.ones(N_JOINTS), np.zeros(N_JOINTS))
+    out[:] = 50.0  # a caller scribbling on what it got must not move the rate limit
+    np.testing.assert_array_equal(g.apply(np.ones(N_JOINTS), np.zeros(N_JOINTS)), 1.0)
+
+
 @settings(max_examples=200, deadline=None)
 @given(
     commands=st.lists(
@@ -351,6 +378,18 @@ def test_hold_torque_pulls_back_a_tangential_displacement(robot):
 _unit3 = hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)).filter(
     lambda v: np.linalg.norm(v) > 0.1
 )
+
+
+_vec3 = hnp.arrays(np.float64, 3, elements=st.floats(-1e6, 1e6, width=64))
+
+
+@given(_vec3, _vec3)
+def test_the_loop_s_vector_helpers_equal_numpy_to_the_bit(a, b):
+    # The 1 kHz helpers compute in Python floats; the controller's results must not move.
+    from common.spatial import cross3, norm3
+
+    np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))
+    assert norm3(a) == float(np.sqrt(a @ a))
 
 
 @settings(max_examples=200, deadline=None)

@@ -221,3 +221,15 @@ def test_periodic_vmp_stays_periodic_after_an_interior_via_point():
 def test_bad_vmp_config_raises_config_error(kwargs):
     with pytest.raises(ConfigError):
         VMP(**kwargs)
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_the_one_phase_evaluation_equals_position_and_velocity(periodic):
+    x = np.linspace(0.0, 1.0, 200, endpoint=periodic)
+    y = np.stack([np.sin(2 * np.pi * x), np.cos(4 * np.pi * x) * x], axis=1)
+    vmp = VMP(2, n_kernels=25, periodic=periodic).fit(x, y)
+    vmp.insert_via_point(0.37, np.array([0.2, -0.1]))
+    for phase in (0.0, 0.1, 0.37, 0.5, 0.99, 1.3, -0.2):
+        pos, vel = vmp.evaluate(phase, 0.25)
+        np.testing.assert_allclose(pos, vmp.position(phase)[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(vel, vmp.velocity(phase, 0.25)[0], rtol=0, atol=1e-12)

@@ -15,6 +15,7 @@ pattern speed) follows the adaptation law (:mod:`adaptive`) switched by the supe
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -23,7 +24,7 @@ import pinocchio as pin
 from common.errors import ConfigError
 from common.pattern import pattern_uv
 from common.robot import RobotModel
-from common.spatial import cross3, turn_towards, unit
+from common.spatial import cross3, norm3, turn_towards, unit
 from services.controller.adaptive import AdaptationLaw, scaled
 from services.controller.impedance import ReferencePose, impedance_wrench
 from services.controller.pid import PID, FrictionEstimator
@@ -33,6 +34,18 @@ CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
 
 
 SLIDE_CONE_SIN = 0.866  # sin 60°: a velocity over 60° out of the tangent plane is not sliding
+_EPS_I6 = 1e-6 * np.eye(6)  # regularises J Jᵀ near singular postures
+
+try:  # numpy.linalg.solve's own kernel, without its per-call checks (~10 µs of ~17 here)
+    from numpy.linalg import _umath_linalg
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """a⁻¹ b for a float64 (n, n) and (n, m): the LAPACK gesv that np.linalg.solve runs."""
+        return _umath_linalg.solve(a, b, signature="dd->d")
+
+except ImportError:  # a numpy without that module: the public function, the same result
+    _solve = np.linalg.solve
+
 MAX_ELAPSED_TICKS = 20
 """The longest time one ``step`` integrates over, in control periods: the bridge's watchdog
 (20 ticks by default) holds the robot after that many missed commands anyway, and integrating
@@ -326,7 +339,7 @@ class ForceImpedanceController:
         dt = self._elapsed_s(t_s)
         # A non-finite F/T sample would stay in the PID, filter and reference states for good:
         # hold the last finite one instead.
-        if np.all(np.isfinite(wrench_tool)):
+        if all(map(math.isfinite, np.asarray(wrench_tool, dtype=float).tolist())):
             self._wrench_last = np.array(wrench_tool, dtype=float)
         wrench_tool = self._wrench_last
         pin_model, pin_data = model.model, model.data
@@ -361,7 +374,7 @@ class ForceImpedanceController:
         a_cop = dt / (cfg.cop_filter_s + dt)
         self._cop_tool += a_cop * (self._centre_of_pressure_tool(wrench_tool) - self._cop_tool)
         v_slide = v[:3] + cross3(v[3:], R @ self._cop_tool)
-        speed = float(np.sqrt(v_slide @ v_slide))
+        speed = norm3(v_slide)
         f_n = float(f_world @ self.n_world)
         mu = self.friction.mu
         # Sliding means moving mostly along the surface: while approaching or lifting off the
@@ -390,9 +403,7 @@ class ForceImpedanceController:
             if speed > 1e-4 and self.phase > 0.0:
                 f_against = -float(f_world @ v_slide) / speed
                 f_normal = f_world + f_against * (v_slide / speed)
-                mu = self.friction.update(
-                    float(np.sqrt(f_normal @ f_normal)), max(f_against, 0.0), speed
-                )
+                mu = self.friction.update(norm3(f_normal), max(f_against, 0.0), speed)
         elif f_n <= cfg.contact_force_n and cfg.n_relax_s > 0.0:
             a = dt / (cfg.n_relax_s + dt)
             self.n_world = unit(self.n_world + a * (R_t[:, 2] - self.n_world))
@@ -410,7 +421,7 @@ class ForceImpedanceController:
             cfg.track_velocity_limit_m_s, (1.0 - self._contact_ramp) * far
         )
         v_track = cfg.k_track_per_s * e_path
-        n_track = float(np.sqrt(v_track @ v_track))
+        n_track = norm3(v_track)
         if n_track > track_limit:
             v_track *= track_limit / n_track
         v_vmp = R_t[:, :2] @ duv + k_src * v_track
@@ -461,12 +472,13 @@ class ForceImpedanceController:
         d_r = scaled(cfg.d_rot_nms_per_rad, k_imp, floor * cfg.d_rot_nms_per_rad)
         K = np.array([k_t, k_t, k_t, k_r, k_r, k_r])
         D = np.array([d_t, d_t, d_t, d_r, d_r, d_r])
-        M = np.repeat([scaled(cfg.m_trans_kg, k_imp), scaled(cfg.m_rot_kgm2, k_imp)], 3)
+        m_t, m_r = scaled(cfg.m_trans_kg, k_imp), scaled(cfg.m_rot_kgm2, k_imp)
+        M = np.array([m_t, m_t, m_t, m_r, m_r, m_r])
         F_m = impedance_wrench(e_x, e_v, self._de_v, K, D, M)
 
         # Null-space posture: pull towards the start posture without disturbing the tool.
-        JJt = J @ J.T + 1e-6 * np.eye(6)
-        J_pinv_T = np.linalg.solve(JJt, J)  # (6, 7) = (J⁺)ᵀ
+        JJt = J @ J.T + _EPS_I6
+        J_pinv_T = _solve(JJt, J)  # (6, 7) = (J⁺)ᵀ
         tau_null = (
             cfg.null_stiffness_nm_per_rad * (self._q0 - q) - cfg.null_damping_nms_per_rad * dq
         )

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from common.spatial import norm3
+
 
 def impedance_wrench(
     pose_error: np.ndarray,
@@ -60,12 +62,12 @@ class ReferencePose:
         self.p = self.p + v_d[:3] * dt_s
         self.R = pin.exp3(v_d[3:] * dt_s) @ self.R
         e_p = self.p - p
-        n = float(np.sqrt(e_p @ e_p))
+        n = norm3(e_p)
         if n > self.max_error_m:
             e_p *= self.max_error_m / n
             self.p = p + e_p
         e_r = pin.log3(self.R @ R.T)
-        n = float(np.sqrt(e_r @ e_r))
+        n = norm3(e_r)
         if n > self.max_error_rad:
             e_r *= self.max_error_rad / n
             self.R = pin.exp3(e_r) @ R

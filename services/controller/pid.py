@@ -6,6 +6,7 @@ or torque) error whose output is a velocity added to the VMP's (V_d = V_VMP + V_
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,21 +55,42 @@ class PID:
 
         The integral keeps accumulating the error (bounded) but enters the output scaled, so a
         gain ramp-down also ramps the integral's action down instead of freezing it.
+
+        Element by element in Python floats: for the 1–3 components of a velocity source that
+        is a fraction of numpy's per-call cost (the same IEEE operations in the same order, so
+        the same result to the bit), and the controller runs three of these every tick.
         """
-        e = np.asarray(error, dtype=float)
-        lim = self.integral_limit  # np.minimum/maximum: np.clip costs ~5 µs a call
+        e = np.asarray(error, dtype=float).tolist()
+        if len(e) != self.dim:
+            raise ValueError(f"PID error has {len(e)} components, expected {self.dim}")
+        integral = self.integral.tolist()
         if integrate:
-            self.integral = np.minimum(np.maximum(self.integral + e * dt_s, -lim), lim)
+            lim = self.integral_limit
+            integral = [min(max(i + x * dt_s, -lim), lim) for i, x in zip(integral, e, strict=True)]
+            self.integral = np.array(integral)
+        kp, ki, kd = self.kp, self.ki, self.kd
         if self._prev is not None:
             a = dt_s / (self.derivative_tau_s + dt_s)
-            self._deriv += a * ((e - self._prev) / dt_s - self._deriv)
-        self._prev = e.copy()
-        out = scale * (self.kp * e + self.ki * self.integral + self.kd * self._deriv)
+            deriv = [
+                d + a * ((x - p) / dt_s - d)
+                for d, x, p in zip(self._deriv.tolist(), e, self._prev.tolist(), strict=True)
+            ]
+            self._deriv = np.array(deriv)
+        else:
+            deriv = self._deriv.tolist()
+        self._prev = np.array(e)
+        out = [
+            scale * (kp * x + ki * i + kd * d) for x, i, d in zip(e, integral, deriv, strict=True)
+        ]
         if self.output_limit > 0.0:
-            n = float(np.sqrt(out @ out))
+            n2 = 0.0
+            for x in out:
+                n2 += x * x
+            n = math.sqrt(n2)
             if n > self.output_limit:
-                out *= self.output_limit / n
-        return out
+                f = self.output_limit / n
+                out = [x * f for x in out]
+        return np.array(out)
 
 
 @dataclass

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,18 +29,35 @@ class TorqueGuard:
 
     def __post_init__(self) -> None:
         self._step_max = self.dtau_max * self.dt_s
+        self._tau_max = np.asarray(self.tau_max, dtype=float).tolist()
+        self._step = np.asarray(self._step_max, dtype=float).tolist()
 
-    def apply(self, tau: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-        """The torque to send for computed ``tau`` (7,); ``fallback`` if none was sent yet."""
-        if not np.all(np.isfinite(tau)):
+    def apply(self, tau: np.ndarray, fallback: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
+        """The torque to send for computed ``tau`` (7,).
+
+        ``fallback`` replaces a non-finite ``tau`` when no command was sent yet: an array, or a
+        function returning one (called only then, e.g. the gravity torques of the state).
+        Element by element in Python floats (7 values: cheaper than numpy's per-call cost; the
+        same min / max, so the same result).
+        """
+        t = np.asarray(tau, dtype=float).tolist()
+        if len(t) != len(self._tau_max):
+            raise ValueError(f"torque has {len(t)} values, expected {len(self._tau_max)}")
+        if not all(map(math.isfinite, t)):
             self.nonfinite += 1
-            tau = self.previous if self.previous is not None else fallback
-            if not np.all(np.isfinite(tau)):
-                tau = np.zeros_like(self.tau_max)
-        out = np.clip(tau, -self.tau_max, self.tau_max)
+            if self.previous is not None:
+                t = self.previous.tolist()
+            else:
+                t = np.asarray(fallback() if callable(fallback) else fallback, float).tolist()
+            if len(t) != len(self._tau_max) or not all(map(math.isfinite, t)):
+                t = [0.0] * len(self._tau_max)
+        out = [min(max(x, -m), m) for x, m in zip(t, self._tau_max, strict=True)]
         if self.previous is not None:
-            out = np.clip(out, self.previous - self._step_max, self.previous + self._step_max)
-        if not np.array_equal(out, tau):
+            out = [
+                min(max(x, p - s), p + s)
+                for x, p, s in zip(out, self.previous.tolist(), self._step, strict=True)
+            ]
+        if out != t:
             self.clamped += 1
-        self.previous = out
-        return out
+        self.previous = np.array(out)
+        return self.previous.copy()

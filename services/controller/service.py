@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from dataclasses import dataclass
 
@@ -76,7 +77,7 @@ def telemetry_message(
     A non-finite computed torque (the guard replaced it) is logged as the applied one: a wire
     message carries no NaN.
     """
-    tau = out.tau if np.all(np.isfinite(out.tau)) else tau_applied
+    tau = out.tau if all(map(math.isfinite, out.tau.tolist())) else tau_applied
     return Telemetry(
         seq=seq,
         t_sim=state.t_sim,
@@ -223,7 +224,7 @@ class ControllerService:
             tau = out.tau
         else:
             tau = self.law.torque(state.q, state.dq)
-        applied = self.guard.apply(tau, fallback=self.model.gravity(state.q))
+        applied = self.guard.apply(tau, fallback=lambda: self.model.gravity(state.q))
         compute_s = time.perf_counter() - t0
         self.compute_s.append(compute_s)
         now = time.time()

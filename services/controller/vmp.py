@@ -13,6 +13,7 @@ the learned shape is kept.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -165,10 +166,17 @@ class VMP:
         else:
             psi = np.exp((-0.5 * self._inv_var) * d * d)
             dpsi = psi * (-self._inv_var * d)
-        s, ds = psi.sum(), dpsi.sum()
-        f = (psi @ self.weights) / s
-        df = (dpsi @ self.weights - f * ds) / s
-        hx = self.h_x
-        i = min(max(int(np.searchsorted(hx, x, side="right")) - 1, 0), len(hx) - 2)
-        slope = (self.h_y[i + 1] - self.h_y[i]) / (hx[i + 1] - hx[i])
-        return self.h_y[i] + slope * (x - hx[i]) + f, (slope + df) * dx_dt
+        s, ds = float(np.add.reduce(psi)), float(np.add.reduce(dpsi))
+        # The dim-sized rest in Python floats (numpy's per-call cost exceeds the arithmetic
+        # there; the same operations in the same order, so the same result to the bit).
+        f = [fw / s for fw in (psi @ self.weights).tolist()]
+        df = [(dw - fj * ds) / s for dw, fj in zip((dpsi @ self.weights).tolist(), f, strict=True)]
+        # h: piecewise linear through the few knots.
+        hx = self.h_x.tolist()
+        i = min(max(bisect.bisect_right(hx, x) - 1, 0), len(hx) - 2)
+        y0, y1 = self.h_y[i].tolist(), self.h_y[i + 1].tolist()
+        width, dx = hx[i + 1] - hx[i], x - hx[i]
+        slope = [(b - a) / width for a, b in zip(y0, y1, strict=True)]
+        y = [a + k * dx + fj for a, k, fj in zip(y0, slope, f, strict=True)]
+        dy = [(k + dfj) * dx_dt for k, dfj in zip(slope, df, strict=True)]
+        return np.array(y), np.array(dy)
