@@ -758,6 +758,9 @@ class DecodeStats:
 MODES: tuple[str, ...] = ("normal", "adaptive", "recovery")
 """Controller modes the supervisor can request."""
 
+UNKNOWN_MODE = "unknown"
+"""``Score.controller_mode`` of a predictor that does not report the controller's mode."""
+
 EPISODE_EVENTS: tuple[str, ...] = (
     "start",
     "disturbance_start",
@@ -946,7 +949,9 @@ class Score(Message):
     references: each model's calibrated normal-score reference from its manifest (the window
         score that held-out normal data stays above), or empty when a model has none  # (n,)
     controller_mode, stiffness_scale: the controller's mode and adaptation factor at ``tick``
-        (from the same telemetry), so the supervisor sees when recovery has finished.
+        (from the same telemetry), so the supervisor sees when recovery has finished, and
+        which scores describe a controller that had not applied its last mode yet;
+        ``"unknown"`` (the default) for a predictor that does not report the mode.
     """
 
     tick: Tick
@@ -959,7 +964,7 @@ class Score(Message):
     f_sigma_tool: Vec3
     compute_us: Annotated[float, Float(ge=0.0)]
     references: Annotated[np.ndarray, VarVec(lo=0, hi=16)] = ()
-    controller_mode: Annotated[str, Str(choices=MODES)] = "normal"
+    controller_mode: Annotated[str, Str(choices=(*MODES, UNKNOWN_MODE))] = UNKNOWN_MODE
     stiffness_scale: Annotated[float, Float(ge=0.0, le=1.0)] = 1.0
 
     def check(self) -> None:

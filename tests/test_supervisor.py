@@ -13,7 +13,7 @@ from services.supervisor.abnormal import (
     AbnormalScore,
     relative_score,
 )
-from services.supervisor.modes import ModeConfig, ModeMachine
+from services.supervisor.modes import ModeConfig, ModeMachine, Transition
 
 DT = 0.01  # scoring period of these tests [s]
 REF = 10.0
@@ -235,6 +235,52 @@ def test_uninterruptible_recovery_runs_to_full_stiffness_and_normal_is_judged_ag
 def test_mode_config_interrupt_recovery_must_be_a_bool() -> None:
     with pytest.raises(ConfigError, match="interrupt_recovery"):
         ModeConfig(interrupt_recovery="no")
+
+
+def test_a_late_score_of_stiff_wiping_does_not_end_a_recovery() -> None:
+    """Scores of a controller that had not applied the machine's mode yet (a predictor lagging
+    behind): stiff, in contact, scale 1 — from before the adaptive phase — must not finish the
+    recovery that followed it, nor count as calm; the first score of the controller in
+    recovery at full scale does."""
+    m = ModeMachine(ModeConfig(ignore_before_s=0.0), AbnormalConfig(threshold=-1.0))
+    t = 0.0
+
+    def score(value: float, mode: str, scale: float) -> Transition | None:
+        nonlocal t
+        t += DT
+        return m.step(t, value, REF, scale, 10.0, mode)
+
+    for _ in range(10):
+        assert score(REF + 1, "normal", 1.0) is None
+    assert score(REF - 500, "normal", 1.0).to_mode == "adaptive"
+    for _ in range(100):  # calm, but every score is still of the stiff controller
+        assert score(REF + 1, "normal", 1.0) is None
+    assert m.mode == "adaptive" and m.stale_scores == 100
+    n = 1  # the controller compliant: calm_s (0.3 s) of its scores end adaptive
+    while (tr := score(REF + 1, "adaptive", 0.0)) is None:
+        n += 1
+    assert tr.to_mode == "recovery" and 30 <= n <= 32
+    for _ in range(5):  # late scores of the compliant controller, then of the stiff one
+        assert score(REF + 1, "adaptive", 0.0) is None
+        assert score(REF + 1, "normal", 1.0) is None
+    assert m.mode == "recovery"
+    assert score(REF - 500, "normal", 1.0).to_mode == "adaptive"  # anomalies count, late or not
+    t += 1.0  # past hold_s
+    while (tr := score(REF + 1, "adaptive", 0.0)) is None:
+        pass
+    assert tr.to_mode == "recovery"
+    assert score(REF + 1, "recovery", 1.0).to_mode == "normal"
+
+
+@pytest.mark.parametrize("mode", [None, "unknown"])
+def test_a_score_that_does_not_report_the_mode_is_taken_as_current(mode) -> None:
+    r = Run()
+    r.feed(0.1, REF - 500)
+    r.feed(0.8, REF + 1)
+    assert r.path == ["adaptive", "recovery"]
+    r.scale = 1.0
+    tr = r.m.step(r.t + DT, REF + 1, REF, 1.0, 10.0, mode)
+    assert tr is not None and tr.to_mode == "normal" and r.m.stale_scores == 0
 
 
 def test_mild_short_dip_is_ignored_but_a_sustained_one_is_not() -> None:

@@ -14,6 +14,13 @@
 - recovery → adaptive: a new anomaly during recovery (unless ``interrupt_recovery`` is off, as
   when ``comply learn`` collects the data of whole recoveries).
 
+A score describes the controller as it was at its tick (``controller_mode``). One of a controller
+that had not applied the machine's mode yet (a mode message still on its way, a predictor lagging
+behind) says nothing about that mode: it is judged for anomalies like any other, but it neither
+counts as calm nor ends a recovery. Without that, a late score of stiff wiping from before an
+adaptive phase ended the recovery that followed at once (a realtime run of 2026-12-20 with the
+predictor seconds behind). A score that does not report the mode is taken as current.
+
 The abnormal score starts from 0 at every transition, so the evidence that caused one transition
 is not counted again for the next. No anomaly is judged before ``ignore_before_s`` (settling and
 the first approach are not wiping). Pure logic over (time, score, deficit): no Zenoh here.
@@ -25,6 +32,7 @@ import math
 from dataclasses import dataclass
 
 from common.errors import ConfigError
+from common.messages import MODES
 from services.supervisor.abnormal import AbnormalConfig, AbnormalScore
 
 
@@ -99,6 +107,7 @@ class ModeMachine:
         self.mode = "normal"
         self._since_s = 0.0  # time the current mode began
         self._calm_since_s: float | None = None  # start of the current run of no-deficit scores
+        self.stale_scores = 0  # scores of a controller in another mode than the machine's
 
     def _go(self, to: str, t_s: float, cause: str) -> Transition:
         tr = Transition(t_s, self.mode, to, cause, self.abnormal.value)
@@ -119,18 +128,22 @@ class ModeMachine:
         reference: float,
         stiffness_scale: float,
         pressing_n: float = math.inf,
+        controller_mode: str | None = None,
     ) -> Transition | None:
         """Judge one score of time ``t_s`` [s] (combined log-likelihood vs ``reference``).
 
         ``stiffness_scale`` is the controller's adaptation factor at that time (1 = full);
-        ``pressing_n`` the force with which the sponge presses on the surface then [N].
+        ``pressing_n`` the force with which the sponge presses on the surface then [N];
+        ``controller_mode`` the controller's mode then (None or ``"unknown"``: not reported).
         """
         a = self.abnormal
         if t_s < self.config.ignore_before_s:
             a.reset(t_s)
             return None
         a.update(score, reference, t_s)
-        if a.deficit > 0:
+        stale = controller_mode in MODES and controller_mode != self.mode
+        self.stale_scores += stale
+        if a.deficit > 0 or stale:
             self._calm_since_s = None
         elif self._calm_since_s is None:
             self._calm_since_s = t_s
@@ -147,7 +160,7 @@ class ModeMachine:
                 return self._go("recovery", t_s, f"normal again for {cfg.calm_s:g} s")
             if held >= cfg.probe_s:
                 return self._go("recovery", t_s, f"probing recovery after {held:.1f} s compliant")
-        if self.mode == "recovery" and stiffness_scale >= cfg.full_scale:
+        if self.mode == "recovery" and not stale and stiffness_scale >= cfg.full_scale:
             if self.contact_force_n == 0 or pressing_n >= self.contact_force_n:
                 return self._go("normal", t_s, "parameters back at max, in contact")
         return None

@@ -186,7 +186,12 @@ class Supervisor:
         # The tool frame's z points into the surface: the surface pushes the sponge along −z.
         pressing_n = -float(score.f_measured_tool[2])
         tr = self.machine.step(
-            score.t_sim, relative, self.last_reference, score.stiffness_scale, pressing_n
+            score.t_sim,
+            relative,
+            self.last_reference,
+            score.stiffness_scale,
+            pressing_n,
+            score.controller_mode,
         )
         if tr is not None:
             self._transition(tr, score.tick)
@@ -302,9 +307,10 @@ def main(args: argparse.Namespace) -> int:
                 time.sleep(IDLE_S)
     finally:
         log.info(
-            "transitions: %d; scores rejected: %d",
+            "transitions: %d; scores rejected: %d; scores of a controller in another mode: %d",
             len(sup.transitions),
             sup.stats.total_rejected,
+            sup.machine.stale_scores,
         )
         sup.close()
         queryable.undeclare()
