@@ -15,15 +15,32 @@ one run, interleaved in blocks of ticks so that a change in the machine's load h
 
 and ``TorqueGuard.apply`` (the clamps and NaN guard the service runs after ``step``) on flat.
 Surfaces: flat and wave (the most contact geometry). The garbage collector is off while timing.
+
+``--against REF`` (a git commit, branch or tag) times the controller of REF side by side with
+the working tree's on the same states: REF's ``services/controller/*.py`` and
+``common/spatial.py`` are loaded from ``git archive`` as a separate package (the rest of the
+tree is shared), a second controller of that code steps on every state the current one steps on
+(which of the two goes first alternates every tick), and each row gets the ratio current / REF.
+It also reports whether the two produced the same torques to the bit on every tick: a speed-up
+meant to change nothing must say ``identical``. The sim is driven by the current controller.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import importlib
+import io
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.robot import RobotModel
@@ -43,6 +60,51 @@ BLOCK_TICKS = 500
 MODES = ("normal", "adaptive", "recovery")
 
 
+REPO = Path(__file__).resolve().parent.parent
+BASELINE_PACKAGE = "_comply_baseline_controller"
+
+
+def load_baseline(ref: str, into: Path):
+    """The controller modules of git ``ref`` as a package under ``into``; returns its
+    ``force_impedance`` and ``safety`` modules. Raises SystemExit naming the ref if git cannot
+    give them."""
+    paths = ["services/controller", "common/spatial.py"]
+    try:
+        blob = subprocess.run(
+            ["git", "-C", str(REPO), "archive", "--format=tar", ref, *paths],
+            check=True,
+            capture_output=True,
+        ).stdout
+    except (OSError, subprocess.CalledProcessError) as exc:
+        err = getattr(exc, "stderr", b"") or b""
+        why = err.decode().strip() or exc
+        raise SystemExit(f"--against {ref!r}: git archive failed: {why}") from None
+    pkg = into / BASELINE_PACKAGE
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
+        for member in tar.getmembers():
+            if member.isfile() and member.name.endswith(".py"):
+                text = tar.extractfile(member).read().decode()
+                # The baseline's own modules import each other from the package.
+                text = re.sub(
+                    r"from (services\.controller|common\.spatial)(\.\w+)? import",
+                    lambda m: (
+                        f"from {BASELINE_PACKAGE}"
+                        + (m.group(2) or (".spatial" if m.group(1) == "common.spatial" else ""))
+                        + " import"
+                    ),
+                    text,
+                )
+                (pkg / Path(member.name).name).write_text(text)
+    sys.path.insert(0, str(into))
+    for name in [m for m in sys.modules if m.split(".")[0] == BASELINE_PACKAGE]:
+        del sys.modules[name]  # a baseline loaded before, from another ref
+    fi = importlib.import_module(f"{BASELINE_PACKAGE}.force_impedance")
+    safety = importlib.import_module(f"{BASELINE_PACKAGE}.safety")
+    return fi, safety
+
+
 @dataclass
 class _World:
     surface: str
@@ -52,32 +114,65 @@ class _World:
     guard: TorqueGuard
     samples: dict[str, list[int]] = field(default_factory=lambda: {m: [] for m in MODES})
     guard_ns: list[int] = field(default_factory=list)
+    baseline: object | None = None  # REF's controller (``--against``)
+    baseline_guard: object | None = None
+    baseline_samples: dict[str, list[int]] = field(default_factory=lambda: {m: [] for m in MODES})
+    baseline_guard_ns: list[int] = field(default_factory=list)
+    identical: bool = True
+    ticks: int = 0
+
+    def set_mode(self, mode: str) -> None:
+        t = self.sim.state().t_sim
+        self.controller.set_mode(mode, t)
+        if self.baseline is not None:
+            self.baseline.set_mode(mode, t)
 
     def tick(self, timed: str | None) -> None:
         state = self.sim.state()
-        t0 = time.perf_counter_ns()
-        out = self.controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
-        t1 = time.perf_counter_ns()
-        tau = self.guard.apply(out.tau, fallback=self.model.gravity(state.q))
-        t2 = time.perf_counter_ns()
-        if timed is not None:
-            self.samples[timed].append(t1 - t0)
-            self.guard_ns.append(t2 - t1)
-        self.sim.step(tau)
+        self.ticks += 1
+        runs = [(self.controller, self.guard, self.samples, self.guard_ns)]
+        if self.baseline is not None:
+            base = (self.baseline, self.baseline_guard, self.baseline_samples)
+            runs.append((*base, self.baseline_guard_ns))
+            if self.ticks % 2:
+                runs.reverse()
+        taus = {}
+        for ctl, guard, samples, guard_ns in runs:
+            t0 = time.perf_counter_ns()
+            out = ctl.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+            t1 = time.perf_counter_ns()
+            tau = guard.apply(out.tau, fallback=self.model.gravity(state.q))
+            t2 = time.perf_counter_ns()
+            if timed is not None:
+                samples[timed].append(t1 - t0)
+                guard_ns.append(t2 - t1)
+            taus[ctl is self.controller] = (out.tau, tau)
+        if self.baseline is not None:
+            (a, b), (c, d) = taus[True], taus[False]
+            self.identical &= bool(np.array_equal(a, c) and np.array_equal(b, d))
+        self.sim.step(taus[True][1])
 
 
-def _world(surface: str) -> _World:
+def _world(surface: str, baseline=None) -> _World:
     scenario = load_scenario(SCENARIOS / f"{surface}.toml")
     sim = SimRobot(scenario)
     model = RobotModel()
     task = task_spec_from_message(task_message(scenario, 0))
     ctl = ForceImpedanceController(model, task, ControllerConfig(), kind="adaptive", dt_s=sim.dt_s)
     guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
-    return _World(surface, sim, model, ctl, guard)
+    w = _World(surface, sim, model, ctl, guard)
+    if baseline is not None:
+        fi, safety = baseline
+        # The same model: every step recomputes Pinocchio's data from its own q first.
+        w.baseline = fi.ForceImpedanceController(
+            model, task, fi.ControllerConfig(), kind="adaptive", dt_s=sim.dt_s
+        )
+        w.baseline_guard = safety.TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    return w
 
 
-def run(ticks: int, surfaces: tuple[str, ...] = ("flat", "wave")) -> dict:
-    worlds = [_world(s) for s in surfaces]
+def run(ticks: int, surfaces: tuple[str, ...] = ("flat", "wave"), baseline=None) -> dict:
+    worlds = [_world(s, baseline) for s in surfaces]
     for w in worlds:
         for _ in range(WARMUP_TICKS):
             w.tick(None)
@@ -87,35 +182,70 @@ def run(ticks: int, surfaces: tuple[str, ...] = ("flat", "wave")) -> dict:
         for _ in range(max(per_row, 1)):
             for w in worlds:
                 for mode in MODES:
-                    w.controller.set_mode(mode, w.sim.state().t_sim)
+                    w.set_mode(mode)
                     for _ in range(BLOCK_TICKS):
                         w.tick(mode)
                 # untimed: let recovery finish, then full stiffness for the next "normal" block
                 while w.controller.law.scale < 1.0:
                     w.tick(None)
-                w.controller.set_mode("normal", w.sim.state().t_sim)
+                w.set_mode("normal")
     finally:
         gc.enable()
     rows = {}
     for w in worlds:
         for mode in MODES:
-            rows[f"{w.surface} {mode}"] = percentiles_us(w.samples[mode])
-    rows["TorqueGuard.apply (flat)"] = percentiles_us(worlds[0].guard_ns)
+            rows[f"{w.surface} {mode}"] = _row(w.samples[mode], w.baseline_samples[mode])
+    rows["TorqueGuard.apply (flat)"] = _row(worlds[0].guard_ns, worlds[0].baseline_guard_ns)
+    if baseline is not None:
+        rows["identical"] = {w.surface: w.identical for w in worlds}
     return rows
+
+
+def _row(samples: list[int], baseline: list[int]) -> dict:
+    row = percentiles_us(samples)
+    if baseline:
+        ref = percentiles_us(baseline)
+        row["ref_p50_us"], row["ref_p99_us"] = ref["p50_us"], ref["p99_us"]
+        row["ratio_p50"] = row["p50_us"] / ref["p50_us"]
+        row["ratio_p99"] = row["p99_us"] / ref["p99_us"]
+    return row
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="a short run, to try the bench")
     p.add_argument("--ticks", type=int, default=None, help="timed ticks per surface")
+    p.add_argument(
+        "--against",
+        metavar="REF",
+        default=None,
+        help="also time the controller of git REF on the same states, side by side",
+    )
     args = p.parse_args()
     ticks = args.ticks or (3000 if args.quick else 30000)
     print(f"load average at start: {load_average()}")
-    other = OtherLoad().start()
-    rows = run(ticks)
-    print(f"{'row':28s} {'p50':>8s} {'p99':>8s} {'max':>9s} [µs]      n")
-    for name, r in rows.items():
-        print(f"{name:28s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['max_us']:9.1f} {r['n']:10d}")
+    with tempfile.TemporaryDirectory() as tmp:
+        baseline = load_baseline(args.against, Path(tmp)) if args.against else None
+        other = OtherLoad().start()
+        rows = run(ticks, baseline=baseline)
+    identical = rows.pop("identical", None)
+    if baseline is None:
+        print(f"{'row':28s} {'p50':>8s} {'p99':>8s} {'max':>9s} [µs]      n")
+        for name, r in rows.items():
+            print(
+                f"{name:28s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['max_us']:9.1f} {r['n']:10d}"
+            )
+    else:
+        print(f"current tree against {args.against} [µs]; ratio = current / {args.against}")
+        print(f"{'row':28s} {'p50':>8s} {'ref p50':>8s} {'ratio':>6s} {'p99':>8s} {'ref p99':>8s}")
+        for name, r in rows.items():
+            print(
+                f"{name:28s} {r['p50_us']:8.1f} {r['ref_p50_us']:8.1f} {r['ratio_p50']:6.2f}"
+                f" {r['p99_us']:8.1f} {r['ref_p99_us']:8.1f}"
+            )
+        for surface, same in identical.items():
+            verdict = "identical" if same else "DIFFERENT"
+            print(f"torques on {surface}: {verdict} to the bit on every tick")
     print(other.text())
 
 

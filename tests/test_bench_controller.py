@@ -1,0 +1,55 @@
+"""bench_controller's side-by-side mode: REF's controller loaded beside the current one."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from bench import bench_controller
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _is_git_checkout() -> bool:
+    try:
+        subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "HEAD"], check=True, capture_output=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _is_git_checkout(), reason="needs the git repository")
+def test_the_controller_of_head_is_loaded_apart_and_steps_alike(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_controller, "WARMUP_TICKS", 300)
+    baseline = bench_controller.load_baseline("HEAD", tmp_path)
+    fi, _ = baseline
+    assert fi.__name__.startswith(bench_controller.BASELINE_PACKAGE)
+    assert fi.ForceImpedanceController is not bench_controller.ForceImpedanceController
+    rows = bench_controller.run(1500, surfaces=("flat",), baseline=baseline)
+    # HEAD's controller modules are the working tree's unless they were edited since the last
+    # commit; then the comparison still runs, and says whether the torques moved.
+    dirty = subprocess.run(
+        [
+            "git",
+            "-C",
+            str(REPO),
+            "diff",
+            "--quiet",
+            "HEAD",
+            "--",
+            "services/controller",
+            "common/spatial.py",
+        ],
+    ).returncode
+    if not dirty:
+        assert rows["identical"] == {"flat": True}
+    assert rows["flat normal"]["n"] == 500 and rows["flat normal"]["ratio_p50"] > 0
+
+
+def test_an_unknown_ref_is_named_in_the_error(tmp_path):
+    with pytest.raises(SystemExit, match="no-such-ref"):
+        bench_controller.load_baseline("no-such-ref", tmp_path)
