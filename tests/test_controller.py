@@ -520,6 +520,54 @@ def test_a_controller_that_sees_every_other_state_keeps_the_clock(adaptive_run):
     assert np.sqrt(np.mean(np.square(err))) <= 0.5
 
 
+def test_the_workspace_bound_pulls_back_only_beyond_its_radius():
+    c = ForceImpedanceController(RobotModel(), flat_task(), CFG, dt_s=DT_S)
+    anchor = c.task.anchor_world
+    radius = c.task.size_m + CFG.workspace_margin_m
+    u = np.array([0.6, 0.0, 0.8])
+    v = np.concatenate([0.1 * u, np.zeros(3)])  # moving outwards at 0.1 m/s
+    inside = np.arange(6.0)
+    c._bound_to_workspace(inside, anchor + 0.99 * radius * u, v)
+    np.testing.assert_array_equal(inside, np.arange(6.0))
+    beyond = np.zeros(6)
+    c._bound_to_workspace(beyond, anchor + (radius + 0.1) * u, v)
+    pull = CFG.workspace_stiffness_n_per_m * 0.1 + CFG.workspace_damping_ns_per_m * 0.1
+    np.testing.assert_allclose(beyond[:3], -pull * u, rtol=1e-12)
+    assert np.all(beyond[3:] == 0.0)
+
+
+def test_a_steady_push_on_the_compliant_arm_stops_near_the_workspace_bound(tmp_path):
+    # 30 N for 2 s up and back on the released arm: without the bound it went 1.2 m, over its
+    # base into a stretched elbow, and never came back to the surface.
+    text = (ROOT / "deploy" / "scenarios" / "flat.toml").read_text()
+    text += """
+[[disturbances]]
+kind = "drag"
+at_s = 1.0
+duration_s = 2.0
+force_n = 30.0
+direction = [-1.0, 0.0, 1.0]
+"""
+    path = tmp_path / "push.toml"
+    path.write_text(text)
+    scenario = load_scenario(path)
+    sim = SimRobot(scenario)
+    model = RobotModel()
+    task = task_spec_from_message(task_message(scenario, 0))
+    controller = ForceImpedanceController(model, task, CFG, dt_s=sim.dt_s)
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    radius = task.size_m + CFG.workspace_margin_m
+    farthest = 0.0
+    for tick in range(3500):
+        state = sim.state()
+        if tick == 1000:
+            controller.set_mode("adaptive", state.t_sim)
+        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+        sim.step(guard.apply(out.tau, fallback=model.gravity(state.q)))
+        farthest = max(farthest, float(np.linalg.norm(state.p_world_tool - task.anchor_world)))
+    assert radius < farthest < radius + 0.15
+
+
 def test_a_stall_is_integrated_as_at_most_the_watchdog_s_periods():
     c = ForceImpedanceController(RobotModel(), flat_task(), CFG, dt_s=DT_S)
     assert [c._elapsed_s(t) for t in (5.0, 5.001, 5.003, 5.003, 6.0)] == pytest.approx(

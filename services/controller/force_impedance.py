@@ -99,6 +99,13 @@ class ControllerConfig:
         each reversal of a line on a flat table.
     contact_force_n: force above which the measured direction is trusted [N].
     press_margin_n: the impedance's pressing pose error is capped at (F_d + margin) / K_c [N].
+    workspace_margin_m: the arm yields freely within ``size_m`` + this of the task's anchor
+        (the pattern's centre) [m]; beyond, ``workspace_stiffness_n_per_m`` and
+        ``workspace_damping_ns_per_m`` pull it back along the line to the anchor, in every
+        mode. A compliant arm under a steady push otherwise goes wherever it is pushed: 30 N
+        for 2 s threw it 1.2 m, over its base into a stretched elbow, and from there the
+        task-space approach never brought it back (a probe of 2026-12-21, docs/results.md).
+        0 stiffness and damping: no bound.
 
     Adaptation and posture:
     drop_s: max → 0 in adaptive mode [s]; recover_s: 0 → max in recovery mode [s].
@@ -134,6 +141,9 @@ class ControllerConfig:
     slip_speed_m_s: float = 0.02
     contact_force_n: float = 1.0
     press_margin_n: float = 5.0
+    workspace_margin_m: float = 0.2
+    workspace_stiffness_n_per_m: float = 300.0
+    workspace_damping_ns_per_m: float = 60.0
     drop_s: float = 0.25
     recover_s: float = 3.0
     compliant_fraction: float = 0.1
@@ -246,6 +256,7 @@ class ForceImpedanceController:
         self._cop_tool = np.zeros(3)  # filtered centre of pressure, tool frame [m]
         self._contact_ramp = 0.0  # 0 approaching … 1 in contact: blends the bound of V_f
         self._max_tilt_rad = float(np.radians(cfg.max_tilt_deg))
+        self._workspace_radius_m = task.size_m + cfg.workspace_margin_m
 
     def _centre_of_pressure_tool(self, wrench_tool: np.ndarray) -> np.ndarray:
         """Centre of pressure (3,) in the tool frame [m], on the sponge's bottom plane (z = 0).
@@ -260,6 +271,22 @@ class ForceImpedanceController:
         x = min(max(-wrench_tool[4] / fz, -hx), hx)
         y = min(max(wrench_tool[3] / fz, -hy), hy)
         return np.array([x, y, 0.0])
+
+    def _bound_to_workspace(self, wrench: np.ndarray, p: np.ndarray, v: np.ndarray) -> None:
+        """Add to ``wrench`` (6,) the pull back of a tool beyond the workspace radius: a spring
+        on the distance past it and a damper on the radial speed, along the line from the
+        task's anchor to the tool point ``p`` (velocity ``v``, (6,) world). Nothing inside."""
+        cfg = self.config
+        d = p - self.task.anchor_world
+        r = norm3(d)
+        if r <= self._workspace_radius_m:
+            return
+        u = d / r
+        radial_speed = float(v[:3] @ u)
+        wrench[:3] -= (
+            cfg.workspace_stiffness_n_per_m * (r - self._workspace_radius_m)
+            + cfg.workspace_damping_ns_per_m * radial_speed
+        ) * u
 
     def _far_blend(self, height_m: float) -> float:
         """How far into free air ``height_m`` above the task plane is: 0 up to
@@ -475,6 +502,7 @@ class ForceImpedanceController:
         m_t, m_r = scaled(cfg.m_trans_kg, k_imp), scaled(cfg.m_rot_kgm2, k_imp)
         M = np.array([m_t, m_t, m_t, m_r, m_r, m_r])
         F_m = impedance_wrench(e_x, e_v, self._de_v, K, D, M)
+        self._bound_to_workspace(F_m, p, v)
 
         # Null-space posture: pull towards the start posture without disturbing the tool.
         JJt = J @ J.T + _EPS_I6
