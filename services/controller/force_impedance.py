@@ -141,9 +141,9 @@ class ControllerConfig:
     slip_speed_m_s: float = 0.02
     contact_force_n: float = 1.0
     press_margin_n: float = 5.0
-    workspace_margin_m: float = 0.2
-    workspace_stiffness_n_per_m: float = 300.0
-    workspace_damping_ns_per_m: float = 60.0
+    workspace_margin_m: float = 0.1
+    workspace_stiffness_n_per_m: float = 1000.0
+    workspace_damping_ns_per_m: float = 100.0
     drop_s: float = 0.25
     recover_s: float = 3.0
     compliant_fraction: float = 0.1
