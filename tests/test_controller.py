@@ -522,15 +522,14 @@ def test_a_controller_that_sees_every_other_state_keeps_the_clock(adaptive_run):
 
 def test_the_workspace_bound_pulls_back_only_beyond_its_radius():
     c = ForceImpedanceController(RobotModel(), flat_task(), CFG, dt_s=DT_S)
-    anchor = c.task.anchor_world
     radius = c.task.size_m + CFG.workspace_margin_m
     u = np.array([0.6, 0.0, 0.8])
     v = np.concatenate([0.1 * u, np.zeros(3)])  # moving outwards at 0.1 m/s
     inside = np.arange(6.0)
-    c._bound_to_workspace(inside, anchor + 0.99 * radius * u, v)
+    c._bound_to_workspace(inside, 0.99 * radius * u, v)
     np.testing.assert_array_equal(inside, np.arange(6.0))
     beyond = np.zeros(6)
-    c._bound_to_workspace(beyond, anchor + (radius + 0.1) * u, v)
+    c._bound_to_workspace(beyond, (radius + 0.1) * u, v)
     pull = CFG.workspace_stiffness_n_per_m * 0.1 + CFG.workspace_damping_ns_per_m * 0.1
     np.testing.assert_allclose(beyond[:3], -pull * u, rtol=1e-12)
     assert np.all(beyond[3:] == 0.0)

@@ -272,12 +272,12 @@ class ForceImpedanceController:
         y = min(max(wrench_tool[3] / fz, -hy), hy)
         return np.array([x, y, 0.0])
 
-    def _bound_to_workspace(self, wrench: np.ndarray, p: np.ndarray, v: np.ndarray) -> None:
+    def _bound_to_workspace(self, wrench: np.ndarray, d: np.ndarray, v: np.ndarray) -> None:
         """Add to ``wrench`` (6,) the pull back of a tool beyond the workspace radius: a spring
         on the distance past it and a damper on the radial speed, along the line from the
-        task's anchor to the tool point ``p`` (velocity ``v``, (6,) world). Nothing inside."""
+        task's anchor to the tool point (``d``: the tool point minus the anchor, (3,) world;
+        ``v``: its twist, (6,) world). Nothing inside."""
         cfg = self.config
-        d = p - self.task.anchor_world
         r = norm3(d)
         if r <= self._workspace_radius_m:
             return
@@ -366,8 +366,9 @@ class ForceImpedanceController:
         dt = self._elapsed_s(t_s)
         # A non-finite F/T sample would stay in the PID, filter and reference states for good:
         # hold the last finite one instead.
-        if all(map(math.isfinite, np.asarray(wrench_tool, dtype=float).tolist())):
-            self._wrench_last = np.array(wrench_tool, dtype=float)
+        wrench = np.array(wrench_tool, dtype=float)
+        if all(map(math.isfinite, wrench.tolist())):
+            self._wrench_last = wrench
         wrench_tool = self._wrench_last
         pin_model, pin_data = model.model, model.data
         pin.computeJointJacobians(pin_model, pin_data, q)
@@ -391,7 +392,8 @@ class ForceImpedanceController:
         # Measured force (environment on tool) in world, and the surface normal estimate.
         f_world = R @ wrench_tool[:3]
         R_t = task.R_world_task
-        far = self._far_blend(float((p - task.anchor_world) @ R_t[:, 2]))  # height → [0, 1]
+        from_anchor = p - task.anchor_world
+        far = self._far_blend(float(from_anchor @ R_t[:, 2]))  # height → [0, 1]
         # Sliding velocity where the sponge touches: the tool point's velocity plus ω × r,
         # r the centre of pressure from the measured moments. Its direction depends on
         # measurements only, not on the normal or friction estimates, so neither feeds back on
@@ -502,7 +504,7 @@ class ForceImpedanceController:
         m_t, m_r = scaled(cfg.m_trans_kg, k_imp), scaled(cfg.m_rot_kgm2, k_imp)
         M = np.array([m_t, m_t, m_t, m_r, m_r, m_r])
         F_m = impedance_wrench(e_x, e_v, self._de_v, K, D, M)
-        self._bound_to_workspace(F_m, p, v)
+        self._bound_to_workspace(F_m, from_anchor, v)
 
         # Null-space posture: pull towards the start posture without disturbing the tool.
         JJt = J @ J.T + _EPS_I6

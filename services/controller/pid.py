@@ -31,18 +31,23 @@ class PID:
     derivative_tau_s: float = 0.01
     integral_limit: float = np.inf
     output_limit: float = 0.0
-    integral: np.ndarray = field(init=False)
-    _prev: np.ndarray | None = field(init=False, default=None)
-    _deriv: np.ndarray = field(init=False)
+    # The state, one Python float per component (the update works element by element).
+    _integral: list[float] = field(init=False)
+    _deriv: list[float] = field(init=False)
+    _prev: list[float] | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
-        self.integral = np.zeros(self.dim)
-        self._deriv = np.zeros(self.dim)
+        self.reset()
+
+    @property
+    def integral(self) -> np.ndarray:
+        """The integral state (dim,), a copy."""
+        return np.array(self._integral)
 
     def reset(self) -> None:
         """Forget the integral and the derivative history."""
-        self.integral[:] = 0.0
-        self._deriv[:] = 0.0
+        self._integral = [0.0] * self.dim
+        self._deriv = [0.0] * self.dim
         self._prev = None
 
     def update(
@@ -63,28 +68,26 @@ class PID:
         e = np.asarray(error, dtype=float).tolist()
         if len(e) != self.dim:
             raise ValueError(f"PID error has {len(e)} components, expected {self.dim}")
-        integral = self.integral.tolist()
         if integrate:
             lim = self.integral_limit
-            integral = [min(max(i + x * dt_s, -lim), lim) for i, x in zip(integral, e, strict=True)]
-            self.integral = np.array(integral)
-        kp, ki, kd = self.kp, self.ki, self.kd
+            self._integral = [
+                min(max(i + x * dt_s, -lim), lim) for i, x in zip(self._integral, e, strict=True)
+            ]
         if self._prev is not None:
             a = dt_s / (self.derivative_tau_s + dt_s)
-            deriv = [
+            self._deriv = [
                 d + a * ((x - p) / dt_s - d)
-                for d, x, p in zip(self._deriv.tolist(), e, self._prev.tolist(), strict=True)
+                for d, x, p in zip(self._deriv, e, self._prev, strict=True)
             ]
-            self._deriv = np.array(deriv)
-        else:
-            deriv = self._deriv.tolist()
-        self._prev = np.array(e)
+        self._prev = e
+        kp, ki, kd = self.kp, self.ki, self.kd
         out = [
-            scale * (kp * x + ki * i + kd * d) for x, i, d in zip(e, integral, deriv, strict=True)
+            scale * (kp * x + ki * i + kd * d)
+            for x, i, d in zip(e, self._integral, self._deriv, strict=True)
         ]
         if self.output_limit > 0.0:
-            n2 = 0.0
-            for x in out:
+            n2 = 0.0  # left to right, as numpy sums short vectors (not sum(): Python ≥ 3.12
+            for x in out:  # compensates float sums, which would change the last bit)
                 n2 += x * x
             n = math.sqrt(n2)
             if n > self.output_limit:
