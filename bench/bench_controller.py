@@ -106,51 +106,52 @@ def load_baseline(ref: str, into: Path):
 
 
 @dataclass
+class _Lane:
+    """One controller and its guard with their timings; ``--against`` runs two lanes."""
+
+    controller: object
+    guard: object
+    samples: dict[str, list[int]] = field(default_factory=lambda: {m: [] for m in MODES})
+    guard_ns: list[int] = field(default_factory=list)
+
+
+@dataclass
 class _World:
     surface: str
     sim: SimRobot
     model: RobotModel
-    controller: ForceImpedanceController
-    guard: TorqueGuard
-    samples: dict[str, list[int]] = field(default_factory=lambda: {m: [] for m in MODES})
-    guard_ns: list[int] = field(default_factory=list)
-    baseline: object | None = None  # REF's controller (``--against``)
-    baseline_guard: object | None = None
-    baseline_samples: dict[str, list[int]] = field(default_factory=lambda: {m: [] for m in MODES})
-    baseline_guard_ns: list[int] = field(default_factory=list)
+    lanes: list[_Lane]  # the current tree's first, REF's after it (``--against``)
     identical: bool = True
     ticks: int = 0
 
+    @property
+    def controller(self) -> ForceImpedanceController:
+        return self.lanes[0].controller
+
     def set_mode(self, mode: str) -> None:
         t = self.sim.state().t_sim
-        self.controller.set_mode(mode, t)
-        if self.baseline is not None:
-            self.baseline.set_mode(mode, t)
+        for lane in self.lanes:
+            lane.controller.set_mode(mode, t)
 
     def tick(self, timed: str | None) -> None:
         state = self.sim.state()
+        gravity = self.model.gravity(state.q)  # the guard's fallback, outside the timing
         self.ticks += 1
-        runs = [(self.controller, self.guard, self.samples, self.guard_ns)]
-        if self.baseline is not None:
-            base = (self.baseline, self.baseline_guard, self.baseline_samples)
-            runs.append((*base, self.baseline_guard_ns))
-            if self.ticks % 2:
-                runs.reverse()
+        order = self.lanes if self.ticks % 2 else self.lanes[::-1]
         taus = {}
-        for ctl, guard, samples, guard_ns in runs:
+        for lane in order:
             t0 = time.perf_counter_ns()
-            out = ctl.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+            out = lane.controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
             t1 = time.perf_counter_ns()
-            tau = guard.apply(out.tau, fallback=self.model.gravity(state.q))
+            tau = lane.guard.apply(out.tau, fallback=gravity)
             t2 = time.perf_counter_ns()
             if timed is not None:
-                samples[timed].append(t1 - t0)
-                guard_ns.append(t2 - t1)
-            taus[ctl is self.controller] = (out.tau, tau)
-        if self.baseline is not None:
-            (a, b), (c, d) = taus[True], taus[False]
-            self.identical &= bool(np.array_equal(a, c) and np.array_equal(b, d))
-        self.sim.step(taus[True][1])
+                lane.samples[timed].append(t1 - t0)
+                lane.guard_ns.append(t2 - t1)
+            taus[id(lane)] = np.concatenate([out.tau, tau])
+        first = taus[id(self.lanes[0])]
+        self.identical &= all(np.array_equal(first, t) for t in taus.values())
+        self.sim.step(first[7:])
 
 
 def _world(surface: str, baseline=None) -> _World:
@@ -158,17 +159,19 @@ def _world(surface: str, baseline=None) -> _World:
     sim = SimRobot(scenario)
     model = RobotModel()
     task = task_spec_from_message(task_message(scenario, 0))
-    ctl = ForceImpedanceController(model, task, ControllerConfig(), kind="adaptive", dt_s=sim.dt_s)
-    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
-    w = _World(surface, sim, model, ctl, guard)
+    modules = [(ForceImpedanceController, ControllerConfig, TorqueGuard)]
     if baseline is not None:
         fi, safety = baseline
-        # The same model: every step recomputes Pinocchio's data from its own q first.
-        w.baseline = fi.ForceImpedanceController(
-            model, task, fi.ControllerConfig(), kind="adaptive", dt_s=sim.dt_s
+        modules.append((fi.ForceImpedanceController, fi.ControllerConfig, safety.TorqueGuard))
+    # One model for both lanes: every step recomputes Pinocchio's data from its own q first.
+    lanes = [
+        _Lane(
+            ctl(model, task, cfg(), kind="adaptive", dt_s=sim.dt_s),
+            guard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s),
         )
-        w.baseline_guard = safety.TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
-    return w
+        for ctl, cfg, guard in modules
+    ]
+    return _World(surface, sim, model, lanes)
 
 
 def run(ticks: int, surfaces: tuple[str, ...] = ("flat", "wave"), baseline=None) -> dict:
@@ -194,16 +197,16 @@ def run(ticks: int, surfaces: tuple[str, ...] = ("flat", "wave"), baseline=None)
     rows = {}
     for w in worlds:
         for mode in MODES:
-            rows[f"{w.surface} {mode}"] = _row(w.samples[mode], w.baseline_samples[mode])
-    rows["TorqueGuard.apply (flat)"] = _row(worlds[0].guard_ns, worlds[0].baseline_guard_ns)
+            rows[f"{w.surface} {mode}"] = _row(*(lane.samples[mode] for lane in w.lanes))
+    rows["TorqueGuard.apply (flat)"] = _row(*(lane.guard_ns for lane in worlds[0].lanes))
     if baseline is not None:
         rows["identical"] = {w.surface: w.identical for w in worlds}
     return rows
 
 
-def _row(samples: list[int], baseline: list[int]) -> dict:
+def _row(samples: list[int], baseline: list[int] | None = None) -> dict:
     row = percentiles_us(samples)
-    if baseline:
+    if baseline is not None:
         ref = percentiles_us(baseline)
         row["ref_p50_us"], row["ref_p99_us"] = ref["p50_us"], ref["p99_us"]
         row["ratio_p50"] = row["p50_us"] / ref["p50_us"]
@@ -244,8 +247,8 @@ def main() -> None:
                 f" {r['p99_us']:8.1f} {r['ref_p99_us']:8.1f}"
             )
         for surface, same in identical.items():
-            verdict = "identical" if same else "DIFFERENT"
-            print(f"torques on {surface}: {verdict} to the bit on every tick")
+            verdict = "identical to the bit on every tick" if same else "DIFFERENT on some tick"
+            print(f"torques on {surface}: {verdict}")
     print(other.text())
 
 
