@@ -100,13 +100,24 @@ def _up(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     """The demo episode over Zenoh, its logs streamed, then its evaluation."""
     from common.errors import ComplyError
-    from services.launcher.episode import check_models, print_evaluation, run_eval
+    from services.launcher.episode import (
+        check_controller_config,
+        check_models,
+        print_evaluation,
+        run_eval,
+    )
 
     detection = detection_from_args(args)
     try:
         check_models(detection)
     except ComplyError as exc:
         print(f"error: {exc}\nhint: see models/README.md, or --detector none", file=sys.stderr)
+        return 2
+    try:
+        if args.controller_config is not None:
+            check_controller_config(args.controller_config)
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     what = {
         "bigru": f"models {detection.models} at {detection.rate_hz:g} Hz",
@@ -124,6 +135,7 @@ def _demo(args: argparse.Namespace) -> int:
         prefix=args.prefix,
         record_dir=record_dir,
         detection=detection,
+        controller_config=args.controller_config,
     )
     if result is None:
         return code
@@ -213,6 +225,17 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
     )
 
 
+def controller_config_arg(p: argparse.ArgumentParser) -> None:
+    """``--controller-config`` (eval, demo, collect): passed to the controller service."""
+    p.add_argument(
+        "--controller-config",
+        default=None,
+        metavar="TOML",
+        help="control-law config of the controller service (ControllerConfig keys, e.g. "
+        "feedforward_inertia = 1.0; default: built in, docs/controller.md)",
+    )
+
+
 def detection_from_args(args: argparse.Namespace):
     """The :class:`~services.launcher.episode.Detection` of parsed ``detection_args``."""
     from services.launcher.episode import Detection
@@ -294,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="adaptive",
         choices=("hold", "adaptive", "fixed_stiff", "fixed_compliant"),
     )
+    controller_config_arg(p)
     p.add_argument("--json", default=None, help="also write the evaluation to this file")
     p.add_argument("--verbose", action="store_true", help="stream the services' logs")
     p.add_argument(
@@ -317,6 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("hold", "adaptive", "fixed_stiff", "fixed_compliant"),
         help="control law (default fixed_stiff: the paper collects normal data stiffly)",
     )
+    controller_config_arg(p)
     p.add_argument(
         "--seed", type=int, default=None, help="seed of the first episode (default: scenario's)"
     )
@@ -364,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--robot", default="panda")
     p.add_argument("--prefix", default="comply")
+    controller_config_arg(p)
     p.add_argument("--no-record", action="store_true", help="do not record runs/demo/recording.rrd")
     detection_args(p)
     p.set_defaults(func=_demo)

@@ -764,3 +764,84 @@ def test_guard_falls_back_on_a_nonfinite_computed_torque():
     bad[3] = np.nan
     np.testing.assert_array_equal(guard.apply(bad, fallback=np.zeros(N_JOINTS)), first)
     assert guard.nonfinite == 1
+
+
+# --- the pattern's feed-forward (off by default) ----------------------------------------------
+
+
+def zigzag_force_errors(config: ControllerConfig, tmp_path, ticks: int = 5000) -> np.ndarray:
+    """F − F_d per tick of a stiff zigzag on the flat table, from 2 s (a second of wiping in)."""
+    text = (ROOT / "deploy" / "scenarios" / "flat.toml").read_text()
+    path = tmp_path / "zigzag.toml"
+    path.write_text(text.replace('pattern = "circle"', 'pattern = "zigzag"'))
+    scenario = load_scenario(path)
+    assert scenario.task.pattern == "zigzag"
+    sim = SimRobot(scenario)
+    model = RobotModel()
+    task = task_spec_from_message(task_message(scenario, 0))
+    controller = ForceImpedanceController(model, task, config, kind="fixed_stiff", dt_s=sim.dt_s)
+    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
+    errors = []
+    for tick in range(ticks):
+        state = sim.state()
+        out = controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+        if tick >= 2000:
+            errors.append(out.f_measured_n - out.f_target_n)
+        sim.step(guard.apply(out.tau, fallback=model.gravity(state.q)))
+    return np.array(errors)
+
+
+def test_the_feed_forward_is_off_by_default():
+    assert CFG.feedforward_inertia == 0.0 and CFG.feedforward_friction == 0.0
+
+
+def test_the_feed_forward_lowers_the_force_error_of_a_zigzag(tmp_path):
+    # At every reversal of a stroke the impedance alone needs a pose error to turn the arm and
+    # to drag the sponge against friction; both flip there and the sponge dips or lifts.
+    off = zigzag_force_errors(CFG, tmp_path)
+    on = zigzag_force_errors(
+        dataclasses.replace(CFG, feedforward_inertia=1.0, feedforward_friction=1.0), tmp_path
+    )
+    rms_off, rms_on = (float(np.sqrt(np.mean(e**2))) for e in (off, on))
+    assert rms_on < 0.8 * rms_off, (rms_on, rms_off)
+    assert np.abs(on).max() < np.abs(off).max()
+
+
+def test_the_inertia_feed_forward_is_the_mass_matrix_times_the_least_norm_acceleration():
+    model = RobotModel()
+    task = flat_task()
+    cfg = dataclasses.replace(CFG, feedforward_inertia=0.5)
+    sim = SimRobot(FLAT)
+    state = sim.state()
+    runs = []
+    for config in (CFG, cfg):
+        controller = ForceImpedanceController(model, task, config, kind="fixed_stiff")
+        controller.phase = 0.3  # mid-pattern, where the VMP accelerates
+        controller._t_start = state.t_sim - 10.0
+        controller._q0 = state.q.copy()
+        controller.ref.reset(*model.tool_pose(state.q))
+        runs.append((controller, controller.step(state.t_sim, state.q, state.dq, np.zeros(6))))
+    (c_off, off), (c_on, on) = runs
+    assert c_on.phase == c_off.phase
+    _, _, acc = c_on.vmp.evaluate_with_acceleration(c_on.phase, 1.0 / task.period_s)
+    a_world = task.R_world_task[:, :2] @ acc
+    assert np.linalg.norm(a_world) > 0.1  # the check below would be vacuous without it
+    J = model.tool_jacobian(state.q)
+    ddq = np.linalg.pinv(J)[:, :3] @ (0.5 * a_world)
+    np.testing.assert_allclose(on.tau - off.tau, model.mass_matrix(state.q) @ ddq, atol=1e-6)
+
+
+def test_the_friction_feed_forward_pushes_mu_n_along_the_pattern_velocity():
+    controller = ForceImpedanceController(RobotModel(), flat_task(), CFG)
+    v = np.array([0.03, -0.04, 0.0])  # 50 mm/s: above the slip speed
+    push = controller._friction_push(10.0, v)
+    np.testing.assert_allclose(push, controller.friction.mu * 10.0 * v / 0.05)
+    slow = controller._friction_push(10.0, v * 0.1)  # 5 mm/s: the regularised law's quarter
+    np.testing.assert_allclose(np.linalg.norm(slow), 0.25 * controller.friction.mu * 10.0)
+    np.testing.assert_array_equal(controller._friction_push(10.0, np.zeros(3)), np.zeros(3))
+
+
+@pytest.mark.parametrize("name", ["feedforward_inertia", "feedforward_friction"])
+def test_a_feed_forward_share_beyond_one_is_refused(name):
+    with pytest.raises(ConfigError, match=rf"{name} must be in \[0, 1\]"):
+        ControllerConfig(**{name: 1.5})

@@ -85,6 +85,39 @@ def test_open_velocity_is_the_derivative_of_position():
     np.testing.assert_allclose(vmp.velocity(x, 1.0), dy_dx, atol=1e-6 * np.abs(dy_dx).max())
 
 
+@pytest.mark.parametrize("pattern", PATTERNS)
+def test_periodic_acceleration_is_the_derivative_of_velocity(pattern):
+    vmp = pattern_vmp(pattern)
+    x = np.linspace(0.0, 1.0, 97)  # includes the wrap at 0 and 1
+    d2y = (vmp.velocity(x + FD_H, 1.0) - vmp.velocity(x - FD_H, 1.0)) / (2.0 * FD_H)
+    np.testing.assert_allclose(vmp.acceleration(x, 1.0), d2y, atol=1e-5 * np.abs(d2y).max())
+
+
+def test_open_acceleration_is_the_derivative_of_velocity_between_the_knots():
+    vmp = open_vmp()
+    x = np.linspace(0.01, 0.99, 97)  # h is linear between its only knots, 0 and 1
+    d2y = (vmp.velocity(x + FD_H, 1.0) - vmp.velocity(x - FD_H, 1.0)) / (2.0 * FD_H)
+    np.testing.assert_allclose(vmp.acceleration(x, 1.0), d2y, atol=1e-5 * np.abs(d2y).max())
+
+
+def test_acceleration_scales_with_the_square_of_the_phase_rate():
+    vmp = pattern_vmp("zigzag")
+    x = np.linspace(0.0, 1.0, 50)
+    np.testing.assert_allclose(
+        vmp.acceleration(x, 0.25), vmp.acceleration(x, 1.0) / 16.0, rtol=1e-12
+    )
+
+
+def test_circle_acceleration_is_centripetal():
+    # |d²y/dx²| = (2π)²·r for a circle of radius r once per unit phase, pointing at the centre.
+    vmp = pattern_vmp("circle", 0.1)
+    acc = vmp.acceleration(X_EVAL, 1.0)
+    np.testing.assert_allclose(np.linalg.norm(acc, axis=1), (2 * np.pi) ** 2 * 0.05, rtol=1e-4)
+    pos = vmp.position(X_EVAL)
+    cos = np.sum(acc * -pos, axis=1) / (np.linalg.norm(acc, axis=1) * np.linalg.norm(pos, axis=1))
+    assert cos.min() > 0.9999
+
+
 def test_velocity_scales_with_the_phase_rate():
     vmp = pattern_vmp("figure8")
     x = np.linspace(0.0, 1.0, 50)
@@ -224,7 +257,7 @@ def test_bad_vmp_config_raises_config_error(kwargs):
 
 
 @pytest.mark.parametrize("periodic", [True, False])
-def test_the_one_phase_evaluation_equals_position_and_velocity(periodic):
+def test_the_one_phase_evaluation_equals_position_velocity_and_acceleration(periodic):
     x = np.linspace(0.0, 1.0, 200, endpoint=periodic)
     y = np.stack([np.sin(2 * np.pi * x), np.cos(4 * np.pi * x) * x], axis=1)
     vmp = VMP(2, n_kernels=25, periodic=periodic).fit(x, y)
@@ -233,3 +266,7 @@ def test_the_one_phase_evaluation_equals_position_and_velocity(periodic):
         pos, vel = vmp.evaluate(phase, 0.25)
         np.testing.assert_allclose(pos, vmp.position(phase)[0], rtol=0, atol=1e-12)
         np.testing.assert_allclose(vel, vmp.velocity(phase, 0.25)[0], rtol=0, atol=1e-12)
+        pos2, vel2, acc = vmp.evaluate_with_acceleration(phase, 0.25)
+        np.testing.assert_array_equal(pos2, pos)
+        np.testing.assert_array_equal(vel2, vel)
+        np.testing.assert_allclose(acc, vmp.acceleration(phase, 0.25)[0], rtol=0, atol=1e-10)

@@ -11,6 +11,14 @@ Velocity sources, all in world frame at the tool point:
 V_d = V_VMP + V_f + V_r + V_t feeds the impedance law (:mod:`impedance`) and the inverse dynamics
 τ = Jᵀ F_m + C q̇ + g + N τ_null. Every adaptable parameter (K_c, D_c, M_c, the PID gains and the
 pattern speed) follows the adaptation law (:mod:`adaptive`) switched by the supervisor's modes.
+
+Two feed-forward terms of the pattern can be switched on (``feedforward_inertia``,
+``feedforward_friction``; off by default, the shipped models describe the controller without
+them): its acceleration through the arm's mass matrix, τ += M(q) J⁺ a_VMP, and the estimated
+sliding friction along its velocity, F_m += μ̂ N v̂_VMP. Without them the impedance needs a pose
+error to turn the arm at a stroke's end and to drag the sponge against friction; both errors
+flip at every reversal of a zigzag, and the arm's coupled inertia turns them into a dip or a
+lift of the sponge (about 1 N of force error at each corner, ``docs/controller.md``).
 """
 
 from __future__ import annotations
@@ -60,6 +68,11 @@ class ControllerConfig:
     k_trans_n_per_m, k_rot_nm_per_rad: K_c, translational / rotational.
     d_trans_ns_per_m, d_rot_nms_per_rad: D_c.
     m_trans_kg, m_rot_kgm2: M_c (acts on the rate of the velocity error; 0 = off).
+    feedforward_inertia: share of the pattern's acceleration fed forward through the arm's
+        mass matrix, τ += M(q)·J⁺·a_VMP [-] (0: off).
+    feedforward_friction: share of the estimated sliding friction μ̂·N (N the measured pressing
+        force, at most F_d + ``press_margin_n``) pushed along the pattern's velocity while in
+        contact [-] (0: off); it scales with the stiffness as K_c does.
     d_floor_fraction: share of D_c kept when compliant, so a released arm is still damped (the
         paper lets every parameter reach 0; a real arm should not float undamped).
 
@@ -120,6 +133,8 @@ class ControllerConfig:
     d_rot_nms_per_rad: float = 3.0
     m_trans_kg: float = 0.0
     m_rot_kgm2: float = 0.0
+    feedforward_inertia: float = 0.0
+    feedforward_friction: float = 0.0
     d_floor_fraction: float = 0.1
     kp_force: float = 0.03
     ki_force: float = 0.05
@@ -156,7 +171,12 @@ class ControllerConfig:
             v = getattr(self, f.name)
             if not np.isfinite(v) or v < 0:
                 raise ConfigError(f"controller.{f.name} = {v!r} must be finite and >= 0")
-        for name in ("d_floor_fraction", "compliant_fraction"):
+        for name in (
+            "d_floor_fraction",
+            "compliant_fraction",
+            "feedforward_inertia",
+            "feedforward_friction",
+        ):
             if getattr(self, name) > 1:
                 raise ConfigError(f"controller.{name} must be in [0, 1]")
         for name in ("drop_s", "recover_s", "contact_ramp_s", "approach_near_m"):
@@ -272,6 +292,16 @@ class ForceImpedanceController:
         y = min(max(wrench_tool[3] / fz, -hy), hy)
         return np.array([x, y, 0.0])
 
+    def _friction_push(self, pressing_n: float, v_pattern: np.ndarray) -> np.ndarray:
+        """The estimated sliding friction for ``pressing_n`` [N] at the pattern's speed, as a
+        force (3,) along the pattern's velocity ``v_pattern`` (3,) world: what the arm must push
+        with to slide at that velocity (the estimator's regularised law, so it fades to 0 as the
+        pattern's speed does)."""
+        speed = norm3(v_pattern)
+        if speed <= 1e-9:
+            return np.zeros(3)
+        return (self.friction.force(pressing_n, speed) / speed) * v_pattern
+
     def _bound_to_workspace(self, wrench: np.ndarray, d: np.ndarray, v: np.ndarray) -> None:
         """Add to ``wrench`` (6,) the pull back of a tool beyond the workspace radius: a spring
         on the distance past it and a damper on the radial speed, along the line from the
@@ -376,7 +406,6 @@ class ForceImpedanceController:
         T = pin_data.oMf[model.tool_id]
         p, R = T.translation.copy(), T.rotation.copy()
         J = pin.getFrameJacobian(pin_model, pin_data, model.tool_id, pin.LOCAL_WORLD_ALIGNED)
-        nle = pin.nonLinearEffects(pin_model, pin_data, q, dq)
         self._p, self._R = p, R
         if self._q0 is None:
             self._q0, self._t_start = q.copy(), t_s
@@ -440,7 +469,12 @@ class ForceImpedanceController:
         f_measured = float(f_world @ n)
 
         # V_VMP: pattern velocity in the tangent plane + pull back onto the path.
-        uv, duv = self.vmp.evaluate(self.phase, k_src / task.period_s)
+        rate = k_src / task.period_s
+        if cfg.feedforward_inertia > 0.0:
+            uv, duv, dduv = self.vmp.evaluate_with_acceleration(self.phase, rate)
+        else:
+            uv, duv = self.vmp.evaluate(self.phase, rate)
+        v_pattern = R_t[:, :2] @ duv
         p_path = task.anchor_world + R_t[:, :2] @ uv
         e_path = p_path - p
         e_path -= R_t[:, 2] * (e_path @ R_t[:, 2])  # the normal is the force task's
@@ -453,7 +487,7 @@ class ForceImpedanceController:
         n_track = norm3(v_track)
         if n_track > track_limit:
             v_track *= track_limit / n_track
-        v_vmp = R_t[:, :2] @ duv + k_src * v_track
+        v_vmp = v_pattern + k_src * v_track
         # V_f: pressing harder means moving along −n.
         # Before contact the force error only says "go down": the integral would wind up over
         # the whole approach and kick at the landing, so it integrates in contact only. The
@@ -504,6 +538,10 @@ class ForceImpedanceController:
         m_t, m_r = scaled(cfg.m_trans_kg, k_imp), scaled(cfg.m_rot_kgm2, k_imp)
         M = np.array([m_t, m_t, m_t, m_r, m_r, m_r])
         F_m = impedance_wrench(e_x, e_v, self._de_v, K, D, M)
+        if cfg.feedforward_friction > 0.0 and f_n > cfg.contact_force_n:
+            F_m[:3] += (cfg.feedforward_friction * k_imp) * self._friction_push(
+                min(f_n, f_target + cfg.press_margin_n), v_pattern
+            )
         self._bound_to_workspace(F_m, from_anchor, v)
 
         # Null-space posture: pull towards the start posture without disturbing the tool.
@@ -513,7 +551,14 @@ class ForceImpedanceController:
             cfg.null_stiffness_nm_per_rad * (self._q0 - q) - cfg.null_damping_nms_per_rad * dq
         )
         tau_null -= J.T @ (J_pinv_T @ tau_null)
-        tau = J.T @ F_m + nle + tau_null
+        if cfg.feedforward_inertia > 0.0:
+            # M(q) q̈ + C q̇ + g in one pass, q̈ = J⁺ a the least-norm joint accelerations of the
+            # pattern's; the rate of J (J̇ q̇) is left out, as it is at these speeds.
+            ddq = (cfg.feedforward_inertia * (R_t[:, :2] @ dduv)) @ J_pinv_T[:3]
+            dynamics = pin.rnea(pin_model, pin_data, q, dq, ddq)
+        else:
+            dynamics = pin.nonLinearEffects(pin_model, pin_data, q, dq)  # C q̇ + g
+        tau = J.T @ F_m + dynamics + tau_null
 
         Rt = R.T
         return Output(

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.config import load_toml
 from common.errors import ComplyError
 from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
 from common.robot import RobotModel
@@ -59,6 +60,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=KINDS,
         default="adaptive",
         help="control law (default adaptive); hold only presses and holds",
+    )
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="control-law config TOML: ControllerConfig keys, e.g. k_trans_n_per_m = 1500.0 "
+        "(default: built in, docs/controller.md)",
     )
     add_common_arguments(parser)
 
@@ -106,8 +113,18 @@ def telemetry_message(
 class ControllerService:
     """The state → command loop around one control law."""
 
-    def __init__(self, kind: str, session, keys, log, config: ServiceConfig = ServiceConfig()):
+    def __init__(
+        self,
+        kind: str,
+        session,
+        keys,
+        log,
+        config: ServiceConfig = ServiceConfig(),
+        law_config: ControllerConfig = ControllerConfig(),
+    ):
+        """``law_config``: the gains and options of the force-impedance law of every task."""
         self.kind = kind
+        self.law_config = law_config
         self.session, self.keys = session, keys
         self.log = log
         self.config = config
@@ -154,7 +171,7 @@ class ControllerService:
             self.law = HoldController(self.model, HoldConfig(push_n=task.force_n))
         else:
             self.law = ForceImpedanceController(
-                self.model, task_spec_from_message(task), ControllerConfig(), kind=self.kind
+                self.model, task_spec_from_message(task), self.law_config, kind=self.kind
             )
         self.log.info(
             "task %r: %s %.3f m every %.1f s at %.1f N",
@@ -255,7 +272,10 @@ def main(args: argparse.Namespace) -> int:
         return 2
     log, stop, session, keys = started.log, started.stop, started.session, started.keys
     try:
-        service = ControllerService(args.controller, session, keys, log)
+        law_config = (
+            ControllerConfig() if args.config is None else load_toml(ControllerConfig, args.config)
+        )
+        service = ControllerService(args.controller, session, keys, log, law_config=law_config)
     except ComplyError as exc:
         log.error("%s", exc)
         return 2

@@ -3,7 +3,8 @@
 x ∈ [0, 1] is the canonical phase. The elementary trajectory h(x) is piecewise linear through
 the start, the goal and any inserted via-points' residuals; the shape modulation
 f(x) = Σᵢ ψᵢ(x) wᵢ / Σᵢ ψᵢ(x) is a normalised Gaussian-kernel model fitted to a demonstration.
-Both parts are differentiable, so a VMP gives target position and velocity.
+Both parts are differentiable, so a VMP gives target position, velocity and acceleration (h is
+piecewise linear: its second derivative is zero between the knots and is not counted at them).
 
 For periodic motions (wiping loops) the kernels are von Mises bumps on the circle, so f is
 periodic in x with period 1, and h is the anchor: start = goal. Translating the anchor moves the
@@ -155,10 +156,39 @@ class VMP:
         xw = self._wrap(x)
         return (self._h(xw)[1] + self._f(xw)[1]) * dx_dt
 
-    def evaluate(self, x: float, dx_dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(y (dim,), dy/dt (dim,))`` at one phase: the 1 kHz path, kernels computed once."""
+    def _d2psi(self, d: np.ndarray, psi: np.ndarray) -> np.ndarray:
+        """Second x-derivatives of the raw kernels ``psi`` at offsets ``d`` from their centres."""
+        if self.periodic:
+            a = (2.0 * np.pi) * d
+            w = 2.0 * np.pi * self._kappa
+            return psi * ((w * np.sin(a)) ** 2 - (2.0 * np.pi) * w * np.cos(a))
+        return psi * (self._inv_var**2 * d * d - self._inv_var)
+
+    def acceleration(self, x: np.ndarray | float, dx_dt: float) -> np.ndarray:
+        """d²y/dt² = d²f/dx²·(dx/dt)² at a constant phase rate, shape (N, dim)."""
+        xw = self._wrap(x)
+        d = xw[:, None] - self.centers[None, :]
+        if self.periodic:
+            a = 2.0 * np.pi * d
+            psi = np.exp(self._kappa * (np.cos(a) - 1.0))
+            dpsi = psi * (-self._kappa * 2.0 * np.pi * np.sin(a))
+        else:
+            psi = np.exp(-0.5 * self._inv_var * d * d)
+            dpsi = psi * (-self._inv_var * d)
+        d2psi = self._d2psi(d, psi)
+        s = psi.sum(axis=1, keepdims=True)
+        ds = dpsi.sum(axis=1, keepdims=True)
+        d2s = d2psi.sum(axis=1, keepdims=True)
+        f = psi @ self.weights / s
+        df = (dpsi @ self.weights - f * ds) / s
+        d2f = (d2psi @ self.weights - 2.0 * df * ds - f * d2s) / s
+        return d2f * dx_dt**2
+
+    def _kernels_at(self, x: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """The wrapped phase, the offsets from the centres (K,), and the raw kernels and their
+        x-derivatives (K,) at one phase."""
         x = float(x) % 1.0 if self.periodic else min(max(float(x), 0.0), 1.0)
-        d = x - self.centers  # (K,)
+        d = x - self.centers
         if self.periodic:
             a = (2.0 * np.pi) * d
             psi = np.exp(self._kappa * (np.cos(a) - 1.0))
@@ -166,6 +196,11 @@ class VMP:
         else:
             psi = np.exp((-0.5 * self._inv_var) * d * d)
             dpsi = psi * (-self._inv_var * d)
+        return x, d, psi, dpsi
+
+    def _at(self, x: float, psi: np.ndarray, dpsi: np.ndarray, dx_dt: float) -> tuple:
+        """(y, dy/dt) (dim,) from the kernels at ``x``, and f, df/dx (dim) and the kernels'
+        sums S, dS/dx that the acceleration reuses."""
         s, ds = float(np.add.reduce(psi)), float(np.add.reduce(dpsi))
         # The dim-sized rest in Python floats (numpy's per-call cost exceeds the arithmetic
         # there; the same operations in the same order, so the same result to the bit).
@@ -179,4 +214,25 @@ class VMP:
         slope = [(b - a) / width for a, b in zip(y0, y1, strict=True)]
         y = [a + k * dx + fj for a, k, fj in zip(y0, slope, f, strict=True)]
         dy = [(k + dfj) * dx_dt for k, dfj in zip(slope, df, strict=True)]
-        return np.array(y), np.array(dy)
+        return np.array(y), np.array(dy), f, df, s, ds
+
+    def evaluate(self, x: float, dx_dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(y (dim,), dy/dt (dim,))`` at one phase: the 1 kHz path, kernels computed once."""
+        x, _, psi, dpsi = self._kernels_at(x)
+        y, dy, *_ = self._at(x, psi, dpsi, dx_dt)
+        return y, dy
+
+    def evaluate_with_acceleration(
+        self, x: float, dx_dt: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(y, dy/dt, d²y/dt²)``, each (dim,), at one phase and a constant phase rate."""
+        x, d, psi, dpsi = self._kernels_at(x)
+        y, dy, f, df, s, ds = self._at(x, psi, dpsi, dx_dt)
+        d2psi = self._d2psi(d, psi)
+        d2s = float(np.add.reduce(d2psi))
+        rate2 = dx_dt * dx_dt
+        ddy = [
+            (d2w - 2.0 * dfj * ds - fj * d2s) / s * rate2
+            for d2w, dfj, fj in zip((d2psi @ self.weights).tolist(), df, f, strict=True)
+        ]
+        return y, dy, np.array(ddy)

@@ -27,7 +27,7 @@ from common.forcemodel.dataset import (
     write_dataset,
 )
 from common.scenario import Scenario, load_scenario, scenario_from_dict, scenario_to_dict
-from services.launcher.episode import EpisodeRecord, run_episode
+from services.launcher.episode import EpisodeRecord, check_controller_config, run_episode
 from services.supervisor.evaluation import EvalConfig, normal_mask
 
 
@@ -134,11 +134,13 @@ def collect(
     robot: str = "panda",
     prefix: str = "comply",
     detection=None,
+    controller_config: str | None = None,
 ) -> tuple[int, list[Path]]:
     """Run ``episodes`` episodes with seeds seed0, seed0 + 1, ... (default: the scenario's).
 
     detection: a :class:`~services.launcher.episode.Detection` to run the predictor and the
     supervisor (the data of an adaptive robot, e.g. for a second model); None: no detection.
+    controller_config: the controller's config TOML (``comply controller --config``).
 
     Writes ``out_dir/<scenario>-s<seed>.parquet`` per episode and prints one line per file.
     Returns (exit code, files written); stops at the first failed episode.
@@ -146,6 +148,8 @@ def collect(
     from tqdm import tqdm
 
     scenario = load_scenario(scenario_path)
+    if controller_config is not None:
+        check_controller_config(controller_config)
     if episodes < 1:
         raise ComplyError(f"--episodes {episodes}: expected an int ≥ 1")
     first = scenario.seed if seed0 is None else seed0
@@ -166,6 +170,7 @@ def collect(
                 out=episode_log,
                 robot=robot,
                 prefix=prefix,
+                controller_config=controller_config,
                 **({} if detection is None else {"detection": detection}),
             )
         if record is None:
@@ -198,6 +203,7 @@ def main(args) -> int:
             robot=args.robot,
             prefix=args.prefix,
             detection=detection_from_args(args),
+            controller_config=args.controller_config,
         )
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)

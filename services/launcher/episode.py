@@ -262,15 +262,33 @@ def _also_await(services: dict[str, list[str]], name: str) -> None:
     sim[i] = f"{sim[i]},{name}"
 
 
+def check_controller_config(path: str):
+    """The :class:`ControllerConfig` of TOML ``path``, or a ConfigError naming the file and key
+    (checked before any service starts, so a typo does not surface as a controller that exits)."""
+    from common.config import load_toml
+    from services.controller.force_impedance import ControllerConfig
+
+    return load_toml(ControllerConfig, path)
+
+
 def episode_services(
-    scenario_path: str, controller: str, detection: Detection
+    scenario_path: str,
+    controller: str,
+    detection: Detection,
+    controller_config: str | None = None,
 ) -> dict[str, list[str]]:
-    """The services of one episode (without the recorder) with their arguments."""
+    """The services of one episode (without the recorder) with their arguments.
+
+    controller_config: a control-law config TOML (``comply controller --config``); None: its
+    defaults.
+    """
     services = {
         "sim": ["--scenario", scenario_path, "--await", "controller,supervisor"],
         "controller": ["--controller", controller],
         "supervisor": ["--scenario", scenario_path],
     }
+    if controller_config is not None:
+        services["controller"] += ["--config", controller_config]
     if detection.detector in ("bigru", "force_threshold"):
         _also_await(services, "predictor")
         services["sim"] += ["--decision-every", str(detection.every_ticks)]
@@ -312,16 +330,20 @@ def run_episode(
     prefix: str = "comply",
     record_dir: str | None = None,
     detection: Detection = NO_DETECTION,
+    controller_config: str | None = None,
 ) -> tuple[int, EpisodeRecord | None]:
     """Run one episode with every service as a process; returns (exit code, record or None).
 
     record_dir: also run the recorder, writing ``<record_dir>/<scenario>/recording.rrd``.
     detection: the predictor's models and rate, or :data:`NO_DETECTION`.
+    controller_config: the controller's config TOML (:func:`episode_services`).
     """
     scenario = load_scenario(scenario_path)
+    if controller_config is not None:
+        check_controller_config(controller_config)
     keys = Keys(robot=robot, prefix=prefix)
     tap = Tap(keys)
-    services = episode_services(scenario_path, controller, detection)
+    services = episode_services(scenario_path, controller, detection, controller_config)
     if record_dir is not None:
         _also_await(services, "recorder")
         services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
@@ -412,10 +434,12 @@ def run_eval(
     prefix: str = "comply",
     record_dir: str | None = None,
     detection: Detection = NO_DETECTION,
+    controller_config: str | None = None,
 ) -> tuple[int, dict | None]:
     """Run and evaluate one episode; returns (exit code, evaluation or None).
 
     record_dir: also record the episode with the recorder (see :func:`run_episode`).
+    controller_config: the controller's config TOML; the evaluation names it.
     """
     code, record = run_episode(
         scenario_path,
@@ -425,10 +449,13 @@ def run_eval(
         prefix=prefix,
         record_dir=record_dir,
         detection=detection,
+        controller_config=controller_config,
     )
     if record is None:
         return code, None
-    return 0, evaluate_record(record)
+    result = evaluate_record(record)
+    result["controller_config"] = controller_config
+    return 0, result
 
 
 def print_evaluation(result: dict, out=sys.stdout) -> None:
@@ -490,6 +517,8 @@ def main(args) -> int:
 
     try:
         load_scenario(args.scenario)
+        if args.controller_config is not None:
+            check_controller_config(args.controller_config)
         detection = detection_from_args(args)
         check_models(detection)
     except ComplyError as exc:
@@ -502,7 +531,12 @@ def main(args) -> int:
         return 2
     log = sys.stdout if args.verbose else io.StringIO()
     code, result = run_eval(
-        args.scenario, args.controller, out=log, record_dir=args.record, detection=detection
+        args.scenario,
+        args.controller,
+        out=log,
+        record_dir=args.record,
+        detection=detection,
+        controller_config=args.controller_config,
     )
     if result is None:
         if not args.verbose:
