@@ -23,6 +23,11 @@ tree is shared), a second controller of that code steps on every state the curre
 (which of the two goes first alternates every tick), and each row gets the ratio current / REF.
 It also reports whether the two produced the same torques to the bit on every tick: a speed-up
 meant to change nothing must say ``identical``. The sim is driven by the current controller.
+
+``--config TOML`` runs the current tree's controller with that control-law config
+(``comply controller --config``) instead of the defaults; REF's keeps its defaults. With
+``--against HEAD`` that times an option against the default on the same states (e.g. the
+pattern's feed-forward, ``docs/controller.md``), and the torques then differ by design.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.stats import OtherLoad, load_average, percentiles_us
+from common.config import load_toml
 from common.robot import RobotModel
 from common.scenario import load_scenario
 from services.controller.force_impedance import (
@@ -154,19 +160,19 @@ class _World:
         self.sim.step(first[7:])
 
 
-def _world(surface: str, baseline=None) -> _World:
+def _world(surface: str, baseline=None, config: ControllerConfig | None = None) -> _World:
     scenario = load_scenario(SCENARIOS / f"{surface}.toml")
     sim = SimRobot(scenario)
     model = RobotModel()
     task = task_spec_from_message(task_message(scenario, 0))
-    modules = [(ForceImpedanceController, ControllerConfig, TorqueGuard)]
+    modules = [(ForceImpedanceController, config or ControllerConfig(), TorqueGuard)]
     if baseline is not None:
         fi, safety = baseline
-        modules.append((fi.ForceImpedanceController, fi.ControllerConfig, safety.TorqueGuard))
+        modules.append((fi.ForceImpedanceController, fi.ControllerConfig(), safety.TorqueGuard))
     # One model for both lanes: every step recomputes Pinocchio's data from its own q first.
     lanes = [
         _Lane(
-            ctl(model, task, cfg(), kind="adaptive", dt_s=sim.dt_s),
+            ctl(model, task, cfg, kind="adaptive", dt_s=sim.dt_s),
             guard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s),
         )
         for ctl, cfg, guard in modules
@@ -174,8 +180,13 @@ def _world(surface: str, baseline=None) -> _World:
     return _World(surface, sim, model, lanes)
 
 
-def run(ticks: int, surfaces: tuple[str, ...] = ("flat", "wave"), baseline=None) -> dict:
-    worlds = [_world(s, baseline) for s in surfaces]
+def run(
+    ticks: int,
+    surfaces: tuple[str, ...] = ("flat", "wave"),
+    baseline=None,
+    config: ControllerConfig | None = None,
+) -> dict:
+    worlds = [_world(s, baseline, config) for s in surfaces]
     for w in worlds:
         for _ in range(WARMUP_TICKS):
             w.tick(None)
@@ -224,13 +235,22 @@ def main() -> None:
         default=None,
         help="also time the controller of git REF on the same states, side by side",
     )
+    p.add_argument(
+        "--config",
+        metavar="TOML",
+        default=None,
+        help="control-law config of the current tree's controller (default: built in)",
+    )
     args = p.parse_args()
+    config = None if args.config is None else load_toml(ControllerConfig, args.config)
     ticks = args.ticks or (3000 if args.quick else 30000)
     print(f"load average at start: {load_average()}")
+    if args.config is not None:
+        print(f"current tree's controller with {args.config}")
     with tempfile.TemporaryDirectory() as tmp:
         baseline = load_baseline(args.against, Path(tmp)) if args.against else None
         other = OtherLoad().start()
-        rows = run(ticks, baseline=baseline)
+        rows = run(ticks, baseline=baseline, config=config)
     identical = rows.pop("identical", None)
     if baseline is None:
         print(f"{'row':28s} {'p50':>8s} {'p99':>8s} {'max':>9s} [µs]      n")

@@ -54,6 +54,17 @@ def test_the_controller_of_head_is_loaded_apart_and_steps_alike(tmp_path, monkey
     assert rows["flat normal"]["n"] == 500 and rows["flat normal"]["ratio_p50"] > 0
 
 
+@pytest.mark.skipif(not _is_git_checkout(), reason="needs the git repository")
+def test_a_config_of_the_current_controller_is_timed_against_ref_s_defaults(tmp_path, monkeypatch):
+    # The feed-forward on in the current lane only: the same states, torques that differ.
+    monkeypatch.setattr(bench_controller, "WARMUP_TICKS", 1500)
+    baseline = bench_controller.load_baseline("HEAD", tmp_path)
+    config = bench_controller.ControllerConfig(feedforward_inertia=1.0, feedforward_friction=1.0)
+    rows = bench_controller.run(1500, surfaces=("flat",), baseline=baseline, config=config)
+    assert rows["identical"] == {"flat": False}
+    assert rows["flat normal"]["ratio_p50"] > 0
+
+
 def test_an_unknown_ref_is_named_in_the_error(tmp_path):
     with pytest.raises(SystemExit, match="no-such-ref"):
         bench_controller.load_baseline("no-such-ref", tmp_path)

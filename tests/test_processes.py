@@ -19,6 +19,8 @@ from common.messages import State
 from common.transport import open_session, router_config
 from services.launcher.launcher import Launcher, LaunchPlan, free_port, run
 
+ROOT = Path(__file__).resolve().parent.parent
+
 pytestmark = pytest.mark.processes
 REPO = Path(__file__).resolve().parent.parent
 
@@ -297,3 +299,50 @@ def test_comply_up_rejects_a_bad_scenario_before_starting_anything(tmp_path):
     assert proc.returncode == 2
     assert "duration_s" in proc.stderr
     assert "pid" not in proc.stdout
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["eval", "deploy/scenarios/flat.toml"],
+        ["collect", "deploy/scenarios/flat.toml", "--out", "{tmp}/data"],
+        ["demo", "--no-record"],
+    ],
+)
+def test_a_bad_controller_config_is_named_before_any_service_starts(tmp_path, command):
+    bad = tmp_path / "controller.toml"
+    bad.write_text("feedforward_inertia = 1.0\nkp_forse = 0.03\n")
+    args = [a.replace("{tmp}", str(tmp_path)) for a in command]
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", *args, "--controller-config", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "unknown key kp_forse" in proc.stderr
+    assert "kp_force" in proc.stderr  # the allowed keys are listed
+    assert not (tmp_path / "data").exists()
+
+
+def test_the_controller_service_refuses_a_bad_config(tmp_path):
+    bad = tmp_path / "controller.toml"
+    bad.write_text("feedforward_friction = 2.0\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "services", "controller", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 2
+    assert "feedforward_friction must be in [0, 1]" in proc.stderr
+
+
+def test_the_controller_config_is_passed_to_the_controller_service():
+    from services.launcher.episode import NO_DETECTION, episode_services
+
+    services = episode_services("s.toml", "adaptive", NO_DETECTION, "c.toml")
+    assert services["controller"] == ["--controller", "adaptive", "--config", "c.toml"]
+    assert "--config" not in episode_services("s.toml", "adaptive", NO_DETECTION)["controller"]
