@@ -340,9 +340,11 @@ def test_the_controller_service_refuses_a_bad_config(tmp_path):
     assert "feedforward_friction must be in [0, 1]" in proc.stderr
 
 
-def test_the_controller_config_is_passed_to_the_controller_service():
+def test_the_controller_config_is_passed_to_the_controller_service(tmp_path, monkeypatch):
     from services.launcher.episode import NO_DETECTION, episode_services
 
+    monkeypatch.chdir(tmp_path)  # a relative path is made absolute: services may run elsewhere
     services = episode_services("s.toml", "adaptive", NO_DETECTION, "c.toml")
-    assert services["controller"] == ["--controller", "adaptive", "--config", "c.toml"]
+    expected = ["--controller", "adaptive", "--config", str(tmp_path.resolve() / "c.toml")]
+    assert services["controller"] == expected
     assert "--config" not in episode_services("s.toml", "adaptive", NO_DETECTION)["controller"]

@@ -17,7 +17,7 @@ import argparse
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -276,6 +276,15 @@ def main(args: argparse.Namespace) -> int:
             ControllerConfig() if args.config is None else load_toml(ControllerConfig, args.config)
         )
         service = ControllerService(args.controller, session, keys, log, law_config=law_config)
+        changed = {
+            f.name: getattr(law_config, f.name)
+            for f in fields(law_config)
+            if getattr(law_config, f.name) != getattr(ControllerConfig(), f.name)
+        }
+        log.info(
+            "control law: %s",
+            ", ".join(f"{k} = {v}" for k, v in changed.items()) if changed else "defaults",
+        )
     except ComplyError as exc:
         log.error("%s", exc)
         return 2

@@ -14,6 +14,7 @@ import io
 import json
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -287,8 +288,8 @@ def episode_services(
         "controller": ["--controller", controller],
         "supervisor": ["--scenario", scenario_path],
     }
-    if controller_config is not None:
-        services["controller"] += ["--config", controller_config]
+    if controller_config is not None:  # absolute: the service need not share our directory
+        services["controller"] += ["--config", str(Path(controller_config).resolve())]
     if detection.detector in ("bigru", "force_threshold"):
         _also_await(services, "predictor")
         services["sim"] += ["--decision-every", str(detection.every_ticks)]
