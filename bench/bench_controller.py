@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.stats import OtherLoad, load_average, percentiles_us
+from common import messages
 from common.config import load_toml
 from common.robot import RobotModel
 from common.scenario import load_scenario
@@ -63,7 +64,7 @@ from services.supervisor.task import task_message
 SCENARIOS = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 WARMUP_TICKS = 3000  # settle, approach and start wiping before timing
 BLOCK_TICKS = 500
-MODES = ("normal", "adaptive", "recovery")
+MODES = messages.MODES  # a row per mode
 
 
 REPO = Path(__file__).resolve().parent.parent

@@ -49,6 +49,7 @@ import msgpack
 import numpy as np
 
 from common.errors import MessageError
+from common.spatial import all_finite
 
 SCHEMA_VERSION = 1
 """Version of the wire schema; a decoder rejects every other value of ``v``."""
@@ -260,13 +261,6 @@ class Str(Spec):
 
 
 _F8 = np.dtype("<f8")
-_SMALL_ARRAY = 32  # up to this length a Python finiteness check beats a numpy ufunc call
-
-
-def _all_finite(a: np.ndarray) -> bool:
-    if a.size <= _SMALL_ARRAY:
-        return all(map(math.isfinite, a.tolist()))
-    return bool(np.isfinite(a).all())
 
 
 def _non_finite(a: np.ndarray) -> _FieldInvalid:
@@ -280,7 +274,7 @@ def _finite_view(value: bytes) -> np.ndarray:
     A view of the immutable bytes object msgpack created: read-only, owns its memory.
     """
     a = np.frombuffer(value, dtype="<f8")
-    if not _all_finite(a):
+    if not all_finite(a):
         raise _non_finite(a)
     return a
 
@@ -310,7 +304,7 @@ class Vec(Spec):
         if type(value) is np.ndarray and value.dtype == _F8 and value.shape == (self.n,):
             # The common case (a service's own float64 array): copy, check, freeze.
             a = value.copy()
-            if not _all_finite(a):
+            if not all_finite(a):
                 raise _non_finite(a)
             a.flags.writeable = False
             return a
@@ -338,7 +332,7 @@ class Vec(Spec):
             raise _FieldInvalid(Reason.WRONG_TYPE, f"{self._expected()}: {e}") from None
         if a.shape != (self.n,):
             raise _FieldInvalid(Reason.LENGTH, f"{self._expected()}, got shape {a.shape}")
-        if not _all_finite(a):
+        if not all_finite(a):
             raise _non_finite(a)
         if big_ints:
             self._check_exact(value, a)

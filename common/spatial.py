@@ -11,6 +11,15 @@ import math
 
 import numpy as np
 
+_SMALL_ARRAY = 32  # up to this length a Python finiteness check beats a numpy ufunc call
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """True if no element of ``a`` is NaN or ±inf (Python floats for short arrays)."""
+    if a.size <= _SMALL_ARRAY:
+        return all(map(math.isfinite, a.ravel().tolist()))
+    return bool(np.isfinite(a).all())
+
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a × b for two 3-vectors."""

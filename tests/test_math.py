@@ -1,5 +1,7 @@
 """Plain math: wiping patterns, surface geometry, the torque guard, the hold controller's law."""
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -8,6 +10,7 @@ from hypothesis.extra import numpy as hnp
 
 from common.pattern import PATTERNS, pattern_uv
 from common.robot import N_JOINTS, Q_READY, RobotModel
+from common.spatial import all_finite
 from common.surface import SHAPES, SurfaceGeometry
 from services.controller.hold import HoldConfig, HoldController
 from services.controller.safety import TorqueGuard
@@ -409,3 +412,15 @@ def test_turn_towards_turns_by_at_most_the_limit_in_the_plane_of_a_and_b(a, b, l
         # r lies between a and b on their great circle: angle(a, r) + angle(r, b) = angle(a, b)
         rest = float(np.arccos(np.clip(r @ b, -1, 1)))
         assert turned + rest == pytest.approx(angle_ab, abs=1e-7)
+
+
+@pytest.mark.parametrize("n", [3, 7, 32, 33, 200])  # both sides of the Python / numpy switch
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_all_finite_finds_one_bad_value_anywhere(n, bad):
+    a = np.linspace(-1.0, 1.0, n)
+    assert all_finite(a)
+    for i in (0, n // 2, n - 1):
+        b = a.copy()
+        b[i] = bad
+        assert not all_finite(b)
+        assert not all_finite(b.reshape(1, n))

@@ -14,8 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from common.errors import ConfigError
-
-MODES = ("normal", "adaptive", "recovery")
+from common.messages import MODES  # the wire's modes: the supervisor's and the controller's
 
 
 @dataclass

@@ -23,7 +23,6 @@ lift of the sponge (about 1 N of force error at each corner, ``docs/controller.m
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -32,7 +31,7 @@ import pinocchio as pin
 from common.errors import ConfigError
 from common.pattern import pattern_uv
 from common.robot import RobotModel
-from common.spatial import cross3, norm3, turn_towards, unit
+from common.spatial import all_finite, cross3, norm3, turn_towards, unit
 from services.controller.adaptive import AdaptationLaw, scaled
 from services.controller.impedance import ReferencePose, impedance_wrench
 from services.controller.pid import PID, FrictionEstimator
@@ -397,7 +396,7 @@ class ForceImpedanceController:
         # A non-finite F/T sample would stay in the PID, filter and reference states for good:
         # hold the last finite one instead.
         wrench = np.array(wrench_tool, dtype=float)
-        if all(map(math.isfinite, wrench.tolist())):
+        if all_finite(wrench):
             self._wrench_last = wrench
         wrench_tool = self._wrench_last
         pin_model, pin_data = model.model, model.data

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from dataclasses import dataclass, fields
 
@@ -25,6 +24,7 @@ from common.config import load_toml
 from common.errors import ComplyError
 from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
 from common.robot import RobotModel
+from common.spatial import all_finite
 from common.transport import Inbox, declare_alive
 from services.common_loop import add_common_arguments, percentiles_us, start_service
 from services.controller.force_impedance import (
@@ -84,7 +84,7 @@ def telemetry_message(
     A non-finite computed torque (the guard replaced it) is logged as the applied one: a wire
     message carries no NaN.
     """
-    tau = out.tau if all(map(math.isfinite, out.tau.tolist())) else tau_applied
+    tau = out.tau if all_finite(out.tau) else tau_applied
     return Telemetry(
         seq=seq,
         t_sim=state.t_sim,
