@@ -467,3 +467,40 @@ def test_learn_passes_the_sample_period_and_window_to_every_model_it_trains() ->
     assert plan.train.sigma_floor_n == 3.0 and plan.train.hop_ticks == 30  # the shipped options
     with pytest.raises(ComplyError, match="window"):
         plan_from_args(p.parse_args([demo, "--start-models", "wipe@v5", "--window", "1"]))
+
+
+def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypatch) -> None:
+    import io
+    from dataclasses import replace
+
+    from services.launcher import collect, episode
+    from services.launcher.learn import LearnPlan, learn
+
+    seen = []
+
+    def failing_episode(path, controller="adaptive", **kw):
+        seen.append((controller, kw.get("controller_config")))
+        return 1, None
+
+    monkeypatch.setattr(episode, "run_episode", failing_episode)
+    monkeypatch.setattr(collect, "run_episode", failing_episode)
+    config = tmp_path / "controller.toml"
+    config.write_text("feedforward_inertia = 1.0\n")
+    demo, flat = "deploy/scenarios/demo.toml", "deploy/scenarios/flat.toml"
+    rounds = LearnPlan(
+        normal=(),
+        disturbed=(demo,),
+        start_models=("wipe@v6", "recovery@v6"),
+        work_dir=str(tmp_path / "a"),
+        controller_config=str(config),
+    )
+    with pytest.raises(ComplyError, match="round 1"):
+        learn(rounds, out=io.StringIO())
+    normal = replace(rounds, normal=(flat,), start_models=(), work_dir=str(tmp_path / "b"))
+    with pytest.raises(ComplyError, match="collecting"):
+        learn(normal, out=io.StringIO())
+    assert seen == [("adaptive", str(config)), ("fixed_stiff", str(config))]
+    config.write_text("feedforward_inertia = 3.0\n")
+    with pytest.raises(ComplyError, match="feedforward_inertia"):
+        learn(replace(rounds, work_dir=str(tmp_path / "c")), out=io.StringIO())
+    assert not (tmp_path / "c").exists()  # refused before anything ran

@@ -59,6 +59,9 @@ class LearnPlan:
     rate_hz, score_samples, threshold: the predictor's scoring rate and judged samples per
         window, and the supervisor's threshold (None: its config's).
     train: the training options (model 1 selects normal windows, the others misbehaviour).
+    controller_config: the controller's config TOML for every episode (``comply controller
+        --config``), so the models describe the controller that will run with them; None: its
+        defaults.
     """
 
     normal: tuple[str, ...]
@@ -74,6 +77,7 @@ class LearnPlan:
     score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
     train: TrainConfig = field(default_factory=lambda: TrainConfig(**SHIPPED_TRAINING))
+    controller_config: str | None = None
 
     def __post_init__(self) -> None:
         if not self.normal and not self.start_models:
@@ -121,7 +125,7 @@ def verdict(evaluation: dict) -> list[str]:
     return list(dict.fromkeys(problems))
 
 
-def _normal_dataset(path: str, seed: int, out_dir: Path, out) -> Path:
+def _normal_dataset(path: str, seed: int, out_dir: Path, out, controller_config=None) -> Path:
     """The stiff, undisturbed dataset of scenario ``path`` with ``seed`` (reused if present)."""
     from services.launcher.collect import collect, scenario_toml, with_seed
 
@@ -135,7 +139,15 @@ def _normal_dataset(path: str, seed: int, out_dir: Path, out) -> Path:
     clean = out_dir / ".scenarios" / f"{scenario.name}.toml"
     clean.parent.mkdir(parents=True, exist_ok=True)
     clean.write_text(scenario_toml(data), encoding="utf-8")
-    code, written = collect(str(clean), 1, out_dir, controller="fixed_stiff", seed0=seed, out=out)
+    code, written = collect(
+        str(clean),
+        1,
+        out_dir,
+        controller="fixed_stiff",
+        seed0=seed,
+        out=out,
+        controller_config=controller_config,
+    )
     if code != 0 or not written:
         raise ComplyError(f"learn: collecting {path} (seed {seed}) failed (exit {code})")
     return written[0]
@@ -169,7 +181,9 @@ def _detection(models: list[str], plan: LearnPlan):
     )
 
 
-def _episode(path: str, detection, dataset: Path, out, what: str, record_dir=None):
+def _episode(
+    path: str, detection, dataset: Path, out, what: str, record_dir=None, controller_config=None
+):
     """One adaptive episode of scenario ``path``: its record, and its dataset written to
     ``dataset``; ComplyError naming ``what`` if it fails."""
     from common.forcemodel.dataset import write_dataset
@@ -177,7 +191,12 @@ def _episode(path: str, detection, dataset: Path, out, what: str, record_dir=Non
     from services.launcher.episode import run_episode
 
     code, record = run_episode(
-        path, "adaptive", out=out, record_dir=record_dir, detection=detection
+        path,
+        "adaptive",
+        out=out,
+        record_dir=record_dir,
+        detection=detection,
+        controller_config=controller_config,
     )
     if record is None:
         raise ComplyError(f"learn: {what} {path} failed (exit {code})")
@@ -198,6 +217,7 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
         record, data = _episode(
             path, detection, round_dir / f"{name}.parquet", out, f"round {k}, episode",
             record_dir=str(round_dir),
+            controller_config=plan.controller_config,
         )  # fmt: skip
         evaluation = evaluate_record(record)
         problems = verdict(evaluation)
@@ -240,7 +260,11 @@ def _collect_recoveries(k: int, models: list[str], paths: list[str], plan: Learn
         name = load_scenario(path).name
         print(f"round {k}: {name}: collecting whole recoveries", file=out, flush=True)
         dataset = round_dir / f"{name}-recoveries.parquet"
-        files.append(_episode(path, detection, dataset, out, f"round {k}, collecting")[1])
+        what = f"round {k}, collecting"
+        _, data = _episode(
+            path, detection, dataset, out, what, controller_config=plan.controller_config
+        )
+        files.append(data)
     return files
 
 
@@ -252,6 +276,10 @@ def _misbehaviour_rows(path: str) -> int:
 
 def learn(plan: LearnPlan, out=sys.stdout) -> dict:
     """Run the procedure of the module docstring; returns the report (also ``learn.json``)."""
+    if plan.controller_config is not None:
+        from services.launcher.episode import check_controller_config
+
+        check_controller_config(plan.controller_config)  # before the first episode
     work = Path(plan.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     report: dict = {"plan": {**asdict(plan), "train": asdict(plan.train)}, "rounds": []}
@@ -269,7 +297,8 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
         for path in plan.normal:
             first = load_scenario(path).seed
             files += [
-                _normal_dataset(path, first + i, normal_dir, out) for i in range(plan.episodes)
+                _normal_dataset(path, first + i, normal_dir, out, plan.controller_config)
+                for i in range(plan.episodes)
             ]
         models = [_train(files, plan.name, replace(plan.train, select="normal"), plan, out)]
         report["model_1"] = {"ref": models[0], "datasets": [str(f) for f in files]}
@@ -321,6 +350,12 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("disturbed", nargs="+", help="scenario files the adaptive robot must pass")
+    p.add_argument(
+        "--controller-config",
+        default=None,
+        metavar="TOML",
+        help="the controller's config TOML for every episode (default: built in)",
+    )
     p.add_argument(
         "--normal", nargs="+", default=(), help="scenario files of normal wiping (model 1)"
     )
@@ -393,6 +428,7 @@ def plan_from_args(args: argparse.Namespace) -> LearnPlan:
         rate_hz=args.rate_hz,
         score_samples=args.score_samples,
         threshold=args.threshold,
+        controller_config=args.controller_config,
         train=TrainConfig(
             **{
                 **SHIPPED_TRAINING,
