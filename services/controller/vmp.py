@@ -66,8 +66,8 @@ class VMP:
 
     # -- kernels -------------------------------------------------------------------------------
 
-    def _psi(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Normalised kernel activations and their x-derivatives, both (N, K)."""
+    def _raw_psi(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Offsets from the centres, raw kernels and their x-derivatives, each (N, K)."""
         d = x[:, None] - self.centers[None, :]
         if self.periodic:
             a = 2.0 * np.pi * d
@@ -76,6 +76,11 @@ class VMP:
         else:
             psi = np.exp(-0.5 * self._inv_var * d * d)
             dpsi = psi * (-self._inv_var * d)
+        return d, psi, dpsi
+
+    def _psi(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised kernel activations and their x-derivatives, both (N, K)."""
+        _, psi, dpsi = self._raw_psi(x)
         s = psi.sum(axis=1, keepdims=True)
         ds = dpsi.sum(axis=1, keepdims=True)
         phi = psi / s
@@ -166,15 +171,7 @@ class VMP:
 
     def acceleration(self, x: np.ndarray | float, dx_dt: float) -> np.ndarray:
         """d²y/dt² = d²f/dx²·(dx/dt)² at a constant phase rate, shape (N, dim)."""
-        xw = self._wrap(x)
-        d = xw[:, None] - self.centers[None, :]
-        if self.periodic:
-            a = 2.0 * np.pi * d
-            psi = np.exp(self._kappa * (np.cos(a) - 1.0))
-            dpsi = psi * (-self._kappa * 2.0 * np.pi * np.sin(a))
-        else:
-            psi = np.exp(-0.5 * self._inv_var * d * d)
-            dpsi = psi * (-self._inv_var * d)
+        d, psi, dpsi = self._raw_psi(self._wrap(x))
         d2psi = self._d2psi(d, psi)
         s = psi.sum(axis=1, keepdims=True)
         ds = dpsi.sum(axis=1, keepdims=True)
