@@ -287,18 +287,30 @@ def test_comply_validate_cli(tmp_path):
     assert "half_circle" in fail.stderr + fail.stdout  # the allowed values are listed
 
 
-def test_comply_up_rejects_a_bad_scenario_before_starting_anything(tmp_path):
-    bad = tmp_path / "bad.toml"
-    bad.write_text("duration_s = -1.0\n")
-    proc = subprocess.run(
-        [sys.executable, "-m", "services", "up", "--scenario", str(bad)],
+def _comply(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:
+    """``comply ARGS`` as a process from the repository's root, its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "services", *args],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=timeout_s,
+        cwd=ROOT,
     )
-    assert proc.returncode == 2
-    assert "duration_s" in proc.stderr
-    assert "pid" not in proc.stdout
+
+
+def _refused(bad: Path, text: str, *args: str) -> str:
+    """Write ``text`` to ``bad``, run ``comply ARGS`` (``{bad}`` in them: its path), expect exit 2
+    (a usage error, nothing started); its stderr."""
+    bad.write_text(text)
+    proc = _comply(*(a.replace("{bad}", str(bad)) for a in args), timeout_s=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "pid" not in proc.stdout  # no service was started
+    return proc.stderr
+
+
+def test_comply_up_rejects_a_bad_scenario_before_starting_anything(tmp_path):
+    stderr = _refused(tmp_path / "bad.toml", "duration_s = -1.0\n", "up", "--scenario", "{bad}")
+    assert "duration_s" in stderr
 
 
 @pytest.mark.parametrize(
@@ -310,34 +322,18 @@ def test_comply_up_rejects_a_bad_scenario_before_starting_anything(tmp_path):
     ],
 )
 def test_a_bad_controller_config_is_named_before_any_service_starts(tmp_path, command):
-    bad = tmp_path / "controller.toml"
-    bad.write_text("feedforward_inertia = 1.0\nkp_forse = 0.03\n")
     args = [a.replace("{tmp}", str(tmp_path)) for a in command]
-    proc = subprocess.run(
-        [sys.executable, "-m", "services", *args, "--controller-config", str(bad)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-    )
-    assert proc.returncode == 2, proc.stderr
-    assert "unknown key kp_forse" in proc.stderr
-    assert "kp_force" in proc.stderr  # the allowed keys are listed
+    text = "feedforward_inertia = 1.0\nkp_forse = 0.03\n"
+    stderr = _refused(tmp_path / "c.toml", text, *args, "--controller-config", "{bad}")
+    assert "unknown key kp_forse" in stderr
+    assert "kp_force" in stderr  # the allowed keys are listed
     assert not (tmp_path / "data").exists()
 
 
 def test_the_controller_service_refuses_a_bad_config(tmp_path):
-    bad = tmp_path / "controller.toml"
-    bad.write_text("feedforward_friction = 2.0\n")
-    proc = subprocess.run(
-        [sys.executable, "-m", "services", "controller", "--config", str(bad)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-    )
-    assert proc.returncode == 2
-    assert "feedforward_friction must be in [0, 1]" in proc.stderr
+    text = "feedforward_friction = 2.0\n"
+    stderr = _refused(tmp_path / "c.toml", text, "controller", "--config", "{bad}")
+    assert "feedforward_friction must be in [0, 1]" in stderr
 
 
 def test_the_controller_config_is_passed_to_the_controller_service(tmp_path, monkeypatch):
