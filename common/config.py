@@ -92,3 +92,10 @@ def load_toml(cls: type[C], path: str | Path) -> C:
 def to_dict(config: Any) -> dict:
     """A config as plain values (for logs and evaluation files)."""
     return dataclasses.asdict(config)
+
+
+def non_default(config: Any) -> dict:
+    """The top-level keys of ``config`` whose values differ from its class's defaults, as plain
+    values (a nested table counts as one key): what a log line should name."""
+    values, defaults = to_dict(config), to_dict(type(config)())
+    return {k: v for k, v in values.items() if v != defaults[k]}

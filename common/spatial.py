@@ -1,4 +1,5 @@
-"""Small 3-D vector helpers for the 1 kHz loops (numpy's generic versions cost ~15 µs a call).
+"""Small 3-D vector helpers, and a finiteness check, for the 1 kHz loops (numpy's generic
+versions cost ~15 µs a call).
 
 They compute in Python floats from ``tolist()``: for three components that is a fraction of
 numpy's per-call cost, with the same IEEE operations in the same order (dot products summed

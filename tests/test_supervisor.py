@@ -504,3 +504,15 @@ def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypat
     with pytest.raises(ComplyError, match="feedforward_inertia"):
         learn(replace(rounds, work_dir=str(tmp_path / "c")), out=io.StringIO())
     assert not (tmp_path / "c").exists()  # refused before anything ran
+
+
+def test_non_default_names_only_the_keys_a_config_changed() -> None:
+    from common.config import non_default
+    from services.controller.force_impedance import ControllerConfig
+    from services.supervisor.config import SupervisorConfig
+
+    assert non_default(ControllerConfig()) == {}
+    changed = ControllerConfig(feedforward_inertia=1.0, kp_force=0.02)
+    assert non_default(changed) == {"feedforward_inertia": 1.0, "kp_force": 0.02}
+    nested = SupervisorConfig(modes=ModeConfig(hold_s=1.0))
+    assert set(non_default(nested)) == {"modes"}  # a nested table is one key

@@ -16,11 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import load_toml
+from common.config import load_toml, non_default
 from common.errors import ComplyError
 from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
 from common.robot import RobotModel
@@ -276,11 +276,7 @@ def main(args: argparse.Namespace) -> int:
             ControllerConfig() if args.config is None else load_toml(ControllerConfig, args.config)
         )
         service = ControllerService(args.controller, session, keys, log, law_config=law_config)
-        changed = {
-            f.name: getattr(law_config, f.name)
-            for f in fields(law_config)
-            if getattr(law_config, f.name) != getattr(ControllerConfig(), f.name)
-        }
+        changed = non_default(law_config)
         log.info(
             "control law: %s",
             ", ".join(f"{k} = {v}" for k, v in changed.items()) if changed else "defaults",
