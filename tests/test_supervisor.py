@@ -119,6 +119,8 @@ def test_mode_config_rejects_bad_values() -> None:
         ModeConfig(full_scale=0.0)
     with pytest.raises(ConfigError, match=r"contact_force_n.*force"):
         ModeConfig(contact_force_n=-1.0)
+    with pytest.raises(ConfigError, match=r"contact_s.*time"):
+        ModeConfig(contact_s=float("nan"))
 
 
 class Run:
@@ -167,8 +169,8 @@ def test_every_transition_in_order() -> None:
 
 
 def test_recovery_ends_only_with_the_sponge_on_the_surface() -> None:
-    """Full stiffness with the tool in the air (a drag threw it off) is still recovery; the
-    first score that presses with at least contact_force_n is normal."""
+    """Full stiffness with the tool in the air (a drag threw it off) is still recovery; it is
+    normal once every score of contact_s pressed with at least contact_force_n."""
     r = Run()
     r.feed(0.1, REF - 500)
     r.feed(0.8, REF + 1)
@@ -176,10 +178,33 @@ def test_recovery_ends_only_with_the_sponge_on_the_surface() -> None:
     r.pressing_n = 0.5  # below the default 1 N
     r.feed(2.0, REF + 1)
     assert r.path == ["adaptive", "recovery"] and r.scale == 1.0
-    t_contact = r.t
+    t_contact = r.t + DT  # the first score that presses
     r.pressing_n = 1.0
-    r.feed(2 * DT, REF + 1)
-    assert r.path[-1] == "normal" and r.log[-1][0] == pytest.approx(t_contact + DT)
+    r.feed(0.02, REF + 1)
+    assert r.path[-1] == "recovery"  # 0.01 s of pressing: not yet the default 0.03 s
+    r.feed(0.03, REF + 1)
+    assert r.path[-1] == "normal"
+    assert r.log[-1][0] == pytest.approx(t_contact + ModeConfig().contact_s)
+
+
+def test_one_pressing_score_in_the_air_does_not_end_recovery() -> None:
+    """A tool braking in free air shows its inertia on the sensor for a sample or two; the
+    run of pressing scores starts again after every one that does not press."""
+    r = Run(contact_s=0.05)
+    r.feed(0.1, REF - 500)
+    r.feed(0.8, REF + 1)
+    r.pressing_n = 0.0
+    r.feed(2.0, REF + 1)
+    assert r.path == ["adaptive", "recovery"] and r.scale == 1.0
+    for _ in range(20):  # 0.04 s pressing, one score not: never 0.05 s in a row
+        r.pressing_n = 2.0
+        r.feed(0.04, REF + 1)
+        r.pressing_n = float("nan")  # a sample that says nothing is no contact either
+        r.feed(DT, REF + 1)
+    assert r.path == ["adaptive", "recovery"]
+    r.pressing_n = 2.0
+    r.feed(0.07, REF + 1)
+    assert r.path[-1] == "normal"
 
 
 def test_a_light_task_needs_only_half_its_smallest_target_force() -> None:

@@ -8,9 +8,12 @@
   by a new anomaly. This is how a single model leaves the robot stuck in recovery (paper, Fig.
   5), and a second model trained on that data lets it resume.
 - recovery → normal: the controller reports its parameters back at max (stiffness scale 1)
-  and the sponge presses on the surface again (``contact_force_n``). A tool that a drag threw
-  off the surface comes back at full stiffness at the controller's approach speed; that
-  approach is not stiff wiping, and the model of stiff wiping would find it abnormal.
+  and the sponge presses on the surface again (``contact_force_n``, in every score for
+  ``contact_s``). A tool that a drag threw off the surface comes back at full stiffness at the
+  controller's approach speed; that approach is not stiff wiping, and the model of stiff wiping
+  would find it abnormal. One score is not enough evidence of contact: a tool braking in free
+  air shows its inertia on the wrist sensor (1 N in one 33-ms sample ended a recovery in the air
+  in a probe of 2026-12-21), a surface pressed on keeps showing the force.
 - recovery → adaptive: a new anomaly during recovery (unless ``interrupt_recovery`` is off, as
   when ``comply learn`` collects the data of whole recoveries).
 
@@ -47,6 +50,8 @@ class ModeConfig:
     contact_force_n: ... and the measured normal force (the pressing force of the score's
         newest sample) is at least this [N], or half the task's smallest target force if that
         is less (a task that presses lightly); 0: the parameters alone decide.
+    contact_s: ... in every score of at least this long [s]: with 30-Hz scores, 0.03 s asks
+        for two in a row; 0: one score is enough.
     ignore_before_s: no detection before this sim time [s]: settling and the approach are
         not wiping, and a window reaches back L·S (0.66 s) — the training data's windows start
         after the evaluation's 2 s warm-up, so they end after 2.66 s.
@@ -61,11 +66,19 @@ class ModeConfig:
     probe_s: float = 2.0
     full_scale: float = 0.999
     contact_force_n: float = 1.0
+    contact_s: float = 0.03
     ignore_before_s: float = 3.0
     interrupt_recovery: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("hold_s", "calm_s", "probe_s", "ignore_before_s", "contact_force_n"):
+        for name in (
+            "hold_s",
+            "calm_s",
+            "probe_s",
+            "ignore_before_s",
+            "contact_force_n",
+            "contact_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 unit = "force ≥ 0 N" if name == "contact_force_n" else "time ≥ 0 s"
@@ -107,6 +120,7 @@ class ModeMachine:
         self.mode = "normal"
         self._since_s = 0.0  # time the current mode began
         self._calm_since_s: float | None = None  # start of the current run of no-deficit scores
+        self._pressing_since_s: float | None = None  # start of the current run of pressing ones
         self.stale_scores = 0  # scores of a controller in another mode than the machine's
 
     def _go(self, to: str, t_s: float, cause: str) -> Transition:
@@ -141,6 +155,10 @@ class ModeMachine:
             a.reset(t_s)
             return None
         a.update(score, reference, t_s)
+        if self.contact_force_n > 0 and not pressing_n >= self.contact_force_n:
+            self._pressing_since_s = None
+        elif self._pressing_since_s is None:
+            self._pressing_since_s = t_s
         stale = controller_mode in MODES and controller_mode != self.mode
         self.stale_scores += stale
         if a.deficit > 0 or stale:
@@ -161,6 +179,7 @@ class ModeMachine:
             if held >= cfg.probe_s:
                 return self._go("recovery", t_s, f"probing recovery after {held:.1f} s compliant")
         if self.mode == "recovery" and not stale and stiffness_scale >= cfg.full_scale:
-            if self.contact_force_n == 0 or pressing_n >= self.contact_force_n:
+            pressing = self._pressing_since_s
+            if pressing is not None and t_s - pressing >= cfg.contact_s - 1e-9:
                 return self._go("normal", t_s, "parameters back at max, in contact")
         return None
