@@ -65,10 +65,13 @@ def _parse_services(
 def _up(args: argparse.Namespace) -> int:
     from common.errors import ComplyError
     from common.scenario import load_scenario
+    from services.launcher.episode import check_controller_config
     from services.launcher.launcher import LaunchPlan, run
 
     try:
         scenario = load_scenario(args.scenario)  # fail before any process starts
+        if args.controller_config is not None:
+            check_controller_config(args.controller_config)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -76,6 +79,16 @@ def _up(args: argparse.Namespace) -> int:
     if (args.viewer or args.connect) and "recorder" not in args.services.split(","):
         args.services += ",recorder"
     services = _parse_services(args.services, args.scenario, args.controller, args.models)
+    if args.controller_config is not None:
+        if "controller" not in services:
+            print(
+                "error: --controller-config is for the controller service, which --services "
+                f"does not start ({args.services})",
+                file=sys.stderr,
+            )
+            return 2
+        # absolute: the service need not share our working directory
+        services["controller"] += ["--config", str(Path(args.controller_config).resolve())]
     if args.viewer and "recorder" in services:
         services["recorder"] += ["--spawn"]
     elif args.connect and "recorder" in services:
@@ -226,7 +239,8 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
 
 
 def controller_config_arg(p: argparse.ArgumentParser) -> None:
-    """``--controller-config`` (eval, demo, collect): passed to the controller service."""
+    """``--controller-config`` (up, eval, demo, collect, learn): passed to the controller
+    service."""
     p.add_argument(
         "--controller-config",
         default=None,
@@ -296,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("up", help="start the services as processes and run one episode")
     p.add_argument("--scenario", default=str(DEMO_SCENARIO), help="scenario TOML file")
     launch_args(p)
+    controller_config_arg(p)
     p.add_argument(
         "--viewer",
         action="store_true",

@@ -319,6 +319,7 @@ def test_comply_up_rejects_a_bad_scenario_before_starting_anything(tmp_path):
         ["eval", "deploy/scenarios/flat.toml"],
         ["collect", "deploy/scenarios/flat.toml", "--out", "{tmp}/data"],
         ["demo", "--no-record"],
+        ["up", "--scenario", "deploy/scenarios/flat.toml"],
     ],
 )
 def test_a_bad_controller_config_is_named_before_any_service_starts(tmp_path, command):
@@ -344,3 +345,30 @@ def test_the_controller_config_is_passed_to_the_controller_service(tmp_path, mon
     expected = ["--controller", "adaptive", "--config", str(tmp_path.resolve() / "c.toml")]
     assert services["controller"] == expected
     assert "--config" not in episode_services("s.toml", "adaptive", NO_DETECTION)["controller"]
+
+
+def test_comply_up_passes_the_controller_config_to_the_controller(tmp_path, monkeypatch):
+    import services.launcher.launcher as launcher_module
+    from services import cli
+
+    (tmp_path / "c.toml").write_text("feedforward_inertia = 1.0\n")
+    plans = []
+
+    class NoLauncher:
+        def lines_of(self, name):
+            return []
+
+    def run(plan):  # what would be started, without starting it
+        plans.append(plan)
+        return 0, NoLauncher()
+
+    monkeypatch.setattr(launcher_module, "run", run)
+    monkeypatch.chdir(tmp_path)
+    scenario = str(ROOT / "deploy/scenarios/flat.toml")
+    assert cli.main(["up", "--scenario", scenario, "--controller-config", "c.toml"]) == 0
+    controller = plans[0].services["controller"]
+    assert controller[-2:] == ["--config", str(tmp_path.resolve() / "c.toml")]
+    # a config for a controller that is not started is refused, not ignored
+    args = ["up", "--scenario", scenario, "--services", "sim,supervisor"]
+    assert cli.main([*args, "--controller-config", "c.toml"]) == 2
+    assert len(plans) == 1
