@@ -314,7 +314,8 @@ def test_collect_runs_episodes_over_zenoh_with_consecutive_seeds(tmp_path: Path)
 
 def test_offline_evaluation_weighs_each_window_as_the_predictor_does():
     """model-eval and replay use ``judging_weights``: the recovery model gets weight 0 in a
-    window whose ticks are all normal, both models judge a window reaching into recovery."""
+    window whose newest half (``sumrule.mode_span``) is all normal, both models judge a
+    window whose newest half reaches into recovery."""
     from types import SimpleNamespace
 
     from common.forcemodel.evaluate import judging_weights
@@ -325,7 +326,7 @@ def test_offline_evaluation_weighs_each_window_as_the_predictor_does():
 
     modes = ["normal"] * 3000 + ["recovery"] * 1000 + ["normal"] * 2000
     ds = _dataset(mode=modes)  # windows span 20 · 10 = 200 ticks
-    w = judging_weights(
-        [model(None), model(("adaptive", "recovery"))], ds, np.array([2999, 3100, 4150, 4250])
-    )
-    np.testing.assert_array_equal(w, [[1, 0], [0.5, 0.5], [0.5, 0.5], [1, 0]])
+    ends = np.array([2999, 3100, 4050, 4099, 4100, 4250])
+    w = judging_weights([model(None), model(("adaptive", "recovery"))], ds, ends)
+    # 4099: its newest 100 ticks 4000–4099 are normal, recovery only in the older half
+    np.testing.assert_array_equal(w, [[1, 0], [0.5, 0.5], [0.5, 0.5], [1, 0], [1, 0], [1, 0]])

@@ -32,7 +32,7 @@ from common.forcemodel.repository import (
     save_model,
     sha256_of,
 )
-from common.forcemodel.sumrule import combine, weights_in_mode
+from common.forcemodel.sumrule import MODE_SHARE, combine, mode_span, weights_in_mode
 from common.forcemodel.windows import window_of_recent, windows_at
 
 # --------------------------------------------------------------------------- NetConfig
@@ -135,6 +135,12 @@ def test_combine_equals_the_direct_log_sum_exp():
     assert combine(ll, w) == pytest.approx(direct, rel=1e-12)
     uniform = math.log(sum(math.exp(li) for li in ll) / 3)
     assert combine(ll) == pytest.approx(uniform, rel=1e-12)
+
+
+def test_the_newest_half_of_a_window_decides_who_judges():
+    assert MODE_SHARE == 0.5
+    assert mode_span(660) == 330  # 20 samples of 33 ticks
+    assert mode_span(7) == 4 and mode_span(1) == 1  # never empty
 
 
 def test_weights_in_mode_zero_the_models_that_do_not_judge_the_window():

@@ -19,7 +19,7 @@ from common.config import from_dict
 from common.errors import ConfigError, MessageError, ModelError
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import load_model, save_model
-from common.forcemodel.sumrule import combine, mixture_weights
+from common.forcemodel.sumrule import combine, mixture_weights, mode_span
 from common.forcemodel.windows import window_of_recent, windows_at
 from common.messages import MODES, Telemetry
 from services.predictor import hotswap
@@ -289,8 +289,8 @@ def test_set_score_is_window_score_and_sum_rule(tmp_path):
 
 def test_a_recovery_model_does_not_judge_stiff_wiping(tmp_path):
     """A model of compliant / recovering data (modes adaptive, recovery) gets weight 0 in a
-    window whose ticks are all normal; in a window reaching into a recovery every model
-    judges, the model of normal wiping (modes None) everywhere."""
+    window whose newest half is all normal; in a window whose newest half reaches into a
+    recovery every model judges, the model of normal wiping (modes None) everywhere."""
     wipe = served(tmp_path, "a", seed=1)
     rec = dataclasses.replace(served(tmp_path, "b", seed=2), modes=("adaptive", "recovery"))
     model_set = ModelSet((wipe, rec))
@@ -303,6 +303,10 @@ def test_a_recovery_model_does_not_judge_stiff_wiping(tmp_path):
     assert s_normal.combined == pytest.approx(s_normal.per_model[0], rel=1e-12)
     np.testing.assert_array_equal(s_back.weights, [0.5, 0.5])
     assert s_back.combined == pytest.approx(combine(s_back.per_model, [0.5, 0.5]), rel=1e-12)
+    assert model_set.need_ticks == 8 and mode_span(8) == 4
+    older = normal.copy()
+    older[:-4, MODE_COL] = MODES.index("recovery")  # only in the window's older half
+    np.testing.assert_array_equal(model_set.score(older).weights, [1.0, 0.0])
     only_rec = ModelSet((rec,)).score(normal)  # nobody judges stiff wiping: rec does
     np.testing.assert_array_equal(only_rec.weights, [1.0])
 

@@ -155,11 +155,12 @@ def models_on_windows(models, dataset, ends: np.ndarray, samples: int = 0):
 
 def judging_weights(models, dataset, ends: np.ndarray, weights=None) -> np.ndarray:
     """The sum-rule weights (B, M) of each window ending at rows ``ends``, as the predictor
-    applies them: ``sumrule.weights_in_mode`` over the controller modes of the ticks the set's
-    longest window spans."""
-    from common.forcemodel.sumrule import normalised_weights, weights_in_mode
+    applies them: ``sumrule.weights_in_mode`` over the controller modes of the newest
+    ``sumrule.mode_span`` of the ticks the set's longest window spans."""
+    from common.forcemodel.sumrule import mode_span, normalised_weights, weights_in_mode
 
     _, span = window_span(models, dataset.dt_s)
+    span = mode_span(span)
     w = normalised_weights(weights, len(models))
     model_modes = [m.info.modes for m in models]
     modes = np.asarray(dataset.column("mode"))

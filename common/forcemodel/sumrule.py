@@ -4,7 +4,8 @@ p(F | V) = Σ_m w_m p_m(F | V), so log p = logsumexp_m(log w_m + log p_m) (paper
 the probability"). Weights are normalised to sum to 1; a set of one model scores exactly as that
 model. With uniform weights a window that any one model finds probable is probable: a model
 trained on recovery data keeps the robot from getting stuck in recovery (paper, Fig. 5). Each
-model judges only the controller modes it was trained in (:func:`weights_in_mode`).
+model judges only the controller modes it was trained in (:func:`weights_in_mode`), seen over
+the newest :data:`MODE_SHARE` of the set's window span (:func:`mode_span`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,21 @@ from collections.abc import Collection, Sequence
 import numpy as np
 
 from common.errors import ModelError
+
+MODE_SHARE = 0.5
+"""Share of a set's window span, newest ticks first, whose controller modes decide which models
+judge a window (:func:`mode_span`). The whole window (1.0) let the recovery model judge for a
+whole window (0.66 s) after every return to normal, and what it finds normal — a tool in the
+air — was missed there (a surface drop 0.43 s after a resumption seen after 225 ms instead of
+27); the judged sample alone let the model of stiff wiping judge a window holding the landing
+that ended the recovery, and it found that abnormal (a false alarm 33 ms after ``flat_drag``'s
+resumption). Half the window: 27 ms for the drop, no false alarm after the drag, every shipped
+disturbance scenario the same (docs/results.md, "Which models judge after a resumption")."""
+
+
+def mode_span(span_ticks: int) -> int:
+    """The newest ticks (≥ 1) of a window span of ``span_ticks`` whose modes decide who judges."""
+    return max(1, math.ceil(MODE_SHARE * span_ticks))
 
 
 def normalised_weights(weights: Sequence[float] | None, n: int) -> np.ndarray:

@@ -11,12 +11,12 @@ Scoring one window, for each model m of the set:
   [log N⁻³];
 - the predicted mean μ_m and σ_m of the newest sample (``ForceNet.predict``) [N].
 
-Then the sum rule ``combine(ℓ, w)`` over the models that judge the window's controller modes
-(``sumrule.weights_in_mode``: a model judges the modes it was trained in), and the models'
-newest-sample predictions mixed by their posterior weight π = ``mixture_weights(ℓ, w)``:
-mean Σ π_m μ_m and total variance Σ π_m (σ_m² + μ_m²) − mean². The network runs once per
-model and window: log-likelihood, mean and σ all come from that one mixture (``model_window``;
-a test keeps it equal to ``window_score`` and ``predict``).
+Then the sum rule ``combine(ℓ, w)`` over the models that judge the controller modes of the
+window's newest half (``sumrule.weights_in_mode``, ``mode_span``: a model judges the modes it
+was trained in), and the models' newest-sample predictions mixed by their posterior weight
+π = ``mixture_weights(ℓ, w)``: mean Σ π_m μ_m and total variance Σ π_m (σ_m² + μ_m²) − mean².
+The network runs once per model and window: log-likelihood, mean and σ all come from that one
+mixture (``model_window``; a test keeps it equal to ``window_score`` and ``predict``).
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from common.forcemodel.repository import OUTPUT_FEATURES, LoadedModel
 from common.forcemodel.sumrule import (
     combine,
     mixture_weights,
+    mode_span,
     normalised_weights,
     weights_in_mode,
 )
@@ -261,7 +262,8 @@ class ModelSet:
         """Score the newest window of every model; rows (≥ need_ticks, ROW_WIDTH), oldest first.
 
         rows: the newest ticks of the buffer (``buffer.ROW_WIDTH`` columns per tick). The
-        controller modes of the newest ``need_ticks`` rows decide which models judge.
+        controller modes of the newest ``sumrule.mode_span(need_ticks)`` rows (half the
+        longest window) decide which models judge.
         """
         if not self.models:
             raise ModelError("the empty set scores nothing")
@@ -286,7 +288,7 @@ class ModelSet:
                 )
             if f_newest is None:
                 f_newest = window[-1, F_COLS]
-        codes = np.unique(rows[-self.need_ticks :, MODE_COL]).astype(int)
+        codes = np.unique(rows[-mode_span(self.need_ticks) :, MODE_COL]).astype(int)
         w = weights_in_mode(self.weights, [m.modes for m in self.models], [MODES[c] for c in codes])
         combined = combine(per_model, w)
         f_mean, f_sigma = mix_predictions(per_model, w, means, sigmas)
