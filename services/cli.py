@@ -65,13 +65,12 @@ def _parse_services(
 def _up(args: argparse.Namespace) -> int:
     from common.errors import ComplyError
     from common.scenario import load_scenario
-    from services.launcher.episode import check_controller_config
+    from services.launcher.episode import check_controller_config, controller_config_args
     from services.launcher.launcher import LaunchPlan, run
 
     try:
         scenario = load_scenario(args.scenario)  # fail before any process starts
-        if args.controller_config is not None:
-            check_controller_config(args.controller_config)
+        check_controller_config(args.controller_config)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -87,8 +86,7 @@ def _up(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
-        # absolute: the service need not share our working directory
-        services["controller"] += ["--config", str(Path(args.controller_config).resolve())]
+        services["controller"] += controller_config_args(args.controller_config)
     if args.viewer and "recorder" in services:
         services["recorder"] += ["--spawn"]
     elif args.connect and "recorder" in services:
@@ -127,8 +125,7 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"error: {exc}\nhint: see models/README.md, or --detector none", file=sys.stderr)
         return 2
     try:
-        if args.controller_config is not None:
-            check_controller_config(args.controller_config)
+        check_controller_config(args.controller_config)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -32,7 +32,7 @@ from common.forcemodel.repository import (
     save_model,
     sha256_of,
 )
-from common.forcemodel.sumrule import MODE_SHARE, combine, mode_span, weights_in_mode
+from common.forcemodel.sumrule import combine, mode_span, weights_in_mode
 from common.forcemodel.windows import window_of_recent, windows_at
 
 # --------------------------------------------------------------------------- NetConfig
@@ -138,7 +138,6 @@ def test_combine_equals_the_direct_log_sum_exp():
 
 
 def test_the_newest_half_of_a_window_decides_who_judges():
-    assert MODE_SHARE == 0.5
     assert mode_span(660) == 330  # 20 samples of 33 ticks
     assert mode_span(7) == 4 and mode_span(1) == 1  # never empty
 

@@ -148,8 +148,7 @@ def collect(
     from tqdm import tqdm
 
     scenario = load_scenario(scenario_path)
-    if controller_config is not None:
-        check_controller_config(controller_config)
+    check_controller_config(controller_config)
     if episodes < 1:
         raise ComplyError(f"--episodes {episodes}: expected an int ≥ 1")
     first = scenario.seed if seed0 is None else seed0

@@ -263,13 +263,20 @@ def _also_await(services: dict[str, list[str]], name: str) -> None:
     sim[i] = f"{sim[i]},{name}"
 
 
-def check_controller_config(path: str):
-    """The :class:`ControllerConfig` of TOML ``path``, or a ConfigError naming the file and key
-    (checked before any service starts, so a typo does not surface as a controller that exits)."""
+def check_controller_config(path: str | None):
+    """The :class:`ControllerConfig` of TOML ``path`` (None: the defaults), or a ConfigError
+    naming the file and key (checked before any service starts, so a typo does not surface as
+    a controller that exits)."""
     from common.config import load_toml
     from services.controller.force_impedance import ControllerConfig
 
-    return load_toml(ControllerConfig, path)
+    return ControllerConfig() if path is None else load_toml(ControllerConfig, path)
+
+
+def controller_config_args(path: str | None) -> list[str]:
+    """The controller service's arguments for config TOML ``path`` ([] for None): the path made
+    absolute, so the service need not share our working directory."""
+    return [] if path is None else ["--config", str(Path(path).resolve())]
 
 
 def episode_services(
@@ -288,8 +295,7 @@ def episode_services(
         "controller": ["--controller", controller],
         "supervisor": ["--scenario", scenario_path],
     }
-    if controller_config is not None:  # absolute: the service need not share our directory
-        services["controller"] += ["--config", str(Path(controller_config).resolve())]
+    services["controller"] += controller_config_args(controller_config)
     if detection.detector in ("bigru", "force_threshold"):
         _also_await(services, "predictor")
         services["sim"] += ["--decision-every", str(detection.every_ticks)]
@@ -340,8 +346,7 @@ def run_episode(
     controller_config: the controller's config TOML (:func:`episode_services`).
     """
     scenario = load_scenario(scenario_path)
-    if controller_config is not None:
-        check_controller_config(controller_config)
+    check_controller_config(controller_config)
     keys = Keys(robot=robot, prefix=prefix)
     tap = Tap(keys)
     services = episode_services(scenario_path, controller, detection, controller_config)
@@ -518,8 +523,7 @@ def main(args) -> int:
 
     try:
         load_scenario(args.scenario)
-        if args.controller_config is not None:
-            check_controller_config(args.controller_config)
+        check_controller_config(args.controller_config)
         detection = detection_from_args(args)
         check_models(detection)
     except ComplyError as exc:

@@ -276,10 +276,9 @@ def _misbehaviour_rows(path: str) -> int:
 
 def learn(plan: LearnPlan, out=sys.stdout) -> dict:
     """Run the procedure of the module docstring; returns the report (also ``learn.json``)."""
-    if plan.controller_config is not None:
-        from services.launcher.episode import check_controller_config
+    from services.launcher.episode import check_controller_config
 
-        check_controller_config(plan.controller_config)  # before the first episode
+    check_controller_config(plan.controller_config)  # before the first episode
     work = Path(plan.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     report: dict = {"plan": {**asdict(plan), "train": asdict(plan.train)}, "rounds": []}
@@ -349,13 +348,10 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.cli import controller_config_arg
+
     p.add_argument("disturbed", nargs="+", help="scenario files the adaptive robot must pass")
-    p.add_argument(
-        "--controller-config",
-        default=None,
-        metavar="TOML",
-        help="the controller's config TOML for every episode (default: built in)",
-    )
+    controller_config_arg(p)
     p.add_argument(
         "--normal", nargs="+", default=(), help="scenario files of normal wiping (model 1)"
     )
