@@ -187,6 +187,28 @@ def test_recovery_ends_only_with_the_sponge_on_the_surface() -> None:
     assert r.log[-1][0] == pytest.approx(t_contact + ModeConfig().contact_s)
 
 
+def test_a_run_of_exactly_its_length_counts_on_the_float_clock() -> None:
+    """hold_s, calm_s and contact_s alike: scores every 10 ms at t = tick · 0.001 s, where
+    10.11 − 10.01 is 0.09999999999999964, still count a run of 0.1 s as 0.1 s."""
+    m = ModeMachine(
+        ModeConfig(ignore_before_s=0.0, hold_s=0.1, calm_s=0.1, contact_s=0.1),
+        AbnormalConfig(threshold=-1.0),
+    )
+    tick = 10_000
+    assert m.step(9.99, REF + 1, REF, 1.0) is None
+    assert m.step(tick * 0.001, REF - 500, REF, 1.0) is not None  # adaptive at 10.0 s
+    modes = {}
+    while tick < 11_000:
+        tick += 10
+        scale = 1.0 if m.mode == "recovery" else 0.0
+        tr = m.step(tick * 0.001, REF + 1, REF, scale)
+        if tr is not None:
+            modes[tr.to_mode] = tick
+    # calm from 10.01 s: 0.1 s of it at 10.11; pressing from the first score, 10.01 s, and
+    # in recovery at full scale from 10.11: normal at once
+    assert modes == {"recovery": 10_110, "normal": 10_120}
+
+
 def test_one_pressing_score_in_the_air_does_not_end_recovery() -> None:
     """A tool braking in free air shows its inertia on the sensor for a sample or two; the
     run of pressing scores starts again after every one that does not press."""

@@ -38,6 +38,15 @@ from common.errors import ConfigError
 from common.messages import MODES
 from services.supervisor.abnormal import AbnormalConfig, AbnormalScore
 
+CLOCK_EPS_S = 1e-9
+"""Slack of every "for at least this long" [s]: score times are floats, and a score at 10.1 s
+comes 0.09999999999999964 s after one at 10.0 s, not 0.1."""
+
+
+def lasted(since_s: float | None, t_s: float, need_s: float) -> bool:
+    """A run that began at ``since_s`` (None: no run) has lasted ``need_s`` by ``t_s``."""
+    return since_s is not None and t_s - since_s >= need_s - CLOCK_EPS_S
+
 
 @dataclass(frozen=True)
 class ModeConfig:
@@ -172,14 +181,13 @@ class ModeMachine:
                 "adaptive", t_s, f"abnormal score {a.value:.2f} < {a.config.threshold:g}"
             )
         if self.mode == "adaptive":
-            held = t_s - self._since_s
-            calm = self._calm_since_s is not None and t_s - self._calm_since_s >= cfg.calm_s
-            if held >= cfg.hold_s and calm:
+            calm = lasted(self._calm_since_s, t_s, cfg.calm_s)
+            if lasted(self._since_s, t_s, cfg.hold_s) and calm:
                 return self._go("recovery", t_s, f"normal again for {cfg.calm_s:g} s")
-            if held >= cfg.probe_s:
+            if lasted(self._since_s, t_s, cfg.probe_s):
+                held = t_s - self._since_s
                 return self._go("recovery", t_s, f"probing recovery after {held:.1f} s compliant")
         if self.mode == "recovery" and not stale and stiffness_scale >= cfg.full_scale:
-            pressing = self._pressing_since_s
-            if pressing is not None and t_s - pressing >= cfg.contact_s - 1e-9:
+            if lasted(self._pressing_since_s, t_s, cfg.contact_s):
                 return self._go("normal", t_s, "parameters back at max, in contact")
         return None
