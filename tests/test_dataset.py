@@ -248,6 +248,23 @@ def test_two_episodes_are_split_in_time_blocks_each_not_one_held_out():
     )
 
 
+def test_named_validation_episodes_are_held_out_whatever_the_seed():
+    sets = [_dataset(seed=s, normal=np.arange(6000) >= 500) for s in range(5)]
+    for seed in (0, 1, 2):
+        split = split_windows(
+            sets, window=5, stride=33, hop_ticks=10, val_fraction=0.2, seed=seed, val=[3, 0]
+        )
+        assert split.method == "episodes"
+        assert set(split.val.source.tolist()) == {0, 3}
+        assert set(split.train.source.tolist()) == {1, 2, 4}
+        assert split.val_datasets == [sets[0].name, sets[3].name]
+    for bad in ([], [0, 1, 2, 3, 4], [5], [-1]):
+        with pytest.raises(DatasetError, match="name at least one and not all"):
+            split_windows(
+                sets, window=5, stride=33, hop_ticks=10, val_fraction=0.2, seed=0, val=bad
+            )
+
+
 def test_split_arguments_are_checked():
     with pytest.raises(DatasetError, match="no datasets"):
         split_windows([], window=5, stride=33, hop_ticks=10, val_fraction=0.2, seed=0)

@@ -231,6 +231,31 @@ def test_comply_train_writes_a_loadable_model_and_model_eval_scores_it(
     assert "| test.parquet |" in capsys.readouterr().out
 
 
+def test_comply_train_validates_on_the_named_episodes(tmp_path: Path, capsys, monkeypatch):
+    """--val-datasets holds out the files named, however spelt, whatever the seed draws; the
+    manifest's split and command say so; a file not among the datasets is an error."""
+    files = [str(write_dataset(tmp_path / f"e{s}.parquet", _episode(s, n=3000))) for s in range(3)]
+    monkeypatch.chdir(tmp_path)
+    models = tmp_path / "models"
+    base = ["train", *files, "--name", "tiny", "--models-dir", str(models), "--no-progress",
+            "--epochs", "1", "--hidden", "4", "--window", "5",
+            "--sample-period-s", "0.005"]  # fmt: skip
+    assert comply([*base, "--val-datasets", "./e0.parquet"]) == 0
+    t = load_model(resolve(models, "tiny")).info.manifest["training"]
+    assert t["split"]["method"] == "episodes"
+    assert [Path(p).name for p in t["split"]["val_datasets"]] == ["e0.parquet"]
+    assert "--val-datasets ./e0.parquet" in t["command"]
+    # The seed draws e1 or e2 at 0.2 of three; e0 is held out anyway with another seed.
+    assert comply([*base, "--val-datasets", files[0], "--seed", "5"]) == 0
+    t = load_model(resolve(models, "tiny")).info.manifest["training"]
+    assert [Path(p).name for p in t["split"]["val_datasets"]] == ["e0.parquet"]
+    capsys.readouterr()
+    assert comply([*base, "--val-datasets", str(tmp_path / "other.parquet")]) == 2
+    assert "other.parquet is not among the datasets given" in capsys.readouterr().err
+    assert comply([*base, "--val-datasets", *files]) == 2
+    assert "name at least one and not all" in capsys.readouterr().err
+
+
 def test_model_eval_of_a_dataset_without_a_usable_window_reports_no_figures(tmp_path: Path):
     config = TrainConfig(**TINY)
     for name in ("a", "b"):

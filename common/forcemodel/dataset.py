@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import math
 import subprocess
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from datetime import UTC, datetime
 from pathlib import Path
@@ -434,8 +435,15 @@ def split_windows(
     blocks: int = 10,
     select: str = "normal",
     inputs: tuple[str, ...] = INPUT_FEATURES,
+    val: Sequence[int] | None = None,
 ) -> Split:
     """Normal windows of ``datasets``, split into training and validation without leakage.
+
+    ``val``: the indices of the datasets held out whole, named by the caller instead of drawn
+    (``comply train --val-datasets``); ``val_fraction`` and ``seed`` then do not choose them.
+    The validation episodes calibrate the model's score reference, and a draw changes with the
+    list of files: adding one episode to the training data can put another kind of wiping into
+    validation and move the reference (``docs/forcemodel.md``).
 
     Only windows whose every tick is ``normal`` and consecutive are used (:func:`window_ends`,
     span L·S ticks). If val_fraction of the n datasets is at least one (round(val_fraction · n)
@@ -460,9 +468,17 @@ def split_windows(
         for ds in datasets
     ]
     n = len(datasets)
-    if n >= 2 and round(val_fraction * n) >= 1:
-        n_val = min(n - 1, round(val_fraction * n))
-        val = set(rng.choice(n, size=n_val, replace=False).tolist())
+    if val is not None:
+        named = set(val)
+        if not named or len(named) >= n or not named <= set(range(n)):
+            raise DatasetError(
+                f"validation datasets {sorted(named)} of {n}: name at least one and not all"
+            )
+    if val is not None or (n >= 2 and round(val_fraction * n) >= 1):
+        if val is None:
+            n_val = min(n - 1, round(val_fraction * n))
+            val = rng.choice(n, size=n_val, replace=False).tolist()
+        val = set(val)
         cut = [cut_windows(ds, ends[i], window, stride, i, inputs) for i, ds in enumerate(datasets)]
         return Split(
             _concat([w for i, w in enumerate(cut) if i not in val], window),

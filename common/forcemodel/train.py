@@ -239,9 +239,13 @@ def mean_nll(net: ForceNet, w: Windows) -> float:
 
 
 def train(
-    datasets: list[Dataset], config: TrainConfig | None = None, progress: bool = True
+    datasets: list[Dataset],
+    config: TrainConfig | None = None,
+    progress: bool = True,
+    val: list[int] | None = None,
 ) -> TrainResult:
-    """Train one model on ``datasets`` (default config: ``TrainConfig()``).
+    """Train one model on ``datasets`` (default config: ``TrainConfig()``); ``val``: indices
+    of the datasets to validate on, held out whole (default: drawn, ``split_windows``).
 
     metrics: ``initial_val_nll_per_step`` (before the first step), ``train_nll_per_step`` and
     ``val_nll_per_step`` (best weights, eval mode, mean NLL per window step in nats: the
@@ -278,6 +282,7 @@ def train(
         blocks=config.blocks,
         select=config.select,
         inputs=config.input_features,
+        val=val,
     )
     if len(split.train) == 0 or len(split.val) == 0:
         raise ComplyError(
@@ -393,6 +398,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", required=True, help="model name: models/<name>/<next version>/")
     p.add_argument("--models-dir", default="models", help="model repository (default models)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--val-datasets",
+        nargs="+",
+        metavar="DATASET",
+        help="episodes among the datasets held out whole for validation and the score "
+        "reference (default: drawn with --seed, --val-fraction of them)",
+    )
     for f in fields(TrainConfig):
         p.add_argument(
             _flag(f.name),
@@ -408,12 +420,17 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(**{k: v for k, v in given.items() if v is not None})
 
 
-def train_command(datasets, name: str, models_dir: str | Path, config: TrainConfig) -> str:
+def train_command(
+    datasets, name: str, models_dir: str | Path, config: TrainConfig, val_datasets=None
+) -> str:
     """The ``comply train`` command line that trains ``name`` on ``datasets`` with ``config``:
-    datasets, name, repository and every option that differs from its default."""
+    datasets, name, repository, the named validation datasets and every option that differs
+    from its default."""
     parts = ["comply", "train", *map(str, datasets), "--name", name]
     if str(models_dir) != "models":
         parts += ["--models-dir", str(models_dir)]
+    if val_datasets:
+        parts += ["--val-datasets", *map(str, val_datasets)]
     for f in fields(TrainConfig):
         v = getattr(config, f.name)
         if v != f.default:
@@ -442,6 +459,19 @@ def describe_datasets(paths: list[str], datasets: list[Dataset]) -> list[dict]:
     return out
 
 
+def validation_indices(paths: list[str], val_paths: list[str]) -> list[int]:
+    """The positions in ``paths`` of the files ``val_paths`` (compared as resolved paths); a
+    :class:`ComplyError` names a file that is not among them."""
+    where = {Path(p).resolve(): i for i, p in enumerate(paths)}
+    out = []
+    for v in val_paths:
+        i = where.get(Path(v).resolve())
+        if i is None:
+            raise ComplyError(f"train: validation dataset {v} is not among the datasets given")
+        out.append(i)
+    return sorted(set(out))
+
+
 def fit_and_save(
     paths: list[str],
     name: str,
@@ -450,20 +480,23 @@ def fit_and_save(
     models_dir: str | Path = "models",
     command: str,
     progress: bool = True,
+    val_paths: list[str] | None = None,
 ) -> tuple[Path, dict]:
     """Train ``name`` on the dataset files ``paths`` and save it as the next version in
     ``models_dir``; returns (its directory, its metrics). ``command``: the equivalent command
-    line, recorded in the manifest."""
+    line, recorded in the manifest. ``val_paths``: files among ``paths`` to validate on (the
+    same file however it is spelt); default: drawn."""
     from common.forcemodel.dataset import read_dataset
     from common.forcemodel.repository import check_name, save_model
 
     check_name(name)
+    val = None if val_paths is None else validation_indices(paths, val_paths)
     datasets = [read_dataset(p) for p in paths]
     print(
         f"training {name!r} on {len(datasets)} dataset(s), {sum(len(d) for d in datasets)} rows",
         flush=True,
     )
-    result = train(datasets, config, progress=progress)
+    result = train(datasets, config, progress=progress, val=val)
     training = {
         "datasets": describe_datasets(paths, datasets),
         "scenarios": sorted({d.meta["scenario_name"] for d in datasets}),
@@ -496,8 +529,11 @@ def main(args: argparse.Namespace) -> int:
             args.name,
             config,
             models_dir=args.models_dir,
-            command=train_command(args.datasets, args.name, args.models_dir, config),
+            command=train_command(
+                args.datasets, args.name, args.models_dir, config, args.val_datasets
+            ),
             progress=not args.no_progress,
+            val_paths=args.val_datasets,
         )
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
