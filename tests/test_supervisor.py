@@ -188,25 +188,27 @@ def test_recovery_ends_only_with_the_sponge_on_the_surface() -> None:
 
 
 def test_a_run_of_exactly_its_length_counts_on_the_float_clock() -> None:
-    """hold_s, calm_s and contact_s alike: scores every 10 ms at t = tick · 0.001 s, where
-    10.11 − 10.01 is 0.09999999999999964, still count a run of 0.1 s as 0.1 s."""
+    """hold_s, calm_s and contact_s each end exactly on time with scores every 10 ms at
+    t = tick · 0.001 s, where 10.11 − 10.00 is 0.10999999999999943 and 10.11 − 10.01 and
+    10.22 − 10.12 are 0.09999999999999964: each run below lasts its length only on a clock
+    that allows for that."""
     m = ModeMachine(
-        ModeConfig(ignore_before_s=0.0, hold_s=0.1, calm_s=0.1, contact_s=0.1),
+        ModeConfig(ignore_before_s=0.0, hold_s=0.11, calm_s=0.1, contact_s=0.1),
         AbnormalConfig(threshold=-1.0),
     )
-    tick = 10_000
-    assert m.step(9.99, REF + 1, REF, 1.0) is None
-    assert m.step(tick * 0.001, REF - 500, REF, 1.0) is not None  # adaptive at 10.0 s
-    modes = {}
+    assert m.step(9.99, REF + 1, REF, 1.0, pressing_n=0.0) is None
+    assert m.step(10.0, REF - 500, REF, 1.0, pressing_n=0.0) is not None  # adaptive
+    modes, tick = {}, 10_000
     while tick < 11_000:
         tick += 10
         scale = 1.0 if m.mode == "recovery" else 0.0
-        tr = m.step(tick * 0.001, REF + 1, REF, scale)
+        pressing = 10.0 if tick >= 10_120 else 0.0
+        tr = m.step(tick * 0.001, REF + 1, REF, scale, pressing_n=pressing)
         if tr is not None:
             modes[tr.to_mode] = tick
-    # calm from 10.01 s: 0.1 s of it at 10.11; pressing from the first score, 10.01 s, and
-    # in recovery at full scale from 10.11: normal at once
-    assert modes == {"recovery": 10_110, "normal": 10_120}
+    # held 0.11 s and calm (from 10.01 s) 0.1 s at 10.11 s; pressing from 10.12 s, 0.1 s of
+    # it at 10.22 s, at full scale since 10.12 s
+    assert modes == {"recovery": 10_110, "normal": 10_220}
 
 
 def test_one_pressing_score_in_the_air_does_not_end_recovery() -> None:

@@ -468,23 +468,23 @@ def split_windows(
         for ds in datasets
     ]
     n = len(datasets)
+    held: set[int] | None = None  # the episodes held out whole
     if val is not None:
-        named = set(val)
-        if not named or len(named) >= n or not named <= set(range(n)):
+        held = set(val)
+        if not held or len(held) >= n or not held <= set(range(n)):
             raise DatasetError(
-                f"validation datasets {sorted(named)} of {n}: name at least one and not all"
+                f"validation datasets {sorted(held)} of {n}: name at least one and not all"
             )
-    if val is not None or (n >= 2 and round(val_fraction * n) >= 1):
-        if val is None:
-            n_val = min(n - 1, round(val_fraction * n))
-            val = rng.choice(n, size=n_val, replace=False).tolist()
-        val = set(val)
+    elif n >= 2 and round(val_fraction * n) >= 1:
+        n_val = min(n - 1, round(val_fraction * n))
+        held = set(rng.choice(n, size=n_val, replace=False).tolist())
+    if held is not None:
         cut = [cut_windows(ds, ends[i], window, stride, i, inputs) for i, ds in enumerate(datasets)]
         return Split(
-            _concat([w for i, w in enumerate(cut) if i not in val], window),
-            _concat([w for i, w in enumerate(cut) if i in val], window),
+            _concat([w for i, w in enumerate(cut) if i not in held], window),
+            _concat([w for i, w in enumerate(cut) if i in held], window),
             "episodes",
-            [datasets[i].name for i in sorted(val)],
+            [datasets[i].name for i in sorted(held)],
             [],
         )
     if blocks < 2:

@@ -42,9 +42,10 @@ def _opt(default: Any, doc: str, lo: float | None = None, hi: float | None = Non
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that determines a training run; each field's ``doc`` says why it exists
-    (``comply train --help`` shows them). Validated on construction: a :class:`ConfigError`
-    names the key and its allowed range."""
+    """Everything that determines a training run but its datasets and, if named, which of them
+    validate (``train(val=...)``, recorded in the manifest's split); each field's ``doc`` says
+    why it exists (``comply train --help`` shows them). Validated on construction: a
+    :class:`ConfigError` names the key and its allowed range."""
 
     epochs: int = _opt(60, "most epochs to run; early stopping usually ends sooner", 1, 10_000)
     batch_size: int = _opt(256, "windows per Adam step", 1, 65_536)
