@@ -444,6 +444,15 @@ def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:
     assert m.abnormal.value == 0.0  # restarted for the next decision
 
 
+def test_the_cause_shows_the_abnormal_score_beside_a_threshold_of_the_same_size() -> None:
+    # A crossing just below θ = −0.01 must not read "-0.01 < -0.01" in the transition's cause.
+    m = ModeMachine(ModeConfig(ignore_before_s=0.0), AbnormalConfig(threshold=-0.01))
+    m.step(0.0, REF + 1, REF, 1.0)
+    tr = m.step(0.033, REF - 0.38, REF, 1.0)  # deficit 0.38 nats for 33 ms: A = −0.01254
+    assert tr is not None and tr.to_mode == "adaptive"
+    assert tr.cause == "abnormal score -0.0125 < -0.01"
+
+
 def test_learns_collection_config_is_a_supervisor_config_with_uninterruptible_recovery(
     tmp_path,
 ) -> None:

@@ -178,7 +178,7 @@ class ModeMachine:
         judged = ("normal", "recovery") if cfg.interrupt_recovery else ("normal",)
         if self.mode in judged and a.abnormal:
             return self._go(
-                "adaptive", t_s, f"abnormal score {a.value:.2f} < {a.config.threshold:g}"
+                "adaptive", t_s, f"abnormal score {a.value:.3g} < {a.config.threshold:g}"
             )
         if self.mode == "adaptive":
             calm = lasted(self._calm_since_s, t_s, cfg.calm_s)
