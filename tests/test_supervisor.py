@@ -11,6 +11,7 @@ from common.errors import ComplyError, ConfigError
 from services.supervisor.abnormal import (
     AbnormalConfig,
     AbnormalScore,
+    period_warning,
     relative_score,
 )
 from services.supervisor.modes import ModeConfig, ModeMachine, Transition
@@ -103,9 +104,31 @@ def test_relative_score_rejects_mismatched_inputs(args) -> None:
         relative_score(*args)
 
 
+def test_the_period_warning_names_a_rate_the_threshold_was_not_calibrated_for() -> None:
+    cfg = AbnormalConfig()  # θ −0.01 for 33-ms scores
+    assert period_warning([k * 0.033 for k in range(16)], cfg) == ""
+    # a loaded machine skips a score now and then: the median spacing is still 33 ms
+    assert period_warning([0.0, 0.033, 0.066, 0.132, 0.165, 0.198, 0.231], cfg) == ""
+    fast = period_warning([k * 0.011 for k in range(16)], cfg)
+    assert "every 11 ms" in fast and "every 33 ms" in fast and "0.33×" in fast
+    assert "score_period_s" in fast
+    assert "3×" in period_warning([k * 0.1 for k in range(16)], cfg)
+    assert (
+        period_warning([k * 0.011 for k in range(16)], AbnormalConfig(score_period_s=0.011)) == ""
+    )
+    assert period_warning([1.0], cfg) == "" and period_warning([1.0, 1.0], cfg) == ""
+
+
 @pytest.mark.parametrize(
     "kw",
-    [{"threshold": 0.0}, {"threshold": math.nan}, {"horizon_s": 0.0}, {"reference": math.inf}],
+    [
+        {"threshold": 0.0},
+        {"threshold": math.nan},
+        {"horizon_s": 0.0},
+        {"reference": math.inf},
+        {"score_period_s": 0.0},
+        {"score_period_s": math.inf},
+    ],
 )
 def test_abnormal_config_rejects_bad_values(kw) -> None:
     with pytest.raises(ConfigError, match="detector"):

@@ -132,3 +132,18 @@ def test_a_vanished_predictor_holds_the_robot_compliant_until_it_is_back(net):
     _deliver(sup, pub, 5066)
     assert not sup.failsafe
     token.undeclare()
+
+
+@pytest.mark.parametrize(("every_ticks", "warned"), [(33, False), (11, True)])
+def test_the_supervisor_warns_once_of_scores_at_another_period_than_its_threshold(
+    net, caplog, every_ticks, warned
+):
+    sup, _, _, _ = net
+    with caplog.at_level(logging.WARNING, logger="failsafe_test"):
+        for k in range(40):  # judged directly: the period check needs no transport
+            sup.on_score(_score(5000 + k * every_ticks))
+    notes = [r.getMessage() for r in caplog.records if "calibrated for scores" in r.getMessage()]
+    assert len(notes) == int(warned), notes
+    if warned:
+        assert "every 11 ms" in notes[0] and "every 33 ms" in notes[0]
+    assert sup.machine.mode == "normal"  # a warning, not a decision

@@ -43,6 +43,7 @@ would hide a collision that the sharp model sees at once.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -88,12 +89,18 @@ class AbnormalConfig:
     reference_offset: o, the deficit is measured from this relative score instead of 0
         (negative = more tolerant; −½: a deviation of one σ floor on one axis is normal)
         [log-likelihood].
+    score_period_s: the period of the scores the threshold was calibrated for [s] (the
+        predictor's default 30 Hz: every 33 ticks). θ does not scale itself: one score of
+        deficit d adds d · Δt, so at another period a single score needs another deficit to
+        cross it; the supervisor warns once when the scores come at another period
+        (:func:`period_warning`).
     """
 
     threshold: float = -0.01
     horizon_s: float = 1.0
     reference: float | None = None
     reference_offset: float = -0.5
+    score_period_s: float = 0.033
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.threshold) and self.threshold < 0):
@@ -104,6 +111,30 @@ class AbnormalConfig:
             raise ConfigError(f"detector.reference = {self.reference}: must be finite or unset")
         if not math.isfinite(self.reference_offset):
             raise ConfigError("detector.reference_offset must be finite")
+        if not (math.isfinite(self.score_period_s) and self.score_period_s > 0):
+            raise ConfigError(f"detector.score_period_s = {self.score_period_s}: must be > 0 s")
+
+
+PERIOD_SCORES = 16
+"""Scores whose spacing :func:`period_warning` judges (the first ones of a run)."""
+
+
+def period_warning(t_s: Sequence[float], config: AbnormalConfig) -> str:
+    """A warning when the median spacing of the score times ``t_s`` [s] is more than a quarter
+    off ``config.score_period_s``, else "". The median, because a loaded machine skips scores."""
+    gaps = sorted(b - a for a, b in itertools.pairwise(t_s) if b > a)
+    if not gaps:
+        return ""
+    period = gaps[len(gaps) // 2]
+    if abs(period / config.score_period_s - 1.0) <= 0.25:
+        return ""
+    return (
+        f"scores come every {period * 1e3:.0f} ms, but threshold {config.threshold:g} was "
+        f"calibrated for scores every {config.score_period_s * 1e3:.0f} ms "
+        "(detector.score_period_s): one score's deficit weighs "
+        f"{period / config.score_period_s:.2g}× as much; calibrate the threshold for this rate "
+        "(comply replay --rate-hz, docs/supervisor.md) and set detector.score_period_s"
+    )
 
 
 class AbnormalScore:

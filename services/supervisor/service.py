@@ -25,7 +25,7 @@ from common.errors import ComplyError, ConfigError
 from common.messages import DecodeStats, Mode, Score, Status
 from common.transport import Inbox, declare_alive
 from services.common_loop import add_common_arguments, start_service
-from services.supervisor.abnormal import relative_score
+from services.supervisor.abnormal import PERIOD_SCORES, period_warning, relative_score
 from services.supervisor.config import SupervisorConfig
 from services.supervisor.modes import ModeMachine, Transition
 from services.supervisor.task import task_message
@@ -82,6 +82,7 @@ class Supervisor:
         self.predictor_alive = False
         self.last_score_wall: float | None = None
         self.no_reference_logged = False
+        self.score_times: list[float] | None = []  # the first scores' t_sim, for period_warning
         self.transitions: list[Transition] = []
         self._liveliness = session.liveliness().declare_subscriber(
             keys.alive("predictor"), self._on_liveliness, history=True
@@ -154,6 +155,17 @@ class Supervisor:
             self.log.warning("score of tick %d not judged: %s", score.tick, exc)
             return None
 
+    def _check_period(self, t_sim: float) -> None:
+        """Warn once if the first scores come at another period than θ was calibrated for."""
+        if self.score_times is None:
+            return
+        self.score_times.append(t_sim)
+        if len(self.score_times) >= PERIOD_SCORES:
+            warning = period_warning(self.score_times, self.config.detector)
+            if warning:
+                self.log.warning("%s", warning)
+            self.score_times = None
+
     def on_score(self, payload: bytes) -> None:
         """Judge one score payload."""
         score = self.stats.decode(Score, payload)
@@ -163,6 +175,7 @@ class Supervisor:
         self.predictor_seen = True
         self.last_score_wall = time.monotonic()
         self.last_tick, self.last_t_sim = score.tick, score.t_sim
+        self._check_period(score.t_sim)
         if self.failsafe and self.predictor_alive:  # scores from a predictor without its
             self.failsafe = False  # token (a link flapping) do not end the fail-safe
             self.cause = "scores are back"
