@@ -220,7 +220,8 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         "--threshold",
         type=float,
         default=None,
-        help="abnormal-score threshold (default: the supervisor's config)",
+        help="abnormal-score threshold, calibrated for --rate-hz (default: the supervisor's "
+        "config, calibrated for 30 Hz)",
     )
     p.add_argument(
         "--force-threshold-n",

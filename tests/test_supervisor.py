@@ -458,6 +458,28 @@ def test_an_episode_passes_its_supervisor_config_on() -> None:
     assert float(base["supervisor"][i + 1]) == 0.0
 
 
+def test_a_threshold_given_with_a_rate_is_taken_as_calibrated_for_it() -> None:
+    import argparse
+
+    from services.launcher.episode import Detection, episode_services
+    from services.supervisor.service import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    times = [k * 0.011 for k in range(16)]  # scores every 11 ticks
+    # The rate alone: the default θ, calibrated for 33-ms scores, and a warning of it.
+    rate_only = episode_services("s.toml", "adaptive", Detection(rate_hz=1000 / 11))
+    assert "--score-period-s" not in rate_only["supervisor"]
+    args = parser.parse_args(rate_only["supervisor"])
+    assert "every 11 ms" in period_warning(times, config_from_args(args).detector)
+    # Rate and threshold: the threshold is for that rate, so no warning.
+    both = episode_services("s.toml", "adaptive", Detection(rate_hz=1000 / 11, threshold=-0.0033))
+    detector = config_from_args(parser.parse_args(both["supervisor"])).detector
+    assert detector.threshold == -0.0033
+    assert detector.score_period_s == pytest.approx(0.011)
+    assert period_warning(times, detector) == ""
+
+
 def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:
     m = ModeMachine(ModeConfig(ignore_before_s=0.0), AbnormalConfig(threshold=-1.0))
     m.step(0.0, REF + 1, REF, 1.0)

@@ -57,7 +57,8 @@ class Detection:
         ``round(1000 / rate_hz)`` ticks.
     score_samples: the predictor's judged samples per window (the newest k; 0: all).
     threshold: the supervisor's abnormal-score threshold (None: its config's; for
-        ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``).
+        ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``). A threshold given here
+        is taken as calibrated for ``rate_hz`` (the supervisor's ``score_period_s``).
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
     supervisor_config: a supervisor config TOML (``comply supervisor --config``); None: its
         defaults.
@@ -324,6 +325,9 @@ def episode_services(
             services["supervisor"] += ["--reference-offset", repr(SUPERVISOR_REFERENCE_OFFSET)]
         if threshold is not None:
             services["supervisor"] += ["--threshold", repr(threshold)]
+        if detection.threshold is not None:  # given for this rate: no warning of another period
+            period_s = detection.every_ticks * PredictorConfig.dt_s
+            services["supervisor"] += ["--score-period-s", repr(period_s)]
     if detection.supervisor_config is not None:
         services["supervisor"] += ["--config", detection.supervisor_config]
     return services

@@ -386,7 +386,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=PredictorConfig.score_samples,
         help=f"judged samples per window, 0 = all ({PredictorConfig.score_samples})",
     )
-    p.add_argument("--threshold", type=float, default=None, help="supervisor threshold")
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="supervisor threshold, calibrated for --rate-hz",
+    )
     p.add_argument("--epochs", type=int, default=SHIPPED_TRAINING["epochs"], help="epochs (25)")
     p.add_argument(
         "--sigma-floor-n",

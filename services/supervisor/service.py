@@ -46,6 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="tolerance the deficit is measured from (overrides detector.reference_offset)",
     )
+    parser.add_argument(
+        "--score-period-s",
+        type=float,
+        default=None,
+        help="scoring period the threshold was calibrated for [s] (overrides "
+        "detector.score_period_s; default 0.033)",
+    )
     add_common_arguments(parser)
 
 
@@ -244,14 +251,16 @@ HELD_UP_S = 1.0
 
 
 def config_from_args(args: argparse.Namespace) -> SupervisorConfig:
-    """The ``--config`` file (or the defaults), then ``--threshold`` and ``--reference-offset``
-    over its ``[detector]``; ConfigError naming the key if a value is not allowed."""
+    """The ``--config`` file (or the defaults), then ``--threshold``, ``--reference-offset`` and
+    ``--score-period-s`` over its ``[detector]``; ConfigError naming the key if a value is not
+    allowed."""
     config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
     overrides = {
         k: v
         for k, v in (
             ("threshold", args.threshold),
             ("reference_offset", getattr(args, "reference_offset", None)),
+            ("score_period_s", getattr(args, "score_period_s", None)),
         )
         if v is not None
     }
