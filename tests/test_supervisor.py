@@ -13,6 +13,7 @@ from services.supervisor.abnormal import (
     AbnormalScore,
     period_warning,
     relative_score,
+    score_period,
 )
 from services.supervisor.modes import ModeConfig, ModeMachine, Transition
 
@@ -106,17 +107,16 @@ def test_relative_score_rejects_mismatched_inputs(args) -> None:
 
 def test_the_period_warning_names_a_rate_the_threshold_was_not_calibrated_for() -> None:
     cfg = AbnormalConfig()  # θ −0.01 for 33-ms scores
-    assert period_warning([k * 0.033 for k in range(16)], cfg) == ""
+    assert score_period([k * 0.033 for k in range(16)]) == pytest.approx(0.033)
     # a loaded machine skips a score now and then: the median spacing is still 33 ms
-    assert period_warning([0.0, 0.033, 0.066, 0.132, 0.165, 0.198, 0.231], cfg) == ""
-    fast = period_warning([k * 0.011 for k in range(16)], cfg)
+    assert score_period([0.0, 0.033, 0.066, 0.132, 0.165, 0.198, 0.231]) == pytest.approx(0.033)
+    assert score_period([1.0]) is None and score_period([1.0, 1.0]) is None
+    assert period_warning(0.033, cfg) == "" and period_warning(None, cfg) == ""
+    fast = period_warning(0.011, cfg)
     assert "every 11 ms" in fast and "every 33 ms" in fast and "0.33×" in fast
     assert "score_period_s" in fast
-    assert "3×" in period_warning([k * 0.1 for k in range(16)], cfg)
-    assert (
-        period_warning([k * 0.011 for k in range(16)], AbnormalConfig(score_period_s=0.011)) == ""
-    )
-    assert period_warning([1.0], cfg) == "" and period_warning([1.0, 1.0], cfg) == ""
+    assert "3×" in period_warning(0.1, cfg)
+    assert period_warning(0.011, AbnormalConfig(score_period_s=0.011)) == ""
 
 
 @pytest.mark.parametrize(
@@ -466,18 +466,17 @@ def test_a_threshold_given_with_a_rate_is_taken_as_calibrated_for_it() -> None:
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    times = [k * 0.011 for k in range(16)]  # scores every 11 ticks
     # The rate alone: the default θ, calibrated for 33-ms scores, and a warning of it.
     rate_only = episode_services("s.toml", "adaptive", Detection(rate_hz=1000 / 11))
     assert "--score-period-s" not in rate_only["supervisor"]
     args = parser.parse_args(rate_only["supervisor"])
-    assert "every 11 ms" in period_warning(times, config_from_args(args).detector)
+    assert "every 11 ms" in period_warning(0.011, config_from_args(args).detector)
     # Rate and threshold: the threshold is for that rate, so no warning.
     both = episode_services("s.toml", "adaptive", Detection(rate_hz=1000 / 11, threshold=-0.0033))
     detector = config_from_args(parser.parse_args(both["supervisor"])).detector
     assert detector.threshold == -0.0033
     assert detector.score_period_s == pytest.approx(0.011)
-    assert period_warning(times, detector) == ""
+    assert period_warning(0.011, detector) == ""
 
 
 def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:
@@ -522,6 +521,13 @@ def test_replay_names_a_missing_model_instead_of_failing(tmp_path, capsys) -> No
     args = parser.parse_args(["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path)])
     assert replay.main(args) == 2
     assert "no model 'nosuch'" in capsys.readouterr().err
+    # Another rate with the default θ (calibrated for 30 Hz) is warned of; with a threshold
+    # given, that threshold is taken as calibrated for the rate.
+    fast = ["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path), "--rate-hz", "90.909"]
+    assert replay.main(parser.parse_args(fast)) == 2
+    assert "every 11 ms" in capsys.readouterr().err
+    assert replay.main(parser.parse_args([*fast, "--threshold", "-0.0033"])) == 2
+    assert "calibrated for" not in capsys.readouterr().err
 
 
 def test_the_supervisors_command_line_overrides_its_config_file(tmp_path) -> None:

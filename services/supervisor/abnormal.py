@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -116,23 +117,26 @@ class AbnormalConfig:
 
 
 PERIOD_SCORES = 16
-"""Scores whose spacing :func:`period_warning` judges (the first ones of a run)."""
+"""Scores whose spacing the supervisor measures (the first ones of a run, :func:`score_period`)."""
 
 
-def period_warning(t_s: Sequence[float], config: AbnormalConfig) -> str:
-    """A warning when the median spacing of the score times ``t_s`` [s] is more than a quarter
-    off ``config.score_period_s``, else "". The median, because a loaded machine skips scores."""
-    gaps = sorted(b - a for a, b in itertools.pairwise(t_s) if b > a)
-    if not gaps:
-        return ""
-    period = gaps[len(gaps) // 2]
-    if abs(period / config.score_period_s - 1.0) <= 0.25:
+def score_period(t_s: Sequence[float]) -> float | None:
+    """The median spacing of the score times ``t_s`` [s] (the median: a loaded machine skips
+    scores); None without two distinct times."""
+    gaps = [b - a for a, b in itertools.pairwise(t_s) if b > a]
+    return statistics.median(gaps) if gaps else None
+
+
+def period_warning(period_s: float | None, config: AbnormalConfig) -> str:
+    """A warning when scores every ``period_s`` [s] are more than a quarter off
+    ``config.score_period_s``, the period θ was calibrated for; else (or None) ""."""
+    if period_s is None or abs(period_s / config.score_period_s - 1.0) <= 0.25:
         return ""
     return (
-        f"scores come every {period * 1e3:.0f} ms, but threshold {config.threshold:g} was "
+        f"scores come every {period_s * 1e3:.0f} ms, but threshold {config.threshold:g} was "
         f"calibrated for scores every {config.score_period_s * 1e3:.0f} ms "
         "(detector.score_period_s): one score's deficit weighs "
-        f"{period / config.score_period_s:.2g}× as much; calibrate the threshold for this rate "
+        f"{period_s / config.score_period_s:.2g}× as much; calibrate the threshold for this rate "
         "(comply replay --rate-hz, docs/supervisor.md) and set detector.score_period_s"
     )
 

@@ -35,7 +35,12 @@ import numpy as np
 
 from common.errors import ComplyError
 from services.predictor.config import SHIPPED_MODELS, PredictorConfig
-from services.supervisor.abnormal import AbnormalConfig, AbnormalScore, relative_score
+from services.supervisor.abnormal import (
+    AbnormalConfig,
+    AbnormalScore,
+    period_warning,
+    relative_score,
+)
 from services.supervisor.evaluation import EvalConfig
 
 
@@ -238,6 +243,10 @@ def _main(args: argparse.Namespace) -> int:
             if v is not None
         }
     )
+    if args.threshold is None:  # a threshold given is taken as calibrated for this rate
+        warning = period_warning(pred.score_every_ticks * pred.dt_s, detector)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
     refs = [r.strip() for r in args.models.split(",") if r.strip()]
     models = [load_model(resolve(Path(args.models_dir), r)) for r in refs]
     reports = []

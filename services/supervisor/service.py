@@ -25,7 +25,12 @@ from common.errors import ComplyError, ConfigError
 from common.messages import DecodeStats, Mode, Score, Status
 from common.transport import Inbox, declare_alive
 from services.common_loop import add_common_arguments, start_service
-from services.supervisor.abnormal import PERIOD_SCORES, period_warning, relative_score
+from services.supervisor.abnormal import (
+    PERIOD_SCORES,
+    period_warning,
+    relative_score,
+    score_period,
+)
 from services.supervisor.config import SupervisorConfig
 from services.supervisor.modes import ModeMachine, Transition
 from services.supervisor.task import task_message
@@ -89,7 +94,7 @@ class Supervisor:
         self.predictor_alive = False
         self.last_score_wall: float | None = None
         self.no_reference_logged = False
-        self.score_times: list[float] | None = []  # the first scores' t_sim, for period_warning
+        self.score_times: list[float] = []  # the first PERIOD_SCORES scores' t_sim
         self.transitions: list[Transition] = []
         self._liveliness = session.liveliness().declare_subscriber(
             keys.alive("predictor"), self._on_liveliness, history=True
@@ -164,14 +169,13 @@ class Supervisor:
 
     def _check_period(self, t_sim: float) -> None:
         """Warn once if the first scores come at another period than θ was calibrated for."""
-        if self.score_times is None:
+        if len(self.score_times) == PERIOD_SCORES:
             return
         self.score_times.append(t_sim)
-        if len(self.score_times) >= PERIOD_SCORES:
-            warning = period_warning(self.score_times, self.config.detector)
+        if len(self.score_times) == PERIOD_SCORES:
+            warning = period_warning(score_period(self.score_times), self.config.detector)
             if warning:
                 self.log.warning("%s", warning)
-            self.score_times = None
 
     def on_score(self, payload: bytes) -> None:
         """Judge one score payload."""
