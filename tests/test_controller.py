@@ -431,7 +431,7 @@ class Episode:
         return np.array([getattr(o, name) for o in self.outputs])
 
 
-def run_flat(kind: str, ticks: int, switches=None, nan_ticks=()) -> Episode:
+def run_flat(kind: str, ticks: int, switches=None, nan_ticks=(), config=CFG) -> Episode:
     """Wipe on the flat scenario for ``ticks``, applying ``switches`` {tick: mode}.
 
     As the controller service does it: modes due at a tick are set before that tick's step, and
@@ -440,7 +440,7 @@ def run_flat(kind: str, ticks: int, switches=None, nan_ticks=()) -> Episode:
     switches = switches or {}
     sim = SimRobot(FLAT)
     model = RobotModel()
-    controller = ForceImpedanceController(model, flat_task(), CFG, kind=kind, dt_s=sim.dt_s)
+    controller = ForceImpedanceController(model, flat_task(), config, kind=kind, dt_s=sim.dt_s)
     guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s)
     run = Episode(controller, guard)
     state = sim.state()
@@ -493,6 +493,69 @@ def test_recovery_mode_raises_the_stiffness_monotonically_back_to_max(adaptive_r
     assert np.all(k[RECOVER_TICKS + 1 :] == K_MAX)
     assert set(adaptive_run.modes[RECOVER_TICK:]) == {"recovery"}
     assert adaptive_run.controller.law.at_max
+
+
+def recovery_overshoot_n(run: Episode) -> float:
+    """The most the measured force exceeds its target in the recovery [N]."""
+    f, f_d = run.array("f_measured_n"), run.array("f_target_n")
+    return float(np.max(f[RECOVER_TICK:] - f_d[RECOVER_TICK:]))
+
+
+def test_the_recovery_lands_without_pressing_past_the_target(adaptive_run):
+    # The recovery starts from the released arm (no pose error, no integral) at zero stiffness;
+    # the force loop's gain goes with K_c times its own scaled gains, slow at first. The
+    # paper's controller (the pressing pose error kept as K_c rises, the integral gathering
+    # the whole landing) presses past the target once the stiffness has grown.
+    papers = run_flat(
+        "adaptive",
+        END_TICK,
+        {ADAPT_TICK: "adaptive", RECOVER_TICK: "recovery"},
+        config=dataclasses.replace(CFG, ramp_hold_force=0.0, integrate_force_in_recovery=True),
+    )
+    assert recovery_overshoot_n(papers) > 2.0
+    assert recovery_overshoot_n(adaptive_run) < 0.5
+    f, f_d = adaptive_run.array("f_measured_n"), adaptive_run.array("f_target_n")
+    reached = RECOVER_TICK + int(np.argmax(f[RECOVER_TICK:] >= f_d[RECOVER_TICK:]))
+    assert reached < RECOVER_TICK + RECOVER_TICKS // 2  # it lands within half the ramp
+
+
+@pytest.mark.parametrize("share", [1.0, 0.0])
+def test_a_rising_stiffness_holds_the_impedance_s_pressing(share):
+    # The arm held still, the reference pressed 5 mm into the surface, then the F/T reads the
+    # target force along the normal: no force error and no integral (ki 0), so along the normal
+    # the reference moves only by the ramp hold. Adaptive for 0.1 s (K at 60 %), then recovery.
+    # Nothing moves it along the surface (no pattern, no pull onto the path), so its pose error
+    # stays far inside the reference's bound.
+    cfg = dataclasses.replace(CFG, ki_force=0.0, k_track_per_s=0.0, ramp_hold_force=share)
+    state = SimRobot(FLAT).state()
+    task = dataclasses.replace(flat_task(), settle_s=100.0, period_s=1e9)
+    c = ForceImpedanceController(RobotModel(), task, cfg)
+    q, dq = state.q, np.zeros(N_JOINTS)
+    c.step(0.0, q, dq, np.zeros(6))
+    n = c.task.R_world_task[:, 2]
+    tick = 1
+    while -(c.ref.p - c._p) @ n < 0.005:  # no force: V_f presses at the approach speed
+        c.step(tick * DT_S, q, dq, np.zeros(6))
+        tick += 1
+    wrench = np.concatenate([c._R.T @ (c.task.target_force_n(0.0) * n), np.zeros(3)])
+    press = []
+    for mode, ticks in (("normal", 100), ("adaptive", 100), ("recovery", 500)):
+        c.set_mode(mode, tick * DT_S)
+        for _ in range(ticks):
+            out = c.step(tick * DT_S, q, dq, wrench)
+            assert out.f_measured_n == pytest.approx(out.f_target_n)
+            press.append(-out.k_trans_n_per_m * float(out.pose_error[:3] @ n))
+            tick += 1
+    press = np.array(press)
+    s_low = 1.0 - 0.099 / CFG.drop_s  # the last adaptive step, 99 ms after the switch
+    assert press[199] == pytest.approx(s_low * press[99], rel=1e-9)  # the drop lets go
+    # The recovery's ramp starts where the adaptive one is at its switch, 100 ms after its own.
+    s_start = 1.0 - 0.1 / CFG.drop_s
+    k_rise = (s_start + 0.499 / CFG.recover_s) / s_start
+    if share:
+        np.testing.assert_allclose(press[200:], press[200], rtol=1e-9)
+    else:  # the pose error holds, so the pressing rises with K_c
+        assert press[-1] == pytest.approx(k_rise * press[200], rel=1e-9)
 
 
 def test_a_controller_that_sees_every_other_state_keeps_the_clock(adaptive_run):

@@ -111,6 +111,14 @@ class ControllerConfig:
         each reversal of a line on a flat table.
     contact_force_n: force above which the measured direction is trusted [N].
     press_margin_n: the impedance's pressing pose error is capped at (F_d + margin) / K_c [N].
+    ramp_hold_force: share of the pose error along the normal taken back while K_c rises
+        (recovery), so that K_c·e_n, the impedance's pressing, holds instead of growing with
+        K_c [-] (1: held; 0: off): the force loop then has the force error alone to correct.
+    integrate_force_in_recovery: whether the force PID's integral integrates in recovery
+        mode (the paper's controller: yes). It holds by default: the force loop's gain goes
+        with K_c times its own scaled gains, so it is slow at the start of a recovery, and
+        what the integral gathers while the tool lands then pushes the force past the target
+        once the stiffness has grown (docs/controller.md, "Recovery").
     workspace_margin_m: the arm yields freely within ``size_m`` + this of the task's anchor
         (the pattern's centre) [m]; beyond, ``workspace_stiffness_n_per_m`` and
         ``workspace_damping_ns_per_m`` pull it back along the line to the anchor, in every
@@ -155,6 +163,8 @@ class ControllerConfig:
     slip_speed_m_s: float = 0.02
     contact_force_n: float = 1.0
     press_margin_n: float = 5.0
+    ramp_hold_force: float = 1.0
+    integrate_force_in_recovery: bool = False
     workspace_margin_m: float = 0.1
     workspace_stiffness_n_per_m: float = 1000.0
     workspace_damping_ns_per_m: float = 100.0
@@ -168,6 +178,8 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if isinstance(v, bool):
+                continue
             if not np.isfinite(v) or v < 0:
                 raise ConfigError(f"controller.{f.name} = {v!r} must be finite and >= 0")
         for name in (
@@ -175,6 +187,7 @@ class ControllerConfig:
             "compliant_fraction",
             "feedforward_inertia",
             "feedforward_friction",
+            "ramp_hold_force",
         ):
             if getattr(self, name) > 1:
                 raise ConfigError(f"controller.{name} must be in [0, 1]")
@@ -270,6 +283,7 @@ class ForceImpedanceController:
         self._de_v = np.zeros(6)
         self._tau_zero = np.zeros(2)
         self._wrench_last = np.zeros(6)  # last finite F/T sample, (6,) tool frame
+        self._k_t_prev = 0.0  # the previous step's translational stiffness [N/m]
         sponge = self.model.tool.sponge_size_m
         self._sponge_half_m = (0.5 * sponge[0], 0.5 * sponge[1])
         self._cop_tool = np.zeros(3)  # filtered centre of pressure, tool frame [m]
@@ -489,15 +503,17 @@ class ForceImpedanceController:
         v_vmp = v_pattern + k_src * v_track
         # V_f: pressing harder means moving along −n.
         # Before contact the force error only says "go down": the integral would wind up over
-        # the whole approach and kick at the landing, so it integrates in contact only. The
+        # the whole approach and kick at the landing, so it integrates in contact only (and
+        # not in recovery, where it would gather a whole slow landing: ControllerConfig). The
         # bound of V_f rises from the approach speed to the in-contact limit over
         # ``contact_ramp_s`` once in contact (and falls back the same way without it), so it
         # never steps.
         in_contact = f_measured >= cfg.contact_force_n
         step = dt / cfg.contact_ramp_s
         self._contact_ramp = min(max(self._contact_ramp + (step if in_contact else -step), 0), 1)
+        integrate = in_contact and (cfg.integrate_force_in_recovery or self.law.mode != "recovery")
         v_f_n = self.pid_force.update(
-            np.array([f_target - f_measured]), dt, k_src, integrate=in_contact
+            np.array([f_target - f_measured]), dt, k_src, integrate=integrate
         )[0]
         approach = self._free_air_bound(cfg.approach_speed_m_s, far)
         bound = approach + self._contact_ramp * (cfg.force_velocity_limit_m_s - approach)
@@ -516,6 +532,14 @@ class ForceImpedanceController:
 
         e_x = self.ref.integrate(v_d, dt, p, R)
         k_t = scaled(cfg.k_trans_n_per_m, k_imp)
+        if k_t > self._k_t_prev > 0.0 and cfg.ramp_hold_force > 0.0:
+            # A rising stiffness on a held pose error presses harder by itself (K̇·e_n), faster
+            # than the force loop, whose gain goes with K_c · its scaled gains, corrects it:
+            # take e_n back by K_prev / K so that K·e_n holds.
+            e_n = float(e_x[:3] @ n)
+            e_x[:3] -= (cfg.ramp_hold_force * (1.0 - self._k_t_prev / k_t) * e_n) * n
+            self.ref.p = p + e_x[:3]
+        self._k_t_prev = k_t
         # The pressing part of the pose error may not ask for more than the target force plus
         # a margin: while the stiffness is low the force source keeps moving the reference into
         # the surface, and recovering stiffness would then press far too hard.
