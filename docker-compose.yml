@@ -42,7 +42,7 @@ services:
   sim:
     <<: *service
     command: ["sim", "--scenario", "deploy/scenarios/demo.toml",
-              "--await", "controller,supervisor,predictor,recorder", "--decision-every", "33"]
+              "--await", "controller,supervisor,predictor,recorder", "--decision-every", "11"]
 
   controller:
     <<: *service
@@ -63,7 +63,7 @@ services:
   predictor:
     <<: *service
     command: ["predictor", "--models", "wipe,recovery", "--models-dir", "models",
-              "--rate-hz", "30"]
+              "--rate-hz", "90.909"]
 
   supervisor:
     <<: *service

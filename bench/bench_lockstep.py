@@ -8,7 +8,8 @@ supervisor's status and the controller for the next state. Each of them looks at
 sleeps and looks again: ``common.transport.poll_sleep_s`` sleeps 20 µs during the first
 ``BACKOFF_AFTER_S`` (2 ms) of a wait, then ``IDLE_POLL_S``. The bench runs the same episode
 (``comply eval`` of the demo cut to ``--duration`` seconds: slope, sine force, the collision at
-10 s; Bi-GRU detection with the shipped models, 30 Hz) with two values of ``IDLE_POLL_S``,
+10 s; Bi-GRU detection with the shipped models, 30 Hz, θ −0.01, not the default every 11
+ticks) with two values of ``IDLE_POLL_S``,
 set through ``COMPLY_IDLE_POLL_S`` in every service's environment, alternating A B A B ...:
 
 - ``20 µs``: the loops poll every 20 µs however long they wait (what they did before);
@@ -58,12 +59,16 @@ def short_demo(duration_s: float, out_dir: Path) -> Path:
     return path
 
 
+AT_30_HZ = ("--rate-hz", "30", "--threshold", "-0.01")
+"""As bench/README.md measured it (the default is every 11 ticks since 2026-12-22)."""
+
+
 def run_once(scenario: Path, idle_poll: str, out: Path) -> dict:
     """One ``comply eval`` with ``COMPLY_IDLE_POLL_S = idle_poll``; its evaluation and wall time."""
     env = {**os.environ, "COMPLY_IDLE_POLL_S": idle_poll}
     t0 = time.monotonic()
     proc = subprocess.run(
-        [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out)],
+        [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out), *AT_30_HZ],
         cwd=ROOT,
         env=env,
         capture_output=True,

@@ -221,7 +221,7 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         type=float,
         default=None,
         help="abnormal-score threshold, calibrated for --rate-hz (default: the supervisor's "
-        "config, calibrated for 30 Hz)",
+        "config, calibrated for the default rate)",
     )
     p.add_argument(
         "--force-threshold-n",

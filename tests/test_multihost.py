@@ -76,7 +76,11 @@ DEADLINE_S = 4.0
 """The operator's supervisor deadline on silent scores in lockstep [s] (its config below: the
 default, 30 s, is for one loaded machine): a second way to the fail-safe, should the token
 linger."""
-SUPERVISOR_CONFIG = f"lockstep_score_deadline_s = {DEADLINE_S}\n"
+# The predictor scores at 30 Hz here, so the supervisor's threshold is the one for 30 Hz.
+SUPERVISOR_CONFIG = (
+    f"lockstep_score_deadline_s = {DEADLINE_S}\n"
+    "[detector]\nthreshold = -0.01\nscore_period_s = 0.033\n"
+)
 SHUTDOWN_GRACE_S = 20.0  # SIGINT → exit, before SIGTERM
 
 

@@ -562,8 +562,8 @@ def test_admin_load_replace_unload_and_refuse(tmp_path, monkeypatch):
         save(tmp_path, "b")
         r = parse_reply(admin.handle(ModelsRequest("load", ref="a@v2").encode()))
         assert r["ok"] and [m["ref"] for m in r["models"]] == ["a@v2"]
-        # Its 2-tick samples, one judged, at the default 30 Hz: loaded, with the warning.
-        assert "31 of every 33 ticks of force are never judged" in r["warning"]
+        # Its 2-tick samples, one judged, every 11 ticks (the default): loaded, with the warning.
+        assert "9 of every 11 ticks of force are never judged" in r["warning"]
         assert r["available"] == {"a": ["v1", "v2"], "b": ["v1"]}
         r = parse_reply(admin.handle(ModelsRequest("load", ref="b").encode()))
         assert [m["ref"] for m in r["models"]] == ["a@v2", "b@v1"]
@@ -623,7 +623,8 @@ def test_watch_loads_a_newer_version(tmp_path, caplog):
 
 
 def test_config_validation_names_the_key():
-    assert PredictorConfig().score_every_ticks == 33
+    assert PredictorConfig().score_every_ticks == 11
+    assert PredictorConfig(rate_hz=30).score_every_ticks == 33
     assert PredictorConfig(rate_hz=100).score_every_ticks == 10
     cases = [
         ({"rate_hz": 0}, "rate_hz"),

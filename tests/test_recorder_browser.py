@@ -149,7 +149,7 @@ def _record_detecting_episode(tmp: Path) -> Path:
 def _check_fig7_data(rrd: Path) -> None:
     """The recording holds the predictor's scores, the decisions and the collision's mode change."""
     messages = json.loads((rrd.parent / "recording.json").read_text())["messages"]
-    assert messages.get("score", 0) >= 100, messages  # 30 Hz from the first window (0.66 s) on
+    assert messages.get("score", 0) >= 100, messages  # every 11 ticks from the first window on
     assert messages["status"] >= messages["score"]  # a decision on every score
     tracks = read_tracks(rrd)
     for entity in FIG7 + _model_series():  # a row per score (predictor), per decision

@@ -106,7 +106,8 @@ def test_relative_score_rejects_mismatched_inputs(args) -> None:
 
 
 def test_the_period_warning_names_a_rate_the_threshold_was_not_calibrated_for() -> None:
-    cfg = AbnormalConfig()  # θ −0.01 for 33-ms scores
+    cfg = AbnormalConfig(threshold=-0.01, score_period_s=0.033)  # the paper's 30 Hz
+    assert AbnormalConfig().score_period_s == 0.011  # the default: every 11 ticks
     assert score_period([k * 0.033 for k in range(16)]) == pytest.approx(0.033)
     # a loaded machine skips a score now and then: the median spacing is still 33 ms
     assert score_period([0.0, 0.033, 0.066, 0.132, 0.165, 0.198, 0.231]) == pytest.approx(0.033)
@@ -116,7 +117,8 @@ def test_the_period_warning_names_a_rate_the_threshold_was_not_calibrated_for() 
     assert "every 11 ms" in fast and "every 33 ms" in fast and "0.33×" in fast
     assert "score_period_s" in fast
     assert "3×" in period_warning(0.1, cfg)
-    assert period_warning(0.011, AbnormalConfig(score_period_s=0.011)) == ""
+    assert period_warning(0.011, AbnormalConfig()) == ""
+    assert "every 33 ms" in period_warning(0.033, AbnormalConfig())
 
 
 @pytest.mark.parametrize(
@@ -466,17 +468,17 @@ def test_a_threshold_given_with_a_rate_is_taken_as_calibrated_for_it() -> None:
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    # The rate alone: the default θ, calibrated for 33-ms scores, and a warning of it.
-    rate_only = episode_services("s.toml", "adaptive", Detection(rate_hz=1000 / 11))
+    # The rate alone: the default θ, calibrated for 11-ms scores, and a warning of it.
+    rate_only = episode_services("s.toml", "adaptive", Detection(rate_hz=30.0))
     assert "--score-period-s" not in rate_only["supervisor"]
     args = parser.parse_args(rate_only["supervisor"])
-    assert "every 11 ms" in period_warning(0.011, config_from_args(args).detector)
+    assert "every 33 ms" in period_warning(0.033, config_from_args(args).detector)
     # Rate and threshold: the threshold is for that rate, so no warning.
-    both = episode_services("s.toml", "adaptive", Detection(rate_hz=1000 / 11, threshold=-0.0033))
+    both = episode_services("s.toml", "adaptive", Detection(rate_hz=30.0, threshold=-0.01))
     detector = config_from_args(parser.parse_args(both["supervisor"])).detector
-    assert detector.threshold == -0.0033
-    assert detector.score_period_s == pytest.approx(0.011)
-    assert period_warning(0.011, detector) == ""
+    assert detector.threshold == -0.01
+    assert detector.score_period_s == pytest.approx(0.033)  # 33 ticks
+    assert period_warning(0.033, detector) == ""
 
 
 def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:
@@ -521,12 +523,12 @@ def test_replay_names_a_missing_model_instead_of_failing(tmp_path, capsys) -> No
     args = parser.parse_args(["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path)])
     assert replay.main(args) == 2
     assert "no model 'nosuch'" in capsys.readouterr().err
-    # Another rate with the default θ (calibrated for 30 Hz) is warned of; with a threshold
-    # given, that threshold is taken as calibrated for the rate.
-    fast = ["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path), "--rate-hz", "90.909"]
-    assert replay.main(parser.parse_args(fast)) == 2
-    assert "every 11 ms" in capsys.readouterr().err
-    assert replay.main(parser.parse_args([*fast, "--threshold", "-0.0033"])) == 2
+    # Another rate with the default θ (calibrated for every 11 ticks) is warned of; with a
+    # threshold given, that threshold is taken as calibrated for the rate.
+    slow = ["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path), "--rate-hz", "30"]
+    assert replay.main(parser.parse_args(slow)) == 2
+    assert "every 33 ms" in capsys.readouterr().err
+    assert replay.main(parser.parse_args([*slow, "--threshold", "-0.01"])) == 2
     assert "calibrated for" not in capsys.readouterr().err
 
 
@@ -540,7 +542,7 @@ def test_the_supervisors_command_line_overrides_its_config_file(tmp_path) -> Non
     add_arguments(parser)
     base = ["--scenario", "s.toml"]
     default = config_from_args(parser.parse_args(base))
-    assert (default.detector.threshold, default.detector.reference_offset) == (-0.01, -0.5)
+    assert (default.detector.threshold, default.detector.reference_offset) == (-0.0033, -0.5)
     path = tmp_path / "sup.toml"
     path.write_text("[detector]\nthreshold = -0.2\nreference_offset = -1.0\nhorizon_s = 2.0\n")
     from_file = config_from_args(parser.parse_args([*base, "--config", str(path)]))

@@ -134,7 +134,7 @@ def test_a_vanished_predictor_holds_the_robot_compliant_until_it_is_back(net):
     token.undeclare()
 
 
-@pytest.mark.parametrize(("every_ticks", "warned"), [(33, False), (11, True)])
+@pytest.mark.parametrize(("every_ticks", "warned"), [(11, False), (33, True)])
 def test_the_supervisor_warns_once_of_scores_at_another_period_than_its_threshold(
     net, caplog, every_ticks, warned
 ):

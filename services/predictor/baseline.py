@@ -9,8 +9,8 @@ trained model:
   is the predictor's ``force_threshold_n`` (``--force-threshold-n``, default 5 N);
 - one sample per window, the mean of the force error e = f_measured − f_target along the
   target direction over the newest :data:`SAMPLE_TICKS` ticks (10 ms: the 1 kHz sensor noise
-  averaged, a collision seen at once); at the default 30 Hz that leaves 23 of every 33 ticks
-  unjudged, and the predictor says so (``scorer.schedule_warning``);
+  averaged, a collision seen at once); scored every 11 ticks (the default 90.909 Hz) that
+  leaves 1 of every 11 ticks unjudged, and the predictor says so (``scorer.schedule_warning``);
 - its "log-likelihood" ℓ = −|e| [N] and its reference r = −threshold, so the supervisor's
   relative score ℓ − r = threshold − |e| has a deficit exactly when |e| exceeds the threshold,
   and the abnormal score integrates the excess [N·s]. Its scale is newtons, not nats: run it
@@ -32,7 +32,8 @@ from common.errors import ModelError
 NAME = "force_threshold"
 SAMPLE_TICKS = 10
 SUPERVISOR_THRESHOLD = -1e-3
-"""Abnormal-score threshold [N·s] for this baseline: 0.1 N of excess over one 10-ms score."""
+"""Abnormal-score threshold [N·s] for this baseline: about 0.1 N of excess over one score (every
+11 ticks, the default rate)."""
 SUPERVISOR_REFERENCE_OFFSET = 0.0
 """The supervisor's tolerance for this baseline [N]: none, the threshold is the tolerance."""
 

@@ -68,8 +68,11 @@ class PredictorConfig:
         (``services/predictor/baseline.py``), not a file of the repository.
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
     models_dir: the model repository ``<dir>/<name>/<version>/``.
-    rate_hz: scoring rate [Hz] (paper: 30). The predictor scores every telemetry tick with
-        ``tick % score_every_ticks == 0``, so lockstep runs score the same ticks every time.
+    rate_hz: scoring rate [Hz] (paper: 30; default 90.909, every 11 ticks: three scores per
+        33-tick model sample, so a force leaving the tolerance is seen up to 22 ms sooner; the
+        supervisor's threshold is calibrated for it, ``docs/supervisor.md``). The predictor
+        scores every telemetry tick with ``tick % score_every_ticks == 0``, so lockstep runs
+        score the same ticks every time.
     score_samples: the newest samples of each model's window whose log-likelihood is the score
         (the network always sees the whole window); 0 = all L, the paper's window score. Each
         model's reference must be calibrated for it (``metrics.score_reference_by_samples``).
@@ -101,7 +104,7 @@ class PredictorConfig:
 
     models: tuple[str, ...] = ()
     models_dir: str = "models"
-    rate_hz: float = 30.0
+    rate_hz: float = 90.909
     force_threshold_n: float = 5.0
     score_samples: int = 1
     weights: tuple[float, ...] | None = None
@@ -163,7 +166,8 @@ class PredictorConfig:
 
     @property
     def score_every_ticks(self) -> int:
-        """Scoring period in control ticks, ``round(1 / (rate_hz · dt_s))`` (30 Hz → 33)."""
+        """Scoring period in control ticks, ``round(1 / (rate_hz · dt_s))`` (90.909 Hz → 11,
+        30 Hz → 33)."""
         return max(1, round(1.0 / (self.rate_hz * self.dt_s)))
 
     @property

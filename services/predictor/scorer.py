@@ -137,7 +137,7 @@ def schedule_warning(model: ServedModel, every_ticks: int) -> str:
     apart judge every tick (closer ones judge sliding means, each weighted by the time between
     scores); further apart, the ticks in between reach no judged sample, and a short
     disturbance can fall there (e.g. the ``force_threshold`` baseline, one 10-tick sample,
-    scored every 33 ticks at 30 Hz).
+    scored every 33 ticks at 30 Hz leaves 23 of them).
     """
     k = model.score_samples or model.window
     covered = k * model.stride_ticks

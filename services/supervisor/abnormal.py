@@ -91,17 +91,17 @@ class AbnormalConfig:
         (negative = more tolerant; −½: a deviation of one σ floor on one axis is normal)
         [log-likelihood].
     score_period_s: the period of the scores the threshold was calibrated for [s] (the
-        predictor's default 30 Hz: every 33 ticks). θ does not scale itself: one score of
+        predictor's default 90.909 Hz: every 11 ticks). θ does not scale itself: one score of
         deficit d adds d · Δt, so at another period a single score needs another deficit to
         cross it; the supervisor warns once when the scores come at another period
         (:func:`period_warning`).
     """
 
-    threshold: float = -0.01
+    threshold: float = -0.0033
     horizon_s: float = 1.0
     reference: float | None = None
     reference_offset: float = -0.5
-    score_period_s: float = 0.033
+    score_period_s: float = 0.011
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.threshold) and self.threshold < 0):

@@ -4,7 +4,8 @@ Example::
 
     score_deadline_s = 0.5
     [detector]
-    threshold = -0.01
+    threshold = -0.0033
+    score_period_s = 0.011
     reference_offset = -0.5
     horizon_s = 1.0
     [modes]

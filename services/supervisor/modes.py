@@ -59,8 +59,8 @@ class ModeConfig:
     contact_force_n: ... and the measured normal force (the pressing force of the score's
         newest sample) is at least this [N], or half the task's smallest target force if that
         is less (a task that presses lightly); 0: the parameters alone decide.
-    contact_s: ... in every score of at least this long [s]: with 30-Hz scores, 0.03 s asks
-        for two in a row; 0: one score is enough.
+    contact_s: ... in every score of at least this long [s]: 0.03 s asks for four scores in a
+        row every 11 ticks (the default rate), two at 30 Hz; 0: one score is enough.
     ignore_before_s: no detection before this sim time [s]: settling and the approach are
         not wiping, and a window reaches back L·S (0.66 s) — the training data's windows start
         after the evaluation's 2 s warm-up, so they end after 2.66 s.

@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="scoring period the threshold was calibrated for [s] (overrides "
-        "detector.score_period_s; default 0.033)",
+        "detector.score_period_s; default 0.011)",
     )
     add_common_arguments(parser)
 
