@@ -625,6 +625,8 @@ def test_watch_loads_a_newer_version(tmp_path, caplog):
 def test_config_validation_names_the_key():
     assert PredictorConfig().score_every_ticks == 11
     assert PredictorConfig(rate_hz=30).score_every_ticks == 33
+    assert PredictorConfig().score_period_s == pytest.approx(0.011)  # whole ticks
+    assert PredictorConfig(rate_hz=30).score_period_s == pytest.approx(0.033)
     assert PredictorConfig(rate_hz=100).score_every_ticks == 10
     cases = [
         ({"rate_hz": 0}, "rate_hz"),

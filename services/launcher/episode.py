@@ -88,6 +88,11 @@ class Detection:
         at exactly the ticks it scores."""
         return PredictorConfig(rate_hz=self.rate_hz).score_every_ticks
 
+    @property
+    def score_period_s(self) -> float:
+        """The predictor's time between two scores [s]."""
+        return PredictorConfig(rate_hz=self.rate_hz).score_period_s
+
 
 NO_DETECTION = Detection(detector="none")
 DEFAULT_DETECTION = Detection()
@@ -326,8 +331,7 @@ def episode_services(
         if threshold is not None:
             services["supervisor"] += ["--threshold", repr(threshold)]
         if detection.threshold is not None:  # given for this rate: no warning of another period
-            period_s = detection.every_ticks * PredictorConfig.dt_s
-            services["supervisor"] += ["--score-period-s", repr(period_s)]
+            services["supervisor"] += ["--score-period-s", repr(detection.score_period_s)]
     if detection.supervisor_config is not None:
         services["supervisor"] += ["--config", detection.supervisor_config]
     return services

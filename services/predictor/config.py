@@ -171,6 +171,11 @@ class PredictorConfig:
         return max(1, round(1.0 / (self.rate_hz * self.dt_s)))
 
     @property
+    def score_period_s(self) -> float:
+        """The time between two scores [s]: whole ticks, so 0.011 s at 90.909 Hz."""
+        return self.score_every_ticks * self.dt_s
+
+    @property
     def models_path(self) -> Path:
         """``models_dir`` as a path."""
         return Path(self.models_dir)

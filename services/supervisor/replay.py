@@ -244,7 +244,7 @@ def _main(args: argparse.Namespace) -> int:
         }
     )
     if args.threshold is None:  # a threshold given is taken as calibrated for this rate
-        warning = period_warning(pred.score_every_ticks * pred.dt_s, detector)
+        warning = period_warning(pred.score_period_s, detector)
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
     refs = [r.strip() for r in args.models.split(",") if r.strip()]
