@@ -514,9 +514,11 @@ def test_the_recovery_lands_without_pressing_past_the_target(adaptive_run):
     )
     assert recovery_overshoot_n(papers) > 2.0
     assert recovery_overshoot_n(adaptive_run) < 0.5
+    # ... and it does land: the target is reached within half the ramp (not a force that never
+    # comes, which would also never press past it).
     f, f_d = adaptive_run.array("f_measured_n"), adaptive_run.array("f_target_n")
-    reached = RECOVER_TICK + int(np.argmax(f[RECOVER_TICK:] >= f_d[RECOVER_TICK:]))
-    assert reached < RECOVER_TICK + RECOVER_TICKS // 2  # it lands within half the ramp
+    at_target = np.flatnonzero(f[RECOVER_TICK:] >= f_d[RECOVER_TICK:])
+    assert at_target.size and at_target[0] < RECOVER_TICKS // 2
 
 
 @pytest.mark.parametrize("share", [1.0, 0.0])
