@@ -107,7 +107,10 @@ def test_relative_score_rejects_mismatched_inputs(args) -> None:
 
 def test_the_period_warning_names_a_rate_the_threshold_was_not_calibrated_for() -> None:
     cfg = AbnormalConfig(threshold=-0.01, score_period_s=0.033)  # the paper's 30 Hz
-    assert AbnormalConfig().score_period_s == 0.011  # the default: every 11 ticks
+    # The default θ is calibrated for the predictor's default rate: the two defaults agree.
+    from services.predictor.config import PredictorConfig
+
+    assert AbnormalConfig().score_period_s == pytest.approx(PredictorConfig().score_period_s)
     assert score_period([k * 0.033 for k in range(16)]) == pytest.approx(0.033)
     # a loaded machine skips a score now and then: the median spacing is still 33 ms
     assert score_period([0.0, 0.033, 0.066, 0.132, 0.165, 0.198, 0.231]) == pytest.approx(0.033)
