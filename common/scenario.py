@@ -18,10 +18,13 @@ import numbers
 import os
 import sys
 import tomllib
+import typing
+import unicodedata
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import IO, Any, ClassVar
 
+from common import messages as wire
 from common.errors import ConfigError
 from common.pattern import PATTERNS
 from common.surface import SHAPES
@@ -67,6 +70,7 @@ class KeySpec:
     choices: the allowed strings of an enumeration.
     unit_vector: a vector normalised on load (its norm must be non-zero).
     default_text: how the docs show a default that is computed (``name``).
+    folder_name: a string that names folders and files (``name``): :func:`_as_folder_name`.
     """
 
     doc: str
@@ -77,6 +81,7 @@ class KeySpec:
     choices: tuple[str, ...] = ()
     unit_vector: bool = False
     default_text: str | None = None
+    folder_name: bool = False
 
 
 def _key(
@@ -90,9 +95,10 @@ def _key(
     choices: tuple[str, ...] = (),
     unit_vector: bool = False,
     default_text: str | None = None,
+    folder_name: bool = False,
 ) -> Any:
     """A dataclass field that is also a scenario key; no ``default`` makes the key required."""
-    spec = KeySpec(doc, lo, hi, lo_open, hi_open, choices, unit_vector, default_text)
+    spec = KeySpec(doc, lo, hi, lo_open, hi_open, choices, unit_vector, default_text, folder_name)
     return field(default=default, metadata={"spec": spec})
 
 
@@ -154,6 +160,61 @@ def _as_choice(key: str, value: object, spec: KeySpec) -> str:
         )
     if not spec.choices and not value:
         raise ScenarioError(" must be a non-empty string", key)
+    return _as_folder_name(key, value) if spec.folder_name else value
+
+
+def _wire_max_len(message: type, field_name: str) -> int:
+    """The length limit [characters] of string field ``field_name`` of a wire message class
+    (its ``Str(max_len=...)`` in ``common/messages.py``)."""
+    hint = typing.get_type_hints(message, include_extras=True)[field_name]
+    (spec,) = [m for m in getattr(hint, "__metadata__", ()) if isinstance(m, wire.Str)]
+    return spec.max_len
+
+
+NAME_MAX_CHARS = min(
+    _wire_max_len(wire.EpisodeEvent, "scenario"), _wire_max_len(wire.Task, "episode")
+)
+"""Longest scenario name [characters]: the name travels as ``EpisodeEvent.scenario`` and
+``Task.episode``, and a longer one could not be sent (the supervisor would fail at start-up)."""
+
+NAME_MAX_BYTES = 200
+"""Longest scenario name in UTF-8 [bytes]: it names folders and files (``runs/<name>/``,
+``<name>-s<seed>.parquet``), at most 255 bytes on Linux file systems, with room for suffixes."""
+
+_NAME_RULE = (
+    "a scenario name names folders (runs/<name>/), so it must not contain '/', '\\' or "
+    "control characters, nor start with '.'"
+)
+
+
+def _char_text(c: str) -> str:
+    return repr(c) if c.isprintable() else f"U+{ord(c):04X}"
+
+
+def _as_folder_name(key: str, value: str) -> str:
+    """``value`` if it can go on the wire as the episode's name and name a folder."""
+    if len(value) > NAME_MAX_CHARS:
+        raise ScenarioError(
+            f" = {_show(value)} is {len(value)} characters long; at most {NAME_MAX_CHARS} "
+            "allowed (the wire limit of EpisodeEvent.scenario and Task.episode)",
+            key,
+        )
+    for i, c in enumerate(value):
+        # Cc: C0 controls (NUL, tab, newline, ...), DEL and C1; Cs: a lone surrogate, which
+        # is no UTF-8 at all.
+        if c in "/\\" or unicodedata.category(c) in ("Cc", "Cs"):
+            raise ScenarioError(
+                f" = {_show(value)} contains {_char_text(c)} at position {i}; {_NAME_RULE}", key
+            )
+    if value.startswith("."):
+        raise ScenarioError(f" = {_show(value)} starts with '.'; {_NAME_RULE}", key)
+    size = len(value.encode("utf-8"))
+    if size > NAME_MAX_BYTES:
+        raise ScenarioError(
+            f" = {_show(value)} is {size} bytes long in UTF-8; at most {NAME_MAX_BYTES} allowed "
+            "(it names folders and files)",
+            key,
+        )
     return value
 
 
@@ -509,8 +570,10 @@ class Scenario:
 
     name: str = _key(
         "unnamed",
-        doc="Name of the scenario, used to label runs and logs.",
+        doc="Name of the scenario, used to label runs and logs; it names the run's folder "
+        "(`runs/<name>/`) and travels in messages.",
         default_text="file stem",
+        folder_name=True,
     )
     duration_s: float = _key(
         30.0, lo=0.0, hi=3600.0, lo_open=True, doc="Length of the episode (simulated time)."
@@ -754,6 +817,11 @@ def _default_text(default: object, spec: KeySpec) -> str:
 def _allowed_text(kind: Any, spec: KeySpec) -> str:
     if spec.choices:
         return ", ".join(f"`{c}`" for c in spec.choices)
+    if kind is str and spec.folder_name:
+        return (
+            f"non-empty, at most {NAME_MAX_CHARS} characters and {NAME_MAX_BYTES} bytes (UTF-8); "
+            "no `/`, `\\` or control characters; not starting with `.`"
+        )
     if kind is str:
         return "non-empty"
     if isinstance(spec.lo, tuple) or isinstance(spec.hi, tuple):

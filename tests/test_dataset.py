@@ -295,7 +295,8 @@ def test_seeded_scenario_copy_loads_as_the_scenario_with_that_seed(path: Path):
 def test_seeded_scenario_copy_keeps_any_name():
     from services.launcher.collect import scenario_toml, with_seed
 
-    scenario = scenario_from_dict({"name": 'wipe "🧽" \\ é\t\x7f'})
+    # TOML's special characters; a backslash or a control character is no scenario name
+    scenario = scenario_from_dict({"name": 'wipe "🧽" é \'#[x] = {y}'})
     text = scenario_toml(with_seed(scenario, 1))
     assert scenario_from_dict(tomllib.loads(text)).name == scenario.name
 

@@ -3,6 +3,8 @@
 import dataclasses
 import io
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import msgpack
@@ -12,9 +14,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.errors import ConfigError
+from common.messages import InvalidMessage
 from common.scenario import (
     DISTURBANCE_KINDS,
     MODES,
+    NAME_MAX_CHARS,
     Block,
     Collision,
     Drag,
@@ -285,6 +289,21 @@ BAD_SCENARIOS = {
         ["disturbances must be an array of tables"],
     ),
     "empty name": ("name = ''", ["name must be a non-empty string"]),
+    "name longer than the wire limit": (
+        f"name = '{'n' * 201}'",
+        ["name = 'nnn", "201 characters long; at most 200 allowed", "EpisodeEvent.scenario"],
+    ),
+    "name with a slash": ("name = 'runs/x'", ["name = 'runs/x' contains '/' at position 4"]),
+    "name with a backslash": ("name = 'a\\\\b'", ["contains '\\\\' at position 1"]),
+    "name with a NUL": ('name = "a\\u0000b"', ["contains U+0000 at position 1", "control"]),
+    "name with a newline": ('name = "a\\nb"', ["contains U+000A at position 1"]),
+    "name with DEL": ('name = "a\\u007Fb"', ["contains U+007F at position 1"]),
+    "name '..'": ("name = '..'", ["name = '..' starts with '.'", "runs/<name>/"]),
+    "hidden name": ("name = '.x'", ["name = '.x' starts with '.'"]),
+    "name too long in UTF-8": (
+        f"name = '{'é' * 101}'",
+        ["202 bytes long in UTF-8; at most 200 allowed"],
+    ),
     "bad TOML syntax": ("duration_s = 3.0\n[task\nforce_n = 1", ["invalid TOML", "line 2"]),
     "bad TOML value": ("duration_s = \nseed = 1", ["invalid TOML", "line 1"]),
     "duplicate key": ("seed = 1\nseed = 2", ["invalid TOML"]),
@@ -465,3 +484,49 @@ def test_validate_files_on_the_shipped_files():
 def test_the_docs_hold_the_generated_reference():
     docs = (ROOT / "docs" / "scenarios.md").read_text(encoding="utf-8")
     assert format_reference() in docs
+
+
+def _comply_validate(*paths: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "services", "validate", *map(str, paths)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+
+
+def test_comply_validate_refuses_a_name_the_wire_or_a_folder_cannot_take(tmp_path: Path):
+    longest = write(tmp_path, f"name = '{'n' * 200}'", "longest.toml")
+    ok = _comply_validate(longest)
+    assert ok.returncode == 0, ok.stderr
+    too_long = write(tmp_path, f"name = '{'n' * 300}'", "too_long.toml")
+    slash = write(tmp_path, "name = 'runs/../x'", "slash.toml")
+    bad = _comply_validate(too_long, slash)
+    assert bad.returncode == 1
+    errors = bad.stderr.splitlines()
+    assert errors[0].startswith(f"{too_long}: name = 'nnn")
+    assert "is 300 characters long; at most 200 allowed" in errors[0]
+    assert errors[1].startswith(f"{slash}: name = 'runs/../x' contains '/'")
+
+
+def test_the_name_limit_is_the_wire_limit():
+    from services.supervisor.task import task_message
+
+    scenario = Scenario(name="n" * NAME_MAX_CHARS)
+    task = task_message(scenario, 0)
+    assert task.episode == scenario.name
+    with pytest.raises(InvalidMessage, match="at most"):  # one more would not go on the wire
+        dataclasses.replace(task, episode="n" * (NAME_MAX_CHARS + 1))
+    with pytest.raises(ScenarioError, match=r"^Scenario: name = .* 201 characters long"):
+        Scenario(name="n" * (NAME_MAX_CHARS + 1))
+
+
+@pytest.mark.parametrize("name", ["wipe 2 é 🧽", "a..b", "x.", 'it\'s "quoted" [1]', "-"])
+def test_names_that_make_good_folders_are_accepted(name: str):
+    assert scenario_from_dict({"name": name}).name == name
+
+
+def test_a_name_of_a_lone_surrogate_is_a_scenario_error():
+    with pytest.raises(ScenarioError, match=r"U\+D800 at position 0"):
+        scenario_from_dict({"name": "\ud800"})
