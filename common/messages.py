@@ -54,6 +54,9 @@ from common.spatial import all_finite
 SCHEMA_VERSION = 1
 """Version of the wire schema; a decoder rejects every other value of ``v``."""
 
+TICK_S = 0.001
+"""The control period a tick counts [s]: a message of tick k refers to sim time k · TICK_S."""
+
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload any decoder looks at [bytes]; larger input is rejected before unpacking."""
 
@@ -84,6 +87,9 @@ class Reason(enum.StrEnum):
     LENGTH = "length"
     NON_FINITE = "non_finite"
     OUT_OF_RANGE = "out_of_range"
+    # Well-formed, but not for now: checked by the receiver against the clock it belongs to.
+    FUTURE = "future"  # a tick the receiver's clock has not reached
+    STALE = "stale"  # a tick too old to act on, or from before the receiver's episode
 
 
 class InvalidMessage(MessageError):
@@ -732,6 +738,13 @@ class DecodeStats:
         """Count one rejection (for callers that decode themselves)."""
         self.rejected[error.reason] += 1
         self.last_error = str(error)
+
+    def reject(self, reason: Reason, text: str) -> None:
+        """Count a decoded message the receiver refuses (e.g. :attr:`Reason.FUTURE`): it was
+        counted as ok by :meth:`decode`, and now is not."""
+        self.ok -= 1
+        self.rejected[reason] += 1
+        self.last_error = text
 
     @property
     def total_rejected(self) -> int:

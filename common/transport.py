@@ -3,11 +3,14 @@
 Configuration, in order of precedence:
 1. an explicit Zenoh config file (``--zenoh-config FILE`` of every service),
 2. the file named by ``ZENOH_CONFIG``,
-3. the embedded default: peer mode, multicast scouting off, connected to the local comply router
-   at ``COMPLY_ZENOH_CONNECT`` (default ``tcp/127.0.0.1:7447``), listening on loopback only.
+3. the embedded default: a client of the local comply router at ``COMPLY_ZENOH_CONNECT``
+   (default ``tcp/127.0.0.1:7447``), multicast scouting off, authenticating with the role
+   credentials named by ``COMPLY_ZENOH_CREDENTIALS`` (``--credentials``) if any.
 
-The launcher starts that router (``comply router``) and sets ``COMPLY_ZENOH_CONNECT`` for the
-services it starts, so several stacks can run side by side on one machine on different ports.
+The launcher starts that router (``comply router``) with a fresh set of credentials
+(:mod:`common.auth`) and sets ``COMPLY_ZENOH_CONNECT`` and each service's credentials for the
+services it starts, so several stacks can run side by side on one machine on different ports,
+and a local process without the run's credentials cannot join them.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 
 import zenoh
 
+from common.auth import Credentials, RunCredentials, access_control, credentials_from_env
 from common.errors import TransportError
 from common.keys import Keys
 
@@ -82,33 +86,66 @@ def _common(conf: zenoh.Config) -> None:
     )
 
 
-def embedded_config(endpoint: str | None = None) -> zenoh.Config:
-    """Peer-mode config connected to the local router, loopback only, no multicast."""
+CONNECT_TIMEOUT_MS = 10_000
+"""How long a client of the embedded default waits for its router at start-up [ms]: the
+launcher starts the router a moment before the services; a wrong password also ends here."""
+
+
+def embedded_config(
+    endpoint: str | None = None, credentials: Credentials | None = None
+) -> zenoh.Config:
+    """Client-mode config connected to the local router, no multicast.
+
+    credentials: the role to authenticate as (default: ``$COMPLY_ZENOH_CREDENTIALS``, else none;
+    a router of ``comply up`` then refuses the session).
+    """
     endpoint = endpoint or os.environ.get(ENV_CONNECT, DEFAULT_ENDPOINT)
+    if credentials is None:
+        credentials = credentials_from_env()
     conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("mode", json.dumps("client"))
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+    if credentials is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(credentials.usrpwd()))
     _common(conf)
     return conf
 
 
-def router_config(listen: str = DEFAULT_ENDPOINT) -> zenoh.Config:
-    """Config of the embedded comply router: router mode on ``listen``, no multicast."""
+def router_config(
+    listen: str = DEFAULT_ENDPOINT, auth: RunCredentials | None = None, prefix: str = "comply"
+) -> zenoh.Config:
+    """Config of the embedded comply router: router mode on ``listen``, no multicast.
+
+    auth: the run's credentials: the router then admits only sessions that authenticate with
+    them and lets each role send only what :data:`common.auth.ROLE_WRITES` allows under
+    ``prefix``.
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("router"))
     conf.insert_json5("listen/endpoints", json.dumps([listen]))
+    if auth is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth.router_usrpwd()))
+        conf.insert_json5("access_control", json.dumps(access_control(prefix)))
     _common(conf)
     return conf
 
 
-def load_config(config_file: str | None = None) -> zenoh.Config:
-    """The Zenoh config a service uses (explicit file, ``ZENOH_CONFIG``, or embedded)."""
-    if config_file:
-        return _from_file(config_file)
-    if os.environ.get(ENV_CONFIG):
-        return _from_file(os.environ[ENV_CONFIG])
-    return embedded_config()
+def load_config(
+    config_file: str | None = None, credentials: Credentials | None = None
+) -> zenoh.Config:
+    """The Zenoh config a service uses (explicit file, ``ZENOH_CONFIG``, or embedded).
+
+    credentials: authenticate as this role (over a config file's own ``transport/auth``);
+    default: ``$COMPLY_ZENOH_CREDENTIALS`` for the embedded config.
+    """
+    file = config_file or os.environ.get(ENV_CONFIG)
+    if not file:
+        return embedded_config(credentials=credentials)
+    conf = _from_file(file)
+    if credentials is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(credentials.usrpwd()))
+    return conf
 
 
 def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
@@ -116,7 +153,13 @@ def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
     try:
         return zenoh.open(config if config is not None else load_config())
     except Exception as exc:
-        raise TransportError(f"cannot open a Zenoh session: {exc}") from exc
+        hint = ""
+        if "Unable to connect" in str(exc):
+            hint = (
+                " (is the router running? a router of comply up admits only its own run's "
+                "credentials: --credentials FILE or $COMPLY_ZENOH_CREDENTIALS)"
+            )
+        raise TransportError(f"cannot open a Zenoh session: {exc}{hint}") from exc
 
 
 BACKOFF_AFTER_S = 0.002

@@ -12,11 +12,13 @@ import logging
 import signal
 import sys
 import threading
+import time
 from typing import NamedTuple
 
 import numpy as np
 import zenoh
 
+from common.auth import load_credentials
 from common.errors import ComplyError
 from common.keys import Keys
 from common.transport import load_config, open_session
@@ -49,6 +51,12 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         "--zenoh-config",
         default=None,
         help="Zenoh config file (default: $ZENOH_CONFIG, else the embedded loopback default)",
+    )
+    parser.add_argument(
+        "--credentials",
+        default=None,
+        help="this role's credentials file of the run (user and password, mode 600; default: "
+        "$COMPLY_ZENOH_CREDENTIALS): a router of comply up admits only its run's credentials",
     )
 
 
@@ -103,6 +111,34 @@ class StopFlag:
         return self._event.is_set()
 
 
+class RejectLog:
+    """Logs rejected inputs without flooding the log: the first rejection of each input at
+    once, then at most one line per ``interval_s`` [s] with how many came meanwhile. Every
+    rejection is counted by the input's :class:`~common.messages.DecodeStats` regardless."""
+
+    def __init__(self, log: logging.Logger, interval_s: float = 5.0) -> None:
+        self.log = log
+        self.interval_s = interval_s
+        self._last: dict[str, tuple[float, int]] = {}  # input → (time logged, total then)
+
+    def __call__(self, what: str, stats) -> None:
+        """Note one more rejection of input ``what`` (its ``stats`` already count it)."""
+        now = time.monotonic()
+        total = stats.total_rejected
+        logged = self._last.get(what)
+        if logged is not None and now - logged[0] < self.interval_s:
+            return
+        since = total - (logged[1] if logged else 0)
+        self._last[what] = (now, total)
+        self.log.warning(
+            "rejected %s: %s (%d rejected so far%s)",
+            what,
+            stats.last_error,
+            total,
+            f", {since} in the last {now - logged[0]:.0f} s" if logged else "",
+        )
+
+
 class ServiceStart(NamedTuple):
     """What every service process has once it started: log, stop flag, session, keys, scenario.
 
@@ -138,7 +174,9 @@ def start_service(name: str, args: argparse.Namespace) -> ServiceStart | None:
 def session_and_keys(args: argparse.Namespace):
     """Open the Zenoh session of a service from its parsed arguments."""
     keys = Keys(robot=args.robot, prefix=args.prefix)
-    return open_session(load_config(args.zenoh_config)), keys
+    path = getattr(args, "credentials", None)
+    credentials = load_credentials(path) if path else None
+    return open_session(load_config(args.zenoh_config, credentials)), keys
 
 
 def percentiles_us(samples_s: list[float] | np.ndarray) -> dict[str, float | None]:

@@ -18,9 +18,11 @@ import json
 import os
 import socket
 import time
+from pathlib import Path
 
 import zenoh
 
+from common.auth import RunCredentials
 from common.errors import ComplyError, TransportError
 from common.transport import DEFAULT_ENDPOINT, load_config, open_session, router_config
 from services.common_loop import StopFlag, setup_logging
@@ -35,6 +37,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="a Zenoh config file in router mode (e.g. deploy/zenoh/robot/router.json5) "
         "instead of the embedded router on --listen",
     )
+    parser.add_argument(
+        "--auth",
+        default=None,
+        metavar="DIR",
+        help="admit only sessions with the credentials in DIR (made there if DIR does not "
+        "exist: a dictionary and one <role>.json per role for --credentials) and let each role "
+        "send only what it may (docs/protocol.md, 'Authentication on one host')",
+    )
+    parser.add_argument("--prefix", default="comply", help="top-level key segment (for --auth)")
     parser.add_argument(
         "--tcp-user-timeout-ms",
         type=int,
@@ -114,7 +125,14 @@ def _user_timeout_ms(args: argparse.Namespace, conf) -> int:
 def _config(args: argparse.Namespace):
     """The router's Zenoh config and the endpoints it listens on, for the log."""
     if not args.zenoh_config:
-        return router_config(args.listen), args.listen
+        auth = None
+        if args.auth:
+            folder = Path(args.auth)
+            exists = (folder / "dictionary.txt").exists()
+            auth = RunCredentials(folder) if exists else RunCredentials.create(folder)
+        return router_config(args.listen, auth, args.prefix), args.listen
+    if args.auth:
+        raise TransportError("--auth is for the embedded router; a --zenoh-config has its own")
     conf = load_config(args.zenoh_config)
     mode = json.loads(conf.get_json("mode"))
     if mode != "router":
@@ -145,9 +163,10 @@ def main(args: argparse.Namespace) -> int:
         guard = DeadPeerGuard(timeout_ms)
         guard.scan()
     log.info(
-        "zenoh router listening on %s%s",
+        "zenoh router listening on %s%s%s",
         listen,
         f"; TCP user timeout {timeout_ms} ms" if guard else "",
+        f"; admitting the credentials of {args.auth}" if args.auth else "",
     )
     while not stop:
         time.sleep(0.05)

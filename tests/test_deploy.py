@@ -25,6 +25,7 @@ import zenoh
 
 from bench.bench_multihost import ADDRESSES, CERTS_SCRIPT, HOSTS, SERVICE_CONFIGS, make_certs
 from bench.bench_multihost import render as render_config
+from common.auth import ROLES, access_control
 from common.errors import TransportError
 from common.transport import load_config
 from services import router
@@ -116,6 +117,21 @@ def test_router_configs(host):
 def test_access_control_is_the_same_on_every_host():
     acls = [_json(_parse(ZENOH_DIR / h / "router.json5"), "access_control") for h in HOSTS]
     assert acls[0] == acls[1] == acls[2]
+
+
+def test_each_hosts_roles_may_send_what_the_single_host_roles_may():
+    """The certificate names of deploy/ and the user names of one host's run credentials
+    (common.auth) get the same ``<role>-writes`` rules."""
+    deployed = {
+        r["id"]: r
+        for r in _json(_parse(ZENOH_DIR / "robot" / "router.json5"), "access_control")["rules"]
+    }
+    local = {r["id"]: r for r in access_control("comply", "cert_common_names")["rules"]}
+    for role in ROLES:
+        rule = f"{role}-writes"
+        assert deployed[rule]["messages"] == local[rule]["messages"], role
+        assert deployed[rule]["key_exprs"] == local[rule]["key_exprs"], role
+    assert deployed["read"]["messages"] == local["read"]["messages"]
 
 
 def _rules_of(acl: dict, cn: str) -> list[dict]:

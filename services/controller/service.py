@@ -22,11 +22,17 @@ import numpy as np
 
 from common.config import load_toml, non_default
 from common.errors import ComplyError
-from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
+from common.messages import Command, DecodeStats, Mode, Reason, State, Task, Telemetry
 from common.robot import RobotModel
 from common.spatial import all_finite
 from common.transport import Inbox, declare_alive
-from services.common_loop import add_common_arguments, percentiles_us, start_service
+from services.common_loop import (
+    RejectLog,
+    add_common_arguments,
+    percentiles_us,
+    setup_logging,
+    start_service,
+)
 from services.controller.force_impedance import (
     CONTROLLERS,
     ControllerConfig,
@@ -47,10 +53,17 @@ class ServiceConfig:
 
     state_timeout_s: poll period while no state comes [s] (also how often stop is checked).
     mode_timeout_s: after the first mode message, go compliant if none came for this long [s].
+    max_state_jump_ticks: a state this many ticks past the newest one answered is refused as
+        from the future (a stalled realtime loop skips far fewer); a tick that goes back starts
+        a new timeline (the bridge restarted).
+    task_lead_s: a task stamped more than this past the newest state's ``t_sim`` is refused as
+        from the future [s] (the supervisor stamps its task 0).
     """
 
     state_timeout_s: float = 0.2
     mode_timeout_s: float = 2.0
+    max_state_jump_ticks: int = 10_000
+    task_lead_s: float = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -136,6 +149,8 @@ class ControllerService:
         self.pub_command = session.declare_publisher(keys.command, express=True)
         self.pub_telemetry = session.declare_publisher(keys.telemetry, express=True)
         self.stats = {"state": DecodeStats(), "task": DecodeStats(), "mode": DecodeStats()}
+        self.reject_log = RejectLog(log)
+        self.mode_tick = -1  # effective tick of the newest mode applied in this timeline
         self.law: HoldController | ForceImpedanceController | None = None
         self.task: Task | None = None
         self.pending_modes: list[Mode] = []
@@ -143,6 +158,7 @@ class ControllerService:
         self.failsafe = False
         self.seq = 0
         self.last_tick = -1
+        self.last_t_sim = -1.0
         self.last_payload = b""
         self.compute_s: list[float] = []
 
@@ -159,10 +175,20 @@ class ControllerService:
             self.log.warning("task query failed: %s", exc)
         return self.task is not None
 
+    def _reject(self, what: str, reason: Reason, text: str) -> None:
+        self.stats[what].reject(reason, text)
+        self.reject_log(what, self.stats[what])
+
     def _take_task(self, payload: bytes) -> None:
         task = self.stats["task"].decode(Task, payload)
         if task is None:
-            self.log.warning("rejected task: %s", self.stats["task"].last_error)
+            self.reject_log("task", self.stats["task"])
+            return
+        now_s = max(self.last_t_sim, 0.0)
+        if task.t_sim > now_s + self.config.task_lead_s:
+            self._reject(
+                "task", Reason.FUTURE, f"task.t_sim {task.t_sim:g} s is ahead of {now_s:g} s"
+            )
             return
         if self.task is not None and task.episode == self.task.episode:
             return  # the periodic repeat of the task in force
@@ -192,7 +218,25 @@ class ControllerService:
         for payload in self.modes.drain():
             mode = self.stats["mode"].decode(Mode, payload)
             if mode is None:
-                self.log.warning("rejected mode: %s", self.stats["mode"].last_error)
+                self.reject_log("mode", self.stats["mode"])
+                continue
+            # The supervisor decides on a score of a tick this controller already answered and
+            # makes it effective at the next one: anything later is not a decision of now.
+            if mode.effective_tick > state.tick + 1:
+                self._reject(
+                    "mode",
+                    Reason.FUTURE,
+                    f"mode.effective_tick {mode.effective_tick} is past the next tick "
+                    f"({state.tick + 1})",
+                )
+                continue
+            if mode.effective_tick < self.mode_tick:
+                self._reject(
+                    "mode",
+                    Reason.STALE,
+                    f"mode.effective_tick {mode.effective_tick} is older than the mode in "
+                    f"force (effective at tick {self.mode_tick})",
+                )
                 continue
             self.last_mode_wall = time.monotonic()
             self.pending_modes.append(mode)
@@ -204,6 +248,7 @@ class ControllerService:
         for m in due:
             if self.failsafe:
                 break
+            self.mode_tick = max(self.mode_tick, m.effective_tick)
             if m.mode != self.law.mode:
                 self.log.info("t=%.3f s mode %s (%s)", state.t_sim, m.mode, m.cause)
             self.law.set_mode(m.mode, state.t_sim)
@@ -225,11 +270,23 @@ class ControllerService:
         """Answer one state payload with a command (and telemetry)."""
         state = self.stats["state"].decode(State, payload)
         if state is None:
-            self.log.warning("rejected state: %s", self.stats["state"].last_error)
+            self.reject_log("state", self.stats["state"])
             return
         if state.tick == self.last_tick:
             self.pub_command.put(self.last_payload)
             return
+        if self.last_tick >= 0 and state.tick > self.last_tick + self.config.max_state_jump_ticks:
+            self._reject(
+                "state",
+                Reason.FUTURE,
+                f"state.tick {state.tick} is more than {self.config.max_state_jump_ticks} "
+                f"ticks past the newest state answered ({self.last_tick})",
+            )
+            return
+        if state.tick < self.last_tick:  # the bridge started again: a new timeline
+            self.mode_tick = -1
+            self.pending_modes.clear()
+        self.last_t_sim = state.t_sim
         self._poll_task()
         if self.law is None:
             return  # no task yet: the bridge waits (lockstep) or holds (realtime)
@@ -267,14 +324,18 @@ class ControllerService:
 
 def main(args: argparse.Namespace) -> int:
     """Serve commands until SIGINT / SIGTERM."""
+    try:  # a bad config is named before anything connects
+        law_config = (
+            ControllerConfig() if args.config is None else load_toml(ControllerConfig, args.config)
+        )
+    except ComplyError as exc:
+        setup_logging("controller").error("%s", exc)
+        return 2
     started = start_service("controller", args)
     if started is None:
         return 2
     log, stop, session, keys = started.log, started.stop, started.session, started.keys
     try:
-        law_config = (
-            ControllerConfig() if args.config is None else load_toml(ControllerConfig, args.config)
-        )
         service = ControllerService(args.controller, session, keys, log, law_config=law_config)
         changed = non_default(law_config)
         log.info(

@@ -19,6 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from common.auth import ENV_CREDENTIALS, ROLES, RunCredentials
 from common.errors import ComplyError
 from common.keys import Keys
 from common.transport import ENV_CONFIG, ENV_CONNECT, load_config, open_session, wait_for_services
@@ -54,6 +55,10 @@ class LaunchPlan:
     port: loopback port of the embedded router (0 = pick a free one).
     start_router: start the embedded router on ``port``; False when one already listens there.
     start_timeout_s: how long to wait for every liveliness token [s].
+    auth: the run's credentials, which the embedded router on ``port`` admits (None: fresh
+        ones if the launcher starts the router, made when it starts and deleted when it stops;
+        none for a router that already listens). Each service gets its role's file in
+        ``$COMPLY_ZENOH_CREDENTIALS``. Not used with ``zenoh_config``.
     """
 
     services: dict[str, list[str]]
@@ -63,6 +68,7 @@ class LaunchPlan:
     port: int = 0
     start_router: bool = True
     start_timeout_s: float = 60.0
+    auth: RunCredentials | None = None
 
 
 class Launcher:
@@ -75,12 +81,23 @@ class Launcher:
         self._lock = threading.Lock()
         self.env = dict(os.environ)
         self.env["PYTHONUNBUFFERED"] = "1"
+        self.env.pop(ENV_CREDENTIALS, None)
+        self.auth: RunCredentials | None = None
         if plan.zenoh_config:
             self.env[ENV_CONFIG] = os.path.abspath(plan.zenoh_config)
         else:
             self.port = plan.port or free_port()
             self.env[ENV_CONNECT] = f"tcp/127.0.0.1:{self.port}"
             self.env.pop(ENV_CONFIG, None)
+            # A router we start gets fresh credentials; one that already listens (start_router
+            # False) has its own policy: its credentials, if any, come in ``plan.auth``.
+            self.auth = plan.auth or (RunCredentials.create() if plan.start_router else None)
+
+    def _env_of(self, name: str) -> dict[str, str]:
+        """The environment of child ``name``: its role's credentials of the run."""
+        if self.auth is None or name not in ROLES:
+            return self.env
+        return {**self.env, ENV_CREDENTIALS: str(self.auth.role_file(name))}
 
     def _print(self, text: str) -> None:
         with self._lock:
@@ -101,7 +118,7 @@ class Launcher:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             text=True,
-            env=self.env,
+            env=self._env_of(name),
             preexec_fn=die_with_parent,
         )
         child = Child(name, proc)
@@ -115,15 +132,20 @@ class Launcher:
         plan = self.plan
         common = ["--robot", plan.robot, "--prefix", plan.prefix]
         if not plan.zenoh_config and plan.start_router:
-            router = self._start("router", ["--listen", self.env[ENV_CONNECT]])
+            argv = ["--listen", self.env[ENV_CONNECT], "--prefix", plan.prefix]
+            router = self._start("router", [*argv, "--auth", str(self.auth.folder)])
             self._print(f"[launcher] router pid {router.proc.pid} on {self.env[ENV_CONNECT]}")
+            self._print(
+                f"[launcher] run credentials in {self.auth.folder} (a tool joins with "
+                f"--credentials {self.auth.folder}/<role>.json)"
+            )
             time.sleep(0.3)
         for name in sorted(plan.services, key=SERVICE_ORDER.index):
             child = self._start(name, [*plan.services[name], *common])
             self._print(f"[launcher] {name} pid {child.proc.pid}")
         keys = Keys(robot=plan.robot, prefix=plan.prefix)
         saved = dict(os.environ)
-        os.environ.update(self.env)
+        os.environ.update(self._env_of("recorder"))  # watching liveliness only reads
         try:
             session = open_session(load_config())
         finally:
@@ -185,6 +207,8 @@ class Launcher:
         for c in self.children:
             if c.thread:
                 c.thread.join(timeout=2.0)
+        if self.auth is not None and self.plan.auth is None:
+            self.auth.remove()  # made for this run: nobody can join it any more
 
     def lines_of(self, name: str) -> list[str]:
         """Everything a service printed so far."""

@@ -87,6 +87,8 @@ class PredictorConfig:
         every tick, so a model load that holds the loop back must not lose any.
     max_fill_ticks: a gap of up to this many missing ticks is forward-filled; a longer one
         starts a new window history (the buffer is reset).
+    max_jump_ticks: a telemetry tick this many ticks past the newest one accepted is refused
+        as from the future (counted); a tick that goes back starts a new history as before.
     max_lag_ticks: the loop is *behind* when the newest waiting telemetry is more than this
         many ticks past a due tick; such a due tick is skipped (counted) unless it is the
         newest due one. Within the lag every due tick is scored, so a short stall (a model
@@ -98,7 +100,7 @@ class PredictorConfig:
     poll_s: sleep between two looks at the telemetry inbox [s]. Telemetry comes every 1 ms and
         a score is due every 33; a 20 µs poll (the 1 kHz services') costs about 30 % of a core
         on this machine doing nothing, 200 µs about 4 % (``bench/README.md``).
-    nonfinite_log_every: a non-finite score (or a rejected telemetry message) is logged the
+    nonfinite_log_every: a non-finite score is logged the
         first time and then once per this many.
     """
 
@@ -113,6 +115,7 @@ class PredictorConfig:
     dt_s: float = 0.001
     inbox_capacity: int = 4096
     max_fill_ticks: int = 100
+    max_jump_ticks: int = 10_000
     max_lag_ticks: int = 100
     swap_timeout_s: float = 5.0
     idle_swap_s: float = 0.05
@@ -159,6 +162,7 @@ class PredictorConfig:
         _integer("inbox_capacity", self.inbox_capacity, 16, 1 << 20)
         _integer("max_fill_ticks", self.max_fill_ticks, 0, 100_000)
         _integer("max_lag_ticks", self.max_lag_ticks, 0, 1_000_000)
+        _integer("max_jump_ticks", self.max_jump_ticks, 1, 1 << 40)
         _number("swap_timeout_s", self.swap_timeout_s, 0.0, 600.0, "s", lo_open=True)
         _number("idle_swap_s", self.idle_swap_s, 0.0, 10.0, "s", lo_open=True)
         _number("poll_s", self.poll_s, 0.0, 0.01, "s", lo_open=True)

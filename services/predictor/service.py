@@ -22,9 +22,9 @@ import torch
 import zenoh
 
 from common.errors import ComplyError
-from common.messages import DecodeStats, Telemetry
+from common.messages import DecodeStats, Reason, Telemetry
 from common.transport import Inbox, declare_alive
-from services.common_loop import add_common_arguments, percentiles_us, start_service
+from services.common_loop import RejectLog, add_common_arguments, percentiles_us, start_service
 from services.predictor import config as predictor_config
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import EMPTY_WARNING, ModelAdmin, load_served
@@ -148,6 +148,8 @@ def main(args: argparse.Namespace) -> int:
     for m in model_set.models:
         if warning := schedule_warning(m, stream.every):
             log.warning("%s", warning)
+    reject_log = RejectLog(log)
+    newest, jump = None, config.max_jump_ticks  # the telemetry's clock
     try:
         while not stop:
             payload = inbox.recv(timeout_s=config.idle_swap_s, poll_s=config.poll_s)
@@ -157,11 +159,17 @@ def main(args: argparse.Namespace) -> int:
             batch = []
             for p in [payload, *inbox.drain()]:
                 msg = stats.decode(Telemetry, p)
+                if msg is not None and newest is not None and msg.tick > newest + jump:
+                    stats.reject(
+                        Reason.FUTURE,
+                        f"telemetry.tick {msg.tick} is more than {jump} ticks past the newest "
+                        f"one ({newest})",
+                    )
+                    msg = None
                 if msg is None:
-                    n = stats.total_rejected
-                    if n == 1 or n % config.nonfinite_log_every == 0:
-                        log.warning("rejected telemetry (%d so far): %s", n, stats.last_error)
+                    reject_log("telemetry", stats)
                     continue
+                newest = msg.tick
                 batch.append(msg)
             for score in stream.feed(batch):
                 pub.put(score.encode())

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.errors import ComplyError
-from common.messages import Command, DecodeStats, EpisodeEvent, State, Status
+from common.messages import Command, DecodeStats, EpisodeEvent, Reason, State, Status
 from common.transport import (
     Inbox,
     declare_alive,
@@ -24,7 +24,13 @@ from common.transport import (
     wait_for_services,
     wait_for_subscriber,
 )
-from services.common_loop import StopFlag, add_common_arguments, percentiles_us, start_service
+from services.common_loop import (
+    RejectLog,
+    StopFlag,
+    add_common_arguments,
+    percentiles_us,
+    start_service,
+)
 from services.sim.bridge import RobotState, SimRobot
 
 
@@ -86,6 +92,8 @@ class SimService:
         self.pub_episode = session.declare_publisher(keys.episode)
         self.commands = Inbox(session, keys.command, capacity=256)
         self.stats = DecodeStats()
+        self.reject_log = RejectLog(log)
+        self.late_commands = 0  # well-formed commands older than the watchdog (or re-sent)
         # Only a bridge that waits for decisions listens to the supervisor's status.
         self.statuses = (
             Inbox(session, keys.status, capacity=256) if config.decision_every_ticks else None
@@ -123,12 +131,26 @@ class SimService:
         self.normal_force_n.append(-s.wrench_tool[2])
         return msg
 
-    def _decode(self, payload: bytes) -> Command | None:
+    def _command(self, payload: bytes, published_tick: int) -> Command | None:
+        """The command of ``payload`` if it is for a tick this bridge has published
+        (``published_tick`` is the newest) and at most ``watchdog_ticks`` old; otherwise None,
+        counted (a future tick as rejected, an older one as late)."""
         cmd = self.stats.decode(Command, payload)
-        if cmd is None and self.stats.total_rejected % 100 == 1:
-            self.log.warning(
-                "rejected command (%d so far): %s", self.stats.total_rejected, self.stats.last_error
+        if cmd is None:
+            self.reject_log("command", self.stats)
+            return None
+        age = published_tick - cmd.tick
+        if age < 0:
+            self.stats.reject(
+                Reason.FUTURE,
+                f"command.tick {cmd.tick} is ahead of the newest published state "
+                f"(tick {published_tick})",
             )
+            self.reject_log("command", self.stats)
+            return None
+        if age > self.config.watchdog_ticks:
+            self.late_commands += 1
+            return None
         return cmd
 
     def _step(self, tau: np.ndarray | None) -> None:
@@ -161,6 +183,14 @@ class SimService:
         for payload in self.statuses.drain():
             st = self.status_stats.decode(Status, payload)
             if st is None:
+                self.reject_log("status", self.status_stats)
+                continue
+            if st.tick > self.robot.tick:  # a decision on a tick not simulated yet
+                self.status_stats.reject(
+                    Reason.FUTURE,
+                    f"status.tick {st.tick} is ahead of the sim's tick {self.robot.tick}",
+                )
+                self.reject_log("status", self.status_stats)
                 continue
             live = st.detecting and not st.failsafe
             if live != self.decisions_live:
@@ -211,9 +241,11 @@ class SimService:
                         return False
                     self.pub_state.put(msg.encode())  # lost or late: ask again
                     continue
-                cmd = self._decode(payload)
+                cmd = self._command(payload, msg.tick)
                 if cmd is not None and cmd.tick == msg.tick:
                     break
+                if cmd is not None:
+                    self.late_commands += 1  # an answer to a state already answered
             every = cfg.decision_every_ticks
             if every and msg.tick % every == 0:
                 self._await_decision(msg.tick, stop)
@@ -239,10 +271,11 @@ class SimService:
             t_prev = now
             msg = self._publish_state()
             for payload in self.commands.drain():
-                cmd = self._decode(payload)
+                cmd = self._command(payload, msg.tick)
                 if cmd is not None and (latest is None or cmd.tick > latest.tick):
                     latest = cmd
-            fresh = latest is not None and msg.tick - latest.tick <= self.config.watchdog_ticks
+            age = None if latest is None else msg.tick - latest.tick
+            fresh = age is not None and 0 <= age <= self.config.watchdog_ticks
             self._step(latest.tau if fresh else None)
         return True
 
@@ -258,6 +291,9 @@ class SimService:
             "realtime_factor": round(self.robot.t_sim / wall_s, 3) if wall_s > 0 else None,
             "held_ticks": self.held_ticks,
             "commands_rejected": self.stats.total_rejected,
+            "commands_rejected_by": {str(k): n for k, n in sorted(self.stats.rejected.items())},
+            "commands_late": self.late_commands,
+            "statuses_rejected": self.status_stats.total_rejected,
             "decision_waits": self.decision_waits,
             "decision_timeouts": self.decision_timeouts,
             "normal_force_last_1s_n": round(float(f[-1000:].mean()), 4) if f.size else None,

@@ -1,0 +1,262 @@
+"""Only the controller moves the arm: the run's credentials, the roles' access control, and
+ticks checked against the clock they belong to — over real service processes."""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.auth import RunCredentials, access_control, load_credentials
+from common.errors import TransportError
+from common.keys import Keys
+from common.messages import Command, Mode, State, Task, Telemetry
+from common.transport import declare_alive, embedded_config, open_session, router_config
+from services.launcher.launcher import Launcher, LaunchPlan, free_port
+from services.predictor.client import query_models
+from services.predictor.requests import ModelsRequest
+
+pytestmark = pytest.mark.processes
+
+SCENARIO = """
+name = "bus"
+duration_s = {duration}
+seed = 0
+mode = "{mode}"
+[surface]
+shape = "flat"
+[task]
+force_n = 10.0
+"""
+
+
+def _scenario(tmp_path: Path, mode: str, duration: float) -> Path:
+    path = tmp_path / f"bus_{mode}.toml"
+    path.write_text(SCENARIO.format(duration=duration, mode=mode))
+    return path
+
+
+class Router:
+    """The run's router in this test process (as ``comply eval`` hosts it), recording the
+    states and telemetry that pass it."""
+
+    def __init__(self, auth: RunCredentials) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.session = open_session(router_config(self.endpoint, auth))
+        self.states: list[bytes] = []
+        self.telemetry: list[bytes] = []
+        keys = Keys()
+        self._subs = [
+            self.session.declare_subscriber(keys.state, lambda s: self.states.append(_b(s))),
+            self.session.declare_subscriber(keys.telemetry, lambda s: self.telemetry.append(_b(s))),
+        ]
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _b(sample) -> bytes:
+    return sample.payload.to_bytes()
+
+
+def _launch(
+    scenario: Path, auth: RunCredentials, port: int, predictor: bool, also_await: str = ""
+) -> Launcher:
+    """Start the episode's services; the sim also waits for the liveliness of ``also_await``."""
+    awaited = "controller,supervisor" + (",predictor" if predictor else "") + also_await
+    services = {
+        "sim": ["--scenario", str(scenario), "--await", awaited],
+        "controller": [],
+        "supervisor": ["--scenario", str(scenario)],
+    }
+    if predictor:
+        services["predictor"] = ["--models", "wipe"]
+    plan = LaunchPlan(
+        services=services, port=port, start_router=False, auth=auth, start_timeout_s=180.0
+    )
+    launcher = Launcher(plan, io.StringIO())
+    launcher.start()
+    return launcher
+
+
+def _episode_summary(launcher: Launcher) -> dict:
+    for line in launcher.lines_of("sim"):
+        if line.startswith("EPISODE "):
+            return json.loads(line[len("EPISODE ") :])
+    raise AssertionError("\n".join(launcher.lines_of("sim")))
+
+
+def _first_per_tick(payloads: list[bytes], cls):
+    out: dict[int, object] = {}
+    for p in payloads:
+        m = cls.decode(p)
+        out.setdefault(m.tick, m)
+    return [out[k] for k in sorted(out)]
+
+
+def test_the_acl_lets_each_role_send_only_its_own_keys():
+    acl = access_control("comply")
+    writes = {
+        p["subjects"][0]: next(r for r in acl["rules"] if r["id"] == p["rules"][0])
+        for p in acl["policies"]
+        if p["rules"][0].endswith("-writes")
+    }
+    puts = {role: r["key_exprs"] for role, r in writes.items() if "put" in r["messages"]}
+    assert [role for role, keys in puts.items() if "comply/*/command" in keys] == ["controller"]
+    assert [role for role, keys in puts.items() if "comply/*/control/mode" in keys] == [
+        "supervisor"
+    ]
+    queries = [r for r, rule in writes.items() if "query" in rule["messages"]]
+    assert [r for r in queries if "comply/*/predictor/models" in writes[r]["key_exprs"]] == [
+        "supervisor"
+    ]
+    assert acl["default_permission"] == "deny"
+
+
+def test_run_credentials_are_private_and_checked(tmp_path):
+    auth = RunCredentials.create(tmp_path / "auth")
+    assert (tmp_path / "auth").stat().st_mode & 0o777 == 0o700
+    for f in (tmp_path / "auth").iterdir():
+        assert f.stat().st_mode & 0o777 == 0o600, f
+    assert auth.role("controller").user == "controller"
+    assert auth.role("controller").password != auth.role("sim").password
+    shared = tmp_path / "shared.json"
+    shared.write_text('{"user": "sim", "password": "x"}')
+    shared.chmod(0o644)
+    with pytest.raises(TransportError, match="readable by others"):
+        load_credentials(shared)
+    link = tmp_path / "link.json"
+    link.symlink_to(auth.role_file("sim"))
+    with pytest.raises(TransportError, match="not a regular file"):
+        load_credentials(link)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"user": "sim"}')
+    bad.chmod(0o600)
+    with pytest.raises(TransportError, match="exactly 'user' and 'password'"):
+        load_credentials(bad)
+
+
+def test_a_future_command_never_moves_the_arm_in_realtime(tmp_path):
+    """One well-formed command for tick 2**53, from a process holding the controller's own
+    credentials (a faulty peer inside the run): never applied, counted as rejected."""
+    auth = RunCredentials.create()
+    router = Router(auth)
+    launcher = None
+    try:
+        launcher = _launch(_scenario(tmp_path, "realtime", 3.0), auth, router.port, False)
+        rogue = open_session(embedded_config(router.endpoint, auth.role("controller")))
+        pub = rogue.declare_publisher(Keys().command)
+        while len(router.states) < 1000:  # the episode runs: 1 s in
+            time.sleep(0.01)
+        forged = Command(seq=0, t_sim=0.0, t_wall=time.time(), tick=2**53, tau=np.zeros(7))
+        pub.put(forged.encode())
+        code = launcher.wait("sim")
+        rogue.close()
+    finally:
+        if launcher is not None:
+            launcher.stop()
+        router.close()
+    assert code == 0
+    summary = _episode_summary(launcher)
+    assert summary["commands_rejected_by"].get("future") == 1, summary
+    states = _first_per_tick(router.states, State)
+    # The bridge reports the torque it applied: never the forged zeros.
+    assert not any(np.all(s.tau_measured == 0.0) for s in states[1:])  # tick 0: none yet
+    # The controller kept the arm: it presses the sponge at the end.
+    assert states[-1].contact and -states[-1].wrench_tool[2] > 5.0
+    auth.remove()
+
+
+def test_without_the_runs_credentials_nothing_reaches_the_robot(tmp_path):
+    """The default single-host set-up: a local process without credentials cannot join; one
+    with the recorder's (read-only) role cannot command, set a mode or task, or load a model."""
+    auth = RunCredentials.create()
+    router = Router(auth)
+    launcher = None
+    stop = threading.Event()
+    sent = {"command": 0, "mode": 0, "task": 0}
+    try:
+        # The sim also waits for a "recorder": the rogue, once it listens (its role's token).
+        scenario = _scenario(tmp_path, "lockstep", 2.0)
+        launcher = _launch(scenario, auth, router.port, True, also_await=",recorder")
+        with pytest.raises(TransportError, match="Unable to connect"):
+            open_session(embedded_config(router.endpoint))
+        wrong = auth.role("controller").__class__("controller", "not-the-password")
+        with pytest.raises(TransportError, match="Unable to connect"):
+            open_session(embedded_config(router.endpoint, wrong))
+        rogue = open_session(embedded_config(router.endpoint, auth.role("recorder")))
+        keys = Keys()
+        pub_cmd = rogue.declare_publisher(keys.command)
+        pub_mode = rogue.declare_publisher(keys.mode)
+        pub_task = rogue.declare_publisher(keys.task)
+        states = rogue.declare_subscriber(keys.state)
+        task = Task(
+            seq=0,
+            t_sim=0.0,
+            t_wall=time.time(),
+            episode="rogue",
+            pattern="line",
+            size_m=0.1,
+            period_s=1.0,
+            force_n=50.0,
+            force_amplitude_n=0.0,
+            settle_s=0.0,
+            anchor_world=np.zeros(3),
+            quat_world_task=np.array([1.0, 0.0, 0.0, 0.0]),
+        )
+
+        def answer() -> None:  # answers every state, as the audit's rogue did
+            while not stop.is_set():
+                sample = states.try_recv()
+                if sample is None:
+                    time.sleep(0.0002)
+                    continue
+                s = State.decode(sample.payload.to_bytes())
+                now = time.time()
+                cmd = Command(seq=0, t_sim=s.t_sim, t_wall=now, tick=s.tick, tau=np.zeros(7))
+                pub_cmd.put(cmd.encode())
+                mode = Mode(
+                    seq=0, t_sim=s.t_sim, t_wall=now, mode="adaptive", effective_tick=s.tick + 1
+                )
+                pub_mode.put(mode.encode())
+                pub_task.put(task.encode())
+                sent["command"] += 1
+                sent["mode"] += 1
+                sent["task"] += 1
+
+        thread = threading.Thread(target=answer, daemon=True)
+        thread.start()
+        token = declare_alive(rogue, keys, "recorder")
+        reply = query_models(rogue, keys, ModelsRequest("load", ref="wipe@v1"), 3.0)
+        code = launcher.wait("sim")
+        stop.set()
+        thread.join(5.0)
+        token.undeclare()
+        rogue.close()
+    finally:
+        stop.set()
+        if launcher is not None:
+            launcher.stop()
+        router.close()
+        auth.remove()
+    assert code == 0
+    assert reply is None  # the predictor never heard the request
+    assert sent["command"] > 500  # the rogue did try, all episode long
+    states = _first_per_tick(router.states, State)
+    assert not any(np.all(s.tau_measured == 0.0) for s in states[1:])  # tick 0: none yet
+    telemetry = _first_per_tick(router.telemetry, Telemetry)
+    assert len(telemetry) == 2000
+    assert {t.mode for t in telemetry} == {"normal"}  # the rogue's adaptive never applied
+    assert max(t.f_target_n for t in telemetry) <= 10.0 + 1e-9  # nor its 50-N task
+    assert not any("'rogue'" in line for line in launcher.lines_of("controller"))
+    predictor = next(line for line in launcher.lines_of("predictor") if "PREDICTOR " in line)
+    figures = json.loads(predictor.split("PREDICTOR ", 1)[1])
+    assert figures["swaps"] == 0, figures
