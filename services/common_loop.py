@@ -116,14 +116,15 @@ class RejectLog:
     once, then at most one line per ``interval_s`` [s] with how many came meanwhile. Every
     rejection is counted by the input's :class:`~common.messages.DecodeStats` regardless."""
 
-    def __init__(self, log: logging.Logger, interval_s: float = 5.0) -> None:
+    def __init__(self, log: logging.Logger, interval_s: float = 5.0, clock=time.monotonic) -> None:
         self.log = log
         self.interval_s = interval_s
+        self.clock = clock  # [s]
         self._last: dict[str, tuple[float, int]] = {}  # input → (time logged, total then)
 
     def __call__(self, what: str, stats) -> None:
         """Note one more rejection of input ``what`` (its ``stats`` already count it)."""
-        now = time.monotonic()
+        now = self.clock()
         total = stats.total_rejected
         logged = self._last.get(what)
         if logged is not None and now - logged[0] < self.interval_s:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import threading
 import time
 from pathlib import Path
@@ -15,8 +16,9 @@ import pytest
 from common.auth import RunCredentials, access_control, load_credentials
 from common.errors import TransportError
 from common.keys import Keys
-from common.messages import Command, Mode, State, Task, Telemetry
+from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
 from common.transport import declare_alive, embedded_config, open_session, router_config
+from services.common_loop import RejectLog
 from services.launcher.launcher import Launcher, LaunchPlan, free_port
 from services.predictor.client import query_models
 from services.predictor.requests import ModelsRequest
@@ -119,6 +121,23 @@ def test_the_acl_lets_each_role_send_only_its_own_keys():
         "supervisor"
     ]
     assert acl["default_permission"] == "deny"
+
+
+def test_rejections_are_logged_at_most_once_per_interval(caplog):
+    now = [0.0]
+    log = logging.getLogger("test-reject-log")
+    reject_log = RejectLog(log, interval_s=5.0, clock=lambda: now[0])
+    stats = DecodeStats()
+    with caplog.at_level(logging.WARNING, logger="test-reject-log"):
+        for i in range(12_000):  # 12 s of a 1-kHz flood of bad payloads
+            stats.decode(Command, b"junk")
+            reject_log("command", stats)
+            now[0] = i * 0.001
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 3  # at 0 s, 5 s and 10 s
+    assert stats.total_rejected == 12_000  # every one counted
+    assert "rejected command" in lines[0] and "(1 rejected so far)" in lines[0]
+    assert "5001 in the last 5 s" in lines[1]
 
 
 def test_run_credentials_are_private_and_checked(tmp_path):
