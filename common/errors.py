@@ -19,3 +19,8 @@ class TransportError(ComplyError):
 
 class ModelError(ComplyError):
     """A predictive model file is corrupt, incompatible or fails validation."""
+
+
+class ModelFileError(ModelError):
+    """A model's folder or file is refused before it is read: a symbolic link, not a regular
+    file or folder, missing, or of a size its manifest (or the manifest cap) does not allow."""

@@ -6,6 +6,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import re
+import resource
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +17,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from common.errors import ModelError
+from common.errors import ModelError, ModelFileError
 from common.forcemodel.dataset import Windows
 from common.forcemodel.evaluate import (
     average_ranks,
@@ -26,8 +29,10 @@ from common.forcemodel.evaluate import (
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import (
     MANIFEST_FILE,
+    MAX_MANIFEST_BYTES,
     WEIGHTS_FILE,
     load_model,
+    read_manifest,
     resolve,
     save_model,
     sha256_of,
@@ -273,6 +278,127 @@ def test_normalisation_in_the_manifest_must_match_the_weights(saved):
     m["normalisation"]["out_std"][0] *= 1.01
     _write_manifest(d, m)
     with pytest.raises(ModelError, match=r"normalisation\.out_std differs"):
+        load_model(d)
+
+
+# --------------------------------------------------------------------------- checked before read
+
+
+def test_a_sparse_1_gib_weights_file_is_refused_by_its_size_before_reading(saved):
+    d, _ = saved
+    declared = _manifest(d)["weights"]["bytes"]
+    os.truncate(d / WEIGHTS_FILE, 1 << 30)  # sparse: costs no disk
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ModelFileError, match=rf"{1 << 30} bytes, the manifest says {declared}"):
+        load_model(d)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib < 50 << 10  # < 50 MiB
+
+
+def test_weights_bytes_the_architecture_cannot_have_are_refused_before_reading(saved):
+    d, _ = saved
+    m = _manifest(d)
+    m["weights"]["bytes"] = 1 << 30
+    _write_manifest(d, m)
+    os.truncate(d / WEIGHTS_FILE, 1 << 30)  # the file agrees with the manifest
+    with pytest.raises(ModelError, match=r"weights\.bytes = 1073741824; the architecture's"):
+        load_model(d)
+
+
+def test_a_size_that_differs_from_the_manifest_is_refused(saved):
+    d, _ = saved
+    m = _manifest(d)
+    m["weights"]["bytes"] += 1
+    _write_manifest(d, m)
+    with pytest.raises(ModelFileError, match=r"model\.safetensors: \d+ bytes, the manifest says"):
+        load_model(d)
+
+
+def test_an_oversized_manifest_is_refused_before_it_is_parsed(saved):
+    d, _ = saved
+    os.truncate(d / MANIFEST_FILE, MAX_MANIFEST_BYTES + 1)
+    with pytest.raises(ModelFileError, match=rf"manifest\.json: {MAX_MANIFEST_BYTES + 1} bytes"):
+        read_manifest(d)
+
+
+def _move_out(path: Path, outside: Path) -> None:
+    """Move ``path`` out of the repository to ``outside`` and leave a symbolic link to it."""
+    outside.parent.mkdir(parents=True, exist_ok=True)
+    path.rename(outside)
+    path.symlink_to(outside)
+
+
+@pytest.mark.parametrize("which", ["weights", "manifest", "version", "name"])
+def test_a_symbolic_link_below_the_root_is_refused(saved, tmp_path, which):
+    d, _ = saved  # tmp_path/tiny/v1
+    target = {
+        "weights": d / WEIGHTS_FILE,
+        "manifest": d / MANIFEST_FILE,
+        "version": d,
+        "name": d.parent,
+    }[which]
+    _move_out(target, tmp_path / "outside" / target.name)
+    assert resolve(tmp_path, "tiny@v1") == d  # listed (the folders are followed there) ...
+    with pytest.raises(ModelFileError, match=rf"{target.name}: a symbolic link"):
+        load_model(d)  # ... but not loaded
+    if which != "weights":  # the predictor reads the manifest alone first
+        with pytest.raises(ModelFileError, match=rf"{target.name}: a symbolic link"):
+            read_manifest(d)
+
+
+@pytest.mark.usefixtures("saved")
+def test_the_repository_root_itself_may_be_a_symbolic_link(tmp_path):
+    link = tmp_path / "link"  # the repository root is tmp_path
+    link.symlink_to(tmp_path, target_is_directory=True)
+    assert load_model(resolve(link, "tiny")).info.ref == "tiny@v1"
+
+
+def test_a_fifo_for_weights_is_refused_without_blocking(saved):
+    d, _ = saved
+    (d / WEIGHTS_FILE).unlink()
+    os.mkfifo(d / WEIGHTS_FILE)
+    with pytest.raises(ModelFileError, match=r"model\.safetensors: not a regular file"):
+        load_model(d)
+
+
+@pytest.mark.parametrize(
+    ("file", "text"),
+    [
+        ("../../../../etc/passwd", "is not a plain file name"),
+        ("..", "is not a plain file name"),
+        ("sub/model.safetensors", "is not a plain file name"),
+        ("other.safetensors", "is not 'model.safetensors'"),
+    ],
+)
+def test_a_weights_file_other_than_the_versions_own_is_refused(saved, file, text):
+    d, _ = saved
+    m = _manifest(d)
+    m["weights"]["file"] = file
+    _write_manifest(d, m)
+    with pytest.raises(ModelError, match=re.escape(f"weights.file {file!r} ") + ".*" + text):
+        load_model(d)
+
+
+def test_tensor_shapes_listed_in_the_manifest_must_be_the_architectures(saved):
+    d, _ = saved
+    m = _manifest(d)
+    m["weights"]["tensors"]["head.bias"] = [1]
+    _write_manifest(d, m)
+    with pytest.raises(ModelError, match=r"weights\.tensors: tensor 'head\.bias' has shape \[1\]"):
+        load_model(d)
+    del m["weights"]["tensors"]["head.bias"]
+    _write_manifest(d, m)
+    with pytest.raises(
+        ModelError, match=r"weights\.tensors are not the architecture's: missing \['head\.bias'\]"
+    ):
+        load_model(d)
+
+
+def test_a_malformed_sha256_is_refused(saved):
+    d, _ = saved
+    m = _manifest(d)
+    m["weights"]["sha256"] = m["weights"]["sha256"].upper()
+    _write_manifest(d, m)
+    with pytest.raises(ModelError, match=r"weights\.sha256 .* is not 64 lowercase hex digits"):
         load_model(d)
 
 

@@ -303,3 +303,81 @@ def test_models_cli_without_a_predictor_exits_2(tmp_path):
     )
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "no predictor answered" in proc.stderr
+
+
+def _vm_hwm_kib(pid: int) -> int:
+    """Peak resident memory of a process (``VmHWM`` of /proc/<pid>/status) [KiB]."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no VmHWM in /proc/{pid}/status")
+
+
+def test_unsafe_model_files_are_refused_before_they_are_read(tmp_path):
+    """A 1 GiB sparse weights file (the manifest has the real size), a version folder linked
+    out of the repository and a manifest naming ``../`` weights: each refused with the problem,
+    the predictor's peak resident memory grows by less than 50 MiB and the served model keeps
+    scoring."""
+    models = tmp_path / "models"
+    _model(models, "flat", 1)  # flat@v1, served
+    huge = _model(models, "flat", 2)  # flat@v2: the weights file grown to 1 GiB
+    os.truncate(huge / "model.safetensors", 1 << 30)
+    outside = _model(tmp_path / "elsewhere", "flat", 3).parent  # a whole model folder ...
+    (outside / "v1").rename(outside / "v3")  # ... named flat@v3, linked into the repository
+    manifest = json.loads((outside / "v3" / "manifest.json").read_text())
+    (outside / "v3" / "manifest.json").write_text(json.dumps({**manifest, "version": "v3"}))
+    (models / "flat" / "v3").symlink_to(outside / "v3")
+    traversal = _model(models, "flat", 4)  # flat@v4: weights.file leaves the folder
+    manifest = json.loads((traversal / "manifest.json").read_text())
+    manifest["weights"]["file"] = "../../../../etc/passwd"
+    (traversal / "manifest.json").write_text(json.dumps(manifest))
+
+    port = free_port()
+    env = dict(os.environ, COMPLY_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", PYTHONUNBUFFERED="1")
+    env.pop("ZENOH_CONFIG", None)
+    procs: list[subprocess.Popen] = []
+    session = publisher = None
+    payloads: list[bytes] = []
+    try:
+        procs.append(_start(["router", "--listen", env["COMPLY_ZENOH_CONNECT"]], env))
+        time.sleep(0.3)
+        predictor = _start(
+            [
+                *("predictor", "--models", "flat@v1", "--models-dir", str(models)),
+                *("--rate-hz", str(RATE_HZ)),
+            ],
+            env,
+        )
+        procs.append(predictor)
+        session = open_session(embedded_config(env["COMPLY_ZENOH_CONNECT"]))
+        session.declare_subscriber(KEYS.score, lambda s: payloads.append(s.payload.to_bytes()))
+        _wait(
+            lambda: "predictor" in alive_services(session, KEYS), 60, "alive/predictor", predictor
+        )
+        publisher = Publisher(session)
+        publisher.thread.start()
+        _wait(lambda: len(payloads) >= 5, 20, "the first scores", predictor)
+
+        peak_kib = _vm_hwm_kib(predictor.pid)
+        for version, text in (
+            ("v2", f"{1 << 30} bytes, the manifest says"),
+            ("v3", "v3: a symbolic link"),
+            ("v4", "weights.file '../../../../etc/passwd' is not a plain file name"),
+        ):
+            r = query_models(session, KEYS, ModelsRequest("load", ref=f"flat@{version}"), 20)
+            assert r is not None, f"no reply to load flat@{version}"
+            assert not r["ok"] and text in r["error"], r["error"]
+            assert [m["ref"] for m in r["models"]] == ["flat@v1"]
+        grown_kib = _vm_hwm_kib(predictor.pid) - peak_kib
+        assert grown_kib < 50 << 10, f"peak resident memory grew by {grown_kib} KiB"
+
+        n = len(payloads)
+        _wait(lambda: len(payloads) >= n + 5, 10, "scores after the refusals", predictor)
+        assert all(Score.decode(p).models == ("flat@v1",) for p in payloads[n:])
+    finally:
+        if publisher is not None and publisher.thread.is_alive():
+            publisher.stop()
+        for p in reversed(procs):
+            _end(p)
+        if session is not None:
+            session.close()

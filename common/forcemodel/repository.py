@@ -2,19 +2,29 @@
 
 Weights are safetensors (never pickle). The manifest (JSON) holds the architecture, the input
 and output features, the window and its sample period, the normalisation, what the model was
-trained on, its metrics and the sha256 of the weights file. :func:`load_model` checks all of it
-and raises :class:`~common.errors.ModelError` naming the first problem: a truncated or altered
-file, a manifest that does not match the tensors, a non-finite weight. Versions are ``v1``,
-``v2``, ... in the order they were written; ``name`` alone means the newest.
+trained on, its metrics and, under ``weights``, the weights file's name, size, sha256 and
+tensor shapes. :func:`load_model` checks all of it and raises :class:`~common.errors.ModelError`
+naming the file and the first problem. Before reading anything it refuses a symbolic link
+below the repository root (name folder, version folder, manifest, weights: each opened with
+``O_NOFOLLOW`` relative to its folder's fd), a manifest over :data:`MAX_MANIFEST_BYTES`, and a
+weights file whose size on the open file is not the manifest's ``weights.bytes``
+(:class:`~common.errors.ModelFileError`); it then reads exactly that many bytes. A manifest
+whose ``weights`` disagree with its architecture or the file (a ``file`` other than
+``model.safetensors``, a size or shapes the architecture cannot have, another sha256) is
+refused, as are a file that is not valid safetensors, a tensor that is not float32 or not
+finite, and a normalisation that differs from the manifest's. Versions are ``v1``, ``v2``, ...
+in the order they were written; ``name`` alone means the newest.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
 import os
 import re
+import stat
 import tempfile
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -26,7 +36,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from common.errors import ModelError
+from common.errors import ModelError, ModelFileError
 from common.forcemodel.net import ForceNet, NetConfig
 
 FORMAT = "comply.force_model"
@@ -56,6 +66,16 @@ _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _VERSION = re.compile(r"^v([1-9][0-9]{0,5})$")
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std")
 _OPTIONAL_ARCH = {"sigma_floor_n"}  # added in format version 1 later; default 0 (no floor)
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_ROOT_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC
+_DIR_FLAGS = _ROOT_FLAGS | os.O_NOFOLLOW
+_FILE_FLAGS = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC  # a FIFO cannot block
+
+MAX_MANIFEST_BYTES = 1 << 20
+"""A larger manifest is refused before it is read (the shipped ones have 7–21 kB)."""
+MAX_HEADER_BYTES = 1 << 16
+"""Room for the safetensors header (its 8-byte length excluded) beyond the float32 tensors: a
+weights file's ``weights.bytes`` must lie within it (the shipped headers have 1792 bytes)."""
 
 
 @dataclass(frozen=True)
@@ -264,15 +284,107 @@ def _need(m: dict, key: str, kind: type | tuple[type, ...], where: str = "manife
     return v
 
 
-def read_manifest(model_dir: Path) -> ModelInfo:
-    """Parse and check a version's manifest (not the weights)."""
-    model_dir = Path(model_dir)
+class _VersionFolder:
+    """``<root>/<name>/<version>`` opened one folder at a time, files read through its fd.
+
+    The root is opened as given (it may be, or lie under, a symbolic link: it is the user's
+    choice). Below it nothing is followed: the name and version folders are opened with
+    ``O_DIRECTORY | O_NOFOLLOW`` relative to their parent's fd, the files with ``O_NOFOLLOW``
+    relative to the version folder's, so a link swapped in between a check and a read is
+    refused too. Use as a context manager (it holds the version folder's fd).
+    """
+
+    def __init__(self, model_dir: Path) -> None:
+        self.path = Path(model_dir)
+        name, version = self.path.parent.name, self.path.name
+        if not _NAME.match(name) or not _VERSION.match(version):
+            raise ModelError(
+                f"{self.path}: not <repository>/<name>/<version> (name: 1–64 letters, digits, "
+                "'_' or '-'; version: v1, v2, ...)"
+            )
+        root = self.path.parent.parent
+        root_fd = _open_at(root, str(root), _ROOT_FLAGS, None, "no such repository folder")
+        try:
+            name_fd = _open_at(self.path.parent, name, _DIR_FLAGS, root_fd, "no such model folder")
+        finally:
+            os.close(root_fd)
+        try:
+            self.fd = _open_at(self.path, version, _DIR_FLAGS, name_fd, "no such version folder")
+        finally:
+            os.close(name_fd)
+
+    def __enter__(self) -> _VersionFolder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        os.close(self.fd)
+
+    def read(
+        self, filename: str, missing: str, *, size: int | None = None, limit: int | None = None
+    ) -> bytes:
+        """All of ``filename`` (a regular file, not a link), after its size was checked on the
+        open file against ``size`` (exactly) or ``limit`` (at most)."""
+        path = self.path / filename
+        fd = _open_at(path, filename, _FILE_FLAGS, self.fd, missing)
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise ModelFileError(f"{path}: not a regular file")
+            n = st.st_size
+            if size is not None and n != size:
+                raise ModelFileError(
+                    f"{path}: {n} bytes, the manifest says {size}: the file is truncated, "
+                    "altered or not this model's; refused before reading it"
+                )
+            if limit is not None and n > limit:
+                raise ModelFileError(
+                    f"{path}: {n} bytes, more than the {limit} allowed; refused before reading it"
+                )
+            chunks, left = [], n
+            while left > 0 and (chunk := os.read(fd, left)):
+                chunks.append(chunk)
+                left -= len(chunk)
+            if left or os.read(fd, 1):
+                raise ModelFileError(f"{path}: changed size while it was read ({n} bytes at open)")
+            return b"".join(chunks)
+        finally:
+            os.close(fd)
+
+    def manifest(self) -> ModelInfo:
+        """The version's manifest, at most :data:`MAX_MANIFEST_BYTES`, parsed and checked."""
+        raw = self.read(MANIFEST_FILE, "no manifest", limit=MAX_MANIFEST_BYTES)
+        return _parse_manifest(self.path, raw)
+
+
+def _open_at(path: Path, name: str, flags: int, dir_fd: int | None, missing: str) -> int:
+    """``os.open(name, flags, dir_fd=dir_fd)``; a failure as a ModelFileError on ``path``."""
+    try:
+        return os.open(name, flags, dir_fd=dir_fd)
+    except OSError as e:
+        is_link = False
+        if flags & os.O_NOFOLLOW:
+            try:
+                is_link = stat.S_ISLNK(os.stat(name, dir_fd=dir_fd, follow_symlinks=False).st_mode)
+            except OSError:
+                pass
+        if is_link:
+            problem = "a symbolic link; the repository follows no link below its root"
+        elif e.errno == errno.ENOENT:
+            problem = missing
+        elif e.errno == errno.ENOTDIR:
+            problem = "not a folder"
+        else:
+            problem = f"cannot be opened ({e.strerror})"
+        raise ModelFileError(f"{path}: {problem}") from None
+
+
+def _parse_manifest(model_dir: Path, raw: bytes) -> ModelInfo:
     path = model_dir / MANIFEST_FILE
     try:
-        m = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{path}: no manifest") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        m = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ModelError(f"{path}: not UTF-8 ({e})") from None
+    except (ValueError, RecursionError) as e:
         raise ModelError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(m, dict):
         raise ModelError(f"{path}: expected a JSON object")
@@ -320,22 +432,90 @@ def read_manifest(model_dir: Path) -> ModelInfo:
     return ModelInfo(name, version, config, inputs, outputs, float(period), m)
 
 
-def load_model(model_dir: Path) -> LoadedModel:
-    """Load and validate one version; raises :class:`ModelError` naming what is wrong."""
-    model_dir = Path(model_dir)
-    info = read_manifest(model_dir)
+def read_manifest(model_dir: Path) -> ModelInfo:
+    """Read, parse and check a version's manifest (not the weights); ModelError if wrong."""
+    with _VersionFolder(model_dir) as folder:
+        return folder.manifest()
+
+
+@dataclass(frozen=True)
+class _DeclaredWeights:
+    file: str
+    sha256: str
+    bytes: int
+    tensors: dict[str, tuple[int, ...]]
+
+
+def _declared_weights(info: ModelInfo, path: Path) -> _DeclaredWeights:
+    """The manifest's ``weights``, checked against the architecture before any file is read:
+    a plain file name that is :data:`WEIGHTS_FILE`, a hex sha256, the tensors and their
+    shapes the architecture has, and a size those float32 tensors plus a safetensors header
+    of at most :data:`MAX_HEADER_BYTES` can have."""
     w = _need(info.manifest, "weights", dict)
-    path = model_dir / WEIGHTS_FILE
-    try:
-        blob = path.read_bytes()
-    except FileNotFoundError:
-        raise ModelError(f"{path}: weights file missing") from None
-    expected = _need(w, "sha256", str, "manifest.weights")
-    if sha256_of(blob) != expected:
+    where = "manifest.weights"
+    file = _need(w, "file", str, where)
+    if "/" in file or "\\" in file or "\0" in file or file in ("", ".", ".."):
+        raise ModelError(
+            f"{path}: weights.file {file!r} is not a plain file name in the version folder"
+        )
+    if file != WEIGHTS_FILE:
+        raise ModelError(
+            f"{path}: weights.file {file!r} is not {WEIGHTS_FILE!r}, the file a version's "
+            "weights are in"
+        )
+    digest = _need(w, "sha256", str, where)
+    if not _SHA256.match(digest):
+        raise ModelError(f"{path}: weights.sha256 {digest[:80]!r} is not 64 lowercase hex digits")
+    size = _need(w, "bytes", int, where)
+    listed = _need(w, "tensors", dict, where)
+    tensors = {}
+    for k, shape in listed.items():
+        ok = isinstance(shape, list) and all(type(n) is int and n >= 0 for n in shape)
+        if not ok:
+            raise ModelError(f"{path}: weights.tensors[{k!r}] = {shape!r} is not a shape")
+        tensors[k] = tuple(shape)
+    with torch.device("meta"):  # shapes only: nothing allocated for a huge architecture
+        want = {k: tuple(v.shape) for k, v in ForceNet(info.config).state_dict().items()}
+    if set(tensors) != set(want):
+        missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
+        raise ModelError(
+            f"{path}: weights.tensors are not the architecture's: missing {missing}, "
+            f"unexpected {extra}"
+        )
+    for k, shape in want.items():
+        if tensors[k] != shape:
+            raise ModelError(
+                f"{path}: weights.tensors: tensor {k!r} has shape {list(tensors[k])}, the "
+                f"manifest's architecture needs {list(shape)}"
+            )
+    data = 4 * sum(math.prod(s) for s in want.values())
+    lo, hi = data + 8 + 2, data + 8 + MAX_HEADER_BYTES  # 2: the least header, '{}'
+    if not lo <= size <= hi:
+        raise ModelError(
+            f"{path}: weights.bytes = {size}; the architecture's float32 tensors take {data} "
+            f"bytes, so its safetensors file has {lo}–{hi}"
+        )
+    return _DeclaredWeights(file, digest, size, tensors)
+
+
+def load_model(model_dir: Path) -> LoadedModel:
+    """Load and validate one version; raises :class:`ModelError` naming what is wrong.
+
+    Everything that can be checked before the weights are read is: no link below the root,
+    the manifest's size and content, its ``weights`` against the architecture, the weights
+    file's size on the open file against ``weights.bytes``. Then the file is read (exactly
+    that many bytes) and its sha256, tensors, dtypes, finiteness and normalisation checked.
+    """
+    model_dir = Path(model_dir)
+    with _VersionFolder(model_dir) as folder:
+        info = folder.manifest()
+        declared = _declared_weights(info, model_dir / MANIFEST_FILE)
+        blob = folder.read(declared.file, "weights file missing", size=declared.bytes)
+    path = model_dir / declared.file
+    if sha256_of(blob) != declared.sha256:
         raise ModelError(
             f"{path}: sha256 {sha256_of(blob)[:12]}… does not match the manifest's "
-            f"{expected[:12]}… ({len(blob)} bytes, manifest says {w.get('bytes')}): the file is "
-            "truncated or altered"
+            f"{declared.sha256[:12]}… ({len(blob)} bytes): the file is truncated or altered"
         )
     try:
         tensors = st_load(blob)

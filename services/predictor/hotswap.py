@@ -4,8 +4,9 @@ Runs on the predictor's admin thread, never on the scoring path. A ``load``:
 
 1. resolves the ref in the repository, reads its manifest and grows the tick buffer to the
    model's L·S (so its window is full by the time it is ready);
-2. loads and validates it (``repository.load_model``: manifest, tensor shapes, finite weights,
-   sha256) and checks it takes the telemetry's features at a whole number of ticks;
+2. loads and validates it (``repository.load_model``: no link below the repository root, the
+   files' sizes against the manifest before they are read, manifest, tensor shapes, finite
+   weights, sha256) and checks it takes the telemetry's features at a whole number of ticks;
 3. warms it up: a forward pass on a zero window and one on the current real window; every
    output must be finite;
 4. builds the new immutable set (``name@v2`` replaces a served ``name@v1``: one version per
