@@ -29,7 +29,7 @@ from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import FORMAT, save_model, sha256_of
 from common.keys import Keys
 from common.messages import Score, Telemetry
-from common.transport import alive_services, embedded_config, open_session
+from common.transport import alive_services, embedded_config, open_session, router_config
 from services.common_loop import die_with_parent
 from services.launcher.launcher import free_port
 from services.predictor.client import query_models
@@ -290,17 +290,33 @@ def test_hot_swap_while_scoring(tmp_path):
     assert summary["requests"]["failed"] == 4  # three bad files and the CLI's ghost
 
 
-def test_models_cli_without_a_predictor_exits_2(tmp_path):
-    port = free_port()  # nobody listens: the session finds no router and no predictor
+def _models_list(port: int) -> subprocess.CompletedProcess:
     env = dict(os.environ, COMPLY_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}")
     env.pop("ZENOH_CONFIG", None)
-    proc = subprocess.run(
+    env.pop("COMPLY_ZENOH_CREDENTIALS", None)
+    return subprocess.run(
         [sys.executable, "-m", "services", "models", "list", "--timeout", "1"],
         env=env,
         capture_output=True,
         text=True,
         timeout=120,
     )
+
+
+def test_models_cli_without_a_router_exits_2():
+    proc = _models_list(free_port())  # nobody listens: the client finds no router
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "cannot open a Zenoh session" in proc.stderr
+    assert "is the router running?" in proc.stderr
+
+
+def test_models_cli_without_a_predictor_exits_2():
+    port = free_port()
+    router = open_session(router_config(f"tcp/127.0.0.1:{port}"))  # a router, no predictor
+    try:
+        proc = _models_list(port)
+    finally:
+        router.close()
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "no predictor answered" in proc.stderr
 
