@@ -24,6 +24,10 @@ counts as calm nor ends a recovery. Without that, a late score of stiff wiping f
 adaptive phase ended the recovery that followed at once (a realtime run of 2026-12-20 with the
 predictor seconds behind). A score that does not report the mode is taken as current.
 
+A supervisor that starts while an episode is already running (a restart) begins in adaptive
+(:meth:`ModeMachine.begin`), not normal: it has judged nothing, and only judged scores may make
+the robot stiff again, through recovery like after any anomaly.
+
 The abnormal score starts from 0 at every transition, so the evidence that caused one transition
 is not counted again for the next. No anomaly is judged before ``ignore_before_s`` (settling and
 the first approach are not wiping). Pure logic over (time, score, deficit): no Zenoh here.
@@ -131,6 +135,21 @@ class ModeMachine:
         self._calm_since_s: float | None = None  # start of the current run of no-deficit scores
         self._pressing_since_s: float | None = None  # start of the current run of pressing ones
         self.stale_scores = 0  # scores of a controller in another mode than the machine's
+
+    def begin(self, mode: str, t_s: float) -> None:
+        """Start in ``mode`` at score time ``t_s`` [s] instead of in normal, with no transition.
+
+        A supervisor that starts while an episode is already running begins ``adaptive``: it has
+        judged nothing yet, so the robot stays compliant until judged scores lead it through
+        recovery back to normal (``hold_s`` and ``calm_s`` count from ``t_s``).
+        """
+        if mode not in MODES:
+            raise ValueError(f"mode {mode!r} is not one of {', '.join(MODES)}")
+        self.mode = mode
+        self._since_s = t_s
+        self._calm_since_s = None
+        self._pressing_since_s = None
+        self.abnormal.reset(t_s)
 
     def _go(self, to: str, t_s: float, cause: str) -> Transition:
         tr = Transition(t_s, self.mode, to, cause, self.abnormal.value)

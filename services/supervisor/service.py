@@ -6,6 +6,9 @@
   machine (``modes.py``). A transition is published as a ``Mode`` that takes effect at the tick
   after the score's, with its cause; every decision is published as a ``Status`` (in lockstep
   the robot bridge waits for it, so the effect lands on the next tick).
+- Start-up: a supervisor that starts while an episode is already running (a restart: the
+  robot bridge's states flow before its liveliness token exists) starts ``adaptive`` and goes
+  normal only through recovery, after judged scores (:func:`running_episode`).
 - Fail-safe: once a predictor has been seen, if its liveliness token vanishes or scores stop for
   ``score_deadline_s``, the robot is held compliant (``adaptive``) and the status says why.
   Without any predictor the supervisor keeps ``normal`` and says it is not detecting.
@@ -22,8 +25,8 @@ import zenoh
 
 from common.config import load_toml
 from common.errors import ComplyError, ConfigError
-from common.messages import DecodeStats, Mode, Score, Status
-from common.transport import Inbox, declare_alive
+from common.messages import DecodeStats, Mode, Score, State, Status
+from common.transport import Inbox, alive_services, declare_alive
 from services.common_loop import add_common_arguments, start_service
 from services.supervisor.abnormal import (
     PERIOD_SCORES,
@@ -36,6 +39,15 @@ from services.supervisor.modes import ModeMachine, Transition
 from services.supervisor.task import task_message
 
 IDLE_S = 0.0005  # sleep of the loop when nothing arrived [s]
+
+JOIN_PROBE_S = 0.5
+"""How long a starting supervisor listens for the robot bridge's states before it declares its
+liveliness token [s] (:func:`running_episode`). A bridge that runs publishes one every tick in
+realtime, every tick or at least every 0.2 s (its re-sends) in lockstep; a bridge that waits
+for the supervisor's token before tick 0 publishes none."""
+
+JOIN_ROUND_TRIP_S = 2.0
+"""Longest wait for the round trip through the router that starts the probe [s]."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -99,6 +111,19 @@ class Supervisor:
         self._liveliness = session.liveliness().declare_subscriber(
             keys.alive("predictor"), self._on_liveliness, history=True
         )
+
+    def join_running_episode(self, tick: int, t_sim: float) -> None:
+        """Start adaptive: the episode was already running at state ``tick`` (sim time
+        ``t_sim`` [s]) when this supervisor started. The first mode, effective at the next
+        tick, says so; normal comes only through recovery, after judged scores."""
+        self.machine.begin("adaptive", t_sim)
+        self.last_tick, self.last_t_sim = tick, t_sim
+        self.effective_tick = tick + 1
+        self.cause = (
+            f"supervisor started during a running episode (tick {tick}): compliant until "
+            "judged scores say normal"
+        )
+        self.log.warning("%s", self.cause)
 
     def _on_liveliness(self, sample) -> None:
         # Runs on Zenoh's thread: only flags; the loop acts on them.
@@ -250,6 +275,60 @@ class Supervisor:
         self.scores.close()
 
 
+def running_episode(
+    session: zenoh.Session, keys, sup: Supervisor, probe_s: float = JOIN_PROBE_S, stop=None
+) -> State | None:
+    """The newest state of an episode that is already running, or None if none came in
+    ``probe_s`` [s]. Call it before declaring the supervisor's liveliness token.
+
+    The signal is the robot bridge's ``state``: a bridge started with the supervisor waits for
+    the supervisor's token before its first tick, so no state can come before the token in
+    the normal case; a running bridge publishes states every tick in realtime. A lockstep
+    bridge waits at every decision tick for the ``Status`` of that tick while the last one
+    said detecting, and after a crash of the supervisor it waits out its decision time-out
+    (10 s) at each of them; so this publishes a ``Status`` that says the supervisor is not
+    detecting (true: it has judged nothing yet), which lets the bridge step on (its states then
+    show the episode), as before the first score of an episode. In the normal case the bridge
+    was not waiting for decisions, and the status changes nothing.
+    """
+    states = Inbox(session, keys.state, capacity=8)
+    stats = DecodeStats()
+    try:
+        # A round trip through the router first: once it answered, the router has the state
+        # subscription above and this session knows the router's subscribers, so the window
+        # does not run out while they are still on their way (a new session, a loaded machine).
+        t0 = time.monotonic()
+        alive_services(session, keys, timeout_s=JOIN_ROUND_TRIP_S)
+        start = time.monotonic()
+        released_s = None
+        while not (stop is not None and stop):
+            now = time.monotonic()
+            if released_s is None and sup.pub_status.matching_status.matching:
+                sup._publish_status(detecting=False)  # a put before the match could be dropped
+                released_s = now - start
+            payload = states.recv(min(0.01, max(start + probe_s - now, 0.0)))
+            if payload is not None:
+                newest = None
+                for p in (payload, *states.drain()):
+                    state = stats.decode(State, p)
+                    if state is not None and (newest is None or state.tick > newest.tick):
+                        newest = state
+                if newest is not None:
+                    return newest
+            if time.monotonic() >= start + probe_s:
+                break
+        sup.log.info(
+            "no state in %.2f s before the liveliness token (after a %.2f s round trip; "
+            "not-detecting status %s): the episode starts with this supervisor",
+            time.monotonic() - start,
+            start - t0,
+            "not sent: nobody subscribes" if released_s is None else f"sent at {released_s:.2f} s",
+        )
+        return None
+    finally:
+        states.close()
+
+
 HELD_UP_S = 1.0
 """A turn of the loop later than this is logged: the fail-safe deadline cannot act meanwhile."""
 
@@ -301,6 +380,9 @@ def main(args: argparse.Namespace) -> int:
         query.reply(keys.task, task_payload)
 
     queryable = session.declare_queryable(keys.task, answer_task)
+    joined = running_episode(session, keys, sup, stop=stop)
+    if joined is not None:
+        sup.join_running_episode(joined.tick, joined.t_sim)
     token = declare_alive(session, keys, "supervisor")
     log.info(
         "supervising %r: threshold %g, reference offset %g, horizon %g s",
