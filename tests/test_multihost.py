@@ -41,12 +41,8 @@ import pytest
 from bench.bench_multihost import LineReader, Testbed, stop_process, unavailable
 from common.messages import DecodeStats, EpisodeEvent, Mode, Score, State, Status, Telemetry
 from common.scenario import load_scenario
-from services.launcher.episode import (
-    Detection,
-    EpisodeRecord,
-    _first_per_tick,
-    evaluate_record,
-)
+from services.launcher.episode import RECORDED, Detection, EpisodeRecord, evaluate_record
+from services.launcher.streams import EpisodeStreams
 from services.sim.service import SimServiceConfig
 
 pytestmark = pytest.mark.processes
@@ -116,7 +112,8 @@ def _models(tmp: Path) -> Path:
 
 
 def _record(dump: Path, scenario_path: Path) -> tuple[EpisodeRecord, dict[str, list]]:
-    """The tap's recording as an EpisodeRecord, and the receive wall times per key."""
+    """The tap's recording as an EpisodeRecord (as ``comply eval`` keeps it), and the decoded
+    messages with their receive wall times per key."""
     raw = msgpack.unpackb(dump.read_bytes(), raw=False)
     stats = DecodeStats()
 
@@ -131,19 +128,12 @@ def _record(dump: Path, scenario_path: Path) -> tuple[EpisodeRecord, dict[str, l
         "mode": decoded("mode", Mode),
         "episode": decoded("episode", EpisodeEvent),
     }
-    record = EpisodeRecord(
-        load_scenario(scenario_path),
-        "adaptive",
-        _first_per_tick(m for _, m in rows["state"]),
-        _first_per_tick(m for _, m in rows["telemetry"]),
-        None,
-        stats.total_rejected,
-        scores=[m for _, m in rows["score"]],
-        statuses=[m for _, m in rows["status"]],
-        modes=[m for _, m in rows["mode"]],
-        episode_events=[m for _, m in rows["episode"]],
-        detection=DETECTION,
-    )
+    scenario = load_scenario(scenario_path)
+    streams = EpisodeStreams(scenario)
+    for name in RECORDED:
+        for _, p in raw[name]:
+            streams.add(name, p)
+    record = EpisodeRecord.from_streams(streams, scenario, "adaptive", detection=DETECTION)
     return record, rows
 
 
@@ -305,9 +295,10 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
     # The first ticks computed after the cut's decision barrier are compliant-bound already.
     tick_cut = max(m.tick for _, m in rows["telemetry"] if m.t_wall <= t_cut)
     barrier = (tick_cut // DETECTION.every_ticks + 1) * DETECTION.every_ticks  # sim waits there
-    after_cut = [m.mode for m in record.telemetry if barrier < m.tick <= barrier + 50]
+    tel = record.telemetry
+    after_cut = tel.mode[(tel.tick > barrier) & (tel.tick <= barrier + 50)].tolist()
     assert after_cut and set(after_cut) == {"adaptive"}, after_cut
-    scores_after = [s for s in record.scores if s.t_sim * 1e3 > CUT_AFTER_TICK]
+    scores_after = [s for _, s in rows["score"] if s.t_sim * 1e3 > CUT_AFTER_TICK]
     assert scores_after, "no score after the cable came back"
     assert (tmp_path / "runs" / "multihost" / "recording.rrd").is_file()
 

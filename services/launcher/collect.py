@@ -73,17 +73,22 @@ def episode_dataset(
     scenario_path: str,
     config: EvalConfig = EvalConfig(),
 ) -> Dataset:
-    """The dataset of one recorded episode: a row per telemetry tick, sorted by tick."""
-    tel = sorted(record.telemetry, key=lambda m: m.tick)
-    if not tel:
+    """The dataset of one recorded episode: a row per telemetry tick, sorted by tick (the
+    episode run with ``run_episode(..., dataset=True)``)."""
+    tel = record.telemetry
+    data = tel.dataset
+    if data is None:
+        raise ComplyError(f"{record.scenario.name}: the episode was not recorded for a dataset")
+    if not len(tel):
         raise ComplyError(f"{record.scenario.name}: the episode produced no telemetry")
-    contact_of = {s.tick: bool(s.contact) for s in record.states}
-    contact = [contact_of.get(m.tick) for m in tel]  # None: that tick's state was not recorded
-    tick = np.array([m.tick for m in tel], dtype=np.int64)
-    t_s = np.array([m.t_sim for m in tel])
-    modes = np.array([m.mode for m in tel])
-    v_tool = np.array([m.v_tool for m in tel]).reshape(-1, 6)  # (N, 6)
-    wrench_tool = np.array([m.wrench_tool for m in tel]).reshape(-1, 6)  # (N, 6)
+    in_contact, known = record.states.contact_at(tel.tick)
+    # None: that tick's state was not recorded
+    contact = [bool(c) if k else None for c, k in zip(in_contact, known, strict=True)]
+    tick = tel.tick
+    t_s = tel.t_sim
+    modes = tel.mode
+    v_tool = data["v_tool"]  # (N, 6)
+    wrench_tool = data["wrench_tool"]  # (N, 6)
     moving = tick > 0
     dt_s = float(np.median(t_s[moving] / tick[moving])) if moving.any() else 0.001
     dt_s = round(dt_s, 9)
@@ -93,12 +98,12 @@ def episode_dataset(
         "tick": tick,
         "t_s": t_s,
         "mode": modes.tolist(),
-        "phase": np.array([m.phase for m in tel]),
+        "phase": data["phase"],
         **{n: v_tool[:, i] for i, n in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))},
         **{n: wrench_tool[:, i] for i, n in enumerate(("fx", "fy", "fz", "mx", "my", "mz"))},
-        "f_target_n": np.array([m.f_target_n for m in tel]),
-        "f_measured_n": np.array([m.f_measured_n for m in tel]),
-        "stiffness_scale": np.array([m.stiffness_scale for m in tel]),
+        "f_target_n": data["f_target_n"],
+        "f_measured_n": data["f_measured_n"],
+        "stiffness_scale": tel.stiffness_scale,
         "contact": contact,
         "disturbance": disturbance_labels(t_s, record.scenario.disturbances).tolist(),
         "normal": normal_mask(t_s, record.scenario.disturbances, config, modes),
@@ -170,9 +175,10 @@ def collect(
                 robot=robot,
                 prefix=prefix,
                 controller_config=controller_config,
+                dataset=True,
                 **({} if detection is None else {"detection": detection}),
             )
-        if record is None:
+        if code != 0 or record is None or not record.complete:
             if log is None:
                 print(episode_log.getvalue(), file=sys.stderr)
             bar.close()

@@ -4,26 +4,46 @@ The evaluating process hosts the Zenoh router itself and records ``state``, ``te
 ``score``, ``status``, ``mode`` and the sim's episode events from the first tick on; the
 services connect to it as they would to the embedded router. With a detector the predictor
 scores the telemetry with the given models and the supervisor switches modes; in lockstep the
-sim waits for each decision. After the episode the streams are decoded and turned into the
-metrics of DESIGN.md.
+sim waits for each decision. Each payload is decoded as it arrives into the compact columns of
+``streams.py`` (memory taken when the episode starts, not growing with it), checked against
+the episode's clock; after the episode those are turned into the metrics of DESIGN.md.
+
+Its outputs are checked before any service starts (``outputs.py``). An episode cut short — a
+service that exits, SIGINT or SIGTERM — is still evaluated up to where it ran, marked
+``"complete": false`` with the reason; the exit codes are :data:`EXIT_REFUSED` and the others
+below (``docs/eval.md``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import signal
 import sys
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from common.auth import RunCredentials
+from common.errors import ComplyError
 from common.keys import Keys
-from common.messages import DecodeStats, EpisodeEvent, Mode, Score, State, Status, Telemetry
 from common.scenario import Scenario, load_scenario
 from common.transport import open_session, router_config
 from services.controller.force_impedance import task_spec_from_message
-from services.launcher.launcher import LaunchPlan, free_port, run
+from services.launcher.launcher import Launcher, LaunchPlan, free_port
+from services.launcher.outputs import check_outputs, recording_status
+from services.launcher.streams import (
+    EpisodeStreams,
+    ScoreSummary,
+    StateColumns,
+    StatusSummary,
+    TelemetryColumns,
+    Transition,
+)
 from services.predictor.config import SHIPPED_MODELS, PredictorConfig
 from services.supervisor.evaluation import (
     EvalConfig,
@@ -113,22 +133,33 @@ def check_models(detection: Detection) -> None:
 
 @dataclass
 class Tap:
-    """A router that also records every payload of the keys it is asked for."""
+    """A router that also records what arrives on the keys an evaluation records (:data:`RECORDED`).
+
+    streams: decodes each payload on arrival and keeps only what the evaluation needs
+        (:class:`~services.launcher.streams.EpisodeStreams`; ``comply eval``).
+    payloads: without ``streams``, every raw payload by key name (for tests that look at the
+        raw streams of a short episode; this grows with the episode).
+    """
 
     keys: Keys
     port: int = field(default_factory=free_port)
     payloads: dict[str, list[bytes]] = field(default_factory=dict)
+    streams: EpisodeStreams | None = None
+    auth: RunCredentials | None = field(default_factory=RunCredentials.create)
 
     def __post_init__(self) -> None:
-        self.session = open_session(router_config(f"tcp/127.0.0.1:{self.port}"))
+        self.session = open_session(
+            router_config(f"tcp/127.0.0.1:{self.port}", self.auth, self.keys.prefix)
+        )
         self._subs = []
         for name in RECORDED:
-            self.payloads[name] = []
             key = getattr(self.keys, name)
-            self._subs.append(self.session.declare_subscriber(key, self._append(name)))
+            self._subs.append(self.session.declare_subscriber(key, self._callback(name)))
 
-    def _append(self, name: str):
-        store = self.payloads[name]
+    def _callback(self, name: str):
+        if self.streams is not None:
+            return self.streams.adder(name)
+        store = self.payloads.setdefault(name, [])
 
         def callback(sample) -> None:
             store.append(sample.payload.to_bytes())
@@ -140,44 +171,36 @@ class Tap:
         for s in self._subs:
             s.undeclare()
         self.session.close()
-
-
-def _first_per_tick(messages):
-    """One message per tick: the lockstep bridge repeats a state until it is answered."""
-    seen, out = set(), []
-    for m in messages:
-        if m.tick not in seen:
-            seen.add(m.tick)
-            out.append(m)
-    return out
+        if self.auth is not None:
+            self.auth.remove()
 
 
 def evaluate(
     scenario,
     controller: str,
-    states,
-    telemetry,
+    states: StateColumns,
+    telemetry: TelemetryColumns,
     episode_summary: dict | None,
     config: EvalConfig = EvalConfig(),
     onsets_s: dict[int, float] | None = None,
 ) -> dict:
     """The evaluation dictionary of one episode from its decoded streams.
 
+    states, telemetry: one per tick (any number of ticks: an episode cut short has fewer, and
+    none at all is evaluated too); episode_summary: the sim's ``EPISODE`` line, or None.
     onsets_s: disturbance index → sim time it first acted on the robot (the sim's
     ``disturbance_onset`` events); detection latencies are measured from it.
     """
     spec = task_spec_from_message(task_message(scenario, 0))
-    t_state = np.array([s.t_sim for s in states])
-    p_tool = np.array([s.p_world_tool for s in states]).reshape(-1, 3)
-    f_contact = np.array([np.linalg.norm(s.wrench_tool[:3]) for s in states])
-    t_tel = np.array([m.t_sim for m in telemetry])
-    modes = np.array([m.mode for m in telemetry])
-    f_err = np.array([m.f_measured_n - m.f_target_n for m in telemetry])
-    compute_us = np.array([m.compute_us for m in telemetry])
+    t_state = states.t_sim
+    p_tool = states.p_world_tool
+    t_tel = telemetry.t_sim
+    modes = telemetry.mode
+    f_err = telemetry.f_error_n
+    compute_us = telemetry.compute_us
 
     tel_mask = normal_mask(t_tel, scenario.disturbances, config, modes)
-    mode_at_state = dict(zip((m.tick for m in telemetry), modes, strict=True))
-    state_modes = np.array([mode_at_state.get(s.tick, "normal") for s in states])
+    state_modes = telemetry.mode_at(states.tick)  # "normal" where the tick has no telemetry
     state_mask = normal_mask(t_state, scenario.disturbances, config, state_modes)
     path_d = path_distance_m(
         p_tool[state_mask], scenario.task, spec.anchor_world, spec.R_world_task, config.path_samples
@@ -191,17 +214,17 @@ def evaluate(
     if "period" in summary:
         loop["period_us"] = summary["period"]
         loop["held_ticks"] = summary.get("held_ticks")
-    contact_at = {s.tick: bool(s.contact) for s in states}
+    # A tick whose state was not recorded does not count as wiping; without any state
+    # (nothing recorded) contact is not known and not required.
+    contact, _ = states.contact_at(telemetry.tick)
     events = disturbance_events(
         scenario.disturbances,
         onsets_s or {},
         t_tel,
         modes,
-        np.array([m.stiffness_scale for m in telemetry]),
+        telemetry.stiffness_scale,
         config,
-        # A tick whose state was not recorded does not count as wiping; without any state
-        # (nothing recorded) contact is not known and not required.
-        np.array([contact_at.get(m.tick, False) for m in telemetry]) if states else None,
+        contact if len(states) else None,
     )
     add_interaction(events["events"], summary.get("drags"))
     return {
@@ -212,10 +235,8 @@ def evaluate(
         "controller": controller,
         "force_rmse_n": rms(f_err[tel_mask]),
         "path_rmse_m": rms(path_d),
-        "peak_contact_force_n": float(f_contact.max()) if f_contact.size else None,
-        "contact_share_normal": float(
-            np.mean([s.contact for s, m in zip(states, state_mask, strict=True) if m])
-        )
+        "peak_contact_force_n": states.peak_force_n,
+        "contact_share_normal": float(np.mean(states.contact[state_mask]))
         if state_mask.any()
         else None,
         **events,
@@ -232,34 +253,60 @@ def evaluate(
 
 @dataclass(frozen=True)
 class EpisodeRecord:
-    """The decoded streams of one episode run over Zenoh.
+    """What was kept of one episode run over Zenoh (``streams.py``: decoded on arrival).
 
     scenario: the scenario the services ran (as loaded from the path they were given).
     controller: the controller service's control law.
-    states: one :class:`State` per tick, in arrival order (the first copy of each tick).
-    telemetry: one :class:`Telemetry` per tick, likewise.
+    states, telemetry: the first state / telemetry of each tick, in tick order, as columns.
     summary: the sim's ``EPISODE`` summary line, parsed, or None if it printed none.
-    rejected_messages: recorded payloads that failed to decode.
-    scores, statuses, modes, episode_events: the predictor's scores, the supervisor's
-        decisions and modes, the sim's episode events, in arrival order.
+    rejected_messages: payloads not used: failed to decode, or beyond the episode's clock.
+    scores, statuses: what the evaluation uses of the predictor's scores and the supervisor's
+        decisions; transitions: the supervisor's mode changes, in arrival order; onsets:
+        disturbance index → sim time of its ``disturbance_onset``.
     detection: how anomalies were detected.
+    complete: the episode ran to its end (the sim exited with 0, nothing else died, no signal);
+        incomplete_reason: why not (None when complete).
+    recording: with the recorder, ``{"ok", "path", "error"}`` (:func:`recording_status`);
+        None without.
     """
 
     scenario: Scenario
     controller: str
-    states: list[State]
-    telemetry: list[Telemetry]
+    states: StateColumns
+    telemetry: TelemetryColumns
     summary: dict | None
     rejected_messages: int
-    scores: list[Score] = field(default_factory=list)
-    statuses: list[Status] = field(default_factory=list)
-    modes: list[Mode] = field(default_factory=list)
-    episode_events: list[EpisodeEvent] = field(default_factory=list)
+    scores: ScoreSummary = field(default_factory=ScoreSummary)
+    statuses: StatusSummary = field(default_factory=StatusSummary)
+    transitions: list[Transition] = field(default_factory=list)
+    onsets: dict[int, float] = field(default_factory=dict)
     detection: Detection = NO_DETECTION
+    complete: bool = True
+    incomplete_reason: str | None = None
+    recording: dict | None = None
 
     def onsets_s(self) -> dict[int, float]:
         """Disturbance index → sim time of its ``disturbance_onset``."""
-        return {e.index: e.t_sim for e in self.episode_events if e.event == "disturbance_onset"}
+        return dict(self.onsets)
+
+    @classmethod
+    def from_streams(
+        cls, streams: EpisodeStreams, scenario: Scenario, controller: str, **kw
+    ) -> EpisodeRecord:
+        """The record of what ``streams`` kept; ``kw``: the other fields (summary, ...)."""
+        return cls(
+            scenario,
+            controller,
+            streams.states(),
+            streams.telemetry(),
+            kw.pop("summary", None),
+            streams.rejected,
+            scores=streams.scores(),
+            statuses=streams.statuses(),
+            transitions=streams.transitions(),
+            onsets=streams.onsets_s(),
+            **kw,
+        )
 
 
 def _also_await(services: dict[str, list[str]], name: str) -> None:
@@ -337,6 +384,77 @@ def episode_services(
     return services
 
 
+EXIT_REFUSED = 2
+"""``comply eval`` refused before starting anything: a bad scenario, config, model or output."""
+EXIT_INCOMPLETE = 3
+"""The episode did not run to its end: a service exited (or did not start); the evaluation of
+what ran is printed and written, ``"complete": false``."""
+EXIT_RECORDING = 4
+"""The episode ran to its end, but the recorder did not write it (``"recording"``)."""
+EXIT_JSON = 5
+"""The ``--json`` file could not be written after all (the evaluation is still printed)."""
+# SIGINT / SIGTERM to ``comply eval``: 128 + the signal's number (130 / 143), the evaluation of
+# what ran printed and written, ``"complete": false``.
+
+
+class Interrupts:
+    """SIGINT and SIGTERM while an episode runs: the first one stops it, none kills the process.
+
+    Within :meth:`armed` (the episode) the first signal raises KeyboardInterrupt in the main
+    thread, so the episode stops and what ran is evaluated; any other signal (while the
+    services are stopped, the evaluation computed and written) is only noted. The handlers are
+    installed by ``with Interrupts()`` (in the main thread only; elsewhere it does nothing).
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._armed = False
+        self._saved: dict[int, object] = {}
+
+    def __enter__(self) -> Interrupts:
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._saved[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._saved.items():
+            signal.signal(s, handler)
+        self._saved.clear()
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+        if self._armed:
+            self._armed = False
+            raise KeyboardInterrupt
+
+    @contextmanager
+    def armed(self):
+        """The episode: the first signal (or one that came already) stops it."""
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self._armed = True
+        try:
+            yield
+        finally:
+            self._armed = False
+
+
+def _when(t_s: float | None) -> str:
+    return "before the first tick" if t_s is None else f"at t_sim {t_s:.3f} s"
+
+
+def _exited(launcher: Launcher) -> tuple[str, int] | None:
+    """The first service (in the launcher's order, as ``Launcher.wait``) that exited, unless it
+    is the sim ending the episode with 0."""
+    for c in launcher.children:
+        code = c.proc.poll()
+        if code is not None and not (c.name == "sim" and code == 0):
+            return c.name, code
+    return None
+
+
 def run_episode(
     scenario_path: str,
     controller: str = "adaptive",
@@ -346,66 +464,100 @@ def run_episode(
     record_dir: str | None = None,
     detection: Detection = NO_DETECTION,
     controller_config: str | None = None,
-) -> tuple[int, EpisodeRecord | None]:
-    """Run one episode with every service as a process; returns (exit code, record or None).
+    dataset: bool = False,
+    interrupts: Interrupts | None = None,
+) -> tuple[int, EpisodeRecord]:
+    """Run one episode with every service as a process; returns (exit code, record).
 
-    record_dir: also run the recorder, writing ``<record_dir>/<scenario>/recording.rrd``.
+    The record is there whether or not the episode ran to its end: exit code 0 and
+    ``record.complete`` when it did; :data:`EXIT_INCOMPLETE` when a service exited early or
+    did not start, 128 + the signal's number on SIGINT / SIGTERM (see :class:`Interrupts`),
+    with ``record.incomplete_reason`` saying which, and the streams up to there.
+
+    record_dir: also run the recorder, writing ``<record_dir>/<scenario>/recording.rrd``;
+        ``record.recording`` says whether it did (:func:`outputs.recording_status`).
     detection: the predictor's models and rate, or :data:`NO_DETECTION`.
     controller_config: the controller's config TOML (:func:`episode_services`).
+    dataset: also keep what ``comply collect``'s datasets need (``collect.episode_dataset``).
+    interrupts: the caller's :class:`Interrupts` (entered); None: its own, for this episode.
     """
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
     keys = Keys(robot=robot, prefix=prefix)
-    tap = Tap(keys)
     services = episode_services(scenario_path, controller, detection, controller_config)
     if record_dir is not None:
         _also_await(services, "recorder")
         services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
-    plan = LaunchPlan(
-        services=services,
-        robot=robot,
-        prefix=prefix,
-        port=tap.port,
-        start_router=False,
-    )
-    try:
-        code, launcher = run(plan, out=out)
-    finally:
-        tap.close()
-    if code != 0:
-        return code, None
+    with contextlib.ExitStack() as stack:
+        if interrupts is None:
+            interrupts = stack.enter_context(Interrupts())
+        streams = EpisodeStreams(scenario, dataset=dataset)  # its columns: taken now
+        tap = Tap(keys, streams=streams)
+        plan = LaunchPlan(
+            services=services,
+            robot=robot,
+            prefix=prefix,
+            port=tap.port,
+            start_router=False,
+            auth=tap.auth,
+        )
+        launcher = Launcher(plan, out)
+        code, reason = 0, None
+        try:
+            try:
+                with interrupts.armed():
+                    launcher.start()
+                    code = launcher.wait("sim")
+                if code != 0:
+                    name, exit_code = _exited(launcher) or ("a service", code)
+                    code = EXIT_INCOMPLETE
+                    reason = f"{name} exited with code {exit_code} {_when(streams.t_reached_s)}"
+            except KeyboardInterrupt:
+                launcher._print("[launcher] interrupted, stopping services")
+                sig = interrupts.signum or signal.SIGINT
+                code = 128 + sig
+                reason = f"interrupted by {signal.Signals(sig).name} {_when(streams.t_reached_s)}"
+            except ComplyError as exc:
+                launcher._print(f"[launcher] error: {exc}")
+                code = EXIT_INCOMPLETE
+                reason = f"{exc} ({_when(streams.t_reached_s)})"
+            finally:
+                launcher.stop()
+        finally:
+            tap.close()
     summary = None
     for line in launcher.lines_of("sim"):
         if line.startswith("EPISODE "):
-            summary = json.loads(line[len("EPISODE ") :])
-    stats = DecodeStats()
-    states = _first_per_tick(
-        m for p in tap.payloads["state"] if (m := stats.decode(State, p)) is not None
-    )
-    telemetry = _first_per_tick(
-        m for p in tap.payloads["telemetry"] if (m := stats.decode(Telemetry, p)) is not None
-    )
+            try:
+                summary = json.loads(line[len("EPISODE ") :])
+            except ValueError:
+                pass
+    recording = None
+    if record_dir is not None:
+        from services.recorder.recording_id import run_dir
 
-    def decoded(name, cls):
-        return [m for p in tap.payloads[name] if (m := stats.decode(cls, p)) is not None]
-
-    return 0, EpisodeRecord(
+        recorder = next((c for c in launcher.children if c.name == "recorder"), None)
+        recording = recording_status(
+            launcher.lines_of("recorder"),
+            str(run_dir(record_dir, scenario.name) / "recording.rrd"),
+            None if recorder is None else recorder.proc.poll(),
+        )
+    record = EpisodeRecord.from_streams(
+        streams,
         scenario,
         controller,
-        states,
-        telemetry,
-        summary,
-        stats.total_rejected,
-        scores=decoded("score", Score),
-        statuses=decoded("status", Status),
-        modes=decoded("mode", Mode),
-        episode_events=decoded("episode", EpisodeEvent),
+        summary=summary,
         detection=detection,
+        complete=reason is None,
+        incomplete_reason=reason,
+        recording=recording,
     )
+    return code, record
 
 
 def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) -> dict:
-    """The evaluation of a recorded episode: DESIGN.md's metrics plus the detection's."""
+    """The evaluation of a recorded episode: DESIGN.md's metrics plus the detection's, whether
+    it is complete (and why not), and the recording's state when there was a recorder."""
     result = evaluate(
         record.scenario,
         record.controller,
@@ -418,26 +570,27 @@ def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) ->
     result["rejected_messages"] = record.rejected_messages
     d = record.detection
     result["detector"] = d.detector
-    result["models"] = sorted({m for s in record.scores for m in s.models})
+    result["models"] = list(record.scores.models)
     if d.detector != "none":
-        compute = np.array([s.compute_us for s in record.scores])
         result["predictor"] = {
             "rate_hz": d.rate_hz,
             "score_samples": d.score_samples,
-            "scores": len(record.scores),
-            "compute_us": percentiles(compute),
+            "scores": record.scores.count,
+            "compute_us": percentiles(record.scores.compute_us),
         }
-        thresholds = sorted({st.threshold for st in record.statuses})
+        st = record.statuses
+        thresholds = sorted(st.thresholds)
         result["threshold"] = thresholds[0] if len(thresholds) == 1 else thresholds
-        result["failsafe_decisions"] = sum(st.failsafe for st in record.statuses)
-        a = [st.abnormal_score for st in record.statuses if st.detecting]
-        result["min_abnormal_score"] = float(min(a)) if a else None
+        result["failsafe_decisions"] = st.failsafe
+        a = st.min_abnormal_score
+        result["min_abnormal_score"] = None if a is None else float(a)
         result["transitions"] = [
             {"t_s": round(m.effective_tick * 1e-3, 3), "mode": m.mode, "cause": m.cause}
-            for prev, m in zip([None, *record.modes], record.modes, strict=False)
-            if prev is None or m.mode != prev.mode
+            for m in record.transitions
         ]
-    return result
+    if record.recording is not None:
+        result["recording"] = record.recording
+    return {"complete": record.complete, "incomplete_reason": record.incomplete_reason, **result}
 
 
 def run_eval(
@@ -449,9 +602,13 @@ def run_eval(
     record_dir: str | None = None,
     detection: Detection = NO_DETECTION,
     controller_config: str | None = None,
-) -> tuple[int, dict | None]:
-    """Run and evaluate one episode; returns (exit code, evaluation or None).
+    interrupts: Interrupts | None = None,
+) -> tuple[int, dict]:
+    """Run and evaluate one episode; returns (exit code, evaluation).
 
+    The evaluation is there even when the episode was cut short (``"complete": false``); exit
+    code 0, or :func:`run_episode`'s, or :data:`EXIT_RECORDING` for a complete episode whose
+    recording failed.
     record_dir: also record the episode with the recorder (see :func:`run_episode`).
     controller_config: the controller's config TOML; the evaluation names it.
     """
@@ -464,12 +621,13 @@ def run_eval(
         record_dir=record_dir,
         detection=detection,
         controller_config=controller_config,
+        interrupts=interrupts,
     )
-    if record is None:
-        return code, None
     result = evaluate_record(record)
     result["controller_config"] = controller_config
-    return 0, result
+    if code == 0 and record.recording is not None and not record.recording["ok"]:
+        code = EXIT_RECORDING
+    return code, result
 
 
 def print_evaluation(result: dict, out=sys.stdout) -> None:
@@ -518,19 +676,37 @@ def print_evaluation(result: dict, out=sys.stdout) -> None:
                     f"{e['peak_interaction_force_n']:.1f} N peak",
                 )
             )
+    if not result.get("complete", True):
+        rows.insert(0, ("INCOMPLETE", str(result.get("incomplete_reason"))))
+    recording = result.get("recording")
+    if recording is not None:
+        rows.append(
+            (
+                "recording",
+                f"{recording['path']}"
+                + ("" if recording["ok"] else f" FAILED: {recording['error']}"),
+            )
+        )
     width = max(len(k) for k, _ in rows)
     print("\nevaluation", file=out)
     for k, v in rows:
         print(f"  {k:<{width}}  {v}", file=out)
 
 
+def _tail(text: str, lines: int = 40) -> str:
+    return "\n".join(text.splitlines()[-lines:])
+
+
 def main(args) -> int:
-    """``comply eval``."""
+    """``comply eval``: exit 0, or :data:`EXIT_REFUSED` (nothing started),
+    :data:`EXIT_INCOMPLETE`, 130 / 143 (SIGINT / SIGTERM), :data:`EXIT_RECORDING`,
+    :data:`EXIT_JSON`; all but the first two print (and write) the evaluation."""
     from common.errors import ComplyError
     from services.cli import detection_from_args
 
     try:
-        load_scenario(args.scenario)
+        scenario = load_scenario(args.scenario)
+        check_outputs(args.json, args.record, scenario.name)
         check_controller_config(args.controller_config)
         detection = detection_from_args(args)
         check_models(detection)
@@ -541,23 +717,34 @@ def main(args) -> int:
                 "hint: train the models (see models/README.md) or pass --detector none",
                 file=sys.stderr,
             )
-        return 2
+        return EXIT_REFUSED
     log = sys.stdout if args.verbose else io.StringIO()
-    code, result = run_eval(
-        args.scenario,
-        args.controller,
-        out=log,
-        record_dir=args.record,
-        detection=detection,
-        controller_config=args.controller_config,
-    )
-    if result is None:
-        if not args.verbose:
-            print(log.getvalue(), file=sys.stderr)
-        return code
-    text = json.dumps(result, indent=2)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
-    print(text)
-    return 0
+    with Interrupts() as interrupts:  # from here on a signal ends the episode, not the process
+        code, result = run_eval(
+            args.scenario,
+            args.controller,
+            out=log,
+            record_dir=args.record,
+            detection=detection,
+            controller_config=args.controller_config,
+            interrupts=interrupts,
+        )
+        text = json.dumps(result, indent=2)
+        if not result["complete"] and not args.verbose:
+            print(_tail(log.getvalue()), file=sys.stderr)
+        if args.json:
+            try:
+                Path(args.json).write_text(text + "\n")
+            except OSError as exc:
+                print(f"error: --json {args.json}: not written: {exc}", file=sys.stderr)
+                code = code or EXIT_JSON
+        print(text, flush=True)
+        if not result["complete"]:
+            print(f"error: incomplete episode: {result['incomplete_reason']}", file=sys.stderr)
+        recording = result.get("recording")
+        if recording is not None and not recording["ok"]:
+            print(
+                f"error: recording {recording['path']} failed: {recording['error']}",
+                file=sys.stderr,
+            )
+    return code

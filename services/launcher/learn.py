@@ -197,9 +197,11 @@ def _episode(
         record_dir=record_dir,
         detection=detection,
         controller_config=controller_config,
+        dataset=True,
     )
-    if record is None:
-        raise ComplyError(f"learn: {what} {path} failed (exit {code})")
+    if code != 0 or record is None or not record.complete:
+        why = "" if record is None else f": {record.incomplete_reason}"
+        raise ComplyError(f"learn: {what} {path} failed (exit {code}){why}")
     return record, write_dataset(dataset, episode_dataset(record, scenario_path=path))
 
 
