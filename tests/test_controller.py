@@ -1,8 +1,11 @@
-"""The force-impedance controller: its parts against closed forms, the whole in closed loop.
+"""The force-impedance controller as a whole: its config, and the adaptive controller wiping on
+the flat scenario in the in-process simulator, through the torque guard as the controller service
+runs it.
 
-Parts: the PID velocity sources and the friction estimate, the paper's adaptation laws, the
-impedance law and its reference pose. Whole: the adaptive controller wiping on the flat scenario
-in the in-process simulator, through the torque guard as the controller service runs it.
+Its parts have their own tests: test_sources.py (V_VMP, V_f, V_r, V_t), test_normal.py (the
+surface-normal estimate), test_friction.py, test_impedance.py (the law, its gain schedule and
+limits, the reference pose), test_dynamics.py (posture, inverse dynamics), test_adaptive.py,
+test_pid.py, test_vmp.py.
 """
 
 import dataclasses
@@ -10,14 +13,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pinocchio as pin
 import pytest
 
 from common.errors import ConfigError
 from common.messages import State, Telemetry
 from common.robot import N_JOINTS, RobotModel
 from common.scenario import load_scenario
-from services.controller.adaptive import AdaptationLaw, scaled
 from services.controller.force_impedance import (
     MAX_ELAPSED_TICKS,
     ControllerConfig,
@@ -25,8 +26,7 @@ from services.controller.force_impedance import (
     Output,
     task_spec_from_message,
 )
-from services.controller.impedance import ReferencePose, impedance_wrench
-from services.controller.pid import PID, FrictionEstimator
+from services.controller.friction import sliding_force
 from services.controller.safety import TorqueGuard
 from services.controller.service import telemetry_message
 from services.sim.bridge import SimRobot
@@ -37,312 +37,6 @@ FLAT = load_scenario(ROOT / "deploy" / "scenarios" / "flat.toml")
 CFG = ControllerConfig()
 K_MAX = CFG.k_trans_n_per_m
 DT_S = 0.001
-
-
-# --- PID --------------------------------------------------------------------------------------
-
-
-def test_pid_proportional():
-    pid = PID(kp=2.5, dim=3)
-    np.testing.assert_allclose(pid.update(np.array([1.0, -2.0, 0.4]), DT_S), [2.5, -5.0, 1.0])
-
-
-def test_pid_integral_of_a_constant_is_a_ramp():
-    pid = PID(kp=0.0, ki=0.5)
-    for n in range(1, 201):
-        out = pid.update(np.array([2.0]), 0.01)
-        # ∫ 2 dt over n steps of 0.01 s (the integral includes the current sample).
-        assert out[0] == pytest.approx(0.5 * 2.0 * n * 0.01, rel=1e-12)
-
-
-def test_pid_filtered_derivative_of_a_ramp_converges_to_its_slope():
-    tau_s, slope = 0.01, 3.0
-    pid = PID(kp=0.0, kd=1.0, derivative_tau_s=tau_s)
-    a = DT_S / (tau_s + DT_S)
-    outs = [pid.update(np.array([slope * n * DT_S]), DT_S)[0] for n in range(200)]
-    # No history on the first sample; then a first-order filter of the constant raw slope.
-    expected = [slope * (1.0 - (1.0 - a) ** n) for n in range(200)]
-    np.testing.assert_allclose(outs, expected, rtol=1e-9, atol=1e-12)
-    assert outs[-1] == pytest.approx(slope, rel=1e-6)  # 200 ms = 20 τ
-
-
-def test_pid_scale_multiplies_the_output_and_the_integral_keeps_accumulating():
-    full, half = PID(1.0, 2.0, 0.1, dim=2), PID(1.0, 2.0, 0.1, dim=2)
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        e = rng.standard_normal(2)
-        np.testing.assert_allclose(
-            half.update(e, DT_S, 0.3), 0.3 * full.update(e, DT_S), rtol=1e-12
-        )
-    # Scale 0: no output, but the integral still integrates (a ramp-down does not freeze it).
-    before = full.integral.copy()
-    np.testing.assert_array_equal(full.update(np.array([1.0, -1.0]), DT_S, 0.0), [0.0, 0.0])
-    np.testing.assert_allclose(full.integral, before + np.array([DT_S, -DT_S]))
-
-
-def test_pid_integral_is_clamped_per_component():
-    pid = PID(kp=0.0, ki=2.0, dim=2, integral_limit=0.5)
-    for _ in range(1000):
-        out = pid.update(np.array([10.0, -10.0]), DT_S)
-    np.testing.assert_allclose(pid.integral, [0.5, -0.5])
-    np.testing.assert_allclose(out, [1.0, -1.0])
-    # No wind-up: the error reversing moves the integral off the bound at once.
-    pid.update(np.array([-10.0, 10.0]), DT_S)
-    np.testing.assert_allclose(pid.integral, [0.49, -0.49])
-
-
-def test_pid_output_norm_is_clamped_keeping_its_direction():
-    pid = PID(kp=1.0, dim=3, output_limit=1.0)
-    np.testing.assert_allclose(pid.update(np.array([3.0, 4.0, 0.0]), DT_S), [0.6, 0.8, 0.0])
-    np.testing.assert_allclose(pid.update(np.array([0.3, 0.4, 0.0]), DT_S), [0.3, 0.4, 0.0])
-
-
-def test_pid_rejects_an_error_of_the_wrong_size():
-    with pytest.raises(ValueError, match="2 components, expected 3"):
-        PID(kp=1.0, dim=3).update(np.zeros(2), DT_S)
-
-
-def test_the_null_space_solve_is_numpy_s_to_the_bit():
-    from services.controller.force_impedance import _solve
-
-    rng = np.random.default_rng(3)
-    for _ in range(50):
-        J = rng.standard_normal((6, 7))
-        A = J @ J.T + 1e-6 * np.eye(6)
-        np.testing.assert_array_equal(_solve(A, J), np.linalg.solve(A, J))
-
-
-def test_pid_reset_forgets_the_integral_and_the_derivative():
-    used, fresh = PID(1.0, 1.0, 0.5), PID(1.0, 1.0, 0.5)
-    for n in range(100):
-        used.update(np.array([np.sin(0.1 * n)]), DT_S)
-    used.reset()
-    for n in range(20):
-        e = np.array([0.2 * n])
-        np.testing.assert_array_equal(used.update(e, DT_S), fresh.update(e, DT_S))
-
-
-# --- FrictionEstimator ------------------------------------------------------------------------
-
-
-def sliding_samples(mu: float, n: int, seed: int = 0) -> list[tuple[float, float, float]]:
-    """(normal force, tangential force magnitude, speed) of a sponge sliding with friction μ."""
-    rng = np.random.default_rng(seed)
-    f_n = rng.uniform(3.0, 15.0, n)
-    f_t = mu * f_n + 0.05 * rng.standard_normal(n)
-    return list(zip(f_n, f_t, rng.uniform(0.01, 0.1, n), strict=True))
-
-
-def test_friction_estimate_converges_to_the_true_mu():
-    est = FrictionEstimator()
-    for sample in sliding_samples(0.45, 5000):
-        mu = est.update(*sample)
-    assert mu == pytest.approx(0.45, abs=3e-3)
-    # Forgetting: it follows a change of surface within a few memory lengths (1 s each).
-    for sample in sliding_samples(0.2, 5000, seed=1):
-        mu = est.update(*sample)
-    assert mu == pytest.approx(0.2, abs=5e-3)
-
-
-def test_friction_force_is_full_from_the_slip_speed_and_linear_below_it():
-    est = FrictionEstimator(mu_init=0.5, min_speed_m_s=0.02)
-    assert est.force(10.0, 0.05) == pytest.approx(5.0)
-    assert est.force(10.0, 0.02) == pytest.approx(5.0)
-    assert est.force(10.0, 0.01) == pytest.approx(2.5)
-    assert est.force(10.0, 0.0) == 0.0
-    coulomb = FrictionEstimator(mu_init=0.5, min_speed_m_s=0.0)
-    assert coulomb.force(10.0, 1e-6) == pytest.approx(5.0)
-
-
-def test_friction_estimate_ignores_samples_without_pressing_or_sliding():
-    est = FrictionEstimator()
-    mu0 = est.mu
-    assert mu0 == est.mu_init
-    for f_n, f_t, speed in [(1.0, 5.0, 0.05), (0.0, 3.0, 0.1), (10.0, 8.0, 0.001), (10.0, 8.0, 0)]:
-        assert est.update(f_n, f_t, speed) == mu0
-    for sample in sliding_samples(0.6, 3000):
-        est.update(*sample)
-    mu = est.mu
-    assert est.update(1.5, 100.0, 0.05) == mu  # below min_normal_n
-    assert est.update(20.0, 100.0, 0.0) == mu  # sticking, not sliding
-
-
-# --- AdaptationLaw ----------------------------------------------------------------------------
-
-
-def test_normal_mode_holds_the_maximum():
-    law = AdaptationLaw()
-    for t in (0.0, 1.0, 100.0):
-        assert law.update(t) == 1.0
-    assert law.at_max
-
-
-def test_adaptive_mode_is_the_papers_linear_drop():
-    # K(t) = max(K(t0) − α(t − t0), 0), α = K_max / drop_s, from K(t0) = K_max.
-    law = AdaptationLaw(drop_s=0.25, recover_s=3.0)
-    law.set_mode("adaptive", 2.0)
-    assert law.mode == "adaptive"
-    alpha = K_MAX / 0.25
-    for t in (2.0, 2.05, 2.1, 2.2, 2.25, 2.3, 5.0):
-        expected = max(K_MAX - alpha * (t - 2.0), 0.0)
-        assert scaled(K_MAX, law.update(t)) == pytest.approx(expected, abs=1e-9)
-    assert not law.at_max
-
-
-def test_recovery_mode_is_the_papers_linear_rise():
-    # K(t) = min(K(t0) + β(t − t0), K_max), β = K_max / recover_s, from K(t0) = 0.
-    law = AdaptationLaw(drop_s=0.25, recover_s=3.0)
-    law.set_mode("adaptive", 0.0)
-    law.set_mode("recovery", 1.0)
-    assert law.mode == "recovery"
-    beta = K_MAX / 3.0
-    for t in (1.0, 1.5, 2.5, 3.9, 4.0, 4.5, 10.0):
-        expected = min(0.0 + beta * (t - 1.0), K_MAX)
-        assert scaled(K_MAX, law.update(t)) == pytest.approx(expected, abs=1e-9)
-    assert law.at_max
-    assert law.mode == "recovery"  # only the supervisor declares "normal" again
-
-
-def test_switching_mid_ramp_starts_the_new_ramp_from_the_current_value():
-    law = AdaptationLaw(drop_s=0.25, recover_s=3.0)
-    law.set_mode("adaptive", 0.0)
-    law.set_mode("recovery", 0.1)  # t0 = 0.1 s, K(t0) = 1 − 0.1 / 0.25 = 0.6
-    assert law.update(0.1) == pytest.approx(0.6, abs=1e-12)
-    assert law.update(0.4) == pytest.approx(0.6 + 0.3 / 3.0, abs=1e-12)
-    law.set_mode("adaptive", 0.4)  # re-entry: t0 = 0.4 s, K(t0) = 0.7
-    assert law.update(0.4) == pytest.approx(0.7, abs=1e-12)
-    assert law.update(0.5) == pytest.approx(0.7 - 0.1 / 0.25, abs=1e-12)
-    assert law.update(0.575) == pytest.approx(0.0, abs=1e-12)
-    assert law.update(0.6) == 0.0
-
-
-def test_setting_the_same_mode_again_does_not_restart_the_ramp():
-    law = AdaptationLaw(drop_s=0.25)
-    law.set_mode("adaptive", 0.0)
-    law.set_mode("adaptive", 0.1)
-    assert law.update(0.2) == pytest.approx(1.0 - 0.2 / 0.25, abs=1e-12)
-
-
-def test_normal_mode_is_the_maximum_at_once():
-    law = AdaptationLaw()
-    law.set_mode("adaptive", 0.0)
-    law.update(1.0)
-    law.set_mode("normal", 1.0)
-    assert law.scale == 1.0
-    assert law.update(1.0) == 1.0
-
-
-def test_scaled_goes_from_the_floor_to_the_maximum():
-    assert scaled(90.0, 0.0, 9.0) == 9.0
-    assert scaled(90.0, 1.0, 9.0) == 90.0
-    assert scaled(90.0, 0.5, 9.0) == pytest.approx(49.5)
-
-
-def test_bad_mode_names_the_allowed_ones():
-    law = AdaptationLaw()
-    with pytest.raises(ConfigError, match=r"'panic'.*allowed: normal, adaptive, recovery"):
-        law.set_mode("panic", 0.0)
-    with pytest.raises(ConfigError, match=r"'panic'.*allowed: normal, adaptive, recovery"):
-        AdaptationLaw(mode="panic")
-
-
-@pytest.mark.parametrize(
-    "drop_s, recover_s", [(0.0, 3.0), (0.25, 0.0), (-1.0, 3.0), (0.25, -3.0), (np.nan, 3.0)]
-)
-def test_bad_adaptation_times_raise(drop_s, recover_s):
-    with pytest.raises(ConfigError, match=r"must be > 0 s"):
-        AdaptationLaw(drop_s=drop_s, recover_s=recover_s)
-
-
-# --- impedance law ----------------------------------------------------------------------------
-
-
-def test_impedance_step_response_is_the_critically_damped_closed_form():
-    # A unit point mass per axis pulled to a unit step of the reference: m ẍ = K(1 − x) + D(0 − ẋ).
-    # With K = ω², D = 2ω: x(t) = 1 − (1 + ωt)·e^(−ωt).
-    omega = np.array([2.0, 5.0, 10.0, 3.0, 7.0, 20.0])  # (6,) [rad/s], one per axis
-    K, D, M = omega**2, 2.0 * omega, np.zeros(6)
-    zero = np.zeros(6)
-
-    def accel(x, v):
-        return impedance_wrench(1.0 - x, zero - v, zero, K, D, M)  # / m = 1 kg
-
-    dt, n = 1e-3, 2000
-    x, v = np.zeros(6), np.zeros(6)
-    worst = 0.0
-    for i in range(1, n + 1):  # RK4
-        k1x, k1v = v, accel(x, v)
-        k2x, k2v = v + 0.5 * dt * k1v, accel(x + 0.5 * dt * k1x, v + 0.5 * dt * k1v)
-        k3x, k3v = v + 0.5 * dt * k2v, accel(x + 0.5 * dt * k2x, v + 0.5 * dt * k2v)
-        k4x, k4v = v + dt * k3v, accel(x + dt * k3x, v + dt * k3v)
-        x = x + dt / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        v = v + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        t = i * dt
-        worst = max(worst, np.abs(x - (1.0 - (1.0 + omega * t) * np.exp(-omega * t))).max())
-    assert worst < 1e-6
-    assert np.all(x < 1.0)  # critically damped: no overshoot
-
-
-def test_impedance_signs_and_units():
-    K = np.array([2000.0] * 3 + [60.0] * 3)  # [N/m], [N·m/rad]
-    D = np.array([90.0] * 3 + [3.0] * 3)  # [N·s/m], [N·m·s/rad]
-    M = np.array([2.0] * 3 + [0.1] * 3)  # [kg], [kg·m²]
-    zero = np.zeros(6)
-    e = np.array([0.01, -0.002, 0.0, 0.1, 0.0, -0.05])  # [m, rad]
-    # Reference ahead of the tool → force towards it: 1 cm at 2000 N/m is 20 N.
-    np.testing.assert_allclose(
-        impedance_wrench(e, zero, zero, K, D, M), [20.0, -4.0, 0.0, 6.0, 0.0, -3.0]
-    )
-    np.testing.assert_allclose(impedance_wrench(zero, e, zero, K, D, M), D * e)
-    np.testing.assert_allclose(impedance_wrench(zero, zero, e, K, D, M), M * e)
-    np.testing.assert_array_equal(impedance_wrench(zero, zero, zero, K, D, M), zero)
-
-
-def rodrigues(w: np.ndarray) -> np.ndarray:
-    """exp of the rotation vector ``w`` (3,), by Rodrigues' formula (independent of pinocchio)."""
-    theta = float(np.linalg.norm(w))
-    k = w / theta
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * Kx @ Kx
-
-
-def test_reference_pose_integrates_a_constant_twist_exactly():
-    p0 = np.array([0.5, 0.1, 0.3])
-    R0 = rodrigues(np.array([0.1, 2.0, -0.3]))
-    twist = np.array([0.02, -0.01, 0.03, 0.3, -0.2, 0.5])  # (6,) [m/s, rad/s], world
-    ref = ReferencePose(max_error_m=np.inf, max_error_rad=np.inf)
-    ref.reset(p0, R0)
-    n, dt = 1000, DT_S
-    for _ in range(n):
-        e = ref.integrate(twist, dt, p0, R0)  # the tool stays at the start
-    T = n * dt
-    np.testing.assert_allclose(ref.p, p0 + twist[:3] * T, atol=1e-12)
-    np.testing.assert_allclose(ref.R, rodrigues(twist[3:] * T) @ R0, atol=1e-12)
-    np.testing.assert_allclose(ref.R, pin.exp3(twist[3:] * T) @ R0, atol=1e-12)
-    np.testing.assert_allclose(e, twist * T, atol=1e-12)
-
-
-def test_reference_pose_reset_gives_no_error():
-    ref = ReferencePose()
-    p, R = np.array([0.4, 0.0, 0.2]), rodrigues(np.array([3.0, 0.1, 0.0]))
-    ref.reset(p, R)
-    np.testing.assert_allclose(ref.integrate(np.zeros(6), DT_S, p, R), np.zeros(6), atol=1e-12)
-
-
-def test_reference_pose_error_is_clamped_without_wind_up():
-    p, R = np.array([0.4, 0.0, 0.2]), np.eye(3)
-    ref = ReferencePose(max_error_m=0.01, max_error_rad=0.1)
-    ref.reset(p, R)
-    twist = np.array([0.03, 0.04, 0.0, 0.0, 0.0, 0.2])
-    for _ in range(1000):  # blocked tool: 5 cm and 0.2 rad of reference motion
-        e = ref.integrate(twist, DT_S, p, R)
-    np.testing.assert_allclose(e[:3], [0.006, 0.008, 0.0], atol=1e-12)  # along the twist, 1 cm
-    np.testing.assert_allclose(e[3:], [0.0, 0.0, 0.1], atol=1e-12)
-    np.testing.assert_allclose(ref.p, p + e[:3], atol=1e-15)  # the reference waits for the tool
-    # Reversing, the error shrinks at once instead of unwinding the excess first.
-    e = ref.integrate(-twist, DT_S, p, R)
-    np.testing.assert_allclose(e[:3], [0.006 - 0.03e-3, 0.008 - 0.04e-3, 0.0], atol=1e-12)
-    np.testing.assert_allclose(e[3:], [0.0, 0.0, 0.1 - 0.2e-3], atol=1e-12)
 
 
 # --- controller configuration -----------------------------------------------------------------
@@ -365,21 +59,19 @@ def test_unknown_controller_names_the_allowed_ones():
         ({"compliant_fraction": 1.5}, "compliant_fraction"),
         ({"drop_s": 0.0}, "drop_s"),
         ({"approach_near_m": 0.0}, "approach_near_m.*> 0 m"),
+        ({"friction_forgetting": 1.5}, "friction_forgetting"),
+        ({"friction_forgetting": 0.0}, "friction_forgetting"),
+        ({"slide_max_normal_share": 2.0}, "slide_max_normal_share"),
+        ({"moment_target_nm": (0.0,)}, "moment_target_nm"),
+        ({"moment_target_nm": (0.0, np.inf)}, "moment_target_nm"),
+        ({"max_elapsed_ticks": 0}, "max_elapsed_ticks"),
+        ({"vmp_kernels": 1}, "vmp_kernels"),
+        ({"vmp_width": 0.0}, "vmp_width"),
     ],
 )
 def test_bad_controller_config_names_the_key(kwargs, key):
     with pytest.raises(ConfigError, match=key):
         ControllerConfig(**kwargs)
-
-
-def test_free_air_bounds_are_fast_far_above_the_task_plane_and_slow_near_it():
-    # One blend for the approach along the normal and the pull back onto the path.
-    cfg = ControllerConfig(far_approach_speed_m_s=0.2, approach_near_m=0.05)
-    c = ForceImpedanceController(RobotModel(), flat_task(), cfg)
-    speeds = [c._free_air_bound(0.05, c._far_blend(h)) for h in (-0.01, 0.0, 0.05, 0.075, 0.1, 1.0)]
-    assert speeds == pytest.approx([0.05, 0.05, 0.05, 0.125, 0.2, 0.2])
-    # A far speed below the near one never speeds the landing up.
-    assert c._free_air_bound(0.3, 1.0) == 0.3
 
 
 @pytest.mark.parametrize("height_m, speed_m_s", [(0.3, 0.2), (0.02, 0.05)])
@@ -392,7 +84,7 @@ def test_the_pull_back_onto_the_path_is_fast_only_far_above_the_task_plane(heigh
     task = flat_task()
     probe = ForceImpedanceController(model, task, CFG)
     probe.step(0.0, state.q, np.zeros(N_JOINTS), np.zeros(6))
-    p_tool, R_t = probe._p, task.R_world_task
+    p_tool, R_t = probe.p_tool, task.R_world_task
     start_uv = np.array([0.5 * task.size_m, 0.0])  # the circle's point at phase 0
     path_start = p_tool + 0.10 * R_t[:, 0] - height_m * R_t[:, 2]
     task = dataclasses.replace(task, anchor_world=path_start - R_t[:, :2] @ start_uv)
@@ -536,10 +228,10 @@ def test_a_rising_stiffness_holds_the_impedance_s_pressing(share):
     c.step(0.0, q, dq, np.zeros(6))
     n = c.task.R_world_task[:, 2]
     tick = 1
-    while -(c.ref.p - c._p) @ n < 0.005:  # no force: V_f presses at the approach speed
+    while -(c.ref.p - c.p_tool) @ n < 0.005:  # no force: V_f presses at the approach speed
         c.step(tick * DT_S, q, dq, np.zeros(6))
         tick += 1
-    wrench = np.concatenate([c._R.T @ (c.task.target_force_n(0.0) * n), np.zeros(3)])
+    wrench = np.concatenate([c.R_tool.T @ (c.task.target_force_n(0.0) * n), np.zeros(3)])
     press = []
     for mode, ticks in (("normal", 100), ("adaptive", 100), ("recovery", 500)):
         c.set_mode(mode, tick * DT_S)
@@ -583,21 +275,6 @@ def test_a_controller_that_sees_every_other_state_keeps_the_clock(adaptive_run):
     assert abs(out.phase - every_tick) <= 1.5 * DT_S / FLAT.task.period_s
     assert out.phase > 0.4
     assert np.sqrt(np.mean(np.square(err))) <= 0.5
-
-
-def test_the_workspace_bound_pulls_back_only_beyond_its_radius():
-    c = ForceImpedanceController(RobotModel(), flat_task(), CFG, dt_s=DT_S)
-    radius = c.task.size_m + CFG.workspace_margin_m
-    u = np.array([0.6, 0.0, 0.8])
-    v = np.concatenate([0.1 * u, np.zeros(3)])  # moving outwards at 0.1 m/s
-    inside = np.arange(6.0)
-    c._bound_to_workspace(inside, 0.99 * radius * u, v)
-    np.testing.assert_array_equal(inside, np.arange(6.0))
-    beyond = np.zeros(6)
-    c._bound_to_workspace(beyond, (radius + 0.1) * u, v)
-    pull = CFG.workspace_stiffness_n_per_m * 0.1 + CFG.workspace_damping_ns_per_m * 0.1
-    np.testing.assert_allclose(beyond[:3], -pull * u, rtol=1e-12)
-    assert np.all(beyond[3:] == 0.0)
 
 
 def test_a_steady_push_on_the_compliant_arm_stops_near_the_workspace_bound(tmp_path):
@@ -677,7 +354,7 @@ def test_a_drag_far_above_the_surface_teaches_the_estimates_nothing():
     scenario = dataclasses.replace(scenario, disturbances=(drag,))
     far, mu, n = [], [], []
     for controller, task, out in drive(scenario, "adaptive", 4500, {2065: "adaptive"}):
-        height = float((controller._p - task.anchor_world) @ task.R_world_task[:, 2])
+        height = float((controller.p_tool - task.anchor_world) @ task.R_world_task[:, 2])
         far.append(height >= 2.0 * CFG.approach_near_m)
         mu.append(out.friction_mu)
         n.append(out.n_target_world)
@@ -883,7 +560,7 @@ def test_the_inertia_feed_forward_is_the_mass_matrix_times_the_least_norm_accele
         controller = ForceImpedanceController(model, task, config, kind="fixed_stiff")
         controller.phase = 0.3  # mid-pattern, where the VMP accelerates
         controller._t_start = state.t_sim - 10.0
-        controller._q0 = state.q.copy()
+        controller._q0 = state.q.tolist()
         controller.ref.reset(*model.tool_pose(state.q))
         runs.append((controller, controller.step(state.t_sim, state.q, state.dq, np.zeros(6))))
     (c_off, off), (c_on, on) = runs
@@ -899,14 +576,53 @@ def test_the_inertia_feed_forward_is_the_mass_matrix_times_the_least_norm_accele
 def test_the_friction_feed_forward_pushes_mu_n_along_the_pattern_velocity():
     controller = ForceImpedanceController(RobotModel(), flat_task(), CFG)
     v = np.array([0.03, -0.04, 0.0])  # 50 mm/s: above the slip speed
-    push = controller._friction_push(10.0, v)
+    push = sliding_force(controller.friction, 10.0, v.tolist())
     np.testing.assert_allclose(push, controller.friction.mu * 10.0 * v / 0.05)
-    slow = controller._friction_push(10.0, v * 0.1)  # 5 mm/s: the regularised law's quarter
+    slow = sliding_force(controller.friction, 10.0, (v * 0.1).tolist())  # 5 mm/s: a quarter
     np.testing.assert_allclose(np.linalg.norm(slow), 0.25 * controller.friction.mu * 10.0)
-    np.testing.assert_array_equal(controller._friction_push(10.0, np.zeros(3)), np.zeros(3))
+    assert sliding_force(controller.friction, 10.0, [0.0, 0.0, 0.0]) == [0.0, 0.0, 0.0]
 
 
 @pytest.mark.parametrize("name", ["feedforward_inertia", "feedforward_friction"])
 def test_a_feed_forward_share_beyond_one_is_refused(name):
     with pytest.raises(ConfigError, match=rf"{name} must be in \[0, 1\]"):
         ControllerConfig(**{name: 1.5})
+
+
+def test_every_gain_of_the_tick_is_a_config_key(tmp_path):
+    # The numbers the tick used as literals before it was split into rules are config keys
+    # with those values as defaults (so the defaults change nothing), read from TOML as any.
+    from common.config import load_toml
+
+    defaults = {
+        "force_integral_limit_ns": 20.0,
+        "pid_derivative_filter_s": 0.01,
+        "dir_integral_limit_rad_s": 0.5,
+        "dir_velocity_limit_rad_s": 1.0,
+        "torque_velocity_limit_rad_s": 0.5,
+        "moment_target_nm": (0.0, 0.0),
+        "velocity_error_filter_s": 0.005,
+        "max_pose_error_m": 0.03,
+        "max_pose_error_rad": 0.3,
+        "cop_min_force_n": 2.0,
+        "sliding_min_speed_m_s": 1e-4,
+        "slide_max_normal_share": 0.866,
+        "friction_mu_init": 0.3,
+        "friction_prior_weight_n2": 10.0,
+        "friction_forgetting": 0.999,
+        "friction_min_normal_n": 2.0,
+        "friction_max_ratio": 1.5,
+        "pinv_damping": 1e-6,
+        "max_elapsed_ticks": 20,
+        "vmp_width": 1.0,
+        "vmp_ridge": 1e-8,
+        "vmp_fit_samples_per_kernel": 8,
+    }
+    for key, value in defaults.items():
+        assert getattr(CFG, key) == value, key
+    path = tmp_path / "controller.toml"
+    path.write_text("moment_target_nm = [0.1, -0.2]\nmax_pose_error_m = 0.02\n")
+    cfg = load_toml(ControllerConfig, path)
+    assert cfg.moment_target_nm == (0.1, -0.2) and cfg.max_pose_error_m == 0.02
+    c = ForceImpedanceController(RobotModel(), flat_task(), cfg)
+    assert c.ref.max_error_m == 0.02

@@ -72,3 +72,19 @@ class AdaptationLaw:
 def scaled(p_max: float, scale: float, floor: float = 0.0) -> float:
     """A parameter at adaptation factor ``scale``: floor + (p_max − floor)·scale."""
     return floor + (p_max - floor) * scale
+
+
+def adaptation_scales(
+    kind: str, law: AdaptationLaw, t_s: float, compliant_fraction: float
+) -> tuple[float, float]:
+    """(impedance factor, velocity-source factor) of controller ``kind`` at ``t_s`` [s].
+
+    ``adaptive``: both s(t) of ``law``; ``fixed_stiff``: 1, 1 (modes ignored);
+    ``fixed_compliant``: the impedance at ``compliant_fraction``, the sources at full gain.
+    """
+    if kind == "fixed_stiff":
+        return 1.0, 1.0
+    if kind == "fixed_compliant":
+        return compliant_fraction, 1.0
+    s = law.update(t_s)
+    return s, s

@@ -1,4 +1,4 @@
-"""PID controllers producing velocity sources, and the online friction estimate.
+"""PID controllers producing velocity sources (the friction estimate is in :mod:`friction`).
 
 In the paper's framework every force task is a velocity source: a PID on a force (or direction,
 or torque) error whose output is a velocity added to the VMP's (V_d = V_VMP + V_f + V_r + V_t).
@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from services.controller.friction import FrictionEstimator  # noqa: F401  (its former home)
 
 
 @dataclass
@@ -60,14 +62,21 @@ class PID:
 
         The integral keeps accumulating the error (bounded) but enters the output scaled, so a
         gain ramp-down also ramps the integral's action down instead of freezing it.
+        """
+        e = np.asarray(error, dtype=float).tolist()
+        if len(e) != self.dim:
+            raise ValueError(f"PID error has {len(e)} components, expected {self.dim}")
+        return np.array(self.update_list(e, dt_s, scale, integrate))
+
+    def update_list(
+        self, e: list[float], dt_s: float, scale: float = 1.0, integrate: bool = True
+    ) -> list[float]:
+        """:meth:`update` on a list of ``dim`` floats, returning one: the 1 kHz path.
 
         Element by element in Python floats: for the 1–3 components of a velocity source that
         is a fraction of numpy's per-call cost (the same IEEE operations in the same order, so
         the same result to the bit), and the controller runs three of these every tick.
         """
-        e = np.asarray(error, dtype=float).tolist()
-        if len(e) != self.dim:
-            raise ValueError(f"PID error has {len(e)} components, expected {self.dim}")
         if integrate:
             lim = self.integral_limit
             self._integral = [
@@ -93,56 +102,24 @@ class PID:
             if n > self.output_limit:
                 f = self.output_limit / n
                 out = [x * f for x in out]
-        return np.array(out)
+        return out
 
-
-@dataclass
-class FrictionEstimator:
-    """Online linear regression |F_t| = μ·F_n through the origin, with exponential forgetting.
-
-    forgetting: weight kept per update (0.999 at 1 kHz ≈ a 1 s memory).
-    mu_init: prior μ, with ``prior_weight`` [N²] of confidence.
-    min_normal_n / min_speed_m_s: update only while pressing and sliding.
-    max_ratio: a sample with more tangential than ``max_ratio`` × normal force is not sliding
-        friction (an edge or an obstacle pushing against the motion) and is skipped.
-    """
-
-    forgetting: float = 0.999
-    mu_init: float = 0.3
-    prior_weight: float = 10.0
-    min_normal_n: float = 2.0
-    min_speed_m_s: float = 0.005
-    max_ratio: float = 1.5
-    _sxy: float = field(init=False)
-    _sxx: float = field(init=False)
-
-    def __post_init__(self) -> None:
-        self._sxx = self.prior_weight
-        self._sxy = self.prior_weight * self.mu_init
-
-    @property
-    def mu(self) -> float:
-        """Current estimate of the sliding friction coefficient."""
-        return max(self._sxy / self._sxx, 0.0)
-
-    def force(self, f_normal_n: float, speed_m_s: float) -> float:
-        """The friction force's magnitude [N] the estimate predicts: μ̂·F_n from ``min_speed_m_s``
-        up, growing linearly with the speed below it (a regularised Coulomb law: slower sliding
-        rubs with less, which is also why μ is not learned there); the full μ̂·F_n at any speed
-        when ``min_speed_m_s`` is 0."""
-        if self.min_speed_m_s <= 0.0:
-            return self.mu * f_normal_n
-        slip = min(1.0, max(speed_m_s, 0.0) / self.min_speed_m_s)
-        return slip * self.mu * f_normal_n
-
-    def update(self, f_normal_n: float, f_tangential_n: float, speed_m_s: float) -> float:
-        """Add one sample (normal force, tangential force magnitude [N], sliding speed)."""
-        if (
-            f_normal_n >= self.min_normal_n
-            and speed_m_s >= self.min_speed_m_s
-            and f_tangential_n <= self.max_ratio * f_normal_n
-        ):
-            lam = self.forgetting
-            self._sxx = lam * self._sxx + f_normal_n * f_normal_n
-            self._sxy = lam * self._sxy + f_normal_n * f_tangential_n
-        return self.mu
+    def update1(
+        self, error: float, dt_s: float, scale: float = 1.0, integrate: bool = True
+    ) -> float:
+        """:meth:`update` of a one-component PID on a float (the force loop's), returning one;
+        the same operations as :meth:`update_list`."""
+        if integrate:
+            lim = self.integral_limit
+            self._integral = [min(max(self._integral[0] + error * dt_s, -lim), lim)]
+        if self._prev is not None:
+            a = dt_s / (self.derivative_tau_s + dt_s)
+            d = self._deriv[0]
+            self._deriv = [d + a * ((error - self._prev[0]) / dt_s - d)]
+        self._prev = [error]
+        out = scale * (self.kp * error + self.ki * self._integral[0] + self.kd * self._deriv[0])
+        if self.output_limit > 0.0:
+            n = math.sqrt(0.0 + out * out)
+            if n > self.output_limit:
+                out = out * (self.output_limit / n)
+        return out

@@ -63,6 +63,7 @@ class VMP:
         self.weights = np.zeros((k, self.dim))
         self.h_x = np.array([0.0, 1.0])
         self.h_y = np.zeros((2, self.dim))
+        self._h_version = 0  # counts in-place changes of h_y (the lists of _h_lists)
 
     # -- kernels -------------------------------------------------------------------------------
 
@@ -130,6 +131,7 @@ class VMP:
         f_v = self._f(np.array([x_v]))[0][0]
         target = y_v - f_v
         ends = (0.0, 1.0) if self.periodic and x_v in (0.0, 1.0) else ()
+        self._h_version += 1
         for x_end in ends:
             self.h_y[np.searchsorted(self.h_x, x_end)] = target
         if ends:
@@ -183,30 +185,61 @@ class VMP:
 
     def _kernels_at(self, x: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """The wrapped phase, the offsets from the centres (K,), and the raw kernels and their
-        x-derivatives (K,) at one phase."""
-        x = float(x) % 1.0 if self.periodic else min(max(float(x), 0.0), 1.0)
-        d = x - self.centers
+        x-derivatives (K,) at one phase (rows 0 and 1 of one (2, K) buffer, overwritten by
+        the next call)."""
+        d, a, c, sn, kernels = self._buffers()
+        psi, dpsi = kernels
         if self.periodic:
-            a = (2.0 * np.pi) * d
-            psi = np.exp(self._kappa * (np.cos(a) - 1.0))
-            dpsi = psi * ((-2.0 * np.pi * self._kappa) * np.sin(a))
+            x = float(x) % 1.0
+            np.subtract(x, self.centers, out=d)
+            np.multiply(d, 2.0 * np.pi, out=a)
+            np.cos(a, out=c)  # psi = exp(κ (cos a − 1)), as in _raw_psi, without temporaries
+            c -= 1.0
+            c *= self._kappa
+            np.exp(c, out=psi)
+            np.sin(a, out=sn)
+            sn *= -2.0 * np.pi * self._kappa
+            np.multiply(psi, sn, out=dpsi)
         else:
-            psi = np.exp((-0.5 * self._inv_var) * d * d)
-            dpsi = psi * (-self._inv_var * d)
+            x = min(max(float(x), 0.0), 1.0)
+            np.subtract(x, self.centers, out=d)
+            psi[:] = np.exp((-0.5 * self._inv_var) * d * d)
+            dpsi[:] = psi * (-self._inv_var * d)
         return x, d, psi, dpsi
+
+    def _buffers(self) -> tuple[np.ndarray, ...]:
+        """Scratch arrays of the single-phase path: d, a, cos, sin (K,) and the kernels (2, K)."""
+        buffers = self.__dict__.get("_scratch")
+        if buffers is None or buffers[0].shape != self.centers.shape:
+            k = self.centers.shape[0]
+            buffers = (*np.empty((4, k)), np.empty((2, k)))
+            self._scratch = buffers
+        return buffers
+
+    def _h_lists(self) -> tuple[list[float], list[list[float]]]:
+        """The knots of h as Python lists, rebuilt when ``h_x`` or ``h_y`` was replaced or
+        changed (:meth:`insert_via_point`, :meth:`translate`, :meth:`fit`)."""
+        c = self.__dict__.get("_h_cache")
+        if c is None or c[0] is not self.h_x or c[1] is not self.h_y or c[2] != self._h_version:
+            c = (self.h_x, self.h_y, self._h_version, self.h_x.tolist(), self.h_y.tolist())
+            self._h_cache = c
+        return c[3], c[4]
 
     def _at(self, x: float, psi: np.ndarray, dpsi: np.ndarray, dx_dt: float) -> tuple:
         """(y, dy/dt) (dim,) from the kernels at ``x``, and f, df/dx (dim) and the kernels'
         sums S, dS/dx that the acceleration reuses."""
-        s, ds = float(np.add.reduce(psi)), float(np.add.reduce(dpsi))
+        if psi.base is not None and psi.base is dpsi.base:  # rows of one buffer: one reduce
+            s, ds = np.add.reduce(psi.base, axis=1).tolist()  # each row as np.add.reduce(row)
+        else:
+            s, ds = float(np.add.reduce(psi)), float(np.add.reduce(dpsi))
         # The dim-sized rest in Python floats (numpy's per-call cost exceeds the arithmetic
         # there; the same operations in the same order, so the same result to the bit).
-        f = [fw / s for fw in (psi @ self.weights).tolist()]
-        df = [(dw - fj * ds) / s for dw, fj in zip((dpsi @ self.weights).tolist(), f, strict=True)]
+        f = [fw / s for fw in psi.dot(self.weights).tolist()]
+        df = [(dw - fj * ds) / s for dw, fj in zip(dpsi.dot(self.weights).tolist(), f, strict=True)]
         # h: piecewise linear through the few knots.
-        hx = self.h_x.tolist()
+        hx, hy = self._h_lists()
         i = min(max(bisect.bisect_right(hx, x) - 1, 0), len(hx) - 2)
-        y0, y1 = self.h_y[i].tolist(), self.h_y[i + 1].tolist()
+        y0, y1 = hy[i], hy[i + 1]
         width, dx = hx[i + 1] - hx[i], x - hx[i]
         slope = [(b - a) / width for a, b in zip(y0, y1, strict=True)]
         y = [a + k * dx + fj for a, k, fj in zip(y0, slope, f, strict=True)]
