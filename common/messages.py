@@ -12,6 +12,13 @@ malformed message raises :class:`InvalidMessage` (a :class:`~common.errors.Messa
 the message type and field, e.g. ``state.q: expected 7 float64 values (56 bytes), got 48
 bytes``. Under no input does :meth:`Message.decode` or :func:`decode_any` raise anything else.
 
+Decoding runs a straight-line function compiled per class from its field specs (the common
+case: every value of its canonical wire type), and falls back to the spec-by-spec checks for
+anything else, so every rejection and its text are those of the specs. A service that sends
+what it computed itself may skip the object and its validation with
+``Cls.encode_trusted(**fields)``: the bytes :meth:`Message.encode` would give for valid fields,
+checking only the arrays' lengths (the controller's command and telemetry, 1 kHz).
+
 Arrays in a message are read-only float64 arrays of their declared length. Construction copies
 the caller's data (a later change to the caller's array does not change the message). Decoding
 does not copy: msgpack already copied each ``bin`` into a fresh immutable ``bytes`` object, and
@@ -38,7 +45,10 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import operator
 import re
+import struct
+import threading
 import types
 import typing
 from collections import Counter
@@ -511,7 +521,7 @@ def _pack(obj: dict[str, Any]) -> bytes:
 class _Codec:
     """Per-class field table, compiled once by :func:`message`."""
 
-    __slots__ = ("check_all", "fields", "keyset", "names", "tag", "to_wire")
+    __slots__ = ("check_all", "fast_decode", "fields", "keyset", "names", "tag", "to_wire")
 
     def __init__(self, tag: str, fields: list[tuple[str, Spec]], check_all: bool) -> None:
         self.tag = tag
@@ -520,6 +530,7 @@ class _Codec:
         self.keyset = frozenset((*_HEADER_KEYS, *self.names))
         self.to_wire = tuple((name, spec.to_wire) for name, spec in fields if spec.to_wire)
         self.check_all = check_all  # the class defines a cross-field check()
+        self.fast_decode: Callable[[dict], Any] | None = None  # set by message()
 
 
 def _wrap(tag: str, name: str, e: _FieldInvalid) -> InvalidMessage:
@@ -567,6 +578,20 @@ class Message:
         for name, to_wire in codec.to_wire:
             d[name] = to_wire(d[name])
         return _pack(d)
+
+    @classmethod
+    def encode_trusted(cls, **fields: Any) -> bytes:
+        """The payload ``cls(**fields).encode()`` would give, built without the message object and
+        without validation: for fields a service computed itself (the controller's command and
+        telemetry, 1 kHz). Replaced per class by :func:`message` with a compiled function.
+
+        The caller vouches for the values (finite floats and arrays within their field's range,
+        a known mode, ...): nothing is checked but each array's length. Values are converted as
+        the constructor converts them (numpy scalars to Python numbers, arrays of float64 to
+        their bytes), so valid fields give exactly the bytes of :meth:`encode`
+        (``tests/test_messages.py``). A receiver still validates what it decodes.
+        """
+        raise TypeError(f"{cls.__name__} is not a registered message: use @message")
 
     @classmethod
     def decode(cls: type[_M], data: bytes) -> _M:
@@ -645,6 +670,8 @@ def message(tag: str) -> Callable[[type], type]:
             fields.append((f.name, _spec_of(cls.__name__, f.name, hints[f.name])))
         dc.TAG = tag
         dc._codec = _Codec(tag, fields, check_all=dc.check is not Message.check)
+        dc._codec.fast_decode = _compile_fast_decode(dc, dc._codec)
+        dc.encode_trusted = staticmethod(_compile_trusted_encode(dc, dc._codec))
         _REGISTRY[tag] = dc
         return dc
 
@@ -652,6 +679,12 @@ def message(tag: str) -> Callable[[type], type]:
 
 
 def _decode_map(cls: type[_M], codec: _Codec, m: dict[Any, Any]) -> _M:
+    if codec.fast_decode is not None:
+        obj = codec.fast_decode(m)
+        if obj is not None:
+            if codec.check_all:
+                obj.check()
+            return obj
     tag = codec.tag
     if m.keys() != codec.keyset:
         _reject_keys(tag, codec, m)
@@ -706,6 +739,173 @@ def decode_any(data: bytes) -> Message:
             f"message: unknown type {tag!r} (known: {known})",
         )
     return _decode_map(cls, cls._codec, m)
+
+
+# --------------------------------------------------------------------------- compiled paths
+#
+# Both are generated once per class by :func:`message`, as dataclasses generate ``__init__``:
+# straight-line code over the class's fields, without a call per field.
+#
+# The fast decode accepts exactly what the field specs accept when every value has its
+# canonical wire type (an int for Int, a float for Float, a bin of the right length for Vec,
+# ...) and returns None on anything else; the spec-by-spec path (_decode_map) then decides, so
+# every rejection and its message are the ones that path gives. The finiteness of all Vec
+# fields is one check on the sum of their values (a NaN or an infinity makes it non-finite; so
+# does an overflow of finite values, which the slow path then accepts).
+
+
+def _float_test(var: str, spec: Float) -> str:
+    tests = [f"type({var}) is not float", f"{var} - {var} != 0.0"]  # not a float, inf or NaN
+    if spec.ge != -math.inf:
+        tests.append(f"{var} < {spec.ge!r}")
+    if spec.le != math.inf:
+        tests.append(f"{var} > {spec.le!r}")
+    return " or ".join(tests)
+
+
+def _compile_fast_decode(cls: type, codec: _Codec) -> Callable[[dict], Any]:
+    """``fast_decode(m)``: the message of unpacked map ``m``, or None to leave it to the
+    spec-by-spec path (see the comment above)."""
+    env: dict[str, Any] = {
+        "cls": cls,
+        "keyset": codec.keyset,
+        "VERSION": SCHEMA_VERSION,
+        "new": object.__new__,
+        "setattr": object.__setattr__,
+        "frombuffer": np.frombuffer,
+        "F8": _F8,  # a dtype object, not its name: 0.2 µs a call instead of 0.7
+        "isfinite": math.isfinite,
+        "FieldInvalid": _FieldInvalid,
+    }
+    lines = [
+        "def fast_decode(m):",
+        "    if m.keys() != keyset:",
+        "        return None",
+        "    v = m['v']",
+        f"    if type(v) is not int or v != VERSION or m['type'] != {codec.tag!r}:",
+        "        return None",
+    ]
+    vec_vars, vec_count = [], 0
+    for i, (name, spec) in enumerate(codec.fields):
+        x = f"x{i}"
+        lines.append(f"    {x} = m[{name!r}]")
+        kind = type(spec)
+        if kind is Int:
+            test = f"type({x}) is not int or not {spec.ge} <= {x} <= {spec.le}"
+        elif kind is Float:
+            test = _float_test(x, spec)
+        elif kind is Bool:
+            test = f"type({x}) is not bool"
+        elif kind is Str and spec.choices is not None:
+            env[f"choices{i}"] = frozenset(spec.choices)
+            test = f"type({x}) is not str or {x} not in choices{i}"
+        elif kind is Str:
+            test = f"type({x}) is not str or len({x}) > {spec.max_len}"
+        elif kind is Vec:
+            test = f"type({x}) is not bytes or len({x}) != {spec.nbytes}"
+            vec_vars.append(x)
+            vec_count += spec.n
+        else:  # any other rule: its own from_wire
+            env[f"spec{i}"] = spec
+            lines += [
+                "    try:",
+                f"        {x} = spec{i}.from_wire({x})",
+                "    except FieldInvalid:",
+                "        return None",
+            ]
+            continue
+        lines += [f"    if {test}:", "        return None"]
+    if vec_vars:
+        env["unpack_all"] = struct.Struct(f"<{vec_count}d").unpack
+        lines += [
+            f"    if not isfinite(sum(unpack_all({' + '.join(vec_vars)}))):",
+            "        return None",
+        ]
+    lines.append("    obj = new(cls)")
+    for i, (name, spec) in enumerate(codec.fields):
+        value = f"frombuffer(x{i}, F8)" if type(spec) is Vec else f"x{i}"  # as _finite_view
+        lines.append(f"    setattr(obj, {name!r}, {value})")
+    lines.append("    return obj")
+    exec("\n".join(lines), env)  # the source comes from the field specs alone
+    return env["fast_decode"]
+
+
+_PACKERS = threading.local()
+
+
+def _pack_trusted(obj: dict[str, Any]) -> bytes:
+    """``packb(obj, use_bin_type=True)`` with this thread's packer (``packb`` builds one per
+    call; the output is the same)."""
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    try:
+        return packer.pack(obj)
+    except Exception:
+        _PACKERS.packer = None  # never reuse a packer an error may have left half full
+        raise
+
+
+def _vec_bytes(value: Any, n: int | None, what: str) -> bytes:
+    """The ``<f8`` bytes of an array-like of ``n`` values (any number if None)."""
+    b = np.asarray(value, dtype=_F8).tobytes()
+    if n is not None and len(b) != 8 * n:
+        raise InvalidMessage(
+            Reason.LENGTH, f"{what}: expected {n} float64 values, got {len(b) // 8}"
+        )
+    return b
+
+
+def _compile_trusted_encode(cls: type, codec: _Codec) -> Callable[..., bytes]:
+    """``encode_trusted(**fields)`` of ``cls`` (:meth:`Message.encode_trusted`)."""
+    # The function's parameters are the field names; its globals start with "_t_" so that no
+    # field name (EpisodeEvent has an ``index``) can hide one.
+    env: dict[str, Any] = {
+        "_t_pack": _pack_trusted,
+        "_t_index": operator.index,
+        "_t_vec": _vec_bytes,
+        "_t_str": str.__str__,
+        "_t_ndarray": np.ndarray,
+        "_t_f8": _F8,
+        "_t_version": SCHEMA_VERSION,
+    }
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    params, items = [], ["'v': _t_version", f"'type': {codec.tag!r}"]
+    for i, (name, spec) in enumerate(codec.fields):
+        if defaults[name] is dataclasses.MISSING:
+            params.append(name)
+        else:
+            env[f"_t_default{i}"] = defaults[name]
+            params.append(f"{name}=_t_default{i}")
+        kind = type(spec)
+        if kind is Int:
+            wire = f"_t_index({name})"
+        elif kind is Float:
+            wire = f"float({name})"
+        elif kind is Bool:
+            wire = f"bool({name})"
+        elif kind is Str:
+            wire = f"_t_str({name})"  # a str subclass (an enum member) travels as plain str
+        elif kind is Vec:
+            what = f"{codec.tag}.{name}"
+            wire = (
+                f"({name}.tobytes() if type({name}) is _t_ndarray and {name}.dtype is _t_f8"
+                f" and {name}.shape == ({spec.n},) else _t_vec({name}, {spec.n}, {what!r}))"
+            )
+        elif kind is VarVec:
+            wire = f"_t_vec({name}, None, '')"
+        else:  # other rules (StrList): their wire form of the checked value
+            env[f"_t_spec{i}"] = spec
+            wire = f"_t_spec{i}.check({name})"
+            if spec.to_wire is not None:
+                wire = f"_t_spec{i}.to_wire({wire})"
+        items.append(f"{name!r}: {wire}")
+    src = f"def encode_trusted(*, {', '.join(params)}):\n    return _t_pack({{{', '.join(items)}}})"
+    exec(src, env)  # the source comes from the field specs alone
+    fn = env["encode_trusted"]
+    fn.__doc__ = Message.encode_trusted.__doc__
+    fn.__qualname__ = f"{cls.__name__}.encode_trusted"
+    return fn
 
 
 # --------------------------------------------------------------------------- counting
