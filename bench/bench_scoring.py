@@ -1,14 +1,21 @@
 """Scoring bench: what one predictor score costs, and how fast it can score beside a 1 kHz loop.
 
 Run: ``.venv/bin/python -m bench.bench_scoring [--quick] [--iterations N] [--duration S]
-[--part 1|2]``.
+[--part 1|2] [--path onnx|torch]``.
 
 Models: untrained default-size nets (Bi-GRU hidden 64, 2 layers, K = 5 components, L = 20,
-sample period 33 ms → 660 ticks of history), saved with ``repository.save_model`` and loaded
-with ``load_model`` as the predictor does; torch on one thread (``torch.set_num_threads(1)``),
-as in the service. Weights do not change the cost of a forward pass.
+sample period 33 ms → 660 ticks of history), saved with ``repository.save_model`` (weights and
+ONNX graph) and loaded with ``load_model`` as the predictor does, judged on the predictor's
+default ``score_samples`` (1). Two scoring paths of the same saved models:
+  onnx      what the predictor serves: the ONNX graph in ONNX Runtime (one intra-op and one
+            inter-op thread; the MDN head on the judged sample only) and the mixture's
+            log-likelihood in closed form in numpy (``load_model(..., runtime=True)``);
+  torch     the torch network on one thread (``torch.set_num_threads(1)``), the head on every
+            step, the log-likelihood by ``torch.distributions`` (the predictor's path before).
+Weights do not change the cost of a forward pass.
 
-Part 1, latency per scoring step, for sets of 1, 2 and 4 models, interleaved in blocks:
+Part 1, latency per scoring step, for sets of 1, 2, 4 and 8 models on both paths, interleaved
+in blocks:
   score     ``ModelSet.score`` on the newest 660 ticks: every model's window
             (``window_of_recent``), one network pass per model (log-likelihood, mean, σ), the
             sum rule and the mixed prediction; what the ``Score.compute_us`` field reports.
@@ -20,7 +27,8 @@ Part 1, latency per scoring step, for sets of 1, 2 and 4 models, interleaved in 
 Part 2, the highest sustainable scoring rate beside a running 1 kHz loop. This process runs
 the bare 1 kHz pacing loop of the sim (``bench_loop_jitter.floor_periods``, 1 ns timer slack
 as the services) and measures its period, first alone and then while a second process runs
-the predictor's scoring loop: telemetry payloads of consecutive ticks, pre-encoded, become due
+the predictor's scoring loop (``--path``, default onnx): telemetry payloads of consecutive
+ticks, pre-encoded, become due
 at 1 kHz of wall time; the loop takes every payload that is due, decodes it
 (``DecodeStats.decode(Telemetry, ...)``) and feeds it to a ``ScoringStream`` at the rate under
 test, as the service's loop does minus Zenoh. A rate is *sustained* when at most 1 % of its
@@ -43,6 +51,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import torch
 
 from bench.bench_loop_jitter import floor_periods
@@ -58,7 +67,8 @@ from services.predictor.stream import ScoringStream
 
 DT_S = 0.001
 SAMPLE_PERIOD_S = 0.033
-SET_SIZES = (1, 2, 4)
+SET_SIZES = (1, 2, 4, 8)
+PATHS = ("torch", "onnx")
 RATES_HZ = (30, 100, 200, 300, 500)
 FAST_POLL_S = 20e-6  # Inbox.recv's default poll, the 1 kHz services'
 # A rate is sustained if at most this share of its due ticks was skipped. Not 0: one stall of
@@ -66,14 +76,20 @@ FAST_POLL_S = 20e-6  # Inbox.recv's default poll, the 1 kHz services'
 SUSTAINED_SKIP_SHARE = 0.01
 
 
-def default_models(root: Path, n: int) -> ModelSet:
-    """``n`` untrained default-size models, saved and loaded through the repository."""
+def default_models(root: Path, n: int, path: str = "onnx") -> ModelSet:
+    """``n`` untrained default-size models, saved and loaded through the repository, served
+    by ``path`` ("onnx": ONNX Runtime, as the predictor; "torch": the torch network), judged
+    on the predictor's default ``score_samples``."""
+    samples = PredictorConfig().score_samples
     models = []
     for i in range(n):
-        torch.manual_seed(i)
-        net = ForceNet(NetConfig())
-        save_model(root, f"m{i}", net, sample_period_s=SAMPLE_PERIOD_S, training={}, metrics={})
-        models.append(served_model(load_model(root / f"m{i}" / "v1"), DT_S))
+        d = root / f"m{i}" / "v1"
+        if not d.exists():
+            torch.manual_seed(i)
+            net = ForceNet(NetConfig())
+            save_model(root, f"m{i}", net, sample_period_s=SAMPLE_PERIOD_S, training={}, metrics={})
+        loaded = load_model(d, runtime=path == "onnx")
+        models.append(served_model(loaded, DT_S, samples))
     return ModelSet(tuple(models))
 
 
@@ -88,34 +104,42 @@ def telemetry(tick: int) -> Telemetry:
 # --------------------------------------------------------------------------- part 1
 
 
-def latency(iterations: int, blocks: int) -> dict[int, dict[str, dict]]:
-    """Part 1: per set size, ``score`` and ``due tick`` samples [ns] → percentiles."""
+def latency(iterations: int, blocks: int) -> dict[tuple[str, int], dict[str, dict]]:
+    """Part 1: per path and set size, ``score`` and ``due tick`` samples [ns] → percentiles,
+    and the largest difference of the two paths' scores [relative]."""
     torch.set_num_threads(1)
-    samples: dict[int, dict[str, list[int]]] = {
-        n: {"score": [], "score_cpu": [], "due": []} for n in SET_SIZES
+    keys = [(p, n) for n in SET_SIZES for p in PATHS]
+    samples: dict[tuple[str, int], dict[str, list[int]]] = {
+        key: {"score": [], "score_cpu": [], "due": []} for key in keys
     }
     with tempfile.TemporaryDirectory(prefix="bench-scoring-") as tmp:
-        sets = {n: default_models(Path(tmp) / str(n), n) for n in SET_SIZES}
-    every = 33
+        sets = {(p, n): default_models(Path(tmp), n, p) for p, n in keys}
+    every = 11
     streams = {}
-    for n, s in sets.items():
+    for key, s in sets.items():
         stream = ScoringStream(PredictorConfig(rate_hz=1000.0 / every), s)
         stream.feed([telemetry(k) for k in range(s.need_ticks)])  # a full window
-        streams[n] = stream
+        streams[key] = stream
+    rows = streams[keys[-1]].buffer.recent(sets[keys[-1]].need_ticks)
+    rel = {}
+    for n in SET_SIZES:
+        a, b = sets["torch", n].score(rows), sets["onnx", n].score(rows)
+        diff = np.abs(np.append(a.per_model - b.per_model, a.combined - b.combined))
+        rel[n] = float(np.max(diff / np.abs(np.append(a.per_model, a.combined))))
     per_block = max(1, iterations // blocks)
     gc.disable()
     try:
         for _ in range(blocks):
-            for n in SET_SIZES:
-                stream, model_set = streams[n], sets[n]
+            for key in keys:
+                stream, model_set = streams[key], sets[key]
                 rows = stream.buffer.recent(model_set.need_ticks)
                 for _ in range(3):  # warm up after the other sets ran
                     model_set.score(rows)
                 for _ in range(per_block):
                     c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
                     model_set.score(rows)
-                    samples[n]["score"].append(time.perf_counter_ns() - t0)
-                    samples[n]["score_cpu"].append(time.thread_time_ns() - c0)
+                    samples[key]["score"].append(time.perf_counter_ns() - t0)
+                    samples[key]["score_cpu"].append(time.thread_time_ns() - c0)
                 for _ in range(per_block):
                     tick = stream.buffer.last_tick + 1
                     due = tick + (-tick) % every
@@ -124,23 +148,28 @@ def latency(iterations: int, blocks: int) -> dict[int, dict[str, dict]]:
                     t0 = time.perf_counter_ns()
                     for score in stream.feed([msg]):
                         score.encode()
-                    samples[n]["due"].append(time.perf_counter_ns() - t0)
+                    samples[key]["due"].append(time.perf_counter_ns() - t0)
     finally:
         gc.enable()
-    return {n: {k: percentiles_us(v) for k, v in d.items()} for n, d in samples.items()}
+    out = {key: {k: percentiles_us(v) for k, v in d.items()} for key, d in samples.items()}
+    for (p, n), r in out.items():
+        r["rel_diff"] = rel[n] if p == "onnx" else 0.0
+    return out
 
 
 # --------------------------------------------------------------------------- part 2
 
 
-def scorer_child(rate_hz: float, n_models: int, duration_s: float, poll_s: float) -> dict:
+def scorer_child(
+    rate_hz: float, n_models: int, duration_s: float, poll_s: float, path: str = "onnx"
+) -> dict:
     """The predictor's loop on wall-clock-paced telemetry for ``duration_s`` [s] (a child)."""
     from services.common_loop import LOOP_TIMER_SLACK_NS, set_timer_slack_ns
 
     set_timer_slack_ns(LOOP_TIMER_SLACK_NS)
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix="bench-scoring-") as tmp:
-        model_set = default_models(Path(tmp), n_models)
+        model_set = default_models(Path(tmp), n_models, path)
     stream = ScoringStream(PredictorConfig(rate_hz=rate_hz, poll_s=poll_s), model_set)
     n_ticks = round(duration_s / DT_S)
     warm = model_set.need_ticks
@@ -184,10 +213,13 @@ def scorer_child(rate_hz: float, n_models: int, duration_s: float, poll_s: float
     }
 
 
-def _beside(rate: float, n: int, poll_s: float, duration_s: float) -> dict:
+def _beside(rate: float, n: int, poll_s: float, duration_s: float, path: str) -> dict:
     """One scoring child at ``rate`` [Hz] with ``n`` models, and the 1 kHz loop beside it."""
     child = spawn(
-        ["-m", "bench.bench_scoring", "--child", f"{rate},{n},{duration_s + 1.0},{poll_s}"]
+        [
+            *("-m", "bench.bench_scoring", "--child"),
+            f"{rate},{n},{duration_s + 1.0},{poll_s},{path}",
+        ]
     )
     line = child.stdout.readline()  # "ready" once its models are loaded
     if line.strip() != "ready":
@@ -201,7 +233,7 @@ def _beside(rate: float, n: int, poll_s: float, duration_s: float) -> dict:
     return result
 
 
-def beside_loop(duration_s: float, model_counts: tuple[int, ...]) -> dict:
+def beside_loop(duration_s: float, model_counts: tuple[int, ...], path: str = "onnx") -> dict:
     """Part 2: the 1 kHz floor alone and beside the scoring loop at every rate.
 
     Also one run at 30 Hz with one model polling every 20 µs (the 1 kHz services' poll)
@@ -213,9 +245,9 @@ def beside_loop(duration_s: float, model_counts: tuple[int, ...]) -> dict:
     runs = []
     for n in model_counts:
         for rate in RATES_HZ:
-            runs.append(_beside(rate, n, poll_s, duration_s))
+            runs.append(_beside(rate, n, poll_s, duration_s, path))
         floors.append(floor_periods(n_ticks, slack_ns=1))
-    runs.append(_beside(30.0, 1, FAST_POLL_S, duration_s))
+    runs.append(_beside(30.0, 1, FAST_POLL_S, duration_s, path))
     floors.append(floor_periods(n_ticks, slack_ns=1))
     alone = np.concatenate(floors)
     return {
@@ -227,17 +259,20 @@ def beside_loop(duration_s: float, model_counts: tuple[int, ...]) -> dict:
 # --------------------------------------------------------------------------- output
 
 
-def format_latency(rows: dict[int, dict[str, dict]]) -> str:
-    """Part 1 as a table."""
+def format_latency(rows: dict[tuple[str, int], dict[str, dict]]) -> str:
+    """Part 1 as a table: per set size, the torch path's row and then ONNX Runtime's, its
+    speed-up on the score p50 and the largest relative difference of its scores."""
     lines = [
-        f"{'models':>6} {'score p50':>10} {'p99':>9} {'CPU p50':>8} {'p99':>7} "
-        f"{'due tick p50':>13} {'p99':>9} {'n':>6}"
+        f"{'models':>6} {'path':>5} {'score p50':>10} {'p99':>9} {'CPU p50':>8} {'p99':>7} "
+        f"{'due tick p50':>13} {'p99':>9} {'n':>6} {'speed-up':>8} {'max rel diff':>12}"
     ]
-    for n, r in rows.items():
+    for (p, n), r in rows.items():
         s, c, d = r["score"], r["score_cpu"], r["due"]
+        speed = rows["torch", n]["score"]["p50_us"] / s["p50_us"]
         lines.append(
-            f"{n:>6} {s['p50_us']:>10.0f} {s['p99_us']:>9.0f} {c['p50_us']:>8.0f} "
-            f"{c['p99_us']:>7.0f} {d['p50_us']:>13.0f} {d['p99_us']:>9.0f} {s['n']:>6}"
+            f"{n:>6} {p:>5} {s['p50_us']:>10.0f} {s['p99_us']:>9.0f} {c['p50_us']:>8.0f} "
+            f"{c['p99_us']:>7.0f} {d['p50_us']:>13.0f} {d['p99_us']:>9.0f} {s['n']:>6} "
+            f"{speed:>7.2f}× {r['rel_diff']:>12.1e}"
         )
     return "\n".join(lines)
 
@@ -279,18 +314,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--part", choices=("1", "2", "both"), default="both", help="run part 1, part 2 or both"
     )
-    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)  # rate,models,s,poll
+    parser.add_argument(
+        "--path",
+        choices=PATHS,
+        default="onnx",
+        help="scoring path of part 2 (default onnx, the predictor's)",
+    )
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)  # rate,models,s,poll,p
     args = parser.parse_args(argv)
     if args.child:
-        rate, n, duration, poll = args.child.split(",")
-        result = scorer_child(float(rate), int(n), float(duration), float(poll))
+        rate, n, duration, poll, path = args.child.split(",")
+        result = scorer_child(float(rate), int(n), float(duration), float(poll), path)
         print(json.dumps(result), flush=True)
         return
     iterations = args.iterations or (300 if args.quick else 2000)
     duration_s = args.duration or (3.0 if args.quick else 10.0)
     print(
         f"bench_scoring: {iterations} scores per set, {duration_s:g} s per rate beside the "
-        f"1 kHz loop, torch {torch.__version__} on 1 thread, pid {os.getpid()}, "
+        f"1 kHz loop, torch {torch.__version__} on 1 thread, onnxruntime {ort.__version__} on "
+        f"1 intra-op thread, pid {os.getpid()}, "
         f"load average {load_average()}",
         flush=True,
     )
@@ -299,8 +341,8 @@ def main(argv: list[str] | None = None) -> None:
         print("\npart 1: one scoring step [µs]", flush=True)
         print(format_latency(latency(iterations, blocks=5)), flush=True)
     if args.part in ("2", "both"):
-        print("\npart 2: scoring beside a 1 kHz loop", flush=True)
-        print(format_beside(beside_loop(duration_s, (1, 2))), flush=True)
+        print(f"\npart 2: scoring beside a 1 kHz loop ({args.path})", flush=True)
+        print(format_beside(beside_loop(duration_s, (1, 2), args.path)), flush=True)
     print(load.text())
 
 

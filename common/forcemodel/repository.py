@@ -1,19 +1,27 @@
-"""The model repository: ``models/<name>/<version>/{model.safetensors, manifest.json}``.
+"""The model repository: ``models/<name>/<version>/{model.safetensors, model.onnx,
+manifest.json}``.
 
 Weights are safetensors (never pickle). The manifest (JSON) holds the architecture, the input
 and output features, the window and its sample period, the normalisation, what the model was
-trained on, its metrics and, under ``weights``, the weights file's name, size, sha256 and
-tensor shapes. :func:`load_model` checks all of it and raises :class:`~common.errors.ModelError`
-naming the file and the first problem. Before reading anything it refuses a symbolic link
-below the repository root (name folder, version folder, manifest, weights: each opened with
-``O_NOFOLLOW`` relative to its folder's fd), a manifest over :data:`MAX_MANIFEST_BYTES`, and a
-weights file whose size on the open file is not the manifest's ``weights.bytes``
+trained on, its metrics, under ``weights`` the weights file's name, size, sha256 and tensor
+shapes, and under ``onnx`` the served graph's file (``model.onnx``, exported from the weights
+by :func:`save_model`, ``onnxnet.export_onnx``): name, size, sha256, graph interface, a few
+validation windows to check it on. :func:`load_model` checks all of it and raises
+:class:`~common.errors.ModelError` naming the file and the first problem. Before reading
+anything it refuses a symbolic link below the repository root (name folder, version folder,
+manifest, weights, ONNX file: each opened with ``O_NOFOLLOW`` relative to its folder's fd), a
+manifest over :data:`MAX_MANIFEST_BYTES`, and a weights or ONNX file whose size on the open
+file is not the manifest's ``weights.bytes`` / ``onnx.bytes``
 (:class:`~common.errors.ModelFileError`); it then reads exactly that many bytes. A manifest
 whose ``weights`` disagree with its architecture or the file (a ``file`` other than
 ``model.safetensors``, a size or shapes the architecture cannot have, another sha256) is
 refused, as are a file that is not valid safetensors, a tensor that is not float32 or not
-finite, and a normalisation that differs from the manifest's. Versions are ``v1``, ``v2``, ...
-in the order they were written; ``name`` alone means the newest.
+finite, and a normalisation that differs from the manifest's. With ``runtime=True`` (the
+predictor) it also builds the ONNX Runtime session of the graph — from ``model.onnx`` after
+its sha256, or exported in memory from the weights for a version without one (the versions
+shipped before the graph was) — and refuses a graph whose mixture differs from the torch
+network's by more than ``onnxnet.TOLERANCE`` on the check windows. Versions are ``v1``,
+``v2``, ... in the order they were written; ``name`` alone means the newest.
 """
 
 from __future__ import annotations
@@ -38,6 +46,16 @@ from safetensors.torch import save as st_save
 
 from common.errors import ModelError, ModelFileError
 from common.forcemodel.net import ForceNet, NetConfig
+from common.forcemodel.onnxnet import (
+    GRAPH,
+    ONNX_FILE,
+    OPSET,
+    OnnxForceNet,
+    check_against_torch,
+    check_windows_of,
+    export_onnx,
+    synthetic_windows,
+)
 
 FORMAT = "comply.force_model"
 FORMAT_VERSION = 1
@@ -76,6 +94,9 @@ MAX_MANIFEST_BYTES = 1 << 20
 MAX_HEADER_BYTES = 1 << 16
 """Room for the safetensors header (its 8-byte length excluded) beyond the float32 tensors: a
 weights file's ``weights.bytes`` must lie within it (the shipped headers have 1792 bytes)."""
+MAX_ONNX_EXTRA_BYTES = 1 << 20
+"""Room for the graph beyond the float32 tensors: an ONNX file's ``onnx.bytes`` must be at most
+the architecture's tensors plus this (the graph of the shipped architecture adds 12 kB)."""
 
 
 @dataclass(frozen=True)
@@ -152,11 +173,19 @@ class ModelInfo:
 
 @dataclass(frozen=True)
 class LoadedModel:
-    """A validated model ready to evaluate (in eval mode, gradients off)."""
+    """A validated model ready to evaluate (in eval mode, gradients off).
+
+    runtime: the served graph in ONNX Runtime, checked against ``net``; None unless loaded with
+        ``runtime=True``.
+    runtime_source: where the graph came from: ``model.onnx`` or ``exported at load`` (a
+        version without an ONNX file); "" without a runtime.
+    """
 
     info: ModelInfo
     net: ForceNet
     path: Path
+    runtime: OnnxForceNet | None = None
+    runtime_source: str = ""
 
 
 def check_name(name: str) -> str:
@@ -229,12 +258,18 @@ def save_model(
     metrics: dict[str, Any],
     inputs: tuple[str, ...] = INPUT_FEATURES,
     outputs: tuple[str, ...] = OUTPUT_FEATURES,
+    check_windows=None,
 ) -> Path:
     """Write ``net`` as the next version of ``name``; returns the version's directory.
 
-    The weights file is written first and the manifest last, each atomically: a reader never
-    sees a manifest whose weights are missing. ``training`` and ``metrics`` are free-form,
-    JSON-serialisable descriptions (datasets, command, seed; validation NLL, coverage...).
+    The weights file is written first, then the ONNX graph exported from them
+    (``onnxnet.export_onnx``, checked against ``net`` as the loader will), and the manifest
+    last, each atomically: a reader never sees a manifest whose files are missing.
+    ``training`` and ``metrics`` are free-form, JSON-serialisable descriptions (datasets,
+    command, seed; validation NLL, coverage...). ``check_windows``: a few input windows
+    (n ≤ 64, L, input_dim) recorded as ``onnx.check_windows``, the windows the loader checks
+    the graph on (``comply train`` gives validation windows); None: the loader uses synthetic
+    ones.
     """
     check_name(name)
     cfg = net.config
@@ -245,6 +280,22 @@ def save_model(
         )
     tensors = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
     blob = st_save(tensors, metadata={"format": FORMAT})
+    graph = export_onnx(net)
+    onnx_entry: dict[str, Any] = {
+        "file": ONNX_FILE,
+        "sha256": sha256_of(graph),
+        "bytes": len(graph),
+        "graph": GRAPH,
+        "opset": OPSET,
+    }
+    if check_windows is not None:
+        windows = check_windows_of({"check_windows": check_windows}, cfg, "check_windows")
+        onnx_entry["check_windows"] = windows.astype(float).tolist()
+    else:
+        windows = synthetic_windows(net)
+    where = f"{name} (ONNX graph exported at save)"
+    error = check_against_torch(OnnxForceNet(graph, net, where), net, windows, where)
+    onnx_entry["max_abs_error"] = error
     vs = versions(root, name)
     version = f"v{int(vs[-1][1:]) + 1 if vs else 1}"
     d = Path(root) / name / version
@@ -269,8 +320,10 @@ def save_model(
             "bytes": len(blob),
             "tensors": {k: list(v.shape) for k, v in tensors.items()},
         },
+        "onnx": onnx_entry,
     }
     _atomic_write(d / WEIGHTS_FILE, blob)
+    _atomic_write(d / ONNX_FILE, graph)
     _atomic_write(d / MANIFEST_FILE, (json.dumps(manifest, indent=2) + "\n").encode())
     return d
 
@@ -488,7 +541,7 @@ def _declared_weights(info: ModelInfo, path: Path) -> _DeclaredWeights:
                 f"{path}: weights.tensors: tensor {k!r} has shape {list(tensors[k])}, the "
                 f"manifest's architecture needs {list(shape)}"
             )
-    data = 4 * sum(math.prod(s) for s in want.values())
+    data = _tensor_bytes(want)
     lo, hi = data + 8 + 2, data + 8 + MAX_HEADER_BYTES  # 2: the least header, '{}'
     if not lo <= size <= hi:
         raise ModelError(
@@ -498,19 +551,74 @@ def _declared_weights(info: ModelInfo, path: Path) -> _DeclaredWeights:
     return _DeclaredWeights(file, digest, size, tensors)
 
 
-def load_model(model_dir: Path) -> LoadedModel:
+def _tensor_bytes(shapes: dict[str, tuple[int, ...]]) -> int:
+    return 4 * sum(math.prod(s) for s in shapes.values())
+
+
+@dataclass(frozen=True)
+class _DeclaredOnnx:
+    sha256: str
+    bytes: int
+    check_windows: Any  # (n, L, input_dim) float32 or None
+
+
+def _declared_onnx(info: ModelInfo, path: Path) -> _DeclaredOnnx | None:
+    """The manifest's ``onnx`` (None if it has none, a version saved before the graph was),
+    checked before any file is read: ``file`` :data:`ONNX_FILE`, a hex sha256, a size of at
+    most the architecture's float32 tensors plus :data:`MAX_ONNX_EXTRA_BYTES`, the graph
+    interface :data:`GRAPH`, the check windows of the architecture's shape."""
+    if "onnx" not in info.manifest:
+        return None
+    o = _need(info.manifest, "onnx", dict)
+    where = "manifest.onnx"
+    file = _need(o, "file", str, where)
+    if file != ONNX_FILE:
+        raise ModelError(
+            f"{path}: onnx.file {file!r} is not {ONNX_FILE!r}, the file a version's graph is in"
+        )
+    digest = _need(o, "sha256", str, where)
+    if not _SHA256.match(digest):
+        raise ModelError(f"{path}: onnx.sha256 {digest[:80]!r} is not 64 lowercase hex digits")
+    size = _need(o, "bytes", int, where)
+    with torch.device("meta"):
+        data = _tensor_bytes({k: v.shape for k, v in ForceNet(info.config).state_dict().items()})
+    if not 0 < size <= data + MAX_ONNX_EXTRA_BYTES:
+        raise ModelError(
+            f"{path}: onnx.bytes = {size}; the architecture's float32 tensors take {data} "
+            f"bytes, so its graph has at most {data + MAX_ONNX_EXTRA_BYTES}"
+        )
+    graph = _need(o, "graph", str, where)
+    if graph != GRAPH:
+        raise ModelError(f"{path}: onnx.graph {graph[:80]!r}; this comply serves {GRAPH!r}")
+    windows = check_windows_of(o, info.config, str(path))
+    return _DeclaredOnnx(digest, size, windows)
+
+
+def load_model(model_dir: Path, *, runtime: bool = False) -> LoadedModel:
     """Load and validate one version; raises :class:`ModelError` naming what is wrong.
 
     Everything that can be checked before the weights are read is: no link below the root,
-    the manifest's size and content, its ``weights`` against the architecture, the weights
-    file's size on the open file against ``weights.bytes``. Then the file is read (exactly
-    that many bytes) and its sha256, tensors, dtypes, finiteness and normalisation checked.
+    the manifest's size and content, its ``weights`` and ``onnx`` against the architecture,
+    the weights (and, with ``runtime``, the ONNX) file's size on the open file against
+    ``weights.bytes`` (``onnx.bytes``). Then the file is read (exactly that many bytes) and
+    its sha256, tensors, dtypes, finiteness and normalisation checked.
+
+    runtime: also build the served graph in ONNX Runtime (``LoadedModel.runtime``): from
+        ``model.onnx`` (its sha256 checked; not an ONNX model, tensors stored outside it or
+        another interface refused), or exported in memory from the weights if the manifest
+        lists none; then checked against the torch network on the manifest's
+        ``onnx.check_windows`` (synthetic windows without them) and refused, naming the model
+        and the difference, beyond ``onnxnet.TOLERANCE``.
     """
     model_dir = Path(model_dir)
     with _VersionFolder(model_dir) as folder:
         info = folder.manifest()
         declared = _declared_weights(info, model_dir / MANIFEST_FILE)
+        declared_onnx = _declared_onnx(info, model_dir / MANIFEST_FILE)
         blob = folder.read(declared.file, "weights file missing", size=declared.bytes)
+        graph = None
+        if runtime and declared_onnx is not None:
+            graph = folder.read(ONNX_FILE, "ONNX file missing", size=declared_onnx.bytes)
     path = model_dir / declared.file
     if sha256_of(blob) != declared.sha256:
         raise ModelError(
@@ -551,4 +659,20 @@ def load_model(model_dir: Path) -> LoadedModel:
             raise ModelError(f"{path}: manifest normalisation.{k} differs from the weights file")
     net.eval()
     net.requires_grad_(False)
-    return LoadedModel(info, net, model_dir)
+    if not runtime:
+        return LoadedModel(info, net, model_dir)
+    if graph is not None:
+        source, where = ONNX_FILE, f"{info.ref}: {model_dir / ONNX_FILE}"
+        if sha256_of(graph) != declared_onnx.sha256:
+            raise ModelError(
+                f"{where}: sha256 {sha256_of(graph)[:12]}… does not match the manifest's "
+                f"{declared_onnx.sha256[:12]}… ({len(graph)} bytes): the file is truncated or "
+                "altered"
+            )
+    else:
+        source, where = "exported at load", f"{info.ref}: the ONNX graph exported at load"
+        graph = export_onnx(net)
+    served = OnnxForceNet(graph, net, where)
+    windows = declared_onnx.check_windows if declared_onnx is not None else None
+    check_against_torch(served, net, synthetic_windows(net) if windows is None else windows, where)
+    return LoadedModel(info, net, model_dir, served, source)

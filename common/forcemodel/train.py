@@ -486,8 +486,11 @@ def fit_and_save(
     """Train ``name`` on the dataset files ``paths`` and save it as the next version in
     ``models_dir``; returns (its directory, its metrics). ``command``: the equivalent command
     line, recorded in the manifest. ``val_paths``: files among ``paths`` to validate on (the
-    same file however it is spelt); default: drawn."""
+    same file however it is spelt); default: drawn. The version holds the ONNX graph the
+    predictor serves too (``repository.save_model``), with four validation windows spread
+    over the held-out ones as its check windows."""
     from common.forcemodel.dataset import read_dataset
+    from common.forcemodel.onnxnet import CHECK_WINDOWS
     from common.forcemodel.repository import check_name, save_model
 
     check_name(name)
@@ -509,6 +512,9 @@ def fit_and_save(
         "history": result.history,
     }
     metrics = {k: v for k, v in result.metrics.items() if k != "split"}
+    val_v = result.split.val.v
+    # A few validation windows, spread over them: what the loader checks the ONNX graph on.
+    check = np.unique(np.linspace(0, len(val_v) - 1, CHECK_WINDOWS).round().astype(int))
     where = save_model(
         Path(models_dir),
         name,
@@ -517,6 +523,7 @@ def fit_and_save(
         training=training,
         metrics=metrics,
         inputs=config.input_features,
+        check_windows=val_v[check],
     )
     return where, metrics
 

@@ -6,9 +6,12 @@ Runs on the predictor's admin thread, never on the scoring path. A ``load``:
    model's L·S (so its window is full by the time it is ready);
 2. loads and validates it (``repository.load_model``: no link below the repository root, the
    files' sizes against the manifest before they are read, manifest, tensor shapes, finite
-   weights, sha256) and checks it takes the telemetry's features at a whole number of ticks;
-3. warms it up: a forward pass on a zero window and one on the current real window; every
-   output must be finite;
+   weights, sha256), builds its ONNX Runtime session (from ``model.onnx``, or exported in
+   memory from the weights for a version without one) and checks it against the torch
+   network (``onnxnet.check_against_torch``), and checks it takes the telemetry's features
+   at a whole number of ticks;
+3. warms it up: a score of a zero window and one of the current real window, through the
+   served graph; every output must be finite;
 4. builds the new immutable set (``name@v2`` replaces a served ``name@v1``: one version per
    name) and hands it to the loop, which swaps at its next due tick;
 5. replies once the swap took effect, with that tick.
@@ -81,7 +84,7 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
     if stream is not None:
         stream.reserve(need)  # before the (slow) load, so the window fills meanwhile
     if not builtin:
-        model = served_model(load_model(path), config.dt_s, config.score_samples)
+        model = served_model(load_model(path, runtime=True), config.dt_s, config.score_samples)
     warm_up(model, stream.snapshot(need) if stream is not None else None)
     return model
 

@@ -11,6 +11,13 @@ Scoring one window, for each model m of the set:
   [log N⁻³];
 - the predicted mean μ_m and σ_m of the newest sample (``ForceNet.predict``) [N].
 
+The predictor serves each network as its ONNX graph in ONNX Runtime
+(``common.forcemodel.onnxnet.OnnxForceNet``: the GRU over the window, the MDN head on the
+judged samples only, the mixture's log-likelihood in closed form in float64 numpy); a
+:class:`ServedModel` whose ``net`` is the torch ``ForceNet`` scores the same window with torch
+(:func:`torch_model_window`, the path before ONNX Runtime; the bench compares the two and a
+test keeps them equal to 1e-6).
+
 Then the sum rule ``combine(ℓ, w)`` over the models that judge the controller modes of the
 window's newest half (``sumrule.weights_in_mode``, ``mode_span``: a model judges the modes it
 was trained in), and the models' newest-sample predictions mixed by their posterior weight
@@ -31,6 +38,7 @@ import torch
 
 from common.errors import ModelError
 from common.forcemodel.net import ForceNet, judged_score
+from common.forcemodel.onnxnet import OnnxForceNet
 from common.forcemodel.repository import OUTPUT_FEATURES, LoadedModel
 from common.forcemodel.sumrule import (
     combine,
@@ -51,8 +59,9 @@ class ServedModel:
     """One model as the predictor serves it.
 
     name, version: where it lives in the repository (``ref`` = ``name@version``).
-    net: the network, eval mode, gradients off; or the built-in ``force_threshold`` baseline
-        (``services/predictor/baseline.py``).
+    net: the network: its ONNX Runtime graph as the predictor serves it (``OnnxForceNet``),
+        or the torch ``ForceNet`` (eval mode, gradients off; the torch path), or the built-in
+        ``force_threshold`` baseline (``services/predictor/baseline.py``).
     window: L, samples per window.
     stride_ticks: S, control ticks per sample (its sample period / dt).
     sample_period_s: the manifest's sample period [s].
@@ -69,7 +78,7 @@ class ServedModel:
 
     name: str
     version: str
-    net: ForceNet | ForceThreshold
+    net: OnnxForceNet | ForceNet | ForceThreshold
     window: int
     stride_ticks: int
     sample_period_s: float
@@ -91,7 +100,9 @@ class ServedModel:
 
 
 def served_model(loaded: LoadedModel, dt_s: float, score_samples: int = 0) -> ServedModel:
-    """A loaded, validated model checked against what the predictor feeds it.
+    """A loaded, validated model checked against what the predictor feeds it; served by its
+    ONNX Runtime graph if it was loaded with one (``load_model(..., runtime=True)``), else by
+    the torch network.
 
     score_samples: the newest samples of each window that are judged (0: the whole window).
     Raises ModelError if the model's inputs / outputs are not the telemetry's tool-frame twist
@@ -117,7 +128,7 @@ def served_model(loaded: LoadedModel, dt_s: float, score_samples: int = 0) -> Se
     return ServedModel(
         name=info.name,
         version=info.version,
-        net=loaded.net,
+        net=loaded.runtime if loaded.runtime is not None else loaded.net,
         window=info.config.window,
         stride_ticks=stride,
         sample_period_s=info.sample_period_s,
@@ -152,9 +163,20 @@ def schedule_warning(model: ServedModel, every_ticks: int) -> str:
 
 
 def model_window(
+    net: OnnxForceNet | ForceNet, v_tool: np.ndarray, f_tool: np.ndarray, samples: int = 0
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """One model on one window: (ℓ, μ, σ), as :func:`torch_model_window` defines them; by
+    ONNX Runtime for an ``OnnxForceNet`` (``OnnxForceNet.window``), by torch for a
+    ``ForceNet``."""
+    if isinstance(net, OnnxForceNet):
+        return net.window(v_tool, f_tool, samples)
+    return torch_model_window(net, v_tool, f_tool, samples)
+
+
+def torch_model_window(
     net: ForceNet, v_tool: np.ndarray, f_tool: np.ndarray, samples: int = 0
 ) -> tuple[float, np.ndarray, np.ndarray]:
-    """One model on one window: (ℓ, μ, σ) with one forward pass of the network.
+    """One model on one window with torch: (ℓ, μ, σ) with one forward pass of the network.
 
     v_tool: the window's twist samples (L, 6) [m/s, rad/s]; f_tool: force samples (L, 3) [N].
     Returns the score Σ_t log p(f_t | V) over the newest ``samples`` steps (0: all)
