@@ -208,6 +208,9 @@ def test_comply_train_writes_a_loadable_model_and_model_eval_scores_it(
     assert t["config"]["components"] == 2 and t["command"].startswith("comply train ")
     assert "--hidden 8" in t["command"] and "--window 5" in t["command"]
     assert "--threads" not in t["command"]  # the default (1): left out
+    # The served graph beside the weights, checked on four validation windows.
+    assert len(manifest["onnx"]["check_windows"]) == 4
+    assert load_model(resolve(models, "tiny"), runtime=True).runtime_source == "model.onnx"
 
     # Offline evaluation: a held-out episode with a 5 N "collision" on f_z.
     test = write_dataset(tmp_path / "test.parquet", _episode(7, bump=(5000, 5600)))
