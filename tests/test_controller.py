@@ -28,7 +28,7 @@ from services.controller.force_impedance import (
 )
 from services.controller.friction import sliding_force
 from services.controller.safety import TorqueGuard
-from services.controller.service import telemetry_message
+from services.controller.service import telemetry_message, telemetry_payload
 from services.sim.bridge import SimRobot
 from services.supervisor.task import task_message
 
@@ -483,6 +483,15 @@ def test_outputs_make_a_valid_telemetry_message(adaptive_run, tick):
         out, state, adaptive_run.modes[tick], adaptive_run.tau_applied[tick], 1e-6, tick, 0.0
     )
     assert Telemetry.decode(msg.encode()).k_trans_n_per_m == out.k_trans_n_per_m
+    # The service's trusted path gives the same bytes, without validating again.
+    args = (state, adaptive_run.modes[tick], adaptive_run.tau_applied[tick], 1e-6, tick, 0.0)
+    assert telemetry_payload(out, *args) == msg.encode()
+    # A non-finite computed torque is logged as the applied one, on both paths.
+    bad = dataclasses.replace(out, tau=np.full(N_JOINTS, np.nan))
+    assert telemetry_payload(bad, *args) == telemetry_message(bad, *args).encode()
+    assert Telemetry.decode(telemetry_payload(bad, *args)).tau_computed.tolist() == (
+        adaptive_run.tau_applied[tick].tolist()
+    )
 
 
 def test_a_nan_wrench_never_reaches_the_arm_and_does_not_stick():

@@ -31,6 +31,8 @@ class TorqueGuard:
         self._step_max = self.dtau_max * self.dt_s
         self._tau_max = np.asarray(self.tau_max, dtype=float).tolist()
         self._step = np.asarray(self._step_max, dtype=float).tolist()
+        # The previous command as floats: what the next one's rate limit and fallback use.
+        self._prev = None if self.previous is None else np.asarray(self.previous, float).tolist()
 
     def apply(self, tau: np.ndarray, fallback: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
         """The torque to send for computed ``tau`` (7,).
@@ -40,24 +42,32 @@ class TorqueGuard:
         Element by element in Python floats (7 values: cheaper than numpy's per-call cost; the
         same min / max, so the same result).
         """
-        t = np.asarray(tau, dtype=float).tolist()
+        if type(tau) is np.ndarray and tau.dtype == np.float64:
+            t = tau.tolist()
+        else:
+            t = np.asarray(tau, dtype=float).tolist()
         if len(t) != len(self._tau_max):
             raise ValueError(f"torque has {len(t)} values, expected {len(self._tau_max)}")
+        prev = self._prev
         if not all(map(math.isfinite, t)):
             self.nonfinite += 1
-            if self.previous is not None:
-                t = self.previous.tolist()
+            if prev is not None:
+                t = prev
             else:
                 t = np.asarray(fallback() if callable(fallback) else fallback, float).tolist()
             if len(t) != len(self._tau_max) or not all(map(math.isfinite, t)):
                 t = [0.0] * len(self._tau_max)
-        out = [min(max(x, -m), m) for x, m in zip(t, self._tau_max, strict=True)]
-        if self.previous is not None:
+        if prev is None:
+            out = [min(max(x, -m), m) for x, m in zip(t, self._tau_max, strict=True)]
+        else:  # the limit, then the rate limit around the previous command
             out = [
-                min(max(x, p - s), p + s)
-                for x, p, s in zip(out, self.previous.tolist(), self._step, strict=True)
+                min(max(min(max(x, -m), m), p - s), p + s)
+                for x, m, p, s in zip(t, self._tau_max, prev, self._step, strict=True)
             ]
         if out != t:
             self.clamped += 1
+        self._prev = out
+        # A new array each tick, also kept as ``previous`` (for inspection; the guard itself
+        # works on its floats, so a caller changing the array changes nothing here).
         self.previous = np.array(out)
-        return self.previous.copy()
+        return self.previous

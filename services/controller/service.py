@@ -123,6 +123,47 @@ def telemetry_message(
     )
 
 
+def telemetry_payload(
+    out: Output,
+    state: State,
+    mode: str,
+    tau_applied: np.ndarray,
+    compute_s: float,
+    seq: int,
+    t_wall: float,
+    computed_finite: bool | None = None,
+) -> bytes:
+    """``telemetry_message(...).encode()`` without building and validating the message again
+    (``Telemetry.encode_trusted``): every field is the controller's own number or the decoded
+    state's, and the one that can be non-finite, the computed torque, is replaced as there.
+    ``computed_finite``: whether ``out.tau`` is finite, if the caller knows (the torque guard
+    does); checked here if None."""
+    finite = all_finite(out.tau) if computed_finite is None else computed_finite
+    return Telemetry.encode_trusted(
+        seq=seq,
+        t_sim=state.t_sim,
+        t_wall=t_wall,
+        tick=state.tick,
+        mode=mode,
+        phase=out.phase,
+        f_target_n=out.f_target_n,
+        f_measured_n=out.f_measured_n,
+        n_target_world=out.n_target_world,
+        v_tool=out.v_tool,
+        wrench_tool=state.wrench_tool,
+        p_ref_world=out.p_ref_world,
+        p_path_world=out.p_path_world,
+        pose_error=out.pose_error,
+        stiffness_scale=out.stiffness_scale,
+        k_trans_n_per_m=out.k_trans_n_per_m,
+        kp_force=out.kp_force,
+        friction_mu=out.friction_mu,
+        tau_computed=out.tau if finite else tau_applied,
+        tau_applied=tau_applied,
+        compute_us=compute_s * 1e6,
+    )
+
+
 class ControllerService:
     """The state → command loop around one control law."""
 
@@ -298,16 +339,25 @@ class ControllerService:
             tau = out.tau
         else:
             tau = self.law.torque(state.q, state.dq)
+        replaced = self.guard.nonfinite
         applied = self.guard.apply(tau, fallback=lambda: self.model.gravity(state.q))
+        finite = self.guard.nonfinite == replaced  # the guard replaced no non-finite torque
         compute_s = time.perf_counter() - t0
         self.compute_s.append(compute_s)
         now = time.time()
-        cmd = Command(seq=self.seq, t_sim=state.t_sim, t_wall=now, tick=state.tick, tau=applied)
-        self.last_payload, self.last_tick = cmd.encode(), state.tick
+        # Command and telemetry from the controller's own numbers: built without validating
+        # them again (the torque is the guard's, finite; Message.encode_trusted).
+        self.last_payload = Command.encode_trusted(
+            seq=self.seq, t_sim=state.t_sim, t_wall=now, tick=state.tick, tau=applied
+        )
+        self.last_tick = state.tick
         self.pub_command.put(self.last_payload)
         if out is not None:
-            msg = telemetry_message(out, state, self.law.mode, applied, compute_s, self.seq, now)
-            self.pub_telemetry.put(msg.encode())
+            self.pub_telemetry.put(
+                telemetry_payload(
+                    out, state, self.law.mode, applied, compute_s, self.seq, now, finite
+                )
+            )
         self.seq += 1
 
     def summary(self) -> dict:
