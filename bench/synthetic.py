@@ -1,10 +1,12 @@
-"""Synthetic telemetry for benches and tests that feed the predictor without a controller."""
+"""Synthetic telemetry and states for benches and tests that feed the predictor or the recorder
+without a sim or a controller."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from common.messages import Telemetry
+from common.messages import State, Telemetry
+from common.robot import Q_READY
 
 
 def synthetic_telemetry(
@@ -45,4 +47,28 @@ def synthetic_telemetry(
         tau_computed=z7,
         tau_applied=z7,
         compute_us=1.0,
+    )
+
+
+def synthetic_state(tick: int, t_wall: float = 0.0, dt_s: float = 0.001) -> State:
+    """A ``State`` of control tick ``tick``: the arm at ``Q_READY``, at rest, pressing 10 N.
+
+    ``seq = tick``, ``t_sim = tick · dt_s`` [s]; the tool point moves slowly along x (1 cm/s),
+    so the recorder's 3-D path grows. ``t_wall`` [s]: the publisher's wall clock.
+    """
+    z7 = np.zeros(7)
+    return State(
+        seq=tick,
+        t_sim=tick * dt_s,
+        t_wall=t_wall,
+        tick=tick,
+        q=Q_READY,
+        dq=z7,
+        tau_measured=z7,
+        p_world_tool=np.array([0.4 + 0.01 * tick * dt_s, 0.0, 0.2]),
+        quat_world_tool=np.array([0.0, 1.0, 0.0, 0.0]),
+        v_world_tool=np.zeros(6),
+        wrench_tool=np.array([0.0, 0.0, -10.0, 0.0, 0.0, 0.0]),
+        contact=True,
+        held=False,
     )

@@ -423,6 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
     __import__("services.recorder.plot", fromlist=["add_arguments"]).add_arguments(p)
     p.set_defaults(func=lambda a: __import__("services.recorder.plot", fromlist=["main"]).main(a))
 
+    p = sub.add_parser("recover", help="join a killed recorder's segments into RUN/recording.rrd")
+    __import__("services.recorder.segments", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(
+        func=lambda a: __import__("services.recorder.segments", fromlist=["main"]).main(a)
+    )
+
     for name, text in (
         ("sim", "run the simulator / robot bridge alone"),
         ("controller", "run the controller service alone"),

@@ -102,12 +102,16 @@ class MappingConfig:
     scene_hz: rate of the 3-D scene (link poses, force arrow, reference points) [Hz]; the
         1 kHz signals are all logged, the scene is decimated to keep the file small.
     path_every_s: how often the tool's path so far is re-logged as one line strip [sim s].
+    path_max_points: the path keeps at most this many points: when it has more, every other
+        one is dropped (the older parts get coarser), so memory and the strip stay bounded
+        over a long episode (2000: 67 s at 30 Hz before the first thinning).
     force_arrow_m_per_n: length of the contact force arrow per newton [m/N].
     """
 
     dt_s: float = 0.001
     scene_hz: float = 30.0
     path_every_s: float = 0.5
+    path_max_points: int = 2000
     force_arrow_m_per_n: float = 0.01
 
     @property
@@ -261,6 +265,8 @@ def map_state(msgs: list[State], ctx: MapContext) -> list:
     strips, st, sk = [], [], []
     for i in range(len(frames)):
         ctx.path.append(p[i])
+        if len(ctx.path) > ctx.config.path_max_points:
+            ctx.path = ctx.path[::-2][::-1]  # every other point, keeping the newest
         if fk[i] >= ctx.next_path_tick:
             ctx.next_path_tick = int(fk[i]) + path_every
             strips.append(np.array(ctx.path))

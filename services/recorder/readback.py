@@ -2,6 +2,8 @@
 
 Uses rerun-sdk 0.41's chunk reader (``rerun.chunk.RrdReader``), so ``comply plot`` and the tests
 read exactly what the viewer shows, with no parallel file. Rows are returned sorted by tick.
+``path`` is an .rrd file or a segment folder (``recording.segments/``, what a killed recorder
+leaves: all its segments are read, as the viewer opens them together).
 """
 
 from __future__ import annotations
@@ -36,6 +38,26 @@ class Track:
         return int(self.tick.shape[0])
 
 
+def recording_files(path: str | Path) -> list[Path]:
+    """The .rrd files of a recording: ``path`` itself, or the segments of a segment folder."""
+    from services.recorder.segments import segment_files
+
+    p = Path(path)
+    if p.is_dir():
+        files = segment_files(p)
+        if not files:
+            raise FileNotFoundError(f"{p}: no .rrd segment in this folder")
+        return files
+    return [p]
+
+
+def _chunks(path: str | Path):
+    from rerun.chunk import RrdReader
+
+    for f in recording_files(path):
+        yield from RrdReader(str(f)).stream()
+
+
 def _column_values(col, component: str):
     import pyarrow as pa
 
@@ -58,10 +80,8 @@ def read_tracks(path: str | Path) -> dict[str, Track]:
     Keyed ``"<entity>"`` for scalars and ``"<entity>#state"`` / ``"<entity>#text"`` for the
     others (an entity can hold both, e.g. a marker series and its text).
     """
-    from rerun.chunk import RrdReader
-
     parts: dict[tuple[str, str], list] = {}
-    for chunk in RrdReader(str(path)).stream():
+    for chunk in _chunks(path):
         if chunk.is_static:
             continue
         rb = chunk.to_record_batch()
@@ -91,24 +111,27 @@ def read_tracks(path: str | Path) -> dict[str, Track]:
 
 def row_counts(path: str | Path) -> dict[str, int]:
     """Temporal rows per entity, whatever their components (transforms, points, ...)."""
-    from rerun.chunk import RrdReader
-
     counts: dict[str, int] = {}
-    for chunk in RrdReader(str(path)).stream():
+    for chunk in _chunks(path):
         if not chunk.is_static and "tick" in chunk.timeline_names:
             counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
     return counts
 
 
 def recording_ids(path: str | Path) -> list[tuple[str, str]]:
-    """(application id, recording id) of every recording store in the file."""
+    """(application id, recording id) of every recording store in the file (or segments)."""
     from rerun.chunk import RrdReader
 
-    return [(s.application_id, s.recording_id) for s in RrdReader(str(path)).recordings()]
+    ids = [
+        (s.application_id, s.recording_id)
+        for f in recording_files(path)
+        for s in RrdReader(str(f)).recordings()
+    ]
+    return list(dict.fromkeys(ids))
 
 
 def has_blueprint(path: str | Path) -> bool:
-    """The file carries a blueprint store (the recorder's default layout)."""
+    """The file (or a segment) carries a blueprint store (the recorder's default layout)."""
     from rerun.chunk import RrdReader
 
-    return bool(RrdReader(str(path)).blueprints())
+    return any(RrdReader(str(f)).blueprints() for f in recording_files(path))

@@ -47,12 +47,20 @@ def run_dir(out_dir: str | Path, name: str) -> Path:
 def resolve_recording(run: str, runs_dir: str | Path = "runs") -> Path:
     """The .rrd file meant by ``run``: a file path, a run folder, or a run name under runs/.
 
+    Without a ``recording.rrd`` (a killed recorder's run, not yet ``comply recover``-ed) its
+    segment folder ``recording.segments``, which the readers and the viewer take as well.
     Raises ConfigError naming what was looked for when there is none.
     """
+    from services.recorder.segments import SEGMENTS, segment_files
+
     p = Path(run)
     candidates = [p, p / "recording.rrd", Path(runs_dir) / run / "recording.rrd"]
     for c in candidates:
         if c.is_file():
+            return c
+    folders = [p, p / SEGMENTS, Path(runs_dir) / run / SEGMENTS]
+    for c in folders:
+        if c.name.endswith(".segments") and segment_files(c):
             return c
     tried = ", ".join(str(c) for c in candidates)
     raise ConfigError(f"no recording for {run!r}: none of {tried} exists")

@@ -5,14 +5,22 @@
   counted (by reason and by key) and recording goes on.
 - An episode's recording opens at the sim's ``EpisodeEvent`` "start" (its id derived from it,
   ``recording_id.py``) and closes at its "end" (after ``linger_s`` for late samples), at the
-  next "start", or on SIGINT / SIGTERM: the file ``<out>/<run>/recording.rrd`` is then flushed,
-  its footer written and renamed from ``recording.rrd.part``, so a ``recording.rrd`` is always
-  complete. ``recording.json`` beside it has the counts (rows per entity, repeats, rejects,
-  sequence gaps) and the lag of the recorded samples behind their publication.
+  next "start", or on SIGINT / SIGTERM.
+- While it is open, every ``segment_s`` of wall time what was logged goes to disk as one more
+  complete .rrd segment (``segments.py``), and ``recording.json`` is updated with the counts
+  (``"end": null``): a recorder killed with SIGKILL loses at most the last ``segment_s`` (and
+  one flush). The segments are joined into ``<out>/<run>/recording.rrd`` as they come (by a
+  process of their own), completed at the close; ``recording.json`` then gets its final counts
+  and the lag of the recorded samples.
+- A recorder that cannot write (full disk, read-only folder, any OSError) goes on recording
+  in memory and counting what it could not write; it prints ``RECORDER_ERROR {json}`` when
+  writing starts failing and, at exit, ``RECORDER {json}`` with every recording's outcome.
+  Its exit code stays 0: a recorder that exits would end the episode.
+- A restarted recorder (no "start" seen; states flow) continues the recording of its run
+  folder if that one never closed and its states go on: same recording id, new segments after
+  the old ones. Other states are recorded after ``late_start_s`` as before.
 - Messages are batched per type and mapped (``mapping.py``) every ``flush_s``; each entity is
   sent with one ``send_columns`` per flush, which keeps up with 1 kHz State and Telemetry.
-- A recorder that joins while states already flow, without a "start", records anyway after
-  ``late_start_s``.
 
 The services never import rerun: only this package does.
 """
@@ -20,8 +28,11 @@ The services never import rerun: only this package does.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
+import shutil
+import sys
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -30,7 +41,14 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common.messages import DecodeStats, EpisodeEvent, InvalidMessage, Message, decode_any
+from common.messages import (
+    DecodeStats,
+    EpisodeEvent,
+    InvalidMessage,
+    Message,
+    Reason,
+    decode_any,
+)
 from common.transport import declare_alive
 from services.common_loop import add_common_arguments, start_service
 from services.recorder.mapping import (
@@ -42,10 +60,23 @@ from services.recorder.mapping import (
     styles,
 )
 from services.recorder.recording_id import recording_id, run_dir, safe_name, wall_stamp
+from services.recorder.segments import RECORDING, SEGMENTS, SUMMARY, os_error_text
 
 IDLE_S = 0.002  # sleep of the loop when nothing arrived [s]
 MAX_DRAIN = 4096  # payloads taken from the ring per loop iteration, so flushes stay on time
 LAG_TAGS = ("state", "telemetry")  # messages whose lag the recorder reports
+TRIM_S = 5.0
+"""Every this long [s] the loop hands the heap's free pages back to the OS (``malloc_trim``):
+the allocations of Rerun's and Zenoh's threads, spread over glibc's per-thread arenas, otherwise
+fragment them and the resident memory creeps up by ~2 MB a minute at 1 kHz
+(``bench/bench_recorder_memory.py``). A trim takes some 10-40 ms."""
+
+
+def _malloc_trim() -> None:
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 @dataclass(frozen=True)
@@ -68,6 +99,10 @@ class RecorderConfig:
     ring_capacity: payloads the Zenoh ring holds between two drains (1 kHz state, telemetry
         and command are 3000/s: 65536 is 20 s of backlog).
     max_waiting: messages kept while no recording is open (before the "start" event).
+    segment_s: every this long [wall s] what was logged is written as one more segment file.
+    resume_within_s: a restarted recorder continues an unclosed recording only if that one's
+        ``recording.json`` was updated at most this long ago [s].
+    lag_samples: lags kept for the percentiles of ``lag_ms`` (a uniform sample beyond that).
     """
 
     out_dir: Path = Path("runs")
@@ -82,6 +117,9 @@ class RecorderConfig:
     late_start_s: float = 2.0
     ring_capacity: int = 1 << 16
     max_waiting: int = 200_000
+    segment_s: float = 0.5
+    resume_within_s: float = 300.0
+    lag_samples: int = 100_000
 
 
 @dataclass
@@ -101,45 +139,97 @@ class SeqGaps:
             self.last[tag] = msg.seq  # (a much smaller seq: the publisher restarted)
 
 
+class Reservoir:
+    """A uniform random sample of at most ``size`` values of a stream (algorithm R, by batch),
+    with the exact count and maximum: percentiles in constant memory."""
+
+    def __init__(self, size: int, seed: int = 0) -> None:
+        self.values = np.empty(size)
+        self.n = 0
+        self.max = -np.inf
+        self._rng = np.random.default_rng(seed)
+
+    def add(self, x: np.ndarray) -> None:
+        """Account for the values ``x``."""
+        if not x.size:
+            return
+        self.max = max(self.max, float(x.max()))
+        size = self.values.size
+        take = min(max(size - self.n, 0), x.size)
+        self.values[self.n : self.n + take] = x[:take]
+        rest = x[take:]
+        if rest.size:  # value i of the stream replaces a random kept one with p = size / (i+1)
+            i = self.n + take + np.arange(rest.size)
+            j = (self._rng.random(rest.size) * (i + 1)).astype(np.int64)
+            keep = j < size
+            self.values[j[keep]] = rest[keep]
+        self.n += x.size
+
+    def sample(self) -> np.ndarray:
+        """The values kept."""
+        return self.values[: min(self.n, self.values.size)]
+
+
 class Episode:
     """One open recording and what it has counted."""
 
-    def __init__(self, sink, ctx: MapContext, info: dict, folder: Path) -> None:
+    def __init__(self, sink, ctx: MapContext, info: dict, folder: Path, lag_samples: int):
         self.sink = sink
         self.ctx = ctx
         self.info = info
         self.folder = folder
+        self.final = folder / RECORDING
         self.pending: dict[str, list[Message]] = {}
         self.stats = DecodeStats()
         self.rejected_keys: Counter[str] = Counter()
         self.seq = SeqGaps()
         self.kept: Counter[str] = Counter()  # messages recorded per type
-        self.lags_s: list[np.ndarray] = []
+        self.lags_s = Reservoir(lag_samples)
         self.mapping_errors: Counter[str] = Counter()
         self.close_at: float | None = None  # monotonic time to close after the "end" event
+        self.segment_at = 0.0  # monotonic time of the last segment
+        self.last_tick = -1  # newest state tick seen
+        self.restarts = 0  # recorders before this one that wrote this recording
+        self.earlier: dict = {}  # what they counted (their recording.json), added to ours
+        self.error: str | None = None  # the first write error
+        self.write_failures = 0
+        self.failing = False  # the last write failed (a new failure is reported)
+
+
+def print_line(tag: str, payload: dict) -> None:
+    """``<tag> <json>`` on stdout (the launcher reads the recorder's lines)."""
+    print(f"{tag} {json.dumps(payload)}", file=sys.stdout, flush=True)
 
 
 class Recorder:
     """Routes decoded messages into episode recordings; no Zenoh here (the loop feeds it).
 
-    open_sink: ``(recording_id, path, name, properties, start_wall_s) -> sink`` (a
-        :class:`~services.recorder.sink.RecordingSink`, or a fake in tests).
+    open_sink: ``(recording_id, path, name, properties, start_wall_s) -> sink``: a
+        :class:`~services.recorder.sink.RecordingSink` for ``path`` (``recording.rrd``), or a
+        stand-in in tests with ``send_all``, ``close``, ``rows`` and ``path``; one without
+        ``write_segment`` leaves the file to its ``close``.
     scene: the arm's :class:`~services.recorder.scene.ArmScene` (None: no 3-D arm).
-    scenario: the scenario, when known (surface shape, obstacles).
+    scenario: the scenario, when known (surface shape, obstacles; the run folder a restarted
+        recorder continues).
+    report: ``(tag, payload)`` of the ``RECORDER_ERROR`` lines (default: printed on stdout).
     """
 
-    def __init__(self, config: RecorderConfig, open_sink, log, scene=None, scenario=None):
+    def __init__(
+        self, config: RecorderConfig, open_sink, log, scene=None, scenario=None, report=print_line
+    ):
         self.config = config
         self.open_sink = open_sink
         self.log = log
         self.scene = scene
         self.scenario = scenario
+        self.report = report
         self.stats = DecodeStats()  # over the recorder's whole life
         self.waiting: deque[Message] = deque(maxlen=config.max_waiting)
         self.first_state_wall: float | None = None
         self.episode: Episode | None = None
         self.next_flush = 0.0
         self.last_flush = 0.0
+        self.recordings: list[dict] = []  # the outcome of every closed recording
 
     # -- input ---------------------------------------------------------------------------------
 
@@ -177,35 +267,46 @@ class Recorder:
     def _add(self, ep: Episode, msg: Message) -> None:
         ep.stats.ok += 1
         ep.seq.see(msg)
+        if msg.TAG == "state":
+            ep.last_tick = max(ep.last_tick, msg.tick)
         ep.pending.setdefault(msg.TAG, []).append(msg)
 
     # -- episodes ------------------------------------------------------------------------------
 
     def start_episode(self, start: EpisodeEvent | None, now: float) -> None:
-        """Open the recording of a new episode (closing any open one)."""
+        """Open the recording of a new episode (closing any open one), or continue the
+        unclosed recording of a killed recorder (no ``start``: see :meth:`_resumable`)."""
         if self.episode is not None:
             self.close_episode("next episode started")
         cfg = self.config
+        earlier = None
         if start is not None:
             scenario_name, t0 = start.scenario, start.t_wall
             rid = cfg.recording_id or recording_id(scenario_name, t0)
+            name = cfg.run_name or scenario_name
         else:
             first = next((m for m in self.waiting if m.TAG == "state"), None)
-            t0 = first.t_wall if first is not None else time.time()
-            scenario_name = "unnamed"
-            rid = cfg.recording_id or f"late-{wall_stamp(t0)}"
-            self.log.warning("states flow but no episode start was seen: recording %s", rid)
+            earlier = self._resumable(first)
+            if earlier is not None:
+                scenario_name, t0 = earlier["episode"], earlier["start_wall"]
+                rid, name = earlier["recording_id"], earlier["run"]
+                self.log.warning("continuing the unclosed recording %s (a restart)", rid)
+            else:
+                t0 = first.t_wall if first is not None else time.time()
+                scenario_name = "unnamed"
+                rid = cfg.recording_id or f"late-{wall_stamp(t0)}"
+                name = cfg.run_name or rid
+                self.log.warning("states flow but no episode start was seen: recording %s", rid)
         scenario = self.scenario
-        if scenario is not None and start is not None and scenario.name != scenario_name:
+        if scenario is not None and scenario_name != "unnamed" and scenario.name != scenario_name:
             self.log.warning(
                 "episode %r is not the scenario %r the recorder was given: no surface shape",
                 scenario_name,
                 scenario.name,
             )
             scenario = None
-        name = cfg.run_name or (scenario_name if start is not None else rid)
         folder = run_dir(cfg.out_dir, name)
-        path = folder / "recording.rrd.part"
+        earlier = self._adopt(folder, rid, earlier)
         info = {
             "application_id": "comply",
             "recording_id": rid,
@@ -215,15 +316,21 @@ class Recorder:
             "end": None,
         }
         sink = self.open_sink(
-            rid, path, f"{scenario_name} {wall_stamp(t0)}", {"episode": scenario_name}, t0
+            rid,
+            folder / RECORDING,
+            f"{scenario_name} {wall_stamp(t0)}",
+            {"episode": scenario_name},
+            t0,
         )
         ctx = MapContext(config=cfg.mapping, scenario=scenario, scene=self.scene)
-        self.episode = ep = Episode(sink, ctx, info, folder)
+        self.episode = ep = Episode(sink, ctx, info, folder, cfg.lag_samples)
+        if earlier is not None:
+            self._continue(ep, earlier)
         items = styles()
         if self.scene is not None:
             items += self.scene.statics()
         sink.send_all(items)
-        self.log.info("recording %s into %s", rid, folder / "recording.rrd")
+        self.log.info("recording %s into %s", rid, ep.final)
         pending = list(self.waiting)
         self.waiting.clear()
         self.first_state_wall = None
@@ -231,50 +338,152 @@ class Recorder:
             pending.append(start)
         for m in pending:
             self._add(ep, m)
-        self.next_flush = self.last_flush = now
+        self.next_flush = self.last_flush = ep.segment_at = now
+        self._checkpoint(ep)
+
+    def _resumable(self, first: Message | None) -> dict | None:
+        """The ``recording.json`` of the recording a restarted recorder should continue.
+
+        That is the one of the run folder this recorder would write (``run_name``, else the
+        scenario's name: ``--scenario``) if it never closed (``end`` null), was updated within
+        ``resume_within_s`` and the states now flowing are later than its last one (the same
+        episode went on; a new one starts at tick 0). None otherwise.
+        """
+        cfg = self.config
+        name = cfg.run_name or (self.scenario.name if self.scenario is not None else None)
+        if name is None or first is None:
+            return None
+        try:
+            info = json.loads((run_dir(cfg.out_dir, name) / SUMMARY).read_text())
+            checkpoint = info["checkpoint"]
+            fresh = time.time() - float(checkpoint["updated_wall"]) <= cfg.resume_within_s
+            later = int(first.tick) > int(checkpoint["last_tick"])
+            ids = info["recording_id"], info["episode"], info["start_wall"], info["run"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        if info.get("end") is not None or not fresh or not later:
+            return None
+        if cfg.recording_id not in (None, ids[0]):
+            return None
+        return info
+
+    def _adopt(self, folder: Path, rid: str, earlier: dict | None) -> dict | None:
+        """Make ``folder`` ready for recording ``rid``; returns what earlier recorders counted
+        when it holds an unclosed recording of ``rid`` (continued: its segments are kept).
+
+        For a new recording, segments of another one that never closed are moved to
+        ``interrupted/<its id>/`` (not mixed into this one; ``comply recover`` joins them
+        there), and the ``recording.rrd`` of an earlier run is removed: this run replaces it
+        (it would otherwise hide this run's segments if this recorder were killed).
+        """
+        segs = folder / SEGMENTS
+        if segs.is_dir() or earlier is None:
+            try:
+                earlier = json.loads((folder / SUMMARY).read_text())
+            except (OSError, ValueError):
+                earlier = {}
+        if earlier.get("end", "") is None and earlier.get("recording_id") == rid:
+            return earlier
+        try:
+            if segs.is_dir() and earlier.get("end") is not None:  # joined, not yet removed
+                shutil.rmtree(segs)
+            elif segs.is_dir():
+                old = earlier.get("recording_id") or f"unknown-{wall_stamp(time.time())}"
+                aside = folder / "interrupted" / safe_name(str(old))
+                aside.mkdir(parents=True, exist_ok=True)
+                os.replace(segs, aside / SEGMENTS)
+                if (folder / SUMMARY).is_file():
+                    os.replace(folder / SUMMARY, aside / SUMMARY)
+                self.log.warning("moved the unclosed recording %s aside to %s", old, aside)
+            (folder / RECORDING).unlink(missing_ok=True)
+        except OSError as exc:
+            self.log.error("could not clear %s for the new recording: %s", folder, exc)
+        return None
+
+    def _continue(self, ep: Episode, earlier: dict) -> None:
+        """Start the counts of ``ep`` from those of the recorders before it."""
+        ep.restarts = int(earlier.get("restarts", 0)) + 1
+        ep.earlier = earlier
+        ep.kept.update(earlier.get("messages", {}))
+        ep.ctx.repeats.update(earlier.get("repeats", {}))
+        ep.seq.gaps.update(earlier.get("seq_gaps", {}))
+        ep.seq.last.update(earlier.get("checkpoint", {}).get("seq_last", {}))
+        ep.last_tick = int(earlier.get("checkpoint", {}).get("last_tick", -1))
+        decode = earlier.get("decode", {})
+        ep.stats.ok = int(decode.get("ok", 0))
+        for reason, n in decode.get("rejected", {}).items():
+            try:
+                ep.stats.rejected[Reason(reason)] += int(n)
+            except ValueError:
+                pass
+        ep.rejected_keys.update(earlier.get("rejected_by_key", {}))
+        ep.mapping_errors.update(earlier.get("mapping_errors", {}))
+        ep.ctx.generic_seen.update(earlier.get("generic_types", []))
+        for entity, n in earlier.get("rows", {}).items():
+            ep.sink.rows[entity] = ep.sink.rows.get(entity, 0) + int(n)
+        if hasattr(ep.sink, "rows_lost"):
+            ep.sink.rows_lost.update(earlier.get("rows_lost", {}))
+        ep.write_failures = int(earlier.get("write_failures", 0))
+        ep.error = earlier.get("write_error")
 
     def close_episode(self, end: str) -> Path | None:
-        """Flush, finish the file and write ``recording.json``; returns the .rrd path."""
+        """Flush, write the last segment, join them into the file and write
+        ``recording.json``; returns the .rrd path (written or not: see ``recordings``)."""
         ep = self.episode
         if ep is None:
             return None
         self.flush(time.monotonic())
+        self._write_segment(ep)
         self.episode = None
         if ep.info["end"] is None:
             ep.info["end"] = end
+        try:
+            error = ep.sink.close()
+        except Exception as exc:  # the file is lost, the recorder goes on
+            error = f"closing {ep.final} failed: {exc}"
+        if error:
+            self._write_failed(ep, error)
         summary = self.summary(ep)
-        ep.sink.close()
-        final = ep.folder / "recording.rrd"
-        os.replace(ep.sink.path, final)
-        tmp = ep.folder / "recording.json.part"
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
-        os.replace(tmp, ep.folder / "recording.json")
-        self.log.info(
-            "closed %s (%s): %d states, %d telemetry, %d rejected",
-            final,
+        self._write_json(ep, summary)
+        outcome = {
+            "episode": ep.info["episode"],
+            "recording_id": ep.info["recording_id"],
+            "path": str(ep.final),
+            "ok": ep.error is None,
+            "error": ep.error,
+            "write_failures": ep.write_failures,
+            "rows_lost": sum(summary["rows_lost"].values()),
+        }
+        self.recordings.append(outcome)
+        log = self.log.info if outcome["ok"] else self.log.error
+        log(
+            "closed %s (%s): %d states, %d telemetry, %d rejected%s",
+            ep.final,
             ep.info["end"],
             ep.kept["state"],
             ep.kept["telemetry"],
             ep.stats.total_rejected,
+            "" if outcome["ok"] else f"; NOT complete: {ep.error}",
         )
-        return final
+        return ep.final
 
-    def summary(self, ep: Episode) -> dict:
-        """What ``recording.json`` holds about one episode."""
-        lags = np.concatenate(ep.lags_s) * 1e3 if ep.lags_s else np.zeros(0)
-        lag = (
+    def summary(self, ep: Episode, lag: bool = True) -> dict:
+        """What ``recording.json`` holds about one episode (``lag`` False: no lag figures)."""
+        lags = ep.lags_s.sample() * 1e3 if lag else np.zeros(0)
+        lag_ms = (
             {
                 "p50": round(float(np.percentile(lags, 50)), 3),
                 "p99": round(float(np.percentile(lags, 99)), 3),
-                "max": round(float(lags.max()), 3),
-                "n": int(lags.size),
+                "max": round(ep.lags_s.max * 1e3, 3),
+                "n": int(ep.lags_s.n),
             }
             if lags.size
             else None
         )
+        sink = ep.sink
         return {
             **ep.info,
-            "file": "recording.rrd",
+            "file": RECORDING,
             "messages": dict(sorted(ep.kept.items())),
             "repeats": dict(sorted(ep.ctx.repeats.items())),
             "seq_gaps": dict(sorted(ep.seq.gaps.items())),
@@ -282,8 +491,13 @@ class Recorder:
             "rejected_by_key": dict(sorted(ep.rejected_keys.items())),
             "mapping_errors": dict(sorted(ep.mapping_errors.items())),
             "generic_types": sorted(ep.ctx.generic_seen),
-            "lag_ms": lag,
-            "rows": dict(sorted(ep.sink.rows.items())),
+            "lag_ms": lag_ms,
+            "rows": dict(sorted(sink.rows.items())),
+            "rows_lost": dict(sorted(getattr(sink, "rows_lost", {}).items())),
+            "segments": int(ep.earlier.get("segments", 0)) + getattr(sink, "written", 0),
+            "write_failures": ep.write_failures,
+            "write_error": ep.error,
+            "restarts": ep.restarts,
         }
 
     # -- output --------------------------------------------------------------------------------
@@ -312,15 +526,21 @@ class Recorder:
                     self.log.exception("mapping %s failed: %s", tag, exc)
                 continue
             if tag in LAG_TAGS:
-                ep.lags_s.append(wall - np.fromiter((m.t_wall for m in msgs), float, len(msgs)))
+                ep.lags_s.add(wall - np.fromiter((m.t_wall for m in msgs), float, len(msgs)))
 
     def poll(self, now: float) -> None:
-        """Periodic work: flush when due, close after the end's linger, start late."""
+        """Periodic work: flush when due, a segment every ``segment_s``, close after the end's
+        linger, start late."""
         ep = self.episode
         if now >= self.next_flush and ep is not None:
             most = max((len(v) for v in ep.pending.values()), default=0)
             if most >= self.config.min_rows or now - self.last_flush >= self.config.max_flush_s:
                 self.flush(now)
+        if ep is not None and now - ep.segment_at >= self.config.segment_s:
+            self.flush(now)
+            self._write_segment(ep)
+            ep.segment_at = now
+            self._checkpoint(ep)
         if ep is not None and ep.close_at is not None and now >= ep.close_at:
             self.close_episode("end")
         if (
@@ -329,6 +549,60 @@ class Recorder:
             and now - self.first_state_wall >= self.config.late_start_s
         ):
             self.start_episode(None, now)
+
+    def _write_segment(self, ep: Episode) -> None:
+        write = getattr(ep.sink, "write_segment", None)
+        if write is None:
+            return
+        written = ep.sink.written
+        error = write()
+        if error is not None:
+            self._write_failed(ep, error)
+        elif ep.sink.written > written and ep.failing:
+            ep.failing = False
+            self.log.warning("writing %s works again", ep.final)
+
+    def _checkpoint(self, ep: Episode) -> None:
+        """``recording.json`` of the open recording: the counts so far, ``end`` null, and what
+        a restarted recorder needs to continue it."""
+        summary = self.summary(ep, lag=False)
+        summary["end"] = None
+        summary["checkpoint"] = {
+            "updated_wall": time.time(),
+            "last_tick": ep.last_tick,
+            "seq_last": dict(ep.seq.last),
+            "pid": os.getpid(),
+        }
+        self._write_json(ep, summary)
+
+    def _write_json(self, ep: Episode, summary: dict) -> None:
+        path = ep.folder / SUMMARY
+        tmp = ep.folder / (SUMMARY + ".part")
+        try:
+            ep.folder.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(summary, indent=2) + "\n")
+            os.replace(tmp, path)
+        except OSError as exc:
+            self._write_failed(ep, os_error_text(exc, tmp))
+
+    def _write_failed(self, ep: Episode, error: str) -> None:
+        """Count a failed write; report it (``RECORDER_ERROR``) when writing starts failing."""
+        ep.write_failures += 1
+        ep.error = ep.error or error
+        if ep.failing:
+            return
+        ep.failing = True
+        payload = {"episode": ep.info["episode"], "path": str(ep.final), "error": error}
+        self.report("RECORDER_ERROR", payload)
+        self.log.error("%s (recording goes on in memory; what is not written is counted)", error)
+
+    def outcome(self) -> dict:
+        """The ``RECORDER`` summary line: messages and every recording's outcome."""
+        return {
+            "decoded": self.stats.ok,
+            "rejected": self.stats.total_rejected,
+            "recordings": self.recordings,
+        }
 
 
 # --------------------------------------------------------------------------- the process
@@ -414,10 +688,15 @@ def main(args: argparse.Namespace) -> int:
     sub = session.declare_subscriber(keys.all, zenoh.handlers.RingChannel(config.ring_capacity))
     token = declare_alive(session, keys, "recorder")
     log.info("recording %s into %s", keys.all, config.out_dir)
+    next_trim = time.monotonic() + TRIM_S
     try:
         while not stop:
             n = _drain(sub, recorder, MAX_DRAIN)
-            recorder.poll(time.monotonic())
+            now = time.monotonic()
+            recorder.poll(now)
+            if now >= next_trim:
+                _malloc_trim()
+                next_trim = now + TRIM_S
             if n == 0:
                 time.sleep(IDLE_S)
         # Stopping: take what is still arriving (the end of an episode) until it is quiet.
@@ -433,6 +712,7 @@ def main(args: argparse.Namespace) -> int:
         token.undeclare()
         sub.undeclare()
         session.close()
+        print_line("RECORDER", recorder.outcome())
     log.info("decoded %d messages, rejected %d", recorder.stats.ok, recorder.stats.total_rejected)
     return 0
 

@@ -1,21 +1,43 @@
-"""The recorder's Rerun side: one recording stream per episode, written to an .rrd file.
+"""The recorder's Rerun side: one recording stream per episode, written as segments, then one .rrd.
 
 Turns :mod:`batches <services.recorder.batches>` into Rerun calls: temporal batches with
 ``send_columns`` on the ``sim_time`` (duration, [s]) and ``tick`` (sequence) timelines, statics
-with ``log(..., static=True)``. The file sink writes the footer when the stream is closed
-(:meth:`RecordingSink.close`), so a closed file is complete; a gRPC sink (``--connect`` /
-``--spawn``) streams the same data to a viewer as it comes.
+with ``log(..., static=True)``. The stream goes to a Rerun ``BinaryStream`` in memory (and to a
+gRPC sink for ``--connect`` / ``--spawn``): :meth:`RecordingSink.write_segment` takes what it
+holds as one complete .rrd and writes it as the next file of the segment folder
+(:mod:`~services.recorder.segments`) with this process's own ``write`` calls, so a full disk or
+a read-only folder is an ``OSError`` here, reported, not a log line of Rerun's writer thread.
+Each read also ends Rerun's footer index, so nothing accumulates in memory over an episode.
+The segments are joined into one file as they come, by a process of their own
+(:class:`~services.recorder.segments.Joiner`); :meth:`RecordingSink.close` writes the last
+segment and completes the file.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
+from common.errors import ComplyError
 from services.recorder import batches as b
+from services.recorder.segments import (
+    Joiner,
+    join,
+    next_index,
+    os_error_text,
+    segment_files,
+    segment_name,
+    segments_dir,
+    write_file,
+)
+
+READ_TIMEOUT_S = 10.0
+"""Longest wait for Rerun to encode what was logged, at each segment [s]."""
 
 APPLICATION_ID = "comply"
 """Rerun application id of every comply recording (one viewer groups them)."""
@@ -36,10 +58,15 @@ class RecordingSink:
     """One Rerun recording: an application id, a recording id, a file, optionally a viewer.
 
     recording_id: shared by every process that logs this episode (see ``recording_id.py``).
-    path: the .rrd file; written while the episode runs, complete after :meth:`close`.
+    path: the .rrd file, written by :meth:`close`; until then the recording is the complete
+        segment files in ``segments_dir(path)`` (:meth:`write_segment`). Segments already
+        there (a killed recorder's, of the same recording) are kept and joined with these.
     blueprint: the default blueprint stored with the recording.
     grpc_url: also stream to this viewer (``rerun+http://host:port/proxy``), or None.
     properties: recording properties (episode name, robot, ...) shown by the viewer.
+
+    Nothing here raises on a failed write: :meth:`write_segment` returns the error's text,
+    ``rows`` counts the rows in the written segments and ``rows_lost`` those of failed ones.
     """
 
     def __init__(
@@ -53,9 +80,18 @@ class RecordingSink:
         start_wall_s: float | None = None,
     ) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.segments = segments_dir(self.path)
         self.recording_id = recording_id
-        self.rows: Counter[str] = Counter()  # temporal rows sent per entity
+        self.rows: Counter[str] = Counter()  # temporal rows written, per entity
+        self.rows_lost: Counter[str] = Counter()  # temporal rows of segments not written
+        self._unwritten: Counter[str] = Counter()  # rows sent since the last segment
+        self.written = 0  # segments written by this sink
+        self.failed = 0  # segments that could not be written
+        self.bytes_written = 0
+        self.bytes_lost = 0
+        self.error: str | None = None  # the first write error, or None
+        self._next = next_index(self.segments)
+        self._joiner: Joiner | None = None  # from the second segment on
         # Time columns of the batch being sent, by the identity of its arrays: the entities of
         # one message type share them, so they are built once per type and flush.
         # (Only within send_all, whose item list keeps the arrays, and so their ids, alive.)
@@ -65,7 +101,8 @@ class RecordingSink:
         # differ between machines and runs.
         self.rec.set_log_time_enabled(False)
         self.rec.set_log_tick_enabled(False)
-        sinks = [rr.FileSink(str(self.path))]
+        self.stream = self.rec.binary_stream()
+        sinks = [self.stream]
         if grpc_url:
             sinks.append(rr.GrpcSink(grpc_url))
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
@@ -76,6 +113,7 @@ class RecordingSink:
         if properties:
             self.rec.send_property("comply", rr.AnyValues(**properties))
         self.closed = False
+        self.joined = False
 
     def send(self, item) -> None:
         """Log one batch or static item."""
@@ -84,7 +122,7 @@ class RecordingSink:
             raise TypeError(f"the recorder sink cannot log a {type(item).__name__}")
         handler(self, item)
         if isinstance(item, b.Rows):
-            self.rows[item.entity] += len(item)
+            self._unwritten[item.entity] += len(item)
 
     def send_all(self, items) -> None:
         """Log every batch of an iterable."""
@@ -105,13 +143,87 @@ class RecordingSink:
             cols = self._times[key] = _indexes(batch)
         return cols
 
-    def close(self, timeout_s: float = 30.0) -> None:
-        """Flush everything to the file (and viewer) and close it; the file is then complete."""
-        if self.closed:
+    def write_segment(self) -> str | None:
+        """Write everything logged since the last segment as the next segment file.
+
+        Returns None, or the text of the error (the file and the OS error) when it could not be
+        written: its rows then count in ``rows_lost`` and the next segment is tried anew.
+        """
+        try:
+            data = self.stream.read(flush=True, flush_timeout_sec=READ_TIMEOUT_S)
+        except Exception as exc:  # Rerun could not encode in time: this segment is lost
+            data, error = None, f"rerun did not hand over the segment for {self.path}: {exc}"
+        else:
+            error = None
+        rows, self._unwritten = self._unwritten, Counter()
+        if data:
+            path = self.segments / segment_name(self._next)
+            self._next += 1
+            try:
+                write_file(path, data)
+            except OSError as exc:
+                error = os_error_text(exc, path)
+            else:
+                self.written += 1
+                self.bytes_written += len(data)
+                self.rows.update(rows)
+                self._join_later(path)
+                return error
+        if error is not None:
+            self.failed += 1
+            self.bytes_lost += len(data or b"")
+            self.rows_lost.update(rows)
+            self.error = self.error or error
+        return error
+
+    def _join_later(self, path: Path) -> None:
+        """Hand a written segment to the joiner (started at the second: a short recording is
+        its one segment, copied at the close)."""
+        if self._joiner is not None:
+            self._joiner.add(path)
             return
+        files = segment_files(self.segments)  # with a killed recorder's, if any
+        if len(files) >= 2:
+            self._joiner = Joiner(self.path.with_name(self.path.name + ".part"), files)
+
+    def close(self, timeout_s: float = 30.0) -> str | None:
+        """Write the last segment, complete the join into ``path`` and remove the segments.
+
+        ``joined`` then says whether ``path`` was written (with what the segments hold, also
+        when some of them could not be written). Returns the text of an error of the close
+        itself (the last segment, the join), else None; segments that could not be joined are
+        left as they are. ``error`` keeps the first error of all.
+        """
+        if self.closed:
+            return None
         self.closed = True
-        self.rec.flush(timeout_sec=timeout_s)
+        try:
+            self.rec.flush(timeout_sec=timeout_s)  # the viewer's sink too
+        except Exception:  # a dead viewer must not cost the file
+            pass
+        error = self.write_segment()
         self.rec.disconnect()
+        files = segment_files(self.segments)
+        if not files:
+            if self.failed:  # every segment failed: said when each did
+                return error
+            self.error = self.error or f"no segment of {self.path} was written"
+            return self.error
+        tmp = self.path.with_name(self.path.name + ".part")
+        joined = None
+        if self._joiner is not None:
+            joined = self._joiner.finish(60.0 + self.bytes_written / 2e6)
+        try:
+            if joined is not None or self._joiner is None:  # none, or it failed: all anew
+                join(files, tmp)
+            os.replace(tmp, self.path)
+        except (ComplyError, OSError) as exc:
+            text = os_error_text(exc, tmp) if isinstance(exc, OSError) else str(exc)
+            self.error = self.error or text
+            return text
+        self.joined = True
+        shutil.rmtree(self.segments, ignore_errors=True)
+        return error
 
     # -- temporal ------------------------------------------------------------------------------
 

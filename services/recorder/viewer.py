@@ -77,12 +77,16 @@ def web_url(web_port: int, grpc_port: int) -> str:
 def optimize_rrd(src: Path, dst: Path, timeout_s: float = 120.0) -> Path:
     """Compact a recording's chunks into ``dst`` (``rerun rrd optimize``); returns ``dst``.
 
+    src: an .rrd file or a segment folder (all its segments into one file).
     The recorder writes one small chunk per entity and flush; compacted into few large chunks
     (same rows and blueprint, fewer bytes) the web viewer loads it much faster. Raises
     ComplyError if rerun fails.
     """
+    from services.recorder.readback import recording_files
+
+    files = [str(f) for f in recording_files(src)]
     proc = subprocess.run(
-        [str(rerun_binary()), "rrd", "optimize", str(src), "-o", str(dst)],
+        [str(rerun_binary()), "rrd", "optimize", *files, "-o", str(dst)],
         capture_output=True,
         text=True,
         timeout=timeout_s,
@@ -163,10 +167,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if not args.web:
-        return subprocess.call([str(rerun_binary()), str(path)])
+        from services.recorder.readback import recording_files
+
+        return subprocess.call([str(rerun_binary()), *map(str, recording_files(path))])
     with tempfile.TemporaryDirectory(prefix="comply-view-") as tmp:
         try:
-            served = optimize_rrd(path, Path(tmp) / path.name)
+            served = optimize_rrd(path, Path(tmp) / "recording.rrd")
             proc, url = serve_web(served, args.web_port, args.grpc_port, quiet=True)
         except ComplyError as exc:
             print(f"error: {exc}", file=sys.stderr)
