@@ -307,15 +307,16 @@ class ControllerService:
 
     # -- one state -----------------------------------------------------------------------------
 
-    def handle(self, payload: bytes) -> None:
-        """Answer one state payload with a command (and telemetry)."""
+    def handle(self, payload: bytes) -> bool:
+        """Answer one state payload with a command (and telemetry); False if the payload was
+        rejected (malformed, or from the future), True if it was a state of this timeline."""
         state = self.stats["state"].decode(State, payload)
         if state is None:
             self.reject_log("state", self.stats["state"])
-            return
+            return False
         if state.tick == self.last_tick:
             self.pub_command.put(self.last_payload)
-            return
+            return True
         if self.last_tick >= 0 and state.tick > self.last_tick + self.config.max_state_jump_ticks:
             self._reject(
                 "state",
@@ -323,14 +324,14 @@ class ControllerService:
                 f"state.tick {state.tick} is more than {self.config.max_state_jump_ticks} "
                 f"ticks past the newest state answered ({self.last_tick})",
             )
-            return
+            return False
         if state.tick < self.last_tick:  # the bridge started again: a new timeline
             self.mode_tick = -1
             self.pending_modes.clear()
         self.last_t_sim = state.t_sim
         self._poll_task()
         if self.law is None:
-            return  # no task yet: the bridge waits (lockstep) or holds (realtime)
+            return True  # no task yet: the bridge waits (lockstep) or holds (realtime)
         self._poll_modes(state)
         t0 = time.perf_counter()
         out = None
@@ -359,6 +360,7 @@ class ControllerService:
                 )
             )
         self.seq += 1
+        return True
 
     def summary(self) -> dict:
         """Figures printed when the service stops."""
@@ -416,10 +418,11 @@ def main(args: argparse.Namespace) -> int:
                     log.warning("no state for 10 s")
                 continue
             waited = 0.0
-            # Answer the newest state only: after a stall, older ones are worth nothing.
-            for newer in service.states.drain():
-                payload = newer
-            service.handle(payload)
+            # Answer the newest state only: after a stall, older ones are worth nothing; but a
+            # rejected payload (malformed, from the future) must not hide the state before it.
+            for p in reversed([payload, *service.states.drain()]):
+                if service.handle(p):
+                    break
     finally:
         print("CONTROLLER " + json.dumps(service.summary()), flush=True)
         token.undeclare()

@@ -25,9 +25,9 @@ import zenoh
 
 from common.config import load_toml
 from common.errors import ComplyError, ConfigError
-from common.messages import DecodeStats, Mode, Score, State, Status
+from common.messages import TICK_S, DecodeStats, Mode, Reason, Score, State, Status
 from common.transport import Inbox, alive_services, declare_alive
-from services.common_loop import add_common_arguments, start_service
+from services.common_loop import RejectLog, add_common_arguments, start_service
 from services.supervisor.abnormal import (
     PERIOD_SCORES,
     period_warning,
@@ -84,8 +84,14 @@ class Supervisor:
         log,
         lockstep: bool = False,
         min_target_force_n: float | None = None,
+        episode_ticks: int | None = None,
     ) -> None:
+        """episode_ticks: the episode's last tick; a score of a later tick is refused as from
+        the future (None: no bound)."""
         self.config = config
+        self.episode_ticks = episode_ticks
+        self.score_tick = -1  # tick of the newest score judged: scores come in tick order
+        self.reject_log = RejectLog(log)
         self.deadline_s = config.lockstep_score_deadline_s if lockstep else config.score_deadline_s
         self.log = log
         self.keys = keys
@@ -205,9 +211,19 @@ class Supervisor:
     def on_score(self, payload: bytes) -> None:
         """Judge one score payload."""
         score = self.stats.decode(Score, payload)
+        if score is not None:
+            if self.episode_ticks is not None and score.tick > self.episode_ticks:
+                text = f"score.tick {score.tick} is past the episode's last tick"
+                self.stats.reject(Reason.FUTURE, f"{text} ({self.episode_ticks})")
+                score = None
+            elif score.tick <= self.score_tick:
+                text = f"score.tick {score.tick} is not after the newest score judged"
+                self.stats.reject(Reason.STALE, f"{text} ({self.score_tick})")
+                score = None
         if score is None:
-            self.log.warning("rejected score: %s", self.stats.last_error)
+            self.reject_log("score", self.stats)
             return
+        self.score_tick = score.tick
         self.predictor_seen = True
         self.last_score_wall = time.monotonic()
         self.last_tick, self.last_t_sim = score.tick, score.t_sim
@@ -372,6 +388,7 @@ def main(args: argparse.Namespace) -> int:
         log,
         lockstep=scenario.mode == "lockstep",
         min_target_force_n=task.force_n - task.force_amplitude_n,
+        episode_ticks=round(scenario.duration_s / TICK_S),
     )
     pub_task = session.declare_publisher(keys.task)
     task_payload = task_message(scenario, 0).encode()
