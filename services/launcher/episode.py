@@ -466,6 +466,8 @@ def run_episode(
     controller_config: str | None = None,
     dataset: bool = False,
     interrupts: Interrupts | None = None,
+    auth: RunCredentials | None = None,
+    port: int = 0,
 ) -> tuple[int, EpisodeRecord]:
     """Run one episode with every service as a process; returns (exit code, record).
 
@@ -480,6 +482,9 @@ def run_episode(
     controller_config: the controller's config TOML (:func:`episode_services`).
     dataset: also keep what ``comply collect``'s datasets need (``collect.episode_dataset``).
     interrupts: the caller's :class:`Interrupts` (entered); None: its own, for this episode.
+    auth: the run's credentials, which the router this process hosts admits (None: fresh ones,
+        deleted at the end); a caller that passes them can let a tool join the run.
+    port: the loopback port of that router (0: a free one).
     """
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
@@ -492,7 +497,9 @@ def run_episode(
         if interrupts is None:
             interrupts = stack.enter_context(Interrupts())
         streams = EpisodeStreams(scenario, dataset=dataset)  # its columns: taken now
-        tap = Tap(keys, streams=streams)
+        tap = Tap(
+            keys, port=port or free_port(), streams=streams, auth=auth or RunCredentials.create()
+        )
         plan = LaunchPlan(
             services=services,
             robot=robot,
