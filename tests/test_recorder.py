@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from common.keys import Keys
-from common.messages import EpisodeEvent, Mode, Score, State, Status, Telemetry
+from common.messages import EpisodeEvent, Mode, Reason, Score, State, Status, Telemetry
 from common.robot import Q_READY
 from services.launcher.episode import Tap
 from services.launcher.launcher import LaunchPlan, free_port, run
@@ -272,6 +272,7 @@ def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Rec
             "recorder": ["--out", str(runs), "--scenario", str(scenario)],
         },
         start_router=False,
+        auth=tap.auth,
         start_timeout_s=180.0,  # every service imports torch & co.: slow on a loaded machine
     )
     stop = threading.Event()
@@ -547,6 +548,23 @@ def test_an_episode_opens_at_start_and_closes_after_the_end(tmp_path):
     assert sinks[0].rows["/state/q"] == 6
     assert (tmp_path / "ep" / "recording.rrd").is_file()
     assert not (tmp_path / "ep" / "recording.rrd.part").exists()
+
+
+def test_a_far_future_tick_never_lands_on_the_timeline(tmp_path):
+    rec, sinks = _recorder(tmp_path)
+    rec.handle("k", _event("start", 0), 0.0)
+    for k in range(1, 4):
+        rec.handle("k", _state(k).encode(), 0.01 * k)
+    forged = Mode(seq=0, t_sim=0.0, t_wall=0.0, mode="adaptive", effective_tick=2**53)
+    rec.handle("m", forged.encode(), 0.05)
+    rec.handle("s", _state(2**53).encode(), 0.05)
+    rec.handle("k", _state(4).encode(), 0.06)  # the bridge's own clock goes on
+    assert rec.stats.rejected[Reason.FUTURE] == 2
+    rec.handle("k", _event("end", 5), 0.07)
+    rec.poll(1.0)
+    summary = json.loads((tmp_path / "ep" / "recording.json").read_text())
+    assert summary["messages"]["state"] == 4 and "mode" not in summary["messages"]
+    assert sinks[0].rows["/state/q"] == 4
 
 
 def test_a_late_recorder_records_without_a_start(tmp_path):

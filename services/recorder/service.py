@@ -46,7 +46,9 @@ from common.messages import (
     EpisodeEvent,
     InvalidMessage,
     Message,
+    Mode,
     Reason,
+    State,
     decode_any,
 )
 from common.transport import declare_alive
@@ -63,6 +65,11 @@ from services.recorder.recording_id import recording_id, run_dir, safe_name, wal
 from services.recorder.segments import RECORDING, SEGMENTS, SUMMARY, os_error_text
 
 IDLE_S = 0.002  # sleep of the loop when nothing arrived [s]
+
+MAX_JUMP_TICKS = 10_000
+"""A message whose tick (a mode's effective tick) is this far past the newest state seen is
+refused as from the future (counted), so a forged far-future tick never lands on the
+timeline; a state that goes back starts a new timeline."""
 MAX_DRAIN = 4096  # payloads taken from the ring per loop iteration, so flushes stay on time
 LAG_TAGS = ("state", "telemetry")  # messages whose lag the recorder reports
 TRIM_S = 5.0
@@ -224,6 +231,7 @@ class Recorder:
         self.scenario = scenario
         self.report = report
         self.stats = DecodeStats()  # over the recorder's whole life
+        self.newest_state_tick: int | None = None  # the bridge's clock, as far as seen
         self.waiting: deque[Message] = deque(maxlen=config.max_waiting)
         self.first_state_wall: float | None = None
         self.episode: Episode | None = None
@@ -240,8 +248,23 @@ class Recorder:
         except InvalidMessage as e:
             self._reject(key, e)
             return
+        tick = msg.effective_tick if isinstance(msg, Mode) else getattr(msg, "tick", None)
+        newest = self.newest_state_tick
+        if tick is not None and newest is not None and tick > newest + MAX_JUMP_TICKS:
+            self._reject(
+                key,
+                InvalidMessage(
+                    Reason.FUTURE,
+                    f"{msg.TAG}: tick {tick} is more than {MAX_JUMP_TICKS} ticks past the newest "
+                    f"state ({newest})",
+                ),
+            )
+            return
         self.stats.ok += 1
+        if isinstance(msg, State):
+            self.newest_state_tick = msg.tick  # a tick that goes back: a new timeline
         if isinstance(msg, EpisodeEvent) and msg.event == "start":
+            self.newest_state_tick = msg.tick
             self.start_episode(msg, now)  # records the start event itself
             return
         ep = self.episode
