@@ -255,7 +255,10 @@ class ForceImpedanceController:
         dt = self._elapsed_s(t_s)
         # A non-finite F/T sample would stay in the PID, filter and reference states for good:
         # hold the last finite one instead.
-        wrench_arr = np.array(wrench_tool, dtype=float)
+        if type(wrench_tool) is np.ndarray and not wrench_tool.flags.writeable:
+            wrench_arr = wrench_tool  # a decoded message's: nobody changes it later
+        else:
+            wrench_arr = np.array(wrench_tool, dtype=float)
         w = wrench_arr.tolist()
         if all(map(math.isfinite, w)):
             self._wrench, self._w = wrench_arr, w
@@ -318,7 +321,14 @@ class ForceImpedanceController:
         self._k_t_prev = k_t
         if limit_pressing(e_x, n, f_target, cfg.press_margin_n, k_t):
             ref.follow(p, e_x)
-        e_v = [v_d[i] - v[i] for i in range(6)]
+        e_v = [
+            v_d[0] - v[0],
+            v_d[1] - v[1],
+            v_d[2] - v[2],
+            v_d[3] - v[3],
+            v_d[4] - v[4],
+            v_d[5] - v[5],
+        ]
         de_v = self.error_rate.update(e_v, dt) if self.gains.has_inertia else None
         F_m = wrench(gains, e_x, e_v, de_v)
         if cfg.feedforward_friction > 0.0 and f_n > cfg.contact_force_n:

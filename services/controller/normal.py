@@ -114,7 +114,11 @@ class SurfaceNormal:
             # Friction on the tool opposes its sliding: f = N·n − F_t·v̂, so N·n = f + F_t·v̂.
             if speed > self._min_speed:
                 c = friction.force(f_n, speed) / speed
-                n_meas = [f_world[i] + c * v_slide[i] for i in range(3)]
+                n_meas = [
+                    f_world[0] + c * v_slide[0],
+                    f_world[1] + c * v_slide[1],
+                    f_world[2] + c * v_slide[2],
+                ]
             else:
                 n_meas = f_world
             a = dt / (self._filter_s + dt)
@@ -125,7 +129,11 @@ class SurfaceNormal:
             # and the friction −(f·v̂)v̂: the sample depends on neither μ̂ nor n̂.
             if speed > self._min_speed and phase > 0.0:
                 f_against = -dot3(f_world, v_slide) / speed
-                f_normal = [f_world[i] + f_against * (v_slide[i] / speed) for i in range(3)]
+                f_normal = [
+                    f_world[0] + f_against * (v_slide[0] / speed),
+                    f_world[1] + f_against * (v_slide[1] / speed),
+                    f_world[2] + f_against * (v_slide[2] / speed),
+                ]
                 mu = friction.update(norm3(f_normal), max(f_against, 0.0), speed)
         elif f_n <= self._contact_n and self._relax_s > 0.0:
             a = dt / (self._relax_s + dt)

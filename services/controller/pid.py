@@ -77,27 +77,25 @@ class PID:
         is a fraction of numpy's per-call cost (the same IEEE operations in the same order, so
         the same result to the bit), and the controller runs three of these every tick.
         """
-        if integrate:
-            lim = self.integral_limit
-            self._integral = [
-                min(max(i + x * dt_s, -lim), lim) for i, x in zip(self._integral, e, strict=True)
-            ]
-        if self._prev is not None:
-            a = dt_s / (self.derivative_tau_s + dt_s)
-            self._deriv = [
-                d + a * ((x - p) / dt_s - d)
-                for d, x, p in zip(self._deriv, e, self._prev, strict=True)
-            ]
-        self._prev = e
+        lim = self.integral_limit
+        integral, deriv, prev = self._integral, self._deriv, self._prev
+        a = dt_s / (self.derivative_tau_s + dt_s) if prev is not None else 0.0
         kp, ki, kd = self.kp, self.ki, self.kd
-        out = [
-            scale * (kp * x + ki * i + kd * d)
-            for x, i, d in zip(e, self._integral, self._deriv, strict=True)
-        ]
+        new_i, new_d, out = [], [], []
+        n2 = 0.0  # |out|² left to right, as numpy sums short vectors (not sum(): Python ≥ 3.12
+        for k in range(self.dim):  # compensates float sums, which would change the last bit)
+            x, i, d = e[k], integral[k], deriv[k]
+            if integrate:
+                i = min(max(i + x * dt_s, -lim), lim)
+            if prev is not None:
+                d = d + a * ((x - prev[k]) / dt_s - d)
+            o = scale * (kp * x + ki * i + kd * d)
+            new_i.append(i)
+            new_d.append(d)
+            out.append(o)
+            n2 += o * o
+        self._integral, self._deriv, self._prev = new_i, new_d, e
         if self.output_limit > 0.0:
-            n2 = 0.0  # left to right, as numpy sums short vectors (not sum(): Python ≥ 3.12
-            for x in out:  # compensates float sums, which would change the last bit)
-                n2 += x * x
             n = math.sqrt(n2)
             if n > self.output_limit:
                 f = self.output_limit / n

@@ -189,16 +189,18 @@ class VMP:
         the next call)."""
         d, a, c, sn, kernels = self._buffers()
         psi, dpsi = kernels
+        k = self._constants()
         if self.periodic:
             x = float(x) % 1.0
-            np.subtract(x, self.centers, out=d)
-            np.multiply(d, 2.0 * np.pi, out=a)
+            k[0][()] = x  # numpy ufuncs take a 0-d array faster than a Python float
+            np.subtract(k[0], self.centers, out=d)
+            np.multiply(d, k[1], out=a)  # 2π·d
             np.cos(a, out=c)  # psi = exp(κ (cos a − 1)), as in _raw_psi, without temporaries
-            c -= 1.0
-            c *= self._kappa
+            np.subtract(c, k[2], out=c)
+            np.multiply(c, k[3], out=c)
             np.exp(c, out=psi)
             np.sin(a, out=sn)
-            sn *= -2.0 * np.pi * self._kappa
+            np.multiply(sn, k[4], out=sn)  # (−2πκ)·sin a
             np.multiply(psi, sn, out=dpsi)
         else:
             x = min(max(float(x), 0.0), 1.0)
@@ -216,6 +218,17 @@ class VMP:
             self._scratch = buffers
         return buffers
 
+    def _constants(self) -> tuple[np.ndarray, ...]:
+        """0-d arrays of the single-phase path: the phase, 2π, 1, κ, −2πκ."""
+        k = self.__dict__.get("_consts")
+        if k is None or k[3] != self._kappa:
+            k = tuple(
+                np.array(v)
+                for v in (0.0, 2.0 * np.pi, 1.0, self._kappa, -2.0 * np.pi * self._kappa)
+            )
+            self._consts = k
+        return k
+
     def _h_lists(self) -> tuple[list[float], list[list[float]]]:
         """The knots of h as Python lists, rebuilt when ``h_x`` or ``h_y`` was replaced or
         changed (:meth:`insert_via_point`, :meth:`translate`, :meth:`fit`)."""
@@ -229,7 +242,7 @@ class VMP:
         """(y, dy/dt) (dim,) from the kernels at ``x``, and f, df/dx (dim) and the kernels'
         sums S, dS/dx that the acceleration reuses."""
         if psi.base is not None and psi.base is dpsi.base:  # rows of one buffer: one reduce
-            s, ds = np.add.reduce(psi.base, axis=1).tolist()  # each row as np.add.reduce(row)
+            s, ds = np.add.reduce(psi.base, 1).tolist()  # each row as np.add.reduce(row)
         else:
             s, ds = float(np.add.reduce(psi)), float(np.add.reduce(dpsi))
         # The dim-sized rest in Python floats (numpy's per-call cost exceeds the arithmetic
