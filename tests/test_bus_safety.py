@@ -16,7 +16,17 @@ import pytest
 from common.auth import RunCredentials, access_control, load_credentials
 from common.errors import TransportError
 from common.keys import Keys
-from common.messages import Command, DecodeStats, Mode, State, Task, Telemetry
+from common.messages import (
+    Command,
+    DecodeStats,
+    EpisodeEvent,
+    Mode,
+    Score,
+    State,
+    Status,
+    Task,
+    Telemetry,
+)
 from common.transport import declare_alive, embedded_config, open_session, router_config
 from services.common_loop import RejectLog
 from services.launcher.launcher import Launcher, LaunchPlan, free_port
@@ -279,3 +289,216 @@ def test_without_the_runs_credentials_nothing_reaches_the_robot(tmp_path):
     predictor = next(line for line in launcher.lines_of("predictor") if "PREDICTOR " in line)
     figures = json.loads(predictor.split("PREDICTOR ", 1)[1])
     assert figures["swaps"] == 0, figures
+
+
+FORGED_SCENARIO = """
+name = "forged"
+duration_s = 4.0
+seed = 0
+mode = "lockstep"
+[surface]
+shape = "flat"
+[task]
+pattern = "circle"
+size_m = 0.10
+period_s = 4.0
+force_n = 10.0
+[[disturbances]]
+kind = "collision"
+at_s = 2.5
+duration_s = 1.0
+size_m = 0.04
+lead_s = 0.3
+"""
+
+FAR = 2**53  # a tick from the far future (t_sim ≈ 9e12 s)
+
+
+def _forged_messages() -> dict[str, list[tuple[str, bytes]]]:
+    """Well-formed messages of every kind with far-future ticks, by the role that may send them."""
+    now = time.time()
+    t = FAR * 1e-3
+    v3, v6, v7 = np.zeros(3), np.zeros(6), np.zeros(7)
+    keys = Keys()
+    state = State(
+        seq=0,
+        t_sim=t,
+        t_wall=now,
+        tick=FAR,
+        q=v7,
+        dq=v7,
+        tau_measured=v7,
+        p_world_tool=v3,
+        quat_world_tool=np.array([1.0, 0, 0, 0]),
+        v_world_tool=v6,
+        wrench_tool=v6,
+        contact=True,
+        held=False,
+    )
+    telemetry = Telemetry(
+        seq=0,
+        t_sim=t,
+        t_wall=now,
+        tick=FAR,
+        mode="adaptive",
+        phase=0.0,
+        f_target_n=50.0,
+        f_measured_n=0.0,
+        n_target_world=np.array([0, 0, 1.0]),
+        v_tool=v6,
+        wrench_tool=v6,
+        p_ref_world=v3,
+        p_path_world=v3,
+        pose_error=v6,
+        stiffness_scale=0.0,
+        k_trans_n_per_m=0.0,
+        kp_force=0.0,
+        friction_mu=0.0,
+        tau_computed=v7,
+        tau_applied=v7,
+        compute_us=1.0,
+    )
+    score = Score(
+        seq=0,
+        t_sim=t,
+        t_wall=now,
+        tick=FAR,
+        models=["wipe@v7"],
+        weights=np.ones(1),
+        per_model=np.array([-1e6]),
+        combined=-1e6,
+        f_measured_tool=v3,
+        f_mean_tool=v3,
+        f_sigma_tool=np.ones(3),
+        compute_us=1.0,
+    )
+    status = Status(
+        seq=0,
+        t_sim=t,
+        t_wall=now,
+        tick=FAR,
+        mode="adaptive",
+        score=-1e6,
+        reference=-0.5,
+        abnormal_score=-1e6,
+        threshold=-0.01,
+        detecting=False,
+        failsafe=True,
+        cause="forged",
+    )
+    mode = Mode(seq=0, t_sim=t, t_wall=now, mode="adaptive", effective_tick=FAR, cause="forged")
+    task = Task(
+        seq=0,
+        t_sim=1e9,
+        t_wall=now,
+        episode="forged-task",
+        pattern="line",
+        size_m=0.2,
+        period_s=1.0,
+        force_n=50.0,
+        force_amplitude_n=0.0,
+        settle_s=0.0,
+        anchor_world=np.zeros(3),
+        quat_world_task=np.array([1.0, 0, 0, 0]),
+    )
+    event = EpisodeEvent(
+        seq=0,
+        t_sim=t,
+        t_wall=now,
+        event="disturbance_onset",
+        tick=FAR,
+        scenario="forged",
+        detail="collision",
+        index=0,
+    )
+    command = Command(seq=0, t_sim=t, t_wall=now, tick=FAR, tau=v7)
+    return {
+        "sim": [(keys.state, state.encode()), (keys.episode, event.encode())],
+        "controller": [(keys.command, command.encode()), (keys.telemetry, telemetry.encode())],
+        "predictor": [(keys.score, score.encode())],
+        "supervisor": [
+            (keys.mode, mode.encode()),
+            (keys.task, task.encode()),
+            (keys.status, status.encode()),
+        ],
+    }
+
+
+def _forge(auth: RunCredentials, port: int, stop: threading.Event, sent: list[int]) -> None:
+    """Every 20 ms, one forged message of each kind, each from the role that may send it (a
+    faulty peer inside the run), once the episode is past its first second of wall time."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sessions = {}
+    while not stop.is_set() and len(sessions) < 4:
+        try:
+            for role in ("sim", "controller", "predictor", "supervisor"):
+                if role not in sessions:
+                    sessions[role] = open_session(embedded_config(endpoint, auth.role(role)))
+        except TransportError:
+            time.sleep(0.1)
+    forged = _forged_messages()
+    pubs = [(sessions[r].declare_publisher(k), p) for r, msgs in forged.items() for k, p in msgs]
+    probe = sessions["sim"].declare_subscriber(Keys().telemetry)
+    while not stop.is_set() and probe.try_recv() is None:  # the episode has begun
+        time.sleep(0.01)
+    while not stop.is_set():
+        for pub, payload in pubs:
+            pub.put(payload)
+        sent[0] += 1
+        time.sleep(0.02)
+    for s in sessions.values():
+        try:
+            s.close()
+        except Exception:  # zenoh's own error: a close that timed out on a loaded machine
+            pass
+
+
+VARYING = ("loop", "realtime_factor", "rejected_messages", "predictor")
+"""Evaluation keys that depend on the wall clock (compute times) or count the forgeries."""
+
+
+def test_far_future_messages_change_no_lockstep_evaluation(tmp_path):
+    from services.launcher.episode import DEFAULT_DETECTION, evaluate_record, run_episode
+
+    scenario = tmp_path / "forged.toml"
+    scenario.write_text(FORGED_SCENARIO)
+    results, records, forged = [], [], []
+    for with_forgery in (False, True):
+        auth, port = RunCredentials.create(), free_port()
+        stop, sent = threading.Event(), [0]
+        thread = threading.Thread(target=_forge, args=(auth, port, stop, sent), daemon=True)
+        if with_forgery:
+            thread.start()
+        try:
+            code, record = run_episode(
+                str(scenario),
+                out=io.StringIO(),
+                detection=DEFAULT_DETECTION,
+                auth=auth,
+                port=port,
+            )
+        finally:
+            stop.set()
+            if with_forgery:
+                thread.join(10.0)
+        assert code == 0, record.incomplete_reason
+        records.append(record)
+        results.append(evaluate_record(record))
+        forged.append(sent[0])
+    clean, dirty = results
+    assert forged[1] > 20, forged  # the forgery ran through the episode
+    assert {k: v for k, v in clean.items() if k not in VARYING} == {
+        k: v for k, v in dirty.items() if k not in VARYING
+    }
+    assert clean["predictor"]["scores"] == dirty["predictor"]["scores"]
+    assert clean["events"][0]["detected_s"] is not None  # the collision was seen: not trivial
+    # Each service counted what it refused.
+    summary = records[1].summary
+    assert summary["commands_rejected_by"].get("future", 0) >= forged[1] // 2, summary
+    assert summary["statuses_rejected"] >= forged[1] // 2, summary
+    # The decision barrier held: no time-out, and the sim waited about as often (how often a
+    # decision is already there when the sim looks depends on timing; a forged far-future
+    # status had made it stop waiting: 1 029 waits → 201).
+    assert summary["decision_timeouts"] == 0
+    assert summary["decision_waits"] >= records[0].summary["decision_waits"] // 2
+    assert dirty["rejected_messages"] >= forged[1]
