@@ -114,6 +114,24 @@ def _first_per_tick(payloads: list[bytes], cls):
     return [out[k] for k in sorted(out)]
 
 
+def _task(episode: str, t_sim: float) -> Task:
+    """A 50-N line task of another episode than the run's."""
+    return Task(
+        seq=0,
+        t_sim=t_sim,
+        t_wall=time.time(),
+        episode=episode,
+        pattern="line",
+        size_m=0.1,
+        period_s=1.0,
+        force_n=50.0,
+        force_amplitude_n=0.0,
+        settle_s=0.0,
+        anchor_world=np.zeros(3),
+        quat_world_task=np.array([1.0, 0.0, 0.0, 0.0]),
+    )
+
+
 def test_the_acl_lets_each_role_send_only_its_own_keys():
     acl = access_control("comply")
     writes = {
@@ -227,20 +245,7 @@ def test_without_the_runs_credentials_nothing_reaches_the_robot(tmp_path):
         pub_mode = rogue.declare_publisher(keys.mode)
         pub_task = rogue.declare_publisher(keys.task)
         states = rogue.declare_subscriber(keys.state)
-        task = Task(
-            seq=0,
-            t_sim=0.0,
-            t_wall=time.time(),
-            episode="rogue",
-            pattern="line",
-            size_m=0.1,
-            period_s=1.0,
-            force_n=50.0,
-            force_amplitude_n=0.0,
-            settle_s=0.0,
-            anchor_world=np.zeros(3),
-            quat_world_task=np.array([1.0, 0.0, 0.0, 0.0]),
-        )
+        task = _task("rogue", t_sim=0.0)
 
         def answer() -> None:  # answers every state, as the audit's rogue did
             while not stop.is_set():
@@ -387,20 +392,7 @@ def _forged_messages() -> dict[str, list[tuple[str, bytes]]]:
         cause="forged",
     )
     mode = Mode(seq=0, t_sim=t, t_wall=now, mode="adaptive", effective_tick=FAR, cause="forged")
-    task = Task(
-        seq=0,
-        t_sim=1e9,
-        t_wall=now,
-        episode="forged-task",
-        pattern="line",
-        size_m=0.2,
-        period_s=1.0,
-        force_n=50.0,
-        force_amplitude_n=0.0,
-        settle_s=0.0,
-        anchor_world=np.zeros(3),
-        quat_world_task=np.array([1.0, 0, 0, 0]),
-    )
+    task = _task("forged-task", t_sim=1e9)
     event = EpisodeEvent(
         seq=0,
         t_sim=t,
