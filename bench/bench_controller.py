@@ -16,13 +16,26 @@ one run, interleaved in blocks of ticks so that a change in the machine's load h
 and ``TorqueGuard.apply`` (the clamps and NaN guard the service runs after ``step``) on flat.
 Surfaces: flat and wave (the most contact geometry). The garbage collector is off while timing.
 
+The tick: on every timed state, the controller service's whole answer,
+``ControllerService.handle`` (State decode → step → guard → Command and Telemetry encode; the
+service in this process, its Zenoh session a stub whose publishers keep the last payload), is
+timed side by side with the lean floor, :func:`lean_tick`, on the same state (which goes first
+alternates every tick): what any implementation of the law has to compute with Pinocchio and
+numpy — the kinematics and Jacobian, the twist, one pseudo-inverse solve, a task-space wrench
+through Jᵀ with C q̇ + g, the null-space projection — without the rules' glue. Thread CPU time
+(``time.thread_time_ns``, as the issue measured it; about 0.6 µs of it per sample is the clock
+itself on this VM) and wall time; the ratio handle / floor per surface. The service's command
+must be its lane's torque to the bit (``identical``).
+
 ``--against REF`` (a git commit, branch or tag) times the controller of REF side by side with
-the working tree's on the same states: REF's ``services/controller/*.py`` and
-``common/spatial.py`` are loaded from ``git archive`` as a separate package (the rest of the
-tree is shared), a second controller of that code steps on every state the current one steps on
-(which of the two goes first alternates every tick), and each row gets the ratio current / REF.
-It also reports whether the two produced the same torques to the bit on every tick: a speed-up
-meant to change nothing must say ``identical``. The sim is driven by the current controller.
+the working tree's on the same states: REF's ``services/controller/*.py``, ``common/spatial.py``
+and ``common/messages.py`` are loaded from ``git archive`` as a separate package (the rest of
+the tree is shared), a second controller of that code steps on every state the current one
+steps on (which of the two goes first alternates every tick), and each row gets the ratio
+current / REF; REF's controller service (with REF's message codec) answers every state beside
+the current one's in the tick rows. It also reports whether the two produced the same torques
+to the bit on every tick: a speed-up meant to change nothing must say ``identical``. The sim is
+driven by the current controller.
 
 ``--config TOML`` runs the current tree's controller with that control-law config
 (``comply controller --config``) instead of the defaults; REF's keeps its defaults. With
@@ -36,6 +49,7 @@ import argparse
 import gc
 import importlib
 import io
+import logging
 import re
 import subprocess
 import sys
@@ -46,19 +60,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common import messages
 from common.config import load_toml
+from common.keys import Keys
 from common.robot import RobotModel
 from common.scenario import load_scenario
+from services.controller.dynamics import solve
 from services.controller.force_impedance import (
     ControllerConfig,
     ForceImpedanceController,
     task_spec_from_message,
 )
 from services.controller.safety import TorqueGuard
+from services.controller.service import ControllerService
 from services.sim.bridge import SimRobot
+from services.sim.service import state_message
 from services.supervisor.task import task_message
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
@@ -71,11 +90,15 @@ REPO = Path(__file__).resolve().parent.parent
 BASELINE_PACKAGE = "_comply_baseline_controller"
 
 
+_SHARED_BY_REF = {"common.spatial": ".spatial", "common.messages": ".messages"}
+
+
 def load_baseline(ref: str, into: Path):
-    """The controller modules of git ``ref`` as a package under ``into``; returns its
-    ``force_impedance`` and ``safety`` modules. Raises SystemExit naming the ref if git cannot
-    give them."""
-    paths = ["services/controller", "common/spatial.py"]
+    """The controller modules of git ``ref`` (``services/controller``, with the
+    ``common/spatial.py`` and ``common/messages.py`` of that ref) as a package under ``into``;
+    returns its ``force_impedance``, ``safety`` and ``service`` modules. Raises SystemExit
+    naming the ref if git cannot give them."""
+    paths = ["services/controller", "common/spatial.py", "common/messages.py"]
     try:
         blob = subprocess.run(
             ["git", "-C", str(REPO), "archive", "--format=tar", ref, *paths],
@@ -95,10 +118,10 @@ def load_baseline(ref: str, into: Path):
                 text = tar.extractfile(member).read().decode()
                 # The baseline's own modules import each other from the package.
                 text = re.sub(
-                    r"from (services\.controller|common\.spatial)(\.\w+)? import",
+                    r"from (services\.controller|common\.spatial|common\.messages)(\.\w+)? import",
                     lambda m: (
                         f"from {BASELINE_PACKAGE}"
-                        + (m.group(2) or (".spatial" if m.group(1) == "common.spatial" else ""))
+                        + (m.group(2) or _SHARED_BY_REF.get(m.group(1), ""))
                         + " import"
                     ),
                     text,
@@ -109,7 +132,8 @@ def load_baseline(ref: str, into: Path):
         del sys.modules[name]  # a baseline loaded before, from another ref
     fi = importlib.import_module(f"{BASELINE_PACKAGE}.force_impedance")
     safety = importlib.import_module(f"{BASELINE_PACKAGE}.safety")
-    return fi, safety
+    service = importlib.import_module(f"{BASELINE_PACKAGE}.service")
+    return fi, safety, service
 
 
 @dataclass
@@ -122,12 +146,128 @@ class _Lane:
     guard_ns: list[int] = field(default_factory=list)
 
 
+class _Bus:
+    """The Zenoh session ControllerService needs, in this process: subscribers that deliver
+    nothing (the bench hands each state to ``handle``), publishers that keep the last payload."""
+
+    class _Subscriber:
+        handler = None
+
+        def try_recv(self):
+            return None
+
+        def undeclare(self) -> None:
+            pass
+
+    class _Publisher:
+        last: bytes = b""
+
+        def put(self, payload: bytes) -> None:
+            self.last = payload
+
+    def __init__(self) -> None:
+        self.publishers: dict[str, _Bus._Publisher] = {}
+
+    def declare_subscriber(self, key, *args, **kwargs):
+        return self._Subscriber()
+
+    def declare_publisher(self, key, **kwargs):
+        return self.publishers.setdefault(key, self._Publisher())
+
+    def get(self, *args, **kwargs):
+        return []
+
+
+def lean_tick(model: RobotModel, q: np.ndarray, dq: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """The floor a tick is measured against: Pinocchio's kinematics, Jacobian and C q̇ + g, the
+    twist, one pseudo-inverse solve, a damping wrench through Jᵀ and the null-space projection
+    of a posture torque — a handful of numpy operations, no glue."""
+    m, d, tool = model.model, model.data, model.tool_id
+    pin.computeJointJacobians(m, d, q)
+    pin.updateFramePlacement(m, d, tool)
+    J = pin.getFrameJacobian(m, d, tool, pin.LOCAL_WORLD_ALIGNED)
+    v = J.dot(dq)
+    JJt = J.dot(J.T)
+    JJt += eps
+    J_pinv_T = solve(JJt, J)
+    posture = -dq
+    posture -= J.T.dot(J_pinv_T.dot(posture))
+    return J.T.dot(-90.0 * v) + pin.nonLinearEffects(m, d, q, dq) + posture
+
+
+@dataclass
+class _Service:
+    """One lane's controller service with its stub bus and timings."""
+
+    service: object  # ControllerService of the current tree or of REF
+    bus: _Bus
+    command_key: str
+    decode_command: object  # that tree's Command.decode
+    cpu: list[int] = field(default_factory=list)
+    wall: list[int] = field(default_factory=list)
+    identical: bool = True
+
+
+@dataclass
+class _Ticker:
+    """The controller service's ``handle`` of each lane and the lean floor on the same states
+    (their order alternates every tick)."""
+
+    services: list[_Service]
+    floor_model: RobotModel
+    eps: np.ndarray = field(default_factory=lambda: 1e-6 * np.eye(6))
+    floor_cpu: list[int] = field(default_factory=list)
+    floor_wall: list[int] = field(default_factory=list)
+    seq: int = 0
+
+    def set_mode(self, mode: str, t_s: float) -> None:
+        for s in self.services:  # as a mode message the service applies at this tick
+            s.service.law.set_mode(mode, t_s)
+
+    def tick(self, state, expected: list[np.ndarray], timed: bool) -> None:
+        payload = state_message(state, self.seq).encode()
+        self.seq += 1
+        clock, wall = time.thread_time_ns, time.perf_counter_ns
+        jobs = [*self.services, None]  # None: the floor
+        for job in jobs if self.seq % 2 else jobs[::-1]:
+            c0, w0 = clock(), wall()
+            if job is None:
+                lean_tick(self.floor_model, state.q, state.dq, self.eps)
+            else:
+                job.service.handle(payload)
+            c1, w1 = clock(), wall()
+            if timed:
+                cpu, wl = (self.floor_cpu, self.floor_wall) if job is None else (job.cpu, job.wall)
+                cpu.append(c1 - c0)
+                wl.append(w1 - w0)
+        for job, tau in zip(self.services, expected, strict=True):
+            command = job.decode_command(job.bus.publishers[job.command_key].last)
+            job.identical &= command.tick == state.tick and np.array_equal(command.tau, tau)
+
+
+def _ticker(scenario, config: ControllerConfig | None, baseline) -> _Ticker:
+    trees = [(ControllerService, messages, config or ControllerConfig())]
+    if baseline is not None:
+        _, _, ref_service = baseline
+        ref_messages = sys.modules[ref_service.__name__.rsplit(".", 1)[0] + ".messages"]
+        trees.append((ref_service.ControllerService, ref_messages, None))
+    services = []
+    for cls, msgs, law_config in trees:
+        bus = _Bus()
+        kw = {} if law_config is None else {"law_config": law_config}
+        service = cls("adaptive", bus, Keys(), logging.getLogger("bench"), **kw)
+        service._take_task(task_message(scenario, 0).encode())
+        services.append(_Service(service, bus, Keys().command, msgs.Command.decode))
+    return _Ticker(services, RobotModel())
+
+
 @dataclass
 class _World:
     surface: str
     sim: SimRobot
     model: RobotModel
     lanes: list[_Lane]  # the current tree's first, REF's after it (``--against``)
+    ticker: _Ticker | None = None  # the service's handle and the floor, on the same states
     identical: bool = True
     ticks: int = 0
 
@@ -139,6 +279,8 @@ class _World:
         t = self.sim.state().t_sim
         for lane in self.lanes:
             lane.controller.set_mode(mode, t)
+        if self.ticker is not None:
+            self.ticker.set_mode(mode, t)
 
     def tick(self, timed: str | None) -> None:
         state = self.sim.state()
@@ -158,17 +300,22 @@ class _World:
             taus[id(lane)] = np.concatenate([out.tau, tau])
         first = taus[id(self.lanes[0])]
         self.identical &= all(np.array_equal(first, t) for t in taus.values())
+        if self.ticker is not None:  # each lane's service against that lane's applied torque
+            applied = [taus[id(lane)][7:] for lane in self.lanes]
+            self.ticker.tick(state, applied, timed is not None)
         self.sim.step(first[7:])
 
 
-def _world(surface: str, baseline=None, config: ControllerConfig | None = None) -> _World:
+def _world(
+    surface: str, baseline=None, config: ControllerConfig | None = None, tick: bool = True
+) -> _World:
     scenario = load_scenario(SCENARIOS / f"{surface}.toml")
     sim = SimRobot(scenario)
     model = RobotModel()
     task = task_spec_from_message(task_message(scenario, 0))
     modules = [(ForceImpedanceController, config or ControllerConfig(), TorqueGuard)]
     if baseline is not None:
-        fi, safety = baseline
+        fi, safety, _ = baseline
         modules.append((fi.ForceImpedanceController, fi.ControllerConfig(), safety.TorqueGuard))
     # One model for both lanes: every step recomputes Pinocchio's data from its own q first.
     lanes = [
@@ -178,7 +325,8 @@ def _world(surface: str, baseline=None, config: ControllerConfig | None = None) 
         )
         for ctl, cfg, guard in modules
     ]
-    return _World(surface, sim, model, lanes)
+    ticker = _ticker(scenario, config, baseline) if tick else None
+    return _World(surface, sim, model, lanes, ticker)
 
 
 def run(
@@ -186,8 +334,11 @@ def run(
     surfaces: tuple[str, ...] = ("flat", "wave"),
     baseline=None,
     config: ControllerConfig | None = None,
+    tick: bool = True,
 ) -> dict:
-    worlds = [_world(s, baseline, config) for s in surfaces]
+    """The rows of one run: ``"<surface> <mode>"`` (step), the guard, with ``tick`` the
+    ``"tick <surface>"`` rows (handle and floor), and with a baseline whether torques agreed."""
+    worlds = [_world(s, baseline, config, tick) for s in surfaces]
     for w in worlds:
         for _ in range(WARMUP_TICKS):
             w.tick(None)
@@ -213,7 +364,22 @@ def run(
     rows["TorqueGuard.apply (flat)"] = _row(*(lane.guard_ns for lane in worlds[0].lanes))
     if baseline is not None:
         rows["identical"] = {w.surface: w.identical for w in worlds}
+    if tick:
+        rows["tick"] = {w.surface: _tick_row(w.ticker) for w in worlds}
     return rows
+
+
+def _tick_row(t: _Ticker) -> dict:
+    floor = percentiles_us(t.floor_cpu)
+    row = {"floor": floor, "floor_wall": percentiles_us(t.floor_wall)}
+    for name, job in zip(("handle", "ref_handle"), t.services, strict=False):
+        h = percentiles_us(job.cpu)
+        row[name] = h
+        row[f"{name}_wall"] = percentiles_us(job.wall)
+        row[f"{name}_identical"] = job.identical
+        row[f"{name}_ratio_p50"] = h["p50_us"] / floor["p50_us"]
+        row[f"{name}_ratio_p99"] = h["p99_us"] / floor["p99_us"]
+    return row
 
 
 def _row(samples: list[int], baseline: list[int] | None = None) -> dict:
@@ -253,6 +419,7 @@ def main() -> None:
         other = OtherLoad().start()
         rows = run(ticks, baseline=baseline, config=config)
     identical = rows.pop("identical", None)
+    tick_rows = rows.pop("tick", {})
     if baseline is None:
         print(f"{'row':28s} {'p50':>8s} {'p99':>8s} {'max':>9s} [µs]      n")
         for name, r in rows.items():
@@ -270,6 +437,28 @@ def main() -> None:
         for surface, same in identical.items():
             verdict = "identical to the bit on every tick" if same else "DIFFERENT on some tick"
             print(f"torques on {surface}: {verdict}")
+    if tick_rows:
+        print()
+        print("tick: ControllerService.handle (decode, step, guard, encode) against the lean")
+        print("floor (lean_tick) on the same states; thread CPU time [µs], wall p50 in brackets;")
+        print("ratio = handle / floor; the command must be the lane's torque")
+        print(f"{'surface':8s} {'row':16s} {'p50':>16s} {'ratio':>6s} {'p99':>8s} {'ratio':>6s}")
+        for surface, r in tick_rows.items():
+            f = r["floor"]
+            print(
+                f"{surface:8s} {'floor':16s} {f['p50_us']:8.1f} ({r['floor_wall']['p50_us']:5.1f})"
+                f" {'':6s} {f['p99_us']:8.1f}"
+            )
+            for name, label in (("handle", "handle"), ("ref_handle", f"{args.against} handle")):
+                if name not in r:
+                    continue
+                h, hw = r[name], r[f"{name}_wall"]["p50_us"]
+                same = "identical" if r[f"{name}_identical"] else "DIFFERENT"
+                q50, q99 = r[f"{name}_ratio_p50"], r[f"{name}_ratio_p99"]
+                print(
+                    f"{surface:8s} {label:16s} {h['p50_us']:8.1f} ({hw:5.1f}) {q50:6.2f}"
+                    f" {h['p99_us']:8.1f} {q99:6.2f}  {same}"
+                )
     print(other.text())
 
 

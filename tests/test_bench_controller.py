@@ -26,19 +26,13 @@ def _is_git_checkout() -> bool:
 def test_the_controller_of_head_is_loaded_apart_and_steps_alike(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_controller, "WARMUP_TICKS", 300)
     baseline = bench_controller.load_baseline("HEAD", tmp_path)
-    fi, _ = baseline
+    fi, *_ = baseline
     assert fi.__name__.startswith(bench_controller.BASELINE_PACKAGE)
     assert fi.ForceImpedanceController is not bench_controller.ForceImpedanceController
     # Its own modules import each other from the package, not from the working tree: else the
-    # comparison would time the current rules and helpers under REF's name.
-    own = ("services.controller", "common.spatial")
-    imported = {
-        name: obj.__module__
-        for name, obj in vars(fi).items()
-        if isinstance(getattr(obj, "__module__", None), str) and callable(obj)
-    }
-    assert not {n: m for n, m in imported.items() if m.startswith(own)}
-    assert any(m.startswith(bench_controller.BASELINE_PACKAGE + ".") for m in imported.values())
+    # comparison would time the current PID, VMP and helpers under REF's name.
+    for dependency in (fi.VMP, fi.ReferencePose, fi.ArmDynamics, fi.SurfaceNormal, fi.dot3):
+        assert dependency.__module__.startswith(bench_controller.BASELINE_PACKAGE + ".")
     rows = bench_controller.run(1500, surfaces=("flat",), baseline=baseline)
     # HEAD's controller modules are the working tree's unless they were edited since the last
     # commit; then the comparison still runs, and says whether the torques moved.
@@ -58,6 +52,11 @@ def test_the_controller_of_head_is_loaded_apart_and_steps_alike(tmp_path, monkey
     if not dirty:
         assert rows["identical"] == {"flat": True}
     assert rows["flat normal"]["n"] == 500 and rows["flat normal"]["ratio_p50"] > 0
+    # REF's controller service (with REF's message codec) answers the same states beside the
+    # current one, each command its lane's torque.
+    tick = rows["tick"]["flat"]
+    assert tick["handle_identical"] and tick["ref_handle_identical"]
+    assert tick["ref_handle"]["n"] == tick["handle"]["n"] == 1500
 
 
 @pytest.mark.skipif(not _is_git_checkout(), reason="needs the git repository")
@@ -74,3 +73,16 @@ def test_a_config_of_the_current_controller_is_timed_against_ref_s_defaults(tmp_
 def test_an_unknown_ref_is_named_in_the_error(tmp_path):
     with pytest.raises(SystemExit, match="no-such-ref"):
         bench_controller.load_baseline("no-such-ref", tmp_path)
+
+
+def test_the_service_s_tick_is_timed_beside_the_lean_floor(monkeypatch):
+    # ControllerService.handle on the states the in-process controller steps on: its command is
+    # that controller's torque to the bit, and both it and the floor are timed on every state.
+    monkeypatch.setattr(bench_controller, "WARMUP_TICKS", 300)
+    rows = bench_controller.run(1500, surfaces=("flat",))
+    tick = rows["tick"]["flat"]
+    assert tick["handle_identical"]
+    assert tick["handle"]["n"] == tick["floor"]["n"] == 1500
+    assert tick["handle_ratio_p50"] > 1.0  # the floor is a part of what handle does
+    assert "ref_handle" not in tick
+    assert rows["flat normal"]["n"] == 500

@@ -85,8 +85,10 @@ class PID:
         n2 = 0.0  # |out|² left to right, as numpy sums short vectors (not sum(): Python ≥ 3.12
         for k in range(self.dim):  # compensates float sums, which would change the last bit)
             x, i, d = e[k], integral[k], deriv[k]
-            if integrate:
-                i = min(max(i + x * dt_s, -lim), lim)
+            if integrate:  # min(max(i + x dt, −lim), lim), written out (the same values)
+                i = i + x * dt_s
+                i = -lim if -lim > i else i
+                i = lim if lim < i else i
             if prev is not None:
                 d = d + a * ((x - prev[k]) / dt_s - d)
             o = scale * (kp * x + ki * i + kd * d)

@@ -57,13 +57,20 @@ class TorqueGuard:
                 t = np.asarray(fallback() if callable(fallback) else fallback, float).tolist()
             if len(t) != len(self._tau_max) or not all(map(math.isfinite, t)):
                 t = [0.0] * len(self._tau_max)
+        # min(max(x, lo), hi) written out: ``lo if lo > x else x`` is exactly max(x, lo) (NaN
+        # and signed zeros included), without two builtin calls per joint and limit.
+        out = []
         if prev is None:
-            out = [min(max(x, -m), m) for x, m in zip(t, self._tau_max, strict=True)]
+            for x, m in zip(t, self._tau_max, strict=True):
+                x = -m if -m > x else x
+                out.append(m if m < x else x)
         else:  # the limit, then the rate limit around the previous command
-            out = [
-                min(max(min(max(x, -m), m), p - s), p + s)
-                for x, m, p, s in zip(t, self._tau_max, prev, self._step, strict=True)
-            ]
+            for x, m, p, s in zip(t, self._tau_max, prev, self._step, strict=True):
+                x = -m if -m > x else x
+                x = m if m < x else x
+                lo, hi = p - s, p + s
+                x = lo if lo > x else x
+                out.append(hi if hi < x else x)
         if out != t:
             self.clamped += 1
         self._prev = out

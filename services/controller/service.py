@@ -284,8 +284,10 @@ class ControllerService:
         if not isinstance(self.law, ForceImpedanceController):
             self.pending_modes.clear()
             return
-        due = [m for m in self.pending_modes if m.effective_tick <= state.tick]
-        self.pending_modes = [m for m in self.pending_modes if m.effective_tick > state.tick]
+        due: list[Mode] = []
+        if self.pending_modes:  # (most ticks have none: no lists to build)
+            due = [m for m in self.pending_modes if m.effective_tick <= state.tick]
+            self.pending_modes = [m for m in self.pending_modes if m.effective_tick > state.tick]
         for m in due:
             if self.failsafe:
                 break
