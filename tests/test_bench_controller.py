@@ -30,9 +30,17 @@ def test_the_controller_of_head_is_loaded_apart_and_steps_alike(tmp_path, monkey
     assert fi.__name__.startswith(bench_controller.BASELINE_PACKAGE)
     assert fi.ForceImpedanceController is not bench_controller.ForceImpedanceController
     # Its own modules import each other from the package, not from the working tree: else the
-    # comparison would time the current PID, VMP and helpers under REF's name.
-    for dependency in (fi.VMP, fi.ReferencePose, fi.ArmDynamics, fi.SurfaceNormal, fi.dot3):
-        assert dependency.__module__.startswith(bench_controller.BASELINE_PACKAGE + ".")
+    # comparison would time the current rules and helpers under REF's name.
+    own = ("services.controller", "common.spatial", "common.messages")
+    imported = {
+        name: obj.__module__
+        for name, obj in vars(fi).items()
+        if isinstance(getattr(obj, "__module__", None), str) and callable(obj)
+    }
+    assert not {n: m for n, m in imported.items() if m.startswith(own)}
+    assert any(m.startswith(bench_controller.BASELINE_PACKAGE + ".") for m in imported.values())
+    service = baseline[2]  # REF's service speaks REF's codec
+    assert service.Command.__module__ == bench_controller.BASELINE_PACKAGE + ".messages"
     rows = bench_controller.run(1500, surfaces=("flat",), baseline=baseline)
     # HEAD's controller modules are the working tree's unless they were edited since the last
     # commit; then the comparison still runs, and says whether the torques moved.
