@@ -110,12 +110,26 @@ class Episode:
             return None
 
 
+def _size(files) -> int:
+    size = 0
+    for f in files:
+        try:
+            size += f.stat().st_size if f.is_file() else 0
+        except FileNotFoundError:  # joined, renamed or removed meanwhile
+            pass
+    return size
+
+
 def sample(pids: dict[str, int], t0: float, rrd_folder: Path) -> dict:
-    """One sample: wall time since ``t0`` [s], memory of every pid, the recording's size."""
+    """One sample: wall time since ``t0`` [s], memory of every pid, the recording's size (the
+    file being written, and the segments of a recorder that writes segments)."""
     mem = {name: memory_kib(pid) for name, pid in pids.items()}
-    files = list(rrd_folder.glob("recording.rrd*")) if rrd_folder.is_dir() else []
-    size = sum(f.stat().st_size for f in files if f.is_file())
-    return {"t_wall_s": round(time.monotonic() - t0, 1), "memory_kib": mem, "rrd_bytes": size}
+    return {
+        "t_wall_s": round(time.monotonic() - t0, 1),
+        "memory_kib": mem,
+        "rrd_bytes": _size(rrd_folder.glob("recording.rrd*")),
+        "segments_bytes": _size((rrd_folder / "recording.segments").glob("*")),
+    }
 
 
 def run(duration_s: float, interval_s: float, settle_s: float, detector: str) -> dict:
@@ -155,7 +169,9 @@ def run(duration_s: float, interval_s: float, settle_s: float, detector: str) ->
                 print(f"t {s['t_wall_s']:7.1f} s  RSS [MiB]  {row}", flush=True)
                 next_at = s["t_wall_s"] + interval_s
             time.sleep(1.0)
-        code = ep.proc.wait(300)
+        t_sim_gone = time.monotonic()
+        code = ep.proc.wait(600)
+        shutdown_s = time.monotonic() - t_sim_gone
         time.sleep(0.5)
         rrd = runs / NAME / "recording.rrd"
         size = rrd.stat().st_size if rrd.is_file() else None
@@ -175,7 +191,9 @@ def run(duration_s: float, interval_s: float, settle_s: float, detector: str) ->
             k: result.get(k)
             for k in ("complete", "incomplete_reason", "recording", "realtime_factor", "samples")
         },
+        "shutdown_s": round(shutdown_s, 1),
         "stderr_tail": ep.stderr[-2000:],
+        "log_tail": [x for x in ep.lines if x.startswith(("[recorder", "[launcher]"))][-30:],
     }
 
 
@@ -217,10 +235,16 @@ def main(argv: list[str] | None = None) -> int:
     load = OtherLoad().start()
     out = run(duration, args.interval, args.settle, args.detector)
     out["other_load"] = load.share()
-    print(f"\ncomply eval exited with {out['exit_code']} after {out['wall_s']:.0f} s")
+    print(
+        f"\ncomply eval exited with {out['exit_code']} after {out['wall_s']:.0f} s, "
+        f"{out['shutdown_s']:.0f} s after the sim"
+    )
     print(table(out))
     ev = out["evaluation"] or {}
     size = out["rrd_bytes"]
+    if size is None:  # no recording.rrd: how much was written by the last sample
+        last = out["samples"][-1]
+        size = max(last["rrd_bytes"], last.get("segments_bytes", 0)) or None
     if size is not None:
         print(
             f"\nrecording {size / 2**20:.1f} MiB, {size / 2**20 / (duration / 60):.2f} MiB per "
@@ -230,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
         f"complete {ev.get('complete')} ({ev.get('incomplete_reason')}), recording "
         f"{ev.get('recording')}, realtime factor {ev.get('realtime_factor')}"
     )
+    if not (ev.get("recording") or {}).get("ok"):
+        print("the recorder's and the launcher's last lines:", *out["log_tail"][-10:], sep="\n  ")
     print(load.text())
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n")

@@ -126,6 +126,9 @@ def _demo(args: argparse.Namespace) -> int:
         return 2
     try:
         check_controller_config(args.controller_config)
+        from services.launcher.outputs import check_record_dir
+
+        check_record_dir(REPO / "runs", "demo")  # the evaluation goes there, and the recording
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -147,16 +150,21 @@ def _demo(args: argparse.Namespace) -> int:
         detection=detection,
         controller_config=args.controller_config,
     )
-    if result is None:
-        return code
+    # Written and printed also when the episode was cut short ("complete": false; exit codes
+    # as comply eval's).
     out = REPO / "runs" / "demo" / "evaluation.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print_evaluation(result)
     print(f"\nevaluation written to {out.relative_to(REPO)}")
-    if record_dir is not None:
+    if not result["complete"]:
+        print(f"error: incomplete episode: {result['incomplete_reason']}", file=sys.stderr)
+    recording = result.get("recording")
+    if recording is not None and recording["ok"]:
         print("recording written to runs/demo/recording.rrd: `comply view demo [--web]`")
-    return 0
+    elif recording is not None:
+        print(f"error: recording failed: {recording['error']}", file=sys.stderr)
+    return code
 
 
 def _eval(args: argparse.Namespace) -> int:

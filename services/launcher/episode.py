@@ -396,6 +396,12 @@ EXIT_JSON = 5
 # SIGINT / SIGTERM to ``comply eval``: 128 + the signal's number (130 / 143), the evaluation of
 # what ran printed and written, ``"complete": false``.
 
+STOP_GRACE_S = 5.0
+"""After the episode each service has this long to exit on SIGINT before SIGTERM [s]."""
+RECORDER_CLOSE_S = 60.0
+"""The same with the recorder: closing a long recording (its footer, the joined file) takes
+longer, and it is one of the outputs asked for (a 10-minute one was killed after 5 s) [s]."""
+
 
 class Interrupts:
     """SIGINT and SIGTERM while an episode runs: the first one stops it, none kills the process.
@@ -529,7 +535,7 @@ def run_episode(
                 code = EXIT_INCOMPLETE
                 reason = f"{exc} ({_when(streams.t_reached_s)})"
             finally:
-                launcher.stop()
+                launcher.stop(RECORDER_CLOSE_S if record_dir is not None else STOP_GRACE_S)
         finally:
             tap.close()
     summary = None
