@@ -1,6 +1,7 @@
 """Round-trip bench: State out, Command back, between two OS processes over Zenoh.
 
-Run: ``.venv/bin/python -m bench.bench_roundtrip [--quick] [--trips N]``.
+Run: ``.venv/bin/python -m bench.bench_roundtrip [--quick] [--trips N] [--strategies ...]
+[--part trips,gil]``.
 
 The bench process starts the embedded router (``python -m services router``) on a free loopback
 port and an echo process (this module with ``--echo``), both connected with
@@ -10,20 +11,30 @@ publishes it (express, as the sim does) and waits for the :class:`~common.messag
 tick k; the echo process plays the controller: it waits for a State, decodes it, builds and
 encodes a Command for that tick and publishes it. One round trip is timed from before
 ``State.encode`` to after ``Command.decode`` of the matching tick; trips run back to back.
+Both processes set a 1 ns timer slack, as every service loop does.
 
 Waiting strategies, used by both processes in a block:
-  inbox        ``Inbox.recv(timeout)``: try_recv, else sleep 20 µs and try again (the services
-               now); Linux adds up to the thread's timer slack (50 µs) to every sleep
-  inbox-slack  the same with the timer slack of the waiting thread set to 1 ns
-               (``prctl(PR_SET_TIMERSLACK)``) for the block, then restored
-  block        ``subscriber.recv()`` on a RingChannel: blocks in Zenoh, cannot time out
-  spin         ``subscriber.try_recv()`` in a busy loop: one core per waiting process
-  queue        a Python callback subscriber putting payloads into a ``queue.SimpleQueue``,
-               waited on with ``get(timeout)``: blocking with a time-out
-Only ``inbox`` is in common/transport.py; the others are candidates. Blocks of trips alternate
-between the strategies (inbox, inbox-slack, block, spin, queue, inbox, ...), so a
-change in the machine's load hits every strategy alike; each block redeclares its subscribers
-on both sides and starts with untimed warm-up trips.
+  inbox   ``Inbox.recv(timeout)`` (the services now): a reader thread blocks in the ring's
+          ``recv()``, moves the payload into a deque and notifies a condition variable the
+          loop waits on with its time-out
+  poll    what ``Inbox.recv`` did before: ``try_recv``, else sleep 20 µs and look again (200 µs
+          once the wait is past 2 ms)
+  block   ``subscriber.recv()`` on a RingChannel: blocks in Zenoh, cannot time out
+  spin    ``subscriber.try_recv()`` in a busy loop: one core per waiting process
+  queue   a Python callback subscriber (Zenoh runs it on a thread of its own) putting payloads
+          into a ``queue.SimpleQueue``, waited on with ``get(timeout)``
+Blocks of trips alternate between the strategies (inbox, poll, block, spin, queue, inbox, ...),
+so a change in the machine's load hits every strategy alike; each block redeclares its
+subscribers on both sides and starts with untimed warm-up trips.
+
+Part ``gil``: what a receiving thread costs the loop's own Python work. The echo process
+publishes States at 1 kHz; the bench process runs fixed chunks of pure-Python work (about
+200 µs each, holding the GIL) back to back and takes what arrived between two chunks: without a
+subscriber (``none``), from the ring directly (``ring``: ``Inbox.try_recv`` before any
+``recv``, as the realtime sim drains its commands), from a started ``Inbox`` (``inbox``: its
+reader thread takes the GIL for every arrival) and from a callback queue (``queue``). Reported:
+the chunk's wall time p50 / p99, the process's CPU share, and its CPU time (every thread) per
+chunk: what receiving costs beside the work; alternating blocks as above.
 """
 
 from __future__ import annotations
@@ -47,13 +58,16 @@ from common.messages import Command, State
 from common.transport import Inbox, embedded_config, open_session, wait_for_subscriber
 from services.launcher.launcher import free_port
 
-STRATEGIES = ("inbox", "inbox-slack", "block", "spin", "queue")
+STRATEGIES = ("inbox", "poll", "block", "spin", "queue")
+GIL_VARIANTS = ("none", "ring", "inbox", "queue")
 KEYS = Keys(robot="roundtrip", prefix="bench")
 STRIDE = 1_000_000  # tick = block * STRIDE + i: the tick tells the echo process the block
 WARMUP_TRIPS = 100
 RESEND_S = 0.05  # warm-up: publish the state again if no command came (subscriber not ready)
 STALL_S = 20.0  # give up if no trip completes for this long (a process died)
-SLEEP_PROBE_S = 20e-6  # the poll period of Inbox.recv
+SLEEP_PROBE_S = 20e-6  # the poll period of the former Inbox.recv
+POLL_BACKOFF_AFTER_S = 0.002  # ... and its back-off: 200 µs once a wait is past 2 ms
+POLL_IDLE_S = 0.0002
 
 Wait = Callable[[float | None], bytes | None]
 
@@ -70,10 +84,9 @@ class Waiter:
         self._inbox: Inbox | None = None
         self._sub = None
         self._queue: queue.SimpleQueue[bytes] | None = None
-        if strategy in ("inbox", "inbox-slack"):
+        if strategy == "inbox":
             self._inbox = Inbox(session, key, capacity=capacity)
-            set_timer_slack_ns(1 if strategy == "inbox-slack" else 0)
-        elif strategy in ("block", "spin"):
+        elif strategy in ("poll", "block", "spin"):
             self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         elif strategy == "queue":
             q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
@@ -95,6 +108,22 @@ class Waiter:
 
         if self._inbox is not None:
             return lambda timeout_s: inbox.recv(1.0 if timeout_s is None else timeout_s)
+        if self.strategy == "poll":
+
+            def poll(timeout_s: float | None) -> bytes | None:
+                start = clock()
+                deadline = start + (1.0 if timeout_s is None else timeout_s)
+                while True:
+                    s = sub.try_recv()
+                    if s is not None:
+                        return s.payload.to_bytes()
+                    now = clock()
+                    if now >= deadline:
+                        return None
+                    waited = now - start
+                    time.sleep(SLEEP_PROBE_S if waited < POLL_BACKOFF_AFTER_S else POLL_IDLE_S)
+
+            return poll
         if self.strategy == "block":
 
             def block(timeout_s: float | None) -> bytes | None:
@@ -127,7 +156,6 @@ class Waiter:
     def close(self) -> None:
         if self._inbox is not None:
             self._inbox.close()
-            set_timer_slack_ns(0)
         else:
             self._sub.undeclare()
 
@@ -157,6 +185,7 @@ def _state(tick: int, rng: np.random.Generator) -> State:
 
 def echo(endpoint: str, schedule: list[str], trips: int) -> int:
     """The controller side: answer every State with a Command, block after block."""
+    set_timer_slack_ns(1)  # as every service loop (services/common_loop.py)
     session = open_session(embedded_config(endpoint))
     pub = session.declare_publisher(KEYS.command, express=True)
     tau = np.zeros(7)
@@ -183,11 +212,36 @@ def echo(endpoint: str, schedule: list[str], trips: int) -> int:
     return 0
 
 
+def publish(endpoint: str, rate_hz: float, duration_s: float) -> int:
+    """The ``gil`` part's source: States at ``rate_hz`` for ``duration_s`` [s], paced by sleeps
+    (the realtime sim's pacing)."""
+    set_timer_slack_ns(1)
+    session = open_session(embedded_config(endpoint))
+    pub = session.declare_publisher(KEYS.state, express=True)
+    rng = np.random.default_rng(1)
+    payloads = [_state(i, rng).encode() for i in range(1000)]
+    if not wait_for_subscriber(pub, 30.0):
+        return 1
+    dt = 1.0 / rate_hz
+    t_next = time.perf_counter()
+    end = t_next + duration_s
+    i = 0
+    while t_next < end:
+        t_next += dt
+        now = time.perf_counter()
+        if t_next > now:
+            time.sleep(t_next - now)
+        pub.put(payloads[i % len(payloads)])
+        i += 1
+    session.close()
+    return 0
+
+
 # --------------------------------------------------------------------------- bench process
 
 
 def sleep_overshoot(samples: int = 2000) -> dict[str, float]:
-    """How long ``time.sleep(20 µs)`` really takes [µs]: the poll period of Inbox.recv."""
+    """How long ``time.sleep(20 µs)`` really takes [µs]: the former Inbox.recv's poll period."""
     clock = time.perf_counter_ns
     out = []
     for _ in range(samples):
@@ -300,6 +354,116 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
     return rows
 
 
+def _into(q: queue.SimpleQueue[bytes]) -> Callable[[zenoh.Sample], None]:
+    return lambda sample: q.put(sample.payload.to_bytes())
+
+
+WORK_N = 4000  # iterations of the gil part's work chunk: about 200 µs of Python here
+
+
+def work_chunk(n: int = WORK_N) -> int:
+    """Pure-Python work that holds the GIL throughout (a stand-in for a control step)."""
+    acc = 0
+    for k in range(n):
+        acc = (acc + k * k) % 1_000_003
+    return acc
+
+
+def gil(duration_s: float = 4.0, blocks: int = 3, variants: tuple[str, ...] = GIL_VARIANTS) -> dict:
+    """The ``gil`` part: chunk time and CPU share per way of receiving a 1 kHz stream."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = start_router(port)
+    schedule = [v for _ in range(blocks) for v in variants]
+    chunks: dict[str, list[int]] = {v: [] for v in variants}
+    cpu: dict[str, list[float]] = {v: [] for v in variants}
+    cpu_s: dict[str, float] = {v: 0.0 for v in variants}  # of the process, all its threads
+    received: dict[str, int] = {v: 0 for v in variants}
+    src = None
+    try:
+        session = open_session(embedded_config(endpoint))
+        clock = time.perf_counter_ns
+        for variant in schedule:
+            inbox = sub = None
+            q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+            if variant in ("ring", "inbox"):
+                inbox = Inbox(session, KEYS.state, capacity=256)
+                if variant == "inbox":
+                    inbox.recv(0.0)  # starts its reader thread
+            elif variant == "queue":
+                sub = session.declare_subscriber(KEYS.state, _into(q))
+            else:  # none: the source needs a subscriber to start; one in another session
+                other = open_session(embedded_config(endpoint))
+                sub = other.declare_subscriber(KEYS.state, zenoh.handlers.RingChannel(1))
+            src = spawn(
+                [
+                    "-m",
+                    "bench.bench_roundtrip",
+                    "--publish",
+                    "--endpoint",
+                    endpoint,
+                    "--duration",
+                    str(duration_s + 1.0),
+                ],
+                quiet=True,
+            )
+            time.sleep(1.0)  # the source's session and first puts
+            times = chunks[variant]
+            c0, w0 = time.process_time(), time.perf_counter()
+            end = w0 + duration_s - 0.5
+            while time.perf_counter() < end:
+                t0 = clock()
+                work_chunk()
+                times.append(clock() - t0)
+                if inbox is not None:
+                    received[variant] += len(inbox.drain())
+                elif variant == "queue":
+                    while True:
+                        try:
+                            q.get_nowait()
+                        except queue.Empty:
+                            break
+                        received[variant] += 1
+            cpu_s[variant] += time.process_time() - c0
+            cpu[variant].append((time.process_time() - c0) / (time.perf_counter() - w0))
+            src.wait(timeout=30.0)
+            if inbox is not None:
+                inbox.close()
+            elif variant == "queue":
+                sub.undeclare()
+            else:
+                sub.undeclare()
+                other.close()
+        session.close()
+    finally:
+        if src is not None and src.poll() is None:
+            stop(src)
+        stop(router)
+    rows: dict[str, dict[str, float]] = {}
+    for v in variants:
+        rows[v] = {
+            **percentiles_us(chunks[v]),
+            "cpu": float(np.mean(cpu[v])),
+            "cpu_per_chunk_us": cpu_s[v] / max(1, len(chunks[v])) * 1e6,
+            "received": received[v],
+        }
+    return rows
+
+
+def format_gil(rows: dict[str, dict[str, float]]) -> str:
+    """The ``gil`` part's table as text."""
+    lines = [
+        f"{'receiving':<10} {'chunk p50':>10} {'chunk p99':>10} {'max [us]':>9} {'chunks':>7} "
+        f"{'cpu':>5} {'cpu/chunk':>10} {'received':>9}"
+    ]
+    for name, r in rows.items():
+        lines.append(
+            f"{name:<10} {r['p50_us']:>10.1f} {r['p99_us']:>10.1f} {r['max_us']:>9.0f} "
+            f"{int(r['n']):>7} {r['cpu']:>5.0%} {r['cpu_per_chunk_us']:>10.1f} {r['received']:>9}"
+        )
+    return "\n".join(lines)
+
+
 def format_rows(rows: dict[str, dict[str, float]]) -> str:
     """The result table as text."""
     lines = [
@@ -327,12 +491,20 @@ def main(argv: list[str] | None = None) -> int:
         default=",".join(STRATEGIES),
         help=f"comma-separated, from {', '.join(STRATEGIES)}",
     )
+    parser.add_argument("--part", default="trips,gil", help="trips, gil (default both)")
     parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--publish", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--schedule", help=argparse.SUPPRESS)
+    parser.add_argument("--duration", type=float, default=4.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.echo:
         return echo(args.endpoint, args.schedule.split(","), args.trips)
+    if args.publish:
+        return publish(args.endpoint, 1000.0, args.duration)
+    parts = [p for p in args.part.split(",") if p]
+    if unknown_parts := set(parts) - {"trips", "gil"}:
+        parser.error(f"unknown part {', '.join(sorted(unknown_parts))}")
     strategies = tuple(s for s in args.strategies.split(",") if s)
     unknown = [s for s in strategies if s not in STRATEGIES]
     if unknown:
@@ -344,9 +516,18 @@ def main(argv: list[str] | None = None) -> int:
         f"load average {load_average()}",
         flush=True,
     )
+    set_timer_slack_ns(1)  # as every service loop (services/common_loop.py)
     load = OtherLoad().start()
-    rows = run(trips, blocks, strategies)
-    print(format_rows(rows))
+    if "trips" in parts:
+        rows = run(trips, blocks, strategies)
+        print(format_rows(rows))
+    if "gil" in parts:
+        duration = 2.0 if args.quick else 4.0
+        print(
+            f"\ngil: ~200 µs chunks of Python work beside a 1 kHz stream, {blocks} blocks of "
+            f"{duration - 0.5:g} s per variant"
+        )
+        print(format_gil(gil(duration, blocks)))
     print(load.text())
     return 0
 

@@ -15,11 +15,14 @@ and a local process without the run's credentials cannot join them.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import json
-import math
 import os
-import sys
+import threading
 import time
+import weakref
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -162,64 +165,57 @@ def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
         raise TransportError(f"cannot open a Zenoh session: {exc}{hint}") from exc
 
 
-BACKOFF_AFTER_S = 0.002
-"""A wait longer than this is not the next 1 kHz message [s]: the loop sleeps longer."""
-ENV_IDLE_POLL = "COMPLY_IDLE_POLL_S"
-
-
-def _idle_poll_s(default_s: float = 0.0002) -> float:
-    """``COMPLY_IDLE_POLL_S`` if it is a time in (0, 10 ms], else ``default_s`` (a bad value
-    is reported on stderr, not fatal: it only tunes how often an idle loop looks)."""
-    raw = os.environ.get(ENV_IDLE_POLL, "")
-    if not raw:
-        return default_s
-    try:
-        value = float(raw)
-    except ValueError:
-        value = math.nan
-    if not 0.0 < value <= 0.01:
-        print(
-            f"warning: {ENV_IDLE_POLL} = {raw!r} is not a time in (0, 0.01] s; using {default_s} s",
-            file=sys.stderr,
-        )
-        return default_s
-    return value
-
-
-IDLE_POLL_S = _idle_poll_s()
-"""Sleep between looks once a wait is past ``BACKOFF_AFTER_S`` [s] (default 200 µs; the
-environment variable ``COMPLY_IDLE_POLL_S`` sets it). In a lockstep episode the sim and the
-controller wait for the predictor at every decision tick; polling every 20 µs there took CPU
-from the scoring on 2 cores (``bench/bench_lockstep.py``)."""
-
-
-def poll_sleep_s(
-    waited_s: float,
-    poll_s: float,
-    backoff_after_s: float = BACKOFF_AFTER_S,
-    idle_poll_s: float = IDLE_POLL_S,
-) -> float:
-    """Sleep before the next look at an input after waiting ``waited_s`` [s]: ``poll_s`` at
-    first, ``max(poll_s, idle_poll_s)`` once the wait is past ``backoff_after_s``."""
-    return poll_s if waited_s < backoff_after_s else max(poll_s, idle_poll_s)
-
-
 class Inbox:
-    """A subscriber whose samples wait in a bounded ring; the loop polls it.
+    """A subscriber whose payloads wait in a bounded buffer, newest kept; a loop takes them
+    with :meth:`try_recv` / :meth:`drain`, or blocks in :meth:`recv` until one comes.
 
-    Zenoh's RingChannel keeps the newest ``capacity`` payloads and drops the oldest, so a slow
-    reader never blocks a publisher and never reads stale backlog. Payloads are returned as
-    ``bytes``; decoding (and counting bad messages) is the caller's job.
+    Zenoh's RingChannel keeps the newest ``capacity`` samples and drops the oldest, so a slow
+    reader never blocks a publisher (nor Zenoh's network thread) and never reads stale backlog.
+    Payloads are returned as ``bytes``; decoding (and counting bad messages) is the caller's job.
+
+    Waiting does not poll. The first :meth:`recv` starts a reader thread that blocks in the
+    ring's own ``recv()`` (in Zenoh, without the GIL), moves what came into a deque of
+    ``capacity`` (drop-oldest as well) and notifies a condition variable the loop waits on with
+    its time-out. Zenoh 1.10's blocking ``recv`` has no time-out, and a loop must be able to
+    notice that its input went stale (or that it was asked to stop). An inbox that is only
+    drained (a realtime loop that looks once per tick) never starts the thread: ``try_recv``
+    reads the ring directly. Once the thread runs, the loop reads the deque; behind it wait at
+    most ``capacity`` more in the ring and ``capacity`` in the reader's hands. Whatever is
+    dropped, the newest ``capacity`` payloads never are.
     """
 
     def __init__(self, session: zenoh.Session, key: str, capacity: int = 64) -> None:
         self.key = key
+        self.capacity = capacity
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._ready: deque[bytes] = deque(maxlen=capacity)
+        self._cond = threading.Condition(threading.Lock())
+        self._reader: threading.Thread | None = None
+
+    def _start_reader(self) -> None:
+        # The thread holds the handler, not the subscriber: ``close`` (undeclare) must not find
+        # the subscriber borrowed by a thread blocked in its ``recv`` ("Already borrowed"), and
+        # an inbox that is dropped without ``close`` still undeclares its subscriber.
+        self._reader = threading.Thread(
+            target=_read_into,
+            args=(self._sub.handler, self._ready, self._cond, self.capacity),
+            name=f"inbox {self.key}",
+            daemon=True,
+        )
+        _READERS[:] = [t for t in _READERS if t.is_alive()]
+        _READERS.append(self._reader)
+        _WAITING.add(self)
+        self._reader.start()
 
     def try_recv(self) -> bytes | None:
         """The oldest waiting payload, or None at once if there is none."""
-        sample = self._sub.try_recv()
-        return None if sample is None else sample.payload.to_bytes()
+        if self._reader is None:
+            sample = self._sub.try_recv()
+            return None if sample is None else sample.payload.to_bytes()
+        try:
+            return self._ready.popleft()
+        except IndexError:
+            return None
 
     def drain(self) -> list[bytes]:
         """All waiting payloads, oldest first."""
@@ -228,33 +224,75 @@ class Inbox:
             out.append(p)
         return out
 
-    def recv(
-        self,
-        timeout_s: float,
-        poll_s: float = 20e-6,
-        backoff_after_s: float = BACKOFF_AFTER_S,
-        idle_poll_s: float = IDLE_POLL_S,
-    ) -> bytes | None:
-        """Wait up to ``timeout_s`` [s] for a payload; None on time-out.
+    def recv(self, timeout_s: float, until: Callable[[], bool] | None = None) -> bytes | None:
+        """The oldest waiting payload, waiting up to ``timeout_s`` [s] for one to come; None on
+        time-out. The wait sleeps on a condition variable: a waiting loop costs no CPU, and a
+        payload wakes it as soon as it arrives.
 
-        Polls with short sleeps: Zenoh's blocking ``recv`` cannot time out, and a loop must be
-        able to notice that its input went stale. The sleeps are ``poll_s`` for the first
-        ``backoff_after_s`` of the wait, then ``idle_poll_s`` (:func:`poll_sleep_s`).
+        until: also return None as soon as this is true: checked before waiting and whenever
+        :meth:`wake` is called (by whatever made it true, on any thread).
         """
-        start = time.perf_counter()
-        deadline = start + timeout_s
-        while True:
-            sample = self._sub.try_recv()
-            if sample is not None:
-                return sample.payload.to_bytes()
-            now = time.perf_counter()
-            if now >= deadline:
-                return None
-            time.sleep(poll_sleep_s(now - start, poll_s, backoff_after_s, idle_poll_s))
+        if self._reader is None:
+            if (p := self.try_recv()) is not None:
+                return p
+            self._start_reader()
+        ready = self._ready
+        if ready:  # one consumer: what is there stays there until it takes it
+            return ready.popleft()
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not ready:
+                if until is not None and until():
+                    return None
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return None
+                self._cond.wait(left)
+            return ready.popleft()
+
+    def wake(self) -> None:
+        """Make a waiting :meth:`recv` check its ``until`` now (thread-safe; a wait without
+        ``until`` goes on waiting)."""
+        with self._cond:
+            self._cond.notify_all()
 
     def close(self) -> None:
-        """Undeclare the subscriber."""
+        """Undeclare the subscriber (a reader thread then ends within milliseconds)."""
         self._sub.undeclare()
+
+
+_READERS: list[threading.Thread] = []
+_WAITING: weakref.WeakSet[Inbox] = weakref.WeakSet()
+
+
+@atexit.register
+def _end_readers() -> None:
+    """Undeclare every inbox with a reader thread and wait for the threads to end, before the
+    interpreter finalizes: a daemon thread that wakes in Zenoh's ``recv`` after that (it takes
+    the GIL every 100 ms to look for signals) is ended by ``pthread_exit`` inside Rust code, and
+    the process aborts ("FATAL: exception not rethrown", exit −6)."""
+    for inbox in list(_WAITING):
+        with contextlib.suppress(Exception):  # already undeclared, or the session closed
+            inbox.close()
+    for reader in _READERS:
+        reader.join(timeout=2.0)
+
+
+def _read_into(handler, ready: deque[bytes], cond: threading.Condition, capacity: int) -> None:
+    """The reader thread of an :class:`Inbox`: block in Zenoh for a sample, move it and the
+    others already waiting (up to ``capacity``) into ``ready``, notify, until the subscriber is
+    undeclared or the session closed (Zenoh then raises from ``recv``)."""
+    recv, try_recv = handler.recv, handler.try_recv
+    while True:
+        try:
+            batch = [recv().payload.to_bytes()]
+            while len(batch) < capacity and (sample := try_recv()) is not None:
+                batch.append(sample.payload.to_bytes())
+        except zenoh.ZError:  # the channel is closed: undeclared, or the session closed
+            return
+        with cond:
+            ready.extend(batch)
+            cond.notify()
 
 
 def declare_alive(session: zenoh.Session, keys: Keys, service: str) -> zenoh.LivelinessToken:

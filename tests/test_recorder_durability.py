@@ -447,7 +447,7 @@ def test_a_failed_segment_is_counted_and_the_next_one_written(tmp_path, monkeypa
 
 def test_the_lag_sample_and_the_tool_path_stay_bounded():
     from services.recorder.mapping import MAPPINGS, MapContext, MappingConfig
-    from services.recorder.service import Reservoir
+    from services.samples import Reservoir
 
     r = Reservoir(10_000)
     x = np.random.default_rng(1).exponential(size=1_000_000)

@@ -29,7 +29,6 @@ from common.transport import Inbox, declare_alive
 from services.common_loop import (
     RejectLog,
     add_common_arguments,
-    percentiles_us,
     setup_logging,
     start_service,
 )
@@ -42,6 +41,7 @@ from services.controller.force_impedance import (
 )
 from services.controller.hold import HoldConfig, HoldController
 from services.controller.safety import TorqueGuard
+from services.samples import Durations
 
 KINDS = ("hold", *CONTROLLERS)
 DT_S = 0.001
@@ -51,7 +51,8 @@ DT_S = 0.001
 class ServiceConfig:
     """Timing of the controller service.
 
-    state_timeout_s: poll period while no state comes [s] (also how often stop is checked).
+    state_timeout_s: longest wait for a state [s] (it blocks, no polling; also how often stop
+        is checked).
     mode_timeout_s: after the first mode message, go compliant if none came for this long [s].
     max_state_jump_ticks: a state this many ticks past the newest one answered is refused as
         from the future (a stalled realtime loop skips far fewer); a tick that goes back starts
@@ -201,7 +202,7 @@ class ControllerService:
         self.last_tick = -1
         self.last_t_sim = -1.0
         self.last_payload = b""
-        self.compute_s: list[float] = []
+        self.compute_s = Durations()
 
     # -- inputs that are not the state ---------------------------------------------------------
 
@@ -369,7 +370,7 @@ class ControllerService:
         return {
             "controller": self.kind,
             "commands": self.seq,
-            "compute": percentiles_us(self.compute_s),
+            "compute": self.compute_s.percentiles_us(),
             "inputs": {k: v.as_dict() for k, v in self.stats.items()},
             "nonfinite": self.guard.nonfinite,
             "clamped": self.guard.clamped,

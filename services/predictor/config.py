@@ -97,9 +97,9 @@ class PredictorConfig:
         taken effect this long after it was handed to the loop [s].
     idle_swap_s: with no telemetry for this long [s] a waiting set is swapped in at once (there
         is no tick boundary to wait for).
-    poll_s: sleep between two looks at the telemetry inbox [s]. Telemetry comes every 1 ms and
-        a score is due every 33; a 20 µs poll (the 1 kHz services') costs about 30 % of a core
-        on this machine doing nothing, 200 µs about 4 % (``bench/README.md``).
+    poll_s: not read by the service any more: its loop blocks in ``Inbox.recv`` until telemetry
+        comes. ``bench/bench_scoring.py`` still models the former polling loop with it (a sleep
+        of this long between two looks at the inbox) [s].
     nonfinite_log_every: a non-finite score is logged the
         first time and then once per this many.
     """

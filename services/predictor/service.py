@@ -152,7 +152,7 @@ def main(args: argparse.Namespace) -> int:
     newest, jump = None, config.max_jump_ticks  # the telemetry's clock
     try:
         while not stop:
-            payload = inbox.recv(timeout_s=config.idle_swap_s, poll_s=config.poll_s)
+            payload = inbox.recv(timeout_s=config.idle_swap_s)  # blocks: no polling
             if payload is None:
                 stream.on_idle()
                 continue

@@ -63,6 +63,7 @@ from services.recorder.mapping import (
 )
 from services.recorder.recording_id import recording_id, run_dir, safe_name, wall_stamp
 from services.recorder.segments import RECORDING, SEGMENTS, SUMMARY, os_error_text
+from services.samples import Reservoir
 
 IDLE_S = 0.002  # sleep of the loop when nothing arrived [s]
 
@@ -144,37 +145,6 @@ class SeqGaps:
             self.gaps[tag] += msg.seq - prev - 1
         if prev is None or msg.seq > prev or msg.seq < prev - 1000:
             self.last[tag] = msg.seq  # (a much smaller seq: the publisher restarted)
-
-
-class Reservoir:
-    """A uniform random sample of at most ``size`` values of a stream (algorithm R, by batch),
-    with the exact count and maximum: percentiles in constant memory."""
-
-    def __init__(self, size: int, seed: int = 0) -> None:
-        self.values = np.empty(size)
-        self.n = 0
-        self.max = -np.inf
-        self._rng = np.random.default_rng(seed)
-
-    def add(self, x: np.ndarray) -> None:
-        """Account for the values ``x``."""
-        if not x.size:
-            return
-        self.max = max(self.max, float(x.max()))
-        size = self.values.size
-        take = min(max(size - self.n, 0), x.size)
-        self.values[self.n : self.n + take] = x[:take]
-        rest = x[take:]
-        if rest.size:  # value i of the stream replaces a random kept one with p = size / (i+1)
-            i = self.n + take + np.arange(rest.size)
-            j = (self._rng.random(rest.size) * (i + 1)).astype(np.int64)
-            keep = j < size
-            self.values[j[keep]] = rest[keep]
-        self.n += x.size
-
-    def sample(self) -> np.ndarray:
-        """The values kept."""
-        return self.values[: min(self.n, self.values.size)]
 
 
 class Episode:

@@ -11,26 +11,21 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.errors import ComplyError
 from common.messages import Command, DecodeStats, EpisodeEvent, Reason, State, Status
-from common.transport import (
-    Inbox,
-    declare_alive,
-    poll_sleep_s,
-    wait_for_services,
-    wait_for_subscriber,
-)
+from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
 from services.common_loop import (
     RejectLog,
     StopFlag,
     add_common_arguments,
-    percentiles_us,
     start_service,
 )
+from services.samples import Durations
 from services.sim.bridge import RobotState, SimRobot
 
 
@@ -57,6 +52,10 @@ class SimServiceConfig:
     watchdog_ticks: int = 20
     decision_every_ticks: int = 0
     decision_timeout_s: float = 10.0
+
+
+STOP_CHECK_S = 0.2
+"""Longest a lockstep wait blocks before it looks at the stop flag again [s]."""
 
 
 def state_message(s: RobotState, seq: int) -> State:
@@ -106,8 +105,8 @@ class SimService:
         self.seq = 0
         self.episode_seq = 0
         self.held_ticks = 0
-        self.periods_s: list[float] = []
-        self.normal_force_n: list[float] = []
+        self.periods_s = Durations()  # realtime loop periods
+        self.normal_force_n: deque[float] = deque(maxlen=1000)  # the last second's
 
     def _publish_episode(self, event: str, detail: str = "", index: int = -1) -> None:
         msg = EpisodeEvent(
@@ -179,8 +178,11 @@ class SimService:
         self._publish_episode("start")
         return not stop
 
-    def _poll_statuses(self) -> None:
-        for payload in self.statuses.drain():
+    def _poll_statuses(self, first: bytes | None = None) -> None:
+        """Take the waiting statuses (``first``, one already taken from the inbox, before
+        them)."""
+        waiting = self.statuses.drain()
+        for payload in waiting if first is None else [first, *waiting]:
             st = self.status_stats.decode(Status, payload)
             if st is None:
                 self.reject_log("status", self.status_stats)
@@ -209,11 +211,10 @@ class SimService:
         if not self.decisions_live or self.decision_tick >= tick:
             return
         self.decision_waits += 1
-        start = time.monotonic()
-        deadline = start + self.config.decision_timeout_s
+        deadline = time.monotonic() + self.config.decision_timeout_s
         while self.decisions_live and self.decision_tick < tick and not stop:
-            now = time.monotonic()
-            if now > deadline:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
                 self.decision_timeouts += 1
                 self.log.warning(
                     "no supervisor decision for tick %d after %.1f s: going on",
@@ -221,8 +222,10 @@ class SimService:
                     self.config.decision_timeout_s,
                 )
                 return
-            time.sleep(poll_sleep_s(now - start, 20e-6))
-            self._poll_statuses()
+            # Blocks until a status comes (no polling); wakes at least every STOP_CHECK_S.
+            payload = self.statuses.recv(min(left, STOP_CHECK_S))
+            if payload is not None:
+                self._poll_statuses(payload)
 
     def run_lockstep(self, n_ticks: int, stop: StopFlag) -> bool:
         """Lockstep episode; False if the controller stalled past ``max_stall_s``."""
@@ -296,13 +299,12 @@ class SimService:
             "statuses_rejected": self.status_stats.total_rejected,
             "decision_waits": self.decision_waits,
             "decision_timeouts": self.decision_timeouts,
-            "normal_force_last_1s_n": round(float(f[-1000:].mean()), 4) if f.size else None,
+            "normal_force_last_1s_n": round(float(f.mean()), 4) if f.size else None,
             "drags": self.robot.disturbances.drags(),
         }
-        if self.periods_s:
-            p = np.asarray(self.periods_s)
-            out["period"] = percentiles_us(p)
-            out["period"]["over_2ms"] = int(np.sum(p > 0.002))
+        if len(self.periods_s):
+            out["period"] = self.periods_s.percentiles_us()
+            out["period"]["over_2ms"] = self.periods_s.over
         return out
 
 

@@ -38,7 +38,8 @@ from services.supervisor.config import SupervisorConfig
 from services.supervisor.modes import ModeMachine, Transition
 from services.supervisor.task import task_message
 
-IDLE_S = 0.0005  # sleep of the loop when nothing arrived [s]
+STOP_CHECK_S = 0.2
+"""Longest the loop blocks waiting for a score before it looks at the stop flag again [s]."""
 
 JOIN_PROBE_S = 0.5
 """How long a starting supervisor listens for the robot bridge's states before it declares its
@@ -132,11 +133,12 @@ class Supervisor:
         self.log.warning("%s", self.cause)
 
     def _on_liveliness(self, sample) -> None:
-        # Runs on Zenoh's thread: only flags; the loop acts on them.
+        # Runs on Zenoh's thread: only flags, and wakes the loop, which acts on them.
         alive = sample.kind == zenoh.SampleKind.PUT
         self.predictor_alive = alive
         if alive:
             self.predictor_seen = True
+        self.scores.wake()
 
     def publish_mode(self) -> None:
         """The mode in force (on change, and periodically)."""
@@ -410,14 +412,15 @@ def main(args: argparse.Namespace) -> int:
     )
     seq_task = 0
     next_task = next_mode = last_turn = time.monotonic()
+    first = None  # the score the wait below returned
     try:
         while not stop:
             turn = time.monotonic()
-            if turn - last_turn > HELD_UP_S:  # a put that blocked, a starved process
+            # A put that blocked, a starved process (the wait below lasts ≤ STOP_CHECK_S):
+            if turn - last_turn > HELD_UP_S + STOP_CHECK_S:
                 log.warning("loop held up for %.2f s", turn - last_turn)
             last_turn = turn
-            payloads = sup.scores.drain()
-            for p in payloads:
+            for p in sup.scores.drain() if first is None else [first, *sup.scores.drain()]:
                 sup.on_score(p)
             sup.check_failsafe()
             now = time.monotonic()
@@ -428,8 +431,16 @@ def main(args: argparse.Namespace) -> int:
             if now >= next_mode:
                 sup.publish_mode()
                 next_mode = now + config.mode_period_s
-            if not payloads:
-                time.sleep(IDLE_S)
+            # Block until a score comes, the predictor's token changes (its callback wakes the
+            # wait), the next periodic message or the scores' deadline is due: no polling.
+            due = min(next_task, next_mode)
+            if sup.last_score_wall is not None and not sup.failsafe:
+                due = min(due, sup.last_score_wall + sup.deadline_s)
+            alive = sup.predictor_alive
+            first = sup.scores.recv(
+                min(max(due - time.monotonic(), 0.0), STOP_CHECK_S),
+                until=lambda alive=alive: sup.predictor_alive != alive,
+            )
     finally:
         log.info(
             "transitions: %d; scores rejected: %d; scores of a controller in another mode: %d",
