@@ -521,7 +521,16 @@ def _pack(obj: dict[str, Any]) -> bytes:
 class _Codec:
     """Per-class field table, compiled once by :func:`message`."""
 
-    __slots__ = ("check_all", "fast_decode", "fields", "keyset", "names", "tag", "to_wire")
+    __slots__ = (
+        "check_all",
+        "fast_decode",
+        "fast_values",
+        "fields",
+        "keyset",
+        "names",
+        "tag",
+        "to_wire",
+    )
 
     def __init__(self, tag: str, fields: list[tuple[str, Spec]], check_all: bool) -> None:
         self.tag = tag
@@ -531,6 +540,7 @@ class _Codec:
         self.to_wire = tuple((name, spec.to_wire) for name, spec in fields if spec.to_wire)
         self.check_all = check_all  # the class defines a cross-field check()
         self.fast_decode: Callable[[dict], Any] | None = None  # set by message()
+        self.fast_values: Callable[[dict], tuple | None] | None = None  # set by message()
 
 
 def _wrap(tag: str, name: str, e: _FieldInvalid) -> InvalidMessage:
@@ -671,6 +681,7 @@ def message(tag: str) -> Callable[[type], type]:
         dc.TAG = tag
         dc._codec = _Codec(tag, fields, check_all=dc.check is not Message.check)
         dc._codec.fast_decode = _compile_fast_decode(dc, dc._codec)
+        dc._codec.fast_values = _compile_fast_decode(dc, dc._codec, values=True)
         dc.encode_trusted = staticmethod(_compile_trusted_encode(dc, dc._codec))
         _REGISTRY[tag] = dc
         return dc
@@ -725,6 +736,59 @@ def _reject_keys(tag: str, codec: _Codec, m: dict[Any, Any]) -> typing.NoReturn:
 def decode_any(data: bytes) -> Message:
     """Decode a payload of any registered type, dispatching on its ``type`` tag."""
     m = _unpack(data, "message")
+    cls = _class_of(m)
+    return _decode_map(cls, cls._codec, m)
+
+
+class Row(typing.NamedTuple):
+    """A decoded message as its class and its field values (:func:`decode_row`)."""
+
+    cls: type[Message]
+    values: tuple[Any, ...]
+
+
+def row_fields(cls: type[Message]) -> tuple[tuple[str, Spec], ...]:
+    """The fields of a message class in the order of :attr:`Row.values`: (name, spec), the
+    header's ``seq``, ``t_sim``, ``t_wall`` first."""
+    return cls._codec.fields
+
+
+def decode_row(data: bytes, tags: typing.Container[str]) -> Message | Row:
+    """Decode a payload of any registered type, as :func:`decode_any` does; for a type whose tag
+    is in ``tags``, return its :class:`Row` instead of the message object: the field values in
+    :func:`row_fields` order, each ``Vec`` field as its ``8·n`` little-endian bytes, not an
+    array. For a consumer that gathers the fields of many messages into columns (the
+    recorder): no object, no array per field.
+
+    Accepts and rejects exactly what :func:`decode_any` does: the compiled checks of the fast
+    decode, the spec-by-spec path for the rest (and for a class with a cross-field ``check``);
+    raises :class:`InvalidMessage` only.
+    """
+    m = _unpack(data, "message")
+    cls = _class_of(m)
+    codec = cls._codec
+    if codec.tag not in tags:
+        return _decode_map(cls, codec, m)
+    if codec.fast_values is not None and not codec.check_all:
+        values = codec.fast_values(m)
+        if values is not None:
+            return Row(cls, values)
+    return row_of(_decode_map(cls, codec, m))
+
+
+def row_of(msg: Message) -> Row:
+    """The :class:`Row` of a message object (what :func:`decode_row` gives for its payload)."""
+    return Row(
+        type(msg),
+        tuple(
+            getattr(msg, name).tobytes() if type(spec) is Vec else getattr(msg, name)
+            for name, spec in msg._codec.fields
+        ),
+    )
+
+
+def _class_of(m: dict[Any, Any]) -> type[Message]:
+    """The registered class of an unpacked payload's ``type`` tag, or InvalidMessage."""
     tag = m.get("type")
     cls = _REGISTRY.get(tag) if type(tag) is str else None
     if cls is None:
@@ -738,7 +802,7 @@ def decode_any(data: bytes) -> Message:
             Reason.TYPE_TAG if "type" in m else Reason.MISSING_FIELD,
             f"message: unknown type {tag!r} (known: {known})",
         )
-    return _decode_map(cls, cls._codec, m)
+    return cls
 
 
 # --------------------------------------------------------------------------- compiled paths
@@ -763,9 +827,10 @@ def _float_test(var: str, spec: Float) -> str:
     return " or ".join(tests)
 
 
-def _compile_fast_decode(cls: type, codec: _Codec) -> Callable[[dict], Any]:
+def _compile_fast_decode(cls: type, codec: _Codec, values: bool = False) -> Callable[[dict], Any]:
     """``fast_decode(m)``: the message of unpacked map ``m``, or None to leave it to the
-    spec-by-spec path (see the comment above)."""
+    spec-by-spec path (see the comment above). ``values``: ``fast_values(m)`` instead, which
+    checks the same and returns the field values (a ``Vec``'s as its bytes) as a tuple."""
     env: dict[str, Any] = {
         "cls": cls,
         "keyset": codec.keyset,
@@ -821,6 +886,10 @@ def _compile_fast_decode(cls: type, codec: _Codec) -> Callable[[dict], Any]:
             f"    if not isfinite(sum(unpack_all({' + '.join(vec_vars)}))):",
             "        return None",
         ]
+    if values:
+        lines.append(f"    return ({''.join(f'x{i}, ' for i in range(len(codec.fields)))})")
+        exec("\n".join(lines), env)  # the source comes from the field specs alone
+        return env["fast_decode"]
     lines.append("    obj = new(cls)")
     for i, (name, spec) in enumerate(codec.fields):
         value = f"frombuffer(x{i}, F8)" if type(spec) is Vec else f"x{i}"  # as _finite_view
@@ -1237,6 +1306,7 @@ __all__ = [
     "Message",
     "Mode",
     "Reason",
+    "Row",
     "Score",
     "Spec",
     "State",
@@ -1253,5 +1323,8 @@ __all__ = [
     "Vec6",
     "Vec7",
     "decode_any",
+    "decode_row",
     "message",
+    "row_fields",
+    "row_of",
 ]

@@ -30,6 +30,9 @@ from common.messages import (
     State,
     Telemetry,
     decode_any,
+    decode_row,
+    row_fields,
+    row_of,
 )
 
 CLASSES = sorted(MESSAGE_TYPES.values(), key=lambda c: c.TAG)
@@ -198,12 +201,27 @@ def outcome(decoder, payload: Any) -> Any:
     return (type(msg), tuple(_bits(getattr(msg, n)) for n in msg._codec.names))
 
 
+def row_outcome(decoder, payload: Any) -> Any:
+    """What decoding into a row gives: the class and its values to the bit, or the rejection."""
+    try:
+        row = decoder(payload)
+    except InvalidMessage as e:
+        return ("rejected", e.reason, str(e))
+    return (row.cls, tuple(_bits(v) for v in row.values))
+
+
+ALL_TAGS = frozenset(MESSAGE_TYPES)
+
+
 def assert_same_both_ways(payload: Any, classes=CLASSES) -> None:
     decoders = [cls.decode for cls in classes] + [decode_any]
     fast = [outcome(d, payload) for d in decoders]
+    fast_row = row_outcome(lambda p: decode_row(p, ALL_TAGS), payload)
     with spec_by_spec():
         slow = [outcome(d, payload) for d in decoders]
+        slow_row = row_outcome(lambda p: row_of(decode_any(p)), payload)
     assert fast == slow
+    assert fast_row == slow_row  # decode_row: the same values, or the same rejection
 
 
 def example(cls: type[Message]) -> Message:
@@ -339,3 +357,34 @@ def test_a_cross_field_check_runs_on_the_fast_path() -> None:
         messages.Score.decode(payload)
     assert info.value.reason is Reason.LENGTH
     assert_same_both_ways(payload, (messages.Score,))
+
+
+# --------------------------------------------------------------------------- rows
+
+
+def test_a_row_holds_the_fields_in_order_with_vectors_as_their_bytes() -> None:
+    state = EXAMPLES[State]
+    row = decode_row(state.encode(), {"state"})
+    assert row.cls is State
+    for (name, spec), value in zip(row_fields(State), row.values, strict=True):
+        if isinstance(spec, messages.Vec):
+            assert value == getattr(state, name).tobytes()
+        else:
+            assert value == getattr(state, name)
+    assert [n for n, _ in row_fields(State)][:3] == ["seq", "t_sim", "t_wall"]
+
+
+def test_a_type_not_asked_for_as_a_row_is_decoded_as_its_message() -> None:
+    for cls, msg in EXAMPLES.items():
+        assert decode_row(msg.encode(), {"state"}) == (row_of(msg) if cls is State else msg)
+    with pytest.raises(InvalidMessage):
+        decode_row(b"\x00junk", {"state"})
+
+
+def test_a_score_row_goes_through_its_cross_field_check() -> None:
+    score = EXAMPLES[messages.Score]
+    m = msgpack.unpackb(score.encode(), raw=False)
+    m["weights"] = struct.pack("<1d", 1.0)  # one weight for three models
+    with pytest.raises(InvalidMessage) as e:
+        decode_row(msgpack.packb(m, use_bin_type=True), {"score"})
+    assert e.value.reason is Reason.LENGTH
