@@ -25,6 +25,7 @@ BENCHES = (
     "bench_training",
     "bench_scoring",
     "bench_lockstep",
+    "bench_realtime",
 )
 
 

@@ -138,7 +138,8 @@ def _demo(args: argparse.Namespace) -> int:
     }.get(detection.detector, "no detector")
     print(
         f"comply demo: {DEMO_SCENARIO.relative_to(REPO)} with the {args.controller} controller, "
-        f"{what}; every service is its own process over Zenoh"
+        f"{what}{', in realtime' if args.realtime else ''}; every service is its own process "
+        "over Zenoh"
     )
     record_dir = None if args.no_record else str(REPO / "runs")
     code, result = run_eval(
@@ -149,6 +150,7 @@ def _demo(args: argparse.Namespace) -> int:
         record_dir=record_dir,
         detection=detection,
         controller_config=args.controller_config,
+        mode="realtime" if args.realtime else None,
     )
     # Written and printed also when the episode was cut short ("complete": false; exit codes
     # as comply eval's).
@@ -342,6 +344,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the evaluation to this file")
     p.add_argument("--verbose", action="store_true", help="stream the services' logs")
     p.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default=None,
+        help="run the scenario in this mode instead of its own (every service loads a copy "
+        "with it)",
+    )
+    p.add_argument(
         "--record",
         default=None,
         metavar="DIR",
@@ -412,6 +421,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="comply")
     controller_config_arg(p)
     p.add_argument("--no-record", action="store_true", help="do not record runs/demo/recording.rrd")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run the demo in realtime: the sim keeps the wall clock at 1 kHz and never waits",
+    )
     detection_args(p)
     p.set_defaults(func=_demo)
 

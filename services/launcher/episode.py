@@ -21,6 +21,7 @@ import io
 import json
 import signal
 import sys
+import tempfile
 import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -214,6 +215,11 @@ def evaluate(
     if "period" in summary:
         loop["period_us"] = summary["period"]
         loop["held_ticks"] = summary.get("held_ticks")
+    for key in ("command_age", "command_sent_after", "command_taken_after"):
+        if key in summary:  # the sim's (realtime: ages, and how long after its state each came)
+            loop[key] = summary[key]
+    if "commands_late" in summary:
+        loop["commands_late"] = summary["commands_late"]
     # A tick whose state was not recorded does not count as wiping; without any state
     # (nothing recorded) contact is not known and not required.
     contact, _ = states.contact_at(telemetry.tick)
@@ -337,11 +343,14 @@ def episode_services(
     controller: str,
     detection: Detection,
     controller_config: str | None = None,
+    realtime: bool = False,
 ) -> dict[str, list[str]]:
     """The services of one episode (without the recorder) with their arguments.
 
     controller_config: a control-law config TOML (``comply controller --config``); None: its
     defaults.
+    realtime: the scenario runs in realtime: the sim does not wait for the supervisor's
+    decisions (no ``--decision-every``).
     """
     services = {
         "sim": ["--scenario", scenario_path, "--await", "controller,supervisor"],
@@ -351,7 +360,8 @@ def episode_services(
     services["controller"] += controller_config_args(controller_config)
     if detection.detector in ("bigru", "force_threshold"):
         _also_await(services, "predictor")
-        services["sim"] += ["--decision-every", str(detection.every_ticks)]
+        if not realtime:
+            services["sim"] += ["--decision-every", str(detection.every_ticks)]
         baseline = detection.detector == "force_threshold"
         services["predictor"] = [
             "--models",
@@ -461,6 +471,25 @@ def _exited(launcher: Launcher) -> tuple[str, int] | None:
     return None
 
 
+def scenario_in_mode(scenario: Scenario, mode: str, folder: Path) -> Path:
+    """A copy of ``scenario`` with ``mode`` (``lockstep`` / ``realtime``) as a TOML file in
+    ``folder`` (named after the scenario), for every service to load alike; the copy loads back
+    as the same scenario but for its mode."""
+    import dataclasses
+
+    from common.scenario import scenario_from_dict, scenario_to_dict
+    from services.launcher.collect import scenario_toml
+
+    data = scenario_to_dict(scenario)
+    data["mode"] = mode
+    wanted = scenario_from_dict(data)  # a ScenarioError naming the key for a bad mode
+    path = folder / f"{scenario.name}.toml"
+    path.write_text(scenario_toml(data), encoding="utf-8")
+    if load_scenario(path) != dataclasses.replace(scenario, mode=wanted.mode):
+        raise ComplyError(f"{path}: the {mode} copy of {scenario.source} does not load back")
+    return path
+
+
 def run_episode(
     scenario_path: str,
     controller: str = "adaptive",
@@ -474,6 +503,7 @@ def run_episode(
     interrupts: Interrupts | None = None,
     auth: RunCredentials | None = None,
     port: int = 0,
+    mode: str | None = None,
 ) -> tuple[int, EpisodeRecord]:
     """Run one episode with every service as a process; returns (exit code, record).
 
@@ -491,15 +521,27 @@ def run_episode(
     auth: the run's credentials, which the router this process hosts admits (None: fresh ones,
         deleted at the end); a caller that passes them can let a tool join the run.
     port: the loopback port of that router (0: a free one).
+    mode: run the scenario in this mode (``lockstep`` / ``realtime``) instead of its own: every
+        service loads a copy of it with that mode (:func:`scenario_in_mode`); None: its own.
     """
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
     keys = Keys(robot=robot, prefix=prefix)
-    services = episode_services(scenario_path, controller, detection, controller_config)
-    if record_dir is not None:
-        _also_await(services, "recorder")
-        services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
     with contextlib.ExitStack() as stack:
+        if mode is not None and mode != scenario.mode:
+            folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="comply-mode-")))
+            scenario_path = str(scenario_in_mode(scenario, mode, folder))
+            scenario = load_scenario(scenario_path)
+        services = episode_services(
+            scenario_path,
+            controller,
+            detection,
+            controller_config,
+            realtime=scenario.mode == "realtime",
+        )
+        if record_dir is not None:
+            _also_await(services, "recorder")
+            services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
         if interrupts is None:
             interrupts = stack.enter_context(Interrupts())
         streams = EpisodeStreams(scenario, dataset=dataset)  # its columns: taken now
@@ -616,6 +658,7 @@ def run_eval(
     detection: Detection = NO_DETECTION,
     controller_config: str | None = None,
     interrupts: Interrupts | None = None,
+    mode: str | None = None,
 ) -> tuple[int, dict]:
     """Run and evaluate one episode; returns (exit code, evaluation).
 
@@ -624,6 +667,7 @@ def run_eval(
     recording failed.
     record_dir: also record the episode with the recorder (see :func:`run_episode`).
     controller_config: the controller's config TOML; the evaluation names it.
+    mode: the scenario's mode, or another (:func:`run_episode`).
     """
     code, record = run_episode(
         scenario_path,
@@ -635,6 +679,7 @@ def run_eval(
         detection=detection,
         controller_config=controller_config,
         interrupts=interrupts,
+        mode=mode,
     )
     result = evaluate_record(record)
     result["controller_config"] = controller_config
@@ -666,6 +711,41 @@ def print_evaluation(result: dict, out=sys.stdout) -> None:
         ),
         ("realtime factor", num(result["realtime_factor"], ".2f")),
     ]
+    loop = result["loop"]
+    period = loop.get("period_us")
+    if period is not None:
+        rows.append(
+            (
+                "loop period p50/p99/max",
+                f"{num(period['p50_us'], '.0f')} / {num(period['p99_us'], '.0f')} / "
+                f"{num(period['max_us'], '.0f')} µs, {period.get('over_2ms')} over 2 ms",
+            )
+        )
+    ages = loop.get("command_age")
+    if ages is not None and result["mode"] == "realtime":
+        share = ages["no_fresh_share"]
+        rows.append(
+            (
+                "ticks without a fresh command",
+                f"{num(None if share is None else 100 * share, '.2f')} % (age > "
+                f"{ages['fresh_max_age']} tick or none; held {loop.get('held_ticks')})",
+            )
+        )
+        rows.append(
+            (
+                "command age p50/p99/max",
+                f"{num(ages['p50_ticks'], 'd')} / {num(ages['p99_ticks'], 'd')} / "
+                f"{num(ages['max_ticks'], 'd')} ticks",
+            )
+        )
+    sent = loop.get("command_sent_after")
+    if sent is not None:
+        rows.append(
+            (
+                "state → command p50/p99",
+                f"{num(sent['p50_us'], '.0f')} / {num(sent['p99_us'], '.0f')} µs",
+            )
+        )
     if result.get("detector", "none") != "none":
         rows.append(("models", ", ".join(result["models"]) or "—"))
         rows.append(("false alarms", str(result["false_alarms"])))
@@ -741,6 +821,7 @@ def main(args) -> int:
             detection=detection,
             controller_config=args.controller_config,
             interrupts=interrupts,
+            mode=getattr(args, "mode", None),
         )
         text = json.dumps(result, indent=2)
         if not result["complete"] and not args.verbose:

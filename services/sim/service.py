@@ -2,14 +2,18 @@
 
 lockstep: tick k+1 is simulated only after the command for tick k arrived, so a run is
     reproducible from (scenario, seed) and runs as fast as the pipeline allows.
-realtime: wall-clock paced at 1 kHz; the newest command is applied; a command older than the
-    watchdog makes the bridge hold (damped gravity compensation) instead of letting the arm fall.
+realtime: wall-clock paced at 1 kHz, whatever the other processes do: the loop never waits for a
+    command. The newest command is applied; a command older than the watchdog makes the bridge
+    hold (damped gravity compensation) instead of letting the arm fall. Each tick counts the age
+    of the newest command (:class:`CommandAges`); each new command, how long after its state's
+    publication it was sent and taken.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -56,6 +60,92 @@ class SimServiceConfig:
 
 STOP_CHECK_S = 0.2
 """Longest a lockstep wait blocks before it looks at the stop flag again [s]."""
+
+FRESH_TICKS = 1
+"""A tick's command is fresh if it was computed for the state of this tick or of the one before:
+the realtime bridge publishes state k and looks for commands at once, so the answer to state k
+is normally taken at tick k + 1 (age 1)."""
+
+AGE_BUCKETS = ((0, 0), (1, 1), (2, 2), (3, 5), (6, 10), (11, 20))
+"""The histogram of command ages [ticks] in the ``EPISODE`` line: these inclusive ranges, then
+``>20`` and ``none`` (no command received yet)."""
+
+_AGE_EXACT = 1000
+"""Ages up to this many ticks are counted one by one (older ones together, with the maximum)."""
+
+_PUBLISHED_RING = 64
+"""Publication times kept of the newest states (a power of two above the watchdog's 20 ticks)."""
+
+
+class CommandAges:
+    """Per tick, the age of the newest command the bridge had [ticks]: one counter increment per
+    tick in a preallocated list, folded into :data:`AGE_BUCKETS` and percentiles at the end.
+
+    ``count(age)`` with ``age`` ≥ 0, or ``count_none()`` before any command came. The counts
+    sum to the ticks counted.
+    """
+
+    def __init__(self) -> None:
+        self.counts = [0] * (_AGE_EXACT + 2)  # index _AGE_EXACT + 1: older than _AGE_EXACT
+        self.none = 0
+        self.max = -1
+
+    def count(self, age: int) -> None:
+        """One tick whose newest command is ``age`` ticks old."""
+        if age > self.max:
+            self.max = age
+        self.counts[age if age <= _AGE_EXACT else _AGE_EXACT + 1] += 1
+
+    def count_none(self) -> None:
+        """One tick before any command came."""
+        self.none += 1
+
+    @property
+    def ticks(self) -> int:
+        """Ticks counted."""
+        return sum(self.counts) + self.none
+
+    def _percentile(self, q: float) -> int | None:
+        """Nearest-rank percentile of the counted ages (ticks without a command left out)."""
+        n = sum(self.counts)
+        if n == 0:
+            return None
+        rank = max(1, math.ceil(q / 100.0 * n))
+        seen = 0
+        for age, c in enumerate(self.counts):
+            seen += c
+            if seen >= rank:
+                return age if age <= _AGE_EXACT else self.max
+        return self.max
+
+    def summary(self) -> dict:
+        """``ticks``; ``by_age``: the histogram (:data:`AGE_BUCKETS`, ``>20``, ``none``), which
+        sums to ``ticks``; ``p50_ticks`` / ``p99_ticks`` / ``max_ticks``: of the ticks that had
+        a command (None when none had); ``fresh_max_age``: :data:`FRESH_TICKS`;
+        ``no_fresh_share``: the share of ticks whose newest command was older than that, or
+        that had none; ``no_fresh_share_after_first``: the same of the ticks after the first
+        command came (the start-up, before the controller's first answer, left out)."""
+        counts = self.counts
+        by_age = {
+            (f"{lo}" if lo == hi else f"{lo}-{hi}"): sum(counts[lo : hi + 1])
+            for lo, hi in AGE_BUCKETS
+        }
+        top = AGE_BUCKETS[-1][1]
+        by_age[f">{top}"] = sum(counts[top + 1 :])
+        by_age["none"] = self.none
+        ticks = self.ticks
+        fresh = sum(counts[: FRESH_TICKS + 1])
+        after = ticks - self.none  # ticks from the first command on
+        return {
+            "ticks": ticks,
+            "by_age": by_age,
+            "p50_ticks": self._percentile(50),
+            "p99_ticks": self._percentile(99),
+            "max_ticks": self.max if self.max >= 0 else None,
+            "fresh_max_age": FRESH_TICKS,
+            "no_fresh_share": round((ticks - fresh) / ticks, 6) if ticks else None,
+            "no_fresh_share_after_first": round((after - fresh) / after, 6) if after else None,
+        }
 
 
 def state_message(s: RobotState, seq: int) -> State:
@@ -106,6 +196,15 @@ class SimService:
         self.episode_seq = 0
         self.held_ticks = 0
         self.periods_s = Durations()  # realtime loop periods
+        self.ages = CommandAges()  # per tick: the newest command's age [ticks]
+        # Realtime, per new command: from its state's publication to the command's t_wall (the
+        # controller's clock: when it sent it) and to the tick the bridge took it (its own).
+        self.sent_after_s = Durations(over_s=0.001)
+        self.taken_after_s = Durations(over_s=0.002)
+        self.sent_unknown = 0  # commands whose t_wall is not within [0, 1 s] after their state's
+        self._published_tick = [-1] * _PUBLISHED_RING
+        self._published_wall = [0.0] * _PUBLISHED_RING
+        self._published_clock = [0.0] * _PUBLISHED_RING
         self.normal_force_n: deque[float] = deque(maxlen=1000)  # the last second's
 
     def _publish_episode(self, event: str, detail: str = "", index: int = -1) -> None:
@@ -129,6 +228,26 @@ class SimService:
         self.pub_state.put(msg.encode())
         self.normal_force_n.append(-s.wrench_tool[2])
         return msg
+
+    def _remember_published(self, msg: State, clock: float) -> None:
+        """Realtime: when the state of ``msg.tick`` was published (its ``t_wall``, and ``clock``
+        on ``time.perf_counter``), for the latency of the command that answers it."""
+        i = msg.tick & (_PUBLISHED_RING - 1)
+        self._published_tick[i] = msg.tick
+        self._published_wall[i] = msg.t_wall
+        self._published_clock[i] = clock
+
+    def _time_command(self, cmd: Command, clock: float) -> None:
+        """Realtime: the latencies of a new command taken at ``clock`` (``time.perf_counter``)."""
+        i = cmd.tick & (_PUBLISHED_RING - 1)
+        if self._published_tick[i] != cmd.tick:
+            return  # older than the ring (and so than the watchdog: it was counted late)
+        self.taken_after_s.append(clock - self._published_clock[i])
+        sent = cmd.t_wall - self._published_wall[i]
+        if 0.0 <= sent <= 1.0:
+            self.sent_after_s.append(sent)
+        else:  # another host's clock, or a wrong t_wall: no latency to tell
+            self.sent_unknown += 1
 
     def _command(self, payload: bytes, published_tick: int) -> Command | None:
         """The command of ``payload`` if it is for a tick this bridge has published
@@ -252,12 +371,18 @@ class SimService:
             every = cfg.decision_every_ticks
             if every and msg.tick % every == 0:
                 self._await_decision(msg.tick, stop)
+            self.ages.count(0)  # the command of this very tick
             self._step(cmd.tau)
         return True
 
     def run_realtime(self, n_ticks: int, stop: StopFlag) -> bool:
-        """Wall-clock paced episode at 1 / dt."""
+        """Wall-clock paced episode at 1 / dt. The loop never waits for a command: each tick it
+        publishes the state, takes the commands that came and steps, then sleeps until the next
+        deadline (a tick that ends past it starts the next at once: the clock is caught up, not
+        slowed down)."""
         dt = self.robot.dt_s
+        watchdog = self.config.watchdog_ticks
+        ages = self.ages
         latest: Command | None = None
         t_next = time.perf_counter()
         t_prev = None
@@ -273,13 +398,19 @@ class SimService:
                 self.periods_s.append(now - t_prev)
             t_prev = now
             msg = self._publish_state()
+            self._remember_published(msg, now)
             for payload in self.commands.drain():
                 cmd = self._command(payload, msg.tick)
                 if cmd is not None and (latest is None or cmd.tick > latest.tick):
                     latest = cmd
-            age = None if latest is None else msg.tick - latest.tick
-            fresh = age is not None and 0 <= age <= self.config.watchdog_ticks
-            self._step(latest.tau if fresh else None)
+                    self._time_command(cmd, time.perf_counter())
+            if latest is None:
+                ages.count_none()
+                self._step(None)
+                continue
+            age = msg.tick - latest.tick  # ≥ 0: a command ahead of the state was rejected
+            ages.count(age)
+            self._step(latest.tau if age <= watchdog else None)
         return True
 
     def summary(self, wall_s: float) -> dict:
@@ -302,9 +433,22 @@ class SimService:
             "normal_force_last_1s_n": round(float(f.mean()), 4) if f.size else None,
             "drags": self.robot.disturbances.drags(),
         }
+        out["command_age"] = self.ages.summary()
         if len(self.periods_s):
             out["period"] = self.periods_s.percentiles_us()
             out["period"]["over_2ms"] = self.periods_s.over
+        if len(self.taken_after_s) or self.sent_unknown:
+            out["command_sent_after"] = {
+                **self.sent_after_s.percentiles_us(),
+                "n": len(self.sent_after_s),
+                "over_1ms": self.sent_after_s.over,
+                "unknown": self.sent_unknown,
+            }
+            out["command_taken_after"] = {
+                **self.taken_after_s.percentiles_us(),
+                "n": len(self.taken_after_s),
+                "over_2ms": self.taken_after_s.over,
+            }
         return out
 
 
