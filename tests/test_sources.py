@@ -84,7 +84,9 @@ def test_the_pattern_source_gives_the_acceleration_with_the_inertia_feed_forward
     vmp = circle()
     source = PatternSource(vmp, ANCHOR, R_TASK, dataclasses.replace(CFG, feedforward_inertia=1.0))
     *_, dduv = source.velocity(0.3, 0.25, ANCHOR.tolist(), 1.0, 0.0)
-    np.testing.assert_array_equal(dduv, vmp.acceleration(0.3, 0.25)[0])
+    # The compiled single-phase kernel sums over the kernels in order, numpy's vectorised
+    # acceleration pairwise and in BLAS: the same value up to the rounding of 40 terms.
+    np.testing.assert_allclose(dduv, vmp.acceleration(0.3, 0.25)[0], rtol=1e-12, atol=1e-15)
 
 
 # --- V_f --------------------------------------------------------------------------------------

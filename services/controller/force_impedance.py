@@ -25,9 +25,10 @@ error to turn the arm at a stroke's end and to drag the sponge against friction;
 flip at every reversal of a zigzag, and the arm's coupled inertia turns them into a dip or a
 lift of the sponge (about 1 N of force error at each corner, ``docs/controller.md``).
 
-The tick works on Python floats where vectors have three or six components and keeps numpy
-(``ndarray.dot``, the kernels of ``@``) for the matrix products: the same operations in the
-same order as the array code it replaced, so the same torques to the bit.
+The tick is one compiled kernel (:func:`tick_k`, numba, :mod:`jit`) composed of the rule
+modules' kernels over one preallocated state buffer and one parameter buffer (each rule object
+keeps views of its slices, so its Python API shows the state the tick works on); Pinocchio's
+kinematics and C q̇ + g are called from Python before it.
 """
 
 from __future__ import annotations
@@ -41,29 +42,54 @@ import pinocchio as pin
 from common.errors import ConfigError
 from common.pattern import pattern_uv
 from common.robot import RobotModel
-from common.spatial import dot3
 from services.controller.adaptive import AdaptationLaw, adaptation_scales
 from services.controller.config import ControllerConfig
-from services.controller.dynamics import ArmDynamics
-from services.controller.friction import FrictionEstimator, sliding_force
+from services.controller.dynamics import ArmDynamics, jt_dot_k, pinv_T_k, posture_k
+from services.controller.friction import FrictionEstimator, sliding_force_k
 from services.controller.impedance import (
+    GAINS_PARAMS,
+    RATE_STATE,
+    REF_PARAMS,
+    REF_STATE,
     ImpedanceGains,
     ReferencePose,
     VelocityErrorRate,
-    hold_pressing_on_ramp,
-    limit_pressing,
-    workspace_pull,
-    wrench,
+    error_rate_k,
+    gains_k,
+    hold_pressing_k,
+    limit_pressing_k,
+    ref_follow_k,
+    ref_integrate_k,
+    workspace_pull_k,
+    wrench_k,
 )
-from services.controller.normal import SurfaceNormal
+from services.controller.jit import dot3, kernel
+from services.controller.normal import (
+    NORMAL_PARAMS,
+    NORMAL_STATE,
+    SurfaceNormal,
+    normal_update_k,
+    sliding_velocity_k,
+)
 from services.controller.sources import (
+    DIRECTION_PARAMS,
+    DIRECTION_STATE,
+    FORCE_PARAMS,
+    FORCE_STATE,
+    MOMENT_PARAMS,
+    MOMENT_STATE,
+    PATTERN_PARAMS,
     DirectionSource,
     ForceSource,
     MomentSource,
     PatternSource,
+    direction_velocity_k,
     far_blend,
+    force_velocity_k,
+    moment_velocity_k,
+    pattern_velocity_k,
 )
-from services.controller.vmp import VMP
+from services.controller.vmp import VMP, vmp_eval_k
 
 CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
 
@@ -74,6 +100,194 @@ MAX_ELAPSED_TICKS = DEFAULT_CONFIG.max_elapsed_ticks
 integrates over, in control periods."""
 
 _TWO_PI = 2.0 * np.pi
+
+
+# -- the compiled tick ---------------------------------------------------------------------------
+# One state buffer S and one parameter buffer P hold every rule's arrays (each rule object keeps
+# views of its slices, :meth:`bind`), so the tick is one call from Python. Offsets:
+S_NORMAL = 0
+S_FORCE = S_NORMAL + NORMAL_STATE
+S_DIR = S_FORCE + FORCE_STATE
+S_MOM = S_DIR + DIRECTION_STATE
+S_REF = S_MOM + MOMENT_STATE
+S_RATE = S_REF + REF_STATE
+S_CTRL = S_RATE + RATE_STATE  # phase, t_start, t_last, has q0, k_t_prev, q0 (7), last wrench (6)
+S_SIZE = S_CTRL + 18
+P_NORMAL = 0
+P_PATTERN = P_NORMAL + NORMAL_PARAMS
+P_FORCE = P_PATTERN + PATTERN_PARAMS
+P_DIR = P_FORCE + FORCE_PARAMS
+P_MOM = P_DIR + DIRECTION_PARAMS
+P_REF = P_MOM + MOMENT_PARAMS
+P_GAINS = P_REF + REF_PARAMS
+P_CTRL = P_GAINS + GAINS_PARAMS  # see ForceImpedanceController._ctrl_params
+P_SIZE = P_CTRL + 27
+# The output row of one tick: tau (7), n̂ (3), the tool's twist in the tool frame (6), p_ref (3),
+# the path point (3), e_x (6), phase, F_d, f·n̂, K_c translational, μ̂; Jᵀ F_m, the posture
+# torque and q̈ of the inertia feed-forward (7 each).
+O_TAU, O_N, O_V, O_PREF, O_PATH, O_EX, O_SCALARS = 0, 7, 10, 16, 19, 22, 28
+O_JTF, O_POSTURE, O_DDQ = 33, 40, 47
+O_SIZE = 54
+
+
+@kernel
+def elapsed_k(ctl, prm, t_s: float) -> float:
+    """The time the step at ``t_s`` integrates over [s]: ``dt_s`` times the whole control
+    periods since the previous step, at least one and at most ``max_elapsed_ticks``; records
+    ``t_s`` as the previous step's (:meth:`ForceImpedanceController._elapsed_s`)."""
+    dt_s = prm[0]
+    if ctl[2] != ctl[2]:  # NaN: the first step
+        dt = dt_s
+    else:
+        n_ticks = np.rint((t_s - ctl[2]) / dt_s)
+        dt = dt_s if n_ticks <= 1.0 else min(n_ticks, prm[1]) * dt_s
+    ctl[2] = t_s
+    return dt
+
+
+@kernel
+def tick_k(
+    S,
+    P,
+    vmp_c,
+    vmp_w,
+    kappa,
+    inv_var,
+    periodic,
+    vmp_hx,
+    vmp_hy,
+    x,
+    J,
+    H,
+    nle,
+    t_s,
+    k_imp,
+    k_src,
+    may_integrate,
+    out,
+) -> None:
+    """One tick of the law (:meth:`ForceImpedanceController.step`): ``x`` = (q, q̇, F/T), J the
+    tool's Jacobian, H its pose (4, 4), ``nle`` C q̇ + g; writes the output row ``out``."""
+    ctl, prm = S[S_CTRL:], P[P_CTRL:]
+    q, dq, w_in = x[0:7], x[7:14], x[14:20]
+    dt = elapsed_k(ctl, prm, t_s)
+    # A non-finite F/T sample would stay in the filters and integrals for good: hold the last.
+    w_last = ctl[12:18]
+    finite = True
+    for i in range(6):
+        if not np.isfinite(w_in[i]):
+            finite = False
+    if finite:
+        w_last[:] = w_in
+    w = w_last
+    p = H[0:3, 3]
+    R = H[0:3, 0:3]
+    q0 = ctl[5:12]
+    if ctl[3] == 0.0:
+        q0[:] = q
+        ctl[1] = t_s
+        ctl[3] = 1.0
+        S[S_REF : S_REF + 3] = p
+        S[S_REF + 3 : S_REF + 12] = R.ravel()
+    v = np.zeros(6)
+    for r in range(6):
+        a = 0.0
+        for i in range(7):
+            a += J[r, i] * dq[i]
+        v[r] = a
+    # Pattern phase: advances after the settling time, at the adapted speed.
+    if t_s - ctl[1] >= prm[2]:
+        ctl[0] += k_src * dt / prm[3]
+    phase = ctl[0]
+    f_target = prm[4] - prm[5] * np.sin(_TWO_PI * phase)
+    f_world = np.empty(3)
+    for r in range(3):
+        f_world[r] = R[r, 0] * w[0] + R[r, 1] * w[1] + R[r, 2] * w[2]
+    from_anchor = np.empty(3)
+    for r in range(3):
+        from_anchor[r] = p[r] - prm[6 + r]
+    far = far_blend(dot3(from_anchor, prm[9:12]), prm[12])
+    s_n, p_n = S[S_NORMAL:S_FORCE], P[P_NORMAL:P_PATTERN]
+    v_slide = np.empty(3)
+    sliding_velocity_k(s_n, p_n, dt, w, v, R, v_slide)
+    f_n, mu = normal_update_k(s_n, p_n, dt, f_world, v_slide, far, phase)
+    n = s_n[0:3]
+    f_measured = dot3(f_world, n)
+    # The velocity sources, V_d = V_VMP + V_f + V_r + V_t.
+    with_acc = prm[24] != 0.0
+    y = np.zeros((3, 2))
+    vmp_eval_k(
+        phase, k_src / prm[3], vmp_c, vmp_w, kappa, inv_var, periodic, vmp_hx, vmp_hy, y, with_acc
+    )
+    s_f, p_f = S[S_FORCE:S_DIR], P[P_FORCE:P_DIR]
+    pv = np.empty((4, 3))
+    pattern_velocity_k(P[P_PATTERN:P_FORCE], y, p, k_src, (1.0 - s_f[0]) * far, pv)
+    v_f = np.empty(3)
+    force_velocity_k(s_f, p_f, f_target, f_measured, n, dt, k_src, far, may_integrate, v_f)
+    w_r = np.empty(3)
+    direction_velocity_k(S[S_DIR:S_MOM], P[P_DIR:P_MOM], R, n, dt, k_src, w_r)
+    w_t = np.empty(3)
+    moment_velocity_k(S[S_MOM:S_REF], P[P_MOM:P_REF], R, w, dt, k_src, w_t)
+    v_d = np.empty(6)
+    for i in range(3):
+        v_d[i] = pv[0, i] + v_f[i]
+        v_d[3 + i] = w_r[i] + w_t[i]
+    # The impedance law on the reference pose integrated from V_d.
+    s_ref = S[S_REF:S_RATE]
+    e_x = out[O_EX : O_EX + 6]
+    ref_integrate_k(s_ref, P[P_REF:P_GAINS], v_d, dt, p, R, e_x)
+    g = np.empty(6)
+    gains_k(P[P_GAINS:P_CTRL], k_imp, g)
+    k_t = g[0]
+    if hold_pressing_k(e_x, n, k_t, ctl[4], prm[13]):
+        ref_follow_k(s_ref, p, e_x)
+    ctl[4] = k_t
+    if limit_pressing_k(e_x, n, f_target, prm[14], k_t):
+        ref_follow_k(s_ref, p, e_x)
+    e_v = np.empty(6)
+    for i in range(6):
+        e_v[i] = v_d[i] - v[i]
+    has_inertia = prm[23] != 0.0
+    s_rate = S[S_RATE:S_CTRL]
+    if has_inertia:
+        error_rate_k(s_rate, prm[25], e_v, dt)
+    F = np.empty(6)
+    wrench_k(g, e_x, e_v, s_rate[0:6], has_inertia, F)
+    if prm[15] > 0.0 and f_n > prm[16]:
+        c = prm[15] * k_imp
+        push = np.zeros(3)
+        sliding_force_k(s_n[6:], p_n[14:], min(f_n, f_target + prm[14]), pv[1], push)
+        F[0] += c * push[0]
+        F[1] += c * push[1]
+        F[2] += c * push[2]
+    workspace_pull_k(F, from_anchor, v, prm[17], prm[18], prm[19])
+    # Null-space posture and inverse dynamics.
+    J_pinv_T = np.empty((6, 7))
+    pinv_T_k(J, prm[20], J_pinv_T)
+    posture = out[O_POSTURE : O_POSTURE + 7]
+    posture_k(q, dq, q0, J, J_pinv_T, prm[21], prm[22], posture)
+    jtf = out[O_JTF : O_JTF + 7]
+    jt_dot_k(J, F, jtf)
+    if with_acc:
+        s = prm[26]
+        for i in range(7):
+            a = 0.0
+            for r in range(3):
+                a += (s * pv[3, r]) * J_pinv_T[r, i]
+            out[O_DDQ + i] = a
+    for i in range(7):
+        out[O_TAU + i] = jtf[i] + nle[i] + posture[i]
+    for i in range(3):
+        out[O_N + i] = n[i]
+        out[O_V + i] = R[0, i] * v[0] + R[1, i] * v[1] + R[2, i] * v[2]
+        out[O_V + 3 + i] = R[0, i] * v[3] + R[1, i] * v[4] + R[2, i] * v[5]
+        out[O_PREF + i] = s_ref[i]
+        out[O_PATH + i] = pv[2, i]
+    out[O_SCALARS] = phase
+    out[O_SCALARS + 1] = f_target
+    out[O_SCALARS + 2] = f_measured
+    out[O_SCALARS + 3] = k_t
+    out[O_SCALARS + 4] = mu
 
 
 @dataclass(frozen=True)
@@ -143,7 +357,6 @@ class ForceImpedanceController:
         self.model, self.task, self.config, self.kind, self.dt_s = model, task, config, kind, dt_s
         c = config
         self.law = AdaptationLaw(drop_s=c.drop_s, recover_s=c.recover_s)
-        self.phase = 0.0
         R_t = task.R_world_task
         self.dynamics = ArmDynamics(model, c)
         sponge = model.tool.sponge_size_m
@@ -155,18 +368,79 @@ class ForceImpedanceController:
         self.ref = ReferencePose(max_error_m=c.max_pose_error_m, max_error_rad=c.max_pose_error_rad)
         self.gains = ImpedanceGains(c)
         self.error_rate = VelocityErrorRate(c)
-        self._anchor = task.anchor_world.tolist()
-        self._task_z = R_t[:, 2].tolist()
-        self._workspace_radius_m = task.size_m + c.workspace_margin_m
-        self._max_elapsed_s = c.max_elapsed_ticks
-        self._t_start: float | None = None
-        self._t_last: float | None = None  # sim time of the previous step [s]
-        self._q0: list[float] | None = None
-        self._wrench = np.zeros(6)  # the last finite F/T sample, (6,) tool frame
-        self._w = [0.0] * 6  # the same as floats
-        self._k_t_prev = 0.0  # the previous step's translational stiffness [N/m]
-        self._p: list[float] = [0.0, 0.0, 0.0]  # the tool point of the last step, world [m]
-        self._R = np.eye(3)  # and its rotation
+        self._H = np.eye(4)  # the tool's pose of the last step
+        self.S = np.zeros(S_SIZE)
+        self.P = np.zeros(P_SIZE)
+        S, P = self.S, self.P
+        self.normal.bind(S[S_NORMAL:S_FORCE], P[P_NORMAL:P_PATTERN])
+        self.pattern.bind(S[0:0], P[P_PATTERN:P_FORCE])
+        self.force.bind(S[S_FORCE:S_DIR], P[P_FORCE:P_DIR])
+        self.direction.bind(S[S_DIR:S_MOM], P[P_DIR:P_MOM])
+        self.moment.bind(S[S_MOM:S_REF], P[P_MOM:P_REF])
+        self.ref.bind(S[S_REF:S_RATE], P[P_REF:P_GAINS])
+        self.error_rate.bind(S[S_RATE:S_CTRL])
+        P[P_GAINS:P_CTRL] = self.gains.prm
+        P[P_CTRL:] = self._ctrl_params()
+        S[S_CTRL + 2] = math.nan  # no step yet
+        self._out = np.zeros(O_SIZE)
+        self._zeros7 = np.zeros(7)
+        self._pin = (model.model, model.data, model.tool_id)
+
+    def _ctrl_params(self) -> list[float]:
+        c, task = self.config, self.task
+        return [
+            self.dt_s,
+            float(c.max_elapsed_ticks),
+            task.settle_s,
+            task.period_s,
+            task.force_n,
+            task.force_amplitude_n,
+            *np.asarray(task.anchor_world, float),
+            *np.asarray(task.R_world_task, float)[:, 2],
+            c.approach_near_m,
+            c.ramp_hold_force,
+            c.press_margin_n,
+            c.feedforward_friction,
+            c.contact_force_n,
+            task.size_m + c.workspace_margin_m,
+            c.workspace_stiffness_n_per_m,
+            c.workspace_damping_ns_per_m,
+            c.pinv_damping,
+            c.null_stiffness_nm_per_rad,
+            c.null_damping_nms_per_rad,
+            1.0 if self.gains.has_inertia else 0.0,
+            1.0 if c.feedforward_inertia > 0.0 else 0.0,
+            c.velocity_error_filter_s,
+            c.feedforward_inertia,
+        ]
+
+    @property
+    def phase(self) -> float:
+        """The pattern's phase [loops]."""
+        return float(self.S[S_CTRL])
+
+    @phase.setter
+    def phase(self, value: float) -> None:
+        self.S[S_CTRL] = value
+
+    @property
+    def _t_start(self) -> float | None:
+        """Sim time of the first step [s] (None before it)."""
+        return float(self.S[S_CTRL + 1]) if self.S[S_CTRL + 3] else None
+
+    @_t_start.setter
+    def _t_start(self, value: float) -> None:
+        self.S[S_CTRL + 1] = value
+
+    @property
+    def _q0(self) -> list[float] | None:
+        """The start posture (7,) the null space pulls towards (None before the first step)."""
+        return self.S[S_CTRL + 5 : S_CTRL + 12].tolist() if self.S[S_CTRL + 3] else None
+
+    @_q0.setter
+    def _q0(self, value) -> None:
+        self.S[S_CTRL + 5 : S_CTRL + 12] = value
+        self.S[S_CTRL + 3] = 1.0
 
     # -- views for tests and tools --------------------------------------------------------------
 
@@ -192,12 +466,16 @@ class ForceImpedanceController:
     @property
     def p_tool(self) -> np.ndarray:
         """The tool point (3,) world of the last step [m], a copy."""
-        return np.array(self._p)
+        return self._H[0:3, 3].copy()
+
+    @property
+    def _p(self) -> list[float]:
+        return self._H[0:3, 3].tolist()
 
     @property
     def R_tool(self) -> np.ndarray:
         """The tool's rotation (3, 3) world of the last step."""
-        return self._R
+        return self._H[0:3, 0:3].copy()
 
     # -- modes ---------------------------------------------------------------------------------
 
@@ -216,7 +494,7 @@ class ForceImpedanceController:
         if mode == "recovery" and self._q0 is not None and self.law.update(t_s) <= 0.0:
             # Restart from where the released arm is: no pose error, no stale integrals. Not
             # mid-ramp: the arm still holds K·e_x there, and dropping it would step the torque.
-            self.ref.reset(self._p, self._R)
+            self.ref.reset(self._H[0:3, 3], self._H[0:3, 0:3])
             self.force.pid.reset()
             self.direction.pid.reset()
             self.moment.pid.reset()
@@ -230,147 +508,65 @@ class ForceImpedanceController:
     # -- one tick ------------------------------------------------------------------------------
 
     def _elapsed_s(self, t_s: float) -> float:
-        """The time this step integrates over [s]: ``dt_s`` times the control periods since the
-        previous step, at least one and at most ``max_elapsed_ticks``.
-
-        A realtime loop that fell behind answers the newest state only (the service drops the
-        older ones), so a step may come two or more periods after the last one; integrating
-        one period then ran the pattern, the reference pose, the filters and the PID integrals
-        slower than the clock (the pattern fell behind the plan the disturbances are placed
-        by). In lockstep every step is one period: exactly ``dt_s``, as before.
-        """
-        n = 1 if self._t_last is None else round((t_s - self._t_last) / self.dt_s)
-        self._t_last = t_s
-        if n <= 1:
-            return self.dt_s
-        return min(n, self._max_elapsed_s) * self.dt_s
+        """The time a step at ``t_s`` integrates over [s] (:func:`elapsed_k`): in lockstep
+        exactly ``dt_s``; after a stall of a realtime loop the periods that passed."""
+        return elapsed_k(self.S[S_CTRL:], self.P[P_CTRL:], float(t_s))
 
     def step(self, t_s: float, q: np.ndarray, dq: np.ndarray, wrench_tool: np.ndarray) -> Output:
         """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (7,), F/T (6,).
 
-        Called once per control period; if periods were skipped, it integrates over the time
-        that passed since the previous call (:meth:`_elapsed_s`).
+        Called once per control period. A realtime loop that fell behind answers the newest
+        state only, so a step may come two or more periods after the last one: it integrates
+        over the whole periods since the previous call (at least one, at most
+        ``max_elapsed_ticks``), so the pattern, the reference pose, the filters and the PID
+        integrals keep the clock's pace; in lockstep every step is one period. A non-finite
+        F/T sample is replaced by the last finite one (it would stay in the PID, filter and
+        reference states for good).
         """
-        cfg, task = self.config, self.task
-        dt = self._elapsed_s(t_s)
-        # A non-finite F/T sample would stay in the PID, filter and reference states for good:
-        # hold the last finite one instead.
-        if type(wrench_tool) is np.ndarray and not wrench_tool.flags.writeable:
-            wrench_arr = wrench_tool  # a decoded message's: nobody changes it later
-        else:
-            wrench_arr = np.array(wrench_tool, dtype=float)
-        w = wrench_arr.tolist()
-        if all(map(math.isfinite, w)):
-            self._wrench, self._w = wrench_arr, w
-        else:
-            wrench_arr, w = self._wrench, self._w
-
-        # Kinematics (Pinocchio): the tool point, its rotation, the Jacobian, the twist.
-        dynamics = self.dynamics
-        p, R, J = dynamics.kinematics(q)
-        self._p, self._R = p, R
-        if self._q0 is None:
-            self._q0, self._t_start = q.tolist(), t_s
-            self.ref.reset(p, R)
-        v_arr = J.dot(dq)  # (6,) world
-        v = v_arr.tolist()
-        k_imp, k_src = adaptation_scales(self.kind, self.law, t_s, cfg.compliant_fraction)
-
-        # Pattern phase: advances after the settling time, at the adapted speed.
-        if t_s - self._t_start >= task.settle_s:
-            self.phase += k_src * dt / task.period_s
-        phase = self.phase
-        f_target = task.target_force_n(phase)
-
-        # The measured force (environment on tool) in world, and the surface normal estimate.
-        f_world = R.dot(wrench_arr[:3]).tolist()
-        a = self._anchor
-        from_anchor = [p[0] - a[0], p[1] - a[1], p[2] - a[2]]
-        far = far_blend(dot3(from_anchor, self._task_z), cfg.approach_near_m)  # height → [0, 1]
-        normal = self.normal
-        v_slide = normal.sliding_velocity(dt, w, v, R)
-        f_n, mu = normal.update(dt, f_world, v_slide, far, phase)
-        n = normal.n
-        f_measured = dot3(f_world, n)
-
-        # The velocity sources, V_d = V_VMP + V_f + V_r + V_t.
-        force = self.force
-        v_vmp, v_pattern, p_path, dduv = self.pattern.velocity(
-            phase, k_src / task.period_s, p, k_src, (1.0 - force.contact_ramp) * far
+        x = np.concatenate((q, dq, wrench_tool), dtype=float)
+        m, d, tool = self._pin
+        qa = x[0:7]
+        pin.computeJointJacobians(m, d, qa)
+        H = pin.updateFramePlacement(m, d, tool).homogeneous  # the tool frame only
+        J = pin.getFrameJacobian(m, d, tool, pin.LOCAL_WORLD_ALIGNED)
+        self._H = H
+        with_acc = self.pattern.with_acceleration
+        nle = self._zeros7 if with_acc else pin.nonLinearEffects(m, d, qa, x[7:14])
+        k_imp, k_src = adaptation_scales(self.kind, self.law, t_s, self.config.compliant_fraction)
+        may_integrate = self.config.integrate_force_in_recovery or self.law.mode != "recovery"
+        out = self._out
+        tick_k(
+            self.S,
+            self.P,
+            *self.vmp.kernel_args(),
+            x,
+            J,
+            H,
+            nle,
+            float(t_s),
+            k_imp,
+            k_src,
+            may_integrate,
+            out,
         )
-        may_integrate = cfg.integrate_force_in_recovery or self.law.mode != "recovery"
-        v_f = force.velocity(f_target, f_measured, n, dt, k_src, far, may_integrate)
-        w_r = self.direction.velocity(R.tolist(), n, dt, k_src)
-        w_t = self.moment.velocity(R[:, :2], w, dt, k_src)
-        v_d = [
-            v_vmp[0] + v_f[0],
-            v_vmp[1] + v_f[1],
-            v_vmp[2] + v_f[2],
-            w_r[0] + w_t[0],
-            w_r[1] + w_t[1],
-            w_r[2] + w_t[2],
-        ]
-
-        # The impedance law on the reference pose integrated from V_d.
-        ref = self.ref
-        e_x = ref.integrate_list(v_d, dt, p, R)
-        gains = self.gains.at(k_imp)
-        k_t = gains[0]
-        if hold_pressing_on_ramp(e_x, n, k_t, self._k_t_prev, cfg.ramp_hold_force):
-            ref.follow(p, e_x)
-        self._k_t_prev = k_t
-        if limit_pressing(e_x, n, f_target, cfg.press_margin_n, k_t):
-            ref.follow(p, e_x)
-        e_v = [
-            v_d[0] - v[0],
-            v_d[1] - v[1],
-            v_d[2] - v[2],
-            v_d[3] - v[3],
-            v_d[4] - v[4],
-            v_d[5] - v[5],
-        ]
-        de_v = self.error_rate.update(e_v, dt) if self.gains.has_inertia else None
-        F_m = wrench(gains, e_x, e_v, de_v)
-        if cfg.feedforward_friction > 0.0 and f_n > cfg.contact_force_n:
-            c = cfg.feedforward_friction * k_imp
-            push = sliding_force(
-                normal.friction, min(f_n, f_target + cfg.press_margin_n), v_pattern
-            )
-            F_m[0] += c * push[0]
-            F_m[1] += c * push[1]
-            F_m[2] += c * push[2]
-        workspace_pull(
-            F_m,
-            from_anchor,
-            v,
-            self._workspace_radius_m,
-            cfg.workspace_stiffness_n_per_m,
-            cfg.workspace_damping_ns_per_m,
-        )
-
-        # Null-space posture and inverse dynamics.
-        J_pinv_T = dynamics.pinv_T(J)
-        posture = dynamics.posture(q, dq, self._q0, J, J_pinv_T)
-        ddq = None
-        if dduv is not None:
-            a_world = self.pattern.axes.dot(dduv)
-            ddq = dynamics.feedforward_acceleration(a_world, cfg.feedforward_inertia, J_pinv_T)
-        tau = dynamics.torque(F_m, q, dq, J, posture, ddq)
-
-        Rt = R.T
+        o = out.copy()
+        if with_acc:  # M(q) q̈ + C q̇ + g (RNEA) for the pattern's acceleration
+            dyn = pin.rnea(m, d, qa, x[7:14], o[O_DDQ : O_DDQ + 7])
+            o[O_TAU : O_TAU + 7] = o[O_JTF : O_JTF + 7] + dyn + o[O_POSTURE : O_POSTURE + 7]
+        phase, f_target, f_measured, k_t, mu = o[O_SCALARS : O_SCALARS + 5].tolist()
         return Output(
-            tau,
+            o[O_TAU : O_TAU + 7],
             phase,
             f_target,
             f_measured,
-            np.array(n),
-            np.concatenate((Rt.dot(v_arr[:3]), Rt.dot(v_arr[3:]))),
-            np.array(ref._p),
-            p_path,
-            np.array(e_x),
+            o[O_N : O_N + 3],
+            o[O_V : O_V + 6],
+            o[O_PREF : O_PREF + 3],
+            o[O_PATH : O_PATH + 3],
+            o[O_EX : O_EX + 6],
             k_imp,
             k_t,
-            cfg.kp_force * k_src,
+            self.config.kp_force * k_src,
             mu,
         )
 

@@ -10,6 +10,39 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from services.controller.jit import kernel
+
+FRICTION_STATE = 2  # st = (Σ λ^k F_n², Σ λ^k F_n F_t), with the prior
+FRICTION_PARAMS = 4  # prm = (forgetting, min_normal_n, min_speed_m_s, max_ratio)
+
+
+@kernel
+def friction_mu(st) -> float:
+    """μ̂ of the regression state ``st``."""
+    return max(st[1] / st[0], 0.0)
+
+
+@kernel
+def friction_force(st, prm, f_normal_n: float, speed_m_s: float) -> float:
+    """The friction force's magnitude [N] predicted (:meth:`FrictionEstimator.force`)."""
+    mu = max(st[1] / st[0], 0.0)
+    if prm[2] <= 0.0:
+        return mu * f_normal_n
+    slip = min(1.0, max(speed_m_s, 0.0) / prm[2])
+    return slip * mu * f_normal_n
+
+
+@kernel
+def friction_update(st, prm, f_normal_n: float, f_tangential_n: float, speed_m_s: float):
+    """Add one sample to ``st`` (:meth:`FrictionEstimator.update`); returns μ̂."""
+    if f_normal_n >= prm[1] and speed_m_s >= prm[2] and f_tangential_n <= prm[3] * f_normal_n:
+        lam = prm[0]
+        st[0] = lam * st[0] + f_normal_n * f_normal_n
+        st[1] = lam * st[1] + f_normal_n * f_tangential_n
+    return max(st[1] / st[0], 0.0)
+
 
 @dataclass
 class FrictionEstimator:
@@ -28,39 +61,39 @@ class FrictionEstimator:
     min_normal_n: float = 2.0
     min_speed_m_s: float = 0.005
     max_ratio: float = 1.5
-    _sxy: float = field(init=False)
-    _sxx: float = field(init=False)
+    st: np.ndarray = field(init=False, repr=False)
+    prm: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._sxx = self.prior_weight
-        self._sxy = self.prior_weight * self.mu_init
+        self.st = np.array([self.prior_weight, self.prior_weight * self.mu_init])
+        self.prm = np.array(
+            [self.forgetting, self.min_normal_n, self.min_speed_m_s, self.max_ratio], float
+        )
+
+    def bind(self, st: np.ndarray, prm: np.ndarray) -> None:
+        """Keep the state and parameters in ``st``, ``prm`` (views of the controller's
+        buffers) from now on, starting from the current ones."""
+        st[:] = self.st
+        prm[:] = self.prm
+        self.st, self.prm = st, prm
 
     @property
     def mu(self) -> float:
         """Current estimate of the sliding friction coefficient."""
-        return max(self._sxy / self._sxx, 0.0)
+        return friction_mu(self.st)
 
     def force(self, f_normal_n: float, speed_m_s: float) -> float:
         """The friction force's magnitude [N] the estimate predicts: μ̂·F_n from ``min_speed_m_s``
         up, growing linearly with the speed below it (a regularised Coulomb law: slower sliding
         rubs with less, which is also why μ is not learned there); the full μ̂·F_n at any speed
         when ``min_speed_m_s`` is 0."""
-        if self.min_speed_m_s <= 0.0:
-            return self.mu * f_normal_n
-        slip = min(1.0, max(speed_m_s, 0.0) / self.min_speed_m_s)
-        return slip * self.mu * f_normal_n
+        return friction_force(self.st, self.prm, float(f_normal_n), float(speed_m_s))
 
     def update(self, f_normal_n: float, f_tangential_n: float, speed_m_s: float) -> float:
         """Add one sample (normal force, tangential force magnitude [N], sliding speed)."""
-        if (
-            f_normal_n >= self.min_normal_n
-            and speed_m_s >= self.min_speed_m_s
-            and f_tangential_n <= self.max_ratio * f_normal_n
-        ):
-            lam = self.forgetting
-            self._sxx = lam * self._sxx + f_normal_n * f_normal_n
-            self._sxy = lam * self._sxy + f_normal_n * f_tangential_n
-        return self.mu
+        return friction_update(
+            self.st, self.prm, float(f_normal_n), float(f_tangential_n), float(speed_m_s)
+        )
 
 
 def sliding_force(
@@ -70,9 +103,18 @@ def sliding_force(
     world, as a force (3,) along it: what the arm must push with to slide at that velocity
     (the estimator's regularised law, so it fades to 0 with the speed; zero below 1e-9 m/s,
     where there is no direction)."""
-    v0, v1, v2 = velocity
-    speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    out = np.zeros(3)
+    sliding_force_k(estimator.st, estimator.prm, float(pressing_n), np.array(velocity, float), out)
+    return out.tolist()
+
+
+@kernel
+def sliding_force_k(st, prm, pressing_n: float, v, out) -> None:
+    """out (3,) += :func:`sliding_force` of the regression ``st``, ``prm`` at velocity ``v``."""
+    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     if speed <= 1e-9:
-        return [0.0, 0.0, 0.0]
-    g = estimator.force(pressing_n, speed) / speed
-    return [g * v0, g * v1, g * v2]
+        return
+    g = friction_force(st, prm, pressing_n, speed) / speed
+    out[0] += g * v[0]
+    out[1] += g * v[1]
+    out[2] += g * v[2]

@@ -17,9 +17,96 @@ import math
 
 import numpy as np
 
-from common.spatial import cross3_list, dot3, norm3, turn_towards3, unit3
 from services.controller.config import ControllerConfig
-from services.controller.friction import FrictionEstimator
+from services.controller.friction import (
+    FRICTION_PARAMS,
+    FRICTION_STATE,
+    FrictionEstimator,
+    friction_force,
+    friction_update,
+)
+from services.controller.jit import dot3, kernel, norm3, turn_towards3, unit3
+
+NORMAL_STATE = 6 + FRICTION_STATE  # st = (n̂ (3), the filtered centre of pressure (3), friction)
+NORMAL_PARAMS = 14 + FRICTION_PARAMS
+"""prm = (task normal (3), sponge half size x, y, cop_filter_s, cop_min_force_n,
+contact_force_n, sliding_min_speed_m_s, slide_max_normal_share, n_filter_s, n_relax_s,
+cos and sin of max_tilt_deg, then the friction regression's parameters)."""
+_F = 14  # where the friction regression's state and parameters start
+
+
+@kernel
+def centre_of_pressure_k(prm, w, out) -> None:
+    """out (3,) = the centre of pressure of the F/T reading ``w`` (6,), tool frame
+    (:meth:`SurfaceNormal.centre_of_pressure`)."""
+    fz = w[2]
+    if abs(fz) < prm[6]:
+        out[0], out[1], out[2] = 0.0, 0.0, 0.0
+        return
+    hx, hy = prm[3], prm[4]
+    out[0] = min(max(-w[4] / fz, -hx), hx)
+    out[1] = min(max(w[3] / fz, -hy), hy)
+    out[2] = 0.0
+
+
+@kernel
+def sliding_velocity_k(st, prm, dt: float, w, v, R, out) -> None:
+    """out (3,) = the contact's sliding velocity, world (:meth:`SurfaceNormal.sliding_velocity`);
+    filters the centre of pressure in ``st``."""
+    a = dt / (prm[5] + dt)
+    centre_of_pressure_k(prm, w, out)  # out as scratch: c
+    c0, c1, c2 = out[0], out[1], out[2]
+    st[3] = st[3] + a * (c0 - st[3])
+    st[4] = st[4] + a * (c1 - st[4])
+    st[5] = st[5] + a * (c2 - st[5])
+    r0 = R[0, 0] * st[3] + R[0, 1] * st[4] + R[0, 2] * st[5]
+    r1 = R[1, 0] * st[3] + R[1, 1] * st[4] + R[1, 2] * st[5]
+    r2 = R[2, 0] * st[3] + R[2, 1] * st[4] + R[2, 2] * st[5]
+    out[0] = v[0] + (v[4] * r2 - v[5] * r1)
+    out[1] = v[1] + (v[5] * r0 - v[3] * r2)
+    out[2] = v[2] + (v[3] * r1 - v[4] * r0)
+
+
+@kernel
+def normal_update_k(st, prm, dt: float, f_world, v_slide, far: float, phase: float):
+    """Take one measured force (:meth:`SurfaceNormal.update`); returns ``(f·n̂ before, μ̂)``."""
+    fst, fprm = st[6:], prm[_F:]
+    n = st[0:3]
+    speed = norm3(v_slide)
+    f_n = dot3(f_world, n)
+    mu = max(fst[1] / fst[0], 0.0)
+    if speed > prm[8] and abs(dot3(v_slide, n)) > prm[9] * speed:
+        speed = 0.0
+    m = np.empty(3)
+    if f_n > prm[7] and far < 1.0:
+        if speed > prm[8]:
+            c = friction_force(fst, fprm, f_n, speed) / speed
+            m[0] = f_world[0] + c * v_slide[0]
+            m[1] = f_world[1] + c * v_slide[1]
+            m[2] = f_world[2] + c * v_slide[2]
+        else:
+            m[0], m[1], m[2] = f_world[0], f_world[1], f_world[2]
+        a = dt / (prm[10] + dt)
+        unit3(m)
+        m[0] = n[0] + a * (m[0] - n[0])
+        m[1] = n[1] + a * (m[1] - n[1])
+        m[2] = n[2] + a * (m[2] - n[2])
+        unit3(m)
+        turn_towards3(prm[0:3], m, prm[12], prm[13], n)
+        if speed > prm[8] and phase > 0.0:
+            f_against = -dot3(f_world, v_slide) / speed
+            m[0] = f_world[0] + f_against * (v_slide[0] / speed)
+            m[1] = f_world[1] + f_against * (v_slide[1] / speed)
+            m[2] = f_world[2] + f_against * (v_slide[2] / speed)
+            mu = friction_update(fst, fprm, norm3(m), max(f_against, 0.0), speed)
+    elif f_n <= prm[7] and prm[11] > 0.0:
+        a = dt / (prm[11] + dt)
+        m[0] = n[0] + a * (prm[0] - n[0])
+        m[1] = n[1] + a * (prm[1] - n[1])
+        m[2] = n[2] + a * (prm[2] - n[2])
+        unit3(m)
+        n[0], n[1], n[2] = m[0], m[1], m[2]
+    return f_n, mu
 
 
 class SurfaceNormal:
@@ -44,18 +131,51 @@ class SurfaceNormal:
             min_speed_m_s=c.slip_speed_m_s,
             max_ratio=c.friction_max_ratio,
         )
-        self._task_n = list(task_normal)
-        self.n = list(task_normal)  # the estimate, outward
-        self.cop = [0.0, 0.0, 0.0]  # filtered centre of pressure, tool frame [m]
-        self._half = sponge_half_m
-        self._cop_s = c.cop_filter_s
-        self._cop_min_n = c.cop_min_force_n
-        self._contact_n = c.contact_force_n
-        self._min_speed = c.sliding_min_speed_m_s
-        self._cone = c.slide_max_normal_share
-        self._filter_s = c.n_filter_s
-        self._relax_s = c.n_relax_s
-        self._max_tilt_rad = math.radians(c.max_tilt_deg)
+        hx, hy = sponge_half_m
+        tilt = math.radians(c.max_tilt_deg)
+        self.st = np.zeros(NORMAL_STATE)
+        self.st[0:3] = task_normal
+        self.prm = np.array(
+            [
+                *task_normal,
+                hx,
+                hy,
+                c.cop_filter_s,
+                c.cop_min_force_n,
+                c.contact_force_n,
+                c.sliding_min_speed_m_s,
+                c.slide_max_normal_share,
+                c.n_filter_s,
+                c.n_relax_s,
+                math.cos(tilt),
+                math.sin(tilt),
+                *self.friction.prm,
+            ],
+            dtype=float,
+        )
+        self.friction.bind(self.st[6:], self.prm[_F:])
+
+    def bind(self, st: np.ndarray, prm: np.ndarray) -> None:
+        """Keep the state and parameters in ``st``, ``prm`` (views of the controller's
+        buffers) from now on, starting from the current ones (the friction's too)."""
+        st[:] = self.st
+        prm[:] = self.prm
+        self.st, self.prm = st, prm
+        self.friction.st, self.friction.prm = st[6:], prm[_F:]
+
+    @property
+    def n(self) -> list[float]:
+        """The estimate n̂ (3,) world, outward, as floats."""
+        return self.st[0:3].tolist()
+
+    @n.setter
+    def n(self, value) -> None:
+        self.st[0:3] = value
+
+    @property
+    def cop(self) -> list[float]:
+        """The filtered centre of pressure (3,), tool frame [m]."""
+        return self.st[3:6].tolist()
 
     def centre_of_pressure(self, wrench: list[float]) -> list[float]:
         """Centre of pressure (3,) in the tool frame [m], on the sponge's bottom plane (z = 0).
@@ -64,28 +184,19 @@ class SurfaceNormal:
         x = −m_y / f_z and y = m_x / f_z; bounded to the sponge's footprint; the tool point
         itself below ``cop_min_force_n`` (the moments of a tiny force are noise).
         """
-        fz = wrench[2]
-        if abs(fz) < self._cop_min_n:
-            return [0.0, 0.0, 0.0]
-        hx, hy = self._half
-        return [min(max(-wrench[4] / fz, -hx), hx), min(max(wrench[3] / fz, -hy), hy), 0.0]
+        out = np.empty(3)
+        centre_of_pressure_k(self.prm, np.asarray(wrench, float), out)
+        return out.tolist()
 
     def sliding_velocity(
         self, dt: float, wrench: list[float], v: list[float], R: np.ndarray
     ) -> list[float]:
         """The contact's velocity (3,) world: the tool point's ``v[:3]`` plus ω × r, r the
         filtered centre of pressure rotated to world by the tool's ``R`` (3, 3)."""
-        a = dt / (self._cop_s + dt)
-        c = self.centre_of_pressure(wrench)
-        cop = self.cop
-        cop = [
-            cop[0] + a * (c[0] - cop[0]),
-            cop[1] + a * (c[1] - cop[1]),
-            cop[2] + a * (c[2] - cop[2]),
-        ]
-        self.cop = cop
-        w = cross3_list(v[3:], R.dot(np.array(cop)).tolist())
-        return [v[0] + w[0], v[1] + w[1], v[2] + w[2]]
+        out = np.empty(3)
+        args = (np.asarray(wrench, float), np.asarray(v, float), np.asarray(R, float))
+        sliding_velocity_k(self.st, self.prm, float(dt), *args, out)
+        return out.tolist()
 
     def update(
         self, dt: float, f_world: list[float], v_slide: list[float], far: float, phase: float
@@ -100,45 +211,6 @@ class SurfaceNormal:
         shows force "against" a contact velocity that is no sliding). Without a contact force
         n̂ relaxes towards the task's normal (``n_relax_s``; free air holds no evidence).
         """
-        n = self.n
-        speed = norm3(v_slide)
-        f_n = dot3(f_world, n)
-        friction = self.friction
-        mu = friction.mu
-        # Sliding means moving mostly along the surface: while approaching or lifting off the
-        # motion is along the normal and is no evidence of friction (n̂ serves only as this
-        # coarse gate).
-        if speed > self._min_speed and abs(dot3(v_slide, n)) > self._cone * speed:
-            speed = 0.0
-        if f_n > self._contact_n and far < 1.0:
-            # Friction on the tool opposes its sliding: f = N·n − F_t·v̂, so N·n = f + F_t·v̂.
-            if speed > self._min_speed:
-                c = friction.force(f_n, speed) / speed
-                n_meas = [
-                    f_world[0] + c * v_slide[0],
-                    f_world[1] + c * v_slide[1],
-                    f_world[2] + c * v_slide[2],
-                ]
-            else:
-                n_meas = f_world
-            a = dt / (self._filter_s + dt)
-            u = unit3(n_meas)
-            m = [n[0] + a * (u[0] - n[0]), n[1] + a * (u[1] - n[1]), n[2] + a * (u[2] - n[2])]
-            self.n = turn_towards3(self._task_n, unit3(m), self._max_tilt_rad)
-            # Isotropic friction acts along −v̂ only, so f splits into a normal part f − (f·v̂)v̂
-            # and the friction −(f·v̂)v̂: the sample depends on neither μ̂ nor n̂.
-            if speed > self._min_speed and phase > 0.0:
-                f_against = -dot3(f_world, v_slide) / speed
-                f_normal = [
-                    f_world[0] + f_against * (v_slide[0] / speed),
-                    f_world[1] + f_against * (v_slide[1] / speed),
-                    f_world[2] + f_against * (v_slide[2] / speed),
-                ]
-                mu = friction.update(norm3(f_normal), max(f_against, 0.0), speed)
-        elif f_n <= self._contact_n and self._relax_s > 0.0:
-            a = dt / (self._relax_s + dt)
-            t = self._task_n
-            self.n = unit3(
-                [n[0] + a * (t[0] - n[0]), n[1] + a * (t[1] - n[1]), n[2] + a * (t[2] - n[2])]
-            )
-        return f_n, mu
+        f = np.asarray(f_world, float)
+        v = np.asarray(v_slide, float)
+        return normal_update_k(self.st, self.prm, float(dt), f, v, float(far), float(phase))

@@ -2,6 +2,11 @@
 
 In the paper's framework every force task is a velocity source: a PID on a force (or direction,
 or torque) error whose output is a velocity added to the VMP's (V_d = V_VMP + V_f + V_r + V_t).
+
+The update is the compiled kernel :func:`pid_update` over the PID's two arrays: its state
+``st`` = (has a previous error, integral (dim), filtered derivative (dim), previous error (dim))
+and its gains ``prm`` = (kp, ki, kd, derivative_tau_s, integral_limit, output_limit); the
+controller's tick calls the same kernel on views of its state buffer.
 """
 
 from __future__ import annotations
@@ -12,6 +17,46 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.controller.friction import FrictionEstimator  # noqa: F401  (its former home)
+from services.controller.jit import kernel
+
+PID_PARAMS = 6  # len(prm)
+
+
+def pid_state_size(dim: int) -> int:
+    """len(st) of a PID of ``dim`` components."""
+    return 1 + 3 * dim
+
+
+@kernel
+def pid_update(st, prm, e, out, dt_s: float, scale: float, integrate: bool) -> None:
+    """out (dim,) = the PID's output for the error ``e`` (dim,) after ``dt_s`` [s]; ``scale``
+    multiplies the three gains; ``integrate`` False holds the integral. Updates ``st``."""
+    dim = e.shape[0]
+    kp, ki, kd, tau, lim, out_lim = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
+    has_prev = st[0] != 0.0
+    a = dt_s / (tau + dt_s) if has_prev else 0.0
+    n2 = 0.0  # |out|² left to right
+    for k in range(dim):
+        x, i, d = e[k], st[1 + k], st[1 + dim + k]
+        if integrate:
+            i = i + x * dt_s
+            i = -lim if -lim > i else i
+            i = lim if lim < i else i
+        if has_prev:
+            d = d + a * ((x - st[1 + 2 * dim + k]) / dt_s - d)
+        o = scale * (kp * x + ki * i + kd * d)
+        st[1 + k] = i
+        st[1 + dim + k] = d
+        st[1 + 2 * dim + k] = x
+        out[k] = o
+        n2 += o * o
+    st[0] = 1.0
+    if out_lim > 0.0:
+        n = math.sqrt(n2)
+        if n > out_lim:
+            f = out_lim / n
+            for k in range(dim):
+                out[k] = out[k] * f
 
 
 @dataclass
@@ -33,24 +78,33 @@ class PID:
     derivative_tau_s: float = 0.01
     integral_limit: float = np.inf
     output_limit: float = 0.0
-    # The state, one Python float per component (the update works element by element).
-    _integral: list[float] = field(init=False)
-    _deriv: list[float] = field(init=False)
-    _prev: list[float] | None = field(init=False, default=None)
+    st: np.ndarray = field(init=False, repr=False)
+    prm: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self.reset()
+        self.st = np.zeros(pid_state_size(self.dim))
+        self.prm = np.array([float(getattr(self, g)) for g in _GAINS])
+
+    def __setattr__(self, name: str, value) -> None:
+        object.__setattr__(self, name, value)
+        if name in _GAINS and "prm" in self.__dict__:
+            self.prm[_GAINS.index(name)] = value
+
+    def bind(self, st: np.ndarray, prm: np.ndarray) -> None:
+        """Keep the state and the gains in ``st`` and ``prm`` (views of the controller's
+        buffers) from now on, starting from the current ones."""
+        st[:] = self.st
+        prm[:] = self.prm
+        self.st, self.prm = st, prm
 
     @property
     def integral(self) -> np.ndarray:
         """The integral state (dim,), a copy."""
-        return np.array(self._integral)
+        return self.st[1 : 1 + self.dim].copy()
 
     def reset(self) -> None:
         """Forget the integral and the derivative history."""
-        self._integral = [0.0] * self.dim
-        self._deriv = [0.0] * self.dim
-        self._prev = None
+        self.st[:] = 0.0
 
     def update(
         self, error: np.ndarray, dt_s: float, scale: float = 1.0, integrate: bool = True
@@ -63,63 +117,24 @@ class PID:
         The integral keeps accumulating the error (bounded) but enters the output scaled, so a
         gain ramp-down also ramps the integral's action down instead of freezing it.
         """
-        e = np.asarray(error, dtype=float).tolist()
+        e = np.array(error, dtype=float).reshape(-1)
         if len(e) != self.dim:
             raise ValueError(f"PID error has {len(e)} components, expected {self.dim}")
-        return np.array(self.update_list(e, dt_s, scale, integrate))
+        out = np.empty(self.dim)
+        pid_update(self.st, self.prm, e, out, float(dt_s), float(scale), bool(integrate))
+        return out
 
     def update_list(
         self, e: list[float], dt_s: float, scale: float = 1.0, integrate: bool = True
     ) -> list[float]:
-        """:meth:`update` on a list of ``dim`` floats, returning one: the 1 kHz path.
-
-        Element by element in Python floats: for the 1–3 components of a velocity source that
-        is a fraction of numpy's per-call cost (the same IEEE operations in the same order, so
-        the same result to the bit), and the controller runs three of these every tick.
-        """
-        lim = self.integral_limit
-        integral, deriv, prev = self._integral, self._deriv, self._prev
-        a = dt_s / (self.derivative_tau_s + dt_s) if prev is not None else 0.0
-        kp, ki, kd = self.kp, self.ki, self.kd
-        new_i, new_d, out = [], [], []
-        n2 = 0.0  # |out|² left to right, as numpy sums short vectors (not sum(): Python ≥ 3.12
-        for k in range(self.dim):  # compensates float sums, which would change the last bit)
-            x, i, d = e[k], integral[k], deriv[k]
-            if integrate:  # min(max(i + x dt, −lim), lim), written out (the same values)
-                i = i + x * dt_s
-                i = -lim if -lim > i else i
-                i = lim if lim < i else i
-            if prev is not None:
-                d = d + a * ((x - prev[k]) / dt_s - d)
-            o = scale * (kp * x + ki * i + kd * d)
-            new_i.append(i)
-            new_d.append(d)
-            out.append(o)
-            n2 += o * o
-        self._integral, self._deriv, self._prev = new_i, new_d, e
-        if self.output_limit > 0.0:
-            n = math.sqrt(n2)
-            if n > self.output_limit:
-                f = self.output_limit / n
-                out = [x * f for x in out]
-        return out
+        """:meth:`update` on a list of ``dim`` floats, returning one."""
+        return self.update(e, dt_s, scale, integrate).tolist()
 
     def update1(
         self, error: float, dt_s: float, scale: float = 1.0, integrate: bool = True
     ) -> float:
-        """:meth:`update` of a one-component PID on a float (the force loop's), returning one;
-        the same operations as :meth:`update_list`."""
-        if integrate:
-            lim = self.integral_limit
-            self._integral = [min(max(self._integral[0] + error * dt_s, -lim), lim)]
-        if self._prev is not None:
-            a = dt_s / (self.derivative_tau_s + dt_s)
-            d = self._deriv[0]
-            self._deriv = [d + a * ((error - self._prev[0]) / dt_s - d)]
-        self._prev = [error]
-        out = scale * (self.kp * error + self.ki * self._integral[0] + self.kd * self._deriv[0])
-        if self.output_limit > 0.0:
-            n = math.sqrt(0.0 + out * out)
-            if n > self.output_limit:
-                out = out * (self.output_limit / n)
-        return out
+        """:meth:`update` of a one-component PID on a float, returning one."""
+        return float(self.update([error], dt_s, scale, integrate)[0])
+
+
+_GAINS = ("kp", "ki", "kd", "derivative_tau_s", "integral_limit", "output_limit")

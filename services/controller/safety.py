@@ -2,11 +2,46 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from services.controller.jit import kernel
+
+NEEDS_FALLBACK = -1  # guard_k: a non-finite torque and no previous command to replace it
+
+
+@kernel
+def guard_k(t, tau_max, step, prev, has_prev: bool, out) -> int:
+    """out (n,) = the torque to send for ``t`` (n,): limited to ±tau_max, then to ±step around
+    ``prev`` (with ``has_prev``), which then keeps ``out``. Returns 0, 1 if a clamp acted, +2
+    if ``t`` was not finite and ``prev`` replaced it, or :data:`NEEDS_FALLBACK` (nothing
+    written) if it was not finite and there is no ``prev``."""
+    n = t.shape[0]
+    finite = True
+    for i in range(n):
+        if not np.isfinite(t[i]):
+            finite = False
+    if not finite and not has_prev:
+        return NEEDS_FALLBACK
+    src = t if finite else prev
+    clamped = False
+    for i in range(n):
+        x = src[i]
+        m = tau_max[i]
+        y = -m if -m > x else x
+        y = m if m < y else y
+        if has_prev:
+            lo, hi = prev[i] - step[i], prev[i] + step[i]
+            y = lo if lo > y else y
+            y = hi if hi < y else y
+        if y != x:
+            clamped = True
+        out[i] = y
+    for i in range(n):
+        prev[i] = out[i]
+    return (1 if clamped else 0) + (0 if finite else 2)
 
 
 @dataclass
@@ -29,52 +64,42 @@ class TorqueGuard:
 
     def __post_init__(self) -> None:
         self._step_max = self.dtau_max * self.dt_s
-        self._tau_max = np.asarray(self.tau_max, dtype=float).tolist()
-        self._step = np.asarray(self._step_max, dtype=float).tolist()
-        # The previous command as floats: what the next one's rate limit and fallback use.
-        self._prev = None if self.previous is None else np.asarray(self.previous, float).tolist()
+        self._tau_max_arr = np.array(self.tau_max, dtype=float).reshape(-1)
+        self._step_arr = np.array(self._step_max, dtype=float).reshape(-1)
+        # The previous command: what the next one's rate limit and fallback use.
+        self._has_prev = self.previous is not None
+        self._prev_arr = np.zeros(len(self._tau_max_arr))
+        if self._has_prev:
+            self._prev_arr[:] = np.asarray(self.previous, float)
 
     def apply(self, tau: np.ndarray, fallback: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
         """The torque to send for computed ``tau`` (7,).
 
         ``fallback`` replaces a non-finite ``tau`` when no command was sent yet: an array, or a
         function returning one (called only then, e.g. the gravity torques of the state).
-        Element by element in Python floats (7 values: cheaper than numpy's per-call cost; the
-        same min / max, so the same result).
+        The compiled :func:`guard_k`.
         """
-        if type(tau) is np.ndarray and tau.dtype == np.float64:
-            t = tau.tolist()
+        if type(tau) is np.ndarray and tau.dtype == np.float64 and tau.ndim == 1:
+            t = tau
         else:
-            t = np.asarray(tau, dtype=float).tolist()
-        if len(t) != len(self._tau_max):
-            raise ValueError(f"torque has {len(t)} values, expected {len(self._tau_max)}")
-        prev = self._prev
-        if not all(map(math.isfinite, t)):
+            t = np.asarray(tau, dtype=float).reshape(-1)
+        n = len(self._tau_max_arr)
+        if len(t) != n:
+            raise ValueError(f"torque has {len(t)} values, expected {n}")
+        out = np.empty(n)
+        code = guard_k(t, self._tau_max_arr, self._step_arr, self._prev_arr, self._has_prev, out)
+        if code == NEEDS_FALLBACK:
             self.nonfinite += 1
-            if prev is not None:
-                t = prev
-            else:
-                t = np.asarray(fallback() if callable(fallback) else fallback, float).tolist()
-            if len(t) != len(self._tau_max) or not all(map(math.isfinite, t)):
-                t = [0.0] * len(self._tau_max)
-        # min(max(x, lo), hi) written out: ``lo if lo > x else x`` is exactly max(x, lo) (NaN
-        # and signed zeros included), without two builtin calls per joint and limit.
-        out = []
-        if prev is None:
-            for x, m in zip(t, self._tau_max, strict=True):
-                x = -m if -m > x else x
-                out.append(m if m < x else x)
-        else:  # the limit, then the rate limit around the previous command
-            for x, m, p, s in zip(t, self._tau_max, prev, self._step, strict=True):
-                x = -m if -m > x else x
-                x = m if m < x else x
-                lo, hi = p - s, p + s
-                x = lo if lo > x else x
-                out.append(hi if hi < x else x)
-        if out != t:
+            fb = np.asarray(fallback() if callable(fallback) else fallback, float).reshape(-1)
+            if len(fb) != n or not np.isfinite(fb).all():
+                fb = np.zeros(n)
+            code = guard_k(fb, self._tau_max_arr, self._step_arr, self._prev_arr, False, out)
+        elif code & 2:
+            self.nonfinite += 1
+        if code & 1:
             self.clamped += 1
-        self._prev = out
+        self._has_prev = True
         # A new array each tick, also kept as ``previous`` (for inspection; the guard itself
-        # works on its floats, so a caller changing the array changes nothing here).
-        self.previous = np.array(out)
-        return self.previous
+        # keeps its own copy, so a caller changing the array changes nothing here).
+        self.previous = out
+        return out

@@ -10,33 +10,142 @@
 - :class:`MomentSource`, V_t = R·PID_t(m_xy − τ_d): yields to contact moments about the tool's
   x and y axes.
 
-Each is scaled by the velocity-source factor of the adaptation law (``k_src``). Vectors are
-Python lists of floats (the 1 kHz path: numpy's per-call cost exceeds the arithmetic of three
-components); matrix products stay numpy, whose kernels round differently from a Python sum.
+Each is scaled by the velocity-source factor of the adaptation law (``k_src``). The per-tick
+arithmetic is compiled (the ``*_k`` kernels, :mod:`jit`) over each source's state ``st`` and
+parameters ``prm``; the classes call them on their own arrays, the controller's tick on views of
+its buffers (:meth:`bind`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from common.spatial import cross3_list, dot3, norm3, unit3
 from services.controller.config import ControllerConfig
-from services.controller.pid import PID
-from services.controller.vmp import VMP
+from services.controller.jit import cross3, dot3, kernel, unit3
+from services.controller.pid import PID, PID_PARAMS, pid_state_size, pid_update
+from services.controller.vmp import VMP, vmp_eval_k
+
+PATTERN_PARAMS = 15
+"""prm of :class:`PatternSource`: anchor (3), the tangent axes (3, 2) row by row, the task's
+normal (3), k_track_per_s, track_velocity_limit_m_s, far_approach_speed_m_s."""
+FORCE_STATE = 1 + pid_state_size(1)  # the contact ramp, the force PID
+FORCE_PARAMS = 5 + PID_PARAMS
+"""prm of :class:`ForceSource`: contact_force_n, contact_ramp_s, force_velocity_limit_m_s,
+approach_speed_m_s, far_approach_speed_m_s, then the PID's gains."""
+DIRECTION_STATE = pid_state_size(3)
+DIRECTION_PARAMS = 3 + PID_PARAMS  # the task's x axis, then the PID's gains
+MOMENT_STATE = pid_state_size(2)
+MOMENT_PARAMS = 2 + PID_PARAMS  # the target moments about x and y, then the PID's gains
 
 
+def _bind(obj, st: np.ndarray, prm: np.ndarray, pid_at: tuple[int, int] | None) -> None:
+    st[:] = obj.st
+    prm[:] = obj.prm
+    obj.st, obj.prm = st, prm
+    if pid_at is not None:
+        obj.pid.st, obj.pid.prm = st[pid_at[0] :], prm[pid_at[1] :]
+
+
+@kernel
 def far_blend(height_m: float, near_m: float) -> float:
     """How far into free air ``height_m`` above the task plane is: 0 up to ``near_m``, 1 from
     twice that, linear between."""
     return min(max((height_m - near_m) / near_m, 0.0), 1.0)
 
 
+@kernel
 def free_air_bound(slow_m_s: float, far: float, fast_m_s: float) -> float:
     """A speed bound that is ``slow_m_s`` near the surface and rises to ``fast_m_s`` (never
     below ``slow_m_s``) as ``far`` (:func:`far_blend`) goes from 0 to 1: the approach along
     the normal and the pull back onto the path."""
     fast = max(fast_m_s, slow_m_s)
     return slow_m_s + far * (fast - slow_m_s)
+
+
+@kernel
+def pattern_velocity_k(prm, y, p, k_src: float, free_air: float, out) -> None:
+    """From the VMP's ``y`` (3, 2) (position, velocity, acceleration in the tangent axes):
+    ``out`` (4, 3) = V_VMP, the pattern's own velocity, the path point and its acceleration,
+    world (:meth:`PatternSource.velocity`)."""
+    for r in range(3):
+        a0, a1 = prm[3 + 2 * r], prm[4 + 2 * r]
+        out[1, r] = a0 * y[1, 0] + a1 * y[1, 1]
+        out[2, r] = prm[r] + (a0 * y[0, 0] + a1 * y[0, 1])
+        out[3, r] = a0 * y[2, 0] + a1 * y[2, 1]
+    z = prm[9:12]
+    e0, e1, e2 = out[2, 0] - p[0], out[2, 1] - p[1], out[2, 2] - p[2]
+    en = e0 * z[0] + e1 * z[1] + e2 * z[2]  # the normal is the force task's
+    k = prm[12]
+    t0, t1, t2 = k * (e0 - z[0] * en), k * (e1 - z[1] * en), k * (e2 - z[2] * en)
+    limit = free_air_bound(prm[13], free_air, prm[14])
+    n = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    if n > limit:
+        f = limit / n
+        t0, t1, t2 = t0 * f, t1 * f, t2 * f
+    out[0, 0] = out[1, 0] + k_src * t0
+    out[0, 1] = out[1, 1] + k_src * t1
+    out[0, 2] = out[1, 2] + k_src * t2
+
+
+@kernel
+def force_velocity_k(st, prm, f_target, f_measured, n, dt, k_src, far, may_integrate, out):
+    """out (3,) = V_f (:meth:`ForceSource.velocity`); updates the contact ramp and the PID."""
+    in_contact = f_measured >= prm[0]
+    step = dt / prm[1]
+    ramp = min(max(st[0] + (step if in_contact else -step), 0.0), 1.0)
+    st[0] = ramp
+    e = np.empty(1)
+    e[0] = f_target - f_measured
+    v = np.empty(1)
+    pid_update(st[1:], prm[5:], e, v, dt, k_src, in_contact and may_integrate)
+    approach = free_air_bound(prm[3], far, prm[4])
+    bound = approach + ramp * (prm[2] - approach)
+    c = -min(max(v[0], -bound), bound)
+    out[0], out[1], out[2] = c * n[0], c * n[1], c * n[2]
+
+
+@kernel
+def direction_error_k(prm, R, n, out) -> None:
+    """out (3,) = the direction error [rad] of the tool rotation ``R`` to the normal ``n``
+    (:meth:`DirectionSource.error`)."""
+    z = np.empty(3)
+    x = np.empty(3)
+    for r in range(3):
+        z[r] = R[r, 2]
+        x[r] = R[r, 0]
+    xt = prm[0:3]
+    d = dot3(xt, z)
+    x_des = np.empty(3)
+    x_des[0], x_des[1], x_des[2] = xt[0] - z[0] * d, xt[1] - z[1] * d, xt[2] - z[2] * d
+    unit3(x_des)
+    m = np.empty(3)
+    m[0], m[1], m[2] = -n[0], -n[1], -n[2]
+    tilt = np.empty(3)
+    cross3(z, m, tilt)
+    cross3(x, x_des, m)
+    yaw = dot3(m, z)
+    out[0] = tilt[0] + yaw * z[0]
+    out[1] = tilt[1] + yaw * z[1]
+    out[2] = tilt[2] + yaw * z[2]
+
+
+@kernel
+def direction_velocity_k(st, prm, R, n, dt: float, k_src: float, out) -> None:
+    """out (3,) = V_r, world [rad/s] (:meth:`DirectionSource.velocity`)."""
+    e = np.empty(3)
+    direction_error_k(prm, R, n, e)
+    pid_update(st, prm[3:], e, out, dt, k_src, True)
+
+
+@kernel
+def moment_velocity_k(st, prm, R, w, dt: float, k_src: float, out) -> None:
+    """out (3,) = V_t, world [rad/s] (:meth:`MomentSource.velocity`)."""
+    e = np.empty(2)
+    e[0], e[1] = w[3] - prm[0], w[4] - prm[1]
+    o = np.empty(2)
+    pid_update(st, prm[2:], e, o, dt, k_src, True)
+    for r in range(3):
+        out[r] = R[r, 0] * o[0] + R[r, 1] * o[1]
 
 
 class PatternSource:
@@ -54,13 +163,25 @@ class PatternSource:
         config: ControllerConfig,
     ) -> None:
         self.vmp = vmp
-        self._anchor = anchor_world
-        self.axes = R_world_task[:, :2]  # the tangent plane's axes, (3, 2) world
-        self._normal = R_world_task[:, 2].tolist()
-        self._k_track = config.k_track_per_s
+        self.axes = np.array(R_world_task[:, :2], dtype=float)  # the tangent axes, (3, 2) world
+        self.st = np.zeros(0)
+        self.prm = np.array(
+            [
+                *np.asarray(anchor_world, dtype=float),
+                *self.axes.ravel(),
+                *np.asarray(R_world_task, dtype=float)[:, 2],
+                config.k_track_per_s,
+                config.track_velocity_limit_m_s,
+                config.far_approach_speed_m_s,
+            ]
+        )
         self._track_limit = config.track_velocity_limit_m_s
         self._fast = config.far_approach_speed_m_s
         self.with_acceleration = config.feedforward_inertia > 0.0
+
+    def bind(self, st: np.ndarray, prm: np.ndarray) -> None:
+        """Keep the parameters in ``prm`` (a view of the controller's buffer) from now on."""
+        _bind(self, st, prm, None)
 
     def track_limit(self, free_air: float) -> float:
         """Bound of the pull back [m/s]: ``track_velocity_limit_m_s`` in contact, blending up to
@@ -77,30 +198,12 @@ class PatternSource:
         :meth:`track_limit`. The pattern's velocity and acceleration (in the task's axes, (2,);
         None unless the inertia feed-forward is on) are returned for the feed-forward terms.
         """
-        if self.with_acceleration:
-            uv, duv, dduv = self.vmp.evaluate_with_acceleration(phase, rate)
-        else:
-            (uv, duv), dduv = self.vmp.evaluate(phase, rate), None
-        axes = self.axes
-        v_pattern = axes.dot(duv).tolist()
-        p_path = self._anchor + axes.dot(uv)
-        pp = p_path.tolist()
-        z = self._normal
-        e = [pp[0] - p[0], pp[1] - p[1], pp[2] - p[2]]
-        en = dot3(e, z)  # the normal is the force task's
-        k = self._k_track
-        v_track = [k * (e[0] - z[0] * en), k * (e[1] - z[1] * en), k * (e[2] - z[2] * en)]
-        limit = self.track_limit(free_air)
-        n = norm3(v_track)
-        if n > limit:
-            f = limit / n
-            v_track = [v_track[0] * f, v_track[1] * f, v_track[2] * f]
-        v = [
-            v_pattern[0] + k_src * v_track[0],
-            v_pattern[1] + k_src * v_track[1],
-            v_pattern[2] + k_src * v_track[2],
-        ]
-        return v, v_pattern, p_path, dduv
+        y = np.zeros((3, 2))
+        vmp_eval_k(float(phase), float(rate), *self.vmp.kernel_args(), y, self.with_acceleration)
+        out = np.empty((4, 3))
+        pattern_velocity_k(self.prm, y, np.asarray(p, float), float(k_src), float(free_air), out)
+        dduv = y[2].copy() if self.with_acceleration else None
+        return out[0].tolist(), out[1].tolist(), out[2].copy(), dduv
 
 
 class ForceSource:
@@ -124,12 +227,28 @@ class ForceSource:
             integral_limit=c.force_integral_limit_ns,
             output_limit=c.force_velocity_limit_m_s,
         )
-        self._contact_n = c.contact_force_n
-        self._ramp_s = c.contact_ramp_s
-        self._limit = c.force_velocity_limit_m_s
-        self._approach = c.approach_speed_m_s
-        self._fast = c.far_approach_speed_m_s
-        self.contact_ramp = 0.0  # 0 approaching … 1 in contact: blends the bound of V_f
+        self.st = np.zeros(FORCE_STATE)
+        self.prm = np.array(
+            [
+                c.contact_force_n,
+                c.contact_ramp_s,
+                c.force_velocity_limit_m_s,
+                c.approach_speed_m_s,
+                c.far_approach_speed_m_s,
+                *self.pid.prm,
+            ]
+        )
+        self.pid.st, self.pid.prm = self.st[1:], self.prm[5:]
+
+    def bind(self, st: np.ndarray, prm: np.ndarray) -> None:
+        """Keep the state and parameters in ``st``, ``prm`` (views of the controller's
+        buffers) from now on, starting from the current ones (the PID's too)."""
+        _bind(self, st, prm, (1, 5))
+
+    @property
+    def contact_ramp(self) -> float:
+        """0 approaching … 1 in contact: blends the bound of V_f."""
+        return float(self.st[0])
 
     def velocity(
         self,
@@ -143,15 +262,10 @@ class ForceSource:
     ) -> list[float]:
         """V_f (3,) for target and measured force along ``n`` (unit, world) [N]; ``far`` from
         :func:`far_blend`; ``may_integrate`` False holds the integral even in contact."""
-        in_contact = f_measured >= self._contact_n
-        step = dt / self._ramp_s
-        ramp = min(max(self.contact_ramp + (step if in_contact else -step), 0.0), 1.0)
-        self.contact_ramp = ramp
-        v = self.pid.update1(f_target - f_measured, dt, k_src, in_contact and may_integrate)
-        approach = free_air_bound(self._approach, far, self._fast)
-        bound = approach + ramp * (self._limit - approach)
-        c = -min(max(v, -bound), bound)
-        return [c * n[0], c * n[1], c * n[2]]
+        out = np.empty(3)
+        args = (float(f_target), float(f_measured), np.asarray(n, float), float(dt))
+        force_velocity_k(self.st, self.prm, *args, float(k_src), float(far), may_integrate, out)
+        return out.tolist()
 
 
 class DirectionSource:
@@ -174,22 +288,27 @@ class DirectionSource:
             integral_limit=c.dir_integral_limit_rad_s,
             output_limit=c.dir_velocity_limit_rad_s,
         )
-        self._x_task = R_world_task[:, 0].tolist()
+        self.st = self.pid.st
+        self.prm = np.array([*np.asarray(R_world_task, float)[:, 0], *self.pid.prm])
+        self.pid.prm = self.prm[3:]
 
-    def error(self, R: list[list[float]], n: list[float]) -> list[float]:
-        """The direction error (3,) [rad] of the tool rotation ``R`` (rows) to the normal n̂."""
-        z = [R[0][2], R[1][2], R[2][2]]
-        x = [R[0][0], R[1][0], R[2][0]]
-        xt = self._x_task
-        d = dot3(xt, z)
-        x_des = unit3([xt[0] - z[0] * d, xt[1] - z[1] * d, xt[2] - z[2] * d])
-        tilt = cross3_list(z, [-n[0], -n[1], -n[2]])
-        yaw = dot3(cross3_list(x, x_des), z)
-        return [tilt[0] + yaw * z[0], tilt[1] + yaw * z[1], tilt[2] + yaw * z[2]]
+    def bind(self, st: np.ndarray, prm: np.ndarray) -> None:
+        """Keep the state and parameters in ``st``, ``prm`` (views of the controller's
+        buffers) from now on, starting from the current ones."""
+        _bind(self, st, prm, (0, 3))
 
-    def velocity(self, R: list[list[float]], n: list[float], dt: float, k_src: float) -> list:
+    def error(self, R, n: list[float]) -> list[float]:
+        """The direction error (3,) [rad] of the tool rotation ``R`` (3, 3) to the normal n̂."""
+        out = np.empty(3)
+        direction_error_k(self.prm, np.asarray(R, float), np.asarray(n, float), out)
+        return out.tolist()
+
+    def velocity(self, R, n: list[float], dt: float, k_src: float) -> list:
         """V_r (3,) world [rad/s]."""
-        return self.pid.update_list(self.error(R, n), dt, k_src)
+        out = np.empty(3)
+        args = (np.asarray(R, float), np.asarray(n, float), float(dt), float(k_src))
+        direction_velocity_k(self.st, self.prm, *args, out)
+        return out.tolist()
 
 
 class MomentSource:
@@ -206,12 +325,19 @@ class MomentSource:
             integral_limit=c.torque_integral_limit_nms,
             output_limit=c.torque_velocity_limit_rad_s,
         )
-        self._target = list(config.moment_target_nm)
+        self.st = self.pid.st
+        self.prm = np.array([*config.moment_target_nm, *self.pid.prm], dtype=float)
+        self.pid.prm = self.prm[2:]
 
-    def velocity(
-        self, R_xy: np.ndarray, wrench: list[float], dt: float, k_src: float
-    ) -> list[float]:
-        """V_t (3,) world [rad/s]: ``R_xy`` the tool's x and y axes (3, 2) world, ``wrench`` the
-        F/T reading (6,) tool frame."""
-        e = [wrench[3] - self._target[0], wrench[4] - self._target[1]]
-        return R_xy.dot(np.array(self.pid.update_list(e, dt, k_src))).tolist()
+    def bind(self, st: np.ndarray, prm: np.ndarray) -> None:
+        """Keep the state and parameters in ``st``, ``prm`` (views of the controller's
+        buffers) from now on, starting from the current ones."""
+        _bind(self, st, prm, (0, 2))
+
+    def velocity(self, R, wrench: list[float], dt: float, k_src: float) -> list[float]:
+        """V_t (3,) world [rad/s]: ``R`` the tool's rotation (3, 3) world (its x and y axes
+        act), ``wrench`` the F/T reading (6,) tool frame."""
+        out = np.empty(3)
+        args = (np.asarray(R, float), np.asarray(wrench, float), float(dt), float(k_src))
+        moment_velocity_k(self.st, self.prm, *args, out)
+        return out.tolist()

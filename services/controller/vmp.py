@@ -14,12 +14,79 @@ the learned shape is kept.
 
 from __future__ import annotations
 
-import bisect
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from common.errors import ConfigError
+from services.controller.jit import kernel
+
+_TWO_PI = 2.0 * math.pi
+
+
+@kernel
+def vmp_eval_k(x, dx_dt, centers, weights, kappa, inv_var, periodic, hx, hy, out, with_acc):
+    """The VMP at one phase ``x``: ``out`` (3, dim) = y, dy/dt and (``with_acc``) d²y/dt² at
+    the phase rate ``dx_dt`` [1/s] (else row 2 is left as it is). ``centers`` (K,),
+    ``weights`` (K, dim), the knots of h ``hx`` (n,), ``hy`` (n, dim); ``kappa`` the von Mises
+    concentration (``periodic``), ``inv_var`` 1/σ² of the Gaussians (open). One pass over the
+    kernels; returns the wrapped phase."""
+    k_n, dim = weights.shape
+    if periodic:
+        x = x % 1.0
+    else:
+        x = min(max(x, 0.0), 1.0)
+    w2 = _TWO_PI * kappa
+    f = np.zeros(dim)
+    df = np.zeros(dim)
+    d2f = np.zeros(dim)
+    s = 0.0
+    ds = 0.0
+    d2s = 0.0
+    for k in range(k_n):
+        d = x - centers[k]
+        if periodic:
+            a = _TWO_PI * d
+            psi = math.exp(kappa * (math.cos(a) - 1.0))
+            dpsi = psi * (-w2 * math.sin(a))
+            if with_acc:
+                d2psi = psi * ((w2 * math.sin(a)) ** 2 - _TWO_PI * w2 * math.cos(a))
+            else:
+                d2psi = 0.0
+        else:
+            psi = math.exp((-0.5 * inv_var) * d * d)
+            dpsi = psi * (-inv_var * d)
+            d2psi = psi * (inv_var * inv_var * d * d - inv_var)
+        s += psi
+        ds += dpsi
+        d2s += d2psi
+        for j in range(dim):
+            wkj = weights[k, j]
+            f[j] += psi * wkj
+            df[j] += dpsi * wkj
+            d2f[j] += d2psi * wkj
+    # h: piecewise linear through the knots (bisect_right, then the segment's index).
+    n = hx.shape[0]
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < hx[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    i = min(max(lo - 1, 0), n - 2)
+    width, dx = hx[i + 1] - hx[i], x - hx[i]
+    rate2 = dx_dt * dx_dt
+    for j in range(dim):
+        fj = f[j] / s
+        dfj = (df[j] - fj * ds) / s
+        slope = (hy[i + 1, j] - hy[i, j]) / width
+        out[0, j] = hy[i, j] + slope * dx + fj
+        out[1, j] = (slope + dfj) * dx_dt
+        if with_acc:
+            out[2, j] = (d2f[j] - 2.0 * dfj * ds - fj * d2s) / s * rate2
+    return x
 
 
 @dataclass
@@ -63,7 +130,7 @@ class VMP:
         self.weights = np.zeros((k, self.dim))
         self.h_x = np.array([0.0, 1.0])
         self.h_y = np.zeros((2, self.dim))
-        self._h_version = 0  # counts in-place changes of h_y (the lists of _h_lists)
+        self._h_version = 0  # counts in-place changes of h_y (for kernel_args)
 
     # -- kernels -------------------------------------------------------------------------------
 
@@ -183,99 +250,39 @@ class VMP:
         d2f = (d2psi @ self.weights - 2.0 * df * ds - f * d2s) / s
         return d2f * dx_dt**2
 
-    def _kernels_at(self, x: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-        """The wrapped phase, the offsets from the centres (K,), and the raw kernels and their
-        x-derivatives (K,) at one phase (rows 0 and 1 of one (2, K) buffer, overwritten by
-        the next call)."""
-        d, a, c, sn, kernels = self._buffers()
-        psi, dpsi = kernels
-        k = self._constants()
-        if self.periodic:
-            x = float(x) % 1.0
-            k[0][()] = x  # numpy ufuncs take a 0-d array faster than a Python float
-            np.subtract(k[0], self.centers, out=d)
-            np.multiply(d, k[1], out=a)  # 2π·d
-            np.cos(a, out=c)  # psi = exp(κ (cos a − 1)), as in _raw_psi, without temporaries
-            np.subtract(c, k[2], out=c)
-            np.multiply(c, k[3], out=c)
-            np.exp(c, out=psi)
-            np.sin(a, out=sn)
-            np.multiply(sn, k[4], out=sn)  # (−2πκ)·sin a
-            np.multiply(psi, sn, out=dpsi)
-        else:
-            x = min(max(float(x), 0.0), 1.0)
-            np.subtract(x, self.centers, out=d)
-            psi[:] = np.exp((-0.5 * self._inv_var) * d * d)
-            dpsi[:] = psi * (-self._inv_var * d)
-        return x, d, psi, dpsi
-
-    def _buffers(self) -> tuple[np.ndarray, ...]:
-        """Scratch arrays of the single-phase path: d, a, cos, sin (K,) and the kernels (2, K)."""
-        buffers = self.__dict__.get("_scratch")
-        if buffers is None or buffers[0].shape != self.centers.shape:
-            k = self.centers.shape[0]
-            buffers = (*np.empty((4, k)), np.empty((2, k)))
-            self._scratch = buffers
-        return buffers
-
-    def _constants(self) -> tuple[np.ndarray, ...]:
-        """0-d arrays of the single-phase path: the phase, 2π, 1, κ, −2πκ."""
-        k = self.__dict__.get("_consts")
-        if k is None or k[3] != self._kappa:
-            k = tuple(
-                np.array(v)
-                for v in (0.0, 2.0 * np.pi, 1.0, self._kappa, -2.0 * np.pi * self._kappa)
+    def kernel_args(self) -> tuple:
+        """The arguments of :func:`vmp_eval_k` after the phase and its rate: the arrays of this
+        VMP (C-contiguous float64), its widths and whether it is periodic."""
+        c = self.__dict__.get("_kargs")
+        key = (self.weights, self.h_x, self.h_y, self._h_version)
+        if (
+            c is None
+            or any(a is not b for a, b in zip(c[0], key[:3], strict=True))
+            or c[1] != key[3]
+        ):
+            args = (
+                np.ascontiguousarray(self.centers, dtype=float),
+                np.ascontiguousarray(self.weights, dtype=float),
+                float(self._kappa),
+                float(self._inv_var),
+                bool(self.periodic),
+                np.ascontiguousarray(self.h_x, dtype=float),
+                np.ascontiguousarray(self.h_y, dtype=float),
             )
-            self._consts = k
-        return k
-
-    def _h_lists(self) -> tuple[list[float], list[list[float]]]:
-        """The knots of h as Python lists, rebuilt when ``h_x`` or ``h_y`` was replaced or
-        changed (:meth:`insert_via_point`, :meth:`translate`, :meth:`fit`)."""
-        c = self.__dict__.get("_h_cache")
-        if c is None or c[0] is not self.h_x or c[1] is not self.h_y or c[2] != self._h_version:
-            c = (self.h_x, self.h_y, self._h_version, self.h_x.tolist(), self.h_y.tolist())
-            self._h_cache = c
-        return c[3], c[4]
-
-    def _at(self, x: float, psi: np.ndarray, dpsi: np.ndarray, dx_dt: float) -> tuple:
-        """(y, dy/dt) (dim,) from the kernels at ``x``, and f, df/dx (dim) and the kernels'
-        sums S, dS/dx that the acceleration reuses."""
-        if psi.base is not None and psi.base is dpsi.base:  # rows of one buffer: one reduce
-            s, ds = np.add.reduce(psi.base, 1).tolist()  # each row as np.add.reduce(row)
-        else:
-            s, ds = float(np.add.reduce(psi)), float(np.add.reduce(dpsi))
-        # The dim-sized rest in Python floats (numpy's per-call cost exceeds the arithmetic
-        # there; the same operations in the same order, so the same result to the bit).
-        f = [fw / s for fw in psi.dot(self.weights).tolist()]
-        df = [(dw - fj * ds) / s for dw, fj in zip(dpsi.dot(self.weights).tolist(), f, strict=True)]
-        # h: piecewise linear through the few knots.
-        hx, hy = self._h_lists()
-        i = min(max(bisect.bisect_right(hx, x) - 1, 0), len(hx) - 2)
-        y0, y1 = hy[i], hy[i + 1]
-        width, dx = hx[i + 1] - hx[i], x - hx[i]
-        slope = [(b - a) / width for a, b in zip(y0, y1, strict=True)]
-        y = [a + k * dx + fj for a, k, fj in zip(y0, slope, f, strict=True)]
-        dy = [(k + dfj) * dx_dt for k, dfj in zip(slope, df, strict=True)]
-        return np.array(y), np.array(dy), f, df, s, ds
+            c = (key[:3], key[3], args)
+            self._kargs = c
+        return c[2]
 
     def evaluate(self, x: float, dx_dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(y (dim,), dy/dt (dim,))`` at one phase: the 1 kHz path, kernels computed once."""
-        x, _, psi, dpsi = self._kernels_at(x)
-        y, dy, *_ = self._at(x, psi, dpsi, dx_dt)
-        return y, dy
+        out = np.zeros((3, self.dim))
+        vmp_eval_k(float(x), float(dx_dt), *self.kernel_args(), out, False)
+        return out[0], out[1]
 
     def evaluate_with_acceleration(
         self, x: float, dx_dt: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(y, dy/dt, d²y/dt²)``, each (dim,), at one phase and a constant phase rate."""
-        x, d, psi, dpsi = self._kernels_at(x)
-        y, dy, f, df, s, ds = self._at(x, psi, dpsi, dx_dt)
-        d2psi = self._d2psi(d, psi)
-        d2s = float(np.add.reduce(d2psi))
-        rate2 = dx_dt * dx_dt
-        ddy = [
-            (d2w - 2.0 * dfj * ds - fj * d2s) / s * rate2
-            for d2w, dfj, fj in zip((d2psi @ self.weights).tolist(), df, f, strict=True)
-        ]
-        return y, dy, np.array(ddy)
+        out = np.zeros((3, self.dim))
+        vmp_eval_k(float(x), float(dx_dt), *self.kernel_args(), out, True)
+        return out[0], out[1], out[2]
