@@ -85,12 +85,15 @@ def rss_mb(pid: int) -> float:
 
 
 class Feed:
-    """A synthetic 1 kHz episode published from a thread: State, Telemetry, Command per tick."""
+    """A synthetic episode published from a thread: State, Telemetry, Command per tick, one tick
+    every ``period_s`` of wall time (1 ms: 1 kHz realtime)."""
 
-    def __init__(self, session, keys: Keys) -> None:
+    def __init__(self, session, keys: Keys, period_s: float = 1e-3) -> None:
         self.pubs = {n: session.declare_publisher(getattr(keys, n)) for n in
                      ("episode", "state", "telemetry", "command")}  # fmt: skip
+        self.period_s = period_s  # wall time per tick [s]
         self.tick = 0
+        self.ticks: int | None = None  # stop after this many ticks (None: at stop())
         self.events = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -111,20 +114,26 @@ class Feed:
     def _run(self) -> None:
         z6, z7 = np.zeros(6), np.zeros(7)
         t_next = time.perf_counter()
-        while not self._stop.is_set():
+        while not self._stop.is_set() and (self.ticks is None or self.tick < self.ticks):
             k, now = self.tick, time.time()
             self.pubs["state"].put(synthetic_state(k, now).encode())
             self.pubs["telemetry"].put(synthetic_telemetry(k, z6, z6, now).encode())
             cmd = Command(seq=k, t_sim=k * 1e-3, t_wall=now, tick=k, tau=z7)
             self.pubs["command"].put(cmd.encode())
             self.tick += 1
-            t_next += 1e-3
+            t_next += self.period_s
             pause = t_next - time.perf_counter()
             if pause > 0:
                 time.sleep(pause)
 
-    def start(self) -> None:
+    def start(self, ticks: int | None = None) -> None:
+        """Publish from a thread until :meth:`stop`, or ``ticks`` ticks."""
+        self.ticks = ticks
         self._thread.start()
+
+    def wait(self) -> None:
+        """Until the thread published its ``ticks``."""
+        self._thread.join()
 
     def stop(self) -> None:
         self._stop.set()

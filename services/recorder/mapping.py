@@ -62,6 +62,7 @@ from services.recorder.batches import (
     Strips,
     Texts,
 )
+from services.recorder.columns import Block, as_block
 from services.recorder.scene import ArmScene, estimate_obstacle, quat_wxyz_to_matrix, scene_statics
 
 JOINTS = tuple(f"joint {i + 1}" for i in range(7))
@@ -156,7 +157,9 @@ class Mapping:
     """How one message type is recorded.
 
     tag: the message type's tag.
-    fn: messages (one flush, arrival order, repeats removed) → batches.
+    fn: messages (one flush, arrival order, repeats removed) → batches; the mappings of the
+        1 kHz types (``columns.ROW_TAGS``) take them as a :class:`~columns.Block` of columns,
+        or as a list of messages.
     monotonic: keep only messages whose ``tick`` is newer than the last kept one (the lockstep
         bridge re-publishes a state until it is answered; the controller repeats its command).
     key: otherwise, a message equal to the previous one under ``key`` is a repeat (periodic
@@ -181,8 +184,11 @@ def _content(m: Message) -> tuple:
     )
 
 
-def keep_new(mapping: Mapping, msgs: list[Message], ctx: MapContext) -> list[Message]:
-    """The messages of ``msgs`` that are not repeats; counts the repeats in ``ctx.repeats``."""
+def keep_new(mapping: Mapping, msgs: list[Message] | Block, ctx: MapContext):
+    """The messages of ``msgs`` (a list, or a block of a monotonic type) that are not repeats;
+    counts the repeats in ``ctx.repeats``."""
+    if isinstance(msgs, Block):
+        return _keep_new_rows(mapping, msgs, ctx)
     out = []
     tag = mapping.tag
     for m in msgs:
@@ -199,6 +205,28 @@ def keep_new(mapping: Mapping, msgs: list[Message], ctx: MapContext) -> list[Mes
             ctx.last_key[tag] = k
         out.append(m)
     return out
+
+
+def _keep_new_rows(mapping: Mapping, block: Block, ctx: MapContext) -> Block:
+    """:func:`keep_new` of a block: a row is kept if its tick is above every tick before it
+    (the last kept one's included), as the message-by-message rule keeps it."""
+    if not mapping.monotonic:
+        if mapping.key is None:
+            return block
+        raise TypeError(f"{mapping.tag}: repeats by key are found in lists of messages only")
+    if not len(block):
+        return block
+    tag = mapping.tag
+    ticks = block["tick"]
+    last = ctx.last_tick.get(tag, -1)
+    before = np.maximum.accumulate(np.concatenate(([last], ticks[:-1])))
+    keep = ticks > before
+    ctx.last_tick[tag] = max(last, int(ticks.max()))
+    repeats = len(block) - int(np.count_nonzero(keep))
+    if not repeats:
+        return block
+    ctx.repeats[tag] += repeats
+    return block.take(keep)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -240,30 +268,33 @@ STATE_VECTORS = (
 STATE_FLAGS = (("/state/contact", "contact"), ("/state/held", "held"))
 
 
-def map_state(msgs: list[State], ctx: MapContext) -> list:
+def map_state(msgs: Block | list[State], ctx: MapContext) -> list:
     """Every State field at 1 kHz; the arm, the force arrow and the tool path at the scene rate."""
-    t_s, ticks = _times(msgs, _tick_of)
-    out: list = [_series(e, t_s, ticks, msgs, f) for e, f, _ in STATE_VECTORS]
-    out += [_series(e, t_s, ticks, msgs, f) for e, f in STATE_FLAGS]
-    ctx.last_p_tool = msgs[-1].p_world_tool
+    b = as_block(msgs)
+    t_s, ticks = b["t_sim"], b["tick"]
+    out: list = [Scalars(e, t_s, ticks, b[f]) for e, f, _ in STATE_VECTORS]
+    out += [Scalars(e, t_s, ticks, b.floats(f)) for e, f in STATE_FLAGS]
+    ctx.last_p_tool = b["p_world_tool"][-1].copy()
     every = ctx.config.scene_every_ticks
     mask = ticks % every == 0
     if not mask.any():
         return out
-    frames = [m for m, keep in zip(msgs, mask, strict=True) if keep]
     ft, fk = t_s[mask], ticks[mask]
     if ctx.scene is not None:
-        for link, (trans, quat) in ctx.scene.poses(np.stack([m.q for m in frames])).items():
+        for link, (trans, quat) in ctx.scene.poses(b["q"][mask]).items():
             out.append(Poses(ctx.scene.entity(link), ft, fk, trans, quat))
-    p = np.stack([m.p_world_tool for m in frames])  # (k, 3)
+    p = b["p_world_tool"][mask]  # (k, 3)
     f_world = np.stack(
-        [quat_wxyz_to_matrix(m.quat_world_tool) @ m.wrench_tool[:3] for m in frames]
+        [
+            quat_wxyz_to_matrix(quat) @ wrench[:3]
+            for quat, wrench in zip(b["quat_world_tool"][mask], b["wrench_tool"][mask], strict=True)
+        ]
     )  # (k, 3) force on the tool, world frame [N]
     out.append(Arrows("/world/tool/force", ft, fk, p, f_world * ctx.config.force_arrow_m_per_n))
     out.append(Points("/world/tool/point", ft, fk, p, color=TOOL_PATH, radius_m=0.005))
     path_every = max(every, round(ctx.config.path_every_s / ctx.config.dt_s))
     strips, st, sk = [], [], []
-    for i in range(len(frames)):
+    for i in range(len(ft)):
         ctx.path.append(p[i])
         if len(ctx.path) > ctx.config.path_max_points:
             ctx.path = ctx.path[::-2][::-1]  # every other point, keeping the newest
@@ -282,10 +313,10 @@ def map_state(msgs: list[State], ctx: MapContext) -> list:
 # --------------------------------------------------------------------------- command
 
 
-def map_command(msgs: list[Command], ctx: MapContext) -> list:
+def map_command(msgs: Block | list[Command], ctx: MapContext) -> list:
     """The torque command the robot bridge receives."""
-    t_s, ticks = _times(msgs, _tick_of)
-    return [_series("/command/tau", t_s, ticks, msgs, "tau")]
+    b = as_block(msgs)
+    return [Scalars("/command/tau", b["t_sim"], b["tick"], b["tau"])]
 
 
 # --------------------------------------------------------------------------- telemetry
@@ -312,36 +343,36 @@ TELEMETRY_VECTORS = (
 )
 
 
-def map_telemetry(msgs: list[Telemetry], ctx: MapContext) -> list:
+def map_telemetry(msgs: Block | list[Telemetry], ctx: MapContext) -> list:
     """Every Telemetry field; the mode as a state track with a marker at each transition."""
-    t_s, ticks = _times(msgs, _tick_of)
-    out: list = [_series(e, t_s, ticks, msgs, f) for e, f in TELEMETRY_SCALARS]
-    out += [_series(e, t_s, ticks, msgs, f) for e, f, _ in TELEMETRY_VECTORS]
+    b = as_block(msgs)
+    t_s, ticks = b["t_sim"], b["tick"]
+    out: list = [Scalars(e, t_s, ticks, b.floats(f)) for e, f in TELEMETRY_SCALARS]
+    out += [Scalars(e, t_s, ticks, b[f]) for e, f, _ in TELEMETRY_VECTORS]
     changes = []
-    for i, m in enumerate(msgs):
-        if m.mode != ctx.last_mode:
+    last = ctx.last_mode
+    for i, mode in enumerate(b["mode"]):
+        if mode != last:
             changes.append(i)
-            ctx.last_mode = m.mode
+            last = mode
+    ctx.last_mode = last
     if changes:
         idx = np.array(changes)
         ct, ck = t_s[idx], ticks[idx]
-        modes = tuple(msgs[i].mode for i in changes)
+        modes = tuple(b["mode"][i] for i in changes)
         out.append(States("/control/mode", ct, ck, modes))
-        scale = np.array([msgs[i].stiffness_scale for i in changes])
-        out.append(Scalars("/control/mode_marker", ct, ck, scale))
+        out.append(Scalars("/control/mode_marker", ct, ck, b.floats("stiffness_scale")[idx]))
         texts = tuple(f"controller mode: {m}" for m in modes)
         out.append(Texts("/control/mode_log", ct, ck, texts))
-    ctx.last_f_target_n = msgs[-1].f_target_n
+    ctx.last_f_target_n = float(b["f_target_n"][-1])
     mask = ticks % ctx.config.scene_every_ticks == 0
     if mask.any():
-        ft, fk = t_s[mask], ticks[mask]
-        frames = [m for m, keep in zip(msgs, mask, strict=True) if keep]
         out.append(
             Points(
                 "/world/tool/reference",
-                ft,
-                fk,
-                np.stack([m.p_ref_world for m in frames]),
+                t_s[mask],
+                ticks[mask],
+                b["p_ref_world"][mask],
                 color=(60, 200, 90),
                 radius_m=0.004,
             )

@@ -1,7 +1,9 @@
 """The recorder service: everything on ``comply/<robot>/**`` into one Rerun recording per episode.
 
-- Subscribes to ``Keys.all`` with a bounded Zenoh ring (no Python callback on Zenoh's threads),
-  drains it in the loop and decodes every payload with ``decode_any``; a rejected payload is
+- Subscribes to ``Keys.all`` with a bounded Zenoh ring (no Python callback on Zenoh's threads)
+  read by a thread of its own (``inbox.py``); the loop sleeps until samples come or periodic
+  work is due, and decodes every payload once: State, Command and Telemetry into rows of their
+  type's columns (``columns.py``), the others with ``decode_any``. A rejected payload is
   counted (by reason and by key) and recording goes on.
 - An episode's recording opens at the sim's ``EpisodeEvent`` "start" (its id derived from it,
   ``recording_id.py``) and closes at its "end" (after ``linger_s`` for late samples), at the
@@ -19,8 +21,9 @@
 - A restarted recorder (no "start" seen; states flow) continues the recording of its run
   folder if that one never closed and its states go on: same recording id, new segments after
   the old ones. Other states are recorded after ``late_start_s`` as before.
-- Messages are batched per type and mapped (``mapping.py``) every ``flush_s``; each entity is
-  sent with one ``send_columns`` per flush, which keeps up with 1 kHz State and Telemetry.
+- Messages are batched per type and mapped (``mapping.py``) every ``flush_s`` (by default at
+  each segment); each entity is sent with one ``send_columns`` per flush, which keeps up with
+  1 kHz State, Telemetry and Command.
 
 The services never import rerun: only this package does.
 """
@@ -30,6 +33,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import math
 import os
 import shutil
 import sys
@@ -39,20 +43,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from common.messages import (
+    MESSAGE_TYPES,
     DecodeStats,
     EpisodeEvent,
     InvalidMessage,
     Message,
     Mode,
     Reason,
+    Row,
     State,
-    decode_any,
+    decode_row,
+    row_of,
 )
 from common.transport import declare_alive
 from services.common_loop import add_common_arguments, start_service
+from services.recorder.columns import ROW_TAGS, Block, RowBuffer, field_index, message_of
+from services.recorder.inbox import KeyedInbox
 from services.recorder.mapping import (
     MAPPINGS,
     MapContext,
@@ -65,13 +73,17 @@ from services.recorder.recording_id import recording_id, run_dir, safe_name, wal
 from services.recorder.segments import RECORDING, SEGMENTS, SUMMARY, os_error_text
 from services.samples import Reservoir
 
-IDLE_S = 0.002  # sleep of the loop when nothing arrived [s]
+STOP_CHECK_S = 0.2  # longest sleep of the loop: how soon it sees SIGINT / SIGTERM [s]
+PACE_S = 0.01
+"""While samples flow, the loop takes them at most this often (``inbox.KeyedInbox``) [s]."""
+VIEWER_FLUSH_S = 0.1
+"""Default ``--flush-s`` when streaming to a viewer (``--connect``, ``--spawn``) [s]."""
 
 MAX_JUMP_TICKS = 10_000
 """A message whose tick (a mode's effective tick) is this far past the newest state seen is
 refused as from the future (counted), so a forged far-future tick never lands on the
 timeline; a state that goes back starts a new timeline."""
-MAX_DRAIN = 4096  # payloads taken from the ring per loop iteration, so flushes stay on time
+_TICK = {tag: field_index(MESSAGE_TYPES[tag], "tick") for tag in ROW_TAGS}  # in a Row
 LAG_TAGS = ("state", "telemetry")  # messages whose lag the recorder reports
 TRIM_S = 5.0
 """Every this long [s] the loop hands the heap's free pages back to the OS (``malloc_trim``):
@@ -97,7 +109,9 @@ class RecorderConfig:
     recording_id: Rerun recording id to use instead of the one derived from the episode.
     grpc_url: also stream every recording to this Rerun viewer, or None.
     mapping: sampling of what is logged (scene rate, ...).
-    flush_s: batching period: every entity is sent at most once per period [s].
+    flush_s: batching period: every entity is sent at most once per period [s]; the default is
+        the segment period (one ``send_columns`` per entity and segment: Rerun's cost is
+        mostly per call); ``--flush-s`` is 0.1 s when streaming to a viewer.
     min_rows: a flush waits until some type has this many new messages, or ``max_flush_s``
         passed: in a lockstep episode slower than real time, chunks stay as large as at 1 kHz
         realtime (fewer, larger chunks make a smaller file).
@@ -118,7 +132,7 @@ class RecorderConfig:
     recording_id: str | None = None
     grpc_url: str | None = None
     mapping: MappingConfig = field(default_factory=MappingConfig)
-    flush_s: float = 0.1
+    flush_s: float = 0.5
     min_rows: int = 100
     max_flush_s: float = 1.0
     linger_s: float = 0.5
@@ -139,12 +153,15 @@ class SeqGaps:
 
     def see(self, msg: Message) -> None:
         """Account for one decoded message."""
-        tag = msg.TAG
+        self.see_seq(msg.TAG, msg.seq)
+
+    def see_seq(self, tag: str, seq: int) -> None:
+        """Account for message ``seq`` of type ``tag``."""
         prev = self.last.get(tag)
-        if prev is not None and msg.seq > prev + 1:
-            self.gaps[tag] += msg.seq - prev - 1
-        if prev is None or msg.seq > prev or msg.seq < prev - 1000:
-            self.last[tag] = msg.seq  # (a much smaller seq: the publisher restarted)
+        if prev is not None and seq > prev + 1:
+            self.gaps[tag] += seq - prev - 1
+        if prev is None or seq > prev or seq < prev - 1000:
+            self.last[tag] = seq  # (a much smaller seq: the publisher restarted)
 
 
 class Episode:
@@ -156,7 +173,7 @@ class Episode:
         self.info = info
         self.folder = folder
         self.final = folder / RECORDING
-        self.pending: dict[str, list[Message]] = {}
+        self.pending: dict[str, list[Message] | RowBuffer] = {}  # rows for ROW_TAGS
         self.stats = DecodeStats()
         self.rejected_keys: Counter[str] = Counter()
         self.seq = SeqGaps()
@@ -214,21 +231,17 @@ class Recorder:
     def handle(self, key: str, payload: bytes, now: float) -> None:
         """One payload from ``key`` at monotonic time ``now`` [s]."""
         try:
-            msg = decode_any(payload)
+            msg = decode_row(payload, ROW_TAGS)
         except InvalidMessage as e:
             self._reject(key, e)
+            return
+        if type(msg) is Row:
+            self._handle_row(key, msg, now)
             return
         tick = msg.effective_tick if isinstance(msg, Mode) else getattr(msg, "tick", None)
         newest = self.newest_state_tick
         if tick is not None and newest is not None and tick > newest + MAX_JUMP_TICKS:
-            self._reject(
-                key,
-                InvalidMessage(
-                    Reason.FUTURE,
-                    f"{msg.TAG}: tick {tick} is more than {MAX_JUMP_TICKS} ticks past the newest "
-                    f"state ({newest})",
-                ),
-            )
+            self._reject(key, _future(msg.TAG, tick, newest))
             return
         self.stats.ok += 1
         if isinstance(msg, State):
@@ -248,6 +261,33 @@ class Recorder:
             ep.info["end"] = msg.detail or "end"
             ep.close_at = now + self.config.linger_s
 
+    def _handle_row(self, key: str, row: Row, now: float) -> None:
+        """:meth:`handle` of a State, Command or Telemetry: its row goes to its type's buffer."""
+        cls, values = row
+        tag = cls.TAG
+        tick = values[_TICK[tag]]
+        newest = self.newest_state_tick
+        if newest is not None and tick > newest + MAX_JUMP_TICKS:
+            self._reject(key, _future(tag, tick, newest))
+            return
+        self.stats.ok += 1
+        if tag == "state":
+            self.newest_state_tick = tick  # a tick that goes back: a new timeline
+        ep = self.episode
+        if ep is None:
+            self.waiting.append(message_of(row))
+            if tag == "state" and self.first_state_wall is None:
+                self.first_state_wall = now
+            return
+        ep.stats.ok += 1
+        ep.seq.see_seq(tag, values[0])
+        if tag == "state" and tick > ep.last_tick:
+            ep.last_tick = tick
+        buffer = ep.pending.get(tag)
+        if buffer is None:
+            buffer = ep.pending[tag] = RowBuffer(cls)
+        buffer.rows.append(values)
+
     def _reject(self, key: str, error: InvalidMessage) -> None:
         self.stats.count_rejected(error)
         if self.episode is not None:
@@ -262,7 +302,13 @@ class Recorder:
         ep.seq.see(msg)
         if msg.TAG == "state":
             ep.last_tick = max(ep.last_tick, msg.tick)
-        ep.pending.setdefault(msg.TAG, []).append(msg)
+        if msg.TAG in ROW_TAGS:
+            buffer = ep.pending.get(msg.TAG)
+            if buffer is None:
+                buffer = ep.pending[msg.TAG] = RowBuffer(type(msg))
+            buffer.rows.append(row_of(msg).values)
+        else:
+            ep.pending.setdefault(msg.TAG, []).append(msg)
 
     # -- episodes ------------------------------------------------------------------------------
 
@@ -508,8 +554,11 @@ class Recorder:
         for tag in order:
             try:
                 mapping = mapping_for(tag)
-                msgs = keep_new(mapping, pending[tag], ep.ctx)
-                if not msgs:
+                items = pending[tag]
+                if isinstance(items, RowBuffer):
+                    items = items.block()
+                msgs = keep_new(mapping, items, ep.ctx)
+                if not len(msgs):
                     continue
                 ep.kept[tag] += len(msgs)
                 ep.sink.send_all(mapping.fn(msgs, ep.ctx))
@@ -519,7 +568,32 @@ class Recorder:
                     self.log.exception("mapping %s failed: %s", tag, exc)
                 continue
             if tag in LAG_TAGS:
-                ep.lags_s.add(wall - np.fromiter((m.t_wall for m in msgs), float, len(msgs)))
+                t_wall = (
+                    msgs["t_wall"]
+                    if isinstance(msgs, Block)
+                    else np.fromiter((m.t_wall for m in msgs), float, len(msgs))
+                )
+                ep.lags_s.add(wall - t_wall)
+
+    def due(self) -> float:
+        """Monotonic time [s] at which :meth:`poll` has work next, with no more messages
+        coming (``inf``: none until one comes): the loop sleeps until then."""
+        cfg = self.config
+        ep = self.episode
+        if ep is None:
+            if self.first_state_wall is None:
+                return math.inf
+            return self.first_state_wall + cfg.late_start_s
+        due = ep.segment_at + cfg.segment_s
+        if ep.pending:
+            most = max(len(v) for v in ep.pending.values())
+            flush = self.next_flush
+            if most < cfg.min_rows:
+                flush = max(flush, self.last_flush + cfg.max_flush_s)
+            due = min(due, flush)
+        if ep.close_at is not None:
+            due = min(due, ep.close_at)
+        return due
 
     def poll(self, now: float) -> None:
         """Periodic work: flush when due, a segment every ``segment_s``, close after the end's
@@ -628,7 +702,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scene-hz", type=float, default=30.0, help="rate of the 3-D scene [Hz] (default 30)"
     )
     parser.add_argument(
-        "--flush-s", type=float, default=0.1, help="batching period [s] (default 0.1)"
+        "--flush-s",
+        type=float,
+        default=None,
+        help=f"batching period [s] (default: each segment, {RecorderConfig.segment_s:g} s; "
+        f"{VIEWER_FLUSH_S:g} s with --connect / --spawn)",
     )
     add_common_arguments(parser)
 
@@ -638,15 +716,18 @@ def _config(args: argparse.Namespace, grpc_url: str | None) -> RecorderConfig:
 
     if not 1.0 <= args.scene_hz <= 1000.0:
         raise ConfigError(f"--scene-hz = {args.scene_hz}: use a rate in [1, 1000] Hz")
-    if not 0.005 <= args.flush_s <= 5.0:
-        raise ConfigError(f"--flush-s = {args.flush_s}: use a period in [0.005, 5] s")
+    flush_s = args.flush_s
+    if flush_s is None:
+        flush_s = VIEWER_FLUSH_S if grpc_url else RecorderConfig.flush_s
+    if not 0.005 <= flush_s <= 5.0:
+        raise ConfigError(f"--flush-s = {flush_s}: use a period in [0.005, 5] s")
     return RecorderConfig(
         out_dir=Path(args.out),
         run_name=args.run_name,
         recording_id=args.recording_id,
         grpc_url=grpc_url,
         mapping=MappingConfig(scene_hz=args.scene_hz),
-        flush_s=args.flush_s,
+        flush_s=flush_s,
     )
 
 
@@ -678,46 +759,46 @@ def main(args: argparse.Namespace) -> int:
         )
 
     recorder = Recorder(config, open_sink, log, scene=scene, scenario=scenario)
-    sub = session.declare_subscriber(keys.all, zenoh.handlers.RingChannel(config.ring_capacity))
+    inbox = KeyedInbox(session, keys.all, config.ring_capacity, PACE_S)
     token = declare_alive(session, keys, "recorder")
     log.info("recording %s into %s", keys.all, config.out_dir)
-    next_trim = time.monotonic() + TRIM_S
+    now = time.monotonic()
+    next_trim = now + TRIM_S
     try:
         while not stop:
-            n = _drain(sub, recorder, MAX_DRAIN)
+            # Sleep until samples come, the next periodic work or the next look at the stop
+            # flag: no polling.
+            wait_s = min(recorder.due(), next_trim) - now
+            batch = inbox.wait(min(max(wait_s, 0.0), STOP_CHECK_S))
             now = time.monotonic()
+            for key, payload in batch:
+                recorder.handle(key, payload, now)
             recorder.poll(now)
             if now >= next_trim:
                 _malloc_trim()
                 next_trim = now + TRIM_S
-            if n == 0:
-                time.sleep(IDLE_S)
         # Stopping: take what is still arriving (the end of an episode) until it is quiet.
         quiet_since = deadline = time.monotonic()
         deadline += 2.0
         while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.2:
-            if _drain(sub, recorder, MAX_DRAIN):
-                quiet_since = time.monotonic()
-            else:
-                time.sleep(IDLE_S)
+            batch = inbox.wait(0.05)
+            now = time.monotonic()
+            for key, payload in batch:
+                recorder.handle(key, payload, now)
+            if batch:
+                quiet_since = now
         recorder.close_episode("stopped")
     finally:
         token.undeclare()
-        sub.undeclare()
+        inbox.close()
         session.close()
         print_line("RECORDER", recorder.outcome())
     log.info("decoded %d messages, rejected %d", recorder.stats.ok, recorder.stats.total_rejected)
     return 0
 
 
-def _drain(sub, recorder: Recorder, limit: int) -> int:
-    """Hand up to ``limit`` waiting samples to the recorder; returns how many."""
-    n = 0
-    now = time.monotonic()
-    while n < limit:
-        sample = sub.try_recv()
-        if sample is None:
-            break
-        recorder.handle(str(sample.key_expr), sample.payload.to_bytes(), now)
-        n += 1
-    return n
+def _future(tag: str, tick: int, newest: int) -> InvalidMessage:
+    return InvalidMessage(
+        Reason.FUTURE,
+        f"{tag}: tick {tick} is more than {MAX_JUMP_TICKS} ticks past the newest state ({newest})",
+    )
