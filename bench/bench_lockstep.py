@@ -170,7 +170,9 @@ class TreeCpu:
                     grew = True
         for pid in tree & times.keys():
             name = self.cpu[pid][0] if pid in self.cpu else "eval"
-            if name == "eval" and pid != self.root:  # forked, maybe not exec'd yet: look again
+            # Forked, maybe not exec'd yet (eval's command line), or read while exec'ing (an
+            # empty one, "?"): look again.
+            if name in ("eval", "?") and pid != self.root:
                 name = _name(pid, self.root)
             self.cpu[pid] = (name, times[pid])
 

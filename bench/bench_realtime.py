@@ -198,6 +198,7 @@ def format_run(k: int, f: dict) -> str:
                 "not detected"
                 if e["latency_ms"] is None
                 else f"detected after {e['latency_ms']:.0f} ms{vs_text}"
+                + (" (before its onset: an alarm)" if e["latency_ms"] < 0 else "")
             )
             + f", resumed {_num(e['resumed_s'], '.2f')} s"
         )
@@ -314,8 +315,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(run["log_tail"], flush=True)
     print()
     print(format_table(figures))
-    margin = [
-        e["vs_lockstep_ms"] <= LOCKSTEP_MARGIN_MS
+    margin = [  # a "detection" before the onset is an alarm, not a detection of it
+        0.0 <= e["latency_ms"] and e["vs_lockstep_ms"] <= LOCKSTEP_MARGIN_MS
         for f in figures
         for e in f["events"]
         if e["vs_lockstep_ms"] is not None
