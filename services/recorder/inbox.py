@@ -10,8 +10,9 @@ condition variable, and :meth:`KeyedInbox.wait`, which sleeps on it with a time-
 The recorder needs no sample at once (it writes every ``flush_s``), so after each batch the
 reader pauses ``pace_s`` and lets the next samples gather in the ring: while a 1 kHz stream
 flows (three samples a millisecond) the loop wakes about ``1 / pace_s`` times a second
-instead of a thousand, and each wake takes all that came. With nothing arriving both threads
-sleep: an idle recorder takes no CPU beyond the loop's periodic work.
+(20 at the recorder's 50 ms) instead of a thousand, and each wake takes all that came. With
+nothing arriving both threads sleep: an idle recorder takes no CPU beyond the loop's periodic
+work.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ class KeyedInbox:
     them as sequence gaps)."""
 
     def __init__(
-        self, session: zenoh.Session, key_expr: str, capacity: int, pace_s: float = 0.01
+        self, session: zenoh.Session, key_expr: str, capacity: int, pace_s: float = 0.05
     ) -> None:
         self.capacity = capacity
         self.pace_s = pace_s

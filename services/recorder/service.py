@@ -74,8 +74,9 @@ from services.recorder.segments import RECORDING, SEGMENTS, SUMMARY, os_error_te
 from services.samples import Reservoir
 
 STOP_CHECK_S = 0.2  # longest sleep of the loop: how soon it sees SIGINT / SIGTERM [s]
-PACE_S = 0.01
-"""While samples flow, the loop takes them at most this often (``inbox.KeyedInbox``) [s]."""
+PACE_S = 0.05
+"""While samples flow, the loop takes them at most this often (``inbox.KeyedInbox``) [s]:
+each wake costs about as much as a few messages, and nothing here needs a sample sooner."""
 VIEWER_FLUSH_S = 0.1
 """Default ``--flush-s`` when streaming to a viewer (``--connect``, ``--spawn``) [s]."""
 
@@ -760,11 +761,12 @@ def main(args: argparse.Namespace) -> int:
 
     recorder = Recorder(config, open_sink, log, scene=scene, scenario=scenario)
     inbox = KeyedInbox(session, keys.all, config.ring_capacity, PACE_S)
-    token = declare_alive(session, keys, "recorder")
-    log.info("recording %s into %s", keys.all, config.out_dir)
-    now = time.monotonic()
-    next_trim = now + TRIM_S
+    token = None
     try:
+        token = declare_alive(session, keys, "recorder")
+        log.info("recording %s into %s", keys.all, config.out_dir)
+        now = time.monotonic()
+        next_trim = now + TRIM_S
         while not stop:
             # Sleep until samples come, the next periodic work or the next look at the stop
             # flag: no polling.
@@ -789,7 +791,8 @@ def main(args: argparse.Namespace) -> int:
                 quiet_since = now
         recorder.close_episode("stopped")
     finally:
-        token.undeclare()
+        if token is not None:
+            token.undeclare()
         inbox.close()
         session.close()
         print_line("RECORDER", recorder.outcome())
