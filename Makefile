@@ -3,6 +3,8 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The controller's compiled kernels (numba's cache), rebuilt when a controller module changes.
+KERNELS := $(VENV)/.kernels
 
 .PHONY: setup demo test lint bench results clean
 
@@ -12,15 +14,18 @@ SURFACES := flat slope step half_circle wave
 CONTROLLERS := adaptive fixed_stiff fixed_compliant
 RESULTS := runs/results
 
-setup: $(STAMP)
+setup: $(STAMP) $(KERNELS)
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (comply needs Python 3.11)"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	$(BIN)/python -m services.controller.jit  # compile the controller's kernels into the cache
 	touch $(STAMP)
+
+$(KERNELS): $(STAMP) $(wildcard services/controller/*.py) common/messages.py
+	$(BIN)/python -m services.controller.jit
+	touch $(KERNELS)
 
 demo: setup
 	$(BIN)/comply demo

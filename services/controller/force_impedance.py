@@ -127,7 +127,8 @@ P_SIZE = P_CTRL + 27
 # torque and q̈ of the inertia feed-forward (7 each).
 O_TAU, O_N, O_V, O_PREF, O_PATH, O_EX, O_SCALARS = 0, 7, 10, 16, 19, 22, 28
 O_JTF, O_POSTURE, O_DDQ = 33, 40, 47
-O_SIZE = 54
+O_WORK = 54  # the tick's scratch after the row
+O_SIZE = O_WORK + 111
 
 
 @kernel
@@ -189,7 +190,8 @@ def tick_k(
         ctl[3] = 1.0
         S[S_REF : S_REF + 3] = p
         S[S_REF + 3 : S_REF + 12] = R.ravel()
-    v = np.zeros(6)
+    work = out[O_WORK:]  # scratch: views of the output row, no allocation per tick
+    v = work[0:6]
     for r in range(6):
         a = 0.0
         for i in range(7):
@@ -200,35 +202,36 @@ def tick_k(
         ctl[0] += k_src * dt / prm[3]
     phase = ctl[0]
     f_target = prm[4] - prm[5] * np.sin(_TWO_PI * phase)
-    f_world = np.empty(3)
+    f_world = work[6:9]
     for r in range(3):
         f_world[r] = R[r, 0] * w[0] + R[r, 1] * w[1] + R[r, 2] * w[2]
-    from_anchor = np.empty(3)
+    from_anchor = work[9:12]
     for r in range(3):
         from_anchor[r] = p[r] - prm[6 + r]
     far = far_blend(dot3(from_anchor, prm[9:12]), prm[12])
     s_n, p_n = S[S_NORMAL:S_FORCE], P[P_NORMAL:P_PATTERN]
-    v_slide = np.empty(3)
+    v_slide = work[12:15]
     sliding_velocity_k(s_n, p_n, dt, w, v, R, v_slide)
     f_n, mu = normal_update_k(s_n, p_n, dt, f_world, v_slide, far, phase)
     n = s_n[0:3]
     f_measured = dot3(f_world, n)
     # The velocity sources, V_d = V_VMP + V_f + V_r + V_t.
     with_acc = prm[24] != 0.0
-    y = np.zeros((3, 2))
+    y = work[15:21].reshape((3, 2))
+    y[:, :] = 0.0
     vmp_eval_k(
         phase, k_src / prm[3], vmp_c, vmp_w, kappa, inv_var, periodic, vmp_hx, vmp_hy, y, with_acc
     )
     s_f, p_f = S[S_FORCE:S_DIR], P[P_FORCE:P_DIR]
-    pv = np.empty((4, 3))
+    pv = work[21:33].reshape((4, 3))
     pattern_velocity_k(P[P_PATTERN:P_FORCE], y, p, k_src, (1.0 - s_f[0]) * far, pv)
-    v_f = np.empty(3)
+    v_f = work[33:36]
     force_velocity_k(s_f, p_f, f_target, f_measured, n, dt, k_src, far, may_integrate, v_f)
-    w_r = np.empty(3)
+    w_r = work[36:39]
     direction_velocity_k(S[S_DIR:S_MOM], P[P_DIR:P_MOM], R, n, dt, k_src, w_r)
-    w_t = np.empty(3)
+    w_t = work[39:42]
     moment_velocity_k(S[S_MOM:S_REF], P[P_MOM:P_REF], R, w, dt, k_src, w_t)
-    v_d = np.empty(6)
+    v_d = work[42:48]
     for i in range(3):
         v_d[i] = pv[0, i] + v_f[i]
         v_d[3 + i] = w_r[i] + w_t[i]
@@ -236,7 +239,7 @@ def tick_k(
     s_ref = S[S_REF:S_RATE]
     e_x = out[O_EX : O_EX + 6]
     ref_integrate_k(s_ref, P[P_REF:P_GAINS], v_d, dt, p, R, e_x)
-    g = np.empty(6)
+    g = work[48:54]
     gains_k(P[P_GAINS:P_CTRL], k_imp, g)
     k_t = g[0]
     if hold_pressing_k(e_x, n, k_t, ctl[4], prm[13]):
@@ -244,25 +247,26 @@ def tick_k(
     ctl[4] = k_t
     if limit_pressing_k(e_x, n, f_target, prm[14], k_t):
         ref_follow_k(s_ref, p, e_x)
-    e_v = np.empty(6)
+    e_v = work[54:60]
     for i in range(6):
         e_v[i] = v_d[i] - v[i]
     has_inertia = prm[23] != 0.0
     s_rate = S[S_RATE:S_CTRL]
     if has_inertia:
         error_rate_k(s_rate, prm[25], e_v, dt)
-    F = np.empty(6)
+    F = work[60:66]
     wrench_k(g, e_x, e_v, s_rate[0:6], has_inertia, F)
     if prm[15] > 0.0 and f_n > prm[16]:
         c = prm[15] * k_imp
-        push = np.zeros(3)
+        push = work[66:69]
+        push[:] = 0.0
         sliding_force_k(s_n[6:], p_n[14:], min(f_n, f_target + prm[14]), pv[1], push)
         F[0] += c * push[0]
         F[1] += c * push[1]
         F[2] += c * push[2]
     workspace_pull_k(F, from_anchor, v, prm[17], prm[18], prm[19])
     # Null-space posture and inverse dynamics.
-    J_pinv_T = np.empty((6, 7))
+    J_pinv_T = work[69:111].reshape((6, 7))
     pinv_T_k(J, prm[20], J_pinv_T)
     posture = out[O_POSTURE : O_POSTURE + 7]
     posture_k(q, dq, q0, J, J_pinv_T, prm[21], prm[22], posture)
@@ -384,6 +388,9 @@ class ForceImpedanceController:
         S[S_CTRL + 2] = math.nan  # no step yet
         self._out = np.zeros(O_SIZE)
         self._zeros7 = np.zeros(7)
+        self._with_acc = self.pattern.with_acceleration
+        self._integrate_in_recovery = c.integrate_force_in_recovery
+        self._vmp = self.pattern.vmp
         self._pin = (model.model, model.data, model.tool_id)
 
     def _ctrl_params(self) -> list[float]:
@@ -512,6 +519,37 @@ class ForceImpedanceController:
         exactly ``dt_s``; after a stall of a realtime loop the periods that passed."""
         return elapsed_k(self.S[S_CTRL:], self.P[P_CTRL:], float(t_s))
 
+    def tick(self, t_s: float, x: np.ndarray) -> tuple[float, float]:
+        """:meth:`step` on ``x`` = (q, q̇, F/T) (20,) float64, C-contiguous, for the service:
+        the output row is left in :attr:`row` (``O_*``; overwritten by the next tick); returns
+        the adaptation factors (impedance, velocity sources)."""
+        m, d, tool = self._pin
+        qa = x[0:7]
+        pin.computeJointJacobians(m, d, qa)
+        H = pin.updateFramePlacement(m, d, tool).homogeneous  # the tool frame only
+        J = pin.getFrameJacobian(m, d, tool, pin.LOCAL_WORLD_ALIGNED)
+        self._H = H
+        with_acc = self._with_acc
+        nle = self._zeros7 if with_acc else pin.nonLinearEffects(m, d, qa, x[7:14])
+        law = self.law
+        if self.kind == "adaptive":
+            k_imp = k_src = law.update(t_s)
+        else:
+            k_imp, k_src = adaptation_scales(self.kind, law, t_s, self.config.compliant_fraction)
+        may_integrate = self._integrate_in_recovery or law.mode != "recovery"
+        out = self._out
+        tick_k(self.S, self.P, *self._vmp.kernel_args(), x, J, H, nle, t_s, k_imp, k_src,
+               may_integrate, out)  # fmt: skip
+        if with_acc:  # M(q) q̈ + C q̇ + g (RNEA) for the pattern's acceleration
+            dyn = pin.rnea(m, d, qa, x[7:14], out[O_DDQ : O_DDQ + 7])
+            out[O_TAU : O_TAU + 7] = out[O_JTF : O_JTF + 7] + dyn + out[O_POSTURE : O_POSTURE + 7]
+        return k_imp, k_src
+
+    @property
+    def row(self) -> np.ndarray:
+        """The output row of the last tick (``O_*``), the controller's own buffer."""
+        return self._out
+
     def step(self, t_s: float, q: np.ndarray, dq: np.ndarray, wrench_tool: np.ndarray) -> Output:
         """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (7,), F/T (6,).
 
@@ -524,35 +562,8 @@ class ForceImpedanceController:
         reference states for good).
         """
         x = np.concatenate((q, dq, wrench_tool), dtype=float)
-        m, d, tool = self._pin
-        qa = x[0:7]
-        pin.computeJointJacobians(m, d, qa)
-        H = pin.updateFramePlacement(m, d, tool).homogeneous  # the tool frame only
-        J = pin.getFrameJacobian(m, d, tool, pin.LOCAL_WORLD_ALIGNED)
-        self._H = H
-        with_acc = self.pattern.with_acceleration
-        nle = self._zeros7 if with_acc else pin.nonLinearEffects(m, d, qa, x[7:14])
-        k_imp, k_src = adaptation_scales(self.kind, self.law, t_s, self.config.compliant_fraction)
-        may_integrate = self.config.integrate_force_in_recovery or self.law.mode != "recovery"
-        out = self._out
-        tick_k(
-            self.S,
-            self.P,
-            *self.vmp.kernel_args(),
-            x,
-            J,
-            H,
-            nle,
-            float(t_s),
-            k_imp,
-            k_src,
-            may_integrate,
-            out,
-        )
-        o = out.copy()
-        if with_acc:  # M(q) q̈ + C q̇ + g (RNEA) for the pattern's acceleration
-            dyn = pin.rnea(m, d, qa, x[7:14], o[O_DDQ : O_DDQ + 7])
-            o[O_TAU : O_TAU + 7] = o[O_JTF : O_JTF + 7] + dyn + o[O_POSTURE : O_POSTURE + 7]
+        k_imp, k_src = self.tick(float(t_s), x)
+        o = self._out.copy()
         phase, f_target, f_measured, k_t, mu = o[O_SCALARS : O_SCALARS + 5].tolist()
         return Output(
             o[O_TAU : O_TAU + 7],

@@ -26,22 +26,42 @@ import numba
 from numba.core import caching
 
 _PACKAGE = Path(__file__).resolve().parent
+KERNEL_MODULES = (
+    "jit.py",
+    "pid.py",
+    "friction.py",
+    "normal.py",
+    "vmp.py",
+    "sources.py",
+    "impedance.py",
+    "dynamics.py",
+    "safety.py",
+    "force_impedance.py",
+    "wire.py",
+)
+"""The modules whose kernels the tick compiles together (one inlines another's)."""
+_MESSAGES = _PACKAGE.parent.parent / "common" / "messages.py"  # wire.py's tables come from it
+_STAMP: list[bytes] = []
 
 
 def _package_stamp() -> bytes:
-    """A digest of every module of this package: the source stamp of each kernel's cache."""
-    h = hashlib.sha256()
-    for path in sorted(_PACKAGE.glob("*.py")):
-        h.update(path.name.encode())
-        h.update(path.read_bytes())
-    return h.digest()
+    """A digest of the kernel modules and of the message schema: the source stamp of each
+    kernel's cache (computed once per process)."""
+    if not _STAMP:
+        h = hashlib.sha256()
+        for path in [*(_PACKAGE / name for name in KERNEL_MODULES), _MESSAGES]:
+            h.update(path.name.encode())
+            h.update(path.read_bytes() if path.exists() else b"")
+        _STAMP.append(h.digest())
+    return _STAMP[0]
 
 
 class _PackageStamp:
-    """Mixin of a numba cache locator: a kernel's cached machine code is valid while no module
-    of this package changed. numba's own stamp is the kernel's file alone, and the tick's
-    kernel inlines the rule modules' kernels: after an edit of one of those, a stamp of the
-    tick's file would load stale code."""
+    """Mixin of a numba cache locator: a kernel's cached machine code is valid while none of
+    :data:`KERNEL_MODULES` and ``common/messages.py`` changed. numba's own stamp is the
+    kernel's file alone, and the tick's kernel inlines the rule modules' kernels (and wire.py
+    compiles in tables derived from the message schema): after an edit of one of those, a
+    stamp of the kernel's own file would load stale code."""
 
     def get_source_stamp(self):
         if Path(self._py_file).resolve().parent == _PACKAGE:
@@ -185,27 +205,59 @@ def log3(R, out) -> None:
 
 
 def warm_up() -> float:
-    """Compile (or load from the cache) every kernel of a controller tick and of the torque
-    guard by running them once on a flat task; returns the seconds it took. ``make setup``
-    runs it (``python -m services.controller.jit``), so the first controller process of a
-    fresh checkout does not compile."""
+    """Compile (or load from the cache) every kernel of the controller service's tick — the
+    State decode, the law's tick, the guard and the Command / Telemetry encoding — by running
+    them once on a flat task; returns the seconds it took. ``make setup`` runs it (``python -m
+    services.controller.jit``), so the first controller process of a fresh checkout does not
+    compile."""
+    import logging
     import time
 
     import numpy as np
 
-    from common.robot import RobotModel
-    from services.controller.force_impedance import ForceImpedanceController, TaskSpec
-    from services.controller.safety import TorqueGuard
+    from common.keys import Keys
+    from common.messages import State, Task
+    from services.controller.service import ControllerService
+
+    class _Bus:  # a Zenoh session that connects to nothing
+        class _Endpoint:
+            handler = None
+
+            def try_recv(self):
+                return None
+
+            def put(self, payload: bytes) -> None:
+                pass
+
+            def undeclare(self) -> None:
+                pass
+
+        def declare_subscriber(self, *args, **kwargs):
+            return self._Endpoint()
+
+        def declare_publisher(self, *args, **kwargs):
+            return self._Endpoint()
+
+        def get(self, *args, **kwargs):
+            return []
 
     t0 = time.perf_counter()
-    model = RobotModel()
+    service = ControllerService("adaptive", _Bus(), Keys(), logging.getLogger("warm_up"))
+    task = Task(
+        seq=0, t_sim=0.0, t_wall=0.0, episode="warm-up", pattern="circle", size_m=0.1,
+        period_s=4.0, force_n=10.0, force_amplitude_n=0.0, settle_s=1.0,
+        anchor_world=np.array([0.5, 0.0, 0.3]), quat_world_task=np.array([1.0, 0.0, 0.0, 0.0]),
+    )  # fmt: skip
+    service._take_task(task.encode())
     q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])  # a posture off the singularities
-    task = TaskSpec("circle", 0.1, 4.0, 10.0, 0.0, 1.0, np.array([0.5, 0.0, 0.3]), np.eye(3))
-    controller = ForceImpedanceController(model, task)
-    guard = TorqueGuard(model.limits.tau_max, model.limits.dtau_max, 0.001)
     for k in range(2):
-        out = controller.step(0.001 * k, q, np.zeros(7), np.zeros(6))
-        guard.apply(out.tau, fallback=np.zeros(7))
+        state = State(
+            seq=k, t_sim=0.001 * k, t_wall=0.0, tick=k, q=q, dq=np.zeros(7),
+            tau_measured=np.zeros(7), p_world_tool=np.zeros(3),
+            quat_world_tool=np.array([1.0, 0.0, 0.0, 0.0]), v_world_tool=np.zeros(6),
+            wrench_tool=np.zeros(6), contact=False, held=False,
+        )  # fmt: skip
+        service.handle(state.encode())
     return time.perf_counter() - t0
 
 

@@ -72,6 +72,16 @@ class TorqueGuard:
         if self._has_prev:
             self._prev_arr[:] = np.asarray(self.previous, float)
 
+    def count(self, code: int, applied: np.ndarray) -> None:
+        """Take the result of a :func:`guard_k` call made on this guard's arrays (the service's
+        compiled answer): count it and keep ``applied`` as :attr:`previous`."""
+        if code & 2:
+            self.nonfinite += 1
+        if code & 1:
+            self.clamped += 1
+        self._has_prev = True
+        self.previous = applied
+
     def apply(self, tau: np.ndarray, fallback: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
         """The torque to send for computed ``tau`` (7,).
 

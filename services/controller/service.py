@@ -22,7 +22,7 @@ import numpy as np
 
 from common.config import load_toml, non_default
 from common.errors import ComplyError
-from common.messages import Command, DecodeStats, Mode, Reason, State, Task, Telemetry
+from common.messages import DecodeStats, Mode, Reason, State, Task, Telemetry
 from common.robot import RobotModel
 from common.spatial import all_finite
 from common.transport import Inbox, declare_alive
@@ -40,7 +40,28 @@ from services.controller.force_impedance import (
     task_spec_from_message,
 )
 from services.controller.hold import HoldConfig, HoldController
-from services.controller.safety import TorqueGuard
+from services.controller.jit import warm_up
+from services.controller.safety import NEEDS_FALLBACK, TorqueGuard
+from services.controller.wire import (
+    COMMAND_KEYS,
+    COMMAND_OFFSETS,
+    MODE_BYTES,
+    MODE_INDEX,
+    MODE_OFFSETS,
+    SI_TICK,
+    SV_DQ,
+    SV_Q,
+    SV_SIZE,
+    SV_T_SIM,
+    SV_WRENCH,
+    TELEMETRY_KEYS,
+    TELEMETRY_OFFSETS,
+    answer_k,
+    decode_state_k,
+    encode_command_k,
+    encode_telemetry_k,
+    state_rows,
+)
 from services.samples import Durations
 
 KINDS = ("hold", *CONTROLLERS)
@@ -191,6 +212,7 @@ class ControllerService:
         self.pub_command = session.declare_publisher(keys.command, express=True)
         self.pub_telemetry = session.declare_publisher(keys.telemetry, express=True)
         self.stats = {"state": DecodeStats(), "task": DecodeStats(), "mode": DecodeStats()}
+        self._state_stats = self.stats["state"]
         self.reject_log = RejectLog(log)
         self.mode_tick = -1  # effective tick of the newest mode applied in this timeline
         self.law: HoldController | ForceImpedanceController | None = None
@@ -203,6 +225,14 @@ class ControllerService:
         self.last_t_sim = -1.0
         self.last_payload = b""
         self.compute_s = Durations()
+        # The compiled codec's buffers (services/controller/wire.py): the decoded state's
+        # integers and floats, scratch, the encoded bytes.
+        self._si = np.zeros(2, dtype=np.int64)
+        self._sv = np.zeros(SV_SIZE)
+        self._x = self._sv[SV_Q : SV_WRENCH + 6]  # (q, q̇, F/T): the tick's input
+        self._wrench = self._sv[SV_WRENCH : SV_WRENCH + 6]
+        self._scratch = np.zeros(1024, dtype=np.uint8)
+        self._buf = np.zeros(4096, dtype=np.uint8)
 
     # -- inputs that are not the state ---------------------------------------------------------
 
@@ -256,7 +286,7 @@ class ControllerService:
         if self.law is None:
             self.fetch_task(timeout_s=0.05)
 
-    def _poll_modes(self, state: State) -> None:
+    def _poll_modes(self, tick: int, t_sim: float) -> None:
         for payload in self.modes.drain():
             mode = self.stats["mode"].decode(Mode, payload)
             if mode is None:
@@ -264,12 +294,11 @@ class ControllerService:
                 continue
             # The supervisor decides on a score of a tick this controller already answered and
             # makes it effective at the next one: anything later is not a decision of now.
-            if mode.effective_tick > state.tick + 1:
+            if mode.effective_tick > tick + 1:
                 self._reject(
                     "mode",
                     Reason.FUTURE,
-                    f"mode.effective_tick {mode.effective_tick} is past the next tick "
-                    f"({state.tick + 1})",
+                    f"mode.effective_tick {mode.effective_tick} is past the next tick ({tick + 1})",
                 )
                 continue
             if mode.effective_tick < self.mode_tick:
@@ -287,15 +316,15 @@ class ControllerService:
             return
         due: list[Mode] = []
         if self.pending_modes:  # (most ticks have none: no lists to build)
-            due = [m for m in self.pending_modes if m.effective_tick <= state.tick]
-            self.pending_modes = [m for m in self.pending_modes if m.effective_tick > state.tick]
+            due = [m for m in self.pending_modes if m.effective_tick <= tick]
+            self.pending_modes = [m for m in self.pending_modes if m.effective_tick > tick]
         for m in due:
             if self.failsafe:
                 break
             self.mode_tick = max(self.mode_tick, m.effective_tick)
             if m.mode != self.law.mode:
-                self.log.info("t=%.3f s mode %s (%s)", state.t_sim, m.mode, m.cause)
-            self.law.set_mode(m.mode, state.t_sim)
+                self.log.info("t=%.3f s mode %s (%s)", t_sim, m.mode, m.cause)
+            self.law.set_mode(m.mode, t_sim)
         stale = (
             self.last_mode_wall is not None
             and time.monotonic() - self.last_mode_wall > self.config.mode_timeout_s
@@ -303,65 +332,114 @@ class ControllerService:
         if stale and not self.failsafe:
             self.failsafe = True
             self.log.warning("no mode for %.1f s: going compliant", self.config.mode_timeout_s)
-            self.law.set_mode("adaptive", state.t_sim)
+            self.law.set_mode("adaptive", t_sim)
         elif not stale and self.failsafe:
             self.failsafe = False
             self.log.info("modes are back: following the supervisor again")
 
     # -- one state -----------------------------------------------------------------------------
 
-    def handle(self, payload: bytes) -> bool:
-        """Answer one state payload with a command (and telemetry); False if the payload was
-        rejected (malformed, or from the future), True if it was a state of this timeline."""
+    def _decode_state(self, payload: bytes) -> bool:
+        """Decode a state payload that is not the plain case of the compiled decoder
+        (:func:`decode_state_k`) with ``State.decode``, which has the last word, into the
+        service's rows; False (counted) if rejected."""
         state = self.stats["state"].decode(State, payload)
         if state is None:
             self.reject_log("state", self.stats["state"])
             return False
-        if state.tick == self.last_tick:
+        state_rows(state, self._si, self._sv)
+        return True
+
+    def _answer(self, law: ForceImpedanceController, tick: int, t_sim: float, t0: float) -> bool:
+        """One tick of the force-impedance law, the guard and both encodings in two compiled
+        calls (:meth:`ForceImpedanceController.tick`, :func:`answer_k`); False, with nothing
+        sent, if the guard needs its fallback torque (the caller's slow path then)."""
+        self._scales = k_imp, k_src = law.tick(t_sim, self._x)
+        compute_s = time.perf_counter() - t0  # the step; the guard runs with the encoding
+        now = time.time()
+        g = self.guard
+        applied = np.empty(7)
+        code, n_c, n_t = answer_k(
+            law.row, g._tau_max_arr, g._step_arr, g._prev_arr, g._has_prev, applied,
+            self._buf, self._scratch, MODE_INDEX[law.law.mode], self.seq,
+            t_sim, now, tick, self._wrench, k_imp, law.config.kp_force * k_src,
+            compute_s * 1e6, True,
+        )  # fmt: skip
+        if code == NEEDS_FALLBACK:
+            return False
+        g.count(code, applied)
+        self.compute_s.append(compute_s)
+        buf = self._buf
+        self.last_payload = buf[:n_c].tobytes()
+        self.last_tick = tick
+        self.pub_command.put(self.last_payload)
+        self.pub_telemetry.put(buf[n_c : n_c + n_t].tobytes())
+        self.seq += 1
+        return True
+
+    def handle(self, payload: bytes) -> bool:
+        """Answer one state payload with a command (and telemetry); False if the payload was
+        rejected (malformed, or from the future), True if it was a state of this timeline."""
+        si, sv = self._si, self._sv
+        if type(payload) is bytes and not decode_state_k(payload, si, sv, self._scratch):
+            self._state_stats.ok += 1  # the plain case, decoded by the compiled codec
+        elif not self._decode_state(payload):
+            return False
+        tick, t_sim = int(si[SI_TICK]), float(sv[SV_T_SIM])
+        if tick == self.last_tick:
             self.pub_command.put(self.last_payload)
             return True
-        if self.last_tick >= 0 and state.tick > self.last_tick + self.config.max_state_jump_ticks:
+        if self.last_tick >= 0 and tick > self.last_tick + self.config.max_state_jump_ticks:
             self._reject(
                 "state",
                 Reason.FUTURE,
-                f"state.tick {state.tick} is more than {self.config.max_state_jump_ticks} "
+                f"state.tick {tick} is more than {self.config.max_state_jump_ticks} "
                 f"ticks past the newest state answered ({self.last_tick})",
             )
             return False
-        if state.tick < self.last_tick:  # the bridge started again: a new timeline
+        if tick < self.last_tick:  # the bridge started again: a new timeline
             self.mode_tick = -1
             self.pending_modes.clear()
-        self.last_t_sim = state.t_sim
+        self.last_t_sim = t_sim
         self._poll_task()
-        if self.law is None:
+        law = self.law
+        if law is None:
             return True  # no task yet: the bridge waits (lockstep) or holds (realtime)
-        self._poll_modes(state)
+        self._poll_modes(tick, t_sim)
         t0 = time.perf_counter()
-        out = None
-        if isinstance(self.law, ForceImpedanceController):
-            out = self.law.step(state.t_sim, state.q, state.dq, state.wrench_tool)
-            tau = out.tau
+        if isinstance(law, ForceImpedanceController) and self._answer(law, tick, t_sim, t0):
+            return True
+        sv = self._sv
+        q = sv[SV_Q : SV_Q + 7]
+        out = law if isinstance(law, ForceImpedanceController) else None
+        if out is not None:  # the guard needs the fallback torque: no command was sent yet
+            k_imp, k_src = self._scales
+            tau = law.row[0:7].copy()
         else:
-            tau = self.law.torque(state.q, state.dq)
+            tau = law.torque(q.copy(), sv[SV_DQ : SV_DQ + 7].copy())
         replaced = self.guard.nonfinite
-        applied = self.guard.apply(tau, fallback=lambda: self.model.gravity(state.q))
+        applied = self.guard.apply(tau, fallback=lambda: self.model.gravity(q.copy()))
         finite = self.guard.nonfinite == replaced  # the guard replaced no non-finite torque
         compute_s = time.perf_counter() - t0
         self.compute_s.append(compute_s)
         now = time.time()
-        # Command and telemetry from the controller's own numbers: built without validating
-        # them again (the torque is the guard's, finite; Message.encode_trusted).
-        self.last_payload = Command.encode_trusted(
-            seq=self.seq, t_sim=state.t_sim, t_wall=now, tick=state.tick, tau=applied
+        # Command and telemetry from the controller's own numbers, encoded by the compiled
+        # codec (the bytes of Message.encode_trusted; the torque is the guard's, finite).
+        buf, scratch = self._buf, self._scratch
+        n = encode_command_k(
+            buf, COMMAND_KEYS, COMMAND_OFFSETS, self.seq, t_sim, now, tick, applied, scratch
         )
-        self.last_tick = state.tick
+        self.last_payload = buf[:n].tobytes()
+        self.last_tick = tick
         self.pub_command.put(self.last_payload)
         if out is not None:
-            self.pub_telemetry.put(
-                telemetry_payload(
-                    out, state, self.law.mode, applied, compute_s, self.seq, now, finite
-                )
-            )
+            n = encode_telemetry_k(
+                buf, TELEMETRY_KEYS, TELEMETRY_OFFSETS, MODE_BYTES, MODE_OFFSETS,
+                MODE_INDEX[law.law.mode], self.seq, t_sim, now, tick, law.row, self._wrench,
+                tau if finite else applied, applied, k_imp, law.config.kp_force * k_src,
+                compute_s * 1e6, scratch,
+            )  # fmt: skip
+            self.pub_telemetry.put(buf[:n].tobytes())
         self.seq += 1
         return True
 
@@ -400,6 +478,9 @@ def main(args: argparse.Namespace) -> int:
     except ComplyError as exc:
         log.error("%s", exc)
         return 2
+    # The compiled tick is loaded from numba's cache (or compiled, the first time after a change
+    # of the controller's modules) before the first state, not during it.
+    log.info("controller kernels ready in %.2f s", warm_up())
     # Ask for the task before saying we are alive, so the bridge rarely waits or holds for it.
     deadline = time.monotonic() + 2.0
     while not service.fetch_task(timeout_s=0.2) and time.monotonic() < deadline and not stop:

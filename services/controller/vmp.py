@@ -254,24 +254,26 @@ class VMP:
         """The arguments of :func:`vmp_eval_k` after the phase and its rate: the arrays of this
         VMP (C-contiguous float64), its widths and whether it is periodic."""
         c = self.__dict__.get("_kargs")
-        key = (self.weights, self.h_x, self.h_y, self._h_version)
         if (
-            c is None
-            or any(a is not b for a, b in zip(c[0], key[:3], strict=True))
-            or c[1] != key[3]
+            c is not None
+            and c[0] is self.weights
+            and c[1] is self.h_x
+            and c[2] is self.h_y
+            and c[3] == self._h_version
+            and c[4] is self.centers
         ):
-            args = (
-                np.ascontiguousarray(self.centers, dtype=float),
-                np.ascontiguousarray(self.weights, dtype=float),
-                float(self._kappa),
-                float(self._inv_var),
-                bool(self.periodic),
-                np.ascontiguousarray(self.h_x, dtype=float),
-                np.ascontiguousarray(self.h_y, dtype=float),
-            )
-            c = (key[:3], key[3], args)
-            self._kargs = c
-        return c[2]
+            return c[5]
+        args = (
+            np.ascontiguousarray(self.centers, dtype=float),
+            np.ascontiguousarray(self.weights, dtype=float),
+            float(self._kappa),
+            float(self._inv_var),
+            bool(self.periodic),
+            np.ascontiguousarray(self.h_x, dtype=float),
+            np.ascontiguousarray(self.h_y, dtype=float),
+        )
+        self._kargs = (self.weights, self.h_x, self.h_y, self._h_version, self.centers, args)
+        return args
 
     def evaluate(self, x: float, dx_dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(y (dim,), dy/dt (dim,))`` at one phase: the 1 kHz path, kernels computed once."""

@@ -1,0 +1,221 @@
+"""The controller's compiled codec (services/controller/wire.py) against common.messages."""
+
+import logging
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from common.keys import Keys
+from common.messages import MODES, Command, InvalidMessage, State, Telemetry
+from services.controller import wire
+from services.controller.force_impedance import O_SIZE
+
+RNG = np.random.default_rng(7)
+
+
+def _state(tick: int = 1234, seq: int = 56, t_sim: float = 1.234, **kw) -> State:
+    fields = {
+        "seq": seq,
+        "t_sim": t_sim,
+        "t_wall": 1.7e9,
+        "tick": tick,
+        "q": RNG.standard_normal(7),
+        "dq": RNG.standard_normal(7),
+        "tau_measured": RNG.standard_normal(7),
+        "p_world_tool": RNG.standard_normal(3),
+        "quat_world_tool": np.array([1.0, 0.0, 0.0, 0.0]),
+        "v_world_tool": RNG.standard_normal(6),
+        "wrench_tool": RNG.standard_normal(6),
+        "contact": True,
+        "held": False,
+    }
+    fields.update(kw)
+    return State(**fields)
+
+
+def _fast(payload):
+    si, sv = np.zeros(2, np.int64), np.full(wire.SV_SIZE, np.nan)
+    code = wire.decode_state_k(payload, si, sv, np.zeros(1024, np.uint8))
+    return code, si, sv
+
+
+def _rows(state: State):
+    si, sv = np.zeros(2, np.int64), np.zeros(wire.SV_SIZE)
+    wire.state_rows(state, si, sv)
+    return si, sv
+
+
+@pytest.mark.parametrize("tick", [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32, 2**62])
+def test_a_plain_state_decodes_to_the_codec_s_values(tick):
+    state = _state(tick=tick, seq=tick // 3, contact=tick % 2 == 0, held=tick % 3 == 0)
+    code, si, sv = _fast(state.encode())
+    assert code == 0
+    ref_si, ref_sv = _rows(State.decode(state.encode()))
+    np.testing.assert_array_equal(si, ref_si)
+    np.testing.assert_array_equal(sv, ref_sv)
+
+
+def _reordered(state: State) -> bytes:
+    m = msgpack.unpackb(state.encode(), raw=False)
+    return msgpack.packb(dict(reversed(list(m.items()))), use_bin_type=True)
+
+
+def test_keys_in_any_order_decode_alike():
+    state = _state()
+    code, si, sv = _fast(_reordered(state))
+    assert code == 0
+    ref_si, ref_sv = _rows(state)
+    np.testing.assert_array_equal(sv, ref_sv)
+    np.testing.assert_array_equal(si, ref_si)
+
+
+def _edit(state: State, **changes) -> bytes:
+    m = msgpack.unpackb(state.encode(), raw=False)
+    for k, v in changes.items():
+        if v is KeyError:
+            del m[k]
+        else:
+            m[k] = v
+    return msgpack.packb(m, use_bin_type=True)
+
+
+NAN_Q = np.array([np.nan] + [0.0] * 6).tobytes()
+OTHER_CASES = {
+    "malformed": b"\x93junk",
+    "empty": b"",
+    "not a map": msgpack.packb([1, 2, 3]),
+    "trailing": _state().encode() + b"\x00",
+    "missing key": _edit(_state(), held=KeyError),
+    "unknown key": _edit(_state(), extra=1),
+    "other type": _edit(_state(), type="command"),
+    "other version": _edit(_state(), v=2),
+    "negative tick": _edit(_state(), tick=-1),
+    "negative t_sim": _edit(_state(), t_sim=-1.0),
+    "nan t_sim": _edit(_state(), t_sim=math.nan),
+    "inf t_wall": _edit(_state(), t_wall=math.inf),
+    "nan in q": _edit(_state(), q=NAN_Q),
+    "short q": _edit(_state(), q=b"\x00" * 48),
+    "bool tick": _edit(_state(), tick=True),
+    "int contact": _edit(_state(), contact=1),
+    "str q": _edit(_state(), q="abc"),
+    "tick beyond int64": _edit(_state(), tick=2**63),
+    # valid for the codec, but not the plain case: left to State.decode
+    "int t_sim": _edit(_state(), t_sim=3),
+    "float32 t_sim": msgpack.packb(
+        msgpack.unpackb(_state().encode(), raw=False), use_bin_type=True, use_single_float=True
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(OTHER_CASES))
+def test_anything_but_the_plain_case_is_left_to_the_codec(case):
+    assert _fast(OTHER_CASES[case])[0] != 0
+
+
+def test_every_truncation_is_refused():
+    payload = _state().encode()
+    for n in range(len(payload)):
+        assert _fast(payload[:n])[0] != 0
+
+
+def test_what_the_fast_path_accepts_the_codec_accepts_with_the_same_values():
+    payload = _state().encode()
+    accepted = 0
+    for _ in range(3000):
+        b = bytearray(payload)
+        for i in RNG.integers(0, len(b), RNG.integers(1, 4)):
+            b[i] = RNG.integers(0, 256)
+        code, si, sv = _fast(bytes(b))
+        if code == 0:
+            accepted += 1
+            ref_si, ref_sv = _rows(State.decode(bytes(b)))  # raises if the codec refuses
+            np.testing.assert_array_equal(si, ref_si)
+            np.testing.assert_array_equal(sv, ref_sv)
+        else:
+            try:
+                State.decode(bytes(b))
+            except InvalidMessage:
+                pass
+    assert accepted > 100  # flips inside the float payloads stay valid
+
+
+@pytest.mark.parametrize("seq", [0, 5, 127, 128, 300, 70000, 2**33])
+def test_the_command_s_bytes_are_the_codec_s(seq):
+    tau = RNG.standard_normal(7)
+    buf = np.zeros(4096, np.uint8)
+    args = (seq, 0.5 * seq + 0.25, 1.7e9 + seq, seq + 1, tau, np.zeros(64, np.uint8))
+    n = wire.encode_command_k(buf, wire.COMMAND_KEYS, wire.COMMAND_OFFSETS, *args)
+    ref = Command.encode_trusted(seq=seq, t_sim=args[1], t_wall=args[2], tick=seq + 1, tau=tau)
+    assert buf[:n].tobytes() == ref
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("seq", [0, 200, 2**20])
+def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq):
+    from services.controller import force_impedance as fi
+
+    row = RNG.standard_normal(O_SIZE)
+    row[fi.O_SCALARS] = abs(row[fi.O_SCALARS])  # phase ≥ 0
+    row[fi.O_SCALARS + 3 : fi.O_SCALARS + 5] = abs(row[fi.O_SCALARS + 3 : fi.O_SCALARS + 5])
+    wrench, computed, applied = (RNG.standard_normal(n) for n in (6, 7, 7))
+    buf = np.zeros(4096, np.uint8)
+    n = wire.encode_telemetry_k(
+        buf, wire.TELEMETRY_KEYS, wire.TELEMETRY_OFFSETS, wire.MODE_BYTES, wire.MODE_OFFSETS,
+        wire.MODE_INDEX[mode], seq, 2.5, 1.7e9, seq + 3, row, wrench, computed, applied, 0.5,
+        0.03, 123.4, np.zeros(64, np.uint8),
+    )  # fmt: skip
+    s = fi.O_SCALARS
+    ref = Telemetry.encode_trusted(
+        seq=seq,
+        t_sim=2.5,
+        t_wall=1.7e9,
+        tick=seq + 3,
+        mode=mode,
+        phase=row[s],
+        f_target_n=row[s + 1],
+        f_measured_n=row[s + 2],
+        n_target_world=row[fi.O_N : fi.O_N + 3].copy(),
+        v_tool=row[fi.O_V : fi.O_V + 6].copy(),
+        wrench_tool=wrench,
+        p_ref_world=row[fi.O_PREF : fi.O_PREF + 3].copy(),
+        p_path_world=row[fi.O_PATH : fi.O_PATH + 3].copy(),
+        pose_error=row[fi.O_EX : fi.O_EX + 6].copy(),
+        stiffness_scale=0.5,
+        k_trans_n_per_m=row[s + 3],
+        kp_force=0.03,
+        friction_mu=row[s + 4],
+        tau_computed=computed,
+        tau_applied=applied,
+        compute_us=123.4,
+    )
+    assert buf[:n].tobytes() == ref
+    Telemetry.decode(ref)  # and the codec takes it back
+
+
+def test_the_service_answers_a_state_the_fast_path_leaves_to_the_codec():
+    from bench.bench_controller import _Bus
+    from common.scenario import load_scenario
+    from services.controller.service import ControllerService
+    from services.supervisor.task import task_message
+
+    task = task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode()
+    state = _state(tick=0, t_sim=0.0, t_wall=1024.0)  # exact in float32 too
+    plain = state.encode()
+    single = msgpack.packb(  # valid, but floats as float32: not the plain case
+        msgpack.unpackb(plain, raw=False), use_bin_type=True, use_single_float=True
+    )
+    assert _fast(single)[0] != 0
+    commands = []
+    for payload in (plain, single):
+        bus = _Bus()
+        service = ControllerService("adaptive", bus, Keys(), logging.getLogger("test"))
+        service._take_task(task)
+        assert service.handle(payload)
+        assert service.stats["state"].ok == 1
+        commands.append(Command.decode(bus.publishers[Keys().command].last))
+        assert service.handle(b"\x93junk") is False  # and a malformed one is counted
+        assert service.stats["state"].total_rejected == 1
+    np.testing.assert_array_equal(commands[0].tau, commands[1].tau)
+    assert commands[0].tick == commands[1].tick == 0
