@@ -269,6 +269,7 @@ class _World:
     lanes: list[_Lane]  # the current tree's first, REF's after it (``--against``)
     ticker: _Ticker | None = None  # the service's handle and the floor, on the same states
     identical: bool = True
+    max_diff_nm: float = 0.0
     ticks: int = 0
 
     @property
@@ -300,6 +301,8 @@ class _World:
             taus[id(lane)] = np.concatenate([out.tau, tau])
         first = taus[id(self.lanes[0])]
         self.identical &= all(np.array_equal(first, t) for t in taus.values())
+        for t in taus.values():  # the largest difference of the computed torques [N·m]
+            self.max_diff_nm = max(self.max_diff_nm, float(np.abs(first[:7] - t[:7]).max()))
         if self.ticker is not None:  # each lane's service against that lane's applied torque
             applied = [taus[id(lane)][7:] for lane in self.lanes]
             self.ticker.tick(state, applied, timed is not None)
@@ -364,6 +367,7 @@ def run(
     rows["TorqueGuard.apply (flat)"] = _row(*(lane.guard_ns for lane in worlds[0].lanes))
     if baseline is not None:
         rows["identical"] = {w.surface: w.identical for w in worlds}
+        rows["max_diff_nm"] = {w.surface: w.max_diff_nm for w in worlds}
     if tick:
         rows["tick"] = {w.surface: _tick_row(w.ticker) for w in worlds}
     return rows
@@ -419,6 +423,7 @@ def main() -> None:
         other = OtherLoad().start()
         rows = run(ticks, baseline=baseline, config=config)
     identical = rows.pop("identical", None)
+    max_diff = rows.pop("max_diff_nm", {})
     tick_rows = rows.pop("tick", {})
     if baseline is None:
         print(f"{'row':28s} {'p50':>8s} {'p99':>8s} {'max':>9s} [µs]      n")
@@ -435,7 +440,11 @@ def main() -> None:
                 f" {r['p99_us']:8.1f} {r['ref_p99_us']:8.1f}"
             )
         for surface, same in identical.items():
-            verdict = "identical to the bit on every tick" if same else "DIFFERENT on some tick"
+            verdict = (
+                "identical to the bit on every tick"
+                if same
+                else f"DIFFERENT on some tick (at most {max_diff[surface]:.3g} N·m)"
+            )
             print(f"torques on {surface}: {verdict}")
     if tick_rows:
         print()

@@ -39,8 +39,9 @@ def test_the_controller_of_head_is_loaded_apart_and_steps_alike(tmp_path, monkey
     }
     assert not {n: m for n, m in imported.items() if m.startswith(own)}
     assert any(m.startswith(bench_controller.BASELINE_PACKAGE + ".") for m in imported.values())
-    service = baseline[2]  # REF's service speaks REF's codec
-    assert service.Command.__module__ == bench_controller.BASELINE_PACKAGE + ".messages"
+    service = baseline[2]  # REF's service speaks REF's codec (it decodes with REF's State;
+    # it encodes with REF's Command, or with REF's wire.py, which is built from that codec)
+    assert service.State.__module__ == bench_controller.BASELINE_PACKAGE + ".messages"
     rows = bench_controller.run(1500, surfaces=("flat",), baseline=baseline)
     # HEAD's controller modules are the working tree's unless they were edited since the last
     # commit; then the comparison still runs, and says whether the torques moved.

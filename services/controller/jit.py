@@ -63,10 +63,14 @@ class _PackageStamp:
     compiles in tables derived from the message schema): after an edit of one of those, a
     stamp of the kernel's own file would load stale code."""
 
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        if Path(py_file).resolve().parent != _PACKAGE:
+            return None  # another package's function: numba's own locators
+        return super().from_function(py_func, py_file)
+
     def get_source_stamp(self):
-        if Path(self._py_file).resolve().parent == _PACKAGE:
-            return _package_stamp()
-        return super().get_source_stamp()
+        return _package_stamp()
 
 
 _LOCATORS = [

@@ -28,15 +28,19 @@ _TWO_PI = 2.0 * math.pi
 @kernel
 def vmp_eval_k(x, dx_dt, centers, weights, kappa, inv_var, periodic, hx, hy, out, with_acc):
     """The VMP at one phase ``x``: ``out`` (3, dim) = y, dy/dt and (``with_acc``) d²y/dt² at
-    the phase rate ``dx_dt`` [1/s] (else row 2 is left as it is). ``centers`` (K,),
+    the phase rate ``dx_dt`` [1/s] (else row 2 is left as it is). ``centers`` (3, K): the
+    kernels' centres c and, for the periodic kernels, cos 2πc and sin 2πc (the angle of a
+    kernel, 2π(x − c), by the addition theorem: two sines a phase, not two a kernel),
     ``weights`` (K, dim), the knots of h ``hx`` (n,), ``hy`` (n, dim); ``kappa`` the von Mises
     concentration (``periodic``), ``inv_var`` 1/σ² of the Gaussians (open). One pass over the
     kernels; returns the wrapped phase."""
     k_n, dim = weights.shape
     if periodic:
         x = x % 1.0
+        cx, sx = math.cos(_TWO_PI * x), math.sin(_TWO_PI * x)
     else:
         x = min(max(x, 0.0), 1.0)
+        cx = sx = 0.0
     w2 = _TWO_PI * kappa
     f = np.zeros(dim)
     df = np.zeros(dim)
@@ -45,13 +49,14 @@ def vmp_eval_k(x, dx_dt, centers, weights, kappa, inv_var, periodic, hx, hy, out
     ds = 0.0
     d2s = 0.0
     for k in range(k_n):
-        d = x - centers[k]
+        d = x - centers[0, k]
         if periodic:
-            a = _TWO_PI * d
-            psi = math.exp(kappa * (math.cos(a) - 1.0))
-            dpsi = psi * (-w2 * math.sin(a))
+            cos_a = cx * centers[1, k] + sx * centers[2, k]  # cos 2π(x − c)
+            sin_a = sx * centers[1, k] - cx * centers[2, k]  # sin 2π(x − c)
+            psi = math.exp(kappa * (cos_a - 1.0))
+            dpsi = psi * (-w2 * sin_a)
             if with_acc:
-                d2psi = psi * ((w2 * math.sin(a)) ** 2 - _TWO_PI * w2 * math.cos(a))
+                d2psi = psi * ((w2 * sin_a) ** 2 - _TWO_PI * w2 * cos_a)
             else:
                 d2psi = 0.0
         else:
@@ -252,7 +257,8 @@ class VMP:
 
     def kernel_args(self) -> tuple:
         """The arguments of :func:`vmp_eval_k` after the phase and its rate: the arrays of this
-        VMP (C-contiguous float64), its widths and whether it is periodic."""
+        VMP (C-contiguous float64; the centres with their cosines and sines), its widths and
+        whether it is periodic."""
         c = self.__dict__.get("_kargs")
         if (
             c is not None
@@ -263,8 +269,9 @@ class VMP:
             and c[4] is self.centers
         ):
             return c[5]
+        c = np.asarray(self.centers, dtype=float)
         args = (
-            np.ascontiguousarray(self.centers, dtype=float),
+            np.ascontiguousarray([c, np.cos(_TWO_PI * c), np.sin(_TWO_PI * c)]),
             np.ascontiguousarray(self.weights, dtype=float),
             float(self._kappa),
             float(self._inv_var),
