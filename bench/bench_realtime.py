@@ -151,6 +151,7 @@ def run_figures(run: dict, floor: np.ndarray, sim_s: float, lockstep: dict | Non
             "by_age": ages.get("by_age"),
         },
         "held_ticks": loop.get("held_ticks"),
+        "first_command_wait_s": loop.get("first_command_wait_s"),
         "state_to_command_us": {"p50": sent.get("p50_us"), "p99": sent.get("p99_us")},
         "command_taken_after_us": {"p50": taken.get("p50_us"), "p99": taken.get("p99_us")},
         "controller_compute_us": loop.get("compute_us"),

@@ -155,7 +155,8 @@ def test_a_realtime_eval_counts_every_tick_by_the_age_of_its_command(tmp_path):
     assert loop["held_ticks"] == ages["by_age"][">20"] + ages["by_age"]["none"]
     fresh = ages["by_age"]["0"] + ages["by_age"]["1"]
     assert ages["no_fresh_share"] == pytest.approx((ticks - fresh) / ticks, abs=1e-6)
-    assert ages["by_age"]["none"] < ticks  # the controller answered
+    # The clock started once the controller had answered the state of tick 0.
+    assert ages["by_age"]["none"] == 0 and loop["first_command_wait_s"] >= 0.0
     assert 0 <= ages["p50_ticks"] <= ages["p99_ticks"] <= ages["max_ticks"]
     taken, sent = loop["command_taken_after"], loop["command_sent_after"]
     assert 0 < taken["n"] <= ticks and sent["n"] + sent["unknown"] == taken["n"]

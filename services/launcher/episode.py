@@ -215,7 +215,7 @@ def evaluate(
     if "period" in summary:
         loop["period_us"] = summary["period"]
         loop["held_ticks"] = summary.get("held_ticks")
-    for key in ("command_age", "command_sent_after", "command_taken_after"):
+    for key in ("command_age", "command_sent_after", "command_taken_after", "first_command_wait_s"):
         if key in summary:  # the sim's (realtime: ages, and how long after its state each came)
             loop[key] = summary[key]
     if "commands_late" in summary:

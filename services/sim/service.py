@@ -43,6 +43,10 @@ class SimServiceConfig:
         controller answers nothing before it has a task).
     max_stall_s: lockstep: give up the episode after waiting this long for one command [s].
     watchdog_ticks: realtime: hold when the newest command is older than this many ticks.
+    first_command_s: realtime with the controller awaited: before the clock starts, wait this
+        long at most for the controller's answer to the state of tick 0 [s] (then start
+        anyway, holding), so the episode does not begin with ticks the controller could not
+        answer yet (its first state costs it more than the others).
     decision_every_ticks: lockstep: at every tick that is a multiple of this, wait for the
         supervisor's ``Status`` of that tick before simulating the next (0 = never; set it to
         the predictor's scoring period). Only while the supervisor reports it is detecting.
@@ -54,6 +58,7 @@ class SimServiceConfig:
     resend_after_s: float = 0.2
     max_stall_s: float = 30.0
     watchdog_ticks: int = 20
+    first_command_s: float = 30.0
     decision_every_ticks: int = 0
     decision_timeout_s: float = 10.0
 
@@ -205,6 +210,7 @@ class SimService:
         self._published_tick = [-1] * _PUBLISHED_RING
         self._published_wall = [0.0] * _PUBLISHED_RING
         self._published_clock = [0.0] * _PUBLISHED_RING
+        self.first_command_wait_s: float | None = None  # realtime: the wait before tick 0
         self.normal_force_n: deque[float] = deque(maxlen=1000)  # the last second's
 
     def _publish_episode(self, event: str, detail: str = "", index: int = -1) -> None:
@@ -375,15 +381,51 @@ class SimService:
             self._step(cmd.tau)
         return True
 
+    def _first_command(self, stop: StopFlag) -> Command | None:
+        """Realtime, before the clock starts: the state of tick 0, published (again every
+        ``resend_after_s``) until its command comes, for ``first_command_s`` at most; the
+        command, or None (then the episode starts holding)."""
+        cfg = self.config
+        t0 = time.monotonic()
+        deadline = t0 + cfg.first_command_s
+        resend = t0 + cfg.resend_after_s
+        msg = self._publish_state()
+        try:
+            while not stop and time.monotonic() < deadline:
+                # Polled (1 ms sleeps, only here): a blocking recv would start the inbox's
+                # reader thread, which the 1 kHz loop, draining once per tick, does without.
+                payload = self.commands.try_recv()
+                if payload is None:
+                    now = time.monotonic()
+                    if now >= resend:  # lost, or the controller has no task yet: ask again
+                        self.pub_state.put(msg.encode())
+                        resend = now + cfg.resend_after_s
+                    time.sleep(0.001)
+                    continue
+                cmd = self._command(payload, msg.tick)
+                if cmd is not None and cmd.tick == msg.tick:
+                    return cmd
+            if not stop:
+                self.log.warning(
+                    "no command for tick 0 after %.0f s: starting the clock, holding",
+                    cfg.first_command_s,
+                )
+            return None
+        finally:
+            self.first_command_wait_s = time.monotonic() - t0
+
     def run_realtime(self, n_ticks: int, stop: StopFlag) -> bool:
         """Wall-clock paced episode at 1 / dt. The loop never waits for a command: each tick it
         publishes the state, takes the commands that came and steps, then sleeps until the next
         deadline (a tick that ends past it starts the next at once: the clock is caught up, not
-        slowed down)."""
+        slowed down). With the controller awaited, the clock starts once it has answered the
+        state of tick 0 (:meth:`_first_command`)."""
         dt = self.robot.dt_s
         watchdog = self.config.watchdog_ticks
         ages = self.ages
         latest: Command | None = None
+        if "controller" in self.config.await_services:
+            latest = self._first_command(stop)
         t_next = time.perf_counter()
         t_prev = None
         for _ in range(n_ticks):
@@ -434,6 +476,8 @@ class SimService:
             "drags": self.robot.disturbances.drags(),
         }
         out["command_age"] = self.ages.summary()
+        if self.first_command_wait_s is not None:
+            out["first_command_wait_s"] = round(self.first_command_wait_s, 3)
         if len(self.periods_s):
             out["period"] = self.periods_s.percentiles_us()
             out["period"]["over_2ms"] = self.periods_s.over
