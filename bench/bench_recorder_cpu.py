@@ -1,15 +1,16 @@
 """Recorder CPU bench: CPU seconds the recorder takes per simulated second of a 1 kHz stream.
 
 Run: ``.venv/bin/python -m bench.bench_recorder_cpu [--quick] [--duration S] [--rate R,...]
-[--rounds N] [--against REF]``.
+[--rounds N] [--against REF] [--part stream,eval] [--eval-duration S]``.
 
-A Zenoh router in this process, the recorder (``python -m services recorder``) as its own
-process, and this process publishing a synthetic episode: an ``EpisodeEvent`` "start", then
-per tick a State, a Telemetry and a Command (``bench/synthetic.py``; no sim, no controller),
-one tick every ``1 ms / R`` of wall time (``--rate``: 1 is realtime; a lockstep episode on a
-loaded machine runs at a fraction of it), then an "end". The same episode goes to the recorder
-of this tree and, with ``--against REF``, to the recorder of git REF (its tree from
-``git archive``), interleaved: new, REF, new, REF, ... for ``--rounds`` rounds per rate.
+Part ``stream`` (the default). A Zenoh router in this process, the recorder (``python -m
+services recorder``) as its own process, and this process publishing a synthetic episode: an
+``EpisodeEvent`` "start", then per tick a State, a Telemetry and a Command
+(``bench/synthetic.py``; no sim, no controller), one tick every ``1 ms / R`` of wall time
+(``--rate``: 1 is realtime; a lockstep episode on a loaded machine runs at a fraction of it),
+then an "end". The same episode goes to the recorder of this tree and, with ``--against
+REF``, to the recorder of git REF (its tree from ``git archive``), interleaved: new, REF,
+new, REF, ... for ``--rounds`` rounds per rate.
 
 idle      the recorder's CPU share of one core over ``IDLE_S`` with nothing published (after
           its start-up), before the episode.
@@ -18,6 +19,13 @@ CPU/sim s the recorder's user + system time, its children's included (the joiner
           disk (the close included), divided by the simulated seconds published (ticks / 1000).
 stream    the same without the close: from the "start" to the last tick published.
 recorded  states in the file against the ticks published (every one must be there).
+
+Part ``eval``: the recorder in the whole pipeline, as the issue's figure was taken: a lockstep
+``comply eval --record`` of the demo (``deploy/scenarios/demo.toml``) cut to
+``--eval-duration`` seconds (``bench_lockstep.short_demo``), in this tree and in REF's,
+interleaved. The recorder's CPU (its joiner included: waited for, it is in the recorder's
+children's time) is sampled every 0.1 s from its start to its exit (start-up and close
+included), per simulated second; beside it the episode's realtime factor.
 """
 
 from __future__ import annotations
@@ -119,6 +127,66 @@ def run(duration_s: float, rate: float, root: Path = REPO) -> dict:
     }
 
 
+def _recorder_pid(root: int) -> int | None:
+    """The ``python -m services recorder`` process under ``root``, if it runs."""
+    from bench.bench_lockstep import _name, _stat
+
+    parents = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and (st := _stat(int(entry))) is not None:
+            parents[int(entry)] = st[0]
+    tree, grew = {root}, True
+    while grew:
+        grew = False
+        for pid, ppid in parents.items():
+            if ppid in tree and pid not in tree:
+                tree.add(pid)
+                grew = True
+    return next((pid for pid in tree - {root} if _name(pid, root) == "recorder"), None)
+
+
+def eval_run(lane: Path, duration_s: float, tmp: Path) -> dict:
+    """One lockstep ``comply eval --record`` of the demo cut to ``duration_s`` in ``lane``."""
+    from bench.bench_lockstep import die_with_parent, lane_env, short_demo
+
+    out = Path(tempfile.mkdtemp(dir=tmp))
+    scenario = short_demo(lane, duration_s, out)
+    cmd = [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out / "e.json")]
+    proc = subprocess.Popen(
+        [*cmd, "--record", str(out / "runs")],
+        cwd=lane,
+        env=lane_env(lane),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=die_with_parent,
+    )
+    result: dict = {"recorder_s": 0.0}
+
+    def sample() -> None:
+        pid = None
+        while proc.poll() is None:
+            pid = pid or _recorder_pid(proc.pid)
+            if pid is not None:
+                try:
+                    result["recorder_s"] = cpu_tree_s(pid)
+                except OSError:  # it exited
+                    pid = None
+            time.sleep(0.1)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    stdout, stderr = proc.communicate()
+    sampler.join()
+    if proc.returncode != 0:
+        raise RuntimeError(f"comply eval failed ({proc.returncode}): {(stdout + stderr)[-3000:]}")
+    report = json.loads((out / "e.json").read_text(encoding="utf-8"))
+    return {
+        "cpu_per_sim_s": result["recorder_s"] / duration_s,
+        "realtime_factor": report.get("realtime_factor"),
+    }
+
+
 def format_row(label: str, r: dict) -> str:
     """One run as a table row."""
     return (
@@ -140,7 +208,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rate", default="1,0.36", help="ticks per ms of wall time (1: realtime)")
     parser.add_argument("--rounds", type=int, default=None, help="rounds per rate (default 3)")
     parser.add_argument("--against", default=None, help="also run the recorder of git REF")
+    parser.add_argument("--part", default="stream", help="stream, eval or both (stream,eval)")
+    parser.add_argument(
+        "--eval-duration", type=float, default=None, help="demo cut for part eval [s] (40)"
+    )
     args = parser.parse_args(argv)
+    parts = set(args.part.split(","))
     duration_s = args.duration or (10.0 if args.quick else 30.0)
     rounds = args.rounds or (1 if args.quick else 3)
     rates = [float(x) for x in args.rate.split(",")]
@@ -154,15 +227,28 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory(prefix="bench-recorder-ref-") as tmp:
         trees = [("this tree", REPO)]
         if args.against:
-            trees.append((args.against, archive(args.against, Path(tmp))))
-        print(HEADER, flush=True)
-        for rate in rates:
+            (Path(tmp) / "ref").mkdir()
+            trees.append((args.against, archive(args.against, Path(tmp) / "ref")))
+        if "stream" in parts:
+            print(HEADER, flush=True)
+            for rate in rates:
+                for _ in range(rounds):
+                    for label, root in trees:
+                        r = run(duration_s, rate, root)
+                        results.setdefault((label, rate), []).append(r)
+                        print(format_row(label, r), flush=True)
+        if "eval" in parts:
+            eval_s = args.eval_duration or (10.0 if args.quick else 40.0)
+            print(f"\neval: lockstep comply eval --record of the demo cut to {eval_s:g} s")
+            print("| recorder | realtime factor | recorder CPU per sim s [s] |\n|---|---|---|")
             for _ in range(rounds):
                 for label, root in trees:
-                    r = run(duration_s, rate, root)
-                    results.setdefault((label, rate), []).append(r)
-                    print(format_row(label, r), flush=True)
-    if args.against:
+                    e = eval_run(root, eval_s, Path(tmp))
+                    print(
+                        f"| {label} | {e['realtime_factor']:.3f} | {e['cpu_per_sim_s']:.3f} |",
+                        flush=True,
+                    )
+    if args.against and "stream" in parts:
         for rate in rates:
             new = statistics.median(r["cpu_per_sim_s"] for r in results[("this tree", rate)])
             old = statistics.median(r["cpu_per_sim_s"] for r in results[(args.against, rate)])
