@@ -21,6 +21,8 @@ BENCHES = (
     "bench_sim_step",
     "bench_controller",
     "bench_roundtrip",
+    "bench_transport",
+    "bench_threads",
     "bench_loop_jitter",
     "bench_training",
     "bench_scoring",
