@@ -33,7 +33,9 @@ Variants (``--variants``; default all):
   router's own subscriber likewise;
 - ``lowlatency-direct-1rx``: as above with ``ZENOH_RUNTIME`` giving every process one receive
   worker thread and the acceptor and network runtimes handed over to the application runtime;
-- ``unix``, ``unix-lowlatency``: the first two over a Unix stream socket instead of loopback TCP.
+- ``unix``, ``unix-lowlatency``: the first two over a Unix stream socket instead of loopback TCP;
+- ``queued-open``: ``queued`` without credentials and access control (not a configuration comply
+  runs: what authentication and access control cost the router).
 
 Part ``sizes``: which put sizes up to the protocol's ``MAX_PAYLOAD_BYTES`` (1 MiB) arrive, for
 the queued and the low-latency transport, with Zenoh's shared memory on (its default) and off:
@@ -72,6 +74,7 @@ TELEMETRY_BYTES = 420  # about a Telemetry payload
 ONE_RX = "(rx: (worker_threads: 1), acc: (handover: app), net: (handover: app))"
 VARIANTS: dict[str, dict] = {
     "queued": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
+    "queued-open": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "lowlatency": {"lowlatency": True, "direct": False, "runtime": None, "unix": False},
     "lowlatency-direct": {"lowlatency": True, "direct": True, "runtime": None, "unix": False},
     "lowlatency-direct-1rx": {"lowlatency": True, "direct": True, "runtime": ONE_RX, "unix": False},
@@ -164,7 +167,7 @@ def role_main(role: str, variant: str, port: int, auth_dir: str) -> int:
     if v["unix"]:
         endpoint = f"unixsock-stream/{auth_dir}/router.sock"
     if role == "router":
-        conf = router_config(endpoint, auth, KEYS.prefix)
+        conf = router_config(endpoint, None if variant == "queued-open" else auth, KEYS.prefix)
         session = open_session(set_low_latency(conf, v["lowlatency"]))
         taken = [0]
 
@@ -179,7 +182,7 @@ def role_main(role: str, variant: str, port: int, auth_dir: str) -> int:
             s.undeclare()
         session.close()
         return 0
-    cred = auth.role(role)
+    cred = None if variant == "queued-open" else auth.role(role)
     session = open_session(set_low_latency(embedded_config(endpoint, cred), v["lowlatency"]))
     if role == "predictor":
         rx = Receiver(session, KEYS.telemetry, v["direct"], 256)
