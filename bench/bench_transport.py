@@ -35,7 +35,9 @@ Variants (``--variants``; default all):
   worker thread and the acceptor and network runtimes handed over to the application runtime;
 - ``unix``, ``unix-lowlatency``: the first two over a Unix stream socket instead of loopback TCP;
 - ``queued-open``: ``queued`` without credentials and access control (not a configuration comply
-  runs: what authentication and access control cost the router).
+  runs: what authentication and access control cost the router);
+- ``queued-router-apart``: ``queued`` with the router in a process of its own and the
+  evaluation's subscriber in a fifth process, a client (``comply eval`` hosts the router).
 
 Part ``sizes``: which put sizes up to the protocol's ``MAX_PAYLOAD_BYTES`` (1 MiB) arrive, for
 the queued and the low-latency transport, with Zenoh's shared memory on (its default) and off:
@@ -75,6 +77,7 @@ ONE_RX = "(rx: (worker_threads: 1), acc: (handover: app), net: (handover: app))"
 VARIANTS: dict[str, dict] = {
     "queued": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "queued-open": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
+    "queued-router-apart": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "lowlatency": {"lowlatency": True, "direct": False, "runtime": None, "unix": False},
     "lowlatency-direct": {"lowlatency": True, "direct": True, "runtime": None, "unix": False},
     "lowlatency-direct-1rx": {"lowlatency": True, "direct": True, "runtime": ONE_RX, "unix": False},
@@ -82,6 +85,7 @@ VARIANTS: dict[str, dict] = {
     "unix-lowlatency": {"lowlatency": True, "direct": False, "runtime": None, "unix": True},
 }
 ROLES = ("router", "controller", "predictor", "sim")
+APART_ROLES = ("router", "eval", "controller", "predictor", "sim")
 WARMUP_TRIPS = 200
 SIZES = (100, 3000, 16000, 32000, 50000, 60000, 64000, 65536, 70000, 131072, 1 << 20)
 """Put sizes of part ``sizes`` [bytes]: up to the protocol's MAX_PAYLOAD_BYTES."""
@@ -175,15 +179,29 @@ def role_main(role: str, variant: str, port: int, auth_dir: str) -> int:
             taken[0] += len(sample.payload.to_bytes())
 
         cb = zenoh.handlers.Callback(take, indirect=not v["direct"])
-        subs = [session.declare_subscriber(k, cb) for k in (KEYS.state, KEYS.telemetry)]
+        subs = []
+        if variant != "queued-router-apart":
+            subs = [session.declare_subscriber(k, cb) for k in (KEYS.state, KEYS.telemetry)]
         print("READY", flush=True)
         sys.stdin.read()  # until the bench closes stdin
         for s in subs:
             s.undeclare()
         session.close()
         return 0
-    cred = None if variant == "queued-open" else auth.role(role)
+    cred = None if variant == "queued-open" else auth.role("recorder" if role == "eval" else role)
     session = open_session(set_low_latency(embedded_config(endpoint, cred), v["lowlatency"]))
+    if role == "eval":  # the evaluation's subscriber in a client of its own
+        taken = [0]
+
+        def take_apart(sample: zenoh.Sample) -> None:
+            taken[0] += len(sample.payload.to_bytes())
+
+        for k in (KEYS.state, KEYS.telemetry):
+            session.declare_subscriber(k, zenoh.handlers.Callback(take_apart))
+        print("READY", flush=True)
+        sys.stdin.read()
+        session.close()
+        return 0
     if role == "predictor":
         rx = Receiver(session, KEYS.telemetry, v["direct"], 256)
         print("READY", flush=True)
@@ -256,7 +274,7 @@ class Lane:
         if VARIANTS[variant]["runtime"]:
             env["ZENOH_RUNTIME"] = VARIANTS[variant]["runtime"]
         self.procs: dict[str, subprocess.Popen] = {}
-        for role in ROLES:
+        for role in APART_ROLES if variant == "queued-router-apart" else ROLES:
             p = subprocess.Popen(
                 [sys.executable, "-m", "bench.bench_transport", "--role", role,
                  "--variant", variant, "--port", str(port), "--auth-dir", str(auth_dir)],
@@ -271,7 +289,7 @@ class Lane:
                 raise SystemExit(f"{variant} {role} did not start: {line!r}")
             self.procs[role] = p
         self.rtt: list[int] = []
-        self.cpu: dict[str, float] = dict.fromkeys(ROLES, 0.0)
+        self.cpu: dict[str, float] = dict.fromkeys(self.procs, 0.0)
         self.trips = 0
         self.block(WARMUP_TRIPS, record=False)
 
@@ -312,7 +330,7 @@ def trips_part(names: list[str], trips: int, blocks: int, tmp: Path) -> None:
     print(f"\n{trips} trips per variant in {blocks} blocks, interleaved")
     print(
         "| variant | round trip p50 / p99 [µs] | CPU per trip [µs]: sim | controller | "
-        "predictor | router | total | total / first |"
+        "predictor | router (+ eval apart) | total | total / first |"
     )
     print("|---|---|---|---|---|---|---|---|")
     first = None
@@ -321,8 +339,9 @@ def trips_part(names: list[str], trips: int, blocks: int, tmp: Path) -> None:
         first = first or c["total"]
         print(
             f"| {name} | {r['rtt']['p50_us']:.0f} / {r['rtt']['p99_us']:.0f} | {c['sim']:.0f} | "
-            f"{c['controller']:.0f} | {c['predictor']:.0f} | {c['router']:.0f} | "
-            f"{c['total']:.0f} | {c['total'] / first:.2f} |"
+            f"{c['controller']:.0f} | {c['predictor']:.0f} | {c['router']:.0f}"
+            + (f" + {c['eval']:.0f}" if "eval" in c else "")
+            + f" | {c['total']:.0f} | {c['total'] / first:.2f} |"
         )
 
 
@@ -385,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--blocks", type=int, default=6, help="blocks per variant")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--part", default="trips,sizes", help="trips, sizes (default both)")
-    parser.add_argument("--role", choices=ROLES, help=argparse.SUPPRESS)
+    parser.add_argument("--role", choices=APART_ROLES, help=argparse.SUPPRESS)
     parser.add_argument("--variant", help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--auth-dir", help=argparse.SUPPRESS)
