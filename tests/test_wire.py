@@ -219,3 +219,40 @@ def test_the_service_answers_a_state_the_fast_path_leaves_to_the_codec():
         assert service.stats["state"].total_rejected == 1
     np.testing.assert_array_equal(commands[0].tau, commands[1].tau)
     assert commands[0].tick == commands[1].tick == 0
+
+
+def test_a_non_finite_torque_is_replaced_and_logged_as_applied():
+    from bench.bench_controller import _Bus
+    from common.scenario import load_scenario
+    from services.controller.service import ControllerService
+    from services.supervisor.task import task_message
+
+    task = task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode()
+    bus = _Bus()
+    service = ControllerService("adaptive", bus, Keys(), logging.getLogger("test"))
+    service._take_task(task)
+    law = service.law
+    tick = law.tick
+
+    def nan_tick(t_s, x):  # the law computes a NaN torque
+        scales = tick(t_s, x)
+        law.row[0] = np.nan
+        return scales
+
+    law.tick = nan_tick
+    for k in range(2):  # the first has no previous command (the gravity fallback), then it
+        state = _state(tick=k, t_sim=0.001 * k)  # holds the previous one
+        assert service.handle(state.encode())
+        command = Command.decode(bus.publishers[Keys().command].last)
+        telemetry = Telemetry.decode(bus.publishers[Keys().telemetry].last)
+        assert command.tick == telemetry.tick == k
+        assert np.isfinite(command.tau).all()
+        np.testing.assert_array_equal(telemetry.tau_computed, command.tau)
+        np.testing.assert_array_equal(telemetry.tau_applied, command.tau)
+        assert service.guard.nonfinite == k + 1
+        if k == 0:  # no command before: the state's gravity torque, within the limits
+            limit = service.model.limits.tau_max
+            gravity = np.clip(service.model.gravity(state.q.copy()), -limit, limit)
+            np.testing.assert_array_equal(command.tau, gravity)
+            first = command.tau
+    np.testing.assert_array_equal(command.tau, first)  # then the previous command again
