@@ -226,6 +226,23 @@ def test_the_inbox_gives_every_sample_with_its_key_in_order(session):
         inbox.close()
 
 
+def test_a_wait_takes_at_most_its_limit_and_leaves_the_rest_waiting(session):
+    inbox = KeyedInbox(session, "test/keyed/limit/**", capacity=1024, pace_s=0.0)
+    try:
+        pub = session.declare_publisher("test/keyed/limit/x")
+        for i in range(50):
+            pub.put(bytes([i]))
+        got: list[tuple[str, bytes]] = []
+        while len(got) < 50:
+            batch = inbox.wait(10.0, limit=7)
+            assert batch and len(batch) <= 7
+            got += batch
+        assert [p[0] for _, p in got] == list(range(50))
+        pub.undeclare()
+    finally:
+        inbox.close()
+
+
 def test_a_wait_without_samples_ends_at_its_time_out_empty(session):
     inbox = KeyedInbox(session, "test/keyed/none/**", capacity=16)
     try:

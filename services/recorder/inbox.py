@@ -63,14 +63,19 @@ class KeyedInbox:
             if pace_s > 0.0:
                 time.sleep(pace_s)
 
-    def wait(self, timeout_s: float) -> list[tuple[str, bytes]]:
-        """Everything waiting, oldest first; if nothing is, sleep until something comes or
+    def wait(self, timeout_s: float, limit: int | None = None) -> list[tuple[str, bytes]]:
+        """What is waiting, oldest first (at most ``limit``: the rest is there for the next
+        call, which then returns at once); if nothing is, sleep until something comes or
         ``timeout_s`` [s] passed (then ``[]``)."""
+        ready = self._ready
         with self._cond:
-            if not self._ready and timeout_s > 0.0:
+            if not ready and timeout_s > 0.0:
                 self._cond.wait(timeout_s)
-            out = list(self._ready)
-            self._ready.clear()
+            if limit is None or len(ready) <= limit:
+                out = list(ready)
+                ready.clear()
+            else:
+                out = [ready.popleft() for _ in range(limit)]
         return out
 
     def close(self) -> None:

@@ -84,6 +84,7 @@ MAX_JUMP_TICKS = 10_000
 """A message whose tick (a mode's effective tick) is this far past the newest state seen is
 refused as from the future (counted), so a forged far-future tick never lands on the
 timeline; a state that goes back starts a new timeline."""
+MAX_DRAIN = 4096  # samples handled per loop iteration, so that a backlog does not delay a flush
 _TICK = {tag: field_index(MESSAGE_TYPES[tag], "tick") for tag in ROW_TAGS}  # in a Row
 LAG_TAGS = ("state", "telemetry")  # messages whose lag the recorder reports
 TRIM_S = 5.0
@@ -771,7 +772,7 @@ def main(args: argparse.Namespace) -> int:
             # Sleep until samples come, the next periodic work or the next look at the stop
             # flag: no polling.
             wait_s = min(recorder.due(), next_trim) - now
-            batch = inbox.wait(min(max(wait_s, 0.0), STOP_CHECK_S))
+            batch = inbox.wait(min(max(wait_s, 0.0), STOP_CHECK_S), MAX_DRAIN)
             now = time.monotonic()
             for key, payload in batch:
                 recorder.handle(key, payload, now)
@@ -783,7 +784,7 @@ def main(args: argparse.Namespace) -> int:
         quiet_since = deadline = time.monotonic()
         deadline += 2.0
         while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.2:
-            batch = inbox.wait(0.05)
+            batch = inbox.wait(0.05, MAX_DRAIN)
             now = time.monotonic()
             for key, payload in batch:
                 recorder.handle(key, payload, now)
