@@ -528,3 +528,61 @@ def test_another_seed_changes_only_the_sensor_noise(robot):
     assert np.abs(wa - wb).max() < 1.0  # ... of the sensor's size
     # The hold controller ignores the F/T reading, so the physics is the same.
     np.testing.assert_array_equal(a.array("q"), b.array("q"))
+
+
+def test_the_services_state_payload_is_the_codecs_bytes(robot):
+    """StateEncoder (the sim service's path) gives exactly the bytes of State(...).encode() and
+    of State.encode_trusted for the robot's own report, pressing on the surface, for seq and tick
+    across msgpack's integer encodings, and decodes to the same message."""
+    from common.messages import State
+    from services.sim.bridge import N_STATE_VALUES
+    from services.sim.service import state_message
+    from services.sim.wire import StateEncoder
+
+    sim = SimRobot(scenario_from_dict({"surface": {"shape": "wave"}}))
+    run = run_hold(sim, robot, 300, push_n=10.0)
+    assert any(s.contact for s in run.states[-50:])
+    enc = StateEncoder()
+    values = np.empty(N_STATE_VALUES)
+    for seq in (0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**40):
+        s = sim.state()
+        arrays = (s.q, s.dq, s.tau_measured, s.p_world_tool, s.quat_world_tool)
+        values[:] = np.concatenate([*arrays, s.v_world_tool, s.wrench_tool])
+        contact, held = s.contact, s.held
+        msg = state_message(s, seq)
+        fields = {name: getattr(msg, name) for name in State._codec.names}
+        ticks = {**fields, "tick": seq}
+        payload = enc.encode(values, seq, msg.t_sim, msg.t_wall, seq, contact, held)
+        assert payload == State(**ticks).encode() == State.encode_trusted(**ticks)
+        assert State.decode(payload) == State(**ticks)
+
+
+@pytest.mark.parametrize("index", [0, 13, 39])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_the_state_encoder_refuses_a_non_finite_report(index, bad):
+    from common.messages import InvalidMessage, Reason
+    from services.sim.bridge import N_STATE_VALUES
+    from services.sim.wire import StateEncoder
+
+    values = np.zeros(N_STATE_VALUES)
+    values[index] = bad
+    with pytest.raises(InvalidMessage) as e:
+        StateEncoder().encode(values, 0, 0.0, 1.0, 0, False, False)
+    assert e.value.reason is Reason.NON_FINITE
+
+
+def test_read_state_gives_the_numbers_of_state(robot):
+    """The service's report (one array) and RobotState hold the same numbers, to the bit."""
+    from services.sim.bridge import N_STATE_VALUES, STATE_SLICES
+
+    sim = SimRobot(scenario_from_dict({"surface": {"shape": "flat"}}))
+    run_hold(sim, robot, 200, push_n=10.0)
+    twin = SimRobot(scenario_from_dict({"surface": {"shape": "flat"}}))
+    run_hold(twin, robot, 200, push_n=10.0)
+    values = np.empty(N_STATE_VALUES)
+    contact, held = sim.read_state(values)
+    s = twin.state()
+    arrays = (s.q, s.dq, s.tau_measured, s.p_world_tool, s.quat_world_tool, s.v_world_tool)
+    for a, sl in zip((*arrays, s.wrench_tool), STATE_SLICES, strict=True):
+        assert values[sl].tobytes() == a.tobytes()
+    assert (contact, held) == (s.contact, s.held) == (True, False)

@@ -14,7 +14,6 @@ import numpy as np
 
 from common.pattern import pattern_uv
 from common.robot import N_JOINTS, RobotModel
-from common.spatial import cross3
 from services.sim.disturbances import DisturbanceSchedule
 from services.sim.world import WorldConfig, build_world
 
@@ -50,6 +49,35 @@ class RobotState:
     wrench_tool: np.ndarray  # (6,) environment on tool, tool frame [N, N·m]
     contact: bool
     held: bool
+
+
+N_STATE_VALUES = 40
+"""Floats of one robot report (:meth:`SimRobot.read_state`): q, dq, tau_measured (7 each),
+p_world_tool (3), quat_world_tool (4), v_world_tool (6), wrench_tool (6), in the order of the
+State message's fields."""
+
+STATE_SLICES = (
+    slice(0, 7),
+    slice(7, 14),
+    slice(14, 21),
+    slice(21, 24),
+    slice(24, 28),
+    slice(28, 34),
+    slice(34, 40),
+)
+"""Where :meth:`SimRobot.read_state` writes each array of :class:`RobotState`, in field order
+(q, dq, tau_measured, p_world_tool, quat_world_tool, v_world_tool, wrench_tool)."""
+
+_Q, _DQ, _TAU, _P, _QUAT, _V, _WRENCH = STATE_SLICES
+_V_LIN, _V_ANG = slice(28, 31), slice(31, 34)
+
+
+def _index(adr: np.ndarray) -> slice | np.ndarray:
+    """A slice for consecutive addresses (a view, no index array per read), else the array."""
+    adr = np.asarray(adr)
+    if adr.size and np.array_equal(adr, np.arange(adr[0], adr[0] + adr.size)):
+        return slice(int(adr[0]), int(adr[0]) + adr.size)
+    return adr
 
 
 def start_pose(geometry, task) -> tuple[np.ndarray, np.ndarray]:
@@ -102,6 +130,20 @@ class SimRobot:
         self._noise_std = np.repeat([robot_config.ft_noise_n, robot_config.ft_noise_nm], 3)
         self._tool_com_ft = self.world.tool.tool_com_ft
         self._r_ft_tool = np.array([0.0, 0.0, self.world.tool.tool_length_m])
+        self._tool_com_ft_l = tuple(np.asarray(self._tool_com_ft, dtype=float).tolist())
+        self._r_ft_tool_l = tuple(self._r_ft_tool.tolist())
+        # MjData's arrays keep their memory for the data's lifetime: views taken once save a
+        # binding call per field and tick.
+        d = self._d
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._qfrc_bias, self._actuator_force = d.qfrc_bias, d.actuator_force
+        self._site_xpos, self._site_xmat, self._sensordata = d.site_xpos, d.site_xmat, d.sensordata
+        self._qpos_idx, self._dof_idx = _index(w.qpos_adr), _index(w.dof_adr)
+        if w.ft_torque_adr != w.ft_force_adr + 3:
+            raise ValueError("the F/T sensor's force and torque must be adjacent sensor data")
+        self._ft_slice = slice(w.ft_force_adr, w.ft_force_adr + 6)
+        self._neg_tau_max = -w.tau_max
+        self._quat = np.zeros(4)
         self._reset()
         self.disturbances = DisturbanceSchedule(w, scenario)
 
@@ -133,15 +175,15 @@ class SimRobot:
         command is never applied (the bridge holds instead). Returns the disturbance
         transitions of this tick.
         """
-        d, w = self._d, self.world
         events = self.disturbances.step(self.t_sim)
-        if tau is None or tau.shape != (N_JOINTS,) or not np.all(np.isfinite(tau)):
+        if tau is None or tau.shape != (N_JOINTS,) or not np.isfinite(tau).all():
             self.held = True
             # Damped gravity compensation: the arm keeps its pose and bleeds off velocity.
-            tau = d.qfrc_bias[w.dof_adr] - self.config.hold_damping_nms * d.qvel[w.dof_adr]
+            dof = self._dof_idx
+            tau = self._qfrc_bias[dof] - self.config.hold_damping_nms * self._qvel[dof]
         else:
             self.held = False
-        d.ctrl[:] = np.clip(tau, -w.tau_max, w.tau_max)
+        np.clip(tau, self._neg_tau_max, self.world.tau_max, out=self._ctrl)
         mujoco.mj_step(self._m, self._d)
         self.tick += 1
         return events
@@ -149,40 +191,69 @@ class SimRobot:
     def _contact(self) -> bool:
         """True if the sponge touches anything."""
         d = self._d
-        return bool(d.ncon) and bool(np.any(d.contact.geom[: d.ncon] == self.world.sponge_geom))
+        n = d.ncon
+        return bool(n) and self.world.sponge_geom in d.contact.geom[:n]
 
-    def state(self) -> RobotState:
-        """The robot's report for the current tick (after the last step)."""
+    def read_state(self, out: np.ndarray) -> tuple[bool, bool]:
+        """The robot's report for the current tick (after the last step), written into ``out``
+        (float64 (:data:`N_STATE_VALUES`,), the arrays of :class:`RobotState` one after the
+        other in the order of :data:`STATE_SLICES`); returns ``(contact, held)``. The same
+        numbers as :meth:`state`, without an array per field: the service's 1 kHz path."""
         m, d, w = self._m, self._d, self.world
         # Sensors are computed in mj_step before integration; refresh them at the new state.
         mujoco.mj_forward(m, d)
-        R_ft = d.site_xmat[w.ft_site].reshape(3, 3)
-        raw_f = d.sensordata[w.ft_force_adr : w.ft_force_adr + 3]
-        raw_m = d.sensordata[w.ft_torque_adr : w.ft_torque_adr + 3]
+        out[_Q] = self._qpos[self._qpos_idx]
+        out[_DQ] = self._qvel[self._dof_idx]
+        out[_TAU] = self._actuator_force
+        out[_P] = self._site_xpos[w.tool_site]
         # The sensor measures what the sensor body exerts on the tool. Remove the tool's static
         # weight (a calibrated sensor's gravity compensation); what is left is the environment's
-        # wrench on the tool, about the measuring frame's origin.
-        weight_ft = R_ft.T @ self._tool_weight_world
-        f_env = -raw_f - weight_ft
-        m_env = -raw_m - cross3(self._tool_com_ft, weight_ft)
-        # Shift the moment to the tool point, (0, 0, L) in the measuring frame.
-        m_tool = m_env - cross3(self._r_ft_tool, f_env)
-        wrench = np.concatenate([f_env, m_tool]) + self.rng.standard_normal(6) * self._noise_std
+        # wrench on the tool, about the measuring frame's origin. Python floats: the same IEEE
+        # operations in the same order as numpy's elementwise ones, without an array each.
+        R_ft = self._site_xmat[w.ft_site].reshape(3, 3)
+        fx, fy, fz, tx, ty, tz = self._sensordata[self._ft_slice].tolist()
+        w0, w1, w2 = (R_ft.T @ self._tool_weight_world).tolist()  # weight_ft
+        f0, f1, f2 = -fx - w0, -fy - w1, -fz - w2  # f_env
+        c0, c1, c2 = self._tool_com_ft_l
+        # m_env = -raw_m - com × weight_ft
+        e0 = -tx - (c1 * w2 - c2 * w1)
+        e1 = -ty - (c2 * w0 - c0 * w2)
+        e2 = -tz - (c0 * w1 - c1 * w0)
+        # Shift the moment to the tool point, r = (0, 0, L) in the measuring frame: m - r × f.
+        r0, r1, r2 = self._r_ft_tool_l
+        n0, n1, n2, n3, n4, n5 = (self.rng.standard_normal(6) * self._noise_std).tolist()
+        out[_WRENCH] = (
+            f0 + n0,
+            f1 + n1,
+            f2 + n2,
+            (e0 - (r1 * f2 - r2 * f1)) + n3,
+            (e1 - (r2 * f0 - r0 * f2)) + n4,
+            (e2 - (r0 * f1 - r1 * f0)) + n5,
+        )
+        quat = self._quat
+        mujoco.mju_mat2Quat(quat, self._site_xmat[w.tool_site])
+        out[_QUAT] = quat
+        twist = self._twist
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, w.tool_site, twist, 0)
+        out[_V_LIN] = twist[3:]  # MuJoCo: (angular, linear)
+        out[_V_ANG] = twist[:3]
+        return self._contact(), self.held
 
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, d.site_xmat[w.tool_site])
-        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, w.tool_site, self._twist, 0)
-        twist = np.concatenate([self._twist[3:], self._twist[:3]])  # MuJoCo: (angular, linear)
+    def state(self) -> RobotState:
+        """The robot's report for the current tick (after the last step)."""
+        v = np.empty(N_STATE_VALUES)
+        contact, held = self.read_state(v)
+        q, dq, tau, p, quat, twist, wrench = (v[sl].copy() for sl in STATE_SLICES)
         return RobotState(
             tick=self.tick,
             t_sim=self.t_sim,
-            q=d.qpos[w.qpos_adr].copy(),
-            dq=d.qvel[w.dof_adr].copy(),
-            tau_measured=d.actuator_force.copy(),
-            p_world_tool=d.site_xpos[w.tool_site].copy(),
+            q=q,
+            dq=dq,
+            tau_measured=tau,
+            p_world_tool=p,
             quat_world_tool=quat,
             v_world_tool=twist,
             wrench_tool=wrench,
-            contact=self._contact(),
-            held=self.held,
+            contact=contact,
+            held=held,
         )

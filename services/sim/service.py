@@ -17,6 +17,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,7 +31,8 @@ from services.common_loop import (
     start_service,
 )
 from services.samples import Durations
-from services.sim.bridge import RobotState, SimRobot
+from services.sim.bridge import N_STATE_VALUES, STATE_SLICES, RobotState, SimRobot
+from services.sim.wire import StateEncoder
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,8 @@ class SimServiceConfig:
     decision_every_ticks: int = 0
     decision_timeout_s: float = 10.0
 
+
+_FZ = STATE_SLICES[6].start + 2  # wrench_tool's fz in the report's values
 
 STOP_CHECK_S = 0.2
 """Longest a lockstep wait blocks before it looks at the stop flag again [s]."""
@@ -153,8 +157,17 @@ class CommandAges:
         }
 
 
+class Published(NamedTuple):
+    """A state the bridge published: its tick, its ``t_wall`` and its payload."""
+
+    tick: int
+    t_wall: float
+    payload: bytes
+
+
 def state_message(s: RobotState, seq: int) -> State:
-    """The wire message of a robot state."""
+    """The wire message of a robot state (the service itself encodes with
+    :class:`~services.sim.wire.StateEncoder`, to the same bytes)."""
     return State(
         seq=seq,
         t_sim=s.t_sim,
@@ -212,6 +225,8 @@ class SimService:
         self._published_clock = [0.0] * _PUBLISHED_RING
         self.first_command_wait_s: float | None = None  # realtime: the wait before tick 0
         self.normal_force_n: deque[float] = deque(maxlen=1000)  # the last second's
+        self._values = np.empty(N_STATE_VALUES)  # the robot's report of the tick
+        self._encode_state = StateEncoder().encode
 
     def _publish_episode(self, event: str, detail: str = "", index: int = -1) -> None:
         msg = EpisodeEvent(
@@ -227,15 +242,18 @@ class SimService:
         self.episode_seq += 1
         self.pub_episode.put(msg.encode())
 
-    def _publish_state(self) -> State:
-        s = self.robot.state()
-        msg = state_message(s, self.seq)
+    def _publish_state(self) -> Published:
+        robot, values = self.robot, self._values
+        contact, held = robot.read_state(values)
+        tick = robot.tick
+        t_wall = time.time()
+        payload = self._encode_state(values, self.seq, robot.t_sim, t_wall, tick, contact, held)
         self.seq += 1
-        self.pub_state.put(msg.encode())
-        self.normal_force_n.append(-s.wrench_tool[2])
-        return msg
+        self.pub_state.put(payload)
+        self.normal_force_n.append(-values[_FZ])
+        return Published(tick, t_wall, payload)
 
-    def _remember_published(self, msg: State, clock: float) -> None:
+    def _remember_published(self, msg: Published, clock: float) -> None:
         """Realtime: when the state of ``msg.tick`` was published (its ``t_wall``, and ``clock``
         on ``time.perf_counter``), for the latency of the command that answers it."""
         i = msg.tick & (_PUBLISHED_RING - 1)
@@ -367,7 +385,7 @@ class SimService:
                     if waited >= cfg.max_stall_s or stop:
                         self.log.error("no command for tick %d after %.0f s", msg.tick, waited)
                         return False
-                    self.pub_state.put(msg.encode())  # lost or late: ask again
+                    self.pub_state.put(msg.payload)  # lost or late: ask again
                     continue
                 cmd = self._command(payload, msg.tick)
                 if cmd is not None and cmd.tick == msg.tick:
@@ -398,7 +416,7 @@ class SimService:
                 if payload is None:
                     now = time.monotonic()
                     if now >= resend:  # lost, or the controller has no task yet: ask again
-                        self.pub_state.put(msg.encode())
+                        self.pub_state.put(msg.payload)
                         resend = now + cfg.resend_after_s
                     time.sleep(0.001)
                     continue
