@@ -270,3 +270,17 @@ def test_the_one_phase_evaluation_equals_position_velocity_and_acceleration(peri
         np.testing.assert_array_equal(pos2, pos)
         np.testing.assert_array_equal(vel2, vel)
         np.testing.assert_allclose(acc, vmp.acceleration(phase, 0.25)[0], rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("make", [lambda: pattern_vmp("circle"), open_vmp])
+def test_the_packed_vmp_unpacks_to_its_kernel_arguments_and_follows_its_changes(make):
+    from services.controller.vmp import vmp_unpack_k
+
+    vmp = make()
+    for change in (None, lambda v: v.insert_via_point(0.3, [0.01, -0.02])):
+        if change is not None:
+            change(vmp)
+        unpacked = vmp_unpack_k(vmp.packed())
+        for got, want in zip(unpacked, vmp.kernel_args(), strict=True):
+            np.testing.assert_array_equal(got, want)
+        assert vmp.packed() is vmp.packed()  # rebuilt only after a change

@@ -89,7 +89,7 @@ from services.controller.sources import (
     moment_velocity_k,
     pattern_velocity_k,
 )
-from services.controller.vmp import VMP, vmp_eval_k
+from services.controller.vmp import VMP, vmp_eval_k, vmp_unpack_k
 
 CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
 
@@ -147,28 +147,11 @@ def elapsed_k(ctl, prm, t_s: float) -> float:
 
 
 @kernel
-def tick_k(
-    S,
-    P,
-    vmp_c,
-    vmp_w,
-    kappa,
-    inv_var,
-    periodic,
-    vmp_hx,
-    vmp_hy,
-    x,
-    J,
-    H,
-    nle,
-    t_s,
-    k_imp,
-    k_src,
-    may_integrate,
-    out,
-) -> None:
-    """One tick of the law (:meth:`ForceImpedanceController.step`): ``x`` = (q, q̇, F/T), J the
-    tool's Jacobian, H its pose (4, 4), ``nle`` C q̇ + g; writes the output row ``out``."""
+def tick_k(S, P, V, x, J, H, nle, t_s, k_imp, k_src, may_integrate, out) -> None:
+    """One tick of the law (:meth:`ForceImpedanceController.step`): ``V`` the pattern's VMP
+    packed (:meth:`VMP.packed`), ``x`` = (q, q̇, F/T), J the tool's Jacobian, H its pose (4, 4),
+    ``nle`` C q̇ + g; writes the output row ``out``."""
+    vmp_c, vmp_w, kappa, inv_var, periodic, vmp_hx, vmp_hy = vmp_unpack_k(V)
     ctl, prm = S[S_CTRL:], P[P_CTRL:]
     q, dq, w_in = x[0:7], x[7:14], x[14:20]
     dt = elapsed_k(ctl, prm, t_s)
@@ -525,9 +508,9 @@ class ForceImpedanceController:
         the adaptation factors (impedance, velocity sources)."""
         m, d, tool = self._pin
         qa = x[0:7]
-        pin.computeJointJacobians(m, d, qa)
-        H = pin.updateFramePlacement(m, d, tool).homogeneous  # the tool frame only
-        J = pin.getFrameJacobian(m, d, tool, pin.LOCAL_WORLD_ALIGNED)
+        # The forward kinematics and the tool's Jacobian in one call, then the tool frame only.
+        J = pin.computeFrameJacobian(m, d, qa, tool, pin.LOCAL_WORLD_ALIGNED)
+        H = pin.updateFramePlacement(m, d, tool).homogeneous
         self._H = H
         with_acc = self._with_acc
         nle = self._zeros7 if with_acc else pin.nonLinearEffects(m, d, qa, x[7:14])
@@ -538,7 +521,7 @@ class ForceImpedanceController:
             k_imp, k_src = adaptation_scales(self.kind, law, t_s, self.config.compliant_fraction)
         may_integrate = self._integrate_in_recovery or law.mode != "recovery"
         out = self._out
-        tick_k(self.S, self.P, *self._vmp.kernel_args(), x, J, H, nle, t_s, k_imp, k_src,
+        tick_k(self.S, self.P, self._vmp.packed(), x, J, H, nle, t_s, k_imp, k_src,
                may_integrate, out)  # fmt: skip
         if with_acc:  # M(q) q̈ + C q̇ + g (RNEA) for the pattern's acceleration
             dyn = pin.rnea(m, d, qa, x[7:14], out[O_DDQ : O_DDQ + 7])

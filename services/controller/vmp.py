@@ -26,6 +26,22 @@ _TWO_PI = 2.0 * math.pi
 
 
 @kernel
+def vmp_unpack_k(v):
+    """The arguments of :func:`vmp_eval_k` after the phase and its rate, as views of the
+    packed VMP ``v`` (:meth:`VMP.packed`)."""
+    k, dim, n = int(v[0]), int(v[1]), int(v[2])
+    i = 6
+    centers = v[i : i + 3 * k].reshape((3, k))
+    i += 3 * k
+    weights = v[i : i + k * dim].reshape((k, dim))
+    i += k * dim
+    hx = v[i : i + n]
+    i += n
+    hy = v[i : i + n * dim].reshape((n, dim))
+    return centers, weights, v[3], v[4], v[5] != 0.0, hx, hy
+
+
+@kernel
 def vmp_eval_k(x, dx_dt, centers, weights, kappa, inv_var, periodic, hx, hy, out, with_acc):
     """The VMP at one phase ``x``: ``out`` (3, dim) = y, dy/dt and (``with_acc``) d²y/dt² at
     the phase rate ``dx_dt`` [1/s] (else row 2 is left as it is). ``centers`` (3, K): the
@@ -281,6 +297,22 @@ class VMP:
         )
         self._kargs = (self.weights, self.h_x, self.h_y, self._h_version, self.centers, args)
         return args
+
+    def packed(self) -> np.ndarray:
+        """:meth:`kernel_args` in one float64 array, for the controller's tick
+        (:func:`vmp_unpack_k` takes it apart without copies): (K, dim, n knots, κ, 1/σ²,
+        periodic, the centres with their cosines and sines (3, K), the weights (K, dim), the
+        knots' x (n) and y (n, dim)); rebuilt when :meth:`kernel_args` is."""
+        args = self.kernel_args()
+        c = self.__dict__.get("_packed")
+        if c is not None and c[0] is args:
+            return c[1]
+        centers, weights, kappa, inv_var, periodic, hx, hy = args
+        k, dim = weights.shape
+        head = [k, dim, len(hx), kappa, inv_var, 1.0 if periodic else 0.0]
+        v = np.concatenate([head, centers.ravel(), weights.ravel(), hx, hy.ravel()])
+        self._packed = (args, v)
+        return v
 
     def evaluate(self, x: float, dx_dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(y (dim,), dy/dt (dim,))`` at one phase: the 1 kHz path, kernels computed once."""
