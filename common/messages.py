@@ -776,6 +776,23 @@ def decode_row(data: bytes, tags: typing.Container[str]) -> Message | Row:
     return row_of(_decode_map(cls, codec, m))
 
 
+def decode_values(cls: type[Message], data: bytes) -> tuple[Any, ...]:
+    """The field values of a payload of ``cls`` in :func:`row_fields` order (each ``Vec`` as its
+    ``8·n`` bytes), as :attr:`Row.values`: accepts and rejects exactly what ``cls.decode``
+    does, with the same reasons and texts (raises :class:`InvalidMessage` only), without the
+    message object where the compiled fast decode applies. For a consumer that takes one known
+    type off its own key into columns (``comply eval``'s states and telemetry)."""
+    codec = cls.__dict__.get("_codec")
+    if codec is None:
+        raise TypeError(f"{cls.__name__} is not a registered message: use @message")
+    m = _unpack(data, codec.tag)
+    if codec.fast_values is not None and not codec.check_all:
+        values = codec.fast_values(m)
+        if values is not None:
+            return values
+    return row_of(_decode_map(cls, codec, m)).values
+
+
 def row_of(msg: Message) -> Row:
     """The :class:`Row` of a message object (what :func:`decode_row` gives for its payload)."""
     return Row(

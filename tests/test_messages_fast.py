@@ -27,10 +27,12 @@ from common.messages import (
     InvalidMessage,
     Message,
     Reason,
+    Row,
     State,
     Telemetry,
     decode_any,
     decode_row,
+    decode_values,
     row_fields,
     row_of,
 )
@@ -217,11 +219,17 @@ def assert_same_both_ways(payload: Any, classes=CLASSES) -> None:
     decoders = [cls.decode for cls in classes] + [decode_any]
     fast = [outcome(d, payload) for d in decoders]
     fast_row = row_outcome(lambda p: decode_row(p, ALL_TAGS), payload)
+    # decode_values of each class: what its decode gives, as row values, or its rejection.
+    fast_values = [
+        row_outcome(lambda p, c=c: Row(c, decode_values(c, p)), payload) for c in classes
+    ]
     with spec_by_spec():
         slow = [outcome(d, payload) for d in decoders]
         slow_row = row_outcome(lambda p: row_of(decode_any(p)), payload)
+        slow_values = [row_outcome(lambda p, c=c: row_of(c.decode(p)), payload) for c in classes]
     assert fast == slow
     assert fast_row == slow_row  # decode_row: the same values, or the same rejection
+    assert fast_values == slow_values
 
 
 def example(cls: type[Message]) -> Message:

@@ -28,9 +28,11 @@ telemetry of a tick (the lockstep bridge re-sends a state until it is answered) 
 from __future__ import annotations
 
 import math
+import struct
 import threading
 from array import array
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -44,12 +46,41 @@ from common.messages import (
     State,
     Status,
     Telemetry,
+    decode_values,
+    row_fields,
 )
 
 T_SIM_TOLERANCE_S = 1e-6
 """A message's ``t_sim`` may be this much after the episode's end (float round-off) [s]."""
 
 _MODE_NAMES = np.array(MODES)
+_MODE_INDEX = {m: i for i, m in enumerate(MODES)}
+_F8 = np.dtype("<f8")
+_UNPACK3 = struct.Struct("<3d").unpack_from  # the first three values of a Vec's bytes
+
+
+def _slots(cls, *names: str) -> tuple[int, ...]:
+    """Positions of ``names`` in the row values of ``cls`` (``decode_values``)."""
+    order = [name for name, _ in row_fields(cls)]
+    return tuple(order.index(name) for name in names)
+
+
+_S_TICK, _S_T, _S_P, _S_WRENCH, _S_CONTACT = _slots(
+    State, "tick", "t_sim", "p_world_tool", "wrench_tool", "contact"
+)
+_T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W = _slots(
+    Telemetry,
+    "tick",
+    "t_sim",
+    "mode",
+    "f_target_n",
+    "f_measured_n",
+    "stiffness_scale",
+    "compute_us",
+    "phase",
+    "v_tool",
+    "wrench_tool",
+)
 
 
 def _index_of(ticks: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -170,6 +201,7 @@ class EpisodeStreams:
         self._s_p = np.full((n, 3), math.nan)
         self._s_contact = np.full(n, False)
         self._peak_force: float | None = None
+        self._peak_sq = 0.0  # a little below the peak's sum of squares (_state)
         self.t_reached_s: float | None = None  # newest state time
         self._t_seen = np.full(n, False)
         self._t_t = np.full(n, math.nan)
@@ -195,23 +227,26 @@ class EpisodeStreams:
         self._transitions: list[Transition] = []
         self._last_mode: str | None = None
         self._onsets: dict[int, float] = {}
+        # Per key, its decode and handler. State and telemetry (1 kHz each) are taken as their
+        # field values, without a message object (common.messages.decode_values: the same
+        # acceptance and rejections as State.decode / Telemetry.decode).
         self._handlers = {
-            "state": (State, self._state),
-            "telemetry": (Telemetry, self._telemetry),
-            "score": (Score, self._score),
-            "status": (Status, self._status),
-            "mode": (Mode, self._mode),
-            "episode": (EpisodeEvent, self._episode),
+            "state": (partial(decode_values, State), self._state),
+            "telemetry": (partial(decode_values, Telemetry), self._telemetry),
+            "score": (Score.decode, self._score),
+            "status": (Status.decode, self._status),
+            "mode": (Mode.decode, self._mode),
+            "episode": (EpisodeEvent.decode, self._episode),
         }
 
     # ----------------------------------------------------------------- arrival
 
     def add(self, name: str, payload: bytes) -> None:
         """Decode and keep one payload of key ``name`` (``episode.RECORDED``)."""
-        cls, handler = self._handlers[name]
+        decode, handler = self._handlers[name]
         with self._lock:
             try:
-                msg = cls.decode(payload)
+                msg = decode(payload)  # a message, or a row's values
             except InvalidMessage as exc:
                 self.stats.count_rejected(exc)
                 return
@@ -236,42 +271,50 @@ class EpisodeStreams:
     def _in_episode(self, tick: int, t_sim: float) -> bool:
         return 0 <= tick <= self.last_tick and t_sim <= self.t_end_s + T_SIM_TOLERANCE_S
 
-    def _state(self, m: State) -> bool:
-        if not self._in_episode(m.tick, m.t_sim):
+    def _state(self, v: tuple) -> bool:
+        """A State's row values (``decode_values``) into the state columns."""
+        k, t_sim = v[_S_TICK], v[_S_T]
+        if not self._in_episode(k, t_sim):
             return False
-        k = m.tick
         if self._s_seen[k]:
             return True  # a re-sent state: the first is kept
         self._s_seen[k] = True
-        self._s_t[k] = m.t_sim
-        self._s_p[k] = m.p_world_tool
-        self._s_contact[k] = m.contact
-        f = float(np.linalg.norm(m.wrench_tool[:3]))
-        if self._peak_force is None or f > self._peak_force:
-            self._peak_force = f
-        if self.t_reached_s is None or m.t_sim > self.t_reached_s:
-            self.t_reached_s = m.t_sim
+        self._s_t[k] = t_sim
+        self._s_p[k] = _UNPACK3(v[_S_P])
+        self._s_contact[k] = v[_S_CONTACT]
+        # The peak as np.linalg.norm gave it (the evaluation is bit-identical to the message
+        # path's): computed where the sum of squares in Python floats may reach the peak's.
+        fx, fy, fz = _UNPACK3(v[_S_WRENCH])
+        sq = fx * fx + fy * fy + fz * fz
+        if self._peak_force is None or sq >= self._peak_sq:
+            f = float(np.linalg.norm(np.frombuffer(v[_S_WRENCH], _F8, 3)))
+            if self._peak_force is None or f > self._peak_force:
+                self._peak_force = f
+                self._peak_sq = (1.0 - 1e-9) * sq
+        if self.t_reached_s is None or t_sim > self.t_reached_s:
+            self.t_reached_s = t_sim
         return True
 
-    def _telemetry(self, m: Telemetry) -> bool:
-        if not self._in_episode(m.tick, m.t_sim):
+    def _telemetry(self, v: tuple) -> bool:
+        """A Telemetry's row values (``decode_values``) into the telemetry columns."""
+        k, t_sim = v[_T_TICK], v[_T_T]
+        if not self._in_episode(k, t_sim):
             return False
-        k = m.tick
         if self._t_seen[k]:
             return True
         self._t_seen[k] = True
-        self._t_t[k] = m.t_sim
-        self._t_mode[k] = MODES.index(m.mode)
-        self._t_ferr[k] = m.f_measured_n - m.f_target_n
-        self._t_scale[k] = m.stiffness_scale
-        self._t_compute[k] = m.compute_us
+        self._t_t[k] = t_sim
+        self._t_mode[k] = _MODE_INDEX[v[_T_MODE]]
+        self._t_ferr[k] = v[_T_FM] - v[_T_FT]
+        self._t_scale[k] = v[_T_SCALE]
+        self._t_compute[k] = v[_T_COMPUTE]
         d = self._dataset
         if d is not None:
-            d["phase"][k] = m.phase
-            d["f_target_n"][k] = m.f_target_n
-            d["f_measured_n"][k] = m.f_measured_n
-            d["v_tool"][k] = m.v_tool
-            d["wrench_tool"][k] = m.wrench_tool
+            d["phase"][k] = v[_T_PHASE]
+            d["f_target_n"][k] = v[_T_FT]
+            d["f_measured_n"][k] = v[_T_FM]
+            d["v_tool"][k] = np.frombuffer(v[_T_V], _F8)
+            d["wrench_tool"][k] = np.frombuffer(v[_T_W], _F8)
         return True
 
     def _score(self, m: Score) -> bool:
