@@ -734,3 +734,34 @@ def test_the_services_timing_summary_is_strict_json_also_without_samples():
     json.dumps(none, allow_nan=False)  # was NaN: not JSON for other readers of the line
     some = percentiles_us([0.001, 0.002, 0.003])
     assert some["p50_us"] == 2000.0 and some["max_us"] == 3000.0
+
+
+def test_the_services_telemetry_rows_feed_like_the_messages(tmp_path):
+    """telemetry_row of the decoded field values (the service's path) gives row_of's row to the
+    bit, and a stream fed rows scores what a stream fed the messages scores."""
+    from common.messages import decode_values
+    from services.predictor.stream import TelemetryRow, row_of, telemetry_row
+
+    msgs = [telemetry(k) for k in range(3)]
+    for msg in msgs:
+        r = telemetry_row(decode_values(Telemetry, msg.encode()))
+        assert isinstance(r, TelemetryRow)
+        assert r.row.tobytes() == row_of(msg).tobytes()
+        assert (r.tick, r.t_sim, r.mode, r.stiffness_scale) == (
+            msg.tick,
+            msg.t_sim,
+            msg.mode,
+            msg.stiffness_scale,
+        )
+    by_msg = stream_of(tmp_path / "m").feed([telemetry(k) for k in range(40)])
+    rows = [telemetry_row(decode_values(Telemetry, telemetry(k).encode())) for k in range(40)]
+    by_row = stream_of(tmp_path / "r").feed(rows)
+    assert len(by_row) == len(by_msg) > 0
+    for a, b in zip(by_row, by_msg, strict=True):
+        assert (a.tick, a.t_sim, a.combined, a.controller_mode) == (
+            b.tick,
+            b.t_sim,
+            b.combined,
+            b.controller_mode,
+        )
+        np.testing.assert_array_equal(a.f_mean_tool, b.f_mean_tool)

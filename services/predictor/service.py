@@ -22,14 +22,14 @@ import torch
 import zenoh
 
 from common.errors import ComplyError
-from common.messages import DecodeStats, Reason, Telemetry
+from common.messages import DecodeStats, InvalidMessage, Reason, Telemetry, decode_values
 from common.transport import Inbox, declare_alive
 from services.common_loop import RejectLog, add_common_arguments, percentiles_us, start_service
 from services.predictor import config as predictor_config
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import EMPTY_WARNING, ModelAdmin, load_served
 from services.predictor.scorer import ModelSet, schedule_warning
-from services.predictor.stream import ScoringStream
+from services.predictor.stream import ScoringStream, telemetry_row
 
 ADMIN_POLL_S = 0.01
 
@@ -158,7 +158,12 @@ def main(args: argparse.Namespace) -> int:
                 continue
             batch = []
             for p in [payload, *inbox.drain()]:
-                msg = stats.decode(Telemetry, p)
+                try:  # the field values, no Telemetry object: what Telemetry.decode accepts
+                    msg = telemetry_row(decode_values(Telemetry, p))
+                    stats.ok += 1
+                except InvalidMessage as exc:
+                    stats.count_rejected(exc)
+                    msg = None
                 if msg is not None and newest is not None and msg.tick > newest + jump:
                     stats.reject(
                         Reason.FUTURE,

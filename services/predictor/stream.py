@@ -27,15 +27,17 @@ boundary: :meth:`on_idle` swaps at once and the effective tick is None.
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
-from common.messages import MODES, Score, Telemetry
+from common.messages import MODES, Score, Telemetry, row_fields
 from services.predictor.buffer import (
     F_COLS,
     F_MEASURED_COL,
@@ -96,6 +98,52 @@ def row_of(msg: Telemetry) -> np.ndarray:
     row[F_TARGET_COL] = msg.f_target_n
     row[MODE_COL] = MODES.index(msg.mode)
     return row
+
+
+class TelemetryRow(NamedTuple):
+    """What the stream takes of one telemetry: its tick, time, mode, adaptation factor and
+    buffer row (:func:`row_of`). The service builds it from the decoded field values
+    (:func:`telemetry_row`) instead of a Telemetry object; :meth:`ScoringStream.feed` takes
+    either."""
+
+    tick: int
+    t_sim: float
+    mode: str
+    stiffness_scale: float
+    row: np.ndarray
+
+
+_MODE_INDEX = {m: i for i, m in enumerate(MODES)}
+_UNPACK6 = struct.Struct("<6d").unpack
+_UNPACK3 = struct.Struct("<3d").unpack_from
+_NAMES = [name for name, _ in row_fields(Telemetry)]
+_TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT = (
+    _NAMES.index(n)
+    for n in (
+        "tick",
+        "t_sim",
+        "mode",
+        "stiffness_scale",
+        "v_tool",
+        "wrench_tool",
+        "f_measured_n",
+        "f_target_n",
+    )
+)
+
+
+def telemetry_row(values: tuple) -> TelemetryRow:
+    """The :class:`TelemetryRow` of a Telemetry's field values
+    (``common.messages.decode_values``, each array as its bytes): the same row as
+    :func:`row_of` of the message."""
+    row = np.empty(ROW_WIDTH)
+    row[V_COLS] = _UNPACK6(values[_V])
+    row[F_COLS] = _UNPACK3(values[_W])
+    row[F_MEASURED_COL] = values[_FM]
+    row[F_TARGET_COL] = values[_FT]
+    mode = values[_MODE]
+    row[MODE_COL] = _MODE_INDEX[mode]
+    return TelemetryRow(values[_TICK], values[_T_SIM], mode, values[_SCALE], row)
 
 
 class ScoringStream:
@@ -185,8 +233,9 @@ class ScoringStream:
             return int(tick % self.every == 0)
         return tick // self.every - prev // self.every
 
-    def feed(self, batch: Sequence[Telemetry]) -> list[Score]:
-        """Consume telemetry in tick order; the scores to publish, oldest first."""
+    def feed(self, batch: Sequence[Telemetry | TelemetryRow]) -> list[Score]:
+        """Consume telemetry (messages or :class:`TelemetryRow`) in tick order; the scores to
+        publish, oldest first."""
         if not batch:
             return []
         last = self.buffer.last_tick
@@ -200,7 +249,8 @@ class ScoringStream:
         for i, msg in enumerate(batch):
             prev = self.buffer.last_tick
             with self._lock:
-                outcome = self.buffer.push(msg.tick, row_of(msg))
+                row = msg.row if type(msg) is TelemetryRow else row_of(msg)
+                outcome = self.buffer.push(msg.tick, row)
             if outcome is Push.DUPLICATE:
                 continue
             dues = self._dues(prev, msg.tick)
@@ -216,7 +266,7 @@ class ScoringStream:
                 scores.append(score)
         return scores
 
-    def _score_due(self, msg: Telemetry) -> Score | None:
+    def _score_due(self, msg: Telemetry | TelemetryRow) -> Score | None:
         self._take_pending(msg.tick)
         model_set = self._set
         if not model_set.models:
