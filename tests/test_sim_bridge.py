@@ -586,3 +586,73 @@ def test_read_state_gives_the_numbers_of_state(robot):
     for a, sl in zip((*arrays, s.wrench_tool), STATE_SLICES, strict=True):
         assert values[sl].tobytes() == a.tobytes()
     assert (contact, held) == (s.contact, s.held) == (True, False)
+
+
+def _codec_outcome(payload):
+    from common.messages import Command, InvalidMessage
+
+    try:
+        c = Command.decode(payload)
+    except InvalidMessage:
+        return None
+    return (c.tick, c.t_wall, c.tau.tobytes())
+
+
+def test_the_bridges_command_decode_takes_the_codecs_values():
+    """decode_command (the bridge's plain path) gives Command.decode's values for the codec's
+    payloads, across msgpack's integer encodings."""
+    from common.messages import Command
+    from services.sim.wire import decode_command
+
+    rng = np.random.default_rng(3)
+    for k in (0, 1, 127, 128, 255, 256, 65535, 65536, 2**32, 2**62):
+        tau = rng.normal(0.0, 20.0, 7)
+        for payload in (
+            Command(seq=k, t_sim=k * 1e-3, t_wall=1.7e9, tick=k, tau=tau).encode(),
+            Command.encode_trusted(seq=3, t_sim=0.0, t_wall=0.0, tick=k, tau=tau),
+        ):
+            got = decode_command(payload)
+            assert got is not None
+            assert (got.tick, got.t_wall, got.tau.tobytes()) == _codec_outcome(payload)
+            assert not got.tau.flags.writeable
+
+
+def test_the_bridges_command_decode_accepts_nothing_the_codec_refuses():
+    """Every payload one byte off a valid command (each position, several values), truncated,
+    extended, with a non-finite or huge torque or a negative time: decode_command returns None
+    or exactly what Command.decode accepts, so every refusal is the codec's, with its reason."""
+    import struct
+
+    import msgpack
+
+    from common.messages import Command
+    from services.sim.wire import decode_command
+
+    good = Command(seq=200, t_sim=0.2, t_wall=1.7e9, tick=200, tau=np.arange(7.0) - 3).encode()
+    payloads = [good[:n] for n in range(len(good))] + [good + b"\x00", b"", "text", 7]
+    for i in range(len(good)):
+        for v in (0x00, 0x7F, 0x80, 0xC0, 0xCB, 0xCC, 0xCF, 0xFF, good[i] ^ 0x01):
+            payloads.append(good[:i] + bytes((v,)) + good[i + 1 :])
+    m = msgpack.unpackb(good)
+    for name, value in [
+        ("tau", struct.pack("<7d", 0, 0, np.nan, 0, 0, 0, 0)),
+        ("tau", struct.pack("<7d", np.inf, 0, 0, 0, 0, 0, 0)),
+        ("tau", struct.pack("<7d", 1e308, 1e308, 0, 0, 0, 0, 0)),
+        ("t_wall", -1.0),
+        ("t_sim", float("nan")),
+        ("tick", -1),
+        ("tick", 1 << 63),
+        ("seq", 2**64 - 1),
+    ]:
+        payloads.append(msgpack.packb({**m, name: value}, use_bin_type=True))
+    payloads.append(msgpack.packb(dict(reversed(list(m.items()))), use_bin_type=True))
+    taken = 0
+    for p in payloads:
+        got = decode_command(p)
+        if got is not None:
+            taken += 1
+            assert (got.tick, got.t_wall, got.tau.tobytes()) == _codec_outcome(p), p
+    assert taken > 0
+    # Finite torques whose sum overflows: the codec takes them, decode_command leaves them to it.
+    huge = msgpack.packb({**m, "tau": struct.pack("<7d", 1e308, 1e308, 0, 0, 0, 0, 0)})
+    assert decode_command(huge) is None and _codec_outcome(huge) is not None

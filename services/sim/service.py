@@ -32,7 +32,7 @@ from services.common_loop import (
 )
 from services.samples import Durations
 from services.sim.bridge import N_STATE_VALUES, STATE_SLICES, RobotState, SimRobot
-from services.sim.wire import StateEncoder
+from services.sim.wire import StateEncoder, Taken, decode_command
 
 
 @dataclass(frozen=True)
@@ -261,7 +261,7 @@ class SimService:
         self._published_wall[i] = msg.t_wall
         self._published_clock[i] = clock
 
-    def _time_command(self, cmd: Command, clock: float) -> None:
+    def _time_command(self, cmd: Command | Taken, clock: float) -> None:
         """Realtime: the latencies of a new command taken at ``clock`` (``time.perf_counter``)."""
         i = cmd.tick & (_PUBLISHED_RING - 1)
         if self._published_tick[i] != cmd.tick:
@@ -273,14 +273,20 @@ class SimService:
         else:  # another host's clock, or a wrong t_wall: no latency to tell
             self.sent_unknown += 1
 
-    def _command(self, payload: bytes, published_tick: int) -> Command | None:
+    def _command(self, payload: bytes, published_tick: int) -> Command | Taken | None:
         """The command of ``payload`` if it is for a tick this bridge has published
         (``published_tick`` is the newest) and at most ``watchdog_ticks`` old; otherwise None,
-        counted (a future tick as rejected, an older one as late)."""
-        cmd = self.stats.decode(Command, payload)
-        if cmd is None:
-            self.reject_log("command", self.stats)
-            return None
+        counted (a future tick as rejected, an older one as late). The plain form is read
+        without a message object (:func:`~services.sim.wire.decode_command`); anything else
+        goes through ``Command.decode``, which counts its rejections."""
+        cmd = decode_command(payload)
+        if cmd is not None:
+            self.stats.ok += 1
+        else:
+            cmd = self.stats.decode(Command, payload)
+            if cmd is None:
+                self.reject_log("command", self.stats)
+                return None
         age = published_tick - cmd.tick
         if age < 0:
             self.stats.reject(
@@ -399,7 +405,7 @@ class SimService:
             self._step(cmd.tau)
         return True
 
-    def _first_command(self, stop: StopFlag) -> Command | None:
+    def _first_command(self, stop: StopFlag) -> Command | Taken | None:
         """Realtime, before the clock starts: the state of tick 0, published (again every
         ``resend_after_s``) until its command comes, for ``first_command_s`` at most; the
         command, or None (then the episode starts holding)."""
@@ -441,7 +447,7 @@ class SimService:
         dt = self.robot.dt_s
         watchdog = self.config.watchdog_ticks
         ages = self.ages
-        latest: Command | None = None
+        latest: Command | Taken | None = None
         if "controller" in self.config.await_services:
             latest = self._first_command(stop)
         t_next = time.perf_counter()

@@ -1,4 +1,5 @@
-"""The sim's State payload, built from its own numbers without a message object.
+"""The sim's State payload, built from its own numbers without a message object; the commands
+it takes, decoded without one in their plain form.
 
 :class:`StateEncoder` gives the bytes ``State(...).encode()`` (and ``State.encode_trusted``)
 give for the same fields — a msgpack map in the codec's field order, the smallest integer
@@ -11,16 +12,20 @@ The sim vouches for the values with one check of what can go wrong in a simulati
 non-finite number (an unstable step), refused with the codec's :class:`InvalidMessage` as the
 State constructor refused it. Everything else (tick and times ≥ 0, array lengths) holds by
 construction. The receivers validate what they decode.
+
+:func:`decode_command` reads a Command in the form the codec writes it and returns None for
+anything else; the bridge then decodes with ``Command.decode``, whose reasons it counts.
 """
 
 from __future__ import annotations
 
 import math
 import struct
+from typing import NamedTuple
 
 import numpy as np
 
-from common.messages import SCHEMA_VERSION, InvalidMessage, Reason, State, Vec
+from common.messages import SCHEMA_VERSION, Command, InvalidMessage, Reason, State, Vec
 from services.sim.bridge import N_STATE_VALUES, STATE_SLICES
 
 _F8_BE = struct.Struct(">Bd").pack  # msgpack's float 64: 0xcb, big-endian
@@ -135,3 +140,81 @@ class StateEncoder:
         parts += [self._k_contact, _TRUE if contact else _FALSE]
         parts += [self._k_held, _TRUE if held else _FALSE]
         return b"".join(parts)
+
+
+class Taken(NamedTuple):
+    """What the bridge uses of a command: its tick, its ``t_wall`` and its torques (a
+    read-only float64 (7,) view of the payload's bytes, as ``Command.decode`` gives)."""
+
+    tick: int
+    t_wall: float
+    tau: np.ndarray
+
+
+_F8 = np.dtype("<f8")
+_BE_F8 = struct.Struct(">d").unpack_from
+_UINT = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
+
+
+def _command_layout() -> tuple[bytes, bytes, bytes, bytes, bytes, int]:
+    codec = Command._codec
+    if codec.names != ("seq", "t_sim", "t_wall", "tick", "tau"):
+        raise ValueError(f"Command's fields changed: {codec.names}; update services/sim/wire.py")
+    spec = dict(codec.fields)["tau"]
+    head = bytes([0x80 | (len(codec.names) + 2)]) + _str("v") + bytes((SCHEMA_VERSION,))
+    head += _str("type") + _str(codec.tag) + _str("seq")
+    t_sim = _str("t_sim") + b"\xcb"
+    t_wall = _str("t_wall") + b"\xcb"
+    tau = _str("tau") + bytes((0xC4, 8 * spec.n))
+    return head, t_sim, t_wall, _str("tick"), tau, spec.n
+
+
+_C_HEAD, _C_T_SIM, _C_T_WALL, _C_TICK, _C_TAU, _C_N = _command_layout()
+_C_TAIL = len(_C_TAU) + 8 * _C_N
+
+
+def _uint(b: bytes, i: int) -> tuple[int, int]:
+    """The msgpack non-negative int at ``b[i]`` below 2**63 and the index after it;
+    (-1, 0) for anything else."""
+    h = b[i]
+    if h < 0x80:
+        return h, i + 1
+    w = _UINT.get(h)
+    if w is None or i + 1 + w > len(b):
+        return -1, 0
+    v = int.from_bytes(b[i + 1 : i + 1 + w], "big")
+    return (v, i + 1 + w) if v < 1 << 63 else (-1, 0)
+
+
+def decode_command(payload: bytes) -> Taken | None:
+    """The command of ``payload`` in its plain form — the map ``Command.encode`` writes: its
+    keys in the codec's order, the smallest integer encodings, float64 times that are finite
+    and ≥ 0, 7 finite torques, nothing after — or None for anything else, which the caller
+    decodes with ``Command.decode`` (that accepts or rejects it with its own reason). Accepts a
+    subset of what ``Command.decode`` accepts, with the same values
+    (``tests/test_sim_bridge.py``)."""
+    if type(payload) is not bytes or not payload.startswith(_C_HEAD):
+        return None
+    try:
+        seq, i = _uint(payload, len(_C_HEAD))
+        if seq < 0 or payload[i : i + 7] != _C_T_SIM:
+            return None
+        (t_sim,) = _BE_F8(payload, i + 7)
+        i += 15
+        if payload[i : i + 8] != _C_T_WALL:
+            return None
+        (t_wall,) = _BE_F8(payload, i + 8)
+        i += 16
+        if payload[i : i + 5] != _C_TICK:
+            return None
+        tick, i = _uint(payload, i + 5)
+    except (IndexError, struct.error):  # truncated
+        return None
+    if tick < 0 or len(payload) - i != _C_TAIL or payload[i : i + len(_C_TAU)] != _C_TAU:
+        return None
+    if not (0.0 <= t_sim < math.inf and 0.0 <= t_wall < math.inf):
+        return None
+    tau = np.frombuffer(payload, _F8, _C_N, i + len(_C_TAU))
+    if not math.isfinite(sum(tau.tolist())):
+        return None  # a non-finite torque (or finite ones whose sum overflows): the codec says
+    return Taken(tick, t_wall, tau)
