@@ -19,6 +19,10 @@ CPU/sim s the recorder's user + system time, its children's included (the joiner
           disk (the close included), divided by the simulated seconds published (ticks / 1000).
 stream    the same without the close: from the "start" to the last tick published.
 recorded  states in the file against the ticks published (every one must be there).
+threads   (``--threads``) the stream's CPU per simulated second split by thread of the
+          recorder (``/proc/<pid>/task/*/stat``: ``main`` is the loop, ``python`` its other
+          Python threads, the inbox's reader; Zenoh's and Rerun's by their names) and its
+          children (the joiner), summed by name.
 
 Part ``eval``: the recorder in the whole pipeline, as the issue's figure was taken: a lockstep
 ``comply eval --record`` of the demo (``deploy/scenarios/demo.toml``) cut to
@@ -95,11 +99,11 @@ def run(duration_s: float, rate: float, root: Path = REPO) -> dict:
             i0, ci0 = time.monotonic(), cpu_tree_s(proc.pid)
             time.sleep(IDLE_S)
             idle = (cpu_tree_s(proc.pid) - ci0) / (time.monotonic() - i0)
-            c0 = cpu_tree_s(proc.pid)
+            c0, th0 = cpu_tree_s(proc.pid), thread_cpu_s(proc.pid)
             feed.event("start")
             feed.start(ticks)
             feed.wait()
-            c_stream = cpu_tree_s(proc.pid)
+            c_stream, th1 = cpu_tree_s(proc.pid), thread_cpu_s(proc.pid)
             feed.event("end", "completed")
             rrd = out / SCENARIO / "recording.rrd"
             t_end = time.monotonic()
@@ -124,7 +128,24 @@ def run(duration_s: float, rate: float, root: Path = REPO) -> dict:
         "states": summary["messages"].get("state", 0),
         "ticks": feed.tick,
         "ok": any(x.startswith("RECORDER {") for x in lines),
+        "threads": {n: (c - th0.get(n, 0.0)) / sim_s for n, c in th1.items()},
     }
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU time [s] of each thread of ``pid`` (``main`` for the main thread, others by their
+    name, summed by name) and of its living children (``children``)."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:
+            continue
+        name = "main" if task.name == str(pid) else text[text.index("(") + 1 : text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLK_TCK
+    out["children"] = cpu_tree_s(pid) - sum(out.values())  # living and waited-for children
+    return out
 
 
 def _recorder_pid(root: int) -> int | None:
@@ -209,6 +230,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=None, help="rounds per rate (default 3)")
     parser.add_argument("--against", default=None, help="also run the recorder of git REF")
     parser.add_argument("--part", default="stream", help="stream, eval or both (stream,eval)")
+    parser.add_argument("--threads", action="store_true", help="the stream's CPU by thread")
     parser.add_argument(
         "--eval-duration", type=float, default=None, help="demo cut for part eval [s] (40)"
     )
@@ -237,6 +259,10 @@ def main(argv: list[str] | None = None) -> None:
                         r = run(duration_s, rate, root)
                         results.setdefault((label, rate), []).append(r)
                         print(format_row(label, r), flush=True)
+                        if args.threads:
+                            split = sorted(r["threads"].items(), key=lambda kv: -kv[1])
+                            text = ", ".join(f"{n} {c:.3f}" for n, c in split if c >= 0.0005)
+                            print(f"|   by thread [s per sim s]: {text} |||||", flush=True)
         if "eval" in parts:
             eval_s = args.eval_duration or (10.0 if args.quick else 40.0)
             print(f"\neval: lockstep comply eval --record of the demo cut to {eval_s:g} s")
