@@ -33,8 +33,8 @@ from common.auth import RunCredentials
 from common.errors import ComplyError
 from common.keys import Keys
 from common.scenario import Scenario, load_scenario
+from common.task_spec import task_spec_from_message
 from common.transport import open_session, router_config
-from services.controller.force_impedance import task_spec_from_message
 from services.launcher.launcher import Launcher, LaunchPlan, free_port
 from services.launcher.outputs import check_outputs, recording_status
 from services.launcher.streams import (
@@ -327,7 +327,7 @@ def check_controller_config(path: str | None):
     naming the file and key (checked before any service starts, so a typo does not surface as
     a controller that exits)."""
     from common.config import load_toml
-    from services.controller.force_impedance import ControllerConfig
+    from services.controller.config import ControllerConfig
 
     return ControllerConfig() if path is None else load_toml(ControllerConfig, path)
 
