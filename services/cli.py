@@ -274,8 +274,14 @@ def detection_from_args(args: argparse.Namespace):
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``comply``."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of ``comply``.
+
+    command: the subcommand about to be parsed (None: all). A service's subcommand gets its
+    arguments only when it is the one parsed: they live in the service's module, and importing
+    them all (the controller's compiled kernels, torch, MuJoCo) would load every service's
+    libraries into every ``comply`` process.
+    """
     parser = argparse.ArgumentParser(prog="comply", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -460,14 +466,17 @@ def build_parser() -> argparse.ArgumentParser:
         ("router", "run the embedded Zenoh router"),
     ):
         p = sub.add_parser(name, help=text)
-        _service(name).add_arguments(p)
+        if command is None or command == name:
+            _service(name).add_arguments(p)
         p.set_defaults(func=lambda a, n=name: _service(n).main(a))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``comply`` console script."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command).parse_args(argv)
     return int(args.func(args) or 0)
 
 
