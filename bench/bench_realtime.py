@@ -1,7 +1,7 @@
 """Realtime bench: an episode (default the demo) in realtime, N times, through ``comply eval``.
 
 Run: ``.venv/bin/python -m bench.bench_realtime [--quick] [--runs N] [--duration S]
-[--scenario FILE] [--floor-s S] [--no-lockstep] [--json OUT]``.
+[--scenario FILE] [--floor-s S] [--no-lockstep] [--rt-priority N] [--json OUT]``.
 
 Each run is ``python -m services eval SCENARIO --mode realtime --json ...`` as a user would run
 it (Bi-GRU detection with the shipped models, eval's defaults), the whole pipeline as processes
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -47,7 +48,7 @@ from bench.bench_loop_jitter import floor_periods
 from bench.osutil import die_with_parent
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
-from services.common_loop import LOOP_TIMER_SLACK_NS
+from services.common_loop import ENV_RT_PRIORITY, LOOP_TIMER_SLACK_NS, set_rt_priority
 from services.launcher.collect import scenario_toml
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -72,16 +73,19 @@ def cut_scenario(path: Path, duration_s: float | None, folder: Path) -> Path:
     return out
 
 
-def run_eval(scenario: Path, mode: str, out: Path) -> dict:
+def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict:
     """One ``comply eval --mode MODE``: its evaluation (None if it printed none), exit code,
     wall time, CPU per process and of the tree, the other processes' share of the machine."""
     load = OtherLoad().start()
     c0, t0 = children_cpu_s(), time.monotonic()
     argv = ["-m", "services", "eval", str(scenario), "--mode", mode, "--json", str(out)]
+    env = lane_env(ROOT)
+    if rt_priority:
+        env[ENV_RT_PRIORITY] = str(rt_priority)
     proc = subprocess.Popen(
         [sys.executable, *argv],
         cwd=ROOT,
-        env=lane_env(ROOT),
+        env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -103,9 +107,16 @@ def run_eval(scenario: Path, mode: str, out: Path) -> dict:
     }
 
 
-def floor_half(floor_s: float) -> np.ndarray:
-    """Half of the floor: the bare pacing loop for ``floor_s / 2`` [s]."""
-    return floor_periods(max(2, round(floor_s / 2 / 0.001)), slack_ns=LOOP_TIMER_SLACK_NS)
+def floor_half(floor_s: float, rt_priority: int = 0) -> np.ndarray:
+    """Half of the floor: the bare pacing loop for ``floor_s / 2`` [s], at the services'
+    SCHED_FIFO priority when they run at one."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    set_rt_priority(rt_priority)
+    try:
+        return floor_periods(max(2, round(floor_s / 2 / 0.001)), slack_ns=LOOP_TIMER_SLACK_NS)
+    finally:
+        if rt_priority:
+            os.sched_setscheduler(0, policy, param)
 
 
 def run_figures(run: dict, floor: np.ndarray, sim_s: float, lockstep: dict | None) -> dict:
@@ -273,6 +284,13 @@ def main(argv: list[str] | None = None) -> int:
         "--floor-s", type=float, default=10.0, help="bare pacing loop per run [s] (default 10)"
     )
     parser.add_argument("--no-lockstep", action="store_true", help="no lockstep reference episode")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help=f"the realtime runs with ${ENV_RT_PRIORITY} = this (sim, controller, router under "
+        "SCHED_FIFO; the floor too); default 0: the normal scheduler",
+    )
     parser.add_argument("--json", default=None, metavar="OUT", help="also write the figures")
     args = parser.parse_args(argv)
     runs = 1 if args.quick else max(1, args.runs)
@@ -306,9 +324,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         figures = []
         for k in range(1, runs + 1):
-            before = floor_half(floor_s)
-            run = run_eval(scenario, "realtime", tmp / f"realtime-{k}.json")
-            after = floor_half(floor_s)
+            before = floor_half(floor_s, args.rt_priority)
+            run = run_eval(scenario, "realtime", tmp / f"realtime-{k}.json", args.rt_priority)
+            after = floor_half(floor_s, args.rt_priority)
             f = run_figures(run, np.concatenate([before, after]), sim_s, lockstep)
             figures.append(f)
             print(format_run(k, f), flush=True)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import logging
+import os
 import signal
 import sys
 import threading
@@ -19,7 +20,7 @@ import numpy as np
 import zenoh
 
 from common.auth import load_credentials
-from common.errors import ComplyError
+from common.errors import ComplyError, ConfigError
 from common.keys import Keys
 from common.transport import load_config, open_session
 
@@ -43,8 +44,71 @@ def set_timer_slack_ns(ns: int) -> None:
         raise OSError(ctypes.get_errno(), "prctl(PR_SET_TIMERSLACK) failed")
 
 
-def add_common_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of every service: robot name, key prefix, Zenoh config."""
+ENV_RT_PRIORITY = "COMPLY_RT_PRIORITY"
+"""The SCHED_FIFO priority (1–99) of the 1 kHz path: the sim, the controller and the router that
+``comply eval`` / ``demo`` / ``up`` host read it (their ``--rt-priority`` default); 0 or unset:
+the normal scheduler."""
+
+
+def rt_priority_from_env() -> int:
+    """``$COMPLY_RT_PRIORITY`` as a priority (0 if unset); a ConfigError naming it if it is not
+    an integer in 0…99."""
+    raw = os.environ.get(ENV_RT_PRIORITY, "").strip()
+    if not raw:
+        return 0
+    try:
+        value = int(raw)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 99:
+        raise ConfigError(f"{ENV_RT_PRIORITY} = {raw!r} is not a SCHED_FIFO priority in 0..99")
+    return value
+
+
+def set_rt_priority(priority: int, log: logging.Logger | None = None) -> bool:
+    """Run this process under SCHED_FIFO at ``priority`` (1–99; 0 does nothing). Threads made
+    afterwards (Zenoh's, the inboxes' readers) inherit it, so call it before the session opens.
+    Without the right (root, CAP_SYS_NICE or an ``rtprio`` limit) it warns and the process goes
+    on at the normal scheduler; False then."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as exc:
+        if log is not None:
+            log.warning(
+                "cannot run at SCHED_FIFO priority %d (%s): it needs root, CAP_SYS_NICE or an "
+                "rtprio limit (ulimit -r); going on at the normal scheduler",
+                priority,
+                exc.strerror,
+            )
+        return False
+    if log is not None:
+        log.info("running at SCHED_FIFO priority %d", priority)
+    return True
+
+
+def _rt_priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a SCHED_FIFO priority in 0..99")
+    return value
+
+
+def add_common_arguments(parser: argparse.ArgumentParser, realtime_path: bool = False) -> None:
+    """Arguments of every service: robot name, key prefix, Zenoh config; with
+    ``realtime_path`` (the sim, the controller) also ``--rt-priority``."""
+    if realtime_path:
+        parser.add_argument(
+            "--rt-priority",
+            type=_rt_priority,
+            default=None,
+            help=f"run under SCHED_FIFO at this priority, 1-99 (default ${ENV_RT_PRIORITY}, "
+            "else 0: the normal scheduler); needs root, CAP_SYS_NICE or an rtprio limit",
+        )
     parser.add_argument("--robot", default="panda", help="robot name in the keys (default panda)")
     parser.add_argument("--prefix", default="comply", help="top-level key segment")
     parser.add_argument(
@@ -164,6 +228,9 @@ def start_service(name: str, args: argparse.Namespace) -> ServiceStart | None:
     log = setup_logging(name)
     stop = StopFlag()
     try:
+        if hasattr(args, "rt_priority"):
+            priority = rt_priority_from_env() if args.rt_priority is None else args.rt_priority
+            set_rt_priority(priority, log)
         scenario = load_scenario(args.scenario) if getattr(args, "scenario", None) else None
         session, keys = session_and_keys(args)
     except ComplyError as exc:

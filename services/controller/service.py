@@ -102,7 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="control-law config TOML: ControllerConfig keys, e.g. k_trans_n_per_m = 1500.0 "
         "(default: built in, docs/controller.md)",
     )
-    add_common_arguments(parser)
+    add_common_arguments(parser, realtime_path=True)
 
 
 def telemetry_message(

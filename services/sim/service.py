@@ -542,7 +542,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="lockstep: wait for the supervisor's decision every N ticks (the predictor's "
         "scoring period; default 0 = never)",
     )
-    add_common_arguments(parser)
+    add_common_arguments(parser, realtime_path=True)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -1,0 +1,76 @@
+"""services.common_loop: the SCHED_FIFO priority of the 1 kHz path ($COMPLY_RT_PRIORITY,
+--rt-priority)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import subprocess
+import sys
+
+import pytest
+
+from common.errors import ConfigError
+from services.common_loop import (
+    ENV_RT_PRIORITY,
+    add_common_arguments,
+    rt_priority_from_env,
+    set_rt_priority,
+)
+
+
+@pytest.mark.parametrize("raw", ["x", "100", "-1", "1.5"])
+def test_a_bad_priority_in_the_environment_is_refused_naming_it(monkeypatch, raw):
+    monkeypatch.setenv(ENV_RT_PRIORITY, raw)
+    with pytest.raises(ConfigError, match=ENV_RT_PRIORITY):
+        rt_priority_from_env()
+
+
+def test_unset_or_empty_is_the_normal_scheduler(monkeypatch):
+    monkeypatch.delenv(ENV_RT_PRIORITY, raising=False)
+    assert rt_priority_from_env() == 0
+    monkeypatch.setenv(ENV_RT_PRIORITY, " ")
+    assert rt_priority_from_env() == 0
+    monkeypatch.setenv(ENV_RT_PRIORITY, "42")
+    assert rt_priority_from_env() == 42
+    assert set_rt_priority(0) is False  # 0: nothing changes
+
+
+def test_only_the_1khz_services_take_the_option():
+    rt, other = argparse.ArgumentParser(), argparse.ArgumentParser()
+    add_common_arguments(rt, realtime_path=True)
+    add_common_arguments(other)
+    assert rt.parse_args(["--rt-priority", "80"]).rt_priority == 80
+    assert rt.parse_args([]).rt_priority is None  # then $COMPLY_RT_PRIORITY decides
+    with pytest.raises(SystemExit):
+        rt.parse_args(["--rt-priority", "100"])
+    assert not hasattr(other.parse_args([]), "rt_priority")
+
+
+def test_without_the_right_it_warns_and_goes_on(monkeypatch, caplog):
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    with caplog.at_level(logging.WARNING):
+        assert set_rt_priority(10, logging.getLogger("t")) is False
+    assert "SCHED_FIFO priority 10" in caplog.text and "normal scheduler" in caplog.text
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or CAP_SYS_NICE here")
+def test_the_process_and_its_later_threads_run_under_sched_fifo():
+    code = (
+        "import os, threading\n"
+        "from services.common_loop import set_rt_priority\n"
+        "assert set_rt_priority(3)\n"
+        "seen = []\n"
+        "t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))\n"
+        "t.start(); t.join()\n"
+        "print(os.sched_getscheduler(0) == os.SCHED_FIFO, seen[0] == os.SCHED_FIFO,"
+        " os.sched_getparam(0).sched_priority)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
+    assert out.stdout.split() == ["True", "True", "3"]
