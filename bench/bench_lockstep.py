@@ -202,13 +202,14 @@ def children_cpu_s() -> float:
 # --------------------------------------------------------------------------- episode
 
 
-def run_episode(lane: Path, scenario: Path, out: Path) -> dict:
-    """One ``comply eval`` in ``lane``; its evaluation, wall time and CPU per process."""
+def run_episode(lane: Path, scenario: Path, out: Path, extra_env: dict | None = None) -> dict:
+    """One ``comply eval`` in ``lane`` (with ``extra_env`` in its environment); its evaluation,
+    wall time and CPU per process."""
     c0, t0 = children_cpu_s(), time.monotonic()
     proc = subprocess.Popen(
         [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out)],
         cwd=lane,
-        env=lane_env(lane),
+        env={**lane_env(lane), **(extra_env or {})},
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -256,6 +257,20 @@ def episode_rows(runs: list[dict], sim_s: float) -> dict:
     }
 
 
+LANE_ENV: dict[str, dict[str, str]] = {}
+"""The environment variables of each ``--env-lane`` (by lane name)."""
+
+
+def parse_env_lane(spec: str) -> tuple[str, dict[str, str]]:
+    """``NAME:VAR=VALUE VAR=VALUE ...`` as the lane's name and its variables (none after the
+    colon: the environment as it is)."""
+    name, sep, rest = spec.partition(":")
+    pairs = [p.partition("=") for p in rest.split()]
+    if not sep or not name or any(not k or not eq for k, eq, _ in pairs):
+        raise ValueError(f"--env-lane {spec!r}: expected NAME:VAR=VALUE [VAR=VALUE ...]")
+    return name, {k: v for k, _, v in pairs}
+
+
 def episode_part(lanes: dict[str, Path], rounds: int, duration_s: float, tmp: Path) -> bool:
     print(f"episode: {rounds} round(s) of a {duration_s:g}-s lockstep demo per lane", flush=True)
     runs: dict[str, list[dict]] = {name: [] for name in lanes}
@@ -266,7 +281,7 @@ def episode_part(lanes: dict[str, Path], rounds: int, duration_s: float, tmp: Pa
         scenarios[name] = short_demo(lane, duration_s, d)
     for k in range(rounds):
         for i, (name, lane) in enumerate(lanes.items()):
-            r = run_episode(lane, scenarios[name], tmp / f"eval-{k}-{i}.json")
+            r = run_episode(lane, scenarios[name], tmp / f"eval-{k}-{i}.json", LANE_ENV.get(name))
             runs[name].append(r)
             cpu = r["cpu_s"]
             print(
@@ -447,6 +462,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar="NAME=DIR",
         help="a lane: a copy of the project in DIR (repeat; replaces the current tree)",
     )
+    parser.add_argument(
+        "--env-lane",
+        action="append",
+        default=[],
+        metavar="NAME:VAR=VALUE ...",
+        help="a lane: the current tree with these environment variables, e.g. "
+        "'pinned:COMPLY_RT_CPUS=1 COMPLY_CPUS=0' (repeat; 'plain:' for none)",
+    )
     args = parser.parse_args(argv)
     rounds = 1 if args.quick else max(1, args.rounds)
     duration = 14.0 if args.quick else args.duration
@@ -467,7 +490,13 @@ def main(argv: list[str] | None = None) -> int:
             if not folder or not (Path(folder) / "services").is_dir():
                 parser.error(f"--tree {spec!r}: expected NAME=DIR with DIR a copy of the project")
             lanes[name] = Path(folder).resolve()
-        if not args.tree:
+        for spec in args.env_lane:
+            try:
+                name, env = parse_env_lane(spec)
+            except ValueError as exc:
+                parser.error(str(exc))
+            lanes[name], LANE_ENV[name] = ROOT, env
+        if not args.tree and not args.env_lane:
             lanes["current"] = ROOT
         if "episode" in parts:
             same = episode_part(lanes, rounds, duration, tmp)

@@ -27,6 +27,10 @@ controller. Reported per run, from the evaluation and the sim's ``EPISODE`` figu
 - the realtime factor, whether the episode completed, and the share of the machine other
   processes used during that run (``bench/stats.py``'s ``OtherLoad``).
 
+The services take their CPUs from ``$COMPLY_RT_CPUS`` / ``$COMPLY_CPUS`` of this bench's
+environment as ``comply eval`` would (docs/eval.md, "CPUs"); the floor then runs on the 1 kHz
+path's CPUs too.
+
 The machine's load decides most of these figures: read them with the load beside them.
 """
 
@@ -48,7 +52,13 @@ from bench.bench_loop_jitter import floor_periods
 from bench.osutil import die_with_parent
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
-from services.common_loop import ENV_RT_PRIORITY, LOOP_TIMER_SLACK_NS, set_rt_priority
+from services.common_loop import (
+    ENV_RT_PRIORITY,
+    LOOP_TIMER_SLACK_NS,
+    cpus_from_env,
+    set_cpus,
+    set_rt_priority,
+)
 from services.launcher.collect import scenario_toml
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,12 +119,16 @@ def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict
 
 def floor_half(floor_s: float, rt_priority: int = 0) -> np.ndarray:
     """Half of the floor: the bare pacing loop for ``floor_s / 2`` [s], at the services'
-    SCHED_FIFO priority when they run at one."""
+    SCHED_FIFO priority when they run at one, and on the 1 kHz path's CPUs
+    (``$COMPLY_RT_CPUS``) when they are set."""
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    cpus = os.sched_getaffinity(0)
     set_rt_priority(rt_priority)
+    set_cpus(cpus_from_env(realtime_path=True))
     try:
         return floor_periods(max(2, round(floor_s / 2 / 0.001)), slack_ns=LOOP_TIMER_SLACK_NS)
     finally:
+        os.sched_setaffinity(0, cpus)
         if rt_priority:
             os.sched_setscheduler(0, policy, param)
 

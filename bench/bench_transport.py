@@ -26,6 +26,8 @@ Variants (``--variants``; default all):
 - ``queued``: Zenoh's queued unicast transport (a transmit task per link that batches, QoS on:
   Zenoh's default and the embedded config's); subscribers as ``Inbox`` waits: a ring, a reader
   thread, a condition variable (the services now);
+- ``queued-direct``, ``queued-direct-1rx``: the queued transport with the subscribers of
+  ``lowlatency-direct`` (and ``lowlatency-direct-1rx``'s runtime);
 - ``lowlatency``: ``transport/unicast/lowlatency`` with QoS off: a put is written to the socket
   by the publishing thread; the same subscribers;
 - ``lowlatency-direct``: lowlatency, every subscriber a callback run on Zenoh's receiving thread
@@ -78,6 +80,8 @@ VARIANTS: dict[str, dict] = {
     "queued": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "queued-open": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "queued-router-apart": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
+    "queued-direct": {"lowlatency": False, "direct": True, "runtime": None, "unix": False},
+    "queued-direct-1rx": {"lowlatency": False, "direct": True, "runtime": ONE_RX, "unix": False},
     "lowlatency": {"lowlatency": True, "direct": False, "runtime": None, "unix": False},
     "lowlatency-direct": {"lowlatency": True, "direct": True, "runtime": None, "unix": False},
     "lowlatency-direct-1rx": {"lowlatency": True, "direct": True, "runtime": ONE_RX, "unix": False},

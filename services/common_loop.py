@@ -7,6 +7,7 @@ contract in :mod:`common`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import logging
 import os
@@ -88,6 +89,83 @@ def set_rt_priority(priority: int, log: logging.Logger | None = None) -> bool:
     return True
 
 
+ENV_CPUS = "COMPLY_CPUS"
+"""The CPUs of every service and of the router, as a Linux CPU list (``1``, ``0,2``, ``2-3``):
+their ``--cpus`` default; unset: every CPU the process may use."""
+
+ENV_RT_CPUS = "COMPLY_RT_CPUS"
+"""The CPUs of the 1 kHz path (the sim, the controller and the router) instead of
+``$COMPLY_CPUS``."""
+
+INHERITED_CPUS = frozenset(os.sched_getaffinity(0))
+"""The CPUs this process could use when it started, before any ``--cpus``: what the services a
+launcher starts get back (:func:`reset_inherited`) and what a CPU list may name."""
+
+
+def parse_cpus(text: str, what: str) -> frozenset[int]:
+    """A Linux CPU list (``1``, ``0,2``, ``2-3``, spaces allowed) as a set of CPU numbers, each
+    one this process may run on; a ConfigError naming ``what`` otherwise."""
+    cpus: set[int] = set()
+    for part in text.replace(" ", "").split(","):
+        lo, sep, hi = part.partition("-")
+        try:
+            first, last = int(lo), int(hi) if sep else int(lo)
+        except ValueError:
+            first, last = 0, -1
+        if not part or first < 0 or last < first or (sep and not hi):
+            raise ConfigError(f"{what} = {text!r} is not a CPU list (like 1, 0,2 or 2-3)")
+        cpus.update(range(first, last + 1))
+    if unknown := sorted(cpus - INHERITED_CPUS):
+        raise ConfigError(
+            f"{what} = {text!r} names CPU(s) {', '.join(map(str, unknown))} this process cannot "
+            f"run on (it may use {_cpu_list(INHERITED_CPUS)})"
+        )
+    return frozenset(cpus)
+
+
+def _cpu_list(cpus) -> str:
+    return ",".join(str(c) for c in sorted(cpus))
+
+
+def cpus_from_env(realtime_path: bool) -> frozenset[int] | None:
+    """The CPUs of a service as a set: ``$COMPLY_RT_CPUS`` for the 1 kHz path if it is set,
+    else ``$COMPLY_CPUS``; None if neither is (or both are empty); a ConfigError naming the
+    variable that is not a CPU list."""
+    for name in (ENV_RT_CPUS, ENV_CPUS) if realtime_path else (ENV_CPUS,):
+        if raw := os.environ.get(name, "").strip():
+            return parse_cpus(raw, name)
+    return None
+
+
+def set_cpus(cpus: frozenset[int] | None, log: logging.Logger | None = None) -> None:
+    """Run every thread of this process on ``cpus`` (None does nothing); threads made
+    afterwards inherit it. Handing a message to a process on the same CPU costs a fraction of
+    waking one on another (bench/README.md, "CPU affinity")."""
+    if not cpus:
+        return
+    for tid in os.listdir("/proc/self/task"):
+        with contextlib.suppress(ProcessLookupError):  # a thread that just ended
+            os.sched_setaffinity(int(tid), cpus)
+    if log is not None:
+        log.info("running on CPU %s", _cpu_list(cpus))
+
+
+def reset_inherited() -> None:
+    """In a child a launcher forked, before it runs the service (a ``preexec_fn``): the normal
+    scheduler and :data:`INHERITED_CPUS`, not the launcher's realtime priority or CPUs (the
+    router it hosts has those); each service then takes its own from its arguments."""
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.sched_setaffinity(0, INHERITED_CPUS)
+
+
+def _cpus_arg(text: str) -> frozenset[int]:
+    try:
+        return parse_cpus(text, "--cpus")
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--cpus = ")) from exc
+
+
 def _rt_priority(text: str) -> int:
     try:
         value = int(text)
@@ -98,9 +176,21 @@ def _rt_priority(text: str) -> int:
     return value
 
 
-def add_common_arguments(parser: argparse.ArgumentParser, realtime_path: bool = False) -> None:
-    """Arguments of every service: robot name, key prefix, Zenoh config; with
-    ``realtime_path`` (the sim, the controller) also ``--rt-priority``."""
+def add_common_arguments(
+    parser: argparse.ArgumentParser, realtime_path: bool = False, service: bool = True
+) -> None:
+    """Arguments of every service: robot name, key prefix, Zenoh config, its CPUs (unless not
+    a ``service``: a tool); with ``realtime_path`` (the sim, the controller) also
+    ``--rt-priority``."""
+    if service:
+        env = f"${ENV_RT_CPUS}, else ${ENV_CPUS}" if realtime_path else f"${ENV_CPUS}"
+        parser.add_argument(
+            "--cpus",
+            type=_cpus_arg,
+            default=None,
+            help=f"run on these CPUs, a Linux CPU list like 1 or 0,2 (default {env}, else "
+            "every CPU)",
+        )
     if realtime_path:
         parser.add_argument(
             "--rt-priority",
@@ -228,6 +318,9 @@ def start_service(name: str, args: argparse.Namespace) -> ServiceStart | None:
     log = setup_logging(name)
     stop = StopFlag()
     try:
+        if hasattr(args, "cpus"):
+            realtime_path = hasattr(args, "rt_priority")
+            set_cpus(cpus_from_env(realtime_path) if args.cpus is None else args.cpus, log)
         if hasattr(args, "rt_priority"):
             priority = rt_priority_from_env() if args.rt_priority is None else args.rt_priority
             set_rt_priority(priority, log)

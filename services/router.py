@@ -25,7 +25,14 @@ import zenoh
 from common.auth import RunCredentials
 from common.errors import ComplyError, TransportError
 from common.transport import DEFAULT_ENDPOINT, load_config, open_session, router_config
-from services.common_loop import StopFlag, rt_priority_from_env, set_rt_priority, setup_logging
+from services.common_loop import (
+    StopFlag,
+    cpus_from_env,
+    rt_priority_from_env,
+    set_cpus,
+    set_rt_priority,
+    setup_logging,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -152,7 +159,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         conf, listen = _config(args)
         timeout_ms = _user_timeout_ms(args, conf)
-        set_rt_priority(rt_priority_from_env(), log)  # its threads forward the 1 kHz path
+        set_cpus(cpus_from_env(realtime_path=True), log)  # it forwards the 1 kHz path
+        set_rt_priority(rt_priority_from_env(), log)
         session = open_session(conf)
     except ComplyError as exc:
         log.error("%s", exc)

@@ -23,7 +23,14 @@ from common.auth import ENV_CREDENTIALS, ROLES, RunCredentials
 from common.errors import ComplyError
 from common.keys import Keys
 from common.transport import ENV_CONFIG, ENV_CONNECT, load_config, open_session, wait_for_services
-from services.common_loop import die_with_parent
+from services.common_loop import die_with_parent, reset_inherited
+
+
+def _child_setup() -> None:
+    """In each child before it runs: end with the launcher; not its priority nor its CPUs."""
+    die_with_parent()
+    reset_inherited()
+
 
 SERVICE_ORDER = ("sim", "controller", "predictor", "supervisor", "recorder")
 
@@ -119,7 +126,7 @@ class Launcher:
             stdin=subprocess.DEVNULL,
             text=True,
             env=self._env_of(name),
-            preexec_fn=die_with_parent,
+            preexec_fn=_child_setup,
         )
         child = Child(name, proc)
         child.thread = threading.Thread(target=self._stream, args=(child,), daemon=True)

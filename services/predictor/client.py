@@ -92,7 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--timeout", type=float, default=10.0, help="seconds to wait for the predictor"
     )
     parser.add_argument("--json", action="store_true", help="print the raw reply as JSON")
-    add_common_arguments(parser)
+    add_common_arguments(parser, service=False)
 
 
 def request_of(args: argparse.Namespace) -> ModelsRequest:
