@@ -40,6 +40,9 @@ Variants (``--variants``; default all):
   runs: what authentication and access control cost the router);
 - ``queued-router-apart``: ``queued`` with the router in a process of its own and the
   evaluation's subscriber in a fifth process, a client (``comply eval`` hosts the router).
+- ``router-in-sim``: ``queued`` with the router (the run's credentials and access control) in
+  the sim's process, its own publications and subscriptions in that router session; the
+  evaluation's subscriber a client as in ``queued-router-apart``.
 
 Part ``sizes``: which put sizes up to the protocol's ``MAX_PAYLOAD_BYTES`` (1 MiB) arrive, for
 the queued and the low-latency transport, with Zenoh's shared memory on (its default) and off:
@@ -80,6 +83,7 @@ VARIANTS: dict[str, dict] = {
     "queued": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "queued-open": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "queued-router-apart": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
+    "router-in-sim": {"lowlatency": False, "direct": False, "runtime": None, "unix": False},
     "queued-direct": {"lowlatency": False, "direct": True, "runtime": None, "unix": False},
     "queued-direct-1rx": {"lowlatency": False, "direct": True, "runtime": ONE_RX, "unix": False},
     "lowlatency": {"lowlatency": True, "direct": False, "runtime": None, "unix": False},
@@ -90,6 +94,7 @@ VARIANTS: dict[str, dict] = {
 }
 ROLES = ("router", "controller", "predictor", "sim")
 APART_ROLES = ("router", "eval", "controller", "predictor", "sim")
+SIM_ROUTER_ROLES = ("sim", "eval", "controller", "predictor")
 WARMUP_TRIPS = 200
 SIZES = (100, 3000, 16000, 32000, 50000, 60000, 64000, 65536, 70000, 131072, 1 << 20)
 """Put sizes of part ``sizes`` [bytes]: up to the protocol's MAX_PAYLOAD_BYTES."""
@@ -193,7 +198,10 @@ def role_main(role: str, variant: str, port: int, auth_dir: str) -> int:
         session.close()
         return 0
     cred = None if variant == "queued-open" else auth.role("recorder" if role == "eval" else role)
-    session = open_session(set_low_latency(embedded_config(endpoint, cred), v["lowlatency"]))
+    if role == "sim" and variant == "router-in-sim":
+        session = open_session(router_config(endpoint, auth, KEYS.prefix))
+    else:
+        session = open_session(set_low_latency(embedded_config(endpoint, cred), v["lowlatency"]))
     if role == "eval":  # the evaluation's subscriber in a client of its own
         taken = [0]
 
@@ -231,10 +239,13 @@ def role_main(role: str, variant: str, port: int, auth_dir: str) -> int:
     pub = session.declare_publisher(KEYS.state, express=True)
     rng = np.random.default_rng(0)
     tick = 0
-    while not pub.matching_status.matching:
-        time.sleep(0.01)
+    if variant != "router-in-sim":  # (that sim is the router: the others connect after READY)
+        while not pub.matching_status.matching:
+            time.sleep(0.01)
     print("READY", flush=True)
     for line in sys.stdin:
+        while not pub.matching_status.matching:
+            time.sleep(0.01)
         trips = int(line)
         rtt = np.empty(trips, dtype=np.int64)
         for i in range(-WARMUP_TRIPS if tick == 0 else 0, trips):
@@ -278,7 +289,8 @@ class Lane:
         if VARIANTS[variant]["runtime"]:
             env["ZENOH_RUNTIME"] = VARIANTS[variant]["runtime"]
         self.procs: dict[str, subprocess.Popen] = {}
-        for role in APART_ROLES if variant == "queued-router-apart" else ROLES:
+        roles = {"queued-router-apart": APART_ROLES, "router-in-sim": SIM_ROUTER_ROLES}
+        for role in roles.get(variant, ROLES):
             p = subprocess.Popen(
                 [sys.executable, "-m", "bench.bench_transport", "--role", role,
                  "--variant", variant, "--port", str(port), "--auth-dir", str(auth_dir)],
@@ -343,7 +355,8 @@ def trips_part(names: list[str], trips: int, blocks: int, tmp: Path) -> None:
         first = first or c["total"]
         print(
             f"| {name} | {r['rtt']['p50_us']:.0f} / {r['rtt']['p99_us']:.0f} | {c['sim']:.0f} | "
-            f"{c['controller']:.0f} | {c['predictor']:.0f} | {c['router']:.0f}"
+            f"{c['controller']:.0f} | {c['predictor']:.0f} | "
+            + (f"{c['router']:.0f}" if "router" in c else "(in the sim)")
             + (f" + {c['eval']:.0f}" if "eval" in c else "")
             + f" | {c['total']:.0f} | {c['total'] / first:.2f} |"
         )

@@ -521,6 +521,53 @@ def test_same_scenario_and_seed_give_bit_identical_states(robot):
     assert a.array("contact").any() and a.events
 
 
+class FullSteps(SimRobot):
+    """The bridge as it stepped before: every step a whole ``mj_step``."""
+
+    def read_state(self, out):
+        report = super().read_state(out)
+        self._forward_fresh = False
+        return report
+
+
+def test_a_step_after_the_states_forward_pass_is_a_whole_mj_step(robot, monkeypatch):
+    """After ``read_state``'s ``mj_forward`` a step computes only what the control changes
+    (``mj_step2``), unless a disturbance moved what the position stage reads: the states are
+    the same to the bit as with a whole ``mj_step`` every tick, through every kind that moves
+    something (an obstacle, the surface, its friction, a force on the tool)."""
+    scenario = scenario_from_dict(
+        {
+            "duration_s": 3.0,
+            "disturbances": [
+                {"kind": "collision", "at_s": 0.3, "duration_s": 0.3},
+                {"kind": "lose_contact", "at_s": 0.8, "duration_s": 0.3, "drop_m": 0.01},
+                {"kind": "friction", "at_s": 1.2, "duration_s": 0.3, "friction": 0.2},
+                {"kind": "drag", "at_s": 1.6, "duration_s": 0.3, "direction": [1, 1, 0]},
+            ],
+        }
+    )
+    halves = [0]
+    step2 = mujoco.mj_step2
+
+    def counted(m, d):
+        halves[0] += 1
+        step2(m, d)
+
+    monkeypatch.setattr(mujoco, "mj_step2", counted)
+    a = run_hold(SimRobot(scenario), robot, 2000, 10.0)
+    took = halves[0]
+    b = run_hold(FullSteps(scenario), robot, 2000, 10.0)
+    assert halves[0] == took  # the reference never took the short step
+    assert a.events == b.events and len(a.events) >= 8
+    for sa, sb in zip(a.states, b.states, strict=True):
+        for f in fields(RobotState):
+            assert np.array_equal(getattr(sa, f.name), getattr(sb, f.name)), (sa.tick, f.name)
+    assert a.array("contact").any()
+    # Most steps were the short one; the ticks that moved a body or a friction were not.
+    moved = 2 + 2 + 2 + ticks_for(a.sim, 0.3)  # starts and ends, the surface every tick
+    assert 2000 - moved - 5 <= took <= 2000 - moved + 5
+
+
 def test_another_seed_changes_only_the_sensor_noise(robot):
     a, b = deterministic_run(robot, 7), deterministic_run(robot, 8)
     wa, wb = a.array("wrench_tool"), b.array("wrench_tool")

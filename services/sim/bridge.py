@@ -144,6 +144,7 @@ class SimRobot:
         self._ft_slice = slice(w.ft_force_adr, w.ft_force_adr + 6)
         self._neg_tau_max = -w.tau_max
         self._quat = np.zeros(4)
+        self._forward_fresh = False  # mj_forward ran at the current state (read_state)
         self._reset()
         self.disturbances = DisturbanceSchedule(w, scenario)
 
@@ -184,7 +185,14 @@ class SimRobot:
         else:
             self.held = False
         np.clip(tau, self._neg_tau_max, self.world.tau_max, out=self._ctrl)
-        mujoco.mj_step(self._m, self._d)
+        if self._forward_fresh and not self.disturbances.moved:
+            # read_state's mj_forward ran at this very state and only the control (and a force
+            # on the tool) changed since: the acceleration stage and the integration are all of
+            # mj_step that is left to compute, the same numbers (mj_step = mj_forward + them).
+            mujoco.mj_step2(self._m, self._d)
+        else:
+            mujoco.mj_step(self._m, self._d)
+        self._forward_fresh = False
         self.tick += 1
         return events
 
@@ -202,6 +210,7 @@ class SimRobot:
         m, d, w = self._m, self._d, self.world
         # Sensors are computed in mj_step before integration; refresh them at the new state.
         mujoco.mj_forward(m, d)
+        self._forward_fresh = True
         out[_Q] = self._qpos[self._qpos_idx]
         out[_DQ] = self._qvel[self._dof_idx]
         out[_TAU] = self._actuator_force

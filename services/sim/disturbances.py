@@ -85,9 +85,13 @@ class DisturbanceSchedule:
         self._surface_home = world.data.mocap_pos[world.surface_mocap].copy()
         self._drags: dict[int, DragRecord] = {}  # drag index → its grip and figures
         self._friction_home = world.model.geom_friction[list(world.surface_geoms), 0].copy()
+        self.moved = False
 
     def step(self, t_s: float) -> list[tuple[str, int]]:
-        """Apply the disturbances at sim time ``t_s`` [s]; returns the transitions."""
+        """Apply the disturbances at sim time ``t_s`` [s]; returns the transitions. Sets
+        :attr:`moved` if it changed what MuJoCo's position stage reads (a mocap body, a
+        geom's friction); a force on the tool is read only by the acceleration stage."""
+        self.moved = False
         events = []
         for i, dist in enumerate(self.scenario.disturbances):
             now = dist.active(t_s)
@@ -125,6 +129,7 @@ class DisturbanceSchedule:
 
     def _start(self, i: int, dist, t_s: float) -> None:
         w = self.world
+        self.moved = True
         if dist.kind in ("collision", "block"):
             pos, quat = self._placement(dist, t_s)
             mocap = w.obstacle_mocap[f"obstacle_{i}"]
@@ -135,6 +140,7 @@ class DisturbanceSchedule:
 
     def _end(self, i: int, dist) -> None:
         w = self.world
+        self.moved = True
         if dist.kind in ("collision", "block"):
             w.data.mocap_pos[w.obstacle_mocap[f"obstacle_{i}"]] = PARK_POS
         elif dist.kind == "lose_contact":
@@ -147,6 +153,7 @@ class DisturbanceSchedule:
     def _lower_surface(self, dist, t_s: float) -> None:
         """Surface drop_m below home along its normal, rising back smoothly at the window's end."""
         w = self.world
+        self.moved = True
         rise_s = min(SURFACE_RETURN_S, 0.5 * dist.duration_s)
         x = min(1.0, (dist.end_s - t_s) / rise_s)  # 1 while down, → 0 at end_s
         depth = dist.drop_m * x * x * (3.0 - 2.0 * x)
