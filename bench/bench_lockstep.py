@@ -1,7 +1,8 @@
 """Lockstep bench: what a lockstep episode with detection costs in CPU and wall time, per process.
 
 Run: ``.venv/bin/python -m bench.bench_lockstep [--quick] [--rounds N] [--duration S]
-[--against REF | --tree NAME=DIR ...] [--part episode,idle]``.
+[--against REF | --tree NAME=DIR ... | --env-lane NAME:VAR=VALUE ...] [--part episode,idle]
+[--record]``.
 
 A lockstep episode stops the sim at every decision tick (every 11 ticks at the default
 90.9 Hz) until the supervisor has judged the predictor's score of that tick; meanwhile the sim
@@ -13,7 +14,9 @@ Lanes: the current tree, and with ``--against REF`` also REF's tree (``git archi
 temporary folder); or the folders given by ``--tree NAME=DIR`` (each a copy of the project;
 the same venv runs them all, with the folder as working directory and ``PYTHONPATH``). The
 lanes alternate round by round (A B A B ...), so a change in the machine's load hits them
-alike.
+alike. ``--env-lane NAME:VAR=VALUE ...`` adds a lane of the current tree with those
+environment variables (e.g. ``COMPLY_CPUS=1``: docs/eval.md, "CPUs"); ``--record`` runs every
+episode with the recorder (``comply eval --record``), whose CPU then is a column of its own.
 
 Parts:
 
@@ -202,12 +205,17 @@ def children_cpu_s() -> float:
 # --------------------------------------------------------------------------- episode
 
 
+RECORD: list[Path] = []
+"""``--record``: the folder the episodes record into (each its own), when given."""
+
+
 def run_episode(lane: Path, scenario: Path, out: Path, extra_env: dict | None = None) -> dict:
-    """One ``comply eval`` in ``lane`` (with ``extra_env`` in its environment); its evaluation,
-    wall time and CPU per process."""
+    """One ``comply eval`` in ``lane`` (with ``extra_env`` in its environment; with the
+    recorder under ``--record``); its evaluation, wall time and CPU per process."""
     c0, t0 = children_cpu_s(), time.monotonic()
+    record = ["--record", str(RECORD[0] / out.stem)] if RECORD else []
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out)],
+        [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out), *record],
         cwd=lane,
         env={**lane_env(lane), **(extra_env or {})},
         stdout=subprocess.PIPE,
@@ -231,6 +239,8 @@ def run_episode(lane: Path, scenario: Path, out: Path, extra_env: dict | None = 
 def outcome(report: dict) -> str:
     """The evaluation without its timings, as canonical JSON: equal for equal episodes."""
     kept = {k: v for k, v in report.items() if k not in (*TIMING_KEYS, "cpu_s")}
+    if kept.get("recording"):  # its path differs from run to run
+        kept["recording"] = {k: v for k, v in kept["recording"].items() if k != "path"}
     if "predictor" in kept:
         kept["predictor"] = {k: v for k, v in kept["predictor"].items() if k != "compute_us"}
     return json.dumps(kept, sort_keys=True)
@@ -470,6 +480,11 @@ def main(argv: list[str] | None = None) -> int:
         help="a lane: the current tree with these environment variables, e.g. "
         "'pinned:COMPLY_RT_CPUS=1 COMPLY_CPUS=0' (repeat; 'plain:' for none)",
     )
+    parser.add_argument(
+        "--record",
+        action="store_true",
+        help="every episode with the recorder (comply eval --record, into a temporary folder)",
+    )
     args = parser.parse_args(argv)
     rounds = 1 if args.quick else max(1, args.rounds)
     duration = 14.0 if args.quick else args.duration
@@ -482,6 +497,8 @@ def main(argv: list[str] | None = None) -> int:
     same = True
     with tempfile.TemporaryDirectory(prefix="bench_lockstep-") as tmp_name:
         tmp = Path(tmp_name)
+        if args.record:
+            RECORD.append(tmp / "recordings")
         lanes: dict[str, Path] = {}
         if args.against:
             lanes[args.against] = baseline_tree(args.against, tmp / "baseline")

@@ -1,7 +1,7 @@
 """Realtime bench: an episode (default the demo) in realtime, N times, through ``comply eval``.
 
 Run: ``.venv/bin/python -m bench.bench_realtime [--quick] [--runs N] [--duration S]
-[--scenario FILE] [--floor-s S] [--no-lockstep] [--rt-priority N] [--json OUT]``.
+[--scenario FILE] [--floor-s S] [--no-lockstep] [--rt-priority N] [--record] [--json OUT]``.
 
 Each run is ``python -m services eval SCENARIO --mode realtime --json ...`` as a user would run
 it (Bi-GRU detection with the shipped models, eval's defaults), the whole pipeline as processes
@@ -27,9 +27,8 @@ controller. Reported per run, from the evaluation and the sim's ``EPISODE`` figu
 - the realtime factor, whether the episode completed, and the share of the machine other
   processes used during that run (``bench/stats.py``'s ``OtherLoad``).
 
-The services take their CPUs from ``$COMPLY_RT_CPUS`` / ``$COMPLY_CPUS`` of this bench's
-environment as ``comply eval`` would (docs/eval.md, "CPUs"); the floor then runs on the 1 kHz
-path's CPUs too.
+The services take their CPUs from the ``COMPLY_*CPUS`` variables of this bench's environment as
+``comply eval`` would (docs/eval.md, "CPUs"); the floor then runs on the sim's CPUs too.
 
 The machine's load decides most of these figures: read them with the load beside them.
 """
@@ -83,12 +82,18 @@ def cut_scenario(path: Path, duration_s: float | None, folder: Path) -> Path:
     return out
 
 
+RECORD: list[Path] = []
+"""``--record``: the folder the episodes record into (each its own), when given."""
+
+
 def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict:
     """One ``comply eval --mode MODE``: its evaluation (None if it printed none), exit code,
     wall time, CPU per process and of the tree, the other processes' share of the machine."""
     load = OtherLoad().start()
     c0, t0 = children_cpu_s(), time.monotonic()
     argv = ["-m", "services", "eval", str(scenario), "--mode", mode, "--json", str(out)]
+    if RECORD:
+        argv += ["--record", str(RECORD[0] / out.stem)]
     env = lane_env(ROOT)
     if rt_priority:
         env[ENV_RT_PRIORITY] = str(rt_priority)
@@ -120,11 +125,11 @@ def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict
 def floor_half(floor_s: float, rt_priority: int = 0) -> np.ndarray:
     """Half of the floor: the bare pacing loop for ``floor_s / 2`` [s], at the services'
     SCHED_FIFO priority when they run at one, and on the 1 kHz path's CPUs
-    (``$COMPLY_RT_CPUS``) when they are set."""
+    (``$COMPLY_SIM_CPUS``, ``$COMPLY_RT_CPUS``, ``$COMPLY_CPUS``) when they are set."""
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     cpus = os.sched_getaffinity(0)
     set_rt_priority(rt_priority)
-    set_cpus(cpus_from_env(realtime_path=True))
+    set_cpus(cpus_from_env("sim"))
     try:
         return floor_periods(max(2, round(floor_s / 2 / 0.001)), slack_ns=LOOP_TIMER_SLACK_NS)
     finally:
@@ -306,6 +311,11 @@ def main(argv: list[str] | None = None) -> int:
         "SCHED_FIFO; the floor too); default 0: the normal scheduler",
     )
     parser.add_argument("--json", default=None, metavar="OUT", help="also write the figures")
+    parser.add_argument(
+        "--record",
+        action="store_true",
+        help="every episode with the recorder (comply eval --record, into a temporary folder)",
+    )
     args = parser.parse_args(argv)
     runs = 1 if args.quick else max(1, args.runs)
     duration = 14.0 if args.quick and args.duration is None else args.duration
@@ -316,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     load = OtherLoad().start()
     with tempfile.TemporaryDirectory(prefix="bench_realtime-") as tmp_name:
         tmp = Path(tmp_name)
+        if args.record:
+            RECORD.append(tmp / "recordings")
         scenario = cut_scenario(Path(args.scenario), duration, tmp)
         sim_s = load_scenario(scenario).duration_s
         print(

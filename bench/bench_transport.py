@@ -44,6 +44,10 @@ Variants (``--variants``; default all):
   the sim's process, its own publications and subscriptions in that router session; the
   evaluation's subscriber a client as in ``queued-router-apart``.
 
+Part ``wake``: the machine's floor for handing a message to another process, a one-byte pipe
+round trip between two processes on one CPU and on two CPUs (the kernel's wake-up of a blocked
+process and nothing else), interleaved blocks.
+
 Part ``sizes``: which put sizes up to the protocol's ``MAX_PAYLOAD_BYTES`` (1 MiB) arrive, for
 the queued and the low-latency transport, with Zenoh's shared memory on (its default) and off:
 three puts of each size (smallest first, then in new sessions largest first) from the
@@ -414,13 +418,66 @@ def sizes_part(tmp: Path, rounds: int) -> None:
                 print(f"| {name} | {'on' if shm else 'off'} | {order} | {cells} |")
 
 
+def _pingpong(n: int, cpus: tuple[int, int]) -> np.ndarray:
+    """Round trips [ns] of one byte between this process on ``cpus[0]`` and a child on
+    ``cpus[1]`` over two pipes: the kernel's wake-up of a blocked process, nothing else."""
+    r1, w1 = os.pipe()
+    r2, w2 = os.pipe()
+    before = os.sched_getaffinity(0)
+    pid = os.fork()
+    if pid == 0:  # the child: answer every byte
+        try:
+            os.sched_setaffinity(0, {cpus[1]})
+            for _ in range(n + 100):
+                os.read(r1, 1)
+                os.write(w2, b"x")
+        finally:
+            os._exit(0)
+    os.sched_setaffinity(0, {cpus[0]})
+    out = np.empty(n, dtype=np.int64)
+    try:
+        for i in range(-100, n):
+            t0 = time.perf_counter_ns()
+            os.write(w1, b"x")
+            os.read(r2, 1)
+            if i >= 0:
+                out[i] = time.perf_counter_ns() - t0
+    finally:
+        os.waitpid(pid, 0)
+        os.sched_setaffinity(0, before)
+        for fd in (r1, w1, r2, w2):
+            os.close(fd)
+    return out
+
+
+def wake_part(n: int, blocks: int) -> None:
+    """The machine's floor for handing a message to another process: a pipe round trip with
+    both processes on one CPU and on two, in interleaved blocks."""
+    cpus = sorted(os.sched_getaffinity(0))
+    pairs = {"one CPU": (cpus[0], cpus[0])}
+    if len(cpus) > 1:
+        pairs["two CPUs"] = (cpus[0], cpus[-1])
+    got: dict[str, list[np.ndarray]] = {name: [] for name in pairs}
+    for _ in range(blocks):
+        for name, pair in pairs.items():
+            got[name].append(_pingpong(max(1, n // blocks), pair))
+    print(f"\npipe round trip between two processes, {n} per row in {blocks} blocks")
+    print("| processes on | p50 [µs] | p99 [µs] |")
+    print("|---|---|---|")
+    for name, parts in got.items():
+        rtt = percentiles_us(np.concatenate(parts))
+        print(f"| {name} | {rtt['p50_us']:.1f} | {rtt['p99_us']:.1f} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="1000 trips in 2 blocks")
     parser.add_argument("--trips", type=int, default=6000, help="timed trips per variant")
     parser.add_argument("--blocks", type=int, default=6, help="blocks per variant")
     parser.add_argument("--variants", default=",".join(VARIANTS))
-    parser.add_argument("--part", default="trips,sizes", help="trips, sizes (default both)")
+    parser.add_argument(
+        "--part", default="wake,trips,sizes", help="wake, trips, sizes (default all)"
+    )
     parser.add_argument("--role", choices=APART_ROLES, help=argparse.SUPPRESS)
     parser.add_argument("--variant", help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -436,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
     load = OtherLoad().start()
     parts = [p for p in args.part.split(",") if p]
     with tempfile.TemporaryDirectory(prefix="bench_transport-") as tmp:
+        if "wake" in parts:
+            wake_part(trips, blocks)
         if "trips" in parts:
             trips_part(names, trips, blocks, Path(tmp))
         if "sizes" in parts:

@@ -126,11 +126,11 @@ def _demo(args: argparse.Namespace) -> int:
         return 2
     try:
         check_controller_config(args.controller_config)
-        from services.common_loop import cpus_from_env, rt_priority_from_env
+        from services.common_loop import check_cpus_env, rt_priority_from_env
         from services.launcher.outputs import check_record_dir
 
         rt_priority_from_env()  # $COMPLY_RT_PRIORITY, read again by the router and the services
-        cpus_from_env(realtime_path=True), cpus_from_env(realtime_path=False)  # and their CPUs
+        check_cpus_env()  # and their CPUs
 
         check_record_dir(REPO / "runs", "demo")  # the evaluation goes there, and the recording
     except ComplyError as exc:

@@ -127,14 +127,36 @@ def _cpu_list(cpus) -> str:
     return ",".join(str(c) for c in sorted(cpus))
 
 
-def cpus_from_env(realtime_path: bool) -> frozenset[int] | None:
-    """The CPUs of a service as a set: ``$COMPLY_RT_CPUS`` for the 1 kHz path if it is set,
-    else ``$COMPLY_CPUS``; None if neither is (or both are empty); a ConfigError naming the
-    variable that is not a CPU list."""
-    for name in (ENV_RT_CPUS, ENV_CPUS) if realtime_path else (ENV_CPUS,):
+REALTIME_PATH = ("sim", "controller", "router")
+"""The processes of the 1 kHz path: ``$COMPLY_RT_CPUS`` is theirs."""
+
+CPU_SERVICES = (*REALTIME_PATH, "predictor", "supervisor", "recorder")
+
+
+def service_cpus_var(service: str) -> str:
+    """The variable naming one service's own CPUs: ``COMPLY_<SERVICE>_CPUS``."""
+    return f"COMPLY_{service.upper()}_CPUS"
+
+
+def cpus_from_env(service: str) -> frozenset[int] | None:
+    """The CPUs of ``service`` as a set, from the first of these that is set:
+    ``$COMPLY_<SERVICE>_CPUS``, ``$COMPLY_RT_CPUS`` (the 1 kHz path only), ``$COMPLY_CPUS``;
+    None if none is; a ConfigError naming the variable that is not a CPU list."""
+    names = [service_cpus_var(service)]
+    if service in REALTIME_PATH:
+        names.append(ENV_RT_CPUS)
+    names.append(ENV_CPUS)
+    for name in names:
         if raw := os.environ.get(name, "").strip():
             return parse_cpus(raw, name)
     return None
+
+
+def check_cpus_env() -> None:
+    """Read every service's CPUs from the environment: a ConfigError naming the first variable
+    that is not a usable CPU list (before anything starts)."""
+    for service in CPU_SERVICES:
+        cpus_from_env(service)
 
 
 def set_cpus(cpus: frozenset[int] | None, log: logging.Logger | None = None) -> None:
@@ -183,13 +205,13 @@ def add_common_arguments(
     a ``service``: a tool); with ``realtime_path`` (the sim, the controller) also
     ``--rt-priority``."""
     if service:
-        env = f"${ENV_RT_CPUS}, else ${ENV_CPUS}" if realtime_path else f"${ENV_CPUS}"
+        env = f"${ENV_RT_CPUS}, " if realtime_path else ""
         parser.add_argument(
             "--cpus",
             type=_cpus_arg,
             default=None,
-            help=f"run on these CPUs, a Linux CPU list like 1 or 0,2 (default {env}, else "
-            "every CPU)",
+            help="run on these CPUs, a Linux CPU list like 1 or 0,2 (default "
+            f"$COMPLY_<SERVICE>_CPUS, {env}${ENV_CPUS}, else every CPU)",
         )
     if realtime_path:
         parser.add_argument(
@@ -319,8 +341,7 @@ def start_service(name: str, args: argparse.Namespace) -> ServiceStart | None:
     stop = StopFlag()
     try:
         if hasattr(args, "cpus"):
-            realtime_path = hasattr(args, "rt_priority")
-            set_cpus(cpus_from_env(realtime_path) if args.cpus is None else args.cpus, log)
+            set_cpus(cpus_from_env(name) if args.cpus is None else args.cpus, log)
         if hasattr(args, "rt_priority"):
             priority = rt_priority_from_env() if args.rt_priority is None else args.rt_priority
             set_rt_priority(priority, log)

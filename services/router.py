@@ -159,7 +159,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         conf, listen = _config(args)
         timeout_ms = _user_timeout_ms(args, conf)
-        set_cpus(cpus_from_env(realtime_path=True), log)  # it forwards the 1 kHz path
+        set_cpus(cpus_from_env("router"), log)  # it forwards the 1 kHz path
         set_rt_priority(rt_priority_from_env(), log)
         session = open_session(conf)
     except ComplyError as exc:

@@ -13,10 +13,12 @@ import pytest
 
 from common.errors import ConfigError
 from services.common_loop import (
+    CPU_SERVICES,
     ENV_CPUS,
     ENV_RT_CPUS,
     INHERITED_CPUS,
     add_common_arguments,
+    check_cpus_env,
     cpus_from_env,
     parse_cpus,
 )
@@ -38,28 +40,41 @@ def test_a_cpu_list_is_read_as_linux_writes_it():
 def test_a_bad_cpu_list_is_refused_naming_the_variable(monkeypatch, raw):
     monkeypatch.setenv(ENV_RT_CPUS, raw)
     with pytest.raises(ConfigError, match=f"{ENV_RT_CPUS} = .* is not a CPU list"):
-        cpus_from_env(realtime_path=True)
+        cpus_from_env("sim")
+    with pytest.raises(ConfigError, match=ENV_RT_CPUS):
+        check_cpus_env()
 
 
 def test_a_cpu_this_process_cannot_run_on_is_refused_naming_it(monkeypatch):
     missing = max(ALL) + 1
-    monkeypatch.setenv(ENV_CPUS, str(missing))
-    with pytest.raises(ConfigError, match=f"{ENV_CPUS} = '{missing}' names CPU.s. {missing}"):
-        cpus_from_env(realtime_path=False)
+    monkeypatch.setenv("COMPLY_RECORDER_CPUS", str(missing))
+    with pytest.raises(ConfigError, match=f"COMPLY_RECORDER_CPUS = '{missing}' names CPU.s. "):
+        cpus_from_env("recorder")
+    with pytest.raises(ConfigError, match="COMPLY_RECORDER_CPUS"):
+        check_cpus_env()
 
 
-def test_the_1khz_path_takes_its_own_cpus_else_everyones(monkeypatch):
-    monkeypatch.setenv(ENV_RT_CPUS, str(ALL[-1]))
+def test_a_service_takes_its_own_cpus_then_its_groups_then_everyones(monkeypatch):
+    for name in ("COMPLY_SIM_CPUS", "COMPLY_PREDICTOR_CPUS", ENV_RT_CPUS, ENV_CPUS):
+        monkeypatch.delenv(name, raising=False)
+    assert all(cpus_from_env(s) is None for s in CPU_SERVICES)
     monkeypatch.setenv(ENV_CPUS, str(ALL[0]))
-    assert cpus_from_env(realtime_path=True) == {ALL[-1]}
-    assert cpus_from_env(realtime_path=False) == {ALL[0]}
-    monkeypatch.setenv(ENV_RT_CPUS, " ")
-    assert cpus_from_env(realtime_path=True) == {ALL[0]}  # every service's
-    monkeypatch.delenv(ENV_CPUS)
-    assert cpus_from_env(realtime_path=True) is None
-    assert cpus_from_env(realtime_path=False) is None
+    assert all(cpus_from_env(s) == {ALL[0]} for s in CPU_SERVICES)
     monkeypatch.setenv(ENV_RT_CPUS, str(ALL[-1]))
-    assert cpus_from_env(realtime_path=False) is None  # only the 1 kHz path's
+    assert {s: cpus_from_env(s) for s in CPU_SERVICES} == {
+        "sim": {ALL[-1]},
+        "controller": {ALL[-1]},
+        "router": {ALL[-1]},
+        "predictor": {ALL[0]},
+        "supervisor": {ALL[0]},
+        "recorder": {ALL[0]},
+    }
+    monkeypatch.setenv("COMPLY_SIM_CPUS", str(ALL[0]))
+    monkeypatch.setenv("COMPLY_PREDICTOR_CPUS", str(ALL[-1]))
+    assert cpus_from_env("sim") == {ALL[0]} and cpus_from_env("controller") == {ALL[-1]}
+    assert cpus_from_env("predictor") == {ALL[-1]} and cpus_from_env("recorder") == {ALL[0]}
+    monkeypatch.setenv(ENV_RT_CPUS, " ")  # empty: as if unset
+    assert cpus_from_env("controller") == {ALL[0]}
 
 
 def test_every_service_takes_cpus_and_a_tool_does_not():

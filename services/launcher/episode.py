@@ -35,7 +35,13 @@ from common.keys import Keys
 from common.scenario import Scenario, load_scenario
 from common.task_spec import task_spec_from_message
 from common.transport import open_session, router_config
-from services.common_loop import cpus_from_env, rt_priority_from_env, set_cpus, set_rt_priority
+from services.common_loop import (
+    check_cpus_env,
+    cpus_from_env,
+    rt_priority_from_env,
+    set_cpus,
+    set_rt_priority,
+)
 from services.launcher.launcher import Launcher, LaunchPlan, free_port
 from services.launcher.outputs import check_outputs, recording_status
 from services.launcher.streams import (
@@ -528,7 +534,8 @@ def run_episode(
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
     rt_priority = rt_priority_from_env()  # a ConfigError naming it, before anything starts
-    rt_cpus = cpus_from_env(realtime_path=True)
+    router_cpus = cpus_from_env("router")
+    check_cpus_env()
     keys = Keys(robot=robot, prefix=prefix)
     with contextlib.ExitStack() as stack:
         if mode is not None and mode != scenario.mode:
@@ -551,7 +558,7 @@ def run_episode(
         # The router's threads forward the 1 kHz path: $COMPLY_RT_CPUS and $COMPLY_RT_PRIORITY,
         # as the sim's and the controller's (checked before any service starts, with the other
         # inputs). The services it starts do not inherit them (Launcher: reset_inherited).
-        set_cpus(rt_cpus)
+        set_cpus(router_cpus)
         if not set_rt_priority(rt_priority) and rt_priority:
             print(
                 f"warning: cannot run the router at SCHED_FIFO priority {rt_priority} (needs "
@@ -815,7 +822,7 @@ def main(args) -> int:
         check_outputs(args.json, args.record, scenario.name)
         check_controller_config(args.controller_config)
         rt_priority_from_env()  # $COMPLY_RT_PRIORITY, read again by the router and the services
-        cpus_from_env(realtime_path=True), cpus_from_env(realtime_path=False)  # and their CPUs
+        check_cpus_env()  # and their CPUs
         detection = detection_from_args(args)
         check_models(detection)
     except ComplyError as exc:
