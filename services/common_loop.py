@@ -181,6 +181,21 @@ def reset_inherited() -> None:
     os.sched_setaffinity(0, INHERITED_CPUS)
 
 
+@contextlib.contextmanager
+def scheduling_restored():
+    """Give back this process's CPUs and the calling thread's scheduler on leaving: a process
+    that hosts the router for one episode (``comply eval``, ``collect``, ``learn``) does not
+    keep the 1 kHz path's priority and CPUs for what it does after."""
+    cpus = os.sched_getaffinity(0)
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, param)
+        set_cpus(frozenset(cpus))
+
+
 def _cpus_arg(text: str) -> frozenset[int]:
     try:
         return parse_cpus(text, "--cpus")

@@ -39,6 +39,7 @@ from services.common_loop import (
     check_cpus_env,
     cpus_from_env,
     rt_priority_from_env,
+    scheduling_restored,
     set_cpus,
     set_rt_priority,
 )
@@ -557,7 +558,9 @@ def run_episode(
         streams = EpisodeStreams(scenario, dataset=dataset)  # its columns: taken now
         # The router's threads forward the 1 kHz path: $COMPLY_RT_CPUS and $COMPLY_RT_PRIORITY,
         # as the sim's and the controller's (checked before any service starts, with the other
-        # inputs). The services it starts do not inherit them (Launcher: reset_inherited).
+        # inputs). The services it starts do not inherit them (Launcher: reset_inherited), and
+        # this process gets its own back after the episode.
+        stack.enter_context(scheduling_restored())
         set_cpus(router_cpus)
         if not set_rt_priority(rt_priority) and rt_priority:
             print(
