@@ -25,7 +25,10 @@ controller. Reported per run, from the evaluation and the sim's ``EPISODE`` figu
   the router, and its services; ``bench_lockstep.TreeCpu``: ``/proc/<pid>/stat`` every 0.1 s)
   and of the whole tree (the reaped children's rusage, exact);
 - the realtime factor, whether the episode completed, and the share of the machine other
-  processes used during that run (``bench/stats.py``'s ``OtherLoad``).
+  processes used during that run (``bench/stats.py``'s ``OtherLoad``);
+- how fast the machine was just before the run (``bench/stats.py``'s ``machine_probe``: one
+  ``mj_step`` in thread CPU time, a pipe round trip between two processes on two CPUs): a VM
+  can slow down between two runs with nothing else running.
 
 The services take their CPUs from the ``COMPLY_*CPUS`` variables of this bench's environment as
 ``comply eval`` would (docs/eval.md, "CPUs"); the floor then runs on the sim's CPUs too.
@@ -49,7 +52,7 @@ import numpy as np
 from bench.bench_lockstep import SERVICES, TreeCpu, children_cpu_s, lane_env
 from bench.bench_loop_jitter import floor_periods
 from bench.osutil import die_with_parent
-from bench.stats import OtherLoad, load_average, percentiles_us
+from bench.stats import OtherLoad, load_average, machine_probe, percentiles_us
 from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 from services.common_loop import (
     ENV_RT_PRIORITY,
@@ -213,7 +216,7 @@ def format_run(k: int, f: dict) -> str:
     head = (
         f"run {k}: exit {f['code']}, complete {f['complete']}, realtime factor "
         f"{_num(f['realtime_factor'], '.3f')}, other processes {f['other_load']:.0%} of the "
-        f"machine"
+        f"machine; the machine before it: mj_step / wake-up {_probe(f)} µs"
     )
     lines = [head]
     if f["incomplete_reason"]:
@@ -267,9 +270,10 @@ def format_table(figures: list[dict]) -> str:
         "| run | complete | RTF | "
         + " | ".join(f"{k} [ms]" for k in kinds)
         + " | false alarms | resumed | no fresh cmd | age p50/p99/max | state→cmd p99 [µs] "
-        "| period p99 / floor p99 [µs] | CPU total / sim s | other load |"
+        "| period p99 / floor p99 [µs] | CPU total / sim s | other load "
+        "| probe: mj_step / wake [µs] |"
     )
-    rows = [head, "|---" * (11 + len(kinds)) + "|"]
+    rows = [head, "|---" * (12 + len(kinds)) + "|"]
     for k, f in enumerate(figures, 1):
         lat = []
         for e in f["events"]:
@@ -286,9 +290,15 @@ def format_table(figures: list[dict]) -> str:
             f"{_num(None if share is None else 100 * share, '.2f')} % | "
             f"{a['p50']}/{a['p99']}/{a['max']} | {_num(f['state_to_command_us']['p99'], '.0f')} | "
             f"{_num(p['p99'], '.0f')} / {fl['p99']:.0f} | "
-            f"{f['cpu_per_sim_s'].get('total', float('nan')):.2f} | {f['other_load']:.0%} |"
+            f"{f['cpu_per_sim_s'].get('total', float('nan')):.2f} | {f['other_load']:.0%} | "
+            f"{_probe(f)} |"
         )
     return "\n".join(rows)
+
+
+def _probe(f: dict) -> str:
+    p = f.get("probe") or {}
+    return f"{_num(p.get('mj_step_us'), '.1f')} / {_num(p.get('wake_us'), '.1f')}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -350,10 +360,12 @@ def main(argv: list[str] | None = None) -> int:
             )
         figures = []
         for k in range(1, runs + 1):
+            probe = machine_probe()
             before = floor_half(floor_s, args.rt_priority)
             run = run_eval(scenario, "realtime", tmp / f"realtime-{k}.json", args.rt_priority)
             after = floor_half(floor_s, args.rt_priority)
             f = run_figures(run, np.concatenate([before, after]), sim_s, lockstep)
+            f["probe"] = probe
             figures.append(f)
             print(format_run(k, f), flush=True)
             if run["log_tail"]:

@@ -418,7 +418,7 @@ def sizes_part(tmp: Path, rounds: int) -> None:
                 print(f"| {name} | {'on' if shm else 'off'} | {order} | {cells} |")
 
 
-def _pingpong(n: int, cpus: tuple[int, int]) -> np.ndarray:
+def pingpong_ns(n: int, cpus: tuple[int, int]) -> np.ndarray:
     """Round trips [ns] of one byte between this process on ``cpus[0]`` and a child on
     ``cpus[1]`` over two pipes: the kernel's wake-up of a blocked process, nothing else."""
     r1, w1 = os.pipe()
@@ -460,7 +460,7 @@ def wake_part(n: int, blocks: int) -> None:
     got: dict[str, list[np.ndarray]] = {name: [] for name in pairs}
     for _ in range(blocks):
         for name, pair in pairs.items():
-            got[name].append(_pingpong(max(1, n // blocks), pair))
+            got[name].append(pingpong_ns(max(1, n // blocks), pair))
     print(f"\npipe round trip between two processes, {n} per row in {blocks} blocks")
     print("| processes on | p50 [µs] | p99 [µs] |")
     print("|---|---|---|")

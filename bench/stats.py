@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def percentiles_us(samples_ns: list[int] | np.ndarray) -> dict[str, float]:
@@ -62,3 +65,29 @@ class OtherLoad:
     def text(self) -> str:
         """One line for the bench's output."""
         return f"other processes used {self.share():.0%} of {os.cpu_count()} cores during the run"
+
+
+def machine_probe(steps: int = 2000, trips: int = 500) -> dict[str, float]:
+    """How fast this machine is right now, for the rows of a long bench: the thread CPU time of
+    one ``mj_step`` of the flat scenario's world from its initial state [µs, p50] and a pipe
+    round trip between two processes on two CPUs (one if there is one) [µs, p50]. A VM's speed
+    can change between two runs of one bench; these tell when it did."""
+    import mujoco
+
+    from bench.bench_transport import pingpong_ns
+    from common.scenario import load_scenario
+    from services.sim.world import build_world
+
+    world = build_world(load_scenario(ROOT / "deploy" / "scenarios" / "flat.toml"))
+    m, d = world.model, world.data
+    took = np.empty(steps, dtype=np.int64)
+    for i in range(steps):
+        t0 = time.thread_time_ns()
+        mujoco.mj_step(m, d)
+        took[i] = time.thread_time_ns() - t0
+    cpus = sorted(os.sched_getaffinity(0))
+    wake = pingpong_ns(trips, (cpus[0], cpus[-1]))
+    return {
+        "mj_step_us": round(float(np.median(took)) / 1e3, 2),
+        "wake_us": round(float(np.median(wake)) / 1e3, 1),
+    }
