@@ -181,6 +181,22 @@ def reset_inherited() -> None:
     os.sched_setaffinity(0, INHERITED_CPUS)
 
 
+def off_the_1khz_path(callback):
+    """``callback`` run at the normal scheduler: its thread (one Zenoh made for it) leaves the
+    SCHED_FIFO priority it inherited from a process that also forwards the 1 kHz path (the
+    router ``comply eval`` hosts), on its first call; work nobody on that path waits for."""
+    done = threading.local()
+
+    def wrapped(*args):
+        if not getattr(done, "yes", False):
+            done.yes = True
+            if os.sched_getscheduler(0) != os.SCHED_OTHER:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return callback(*args)
+
+    return wrapped
+
+
 @contextlib.contextmanager
 def scheduling_restored():
     """Give back this process's CPUs and the calling thread's scheduler on leaving: a process

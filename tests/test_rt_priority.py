@@ -74,3 +74,45 @@ def test_the_process_and_its_later_threads_run_under_sched_fifo():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     )
     assert out.stdout.split() == ["True", "True", "3"]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or CAP_SYS_NICE here")
+def test_the_evaluations_callbacks_leave_the_routers_priority():
+    """comply eval hosts the router at $COMPLY_RT_PRIORITY; the threads Zenoh makes for its
+    subscribers' callbacks (the evaluation's decoding) run at the normal scheduler, and the
+    router's own threads keep the priority."""
+    code = (
+        "import os, threading\n"
+        "from common.keys import Keys\n"
+        "from common.auth import RunCredentials\n"
+        "from services.common_loop import set_rt_priority\n"
+        "from services.launcher.episode import Tap\n"
+        "from services.launcher.launcher import free_port\n"
+        "assert set_rt_priority(3)\n"
+        "tap = Tap(Keys(), port=free_port(), auth=None)\n"
+        "seen = []\n"
+        "import services.launcher.episode as e\n"
+        "def watch(sample):\n"
+        "    seen.append(os.sched_getscheduler(0))\n"
+        "sub = tap.session.declare_subscriber('comply/panda/state',"
+        " e.off_the_1khz_path(watch))\n"
+        "import time\n"
+        "def policies(python):\n"
+        "    return [os.sched_getscheduler(int(t)) for t in os.listdir('/proc/self/task')\n"
+        "            if (open(f'/proc/self/task/{t}/comm').read().strip() == 'python') == python\n"
+        "            and int(t) != threading.get_native_id()]\n"
+        "normal_before = policies(True).count(os.SCHED_OTHER)\n"
+        "tap.session.put('comply/panda/state', b'x')\n"
+        "deadline = time.monotonic() + 10\n"
+        "while (not seen or not tap.payloads.get('state')) and time.monotonic() < deadline:\n"
+        "    time.sleep(0.01)\n"
+        "print(seen == [os.SCHED_OTHER], set(policies(False)) == {os.SCHED_FIFO},"
+        " os.sched_getscheduler(0) == os.SCHED_FIFO,"
+        " policies(True).count(os.SCHED_OTHER) - normal_before == 2)\n"
+        "sub.undeclare(); tap.close()\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
+    # the watch's callback and the Tap's own state callback left FIFO; Zenoh's threads did not
+    assert out.stdout.split() == ["True", "True", "True", "True"], out.stderr[-2000:]

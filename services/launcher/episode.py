@@ -38,6 +38,7 @@ from common.transport import open_session, router_config
 from services.common_loop import (
     check_cpus_env,
     cpus_from_env,
+    off_the_1khz_path,
     rt_priority_from_env,
     scheduling_restored,
     set_cpus,
@@ -163,7 +164,10 @@ class Tap:
         self._subs = []
         for name in RECORDED:
             key = getattr(self.keys, name)
-            self._subs.append(self.session.declare_subscriber(key, self._callback(name)))
+            # Zenoh runs each callback on a thread of its own (not the router's): the
+            # evaluation's decoding is not the 1 kHz path, whatever this process's priority.
+            callback = off_the_1khz_path(self._callback(name))
+            self._subs.append(self.session.declare_subscriber(key, callback))
 
     def _callback(self, name: str):
         if self.streams is not None:
