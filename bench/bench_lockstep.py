@@ -111,6 +111,24 @@ def _stat(pid: int) -> tuple[int, float] | None:
     return int(fields[1]), (int(fields[11]) + int(fields[12])) * TICK_S
 
 
+def process_tree(root: int) -> tuple[set[int], dict[int, float]]:
+    """The pids of ``root`` and every process under it, and the CPU time [s] of each process
+    that was read (``/proc/<pid>/stat``)."""
+    parents: dict[int, int] = {}
+    times: dict[int, float] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and (st := _stat(int(entry))) is not None:
+            parents[int(entry)], times[int(entry)] = st
+    tree, grew = {root}, True
+    while grew:
+        grew = False
+        for pid, ppid in parents.items():
+            if ppid in tree and pid not in tree:
+                tree.add(pid)
+                grew = True
+    return tree, times
+
+
 def _sleeps(pid: int) -> int:
     """Voluntary context switches of every thread of ``pid`` so far: each is a sleep or a
     blocking wait, so their rate is how often the process wakes up (0 if it is gone)."""
@@ -156,21 +174,7 @@ class TreeCpu:
         self._thread.start()
 
     def _sample(self) -> None:
-        parents: dict[int, int] = {}
-        times: dict[int, float] = {}
-        for entry in os.listdir("/proc"):
-            if entry.isdigit():
-                st = _stat(int(entry))
-                if st is not None:
-                    parents[int(entry)], times[int(entry)] = st
-        tree = {self.root}
-        grew = True
-        while grew:
-            grew = False
-            for pid, ppid in parents.items():
-                if ppid in tree and pid not in tree:
-                    tree.add(pid)
-                    grew = True
+        tree, times = process_tree(self.root)
         for pid in tree & times.keys():
             name = self.cpu[pid][0] if pid in self.cpu else "eval"
             # Forked, maybe not exec'd yet (eval's command line), or read while exec'ing (an

@@ -150,19 +150,9 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
 
 def _recorder_pid(root: int) -> int | None:
     """The ``python -m services recorder`` process under ``root``, if it runs."""
-    from bench.bench_lockstep import _name, _stat
+    from bench.bench_lockstep import _name, process_tree
 
-    parents = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit() and (st := _stat(int(entry))) is not None:
-            parents[int(entry)] = st[0]
-    tree, grew = {root}, True
-    while grew:
-        grew = False
-        for pid, ppid in parents.items():
-            if ppid in tree and pid not in tree:
-                tree.add(pid)
-                grew = True
+    tree = process_tree(root)[0]
     return next((pid for pid in tree - {root} if _name(pid, root) == "recorder"), None)
 
 

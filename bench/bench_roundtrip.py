@@ -160,7 +160,7 @@ class Waiter:
             self._sub.undeclare()
 
 
-def _state(tick: int, rng: np.random.Generator) -> State:
+def sample_state(tick: int, rng: np.random.Generator) -> State:
     """A State as the sim publishes it, with random joint values."""
     v = rng.standard_normal(40)
     return State(
@@ -219,7 +219,7 @@ def publish(endpoint: str, rate_hz: float, duration_s: float) -> int:
     session = open_session(embedded_config(endpoint))
     pub = session.declare_publisher(KEYS.state, express=True)
     rng = np.random.default_rng(1)
-    payloads = [_state(i, rng).encode() for i in range(1000)]
+    payloads = [sample_state(i, rng).encode() for i in range(1000)]
     if not wait_for_subscriber(pub, 30.0):
         return 1
     dt = 1.0 / rate_hz
@@ -300,7 +300,7 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
             waiter.drain()
             base = block * STRIDE
             for i in range(WARMUP_TRIPS):  # untimed; the echo side may still be subscribing
-                msg = _state(base + i, rng)
+                msg = sample_state(base + i, rng)
                 while True:
                     pub.put(msg.encode())
                     deadline = time.perf_counter() + RESEND_S
@@ -318,7 +318,7 @@ def run(trips: int = 5000, blocks: int = 5, strategies: tuple[str, ...] = STRATE
             samples[strategy].append(times)
             c0, w0 = time.process_time(), time.perf_counter()
             for i in range(WARMUP_TRIPS, WARMUP_TRIPS + per_block):
-                msg = _state(base + i, rng)
+                msg = sample_state(base + i, rng)
                 t0 = clock()
                 pub.put(msg.encode())
                 while True:

@@ -30,7 +30,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from bench.bench_lockstep import ROOT, _name, children_cpu_s, lane_env, short_demo
+from bench.bench_lockstep import ROOT, _name, children_cpu_s, lane_env, process_tree, short_demo
 from bench.osutil import die_with_parent
 from bench.stats import OtherLoad, load_average
 
@@ -40,23 +40,7 @@ ZENOH_THREAD = re.compile(r"^(rx|tx|app|acc|net)-\d+$")
 
 
 def _tree(root: int) -> set[int]:
-    parents: dict[int, int] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    text = f.read()
-            except OSError:
-                continue
-            parents[int(entry)] = int(text[text.rindex(")") + 2 :].split()[1])
-    tree, grew = {root}, True
-    while grew:
-        grew = False
-        for pid, ppid in parents.items():
-            if ppid in tree and pid not in tree:
-                tree.add(pid)
-                grew = True
-    return tree
+    return process_tree(root)[0]
 
 
 def snapshot(root: int) -> dict[tuple[int, int], tuple[str, str, float]]:

@@ -71,6 +71,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from bench.bench_roundtrip import sample_state
 from bench.osutil import die_with_parent, set_timer_slack_ns
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.auth import RunCredentials
@@ -151,25 +152,6 @@ class Receiver:
             if not self.ready:
                 self.cond.wait(timeout_s)
             return self.ready.popleft() if self.ready else None
-
-
-def _state(tick: int, rng: np.random.Generator) -> State:
-    v = rng.standard_normal(40)
-    return State(
-        seq=tick,
-        t_sim=tick * 1e-3,
-        t_wall=time.time(),
-        tick=tick,
-        q=v[0:7],
-        dq=v[7:14],
-        tau_measured=v[14:21],
-        p_world_tool=v[21:24],
-        quat_world_tool=np.array([1.0, 0.0, 0.0, 0.0]),
-        v_world_tool=v[24:30],
-        wrench_tool=v[30:36],
-        contact=True,
-        held=False,
-    )
 
 
 # --------------------------------------------------------------------------- roles
@@ -255,11 +237,11 @@ def role_main(role: str, variant: str, port: int, auth_dir: str) -> int:
         for i in range(-WARMUP_TRIPS if tick == 0 else 0, trips):
             tick += 1
             t0 = time.perf_counter_ns()
-            pub.put(_state(tick, rng).encode())
+            pub.put(sample_state(tick, rng).encode())
             while True:
                 payload = rx.recv(1.0)
                 if payload is None:
-                    pub.put(_state(tick, rng).encode())  # lost: ask again
+                    pub.put(sample_state(tick, rng).encode())  # lost: ask again
                     continue
                 if Command.decode(payload).tick == tick:
                     break
