@@ -285,17 +285,10 @@ MODE_BYTES = np.frombuffer(_MODE_BYTES, dtype=np.uint8).copy()
 
 @kernel
 def _key(out, i: int, keys, offsets, k: int) -> int:
-    """Copy packed key ``k`` (and what comes with it) to out[i:]; the index after it."""
+    """Copy packed piece ``k`` of ``keys`` (a key and what comes with it, or a mode's string)
+    to out[i:]; the index after it."""
     for j in range(offsets[k], offsets[k + 1]):
         out[i] = keys[j]
-        i += 1
-    return i
-
-
-@kernel
-def _mode(out, i: int, modes, mode_offsets, mode: int) -> int:
-    for j in range(mode_offsets[mode], mode_offsets[mode + 1]):
-        out[i] = modes[j]
         i += 1
     return i
 
@@ -371,7 +364,7 @@ def encode_telemetry_k(
     i = _float(out, _key(out, i, keys, offsets, 3), t_sim, scratch)
     i = _float(out, _key(out, i, keys, offsets, 4), t_wall, scratch)
     i = _int(out, _key(out, i, keys, offsets, 5), tick)
-    i = _mode(out, _key(out, i, keys, offsets, 6), modes, mode_offsets, mode)
+    i = _key(out, _key(out, i, keys, offsets, 6), modes, mode_offsets, mode)
     i = _float(out, _key(out, i, keys, offsets, 7), row[O_SCALARS], scratch)  # phase
     i = _float(out, _key(out, i, keys, offsets, 8), row[O_SCALARS + 1], scratch)  # f_target_n
     i = _float(out, _key(out, i, keys, offsets, 9), row[O_SCALARS + 2], scratch)  # f_measured_n
