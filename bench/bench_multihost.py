@@ -449,7 +449,7 @@ def tap_main(args: argparse.Namespace) -> int:
     import msgpack
 
     from common.keys import Keys
-    from common.messages import DecodeStats, EpisodeEvent, Status, Telemetry
+    from common.messages import DecodeStats, EpisodeEvent, Status, Telemetry, batch_rows
     from services.common_loop import StopFlag
     from services.launcher.episode import RECORDED
 
@@ -474,7 +474,7 @@ def tap_main(args: argparse.Namespace) -> int:
             payload = sample.payload.to_bytes()
             rows.append((wall, payload))
             if name == "telemetry":
-                m = stats.decode(Telemetry, payload)
+                m = stats.decode(Telemetry, batch_rows(payload)[-1])  # a batch: its newest row
                 if m is None:
                     return
                 compliant = m.stiffness_scale <= 0.02

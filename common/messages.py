@@ -1178,7 +1178,8 @@ class Task(Message):
 
 @message("telemetry")
 class Telemetry(Message):
-    """Controller → predictor, recorder; one per control tick; key ``Keys.telemetry``.
+    """Controller → predictor, recorder; one per control tick, in batches (:func:`encode_batch`);
+    key ``Keys.telemetry``.
 
     tick: the state tick this telemetry belongs to (the command of the same tick).
     mode: the controller's mode ("normal", "adaptive", "recovery").
@@ -1218,6 +1219,77 @@ class Telemetry(Message):
     tau_computed: Vec7
     tau_applied: Vec7
     compute_us: Annotated[float, Float(ge=0.0)]
+
+
+BATCH_TAG = "telemetry_batch"
+"""Type tag of a batch of telemetry payloads on ``Keys.telemetry`` (:func:`encode_batch`)."""
+
+BATCH_MAX_ROWS = 64
+"""Most telemetry payloads one batch carries."""
+
+_BATCH_KEYS = ("v", "type", "seq", "t_sim", "t_wall", "rows")
+_BATCH_PREFIX = msgpack.packb({"v": SCHEMA_VERSION, "type": BATCH_TAG}, use_bin_type=True)[1:]
+_ROW_TAG = msgpack.packb({"v": SCHEMA_VERSION, "type": "telemetry"}, use_bin_type=True)[1:]
+_MAP_HEADER_LEN = {0xDE: 3, 0xDF: 5}  # map 16 / map 32; a fixmap's header is 1 byte
+
+
+def encode_batch(rows: list[bytes], seq: int, t_sim: float, t_wall: float) -> bytes:
+    """One payload carrying the ``Telemetry`` payloads ``rows`` (1 to :data:`BATCH_MAX_ROWS`,
+    oldest first), as the controller publishes them: a msgpack map with the keys ``v``,
+    ``type`` (``"telemetry_batch"``), ``seq``, ``t_sim`` (of the newest row), ``t_wall`` and
+    ``rows`` (a list of bin, each one whole ``Telemetry`` payload), in this order."""
+    if not 1 <= len(rows) <= BATCH_MAX_ROWS:
+        raise ValueError(f"a telemetry batch holds 1 to {BATCH_MAX_ROWS} rows, got {len(rows)}")
+    return _pack_trusted(
+        {"v": SCHEMA_VERSION, "type": BATCH_TAG, "seq": int(seq), "t_sim": float(t_sim),
+         "t_wall": float(t_wall), "rows": rows}
+    )  # fmt: skip
+
+
+def _batch_field(m: dict, name: str, ok: bool, want: str) -> None:
+    if not ok:
+        raise InvalidMessage(
+            Reason.WRONG_TYPE if name != "rows" else Reason.LENGTH,
+            f"{BATCH_TAG}.{name}: expected {want}, got {_type_name(m[name])}",
+        )
+
+
+def batch_rows(payload: bytes) -> tuple[bytes, ...] | list[bytes]:
+    """The telemetry payloads one payload of ``Keys.telemetry`` carries: the rows of a
+    ``telemetry_batch`` (:func:`encode_batch`), checked as a whole (its header, 1 to
+    :data:`BATCH_MAX_ROWS` rows, each a bin whose map starts with ``v`` and ``type`` =
+    ``"telemetry"``; each row is then decoded, and counted, as one ``Telemetry``), or
+    ``(payload,)`` for any other payload (one telemetry, or whatever the caller's decode
+    rejects). Raises :class:`InvalidMessage` for a batch that is not well-formed: none of its
+    rows is used then."""
+    if type(payload) is not bytes or payload[1 : 1 + len(_BATCH_PREFIX)] != _BATCH_PREFIX:
+        return (payload,)
+    m = _unpack(payload, BATCH_TAG)
+    if tuple(m) != _BATCH_KEYS:
+        raise InvalidMessage(
+            Reason.UNKNOWN_FIELD if set(m) - set(_BATCH_KEYS) else Reason.MISSING_FIELD,
+            f"{BATCH_TAG}: keys {sorted(map(str, m))}, expected {', '.join(_BATCH_KEYS)} in "
+            "this order",
+        )
+    seq, rows = m["seq"], m["rows"]
+    _batch_field(m, "seq", type(seq) is int and seq >= 0, "an int >= 0")
+    for name in ("t_sim", "t_wall"):
+        x = m[name]
+        ok = type(x) in (float, int) and abs(x) <= _EXACT_INT and math.isfinite(x) and x >= 0
+        _batch_field(m, name, ok, "a number >= 0")
+    _batch_field(
+        m, "rows", type(rows) is list and 1 <= len(rows) <= BATCH_MAX_ROWS,
+        f"a list of 1 to {BATCH_MAX_ROWS} telemetry payloads",
+    )  # fmt: skip
+    for i, row in enumerate(rows):
+        start = _MAP_HEADER_LEN.get(row[0], 1) if type(row) is bytes and row else 0
+        if type(row) is not bytes or row[start : start + len(_ROW_TAG)] != _ROW_TAG:
+            raise InvalidMessage(
+                Reason.TYPE_TAG,
+                f"{BATCH_TAG}.rows[{i}]: not a telemetry payload (a bin whose map starts with "
+                "v and type = 'telemetry')",
+            )
+    return rows
 
 
 @message("score")
@@ -1307,6 +1379,8 @@ class Status(Message):
 
 
 __all__ = [
+    "BATCH_MAX_ROWS",
+    "BATCH_TAG",
     "EPISODE_EVENTS",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
@@ -1339,8 +1413,10 @@ __all__ = [
     "Vec4",
     "Vec6",
     "Vec7",
+    "batch_rows",
     "decode_any",
     "decode_row",
+    "encode_batch",
     "message",
     "row_fields",
     "row_of",

@@ -26,6 +26,7 @@ from common.messages import (
     Status,
     Task,
     Telemetry,
+    batch_rows,
 )
 from common.transport import declare_alive, embedded_config, open_session, router_config
 from services.common_loop import RejectLog
@@ -66,7 +67,9 @@ class Router:
         keys = Keys()
         self._subs = [
             self.session.declare_subscriber(keys.state, lambda s: self.states.append(_b(s))),
-            self.session.declare_subscriber(keys.telemetry, lambda s: self.telemetry.append(_b(s))),
+            self.session.declare_subscriber(
+                keys.telemetry, lambda s: self.telemetry.extend(batch_rows(_b(s)))
+            ),
         ]
 
     def close(self) -> None:

@@ -39,7 +39,16 @@ import numpy as np
 import pytest
 
 from bench.bench_multihost import LineReader, Testbed, stop_process, unavailable
-from common.messages import DecodeStats, EpisodeEvent, Mode, Score, State, Status, Telemetry
+from common.messages import (
+    DecodeStats,
+    EpisodeEvent,
+    Mode,
+    Score,
+    State,
+    Status,
+    Telemetry,
+    batch_rows,
+)
 from common.scenario import load_scenario
 from services.launcher.episode import RECORDED, Detection, EpisodeRecord, evaluate_record
 from services.launcher.streams import EpisodeStreams
@@ -118,7 +127,8 @@ def _record(dump: Path, scenario_path: Path) -> tuple[EpisodeRecord, dict[str, l
     stats = DecodeStats()
 
     def decoded(name, cls):
-        return [(w, m) for w, p in raw[name] if (m := stats.decode(cls, p)) is not None]
+        payloads = [(w, r) for w, p in raw[name] for r in batch_rows(p)]  # a batch: its rows
+        return [(w, m) for w, p in payloads if (m := stats.decode(cls, p)) is not None]
 
     rows = {
         "state": decoded("state", State),

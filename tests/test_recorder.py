@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from common.keys import Keys
-from common.messages import EpisodeEvent, Mode, Reason, Score, State, Status, Telemetry
+from common.messages import EpisodeEvent, Mode, Reason, Score, State, Status, Telemetry, batch_rows
 from common.robot import Q_READY
 from services.launcher.episode import Tap
 from services.launcher.launcher import LaunchPlan, free_port, run
@@ -303,7 +303,9 @@ def record_episode(tmp: Path, duration_s: float = 2.0, at_s: float = 1.2) -> Rec
         summary=summary,
         start=starts[0],
         state_ticks={State.decode(p).tick for p in tap.payloads["state"]},
-        telemetry_ticks={Telemetry.decode(p).tick for p in tap.payloads["telemetry"]},
+        telemetry_ticks={
+            Telemetry.decode(p).tick for b in tap.payloads["telemetry"] for p in batch_rows(b)
+        },
         junk_sent=sent[0],
         n_ticks=round(duration_s / DT),
     )

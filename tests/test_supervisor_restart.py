@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from common.keys import Keys
-from common.messages import Mode, State, Status, Telemetry
+from common.messages import Mode, State, Status, Telemetry, batch_rows
 from common.transport import embedded_config, open_session, router_config
 from services.common_loop import die_with_parent
 from services.launcher.episode import DEFAULT_DETECTION, episode_services
@@ -215,10 +215,11 @@ class Tap:
 
         def add(sample) -> None:
             payload = sample.payload.to_bytes()
+            rows = batch_rows(payload) if name == "telemetry" else (payload,)
             with self._lock:
-                store.append(payload)
+                store.extend(rows)
                 if name == "telemetry":
-                    self.newest_tick = max(self.newest_tick, Telemetry.decode(payload).tick)
+                    self.newest_tick = max(self.newest_tick, Telemetry.decode(rows[-1]).tick)
 
         return add
 

@@ -228,8 +228,13 @@ def test_a_non_finite_torque_is_replaced_and_logged_as_applied():
     from services.supervisor.task import task_message
 
     task = task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode()
+    from common.messages import batch_rows
+    from services.controller.service import ServiceConfig
+
     bus = _Bus()
-    service = ControllerService("adaptive", bus, Keys(), logging.getLogger("test"))
+    service = ControllerService(
+        "adaptive", bus, Keys(), logging.getLogger("test"), ServiceConfig(telemetry_every_ticks=1)
+    )
     service._take_task(task)
     law = service.law
     tick = law.tick
@@ -244,7 +249,8 @@ def test_a_non_finite_torque_is_replaced_and_logged_as_applied():
         state = _state(tick=k, t_sim=0.001 * k)  # holds the previous one
         assert service.handle(state.encode())
         command = Command.decode(bus.publishers[Keys().command].last)
-        telemetry = Telemetry.decode(bus.publishers[Keys().telemetry].last)
+        (row,) = batch_rows(bus.publishers[Keys().telemetry].last)  # a batch of one tick
+        telemetry = Telemetry.decode(row)
         assert command.tick == telemetry.tick == k
         assert np.isfinite(command.tau).all()
         np.testing.assert_array_equal(telemetry.tau_computed, command.tau)

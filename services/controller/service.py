@@ -21,8 +21,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import load_toml, non_default
-from common.errors import ComplyError
-from common.messages import DecodeStats, Mode, Reason, State, Task, Telemetry
+from common.errors import ComplyError, ConfigError
+from common.messages import (
+    BATCH_MAX_ROWS,
+    DecodeStats,
+    Mode,
+    Reason,
+    State,
+    Task,
+    Telemetry,
+    encode_batch,
+)
 from common.robot import RobotModel
 from common.spatial import all_finite
 from common.transport import Inbox, declare_alive
@@ -80,12 +89,28 @@ class ServiceConfig:
         a new timeline (the bridge restarted).
     task_lead_s: a task stamped more than this past the newest state's ``t_sim`` is refused as
         from the future [s] (the supervisor stamps its task 0).
+    telemetry_every_ticks: the telemetry of the ticks ``(k − 1)·E + 1 … k·E`` goes out in one
+        ``telemetry_batch``, published with the command of tick ``k·E`` (1 to
+        ``BATCH_MAX_ROWS``; set it to the predictor's scoring period, 11 ticks by default, or a
+        divisor of it: each due tick's telemetry then reaches the predictor with that tick's
+        command, as one message per tick would).
+    telemetry_flush_s: a batch not yet full goes out when no state came for this long [s]
+        (a lockstep bridge waiting for a decision, the episode's end).
     """
 
     state_timeout_s: float = 0.2
     mode_timeout_s: float = 2.0
     max_state_jump_ticks: int = 10_000
     task_lead_s: float = 1.0
+    telemetry_every_ticks: int = 11
+    telemetry_flush_s: float = 0.002
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.telemetry_every_ticks <= BATCH_MAX_ROWS:
+            raise ConfigError(
+                f"telemetry_every_ticks must be 1 to {BATCH_MAX_ROWS} ticks, got "
+                f"{self.telemetry_every_ticks}"
+            )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -101,6 +126,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="control-law config TOML: ControllerConfig keys, e.g. k_trans_n_per_m = 1500.0 "
         "(default: built in, docs/controller.md)",
+    )
+    parser.add_argument(
+        "--telemetry-every",
+        type=int,
+        default=ServiceConfig.telemetry_every_ticks,
+        metavar="N",
+        help="publish the telemetry of N ticks in one batch, with the command of every N-th "
+        f"tick (1 to {BATCH_MAX_ROWS}; default %(default)s: the predictor's scoring period)",
     )
     add_common_arguments(parser, realtime_path=True)
 
@@ -224,6 +257,10 @@ class ControllerService:
         self.last_tick = -1
         self.last_t_sim = -1.0
         self.last_payload = b""
+        self._rows: list[bytes] = []  # telemetry of the batch not yet published
+        self._rows_block = -1
+        self._rows_t_sim = 0.0
+        self.batch_seq = 0
         self.compute_s = Durations()
         # The compiled codec's buffers (services/controller/wire.py): the decoded state's
         # integers and floats, scratch, the encoded bytes.
@@ -373,9 +410,33 @@ class ControllerService:
         self.last_payload = buf[:n_c].tobytes()
         self.last_tick = tick
         self.pub_command.put(self.last_payload)
-        self.pub_telemetry.put(buf[n_c : n_c + n_t].tobytes())
+        self._queue_telemetry(buf[n_c : n_c + n_t].tobytes(), tick, t_sim)
         self.seq += 1
         return True
+
+    def _queue_telemetry(self, payload: bytes, tick: int, t_sim: float) -> None:
+        """Add one tick's telemetry to the batch; publish the batch with the block's last tick
+        (a multiple of ``telemetry_every_ticks``). A tick of another block (the bridge skipped
+        ticks, or started again) first publishes what is pending."""
+        every = self.config.telemetry_every_ticks
+        block = -(-tick // every)
+        rows = self._rows
+        if rows and block != self._rows_block:
+            self.flush_telemetry()
+        rows.append(payload)
+        self._rows_block, self._rows_t_sim = block, t_sim
+        if tick % every == 0:
+            self.flush_telemetry()
+
+    def flush_telemetry(self) -> None:
+        """Publish the pending telemetry as one ``telemetry_batch`` (nothing if none)."""
+        if not self._rows:
+            return
+        self.pub_telemetry.put(
+            encode_batch(self._rows, self.batch_seq, self._rows_t_sim, time.time())
+        )
+        self.batch_seq += 1
+        self._rows.clear()
 
     def handle(self, payload: bytes) -> bool:
         """Answer one state payload with a command (and telemetry); False if the payload was
@@ -439,7 +500,7 @@ class ControllerService:
                 tau if finite else applied, applied, k_imp, law.config.kp_force * k_src,
                 compute_s * 1e6, scratch,
             )  # fmt: skip
-            self.pub_telemetry.put(buf[:n].tobytes())
+            self._queue_telemetry(buf[:n].tobytes(), tick, t_sim)
         self.seq += 1
         return True
 
@@ -448,6 +509,7 @@ class ControllerService:
         return {
             "controller": self.kind,
             "commands": self.seq,
+            "telemetry_batches": self.batch_seq,
             "compute": self.compute_s.percentiles_us(),
             "inputs": {k: v.as_dict() for k, v in self.stats.items()},
             "nonfinite": self.guard.nonfinite,
@@ -461,6 +523,7 @@ def main(args: argparse.Namespace) -> int:
         law_config = (
             ControllerConfig() if args.config is None else load_toml(ControllerConfig, args.config)
         )
+        config = ServiceConfig(telemetry_every_ticks=args.telemetry_every)
     except ComplyError as exc:
         setup_logging("controller").error("%s", exc)
         return 2
@@ -469,7 +532,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     log, stop, session, keys = started.log, started.stop, started.session, started.keys
     try:
-        service = ControllerService(args.controller, session, keys, log, law_config=law_config)
+        service = ControllerService(
+            args.controller, session, keys, log, config=config, law_config=law_config
+        )
         changed = non_default(law_config)
         log.info(
             "control law: %s",
@@ -493,11 +558,18 @@ def main(args: argparse.Namespace) -> int:
     token = declare_alive(session, keys, "controller")
     log.info("controller %r serving %s", args.controller, keys.command)
     waited = 0.0
+    cfg = service.config
     try:
         while not stop:
-            payload = service.states.recv(timeout_s=service.config.state_timeout_s)
+            if service._rows:  # a batch is pending: out when the states pause
+                payload = service.states.recv(timeout_s=cfg.telemetry_flush_s)
+                if payload is None:
+                    service.flush_telemetry()
+                    continue
+            else:
+                payload = service.states.recv(timeout_s=cfg.state_timeout_s)
             if payload is None:
-                waited += service.config.state_timeout_s
+                waited += cfg.state_timeout_s
                 if abs(waited - 10.0) < 1e-6:
                     log.warning("no state for 10 s")
                 continue
@@ -508,6 +580,7 @@ def main(args: argparse.Namespace) -> int:
                 if service.handle(p):
                     break
     finally:
+        service.flush_telemetry()
         print("CONTROLLER " + json.dumps(service.summary()), flush=True)
         token.undeclare()
         session.close()

@@ -32,6 +32,7 @@ import numpy as np
 from common.auth import RunCredentials
 from common.errors import ComplyError
 from common.keys import Keys
+from common.messages import BATCH_MAX_ROWS
 from common.scenario import Scenario, load_scenario
 from common.task_spec import task_spec_from_message
 from common.transport import open_session, router_config
@@ -350,6 +351,17 @@ def controller_config_args(path: str | None) -> list[str]:
     return [] if path is None else ["--config", str(Path(path).resolve())]
 
 
+def telemetry_every(score_every_ticks: int) -> int:
+    """The controller's telemetry batch for a predictor that scores every ``score_every_ticks``
+    ticks: that period, or its largest divisor a batch can hold (``BATCH_MAX_ROWS``), so that
+    every due tick's telemetry goes out with the command of that tick."""
+    return max(
+        n
+        for n in range(1, min(score_every_ticks, BATCH_MAX_ROWS) + 1)
+        if score_every_ticks % n == 0
+    )
+
+
 def episode_services(
     scenario_path: str,
     controller: str,
@@ -374,6 +386,7 @@ def episode_services(
         _also_await(services, "predictor")
         if not realtime:
             services["sim"] += ["--decision-every", str(detection.every_ticks)]
+        services["controller"] += ["--telemetry-every", str(telemetry_every(detection.every_ticks))]
         baseline = detection.detector == "force_threshold"
         services["predictor"] = [
             "--models",

@@ -46,6 +46,7 @@ from common.messages import (
     State,
     Status,
     Telemetry,
+    batch_rows,
     decode_values,
     row_fields,
 )
@@ -242,7 +243,21 @@ class EpisodeStreams:
     # ----------------------------------------------------------------- arrival
 
     def add(self, name: str, payload: bytes) -> None:
-        """Decode and keep one payload of key ``name`` (``episode.RECORDED``)."""
+        """Decode and keep one payload of key ``name`` (``episode.RECORDED``); of
+        ``telemetry`` one message or each row of a ``telemetry_batch``."""
+        if name != "telemetry":
+            self._add(name, payload)
+            return
+        try:
+            rows = batch_rows(payload)
+        except InvalidMessage as exc:
+            with self._lock:
+                self.stats.count_rejected(exc)
+            return
+        for row in rows:
+            self._add(name, row)
+
+    def _add(self, name: str, payload: bytes) -> None:
         decode, handler = self._handlers[name]
         with self._lock:
             try:

@@ -83,8 +83,9 @@ class PredictorConfig:
     watch_period_s: how often the watch looks [s].
     dt_s: the control tick the telemetry comes at [s]; model sample periods must be whole
         multiples of it.
-    inbox_capacity: telemetry messages that can wait for the loop (4 s at 1 kHz): windows need
-        every tick, so a model load that holds the loop back must not lose any.
+    inbox_capacity: telemetry messages that can wait for the loop (45 s of the controller's
+        batches of 11 ticks, 4 s of single telemetries at 1 kHz): windows need every tick, so
+        a model load that holds the loop back must not lose any.
     max_fill_ticks: a gap of up to this many missing ticks is forward-filled; a longer one
         starts a new window history (the buffer is reset).
     max_jump_ticks: a telemetry tick this many ticks past the newest one accepted is refused

@@ -22,7 +22,14 @@ import torch
 import zenoh
 
 from common.errors import ComplyError
-from common.messages import DecodeStats, InvalidMessage, Reason, Telemetry, decode_values
+from common.messages import (
+    DecodeStats,
+    InvalidMessage,
+    Reason,
+    Telemetry,
+    batch_rows,
+    decode_values,
+)
 from common.transport import Inbox, declare_alive
 from services.common_loop import RejectLog, add_common_arguments, percentiles_us, start_service
 from services.predictor import config as predictor_config
@@ -105,6 +112,19 @@ def summary(
     }
 
 
+def rows_of(payloads: list[bytes], stats: DecodeStats, reject_log) -> list[bytes]:
+    """The telemetry payloads that ``payloads`` carry (each row of a ``telemetry_batch``),
+    oldest first; a batch that is not well-formed is counted as one rejected payload."""
+    out: list[bytes] = []
+    for p in payloads:
+        try:
+            out.extend(batch_rows(p))
+        except InvalidMessage as exc:
+            stats.count_rejected(exc)
+            reject_log("telemetry", stats)
+    return out
+
+
 def main(args: argparse.Namespace) -> int:
     """Serve scores until SIGINT / SIGTERM."""
     started = start_service("predictor", args)
@@ -157,7 +177,7 @@ def main(args: argparse.Namespace) -> int:
                 stream.on_idle()
                 continue
             batch = []
-            for p in [payload, *inbox.drain()]:
+            for p in rows_of([payload, *inbox.drain()], stats, reject_log):
                 try:  # the field values, no Telemetry object: what Telemetry.decode accepts
                     msg = telemetry_row(decode_values(Telemetry, p))
                     stats.ok += 1

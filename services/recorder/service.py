@@ -54,6 +54,7 @@ from common.messages import (
     Reason,
     Row,
     State,
+    batch_rows,
     decode_row,
     row_of,
 )
@@ -231,7 +232,17 @@ class Recorder:
     # -- input ---------------------------------------------------------------------------------
 
     def handle(self, key: str, payload: bytes, now: float) -> None:
-        """One payload from ``key`` at monotonic time ``now`` [s]."""
+        """One payload from ``key`` at monotonic time ``now`` [s]: one message, or each row of
+        a ``telemetry_batch`` (none of a batch that is not well-formed)."""
+        try:
+            rows = batch_rows(payload)
+        except InvalidMessage as e:
+            self._reject(key, e)
+            return
+        for row in rows:
+            self._handle_one(key, row, now)
+
+    def _handle_one(self, key: str, payload: bytes, now: float) -> None:
         try:
             msg = decode_row(payload, ROW_TAGS)
         except InvalidMessage as e:
