@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from common.auth import load_credentials
-from common.errors import ComplyError, ConfigError
+from common.errors import ComplyError, ConfigError, TransportError
 from common.keys import Keys
 from common.transport import load_config, open_session
 
@@ -195,21 +195,6 @@ def off_the_1khz_path(callback):
         return callback(*args)
 
     return wrapped
-
-
-@contextlib.contextmanager
-def scheduling_restored():
-    """Give back this process's CPUs and the calling thread's scheduler on leaving: a process
-    that hosts the router for one episode (``comply eval``, ``collect``, ``learn``) does not
-    keep the 1 kHz path's priority and CPUs for what it does after."""
-    cpus = os.sched_getaffinity(0)
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    try:
-        yield
-    finally:
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, policy, param)
-        set_cpus(frozenset(cpus))
 
 
 def _cpus_arg(text: str) -> frozenset[int]:
@@ -387,6 +372,21 @@ def start_service(name: str, args: argparse.Namespace) -> ServiceStart | None:
 def session_and_keys(args: argparse.Namespace):
     """Open the Zenoh session of a service from its parsed arguments."""
     keys = Keys(robot=args.robot, prefix=args.prefix)
+    listen = getattr(args, "host_router", None)
+    if listen:  # this process is the run's router (the sim of comply eval)
+        from pathlib import Path
+
+        from common.auth import RunCredentials
+        from common.transport import router_config
+
+        if args.zenoh_config:
+            raise TransportError("--host-router hosts the embedded router; not with --zenoh-config")
+        auth = None
+        if args.auth:
+            folder = Path(args.auth)
+            exists = (folder / "dictionary.txt").exists()
+            auth = RunCredentials(folder) if exists else RunCredentials.create(folder)
+        return open_session(router_config(listen, auth, args.prefix)), keys
     path = getattr(args, "credentials", None)
     credentials = load_credentials(path) if path else None
     return open_session(load_config(args.zenoh_config, credentials)), keys

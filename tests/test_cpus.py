@@ -127,8 +127,8 @@ def test_a_launcher_starts_each_service_with_the_reset(monkeypatch):
 
 
 def test_a_launchers_children_get_back_what_it_could_use():
-    """The launcher of ``comply eval`` hosts the router: it takes the 1 kHz path's CPUs (and
-    priority, if it may); a service it starts inherits neither, and takes its own."""
+    """A launcher that runs on the 1 kHz path's CPUs (and priority, if it may): a service it
+    starts inherits neither, and takes its own."""
     code = textwrap.dedent(
         f"""
         import os, subprocess, sys
@@ -153,21 +153,3 @@ def test_a_launchers_children_get_back_what_it_could_use():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     )
     assert out.stdout.strip() == f"{ALL} True"
-
-
-def test_the_router_host_gets_its_cpus_back_after_the_episode():
-    code = textwrap.dedent(
-        f"""
-        import os
-        from services.common_loop import scheduling_restored, set_cpus
-        before = sorted(os.sched_getaffinity(0))
-        with scheduling_restored():
-            set_cpus(frozenset({{{ALL[-1]}}}))
-            inside = sorted(os.sched_getaffinity(0))
-        print(inside, sorted(os.sched_getaffinity(0)) == before)
-        """
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
-    )
-    assert out.stdout.split() == [f"[{ALL[-1]}]", "True"]

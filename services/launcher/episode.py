@@ -1,12 +1,13 @@
 """``comply eval``: run one episode with every service as a process and evaluate it.
 
-The evaluating process hosts the Zenoh router itself and records ``state``, ``telemetry``,
-``score``, ``status``, ``mode`` and the sim's episode events from the first tick on; the
-services connect to it as they would to the embedded router. With a detector the predictor
-scores the telemetry with the given models and the supervisor switches modes; in lockstep the
-sim waits for each decision. Each payload is decoded as it arrives into the compact columns of
-``streams.py`` (memory taken when the episode starts, not growing with it), checked against
-the episode's clock; after the episode those are turned into the metrics of DESIGN.md.
+The sim hosts the run's Zenoh router (``comply sim --host-router``, the run's credentials and access
+control); the evaluating process connects to it first and records ``state``, ``telemetry``,
+``score``, ``status``, ``mode`` and the sim's episode events from the first tick on; the other
+services connect to it as they would to the embedded router. With a detector the predictor scores
+the telemetry with the given models and the supervisor switches modes; in lockstep the sim waits for
+each decision. Each payload is decoded as it arrives into the compact columns of ``streams.py``
+(memory taken when the episode starts, not growing with it), checked against the episode's clock;
+after the episode those are turned into the metrics (``docs/supervisor.md``).
 
 Its outputs are checked before any service starts (``outputs.py``). An episode cut short — a
 service that exits, SIGINT or SIGTERM — is still evaluated up to where it ran, marked
@@ -29,21 +30,17 @@ from pathlib import Path
 
 import numpy as np
 
-from common.auth import RunCredentials
+from common.auth import RunCredentials, load_credentials
 from common.errors import ComplyError
 from common.keys import Keys
 from common.messages import BATCH_MAX_ROWS
 from common.scenario import Scenario, load_scenario
 from common.task_spec import task_spec_from_message
-from common.transport import open_session, router_config
+from common.transport import embedded_config, open_session, router_config
 from services.common_loop import (
     check_cpus_env,
-    cpus_from_env,
     off_the_1khz_path,
     rt_priority_from_env,
-    scheduling_restored,
-    set_cpus,
-    set_rt_priority,
 )
 from services.launcher.launcher import Launcher, LaunchPlan, free_port
 from services.launcher.outputs import check_outputs, recording_status
@@ -144,7 +141,9 @@ def check_models(detection: Detection) -> None:
 
 @dataclass
 class Tap:
-    """A router that also records what arrives on the keys an evaluation records (:data:`RECORDED`).
+    """A router that also records what arrives on the keys an evaluation records (:data:`RECORDED`);
+    with ``host=False`` a client of the router on ``port`` instead (``comply eval``: the sim
+    hosts it), connected by :meth:`connect`.
 
     streams: decodes each payload on arrival and keeps only what the evaluation needs
         (:class:`~services.launcher.streams.EpisodeStreams`; ``comply eval``).
@@ -157,12 +156,27 @@ class Tap:
     payloads: dict[str, list[bytes]] = field(default_factory=dict)
     streams: EpisodeStreams | None = None
     auth: RunCredentials | None = field(default_factory=RunCredentials.create)
+    host: bool = True
 
     def __post_init__(self) -> None:
-        self.session = open_session(
-            router_config(f"tcp/127.0.0.1:{self.port}", self.auth, self.keys.prefix)
-        )
+        self.session = None
         self._subs = []
+        if self.host:
+            self.session = open_session(
+                router_config(f"tcp/127.0.0.1:{self.port}", self.auth, self.keys.prefix)
+            )
+            self._subscribe()
+
+    def connect(self) -> None:
+        """Connect to the router on ``port`` (as the recorder's role: it only listens) and
+        subscribe."""
+        credentials = (
+            None if self.auth is None else load_credentials(self.auth.role_file("recorder"))
+        )
+        self.session = open_session(embedded_config(f"tcp/127.0.0.1:{self.port}", credentials))
+        self._subscribe()
+
+    def _subscribe(self) -> None:
         for name in RECORDED:
             key = getattr(self.keys, name)
             # Zenoh runs each callback on a thread of its own (not the router's): the
@@ -181,10 +195,11 @@ class Tap:
         return callback
 
     def close(self) -> None:
-        """Stop recording and close the router."""
+        """Stop recording and close the router (or the session to it)."""
         for s in self._subs:
             s.undeclare()
-        self.session.close()
+        if self.session is not None:
+            self.session.close()
         if self.auth is not None:
             self.auth.remove()
 
@@ -551,8 +566,7 @@ def run_episode(
     """
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
-    rt_priority = rt_priority_from_env()  # a ConfigError naming it, before anything starts
-    router_cpus = cpus_from_env("router")
+    rt_priority_from_env()  # a ConfigError naming it, before anything starts
     check_cpus_env()
     keys = Keys(robot=robot, prefix=prefix)
     with contextlib.ExitStack() as stack:
@@ -573,20 +587,14 @@ def run_episode(
         if interrupts is None:
             interrupts = stack.enter_context(Interrupts())
         streams = EpisodeStreams(scenario, dataset=dataset)  # its columns: taken now
-        # The router's threads forward the 1 kHz path: $COMPLY_RT_CPUS and $COMPLY_RT_PRIORITY,
-        # as the sim's and the controller's (checked before any service starts, with the other
-        # inputs). The services it starts do not inherit them (Launcher: reset_inherited), and
-        # this process gets its own back after the episode.
-        stack.enter_context(scheduling_restored())
-        set_cpus(router_cpus)
-        if not set_rt_priority(rt_priority) and rt_priority:
-            print(
-                f"warning: cannot run the router at SCHED_FIFO priority {rt_priority} (needs "
-                "root, CAP_SYS_NICE or an rtprio limit): the normal scheduler",
-                file=sys.stderr,
-            )
+        # The sim hosts the router (its threads on the sim's CPUs, at its priority): the 1 kHz
+        # path crosses one socket each way. This process is a client that records.
         tap = Tap(
-            keys, port=port or free_port(), streams=streams, auth=auth or RunCredentials.create()
+            keys,
+            port=port or free_port(),
+            streams=streams,
+            auth=auth or RunCredentials.create(),
+            host=False,
         )
         plan = LaunchPlan(
             services=services,
@@ -594,6 +602,7 @@ def run_episode(
             prefix=prefix,
             port=tap.port,
             start_router=False,
+            router_in_sim=True,
             auth=tap.auth,
         )
         launcher = Launcher(plan, out)
@@ -601,12 +610,16 @@ def run_episode(
         try:
             try:
                 with interrupts.armed():
-                    launcher.start()
+                    launcher.start(on_bus=tap.connect)
                     code = launcher.wait("sim")
                 if code != 0:
-                    name, exit_code = _exited(launcher) or ("a service", code)
+                    exited = _exited(launcher)
                     code = EXIT_INCOMPLETE
-                    reason = f"{name} exited with code {exit_code} {_when(streams.t_reached_s)}"
+                    if exited is None:  # the sim, hosting the router, is up: its episode aborted
+                        reason = f"sim aborted the episode {_when(streams.t_reached_s)}"
+                    else:
+                        name, exit_code = exited
+                        reason = f"{name} exited with code {exit_code} {_when(streams.t_reached_s)}"
             except KeyboardInterrupt:
                 launcher._print("[launcher] interrupted, stopping services")
                 sig = interrupts.signum or signal.SIGINT
@@ -651,8 +664,9 @@ def run_episode(
 
 
 def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) -> dict:
-    """The evaluation of a recorded episode: DESIGN.md's metrics plus the detection's, whether
-    it is complete (and why not), and the recording's state when there was a recorder."""
+    """The evaluation of a recorded episode: the metrics of ``docs/supervisor.md`` plus the
+    detection's, whether it is complete (and why not), and the recording's state when there was
+    a recorder."""
     result = evaluate(
         record.scenario,
         record.controller,

@@ -10,6 +10,7 @@ is killed with SIGKILL: no orphan processes (the SIGTERM it sends them bounds th
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -61,6 +62,10 @@ class LaunchPlan:
     zenoh_config: a Zenoh config file for all services; None = embedded router on ``port``.
     port: loopback port of the embedded router (0 = pick a free one).
     start_router: start the embedded router on ``port``; False when one already listens there.
+    router_in_sim: the sim hosts the embedded router on ``port`` (``comply sim --host-router``;
+        ``start_router`` must be False): it starts first, the others once it listens, and it
+        stops last; the episode ends at its ``EPISODE`` line (it keeps the router up until
+        stopped).
     start_timeout_s: how long to wait for every liveliness token [s].
     auth: the run's credentials, which the embedded router on ``port`` admits (None: fresh
         ones if the launcher starts the router, made when it starts and deleted when it stops;
@@ -74,6 +79,7 @@ class LaunchPlan:
     zenoh_config: str | None = None
     port: int = 0
     start_router: bool = True
+    router_in_sim: bool = False
     start_timeout_s: float = 60.0
     auth: RunCredentials | None = None
 
@@ -98,7 +104,10 @@ class Launcher:
             self.env.pop(ENV_CONFIG, None)
             # A router we start gets fresh credentials; one that already listens (start_router
             # False) has its own policy: its credentials, if any, come in ``plan.auth``.
-            self.auth = plan.auth or (RunCredentials.create() if plan.start_router else None)
+            hosted = plan.start_router or plan.router_in_sim
+            self.auth = plan.auth or (RunCredentials.create() if hosted else None)
+        if plan.router_in_sim and (plan.zenoh_config or plan.start_router):
+            raise ValueError("router_in_sim: the sim hosts the embedded router, no other router")
 
     def _env_of(self, name: str) -> dict[str, str]:
         """The environment of child ``name``: its role's credentials of the run."""
@@ -134,8 +143,32 @@ class Launcher:
         self.children.append(child)
         return child
 
-    def start(self) -> None:
-        """Start the router and every service; wait for all liveliness tokens."""
+    def _host(self) -> str:
+        """The child that hosts the router (stopped last)."""
+        return "sim" if self.plan.router_in_sim else "router"
+
+    def _await_listening(self, child: Child) -> None:
+        """Wait until ``child`` (the sim hosting the router) accepts connections on the port."""
+        deadline = time.monotonic() + self.plan.start_timeout_s
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.5).close()
+                return
+            except OSError:
+                pass
+            if child.proc.poll() is not None:
+                raise ComplyError(
+                    f"{child.name} exited with code {child.proc.returncode} during start-up"
+                )
+            if time.monotonic() > deadline:
+                raise ComplyError(f"{child.name} did not listen on {self.env[ENV_CONNECT]}")
+            time.sleep(0.02)
+
+    def start(self, on_bus=None) -> None:
+        """Start the router and every service; wait for all liveliness tokens.
+
+        on_bus: called once the router listens, before any other service starts (the
+        evaluation's subscribers, which must see the first state)."""
         plan = self.plan
         common = ["--robot", plan.robot, "--prefix", plan.prefix]
         if not plan.zenoh_config and plan.start_router:
@@ -147,9 +180,19 @@ class Launcher:
                 f"--credentials {self.auth.folder}/<role>.json)"
             )
             time.sleep(0.3)
+        if on_bus is not None and not plan.router_in_sim:
+            on_bus()
         for name in sorted(plan.services, key=SERVICE_ORDER.index):
-            child = self._start(name, [*plan.services[name], *common])
+            argv = [*plan.services[name], *common]
+            if name == "sim" and plan.router_in_sim:
+                argv += ["--host-router", self.env[ENV_CONNECT], "--auth", str(self.auth.folder)]
+            child = self._start(name, argv)
             self._print(f"[launcher] {name} pid {child.proc.pid}")
+            if name == "sim" and plan.router_in_sim:
+                self._await_listening(child)
+                self._print(f"[launcher] sim hosts the router on {self.env[ENV_CONNECT]}")
+                if on_bus is not None:
+                    on_bus()
         keys = Keys(robot=plan.robot, prefix=plan.prefix)
         saved = dict(os.environ)
         os.environ.update(self._env_of("recorder"))  # watching liveliness only reads
@@ -177,10 +220,16 @@ class Launcher:
             session.close()
 
     def wait(self, until_exit: str = "sim") -> int:
-        """Wait for ``until_exit`` to end (the episode) or any service to fail; exit code."""
+        """Wait for ``until_exit`` to end (the episode) or any service to fail; exit code. A
+        sim that hosts the router ends its episode with its ``EPISODE`` line (0 if it
+        completed, else 1) and stays up."""
         while True:
             for c in self.children:
                 code = c.proc.poll()
+                if code is None and c.name == until_exit == "sim" and self.plan.router_in_sim:
+                    ended = _episode_line(list(c.lines))
+                    if ended is not None:
+                        return 0 if ended.get("completed") else 1
                 if code is None:
                     continue
                 if c.name == until_exit and code == 0:
@@ -190,12 +239,12 @@ class Launcher:
             time.sleep(0.05)
 
     def stop(self, grace_s: float = 5.0) -> None:
-        """SIGINT every child (services first, router last), then SIGTERM, then SIGKILL."""
-        order = [c for c in self.children if c.name != "router"]
-        order += [c for c in self.children if c.name == "router"]
+        """SIGINT every child (services first, the router's host last), then SIGTERM, then
+        SIGKILL."""
+        host = self._host()
         for group in (
-            order[:-1] if order and order[-1].name == "router" else order,
-            [c for c in order if c.name == "router"],
+            [c for c in self.children if c.name != host],
+            [c for c in self.children if c.name == host],
         ):
             for c in group:
                 if c.proc.poll() is None:
@@ -220,6 +269,17 @@ class Launcher:
     def lines_of(self, name: str) -> list[str]:
         """Everything a service printed so far."""
         return [line for c in self.children if c.name == name for line in c.lines]
+
+
+def _episode_line(lines: list[str]) -> dict | None:
+    """The sim's ``EPISODE`` summary among its output lines, or None."""
+    for line in reversed(lines):
+        if line.startswith("EPISODE "):
+            try:
+                return json.loads(line[len("EPISODE ") :])
+            except ValueError:
+                return {}
+    return None
 
 
 def run(plan: LaunchPlan, out=sys.stdout, until_exit: str = "sim") -> tuple[int, Launcher]:

@@ -1,9 +1,9 @@
 """What ``comply eval`` keeps of an episode's streams: decoded on arrival, compact, bounded.
 
-The evaluating process hosts the router and sees every ``state``, ``telemetry``, ``score``,
-``status``, ``mode`` and ``episode`` payload of the episode. :class:`EpisodeStreams` decodes
-each on arrival (the Zenoh callbacks of :class:`~services.launcher.episode.Tap`) and keeps only
-what the evaluation (``episode.evaluate_record``) and the datasets of ``comply collect``
+The evaluating process, a client of the router the sim hosts, sees every ``state``, ``telemetry``,
+``score``, ``status``, ``mode`` and ``episode`` payload of the episode. :class:`EpisodeStreams`
+decodes each on arrival (the Zenoh callbacks of :class:`~services.launcher.episode.Tap`) and keeps
+only what the evaluation (``episode.evaluate_record``) and the datasets of ``comply collect``
 (``collect.episode_dataset``) use:
 
 - per tick, in columns allocated for every tick of the scenario when the episode starts (and

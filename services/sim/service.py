@@ -28,6 +28,7 @@ from services.common_loop import (
     RejectLog,
     StopFlag,
     add_common_arguments,
+    setup_logging,
     start_service,
 )
 from services.samples import Durations
@@ -542,11 +543,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="lockstep: wait for the supervisor's decision every N ticks (the predictor's "
         "scoring period; default 0 = never)",
     )
+    parser.add_argument(
+        "--host-router",
+        default=None,
+        metavar="ENDPOINT",
+        help="be the run's Zenoh router, listening on ENDPOINT (e.g. tcp/127.0.0.1:7447): the "
+        "other services connect to the bridge, and the 1 kHz path crosses one socket each way; "
+        "after the episode the bridge keeps the router up until it is stopped (SIGINT/SIGTERM)",
+    )
+    parser.add_argument(
+        "--auth",
+        default=None,
+        metavar="DIR",
+        help="with --host-router: admit only the credentials in DIR and let each role send "
+        "only what it may, as comply router --auth does",
+    )
     add_common_arguments(parser, realtime_path=True)
 
 
 def main(args: argparse.Namespace) -> int:
     """Run the bridge alone for one episode; exit 0 when it completed."""
+    if args.auth and not args.host_router:
+        setup_logging("sim").error("--auth is for --host-router (the router's credentials)")
+        return 2
     started = start_service("sim", args)
     if started is None:
         return 2
@@ -568,7 +587,12 @@ def main(args: argparse.Namespace) -> int:
         run = service.run_lockstep if mode == "lockstep" else service.run_realtime
         completed = run(n_ticks, stop)
         service._publish_episode("end", "completed" if completed else "aborted")
-        print("EPISODE " + json.dumps(service.summary(time.perf_counter() - t0)), flush=True)
+        summary = service.summary(time.perf_counter() - t0) | {"completed": completed}
+        print("EPISODE " + json.dumps(summary), flush=True)
+        if args.host_router:
+            log.info("episode over; the router stays up until this process is stopped")
+            while not stop:
+                time.sleep(0.05)
         return 0 if completed else 1
     except ComplyError as exc:
         log.error("%s", exc)
