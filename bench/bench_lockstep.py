@@ -26,9 +26,9 @@ Parts:
   every 11 ticks). Reported per lane (median over its rounds, and each round): the wall time of
   the whole ``comply eval`` (set-up included), the episode's realtime factor, the CPU time of
   the whole process tree per simulated second (exact: the rusage of the reaped children) and per
-  process (``eval`` itself, router, sim, controller, predictor, supervisor: ``/proc/<pid>/stat``
-  sampled every 0.1 s, so the last < 0.1 s of each process is missing), and the predictor's
-  time per score. A lockstep episode's results do not depend on timing: the bench checks that
+  process (``eval`` itself, the sim with the router it hosts, controller, predictor,
+  supervisor: ``/proc/<pid>/stat`` sampled every 0.1 s, so the last < 0.1 s of each process
+  is missing), and the predictor's time per score. A lockstep episode's results do not depend on timing: the bench checks that
   every run of every lane gave the same evaluation (timings left out).
 - ``idle``: router, controller, predictor (the eval's models) and supervisor (the demo) started
   as processes with nothing to do: no sim publishes states. Once all are alive, the share of a

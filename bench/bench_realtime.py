@@ -21,9 +21,9 @@ controller. Reported per run, from the evaluation and the sim's ``EPISODE`` figu
 - the loop period p99 and periods over 2 ms, against the machine's floor: the sim's pacing loop
   doing no work in this process (``bench_loop_jitter.floor_periods``, with the services' 1 ns
   timer slack), half of ``--floor-s`` before each episode and half after it;
-- CPU seconds per simulated second of each process of the tree (``comply eval``, which hosts
-  the router, and its services; ``bench_lockstep.TreeCpu``: ``/proc/<pid>/stat`` every 0.1 s)
-  and of the whole tree (the reaped children's rusage, exact);
+- CPU seconds per simulated second of each process of the tree (``comply eval`` and its
+  services, the sim with the router it hosts; ``bench_lockstep.TreeCpu``: ``/proc/<pid>/stat``
+  every 0.1 s) and of the whole tree (the reaped children's rusage, exact);
 - the realtime factor, whether the episode completed, and the share of the machine other
   processes used during that run (``bench/stats.py``'s ``OtherLoad``);
 - how fast the machine was just before the run (``bench/stats.py``'s ``machine_probe``: one

@@ -12,8 +12,8 @@ readers end when it closes its inboxes) counts with its last sample (every 0.1 s
 are grouped by process and by kind: ``main`` (the service's loop: its own work and the Python
 side of ``put`` and ``Inbox.recv``), ``python`` (other Python threads: the ``Inbox`` reader
 threads; in ``eval`` the threads Zenoh runs the evaluation's subscriber callbacks on), and
-Zenoh's runtime threads by name (``rx``, ``tx``, ``app``, ``acc``, ``net``; in ``eval`` they
-are the router's). Reported per round: CPU-s per
+Zenoh's runtime threads by name (``rx``, ``tx``, ``app``, ``acc``, ``net``; in ``sim`` they
+are also the router's, which it hosts). Reported per round: CPU-s per
 simulated second per process and kind, and the whole tree's (start-up included, from the reaped
 children's rusage) beside the episode's.
 """
