@@ -28,8 +28,9 @@ Parts:
   the whole process tree per simulated second (exact: the rusage of the reaped children) and per
   process (``eval`` itself, the sim with the router it hosts, controller, predictor,
   supervisor: ``/proc/<pid>/stat`` sampled every 0.1 s, so the last < 0.1 s of each process
-  is missing), and the predictor's time per score. A lockstep episode's results do not depend on timing: the bench checks that
-  every run of every lane gave the same evaluation (timings left out).
+  is missing), and the predictor's time per score. A lockstep episode's results do not depend
+  on timing: the bench checks that every run of every lane gave the same evaluation (timings
+  left out).
 - ``idle``: router, controller, predictor (the eval's models) and supervisor (the demo) started
   as processes with nothing to do: no sim publishes states. Once all are alive, the share of a
   core each uses over ``--idle-s`` seconds (default 5; ``/proc/<pid>/stat``) and how often its
