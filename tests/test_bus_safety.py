@@ -55,15 +55,27 @@ def _scenario(tmp_path: Path, mode: str, duration: float) -> Path:
 
 
 class Router:
-    """The run's router in this test process (as ``comply eval`` hosts it), recording the
-    states and telemetry that pass it."""
+    """The run's router in this test process, recording the states and telemetry that pass
+    it; with ``host=False`` a client (the recorder's role) of the router the sim hosts, as
+    ``comply eval`` is, connected by :meth:`connect`."""
 
-    def __init__(self, auth: RunCredentials) -> None:
+    def __init__(self, auth: RunCredentials, host: bool = True) -> None:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.session = open_session(router_config(self.endpoint, auth))
+        self.auth = auth
         self.states: list[bytes] = []
         self.telemetry: list[bytes] = []
+        self._subs = []
+        self.session = None
+        if host:
+            self.session = open_session(router_config(self.endpoint, auth))
+            self._subscribe()
+
+    def connect(self) -> None:
+        self.session = open_session(embedded_config(self.endpoint, self.auth.role("recorder")))
+        self._subscribe()
+
+    def _subscribe(self) -> None:
         keys = Keys()
         self._subs = [
             self.session.declare_subscriber(keys.state, lambda s: self.states.append(_b(s))),
@@ -75,7 +87,8 @@ class Router:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
-        self.session.close()
+        if self.session is not None:
+            self.session.close()
 
 
 def _b(sample) -> bytes:
@@ -83,9 +96,16 @@ def _b(sample) -> bytes:
 
 
 def _launch(
-    scenario: Path, auth: RunCredentials, port: int, predictor: bool, also_await: str = ""
+    scenario: Path,
+    auth: RunCredentials,
+    port: int,
+    predictor: bool,
+    also_await: str = "",
+    router: Router | None = None,
 ) -> Launcher:
-    """Start the episode's services; the sim also waits for the liveliness of ``also_await``."""
+    """Start the episode's services; the sim also waits for the liveliness of ``also_await``.
+    With a client ``router`` (``host=False``) the sim hosts the router and ``router`` connects
+    to it before the other services start, as under ``comply eval``."""
     awaited = "controller,supervisor" + (",predictor" if predictor else "") + also_await
     services = {
         "sim": ["--scenario", str(scenario), "--await", awaited],
@@ -94,11 +114,17 @@ def _launch(
     }
     if predictor:
         services["predictor"] = ["--models", "wipe"]
+    in_sim = router is not None and router.session is None
     plan = LaunchPlan(
-        services=services, port=port, start_router=False, auth=auth, start_timeout_s=180.0
+        services=services,
+        port=port,
+        start_router=False,
+        router_in_sim=in_sim,
+        auth=auth,
+        start_timeout_s=180.0,
     )
     launcher = Launcher(plan, io.StringIO())
-    launcher.start()
+    launcher.start(on_bus=router.connect if in_sim else None)
     return launcher
 
 
@@ -225,18 +251,20 @@ def test_a_future_command_never_moves_the_arm_in_realtime(tmp_path):
     auth.remove()
 
 
-def test_without_the_runs_credentials_nothing_reaches_the_robot(tmp_path):
-    """The default single-host set-up: a local process without credentials cannot join; one
-    with the recorder's (read-only) role cannot command, set a mode or task, or load a model."""
+@pytest.mark.parametrize("host", ["router", "sim"])
+def test_without_the_runs_credentials_nothing_reaches_the_robot(tmp_path, host):
+    """The default single-host set-up, the router in a process of its own (``comply up``) or in
+    the sim (``comply eval``): a local process without credentials cannot join; one with the
+    recorder's (read-only) role cannot command, set a mode or task, or load a model."""
     auth = RunCredentials.create()
-    router = Router(auth)
+    router = Router(auth, host=host == "router")
     launcher = None
     stop = threading.Event()
     sent = {"command": 0, "mode": 0, "task": 0}
     try:
         # The sim also waits for a "recorder": the rogue, once it listens (its role's token).
         scenario = _scenario(tmp_path, "lockstep", 2.0)
-        launcher = _launch(scenario, auth, router.port, True, also_await=",recorder")
+        launcher = _launch(scenario, auth, router.port, True, also_await=",recorder", router=router)
         with pytest.raises(TransportError, match="Unable to connect"):
             open_session(embedded_config(router.endpoint))
         wrong = auth.role("controller").__class__("controller", "not-the-password")
