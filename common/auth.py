@@ -214,6 +214,13 @@ class RunCredentials:
         _write_private(path / "dictionary.txt", "\n".join(lines) + "\n")
         return cls(path, owned)
 
+    @classmethod
+    def open_or_create(cls, folder: str | os.PathLike) -> RunCredentials:
+        """The credentials in ``folder`` (``comply router --auth``, ``comply sim --host-router
+        --auth``), made there first if it holds none."""
+        path = Path(folder)
+        return cls(path) if (path / "dictionary.txt").exists() else cls.create(path)
+
     def role_file(self, role: str) -> Path:
         """The credentials file of ``role`` (one of :data:`ROLES`)."""
         if role not in ROLES:

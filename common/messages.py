@@ -1246,12 +1246,7 @@ def encode_batch(rows: list[bytes], seq: int, t_sim: float, t_wall: float) -> by
     )  # fmt: skip
 
 
-def _batch_field(m: dict, name: str, ok: bool, want: str) -> None:
-    if not ok:
-        raise InvalidMessage(
-            Reason.WRONG_TYPE if name != "rows" else Reason.LENGTH,
-            f"{BATCH_TAG}.{name}: expected {want}, got {_type_name(m[name])}",
-        )
+_BATCH_HEADER = (("seq", Int(ge=0)), ("t_sim", Float(ge=0.0)), ("t_wall", Float(ge=0.0)))
 
 
 def batch_rows(payload: bytes) -> tuple[bytes, ...] | list[bytes]:
@@ -1271,16 +1266,19 @@ def batch_rows(payload: bytes) -> tuple[bytes, ...] | list[bytes]:
             f"{BATCH_TAG}: keys {sorted(map(str, m))}, expected {', '.join(_BATCH_KEYS)} in "
             "this order",
         )
-    seq, rows = m["seq"], m["rows"]
-    _batch_field(m, "seq", type(seq) is int and seq >= 0, "an int >= 0")
-    for name in ("t_sim", "t_wall"):
-        x = m[name]
-        ok = type(x) in (float, int) and abs(x) <= _EXACT_INT and math.isfinite(x) and x >= 0
-        _batch_field(m, name, ok, "a number >= 0")
-    _batch_field(
-        m, "rows", type(rows) is list and 1 <= len(rows) <= BATCH_MAX_ROWS,
-        f"a list of 1 to {BATCH_MAX_ROWS} telemetry payloads",
-    )  # fmt: skip
+    for name, spec in _BATCH_HEADER:  # the header's rules, as in every message
+        try:
+            spec.check(m[name])
+        except _FieldInvalid as e:
+            raise _wrap(BATCH_TAG, name, e) from None
+    rows = m["rows"]
+    if type(rows) is not list or not 1 <= len(rows) <= BATCH_MAX_ROWS:
+        got = f"{len(rows)} rows" if type(rows) is list else _type_name(rows)
+        raise InvalidMessage(
+            Reason.LENGTH if type(rows) is list else Reason.WRONG_TYPE,
+            f"{BATCH_TAG}.rows: expected a list of 1 to {BATCH_MAX_ROWS} telemetry payloads, "
+            f"got {got}",
+        )
     for i, row in enumerate(rows):
         start = _MAP_HEADER_LEN.get(row[0], 1) if type(row) is bytes and row else 0
         if type(row) is not bytes or row[start : start + len(_ROW_TAG)] != _ROW_TAG:

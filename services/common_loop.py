@@ -374,18 +374,12 @@ def session_and_keys(args: argparse.Namespace):
     keys = Keys(robot=args.robot, prefix=args.prefix)
     listen = getattr(args, "host_router", None)
     if listen:  # this process is the run's router (the sim of comply eval)
-        from pathlib import Path
-
         from common.auth import RunCredentials
         from common.transport import router_config
 
         if args.zenoh_config:
             raise TransportError("--host-router hosts the embedded router; not with --zenoh-config")
-        auth = None
-        if args.auth:
-            folder = Path(args.auth)
-            exists = (folder / "dictionary.txt").exists()
-            auth = RunCredentials(folder) if exists else RunCredentials.create(folder)
+        auth = RunCredentials.open_or_create(args.auth) if args.auth else None
         return open_session(router_config(listen, auth, args.prefix)), keys
     path = getattr(args, "credentials", None)
     credentials = load_credentials(path) if path else None

@@ -18,7 +18,6 @@ import json
 import os
 import socket
 import time
-from pathlib import Path
 
 import zenoh
 
@@ -132,11 +131,7 @@ def _user_timeout_ms(args: argparse.Namespace, conf) -> int:
 def _config(args: argparse.Namespace):
     """The router's Zenoh config and the endpoints it listens on, for the log."""
     if not args.zenoh_config:
-        auth = None
-        if args.auth:
-            folder = Path(args.auth)
-            exists = (folder / "dictionary.txt").exists()
-            auth = RunCredentials(folder) if exists else RunCredentials.create(folder)
+        auth = RunCredentials.open_or_create(args.auth) if args.auth else None
         return router_config(args.listen, auth, args.prefix), args.listen
     if args.auth:
         raise TransportError("--auth is for the embedded router; a --zenoh-config has its own")

@@ -21,9 +21,9 @@ class _Proc:
         return self.code
 
 
-def _launcher(*children: Child) -> Launcher:
+def _launcher(*children: Child, in_sim: bool = True) -> Launcher:
     launcher = Launcher(
-        LaunchPlan(services={}, start_router=False, router_in_sim=True), io.StringIO()
+        LaunchPlan(services={}, start_router=False, router_in_sim=in_sim), io.StringIO()
     )
     launcher.children.extend(children)
     return launcher
@@ -36,6 +36,9 @@ def test_the_episode_ends_at_the_sims_line_while_it_keeps_the_router_up():
     assert _launcher(aborted).wait("sim") == 1
     broken = Child("sim", _Proc(), lines=["EPISODE {not json"])
     assert _launcher(broken).wait("sim") == 1  # a line that does not parse: not completed
+    # the same rule with the router elsewhere: the sim's line ends the episode, its exit after
+    ending = Child("sim", _Proc(), lines=['EPISODE {"completed": true}'])
+    assert _launcher(ending, in_sim=False).wait("sim") == 0
 
 
 def test_a_service_that_dies_ends_the_wait_before_the_sims_line():

@@ -9,13 +9,13 @@ import msgpack
 import numpy as np
 import pytest
 
+from bench.synthetic import synthetic_state, synthetic_telemetry
 from common.keys import Keys
 from common.messages import (
     BATCH_MAX_ROWS,
     DecodeStats,
     InvalidMessage,
     Reason,
-    State,
     Telemetry,
     batch_rows,
     encode_batch,
@@ -25,21 +25,11 @@ Z = np.zeros
 
 
 def _telemetry(tick: int) -> bytes:
-    return Telemetry(
-        seq=tick, t_sim=0.001 * tick, t_wall=1.7e9, tick=tick, mode="normal", phase=0.0,
-        f_target_n=10.0, f_measured_n=9.5, n_target_world=np.array([0.0, 0.0, 1.0]),
-        v_tool=Z(6), wrench_tool=Z(6), p_ref_world=Z(3), p_path_world=Z(3), pose_error=Z(6),
-        stiffness_scale=1.0, k_trans_n_per_m=2000.0, kp_force=0.01, friction_mu=0.3,
-        tau_computed=Z(7), tau_applied=Z(7), compute_us=40.0,
-    ).encode()  # fmt: skip
+    return synthetic_telemetry(tick, Z(6), Z(6), t_wall=1.7e9).encode()
 
 
 def _state(tick: int) -> bytes:
-    return State(
-        seq=tick, t_sim=0.001 * tick, t_wall=1.7e9, tick=tick, q=Z(7), dq=Z(7),
-        tau_measured=Z(7), p_world_tool=Z(3), quat_world_tool=np.array([1.0, 0, 0, 0]),
-        v_world_tool=Z(6), wrench_tool=Z(6), contact=True, held=False,
-    ).encode()  # fmt: skip
+    return synthetic_state(tick, t_wall=1.7e9).encode()
 
 
 def _batch_map(rows, **over):
@@ -66,13 +56,14 @@ def test_a_batch_carries_its_rows_in_order_and_a_single_telemetry_is_itself():
 @pytest.mark.parametrize(
     ("batch", "reason"),
     [
-        (_batch_map([], seq=-1), Reason.WRONG_TYPE),
+        (_batch_map([], seq=-1), Reason.OUT_OF_RANGE),
         (_batch_map([b"x"], seq=True), Reason.WRONG_TYPE),
-        (_batch_map([b"x"], t_sim=float("nan")), Reason.WRONG_TYPE),
-        (_batch_map([b"x"], t_wall=-1.0), Reason.WRONG_TYPE),
+        (_batch_map([b"x"], t_sim=float("nan")), Reason.NON_FINITE),
+        (_batch_map([b"x"], t_wall=-1.0), Reason.OUT_OF_RANGE),
+        (_batch_map([b"x"], t_wall=2**53 + 1), Reason.OUT_OF_RANGE),  # not exactly a float64
         (_batch_map([]), Reason.LENGTH),
         (_batch_map([_telemetry(1)] * (BATCH_MAX_ROWS + 1)), Reason.LENGTH),
-        (_batch_map("not a list"), Reason.LENGTH),
+        (_batch_map("not a list"), Reason.WRONG_TYPE),
         (_batch_map([_state(1)]), Reason.TYPE_TAG),  # a state smuggled into the telemetry
         (_batch_map([_telemetry(1), "text"]), Reason.TYPE_TAG),
         (_batch_map([_telemetry(1), b""]), Reason.TYPE_TAG),

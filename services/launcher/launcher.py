@@ -64,8 +64,7 @@ class LaunchPlan:
     start_router: start the embedded router on ``port``; False when one already listens there.
     router_in_sim: the sim hosts the embedded router on ``port`` (``comply sim --host-router``;
         ``start_router`` must be False): it starts first, the others once it listens, and it
-        stops last; the episode ends at its ``EPISODE`` line (it keeps the router up until
-        stopped).
+        stops last (it keeps the router up after its ``EPISODE`` line until stopped).
     start_timeout_s: how long to wait for every liveliness token [s].
     auth: the run's credentials, which the embedded router on ``port`` admits (None: fresh
         ones if the launcher starts the router, made when it starts and deleted when it stops;
@@ -220,13 +219,13 @@ class Launcher:
             session.close()
 
     def wait(self, until_exit: str = "sim") -> int:
-        """Wait for ``until_exit`` to end (the episode) or any service to fail; exit code. A
-        sim that hosts the router ends its episode with its ``EPISODE`` line (0 if it
-        completed, else 1) and stays up."""
+        """Wait for ``until_exit`` to end the episode or any service to fail; exit code. The
+        episode ends at the sim's ``EPISODE`` line (0 if it completed, else 1; a sim that hosts
+        the router stays up after it) or when ``until_exit`` exits."""
         while True:
             for c in self.children:
                 code = c.proc.poll()
-                if code is None and c.name == until_exit == "sim" and self.plan.router_in_sim:
+                if code is None and c.name == until_exit:
                     ended = _episode_line(list(c.lines))
                     if ended is not None:
                         return 0 if ended.get("completed") else 1
