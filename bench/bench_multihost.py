@@ -451,7 +451,7 @@ def tap_main(args: argparse.Namespace) -> int:
     from common.keys import Keys
     from common.messages import DecodeStats, EpisodeEvent, Status, Telemetry, batch_rows
     from services.common_loop import StopFlag
-    from services.launcher.episode import RECORDED
+    from services.launcher.episode import RECORDED, RECORDED_KEYS
 
     stop = StopFlag()
     keys = Keys(robot=args.robot)
@@ -502,7 +502,7 @@ def tap_main(args: argparse.Namespace) -> int:
 
         return callback
 
-    subs = [session.declare_subscriber(getattr(keys, n), on(n)) for n in RECORDED]
+    subs = [session.declare_subscriber(getattr(keys, RECORDED_KEYS[n]), on(n)) for n in RECORDED]
     say(tap="ready")
     while not stop and not ended.wait(0.05):
         pass

@@ -5,7 +5,8 @@ Run: ``.venv/bin/python -m bench.bench_recorder_memory [--quick] [--duration S] 
 A Zenoh router in this process, the recorder (``python -m services recorder``) as its own
 process, and this process publishing a synthetic realtime episode: an ``EpisodeEvent`` "start",
 then every 1 ms a State, a Telemetry and a Command (``bench/synthetic.py``: no sim, no
-controller), an "end" at the end. The recorder's resident memory (``VmRSS`` of
+controller; the states and commands on their keys and in the bridge's log, ``common.bridge_log``,
+as a bridge publishes them), an "end" at the end. The recorder's resident memory (``VmRSS`` of
 ``/proc/<pid>/status``) is sampled every second.
 
 RSS start   after the start event and a warm-up of ``WARMUP_S`` (the allocator's and
@@ -43,6 +44,7 @@ import numpy as np
 from bench.bench_recorder import cpu_s
 from bench.stats import OtherLoad, load_average
 from bench.synthetic import synthetic_state, synthetic_telemetry
+from common.bridge_log import BridgeLog
 from common.keys import Keys
 from common.messages import Command, EpisodeEvent
 from common.transport import ENV_CONFIG, ENV_CONNECT, open_session, router_config, wait_for_services
@@ -89,8 +91,11 @@ class Feed:
     every ``period_s`` of wall time (1 ms: 1 kHz realtime)."""
 
     def __init__(self, session, keys: Keys, period_s: float = 1e-3) -> None:
-        self.pubs = {n: session.declare_publisher(getattr(keys, n)) for n in
-                     ("episode", "state", "telemetry", "command")}  # fmt: skip
+        names = ("episode", "state", "command", "state_log", "command_log", "telemetry")
+        self.pubs = {n: session.declare_publisher(getattr(keys, n)) for n in names}
+        # The states and commands as a bridge logs them for the observers, and on the 1 kHz
+        # keys too (which a recorder from before the bridge's log subscribed to).
+        self.log = BridgeLog(self.pubs["state_log"], self.pubs["command_log"])
         self.period_s = period_s  # wall time per tick [s]
         self.tick = 0
         self.ticks: int | None = None  # stop after this many ticks (None: at stop())
@@ -116,10 +121,14 @@ class Feed:
         t_next = time.perf_counter()
         while not self._stop.is_set() and (self.ticks is None or self.tick < self.ticks):
             k, now = self.tick, time.time()
-            self.pubs["state"].put(synthetic_state(k, now).encode())
+            state = synthetic_state(k, now).encode()
+            self.pubs["state"].put(state)
+            self.log.state(state, k * 1e-3)
             self.pubs["telemetry"].put(synthetic_telemetry(k, z6, z6, now).encode())
-            cmd = Command(seq=k, t_sim=k * 1e-3, t_wall=now, tick=k, tau=z7)
-            self.pubs["command"].put(cmd.encode())
+            cmd = Command(seq=k, t_sim=k * 1e-3, t_wall=now, tick=k, tau=z7).encode()
+            self.pubs["command"].put(cmd)
+            self.log.command(cmd)
+            self.log.flush_due()
             self.tick += 1
             t_next += self.period_s
             pause = t_next - time.perf_counter()
@@ -132,12 +141,14 @@ class Feed:
         self._thread.start()
 
     def wait(self) -> None:
-        """Until the thread published its ``ticks``."""
+        """Until the thread published its ``ticks`` (and the rest of the log)."""
         self._thread.join()
+        self.log.flush()
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join()
+        self.log.flush()
 
 
 def archive(ref: str, into: Path) -> Path:

@@ -45,7 +45,10 @@ _ALL = [
 ]
 
 ROLE_WRITES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "sim": (("put", "liveliness_token"), ("state", "sim/episode", "alive/sim")),
+    "sim": (
+        ("put", "liveliness_token"),
+        ("state", "log/state", "log/command", "sim/episode", "alive/sim"),
+    ),
     "controller": (
         ("put", "query", "liveliness_token"),
         ("command", "control/telemetry", "control/task", "alive/controller"),

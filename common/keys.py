@@ -47,8 +47,16 @@ class Keys:
 
     @property
     def all(self) -> str:
-        """Wildcard matching every key of this robot (the recorder's subscription)."""
+        """Wildcard matching every key of this robot."""
         return f"{self.root}/**"
+
+    @property
+    def observed(self) -> str:
+        """Wildcard matching every key of this robot but the 1 kHz loop's own (``state`` and
+        ``command``, one chunk below the root): what observers such as the recorder subscribe
+        to; the loop's traffic reaches them in the bridge's logs (``state_log``,
+        ``command_log``)."""
+        return f"{self.root}/*/*/**"
 
     @property
     def state(self) -> str:
@@ -59,6 +67,16 @@ class Keys:
     def command(self) -> str:
         """Controller → robot bridge, one per state."""
         return f"{self.root}/command"
+
+    @property
+    def state_log(self) -> str:
+        """Robot bridge → observers: the states it published, in batches."""
+        return f"{self.root}/log/state"
+
+    @property
+    def command_log(self) -> str:
+        """Robot bridge → observers: the commands it took, in batches."""
+        return f"{self.root}/log/command"
 
     @property
     def telemetry(self) -> str:

@@ -1221,27 +1221,47 @@ class Telemetry(Message):
     compute_us: Annotated[float, Float(ge=0.0)]
 
 
-BATCH_TAG = "telemetry_batch"
-"""Type tag of a batch of telemetry payloads on ``Keys.telemetry`` (:func:`encode_batch`)."""
+BATCH_ROW_TYPES = ("telemetry", "state", "command")
+"""The messages that travel in batches: the controller's telemetry on ``Keys.telemetry``, and
+the robot bridge's log of the states it published and of the commands it took, on
+``Keys.state_log`` and ``Keys.command_log`` (:func:`encode_batch`)."""
+
+BATCH_TAGS = {row: f"{row}_batch" for row in BATCH_ROW_TYPES}
+"""Row type → type tag of its batch (``telemetry_batch``, ``state_batch``, ``command_batch``)."""
+
+BATCH_TAG = BATCH_TAGS["telemetry"]
+"""Type tag of a batch of telemetry payloads on ``Keys.telemetry``."""
 
 BATCH_MAX_ROWS = 64
-"""Most telemetry payloads one batch carries."""
+"""Most payloads one batch carries."""
 
 _BATCH_KEYS = ("v", "type", "seq", "t_sim", "t_wall", "rows")
-_BATCH_PREFIX = msgpack.packb({"v": SCHEMA_VERSION, "type": BATCH_TAG}, use_bin_type=True)[1:]
-_ROW_TAG = msgpack.packb({"v": SCHEMA_VERSION, "type": "telemetry"}, use_bin_type=True)[1:]
+
+
+def _prefix(tag: str) -> bytes:
+    """The bytes after a map's header of a payload that starts ``{"v": 1, "type": tag, ...``."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "type": tag}, use_bin_type=True)[1:]
+
+
+_BATCH_PREFIXES = {_prefix(tag): row for row, tag in BATCH_TAGS.items()}
+_BATCH_PREFIX_LENS = tuple(sorted({len(p) for p in _BATCH_PREFIXES}))
+_ROW_PREFIX = {row: _prefix(row) for row in BATCH_ROW_TYPES}
 _MAP_HEADER_LEN = {0xDE: 3, 0xDF: 5}  # map 16 / map 32; a fixmap's header is 1 byte
 
 
-def encode_batch(rows: list[bytes], seq: int, t_sim: float, t_wall: float) -> bytes:
-    """One payload carrying the ``Telemetry`` payloads ``rows`` (1 to :data:`BATCH_MAX_ROWS`,
-    oldest first), as the controller publishes them: a msgpack map with the keys ``v``,
-    ``type`` (``"telemetry_batch"``), ``seq``, ``t_sim`` (of the newest row), ``t_wall`` and
-    ``rows`` (a list of bin, each one whole ``Telemetry`` payload), in this order."""
+def encode_batch(
+    rows: list[bytes], seq: int, t_sim: float, t_wall: float, row_type: str = "telemetry"
+) -> bytes:
+    """One payload carrying the payloads ``rows`` of ``row_type`` (one of
+    :data:`BATCH_ROW_TYPES`; 1 to :data:`BATCH_MAX_ROWS`, oldest first; each a whole payload
+    whose map starts with ``v`` and ``type``, see :func:`starts_canonical`): a msgpack map with
+    the keys ``v``, ``type`` (``BATCH_TAGS[row_type]``), ``seq``, ``t_sim`` (of the newest
+    row), ``t_wall`` and ``rows`` (a list of bin), in this order."""
+    tag = BATCH_TAGS[row_type]
     if not 1 <= len(rows) <= BATCH_MAX_ROWS:
-        raise ValueError(f"a telemetry batch holds 1 to {BATCH_MAX_ROWS} rows, got {len(rows)}")
+        raise ValueError(f"a {tag} holds 1 to {BATCH_MAX_ROWS} rows, got {len(rows)}")
     return _pack_trusted(
-        {"v": SCHEMA_VERSION, "type": BATCH_TAG, "seq": int(seq), "t_sim": float(t_sim),
+        {"v": SCHEMA_VERSION, "type": tag, "seq": int(seq), "t_sim": float(t_sim),
          "t_wall": float(t_wall), "rows": rows}
     )  # fmt: skip
 
@@ -1249,43 +1269,65 @@ def encode_batch(rows: list[bytes], seq: int, t_sim: float, t_wall: float) -> by
 _BATCH_HEADER = (("seq", Int(ge=0)), ("t_sim", Float(ge=0.0)), ("t_wall", Float(ge=0.0)))
 
 
+def batch_type(payload: bytes) -> str | None:
+    """The row type of a batch (``"telemetry"``, ``"state"`` or ``"command"``), or None for
+    any other payload; from the payload's first bytes only."""
+    if type(payload) is not bytes:
+        return None
+    for n in _BATCH_PREFIX_LENS:
+        row = _BATCH_PREFIXES.get(payload[1 : 1 + n])
+        if row is not None:
+            return row
+    return None
+
+
+def starts_canonical(payload: bytes, row_type: str) -> bool:
+    """Whether ``payload`` starts as a row of a ``row_type`` batch must: a map whose first
+    keys are ``v`` = 1 and ``type`` = ``row_type`` (every encoder here writes them first; a
+    decoder accepts any key order, a batch does not)."""
+    if type(payload) is not bytes or not payload:
+        return False
+    start = _MAP_HEADER_LEN.get(payload[0], 1)
+    prefix = _ROW_PREFIX[row_type]
+    return payload[start : start + len(prefix)] == prefix
+
+
 def batch_rows(payload: bytes) -> tuple[bytes, ...] | list[bytes]:
-    """The telemetry payloads one payload of ``Keys.telemetry`` carries: the rows of a
-    ``telemetry_batch`` (:func:`encode_batch`), checked as a whole (its header, 1 to
-    :data:`BATCH_MAX_ROWS` rows, each a bin whose map starts with ``v`` and ``type`` =
-    ``"telemetry"``; each row is then decoded, and counted, as one ``Telemetry``), or
-    ``(payload,)`` for any other payload (one telemetry, or whatever the caller's decode
+    """The payloads one payload carries: the rows of a batch (:func:`encode_batch`, of any
+    type of :data:`BATCH_ROW_TYPES`), checked as a whole (its header, 1 to
+    :data:`BATCH_MAX_ROWS` rows, each a bin whose map starts with ``v`` and the batch's row
+    ``type``; each row is then decoded, and counted, as one message by the caller), or
+    ``(payload,)`` for any other payload (one message, or whatever the caller's decode
     rejects). Raises :class:`InvalidMessage` for a batch that is not well-formed: none of its
     rows is used then."""
-    if type(payload) is not bytes or payload[1 : 1 + len(_BATCH_PREFIX)] != _BATCH_PREFIX:
+    row_type = batch_type(payload)
+    if row_type is None:
         return (payload,)
-    m = _unpack(payload, BATCH_TAG)
+    tag = BATCH_TAGS[row_type]
+    m = _unpack(payload, tag)
     if tuple(m) != _BATCH_KEYS:
         raise InvalidMessage(
             Reason.UNKNOWN_FIELD if set(m) - set(_BATCH_KEYS) else Reason.MISSING_FIELD,
-            f"{BATCH_TAG}: keys {sorted(map(str, m))}, expected {', '.join(_BATCH_KEYS)} in "
-            "this order",
+            f"{tag}: keys {sorted(map(str, m))}, expected {', '.join(_BATCH_KEYS)} in this order",
         )
     for name, spec in _BATCH_HEADER:  # the header's rules, as in every message
         try:
             spec.check(m[name])
         except _FieldInvalid as e:
-            raise _wrap(BATCH_TAG, name, e) from None
+            raise _wrap(tag, name, e) from None
     rows = m["rows"]
     if type(rows) is not list or not 1 <= len(rows) <= BATCH_MAX_ROWS:
         got = f"{len(rows)} rows" if type(rows) is list else _type_name(rows)
         raise InvalidMessage(
             Reason.LENGTH if type(rows) is list else Reason.WRONG_TYPE,
-            f"{BATCH_TAG}.rows: expected a list of 1 to {BATCH_MAX_ROWS} telemetry payloads, "
-            f"got {got}",
+            f"{tag}.rows: expected a list of 1 to {BATCH_MAX_ROWS} {row_type} payloads, got {got}",
         )
     for i, row in enumerate(rows):
-        start = _MAP_HEADER_LEN.get(row[0], 1) if type(row) is bytes and row else 0
-        if type(row) is not bytes or row[start : start + len(_ROW_TAG)] != _ROW_TAG:
+        if not starts_canonical(row, row_type):
             raise InvalidMessage(
                 Reason.TYPE_TAG,
-                f"{BATCH_TAG}.rows[{i}]: not a telemetry payload (a bin whose map starts with "
-                "v and type = 'telemetry')",
+                f"{tag}.rows[{i}]: not a {row_type} payload (a bin whose map starts with "
+                f"v and type = {row_type!r})",
             )
     return rows
 
@@ -1378,7 +1420,9 @@ class Status(Message):
 
 __all__ = [
     "BATCH_MAX_ROWS",
+    "BATCH_ROW_TYPES",
     "BATCH_TAG",
+    "BATCH_TAGS",
     "EPISODE_EVENTS",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
@@ -1412,10 +1456,12 @@ __all__ = [
     "Vec6",
     "Vec7",
     "batch_rows",
+    "batch_type",
     "decode_any",
     "decode_row",
     "encode_batch",
     "message",
     "row_fields",
     "row_of",
+    "starts_canonical",
 ]

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from bench.synthetic import synthetic_state, synthetic_telemetry
+from common.bridge_log import BridgeLog
 from common.keys import Keys
 from common.messages import EpisodeEvent
 from common.transport import ENV_CONFIG, ENV_CONNECT, open_session, router_config
@@ -61,8 +62,10 @@ class Bus:
         self.session = open_session(router_config(f"tcp/127.0.0.1:{self.port}"))
         self.pubs = {
             name: self.session.declare_publisher(getattr(self.keys, name))
-            for name in ("episode", "state", "telemetry")
+            for name in ("episode", "state_log", "command_log", "telemetry")
         }
+        # As a bridge publishes its states for the observers.
+        self.log = BridgeLog(self.pubs["state_log"], self.pubs["command_log"])
         self.tick = 0
         self.sent: list[tuple[float, int]] = []  # (wall time, tick) of every state sent
         self._events = 0
@@ -88,8 +91,9 @@ class Bus:
         t_next = time.perf_counter()
         while not self._stop.is_set():
             now = time.time()
-            self.pubs["state"].put(synthetic_state(self.tick, now).encode())
+            self.log.state(synthetic_state(self.tick, now).encode(), self.tick * 1e-3)
             self.pubs["telemetry"].put(synthetic_telemetry(self.tick, z6, z6, now).encode())
+            self.log.flush_due()
             self.sent.append((now, self.tick))
             self.tick += 1
             t_next += 1e-3
@@ -107,6 +111,7 @@ class Bus:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+        self.log.flush()
 
     def tick_sent_before(self, wall: float) -> int:
         """The last tick sent at or before wall time ``wall``."""

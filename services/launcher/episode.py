@@ -33,7 +33,7 @@ import numpy as np
 from common.auth import RunCredentials, load_credentials
 from common.errors import ComplyError
 from common.keys import Keys
-from common.messages import BATCH_MAX_ROWS
+from common.messages import BATCH_MAX_ROWS, InvalidMessage, batch_rows
 from common.scenario import Scenario, load_scenario
 from common.task_spec import task_spec_from_message
 from common.transport import embedded_config, open_session, router_config
@@ -65,7 +65,11 @@ from services.supervisor.evaluation import (
 from services.supervisor.task import task_message
 
 RECORDED = ("state", "telemetry", "score", "status", "mode", "episode")
-"""The keys (``Keys`` attributes) an evaluation records."""
+"""The streams an evaluation records, each from the key of its name (a ``Keys`` attribute) but
+the states, which come in the bridge's log (:data:`RECORDED_KEYS`)."""
+
+RECORDED_KEYS = {name: name for name in RECORDED} | {"state": "state_log"}
+"""Stream → the ``Keys`` attribute of its key."""
 
 DETECTORS = ("bigru", "force_threshold", "none")
 """``bigru``: the predictor with Bi-GRU + MDN models and the supervisor's abnormal score;
@@ -147,8 +151,8 @@ class Tap:
 
     streams: decodes each payload on arrival and keeps only what the evaluation needs
         (:class:`~services.launcher.streams.EpisodeStreams`; ``comply eval``).
-    payloads: without ``streams``, every raw payload by key name (for tests that look at the
-        raw streams of a short episode; this grows with the episode).
+    payloads: without ``streams``, every payload by stream name, a batch as its rows (for
+        tests that look at the raw streams of a short episode; this grows with the episode).
     """
 
     keys: Keys
@@ -178,7 +182,7 @@ class Tap:
 
     def _subscribe(self) -> None:
         for name in RECORDED:
-            key = getattr(self.keys, name)
+            key = getattr(self.keys, RECORDED_KEYS[name])
             # Zenoh runs each callback on a thread of its own (not the router's): the
             # evaluation's decoding is not the 1 kHz path, whatever this process's priority.
             callback = off_the_1khz_path(self._callback(name))
@@ -190,7 +194,11 @@ class Tap:
         store = self.payloads.setdefault(name, [])
 
         def callback(sample) -> None:
-            store.append(sample.payload.to_bytes())
+            payload = sample.payload.to_bytes()
+            try:
+                store.extend(batch_rows(payload))
+            except InvalidMessage:  # a batch that is not well-formed: kept as it came
+                store.append(payload)
 
         return callback
 

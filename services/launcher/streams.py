@@ -243,9 +243,10 @@ class EpisodeStreams:
     # ----------------------------------------------------------------- arrival
 
     def add(self, name: str, payload: bytes) -> None:
-        """Decode and keep one payload of key ``name`` (``episode.RECORDED``); of
-        ``telemetry`` one message or each row of a ``telemetry_batch``."""
-        if name != "telemetry":
+        """Decode and keep one payload of stream ``name`` (``episode.RECORDED``); of
+        ``state`` and ``telemetry`` one message or each row of a batch (the bridge's
+        ``state_batch``, the controller's ``telemetry_batch``)."""
+        if name != "telemetry" and name != "state":
             self._add(name, payload)
             return
         try:

@@ -1,4 +1,4 @@
-"""The recorder's input: every sample of ``comply/<robot>/**`` with its key, waited for without
+"""The recorder's input: every sample of ``Keys.observed`` with its key, waited for without
 polling.
 
 :class:`common.transport.Inbox` gives payloads without their key; the recorder counts rejected
@@ -8,8 +8,8 @@ Python callback on Zenoh's threads), a reader thread blocked in the ring's own `
 condition variable, and :meth:`KeyedInbox.wait`, which sleeps on it with a time-out.
 
 The recorder needs no sample at once (it writes every ``flush_s``), so after each batch the
-reader pauses ``pace_s`` and lets the next samples gather in the ring: while a 1 kHz stream
-flows (three samples a millisecond) the loop wakes about ``1 / pace_s`` times a second
+reader pauses ``pace_s`` and lets the next samples gather in the ring: while an episode runs
+(some 500 samples a second at 1 kHz) the loop wakes about ``1 / pace_s`` times a second
 (20 at the recorder's 50 ms) instead of a thousand, and each wake takes all that came. With
 nothing arriving both threads sleep: an idle recorder takes no CPU beyond the loop's periodic
 work.

@@ -1,10 +1,12 @@
-"""The recorder service: everything on ``comply/<robot>/**`` into one Rerun recording per episode.
+"""The recorder service: everything of ``comply/<robot>`` into one Rerun recording per episode.
 
-- Subscribes to ``Keys.all`` with a bounded Zenoh ring (no Python callback on Zenoh's threads)
-  read by a thread of its own (``inbox.py``); the loop sleeps until samples come or periodic
-  work is due, and decodes every payload once: State, Command and Telemetry into rows of their
-  type's columns (``columns.py``), the others with ``decode_any``. A rejected payload is
-  counted (by reason and by key) and recording goes on.
+- Subscribes to ``Keys.observed`` (every key but the 1 kHz loop's ``state`` and ``command``,
+  whose payloads come in the bridge's log, ``common.bridge_log``) with a bounded Zenoh ring (no
+  Python callback on Zenoh's threads) read by a thread of its own (``inbox.py``); the loop
+  sleeps until samples come or periodic work is due, and decodes every payload once: the rows
+  of each batch (``state_batch``, ``command_batch``, ``telemetry_batch``), State, Command and
+  Telemetry into rows of their type's columns (``columns.py``), the others with
+  ``decode_any``. A rejected payload is counted (by reason and by key) and recording goes on.
 - An episode's recording opens at the sim's ``EpisodeEvent`` "start" (its id derived from it,
   ``recording_id.py``) and closes at its "end" (after ``linger_s`` for late samples), at the
   next "start", or on SIGINT / SIGTERM.
@@ -121,8 +123,9 @@ class RecorderConfig:
     max_flush_s: longest time between two flushes [s].
     linger_s: after the episode's "end", keep recording late samples this long [s].
     late_start_s: with no "start" event, begin recording once states flowed this long [s].
-    ring_capacity: payloads the Zenoh ring holds between two drains (1 kHz state, telemetry
-        and command are 3000/s: 65536 is 20 s of backlog).
+    ring_capacity: payloads the Zenoh ring holds between two drains (an episode at 1 kHz
+        sends the recorder ~500 a second: the bridge's log, telemetry batches, scores and
+        statuses; 8192 is 16 s of backlog; each slot takes 256 bytes).
     max_waiting: messages kept while no recording is open (before the "start" event).
     segment_s: every this long [wall s] what was logged is written as one more segment file.
     resume_within_s: a restarted recorder continues an unclosed recording only if that one's
@@ -140,7 +143,7 @@ class RecorderConfig:
     max_flush_s: float = 1.0
     linger_s: float = 0.5
     late_start_s: float = 2.0
-    ring_capacity: int = 1 << 16
+    ring_capacity: int = 1 << 13
     max_waiting: int = 200_000
     segment_s: float = 0.5
     resume_within_s: float = 300.0
@@ -233,7 +236,7 @@ class Recorder:
 
     def handle(self, key: str, payload: bytes, now: float) -> None:
         """One payload from ``key`` at monotonic time ``now`` [s]: one message, or each row of
-        a ``telemetry_batch`` (none of a batch that is not well-formed)."""
+        a batch (none of a batch that is not well-formed)."""
         try:
             rows = batch_rows(payload)
         except InvalidMessage as e:
@@ -772,11 +775,11 @@ def main(args: argparse.Namespace) -> int:
         )
 
     recorder = Recorder(config, open_sink, log, scene=scene, scenario=scenario)
-    inbox = KeyedInbox(session, keys.all, config.ring_capacity, PACE_S)
+    inbox = KeyedInbox(session, keys.observed, config.ring_capacity, PACE_S)
     token = None
     try:
         token = declare_alive(session, keys, "recorder")
-        log.info("recording %s into %s", keys.all, config.out_dir)
+        log.info("recording %s into %s", keys.observed, config.out_dir)
         now = time.monotonic()
         next_trim = now + TRIM_S
         while not stop:

@@ -21,8 +21,18 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.bridge_log import DEFAULT_EVERY_TICKS, BridgeLog
 from common.errors import ComplyError
-from common.messages import Command, DecodeStats, EpisodeEvent, Reason, State, Status
+from common.messages import (
+    BATCH_MAX_ROWS,
+    Command,
+    DecodeStats,
+    EpisodeEvent,
+    Reason,
+    State,
+    Status,
+    starts_canonical,
+)
 from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
 from services.common_loop import (
     RejectLog,
@@ -64,6 +74,7 @@ class SimServiceConfig:
     first_command_s: float = 30.0
     decision_every_ticks: int = 0
     decision_timeout_s: float = 10.0
+    log_every_ticks: int = DEFAULT_EVERY_TICKS
 
 
 _FZ = STATE_SLICES[6].start + 2  # wrench_tool's fz in the report's values
@@ -199,6 +210,11 @@ class SimService:
         self.pub_state = session.declare_publisher(keys.state, express=True)
         self.pub_episode = session.declare_publisher(keys.episode)
         self.commands = Inbox(session, keys.command, capacity=256)
+        self.log_batches = BridgeLog(
+            session.declare_publisher(keys.state_log),
+            session.declare_publisher(keys.command_log),
+            config.log_every_ticks,
+        )
         self.stats = DecodeStats()
         self.reject_log = RejectLog(log)
         self.late_commands = 0  # well-formed commands older than the watchdog (or re-sent)
@@ -251,6 +267,7 @@ class SimService:
         payload = self._encode_state(values, self.seq, robot.t_sim, t_wall, tick, contact, held)
         self.seq += 1
         self.pub_state.put(payload)
+        self.log_batches.state(payload, robot.t_sim)
         self.normal_force_n.append(-values[_FZ])
         return Published(tick, t_wall, payload)
 
@@ -300,6 +317,9 @@ class SimService:
         if age > self.config.watchdog_ticks:
             self.late_commands += 1
             return None
+        # The log's rows start with v and type: a command in another key order (valid all
+        # the same) is logged as the codec writes it.
+        self.log_batches.command(payload if starts_canonical(payload, "command") else cmd.encode())
         return cmd
 
     def _step(self, tau: np.ndarray | None) -> None:
@@ -308,6 +328,7 @@ class SimService:
             self.log.info("t=%.3f s %s %d (%s)", self.robot.t_sim, event, index, kind)
             self._publish_episode(event, kind, index)
         self.held_ticks += int(self.robot.held)
+        self.log_batches.flush_due()
 
     def start(self, stop: StopFlag) -> bool:
         """Wait for the awaited services and for a subscriber of ``state``."""
@@ -497,6 +518,7 @@ class SimService:
             "statuses_rejected": self.status_stats.total_rejected,
             "decision_waits": self.decision_waits,
             "decision_timeouts": self.decision_timeouts,
+            "log_batches": self.log_batches.batches,
             "normal_force_last_1s_n": round(float(f.mean()), 4) if f.size else None,
             "drags": self.robot.disturbances.drags(),
         }
@@ -544,6 +566,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "scoring period; default 0 = never)",
     )
     parser.add_argument(
+        "--log-every",
+        type=int,
+        default=DEFAULT_EVERY_TICKS,
+        help="publish the bridge's log (the states published and commands taken, for the "
+        "recorder and comply eval) every N states (1-64; default %(default)s)",
+    )
+    parser.add_argument(
         "--host-router",
         default=None,
         metavar="ENDPOINT",
@@ -575,7 +604,14 @@ def main(args: argparse.Namespace) -> int:
     if args.decision_every < 0:
         log.error("--decision-every must be ≥ 0 ticks, got %d", args.decision_every)
         return 2
-    config = SimServiceConfig(await_services=awaited, decision_every_ticks=args.decision_every)
+    if not 1 <= args.log_every <= BATCH_MAX_ROWS:
+        log.error("--log-every must be 1 to %d states, got %d", BATCH_MAX_ROWS, args.log_every)
+        return 2
+    config = SimServiceConfig(
+        await_services=awaited,
+        decision_every_ticks=args.decision_every,
+        log_every_ticks=args.log_every,
+    )
     token = declare_alive(session, keys, "sim")
     try:
         service = SimService(scenario, session, keys, config, log)
@@ -586,6 +622,7 @@ def main(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         run = service.run_lockstep if mode == "lockstep" else service.run_realtime
         completed = run(n_ticks, stop)
+        service.log_batches.flush()  # the episode's last states before its end
         service._publish_episode("end", "completed" if completed else "aborted")
         summary = service.summary(time.perf_counter() - t0) | {"completed": completed}
         print("EPISODE " + json.dumps(summary), flush=True)
