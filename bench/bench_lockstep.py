@@ -170,11 +170,16 @@ class TreeCpu:
     def __init__(self, root: int) -> None:
         self.root = root
         self.cpu: dict[int, tuple[str, float]] = {}
+        self._lock = threading.Lock()  # the sampling thread and mark()
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _sample(self) -> None:
+        with self._lock:
+            self._sample_locked()
+
+    def _sample_locked(self) -> None:
         tree, times = process_tree(self.root)
         for pid in tree & times.keys():
             name = self.cpu[pid][0] if pid in self.cpu else "eval"
@@ -187,6 +192,15 @@ class TreeCpu:
     def _run(self) -> None:
         while not self._done.wait(SAMPLE_S):
             self._sample()
+
+    def mark(self) -> dict[str, float]:
+        """CPU [s] per service name now (a sample taken at once)."""
+        with self._lock:
+            self._sample_locked()
+            out: dict[str, float] = {}
+            for name, cpu in self.cpu.values():
+                out[name] = out.get(name, 0.0) + cpu
+        return out
 
     def stop(self) -> dict[str, float]:
         """CPU [s] per service name (the last sample of each of its processes, summed)."""

@@ -23,9 +23,12 @@ controller. Reported per run, from the evaluation and the sim's ``EPISODE`` figu
   timer slack), half of ``--floor-s`` before each episode and half after it;
 - CPU seconds per simulated second of each process of the tree (``comply eval`` and its
   services, the sim with the router it hosts; ``bench_lockstep.TreeCpu``: ``/proc/<pid>/stat``
-  every 0.1 s) and of the whole tree (the reaped children's rusage, exact);
+  every 0.1 s) and of the whole tree (the reaped children's rusage, exact), start-up and
+  shutdown included; and the same of the episode only: from the sim's line before its first
+  tick to its ``EPISODE`` line (``comply eval --verbose``; each process read at both);
 - the realtime factor, whether the episode completed, and the share of the machine other
-  processes used during that run (``bench/stats.py``'s ``OtherLoad``);
+  processes used during that run and the share the hypervisor took from it (steal;
+  ``bench/stats.py``'s ``OtherLoad``);
 - how fast the machine was just before the run (``bench/stats.py``'s ``machine_probe``: one
   ``mj_step`` in thread CPU time, a pipe round trip between two processes on two CPUs): a VM
   can slow down between two runs with nothing else running.
@@ -41,9 +44,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -85,6 +90,11 @@ def cut_scenario(path: Path, duration_s: float | None, folder: Path) -> Path:
     return out
 
 
+EPISODE_START = re.compile(r"^\[sim\s*\].* episode '.*': \d+ ticks")
+"""The sim's line before its first tick (all services alive), in ``comply eval --verbose``."""
+EPISODE_END = re.compile(r"^\[sim\s*\] EPISODE ")
+"""The sim's line after its last tick."""
+
 RECORD: list[Path] = []
 """``--record``: the folder the episodes record into (each its own), when given."""
 
@@ -95,6 +105,7 @@ def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict
     load = OtherLoad().start()
     c0, t0 = children_cpu_s(), time.monotonic()
     argv = ["-m", "services", "eval", str(scenario), "--mode", mode, "--json", str(out)]
+    argv.append("--verbose")  # the services' lines: the episode's first and last tick
     if RECORD:
         argv += ["--record", str(RECORD[0] / out.stem)]
     env = lane_env(ROOT)
@@ -110,10 +121,27 @@ def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict
         preexec_fn=die_with_parent,
     )
     sampler = TreeCpu(proc.pid)
-    stdout, stderr = proc.communicate()
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True)
+    reader.start()
+    lines: list[str] = []
+    first = last = None  # CPU per process at the episode's first tick and after its last
+    for line in proc.stdout:
+        lines.append(line)
+        if first is None and EPISODE_START.search(line):
+            first = sampler.mark()
+        elif last is None and EPISODE_END.search(line):
+            last = sampler.mark()
+    proc.wait()
+    reader.join(10)
+    stdout, stderr = "".join(lines), "".join(err)
     wall = time.monotonic() - t0
     per_process = sampler.stop()
     total = children_cpu_s() - c0
+    episode_cpu = None
+    if first is not None and last is not None:
+        episode_cpu = {n: last.get(n, 0.0) - first.get(n, 0.0) for n in last}
+        episode_cpu["total"] = sum(episode_cpu.values())
     report = json.loads(out.read_text(encoding="utf-8")) if out.is_file() else None
     return {
         "code": proc.returncode,
@@ -121,7 +149,9 @@ def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict
         "log_tail": None if proc.returncode == 0 else (stdout + stderr)[-3000:],
         "wall_s": wall,
         "cpu_s": {"total": total, **per_process},
+        "episode_cpu_s": episode_cpu,
         "other_load": load.share(),
+        "steal": load.steal_share(),
     }
 
 
@@ -202,8 +232,13 @@ def run_figures(run: dict, floor: np.ndarray, sim_s: float, lockstep: dict | Non
             "n": fl["n"],
         },
         "cpu_per_sim_s": {n: cpu.get(n, 0.0) / sim_s for n in ("total", *SERVICES) if n in cpu},
+        # the same from the episode's first tick to its last: start-up and shutdown left out
+        "episode_cpu_per_sim_s": None
+        if run.get("episode_cpu_s") is None
+        else {n: run["episode_cpu_s"].get(n, 0.0) / sim_s for n in ("total", *SERVICES)},
         "wall_s": run["wall_s"],
         "other_load": run["other_load"],
+        "steal": run["steal"],
     }
 
 
@@ -216,7 +251,8 @@ def format_run(k: int, f: dict) -> str:
     head = (
         f"run {k}: exit {f['code']}, complete {f['complete']}, realtime factor "
         f"{_num(f['realtime_factor'], '.3f')}, other processes {f['other_load']:.0%} of the "
-        f"machine; the machine before it: mj_step / wake-up {_probe(f)} µs"
+        f"machine, steal {f['steal']:.0%}; the machine before it: mj_step / wake-up "
+        f"{_probe(f)} µs"
     )
     lines = [head]
     if f["incomplete_reason"]:
@@ -256,10 +292,15 @@ def format_run(k: int, f: dict) -> str:
     )
     cpu = f["cpu_per_sim_s"]
     lines.append(
-        "  CPU per simulated s: "
+        "  CPU per simulated s, start-up included: "
         + ", ".join(f"{n} {v:.2f}" for n, v in cpu.items())
         + f"; wall {f['wall_s']:.1f} s"
     )
+    if f.get("episode_cpu_per_sim_s"):
+        lines.append(
+            "  CPU per simulated s, the episode only: "
+            + ", ".join(f"{n} {v:.2f}" for n, v in f["episode_cpu_per_sim_s"].items())
+        )
     return "\n".join(lines)
 
 
@@ -270,10 +311,10 @@ def format_table(figures: list[dict]) -> str:
         "| run | complete | RTF | "
         + " | ".join(f"{k} [ms]" for k in kinds)
         + " | false alarms | resumed | no fresh cmd | age p50/p99/max | state→cmd p99 [µs] "
-        "| period p99 / floor p99 [µs] | CPU total / sim s | other load "
+        "| period p99 / floor p99 [µs] | CPU / sim s: total, episode | other load | steal "
         "| probe: mj_step / wake [µs] |"
     )
-    rows = [head, "|---" * (12 + len(kinds)) + "|"]
+    rows = [head, "|---" * (13 + len(kinds)) + "|"]
     for k, f in enumerate(figures, 1):
         lat = []
         for e in f["events"]:
@@ -290,8 +331,10 @@ def format_table(figures: list[dict]) -> str:
             f"{_num(None if share is None else 100 * share, '.2f')} % | "
             f"{a['p50']}/{a['p99']}/{a['max']} | {_num(f['state_to_command_us']['p99'], '.0f')} | "
             f"{_num(p['p99'], '.0f')} / {fl['p99']:.0f} | "
-            f"{f['cpu_per_sim_s'].get('total', float('nan')):.2f} | {f['other_load']:.0%} | "
-            f"{_probe(f)} |"
+            f"{f['cpu_per_sim_s'].get('total', float('nan')):.2f}, "
+            f"{_num((f.get('episode_cpu_per_sim_s') or {}).get('total'), '.2f')} | "
+            f"{f['other_load']:.0%} | "
+            f"{f['steal']:.0%} | {_probe(f)} |"
         )
     return "\n".join(rows)
 

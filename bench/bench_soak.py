@@ -235,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     load = OtherLoad().start()
     out = run(duration, args.interval, args.settle, args.detector)
     out["other_load"] = load.share()
+    out["steal"] = load.steal_share()
     print(
         f"\ncomply eval exited with {out['exit_code']} after {out['wall_s']:.0f} s, "
         f"{out['shutdown_s']:.0f} s after the sim"

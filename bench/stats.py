@@ -30,12 +30,14 @@ def load_average() -> str:
     return " / ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def _busy_s() -> float:
-    """CPU time all processes of the machine spent busy since boot [s], all cores summed."""
+def _stat_s() -> tuple[float, float]:
+    """Since boot, all cores summed [s]: the time processes of the machine spent busy, and the
+    time the hypervisor ran something else while this machine's CPUs wanted to run (steal)."""
     with open("/proc/stat") as f:
         fields = [int(x) for x in f.readline().split()[1:]]
     user, nice, system, _idle, _iowait, irq, softirq, steal = fields[:8]
-    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+    tck = os.sysconf("SC_CLK_TCK")
+    return (user + nice + system + irq + softirq) / tck, steal / tck
 
 
 def _own_s() -> float:
@@ -49,22 +51,34 @@ class OtherLoad:
 
     ``start()`` before the bench, ``share()`` after it (when every child has been waited for):
     CPU time of everything but this process and its children, as a share of all cores over the
-    elapsed time. Load averages lag by minutes; this covers exactly the measured interval.
+    elapsed time; ``steal_share()``: the share of all cores the hypervisor gave to others (a VM
+    on a busy host: the bench's own processes ran slower for it). Load averages lag by minutes;
+    this covers exactly the measured interval.
     """
 
     def start(self) -> OtherLoad:
-        self._t0, self._busy0, self._own0 = time.monotonic(), _busy_s(), _own_s()
+        self._t0, self._own0 = time.monotonic(), _own_s()
+        self._busy0, self._steal0 = _stat_s()
         return self
+
+    def _cores_s(self) -> float:
+        return (time.monotonic() - self._t0) * (os.cpu_count() or 1)
 
     def share(self) -> float:
         """Share of all cores [0, 1] used by other processes since ``start()``."""
-        elapsed = time.monotonic() - self._t0
-        others = (_busy_s() - self._busy0) - (_own_s() - self._own0)
-        return max(0.0, others) / (elapsed * (os.cpu_count() or 1))
+        others = (_stat_s()[0] - self._busy0) - (_own_s() - self._own0)
+        return max(0.0, others) / self._cores_s()
+
+    def steal_share(self) -> float:
+        """Share of all cores [0, 1] stolen by the hypervisor since ``start()``."""
+        return max(0.0, _stat_s()[1] - self._steal0) / self._cores_s()
 
     def text(self) -> str:
         """One line for the bench's output."""
-        return f"other processes used {self.share():.0%} of {os.cpu_count()} cores during the run"
+        return (
+            f"other processes used {self.share():.0%} of {os.cpu_count()} cores during the run, "
+            f"the hypervisor took {self.steal_share():.0%} (steal)"
+        )
 
 
 def machine_probe(steps: int = 2000, trips: int = 500) -> dict[str, float]:
