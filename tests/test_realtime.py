@@ -68,6 +68,13 @@ def test_command_ages_fold_into_buckets_that_sum_to_the_ticks():
     assert s["no_fresh_share_after_first"] == pytest.approx((98 - 85) / 98, abs=1e-6)
 
 
+@pytest.mark.parametrize("window_s", [-1e-6, 0.00091, 0.002])
+def test_a_command_window_beyond_the_period_is_refused(window_s):
+    with pytest.raises(ValueError, match="0 to 0.9 ms"):
+        SimServiceConfig(command_window_s=window_s)
+    assert SimServiceConfig(command_window_s=0.0).command_window_s == 0.0  # the window off
+
+
 def test_command_ages_without_any_command():
     ages = CommandAges()
     assert ages.summary()["ticks"] == 0
@@ -160,7 +167,8 @@ def test_a_realtime_eval_counts_every_tick_by_the_age_of_its_command(tmp_path):
     assert 0 <= ages["p50_ticks"] <= ages["p99_ticks"] <= ages["max_ticks"]
     taken, sent = loop["command_taken_after"], loop["command_sent_after"]
     assert 0 < taken["n"] <= ticks and sent["n"] + sent["unknown"] == taken["n"]
-    assert taken["p50_us"] > 0
+    # Each tick takes its commands the command window after publishing its state.
+    assert taken["p50_us"] >= SimServiceConfig().command_window_s * 1e6
     assert isinstance(loop["commands_late"], int)
     # The supervisor's decisions are not waited for: no barrier in realtime.
     assert result["predictor"]["scores"] > 0

@@ -64,6 +64,11 @@ class SimServiceConfig:
         supervisor's ``Status`` of that tick before simulating the next (0 = never; set it to
         the predictor's scoring period). Only while the supervisor reports it is detecting.
     decision_timeout_s: lockstep: go on without a decision after waiting this long [s].
+    log_every_ticks: the bridge's log (``common.bridge_log``) goes out every this many states.
+    command_window_s: realtime: after publishing the state of a tick the bridge waits this long
+        [s] (a part of the period; 0: not at all) before it takes the commands that came and
+        steps, so that the controller's answer to that very state is applied at its tick (age
+        0); an answer that comes later is taken at the next tick (age 1).
     """
 
     await_services: tuple[str, ...] = ("controller",)
@@ -75,6 +80,14 @@ class SimServiceConfig:
     decision_every_ticks: int = 0
     decision_timeout_s: float = 10.0
     log_every_ticks: int = DEFAULT_EVERY_TICKS
+    command_window_s: float = 0.0006
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.command_window_s <= 0.0009:
+            raise ValueError(
+                f"command_window_s must be 0 to 0.9 ms (the step needs the rest of the 1-ms "
+                f"period), got {self.command_window_s * 1e3:g} ms"
+            )
 
 
 _FZ = STATE_SLICES[6].start + 2  # wrench_tool's fz in the report's values
@@ -84,8 +97,9 @@ STOP_CHECK_S = 0.2
 
 FRESH_TICKS = 1
 """A tick's command is fresh if it was computed for the state of this tick or of the one before:
-the realtime bridge publishes state k and looks for commands at once, so the answer to state k
-is normally taken at tick k + 1 (age 1)."""
+the realtime bridge publishes state k and takes the commands that came ``command_window_s``
+later, so the answer to state k is applied at tick k (age 0) when it came within that window,
+else at tick k + 1 (age 1)."""
 
 AGE_BUCKETS = ((0, 0), (1, 1), (2, 2), (3, 5), (6, 10), (11, 20))
 """The histogram of command ages [ticks] in the ``EPISODE`` line: these inclusive ranges, then
@@ -462,11 +476,13 @@ class SimService:
 
     def run_realtime(self, n_ticks: int, stop: StopFlag) -> bool:
         """Wall-clock paced episode at 1 / dt. The loop never waits for a command: each tick it
-        publishes the state, takes the commands that came and steps, then sleeps until the next
-        deadline (a tick that ends past it starts the next at once: the clock is caught up, not
-        slowed down). With the controller awaited, the clock starts once it has answered the
-        state of tick 0 (:meth:`_first_command`)."""
+        publishes the state at its deadline, sleeps ``command_window_s``, takes the commands
+        that came and steps, then sleeps until the next deadline (a tick that ends past it
+        starts the next at once, without the window: the clock is caught up, not slowed down).
+        With the controller awaited, the clock starts once it has answered the state of tick 0
+        (:meth:`_first_command`)."""
         dt = self.robot.dt_s
+        window = self.config.command_window_s
         watchdog = self.config.watchdog_ticks
         ages = self.ages
         latest: Command | Taken | None = None
@@ -487,6 +503,10 @@ class SimService:
             t_prev = now
             msg = self._publish_state()
             self._remember_published(msg, now)
+            if window:
+                pause = t_next + window - time.perf_counter()
+                if pause > 0:
+                    time.sleep(pause)
             for payload in self.commands.drain():
                 cmd = self._command(payload, msg.tick)
                 if cmd is not None and (latest is None or cmd.tick > latest.tick):
@@ -573,6 +593,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "recorder and comply eval) every N states (1-64; default %(default)s)",
     )
     parser.add_argument(
+        "--command-window-us",
+        type=float,
+        default=SimServiceConfig.command_window_s * 1e6,
+        help="realtime: after publishing a state, wait this long [µs] before taking the commands "
+        "that came and stepping, so the answer to that state is applied at its tick (0-900; "
+        "default %(default)g)",
+    )
+    parser.add_argument(
         "--host-router",
         default=None,
         metavar="ENDPOINT",
@@ -607,11 +635,16 @@ def main(args: argparse.Namespace) -> int:
     if not 1 <= args.log_every <= BATCH_MAX_ROWS:
         log.error("--log-every must be 1 to %d states, got %d", BATCH_MAX_ROWS, args.log_every)
         return 2
-    config = SimServiceConfig(
-        await_services=awaited,
-        decision_every_ticks=args.decision_every,
-        log_every_ticks=args.log_every,
-    )
+    try:
+        config = SimServiceConfig(
+            await_services=awaited,
+            decision_every_ticks=args.decision_every,
+            log_every_ticks=args.log_every,
+            command_window_s=args.command_window_us * 1e-6,
+        )
+    except ValueError as exc:
+        log.error("--command-window-us: %s", exc)
+        return 2
     token = declare_alive(session, keys, "sim")
     try:
         service = SimService(scenario, session, keys, config, log)
