@@ -6,7 +6,8 @@ A Zenoh router in this process, the recorder (``python -m services recorder``) a
 process, and this process publishing a synthetic realtime episode: an ``EpisodeEvent`` "start",
 then every 1 ms a State, a Telemetry and a Command (``bench/synthetic.py``: no sim, no
 controller; the states and commands on their keys and in the bridge's log, ``common.bridge_log``,
-as a bridge publishes them), an "end" at the end. The recorder's resident memory (``VmRSS`` of
+as a bridge publishes them; the telemetry in batches of 11, as the controller sends it), an
+"end" at the end. The recorder's resident memory (``VmRSS`` of
 ``/proc/<pid>/status``) is sampled every second.
 
 RSS start   after the start event and a warm-up of ``WARMUP_S`` (the allocator's and
@@ -46,12 +47,14 @@ from bench.stats import OtherLoad, load_average
 from bench.synthetic import synthetic_state, synthetic_telemetry
 from common.bridge_log import BridgeLog
 from common.keys import Keys
-from common.messages import Command, EpisodeEvent
+from common.messages import Command, EpisodeEvent, encode_batch
 from common.transport import ENV_CONFIG, ENV_CONNECT, open_session, router_config, wait_for_services
 from services.launcher.launcher import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 WARMUP_S = 60.0
+TELEMETRY_EVERY = 11
+"""Telemetry rows per batch, as the controller sends them by default."""
 SCENARIO = "bench-memory"
 
 
@@ -100,6 +103,7 @@ class Feed:
         self.tick = 0
         self.ticks: int | None = None  # stop after this many ticks (None: at stop())
         self.events = 0
+        self.batches = 0  # telemetry batches published
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -118,13 +122,18 @@ class Feed:
 
     def _run(self) -> None:
         z6, z7 = np.zeros(6), np.zeros(7)
+        rows: list[bytes] = []
         t_next = time.perf_counter()
         while not self._stop.is_set() and (self.ticks is None or self.tick < self.ticks):
             k, now = self.tick, time.time()
             state = synthetic_state(k, now).encode()
             self.pubs["state"].put(state)
             self.log.state(state, k * 1e-3)
-            self.pubs["telemetry"].put(synthetic_telemetry(k, z6, z6, now).encode())
+            rows.append(synthetic_telemetry(k, z6, z6, now).encode())
+            if len(rows) == TELEMETRY_EVERY:  # as the controller batches them
+                self.pubs["telemetry"].put(encode_batch(rows, self.batches, k * 1e-3, now))
+                self.batches += 1
+                rows = []
             cmd = Command(seq=k, t_sim=k * 1e-3, t_wall=now, tick=k, tau=z7).encode()
             self.pubs["command"].put(cmd)
             self.log.command(cmd)

@@ -8,16 +8,16 @@ with ``--quick``): ``deploy/scenarios/flat.toml`` (circle wiping at 10 N on the 
 disturbance) with its duration replaced, written to a temporary folder, lockstep, Bi-GRU
 detection with the shipped models (so the predictor runs too) and the recorder. While it runs
 the bench samples the resident memory (``VmRSS`` of ``/proc/<pid>/status``) of every process:
-sim, controller, predictor, supervisor, recorder, and the ``comply eval`` process itself, which
-hosts the Zenoh router and keeps what the evaluation needs of the streams. Samples: the first
-``--settle`` seconds of wall time after the sim's first tick (``start``), then every
+sim (which hosts the run's Zenoh router), controller, predictor, supervisor, recorder, and the
+``comply eval`` process itself, which keeps what the evaluation needs of the streams. Samples:
+the first ``--settle`` seconds of wall time after the sim's first tick (``start``), then every
 ``--interval`` seconds, and the last one taken before the sim exited (``end``).
 
 Reported per process: RSS at ``start`` and at ``end`` [MiB], growth between them [%] (goal:
 ≤ 10 %), the peak (``VmHWM``) at the end; the samples in between with ``--json``. And the
 recording: its size, size per simulated minute, and the evaluation's ``complete`` /
-``recording`` entries. A lockstep episode runs at about 0.3–0.4× real time on the project's
-2-core VM: the default 10 minutes take about 25–35 min of wall time.
+``recording`` entries. A lockstep episode runs at about 0.6–0.7× real time on the project's
+2-core VM with the recorder: the default 10 minutes take about 15–17 min of wall time.
 """
 
 from __future__ import annotations
@@ -209,7 +209,7 @@ def table(out: dict) -> str:
         if a is None or b is None:
             continue
         growth = 100.0 * (b["VmRSS"] - a["VmRSS"]) / a["VmRSS"]
-        label = "eval (router, streams)" if name == "eval" else name
+        label = {"eval": "eval (streams)", "sim": "sim (with the router)"}.get(name, name)
         rows.append(
             f"| {label} | {a['VmRSS'] / 1024:.1f} | {b['VmRSS'] / 1024:.1f} | "
             f"{growth:+.1f} % | {b['VmHWM'] / 1024:.1f} |"
