@@ -152,6 +152,25 @@ def cpus_from_env(service: str) -> frozenset[int] | None:
     return None
 
 
+def lockstep_cpus_env(
+    environ: dict[str, str] | None = None, cpus: frozenset[int] = INHERITED_CPUS
+) -> dict[str, str]:
+    """The CPU layout a launcher gives a lockstep episode when nobody chose one: the chain of a
+    tick (the sim, which hosts the router, and the controller: each waits for the other) on
+    the last of ``cpus`` (``$COMPLY_RT_CPUS``) and every other service on the rest
+    (``$COMPLY_CPUS``), as environment variables for its children. Handing a state or a command
+    to a process on the same CPU costs a fraction of waking one on another, and the services
+    nobody waits for every tick (the recorder, the predictor between decisions) stay off that
+    CPU (bench/README.md, "CPU affinity"). Empty when ``environ`` (default ``os.environ``) sets
+    any of the CPU variables, or with fewer than 2 CPUs."""
+    environ = os.environ if environ is None else environ
+    names = (ENV_CPUS, ENV_RT_CPUS, *(service_cpus_var(s) for s in CPU_SERVICES))
+    if any(environ.get(n, "").strip() for n in names) or len(cpus) < 2:
+        return {}
+    chain = max(cpus)
+    return {ENV_RT_CPUS: str(chain), ENV_CPUS: _cpu_list(cpus - {chain})}
+
+
 def check_cpus_env() -> None:
     """Read every service's CPUs from the environment: a ConfigError naming the first variable
     that is not a usable CPU list (before anything starts)."""

@@ -20,6 +20,7 @@ from services.common_loop import (
     add_common_arguments,
     check_cpus_env,
     cpus_from_env,
+    lockstep_cpus_env,
     parse_cpus,
 )
 from services.launcher import launcher as launcher_module
@@ -153,3 +154,57 @@ def test_a_launchers_children_get_back_what_it_could_use():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     )
     assert out.stdout.strip() == f"{ALL} True"
+
+
+def test_a_lockstep_episode_gets_the_chain_on_one_cpu_and_the_rest_apart():
+    two = frozenset({0, 1})
+    assert lockstep_cpus_env({}, two) == {ENV_RT_CPUS: "1", ENV_CPUS: "0"}
+    assert lockstep_cpus_env({}, frozenset({0, 1, 2, 3})) == {ENV_RT_CPUS: "3", ENV_CPUS: "0,1,2"}
+    assert lockstep_cpus_env({}, frozenset({2})) == {}  # one CPU: nothing to split
+    # Whoever chose CPUs keeps their choice, whichever variable they set.
+    for name in (ENV_CPUS, ENV_RT_CPUS, "COMPLY_RECORDER_CPUS", "COMPLY_SIM_CPUS"):
+        assert lockstep_cpus_env({name: "0"}, two) == {}
+    assert lockstep_cpus_env({ENV_CPUS: "  "}, two) != {}  # blank is unset, as cpus_from_env
+
+
+@pytest.mark.processes
+@pytest.mark.skipif(len(ALL) < 2, reason="needs 2 CPUs")
+def test_a_lockstep_eval_runs_sim_and_controller_on_one_cpu_and_the_others_apart(
+    tmp_path, monkeypatch
+):
+    from services.launcher.episode import NO_DETECTION, run_eval
+
+    for name in (ENV_CPUS, ENV_RT_CPUS, *(f"COMPLY_{s.upper()}_CPUS" for s in CPU_SERVICES)):
+        monkeypatch.delenv(name, raising=False)
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT)
+    out = io.StringIO()
+    code, result = run_eval(str(path), "adaptive", out=out, detection=NO_DETECTION)
+    assert code == 0, out.getvalue()[-3000:]
+    text = out.getvalue()
+    chain, rest = str(ALL[-1]), ",".join(map(str, ALL[:-1]))
+    assert f"on CPU {chain}, the other services on CPU {rest}" in text
+    lines = text.splitlines()
+    for service, cpus in (("sim", chain), ("controller", chain), ("supervisor", rest)):
+        assert any(
+            line.startswith(f"[{service}") and line.endswith(f"running on CPU {cpus}")
+            for line in lines
+        ), service
+
+
+SHORT = """\
+name = "cpus_short"
+duration_s = 0.5
+seed = 0
+mode = "lockstep"
+
+[surface]
+shape = "flat"
+
+[task]
+pattern = "circle"
+size_m = 0.10
+period_s = 4.0
+force_n = 10.0
+force_amplitude_n = 0.0
+"""

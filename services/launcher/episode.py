@@ -38,7 +38,10 @@ from common.scenario import Scenario, load_scenario
 from common.task_spec import task_spec_from_message
 from common.transport import embedded_config, open_session, router_config
 from services.common_loop import (
+    ENV_CPUS,
+    ENV_RT_CPUS,
     check_cpus_env,
+    lockstep_cpus_env,
     off_the_1khz_path,
     rt_priority_from_env,
 )
@@ -604,6 +607,8 @@ def run_episode(
             auth=auth or RunCredentials.create(),
             host=False,
         )
+        # Lockstep, unless the CPUs were chosen: the tick's chain on one CPU, the rest apart.
+        layout = lockstep_cpus_env() if scenario.mode == "lockstep" else {}
         plan = LaunchPlan(
             services=services,
             robot=robot,
@@ -612,8 +617,15 @@ def run_episode(
             start_router=False,
             router_in_sim=True,
             auth=tap.auth,
+            env=layout,
         )
         launcher = Launcher(plan, out)
+        if layout:
+            launcher._print(
+                f"[launcher] lockstep: sim (with the router) and controller on CPU "
+                f"{layout[ENV_RT_CPUS]}, the other services on CPU {layout[ENV_CPUS]} "
+                f"(${ENV_RT_CPUS} / ${ENV_CPUS} choose otherwise)"
+            )
         code, reason = 0, None
         try:
             try:

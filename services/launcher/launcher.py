@@ -70,6 +70,7 @@ class LaunchPlan:
         ones if the launcher starts the router, made when it starts and deleted when it stops;
         none for a router that already listens). Each service gets its role's file in
         ``$COMPLY_ZENOH_CREDENTIALS``. Not used with ``zenoh_config``.
+    env: more environment variables for every child (``comply eval``'s lockstep CPU layout).
     """
 
     services: dict[str, list[str]]
@@ -81,6 +82,7 @@ class LaunchPlan:
     router_in_sim: bool = False
     start_timeout_s: float = 60.0
     auth: RunCredentials | None = None
+    env: dict[str, str] = field(default_factory=dict)
 
 
 class Launcher:
@@ -91,7 +93,7 @@ class Launcher:
         self.out = out
         self.children: list[Child] = []
         self._lock = threading.Lock()
-        self.env = dict(os.environ)
+        self.env = dict(os.environ) | plan.env
         self.env["PYTHONUNBUFFERED"] = "1"
         self.env.pop(ENV_CREDENTIALS, None)
         self.auth: RunCredentials | None = None
