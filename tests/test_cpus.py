@@ -180,7 +180,7 @@ def test_a_lockstep_eval_runs_sim_and_controller_on_one_cpu_and_the_others_apart
     path.write_text(SHORT)
     out = io.StringIO()
     code, result = run_eval(str(path), "adaptive", out=out, detection=NO_DETECTION)
-    assert code == 0, out.getvalue()[-3000:]
+    assert code == 0 and result["complete"], out.getvalue()[-3000:]
     text = out.getvalue()
     chain, rest = str(ALL[-1]), ",".join(map(str, ALL[:-1]))
     assert f"on CPU {chain}, the other services on CPU {rest}" in text

@@ -70,7 +70,7 @@ def test_command_ages_fold_into_buckets_that_sum_to_the_ticks():
 
 @pytest.mark.parametrize("window_s", [-1e-6, 0.00091, 0.002])
 def test_a_command_window_beyond_the_period_is_refused(window_s):
-    with pytest.raises(ValueError, match="0 to 0.9 ms"):
+    with pytest.raises(ValueError, match=r"0 to 0\.9 ms"):
         SimServiceConfig(command_window_s=window_s)
     assert SimServiceConfig(command_window_s=0.0).command_window_s == 0.0  # the window off
 
