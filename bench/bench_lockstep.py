@@ -197,19 +197,19 @@ class TreeCpu:
         """CPU [s] per service name now (a sample taken at once)."""
         with self._lock:
             self._sample_locked()
-            out: dict[str, float] = {}
-            for name, cpu in self.cpu.values():
-                out[name] = out.get(name, 0.0) + cpu
+            return self._totals()
+
+    def _totals(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for name, cpu in self.cpu.values():
+            out[name] = out.get(name, 0.0) + cpu
         return out
 
     def stop(self) -> dict[str, float]:
         """CPU [s] per service name (the last sample of each of its processes, summed)."""
         self._done.set()
         self._thread.join()
-        out: dict[str, float] = {}
-        for name, cpu in self.cpu.values():
-            out[name] = out.get(name, 0.0) + cpu
-        return out
+        return self._totals()
 
 
 def lane_env(lane: Path) -> dict[str, str]:

@@ -8,6 +8,7 @@ import io
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -22,11 +23,13 @@ from services.common_loop import (
     cpus_from_env,
     lockstep_cpus_env,
     parse_cpus,
+    service_cpus_var,
 )
 from services.launcher import launcher as launcher_module
 from services.launcher.launcher import Launcher, LaunchPlan
 
 ALL = sorted(INHERITED_CPUS)
+REPO = Path(__file__).resolve().parent.parent
 
 
 def test_a_cpu_list_is_read_as_linux_writes_it():
@@ -172,12 +175,12 @@ def test_a_lockstep_episode_gets_the_chain_on_one_cpu_and_the_rest_apart():
 def test_a_lockstep_eval_runs_sim_and_controller_on_one_cpu_and_the_others_apart(
     tmp_path, monkeypatch
 ):
+    from bench.bench_realtime import cut_scenario
     from services.launcher.episode import NO_DETECTION, run_eval
 
-    for name in (ENV_CPUS, ENV_RT_CPUS, *(f"COMPLY_{s.upper()}_CPUS" for s in CPU_SERVICES)):
+    for name in (ENV_CPUS, ENV_RT_CPUS, *(service_cpus_var(s) for s in CPU_SERVICES)):
         monkeypatch.delenv(name, raising=False)
-    path = tmp_path / "short.toml"
-    path.write_text(SHORT)
+    path = cut_scenario(REPO / "deploy" / "scenarios" / "flat.toml", 0.5, tmp_path)
     out = io.StringIO()
     code, result = run_eval(str(path), "adaptive", out=out, detection=NO_DETECTION)
     assert code == 0 and result["complete"], out.getvalue()[-3000:]
@@ -190,21 +193,3 @@ def test_a_lockstep_eval_runs_sim_and_controller_on_one_cpu_and_the_others_apart
             line.startswith(f"[{service}") and line.endswith(f"running on CPU {cpus}")
             for line in lines
         ), service
-
-
-SHORT = """\
-name = "cpus_short"
-duration_s = 0.5
-seed = 0
-mode = "lockstep"
-
-[surface]
-shape = "flat"
-
-[task]
-pattern = "circle"
-size_m = 0.10
-period_s = 4.0
-force_n = 10.0
-force_amplitude_n = 0.0
-"""

@@ -246,7 +246,7 @@ class EpisodeStreams:
         """Decode and keep one payload of stream ``name`` (``episode.RECORDED``); of
         ``state`` and ``telemetry`` one message or each row of a batch (the bridge's
         ``state_batch``, the controller's ``telemetry_batch``)."""
-        if name != "telemetry" and name != "state":
+        if name not in ("state", "telemetry"):
             self._add(name, payload)
             return
         try:

@@ -312,6 +312,7 @@ class SimService:
         without a message object (:func:`~services.sim.wire.decode_command`); anything else
         goes through ``Command.decode``, which counts its rejections."""
         cmd = decode_command(payload)
+        row = payload  # the log's row: the plain form starts with v and type
         if cmd is not None:
             self.stats.ok += 1
         else:
@@ -319,6 +320,8 @@ class SimService:
             if cmd is None:
                 self.reject_log("command", self.stats)
                 return None
+            if not starts_canonical(payload, "command"):  # valid in another key order
+                row = cmd.encode()
         age = published_tick - cmd.tick
         if age < 0:
             self.stats.reject(
@@ -331,9 +334,7 @@ class SimService:
         if age > self.config.watchdog_ticks:
             self.late_commands += 1
             return None
-        # The log's rows start with v and type: a command in another key order (valid all
-        # the same) is logged as the codec writes it.
-        self.log_batches.command(payload if starts_canonical(payload, "command") else cmd.encode())
+        self.log_batches.command(row)
         return cmd
 
     def _step(self, tau: np.ndarray | None) -> None:
