@@ -14,10 +14,12 @@ the first ``--settle`` seconds of wall time after the sim's first tick (``start`
 ``--interval`` seconds, and the last one taken before the sim exited (``end``).
 
 Reported per process: RSS at ``start`` and at ``end`` [MiB], growth between them [%] (goal:
-≤ 10 %), the peak (``VmHWM``) at the end; the samples in between with ``--json``. And the
-recording: its size, size per simulated minute, and the evaluation's ``complete`` /
-``recording`` entries. A lockstep episode runs at about 0.6–0.7× real time on the project's
-2-core VM with the recorder: the default 10 minutes take about 15–17 min of wall time.
+≤ 10 %), the peak (``VmHWM``) at the end, and the three mappings whose resident memory grew
+most between those samples (``/proc/<pid>/smaps``: by start address and name); the samples
+in between with ``--json``. And the recording: its size, size per simulated minute, and the
+evaluation's ``complete`` / ``recording`` entries. A lockstep episode runs at about 0.6–0.7×
+real time on the project's 2-core VM with the recorder: the default 10 minutes take about
+15–17 min of wall time.
 """
 
 from __future__ import annotations
@@ -66,6 +68,34 @@ def memory_kib(pid: int) -> dict[str, int] | None:
         if key in ("VmRSS", "VmHWM"):
             out[key] = int(value.split()[0])
     return out if "VmRSS" in out else None
+
+
+def mappings_kib(pid: int) -> dict[str, int]:
+    """Resident memory [KiB] of each mapping of ``pid`` (``/proc/<pid>/smaps``), by its start
+    address and name (``7f60c89b0000 [anon]``, ``55916df54000 [heap]``, a file's path); {}
+    once it is gone."""
+    out: dict[str, int] = {}
+    name = None
+    try:
+        with open(f"/proc/{pid}/smaps") as f:
+            for line in f:
+                head = line.split(maxsplit=6)
+                if "-" in head[0] and len(head) >= 5 and not head[0].endswith(":"):
+                    name = (
+                        f"{head[0].split('-')[0]} {head[5].strip() if len(head) > 5 else '[anon]'}"
+                    )
+                elif head[0] == "Rss:" and name is not None:
+                    out[name] = out.get(name, 0) + int(head[1])
+    except (FileNotFoundError, ProcessLookupError):
+        return {}
+    return out
+
+
+def grown_mappings(first: dict[str, int], end: dict[str, int], top: int = 3) -> list[tuple]:
+    """The ``top`` mappings whose resident memory grew most from ``first`` to ``end``:
+    (name, KiB at first, KiB at the end)."""
+    grown = sorted(end, key=lambda k: end[k] - first.get(k, 0), reverse=True)[:top]
+    return [(k, first.get(k, 0), end[k]) for k in grown if end[k] > first.get(k, 0)]
 
 
 class Episode:
@@ -127,6 +157,7 @@ def sample(pids: dict[str, int], t0: float, rrd_folder: Path) -> dict:
     return {
         "t_wall_s": round(time.monotonic() - t0, 1),
         "memory_kib": mem,
+        "mappings_kib": {name: mappings_kib(pid) for name, pid in pids.items()},
         "rrd_bytes": _size(rrd_folder.glob("recording.rrd*")),
         "segments_bytes": _size((rrd_folder / "recording.segments").glob("*")),
     }
@@ -178,7 +209,14 @@ def run(duration_s: float, interval_s: float, settle_s: float, detector: str) ->
         result = ep.evaluation()
         if last is not None and (not samples or samples[-1] is not last):
             samples.append(last)
+    grown = {}
+    if samples:  # where each process grew, from the first sample to the end
+        first, end = samples[0]["mappings_kib"], samples[-1]["mappings_kib"]
+        grown = {n: grown_mappings(first.get(n, {}), end.get(n, {})) for n in end}
+    for s in samples:
+        del s["mappings_kib"]
     return {
+        "grown_mappings": grown,
         "duration_s": duration_s,
         "detector": detector,
         "exit_code": code,
@@ -241,6 +279,10 @@ def main(argv: list[str] | None = None) -> int:
         f"{out['shutdown_s']:.0f} s after the sim"
     )
     print(table(out))
+    print("\nthe mappings that grew most, from the first sample to the end [MiB]:")
+    for name, grown in out["grown_mappings"].items():
+        text = "; ".join(f"{k} {a / 1024:.1f} → {b / 1024:.1f}" for k, a, b in grown) or "none"
+        print(f"  {name}: {text}")
     ev = out["evaluation"] or {}
     size = out["rrd_bytes"]
     if size is None:  # no recording.rrd: how much was written by the last sample

@@ -125,7 +125,7 @@ class RecorderConfig:
     late_start_s: with no "start" event, begin recording once states flowed this long [s].
     ring_capacity: payloads the Zenoh ring holds between two drains (an episode at 1 kHz
         sends the recorder ~500 a second: the bridge's log, telemetry batches, scores and
-        statuses; 8192 is 16 s of backlog; 65536 took a 16 MiB mapping, bench/README.md).
+        statuses; 8192 is 16 s of backlog).
     max_waiting: messages kept while no recording is open (before the "start" event).
     segment_s: every this long [wall s] what was logged is written as one more segment file.
     resume_within_s: a restarted recorder continues an unclosed recording only if that one's
