@@ -3,6 +3,9 @@ took, in ``state_batch`` / ``command_batch`` payloads whose rows are the very pa
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
+
 import msgpack
 import numpy as np
 import pytest
@@ -109,3 +112,69 @@ def test_a_command_in_another_key_order_is_valid_but_not_a_row_as_it_is():
     assert starts_canonical(_command(2), "command")
     assert not starts_canonical(_command(2), "state")
     assert not starts_canonical(b"", "state")
+
+
+@pytest.mark.processes
+def test_the_sim_logs_every_state_and_each_command_in_the_codecs_form(tmp_path):
+    """A lockstep sim answered by a controller whose commands have their keys in another
+    (valid) order: the log has every state as published and every command as the codec
+    writes it, so each row passes a batch's check."""
+    import os
+    import subprocess
+    import sys
+    import threading
+
+    from bench.bench_realtime import cut_scenario
+    from common.keys import Keys
+    from common.transport import open_session, router_config
+    from services.launcher.launcher import free_port
+
+    repo = Path(__file__).resolve().parent.parent
+    scenario = cut_scenario(repo / "deploy" / "scenarios" / "flat.toml", 0.1, tmp_path)
+    keys, port = Keys(), free_port()
+    session = open_session(router_config(f"tcp/127.0.0.1:{port}"))
+    published, logged, commands = [], {"state": [], "command": []}, []
+    lock = threading.Lock()
+    pub = session.declare_publisher(keys.command)
+
+    def answer(sample) -> None:
+        state = State.decode(sample.payload.to_bytes())
+        cmd = Command(seq=state.tick, t_sim=state.t_sim, t_wall=1.7e9, tick=state.tick,
+                      tau=np.zeros(7)).encode()  # fmt: skip
+        reordered = msgpack.packb(dict(reversed(msgpack.unpackb(cmd).items())))
+        with lock:
+            published.append(sample.payload.to_bytes())
+            commands.append(cmd)
+        pub.put(reordered)
+
+    def log(kind):
+        def callback(sample) -> None:
+            with lock:
+                logged[kind].extend(batch_rows(sample.payload.to_bytes()))
+
+        return callback
+
+    subs = [
+        session.declare_subscriber(keys.state, answer),
+        session.declare_subscriber(keys.state_log, log("state")),
+        session.declare_subscriber(keys.command_log, log("command")),
+    ]
+    try:
+        env = dict(os.environ, COMPLY_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}")
+        env.pop("COMPLY_ZENOH_CREDENTIALS", None)
+        proc = subprocess.run(
+            [sys.executable, "-m", "services", "sim", "--scenario", str(scenario), "--await", ""],
+            env=env, capture_output=True, text=True, timeout=120, cwd=repo,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        time.sleep(0.3)  # the last batches
+    finally:
+        for s in subs:
+            s.undeclare()
+        session.close()
+    assert [State.decode(r).tick for r in logged["state"]] == list(range(100))
+    # The very payloads; a state re-sent on a loaded machine is the same bytes, logged once
+    # (and its second answer taken as a late one).
+    assert logged["state"] == list(dict.fromkeys(published))[:100]
+    assert all(starts_canonical(r, "command") for r in logged["command"])
+    assert list(dict.fromkeys(logged["command"])) == list(dict.fromkeys(commands))[:100]
