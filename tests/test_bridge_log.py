@@ -167,7 +167,10 @@ def test_the_sim_logs_every_state_and_each_command_in_the_codecs_form(tmp_path):
             env=env, capture_output=True, text=True, timeout=120, cwd=repo,
         )  # fmt: skip
         assert proc.returncode == 0, proc.stderr[-2000:]
-        time.sleep(0.3)  # the last batches
+        deadline = time.monotonic() + 10.0  # the last batches may still be on their way
+        while len(logged["state"]) < 100 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.1)
     finally:
         for s in subs:
             s.undeclare()
