@@ -14,16 +14,18 @@ encodes a Command for that tick and publishes it. One round trip is timed from b
 Both processes set a 1 ns timer slack, as every service loop does.
 
 Waiting strategies, used by both processes in a block:
-  inbox   ``Inbox.recv(timeout)`` (the services now): a reader thread blocks in the ring's
-          ``recv()``, moves the payload into a deque and notifies a condition variable the
-          loop waits on with its time-out
+  inbox   ``Inbox.recv(timeout)`` (the services now): the loop blocks in the ring's
+          ``recv()``, the process's alarm thread ends the wait at its deadline
+  reader  the former ``Inbox.recv``: a reader thread blocks in the ring's ``recv()``, moves
+          the payload into a deque and notifies a condition variable the loop waits on with
+          its time-out (one thread hop more per message)
   poll    what ``Inbox.recv`` did before: ``try_recv``, else sleep 20 µs and look again (200 µs
           once the wait is past 2 ms)
   block   ``subscriber.recv()`` on a RingChannel: blocks in Zenoh, cannot time out
   spin    ``subscriber.try_recv()`` in a busy loop: one core per waiting process
   queue   a Python callback subscriber (Zenoh runs it on a thread of its own) putting payloads
           into a ``queue.SimpleQueue``, waited on with ``get(timeout)``
-Blocks of trips alternate between the strategies (inbox, poll, block, spin, queue, inbox, ...),
+Blocks of trips alternate between the strategies (inbox, reader, poll, block, spin, queue, ...),
 so a change in the machine's load hits every strategy alike; each block redeclares its
 subscribers on both sides and starts with untimed warm-up trips.
 
@@ -31,8 +33,9 @@ Part ``gil``: what a receiving thread costs the loop's own Python work. The echo
 publishes States at 1 kHz; the bench process runs fixed chunks of pure-Python work (about
 200 µs each, holding the GIL) back to back and takes what arrived between two chunks: without a
 subscriber (``none``), from the ring directly (``ring``: ``Inbox.try_recv`` before any
-``recv``, as the realtime sim drains its commands), from a started ``Inbox`` (``inbox``: its
-reader thread takes the GIL for every arrival) and from a callback queue (``queue``). Reported:
+``recv``, as the realtime sim drains its commands; ``Inbox.recv`` starts no thread), from the
+former inbox with its reader thread started (``reader``: it takes the GIL for every arrival)
+and from a callback queue (``queue``). Reported:
 the chunk's wall time p50 / p99, the process's CPU share, and its CPU time (every thread) per
 chunk: what receiving costs beside the work; alternating blocks as above.
 """
@@ -46,6 +49,7 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -58,8 +62,8 @@ from common.messages import Command, State
 from common.transport import Inbox, embedded_config, open_session, wait_for_subscriber
 from services.launcher.launcher import free_port
 
-STRATEGIES = ("inbox", "poll", "block", "spin", "queue")
-GIL_VARIANTS = ("none", "ring", "inbox", "queue")
+STRATEGIES = ("inbox", "reader", "poll", "block", "spin", "queue")
+GIL_VARIANTS = ("none", "ring", "reader", "queue")
 KEYS = Keys(robot="roundtrip", prefix="bench")
 STRIDE = 1_000_000  # tick = block * STRIDE + i: the tick tells the echo process the block
 WARMUP_TRIPS = 100
@@ -72,6 +76,54 @@ POLL_IDLE_S = 0.0002
 Wait = Callable[[float | None], bytes | None]
 
 
+class ReaderInbox:
+    """The former ``Inbox``: a reader thread blocks in the ring's ``recv()``, moves what came
+    into a deque and notifies a condition variable that ``recv(timeout_s)`` waits on."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int) -> None:
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._ready: deque[bytes] = deque(maxlen=capacity)
+        self._cond = threading.Condition(threading.Lock())
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        recv, try_recv = self._sub.handler.recv, self._sub.handler.try_recv
+        while True:
+            try:
+                batch = [recv().payload.to_bytes()]
+                while (sample := try_recv()) is not None:
+                    batch.append(sample.payload.to_bytes())
+            except zenoh.ZError:  # undeclared
+                return
+            with self._cond:
+                self._ready.extend(batch)
+                self._cond.notify()
+
+    def recv(self, timeout_s: float) -> bytes | None:
+        ready = self._ready
+        if ready:
+            return ready.popleft()
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not ready:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return None
+                self._cond.wait(left)
+            return ready.popleft()
+
+    def drain(self) -> list[bytes]:
+        out = []
+        while self._ready:
+            out.append(self._ready.popleft())
+        return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._thread.join(2.0)
+
+
 class Waiter:
     """One strategy's subscriber on ``key``; ``wait(timeout_s)`` returns a payload or None.
 
@@ -81,11 +133,13 @@ class Waiter:
 
     def __init__(self, session: zenoh.Session, key: str, strategy: str, capacity: int) -> None:
         self.strategy = strategy
-        self._inbox: Inbox | None = None
+        self._inbox: Inbox | ReaderInbox | None = None
         self._sub = None
         self._queue: queue.SimpleQueue[bytes] | None = None
         if strategy == "inbox":
             self._inbox = Inbox(session, key, capacity=capacity)
+        elif strategy == "reader":
+            self._inbox = ReaderInbox(session, key, capacity)
         elif strategy in ("poll", "block", "spin"):
             self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         elif strategy == "queue":
@@ -386,10 +440,10 @@ def gil(duration_s: float = 4.0, blocks: int = 3, variants: tuple[str, ...] = GI
         for variant in schedule:
             inbox = sub = None
             q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-            if variant in ("ring", "inbox"):
+            if variant == "ring":
                 inbox = Inbox(session, KEYS.state, capacity=256)
-                if variant == "inbox":
-                    inbox.recv(0.0)  # starts its reader thread
+            elif variant == "reader":
+                inbox = ReaderInbox(session, KEYS.state, 256)
             elif variant == "queue":
                 sub = session.declare_subscriber(KEYS.state, _into(q))
             else:  # none: the source needs a subscriber to start; one in another session

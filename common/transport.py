@@ -18,11 +18,11 @@ from __future__ import annotations
 import atexit
 import contextlib
 import json
+import math
 import os
+import secrets
 import threading
 import time
-import weakref
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -166,56 +166,39 @@ def open_session(config: zenoh.Config | None = None) -> zenoh.Session:
 
 
 class Inbox:
-    """A subscriber whose payloads wait in a bounded buffer, newest kept; a loop takes them
+    """A subscriber whose payloads wait in Zenoh's bounded ring, newest kept; a loop takes them
     with :meth:`try_recv` / :meth:`drain`, or blocks in :meth:`recv` until one comes.
 
     Zenoh's RingChannel keeps the newest ``capacity`` samples and drops the oldest, so a slow
     reader never blocks a publisher (nor Zenoh's network thread) and never reads stale backlog.
     Payloads are returned as ``bytes``; decoding (and counting bad messages) is the caller's job.
 
-    Waiting does not poll. The first :meth:`recv` starts a reader thread that blocks in the
-    ring's own ``recv()`` (in Zenoh, without the GIL), moves what came into a deque of
-    ``capacity`` (drop-oldest as well) and notifies a condition variable the loop waits on with
-    its time-out. Zenoh 1.10's blocking ``recv`` has no time-out, and a loop must be able to
-    notice that its input went stale (or that it was asked to stop). An inbox that is only
-    drained (a realtime loop that looks once per tick) never starts the thread: ``try_recv``
-    reads the ring directly. Once the thread runs, the loop reads the deque; behind it wait at
-    most ``capacity`` more in the ring and ``capacity`` in the reader's hands. Whatever is
-    dropped, the newest ``capacity`` payloads never are.
+    Waiting does not poll, and costs no thread hop: :meth:`recv` blocks the calling thread in
+    the ring's own ``recv()`` (in Zenoh, without the GIL), so a payload wakes the loop straight
+    from Zenoh's receiving thread. Zenoh 1.10's blocking ``recv`` has no time-out; the process's
+    alarm thread (:class:`_Alarm`) ends a wait at its deadline by putting a wake sample into the
+    ring (a session-local put, never on the network, told apart by an attachment only this
+    process knows), and :meth:`wake` puts one at once. Wake samples are never returned; one left
+    behind by a wait that a payload ended first is skipped.
     """
 
     def __init__(self, session: zenoh.Session, key: str, capacity: int = 64) -> None:
         self.key = key
         self.capacity = capacity
+        self._session = session
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-        self._ready: deque[bytes] = deque(maxlen=capacity)
-        self._cond = threading.Condition(threading.Lock())
-        self._reader: threading.Thread | None = None
-
-    def _start_reader(self) -> None:
-        # The thread holds the handler, not the subscriber: ``close`` (undeclare) must not find
-        # the subscriber borrowed by a thread blocked in its ``recv`` ("Already borrowed"), and
-        # an inbox that is dropped without ``close`` still undeclares its subscriber.
-        self._reader = threading.Thread(
-            target=_read_into,
-            args=(self._sub.handler, self._ready, self._cond, self.capacity),
-            name=f"inbox {self.key}",
-            daemon=True,
-        )
-        _READERS[:] = [t for t in _READERS if t.is_alive()]
-        _READERS.append(self._reader)
-        _WAITING.add(self)
-        self._reader.start()
+        self._closed = False
 
     def try_recv(self) -> bytes | None:
-        """The oldest waiting payload, or None at once if there is none."""
-        if self._reader is None:
-            sample = self._sub.try_recv()
-            return None if sample is None else sample.payload.to_bytes()
+        """The oldest waiting payload, or None at once if there is none (or it is closed)."""
+        try_recv = self._sub.try_recv
         try:
-            return self._ready.popleft()
-        except IndexError:
-            return None
+            while (sample := try_recv()) is not None:
+                if not _is_wake(sample):
+                    return sample.payload.to_bytes()
+        except zenoh.ZError:  # undeclared, or the session closed
+            pass
+        return None
 
     def drain(self) -> list[bytes]:
         """All waiting payloads, oldest first."""
@@ -226,73 +209,150 @@ class Inbox:
 
     def recv(self, timeout_s: float, until: Callable[[], bool] | None = None) -> bytes | None:
         """The oldest waiting payload, waiting up to ``timeout_s`` [s] for one to come; None on
-        time-out. The wait sleeps on a condition variable: a waiting loop costs no CPU, and a
-        payload wakes it as soon as it arrives.
+        time-out. The wait blocks in Zenoh: a waiting loop costs no CPU, and a payload wakes it
+        as soon as it arrives.
 
         until: also return None as soon as this is true: checked before waiting and whenever
         :meth:`wake` is called (by whatever made it true, on any thread).
         """
-        if self._reader is None:
-            if (p := self.try_recv()) is not None:
-                return p
-            self._start_reader()
-        ready = self._ready
-        if ready:  # one consumer: what is there stays there until it takes it
-            return ready.popleft()
+        if (p := self.try_recv()) is not None:
+            return p
+        if (until is not None and until()) or timeout_s <= 0.0:
+            return None
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not ready:
-                if until is not None and until():
+        if self._closed:  # nothing will come
+            _ALARM.exiting.wait(timeout_s)
+            return None
+        recv = self._sub.handler.recv
+        _ALARM.arm(self, deadline)
+        try:
+            while True:
+                try:
+                    sample = recv()
+                except zenoh.ZError:  # undeclared, or the session closed: nothing will come
+                    _ALARM.exiting.wait(max(deadline - time.monotonic(), 0.0))
                     return None
-                left = deadline - time.monotonic()
-                if left <= 0.0:
+                if not _is_wake(sample):
+                    return sample.payload.to_bytes()
+                if (until is not None and until()) or time.monotonic() >= deadline:
                     return None
-                self._cond.wait(left)
-            return ready.popleft()
+        finally:
+            _ALARM.disarm(self)
 
     def wake(self) -> None:
         """Make a waiting :meth:`recv` check its ``until`` now (thread-safe; a wait without
         ``until`` goes on waiting)."""
-        with self._cond:
-            self._cond.notify_all()
+        self._put_wake()
+
+    def _put_wake(self) -> None:
+        with contextlib.suppress(Exception):  # the session is closed: nobody waits any more
+            self._session.put(
+                self.key,
+                b"",
+                attachment=_WAKE_TOKEN,
+                allowed_destination=zenoh.Locality.SESSION_LOCAL,
+            )
 
     def close(self) -> None:
-        """Undeclare the subscriber (a reader thread then ends within milliseconds)."""
-        self._sub.undeclare()
+        """Undeclare the subscriber (a wait in :meth:`recv` then ends at its deadline)."""
+        self._closed = True
+        with contextlib.suppress(zenoh.ZError):  # already undeclared, or the session closed
+            self._sub.undeclare()
 
 
-_READERS: list[threading.Thread] = []
-_WAITING: weakref.WeakSet[Inbox] = weakref.WeakSet()
+_WAKE_TOKEN = secrets.token_bytes(16)
+"""The attachment of this process's wake samples (session-local: no other process sees them,
+nor can it forge one)."""
+
+
+def _is_wake(sample: zenoh.Sample) -> bool:
+    attachment = sample.attachment
+    return attachment is not None and attachment.to_bytes() == _WAKE_TOKEN
+
+
+class _Alarm:
+    """The process's alarm: one daemon thread that wakes each :class:`Inbox` wait at its
+    deadline. A wait arms it (a dict entry under a lock; the thread is notified only when the
+    new deadline comes before the one it sleeps towards) and disarms it when it ends; so the
+    thread wakes at most once per deadline, and never while nothing waits."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._armed: dict[Inbox, float] = {}  # waiting inbox → its deadline (time.monotonic)
+        self._waiting: dict[Inbox, int] = {}  # inbox → its waits in recv now (fired or not)
+        self._next = math.inf  # the deadline the thread sleeps towards
+        self._thread: threading.Thread | None = None
+        self._stopped = False
+        self.exiting = threading.Event()  # set at exit: a wait on a closed inbox ends at once
+
+    def arm(self, inbox: Inbox, deadline: float) -> None:
+        """Wake ``inbox``'s wait at ``deadline`` (``time.monotonic``) unless disarmed first."""
+        with self._cond:
+            self._armed[inbox] = deadline
+            self._waiting[inbox] = self._waiting.get(inbox, 0) + 1
+            if self._thread is None and not self._stopped:
+                self._thread = threading.Thread(target=self._run, name="inbox alarm", daemon=True)
+                self._thread.start()
+            if deadline < self._next:
+                self._cond.notify()
+
+    def disarm(self, inbox: Inbox) -> None:
+        """``inbox``'s wait ended."""
+        with self._cond:
+            self._armed.pop(inbox, None)
+            n = self._waiting.pop(inbox, 1) - 1
+            if n > 0:
+                self._waiting[inbox] = n
+
+    def waiting(self) -> list[Inbox]:
+        """The inboxes with a wait in :meth:`Inbox.recv` now."""
+        with self._cond:
+            return list(self._waiting)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while True:
+                    if self._stopped:
+                        return
+                    now = time.monotonic()
+                    due = [inbox for inbox, d in self._armed.items() if d <= now]
+                    for inbox in due:
+                        del self._armed[inbox]
+                    self._next = min(self._armed.values(), default=math.inf)
+                    if due:
+                        break
+                    self._cond.wait(None if self._next == math.inf else self._next - now)
+            for inbox in due:
+                inbox._put_wake()
+
+    def stop(self) -> None:
+        """End the thread (at exit)."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+            thread = self._thread
+        if thread is not None:
+            thread.join(timeout=2.0)
+
+
+_ALARM = _Alarm()
 
 
 @atexit.register
-def _end_readers() -> None:
-    """Undeclare every inbox with a reader thread and wait for the threads to end, before the
-    interpreter finalizes: a daemon thread that wakes in Zenoh's ``recv`` after that (it takes
-    the GIL every 100 ms to look for signals) is ended by ``pthread_exit`` inside Rust code, and
-    the process aborts ("FATAL: exception not rethrown", exit −6)."""
-    for inbox in list(_WAITING):
-        with contextlib.suppress(Exception):  # already undeclared, or the session closed
-            inbox.close()
-    for reader in _READERS:
-        reader.join(timeout=2.0)
-
-
-def _read_into(handler, ready: deque[bytes], cond: threading.Condition, capacity: int) -> None:
-    """The reader thread of an :class:`Inbox`: block in Zenoh for a sample, move it and the
-    others already waiting (up to ``capacity``) into ``ready``, notify, until the subscriber is
-    undeclared or the session closed (Zenoh then raises from ``recv``)."""
-    recv, try_recv = handler.recv, handler.try_recv
-    while True:
-        try:
-            batch = [recv().payload.to_bytes()]
-            while len(batch) < capacity and (sample := try_recv()) is not None:
-                batch.append(sample.payload.to_bytes())
-        except zenoh.ZError:  # the channel is closed: undeclared, or the session closed
-            return
-        with cond:
-            ready.extend(batch)
-            cond.notify()
+def _end_waits() -> None:
+    """Before the interpreter finalizes: undeclare the inbox of every wait still blocked in
+    Zenoh (on another thread; such a thread that wakes in Zenoh's ``recv`` during
+    finalization, which takes the GIL every 100 ms to look for signals, is ended by
+    ``pthread_exit`` inside Rust code and the process aborts: "FATAL: exception not rethrown",
+    exit −6), wait for those waits to end, then stop the alarm thread."""
+    _ALARM.exiting.set()
+    for inbox in _ALARM.waiting():
+        inbox.close()
+    deadline = time.monotonic() + 2.0
+    while _ALARM.waiting() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    _ALARM.stop()
 
 
 def declare_alive(session: zenoh.Session, keys: Keys, service: str) -> zenoh.LivelinessToken:

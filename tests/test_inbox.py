@@ -7,6 +7,7 @@ subscribers.
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 import threading
@@ -94,17 +95,79 @@ def test_recv_returns_what_waits_then_blocks_until_a_payload_comes(session):
     inbox.close()
 
 
-def test_bounded_with_newest_kept_once_the_reader_runs(session):
+def test_bounded_with_newest_kept_after_a_wait(session):
     k = key()
     inbox = Inbox(session, k, capacity=4)
-    assert inbox.recv(0.01) is None  # starts the reader thread
+    assert inbox.recv(0.01) is None  # a wait ended by the alarm: its wake sample is not returned
     put_all(session, k, [b"%d" % i for i in range(20)])
     time.sleep(0.1)
-    got = inbox.drain()
-    assert len(got) <= 2 * inbox.capacity
-    assert got[-4:] == [b"16", b"17", b"18", b"19"]
-    assert got == sorted(got, key=int)
+    assert inbox.drain() == [b"16", b"17", b"18", b"19"]
     inbox.close()
+
+
+def test_waits_of_several_threads_end_at_their_own_deadlines(session):
+    """A wait armed after a longer one, with an earlier deadline, still ends on time."""
+    inboxes = [Inbox(session, key(), capacity=4) for _ in range(3)]
+    timeouts = [1.5, 0.2, 0.6]
+    ended: dict[int, float] = {}
+    t0 = time.monotonic()
+
+    def waiter(i: int) -> None:
+        assert inboxes[i].recv(timeouts[i]) is None
+        ended[i] = time.monotonic() - t0
+
+    threads = []
+    for i in range(3):
+        threads.append(threading.Thread(target=waiter, args=(i,)))
+        threads[-1].start()
+        time.sleep(0.02)
+    for th in threads:
+        th.join(5.0)
+    for i, timeout in enumerate(timeouts):
+        assert timeout <= ended[i] < timeout + 0.5, (i, ended)
+    for inbox in inboxes:
+        inbox.close()
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def peer(**entries) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    for path, value in entries.items():
+        conf.insert_json5(path.replace("__", "/"), json.dumps(value))
+    return zenoh.open(conf)
+
+
+def test_wake_samples_stay_in_the_process_and_are_never_payloads():
+    """The alarm's and wake()'s samples are session-local: a subscriber of another session
+    sees none; a payload with some other attachment is a payload like any other."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    local = peer(listen__endpoints=[endpoint])
+    remote = peer(connect__endpoints=[endpoint])
+    try:
+        k = key()
+        inbox = Inbox(local, k, capacity=8)
+        seen: list[bytes] = []
+        sub = remote.declare_subscriber(k, lambda s: seen.append(s.payload.to_bytes()))
+        time.sleep(0.3)  # routes
+        assert inbox.recv(0.05) is None  # ended by the alarm's wake sample
+        inbox.wake()
+        remote.put(k, b"real", attachment=b"not the token")
+        assert inbox.recv(2.0) == b"real"  # the wake samples left in the ring skipped
+        assert inbox.try_recv() is None
+        time.sleep(0.1)
+        assert seen == [b"real"]  # no wake sample crossed the network
+        sub.undeclare()
+        inbox.close()
+    finally:
+        remote.close()
+        local.close()
 
 
 def test_wake_ends_a_wait_whose_until_holds(session):
@@ -127,14 +190,17 @@ def test_wake_ends_a_wait_whose_until_holds(session):
     inbox.close()
 
 
-def test_close_ends_the_reader_thread(session):
+def test_close_ends_a_wait_of_another_thread_at_its_deadline(session):
     inbox = Inbox(session, key(), capacity=4)
-    assert inbox.recv(0.01) is None
-    reader = inbox._reader
-    assert reader is not None and reader.is_alive()
+    got: list[object] = []
+    th = threading.Thread(target=lambda: got.append(inbox.recv(0.5)))
+    th.start()
+    time.sleep(0.1)
     inbox.close()
-    reader.join(2.0)
-    assert not reader.is_alive()
+    th.join(3.0)
+    assert not th.is_alive() and got == [None]
+    assert inbox.recv(0.05) is None  # closed: times out, never raises
+    inbox.close()  # twice: harmless
 
 
 def test_a_waiting_inbox_uses_no_cpu(session):
@@ -156,17 +222,20 @@ conf = zenoh.Config()
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
 session = zenoh.open(conf)
+import threading, time
 inboxes = [Inbox(session, f"test/exit/{i}", 4) for i in range(3)]
-for inbox in inboxes:
-    inbox.recv(0.01)  # reader threads blocked in Zenoh
+inboxes[0].recv(0.01)  # the alarm thread runs
+for inbox in inboxes:  # daemon threads blocked in Zenoh
+    threading.Thread(target=inbox.recv, args=(30.0,), daemon=True).start()
+time.sleep(0.2)
 if sys.argv[1] == "close":
     session.close()
 """
 
 
 @pytest.mark.parametrize("how", ["open", "close"])
-def test_a_process_exits_cleanly_with_reader_threads_waiting(how):
-    """Without the atexit hook a reader that wakes in Zenoh during finalization aborts the
+def test_a_process_exits_cleanly_with_threads_waiting_in_zenoh(how):
+    """Without the atexit hook a waiting thread that wakes in Zenoh during finalization aborts the
     process ("FATAL: exception not rethrown", exit -6)."""
     for _ in range(3):
         proc = subprocess.run(

@@ -95,7 +95,8 @@ class ServiceConfig:
         divisor of it: each due tick's telemetry then reaches the predictor with that tick's
         command, as one message per tick would).
     telemetry_flush_s: a batch not yet full goes out when no state came for this long [s]
-        (a lockstep bridge waiting for a decision, the episode's end).
+        (a bridge that paused, the episode's end; with ``telemetry_every_ticks`` a divisor of
+        the scoring period, a lockstep bridge waiting for a decision has nothing pending).
     """
 
     state_timeout_s: float = 0.2
@@ -103,7 +104,7 @@ class ServiceConfig:
     max_state_jump_ticks: int = 10_000
     task_lead_s: float = 1.0
     telemetry_every_ticks: int = 11
-    telemetry_flush_s: float = 0.002
+    telemetry_flush_s: float = 0.02
 
     def __post_init__(self) -> None:
         if not 1 <= self.telemetry_every_ticks <= BATCH_MAX_ROWS:

@@ -241,6 +241,9 @@ class SimService:
         self.decision_tick = -1  # newest decided tick seen
         self.decision_waits = 0
         self.decision_timeouts = 0
+        # Lockstep: how long each tick waited for its command, and each barrier for its decision.
+        self.command_wait_s = Durations(over_s=0.002)
+        self.decision_wait_s = Durations(over_s=0.005)
         self.seq = 0
         self.episode_seq = 0
         self.held_ticks = 0
@@ -397,7 +400,14 @@ class SimService:
         if not self.decisions_live or self.decision_tick >= tick:
             return
         self.decision_waits += 1
-        deadline = time.monotonic() + self.config.decision_timeout_s
+        t0 = time.monotonic()
+        deadline = t0 + self.config.decision_timeout_s
+        try:
+            self._wait_decision(tick, deadline, stop)
+        finally:
+            self.decision_wait_s.append(time.monotonic() - t0)
+
+    def _wait_decision(self, tick: int, deadline: float, stop: StopFlag) -> None:
         while self.decisions_live and self.decision_tick < tick and not stop:
             left = deadline - time.monotonic()
             if left <= 0.0:
@@ -420,6 +430,7 @@ class SimService:
             if stop:
                 return False
             msg = self._publish_state()
+            t_sent = time.monotonic()
             waited = 0.0
             while True:
                 payload = self.commands.recv(cfg.resend_after_s)
@@ -435,6 +446,7 @@ class SimService:
                     break
                 if cmd is not None:
                     self.late_commands += 1  # an answer to a state already answered
+            self.command_wait_s.append(time.monotonic() - t_sent)
             every = cfg.decision_every_ticks
             if every and msg.tick % every == 0:
                 self._await_decision(msg.tick, stop)
@@ -452,16 +464,12 @@ class SimService:
         resend = t0 + cfg.resend_after_s
         msg = self._publish_state()
         try:
-            while not stop and time.monotonic() < deadline:
-                # Polled (1 ms sleeps, only here): a blocking recv would start the inbox's
-                # reader thread, which the 1 kHz loop, draining once per tick, does without.
-                payload = self.commands.try_recv()
+            while not stop and (now := time.monotonic()) < deadline:
+                if now >= resend:  # lost, or the controller has no task yet: ask again
+                    self.pub_state.put(msg.payload)
+                    resend = now + cfg.resend_after_s
+                payload = self.commands.recv(min(resend, deadline) - now)
                 if payload is None:
-                    now = time.monotonic()
-                    if now >= resend:  # lost, or the controller has no task yet: ask again
-                        self.pub_state.put(msg.payload)
-                        resend = now + cfg.resend_after_s
-                    time.sleep(0.001)
                     continue
                 cmd = self._command(payload, msg.tick)
                 if cmd is not None and cmd.tick == msg.tick:
@@ -544,6 +552,10 @@ class SimService:
             "drags": self.robot.disturbances.drags(),
         }
         out["command_age"] = self.ages.summary()
+        if len(self.command_wait_s):
+            out["command_wait"] = self.command_wait_s.percentiles_us()
+        if len(self.decision_wait_s):
+            out["decision_wait"] = self.decision_wait_s.percentiles_us()
         if self.first_command_wait_s is not None:
             out["first_command_wait_s"] = round(self.first_command_wait_s, 3)
         if len(self.periods_s):
