@@ -28,7 +28,10 @@ Parts:
   the whole process tree per simulated second (exact: the rusage of the reaped children) and per
   process (``eval`` itself, the sim with the router it hosts, controller, predictor,
   supervisor: ``/proc/<pid>/stat`` sampled every 0.1 s, so the last < 0.1 s of each process
-  is missing), and the predictor's time per score. A lockstep episode's results do not depend
+  is missing), the predictor's time per score, and the tree's context switches per simulated
+  second (voluntary: a thread that blocked, each a hop of the pipeline's wake-ups; involuntary:
+  a thread preempted; the rusage of the reaped children: counts that a slower or faster machine
+  does not change as it changes times). A lockstep episode's results do not depend
   on timing: the bench checks that every run of every lane gave the same evaluation (timings
   left out).
 - ``idle``: router, controller, predictor (the eval's models) and supervisor (the demo) started
@@ -221,6 +224,13 @@ def children_cpu_s() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
+def children_switches() -> tuple[int, int]:
+    """Voluntary and involuntary context switches of the waited-for descendants: a count of
+    the tree's thread hops and preemptions that the machine's speed does not change."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_nvcsw, ru.ru_nivcsw
+
+
 # --------------------------------------------------------------------------- episode
 
 
@@ -231,7 +241,7 @@ RECORD: list[Path] = []
 def run_episode(lane: Path, scenario: Path, out: Path, extra_env: dict | None = None) -> dict:
     """One ``comply eval`` in ``lane`` (with ``extra_env`` in its environment; with the
     recorder under ``--record``); its evaluation, wall time and CPU per process."""
-    c0, t0 = children_cpu_s(), time.monotonic()
+    c0, t0, sw0 = children_cpu_s(), time.monotonic(), children_switches()
     record = ["--record", str(RECORD[0] / out.stem)] if RECORD else []
     proc = subprocess.Popen(
         [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out), *record],
@@ -247,17 +257,19 @@ def run_episode(lane: Path, scenario: Path, out: Path, extra_env: dict | None = 
     wall = time.monotonic() - t0
     per_process = sampler.stop()
     total = children_cpu_s() - c0
+    voluntary, involuntary = (b - a for a, b in zip(sw0, children_switches(), strict=True))
     if proc.returncode != 0:
         raise RuntimeError(f"comply eval failed ({proc.returncode}): {(stdout + stderr)[-3000:]}")
     report = json.loads(out.read_text(encoding="utf-8"))
     report["wall_s"] = wall
     report["cpu_s"] = {"total": total, **per_process}
+    report["switches"] = {"voluntary": voluntary, "involuntary": involuntary}
     return report
 
 
 def outcome(report: dict) -> str:
     """The evaluation without its timings, as canonical JSON: equal for equal episodes."""
-    kept = {k: v for k, v in report.items() if k not in (*TIMING_KEYS, "cpu_s")}
+    kept = {k: v for k, v in report.items() if k not in (*TIMING_KEYS, "cpu_s", "switches")}
     if kept.get("recording"):  # its path differs from run to run
         kept["recording"] = {k: v for k, v in kept["recording"].items() if k != "path"}
     if "predictor" in kept:
@@ -280,6 +292,8 @@ def episode_rows(runs: list[dict], sim_s: float) -> dict:
         "rtf_each": [r["realtime_factor"] for r in runs],
         "cpu_per_sim_s": {n: med([r["cpu_s"].get(n, 0.0) / sim_s for r in runs]) for n in names},
         "total_each": [r["cpu_s"]["total"] / sim_s for r in runs],
+        "voluntary_per_sim_s": med([r["switches"]["voluntary"] / sim_s for r in runs]),
+        "involuntary_per_sim_s": med([r["switches"]["involuntary"] / sim_s for r in runs]),
         "score_p50_us": med(
             [r.get("predictor", {}).get("compute_us", {}).get("p50") for r in runs]
         ),
@@ -326,14 +340,15 @@ def episode_part(lanes: dict[str, Path], rounds: int, duration_s: float, tmp: Pa
     print(
         "| lane | wall | realtime factor | "
         + " | ".join(f"CPU {n}" for n in names)
-        + " | score p50 [µs] |"
+        + " | score p50 [µs] | context switches per sim s, voluntary / involuntary |"
     )
-    print("|---" * (len(names) + 4) + "|")
+    print("|---" * (len(names) + 5) + "|")
     for name, s in rows.items():
         print(
             f"| {name} | {s['wall_s']:.1f} | {s['realtime_factor']:.3f} | "
             + " | ".join(f"{s['cpu_per_sim_s'].get(n, 0.0):.2f}" for n in names)
-            + f" | {s['score_p50_us']:.0f} |"
+            + f" | {s['score_p50_us']:.0f} | {s['voluntary_per_sim_s']:.0f} / "
+            f"{s['involuntary_per_sim_s']:.0f} |"
         )
     for name, s in rows.items():
         print(

@@ -61,8 +61,9 @@ class SimServiceConfig:
         anyway, holding), so the episode does not begin with ticks the controller could not
         answer yet (its first state costs it more than the others).
     decision_every_ticks: lockstep: at every tick that is a multiple of this, wait for the
-        supervisor's ``Status`` of that tick before simulating the next (0 = never; set it to
-        the predictor's scoring period). Only while the supervisor reports it is detecting.
+        supervisor's ``Status`` of that tick before publishing the next state (the step to it
+        runs meanwhile; 0 = never; set it to the predictor's scoring period). Only while the
+        supervisor reports it is detecting.
     decision_timeout_s: lockstep: go on without a decision after waiting this long [s].
     log_every_ticks: the bridge's log (``common.bridge_log``) goes out every this many states.
     command_window_s: realtime: after publishing the state of a tick the bridge waits this long
@@ -245,6 +246,7 @@ class SimService:
         self.command_wait_s = Durations(over_s=0.002)
         self.decision_wait_s = Durations(over_s=0.005)
         self.seq = 0
+        self.published_tick = self.robot.tick  # the newest state published (or about to be)
         self.episode_seq = 0
         self.held_ticks = 0
         self.periods_s = Durations()  # realtime loop periods
@@ -280,6 +282,7 @@ class SimService:
         robot, values = self.robot, self._values
         contact, held = robot.read_state(values)
         tick = robot.tick
+        self.published_tick = tick
         t_wall = time.time()
         payload = self._encode_state(values, self.seq, robot.t_sim, t_wall, tick, contact, held)
         self.seq += 1
@@ -376,10 +379,11 @@ class SimService:
             if st is None:
                 self.reject_log("status", self.status_stats)
                 continue
-            if st.tick > self.robot.tick:  # a decision on a tick not simulated yet
+            if st.tick > self.published_tick:  # a decision on a state not published yet
                 self.status_stats.reject(
                     Reason.FUTURE,
-                    f"status.tick {st.tick} is ahead of the sim's tick {self.robot.tick}",
+                    f"status.tick {st.tick} is ahead of the newest published state "
+                    f"(tick {self.published_tick})",
                 )
                 self.reject_log("status", self.status_stats)
                 continue
@@ -447,11 +451,14 @@ class SimService:
                 if cmd is not None:
                     self.late_commands += 1  # an answer to a state already answered
             self.command_wait_s.append(time.monotonic() - t_sent)
+            self.ages.count(0)  # the command of this very tick
+            # The step applies the command of this tick, whatever the decision on it: it runs
+            # while the predictor and the supervisor judge the tick, and the next state goes
+            # out once their decision has (the controller gets the mode first).
+            self._step(cmd.tau)
             every = cfg.decision_every_ticks
             if every and msg.tick % every == 0:
                 self._await_decision(msg.tick, stop)
-            self.ages.count(0)  # the command of this very tick
-            self._step(cmd.tau)
         return True
 
     def _first_command(self, stop: StopFlag) -> Command | Taken | None:
