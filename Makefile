@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # The controller's compiled kernels (numba's cache), rebuilt when a controller module changes.
 KERNELS := $(VENV)/.kernels
 
-.PHONY: setup demo test lint bench results clean
+.PHONY: setup demo test lint bench results robustness clean
 
 # The controller table of docs/results.md: every surface, constant and sine force, each with the
 # adaptive controller (no disturbances) and the two baselines side by side; two episodes at a time.
@@ -40,6 +40,12 @@ lint: setup
 
 bench: setup
 	$(BIN)/python -m bench.run_all
+
+# Sampled normal and disturbed episodes in one table (docs/eval.md, "Robustness").
+N ?= 10
+SEED ?= 0
+robustness: setup
+	$(BIN)/comply robustness --n $(N) --seed $(SEED) --out runs/robustness
 
 results: setup
 	mkdir -p $(RESULTS)

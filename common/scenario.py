@@ -13,6 +13,7 @@ found), naming the file and the dotted key::
 """
 
 # No `from __future__ import annotations`: the checks dispatch on the real field types.
+import json
 import math
 import numbers
 import os
@@ -767,6 +768,48 @@ def scenario_to_dict(scenario: Scenario) -> dict:
         "task": section(scenario.task),
         "disturbances": [{"kind": d.kind, **section(d)} for d in scenario.disturbances],
     }
+
+
+def toml_value(value: object) -> str:
+    """One TOML value: bool, int, finite float, string, array or inline table."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ScenarioError(f"cannot write the non-finite value {value} as TOML")
+        return repr(value)
+    if isinstance(value, str):
+        # A JSON string is a TOML basic string once DEL, which JSON leaves bare, is escaped
+        # (ensure_ascii would write characters beyond U+FFFF as surrogate pairs TOML rejects).
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {toml_value(v)}" for k, v in value.items()) + "}"
+    raise ScenarioError(f"cannot write {type(value).__name__} as TOML")
+
+
+def scenario_toml(data: dict) -> str:
+    """TOML text of a scenario dict (``scenario_to_dict``), one top-level key per line, tables
+    inline (``surface = {...}``, ``disturbances = [{...}, ...]``). Loading it gives back the
+    same scenario."""
+    return "".join(f"{k} = {toml_value(v)}\n" for k, v in data.items())
+
+
+def scenario_file_text(scenario: Scenario, comment: str = "") -> str:
+    """A scenario file as a person writes one (``docs/scenarios.md``): the top-level keys, then
+    ``[surface]``, ``[task]`` and one ``[[disturbances]]`` table each, every key given; after
+    ``comment`` lines (``# ...``) if any. ``load_scenario`` of it gives back ``scenario``."""
+    data = scenario_to_dict(scenario)
+    lines = [f"# {line}" if line else "#" for line in comment.splitlines()]
+    lines += [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)]
+    for table in ("surface", "task"):
+        lines += ["", f"[{table}]"] + [f"{k} = {toml_value(v)}" for k, v in data[table].items()]
+    for d in data["disturbances"]:
+        lines += ["", "[[disturbances]]"] + [f"{k} = {toml_value(v)}" for k, v in d.items()]
+    return "\n".join(lines) + "\n"
 
 
 def validate_files(paths: list[str], out: IO[str] = sys.stdout, err: IO[str] = sys.stderr) -> int:

@@ -417,6 +417,24 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     __import__("services.launcher.learn", fromlist=["add_arguments"]).add_arguments(p)
     p.set_defaults(func=lambda a: __import__("services.launcher.learn", fromlist=["main"]).main(a))
 
+    p = sub.add_parser(
+        "sample", help="scenario files drawn from the envelope of normal wiping (docs/scenarios.md)"
+    )
+    __import__("services.launcher.sample", fromlist=["add_arguments"]).add_arguments(p)
+    p.set_defaults(func=lambda a: __import__("services.launcher.sample", fromlist=["main"]).main(a))
+
+    p = sub.add_parser(
+        "robustness",
+        help="sampled normal and disturbed episodes, evaluated, in one table (docs/eval.md)",
+    )
+    __import__("services.launcher.robustness", fromlist=["add_arguments"]).add_arguments(p)
+    detection_args(p)
+    p.set_defaults(
+        func=lambda a: __import__("services.launcher.robustness", fromlist=["main"]).main(
+            a, detection_from_args(a)
+        )
+    )
+
     p = sub.add_parser("report", help="markdown table of `comply eval` JSON files")
     p.add_argument("files", nargs="+", help="evaluation JSON files")
     p.set_defaults(func=lambda a: __import__("services.launcher.report", fromlist=["main"]).main(a))

@@ -185,3 +185,68 @@ def test_a_missed_disturbance_has_no_detection() -> None:
     out = _events(10.0, [{"kind": "block", "at_s": 3.0}], [(10.0, "normal", 1, 1)])
     assert out["events"][0]["detected_s"] is None and out["events"][0]["latency_ms"] is None
     assert out["false_alarms"] == 0 and out["resumed"] is True
+
+
+def test_decision_false_alarms_are_the_supervisor_switches_outside_disturbances():
+    from services.supervisor.evaluation import ModeSwitch, decision_false_alarms
+
+    sc = _scenario([{"kind": "block", "at_s": 4.0, "duration_s": 1.0}], duration_s=20.0)
+    switches = [
+        ModeSwitch(1.0, "adaptive"),  # before the block: false
+        ModeSwitch(2.0, "recovery"),
+        ModeSwitch(4.2, "adaptive"),  # the block's detection
+        ModeSwitch(6.0, "normal"),
+        ModeSwitch(9.9, "adaptive"),  # within the block's recovery (5 + 5 s): not false
+        ModeSwitch(10.0, "adaptive"),  # after it: false
+    ]
+    assert decision_false_alarms(switches, sc.disturbances) == [1.0, 10.0]
+    assert decision_false_alarms(
+        switches, sc.disturbances, EvalConfig(after_disturbance_s=4.0)
+    ) == [
+        1.0,
+        9.9,
+        10.0,
+    ]
+
+
+def test_compliant_without_cause_counts_soft_time_outside_the_windows():
+    from services.supervisor.evaluation import compliant_without_cause_s
+
+    sc = _scenario([{"kind": "drag", "at_s": 4.0, "duration_s": 1.0}], duration_s=20.0)
+    t = np.arange(0.0, 20.0, 0.001)
+    scale = np.ones_like(t)
+    scale[(t >= 1.0) & (t < 3.0)] = 0.5  # soft from 1 s; warm-up (2 s) left out: 1 s counts
+    scale[(t >= 4.5) & (t < 12.0)] = 0.01  # the drag and its recovery (to 10 s) left out: 2 s
+    cfg = EvalConfig(warmup_s=2.0, after_disturbance_s=5.0)
+    assert compliant_without_cause_s(t, scale, sc.disturbances, cfg) == pytest.approx(3.0, abs=2e-3)
+    assert compliant_without_cause_s(t, np.ones_like(t), sc.disturbances, cfg) == 0.0
+    assert compliant_without_cause_s(t[:1], scale[:1], sc.disturbances, cfg) == 0.0
+
+
+ALWAYS_ALARMED = """
+name = "always_alarmed"
+duration_s = 8.0
+"""
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("controller", ["fixed_stiff", "adaptive"])
+def test_false_alarms_count_the_detector_whatever_the_controller_applies(tmp_path, controller):
+    """A force-threshold detector at 0.01 N calls every normal tick abnormal. A fixed-gain
+    controller applies none of its switches: they are false alarms all the same, and the
+    robot was never compliant; the adaptive controller applies each and goes soft."""
+    from services.launcher.episode import Detection
+
+    path = tmp_path / "always_alarmed.toml"
+    path.write_text(ALWAYS_ALARMED)
+    detection = Detection(detector="force_threshold", force_threshold_n=0.01)
+    code, result = run_eval(str(path), controller, out=io.StringIO(), detection=detection)
+    assert code == 0, result
+    assert result["false_alarms"] >= 1, result["transitions"]
+    assert len(result["false_alarm_s"]) == result["false_alarms"]
+    if controller == "fixed_stiff":
+        assert result["applied_false_alarms"] == 0
+        assert result["compliant_without_cause_s"] == 0.0
+    else:
+        assert result["applied_false_alarms"] == result["false_alarms"]  # lockstep: each applied
+        assert result["compliant_without_cause_s"] > 0.5

@@ -10,8 +10,6 @@ after the run; the dataset's metadata keeps the original scenario path.
 from __future__ import annotations
 
 import io
-import json
-import math
 import sys
 import tempfile
 from pathlib import Path
@@ -26,37 +24,15 @@ from common.forcemodel.dataset import (
     table_from_columns,
     write_dataset,
 )
-from common.scenario import Scenario, load_scenario, scenario_from_dict, scenario_to_dict
+from common.scenario import (
+    Scenario,
+    load_scenario,
+    scenario_from_dict,
+    scenario_to_dict,
+    scenario_toml,
+)
 from services.launcher.episode import EpisodeRecord, check_controller_config, run_episode
 from services.supervisor.evaluation import EvalConfig, normal_mask
-
-
-def _toml_value(value: object) -> str:
-    """One TOML value: bool, int, finite float, string, array or inline table."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ComplyError(f"cannot write the non-finite value {value} as TOML")
-        return repr(value)
-    if isinstance(value, str):
-        # A JSON string is a TOML basic string once DEL, which JSON leaves bare, is escaped
-        # (ensure_ascii would write characters beyond U+FFFF as surrogate pairs TOML rejects).
-        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
-    raise ComplyError(f"cannot write {type(value).__name__} as TOML")
-
-
-def scenario_toml(data: dict) -> str:
-    """TOML text of a scenario dict (``scenario_to_dict``), one top-level key per line, tables
-    inline (``surface = {...}``, ``disturbances = [{...}, ...]``). Loading it gives back the
-    same scenario."""
-    return "".join(f"{k} = {_toml_value(v)}\n" for k, v in data.items())
 
 
 def with_seed(scenario: Scenario, seed: int) -> dict:

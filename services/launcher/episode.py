@@ -54,11 +54,14 @@ from services.launcher.streams import (
     StatusSummary,
     TelemetryColumns,
     Transition,
+    tick_period_s,
 )
 from services.predictor.config import SHIPPED_MODELS, PredictorConfig
 from services.supervisor.evaluation import (
     EvalConfig,
+    ModeSwitch,
     add_interaction,
+    decision_false_alarms,
     disturbance_events,
     normal_mask,
     path_distance_m,
@@ -697,6 +700,18 @@ def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) ->
         onsets_s=record.onsets_s(),
     )
     result["rejected_messages"] = record.rejected_messages
+    # False alarms are the supervisor's decisions, whatever the controller did with them (a
+    # fixed-gain controller applies none); what the controller applied is kept beside them.
+    dt_s = tick_period_s()
+    decided = [
+        ModeSwitch(m.effective_tick * dt_s, m.mode)
+        for m in sorted(record.transitions, key=lambda m: m.effective_tick)
+    ]
+    false = decision_false_alarms(decided, record.scenario.disturbances, config)
+    result["applied_false_alarms"] = result["false_alarms"]
+    result["applied_false_alarm_s"] = result["false_alarm_s"]
+    result["false_alarms"] = len(false)
+    result["false_alarm_s"] = [round(x, 3) for x in false]
     d = record.detection
     result["detector"] = d.detector
     result["models"] = list(record.scores.models)
@@ -714,7 +729,7 @@ def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) ->
         a = st.min_abnormal_score
         result["min_abnormal_score"] = None if a is None else float(a)
         result["transitions"] = [
-            {"t_s": round(m.effective_tick * 1e-3, 3), "mode": m.mode, "cause": m.cause}
+            {"t_s": round(m.effective_tick * dt_s, 3), "mode": m.mode, "cause": m.cause}
             for m in record.transitions
         ]
     if record.recording is not None:
@@ -822,7 +837,16 @@ def print_evaluation(result: dict, out=sys.stdout) -> None:
         )
     if result.get("detector", "none") != "none":
         rows.append(("models", ", ".join(result["models"]) or "—"))
-        rows.append(("false alarms", str(result["false_alarms"])))
+        applied = result.get("applied_false_alarms")
+        rows.append(
+            (
+                "false alarms",
+                f"{result['false_alarms']} (the supervisor's; the controller applied {applied})",
+            )
+        )
+        rows.append(
+            ("compliant without cause", f"{num(result.get('compliant_without_cause_s'), '.2f')} s")
+        )
         rows.append(("stiffness drop (median)", f"{num(result['stiffness_drop_ms'], '.0f')} ms"))
         rows.append(("resumed at the end", str(result["resumed"])))
     for e in result["events"]:

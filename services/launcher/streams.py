@@ -166,6 +166,13 @@ class StatusSummary:
     min_abnormal_score: float | None = None
 
 
+def tick_period_s() -> float:
+    """The sim's tick [s] (``WorldConfig.dt_s``; imported on first use: it loads MuJoCo)."""
+    from services.sim.world import WorldConfig
+
+    return WorldConfig().dt_s
+
+
 @dataclass(frozen=True)
 class Transition:
     """A mode message whose mode differs from the one before it (or the first)."""
@@ -184,9 +191,7 @@ class EpisodeStreams:
 
     def __init__(self, scenario, dt_s: float | None = None, dataset: bool = False) -> None:
         if dt_s is None:
-            from services.sim.world import WorldConfig
-
-            dt_s = WorldConfig().dt_s
+            dt_s = tick_period_s()
         self.last_tick = round(scenario.duration_s / dt_s)
         self.t_end_s = self.last_tick * dt_s
         self.n_disturbances = len(scenario.disturbances)

@@ -159,7 +159,11 @@ def disturbance_events(
       stiffness and, if ``contact`` is given, with the sponge on the surface — wiping again,
       not stiff in the air — before the next disturbance starts (None: not resumed in
       between).
-    - false alarms: switches to ``adaptive`` outside every [at_s, end_s + after_disturbance_s).
+    - false alarms: switches to ``adaptive`` outside every [at_s, end_s + after_disturbance_s)
+      (the controller's applied mode; :func:`decision_false_alarms` counts the supervisor's
+      decisions, whatever the controller did with them).
+    - compliant_without_cause_s: telemetry time outside those windows, after ``warmup_s``,
+      with the stiffness below full: how long the robot was softer than it had cause to be.
     """
     t = np.asarray(t_s, dtype=float)
     modes = np.asarray(modes)
@@ -197,17 +201,48 @@ def disturbance_events(
                 "resumed_s": resumed,
             }
         )
-    false = [
-        x
-        for x in to_adaptive
-        if not any(d.at_s <= x < d.end_s + config.after_disturbance_s for d in disturbances)
-    ]
+    false = [x for x in to_adaptive if not _in_disturbance(x, disturbances, config)]
     drops = [e["stiffness_drop_ms"] for e in events if e["stiffness_drop_ms"] is not None]
     resumed = bool(len(t) and modes[-1] == "normal" and scale[-1] >= FULL_SCALE)
     return {
         "events": events,
         "false_alarms": len(false),
         "false_alarm_s": [round(x, 3) for x in false],
+        "compliant_without_cause_s": compliant_without_cause_s(t, scale, disturbances, config),
         "stiffness_drop_ms": float(np.median(drops)) if drops else None,
         "resumed": resumed,
     }
+
+
+def _in_disturbance(t_s: float, disturbances, config: EvalConfig) -> bool:
+    """``t_s`` lies in a disturbance's window extended by the recovery,
+    [at_s, end_s + after_disturbance_s)."""
+    return any(d.at_s <= t_s < d.end_s + config.after_disturbance_s for d in disturbances)
+
+
+def decision_false_alarms(
+    switches: list[ModeSwitch], disturbances, config: EvalConfig = EvalConfig()
+) -> list[float]:
+    """The times [s] of the supervisor's switches to ``adaptive`` (its ``Mode`` transitions,
+    in order) outside every disturbance's window extended by the recovery: the detector's
+    false alarms, whether or not the controller applied them (a fixed-gain controller ignores
+    modes)."""
+    return [
+        s.t_s
+        for s in switches
+        if s.mode == "adaptive" and not _in_disturbance(s.t_s, disturbances, config)
+    ]
+
+
+def compliant_without_cause_s(
+    t_s: np.ndarray, stiffness_scale: np.ndarray, disturbances, config: EvalConfig = EvalConfig()
+) -> float:
+    """Telemetry time [s] after ``warmup_s`` and outside every disturbance's window extended
+    by the recovery during which the stiffness was below full (``FULL_SCALE``); each sample
+    counts the interval to the next one (the last none)."""
+    t = np.asarray(t_s, dtype=float)
+    if t.size < 2:
+        return 0.0
+    soft = np.asarray(stiffness_scale, dtype=float)[:-1] < FULL_SCALE
+    outside = normal_mask(t[:-1], disturbances, config)
+    return round(float(np.sum(np.diff(t)[soft & outside])), 3)
