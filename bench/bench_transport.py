@@ -24,8 +24,9 @@ sum: what the transport costs a tick beside the services' own work.
 Variants (``--variants``; default all):
 
 - ``queued``: Zenoh's queued unicast transport (a transmit task per link that batches, QoS on:
-  Zenoh's default and the embedded config's); subscribers as ``Inbox`` waits: a ring, a reader
-  thread, a condition variable (the services now);
+  Zenoh's default and the embedded config's); subscribers as the former ``Inbox`` waited: a
+  ring, a reader thread, a condition variable (the services now block in the ring's ``recv()``
+  itself, ``bench_roundtrip``'s ``inbox`` against ``reader``);
 - ``queued-direct``, ``queued-direct-1rx``: the queued transport with the subscribers of
   ``lowlatency-direct`` (and ``lowlatency-direct-1rx``'s runtime);
 - ``lowlatency``: ``transport/unicast/lowlatency`` with QoS off: a put is written to the socket

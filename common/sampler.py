@@ -99,18 +99,22 @@ def check_envelope(env: Envelope) -> None:
     for name in _FIELDS:
         value = getattr(env, name)
         if name in _CHOICES:
-            if not value or any(v not in _CHOICES[name] for v in value):
+            if (
+                not isinstance(value, tuple)
+                or not value
+                or any(v not in _CHOICES[name] for v in value)
+            ):
                 raise ConfigError(
-                    f"envelope: {name} = {list(value)!r}: a non-empty list of "
-                    f"{', '.join(_CHOICES[name])}"
+                    f"envelope: {name} = {value!r}: a non-empty list of {', '.join(_CHOICES[name])}"
                 )
         elif _is_range(name):
             if (
-                len(value) != 2
+                not isinstance(value, tuple)
+                or len(value) != 2
                 or not all(isinstance(v, int | float) and math.isfinite(v) for v in value)
                 or value[0] > value[1]
             ):
-                raise ConfigError(f"envelope: {name} = {list(value)!r}: expected [lo, hi], lo ≤ hi")
+                raise ConfigError(f"envelope: {name} = {value!r}: expected [lo, hi], lo ≤ hi")
         elif name == "mode":
             if value not in ("lockstep", "realtime"):
                 raise ConfigError(f"envelope: mode = {value!r}: lockstep or realtime")

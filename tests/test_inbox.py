@@ -245,3 +245,32 @@ def test_a_process_exits_cleanly_with_threads_waiting_in_zenoh(how):
             timeout=60,
         )
         assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_a_wait_on_the_run_router_with_access_control_ends_at_its_deadline():
+    """The sim hosts the run's router, whose access control lets the sim's role put none of
+    the keys it waits on (commands, statuses): the session-local wake sample still ends the
+    wait, and wake() still wakes it."""
+    from common.auth import RunCredentials
+    from common.keys import Keys
+    from common.transport import router_config
+
+    router = zenoh.open(router_config(f"tcp/127.0.0.1:{free_port()}", RunCredentials.create()))
+    try:
+        inbox = Inbox(router, Keys().command, capacity=8)
+        t0 = time.monotonic()
+        assert inbox.recv(0.1) is None
+        assert 0.1 <= time.monotonic() - t0 < 1.0
+        flag = threading.Event()
+
+        def set_and_wake() -> None:
+            flag.set()
+            inbox.wake()
+
+        threading.Timer(0.05, set_and_wake).start()
+        t0 = time.monotonic()
+        assert inbox.recv(5.0, until=flag.is_set) is None
+        assert time.monotonic() - t0 < 1.0
+        inbox.close()
+    finally:
+        router.close()

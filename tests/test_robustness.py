@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 
 import pytest
 
@@ -60,7 +61,7 @@ def test_summary_counts_per_half_and_per_kind_of_disturbance():
         "without_false_alarm": 1,
         "false_alarms": 2,
         "compliant_without_cause_s": 4.5,
-        "force_rmse_n": {"median": 0.3, "p90": 0.5, "max": 0.5},
+        "force_rmse_n": {"median": 0.35, "p90": 0.47, "max": 0.5},
         "rmse_within": 2,
         "passed": 1,
     }
@@ -80,15 +81,23 @@ kinds = ["collision"]
 """
 
 
+KEPT = ("force_rmse_n", "path_rmse_m", "events", "false_alarms", "transitions", "complete")
+"""What a lockstep episode gives whatever the machine does beside it (no timings)."""
+
+
 @pytest.mark.processes
 def test_comply_robustness_runs_sampled_episodes_and_writes_the_report(tmp_path):
+    """Two jobs at a time, each episode its own processes and router; a lockstep episode run
+    beside another gives what it gives alone."""
     from services.cli import build_parser, detection_from_args
+    from services.launcher.episode import run_eval
 
+    cpus_before = os.environ.get("COMPLY_CPUS")
     ranges = tmp_path / "envelope.toml"
     ranges.write_text(ENVELOPE)
     args = build_parser("robustness").parse_args(
         ["robustness", "--n", "1", "--seed", "4", "--ranges", str(ranges), "--out",
-         str(tmp_path / "out"), "--detector", "force_threshold"]
+         str(tmp_path / "out"), "--detector", "force_threshold", "--jobs", "2"]
     )  # fmt: skip
     out = io.StringIO()
     code = robustness.main(args, detection_from_args(args), out, io.StringIO())
@@ -102,6 +111,16 @@ def test_comply_robustness_runs_sampled_episodes_and_writes_the_report(tmp_path)
         result = json.loads((tmp_path / "out" / "eval" / f"{name}.json").read_text())
         assert result["complete"] and result["exit_code"] == 0
     assert (tmp_path / "out" / "robustness.md").read_text() in out.getvalue()
+    alone_code, alone = run_eval(
+        str(tmp_path / "out" / "scenarios" / "sample-s4-d000.toml"),
+        "adaptive",
+        out=io.StringIO(),
+        detection=detection_from_args(args),
+    )
+    beside = json.loads((tmp_path / "out" / "eval" / "sample-s4-d000.json").read_text())
+    assert alone_code == 0
+    assert {k: alone[k] for k in KEPT} == {k: beside[k] for k in KEPT}
+    assert os.environ.get("COMPLY_CPUS") == cpus_before  # the jobs' layout was for them only
 
 
 def test_bad_arguments_are_refused(tmp_path):

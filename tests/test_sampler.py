@@ -102,6 +102,10 @@ def test_a_narrowed_envelope_is_kept_and_a_held_value_holds():
     ("text", "message"),
     [
         ('shapes = ["cube"]', "shapes"),
+        ('shapes = "flat"', "shapes"),
+        ("force_n = 10.0", "force_n"),
+        ('force_n = [1.0, "a"]', "force_n"),
+        ("count = [1.5, 2]", "count"),
         ("force_n = [20.0, 10.0]", "force_n"),
         ("force_n = [5.0, 50.0]", "force_n"),  # a scenario allows at most 40 N
         ("angle_deg = [-40.0, 0.0]", "angle_deg"),

@@ -16,7 +16,10 @@ import argparse
 import io
 import json
 import math
+import os
 import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +27,7 @@ import numpy as np
 from common.errors import ConfigError
 from common.sampler import Envelope, envelope_from_toml, sample_scenarios
 from common.scenario import scenario_file_text
+from services.common_loop import ENV_CPUS, INHERITED_CPUS, lockstep_cpus_env
 
 LATENCY_LIMIT_MS = 70.0
 """The paper's detection latency: a detection later than this is reported as slow."""
@@ -65,9 +69,9 @@ def summarize(runs: list[tuple[object, dict]], max_rmse_n: float) -> dict:
             return {"median": None, "p90": None, "max": None}
         a = np.asarray(values, dtype=float)
         return {
-            "median": round(float(np.median(a)), 1),
-            "p90": round(float(np.percentile(a, 90)), 1),
-            "max": round(float(a.max()), 1),
+            "median": round(float(np.median(a)), 3),
+            "p90": round(float(np.percentile(a, 90)), 3),
+            "max": round(float(a.max()), 3),
         }
 
     normal = [(s, e) for s, e in runs if not s.disturbances]
@@ -175,6 +179,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--max-rmse-n", type=float, default=1.0, help="force RMSE over this fails an episode"
     )
     p.add_argument("--only", choices=("normal", "disturbed"), default=None, help="one half only")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="episodes at a time, each its own processes, router and robot key (default 1; "
+        "with more than 1 and no COMPLY_*CPUS variable set, the episodes are not pinned)",
+    )
 
 
 def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) -> int:
@@ -194,25 +205,50 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
     except ConfigError as exc:
         print(f"comply robustness: {exc}", file=err)
         return 2
+    if not 1 <= args.jobs <= 64:
+        print(f"comply robustness: --jobs must be 1 to 64, got {args.jobs}", file=err)
+        return 2
     folder = Path(args.out)
     (folder / "scenarios").mkdir(parents=True, exist_ok=True)
     (folder / "eval").mkdir(parents=True, exist_ok=True)
-    runs = []
-    for i, s in enumerate(scenarios):
+    # With jobs in parallel and no CPUs chosen, the episodes run unpinned: the lockstep layout
+    # would put every episode's tick on the same CPU.
+    unpin = args.jobs > 1 and bool(lockstep_cpus_env())
+    done = [0]
+    lock = threading.Lock()
+
+    def run(i: int, s) -> tuple[object, dict]:
         path = folder / "scenarios" / f"{s.name}.toml"
         path.write_text(scenario_file_text(s, "Drawn by comply robustness."), encoding="utf-8")
-        code, result = run_eval(str(path), args.controller, out=io.StringIO(), detection=detection)
+        code, result = run_eval(
+            str(path),
+            args.controller,
+            out=io.StringIO(),
+            detection=detection,
+            robot=f"job{i % args.jobs}",
+        )
         result["exit_code"] = code
         (folder / "eval" / f"{s.name}.json").write_text(
             json.dumps(result, indent=2), encoding="utf-8"
         )
         why = failures(result, args.max_rmse_n)
-        print(
-            f"[{i + 1}/{len(scenarios)}] {s.name}: " + ("ok" if not why else "; ".join(why)),
-            file=out,
-            flush=True,
-        )
-        runs.append((s, result))
+        with lock:
+            done[0] += 1
+            print(
+                f"[{done[0]}/{len(scenarios)}] {s.name}: " + ("ok" if not why else "; ".join(why)),
+                file=out,
+                flush=True,
+            )
+        return s, result
+
+    if unpin:
+        os.environ[ENV_CPUS] = ",".join(str(c) for c in sorted(INHERITED_CPUS))
+    try:
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            runs = list(pool.map(run, range(len(scenarios)), scenarios))
+    finally:
+        if unpin:
+            os.environ.pop(ENV_CPUS, None)
     summary = summarize(runs, args.max_rmse_n)
     header = (
         f"comply robustness --n {args.n} --seed {args.seed}"
