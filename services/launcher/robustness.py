@@ -253,7 +253,12 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
     header = (
         f"comply robustness --n {args.n} --seed {args.seed}"
         + (f" --ranges {args.ranges}" if args.ranges else "")
-        + f" --controller {args.controller} (detector {detection.detector})"
+        + f" --controller {args.controller} (detector {detection.detector}"
+        + (
+            f", models {detection.models} from {detection.models_dir})"
+            if detection.detector == "bigru"
+            else ")"
+        )
     )
     text = report_text(summary, header)
     (folder / "robustness.md").write_text(text, encoding="utf-8")
