@@ -16,9 +16,9 @@ Both processes set a 1 ns timer slack, as every service loop does.
 Waiting strategies, used by both processes in a block:
   inbox   ``Inbox.recv(timeout)`` (the services now): the loop blocks in the ring's
           ``recv()``, the process's alarm thread ends the wait at its deadline
-  reader  the former ``Inbox.recv``: a reader thread blocks in the ring's ``recv()``, moves
-          the payload into a deque and notifies a condition variable the loop waits on with
-          its time-out (one thread hop more per message)
+  reader  the former ``Inbox.recv`` (``bench.receiver.Receiver``): a reader thread blocks
+          in the ring's ``recv()``, moves the payload into a deque and notifies a condition
+          variable the loop waits on with its time-out (one thread hop more per message)
   poll    what ``Inbox.recv`` did before: ``try_recv``, else sleep 20 µs and look again (200 µs
           once the wait is past 2 ms)
   block   ``subscriber.recv()`` on a RingChannel: blocks in Zenoh, cannot time out
@@ -49,13 +49,13 @@ import queue
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 import zenoh
 
 from bench.osutil import set_timer_slack_ns, spawn, start_router, stop
+from bench.receiver import Receiver
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.keys import Keys
 from common.messages import Command, State
@@ -76,54 +76,6 @@ POLL_IDLE_S = 0.0002
 Wait = Callable[[float | None], bytes | None]
 
 
-class ReaderInbox:
-    """The former ``Inbox``: a reader thread blocks in the ring's ``recv()``, moves what came
-    into a deque and notifies a condition variable that ``recv(timeout_s)`` waits on."""
-
-    def __init__(self, session: zenoh.Session, key: str, capacity: int) -> None:
-        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-        self._ready: deque[bytes] = deque(maxlen=capacity)
-        self._cond = threading.Condition(threading.Lock())
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        recv, try_recv = self._sub.handler.recv, self._sub.handler.try_recv
-        while True:
-            try:
-                batch = [recv().payload.to_bytes()]
-                while (sample := try_recv()) is not None:
-                    batch.append(sample.payload.to_bytes())
-            except zenoh.ZError:  # undeclared
-                return
-            with self._cond:
-                self._ready.extend(batch)
-                self._cond.notify()
-
-    def recv(self, timeout_s: float) -> bytes | None:
-        ready = self._ready
-        if ready:
-            return ready.popleft()
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not ready:
-                left = deadline - time.monotonic()
-                if left <= 0.0:
-                    return None
-                self._cond.wait(left)
-            return ready.popleft()
-
-    def drain(self) -> list[bytes]:
-        out = []
-        while self._ready:
-            out.append(self._ready.popleft())
-        return out
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self._thread.join(2.0)
-
-
 class Waiter:
     """One strategy's subscriber on ``key``; ``wait(timeout_s)`` returns a payload or None.
 
@@ -133,13 +85,13 @@ class Waiter:
 
     def __init__(self, session: zenoh.Session, key: str, strategy: str, capacity: int) -> None:
         self.strategy = strategy
-        self._inbox: Inbox | ReaderInbox | None = None
+        self._inbox: Inbox | Receiver | None = None
         self._sub = None
         self._queue: queue.SimpleQueue[bytes] | None = None
         if strategy == "inbox":
             self._inbox = Inbox(session, key, capacity=capacity)
         elif strategy == "reader":
-            self._inbox = ReaderInbox(session, key, capacity)
+            self._inbox = Receiver(session, key, direct=False, capacity=capacity)
         elif strategy in ("poll", "block", "spin"):
             self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         elif strategy == "queue":
@@ -443,7 +395,7 @@ def gil(duration_s: float = 4.0, blocks: int = 3, variants: tuple[str, ...] = GI
             if variant == "ring":
                 inbox = Inbox(session, KEYS.state, capacity=256)
             elif variant == "reader":
-                inbox = ReaderInbox(session, KEYS.state, 256)
+                inbox = Receiver(session, KEYS.state, direct=False, capacity=256)
             elif variant == "queue":
                 sub = session.declare_subscriber(KEYS.state, _into(q))
             else:  # none: the source needs a subscriber to start; one in another session

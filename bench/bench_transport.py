@@ -64,9 +64,7 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +72,7 @@ import zenoh
 
 from bench.bench_roundtrip import sample_state
 from bench.osutil import die_with_parent, set_timer_slack_ns
+from bench.receiver import Receiver
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.auth import RunCredentials
 from common.keys import Keys
@@ -112,47 +111,6 @@ def set_low_latency(conf: zenoh.Config, on: bool) -> zenoh.Config:
     conf.insert_json5("transport/unicast/lowlatency", json.dumps(on))
     conf.insert_json5("transport/unicast/qos/enabled", json.dumps(not on))
     return conf
-
-
-class Receiver:
-    """A subscriber waited on with a time-out: a ring and a reader thread, or a direct
-    callback, both into a deque and a condition variable."""
-
-    def __init__(self, session: zenoh.Session, key: str, direct: bool, capacity: int) -> None:
-        self.ready: deque[bytes] = deque(maxlen=capacity)
-        self.cond = threading.Condition(threading.Lock())
-        if direct:
-            self.sub = session.declare_subscriber(
-                key, zenoh.handlers.Callback(self._put, indirect=False)
-            )
-        else:
-            self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-            threading.Thread(target=self._read, daemon=True).start()
-
-    def _put(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        with self.cond:
-            self.ready.append(payload)
-            self.cond.notify()
-
-    def _read(self) -> None:
-        handler = self.sub.handler
-        while True:
-            try:
-                payload = handler.recv().payload.to_bytes()
-            except zenoh.ZError:
-                return
-            with self.cond:
-                self.ready.append(payload)
-                self.cond.notify()
-
-    def recv(self, timeout_s: float) -> bytes | None:
-        if self.ready:
-            return self.ready.popleft()
-        with self.cond:
-            if not self.ready:
-                self.cond.wait(timeout_s)
-            return self.ready.popleft() if self.ready else None
 
 
 # --------------------------------------------------------------------------- roles
