@@ -1,4 +1,8 @@
-"""Session set-up shared by every test module."""
+"""Session set-up and fixtures shared by every test module."""
+
+import json
+
+import pytest
 
 
 def pytest_sessionstart(session) -> None:
@@ -8,3 +12,18 @@ def pytest_sessionstart(session) -> None:
     from services.controller.jit import warm_up
 
     warm_up()
+
+
+@pytest.fixture(scope="module")
+def session():
+    """One peer-mode Zenoh session of the test module, without a router, listening on a free
+    loopback port: a session delivers its own puts to its own subscribers."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    s = zenoh.open(conf)
+    yield s
+    s.close()

@@ -18,18 +18,6 @@ import zenoh
 
 from common.transport import Inbox
 
-
-@pytest.fixture(scope="module")
-def session():
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    s = zenoh.open(conf)
-    yield s
-    s.close()
-
-
 _n = iter(range(1_000_000))
 
 
@@ -170,13 +158,9 @@ def test_wake_samples_stay_in_the_process_and_are_never_payloads():
         local.close()
 
 
-def test_wake_ends_a_wait_whose_until_holds(session):
-    inbox = Inbox(session, key(), capacity=4)
-    flag = threading.Event()
-    threading.Timer(0.1, inbox.wake).start()  # until() is false: the wait goes on
-    t0 = time.monotonic()
-    assert inbox.recv(0.3, until=flag.is_set) is None
-    assert time.monotonic() - t0 >= 0.3
+def assert_woken_early(inbox: Inbox, flag: threading.Event) -> None:
+    """A wait of 5 s on ``until=flag.is_set`` ends within 1 s when another thread sets the flag
+    and calls ``wake`` 0.1 s in."""
 
     def set_and_wake() -> None:
         flag.set()
@@ -186,6 +170,17 @@ def test_wake_ends_a_wait_whose_until_holds(session):
     t0 = time.monotonic()
     assert inbox.recv(5.0, until=flag.is_set) is None
     assert time.monotonic() - t0 < 1.0
+
+
+def test_wake_ends_a_wait_whose_until_holds(session):
+    inbox = Inbox(session, key(), capacity=4)
+    flag = threading.Event()
+    threading.Timer(0.1, inbox.wake).start()  # until() is false: the wait goes on
+    t0 = time.monotonic()
+    assert inbox.recv(0.3, until=flag.is_set) is None
+    assert time.monotonic() - t0 >= 0.3
+
+    assert_woken_early(inbox, flag)
     assert inbox.recv(5.0, until=flag.is_set) is None  # still true: at once
     inbox.close()
 
@@ -261,16 +256,7 @@ def test_a_wait_on_the_run_router_with_access_control_ends_at_its_deadline():
         t0 = time.monotonic()
         assert inbox.recv(0.1) is None
         assert 0.1 <= time.monotonic() - t0 < 1.0
-        flag = threading.Event()
-
-        def set_and_wake() -> None:
-            flag.set()
-            inbox.wake()
-
-        threading.Timer(0.05, set_and_wake).start()
-        t0 = time.monotonic()
-        assert inbox.recv(5.0, until=flag.is_set) is None
-        assert time.monotonic() - t0 < 1.0
+        assert_woken_early(inbox, threading.Event())
         inbox.close()
     finally:
         router.close()

@@ -14,7 +14,6 @@ import threading
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 from common.messages import Command, Reason, State, decode_row, row_of
 from services.recorder.columns import ROW_TAGS, Block, RowBuffer, message_of
@@ -193,17 +192,6 @@ def test_the_loop_sleeps_until_the_recorder_has_work(tmp_path):
 
 
 # --------------------------------------------------------------------------- the keyed inbox
-
-
-@pytest.fixture(scope="module")
-def session():
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    s = zenoh.open(conf)
-    yield s
-    s.close()
 
 
 def test_the_inbox_gives_every_sample_with_its_key_in_order(session):

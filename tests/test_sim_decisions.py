@@ -7,12 +7,8 @@ One peer-mode Zenoh session without a router (it delivers its own puts to its ow
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
-
-import pytest
-import zenoh
 
 from common.keys import Keys
 from common.messages import Reason, Status
@@ -20,17 +16,6 @@ from common.scenario import load_scenario
 from services.sim.service import SimService, SimServiceConfig
 
 FLAT = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "flat.toml"
-
-
-@pytest.fixture(scope="module")
-def session():
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    s = zenoh.open(conf)
-    yield s
-    s.close()
 
 
 def status(tick: int, detecting: bool = True) -> bytes:
