@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
 
 import pytest
 
@@ -92,7 +91,6 @@ def test_comply_robustness_runs_sampled_episodes_and_writes_the_report(tmp_path)
     from services.cli import build_parser, detection_from_args
     from services.launcher.episode import run_eval
 
-    cpus_before = os.environ.get("COMPLY_CPUS")
     ranges = tmp_path / "envelope.toml"
     ranges.write_text(ENVELOPE)
     args = build_parser("robustness").parse_args(
@@ -120,7 +118,6 @@ def test_comply_robustness_runs_sampled_episodes_and_writes_the_report(tmp_path)
     beside = json.loads((tmp_path / "out" / "eval" / "sample-s4-d000.json").read_text())
     assert alone_code == 0
     assert {k: alone[k] for k in KEPT} == {k: beside[k] for k in KEPT}
-    assert os.environ.get("COMPLY_CPUS") == cpus_before  # the jobs' layout was for them only
 
 
 def test_bad_arguments_are_refused(tmp_path):

@@ -558,6 +558,7 @@ def run_episode(
     auth: RunCredentials | None = None,
     port: int = 0,
     mode: str | None = None,
+    cpu_layout: bool = True,
 ) -> tuple[int, EpisodeRecord]:
     """Run one episode with every service as a process; returns (exit code, record).
 
@@ -577,6 +578,9 @@ def run_episode(
     port: the loopback port of that router (0: a free one).
     mode: run the scenario in this mode (``lockstep`` / ``realtime``) instead of its own: every
         service loads a copy of it with that mode (:func:`scenario_in_mode`); None: its own.
+    cpu_layout: a lockstep episode gets :func:`lockstep_cpus_env`'s layout when no CPUs were
+        chosen; False: it runs unpinned (episodes run side by side would all put their tick's
+        chain on the same CPU).
     """
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
@@ -611,7 +615,7 @@ def run_episode(
             host=False,
         )
         # Lockstep, unless the CPUs were chosen: the tick's chain on one CPU, the rest apart.
-        layout = lockstep_cpus_env() if scenario.mode == "lockstep" else {}
+        layout = lockstep_cpus_env() if scenario.mode == "lockstep" and cpu_layout else {}
         plan = LaunchPlan(
             services=services,
             robot=robot,
@@ -748,6 +752,7 @@ def run_eval(
     controller_config: str | None = None,
     interrupts: Interrupts | None = None,
     mode: str | None = None,
+    cpu_layout: bool = True,
 ) -> tuple[int, dict]:
     """Run and evaluate one episode; returns (exit code, evaluation).
 
@@ -757,6 +762,7 @@ def run_eval(
     record_dir: also record the episode with the recorder (see :func:`run_episode`).
     controller_config: the controller's config TOML; the evaluation names it.
     mode: the scenario's mode, or another (:func:`run_episode`).
+    cpu_layout: False: unpinned (:func:`run_episode`).
     """
     code, record = run_episode(
         scenario_path,
@@ -769,6 +775,7 @@ def run_eval(
         controller_config=controller_config,
         interrupts=interrupts,
         mode=mode,
+        cpu_layout=cpu_layout,
     )
     result = evaluate_record(record)
     result["controller_config"] = controller_config

@@ -16,7 +16,6 @@ import argparse
 import io
 import json
 import math
-import os
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -27,7 +26,6 @@ import numpy as np
 from common.errors import ConfigError
 from common.sampler import Envelope, envelope_from_toml, sample_scenarios
 from common.scenario import scenario_file_text
-from services.common_loop import ENV_CPUS, INHERITED_CPUS, lockstep_cpus_env
 
 LATENCY_LIMIT_MS = 70.0
 """The paper's detection latency: a detection later than this is reported as slow."""
@@ -211,9 +209,6 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
     folder = Path(args.out)
     (folder / "scenarios").mkdir(parents=True, exist_ok=True)
     (folder / "eval").mkdir(parents=True, exist_ok=True)
-    # With jobs in parallel and no CPUs chosen, the episodes run unpinned: the lockstep layout
-    # would put every episode's tick on the same CPU.
-    unpin = args.jobs > 1 and bool(lockstep_cpus_env())
     done = [0]
     lock = threading.Lock()
 
@@ -226,6 +221,7 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
             out=io.StringIO(),
             detection=detection,
             robot=f"job{i % args.jobs}",
+            cpu_layout=args.jobs == 1,  # side by side, every episode's tick on one CPU: unpinned
         )
         result["exit_code"] = code
         (folder / "eval" / f"{s.name}.json").write_text(
@@ -241,14 +237,8 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
             )
         return s, result
 
-    if unpin:
-        os.environ[ENV_CPUS] = ",".join(str(c) for c in sorted(INHERITED_CPUS))
-    try:
-        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            runs = list(pool.map(run, range(len(scenarios)), scenarios))
-    finally:
-        if unpin:
-            os.environ.pop(ENV_CPUS, None)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        runs = list(pool.map(run, range(len(scenarios)), scenarios))
     summary = summarize(runs, args.max_rmse_n)
     header = (
         f"comply robustness --n {args.n} --seed {args.seed}"
