@@ -66,6 +66,7 @@ def synthetic_episode(seed: int, duration_s: float = 45.0) -> Dataset:
         "f_target_n": np.full(n, 10.0),
         "f_measured_n": 10.0 + noise[5],
         "stiffness_scale": np.ones(n),
+        "friction_mu": np.full(n, 0.3),
         "contact": [True] * n,
         "disturbance": [""] * n,
         "normal": t >= 2.0,

@@ -53,6 +53,7 @@ def _columns(n: int, seed: int = 0, first_tick: int = 0) -> dict:
         "f_target_n": np.full(n, 10.0),
         "f_measured_n": 10.0 + rng.normal(0, 0.05, n),
         "stiffness_scale": np.ones(n),
+        "friction_mu": np.full(n, 0.3),
         "contact": [True] * n,
         "disturbance": disturbance_labels(t, sc.disturbances).tolist(),
         "normal": (t >= 2.0) & ~((t >= 3.0) & (t < 8.5)),  # as normal_mask: drag + 5 s
@@ -348,3 +349,36 @@ def test_offline_evaluation_weighs_each_window_as_the_predictor_does():
     w = judging_weights([model(None), model(("adaptive", "recovery"))], ds, ends)
     # 4099: its newest 100 ticks 4000–4099 are normal, recovery only in the older half
     np.testing.assert_array_equal(w, [[1, 0], [0.5, 0.5], [0.5, 0.5], [1, 0], [1, 0], [1, 0]])
+
+
+def test_a_version_1_file_reads_without_the_friction_estimate_and_a_model_needing_it_refuses_it(
+    tmp_path: Path,
+):
+    from common.forcemodel.dataset import cut_windows
+    from common.forcemodel.repository import INPUT_SETS
+
+    ds = _dataset()
+    old = ds.table.drop_columns(["friction_mu"]).replace_schema_metadata(
+        {META_KEY: json.dumps({**ds.meta, "schema_version": 1}).encode()}
+    )
+    pq.write_table(old, tmp_path / "v1.parquet")
+    back = read_dataset(tmp_path / "v1.parquet")
+    assert tuple(back.table.schema.names) == COLUMNS
+    assert np.isnan(back.column("friction_mu")).all()
+    assert back.meta["schema_version"] == 2 and back.meta["read_from_version"] == 1
+    ends = window_ends(back, span=25, hop_ticks=10)
+    w = cut_windows(back, ends, 5, 5, inputs=INPUT_SETS["linear_target"])  # no μ̂: fine
+    assert w.v.shape == (ends.size, 5, 4)
+    with pytest.raises(
+        DatasetError,
+        match=r"v1\.parquet: input column\(s\) friction_mu not "
+        r"finite \(a version-1 file",
+    ):
+        cut_windows(back, ends, 5, 5, inputs=INPUT_SETS["linear_target_mu"])
+    # A version the reader does not know is named.
+    future = ds.table.replace_schema_metadata(
+        {META_KEY: json.dumps({**ds.meta, "schema_version": 7}).encode()}
+    )
+    pq.write_table(future, tmp_path / "v7.parquet")
+    with pytest.raises(DatasetError, match="schema_version 7; this comply reads versions 1, 2"):
+        read_dataset(tmp_path / "v7.parquet")

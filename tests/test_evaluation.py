@@ -209,6 +209,30 @@ def test_decision_false_alarms_are_the_supervisor_switches_outside_disturbances(
     ]
 
 
+def test_each_false_alarm_names_the_mode_it_stopped():
+    from services.supervisor.evaluation import (
+        ModeSwitch,
+        decision_false_alarms,
+        false_alarm_origins,
+    )
+
+    sc = _scenario([{"kind": "block", "at_s": 8.0, "duration_s": 1.0}], duration_s=30.0)
+    switches = [
+        ModeSwitch(1.0, "adaptive"),  # stiff wiping stopped: from normal
+        ModeSwitch(2.0, "recovery"),
+        ModeSwitch(3.0, "adaptive"),  # a recovery interrupted
+        ModeSwitch(3.5, "recovery"),
+        ModeSwitch(5.0, "normal"),
+        ModeSwitch(8.1, "adaptive"),  # the block: not false, not listed
+        ModeSwitch(9.0, "recovery"),
+        ModeSwitch(16.0, "normal"),
+        ModeSwitch(20.0, "adaptive"),  # from normal again
+    ]
+    assert decision_false_alarms(switches, sc.disturbances) == [1.0, 3.0, 20.0]
+    assert false_alarm_origins(switches, sc.disturbances) == ["normal", "recovery", "normal"]
+    assert false_alarm_origins([], sc.disturbances) == []
+
+
 def test_compliant_without_cause_counts_soft_time_outside_the_windows():
     from services.supervisor.evaluation import compliant_without_cause_s
 

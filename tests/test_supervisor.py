@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from common.errors import ComplyError, ConfigError
+from common.scenario import load_scenario
 from services.supervisor.abnormal import (
     AbnormalConfig,
     AbnormalScore,
@@ -630,3 +632,57 @@ def test_non_default_names_only_the_keys_a_config_changed() -> None:
     assert non_default(changed) == {"feedforward_inertia": 1.0, "kp_force": 0.02}
     nested = SupervisorConfig(modes=ModeConfig(hold_s=1.0))
     assert set(non_default(nested)) == {"modes"}  # a nested table is one key
+
+
+def test_learn_wipes_a_surface_again_when_the_stop_came_in_stiff_wiping(tmp_path, monkeypatch):
+    """A false alarm that left normal mode: stiff normal data of that scenario, a model of normal
+    wiping (wipe2) added; a missed block: recovery data, a misbehaviour model (recovery2)."""
+    import io
+
+    from services.launcher import learn as learn_mod
+
+    slope, demo = "deploy/scenarios/slope.toml", "deploy/scenarios/demo.toml"
+    fail = {
+        slope: {"passed": False, "false_alarm_from": ["normal", "normal"],
+                "problems": ["2 detection(s) without interference (5.0, 9.0 s)"]},
+        demo: {"passed": False, "false_alarm_from": [],
+               "problems": ["block at 20 s not detected"]},
+    }  # fmt: skip
+    rounds, collected, trained = [], [], []
+
+    def fake_round(k, models, plan, out):
+        rounds.append(list(models))
+        base = {"false_alarm_from": [], "problems": [], "passed": True}
+        return [
+            {**base, **(fail[p] if k == 1 else {}), "path": p, "dataset": f"{p}-{k}.parquet"}
+            for p in plan.disturbed
+        ]
+
+    def fake_normal(path, seed, out_dir, out, controller_config=None):
+        collected.append((path, seed))
+        return out_dir / f"{Path(path).stem}-s{seed}.parquet"
+
+    def fake_train(paths, name, config, plan, out):
+        trained.append((name, config.select, [Path(p).name for p in paths]))
+        return f"{name}@v1"
+
+    monkeypatch.setattr(learn_mod, "_round", fake_round)
+    monkeypatch.setattr(learn_mod, "_normal_dataset", fake_normal)
+    monkeypatch.setattr(learn_mod, "_collect_recoveries", lambda k, m, paths, plan, out: [])
+    monkeypatch.setattr(learn_mod, "_misbehaviour_rows", lambda path: 10)
+    monkeypatch.setattr(learn_mod, "_train", fake_train)
+    plan = learn_mod.LearnPlan(
+        normal=(), disturbed=(slope, demo), start_models=("wipe@v7", "recovery@v6"),
+        work_dir=str(tmp_path), episodes=2,
+    )  # fmt: skip
+    report = learn_mod.learn(plan, out=io.StringIO())
+    assert report["passed"] is True
+    first = load_scenario(slope).seed
+    assert collected == [(slope, first + 2), (slope, first + 3)]  # new seeds: round 1's
+    assert trained == [
+        ("wipe2", "normal", [f"slope-s{first + 2}.parquet", f"slope-s{first + 3}.parquet"]),
+        ("recovery2", "misbehaviour", [f"{Path(demo).name}-1.parquet"]),
+    ]
+    assert rounds == [["wipe@v7", "recovery@v6"], ["wipe@v7", "recovery@v6", "wipe2@v1",
+                                                   "recovery2@v1"]]  # fmt: skip
+    assert report["rounds"][0]["collected_normal"][0].endswith(f"slope-s{first + 2}.parquet")

@@ -79,6 +79,7 @@ def _episode(seed: int, n: int = 8000, bump: tuple[int, int] | None = None) -> D
         "f_target_n": np.full(n, 10.0),
         "f_measured_n": fz,
         "stiffness_scale": np.ones(n),
+        "friction_mu": np.full(n, 0.3),
         "contact": [True] * n,
         "disturbance": dist.astype(str).tolist(),
         "normal": normal,
@@ -350,6 +351,61 @@ def test_a_model_given_the_commanded_force_learns_a_profile_the_motion_does_not_
     assert s.per_model[0] == pytest.approx(ll)
     np.testing.assert_array_equal(
         TrainConfig(inputs="twist_target").input_noise(), [0.0] * 3 + [0.05] * 3 + [0.0]
+    )
+
+
+def _friction_episode(seed: int, n: int = 8000) -> Dataset:
+    """``_episode`` on a surface of friction μ = 0.2 + 0.15·seed, which the controller's
+    estimate ``friction_mu`` carries: f_x = −μ·f_z·v_x / 0.05 m/s (a friction against the
+    motion that grows with its speed, smooth for the tiny test network)."""
+    ds = _episode(seed, n)
+    mu = 0.2 + 0.15 * seed
+    vx, fz = ds.column("vx"), ds.column("fz")
+    fx = -mu * fz * vx / 0.05 + np.random.default_rng(seed).normal(0.0, NOISE_N, n)
+    table = ds.table
+    for name, values in (("fx", fx), ("friction_mu", np.full(n, mu))):
+        table = table.set_column(table.column_names.index(name), name, pa.array(values))
+    return Dataset(table, ds.meta, ds.name)
+
+
+def test_a_model_given_the_friction_estimate_predicts_the_sliding_force_of_each_surface(
+    tmp_path: Path,
+):
+    from common.forcemodel.repository import INPUT_SETS
+    from services.predictor.buffer import FRICTION_COL, MODE_COL, ROW_WIDTH
+    from services.predictor.scorer import ModelSet, model_window, served_model
+
+    datasets = [_friction_episode(k) for k in range(5)]  # μ 0.2, 0.35, 0.5, 0.65, 0.8
+    config = {**TINY, "inputs": "linear_target_mu"}
+    with_mu = train(datasets, TrainConfig(**config), False, val=[1])  # μ 0.35 held out
+    without = train(datasets, TrainConfig(**{**config, "inputs": "linear_target"}), False, val=[1])
+    assert with_mu.net.config.input_dim == 5
+
+    def fx_rms(result) -> float:
+        val = result.split.val
+        _, mean, _ = window_outputs(result.net, val)
+        return float(np.sqrt(np.mean((mean[:, 0] - val.f[:, -1, 0]) ** 2)))
+
+    # The sliding force's amplitude is 2–8 N across the surfaces: without μ̂ the held-out
+    # surface's is guessed from the others' (1 N off), with it predicted to about the noise.
+    rms_mu, rms_without = fx_rms(with_mu), fx_rms(without)
+    assert rms_mu < 0.3 < 0.8 < rms_without, (rms_mu, rms_without)
+    where = save_model(
+        tmp_path, "mu", with_mu.net, sample_period_s=TINY["sample_period_s"],
+        training={}, metrics={}, inputs=INPUT_SETS["linear_target_mu"],
+    )  # fmt: skip
+    loaded = load_model(where)
+    served = served_model(loaded, 0.001)
+    assert served.input_cols == (0, 1, 2, 10, FRICTION_COL)
+    rows = np.random.default_rng(0).normal(size=(served.need_ticks, ROW_WIDTH))
+    rows[:, MODE_COL] = 0  # normal
+    s = ModelSet((served,)).score(rows)
+    w = rows.reshape(served.window, served.stride_ticks, -1).mean(axis=1)
+    ll, _, _ = model_window(loaded.net, w[:, [0, 1, 2, 10, FRICTION_COL]], w[:, 6:9])
+    assert s.per_model[0] == pytest.approx(ll)
+    np.testing.assert_array_equal(
+        TrainConfig(inputs="linear_target_mu", input_noise_m_s=0.01).input_noise(),
+        [0.01] * 3 + [0.0, 0.0],
     )
 
 

@@ -1,7 +1,7 @@
 """Episode datasets: the controller's telemetry of one episode as one Parquet file, and the
 training windows cut from such files.
 
-Schema (:data:`SCHEMA_VERSION` 1): one row per control tick, ticks strictly increasing.
+Schema (:data:`SCHEMA_VERSION` 2): one row per control tick, ticks strictly increasing.
 
 ========================  =======  ================================================================
 column                    type     meaning
@@ -17,6 +17,8 @@ mx, my, mz                float64  wrench on the tool, moment, tool frame [N·m]
 f_target_n                float64  target force along the target direction [N]
 f_measured_n              float64  measured force along the target direction [N]
 stiffness_scale           float64  adaptation factor, 1 = full stiffness, 0 = compliant
+friction_mu               float64  the controller's online friction estimate μ̂
+                                   (``Telemetry.friction_mu``); NaN in a version-1 file
 contact                   bool     the tool touches something (``State.contact`` of the same tick);
                                    null where that state was not recorded
 disturbance               string   kind of the scenario disturbance whose window
@@ -32,6 +34,9 @@ File metadata (Parquet key-value metadata, key ``comply.dataset``, a JSON object
 (control period [s]), ``created_utc``, ``git_commit`` (of comply, or null), and optionally
 ``rejected_messages``, ``states_missing`` and ``onsets_s`` (disturbance index, as a string, →
 sim time the disturbance first acted on the robot: the sim's ``disturbance_onset``).
+
+A version-1 file (written before ``friction_mu`` was kept) is read with that column NaN; a model
+that reads it refuses such a file (:func:`cut_windows`).
 
 Windows follow :mod:`common.forcemodel.windows` (:func:`~common.forcemodel.windows.windows_at`),
 the one window definition training and serving share.
@@ -55,7 +60,9 @@ from common.errors import ComplyError
 from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES
 from common.forcemodel.windows import windows_at
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READ_VERSIONS = (1, 2)
+"""Schema versions :func:`read_dataset` takes (1: without ``friction_mu``)."""
 META_KEY = b"comply.dataset"
 
 _F64, _STR, _BOOL = pa.float64(), pa.string(), pa.bool_()
@@ -70,6 +77,7 @@ SCHEMA = pa.schema(
         ("f_target_n", _F64),
         ("f_measured_n", _F64),
         ("stiffness_scale", _F64),
+        ("friction_mu", _F64),
         ("contact", _BOOL),
         ("disturbance", _STR),
         ("normal", _BOOL),
@@ -160,8 +168,8 @@ def _check_meta(meta: dict, name: str) -> None:
         raise DatasetError(f"{name}: metadata misses {', '.join(missing)}")
     if meta["schema_version"] != SCHEMA_VERSION:
         raise DatasetError(
-            f"{name}: schema_version {meta['schema_version']!r}; this comply reads "
-            f"version {SCHEMA_VERSION}"
+            f"{name}: schema_version {meta['schema_version']!r}; a dataset in memory has "
+            f"version {SCHEMA_VERSION} (read_dataset converts version 1)"
         )
     dt = meta["dt_s"]
     if not isinstance(dt, int | float) or not (math.isfinite(dt) and 0 < dt <= 1):
@@ -274,7 +282,27 @@ def read_dataset(path: str | Path) -> Dataset:
         meta = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: metadata is not valid JSON ({e})") from None
-    return Dataset(table.replace_schema_metadata(None), meta, name=str(path))
+    table = table.replace_schema_metadata(None)
+    if isinstance(meta, dict) and meta.get("schema_version") == 1:
+        table, meta = _from_version_1(table, meta, path)
+    elif isinstance(meta, dict) and meta.get("schema_version") not in READ_VERSIONS:
+        raise DatasetError(
+            f"{path}: schema_version {meta.get('schema_version')!r}; this comply reads "
+            f"versions {', '.join(map(str, READ_VERSIONS))}"
+        )
+    return Dataset(table, meta, name=str(path))
+
+
+def _from_version_1(table: pa.Table, meta: dict, path: Path) -> tuple[pa.Table, dict]:
+    """A version-1 table and metadata as version 2: ``friction_mu`` added as NaN."""
+    if "friction_mu" in table.schema.names:
+        raise DatasetError(f"{path}: schema_version 1 but it has a friction_mu column")
+    at = SCHEMA.get_field_index("friction_mu")
+    if at > table.num_columns:
+        at = table.num_columns  # a short table: _check_table names what is missing
+    nan = pa.array(np.full(table.num_rows, np.nan), type=_F64)
+    table = table.add_column(at, "friction_mu", nan)
+    return table, {**meta, "schema_version": SCHEMA_VERSION, "read_from_version": 1}
 
 
 # --------------------------------------------------------------------------- windows
@@ -345,7 +373,15 @@ def cut_windows(
     """The windows of ``dataset`` ending at rows ``ends`` (via ``windows_at``); ``inputs``: the
     velocity columns (default the whole tool twist)."""
     ends = np.asarray(ends, dtype=np.int64)
-    v = windows_at(dataset.features(inputs), ends, window, stride)  # (B, L, len(inputs))
+    x = dataset.features(inputs)
+    bad = [n for i, n in enumerate(inputs) if not np.all(np.isfinite(x[:, i]))]
+    if bad:
+        old = " (a version-1 file, recorded before it was kept: collect it again)"
+        raise DatasetError(
+            f"{dataset.name}: input column(s) {', '.join(bad)} not finite"
+            + (old if dataset.meta.get("read_from_version") == 1 else "")
+        )
+    v = windows_at(x, ends, window, stride)  # (B, L, len(inputs))
     f = windows_at(dataset.features(OUTPUT_FEATURES), ends, window, stride)  # (B, L, 3)
     return Windows(
         v.astype(np.float32),

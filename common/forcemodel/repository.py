@@ -66,17 +66,21 @@ INPUT_FEATURES = ("vx", "vy", "vz", "wx", "wy", "wz")
 """Default inputs: the tool-frame twist of the telemetry (``v_tool``) [m/s, rad/s]."""
 TARGET_FEATURE = "f_target_n"
 """The commanded force along the target direction (telemetry ``f_target_n``) [N]."""
+FRICTION_FEATURE = "friction_mu"
+"""The controller's online estimate of the friction coefficient (telemetry ``friction_mu``)."""
 INPUT_SETS = {
     "twist": INPUT_FEATURES,
     "linear": INPUT_FEATURES[:3],
     "twist_target": (*INPUT_FEATURES, TARGET_FEATURE),
     "linear_target": (*INPUT_FEATURES[:3], TARGET_FEATURE),
+    "linear_target_mu": (*INPUT_FEATURES[:3], TARGET_FEATURE, FRICTION_FEATURE),
 }
 """The inputs a model may take, by name: the whole tool twist; its linear part only (a model
 that does not see the tool's rotation cannot be surprised by a curved surface's); either with
 the commanded force (a model that knows the force profile need not guess it from the motion:
-wiping with a constant and with a sine force move the same way). ``linear_target`` is the
-default of ``comply train`` (``docs/forcemodel.md``)."""
+wiping with a constant and with a sine force move the same way); and with the controller's
+friction estimate as well (a model that knows μ̂ need not guess the sliding force of a surface
+it has not seen). ``linear_target`` is the default of ``comply train`` (``docs/forcemodel.md``)."""
 OUTPUT_FEATURES = ("fx", "fy", "fz")
 """Default outputs: the tool-frame force of the telemetry (``wrench_tool[:3]``) [N]."""
 

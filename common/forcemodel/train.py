@@ -105,8 +105,10 @@ class TrainConfig:
         "what the model sees: linear_target (the tool's linear velocity and the commanded "
         "force f_target_n: the force profile need not be guessed from the motion, and the "
         "tool's rotation on a curved surface does not surprise it; docs/forcemodel.md), "
-        "twist_target (the 6-D twist and the commanded force), twist (the twist only: the "
-        "paper's) or linear (the linear velocity only)",
+        "linear_target_mu (also the controller's friction estimate friction_mu: the sliding "
+        "force of a surface need not be guessed), twist_target (the 6-D twist and the "
+        "commanded force), twist (the twist only: the paper's) or linear (the linear "
+        "velocity only)",
     )
     sample_period_s: float = _opt(
         0.033,
@@ -160,9 +162,11 @@ class TrainConfig:
 
     def input_noise(self) -> np.ndarray:
         """Training noise std per input feature (its order), [m/s] or [rad/s]; none on the
-        commanded force (the controller's own number, known exactly)."""
+        commanded force and the friction estimate (the controller's own numbers)."""
         std = {"v": self.input_noise_m_s, "w": self.input_noise_rad_s}
-        return np.array([std.get(name[0], 0.0) for name in self.input_features])
+        return np.array(
+            [std.get(name[0], 0.0) if len(name) == 2 else 0.0 for name in self.input_features]
+        )
 
     def net_config(self) -> NetConfig:
         """The architecture (input: the velocity of ``inputs``, output: the 3-D tool force)."""

@@ -80,6 +80,7 @@ def episode_dataset(
         "f_target_n": data["f_target_n"],
         "f_measured_n": data["f_measured_n"],
         "stiffness_scale": tel.stiffness_scale,
+        "friction_mu": data["friction_mu"],
         "contact": contact,
         "disturbance": disturbance_labels(t_s, record.scenario.disturbances).tolist(),
         "normal": normal_mask(t_s, record.scenario.disturbances, config, modes),

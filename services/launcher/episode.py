@@ -63,6 +63,7 @@ from services.supervisor.evaluation import (
     add_interaction,
     decision_false_alarms,
     disturbance_events,
+    false_alarm_origins,
     normal_mask,
     path_distance_m,
     percentiles,
@@ -716,6 +717,7 @@ def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) ->
     result["applied_false_alarm_s"] = result["false_alarm_s"]
     result["false_alarms"] = len(false)
     result["false_alarm_s"] = [round(x, 3) for x in false]
+    result["false_alarm_from"] = false_alarm_origins(decided, record.scenario.disturbances, config)
     d = record.detection
     result["detector"] = d.detector
     result["models"] = list(record.scores.models)

@@ -4,17 +4,23 @@
    its telemetry; train model 1 (``--name``, default ``wipe``) on the normal windows.
 2. Run every *disturbed* scenario with the adaptive controller and the models learned so far
    (predictor + supervisor, lockstep), recording each episode for the Rerun timeline.
-3. If the robot misbehaved — a disturbance not detected, the task not resumed at full stiffness
-   after a disturbance ("stuck in recovery"), or a detection with no interference ("stopping
-   without external interference", a false alarm) — train another model
-   (``--extra-name``, default ``recovery``; ``recovery2``, ... when the set has that name) on
-   the windows where it misbehaved (``--select misbehaviour``: compliant or recovering outside every
-   disturbance), add it to the set and go back to 2; stop when every episode passes or after
-   ``--rounds`` rounds. The judged episodes cut every recovery short (the models find it
-   abnormal after a fraction of a second, so the data never shows the tool pressing again), so
-   each failed scenario is also run once more with recovery not interruptible
-   (``modes.interrupt_recovery = false``): that episode's whole recoveries join the new model's
-   training data.
+3. If the robot misbehaved, collect the data of what was misjudged, train a model on it, add it
+   to the set and go back to 2; stop when every episode passes or after ``--rounds`` rounds:
+
+   - it stopped stiff wiping with no interference (a false alarm that left ``normal``: the
+     models do not know this surface or force): each such scenario is wiped again stiffly and
+     undisturbed (``fixed_stiff``, its disturbances dropped, ``--episodes`` new seeds per
+     round), and a model of normal wiping (``--name`` with a number: ``wipe2``, ``wipe3``, ...)
+     is trained on those episodes (``--select normal``);
+   - a disturbance not detected, the task not resumed at full stiffness after a disturbance
+     ("stuck in recovery"), or a detection that interrupted a recovery with no interference:
+     another model (``--extra-name``, default ``recovery``; ``recovery2``, ... when the set
+     has that name) is trained on the windows where it misbehaved (``--select misbehaviour``:
+     compliant or recovering outside every disturbance). The judged episodes cut every
+     recovery short (the models find it abnormal after a fraction of a second, so the data
+     never shows the tool pressing again), so each such scenario is also run once more with
+     recovery not interruptible (``modes.interrupt_recovery = false``): that episode's whole
+     recoveries join the new model's training data.
 
 Each round's episodes are new episodes with the grown set (the predictor of a running episode
 takes a new model through the models queryable; see ``comply models``). The work directory
@@ -240,6 +246,7 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
                 "recording": str(round_dir / name / "recording.rrd"),
                 "events": evaluation["events"],
                 "false_alarms": evaluation["false_alarms"],
+                "false_alarm_from": evaluation.get("false_alarm_from", []),
                 "resumed": evaluation["resumed"],
                 "force_rmse_n": evaluation["force_rmse_n"],
             }
@@ -267,6 +274,47 @@ def _collect_recoveries(k: int, models: list[str], paths: list[str], plan: Learn
             path, detection, dataset, out, what, controller_config=plan.controller_config
         )
         files.append(data)
+    return files
+
+
+def stopped_normal_wiping(result: dict) -> bool:
+    """A round's episode in which the detector stopped stiff wiping with no interference."""
+    return "normal" in result.get("false_alarm_from", [])
+
+
+def misbehaved_in_recovery(result: dict) -> bool:
+    """A round's failed episode with a failure the recovery data can mend: a disturbance not
+    detected, no return to full stiffness after one, a false alarm during a recovery, or a
+    failure no false alarm explains."""
+    origins = result.get("false_alarm_from", [])
+    problems = result.get("problems", [])
+    if any("not detected" in p or "(stuck)" in p for p in problems):
+        return True
+    if any(m != "normal" for m in origins):
+        return True
+    return not result["passed"] and not origins
+
+
+def _next_name(base: str, models: list[str]) -> str:
+    """``base``, or ``base2``, ``base3``, ... : the first name no model of ``models`` has."""
+    taken = {m.partition("@")[0] for m in models}
+    return next(n for n in (base, *(f"{base}{i}" for i in range(2, 100))) if n not in taken)
+
+
+def _collect_surfaces(k: int, paths: list[str], plan: LearnPlan, out) -> list[Path]:
+    """Stiff, undisturbed episodes of ``paths`` with the seeds of round ``k`` (``episodes``
+    new seeds per round, after the scenario's own)."""
+    normal_dir = Path(plan.work_dir) / "normal"
+    normal_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    for path in paths:
+        first = load_scenario(path).seed + k * plan.episodes
+        name = load_scenario(path).name
+        print(f"round {k}: {name}: collecting stiff normal wiping", file=out, flush=True)
+        files += [
+            _normal_dataset(path, first + i, normal_dir, out, plan.controller_config)
+            for i in range(plan.episodes)
+        ]
     return files
 
 
@@ -316,32 +364,37 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
             return report
         if k == plan.rounds:
             break
-        collected = _collect_recoveries(k, models, [r["path"] for r in failed], plan, out)
-        report["rounds"][-1]["collected"] = [str(c) for c in collected]
-        save()
-        data = [
-            d
-            for d in (*(r["dataset"] for r in failed), *map(str, collected))
-            if _misbehaviour_rows(d) > 0
-        ]
-        if not data:
+        added = []
+        surfaces = [r["path"] for r in failed if stopped_normal_wiping(r)]
+        if surfaces:
+            wiped = _collect_surfaces(k, surfaces, plan, out)
+            report["rounds"][-1]["collected_normal"] = [str(c) for c in wiped]
+            save()
+            name = _next_name(plan.name, models)
+            added.append(_train(wiped, name, replace(plan.train, select="normal"), plan, out))
+        recovering = [r for r in failed if misbehaved_in_recovery(r)]
+        if recovering:
+            paths = [r["path"] for r in recovering]
+            collected = _collect_recoveries(k, models, paths, plan, out)
+            report["rounds"][-1]["collected"] = [str(c) for c in collected]
+            save()
+            data = [
+                d
+                for d in (*(r["dataset"] for r in recovering), *map(str, collected))
+                if _misbehaviour_rows(d) > 0
+            ]
+            if data:
+                name = _next_name(plan.extra_name, models)
+                config = replace(plan.train, select="misbehaviour")
+                added.append(_train([Path(d) for d in data], name, config, plan, out))
+        if not added:
             print(
                 "learn: the robot failed but never misbehaved outside a disturbance; no data "
                 "for another model",
                 file=out,
             )
             break
-        taken = {m.partition("@")[0] for m in models}
-        name = next(
-            n
-            for n in (plan.extra_name, *(f"{plan.extra_name}{i}" for i in range(2, 100)))
-            if n not in taken
-        )
-        models.append(
-            _train(
-                [Path(d) for d in data], name, replace(plan.train, select="misbehaviour"), plan, out
-            )
-        )
+        models += added
         save()
     report["passed"] = False
     save()

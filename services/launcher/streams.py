@@ -69,7 +69,7 @@ def _slots(cls, *names: str) -> tuple[int, ...]:
 _S_TICK, _S_T, _S_P, _S_WRENCH, _S_CONTACT = _slots(
     State, "tick", "t_sim", "p_world_tool", "wrench_tool", "contact"
 )
-_T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W = _slots(
+_T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W, _T_MU = _slots(
     Telemetry,
     "tick",
     "t_sim",
@@ -81,6 +81,7 @@ _T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W
     "phase",
     "v_tool",
     "wrench_tool",
+    "friction_mu",
 )
 
 
@@ -223,6 +224,7 @@ class EpisodeStreams:
                 "f_measured_n": np.full(n, math.nan),
                 "v_tool": np.full((n, 6), math.nan),
                 "wrench_tool": np.full((n, 6), math.nan),
+                "friction_mu": np.full(n, math.nan),
             }
         self._score_compute = array("d")
         self._models: set[str] = set()
@@ -336,6 +338,7 @@ class EpisodeStreams:
             d["f_measured_n"][k] = v[_T_FM]
             d["v_tool"][k] = np.frombuffer(v[_T_V], _F8)
             d["wrench_tool"][k] = np.frombuffer(v[_T_W], _F8)
+            d["friction_mu"][k] = v[_T_MU]
         return True
 
     def _score(self, m: Score) -> bool:

@@ -2,7 +2,8 @@
 
 Each row is one telemetry tick: the tool-frame twist ``v_tool`` (6) [m/s, rad/s], the
 tool-frame force ``wrench_tool[:3]`` (3) [N], then ``f_measured_n`` and ``f_target_n`` [N],
-then the controller's mode as its index in ``common.messages.MODES``.
+then the controller's mode as its index in ``common.messages.MODES``, then its friction estimate
+``friction_mu``.
 The windows the models see are built from the newest rows by
 :func:`common.forcemodel.windows.window_of_recent`, which needs one row per tick with no hole,
 so the buffer keeps the ticks consecutive:
@@ -20,20 +21,22 @@ from enum import Enum
 
 import numpy as np
 
-ROW_WIDTH = 12
+ROW_WIDTH = 13
 """Columns of a row: v_tool (6), the force f_tool (3), then the force along the target
 direction, measured and target (``f_measured_n``, ``f_target_n``: the ``force_threshold``
 baseline's input), then the controller mode's index in ``MODES`` (which models judge the
-window: ``sumrule.weights_in_mode``)."""
+window: ``sumrule.weights_in_mode``), then the friction estimate ``friction_mu``."""
 V_COLS = slice(0, 6)
 F_COLS = slice(6, 9)
 F_MEASURED_COL = 9
 F_TARGET_COL = 10
 E_COLS = slice(F_MEASURED_COL, F_TARGET_COL + 1)
 MODE_COL = 11
+FRICTION_COL = 12
 INPUT_COLUMNS = {
     **{name: i for i, name in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))},
     "f_target_n": F_TARGET_COL,
+    "friction_mu": FRICTION_COL,
 }
 """The row column of each model input feature (``common.forcemodel.repository.INPUT_SETS``)."""
 

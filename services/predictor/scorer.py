@@ -71,7 +71,7 @@ class ServedModel:
         (``ModelInfo.score_reference`` [log N⁻³]), None if it has none; sent in
         ``Score.references`` when every model of the set has one.
     input_cols: the buffer-row columns of the model's inputs, in its manifest's order
-        (``buffer.INPUT_COLUMNS``: the twist 0–5, the commanded force 10).
+        (``buffer.INPUT_COLUMNS``: the twist 0–5, the commanded force 10, the friction estimate 12).
     modes: the controller modes in which it judges (``ModelInfo.modes``); None: every mode.
     score_samples: the newest samples of its window that are judged (0: all).
     """
@@ -114,7 +114,8 @@ def served_model(loaded: LoadedModel, dt_s: float, score_samples: int = 0) -> Se
     if not set(info.inputs) <= set(INPUT_COLUMNS) or info.outputs != OUTPUT_FEATURES:
         raise ModelError(
             f"{info.ref}: inputs {list(info.inputs)} / outputs {list(info.outputs)}; the "
-            f"predictor feeds components of {list(INPUT_COLUMNS)} (v_tool, f_target_n) and "
+            f"predictor feeds components of {list(INPUT_COLUMNS)} (v_tool, f_target_n, "
+            f"friction_mu) and "
             f"predicts {list(OUTPUT_FEATURES)} (wrench_tool[:3])"
         )
     stride = sample_ticks(info.sample_period_s, dt_s)

@@ -42,6 +42,7 @@ from services.predictor.buffer import (
     F_COLS,
     F_MEASURED_COL,
     F_TARGET_COL,
+    FRICTION_COL,
     MODE_COL,
     ROW_WIDTH,
     V_COLS,
@@ -97,6 +98,7 @@ def row_of(msg: Telemetry) -> np.ndarray:
     row[F_MEASURED_COL] = msg.f_measured_n
     row[F_TARGET_COL] = msg.f_target_n
     row[MODE_COL] = MODES.index(msg.mode)
+    row[FRICTION_COL] = msg.friction_mu
     return row
 
 
@@ -117,7 +119,7 @@ _MODE_INDEX = {m: i for i, m in enumerate(MODES)}
 _UNPACK6 = struct.Struct("<6d").unpack
 _UNPACK3 = struct.Struct("<3d").unpack_from
 _NAMES = [name for name, _ in row_fields(Telemetry)]
-_TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT = (
+_TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT, _MU = (
     _NAMES.index(n)
     for n in (
         "tick",
@@ -128,6 +130,7 @@ _TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT = (
         "wrench_tool",
         "f_measured_n",
         "f_target_n",
+        "friction_mu",
     )
 )
 
@@ -143,6 +146,7 @@ def telemetry_row(values: tuple) -> TelemetryRow:
     row[F_TARGET_COL] = values[_FT]
     mode = values[_MODE]
     row[MODE_COL] = _MODE_INDEX[mode]
+    row[FRICTION_COL] = values[_MU]
     return TelemetryRow(values[_TICK], values[_T_SIM], mode, values[_SCALE], row)
 
 

@@ -234,6 +234,20 @@ def decision_false_alarms(
     ]
 
 
+def false_alarm_origins(
+    switches: list[ModeSwitch], disturbances, config: EvalConfig = EvalConfig()
+) -> list[str]:
+    """The mode each of :func:`decision_false_alarms`' switches left, in the same order:
+    ``normal`` (the detector stopped stiff wiping) or ``recovery`` (it interrupted a return to
+    stiffness). The first switch leaves ``normal``."""
+    out, prev = [], "normal"
+    for s in switches:
+        if s.mode == "adaptive" and not _in_disturbance(s.t_s, disturbances, config):
+            out.append(prev)
+        prev = s.mode
+    return out
+
+
 def compliant_without_cause_s(
     t_s: np.ndarray, stiffness_scale: np.ndarray, disturbances, config: EvalConfig = EvalConfig()
 ) -> float:
