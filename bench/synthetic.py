@@ -47,6 +47,9 @@ def synthetic_telemetry(
         tau_computed=z7,
         tau_applied=z7,
         compute_us=1.0,
+        q=Q_READY.copy(),
+        dq=z7,
+        tau_measured=z7,
     )
 
 

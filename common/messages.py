@@ -1199,6 +1199,8 @@ class Telemetry(Message):
     tau_computed: torque the control law computed [N·m]  # (7,)
     tau_applied: torque sent after the torque guard's clamps [N·m]  # (7,)
     compute_us: controller compute time of this tick [µs].
+    q, dq, tau_measured: the joint state of the answered State (``State.q``, ``dq``,
+        ``tau_measured``): what a momentum observer on the telemetry needs  # (7,) each
     """
 
     tick: Tick
@@ -1219,6 +1221,9 @@ class Telemetry(Message):
     tau_computed: Vec7
     tau_applied: Vec7
     compute_us: Annotated[float, Float(ge=0.0)]
+    q: Vec7
+    dq: Vec7
+    tau_measured: Vec7
 
 
 BATCH_ROW_TYPES = ("telemetry", "state", "command")

@@ -12,9 +12,12 @@ step inside it), stable for K·dt < 1.
 
 The F/T sensor measures what the environment does at the tool; its joint torques
 τ_tool = J_toolᵀ w_tool (``wrench_tool``: tool frame, about the tool point; J in the tool's
-local frame) are part of τ_ext. ``update(..., wrench_tool=w)`` returns r − τ_tool: what acts on
-the arm elsewhere (a collision with a link, a hand pulling on the arm), which the force model
-never sees; without it, r itself. The sensor also reads the tool's own inertia (its mass times
+local frame) are part of τ_ext. ``update(..., wrench_tool=w)`` returns r − τ̃_tool, τ̃_tool being
+τ_tool through the residual's own first-order filter (τ̃ ← τ̃ + K·dt (τ_tool − τ̃), from 0 at a
+reset, as r): what acts on the arm elsewhere (a collision with a link, a hand pulling on the
+arm), which the force model never sees; without it, r itself. Taking the unfiltered τ_tool out
+of the filtered r would leave −(dτ_tool/dt)/K: a sponge meeting an obstacle would show as 5 N·m
+on the arm for 10 ms. The sensor also reads the tool's own inertia (its mass times
 its acceleration; only the static weight is compensated), which stays in r − τ_tool: about
 1 N·m on the shoulder joints while every joint swings 0.2–0.5 rad at 1 Hz, under 0.2 N·m while
 the arm holds still (``tests/test_observer.py``), small at wiping speeds.
@@ -63,6 +66,7 @@ class MomentumObserver:
         self.residual = np.zeros(N_JOINTS)
         self._p0: np.ndarray | None = None
         self._integral = np.zeros(N_JOINTS)
+        self._tool = np.zeros(N_JOINTS)  # τ̃_tool, the tool's joint torques through r's filter
 
     def momentum(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """p = M(q) q̇ (7,)."""
@@ -75,6 +79,7 @@ class MomentumObserver:
         self._p0 = self.momentum(q, dq)
         self._integral[:] = 0.0
         self.residual[:] = 0.0
+        self._tool[:] = 0.0
 
     def update(
         self,
@@ -84,20 +89,24 @@ class MomentumObserver:
         wrench_tool: np.ndarray | None = None,
     ) -> np.ndarray:
         """One step with the joint state and the torque τ (7,) the joints applied during the
-        period before it: the residual (7,) [N·m], minus the joint torques of ``wrench_tool``
-        (6,) if given. The first call after construction resets at its state (residual 0)."""
+        period before it: the residual (7,) [N·m], minus the filtered joint torques of
+        ``wrench_tool`` (6,) if given (module docstring). The first call after construction
+        resets at its state (residual 0)."""
         pin, model, data = self._pin, self.robot.model, self._data
         q = np.asarray(q, dtype=float)
         dq = np.asarray(dq, dtype=float)
         if self._p0 is None:
             self.reset(q, dq)
-            return self._tool_part(q, wrench_tool, self.residual)
+            return self.residual.copy()
         C = pin.computeCoriolisMatrix(model, data, q, dq)
         g = pin.computeGeneralizedGravity(model, data, q)
         beta = C.T @ dq - g - self.damping * dq
         self._integral += (np.asarray(tau, dtype=float) + beta + self.residual) * self.dt_s
         self.residual = self.gain * (self.momentum(q, dq) - self._p0 - self._integral)
-        return self._tool_part(q, wrench_tool, self.residual)
+        if wrench_tool is None:
+            return self.residual.copy()
+        self._tool += self.gain * self.dt_s * (self.tool_torques(q, wrench_tool) - self._tool)
+        return self.residual - self._tool
 
     def tool_torques(self, q: np.ndarray, wrench_tool: np.ndarray) -> np.ndarray:
         """τ_tool = J_toolᵀ w (7,) of a wrench (6,) at the tool point in the tool frame."""
@@ -106,8 +115,3 @@ class MomentumObserver:
         pin.updateFramePlacements(model, data)
         J = pin.getFrameJacobian(model, data, self.robot.tool_id, pin.LOCAL)
         return J.T @ np.asarray(wrench_tool, dtype=float)
-
-    def _tool_part(self, q, wrench_tool, residual) -> np.ndarray:
-        if wrench_tool is None:
-            return residual.copy()
-        return residual - self.tool_torques(q, wrench_tool)

@@ -36,8 +36,13 @@ from common.scenario import Scenario, scenario_from_dict
 from common.surface import SHAPES
 
 DISTURBANCE_KINDS = ("collision", "block", "drag", "hand_drag")
-"""What the sampler places: ``drag`` is a prescribed pull, ``hand_drag`` a hand
-(``hand_stiffness_n_per_m > 0``)."""
+"""What the sampler places by default: ``drag`` is a prescribed pull on the tool, ``hand_drag``
+a hand on it (``hand_stiffness_n_per_m > 0``)."""
+SAMPLER_KINDS = (*DISTURBANCE_KINDS, "arm_push")
+"""What ``kinds`` may name: also ``arm_push``, a prescribed push on one of the links
+:data:`PUSH_LINKS` (a drag with ``body`` a link: the F/T sensor does not measure it)."""
+PUSH_LINKS = ("link3", "link4", "link5", "link6")
+"""The links an ``arm_push`` picks from: the elbow and the forearm, where a person bumps an arm."""
 
 Range = tuple[float, float]
 
@@ -84,7 +89,7 @@ class Envelope:
         check_envelope(self)
 
 
-_CHOICES = {"shapes": SHAPES, "patterns": PATTERNS, "kinds": DISTURBANCE_KINDS}
+_CHOICES = {"shapes": SHAPES, "patterns": PATTERNS, "kinds": SAMPLER_KINDS}
 _FIELDS = {f.name: f for f in dataclasses.fields(Envelope)}
 
 
@@ -311,6 +316,8 @@ def _disturbance(rng: np.random.Generator, env: Envelope, kind: str, at_s: float
         "direction": _direction(rng, env),
         "ramp_s": min(env.ramp_s, round(dur / 2, 3)),
     }
+    if kind == "arm_push":
+        drag["body"] = PUSH_LINKS[int(rng.integers(len(PUSH_LINKS)))]
     if kind == "hand_drag":
         drag["hand_stiffness_n_per_m"] = round(_u(rng, env.hand_stiffness_n_per_m), 0)
         drag["hand_speed_m_s"] = round(_u(rng, env.hand_speed_m_s), 3)

@@ -454,9 +454,14 @@ class Block(Disturbance):
     lead_s: float = _key(0.3, lo=0.0, hi=10.0, doc=_LEAD_S_DOC)
 
 
+DRAG_BODIES = ("tool", "link2", "link3", "link4", "link5", "link6", "link7")
+"""Where a drag's force acts: the tool (below the F/T sensor: it measures the drag) or one of
+the arm's links (``panda_link<i>``, at its centre of mass: the sensor does not)."""
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Drag(Disturbance):
-    """An external force pulls the arm (at the tool) away from the path."""
+    """An external force pulls the arm (at the tool, or at a link) away from the path."""
 
     kind: ClassVar[str] = "drag"
 
@@ -492,6 +497,13 @@ class Drag(Disturbance):
         hi=1.0,
         doc="How far the hand moves from the grip before it holds still "
         "(hand_stiffness_n_per_m > 0).",
+    )
+    body: str = _key(
+        "tool",
+        choices=DRAG_BODIES,
+        doc="Where the force acts: the tool (the F/T sensor measures it) or an arm link "
+        "(link2-link7, at its centre of mass: a person bumping the elbow; the sensor does not "
+        "measure it). A hand's grip is then on that link.",
     )
 
     def __post_init__(self) -> None:

@@ -139,6 +139,7 @@ def _demo(args: argparse.Namespace) -> int:
     what = {
         "bigru": f"models {detection.models} at {detection.rate_hz:g} Hz",
         "force_threshold": f"the force_threshold baseline ({detection.force_threshold_n:g} N)",
+        "momentum": f"the momentum baseline ({detection.momentum_threshold_nm:g} N·m)",
     }.get(detection.detector, "no detector")
     print(
         f"comply demo: {DEMO_SCENARIO.relative_to(REPO)} with the {args.controller} controller, "
@@ -208,8 +209,9 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         default=detector,
         choices=DETECTORS,
         help=(
-            "bigru: the Bi-GRU models; force_threshold: the |F - F_d| baseline; none: no "
-            f"detection (default {detector})"
+            "bigru: the Bi-GRU models; force_threshold: the |F - F_d| baseline; momentum: "
+            "the momentum-observer baseline (joint torques from the joint state, the tool's "
+            f"wrench taken out); none: no detection (default {detector})"
         ),
     )
     p.add_argument(
@@ -244,6 +246,13 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         help=f"threshold of --detector force_threshold [N] (default {d.force_threshold_n:g})",
     )
     p.add_argument(
+        "--momentum-threshold-nm",
+        type=float,
+        default=d.momentum_threshold_nm,
+        help="threshold of --detector momentum on a joint's external torque [N·m] (default "
+        f"{d.momentum_threshold_nm:g})",
+    )
+    p.add_argument(
         "--supervisor-config",
         default=None,
         help="supervisor config TOML ([detector] threshold, reference_offset, ...; [modes] ...)",
@@ -274,6 +283,7 @@ def detection_from_args(args: argparse.Namespace):
         score_samples=args.score_samples,
         threshold=args.threshold,
         force_threshold_n=args.force_threshold_n,
+        momentum_threshold_nm=args.momentum_threshold_nm,
         supervisor_config=args.supervisor_config,
     )
 

@@ -393,6 +393,9 @@ def _forged_messages() -> dict[str, list[tuple[str, bytes]]]:
         tau_computed=v7,
         tau_applied=v7,
         compute_us=1.0,
+        q=v7,
+        dq=v7,
+        tau_measured=v7,
     )
     score = Score(
         seq=0,

@@ -82,6 +82,9 @@ def _telemetry(tick: int, mode: str = "normal", f: float = 10.0) -> bytes:
         tau_computed=np.zeros(7),
         tau_applied=np.zeros(7),
         compute_us=100.0,
+        q=np.zeros(7),
+        dq=np.zeros(7),
+        tau_measured=np.zeros(7),
     ).encode()
 
 

@@ -144,6 +144,9 @@ def test_trusted_encode_of_the_controller_s_command_and_telemetry() -> None:
         tau_computed=rng.standard_normal(14)[::2],  # not contiguous
         tau_applied=tau,
         compute_us=81.5,
+        q=rng.standard_normal(7),
+        dq=rng.standard_normal(7),
+        tau_measured=tau,
     )
     assert Telemetry.encode_trusted(**tel) == Telemetry(**tel).encode()
 

@@ -80,12 +80,14 @@ def served(root: Path, name: str, **kw):
 def rows_of(ticks: np.ndarray) -> np.ndarray:
     """Deterministic per-tick rows (n, ROW_WIDTH) of a smooth motion and its force: v_tool,
     f_tool, then the force along the target (−f_z, as ``synthetic_telemetry``), 10 N, the
-    mode normal and the friction estimate 0.5 (as ``synthetic_telemetry``)."""
+    mode normal, the friction estimate 0.5 (as ``synthetic_telemetry``) and a momentum residual
+    of 0 (no observer runs)."""
     t = ticks[:, None] * DT_S
     v = 0.05 * np.sin(2 * np.pi * t * np.arange(1, 7) / 3.0)  # (n, 6)
     f = np.concatenate([np.sin(t), np.cos(t), -10 + np.sin(5 * t)], axis=1)  # (n, 3)
     ten, mode, mu = np.full_like(t, 10.0), np.zeros_like(t), np.full_like(t, 0.5)
-    return np.concatenate([v, f, -f[:, 2:], ten, mode, mu], axis=1)
+    momentum = np.zeros((t.shape[0], 7))
+    return np.concatenate([v, f, -f[:, 2:], ten, mode, mu, momentum], axis=1)
 
 
 def telemetry(tick: int) -> Telemetry:

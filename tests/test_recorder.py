@@ -102,6 +102,9 @@ def _telemetry(tick: int, mode: str) -> Telemetry:
         tau_computed=z7,
         tau_applied=z7,
         compute_us=100.0,
+        q=z7,
+        dq=z7,
+        tau_measured=z7,
     )
 
 

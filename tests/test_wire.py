@@ -160,11 +160,12 @@ def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq):
     row[fi.O_SCALARS] = abs(row[fi.O_SCALARS])  # phase ≥ 0
     row[fi.O_SCALARS + 3 : fi.O_SCALARS + 5] = abs(row[fi.O_SCALARS + 3 : fi.O_SCALARS + 5])
     wrench, computed, applied = (RNG.standard_normal(n) for n in (6, 7, 7))
+    joints = RNG.standard_normal(wire.SV_SIZE)
     buf = np.zeros(4096, np.uint8)
     n = wire.encode_telemetry_k(
         buf, wire.TELEMETRY_KEYS, wire.TELEMETRY_OFFSETS, wire.MODE_BYTES, wire.MODE_OFFSETS,
         wire.MODE_INDEX[mode], seq, 2.5, 1.7e9, seq + 3, row, wrench, computed, applied, 0.5,
-        0.03, 123.4, np.zeros(64, np.uint8),
+        0.03, 123.4, joints, np.zeros(64, np.uint8),
     )  # fmt: skip
     s = fi.O_SCALARS
     ref = Telemetry.encode_trusted(
@@ -189,6 +190,9 @@ def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq):
         tau_computed=computed,
         tau_applied=applied,
         compute_us=123.4,
+        q=joints[wire.SV_Q : wire.SV_Q + 7].copy(),
+        dq=joints[wire.SV_DQ : wire.SV_DQ + 7].copy(),
+        tau_measured=joints[wire.SV_TAU : wire.SV_TAU + 7].copy(),
     )
     assert buf[:n].tobytes() == ref
     Telemetry.decode(ref)  # and the codec takes it back

@@ -176,6 +176,9 @@ def telemetry_message(
         tau_computed=tau,
         tau_applied=tau_applied,
         compute_us=compute_s * 1e6,
+        q=state.q,
+        dq=state.dq,
+        tau_measured=state.tau_measured,
     )
 
 
@@ -217,6 +220,9 @@ def telemetry_payload(
         tau_computed=out.tau if finite else tau_applied,
         tau_applied=tau_applied,
         compute_us=compute_s * 1e6,
+        q=state.q,
+        dq=state.dq,
+        tau_measured=state.tau_measured,
     )
 
 
@@ -269,6 +275,7 @@ class ControllerService:
         self._sv = np.zeros(SV_SIZE)
         self._x = self._sv[SV_Q : SV_WRENCH + 6]  # (q, q̇, F/T): the tick's input
         self._wrench = self._sv[SV_WRENCH : SV_WRENCH + 6]
+        self._joints = self._sv  # q, dq, tau_measured at SV_Q, SV_DQ, SV_TAU: the telemetry's
         self._scratch = np.zeros(1024, dtype=np.uint8)
         self._buf = np.zeros(4096, dtype=np.uint8)
 
@@ -401,7 +408,7 @@ class ControllerService:
             law.row, g._tau_max_arr, g._step_arr, g._prev_arr, g._has_prev, applied,
             self._buf, self._scratch, MODE_INDEX[law.law.mode], self.seq,
             t_sim, now, tick, self._wrench, k_imp, law.config.kp_force * k_src,
-            compute_s * 1e6, True,
+            compute_s * 1e6, self._joints, True,
         )  # fmt: skip
         if code == NEEDS_FALLBACK:
             return False
@@ -499,7 +506,7 @@ class ControllerService:
                 buf, TELEMETRY_KEYS, TELEMETRY_OFFSETS, MODE_BYTES, MODE_OFFSETS,
                 MODE_INDEX[law.law.mode], self.seq, t_sim, now, tick, law.row, self._wrench,
                 tau if finite else applied, applied, k_imp, law.config.kp_force * k_src,
-                compute_s * 1e6, scratch,
+                compute_s * 1e6, self._joints, scratch,
             )  # fmt: skip
             self._queue_telemetry(buf[:n].tobytes(), tick, t_sim)
         self.seq += 1

@@ -352,11 +352,12 @@ def encode_command_k(out, keys, offsets, seq, t_sim, t_wall, tick, tau, scratch)
 @kernel
 def encode_telemetry_k(
     out, keys, offsets, modes, mode_offsets, mode, seq, t_sim, t_wall, tick, row, wrench,
-    tau_computed, tau_applied, stiffness_scale, kp_force, compute_us, scratch
+    tau_computed, tau_applied, stiffness_scale, kp_force, compute_us, joints, scratch
 ) -> int:  # fmt: skip
     """The bytes of ``Telemetry.encode_trusted`` of one tick into ``out``: ``row`` the tick's
     output row (``force_impedance.O_*``), ``mode`` an index into
-    :data:`MODE_INDEX`; returns their length."""
+    :data:`MODE_INDEX`, ``joints`` the state's row (``SV_*``: q, dq, tau_measured); returns
+    their length."""
     i = _key(out, 0, keys, offsets, 0)
     out[i] = SCHEMA_VERSION
     i = _key(out, i + 1, keys, offsets, 1)
@@ -380,13 +381,16 @@ def encode_telemetry_k(
     i = _float(out, _key(out, i, keys, offsets, 19), row[O_SCALARS + 4], scratch)  # friction_mu
     i = _vec(out, _key(out, i, keys, offsets, 20), tau_computed, scratch)
     i = _vec(out, _key(out, i, keys, offsets, 21), tau_applied, scratch)
-    return _float(out, _key(out, i, keys, offsets, 22), compute_us, scratch)
+    i = _float(out, _key(out, i, keys, offsets, 22), compute_us, scratch)
+    i = _vec(out, _key(out, i, keys, offsets, 23), joints[SV_Q : SV_Q + 7], scratch)
+    i = _vec(out, _key(out, i, keys, offsets, 24), joints[SV_DQ : SV_DQ + 7], scratch)
+    return _vec(out, _key(out, i, keys, offsets, 25), joints[SV_TAU : SV_TAU + 7], scratch)
 
 
 @kernel
 def answer_k(
     row, tau_max, step, prev, has_prev, applied, buf, scratch, mode, seq, t_sim, t_wall, tick,
-    wrench, stiffness_scale, kp_force, compute_us, with_telemetry
+    wrench, stiffness_scale, kp_force, compute_us, joints, with_telemetry
 ):  # fmt: skip
     """The service's answer to one tick in one call: the torque guard on the tick's torque
     ``row[O_TAU:O_TAU + 7]`` into ``applied`` (:func:`~services.controller.safety.guard_k`),
@@ -406,6 +410,6 @@ def answer_k(
     n_t = encode_telemetry_k(
         buf[n_c:], TELEMETRY_KEYS, TELEMETRY_OFFSETS, MODE_BYTES, MODE_OFFSETS, mode, seq, t_sim,
         t_wall, tick, row, wrench, computed, applied, stiffness_scale, kp_force, compute_us,
-        scratch,
+        joints, scratch,
     )  # fmt: skip
     return code, n_c, n_t

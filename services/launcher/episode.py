@@ -78,11 +78,15 @@ the states, which come in the bridge's log (:data:`RECORDED_KEYS`)."""
 RECORDED_KEYS = {name: name for name in RECORDED} | {"state": "state_log"}
 """Stream → the ``Keys`` attribute of its key."""
 
-DETECTORS = ("bigru", "force_threshold", "none")
+DETECTORS = ("bigru", "force_threshold", "momentum", "none")
 """``bigru``: the predictor with Bi-GRU + MDN models and the supervisor's abnormal score;
 ``force_threshold``: the baseline, |F − F_d| over a threshold (``services/predictor/baseline.py``)
-through the same predictor and supervisor; ``none``: no predictor, the supervisor keeps
-``normal`` (controller-only runs)."""
+through the same predictor and supervisor; ``momentum``: the baseline of a momentum observer's
+residual, the tool's wrench taken out, over a threshold (the same); ``none``: no predictor, the
+supervisor keeps ``normal`` (controller-only runs)."""
+
+BASELINES = ("force_threshold", "momentum")
+"""The detectors that are one of the predictor's built-in models."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +103,7 @@ class Detection:
         ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``). A threshold given here
         is taken as calibrated for ``rate_hz`` (the supervisor's ``score_period_s``).
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
+    momentum_threshold_nm: the ``momentum`` baseline's threshold on a joint's residual [N·m].
     supervisor_config: a supervisor config TOML (``comply supervisor --config``); None: its
         defaults.
     """
@@ -110,6 +115,7 @@ class Detection:
     score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
     force_threshold_n: float = 5.0
+    momentum_threshold_nm: float = PredictorConfig.momentum_threshold_nm
     supervisor_config: str | None = None
 
     def __post_init__(self) -> None:
@@ -412,15 +418,15 @@ def episode_services(
         "supervisor": ["--scenario", scenario_path],
     }
     services["controller"] += controller_config_args(controller_config)
-    if detection.detector in ("bigru", "force_threshold"):
+    if detection.detector in ("bigru", *BASELINES):
         _also_await(services, "predictor")
         if not realtime:
             services["sim"] += ["--decision-every", str(detection.every_ticks)]
         services["controller"] += ["--telemetry-every", str(telemetry_every(detection.every_ticks))]
-        baseline = detection.detector == "force_threshold"
+        baseline = detection.detector in BASELINES
         services["predictor"] = [
             "--models",
-            "force_threshold" if baseline else detection.models,
+            detection.detector if baseline else detection.models,
             "--models-dir",
             detection.models_dir,
             "--rate-hz",
@@ -429,6 +435,8 @@ def episode_services(
             str(detection.score_samples),
             "--force-threshold-n",
             repr(detection.force_threshold_n),
+            "--momentum-threshold-nm",
+            repr(detection.momentum_threshold_nm),
         ]
         threshold = detection.threshold
         if baseline:

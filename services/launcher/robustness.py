@@ -34,6 +34,8 @@ LATENCY_LIMIT_MS = 70.0
 def _drag_kind(e: dict, disturbance) -> str:
     if e["kind"] != "drag":
         return e["kind"]
+    if disturbance.body != "tool":
+        return "arm_push"
     return "hand_drag" if disturbance.hand_stiffness_n_per_m > 0 else "drag"
 
 

@@ -3,7 +3,8 @@
 Each row is one telemetry tick: the tool-frame twist ``v_tool`` (6) [m/s, rad/s], the
 tool-frame force ``wrench_tool[:3]`` (3) [N], then ``f_measured_n`` and ``f_target_n`` [N],
 then the controller's mode as its index in ``common.messages.MODES``, then its friction estimate
-``friction_mu``.
+``friction_mu``, then the momentum observer's residual with the tool's wrench taken out (7)
+[N·m] (``services/predictor/momentum.py``; 0 while no ``momentum`` model is served).
 The windows the models see are built from the newest rows by
 :func:`common.forcemodel.windows.window_of_recent`, which needs one row per tick with no hole,
 so the buffer keeps the ticks consecutive:
@@ -21,11 +22,12 @@ from enum import Enum
 
 import numpy as np
 
-ROW_WIDTH = 13
+ROW_WIDTH = 20
 """Columns of a row: v_tool (6), the force f_tool (3), then the force along the target
 direction, measured and target (``f_measured_n``, ``f_target_n``: the ``force_threshold``
 baseline's input), then the controller mode's index in ``MODES`` (which models judge the
-window: ``sumrule.weights_in_mode``), then the friction estimate ``friction_mu``."""
+window: ``sumrule.weights_in_mode``), then the friction estimate ``friction_mu``, then the
+momentum residual (7: the ``momentum`` baseline's input)."""
 V_COLS = slice(0, 6)
 F_COLS = slice(6, 9)
 F_MEASURED_COL = 9
@@ -33,6 +35,7 @@ F_TARGET_COL = 10
 E_COLS = slice(F_MEASURED_COL, F_TARGET_COL + 1)
 MODE_COL = 11
 FRICTION_COL = 12
+MOMENTUM_COLS = slice(13, 20)
 INPUT_COLUMNS = {
     **{name: i for i, name in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))},
     "f_target_n": F_TARGET_COL,

@@ -58,15 +58,21 @@ def _integer(key: str, value: object, lo: int, hi: int) -> int:
     return value
 
 
+MOMENTUM_THRESHOLD_NM = 2.0
+"""Default threshold of the ``momentum`` baseline [N·m] (docs/results.md)."""
+
+
 @dataclass(frozen=True)
 class PredictorConfig:
     """What the predictor serves and how often it scores.
 
     models: model references served from the start, ``name`` (newest version) or
         ``name@vN``, at most 16, one per name. Empty: serve nothing until a ``load`` request
-        (no score is published meanwhile). ``force_threshold`` is the built-in baseline
-        (``services/predictor/baseline.py``), not a file of the repository.
+        (no score is published meanwhile). ``force_threshold`` and ``momentum`` are the
+        built-in baselines (``services/predictor/baseline.py``), not files of the repository.
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
+    momentum_threshold_nm: the ``momentum`` baseline's threshold on a joint's external torque
+        (the tool's wrench taken out) [N·m].
     models_dir: the model repository ``<dir>/<name>/<version>/``.
     rate_hz: scoring rate [Hz] (paper: 30; default 90.909, every 11 ticks: three scores per
         33-tick model sample, so a force leaving the tolerance is seen up to 22 ms sooner; the
@@ -109,6 +115,7 @@ class PredictorConfig:
     models_dir: str = "models"
     rate_hz: float = 90.909
     force_threshold_n: float = 5.0
+    momentum_threshold_nm: float = MOMENTUM_THRESHOLD_NM
     score_samples: int = 1
     weights: tuple[float, ...] | None = None
     watch: bool = False
@@ -144,6 +151,9 @@ class PredictorConfig:
         rate = _number("rate_hz", self.rate_hz, 0.0, 1.0 / self.dt_s, "Hz", lo_open=True)
         object.__setattr__(self, "rate_hz", rate)
         _number("force_threshold_n", self.force_threshold_n, 0.0, 1000.0, "N", lo_open=True)
+        _number(
+            "momentum_threshold_nm", self.momentum_threshold_nm, 0.0, 1000.0, "N·m", lo_open=True
+        )
         _integer("score_samples", self.score_samples, 0, 10_000)
         if self.weights is not None:
             if not isinstance(self.weights, tuple | list):
@@ -207,6 +217,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="threshold of the force_threshold baseline on |F - F_d| (default 5 N)",
     )
     parser.add_argument(
+        "--momentum-threshold-nm",
+        type=float,
+        default=None,
+        help="threshold of the momentum baseline on a joint's external torque, the tool's "
+        f"wrench taken out (default {MOMENTUM_THRESHOLD_NM:g} N·m)",
+    )
+    parser.add_argument(
         "--score-samples",
         type=int,
         default=None,
@@ -240,6 +257,8 @@ def config_from_args(args: argparse.Namespace) -> PredictorConfig:
         overrides["score_samples"] = args.score_samples
     if getattr(args, "force_threshold_n", None) is not None:
         overrides["force_threshold_n"] = args.force_threshold_n
+    if getattr(args, "momentum_threshold_nm", None) is not None:
+        overrides["momentum_threshold_nm"] = args.momentum_threshold_nm
     if args.weights is not None:
         try:
             overrides["weights"] = tuple(float(x) for x in _split(args.weights))

@@ -64,11 +64,14 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
     stream: the running loop, whose buffer grows to the model's window and whose current ticks
     are the warm-up's real window; None at start-up (zero window only).
     """
-    builtin = baseline.is_baseline(ref)
-    if builtin:
-        threshold = baseline.ForceThreshold(config.force_threshold_n)
+    builtin = baseline.baseline_name(ref)
+    if builtin is not None:
+        if builtin == baseline.MOMENTUM:
+            threshold = baseline.MomentumThreshold(config.momentum_threshold_nm)
+        else:
+            threshold = baseline.ForceThreshold(config.force_threshold_n)
         model = ServedModel(
-            name=baseline.NAME,
+            name=builtin,
             version=baseline.VERSION,
             net=threshold,
             window=1,
@@ -83,7 +86,7 @@ def load_served(config: PredictorConfig, ref: str, stream: ScoringStream | None)
         need = info.config.window * sample_ticks(info.sample_period_s, config.dt_s)
     if stream is not None:
         stream.reserve(need)  # before the (slow) load, so the window fills meanwhile
-    if not builtin:
+    if builtin is None:
         model = served_model(load_model(path, runtime=True), config.dt_s, config.score_samples)
     warm_up(model, stream.snapshot(need) if stream is not None else None)
     return model
@@ -192,7 +195,7 @@ class ModelAdmin:
         """Load ``ref`` and serve it (replacing the served version of its name)."""
         t0 = time.perf_counter()
         if baseline.is_baseline(ref):
-            name, version = baseline.NAME, baseline.VERSION
+            name, version = baseline.baseline_name(ref), baseline.VERSION
         else:
             path = resolve(self.config.models_path, ref)  # <root>/<name>/<version>
             name, version = path.parent.name, path.name

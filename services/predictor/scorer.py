@@ -49,8 +49,15 @@ from common.forcemodel.sumrule import (
 )
 from common.forcemodel.windows import sample_ticks, window_of_recent
 from common.messages import MODES
-from services.predictor.baseline import ForceThreshold
-from services.predictor.buffer import E_COLS, F_COLS, INPUT_COLUMNS, MODE_COL, ROW_WIDTH
+from services.predictor.baseline import ForceThreshold, MomentumThreshold
+from services.predictor.buffer import (
+    E_COLS,
+    F_COLS,
+    INPUT_COLUMNS,
+    MODE_COL,
+    MOMENTUM_COLS,
+    ROW_WIDTH,
+)
 from services.predictor.config import MAX_MODELS
 
 
@@ -78,7 +85,7 @@ class ServedModel:
 
     name: str
     version: str
-    net: OnnxForceNet | ForceNet | ForceThreshold
+    net: OnnxForceNet | ForceNet | ForceThreshold | MomentumThreshold
     window: int
     stride_ticks: int
     sample_period_s: float
@@ -303,6 +310,10 @@ class ModelSet:
                 f_measured, f_target = window[-1, E_COLS]
                 per_model[i], means[i], sigmas[i] = m.net.window(
                     window[-1, F_COLS], f_measured, f_target
+                )
+            elif isinstance(m.net, MomentumThreshold):
+                per_model[i], means[i], sigmas[i] = m.net.window(
+                    window[-1, MOMENTUM_COLS], window[-1, F_COLS]
                 )
             else:
                 v = window[:, list(m.input_cols)]

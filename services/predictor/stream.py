@@ -38,18 +38,21 @@ from typing import NamedTuple
 import numpy as np
 
 from common.messages import MODES, Score, Telemetry, row_fields
+from services.predictor.baseline import MomentumThreshold
 from services.predictor.buffer import (
     F_COLS,
     F_MEASURED_COL,
     F_TARGET_COL,
     FRICTION_COL,
     MODE_COL,
+    MOMENTUM_COLS,
     ROW_WIDTH,
     V_COLS,
     Push,
     TickBuffer,
 )
 from services.predictor.config import PredictorConfig
+from services.predictor.momentum import MomentumFeed
 from services.predictor.scorer import ModelSet
 
 COMPUTE_SAMPLES = 100_000
@@ -99,27 +102,36 @@ def row_of(msg: Telemetry) -> np.ndarray:
     row[F_TARGET_COL] = msg.f_target_n
     row[MODE_COL] = MODES.index(msg.mode)
     row[FRICTION_COL] = msg.friction_mu
+    row[MOMENTUM_COLS] = 0.0
     return row
 
 
+def joints_of(msg: Telemetry) -> np.ndarray:
+    """The momentum observer's input of one telemetry (``momentum.JOINT_INPUT``,): q, dq,
+    tau_measured, wrench_tool."""
+    return np.concatenate([msg.q, msg.dq, msg.tau_measured, msg.wrench_tool])
+
+
 class TelemetryRow(NamedTuple):
-    """What the stream takes of one telemetry: its tick, time, mode, adaptation factor and
-    buffer row (:func:`row_of`). The service builds it from the decoded field values
-    (:func:`telemetry_row`) instead of a Telemetry object; :meth:`ScoringStream.feed` takes
-    either."""
+    """What the stream takes of one telemetry: its tick, time, mode, adaptation factor, buffer
+    row (:func:`row_of`) and the momentum observer's input (:func:`joints_of`). The service
+    builds it from the decoded field values (:func:`telemetry_row`) instead of a Telemetry
+    object; :meth:`ScoringStream.feed` takes either."""
 
     tick: int
     t_sim: float
     mode: str
     stiffness_scale: float
     row: np.ndarray
+    joints: np.ndarray
 
 
 _MODE_INDEX = {m: i for i, m in enumerate(MODES)}
+_F8 = np.dtype("<f8")
 _UNPACK6 = struct.Struct("<6d").unpack
 _UNPACK3 = struct.Struct("<3d").unpack_from
 _NAMES = [name for name, _ in row_fields(Telemetry)]
-_TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT, _MU = (
+_TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT, _MU, _Q, _DQ, _TAU = (
     _NAMES.index(n)
     for n in (
         "tick",
@@ -131,6 +143,9 @@ _TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT, _MU = (
         "f_measured_n",
         "f_target_n",
         "friction_mu",
+        "q",
+        "dq",
+        "tau_measured",
     )
 )
 
@@ -147,7 +162,14 @@ def telemetry_row(values: tuple) -> TelemetryRow:
     mode = values[_MODE]
     row[MODE_COL] = _MODE_INDEX[mode]
     row[FRICTION_COL] = values[_MU]
-    return TelemetryRow(values[_TICK], values[_T_SIM], mode, values[_SCALE], row)
+    row[MOMENTUM_COLS] = 0.0
+    joints = np.frombuffer(b"".join((values[_Q], values[_DQ], values[_TAU], values[_W])), _F8)
+    return TelemetryRow(values[_TICK], values[_T_SIM], mode, values[_SCALE], row, joints)
+
+
+def has_momentum(model_set: ModelSet) -> bool:
+    """The set serves the ``momentum`` baseline (the stream must run its observer)."""
+    return any(isinstance(m.net, MomentumThreshold) for m in model_set.models)
 
 
 class ScoringStream:
@@ -172,6 +194,8 @@ class ScoringStream:
         self.counters = StreamCounters()
         self.compute_s: deque[float] = deque(maxlen=COMPUTE_SAMPLES)
         self.seq = 0
+        self.momentum: MomentumFeed | None = None  # started when a momentum model is offered
+        self._observe = has_momentum(model_set)
 
     @property
     def model_set(self) -> ModelSet:
@@ -193,6 +217,8 @@ class ScoringStream:
     def offer(self, model_set: ModelSet) -> SwapTicket:
         """Hand over a set to serve from the next due tick; a waiting older offer is dropped."""
         ticket = SwapTicket(model_set)
+        if has_momentum(model_set):
+            self._observe = True  # the loop starts the observer at its next tick
         with self._lock:
             self.buffer.reserve(model_set.need_ticks)
             if self._pending is not None:
@@ -250,10 +276,16 @@ class ScoringStream:
             last = msg.tick
         newest_tick = batch[-1].tick
         scores = []
+        if self._observe and self.momentum is None:
+            self.momentum = MomentumFeed(self.config.dt_s)
+        feed = self.momentum
         for i, msg in enumerate(batch):
             prev = self.buffer.last_tick
+            row = msg.row if type(msg) is TelemetryRow else row_of(msg)
+            if feed is not None and msg.tick != prev:
+                joints = msg.joints if type(msg) is TelemetryRow else joints_of(msg)
+                row[MOMENTUM_COLS] = feed.step(msg.tick, joints)
             with self._lock:
-                row = msg.row if type(msg) is TelemetryRow else row_of(msg)
                 outcome = self.buffer.push(msg.tick, row)
             if outcome is Push.DUPLICATE:
                 continue

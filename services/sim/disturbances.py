@@ -148,7 +148,7 @@ class DisturbanceSchedule:
         elif dist.kind == "friction":
             w.model.geom_friction[list(w.surface_geoms), 0] = self._friction_home
         elif dist.kind == "drag":
-            w.data.xfrc_applied[w.tool_body, :] = 0.0
+            w.data.xfrc_applied[self._drag_body(dist), :] = 0.0
 
     def _lower_surface(self, dist, t_s: float) -> None:
         """Surface drop_m below home along its normal, rising back smoothly at the window's end."""
@@ -160,17 +160,27 @@ class DisturbanceSchedule:
         n = w.geometry.R_world_surface[:, 2]
         w.data.mocap_pos[w.surface_mocap] = self._surface_home - depth * n
 
+    def _drag_body(self, dist) -> int:
+        """The body a drag pulls: the tool, or the arm link it names."""
+        if dist.body == "tool":
+            return self.world.tool_body
+        return self.world.model.body(f"panda_{dist.body}").id
+
     def _drag(self, i: int, dist, t_s: float) -> None:
-        """Force on the tool body (``Drag.force_at``, from the tool point's motion); its size
-        and the tool's distance from the grip are kept for the episode summary
-        (:meth:`drags`)."""
+        """Force on the tool body or a link (``Drag.force_at``, from the motion of the tool
+        point or of the link's centre of mass); its size and the point's distance from the
+        grip are kept for the episode summary (:meth:`drags`)."""
         w = self.world
-        p_tool = w.data.site_xpos[w.tool_site].copy()
-        rec = self._drags.setdefault(i, DragRecord(p_tool))
-        force = dist.force_at(t_s, rec.grip, p_tool)
-        w.data.xfrc_applied[w.tool_body, :3] = force
-        w.data.xfrc_applied[w.tool_body, 3:] = 0.0
-        rec.add(float(np.linalg.norm(force)), float(np.linalg.norm(p_tool - rec.grip)))
+        body = self._drag_body(dist)
+        if body == w.tool_body:
+            p = w.data.site_xpos[w.tool_site].copy()
+        else:
+            p = w.data.xipos[body].copy()
+        rec = self._drags.setdefault(i, DragRecord(p))
+        force = dist.force_at(t_s, rec.grip, p)
+        w.data.xfrc_applied[body, :3] = force
+        w.data.xfrc_applied[body, 3:] = 0.0
+        rec.add(float(np.linalg.norm(force)), float(np.linalg.norm(p - rec.grip)))
 
     def drags(self) -> list[dict]:
         """Per drag that acted: the force it applied [N] (mean, peak over its window) and how
