@@ -110,7 +110,7 @@ def _status(tick: int, t_sim: float) -> bytes:
     ).encode()
 
 
-def _score(tick: int) -> bytes:
+def _score(tick: int, per_model: float = 0.0, references=()) -> bytes:
     return Score(
         seq=0,
         t_sim=tick * 0.001,
@@ -118,12 +118,13 @@ def _score(tick: int) -> bytes:
         tick=tick,
         models=("wipe@v1",),
         weights=np.ones(1),
-        per_model=np.zeros(1),
-        combined=0.0,
+        per_model=np.array([per_model]),
+        combined=per_model,
         f_measured_tool=np.zeros(3),
         f_mean_tool=np.zeros(3),
         f_sigma_tool=np.ones(3),
         compute_us=50.0,
+        references=np.asarray(references, dtype=float),
     ).encode()
 
 
@@ -227,6 +228,24 @@ def test_a_partial_stream_is_evaluated_up_to_where_it_ran():
     assert result["samples"]["states"] == 2500 and result["samples"]["telemetry"] == 2475
     assert result["force_rmse_n"] == pytest.approx(0.5)
     assert record.scores.count == 228 and record.statuses.min_abnormal_score == -1.0
+
+
+def test_the_relative_scores_of_normal_wiping_are_reported():
+    """How close normal wiping came to the threshold: the supervisor's relative score of the
+    scores after the 2-s warm-up and outside the disturbance (2.9 s on) and its recovery."""
+    scenario = _scenario()
+    streams = EpisodeStreams(scenario, dt_s=0.001)
+    special = {506: -11.0, 2200: -3.0, 2948: -11.0}  # warm-up, normal, the collision
+    for k in range(0, 3000, 11):
+        streams.add("score", _score(k, special.get(k, -0.5), references=[-1.0]))
+    streams.add("score", _score(3000, -50.0))  # no references: no relative score
+    from services.launcher.episode import Detection
+
+    record = EpisodeRecord.from_streams(streams, scenario, "adaptive", detection=Detection())
+    rel = evaluate_record(record)["predictor"]["relative_score_normal"]
+    normal = [k for k in range(0, 3000, 11) if 2000 <= k < 2900]
+    assert rel["n"] == len(normal)
+    assert rel["min"] == pytest.approx(-2.0) and rel["p50"] == pytest.approx(0.5)
 
 
 # --------------------------------------------------------------------------- outputs

@@ -699,6 +699,25 @@ def run_episode(
     return code, record
 
 
+def normal_relative_scores(record: EpisodeRecord, config: EvalConfig) -> dict | None:
+    """Quantiles of the relative score (the supervisor's, before its tolerance ``o``) of the
+    scores after the warm-up and outside every disturbance and its recovery: how close normal
+    wiping came to the threshold; None without such scores."""
+    sc = record.scores
+    if not sc.ticks.size:
+        return None
+    t = sc.ticks * tick_period_s()
+    keep = normal_mask(t, record.scenario.disturbances, config)
+    rel = sc.relative[keep]
+    if not rel.size:
+        return None
+    q = np.quantile(rel, [0.0, 0.001, 0.01, 0.5])
+    return {
+        "n": int(rel.size),
+        **{k: round(float(v), 4) for k, v in zip(("min", "p001", "p01", "p50"), q, strict=True)},
+    }
+
+
 def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) -> dict:
     """The evaluation of a recorded episode: the metrics of ``docs/supervisor.md`` plus the
     detection's, whether it is complete (and why not), and the recording's state when there was
@@ -735,6 +754,7 @@ def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) ->
             "score_samples": d.score_samples,
             "scores": record.scores.count,
             "compute_us": percentiles(record.scores.compute_us),
+            "relative_score_normal": normal_relative_scores(record, config),
         }
         st = record.statuses
         thresholds = sorted(st.thresholds)

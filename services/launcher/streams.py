@@ -36,6 +36,7 @@ from functools import partial
 
 import numpy as np
 
+from common.errors import ConfigError
 from common.messages import (
     MODES,
     DecodeStats,
@@ -50,6 +51,7 @@ from common.messages import (
     decode_values,
     row_fields,
 )
+from services.supervisor.abnormal import relative_score
 
 T_SIM_TOLERANCE_S = 1e-6
 """A message's ``t_sim`` may be this much after the episode's end (float round-off) [s]."""
@@ -149,11 +151,15 @@ class TelemetryColumns:
 
 @dataclass(frozen=True)
 class ScoreSummary:
-    """The predictor's scores: how many, their compute times [µs] and every model named."""
+    """The predictor's scores: how many, their compute times [µs], every model named, and per
+    score with references its tick and relative score (the supervisor's
+    ``abnormal.relative_score``: ≥ 0 when normal, the room the threshold leaves)."""
 
     count: int = 0
     compute_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     models: tuple[str, ...] = ()
+    ticks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    relative: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -227,6 +233,8 @@ class EpisodeStreams:
                 "friction_mu": np.full(n, math.nan),
             }
         self._score_compute = array("d")
+        self._score_tick = array("q")
+        self._score_rel = array("d")
         self._models: set[str] = set()
         self._n_status = 0
         self._thresholds: dict[float, None] = {}
@@ -346,6 +354,13 @@ class EpisodeStreams:
             return False
         self._score_compute.append(m.compute_us)
         self._models.update(m.models)
+        if len(m.references) == len(m.per_model):
+            try:
+                rel = relative_score(m.per_model, m.references, m.weights)
+            except ConfigError:
+                return True  # weights the supervisor would refuse too: no relative score
+            self._score_tick.append(m.tick)
+            self._score_rel.append(rel)
         return True
 
     def _status(self, m: Status) -> bool:
@@ -418,6 +433,8 @@ class EpisodeStreams:
                 count=len(self._score_compute),
                 compute_us=np.array(self._score_compute, dtype=float),
                 models=tuple(sorted(self._models)),
+                ticks=np.array(self._score_tick, dtype=np.int64),
+                relative=np.array(self._score_rel, dtype=float),
             )
 
     def statuses(self) -> StatusSummary:
