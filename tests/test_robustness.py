@@ -49,7 +49,8 @@ def test_summary_counts_per_half_and_per_kind_of_disturbance():
     ]
     runs = [
         (normal[0], {"false_alarms": 0, "force_rmse_n": 0.2, "events": [],
-                     "compliant_without_cause_s": 0.0}),
+                     "compliant_without_cause_s": 0.0,
+                     "predictor": {"relative_score_normal": {"min": 0.31}}}),
         (normal[1], {"false_alarms": 2, "false_alarm_s": [5.0, 9.0], "force_rmse_n": 0.5,
                      "events": [], "compliant_without_cause_s": 4.5}),
         (d, {"false_alarms": 0, "force_rmse_n": 0.4, "events": events}),
@@ -63,6 +64,7 @@ def test_summary_counts_per_half_and_per_kind_of_disturbance():
         "force_rmse_n": {"median": 0.35, "p90": 0.47, "max": 0.5},
         "rmse_within": 2,
         "passed": 1,
+        "lowest_relative_score": 0.31,  # of the episodes that report one
     }
     assert s["disturbed"]["passed"] == 1
     total = sum(k["n"] for k in s["by_kind"].values())

@@ -101,6 +101,11 @@ def summarize(runs: list[tuple[object, dict]], max_rmse_n: float) -> dict:
     def group(pairs) -> dict:
         rmse = [e["force_rmse_n"] for _, e in pairs if e.get("force_rmse_n") is not None]
         alarms = [e.get("false_alarms", 0) for _, e in pairs]
+        lowest = [
+            rel["min"]
+            for _, e in pairs
+            if (rel := (e.get("predictor") or {}).get("relative_score_normal")) is not None
+        ]
         return {
             "episodes": len(pairs),
             "without_false_alarm": sum(a == 0 for a in alarms),
@@ -111,6 +116,7 @@ def summarize(runs: list[tuple[object, dict]], max_rmse_n: float) -> dict:
             "force_rmse_n": stats(rmse),
             "rmse_within": sum(x <= max_rmse_n for x in rmse),
             "passed": sum(not failures(e, max_rmse_n) for _, e in pairs),
+            "lowest_relative_score": round(min(lowest), 4) if lowest else None,
         }
 
     failed = {s.name: why for s, e in runs if (why := failures(e, max_rmse_n))}  # name → reasons
@@ -133,8 +139,8 @@ def report_text(summary: dict, header: str = "") -> str:
     lines = [header, ""] if header else []
     lines += [
         "| episodes | n | without a false alarm | false alarms | compliant without cause [s] "
-        "| force RMSE median / p90 / max [N] | RMSE ≤ limit | passed |",
-        "|---|---|---|---|---|---|---|---|",
+        "| force RMSE median / p90 / max [N] | RMSE ≤ limit | passed | lowest relative score |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in ("normal", "disturbed"):
         g = summary[name]
@@ -142,7 +148,8 @@ def report_text(summary: dict, header: str = "") -> str:
         lines.append(
             f"| {name} | {g['episodes']} | {g['without_false_alarm']} | {g['false_alarms']} | "
             f"{g['compliant_without_cause_s']:.2f} | {_num(r['median'], 2)} / "
-            f"{_num(r['p90'], 2)} / {_num(r['max'], 2)} | {g['rmse_within']} | {g['passed']} |"
+            f"{_num(r['p90'], 2)} / {_num(r['max'], 2)} | {g['rmse_within']} | {g['passed']} | "
+            f"{_num(g['lowest_relative_score'], 2)} |"
         )
     lines += [
         "",
