@@ -129,3 +129,17 @@ def test_bad_arguments_are_refused(tmp_path):
     args = p.parse_args(["--n", "0", "--out", str(tmp_path)])
     assert robustness.main(args, None, io.StringIO(), err) == 2
     assert "--n must be 1 to 1000" in err.getvalue()
+    args = p.parse_args(["deploy/scenarios/demo.toml", "deploy/scenarios/demo.toml"])
+    assert robustness.main(args, None, io.StringIO(), err) == 2
+    assert "two of the files have the same scenario name" in err.getvalue()
+    args = p.parse_args([str(tmp_path / "none.toml")])
+    assert robustness.main(args, None, io.StringIO(), err) == 2
+
+
+def test_a_friction_patch_may_go_undetected_but_not_leave_the_robot_stuck():
+    ok = {"false_alarms": 0, "events": [_event("friction", 10.0, None, 10.0)]}
+    assert robustness.failures(ok, 1.0) == []
+    stuck = {"false_alarms": 0, "events": [_event("friction", 10.0, 30.0, None)]}
+    assert robustness.failures(stuck, 1.0) == ["not resumed after the friction at 10.0 s"]
+    lost = {"false_alarms": 0, "events": [_event("lose_contact", 10.0, None, 12.0)]}
+    assert robustness.failures(lost, 1.0) == ["lose_contact at 10.0 s not detected"]

@@ -25,7 +25,11 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.sampler import Envelope, envelope_from_toml, sample_scenarios
-from common.scenario import scenario_file_text
+from common.scenario import load_scenario, scenario_file_text
+
+OPTIONAL_DETECTION = ("friction",)
+"""Kinds that need no compliance: a sticky or slippery patch may be detected or not (it must
+not leave the robot stuck: not resuming after one still fails)."""
 
 LATENCY_LIMIT_MS = 70.0
 """The paper's detection latency: a detection later than this is reported as slow."""
@@ -50,7 +54,7 @@ def failures(evaluation: dict, max_rmse_n: float) -> list[str]:
         times = ", ".join(f"{t:.1f}" for t in evaluation.get("false_alarm_s", []))
         why.append(f"{evaluation['false_alarms']} false alarm(s) at {times} s")
     for e in evaluation.get("events", []):
-        if e["detected_s"] is None:
+        if e["detected_s"] is None and e["kind"] not in OPTIONAL_DETECTION:
             why.append(f"{e['kind']} at {e['at_s']:.1f} s not detected")
         elif e["resumed_s"] is None:
             why.append(f"not resumed after the {e['kind']} at {e['at_s']:.1f} s")
@@ -173,6 +177,12 @@ def report_text(summary: dict, header: str = "") -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``comply robustness``."""
+    p.add_argument(
+        "files",
+        nargs="*",
+        help="scenario files to run instead of sampled ones (reported as normal or disturbed "
+        "by whether they have disturbances)",
+    )
     p.add_argument("--n", type=int, default=10, help="normal and disturbed episodes, each")
     p.add_argument("--seed", type=int, default=0, help="the draw's seed (default 0)")
     p.add_argument("--ranges", default=None, metavar="FILE", help="an envelope TOML file")
@@ -206,9 +216,15 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
         if not 1 <= args.n <= 1000:
             raise ConfigError(f"--n must be 1 to 1000, got {args.n}")
         halves = [False, True] if args.only is None else [args.only == "disturbed"]
-        scenarios = [
-            s for d in halves for s in sample_scenarios(args.n, args.seed, env, disturbances=d)
-        ]
+        if args.files:
+            given = {load_scenario(f).name: f for f in args.files}
+            if len(given) != len(args.files):
+                raise ConfigError("two of the files have the same scenario name")
+            scenarios = [load_scenario(f) for f in given.values()]
+        else:
+            scenarios = [
+                s for d in halves for s in sample_scenarios(args.n, args.seed, env, disturbances=d)
+            ]
     except ConfigError as exc:
         print(f"comply robustness: {exc}", file=err)
         return 2
@@ -222,8 +238,11 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
     lock = threading.Lock()
 
     def run(i: int, s) -> tuple[object, dict]:
-        path = folder / "scenarios" / f"{s.name}.toml"
-        path.write_text(scenario_file_text(s, "Drawn by comply robustness."), encoding="utf-8")
+        if args.files:
+            path = Path(given[s.name])
+        else:
+            path = folder / "scenarios" / f"{s.name}.toml"
+            path.write_text(scenario_file_text(s, "Drawn by comply robustness."), encoding="utf-8")
         code, result = run_eval(
             str(path),
             args.controller,
@@ -249,8 +268,9 @@ def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) ->
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(run, range(len(scenarios)), scenarios))
     summary = summarize(runs, args.max_rmse_n)
+    what = f"{len(args.files)} files" if args.files else f"--n {args.n} --seed {args.seed}"
     header = (
-        f"comply robustness --n {args.n} --seed {args.seed}"
+        f"comply robustness {what}"
         + (f" --ranges {args.ranges}" if args.ranges else "")
         + f" --controller {args.controller} (detector {detection.detector}"
         + (
