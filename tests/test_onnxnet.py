@@ -122,14 +122,20 @@ def test_the_closed_form_is_stable_far_out_and_nan_on_nan():
         {"layers": 2},
         {"layers": 3, "input_dim": 4, "sigma_floor_n": 2.5},
         {"layers": 2, "components": 1, "window": 2, "input_dim": 7},
+        {"layers": 2, "input_dim": 4, "sigma_floor_n": 0.5, "sigma_floor_share": 0.3,
+         "target_input": 3},
     ],
-)
+)  # fmt: skip
 def test_the_exported_graph_is_the_torch_network(arch):
     """Mixture parameters of every judged count, and the window's (ℓ, μ, σ) as the torch
     path computes them."""
     net = _net(1, **arch)
     served = OnnxForceNet(export_onnx(net), net, "test")
     windows = synthetic_windows(net, 6)
+    if net.config.sigma_floor_share:  # commanded forces of 5-40 N: the share's floor binds
+        t = net.config.target_input
+        for i, v in enumerate(windows):
+            v[:, t] = np.linspace(5.0, 40.0, v.shape[0]) * (1 + 0.1 * i)
     assert check_against_torch(served, net, windows, "test") < 1e-6
     rng = np.random.default_rng(2)
     f = 5 + 3 * rng.standard_normal((net.config.window, 3))
@@ -139,6 +145,21 @@ def test_the_exported_graph_is_the_torch_network(arch):
             assert got[0] == pytest.approx(want[0], rel=1e-6)
             np.testing.assert_allclose(got[1], want[1], rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(got[2], want[2], rtol=1e-6, atol=1e-6)
+
+
+def test_the_floor_share_bounds_each_samples_sigma_by_its_commanded_force():
+    net = _net(1, input_dim=4, sigma_floor_n=1.0, sigma_floor_share=0.25, target_input=3)
+    v = torch.zeros(1, net.config.window, 4)
+    v[0, :, 3] = torch.linspace(2.0, 40.0, net.config.window)  # |f_target| 2 … 40 N
+    sigma = net.mixture(v).component_distribution.base_dist.scale * net.out_std  # (1, L, K, D)
+    least = sigma.amin(dim=(-1, -2))[0]  # per sample [N]
+    want = torch.maximum(0.25 * v[0, :, 3], torch.tensor(1.0))
+    assert torch.all(least >= want * (1 - 1e-5)), (least, want)
+    assert torch.isclose(least[-1], torch.tensor(10.0), rtol=1e-4)  # 40 N → 10 N: it binds
+    with pytest.raises(ModelError, match="sigma_floor_share needs the commanded force"):
+        NetConfig(input_dim=4, sigma_floor_share=0.1)
+    with pytest.raises(ModelError, match="target_input"):
+        NetConfig(input_dim=4, target_input=4)
 
 
 def test_the_export_is_deterministic():

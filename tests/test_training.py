@@ -429,3 +429,11 @@ def test_input_noise_is_per_feature_in_physical_units():
     np.testing.assert_array_equal(lin.input_noise(), [0.01] * 3)
     with pytest.raises(ConfigError, match="input_noise_rad_s"):
         TrainConfig(input_noise_rad_s=-1.0)
+
+
+def test_a_floor_share_needs_the_commanded_force_among_the_inputs():
+    config = TrainConfig(inputs="linear_target_mu", sigma_floor_n=3.0, sigma_floor_share=0.15)
+    net = config.net_config()
+    assert (net.sigma_floor_share, net.target_input) == (0.15, 3)  # vx vy vz f_target_n μ̂
+    with pytest.raises(ConfigError, match="sigma_floor_share needs the commanded force"):
+        TrainConfig(inputs="twist", sigma_floor_share=0.15)

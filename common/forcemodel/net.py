@@ -40,6 +40,12 @@ class NetConfig:
         on flat), and a model that believes it assigns any small, harmless deviation — a
         surface it was not trained on — a hopeless likelihood; no real F/T sensor and force
         loop repeats to better than a few tenths of a newton. Stored in the manifest.
+    sigma_floor_share: a floor proportional to the commanded force as well: every σ of a
+        sample is at least ``sigma_floor_share · |f_target_n|`` of that sample (0 = none), so
+        that what is one tolerance at 10 N is the same share of it at 30 N (the friction and
+        the force ripple grow with the force).
+    target_input: the input column holding ``f_target_n`` (−1: none; needed by
+        ``sigma_floor_share``).
     """
 
     input_dim: int = 6
@@ -49,6 +55,8 @@ class NetConfig:
     components: int = 5
     window: int = 20
     sigma_floor_n: float = 0.0
+    sigma_floor_share: float = 0.0
+    target_input: int = -1
 
     def __post_init__(self) -> None:
         limits = {
@@ -66,6 +74,20 @@ class NetConfig:
         f = self.sigma_floor_n
         if isinstance(f, bool) or not isinstance(f, int | float) or not 0 <= f <= 100:
             raise ModelError(f"architecture.sigma_floor_n = {f!r}: expected a number in [0, 100] N")
+        a = self.sigma_floor_share
+        if isinstance(a, bool) or not isinstance(a, int | float) or not 0 <= a <= 1:
+            raise ModelError(f"architecture.sigma_floor_share = {a!r}: expected a number in [0, 1]")
+        t = self.target_input
+        if type(t) is not int or not -1 <= t < self.input_dim:
+            raise ModelError(
+                f"architecture.target_input = {t!r}: expected -1 or an input column "
+                f"(0 to {self.input_dim - 1})"
+            )
+        if a > 0 and t < 0:
+            raise ModelError(
+                "architecture.sigma_floor_share needs the commanded force among the inputs "
+                "(target_input)"
+            )
 
     def as_dict(self) -> dict:
         """Plain values for the manifest."""
@@ -114,7 +136,13 @@ class ForceNet(nn.Module):
         mu = out[..., k : k + k * d].reshape(*out.shape[:-1], k, d)
         log_sigma = out[..., k + k * d :].reshape(*out.shape[:-1], k, d)
         log_sigma = log_sigma.clamp(_LOG_SIGMA_MIN, _LOG_SIGMA_MAX)
-        if c.sigma_floor_n > 0:
+        if c.sigma_floor_share > 0:
+            # The floor of each sample: max(floor_n, share · |f_target|) [N], (B, L, 1).
+            target = v[..., c.target_input : c.target_input + 1].abs() * c.sigma_floor_share
+            floor_n = torch.maximum(target, torch.full_like(target, c.sigma_floor_n))
+            floor = torch.log(floor_n / self.out_std)  # (B, L, D)
+            log_sigma = torch.maximum(log_sigma, floor.unsqueeze(-2))
+        elif c.sigma_floor_n > 0:
             # σ_phys = out_std · exp(log σ) ≥ floor  ⇔  log σ ≥ log(floor / out_std)
             floor = torch.log(c.sigma_floor_n / self.out_std)  # (D,)
             log_sigma = torch.maximum(log_sigma, floor)

@@ -234,10 +234,35 @@ def export_onnx(net: ForceNet) -> bytes:
                 const("ls_min", np.float32(_LOG_SIGMA_MIN)),
                 const("ls_max", np.float32(_LOG_SIGMA_MAX)),
             ],
-            ["ls_clip" if c.sigma_floor_n > 0 else "log_sigma"],
+            ["ls_clip" if c.sigma_floor_n > 0 or c.sigma_floor_share > 0 else "log_sigma"],
         ),
     ]
-    if c.sigma_floor_n > 0:
+    if c.sigma_floor_share > 0:  # ForceNet.mixture's per-sample floor, on the judged samples
+        t = c.target_input
+        nodes += [
+            helper.make_node("Slice", ["v", "tail_start", "tail_end", "axis0"], ["v_tail"]),
+            helper.make_node(
+                "Slice",
+                [
+                    "v_tail",
+                    const("t0", np.array([t], np.int64)),
+                    const("t1", np.array([t + 1], np.int64)),
+                    const("axis2", np.array([2], np.int64)),
+                ],
+                ["f_target"],
+            ),  # (k, 1, 1)
+            helper.make_node("Abs", ["f_target"], ["f_abs"]),
+            helper.make_node(
+                "Mul", ["f_abs", const("floor_share", np.float32(c.sigma_floor_share))], ["f_share"]
+            ),
+            helper.make_node(
+                "Max", ["f_share", const("floor_n", np.float32(c.sigma_floor_n))], ["floor_phys"]
+            ),
+            helper.make_node("Div", ["floor_phys", const("out_std", buf("out_std"))], ["floor_r"]),
+            helper.make_node("Log", ["floor_r"], ["ls_floor"]),  # (k, 1, D)
+            helper.make_node("Max", ["ls_clip", "ls_floor"], ["log_sigma"]),
+        ]
+    elif c.sigma_floor_n > 0:
         with torch.no_grad():  # exactly ForceNet.mixture's float32 floor
             floor = torch.log(c.sigma_floor_n / net.out_std).cpu().numpy().astype(np.float32)
         nodes.append(helper.make_node("Max", ["ls_clip", const("ls_floor", floor)], ["log_sigma"]))

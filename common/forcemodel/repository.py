@@ -87,7 +87,8 @@ OUTPUT_FEATURES = ("fx", "fy", "fz")
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _VERSION = re.compile(r"^v([1-9][0-9]{0,5})$")
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std")
-_OPTIONAL_ARCH = {"sigma_floor_n"}  # added in format version 1 later; default 0 (no floor)
+_OPTIONAL_ARCH = {"sigma_floor_n", "sigma_floor_share", "target_input"}
+# added in format version 1 later; defaults: no floor
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _ROOT_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC
 _DIR_FLAGS = _ROOT_FLAGS | os.O_NOFOLLOW

@@ -95,6 +95,14 @@ class TrainConfig:
         0.0,
         100.0,
     )
+    sigma_floor_share: float = _opt(
+        0.0,
+        "least σ as a share of the sample's commanded force |f_target_n| as well "
+        "(NetConfig.sigma_floor_share; 0 = none; needs inputs with f_target_n): the same "
+        "relative tolerance at every force",
+        0.0,
+        1.0,
+    )
     select: str = _opt(
         "normal",
         "rows to train on: normal (normal wiping) or misbehaviour (compliant or recovering "
@@ -180,6 +188,12 @@ class TrainConfig:
                 components=self.components,
                 window=self.window,
                 sigma_floor_n=self.sigma_floor_n,
+                sigma_floor_share=self.sigma_floor_share,
+                target_input=(
+                    self.input_features.index("f_target_n")
+                    if "f_target_n" in self.input_features
+                    else -1
+                ),
             )
         except ModelError as e:
             raise ConfigError(str(e)) from None
