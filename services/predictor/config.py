@@ -58,8 +58,12 @@ def _integer(key: str, value: object, lo: int, hi: int) -> int:
     return value
 
 
-MOMENTUM_THRESHOLD_NM = 2.0
-"""Default threshold of the ``momentum`` baseline [N·m] (docs/results.md)."""
+MOMENTUM_THRESHOLD_NM = 1.0
+"""Default threshold of the ``momentum`` baseline [N·m]: 7 times the largest residual of normal
+wiping in the sim (0.14 N·m over four sampled episodes, ``comply robustness --n 4 --seed 7
+--only normal --detector momentum --momentum-threshold-nm 100``: 100 less the lowest relative
+score; docs/results.md). A real arm's joint friction and model errors are larger: calibrate
+it the same way there."""
 
 
 @dataclass(frozen=True)
