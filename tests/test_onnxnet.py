@@ -142,7 +142,10 @@ def test_the_exported_graph_is_the_torch_network(arch):
     for v in windows:
         for k in sorted({0, 1, net.config.window - 1, net.config.window}):
             got, want = served.window(v, f, k), torch_model_window(net, v, f, k)
-            assert got[0] == pytest.approx(want[0], rel=1e-6)
+            # The floor share's correction is the same float64 number on both paths; the
+            # log-density it is added to is what float32 rounds (relative to it).
+            corr = served._scale_correction(v[-(k or net.config.window) :])
+            assert got[0] - corr == pytest.approx(want[0] - corr, rel=1e-6)
             np.testing.assert_allclose(got[1], want[1], rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(got[2], want[2], rtol=1e-6, atol=1e-6)
 
@@ -156,6 +159,11 @@ def test_the_floor_share_bounds_each_samples_sigma_by_its_commanded_force():
     want = torch.maximum(0.25 * v[0, :, 3], torch.tensor(1.0))
     assert torch.all(least >= want * (1 - 1e-5)), (least, want)
     assert torch.isclose(least[-1], torch.tensor(10.0), rtol=1e-4)  # 40 N → 10 N: it binds
+    # The log-likelihood is of the force in units of the floor: + D·log(floor / floor_n).
+    corr = net.scale_correction(v)[0]
+    np.testing.assert_allclose(corr.numpy(), 3 * np.log(np.maximum(want.numpy(), 1.0)), rtol=1e-6)
+    served = OnnxForceNet(export_onnx(net), net, "test")
+    assert served._scale_correction(v[0, -2:].numpy()) == pytest.approx(float(corr[-2:].sum()))
     with pytest.raises(ModelError, match="sigma_floor_share needs the commanded force"):
         NetConfig(input_dim=4, sigma_floor_share=0.1)
     with pytest.raises(ModelError, match="target_input"):

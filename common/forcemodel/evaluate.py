@@ -107,6 +107,7 @@ def window_log_probs(net, w, batch: int = 2048) -> tuple[np.ndarray, np.ndarray,
             v, f = torch.from_numpy(w.v[i : i + batch]), torch.from_numpy(w.f[i : i + batch])
             mix = net.mixture(v)
             log_p = mix.log_prob((f - net.out_mean) / net.out_std) - torch.log(net.out_std).sum()
+            log_p = log_p + net.scale_correction(v)
             steps.append(log_p.double().numpy())
             means.append((mix.mean[:, -1] * net.out_std + net.out_mean).double().numpy())
             stds.append((mix.variance[:, -1].sqrt() * net.out_std).double().numpy())

@@ -43,7 +43,10 @@ class NetConfig:
     sigma_floor_share: a floor proportional to the commanded force as well: every σ of a
         sample is at least ``sigma_floor_share · |f_target_n|`` of that sample (0 = none), so
         that what is one tolerance at 10 N is the same share of it at 30 N (the friction and
-        the force ripple grow with the force).
+        the force ripple grow with the force). Such a model's log-likelihood is that of the
+        force measured in units of its floor, s = max(floor_n, share·|f_target|) / floor_n per
+        sample (:meth:`ForceNet.scale_correction`): a prediction at its floor scores the same
+        at every force, so one reference serves every force of the envelope.
     target_input: the input column holding ``f_target_n`` (−1: none; needed by
         ``sigma_floor_share``).
     """
@@ -149,14 +152,27 @@ class ForceNet(nn.Module):
         comp = Independent(Normal(mu, log_sigma.exp()), 1)
         return MixtureSameFamily(Categorical(logits=logits), comp)
 
+    def scale_correction(self, v: torch.Tensor) -> torch.Tensor | float:
+        """What :meth:`log_prob` adds to the physical log-density per step (B, L): D·log s,
+        s = max(floor_n, share·|f_target|) / floor_n (``NetConfig.sigma_floor_share``); 0.0
+        for a model without a floor share."""
+        c = self.config
+        if c.sigma_floor_share <= 0:
+            return 0.0
+        # In float64, as the served graph's closed form (onnxnet) computes it.
+        share = v[..., c.target_input].double().abs() * c.sigma_floor_share
+        floor_n = max(c.sigma_floor_n, 1e-6)
+        return c.output_dim * torch.log(torch.clamp(share / floor_n, min=1.0))
+
     def log_prob(self, v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-        """log p(f_t | v window) per step (B, L), physical units [log 1/N³ for 3-D force].
+        """log p(f_t | v window) per step (B, L), physical units [log 1/N³ for 3-D force]
+        (a model with a floor share: of the force in units of its floor, ``NetConfig``).
 
         v: (B, L, input_dim) [m/s, rad/s]; f: (B, L, output_dim) [N].
         """
         mix = self.mixture(v)
         f_n = (f - self.out_mean) / self.out_std
-        return mix.log_prob(f_n) - torch.log(self.out_std).sum()
+        return mix.log_prob(f_n) - torch.log(self.out_std).sum() + self.scale_correction(v)
 
     def window_score(self, v: torch.Tensor, f: torch.Tensor, samples: int = 0) -> torch.Tensor:
         """The score (B,): Σ of log p(f_t | V) over the judged steps (:func:`judged_score`);

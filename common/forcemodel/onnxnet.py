@@ -382,6 +382,15 @@ class OnnxForceNet:
         logits, mu, log_sigma = self.session.run(None, {"v": x, "judged": k})
         return logits, mu, log_sigma
 
+    def _scale_correction(self, v_judged: np.ndarray) -> float:
+        """``ForceNet.scale_correction`` summed over the judged samples (k, input_dim)."""
+        c = self.config
+        if c.sigma_floor_share <= 0:
+            return 0.0
+        target = np.abs(np.asarray(v_judged, dtype=np.float32)[:, c.target_input].astype(float))
+        ratio = target * c.sigma_floor_share / max(c.sigma_floor_n, 1e-6)
+        return float(c.output_dim * np.log(np.maximum(ratio, 1.0)).sum())
+
     def window(
         self, v: np.ndarray, f: np.ndarray, samples: int = 0
     ) -> tuple[float, np.ndarray, np.ndarray]:
@@ -400,6 +409,7 @@ class OnnxForceNet:
         with np.errstate(all="ignore"):  # :func:`mixture_log_prob`, :func:`mixture_moments`
             log_w = _log_softmax(logits)
             score = float(_log_prob(log_w, mu, log_sigma, f_n).sum()) - k * self._log_std_sum
+            score += self._scale_correction(v[-k:])
             mean, var = _moments(log_w[-1], mu[-1], log_sigma[-1])
             return score, mean * self.out_std + self.out_mean, np.sqrt(var) * self.out_std
 

@@ -202,6 +202,7 @@ def torch_model_window(
             return math.nan, nan, nan.copy()
         # The physical-unit conversions of ForceNet.log_prob and ForceNet.predict.
         log_p = mix.log_prob((f - net.out_mean) / net.out_std) - torch.log(net.out_std).sum()
+        log_p = log_p + net.scale_correction(v)
         mean = mix.mean[0, -1] * net.out_std + net.out_mean  # (3,)
         sigma = mix.variance[0, -1].sqrt() * net.out_std  # (3,)
     score = float(judged_score(log_p[0], samples))
