@@ -12,10 +12,10 @@ from common.sampler import sample_scenarios
 from services.launcher import robustness
 
 
-def _event(kind, at_s, latency_ms=None, resumed_s=None):
+def _event(kind, at_s, latency_ms=None, resumed_s=None, onset_s="at"):
     detected = None if latency_ms is None else at_s + latency_ms / 1e3
-    return {"kind": kind, "at_s": at_s, "detected_s": detected, "latency_ms": latency_ms,
-            "resumed_s": resumed_s}  # fmt: skip
+    return {"kind": kind, "at_s": at_s, "onset_s": at_s if onset_s == "at" else onset_s,
+            "detected_s": detected, "latency_ms": latency_ms, "resumed_s": resumed_s}  # fmt: skip
 
 
 def test_failures_name_every_reason():
@@ -143,3 +143,20 @@ def test_a_friction_patch_may_go_undetected_but_not_leave_the_robot_stuck():
     assert robustness.failures(stuck, 1.0) == ["not resumed after the friction at 10.0 s"]
     lost = {"false_alarms": 0, "events": [_event("lose_contact", 10.0, None, 12.0)]}
     assert robustness.failures(lost, 1.0) == ["lose_contact at 10.0 s not detected"]
+
+
+def test_an_obstacle_the_tool_never_touched_is_neither_a_detection_nor_a_miss():
+    untouched = _event("block", 14.0, None, 16.0, onset_s=None)
+    evaluation = {"false_alarms": 0, "force_rmse_n": 0.3, "events": [untouched]}
+    assert robustness.failures(evaluation, 1.0) == []
+    d = sample_scenarios(1, seed=3, disturbances=True)[0]
+    evaluation["events"] = [
+        _event(x.kind, x.at_s, None, x.at_s + 3, onset_s=None) for x in d.disturbances
+    ]
+    kinds = robustness.summarize([(d, evaluation)], 1.0)["by_kind"]
+    for x in d.disturbances:
+        kind = robustness._drag_kind({"kind": x.kind}, x)
+        if x.kind in ("collision", "block"):
+            assert kinds[kind]["untouched"] >= 1 and kinds[kind]["n"] == 0
+        else:  # a drag acts at its start whatever the onset field says
+            assert kinds[kind]["n"] >= 1

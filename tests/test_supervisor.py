@@ -420,8 +420,11 @@ def test_learn_verdict_names_what_went_wrong() -> None:
     problems = verdict(stuck)
     assert any("stuck" in p for p in problems)
     assert any("2 detection(s) without interference (12.0, 18.5 s)" in p for p in problems)
-    missed = {"events": [{"kind": "block", "at_s": 20.0, "detected_s": None, "resumed_s": 25.0}]}
+    missed = {"events": [{"kind": "block", "at_s": 20.0, "onset_s": 20.2, "detected_s": None,
+                          "resumed_s": 25.0}]}  # fmt: skip
     assert verdict(missed) == ["block at 20 s not detected"]
+    untouched = {"events": [{**missed["events"][0], "onset_s": None}]}  # never reached
+    assert verdict(untouched) == []
 
 
 def test_learn_notes_detections_slower_than_the_papers_70_ms() -> None:

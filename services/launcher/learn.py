@@ -117,7 +117,8 @@ def verdict(evaluation: dict) -> list[str]:
     """What went wrong in one evaluated episode (empty: it passed)."""
     problems = []
     for e in evaluation.get("events", []):
-        if e["detected_s"] is None:
+        untouched = e.get("onset_s") is None and e["kind"] in ("collision", "block")
+        if e["detected_s"] is None and not untouched:
             problems.append(f"{e['kind']} at {e['at_s']:g} s not detected")
         if e["resumed_s"] is None:
             problems.append(f"not resumed at full stiffness after the {e['kind']} (stuck)")

@@ -27,6 +27,14 @@ from common.errors import ConfigError
 from common.sampler import Envelope, envelope_from_toml, sample_scenarios
 from common.scenario import load_scenario, scenario_file_text
 
+
+def acted(event: dict) -> bool:
+    """The disturbance of an evaluated event acted on the robot: an obstacle that the tool
+    never touched (no onset: the pattern turned before reaching it) did not, and is neither a
+    detection nor a miss."""
+    return event.get("onset_s") is not None or event["kind"] not in ("collision", "block")
+
+
 OPTIONAL_DETECTION = ("friction",)
 """Kinds that need no compliance: a sticky or slippery patch may be detected or not (it must
 not leave the robot stuck: not resuming after one still fails)."""
@@ -54,6 +62,8 @@ def failures(evaluation: dict, max_rmse_n: float) -> list[str]:
         times = ", ".join(f"{t:.1f}" for t in evaluation.get("false_alarm_s", []))
         why.append(f"{evaluation['false_alarms']} false alarm(s) at {times} s")
     for e in evaluation.get("events", []):
+        if not acted(e):
+            continue
         if e["detected_s"] is None and e["kind"] not in OPTIONAL_DETECTION:
             why.append(f"{e['kind']} at {e['at_s']:.1f} s not detected")
         elif e["resumed_s"] is None:
@@ -84,8 +94,12 @@ def summarize(runs: list[tuple[object, dict]], max_rmse_n: float) -> dict:
     for s, ev in disturbed:
         for d, e in zip(s.disturbances, ev.get("events", []), strict=False):
             k = kinds.setdefault(
-                _drag_kind(e, d), {"n": 0, "detected": 0, "resumed": 0, "latencies": []}
+                _drag_kind(e, d),
+                {"n": 0, "detected": 0, "resumed": 0, "latencies": [], "untouched": 0},
             )
+            if not acted(e):
+                k["untouched"] += 1
+                continue
             k["n"] += 1
             if e["detected_s"] is not None:
                 k["detected"] += 1
@@ -98,6 +112,7 @@ def summarize(runs: list[tuple[object, dict]], max_rmse_n: float) -> dict:
             "resumed": k["resumed"],
             "latency_ms": stats(k["latencies"]),
             "within_limit": sum(x <= LATENCY_LIMIT_MS for x in k["latencies"]),
+            "untouched": k["untouched"],
         }
         for name, k in sorted(kinds.items())
     }
@@ -158,14 +173,15 @@ def report_text(summary: dict, header: str = "") -> str:
     lines += [
         "",
         f"| disturbance | n | detected | latency median / p90 / max [ms] | ≤ "
-        f"{summary['latency_limit_ms']:g} ms | resumed |",
-        "|---|---|---|---|---|---|",
+        f"{summary['latency_limit_ms']:g} ms | resumed | never touched |",
+        "|---|---|---|---|---|---|---|",
     ]
     for kind, k in summary["by_kind"].items():
         lat = k["latency_ms"]
         lines.append(
             f"| {kind} | {k['n']} | {k['detected']} | {_num(lat['median'])} / "
-            f"{_num(lat['p90'])} / {_num(lat['max'])} | {k['within_limit']} | {k['resumed']} |"
+            f"{_num(lat['p90'])} / {_num(lat['max'])} | {k['within_limit']} | {k['resumed']} | "
+            f"{k['untouched']} |"
         )
     if summary["failed"]:
         lines += ["", "Failed:"]
