@@ -326,13 +326,19 @@ def test_the_manifests_graph_entry_is_checked(saved, key, value, text):
 
 
 def test_every_shipped_version_passes_the_check_of_its_exported_graph():
-    """None has an ONNX file (they were trained before it): each is exported at load and
-    checked on synthetic windows."""
+    """A version trained before the graph was written has no ONNX file: it is exported at load
+    and checked on synthetic windows; a later one (envelope/v1) serves its file, checked on
+    the windows its manifest names."""
     refs = [f"{n}@{v}" for n, vs in list_models(MODELS).items() for v in vs]
     assert len(refs) >= 10
+    with_file = []
     for ref in refs:
-        loaded = load_model(resolve(MODELS, ref), runtime=True)
-        assert loaded.runtime_source == "exported at load", ref
+        path = resolve(MODELS, ref)
+        loaded = load_model(path, runtime=True)
+        has_file = (path / ONNX_FILE).is_file()
+        assert loaded.runtime_source == ("model.onnx" if has_file else "exported at load"), ref
+        with_file += [ref] if has_file else []
+    assert with_file == ["envelope@v1"]
 
 
 def _rows(n: int, push_n: float = 0.0) -> np.ndarray:
