@@ -649,13 +649,15 @@ def test_learn_wipes_a_surface_again_when_the_stop_came_in_stiff_wiping(tmp_path
         slope: {"passed": False, "false_alarm_from": ["normal", "normal"],
                 "problems": ["2 detection(s) without interference (5.0, 9.0 s)"]},
         demo: {"passed": False, "false_alarm_from": [],
-               "problems": ["block at 20 s not detected"]},
+               "problems": ["block at 20 s not detected"],
+               "events": [{"kind": "block", "at_s": 20.0, "onset_s": 20.1, "detected_s": None,
+                           "resumed_s": 25.0}]},
     }  # fmt: skip
     rounds, collected, trained = [], [], []
 
     def fake_round(k, models, plan, out):
         rounds.append(list(models))
-        base = {"false_alarm_from": [], "problems": [], "passed": True}
+        base = {"false_alarm_from": [], "problems": [], "passed": True, "events": []}
         return [
             {**base, **(fail[p] if k == 1 else {}), "path": p, "dataset": f"{p}-{k}.parquet"}
             for p in plan.disturbed

@@ -310,8 +310,13 @@ def _profile_episode(seed: int, n: int = 8000) -> Dataset:
     ds = _episode(seed, n)
     target = 10.0 + 5.0 * np.sin(2 * np.pi * ds.column("t_s") / 2.3 + seed)
     fz = ds.column("fz") - 10.0 + target
+    return _with_columns(ds, f_target_n=target, fz=fz, f_measured_n=fz)
+
+
+def _with_columns(ds: Dataset, **columns: np.ndarray) -> Dataset:
+    """``ds`` with the named columns replaced."""
     table = ds.table
-    for name, values in (("f_target_n", target), ("fz", fz), ("f_measured_n", fz)):
+    for name, values in columns.items():
         table = table.set_column(table.column_names.index(name), name, pa.array(values))
     return Dataset(table, ds.meta, ds.name)
 
@@ -362,10 +367,7 @@ def _friction_episode(seed: int, n: int = 8000) -> Dataset:
     mu = 0.2 + 0.15 * seed
     vx, fz = ds.column("vx"), ds.column("fz")
     fx = -mu * fz * vx / 0.05 + np.random.default_rng(seed).normal(0.0, NOISE_N, n)
-    table = ds.table
-    for name, values in (("fx", fx), ("friction_mu", np.full(n, mu))):
-        table = table.set_column(table.column_names.index(name), name, pa.array(values))
-    return Dataset(table, ds.meta, ds.name)
+    return _with_columns(ds, fx=fx, friction_mu=np.full(n, mu))
 
 
 def test_a_model_given_the_friction_estimate_predicts_the_sliding_force_of_each_surface(

@@ -43,6 +43,7 @@ from common.errors import ComplyError
 from common.forcemodel.train import TrainConfig, fit_and_save, train_command
 from common.scenario import load_scenario
 from services.predictor.config import PredictorConfig
+from services.supervisor.evaluation import acted
 
 SHIPPED_TRAINING = {"sigma_floor_n": 3.0, "hop_ticks": 30, "epochs": 25, "inputs": "linear_target"}
 """Training options of the shipped models (``models/README.md``): learn's defaults."""
@@ -117,8 +118,7 @@ def verdict(evaluation: dict) -> list[str]:
     """What went wrong in one evaluated episode (empty: it passed)."""
     problems = []
     for e in evaluation.get("events", []):
-        untouched = e.get("onset_s") is None and e["kind"] in ("collision", "block")
-        if e["detected_s"] is None and not untouched:
+        if e["detected_s"] is None and acted(e):
             problems.append(f"{e['kind']} at {e['at_s']:g} s not detected")
         if e["resumed_s"] is None:
             problems.append(f"not resumed at full stiffness after the {e['kind']} (stuck)")
@@ -288,8 +288,8 @@ def misbehaved_in_recovery(result: dict) -> bool:
     detected, no return to full stiffness after one, a false alarm during a recovery, or a
     failure no false alarm explains."""
     origins = result.get("false_alarm_from", [])
-    problems = result.get("problems", [])
-    if any("not detected" in p or "(stuck)" in p for p in problems):
+    events = result.get("events", [])
+    if any((e["detected_s"] is None and acted(e)) or e["resumed_s"] is None for e in events):
         return True
     if any(m != "normal" for m in origins):
         return True
@@ -309,9 +309,9 @@ def _collect_surfaces(k: int, paths: list[str], plan: LearnPlan, out) -> list[Pa
     normal_dir.mkdir(parents=True, exist_ok=True)
     files = []
     for path in paths:
-        first = load_scenario(path).seed + k * plan.episodes
-        name = load_scenario(path).name
-        print(f"round {k}: {name}: collecting stiff normal wiping", file=out, flush=True)
+        scenario = load_scenario(path)
+        first = scenario.seed + k * plan.episodes
+        print(f"round {k}: {scenario.name}: collecting stiff normal wiping", file=out, flush=True)
         files += [
             _normal_dataset(path, first + i, normal_dir, out, plan.controller_config)
             for i in range(plan.episodes)

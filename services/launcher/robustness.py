@@ -26,14 +26,7 @@ import numpy as np
 from common.errors import ConfigError
 from common.sampler import Envelope, envelope_from_toml, sample_scenarios
 from common.scenario import load_scenario, scenario_file_text
-
-
-def acted(event: dict) -> bool:
-    """The disturbance of an evaluated event acted on the robot: an obstacle that the tool
-    never touched (no onset: the pattern turned before reaching it) did not, and is neither a
-    detection nor a miss."""
-    return event.get("onset_s") is not None or event["kind"] not in ("collision", "block")
-
+from services.supervisor.evaluation import acted
 
 OPTIONAL_DETECTION = ("friction",)
 """Kinds that need no compliance: a sticky or slippery patch may be detected or not (it must

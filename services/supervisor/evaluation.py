@@ -220,6 +220,13 @@ def _in_disturbance(t_s: float, disturbances, config: EvalConfig) -> bool:
     return any(d.at_s <= t_s < d.end_s + config.after_disturbance_s for d in disturbances)
 
 
+def acted(event: dict) -> bool:
+    """The disturbance of an evaluated event (:func:`disturbance_events`) acted on the robot:
+    an obstacle that the tool never touched (no onset: the pattern turned before reaching it)
+    did not, and is neither a detection nor a miss."""
+    return event.get("onset_s") is not None or event["kind"] not in ("collision", "block")
+
+
 def decision_false_alarms(
     switches: list[ModeSwitch], disturbances, config: EvalConfig = EvalConfig()
 ) -> list[float]:
