@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 $(KERNELS): $(STAMP) $(wildcard services/controller/*.py) common/messages.py
-	$(BIN)/python -m services.controller.jit
+	$(BIN)/python -m services.controller.service
 	touch $(KERNELS)
 
 demo: setup
@@ -32,10 +32,12 @@ demo: setup
 
 test: setup
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 lint: setup
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/ruff format --check .
 
 bench: setup

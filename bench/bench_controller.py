@@ -27,34 +27,16 @@ through Jᵀ with C q̇ + g, the null-space projection — without the rules' gl
 itself on this VM) and wall time; the ratio handle / floor per surface. The service's command
 must be its lane's torque to the bit (``identical``).
 
-``--against REF`` (a git commit, branch or tag) times the controller of REF side by side with
-the working tree's on the same states: REF's ``services/controller/*.py``, ``common/spatial.py``
-and ``common/messages.py`` are loaded from ``git archive`` as a separate package (the rest of
-the tree is shared), a second controller of that code steps on every state the current one
-steps on (which of the two goes first alternates every tick), and each row gets the ratio
-current / REF; REF's controller service (with REF's message codec) answers every state beside
-the current one's in the tick rows. It also reports whether the two produced the same torques
-to the bit on every tick: a speed-up meant to change nothing must say ``identical``. The sim is
-driven by the current controller.
-
-``--config TOML`` runs the current tree's controller with that control-law config
-(``comply controller --config``) instead of the defaults; REF's keeps its defaults. With
-``--against HEAD`` that times an option against the default on the same states (e.g. the
-pattern's feed-forward, ``docs/controller.md``), and the torques then differ by design.
+``--config TOML`` runs the controller with that control-law config (``comply controller
+--config``) instead of the defaults. To time two commits against each other, run the bench in a
+checkout of each (``git worktree add``) at the same time of day.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
-import importlib
-import io
 import logging
-import re
-import subprocess
-import sys
-import tarfile
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,59 +68,9 @@ BLOCK_TICKS = 500
 MODES = messages.MODES  # a row per mode
 
 
-REPO = Path(__file__).resolve().parent.parent
-BASELINE_PACKAGE = "_comply_baseline_controller"
-
-
-_SHARED_BY_REF = {"common.spatial": ".spatial", "common.messages": ".messages"}
-
-
-def load_baseline(ref: str, into: Path):
-    """The controller modules of git ``ref`` (``services/controller``, with the
-    ``common/spatial.py`` and ``common/messages.py`` of that ref) as a package under ``into``;
-    returns its ``force_impedance``, ``safety`` and ``service`` modules. Raises SystemExit
-    naming the ref if git cannot give them."""
-    paths = ["services/controller", "common/spatial.py", "common/messages.py"]
-    try:
-        blob = subprocess.run(
-            ["git", "-C", str(REPO), "archive", "--format=tar", ref, *paths],
-            check=True,
-            capture_output=True,
-        ).stdout
-    except (OSError, subprocess.CalledProcessError) as exc:
-        err = getattr(exc, "stderr", b"") or b""
-        why = err.decode().strip() or exc
-        raise SystemExit(f"--against {ref!r}: git archive failed: {why}") from None
-    pkg = into / BASELINE_PACKAGE
-    pkg.mkdir(parents=True)
-    (pkg / "__init__.py").write_text("")
-    with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
-        for member in tar.getmembers():
-            if member.isfile() and member.name.endswith(".py"):
-                text = tar.extractfile(member).read().decode()
-                # The baseline's own modules import each other from the package.
-                text = re.sub(
-                    r"from (services\.controller|common\.spatial|common\.messages)(\.\w+)? import",
-                    lambda m: (
-                        f"from {BASELINE_PACKAGE}"
-                        + (m.group(2) or _SHARED_BY_REF.get(m.group(1), ""))
-                        + " import"
-                    ),
-                    text,
-                )
-                (pkg / Path(member.name).name).write_text(text)
-    sys.path.insert(0, str(into))
-    for name in [m for m in sys.modules if m.split(".")[0] == BASELINE_PACKAGE]:
-        del sys.modules[name]  # a baseline loaded before, from another ref
-    fi = importlib.import_module(f"{BASELINE_PACKAGE}.force_impedance")
-    safety = importlib.import_module(f"{BASELINE_PACKAGE}.safety")
-    service = importlib.import_module(f"{BASELINE_PACKAGE}.service")
-    return fi, safety, service
-
-
 @dataclass
 class _Lane:
-    """One controller and its guard with their timings; ``--against`` runs two lanes."""
+    """The controller and its guard with their timings."""
 
     controller: object
     guard: object
@@ -199,10 +131,10 @@ def lean_tick(model: RobotModel, q: np.ndarray, dq: np.ndarray, eps: np.ndarray)
 class _Service:
     """One lane's controller service with its stub bus and timings."""
 
-    service: object  # ControllerService of the current tree or of REF
+    service: ControllerService
     bus: _Bus
     command_key: str
-    decode_command: object  # that tree's Command.decode
+    decode_command: object  # Command.decode
     cpu: list[int] = field(default_factory=list)
     wall: list[int] = field(default_factory=list)
     identical: bool = True
@@ -245,20 +177,14 @@ class _Ticker:
             job.identical &= command.tick == state.tick and np.array_equal(command.tau, tau)
 
 
-def _ticker(scenario, config: ControllerConfig | None, baseline) -> _Ticker:
-    trees = [(ControllerService, messages, config or ControllerConfig())]
-    if baseline is not None:
-        _, _, ref_service = baseline
-        ref_messages = sys.modules[ref_service.__name__.rsplit(".", 1)[0] + ".messages"]
-        trees.append((ref_service.ControllerService, ref_messages, None))
-    services = []
-    for cls, msgs, law_config in trees:
-        bus = _Bus()
-        kw = {} if law_config is None else {"law_config": law_config}
-        service = cls("adaptive", bus, Keys(), logging.getLogger("bench"), **kw)
-        service._take_task(task_message(scenario, 0).encode())
-        services.append(_Service(service, bus, Keys().command, msgs.Command.decode))
-    return _Ticker(services, RobotModel())
+def _ticker(scenario, config: ControllerConfig | None) -> _Ticker:
+    bus = _Bus()
+    law_config = config or ControllerConfig()
+    service = ControllerService(
+        "adaptive", bus, Keys(), logging.getLogger("bench"), law_config=law_config
+    )
+    service._take_task(task_message(scenario, 0).encode())
+    return _Ticker([_Service(service, bus, Keys().command, messages.Command.decode)], RobotModel())
 
 
 @dataclass
@@ -266,82 +192,60 @@ class _World:
     surface: str
     sim: SimRobot
     model: RobotModel
-    lanes: list[_Lane]  # the current tree's first, REF's after it (``--against``)
+    lane: _Lane
     ticker: _Ticker | None = None  # the service's handle and the floor, on the same states
-    identical: bool = True
-    max_diff_nm: float = 0.0
-    ticks: int = 0
 
     @property
     def controller(self) -> ForceImpedanceController:
-        return self.lanes[0].controller
+        return self.lane.controller
 
     def set_mode(self, mode: str) -> None:
         t = self.sim.state().t_sim
-        for lane in self.lanes:
-            lane.controller.set_mode(mode, t)
+        self.lane.controller.set_mode(mode, t)
         if self.ticker is not None:
             self.ticker.set_mode(mode, t)
 
     def tick(self, timed: str | None) -> None:
         state = self.sim.state()
         gravity = self.model.gravity(state.q)  # the guard's fallback, outside the timing
-        self.ticks += 1
-        order = self.lanes if self.ticks % 2 else self.lanes[::-1]
-        taus = {}
-        for lane in order:
-            t0 = time.perf_counter_ns()
-            out = lane.controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
-            t1 = time.perf_counter_ns()
-            tau = lane.guard.apply(out.tau, fallback=gravity)
-            t2 = time.perf_counter_ns()
-            if timed is not None:
-                lane.samples[timed].append(t1 - t0)
-                lane.guard_ns.append(t2 - t1)
-            taus[id(lane)] = np.concatenate([out.tau, tau])
-        first = taus[id(self.lanes[0])]
-        self.identical &= all(np.array_equal(first, t) for t in taus.values())
-        for t in taus.values():  # the largest difference of the computed torques [N·m]
-            self.max_diff_nm = max(self.max_diff_nm, float(np.abs(first[:7] - t[:7]).max()))
-        if self.ticker is not None:  # each lane's service against that lane's applied torque
-            applied = [taus[id(lane)][7:] for lane in self.lanes]
-            self.ticker.tick(state, applied, timed is not None)
-        self.sim.step(first[7:])
+        lane = self.lane
+        t0 = time.perf_counter_ns()
+        out = lane.controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
+        t1 = time.perf_counter_ns()
+        tau = lane.guard.apply(out.tau, fallback=gravity)
+        t2 = time.perf_counter_ns()
+        if timed is not None:
+            lane.samples[timed].append(t1 - t0)
+            lane.guard_ns.append(t2 - t1)
+        if self.ticker is not None:  # the service's command against the applied torque
+            self.ticker.tick(state, [tau], timed is not None)
+        self.sim.step(tau)
 
 
-def _world(
-    surface: str, baseline=None, config: ControllerConfig | None = None, tick: bool = True
-) -> _World:
+def _world(surface: str, config: ControllerConfig | None = None, tick: bool = True) -> _World:
     scenario = load_scenario(SCENARIOS / f"{surface}.toml")
     sim = SimRobot(scenario)
     model = RobotModel()
     task = task_spec_from_message(task_message(scenario, 0))
-    modules = [(ForceImpedanceController, config or ControllerConfig(), TorqueGuard)]
-    if baseline is not None:
-        fi, safety, _ = baseline
-        modules.append((fi.ForceImpedanceController, fi.ControllerConfig(), safety.TorqueGuard))
-    # One model for both lanes: every step recomputes Pinocchio's data from its own q first.
-    lanes = [
-        _Lane(
-            ctl(model, task, cfg, kind="adaptive", dt_s=sim.dt_s),
-            guard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s),
-        )
-        for ctl, cfg, guard in modules
-    ]
-    ticker = _ticker(scenario, config, baseline) if tick else None
-    return _World(surface, sim, model, lanes, ticker)
+    lane = _Lane(
+        ForceImpedanceController(
+            model, task, config or ControllerConfig(), kind="adaptive", dt_s=sim.dt_s
+        ),
+        TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s),
+    )
+    ticker = _ticker(scenario, config) if tick else None
+    return _World(surface, sim, model, lane, ticker)
 
 
 def run(
     ticks: int,
     surfaces: tuple[str, ...] = ("flat", "wave"),
-    baseline=None,
     config: ControllerConfig | None = None,
     tick: bool = True,
 ) -> dict:
     """The rows of one run: ``"<surface> <mode>"`` (step), the guard, with ``tick`` the
-    ``"tick <surface>"`` rows (handle and floor), and with a baseline whether torques agreed."""
-    worlds = [_world(s, baseline, config, tick) for s in surfaces]
+    ``"tick <surface>"`` rows (handle and floor)."""
+    worlds = [_world(s, config, tick) for s in surfaces]
     for w in worlds:
         for _ in range(WARMUP_TICKS):
             w.tick(None)
@@ -363,11 +267,8 @@ def run(
     rows = {}
     for w in worlds:
         for mode in MODES:
-            rows[f"{w.surface} {mode}"] = _row(*(lane.samples[mode] for lane in w.lanes))
-    rows["TorqueGuard.apply (flat)"] = _row(*(lane.guard_ns for lane in worlds[0].lanes))
-    if baseline is not None:
-        rows["identical"] = {w.surface: w.identical for w in worlds}
-        rows["max_diff_nm"] = {w.surface: w.max_diff_nm for w in worlds}
+            rows[f"{w.surface} {mode}"] = _row(w.lane.samples[mode])
+    rows["TorqueGuard.apply (flat)"] = _row(worlds[0].lane.guard_ns)
     if tick:
         rows["tick"] = {w.surface: _tick_row(w.ticker) for w in worlds}
     return rows
@@ -376,7 +277,7 @@ def run(
 def _tick_row(t: _Ticker) -> dict:
     floor = percentiles_us(t.floor_cpu)
     row = {"floor": floor, "floor_wall": percentiles_us(t.floor_wall)}
-    for name, job in zip(("handle", "ref_handle"), t.services, strict=False):
+    for name, job in zip(("handle",), t.services, strict=True):
         h = percentiles_us(job.cpu)
         row[name] = h
         row[f"{name}_wall"] = percentiles_us(job.wall)
@@ -386,14 +287,8 @@ def _tick_row(t: _Ticker) -> dict:
     return row
 
 
-def _row(samples: list[int], baseline: list[int] | None = None) -> dict:
-    row = percentiles_us(samples)
-    if baseline is not None:
-        ref = percentiles_us(baseline)
-        row["ref_p50_us"], row["ref_p99_us"] = ref["p50_us"], ref["p99_us"]
-        row["ratio_p50"] = row["p50_us"] / ref["p50_us"]
-        row["ratio_p99"] = row["p99_us"] / ref["p99_us"]
-    return row
+def _row(samples: list[int]) -> dict:
+    return percentiles_us(samples)
 
 
 def main() -> None:
@@ -401,51 +296,23 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="a short run, to try the bench")
     p.add_argument("--ticks", type=int, default=None, help="timed ticks per surface")
     p.add_argument(
-        "--against",
-        metavar="REF",
-        default=None,
-        help="also time the controller of git REF on the same states, side by side",
-    )
-    p.add_argument(
         "--config",
         metavar="TOML",
         default=None,
-        help="control-law config of the current tree's controller (default: built in)",
+        help="control-law config of the controller (default: built in)",
     )
     args = p.parse_args()
     config = None if args.config is None else load_toml(ControllerConfig, args.config)
     ticks = args.ticks or (3000 if args.quick else 30000)
     print(f"load average at start: {load_average()}")
     if args.config is not None:
-        print(f"current tree's controller with {args.config}")
-    with tempfile.TemporaryDirectory() as tmp:
-        baseline = load_baseline(args.against, Path(tmp)) if args.against else None
-        other = OtherLoad().start()
-        rows = run(ticks, baseline=baseline, config=config)
-    identical = rows.pop("identical", None)
-    max_diff = rows.pop("max_diff_nm", {})
+        print(f"controller with {args.config}")
+    other = OtherLoad().start()
+    rows = run(ticks, config=config)
     tick_rows = rows.pop("tick", {})
-    if baseline is None:
-        print(f"{'row':28s} {'p50':>8s} {'p99':>8s} {'max':>9s} [µs]      n")
-        for name, r in rows.items():
-            print(
-                f"{name:28s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['max_us']:9.1f} {r['n']:10d}"
-            )
-    else:
-        print(f"current tree against {args.against} [µs]; ratio = current / {args.against}")
-        print(f"{'row':28s} {'p50':>8s} {'ref p50':>8s} {'ratio':>6s} {'p99':>8s} {'ref p99':>8s}")
-        for name, r in rows.items():
-            print(
-                f"{name:28s} {r['p50_us']:8.1f} {r['ref_p50_us']:8.1f} {r['ratio_p50']:6.2f}"
-                f" {r['p99_us']:8.1f} {r['ref_p99_us']:8.1f}"
-            )
-        for surface, same in identical.items():
-            verdict = (
-                "identical to the bit on every tick"
-                if same
-                else f"DIFFERENT on some tick (at most {max_diff[surface]:.3g} N·m)"
-            )
-            print(f"torques on {surface}: {verdict}")
+    print(f"{'row':28s} {'p50':>8s} {'p99':>8s} {'max':>9s} [µs]      n")
+    for name, r in rows.items():
+        print(f"{name:28s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['max_us']:9.1f} {r['n']:10d}")
     if tick_rows:
         print()
         print("tick: ControllerService.handle (decode, step, guard, encode) against the lean")
@@ -458,9 +325,7 @@ def main() -> None:
                 f"{surface:8s} {'floor':16s} {f['p50_us']:8.1f} ({r['floor_wall']['p50_us']:5.1f})"
                 f" {'':6s} {f['p99_us']:8.1f}"
             )
-            for name, label in (("handle", "handle"), ("ref_handle", f"{args.against} handle")):
-                if name not in r:
-                    continue
+            for name, label in (("handle", "handle"),):
                 h, hw = r[name], r[f"{name}_wall"]["p50_us"]
                 same = "identical" if r[f"{name}_identical"] else "DIFFERENT"
                 q50, q99 = r[f"{name}_ratio_p50"], r[f"{name}_ratio_p99"]

@@ -243,8 +243,9 @@ def run_episode(lane: Path, scenario: Path, out: Path, extra_env: dict | None = 
     recorder under ``--record``); its evaluation, wall time and CPU per process."""
     c0, t0, sw0 = children_cpu_s(), time.monotonic(), children_switches()
     record = ["--record", str(RECORD[0] / out.stem)] if RECORD else []
+    cli = "comply" if (lane / "comply" / "cli.py").is_file() else "services"  # an older tree's
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out), *record],
+        [sys.executable, "-m", cli, "eval", str(scenario), "--json", str(out), *record],
         cwd=lane,
         env={**lane_env(lane), **(extra_env or {})},
         stdout=subprocess.PIPE,

@@ -11,7 +11,7 @@ floor, slack 1 ns
 pipeline  router, sim (``--mode realtime``, flat surface, 10 N), controller (``--controller``,
           default the project's default ``adaptive``) and supervisor (it sends the task the
           controller needs) as separate OS processes over Zenoh, started by
-          :class:`services.launcher.launcher.Launcher`; the period figures are the sim's own
+          :class:`comply.launcher.launcher.Launcher`; the period figures are the sim's own
           (its ``EPISODE`` line), measured by the same pacing code while it publishes states,
           drains commands and steps MuJoCo. The bench starts the router itself and subscribes
           to the states as an observer (a callback that stores the payload) before the services
@@ -40,8 +40,8 @@ from bench.osutil import set_timer_slack_ns, start_router, stop
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.keys import Keys
 from common.messages import State
-from common.transport import embedded_config, open_session
-from services.launcher.launcher import Launcher, LaunchPlan, free_port, run
+from common.transport import embedded_config, free_port, open_session
+from comply.launcher.launcher import Launcher, LaunchPlan, run
 
 DT_S = 0.001
 PUSH_N = 10.0

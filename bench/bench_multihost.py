@@ -133,7 +133,7 @@ def _ip(*args: str) -> None:
 
 
 def _die_with_parent() -> None:
-    from services.common_loop import die_with_parent
+    from common.process import die_with_parent
 
     die_with_parent()
 
@@ -359,8 +359,8 @@ def _open(zenoh_config: str | None):
 def pong_main(args: argparse.Namespace) -> int:
     """Answer every payload on ``<robot>/command`` with the same bytes on ``predictor/score``."""
     from common.keys import Keys
+    from common.process import StopFlag, set_timer_slack_ns
     from common.transport import Inbox, declare_alive
-    from services.common_loop import StopFlag, set_timer_slack_ns
 
     set_timer_slack_ns(1)
     stop = StopFlag()
@@ -383,8 +383,8 @@ def pong_main(args: argparse.Namespace) -> int:
 def ping_main(args: argparse.Namespace) -> int:
     """Read ``N`` lines on stdin; for each, time N round trips and print their ns as JSON."""
     from common.keys import Keys
+    from common.process import set_timer_slack_ns
     from common.transport import Inbox, declare_alive, wait_for_services
-    from services.common_loop import set_timer_slack_ns
 
     set_timer_slack_ns(1)
     keys = Keys(robot=args.robot)
@@ -439,7 +439,7 @@ def tap_main(args: argparse.Namespace) -> int:
     """Record an episode's messages where this process runs; print what a test waits for.
 
     Records (receive wall time, payload) of every key ``comply eval`` records
-    (``services.launcher.episode.RECORDED``). Prints one JSON line when it is subscribed
+    (``comply.launcher.episode.RECORDED``). Prints one JSON line when it is subscribed
     (``{"tap": "ready"}``), and then on each episode event, every 500 telemetry ticks, each
     change of the controller's mode or of its compliance (stiffness ≤ 2 %), each change of the
     supervisor's fail-safe flag and the first score after a pause of 0.5 s. After the episode's
@@ -450,8 +450,8 @@ def tap_main(args: argparse.Namespace) -> int:
 
     from common.keys import Keys
     from common.messages import DecodeStats, EpisodeEvent, Status, Telemetry, batch_rows
-    from services.common_loop import StopFlag
-    from services.launcher.episode import RECORDED, RECORDED_KEYS
+    from common.process import StopFlag
+    from comply.launcher.episode import RECORDED, RECORDED_KEYS
 
     stop = StopFlag()
     keys = Keys(robot=args.robot)
@@ -594,7 +594,7 @@ def cut_peer_main(args: argparse.Namespace) -> int:
     saw the token vanish.
     """
     from common.keys import Keys
-    from services.common_loop import StopFlag
+    from common.process import StopFlag
 
     stop = StopFlag()
     keys = Keys(robot=args.robot)

@@ -3,7 +3,7 @@
 Run: ``.venv/bin/python -m bench.bench_realtime [--quick] [--runs N] [--duration S]
 [--scenario FILE] [--floor-s S] [--no-lockstep] [--rt-priority N] [--record] [--json OUT]``.
 
-Each run is ``python -m services eval SCENARIO --mode realtime --json ...`` as a user would run
+Each run is ``comply eval SCENARIO --mode realtime --json ...`` as a user would run
 it (Bi-GRU detection with the shipped models, eval's defaults), the whole pipeline as processes
 on this machine: the sim paces itself at 1 kHz on the wall clock and never waits for the
 controller. Reported per run, from the evaluation and the sim's ``EPISODE`` figures in it
@@ -58,15 +58,15 @@ from bench.bench_lockstep import SERVICES, TreeCpu, children_cpu_s, lane_env
 from bench.bench_loop_jitter import floor_periods
 from bench.osutil import die_with_parent
 from bench.stats import OtherLoad, load_average, machine_probe, percentiles_us
-from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
-from services.common_loop import (
+from common.process import (
     ENV_RT_PRIORITY,
     LOOP_TIMER_SLACK_NS,
     cpus_from_env,
     set_cpus,
     set_rt_priority,
 )
-from services.launcher.collect import scenario_toml
+from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
+from comply.launcher.collect import scenario_toml
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "deploy" / "scenarios" / "demo.toml"
@@ -104,7 +104,7 @@ def run_eval(scenario: Path, mode: str, out: Path, rt_priority: int = 0) -> dict
     wall time, CPU per process and of the tree, the other processes' share of the machine."""
     load = OtherLoad().start()
     c0, t0 = children_cpu_s(), time.monotonic()
-    argv = ["-m", "services", "eval", str(scenario), "--mode", mode, "--json", str(out)]
+    argv = ["-m", "comply", "eval", str(scenario), "--mode", mode, "--json", str(out)]
     argv.append("--verbose")  # the services' lines: the episode's first and last tick
     if RECORD:
         argv += ["--record", str(RECORD[0] / out.stem)]

@@ -5,7 +5,7 @@ Run: ``.venv/bin/python -m bench.bench_recorder [--quick] [--duration S] [--flus
 One realtime episode per batching period (``--flush``, the recorder's ``--flush-s``), one after
 the other: router, sim (``--mode realtime``, flat surface, 10 N, a collision at half time),
 controller (``adaptive``), supervisor and recorder as separate OS processes over Zenoh,
-started by :class:`services.launcher.launcher.Launcher`. The sim waits for the recorder, so it
+started by :class:`comply.launcher.launcher.Launcher`. The sim waits for the recorder, so it
 records from tick 0.
 
 lag       per recorded State and Telemetry: the wall time when the recorder handed it to Rerun
@@ -48,7 +48,8 @@ import numpy as np
 from bench.bench_loop_jitter import realtime_scenario, summary_line
 from bench.osutil import spawn, start_router, stop
 from bench.stats import OtherLoad, load_average
-from services.launcher.launcher import Launcher, LaunchPlan, free_port
+from common.transport import free_port
+from comply.launcher.launcher import Launcher, LaunchPlan
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 AWAIT = "controller,supervisor,recorder"  # the sim starts once all three are alive

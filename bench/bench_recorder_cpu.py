@@ -49,8 +49,14 @@ from bench.bench_recorder import CLK_TCK
 from bench.bench_recorder_memory import Feed, archive, children
 from bench.stats import OtherLoad, load_average
 from common.keys import Keys
-from common.transport import ENV_CONFIG, ENV_CONNECT, open_session, router_config, wait_for_services
-from services.launcher.launcher import free_port
+from common.transport import (
+    ENV_CONFIG,
+    ENV_CONNECT,
+    free_port,
+    open_session,
+    router_config,
+    wait_for_services,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 IDLE_S = 3.0
@@ -162,7 +168,7 @@ def eval_run(lane: Path, duration_s: float, tmp: Path) -> dict:
 
     out = Path(tempfile.mkdtemp(dir=tmp))
     scenario = short_demo(lane, duration_s, out)
-    cmd = [sys.executable, "-m", "services", "eval", str(scenario), "--json", str(out / "e.json")]
+    cmd = [sys.executable, "-m", "comply", "eval", str(scenario), "--json", str(out / "e.json")]
     proc = subprocess.Popen(
         [*cmd, "--record", str(out / "runs")],
         cwd=lane,

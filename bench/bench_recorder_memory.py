@@ -48,8 +48,14 @@ from bench.synthetic import synthetic_state, synthetic_telemetry
 from common.bridge_log import BridgeLog
 from common.keys import Keys
 from common.messages import Command, EpisodeEvent, encode_batch
-from common.transport import ENV_CONFIG, ENV_CONNECT, open_session, router_config, wait_for_services
-from services.launcher.launcher import free_port
+from common.transport import (
+    ENV_CONFIG,
+    ENV_CONNECT,
+    free_port,
+    open_session,
+    router_config,
+    wait_for_services,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 WARMUP_S = 60.0

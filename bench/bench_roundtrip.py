@@ -59,8 +59,7 @@ from bench.receiver import Receiver
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common.keys import Keys
 from common.messages import Command, State
-from common.transport import Inbox, embedded_config, open_session, wait_for_subscriber
-from services.launcher.launcher import free_port
+from common.transport import Inbox, embedded_config, free_port, open_session, wait_for_subscriber
 
 STRATEGIES = ("inbox", "reader", "poll", "block", "spin", "queue")
 GIL_VARIANTS = ("none", "ring", "reader", "queue")
@@ -191,7 +190,7 @@ def sample_state(tick: int, rng: np.random.Generator) -> State:
 
 def echo(endpoint: str, schedule: list[str], trips: int) -> int:
     """The controller side: answer every State with a Command, block after block."""
-    set_timer_slack_ns(1)  # as every service loop (services/common_loop.py)
+    set_timer_slack_ns(1)  # as every service loop (common/process.py)
     session = open_session(embedded_config(endpoint))
     pub = session.declare_publisher(KEYS.command, express=True)
     tau = np.zeros(7)
@@ -522,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
         f"load average {load_average()}",
         flush=True,
     )
-    set_timer_slack_ns(1)  # as every service loop (services/common_loop.py)
+    set_timer_slack_ns(1)  # as every service loop (common/process.py)
     load = OtherLoad().start()
     if "trips" in parts:
         rows = run(trips, blocks, strategies)

@@ -164,7 +164,7 @@ def scorer_child(
     rate_hz: float, n_models: int, duration_s: float, poll_s: float, path: str = "onnx"
 ) -> dict:
     """The predictor's loop on wall-clock-paced telemetry for ``duration_s`` [s] (a child)."""
-    from services.common_loop import LOOP_TIMER_SLACK_NS, set_timer_slack_ns
+    from common.process import LOOP_TIMER_SLACK_NS, set_timer_slack_ns
 
     set_timer_slack_ns(LOOP_TIMER_SLACK_NS)
     torch.set_num_threads(1)

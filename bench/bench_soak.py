@@ -44,7 +44,7 @@ NAME = "soak"
 def scenario_file(folder: Path, duration_s: float) -> Path:
     """flat.toml with ``duration_s`` and the name ``soak``, validated, written to ``folder``."""
     from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
-    from services.launcher.collect import scenario_toml
+    from comply.launcher.collect import scenario_toml
 
     data = scenario_to_dict(load_scenario(FLAT))
     data["duration_s"] = duration_s
@@ -103,7 +103,7 @@ class Episode:
 
     def __init__(self, argv: list[str]) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services", "eval", *argv, "--verbose"],
+            [sys.executable, "-m", "comply", "eval", *argv, "--verbose"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

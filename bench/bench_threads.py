@@ -74,7 +74,7 @@ def run_once(duration_s: float, tmp: Path) -> dict:
     scenario = short_demo(ROOT, duration_s, tmp)
     c0 = children_cpu_s()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services", "eval", str(scenario), "--verbose",
+        [sys.executable, "-m", "comply", "eval", str(scenario), "--verbose",
          "--json", str(tmp / "evaluation.json")],
         cwd=ROOT, env=lane_env(ROOT), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
         text=True, preexec_fn=die_with_parent,

@@ -2,8 +2,8 @@
 
 Run: ``.venv/bin/python -m bench.bench_training [--quick] [--episodes N] [--epochs N]``.
 
-The windows are those ``comply train`` cuts (``common.forcemodel.dataset.split_windows``, the
-default :class:`~common.forcemodel.train.TrainConfig`: L = 20 samples of 33 ticks, a window end
+The windows are those ``comply train`` cuts (``comply.training.dataset.split_windows``, the
+default :class:`~comply.training.train.TrainConfig`: L = 20 samples of 33 ticks, a window end
 every 10 ticks, whole episodes held out for validation) from synthetic episodes of the flat
 scenario's size and shape: 45 s at 1 kHz, the first 2 s not normal, the tool circling at
 0.0785 m/s and friction of 5 N against the motion. Epoch cost depends only on the number of
@@ -28,10 +28,10 @@ import numpy as np
 import torch
 
 from bench.stats import OtherLoad, load_average
-from common.forcemodel.dataset import Dataset, make_meta, split_windows, table_from_columns
 from common.forcemodel.net import ForceNet
-from common.forcemodel.train import TrainConfig, mean_nll, train_epoch
 from common.forcemodel.windows import sample_ticks
+from comply.training.dataset import Dataset, make_meta, split_windows, table_from_columns
+from comply.training.train import TrainConfig, mean_nll, train_epoch
 
 DT_S = 0.001
 

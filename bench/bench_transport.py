@@ -77,8 +77,7 @@ from bench.stats import OtherLoad, load_average, percentiles_us
 from common.auth import RunCredentials
 from common.keys import Keys
 from common.messages import Command, State
-from common.transport import embedded_config, open_session, router_config
-from services.launcher.launcher import free_port
+from common.transport import embedded_config, free_port, open_session, router_config
 
 KEYS = Keys()
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")

@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 from common.errors import ComplyError
-from services.common_loop import die_with_parent, set_timer_slack_ns
+from common.process import die_with_parent, set_timer_slack_ns
 from services.recorder.viewer import stop_server as stop
 from services.recorder.viewer import wait_listening
 

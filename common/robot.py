@@ -23,7 +23,9 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cmeel  # shipped with example-robot-data
 import numpy as np
+import pinocchio as pin
 
 from common.errors import ConfigError
 
@@ -97,8 +99,6 @@ class JointSpec:
 @functools.cache
 def panda_description_dir() -> Path:
     """Folder of example-robot-data's ``panda_description`` (URDF and meshes)."""
-    import cmeel  # shipped with example-robot-data
-
     base = Path(cmeel.__file__).resolve().parent
     candidates = [
         base.parent / "cmeel.prefix/share/example-robot-data/robots/panda_description",
@@ -228,8 +228,6 @@ class RobotModel:
     """
 
     def __init__(self, tool: ToolSpec = ToolSpec(), joints: JointSpec = JointSpec()) -> None:
-        import pinocchio as pin
-
         self._pin = pin
         self.tool = tool
         self.joints = joints

@@ -25,6 +25,8 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import IO, Any, ClassVar
 
+import numpy as np
+
 from common import messages as wire
 from common.errors import ConfigError
 from common.pattern import PATTERNS
@@ -536,8 +538,6 @@ class Drag(Disturbance):
         s = min(v·(t − at_s), travel), its magnitude at most ``magnitude_n`` (the ramps let go
         of it smoothly at the end).
         """
-        import numpy as np
-
         d = np.asarray(self.direction, dtype=float)
         cap = self.magnitude_n(t_s)
         if self.hand_stiffness_n_per_m == 0.0:

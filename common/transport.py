@@ -21,6 +21,7 @@ import json
 import math
 import os
 import secrets
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -411,3 +412,10 @@ def wait_for_subscriber(
             return False
         time.sleep(0.01)
     return True
+
+
+def free_port() -> int:
+    """A TCP port on loopback that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -126,8 +126,7 @@ def test_the_sim_logs_every_state_and_each_command_in_the_codecs_form(tmp_path):
 
     from bench.bench_realtime import cut_scenario
     from common.keys import Keys
-    from common.transport import open_session, router_config
-    from services.launcher.launcher import free_port
+    from common.transport import free_port, open_session, router_config
 
     repo = Path(__file__).resolve().parent.parent
     scenario = cut_scenario(repo / "deploy" / "scenarios" / "flat.toml", 0.1, tmp_path)

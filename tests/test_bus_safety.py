@@ -28,10 +28,10 @@ from common.messages import (
     Telemetry,
     batch_rows,
 )
-from common.transport import declare_alive, embedded_config, open_session, router_config
-from services.common_loop import RejectLog
-from services.launcher.launcher import Launcher, LaunchPlan, free_port
-from services.predictor.client import query_models
+from common.process import RejectLog
+from common.transport import declare_alive, embedded_config, free_port, open_session, router_config
+from comply.launcher.launcher import Launcher, LaunchPlan
+from comply.models_client import query_models
 from services.predictor.requests import ModelsRequest
 
 pytestmark = pytest.mark.processes
@@ -484,7 +484,8 @@ VARYING = ("loop", "realtime_factor", "rejected_messages", "predictor")
 
 
 def test_far_future_messages_change_no_lockstep_evaluation(tmp_path):
-    from services.launcher.episode import DEFAULT_DETECTION, evaluate_record, run_episode
+    from comply.launcher.detection import DEFAULT_DETECTION
+    from comply.launcher.episode import evaluate_record, run_episode
 
     scenario = tmp_path / "forged.toml"
     scenario.write_text(FORGED_SCENARIO)

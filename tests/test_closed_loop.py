@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.episode import Detection, run_eval
+from comply.launcher.detection import Detection
+from comply.launcher.episode import run_eval
 
 pytestmark = pytest.mark.processes
 

@@ -1,4 +1,4 @@
-"""services.common_loop: the CPUs of the 1 kHz path and of the other services ($COMPLY_RT_CPUS,
+"""common.process: the CPUs of the 1 kHz path and of the other services ($COMPLY_RT_CPUS,
 $COMPLY_CPUS, --cpus), and what a launcher's children inherit of its CPUs and priority."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from common.errors import ConfigError
-from services.common_loop import (
+from common.process import (
     CPU_SERVICES,
     ENV_CPUS,
     ENV_RT_CPUS,
@@ -25,8 +25,8 @@ from services.common_loop import (
     parse_cpus,
     service_cpus_var,
 )
-from services.launcher import launcher as launcher_module
-from services.launcher.launcher import Launcher, LaunchPlan
+from comply.launcher import launcher as launcher_module
+from comply.launcher.launcher import Launcher, LaunchPlan
 
 ALL = sorted(INHERITED_CPUS)
 REPO = Path(__file__).resolve().parent.parent
@@ -96,7 +96,7 @@ def test_the_process_and_its_later_threads_run_on_the_cpus():
     code = textwrap.dedent(
         f"""
         import os, threading
-        from services.common_loop import set_cpus
+        from common.process import set_cpus
         before = threading.Thread(target=lambda: __import__("time").sleep(0.5))
         before.start()
         set_cpus(frozenset({{{ALL[-1]}}}))
@@ -136,7 +136,7 @@ def test_a_launchers_children_get_back_what_it_could_use():
     code = textwrap.dedent(
         f"""
         import os, subprocess, sys
-        from services.launcher.launcher import _child_setup
+        from comply.launcher.launcher import _child_setup
         os.sched_setaffinity(0, {{{ALL[-1]}}})
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(3))
@@ -176,7 +176,8 @@ def test_a_lockstep_eval_runs_sim_and_controller_on_one_cpu_and_the_others_apart
     tmp_path, monkeypatch
 ):
     from bench.bench_realtime import cut_scenario
-    from services.launcher.episode import NO_DETECTION, run_eval
+    from comply.launcher.detection import NO_DETECTION
+    from comply.launcher.episode import run_eval
 
     for name in (ENV_CPUS, ENV_RT_CPUS, *(service_cpus_var(s) for s in CPU_SERVICES)):
         monkeypatch.delenv(name, raising=False)

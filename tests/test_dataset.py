@@ -1,4 +1,4 @@
-"""Episode datasets (common/forcemodel/dataset.py): the Parquet round trip, validation errors,
+"""Episode datasets (comply/training/dataset.py): the Parquet round trip, validation errors,
 window selection and the train / validation split."""
 
 from __future__ import annotations
@@ -14,7 +14,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from common.forcemodel.dataset import (
+from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES
+from common.forcemodel.windows import windows_at
+from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
+from comply.training.dataset import (
     COLUMNS,
     META_KEY,
     Dataset,
@@ -28,9 +31,6 @@ from common.forcemodel.dataset import (
     window_ends,
     write_dataset,
 )
-from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES
-from common.forcemodel.windows import windows_at
-from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 
 SCENARIO = {
     "name": "synthetic",
@@ -286,7 +286,7 @@ def test_disturbance_labels_use_half_open_windows():
 
 @pytest.mark.parametrize("path", sorted(Path("deploy/scenarios").glob("*.toml")), ids=str)
 def test_seeded_scenario_copy_loads_as_the_scenario_with_that_seed(path: Path):
-    from services.launcher.collect import scenario_toml, with_seed
+    from comply.launcher.collect import scenario_toml, with_seed
 
     scenario = load_scenario(path)
     text = scenario_toml(with_seed(scenario, 12345))
@@ -294,7 +294,7 @@ def test_seeded_scenario_copy_loads_as_the_scenario_with_that_seed(path: Path):
 
 
 def test_seeded_scenario_copy_keeps_any_name():
-    from services.launcher.collect import scenario_toml, with_seed
+    from comply.launcher.collect import scenario_toml, with_seed
 
     # TOML's special characters; a backslash or a control character is no scenario name
     scenario = scenario_from_dict({"name": 'wipe "🧽" é \'#[x] = {y}'})
@@ -304,7 +304,7 @@ def test_seeded_scenario_copy_keeps_any_name():
 
 @pytest.mark.processes
 def test_collect_runs_episodes_over_zenoh_with_consecutive_seeds(tmp_path: Path):
-    from services.launcher.collect import collect
+    from comply.launcher.collect import collect
 
     scenario = tmp_path / "short.toml"
     scenario.write_text(
@@ -337,7 +337,7 @@ def test_offline_evaluation_weighs_each_window_as_the_predictor_does():
     window whose newest half reaches into recovery."""
     from types import SimpleNamespace
 
-    from common.forcemodel.evaluate import judging_weights
+    from comply.training.evaluate import judging_weights
 
     def model(modes):
         cfg = SimpleNamespace(window=20)
@@ -354,8 +354,8 @@ def test_offline_evaluation_weighs_each_window_as_the_predictor_does():
 def test_a_version_1_file_reads_without_the_friction_estimate_and_a_model_needing_it_refuses_it(
     tmp_path: Path,
 ):
-    from common.forcemodel.dataset import cut_windows
     from common.forcemodel.repository import INPUT_SETS
+    from comply.training.dataset import cut_windows
 
     ds = _dataset()
     old = ds.table.drop_columns(["friction_mu"]).replace_schema_metadata(

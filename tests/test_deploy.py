@@ -28,7 +28,7 @@ from bench.bench_multihost import render as render_config
 from common.auth import ROLES, access_control
 from common.errors import TransportError
 from common.transport import load_config
-from services import router
+from services.router import service as router
 
 REPO = Path(__file__).resolve().parent.parent
 ZENOH_DIR = REPO / "deploy" / "zenoh"

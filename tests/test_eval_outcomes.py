@@ -1,5 +1,5 @@
 """``comply eval`` when things go wrong: outputs refused up front, services that die, signals,
-forged or partial streams, the recorder's verdict (services/launcher/episode.py, streams.py,
+forged or partial streams, the recorder's verdict (comply/launcher/episode.py, streams.py,
 outputs.py)."""
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ import pytest
 from common.errors import ConfigError
 from common.messages import EpisodeEvent, Mode, Score, State, Status, Telemetry
 from common.scenario import scenario_from_dict
-from services.launcher.episode import (
+from comply.launcher.episode import (
     EXIT_INCOMPLETE,
     EpisodeRecord,
     evaluate_record,
 )
-from services.launcher.outputs import check_json_path, check_record_dir, recording_status
-from services.launcher.streams import EpisodeStreams
+from comply.launcher.outputs import check_json_path, check_record_dir, recording_status
+from comply.launcher.streams import EpisodeStreams
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -192,7 +192,7 @@ def test_messages_beyond_the_episode_clock_are_rejected_and_never_used():
 
 
 def test_an_episode_with_nothing_recorded_is_still_evaluated():
-    from services.launcher.episode import Detection
+    from comply.launcher.detection import Detection
 
     scenario = _scenario()
     streams = EpisodeStreams(scenario, dt_s=0.001)
@@ -239,7 +239,7 @@ def test_the_relative_scores_of_normal_wiping_are_reported():
     for k in range(0, 3000, 11):
         streams.add("score", _score(k, special.get(k, -0.5), references=[-1.0]))
     streams.add("score", _score(3000, -50.0))  # no references: no relative score
-    from services.launcher.episode import Detection
+    from comply.launcher.detection import Detection
 
     record = EpisodeRecord.from_streams(streams, scenario, "adaptive", detection=Detection())
     rel = evaluate_record(record)["predictor"]["relative_score_normal"]
@@ -320,7 +320,7 @@ def test_recording_status_from_the_recorders_lines(tmp_path):
 
 def _comply_eval(*args: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "services", "eval", *args],
+        [sys.executable, "-m", "comply", "eval", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -1,4 +1,4 @@
-"""Episode metrics (services/supervisor/evaluation.py) and `comply eval` over real processes."""
+"""Episode metrics (comply/evaluation.py) and `comply eval` over real processes."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 
 from common.pattern import pattern_uv
 from common.scenario import scenario_from_dict
-from services.launcher.episode import run_eval
-from services.supervisor.evaluation import EvalConfig, normal_mask, path_distance_m, rms
+from comply.evaluation import EvalConfig, normal_mask, path_distance_m, rms
+from comply.launcher.episode import run_eval
 
 
 def _scenario(disturbances=(), duration_s=10.0):
@@ -100,7 +100,7 @@ def _timeline(segments, dt=0.001):
 def _events(duration_s, disturbances, segments, onsets_s=None) -> dict:
     """``disturbance_events`` of a scenario with ``disturbances`` and a ``_timeline``."""
     from common.scenario import scenario_from_dict
-    from services.supervisor.evaluation import disturbance_events
+    from comply.evaluation import disturbance_events
 
     sc = scenario_from_dict({"name": "x", "duration_s": duration_s, "disturbances": disturbances})
     return disturbance_events(sc.disturbances, onsets_s or {}, *_timeline(segments))
@@ -160,7 +160,7 @@ def test_resuming_only_after_the_next_disturbance_does_not_count_for_the_first()
 
 def test_a_stiff_robot_off_the_surface_has_not_resumed() -> None:
     from common.scenario import scenario_from_dict
-    from services.supervisor.evaluation import disturbance_events
+    from comply.evaluation import disturbance_events
 
     sc = scenario_from_dict(
         {"name": "x", "duration_s": 20.0, "disturbances": [{"kind": "drag", "at_s": 5.0}]}
@@ -188,7 +188,7 @@ def test_a_missed_disturbance_has_no_detection() -> None:
 
 
 def test_decision_false_alarms_are_the_supervisor_switches_outside_disturbances():
-    from services.supervisor.evaluation import ModeSwitch, decision_false_alarms
+    from comply.evaluation import ModeSwitch, decision_false_alarms
 
     sc = _scenario([{"kind": "block", "at_s": 4.0, "duration_s": 1.0}], duration_s=20.0)
     switches = [
@@ -210,7 +210,7 @@ def test_decision_false_alarms_are_the_supervisor_switches_outside_disturbances(
 
 
 def test_each_false_alarm_names_the_mode_it_stopped():
-    from services.supervisor.evaluation import (
+    from comply.evaluation import (
         ModeSwitch,
         decision_false_alarms,
         false_alarm_origins,
@@ -234,7 +234,7 @@ def test_each_false_alarm_names_the_mode_it_stopped():
 
 
 def test_compliant_without_cause_counts_soft_time_outside_the_windows():
-    from services.supervisor.evaluation import compliant_without_cause_s
+    from comply.evaluation import compliant_without_cause_s
 
     sc = _scenario([{"kind": "drag", "at_s": 4.0, "duration_s": 1.0}], duration_s=20.0)
     t = np.arange(0.0, 20.0, 0.001)
@@ -259,7 +259,7 @@ def test_false_alarms_count_the_detector_whatever_the_controller_applies(tmp_pat
     """A force-threshold detector at 0.01 N calls every normal tick abnormal. A fixed-gain
     controller applies none of its switches: they are false alarms all the same, and the
     robot was never compliant; the adaptive controller applies each and goes soft."""
-    from services.launcher.episode import Detection
+    from comply.launcher.detection import Detection
 
     path = tmp_path / "always_alarmed.toml"
     path.write_text(ALWAYS_ALARMED)

@@ -18,14 +18,6 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from common.errors import ModelError, ModelFileError
-from common.forcemodel.dataset import Windows
-from common.forcemodel.evaluate import (
-    average_ranks,
-    coverage_3sigma,
-    roc_auc,
-    standardised_rms,
-    window_outputs,
-)
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import (
     MANIFEST_FILE,
@@ -39,6 +31,14 @@ from common.forcemodel.repository import (
 )
 from common.forcemodel.sumrule import combine, mode_span, weights_in_mode
 from common.forcemodel.windows import window_of_recent, windows_at
+from comply.training.dataset import Windows
+from comply.training.evaluate import (
+    average_ranks,
+    coverage_3sigma,
+    roc_auc,
+    standardised_rms,
+    window_outputs,
+)
 
 # --------------------------------------------------------------------------- NetConfig
 

@@ -42,7 +42,7 @@ def _untimed(evaluation: dict) -> dict:
 def test_the_golden_episode_evaluates_as_recorded(tmp_path):
     out = tmp_path / "eval.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "services", "eval", str(GOLDEN / "collision.toml"),
+        [sys.executable, "-m", "comply", "eval", str(GOLDEN / "collision.toml"),
          "--json", str(out)],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from services.launcher.launcher import Child, Launcher, LaunchPlan, _episode_line
+from comply.launcher.launcher import Child, Launcher, LaunchPlan, _episode_line
 
 
 class _Proc:

@@ -50,8 +50,9 @@ from common.messages import (
     batch_rows,
 )
 from common.scenario import load_scenario
-from services.launcher.episode import RECORDED, Detection, EpisodeRecord, evaluate_record
-from services.launcher.streams import EpisodeStreams
+from comply.launcher.detection import Detection
+from comply.launcher.episode import RECORDED, EpisodeRecord, evaluate_record
+from comply.launcher.streams import EpisodeStreams
 from services.sim.service import SimServiceConfig
 
 pytestmark = pytest.mark.processes
@@ -187,7 +188,6 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
     with Testbed(tmp_path) as tb:
         cfg = {n: str(tb.service_config(n)) for n in ("sim", "controller", "predictor",
                                                        "supervisor", "recorder")}  # fmt: skip
-        svc = [sys.executable, "-m", "services"]
         tap = tb.spawn("operator", ["-m", "bench.bench_multihost", "tap", "--out", str(dump),
                                     "--zenoh-config", cfg["recorder"]])  # fmt: skip
         waiter = Waiter(LineReader(tap))
@@ -211,8 +211,9 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
             # Hot-swap across hosts: the operator loads a model into the compute host's
             # predictor through the models queryable, with `comply models`.
             load = subprocess.run(
-                ["ip", "netns", "exec", tb.ns["operator"], *svc, "models", "load", "recovery@v5",
-                 "--json", "--timeout", "120", "--zenoh-config", cfg["supervisor"]],
+                ["ip", "netns", "exec", tb.ns["operator"], sys.executable, "-m", "comply",
+                 "models", "load", "recovery@v5", "--json", "--timeout", "120",
+                 "--zenoh-config", cfg["supervisor"]],
                 capture_output=True, text=True, cwd=REPO, timeout=300,
             )  # fmt: skip
             assert load.returncode == 0, load.stdout + load.stderr

@@ -1,5 +1,6 @@
-"""common.observer.MomentumObserver against MuJoCo: the residual converges to the external joint
-torques, whatever the arm's motion, and the tool's measured wrench can be taken out of it."""
+"""services.predictor.observer.MomentumObserver against MuJoCo: the residual converges to the
+external joint torques, whatever the arm's motion, and the tool's measured wrench can be taken
+out of it."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from common.observer import MomentumObserver
 from common.robot import RobotModel
 from common.scenario import scenario_from_dict
+from services.predictor.observer import MomentumObserver
 from services.sim.bridge import SimRobot
 
 FREE = {"name": "observer", "duration_s": 5.0, "surface": {"center_m": [0.5, 0.0, 0.0]}}

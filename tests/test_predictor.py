@@ -730,7 +730,7 @@ def test_force_threshold_baseline_streams_scores_like_a_model():
 
 
 def test_the_services_timing_summary_is_strict_json_also_without_samples():
-    from services.common_loop import percentiles_us
+    from common.process import percentiles_us
 
     none = percentiles_us([])
     assert none == {"p50_us": None, "p99_us": None, "max_us": None}

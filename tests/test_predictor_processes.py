@@ -29,10 +29,9 @@ from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import FORMAT, save_model, sha256_of
 from common.keys import Keys
 from common.messages import Score, Telemetry
-from common.transport import alive_services, embedded_config, open_session, router_config
-from services.common_loop import die_with_parent
-from services.launcher.launcher import free_port
-from services.predictor.client import query_models
+from common.process import die_with_parent
+from common.transport import alive_services, embedded_config, free_port, open_session, router_config
+from comply.models_client import query_models
 from services.predictor.requests import ModelsRequest
 
 pytestmark = pytest.mark.processes
@@ -222,7 +221,7 @@ def test_hot_swap_while_scoring(tmp_path):
         # The command line, side by side: list (exit 0), unloading what is not served (exit 1).
         cli = [
             subprocess.Popen(
-                [sys.executable, "-m", "services", "models", *argv],
+                [sys.executable, "-m", "comply", "models", *argv],
                 env=env,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
@@ -295,7 +294,7 @@ def _models_list(port: int) -> subprocess.CompletedProcess:
     env.pop("ZENOH_CONFIG", None)
     env.pop("COMPLY_ZENOH_CREDENTIALS", None)
     return subprocess.run(
-        [sys.executable, "-m", "services", "models", "list", "--timeout", "1"],
+        [sys.executable, "-m", "comply", "models", "list", "--timeout", "1"],
         env=env,
         capture_output=True,
         text=True,

@@ -16,8 +16,8 @@ import pytest
 
 from common.keys import Keys
 from common.messages import State
-from common.transport import open_session, router_config
-from services.launcher.launcher import Launcher, LaunchPlan, free_port, run
+from common.transport import free_port, open_session, router_config
+from comply.launcher.launcher import Launcher, LaunchPlan, run
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -188,7 +188,7 @@ def test_a_crashing_service_stops_everything(tmp_path):
 def test_killing_the_launcher_leaves_no_orphans(tmp_path):
     scenario = _scenario(tmp_path, duration=120.0)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services", "up", "--scenario", str(scenario)],
+        [sys.executable, "-m", "comply", "up", "--scenario", str(scenario)],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -238,7 +238,7 @@ def _describe(pid: int) -> str:
 
 _HUNG_SHUTDOWN = """
 import time
-from services.common_loop import StopFlag
+from common.process import StopFlag
 stop = StopFlag()
 print("ready", flush=True)
 while not stop:
@@ -251,7 +251,7 @@ time.sleep(60)  # a shutdown that hangs
 def test_sigterm_bounds_a_hung_shutdown():
     # What the kernel sends a service when the launcher dies (PR_SET_PDEATHSIG); nobody
     # escalates after it, so the service must end by itself even if its shutdown hangs.
-    from services.common_loop import TERM_EXIT_S
+    from common.process import TERM_EXIT_S
 
     proc = subprocess.Popen(
         [sys.executable, "-c", _HUNG_SHUTDOWN], stdout=subprocess.PIPE, text=True, cwd=REPO
@@ -270,14 +270,14 @@ def test_comply_validate_cli(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[surface]\nshape = "cube"\n')
     ok = subprocess.run(
-        [sys.executable, "-m", "services", "validate", str(good)],
+        [sys.executable, "-m", "comply", "validate", str(good)],
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert ok.returncode == 0, ok.stderr
     fail = subprocess.run(
-        [sys.executable, "-m", "services", "validate", str(good), str(bad)],
+        [sys.executable, "-m", "comply", "validate", str(good), str(bad)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -290,7 +290,7 @@ def test_comply_validate_cli(tmp_path):
 def _comply(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:
     """``comply ARGS`` as a process from the repository's root, its output captured."""
     return subprocess.run(
-        [sys.executable, "-m", "services", *args],
+        [sys.executable, "-m", "comply", *args],
         capture_output=True,
         text=True,
         timeout=timeout_s,
@@ -338,7 +338,8 @@ def test_the_controller_service_refuses_a_bad_config(tmp_path):
 
 
 def test_the_controller_config_is_passed_to_the_controller_service(tmp_path, monkeypatch):
-    from services.launcher.episode import NO_DETECTION, episode_services
+    from comply.launcher.detection import NO_DETECTION
+    from comply.launcher.episode import episode_services
 
     monkeypatch.chdir(tmp_path)  # a relative path is made absolute: services may run elsewhere
     services = episode_services("s.toml", "adaptive", NO_DETECTION, "c.toml")
@@ -348,8 +349,8 @@ def test_the_controller_config_is_passed_to_the_controller_service(tmp_path, mon
 
 
 def test_comply_up_passes_the_controller_config_to_the_controller(tmp_path, monkeypatch):
-    import services.launcher.launcher as launcher_module
-    from services import cli
+    import comply.launcher.up as up_module
+    from comply import cli
 
     (tmp_path / "c.toml").write_text("feedforward_inertia = 1.0\n")
     plans = []
@@ -362,7 +363,7 @@ def test_comply_up_passes_the_controller_config_to_the_controller(tmp_path, monk
         plans.append(plan)
         return 0, NoLauncher()
 
-    monkeypatch.setattr(launcher_module, "run", run)
+    monkeypatch.setattr(up_module, "run", run)
     monkeypatch.chdir(tmp_path)
     scenario = str(ROOT / "deploy/scenarios/flat.toml")
     assert cli.main(["up", "--scenario", scenario, "--controller-config", "c.toml"]) == 0

@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 
 from common.scenario import load_scenario
-from services.cli import build_parser
-from services.launcher.episode import Detection, run_eval, scenario_in_mode
+from comply.cli import build_parser
+from comply.launcher.detection import Detection
+from comply.launcher.episode import run_eval, scenario_in_mode
 from services.sim.service import AGE_BUCKETS, FRESH_TICKS, CommandAges, SimServiceConfig
 
 MODELS = str(Path(__file__).resolve().parent.parent / "models")
@@ -99,17 +100,15 @@ def test_scenario_in_mode_is_the_same_scenario_but_for_its_mode(tmp_path):
 
 
 def test_the_command_line_asks_for_realtime():
-    parser = build_parser()
-    assert parser.parse_args(["demo", "--realtime"]).realtime
-    assert not parser.parse_args(["demo"]).realtime
+    assert build_parser("demo").parse_args(["demo", "--realtime"]).realtime
+    assert not build_parser("demo").parse_args(["demo"]).realtime
+    parser = build_parser("eval")
     assert parser.parse_args(["eval", "x.toml", "--mode", "realtime"]).mode == "realtime"
     assert parser.parse_args(["eval", "x.toml"]).mode is None
 
 
 def test_comply_demo_realtime_runs_the_demo_in_realtime(monkeypatch, tmp_path, capsys):
-    import services.cli as cli
-    import services.launcher.episode as episode
-    import services.launcher.outputs as outputs
+    import comply.launcher.demo as demo
 
     seen = {}
 
@@ -117,19 +116,20 @@ def test_comply_demo_realtime_runs_the_demo_in_realtime(monkeypatch, tmp_path, c
         seen.update(kw, path=path)
         return 0, {"complete": True, "incomplete_reason": None}
 
-    monkeypatch.setattr(episode, "run_eval", fake_run_eval)
-    monkeypatch.setattr(episode, "print_evaluation", lambda result: None)
-    monkeypatch.setattr(outputs, "check_record_dir", lambda *a: None)
+    monkeypatch.setattr(demo, "run_eval", fake_run_eval)
+    monkeypatch.setattr(demo, "print_evaluation", lambda result: None)
+    monkeypatch.setattr(demo, "check_record_dir", lambda *a: None)
     runs = tmp_path / "repo"
-    monkeypatch.setattr(cli, "REPO", runs)
-    monkeypatch.setattr(cli, "DEMO_SCENARIO", runs / "deploy" / "scenarios" / "demo.toml")
-    args = cli.build_parser().parse_args(["demo", "--realtime", "--detector", "none"])
-    assert cli._demo(args) == 0
+    monkeypatch.setattr(demo, "REPO", runs)
+    monkeypatch.setattr(demo, "RUNS_DIR", runs / "runs")
+    monkeypatch.setattr(demo, "DEMO_SCENARIO", runs / "deploy" / "scenarios" / "demo.toml")
+    args = build_parser("demo").parse_args(["demo", "--realtime", "--detector", "none"])
+    assert demo.main(args) == 0
     assert seen["mode"] == "realtime"
     assert seen["path"].endswith("demo.toml")
     assert "in realtime" in capsys.readouterr().out
-    args = cli.build_parser().parse_args(["demo", "--detector", "none"])
-    cli._demo(args)
+    args = build_parser("demo").parse_args(["demo", "--detector", "none"])
+    demo.main(args)
     assert seen["mode"] is None  # the demo's own mode (lockstep)
 
 

@@ -19,8 +19,9 @@ import pytest
 from common.keys import Keys
 from common.messages import EpisodeEvent, Mode, Reason, Score, State, Status, Telemetry, batch_rows
 from common.robot import Q_READY
-from services.launcher.episode import Tap
-from services.launcher.launcher import LaunchPlan, free_port, run
+from common.transport import free_port
+from comply.launcher.episode import Tap
+from comply.launcher.launcher import LaunchPlan, run
 from services.recorder.mapping import (
     MAPPINGS,
     STATE_VECTORS,
@@ -403,7 +404,7 @@ def test_malformed_payloads_are_counted_and_recording_goes_on(recorded):
 def test_comply_plot_writes_the_panels(recorded, tmp_path):
     from argparse import Namespace
 
-    from services.recorder.plot import main
+    from comply.plot import main
 
     args = Namespace(
         run=[str(recorded.rrd)], runs="runs", out=str(tmp_path), compare=None, labels=None

@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.launcher.episode import Detection, check_models, episode_services
-from services.launcher.launcher import LaunchPlan, run
+from comply.launcher.detection import Detection, check_models
+from comply.launcher.episode import episode_services
+from comply.launcher.launcher import LaunchPlan, run
 from services.recorder.mapping import MODE_COLORS
 from services.recorder.readback import read_tracks
 

@@ -27,11 +27,10 @@ from bench.synthetic import synthetic_state, synthetic_telemetry
 from common.bridge_log import BridgeLog
 from common.keys import Keys
 from common.messages import EpisodeEvent
-from common.transport import ENV_CONFIG, ENV_CONNECT, open_session, router_config
-from services.launcher.launcher import free_port
+from common.transport import ENV_CONFIG, ENV_CONNECT, free_port, open_session, router_config
+from services.recorder.layout import SEGMENTS, segment_files
 from services.recorder.readback import has_blueprint, read_tracks, recording_ids, row_counts
 from services.recorder.recording_id import recording_id, resolve_recording
-from services.recorder.segments import SEGMENTS, segment_files
 
 REPO = Path(__file__).resolve().parent.parent
 SCENARIO = "durable"
@@ -267,7 +266,7 @@ def test_a_killed_recorder_leaves_segments_that_verify_up_to_1s_before_the_kill(
 def test_comply_recover_joins_the_segments_into_a_verified_recording(killed_and_restarted):
     k = killed_and_restarted
     proc = subprocess.run(
-        [sys.executable, "-m", "services", "recover", str(k.killed)],
+        [sys.executable, "-m", "comply", "recover", str(k.killed)],
         capture_output=True,
         text=True,
         timeout=300,
@@ -451,8 +450,8 @@ def test_a_failed_segment_is_counted_and_the_next_one_written(tmp_path, monkeypa
 
 
 def test_the_lag_sample_and_the_tool_path_stay_bounded():
+    from common.samples import Reservoir
     from services.recorder.mapping import MAPPINGS, MapContext, MappingConfig
-    from services.samples import Reservoir
 
     r = Reservoir(10_000)
     x = np.random.default_rng(1).exponential(size=1_000_000)

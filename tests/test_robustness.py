@@ -1,4 +1,4 @@
-"""`comply robustness`: the report of sampled episodes (services/launcher/robustness.py)."""
+"""`comply robustness`: the report of sampled episodes (comply/launcher/robustness.py)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import json
 
 import pytest
 
-from common.sampler import sample_scenarios
-from services.launcher import robustness
+from comply.launcher import robustness
+from comply.sampler import sample_scenarios
 
 
 def _event(kind, at_s, latency_ms=None, resumed_s=None, onset_s="at"):
@@ -90,8 +90,9 @@ KEPT = ("force_rmse_n", "path_rmse_m", "events", "false_alarms", "transitions", 
 def test_comply_robustness_runs_sampled_episodes_and_writes_the_report(tmp_path):
     """Two jobs at a time, each episode its own processes and router; a lockstep episode run
     beside another gives what it gives alone."""
-    from services.cli import build_parser, detection_from_args
-    from services.launcher.episode import run_eval
+    from comply.cli import build_parser
+    from comply.launcher.detection import detection_from_args
+    from comply.launcher.episode import run_eval
 
     ranges = tmp_path / "envelope.toml"
     ranges.write_text(ENVELOPE)

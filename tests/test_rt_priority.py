@@ -1,4 +1,4 @@
-"""services.common_loop: the SCHED_FIFO priority of the 1 kHz path ($COMPLY_RT_PRIORITY,
+"""common.process: the SCHED_FIFO priority of the 1 kHz path ($COMPLY_RT_PRIORITY,
 --rt-priority)."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 import pytest
 
 from common.errors import ConfigError
-from services.common_loop import (
+from common.process import (
     ENV_RT_PRIORITY,
     add_common_arguments,
     rt_priority_from_env,
@@ -62,7 +62,7 @@ def test_without_the_right_it_warns_and_goes_on(monkeypatch, caplog):
 def test_the_process_and_its_later_threads_run_under_sched_fifo():
     code = (
         "import os, threading\n"
-        "from services.common_loop import set_rt_priority\n"
+        "from common.process import set_rt_priority\n"
         "assert set_rt_priority(3)\n"
         "seen = []\n"
         "t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))\n"
@@ -85,13 +85,13 @@ def test_the_evaluations_callbacks_leave_the_routers_priority():
         "import os, threading\n"
         "from common.keys import Keys\n"
         "from common.auth import RunCredentials\n"
-        "from services.common_loop import set_rt_priority\n"
-        "from services.launcher.episode import Tap\n"
-        "from services.launcher.launcher import free_port\n"
+        "from common.process import set_rt_priority\n"
+        "from comply.launcher.episode import Tap\n"
+        "from common.transport import free_port\n"
         "assert set_rt_priority(3)\n"
         "tap = Tap(Keys(), port=free_port(), auth=None)\n"
         "seen = []\n"
-        "import services.launcher.episode as e\n"
+        "import comply.launcher.episode as e\n"
         "def watch(sample):\n"
         "    seen.append(os.sched_getscheduler(0))\n"
         "sub = tap.session.declare_subscriber(Keys().state_log,"

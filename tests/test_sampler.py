@@ -1,4 +1,4 @@
-"""common.sampler and `comply sample`: scenarios drawn from the envelope of normal wiping."""
+"""comply.sampler and `comply sample`: scenarios drawn from the envelope of normal wiping."""
 
 from __future__ import annotations
 
@@ -15,7 +15,10 @@ import pytest
 
 from common.errors import ConfigError
 from common.pattern import PATTERNS
-from common.sampler import (
+from common.scenario import load_scenario, scenario_file_text
+from common.surface import SHAPES
+from comply.launcher import sample as sample_cli
+from comply.sampler import (
     DISTURBANCE_KINDS,
     Envelope,
     envelope_from_toml,
@@ -23,9 +26,6 @@ from common.sampler import (
     sample_scenarios,
     wave_min_radius,
 )
-from common.scenario import load_scenario, scenario_file_text
-from common.surface import SHAPES
-from services.launcher import sample as sample_cli
 
 
 def test_every_draw_is_a_valid_scenario_inside_the_envelope():

@@ -1,10 +1,10 @@
-"""services.samples: percentiles of a long stream in bounded memory."""
+"""common.samples: percentiles of a long stream in bounded memory."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from services.samples import Durations, Reservoir
+from common.samples import Durations, Reservoir
 
 
 def test_durations_exact_while_the_stream_fits():

@@ -488,7 +488,7 @@ def test_the_docs_hold_the_generated_reference():
 
 def _comply_validate(*paths: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "services", "validate", *map(str, paths)],
+        [sys.executable, "-m", "comply", "validate", *map(str, paths)],
         capture_output=True,
         text=True,
         timeout=120,

@@ -39,9 +39,8 @@ from bench.bench_multihost import (
 )
 from common.keys import Keys
 from common.messages import Command, State
-from common.transport import load_config, open_session
-from services.launcher.launcher import free_port
-from services.predictor.client import query_models
+from common.transport import free_port, load_config, open_session
+from comply.models_client import query_models
 from services.predictor.requests import ModelsRequest
 
 pytestmark = pytest.mark.processes

@@ -383,7 +383,7 @@ def test_nothing_is_judged_before_ignore_before_s() -> None:
 
 
 def test_replay_counts_alarms_resets_and_reports_the_lowest_normal_abnormal_score() -> None:
-    from services.supervisor.replay import ScoreTrace, replay_trace
+    from comply.replay import ScoreTrace, replay_trace
 
     t = np.arange(0.0, 10.0, 0.01)
     rel = np.zeros_like(t)
@@ -403,7 +403,7 @@ def test_replay_counts_alarms_resets_and_reports_the_lowest_normal_abnormal_scor
 
 
 def test_learn_verdict_names_what_went_wrong() -> None:
-    from services.launcher.learn import verdict
+    from comply.launcher.learn import verdict
 
     ok = {
         "events": [{"kind": "collision", "at_s": 10.0, "detected_s": 10.03, "resumed_s": 15.0}],
@@ -428,7 +428,7 @@ def test_learn_verdict_names_what_went_wrong() -> None:
 
 
 def test_learn_notes_detections_slower_than_the_papers_70_ms() -> None:
-    from services.launcher.learn import slow_detections, verdict
+    from comply.launcher.learn import slow_detections, verdict
 
     events = [
         {"kind": "collision", "latency_ms": 9.0, "detected_s": 10.6, "resumed_s": 15.7},
@@ -453,7 +453,8 @@ def test_learn_notes_detections_slower_than_the_papers_70_ms() -> None:
 
 
 def test_an_episode_passes_its_supervisor_config_on() -> None:
-    from services.launcher.episode import Detection, episode_services
+    from comply.launcher.detection import Detection
+    from comply.launcher.episode import episode_services
 
     plain = episode_services("s.toml", "adaptive", Detection())
     assert "--config" not in plain["supervisor"]
@@ -471,7 +472,8 @@ def test_an_episode_passes_its_supervisor_config_on() -> None:
 def test_a_threshold_given_with_a_rate_is_taken_as_calibrated_for_it() -> None:
     import argparse
 
-    from services.launcher.episode import Detection, episode_services
+    from comply.launcher.detection import Detection
+    from comply.launcher.episode import episode_services
     from services.supervisor.service import add_arguments, config_from_args
 
     parser = argparse.ArgumentParser()
@@ -511,7 +513,7 @@ def test_learns_collection_config_is_a_supervisor_config_with_uninterruptible_re
     tmp_path,
 ) -> None:
     from common.config import load_toml
-    from services.launcher.learn import COLLECT_SUPERVISOR
+    from comply.launcher.learn import COLLECT_SUPERVISOR
     from services.supervisor.config import SupervisorConfig
 
     path = tmp_path / "collect.toml"
@@ -524,7 +526,7 @@ def test_learns_collection_config_is_a_supervisor_config_with_uninterruptible_re
 def test_replay_names_a_missing_model_instead_of_failing(tmp_path, capsys) -> None:
     import argparse
 
-    from services.supervisor import replay
+    from comply import replay
 
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)
@@ -569,8 +571,8 @@ def test_the_supervisors_command_line_overrides_its_config_file(tmp_path) -> Non
 def test_learn_passes_the_sample_period_and_window_to_every_model_it_trains() -> None:
     import argparse
 
-    from common.forcemodel.train import TrainConfig
-    from services.launcher.learn import add_arguments, plan_from_args
+    from comply.launcher.learn import add_arguments, plan_from_args
+    from comply.training.train import TrainConfig
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -592,8 +594,9 @@ def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypat
     import io
     from dataclasses import replace
 
-    from services.launcher import collect, episode
-    from services.launcher.learn import LearnPlan, learn
+    from comply.launcher import collect
+    from comply.launcher import learn as learn_module
+    from comply.launcher.learn import LearnPlan, learn
 
     seen = []
 
@@ -601,7 +604,7 @@ def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypat
         seen.append((controller, kw.get("controller_config")))
         return 1, None
 
-    monkeypatch.setattr(episode, "run_episode", failing_episode)
+    monkeypatch.setattr(learn_module, "run_episode", failing_episode)
     monkeypatch.setattr(collect, "run_episode", failing_episode)
     config = tmp_path / "controller.toml"
     config.write_text("feedforward_inertia = 1.0\n")
@@ -642,7 +645,7 @@ def test_learn_wipes_a_surface_again_when_the_stop_came_in_stiff_wiping(tmp_path
     wiping (wipe2) added; a missed block: recovery data, a misbehaviour model (recovery2)."""
     import io
 
-    from services.launcher import learn as learn_mod
+    from comply.launcher import learn as learn_mod
 
     slope, demo = "deploy/scenarios/slope.toml", "deploy/scenarios/demo.toml"
     fail = {

@@ -14,8 +14,7 @@ import pytest
 
 from common.keys import Keys
 from common.messages import Mode, Score
-from common.transport import declare_alive, embedded_config, open_session, router_config
-from services.launcher.launcher import free_port
+from common.transport import declare_alive, embedded_config, free_port, open_session, router_config
 from services.supervisor.config import SupervisorConfig
 from services.supervisor.service import Supervisor
 

@@ -22,10 +22,11 @@ import pytest
 
 from common.keys import Keys
 from common.messages import Mode, State, Status, Telemetry, batch_rows
-from common.transport import embedded_config, open_session, router_config
-from services.common_loop import die_with_parent
-from services.launcher.episode import DEFAULT_DETECTION, episode_services
-from services.launcher.launcher import Launcher, LaunchPlan, free_port
+from common.process import die_with_parent
+from common.transport import embedded_config, free_port, open_session, router_config
+from comply.launcher.detection import DEFAULT_DETECTION
+from comply.launcher.episode import episode_services
+from comply.launcher.launcher import Launcher, LaunchPlan
 from services.supervisor.abnormal import AbnormalConfig
 from services.supervisor.config import SupervisorConfig
 from services.supervisor.modes import ModeConfig, ModeMachine

@@ -144,7 +144,7 @@ def test_every_must_fit_a_batch():
 
 
 def test_the_launcher_batches_by_the_scoring_period_or_a_divisor_of_it():
-    from services.launcher.episode import telemetry_every
+    from comply.launcher.episode import telemetry_every
 
     assert telemetry_every(11) == 11
     assert telemetry_every(33) == 33
@@ -169,7 +169,7 @@ def test_the_predictor_takes_each_row_and_counts_a_bad_batch_once():
 
 def test_the_evaluation_keeps_every_row_of_a_batch():
     from common.scenario import load_scenario
-    from services.launcher.streams import EpisodeStreams
+    from comply.launcher.streams import EpisodeStreams
 
     streams = EpisodeStreams(load_scenario("deploy/scenarios/flat.toml"))
     streams.add("telemetry", encode_batch([_telemetry(k) for k in (1, 2, 3)], 0, 0.003, 1.0))

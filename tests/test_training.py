@@ -1,6 +1,6 @@
-"""Training (common/forcemodel/train.py) end to end on synthetic data where the force depends on
+"""Training (comply/training/train.py) end to end on synthetic data where the force depends on
 the velocity, ``comply train`` writing a model the repository accepts, and ``comply model-eval``
-on it (common/forcemodel/evaluate.py)."""
+on it (comply/training/evaluate.py)."""
 
 from __future__ import annotations
 
@@ -14,18 +14,18 @@ import pytest
 import torch
 
 from common.errors import ConfigError
-from common.forcemodel.dataset import Dataset, make_meta, table_from_columns, write_dataset
-from common.forcemodel.evaluate import (
+from common.forcemodel.net import ForceNet
+from common.forcemodel.repository import load_model, resolve, save_model
+from comply.cli import main as comply
+from comply.training.dataset import Dataset, make_meta, table_from_columns, write_dataset
+from comply.training.evaluate import (
     evaluate_models,
     print_table,
     score_dataset,
     window_log_probs,
     window_outputs,
 )
-from common.forcemodel.net import ForceNet
-from common.forcemodel.repository import load_model, resolve, save_model
-from common.forcemodel.train import TrainConfig, mean_nll, train
-from services.cli import main as comply
+from comply.training.train import TrainConfig, mean_nll, train
 
 TINY = {
     "epochs": 25,
@@ -145,7 +145,7 @@ def test_training_calibrates_a_reference_per_judged_samples_count(trained):
 
 
 def test_model_eval_lists_the_normal_samples_farthest_from_the_prediction(trained, tmp_path):
-    from common.forcemodel.evaluate import worst_samples
+    from comply.training.evaluate import worst_samples
 
     _, config, result = trained
     where = save_model(

@@ -15,8 +15,7 @@ import zenoh
 from common.auth import RunCredentials
 from common.keys import Keys
 from common.messages import MAX_PAYLOAD_BYTES
-from common.transport import embedded_config, open_session, router_config
-from services.launcher.launcher import free_port
+from common.transport import embedded_config, free_port, open_session, router_config
 from services.predictor.requests import MAX_REPLY_BYTES
 
 KEYS = Keys()

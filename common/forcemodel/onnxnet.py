@@ -30,7 +30,10 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+import onnx
+import onnxruntime as ort
 import torch
+from onnx import ModelProto, TensorProto, helper, numpy_helper
 
 from common.errors import ModelError
 from common.forcemodel.net import _LOG_SIGMA_MAX, _LOG_SIGMA_MIN, ForceNet, NetConfig
@@ -135,9 +138,6 @@ def _gru_weights(net: ForceNet, layer: int, reverse: bool) -> tuple[np.ndarray, 
 def export_onnx(net: ForceNet) -> bytes:
     """The ONNX graph (:data:`GRAPH`) of ``net``, serialised; the same bytes for the same
     weights."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
-
     c = net.config
     k_, d_, h_ = c.components, c.output_dim, c.hidden
     inits: list = []
@@ -315,8 +315,6 @@ def _check_file(blob: bytes, where: str) -> None:
     """Refuse what ONNX Runtime should never be handed: not an ONNX model, tensors stored
     outside the file (``external_data``: a path ORT would open, past the repository's checks),
     operators of a domain other than the standard one."""
-    from onnx import ModelProto, TensorProto
-
     model = ModelProto()
     try:
         model.ParseFromString(blob)
@@ -339,8 +337,6 @@ class OnnxForceNet:
     """
 
     def __init__(self, blob: bytes, net: ForceNet, where: str) -> None:
-        import onnxruntime as ort
-
         _check_file(blob, where)
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1  # the other core is the 1 kHz controller's and sim's

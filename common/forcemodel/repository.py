@@ -84,6 +84,24 @@ it has not seen). ``linear_target`` is the default of ``comply train`` (``docs/f
 OUTPUT_FEATURES = ("fx", "fy", "fz")
 """Default outputs: the tool-frame force of the telemetry (``wrench_tool[:3]``) [N]."""
 
+SELECTIONS = ("normal", "misbehaviour")
+"""Which rows a model is trained on: ``normal`` wiping (the ``normal`` column), or
+``misbehaviour`` — the robot compliant or recovering (mode ``adaptive`` / ``recovery``) while no
+disturbance acts, the data the paper collects when the robot stops in recovery or without any
+interference, to train another model."""
+
+
+SELECTION_MODES: dict[str, tuple[str, ...] | None] = {
+    "normal": None,
+    "misbehaviour": ("adaptive", "recovery"),
+}
+"""The windows a model trained on each selection judges (``sumrule.weights_in_mode``): those
+with a tick in one of these controller modes; None: every window. A model of normal (stiff)
+wiping judges everywhere — stiff wiping is what a recovery must come back to, so in any mode a
+window like it is normal; a model of the robot compliant or recovering judges only windows
+that reach into those modes, never stiff wiping, where it would accept what the model of
+normal wiping rightly rejects."""
+
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _VERSION = re.compile(r"^v([1-9][0-9]{0,5})$")
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std")
@@ -131,10 +149,7 @@ class ModelInfo:
     @property
     def modes(self) -> tuple[str, ...] | None:
         """The controller modes of the windows it judges (from ``training.config.select``,
-        :data:`common.forcemodel.dataset.SELECTION_MODES`); None: every window (also when the
-        manifest does not say)."""
-        from common.forcemodel.dataset import SELECTION_MODES
-
+        :data:`SELECTION_MODES`); None: every window (also when the manifest does not say)."""
         training = self.manifest.get("training")
         config = training.get("config") if isinstance(training, dict) else None
         select = config.get("select") if isinstance(config, dict) else None

@@ -56,7 +56,7 @@ def weights_in_mode(
     controller modes ``window_modes``.
 
     A model judges a window with a tick in one of its modes (``model_modes[m]``,
-    :data:`common.forcemodel.dataset.SELECTION_MODES` of its training selection; None: every
+    :data:`common.forcemodel.repository.SELECTION_MODES` of its training selection; None: every
     window). So in stiff wiping (every tick normal) a model trained on compliant and
     recovering data does not judge: it is broad and accepted what the model of stiff wiping
     rightly finds abnormal (it made a collision's detection 240 ms late instead of 9 ms,

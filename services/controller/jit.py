@@ -11,9 +11,10 @@ Pinocchio's.
 written beside each module in ``__pycache__`` the first time a process compiles it and loaded
 from there by every later process (``NUMBA_CACHE_DIR`` moves it, e.g. for a read-only checkout;
 numba then also falls back to a user cache of its own). ``make setup`` compiles them once
-(:func:`warm_up`). Two numerical settings hold for every kernel: no fast-math (no reassociation:
-each sum in the order written) and numpy's error model (a division by zero gives ±inf or NaN as
-a numpy division does, which the torque guard then replaces, instead of an exception).
+(``services.controller.service.warm_up``). Two numerical settings hold for every kernel: no
+fast-math (no reassociation: each sum in the order written) and numpy's error model (a division
+by zero gives ±inf or NaN as a numpy division does, which the torque guard then replaces,
+instead of an exception).
 """
 
 from __future__ import annotations
@@ -206,64 +207,3 @@ def log3(R, out) -> None:
         out[0], out[1], out[2] = t * u[0], t * u[1], t * u[2]
         return
     out[0], out[1], out[2] = f * v0, f * v1, f * v2
-
-
-def warm_up() -> float:
-    """Compile (or load from the cache) every kernel of the controller service's tick — the
-    State decode, the law's tick, the guard and the Command / Telemetry encoding — by running
-    them once on a flat task; returns the seconds it took. ``make setup`` runs it (``python -m
-    services.controller.jit``), so the first controller process of a fresh checkout does not
-    compile."""
-    import logging
-    import time
-
-    import numpy as np
-
-    from common.keys import Keys
-    from common.messages import State, Task
-    from services.controller.service import ControllerService
-
-    class _Bus:  # a Zenoh session that connects to nothing
-        class _Endpoint:
-            handler = None
-
-            def try_recv(self):
-                return None
-
-            def put(self, payload: bytes) -> None:
-                pass
-
-            def undeclare(self) -> None:
-                pass
-
-        def declare_subscriber(self, *args, **kwargs):
-            return self._Endpoint()
-
-        def declare_publisher(self, *args, **kwargs):
-            return self._Endpoint()
-
-        def get(self, *args, **kwargs):
-            return []
-
-    t0 = time.perf_counter()
-    service = ControllerService("adaptive", _Bus(), Keys(), logging.getLogger("warm_up"))
-    task = Task(
-        seq=0, t_sim=0.0, t_wall=0.0, episode="warm-up", pattern="circle", size_m=0.1,
-        period_s=4.0, force_n=10.0, force_amplitude_n=0.0, settle_s=1.0,
-        anchor_world=np.array([0.5, 0.0, 0.3]), quat_world_task=np.array([1.0, 0.0, 0.0, 0.0]),
-    )  # fmt: skip
-    service._take_task(task.encode())
-    q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])  # a posture off the singularities
-    for k in range(2):
-        state = State(
-            seq=k, t_sim=0.001 * k, t_wall=0.0, tick=k, q=q, dq=np.zeros(7),
-            tau_measured=np.zeros(7), p_world_tool=np.zeros(3),
-            quat_world_tool=np.array([1.0, 0.0, 0.0, 0.0]), v_world_tool=np.zeros(6),
-            wrench_tool=np.zeros(6), contact=False, held=False,
-        )  # fmt: skip
-        service.handle(state.encode())
-    return time.perf_counter() - t0
-
-
-if __name__ == "__main__":
-    print(f"controller kernels ready in {warm_up():.1f} s")

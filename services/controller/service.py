@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 from dataclasses import dataclass
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from common.config import load_toml, non_default
 from common.errors import ComplyError, ConfigError
+from common.keys import Keys
 from common.messages import (
     BATCH_MAX_ROWS,
     DecodeStats,
@@ -32,15 +34,16 @@ from common.messages import (
     Telemetry,
     encode_batch,
 )
-from common.robot import RobotModel
-from common.spatial import all_finite
-from common.transport import Inbox, declare_alive
-from services.common_loop import (
+from common.process import (
     RejectLog,
     add_common_arguments,
     setup_logging,
     start_service,
 )
+from common.robot import RobotModel
+from common.samples import Durations
+from common.spatial import all_finite
+from common.transport import Inbox, declare_alive
 from services.controller.force_impedance import (
     CONTROLLERS,
     ControllerConfig,
@@ -49,7 +52,6 @@ from services.controller.force_impedance import (
     task_spec_from_message,
 )
 from services.controller.hold import HoldConfig, HoldController
-from services.controller.jit import warm_up
 from services.controller.safety import NEEDS_FALLBACK, TorqueGuard
 from services.controller.wire import (
     COMMAND_KEYS,
@@ -71,7 +73,6 @@ from services.controller.wire import (
     encode_telemetry_k,
     state_rows,
 )
-from services.samples import Durations
 
 KINDS = ("hold", *CONTROLLERS)
 DT_S = 0.001
@@ -593,3 +594,56 @@ def main(args: argparse.Namespace) -> int:
         token.undeclare()
         session.close()
     return 0
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) every kernel of the controller service's tick — the
+    State decode, the law's tick, the guard and the Command / Telemetry encoding — by running
+    them once on a flat task; returns the seconds it took. ``make setup`` runs it (``python -m
+    services.controller.service``), so the first controller process of a fresh checkout does not
+    compile."""
+
+    class _Bus:  # a Zenoh session that connects to nothing
+        class _Endpoint:
+            handler = None
+
+            def try_recv(self):
+                return None
+
+            def put(self, payload: bytes) -> None:
+                pass
+
+            def undeclare(self) -> None:
+                pass
+
+        def declare_subscriber(self, *args, **kwargs):
+            return self._Endpoint()
+
+        def declare_publisher(self, *args, **kwargs):
+            return self._Endpoint()
+
+        def get(self, *args, **kwargs):
+            return []
+
+    t0 = time.perf_counter()
+    service = ControllerService("adaptive", _Bus(), Keys(), logging.getLogger("warm_up"))
+    task = Task(
+        seq=0, t_sim=0.0, t_wall=0.0, episode="warm-up", pattern="circle", size_m=0.1,
+        period_s=4.0, force_n=10.0, force_amplitude_n=0.0, settle_s=1.0,
+        anchor_world=np.array([0.5, 0.0, 0.3]), quat_world_task=np.array([1.0, 0.0, 0.0, 0.0]),
+    )  # fmt: skip
+    service._take_task(task.encode())
+    q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])  # a posture off the singularities
+    for k in range(2):
+        state = State(
+            seq=k, t_sim=0.001 * k, t_wall=0.0, tick=k, q=q, dq=np.zeros(7),
+            tau_measured=np.zeros(7), p_world_tool=np.zeros(3),
+            quat_world_tool=np.array([1.0, 0.0, 0.0, 0.0]), v_world_tool=np.zeros(6),
+            wrench_tool=np.zeros(6), contact=False, held=False,
+        )  # fmt: skip
+        service.handle(state.encode())
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    print(f"controller kernels ready in {warm_up():.1f} s")

@@ -26,12 +26,13 @@ score, hot-swap, the recorder — treats it like a trained model.
 
 - the ref ``momentum`` (version ``builtin``); its threshold is the predictor's
   ``momentum_threshold_nm`` (``--momentum-threshold-nm``);
-- the predictor runs :class:`common.observer.MomentumObserver` on every telemetry tick's joint
-  state (``q``, ``dq``, ``tau_measured``: the answered State's) and takes the joint torques of
-  the measured tool wrench out of its residual (:mod:`services.predictor.momentum`): what
-  acts on the arm elsewhere than at the F/T sensor, a link hitting something or a hand on the
-  arm; the tool's own contacts (the surface, an obstacle met by the sponge, a hand on the
-  tool) are in the wrench and not in the score. One sample per window: the mean of that
+- the predictor runs :class:`services.predictor.observer.MomentumObserver` on every telemetry
+  tick's joint state (``q``, ``dq``, ``tau_measured``: the answered State's) and takes the
+  joint torques of the measured tool wrench out of its residual
+  (:mod:`services.predictor.momentum`): what acts on the arm elsewhere than at the F/T
+  sensor, a link hitting something or a hand on the arm; the tool's own contacts (the
+  surface, an obstacle met by the sponge, a hand on the tool) are in the wrench and not in the
+  score. One sample per window: the mean of that
   residual over the newest :data:`SAMPLE_TICKS` ticks;
 - ℓ = −max_j |r_j| [N·m] (the largest joint's), r = −threshold, so the relative score has a
   deficit exactly when a joint's residual exceeds the threshold; the supervisor is run as for

@@ -2,7 +2,8 @@
 
 Each telemetry tick carries the joint state of the State the controller answered (``q``,
 ``dq``, ``tau_measured``) and its measured tool wrench. :class:`MomentumFeed` steps one
-:class:`common.observer.MomentumObserver` per tick and returns its residual with the joint
+the :class:`~services.predictor.observer.MomentumObserver` per
+tick and returns its residual with the joint
 torques of that wrench taken out [N·m] (7,): what acts on the arm elsewhere than at the F/T
 sensor. A tick that does not follow the previous one (the first, a gap, a new episode) starts
 the observer again at that state, with residual 0: the integral of a missing tick is unknown.
@@ -15,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.observer import MomentumObserver
 from common.robot import RobotModel
+from services.predictor.observer import MomentumObserver
 
 JOINT_INPUT = 27
 """Floats of one tick's observer input: q, dq, tau_measured (7 each), wrench_tool (6)."""

@@ -30,8 +30,8 @@ from common.messages import (
     batch_rows,
     decode_values,
 )
+from common.process import RejectLog, add_common_arguments, percentiles_us, start_service
 from common.transport import Inbox, declare_alive
-from services.common_loop import RejectLog, add_common_arguments, percentiles_us, start_service
 from services.predictor import config as predictor_config
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import EMPTY_WARNING, ModelAdmin, load_served

@@ -12,6 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+from rerun.chunk import RrdReader
+
+from services.recorder.layout import segment_files
 
 SCALARS = "Scalars:scalars"
 STATE = "StateChange:state"
@@ -40,8 +44,6 @@ class Track:
 
 def recording_files(path: str | Path) -> list[Path]:
     """The .rrd files of a recording: ``path`` itself, or the segments of a segment folder."""
-    from services.recorder.segments import segment_files
-
     p = Path(path)
     if p.is_dir():
         files = segment_files(p)
@@ -52,15 +54,11 @@ def recording_files(path: str | Path) -> list[Path]:
 
 
 def _chunks(path: str | Path):
-    from rerun.chunk import RrdReader
-
     for f in recording_files(path):
         yield from RrdReader(str(f)).stream()
 
 
 def _column_values(col, component: str):
-    import pyarrow as pa
-
     if isinstance(col, pa.ChunkedArray):
         col = col.combine_chunks()
     if component == SCALARS:
@@ -120,8 +118,6 @@ def row_counts(path: str | Path) -> dict[str, int]:
 
 def recording_ids(path: str | Path) -> list[tuple[str, str]]:
     """(application id, recording id) of every recording store in the file (or segments)."""
-    from rerun.chunk import RrdReader
-
     ids = [
         (s.application_id, s.recording_id)
         for f in recording_files(path)
@@ -132,6 +128,4 @@ def recording_ids(path: str | Path) -> list[tuple[str, str]]:
 
 def has_blueprint(path: str | Path) -> bool:
     """The file (or a segment) carries a blueprint store (the recorder's default layout)."""
-    from rerun.chunk import RrdReader
-
     return any(RrdReader(str(f)).blueprints() for f in recording_files(path))

@@ -14,6 +14,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from common.errors import ConfigError
+from services.recorder.layout import SEGMENTS, segment_files
+
+APPLICATION_ID = "comply"
+"""Rerun application id of every comply recording (one viewer groups them)."""
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.\-]")
 
@@ -51,8 +55,6 @@ def resolve_recording(run: str, runs_dir: str | Path = "runs") -> Path:
     segment folder ``recording.segments``, which the readers and the viewer take as well.
     Raises ConfigError naming what was looked for when there is none.
     """
-    from services.recorder.segments import SEGMENTS, segment_files
-
     p = Path(run)
     candidates = [p, p / "recording.rrd", Path(runs_dir) / run / "recording.rrd"]
     for c in candidates:

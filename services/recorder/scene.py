@@ -13,6 +13,7 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 
 import numpy as np
+import pinocchio as pin
 
 from common.pattern import pattern_uv
 from common.robot import RobotModel, ToolSpec
@@ -41,16 +42,12 @@ PATH_LIFT_M = 0.002  # the planned path is drawn this far above the surface, to 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of a quaternion (w, x, y, z), normalised first (Pinocchio's)."""
-    import pinocchio as pin
-
     w, x, y, z = np.asarray(q, dtype=float)
     return pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w), Rerun's order, of a rotation matrix (3, 3) (Pinocchio's)."""
-    import pinocchio as pin
-
     return np.array(pin.Quaternion(np.asarray(R, dtype=float)).normalized().coeffs())
 
 
@@ -66,8 +63,6 @@ class ArmScene:
     """
 
     def __init__(self, tool: ToolSpec = ToolSpec()) -> None:
-        import pinocchio as pin
-
         self._pin = pin
         self.robot = RobotModel(tool)
         self._geometry: dict[str, list[ET.Element]] = {}

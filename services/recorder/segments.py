@@ -22,7 +22,6 @@ there (:func:`next_index`): nothing is overwritten.
 from __future__ import annotations
 
 import argparse
-import errno
 import itertools
 import json
 import os
@@ -35,84 +34,23 @@ import time
 from collections.abc import Iterable
 from pathlib import Path
 
+import rerun as rr
+from rerun.chunk import RrdReader
+
 from common.errors import ComplyError, ConfigError
+from common.process import die_with_parent
+from services.recorder.blueprint import blueprint
+from services.recorder.layout import (
+    LIVE_S,
+    RECORDING,
+    SEGMENTS,
+    SUMMARY,
+    segment_files,
+)
+from services.recorder.readback import row_counts
+from services.recorder.recording_id import APPLICATION_ID
 
 REPO = Path(__file__).resolve().parents[2]
-
-SEGMENTS = "recording.segments"
-"""The segment folder in a run folder."""
-
-RECORDING = "recording.rrd"
-SUMMARY = "recording.json"
-LIVE_S = 5.0
-"""A ``recording.json`` updated less than this long ago [s] is a recording still being written."""
-
-
-def segments_dir(path: Path) -> Path:
-    """The segment folder of the recording file ``path`` (``…/recording.rrd[.part]`` →
-    ``…/recording.segments``)."""
-    name = path.name.removesuffix(".part").removesuffix(".rrd")
-    return path.parent / f"{name}.segments"
-
-
-def segment_files(folder: Path) -> list[Path]:
-    """The complete segments in ``folder``, in the order written ([] if there is none)."""
-    try:
-        return sorted(p for p in folder.iterdir() if p.suffix == ".rrd" and p.is_file())
-    except OSError:
-        return []
-
-
-def next_index(folder: Path) -> int:
-    """Index of the next segment: after every segment already in ``folder``, complete or not."""
-    indexes = []
-    try:
-        for p in folder.iterdir():
-            stem = p.name.split(".", 1)[0]
-            if stem.isdigit():
-                indexes.append(int(stem))
-    except OSError:
-        pass
-    return max(indexes, default=-1) + 1
-
-
-def segment_name(index: int) -> str:
-    """File name of segment ``index``."""
-    return f"{index:06d}.rrd"
-
-
-def os_error_text(exc: OSError, path: Path) -> str:
-    """``cannot write <file>: <OS error> (<ERRNO>)``, naming the file even when the OS error
-    does not (a ``write`` that fails has no file name)."""
-    target = exc.filename or path
-    code = errno.errorcode.get(exc.errno, "") if exc.errno else ""
-    reason = exc.strerror or str(exc)
-    return f"cannot write {target}: {reason}" + (f" ({code})" if code else "")
-
-
-def write_file(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` completely or raise OSError: into ``<path>.part``, renamed.
-
-    Loops over short writes (a write that reaches a full disk or the file size limit writes
-    part and fails on the next call). A failed ``.part`` is removed (it takes space).
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view) :]
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except OSError:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
 
 
 def _join_command(dst: Path, files: list[Path], follow: bool) -> tuple[list[str], dict]:
@@ -139,8 +77,6 @@ def join(files: list[Path], dst: Path, timeout_s: float | None = None) -> None:
     Raises ComplyError with the child's error (the file and the OS error when writing failed),
     or OSError.
     """
-    from services.common_loop import die_with_parent
-
     if not files:
         raise ComplyError(f"no segment to join into {dst}")
     if len(files) == 1:
@@ -175,8 +111,6 @@ class Joiner:
     """
 
     def __init__(self, dst: Path, files: list[Path]) -> None:
-        from services.common_loop import die_with_parent
-
         self.dst = dst
         self.failed = False
         self._stderr = tempfile.TemporaryFile()
@@ -230,11 +164,6 @@ def join_here(dst: Path, files: Iterable[Path]) -> None:
     be an iterator that waits for the next segment. Raises RuntimeError when Rerun cannot
     write (it logs the OS error on stderr).
     """
-    import rerun as rr
-    from rerun.chunk import RrdReader
-
-    from services.recorder.blueprint import blueprint
-    from services.recorder.sink import APPLICATION_ID
 
     rec = None
     for f in files:
@@ -271,8 +200,6 @@ def recover(folder: Path, force: bool = False) -> Path:
     the joined file holds them. Refuses (ConfigError) a recording still being written (its
     ``recording.json`` changed less than :data:`LIVE_S` ago) unless ``force``. Returns the file.
     """
-    from services.recorder.readback import row_counts
-
     segs = segment_files(folder / SEGMENTS)
     final = folder / RECORDING
     if not segs:

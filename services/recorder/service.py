@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import ComplyError, ConfigError
 from common.messages import (
     MESSAGE_TYPES,
     DecodeStats,
@@ -60,10 +61,13 @@ from common.messages import (
     decode_row,
     row_of,
 )
+from common.process import add_common_arguments, start_service
+from common.samples import Reservoir
 from common.transport import declare_alive
-from services.common_loop import add_common_arguments, start_service
+from services.recorder.blueprint import blueprint
 from services.recorder.columns import ROW_TAGS, Block, RowBuffer, field_index, message_of
 from services.recorder.inbox import KeyedInbox
+from services.recorder.layout import RECORDING, SEGMENTS, SUMMARY, os_error_text
 from services.recorder.mapping import (
     MAPPINGS,
     MapContext,
@@ -73,8 +77,9 @@ from services.recorder.mapping import (
     styles,
 )
 from services.recorder.recording_id import recording_id, run_dir, safe_name, wall_stamp
-from services.recorder.segments import RECORDING, SEGMENTS, SUMMARY, os_error_text
-from services.samples import Reservoir
+from services.recorder.scene import ArmScene
+from services.recorder.sink import RecordingSink
+from services.recorder.viewer import spawn_viewer
 
 STOP_CHECK_S = 0.2  # longest sleep of the loop: how soon it sees SIGINT / SIGTERM [s]
 PACE_S = 0.05
@@ -728,8 +733,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _config(args: argparse.Namespace, grpc_url: str | None) -> RecorderConfig:
-    from common.errors import ConfigError
-
     if not 1.0 <= args.scene_hz <= 1000.0:
         raise ConfigError(f"--scene-hz = {args.scene_hz}: use a rate in [1, 1000] Hz")
     flush_s = args.flush_s
@@ -749,12 +752,6 @@ def _config(args: argparse.Namespace, grpc_url: str | None) -> RecorderConfig:
 
 def main(args: argparse.Namespace) -> int:
     """Record every episode until SIGINT / SIGTERM."""
-    from common.errors import ComplyError
-    from services.recorder.blueprint import blueprint
-    from services.recorder.scene import ArmScene
-    from services.recorder.sink import RecordingSink
-    from services.recorder.viewer import spawn_viewer
-
     started = start_service("recorder", args)
     if started is None:
         return 2

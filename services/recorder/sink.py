@@ -25,9 +25,7 @@ import rerun as rr
 
 from common.errors import ComplyError
 from services.recorder import batches as b
-from services.recorder.segments import (
-    Joiner,
-    join,
+from services.recorder.layout import (
     next_index,
     os_error_text,
     segment_files,
@@ -35,12 +33,11 @@ from services.recorder.segments import (
     segments_dir,
     write_file,
 )
+from services.recorder.recording_id import APPLICATION_ID
+from services.recorder.segments import Joiner, join
 
 READ_TIMEOUT_S = 10.0
 """Longest wait for Rerun to encode what was logged, at each segment [s]."""
-
-APPLICATION_ID = "comply"
-"""Rerun application id of every comply recording (one viewer groups them)."""
 
 
 def _indexes(batch: b.Rows) -> list[rr.TimeColumn]:

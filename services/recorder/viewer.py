@@ -20,8 +20,12 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
+import rerun as rr
+import rerun_cli
+
 from common.errors import ComplyError, ConfigError
-from services.launcher.launcher import free_port
+from common.transport import free_port
+from services.recorder.readback import recording_files
 from services.recorder.recording_id import resolve_recording
 
 LOOPBACK = "127.0.0.1"
@@ -33,8 +37,6 @@ def rerun_binary() -> Path:
     Started directly, it receives the signals sent to it (the wrapper does not forward them).
     """
     try:
-        import rerun_cli
-
         exe = Path(rerun_cli.__file__).resolve().parent / "rerun"
         if exe.is_file():
             return exe
@@ -82,8 +84,6 @@ def optimize_rrd(src: Path, dst: Path, timeout_s: float = 120.0) -> Path:
     (same rows and blueprint, fewer bytes) the web viewer loads it much faster. Raises
     ComplyError if rerun fails.
     """
-    from services.recorder.readback import recording_files
-
     files = [str(f) for f in recording_files(src)]
     proc = subprocess.run(
         [str(rerun_binary()), "rrd", "optimize", *files, "-o", str(dst)],
@@ -141,8 +141,6 @@ def stop_server(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
 
 def spawn_viewer(port: int = 0) -> str:
     """Start a native Rerun viewer (its own process) and return its gRPC URL to stream to."""
-    import rerun as rr
-
     port = port or free_port()
     rr.spawn(port=port, connect=False, executable_path=str(rerun_binary()))
     return f"rerun+http://{LOOPBACK}:{port}/proxy"
@@ -167,8 +165,6 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if not args.web:
-        from services.recorder.readback import recording_files
-
         return subprocess.call([str(rerun_binary()), *map(str, recording_files(path))])
     with tempfile.TemporaryDirectory(prefix="comply-view-") as tmp:
         try:

@@ -33,15 +33,15 @@ from common.messages import (
     Status,
     starts_canonical,
 )
-from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
-from services.common_loop import (
+from common.process import (
     RejectLog,
     StopFlag,
     add_common_arguments,
     setup_logging,
     start_service,
 )
-from services.samples import Durations
+from common.samples import Durations
+from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
 from services.sim.bridge import N_STATE_VALUES, STATE_SLICES, RobotState, SimRobot
 from services.sim.wire import StateEncoder, Taken, decode_command
 

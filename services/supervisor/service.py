@@ -26,8 +26,8 @@ import zenoh
 from common.config import load_toml
 from common.errors import ComplyError, ConfigError
 from common.messages import TICK_S, DecodeStats, Mode, Reason, Score, State, Status
+from common.process import RejectLog, add_common_arguments, start_service
 from common.transport import Inbox, alive_services, declare_alive
-from services.common_loop import RejectLog, add_common_arguments, start_service
 from services.supervisor.abnormal import (
     PERIOD_SCORES,
     period_warning,

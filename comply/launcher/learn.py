@@ -40,10 +40,15 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from common.errors import ComplyError
-from common.forcemodel.train import TrainConfig, fit_and_save, train_command
+from common.forcemodel.repository import INPUT_SETS
 from common.scenario import load_scenario
+from comply.evaluation import acted
+from comply.launcher.collect import collect, episode_dataset, scenario_toml, with_seed
+from comply.launcher.detection import Detection, check_controller_config, controller_config_arg
+from comply.launcher.episode import evaluate_record, run_episode
+from comply.training.dataset import read_dataset, selection_mask, write_dataset
+from comply.training.train import TrainConfig, fit_and_save, train_command
 from services.predictor.config import PredictorConfig
-from services.supervisor.evaluation import acted
 
 SHIPPED_TRAINING = {"sigma_floor_n": 3.0, "hop_ticks": 30, "epochs": 25, "inputs": "linear_target"}
 """Training options of the shipped models (``models/README.md``): learn's defaults."""
@@ -134,8 +139,6 @@ def verdict(evaluation: dict) -> list[str]:
 
 def _normal_dataset(path: str, seed: int, out_dir: Path, out, controller_config=None) -> Path:
     """The stiff, undisturbed dataset of scenario ``path`` with ``seed`` (reused if present)."""
-    from services.launcher.collect import collect, scenario_toml, with_seed
-
     scenario = load_scenario(path)
     target = out_dir / f"{scenario.name}-s{seed}.parquet"
     if target.exists():
@@ -176,8 +179,6 @@ def _train(paths: list[Path], name: str, config: TrainConfig, plan: LearnPlan, o
 
 
 def _detection(models: list[str], plan: LearnPlan):
-    from services.launcher.episode import Detection
-
     return Detection(
         detector="bigru",
         models=",".join(models),
@@ -193,10 +194,6 @@ def _episode(
 ):
     """One adaptive episode of scenario ``path``: its record, and its dataset written to
     ``dataset``; ComplyError naming ``what`` if it fails."""
-    from common.forcemodel.dataset import write_dataset
-    from services.launcher.collect import episode_dataset
-    from services.launcher.episode import run_episode
-
     code, record = run_episode(
         path,
         "adaptive",
@@ -214,8 +211,6 @@ def _episode(
 
 def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
     """Run every disturbed scenario with ``models``; their evaluations and dataset files."""
-    from services.launcher.episode import evaluate_record
-
     round_dir = Path(plan.work_dir) / f"round{k}"
     round_dir.mkdir(parents=True, exist_ok=True)
     detection = _detection(models, plan)
@@ -320,15 +315,11 @@ def _collect_surfaces(k: int, paths: list[str], plan: LearnPlan, out) -> list[Pa
 
 
 def _misbehaviour_rows(path: str) -> int:
-    from common.forcemodel.dataset import read_dataset, selection_mask
-
     return int(selection_mask(read_dataset(path), "misbehaviour").sum())
 
 
 def learn(plan: LearnPlan, out=sys.stdout) -> dict:
     """Run the procedure of the module docstring; returns the report (also ``learn.json``)."""
-    from services.launcher.episode import check_controller_config
-
     check_controller_config(plan.controller_config)  # before the first episode
     work = Path(plan.work_dir)
     work.mkdir(parents=True, exist_ok=True)
@@ -404,8 +395,6 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from services.cli import controller_config_arg
-
     p.add_argument("disturbed", nargs="+", help="scenario files the adaptive robot must pass")
     controller_config_arg(p)
     p.add_argument(
@@ -416,8 +405,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="name@version,... already learned: skip model 1 and start the rounds from these",
     )
-    from common.forcemodel.repository import INPUT_SETS
-
     p.add_argument(
         "--inputs",
         default=SHIPPED_TRAINING["inputs"],

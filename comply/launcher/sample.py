@@ -1,5 +1,5 @@
 """``comply sample``: scenario files drawn from the envelope of normal wiping
-(:mod:`common.sampler`), with or without disturbances."""
+(:mod:`comply.sampler`), with or without disturbances."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import tempfile
 from pathlib import Path
 
 from common.errors import ConfigError
-from common.sampler import Envelope, envelope_from_toml, envelope_toml, sample_scenarios
 from common.scenario import load_scenario, scenario_file_text
+from comply.sampler import Envelope, envelope_from_toml, envelope_toml, sample_scenarios
 
 MAX_FILES = 10_000
 

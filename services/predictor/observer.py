@@ -29,6 +29,7 @@ the same model the controller uses (:class:`common.robot.RobotModel`, the arm wi
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 
 from common.robot import N_JOINTS, RobotModel
 
@@ -50,8 +51,6 @@ class MomentumObserver:
         dt_s: float = 0.001,
         damping: np.ndarray | None = None,
     ) -> None:
-        import pinocchio as pin
-
         self._pin = pin
         self.robot = robot
         self.gain = np.broadcast_to(np.asarray(gain_per_s, dtype=float), (N_JOINTS,)).copy()

@@ -17,7 +17,9 @@ below (``docs/eval.md``).
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import dataclasses
 import io
 import json
 import signal
@@ -34,10 +36,7 @@ from common.auth import RunCredentials, load_credentials
 from common.errors import ComplyError
 from common.keys import Keys
 from common.messages import BATCH_MAX_ROWS, InvalidMessage, batch_rows
-from common.scenario import Scenario, load_scenario
-from common.task_spec import task_spec_from_message
-from common.transport import embedded_config, open_session, router_config
-from services.common_loop import (
+from common.process import (
     ENV_CPUS,
     ENV_RT_CPUS,
     check_cpus_env,
@@ -45,19 +44,16 @@ from services.common_loop import (
     off_the_1khz_path,
     rt_priority_from_env,
 )
-from services.launcher.launcher import Launcher, LaunchPlan, free_port
-from services.launcher.outputs import check_outputs, recording_status
-from services.launcher.streams import (
-    EpisodeStreams,
-    ScoreSummary,
-    StateColumns,
-    StatusSummary,
-    TelemetryColumns,
-    Transition,
-    tick_period_s,
+from common.scenario import (
+    Scenario,
+    load_scenario,
+    scenario_from_dict,
+    scenario_to_dict,
+    scenario_toml,
 )
-from services.predictor.config import SHIPPED_MODELS, PredictorConfig
-from services.supervisor.evaluation import (
+from common.task_spec import task_spec_from_message
+from common.transport import embedded_config, free_port, open_session, router_config
+from comply.evaluation import (
     EvalConfig,
     ModeSwitch,
     add_interaction,
@@ -69,6 +65,31 @@ from services.supervisor.evaluation import (
     percentiles,
     rms,
 )
+from comply.launcher.detection import (
+    BASELINES,
+    CONTROLLERS,
+    NO_DETECTION,
+    Detection,
+    check_controller_config,
+    check_models,
+    controller_config_arg,
+    controller_config_args,
+    detection_args,
+    detection_from_args,
+)
+from comply.launcher.launcher import Launcher, LaunchPlan
+from comply.launcher.outputs import check_outputs, recording_status
+from comply.launcher.streams import (
+    EpisodeStreams,
+    ScoreSummary,
+    StateColumns,
+    StatusSummary,
+    TelemetryColumns,
+    Transition,
+    tick_period_s,
+)
+from services.predictor.baseline import SUPERVISOR_REFERENCE_OFFSET, SUPERVISOR_THRESHOLD
+from services.recorder.recording_id import run_dir
 from services.supervisor.task import task_message
 
 RECORDED = ("state", "telemetry", "score", "status", "mode", "episode")
@@ -78,83 +99,6 @@ the states, which come in the bridge's log (:data:`RECORDED_KEYS`)."""
 RECORDED_KEYS = {name: name for name in RECORDED} | {"state": "state_log"}
 """Stream → the ``Keys`` attribute of its key."""
 
-DETECTORS = ("bigru", "force_threshold", "momentum", "none")
-"""``bigru``: the predictor with Bi-GRU + MDN models and the supervisor's abnormal score;
-``force_threshold``: the baseline, |F − F_d| over a threshold (``services/predictor/baseline.py``)
-through the same predictor and supervisor; ``momentum``: the baseline of a momentum observer's
-residual, the tool's wrench taken out, over a threshold (the same); ``none``: no predictor, the
-supervisor keeps ``normal`` (controller-only runs)."""
-
-BASELINES = ("force_threshold", "momentum")
-"""The detectors that are one of the predictor's built-in models."""
-
-
-@dataclass(frozen=True)
-class Detection:
-    """How an episode detects anomalies.
-
-    detector: one of :data:`DETECTORS`.
-    models: the predictor's models, ``name`` or ``name@version``, comma-separated.
-    models_dir: the model repository.
-    rate_hz: the predictor's scoring rate [Hz]; the lockstep sim waits for a decision every
-        ``round(1000 / rate_hz)`` ticks.
-    score_samples: the predictor's judged samples per window (the newest k; 0: all).
-    threshold: the supervisor's abnormal-score threshold (None: its config's; for
-        ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``). A threshold given here
-        is taken as calibrated for ``rate_hz`` (the supervisor's ``score_period_s``).
-    force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
-    momentum_threshold_nm: the ``momentum`` baseline's threshold on a joint's residual [N·m].
-    supervisor_config: a supervisor config TOML (``comply supervisor --config``); None: its
-        defaults.
-    """
-
-    detector: str = "bigru"
-    models: str = SHIPPED_MODELS
-    models_dir: str = "models"
-    rate_hz: float = PredictorConfig.rate_hz
-    score_samples: int = PredictorConfig.score_samples
-    threshold: float | None = None
-    force_threshold_n: float = 5.0
-    momentum_threshold_nm: float = PredictorConfig.momentum_threshold_nm
-    supervisor_config: str | None = None
-
-    def __post_init__(self) -> None:
-        from common.errors import ConfigError
-
-        if self.detector not in DETECTORS:
-            raise ConfigError(
-                f"detector {self.detector!r} is not allowed; allowed: {', '.join(DETECTORS)}"
-            )
-        PredictorConfig(rate_hz=self.rate_hz, score_samples=self.score_samples)  # validates
-
-    @property
-    def every_ticks(self) -> int:
-        """Scoring / decision period in control ticks: the predictor's own, so the sim waits
-        at exactly the ticks it scores."""
-        return PredictorConfig(rate_hz=self.rate_hz).score_every_ticks
-
-    @property
-    def score_period_s(self) -> float:
-        """The predictor's time between two scores [s]."""
-        return PredictorConfig(rate_hz=self.rate_hz).score_period_s
-
-
-NO_DETECTION = Detection(detector="none")
-DEFAULT_DETECTION = Detection()
-"""What ``comply eval`` and ``comply demo`` use unless told otherwise: the shipped models."""
-
-
-def check_models(detection: Detection) -> None:
-    """Fail before any process starts if a model of ``detection`` is not in the repository."""
-    from pathlib import Path
-
-    from common.forcemodel.repository import resolve
-
-    if detection.detector != "bigru":
-        return
-    for ref in detection.models.split(","):
-        resolve(Path(detection.models_dir), ref.strip())
-
 
 @dataclass
 class Tap:
@@ -163,7 +107,7 @@ class Tap:
     hosts it), connected by :meth:`connect`.
 
     streams: decodes each payload on arrival and keeps only what the evaluation needs
-        (:class:`~services.launcher.streams.EpisodeStreams`; ``comply eval``).
+        (:class:`~comply.launcher.streams.EpisodeStreams`; ``comply eval``).
     payloads: without ``streams``, every payload by stream name, a batch as its rows (for
         tests that look at the raw streams of a short episode; this grows with the episode).
     """
@@ -371,22 +315,6 @@ def _also_await(services: dict[str, list[str]], name: str) -> None:
     sim[i] = f"{sim[i]},{name}"
 
 
-def check_controller_config(path: str | None):
-    """The :class:`ControllerConfig` of TOML ``path`` (None: the defaults), or a ConfigError
-    naming the file and key (checked before any service starts, so a typo does not surface as
-    a controller that exits)."""
-    from common.config import load_toml
-    from services.controller.config import ControllerConfig
-
-    return ControllerConfig() if path is None else load_toml(ControllerConfig, path)
-
-
-def controller_config_args(path: str | None) -> list[str]:
-    """The controller service's arguments for config TOML ``path`` ([] for None): the path made
-    absolute, so the service need not share our working directory."""
-    return [] if path is None else ["--config", str(Path(path).resolve())]
-
-
 def telemetry_every(score_every_ticks: int) -> int:
     """The controller's telemetry batch for a predictor that scores every ``score_every_ticks``
     ticks: that period, or its largest divisor a batch can hold (``BATCH_MAX_ROWS``), so that
@@ -440,11 +368,6 @@ def episode_services(
         ]
         threshold = detection.threshold
         if baseline:
-            from services.predictor.baseline import (
-                SUPERVISOR_REFERENCE_OFFSET,
-                SUPERVISOR_THRESHOLD,
-            )
-
             if threshold is None:
                 threshold = SUPERVISOR_THRESHOLD
             services["supervisor"] += ["--reference-offset", repr(SUPERVISOR_REFERENCE_OFFSET)]
@@ -538,11 +461,6 @@ def scenario_in_mode(scenario: Scenario, mode: str, folder: Path) -> Path:
     """A copy of ``scenario`` with ``mode`` (``lockstep`` / ``realtime``) as a TOML file in
     ``folder`` (named after the scenario), for every service to load alike; the copy loads back
     as the same scenario but for its mode."""
-    import dataclasses
-
-    from common.scenario import scenario_from_dict, scenario_to_dict
-    from services.launcher.collect import scenario_toml
-
     data = scenario_to_dict(scenario)
     data["mode"] = mode
     wanted = scenario_from_dict(data)  # a ScenarioError naming the key for a bad mode
@@ -678,8 +596,6 @@ def run_episode(
                 pass
     recording = None
     if record_dir is not None:
-        from services.recorder.recording_id import run_dir
-
         recorder = next((c for c in launcher.children if c.name == "recorder"), None)
         recording = recording_status(
             launcher.lines_of("recorder"),
@@ -925,13 +841,37 @@ def _tail(text: str, lines: int = 40) -> str:
     return "\n".join(text.splitlines()[-lines:])
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``comply eval``."""
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument(
+        "--controller",
+        default="adaptive",
+        choices=CONTROLLERS,
+    )
+    controller_config_arg(p)
+    p.add_argument("--json", default=None, help="also write the evaluation to this file")
+    p.add_argument("--verbose", action="store_true", help="stream the services' logs")
+    p.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default=None,
+        help="run the scenario in this mode instead of its own (every service loads a copy "
+        "with it)",
+    )
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="DIR",
+        help="also record the episode into DIR/<scenario>/recording.rrd (the recorder service)",
+    )
+    detection_args(p)
+
+
 def main(args) -> int:
     """``comply eval``: exit 0, or :data:`EXIT_REFUSED` (nothing started),
     :data:`EXIT_INCOMPLETE`, 130 / 143 (SIGINT / SIGTERM), :data:`EXIT_RECORDING`,
     :data:`EXIT_JSON`; all but the first two print (and write) the evaluation."""
-    from common.errors import ComplyError
-    from services.cli import detection_from_args
-
     try:
         scenario = load_scenario(args.scenario)
         check_outputs(args.json, args.record, scenario.name)

@@ -39,8 +39,20 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from common.errors import ComplyError
+from common.forcemodel.net import judged_score
+from common.forcemodel.repository import load_model, resolve
+from common.forcemodel.sumrule import (
+    combine,
+    mixture_weights,
+    mode_span,
+    normalised_weights,
+    weights_in_mode,
+)
+from common.forcemodel.windows import sample_ticks
+from comply.training.dataset import cut_windows, eligible_ends, read_dataset, window_ends
 
 AXES = ("fx", "fy", "fz")
 
@@ -92,14 +104,12 @@ def roc_auc(positive: np.ndarray, negative: np.ndarray) -> float | None:
 def window_log_probs(net, w, batch: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each window's per-step log p(f_t | V) (B, L) [log N⁻³] and the predicted mean and σ of
     its newest force sample (B, D) [N], float64; ``w``: a
-    :class:`~common.forcemodel.dataset.Windows`.
+    :class:`~comply.training.dataset.Windows`.
 
     One pass of the network per batch: ``ForceNet.log_prob`` and ``ForceNet.predict`` would
     each run it, so this applies their physical-unit conversions to one ``ForceNet.mixture``, as
     the predictor's ``scorer.model_window`` does for a single window (a test keeps them equal).
     """
-    import torch
-
     d, length = net.config.output_dim, net.config.window
     steps, means, stds = [np.zeros((0, length))], [np.zeros((0, d))], [np.zeros((0, d))]
     with torch.no_grad():
@@ -120,16 +130,12 @@ def window_outputs(
     """Each window's score (B,) — Σ log p(f_t | V) over its judged steps, the newest
     ``samples`` (0: all, the paper's window score; ``net.judged_score``) [log N⁻³] — and the
     predicted mean and σ of its newest force sample (B, D) [N] (:func:`window_log_probs`)."""
-    from common.forcemodel.net import judged_score
-
     steps, means, stds = window_log_probs(net, w, batch)
     return judged_score(steps, samples), means, stds
 
 
 def window_span(models, dt_s: float) -> tuple[list[int], int]:
     """Each model's sample period in ticks, and the ticks of history the longest window needs."""
-    from common.forcemodel.windows import sample_ticks
-
     strides = [sample_ticks(m.info.sample_period_s, dt_s) for m in models]
     span = max(m.info.config.window * s for m, s in zip(models, strides, strict=True))
     return strides, span
@@ -140,8 +146,6 @@ def models_on_windows(models, dataset, ends: np.ndarray, samples: int = 0):
     scores (B, M) — log-likelihoods of the newest ``samples`` of each window, 0: the whole
     window —, predicted mean and σ of the newest sample (B, M, 3) and each model's newest
     measured force sample (a list of (B, 3), at its own sample period)."""
-    from common.forcemodel.dataset import cut_windows
-
     strides, _ = window_span(models, dataset.dt_s)
     per_model, means, stds, f_new = [], [], [], []
     for m, stride in zip(models, strides, strict=True):
@@ -158,8 +162,6 @@ def judging_weights(models, dataset, ends: np.ndarray, weights=None) -> np.ndarr
     """The sum-rule weights (B, M) of each window ending at rows ``ends``, as the predictor
     applies them: ``sumrule.weights_in_mode`` over the controller modes of the newest
     ``sumrule.mode_span`` of the ticks the set's longest window spans."""
-    from common.forcemodel.sumrule import mode_span, normalised_weights, weights_in_mode
-
     _, span = window_span(models, dataset.dt_s)
     span = mode_span(span)
     w = normalised_weights(weights, len(models))
@@ -204,8 +206,6 @@ def score_dataset(
     """
     if normal_scope not in NORMAL_SCOPES:
         raise ComplyError(f"normal_scope {normal_scope!r}: allowed {', '.join(NORMAL_SCOPES)}")
-    from common.forcemodel.dataset import eligible_ends, window_ends
-    from common.forcemodel.sumrule import combine, mixture_weights
 
     strides, span = window_span(models, dataset.dt_s)
     lengths = [m.info.config.window for m in models]
@@ -303,10 +303,6 @@ def evaluate_models(
     worst: int = 0,
 ) -> dict:
     """Load ``refs`` (``name`` or ``name@version``) and score every dataset file."""
-    import torch
-
-    from common.forcemodel.dataset import read_dataset
-    from common.forcemodel.repository import load_model, resolve
 
     torch.set_num_threads(threads)
     models = [load_model(resolve(Path(models_dir), r)) for r in refs]

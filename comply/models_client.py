@@ -17,6 +17,7 @@ import zenoh
 
 from common.errors import ComplyError, MessageError
 from common.keys import Keys
+from common.process import add_common_arguments, session_and_keys
 from services.predictor.requests import ModelsRequest, parse_reply
 
 MATCH_POLL_S = 0.01
@@ -78,8 +79,6 @@ def format_reply(reply: dict[str, Any]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply models``."""
-    from services.common_loop import add_common_arguments
-
     parser.add_argument("op", choices=("list", "load", "unload", "weights"), help="what to do")
     parser.add_argument(
         "target",
@@ -116,8 +115,6 @@ def request_of(args: argparse.Namespace) -> ModelsRequest:
 
 def main(args: argparse.Namespace) -> int:
     """``comply models ...``: one request, its reply printed; exit 0 / 1 / 2."""
-    from services.common_loop import session_and_keys
-
     try:
         request = request_of(args)
     except MessageError as exc:

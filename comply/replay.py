@@ -32,8 +32,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from common.errors import ComplyError
+from common.forcemodel.repository import load_model, resolve
+from comply.evaluation import EvalConfig
+from comply.training.dataset import read_dataset, window_ends
+from comply.training.evaluate import judging_weights, models_on_windows, window_span
 from services.predictor.config import SHIPPED_MODELS, PredictorConfig
 from services.supervisor.abnormal import (
     AbnormalConfig,
@@ -41,7 +46,7 @@ from services.supervisor.abnormal import (
     period_warning,
     relative_score,
 )
-from services.supervisor.evaluation import EvalConfig
+from services.supervisor.config import SupervisorConfig
 
 
 @dataclass(frozen=True)
@@ -66,9 +71,6 @@ def score_trace(
     reference: one reference for every model instead of their calibrated ones
         (``ModelInfo.score_reference``; needed if one has none).
     """
-    from common.forcemodel.dataset import window_ends
-    from common.forcemodel.evaluate import judging_weights, models_on_windows, window_span
-
     if every_ticks < 1:
         raise ComplyError(f"every_ticks = {every_ticks}: expected an int ≥ 1")
     _, span = window_span(models, dataset.dt_s)
@@ -218,11 +220,6 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-    import torch
-
-    from common.forcemodel.dataset import read_dataset
-    from common.forcemodel.repository import load_model, resolve
-    from services.supervisor.config import SupervisorConfig
 
     torch.set_num_threads(1)
     sup = SupervisorConfig()

@@ -2,7 +2,7 @@
 
 The evaluating process, a client of the router the sim hosts, sees every ``state``, ``telemetry``,
 ``score``, ``status``, ``mode`` and ``episode`` payload of the episode. :class:`EpisodeStreams`
-decodes each on arrival (the Zenoh callbacks of :class:`~services.launcher.episode.Tap`) and keeps
+decodes each on arrival (the Zenoh callbacks of :class:`~comply.launcher.episode.Tap`) and keeps
 only what the evaluation (``episode.evaluate_record``) and the datasets of ``comply collect``
 (``collect.episode_dataset``) use:
 
@@ -51,6 +51,7 @@ from common.messages import (
     decode_values,
     row_fields,
 )
+from services.sim.world import WorldConfig
 from services.supervisor.abnormal import relative_score
 
 T_SIM_TOLERANCE_S = 1e-6
@@ -175,8 +176,6 @@ class StatusSummary:
 
 def tick_period_s() -> float:
     """The sim's tick [s] (``WorldConfig.dt_s``; imported on first use: it loads MuJoCo)."""
-    from services.sim.world import WorldConfig
-
     return WorldConfig().dt_s
 
 

@@ -1,7 +1,7 @@
 """``comply robustness``: sampled normal and disturbed episodes, evaluated, in one table.
 
 N normal and N disturbed scenarios are drawn from the envelope (``comply sample``,
-:mod:`common.sampler`) and run one after the other in lockstep with the detector and the
+:mod:`comply.sampler`) and run one after the other in lockstep with the detector and the
 controller given; each evaluation is kept as ``OUT/eval/<name>.json`` beside the files
 (``OUT/scenarios/``). The report (printed, and ``OUT/robustness.md`` / ``.json``): false alarms
 per normal episode, detection latency per kind (median, p90, max, and how many were detected),
@@ -24,9 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import ConfigError
-from common.sampler import Envelope, envelope_from_toml, sample_scenarios
 from common.scenario import load_scenario, scenario_file_text
-from services.supervisor.evaluation import acted
+from comply.evaluation import acted
+from comply.launcher.detection import detection_args, detection_from_args
+from comply.launcher.episode import run_eval
+from comply.sampler import Envelope, envelope_from_toml, sample_scenarios
 
 OPTIONAL_DETECTION = ("friction",)
 """Kinds that need no compliance: a sticky or slippery patch may be detected or not (it must
@@ -212,14 +214,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="episodes at a time, each its own processes, router and robot key (default 1; "
         "with more than 1 and no COMPLY_*CPUS variable set, the episodes are not pinned)",
     )
+    detection_args(p)
 
 
-def main(args: argparse.Namespace, detection, out=sys.stdout, err=sys.stderr) -> int:
-    """Run the episodes with ``detection`` (a :class:`~services.launcher.episode.Detection`,
-    ``comply eval``'s detector options) and print the report; 0 when every episode passed, 1
-    if one failed, 2 on bad arguments."""
-    from services.launcher.episode import run_eval
-
+def main(args: argparse.Namespace, detection=None, out=sys.stdout, err=sys.stderr) -> int:
+    """Run the episodes with ``detection`` (a :class:`~comply.launcher.detection.Detection`;
+    None: the one of ``args``, ``comply eval``'s detector options) and print the report; 0 when
+    every episode passed, 1 if one failed, 2 on bad arguments."""
+    if detection is None:
+        detection = detection_from_args(args)
     try:
         env = envelope_from_toml(args.ranges) if args.ranges else Envelope()
         if not 1 <= args.n <= 1000:

@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 from common.errors import ConfigError
+from services.recorder.recording_id import run_dir
 
 RECORDER_ERROR = "RECORDER_ERROR "
 RECORDER_SUMMARY = "RECORDER "
@@ -69,8 +70,6 @@ def check_json_path(path: str | Path) -> None:
 def check_record_dir(record_dir: str | Path, run_name: str) -> None:
     """Refuse a ``--record`` folder whose run folder ``<record_dir>/<run_name>`` could not be
     created or written: the nearest existing folder on its way must be a writable folder."""
-    from services.recorder.recording_id import run_dir
-
     what = f"--record {record_dir}"
     run = run_dir(record_dir, run_name)
     for p in (run, *run.parents):

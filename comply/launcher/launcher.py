@@ -23,8 +23,15 @@ from dataclasses import dataclass, field
 from common.auth import ENV_CREDENTIALS, ROLES, RunCredentials
 from common.errors import ComplyError
 from common.keys import Keys
-from common.transport import ENV_CONFIG, ENV_CONNECT, load_config, open_session, wait_for_services
-from services.common_loop import die_with_parent, reset_inherited
+from common.process import die_with_parent, reset_inherited
+from common.transport import (
+    ENV_CONFIG,
+    ENV_CONNECT,
+    free_port,
+    load_config,
+    open_session,
+    wait_for_services,
+)
 
 
 def _child_setup() -> None:
@@ -34,13 +41,6 @@ def _child_setup() -> None:
 
 
 SERVICE_ORDER = ("sim", "controller", "predictor", "supervisor", "recorder")
-
-
-def free_port() -> int:
-    """A TCP port on loopback that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass

@@ -24,7 +24,7 @@ contact                   bool     the tool touches something (``State.contact``
 disturbance               string   kind of the scenario disturbance whose window
                                    [at_s, at_s + duration_s) contains t_s; "" if none
 normal                    bool     the tick lies in a normal phase
-                                   (``services.supervisor.evaluation.normal_mask``: after the
+                                   (``comply.evaluation.normal_mask``: after the
                                    warm-up, outside every disturbance and its recovery, mode normal)
 ========================  =======  ================================================================
 
@@ -57,7 +57,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from common.errors import ComplyError
-from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES
+from common.forcemodel.repository import INPUT_FEATURES, OUTPUT_FEATURES, SELECTIONS
 from common.forcemodel.windows import windows_at
 
 SCHEMA_VERSION = 2
@@ -428,25 +428,6 @@ class Split:
             "val_datasets": self.val_datasets,
             "val_blocks": [list(b) for b in self.val_blocks],
         }
-
-
-SELECTIONS = ("normal", "misbehaviour")
-"""Which rows a model is trained on: ``normal`` wiping (the ``normal`` column), or
-``misbehaviour`` — the robot compliant or recovering (mode ``adaptive`` / ``recovery``) while no
-disturbance acts, the data the paper collects when the robot stops in recovery or without any
-interference, to train another model."""
-
-
-SELECTION_MODES: dict[str, tuple[str, ...] | None] = {
-    "normal": None,
-    "misbehaviour": ("adaptive", "recovery"),
-}
-"""The windows a model trained on each selection judges (``sumrule.weights_in_mode``): those
-with a tick in one of these controller modes; None: every window. A model of normal (stiff)
-wiping judges everywhere — stiff wiping is what a recovery must come back to, so in any mode a
-window like it is normal; a model of the robot compliant or recovering judges only windows
-that reach into those modes, never stiff wiping, where it would accept what the model of
-normal wiping rightly rejects."""
 
 
 def selection_mask(dataset: Dataset, select: str) -> np.ndarray:

@@ -1,5 +1,5 @@
 """``comply collect``: run episodes over Zenoh as ``comply eval`` does and save their telemetry
-as datasets (``common.forcemodel.dataset``), one Parquet file per episode.
+as datasets (``comply.training.dataset``), one Parquet file per episode.
 
 Episode k runs the scenario with seed SEED0 + k. The sim and the supervisor take the seed only
 from the scenario file they are given, so each episode gets a copy of the scenario with the
@@ -9,21 +9,16 @@ after the run; the dataset's metadata keeps the original scenario path.
 
 from __future__ import annotations
 
+import argparse
 import io
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from common.errors import ComplyError
-from common.forcemodel.dataset import (
-    Dataset,
-    disturbance_labels,
-    make_meta,
-    table_from_columns,
-    write_dataset,
-)
 from common.scenario import (
     Scenario,
     load_scenario,
@@ -31,8 +26,22 @@ from common.scenario import (
     scenario_to_dict,
     scenario_toml,
 )
-from services.launcher.episode import EpisodeRecord, check_controller_config, run_episode
-from services.supervisor.evaluation import EvalConfig, normal_mask
+from comply.evaluation import EvalConfig, normal_mask
+from comply.launcher.detection import (
+    CONTROLLERS,
+    check_controller_config,
+    controller_config_arg,
+    detection_args,
+    detection_from_args,
+)
+from comply.launcher.episode import EpisodeRecord, run_episode
+from comply.training.dataset import (
+    Dataset,
+    disturbance_labels,
+    make_meta,
+    table_from_columns,
+    write_dataset,
+)
 
 
 def with_seed(scenario: Scenario, seed: int) -> dict:
@@ -120,15 +129,13 @@ def collect(
 ) -> tuple[int, list[Path]]:
     """Run ``episodes`` episodes with seeds seed0, seed0 + 1, ... (default: the scenario's).
 
-    detection: a :class:`~services.launcher.episode.Detection` to run the predictor and the
+    detection: a :class:`~comply.launcher.episode.Detection` to run the predictor and the
     supervisor (the data of an adaptive robot, e.g. for a second model); None: no detection.
     controller_config: the controller's config TOML (``comply controller --config``).
 
     Writes ``out_dir/<scenario>-s<seed>.parquet`` per episode and prints one line per file.
     Returns (exit code, files written); stops at the first failed episode.
     """
-    from tqdm import tqdm
-
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
     if episodes < 1:
@@ -170,10 +177,29 @@ def collect(
     return 0, written
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``comply collect``."""
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    p.add_argument("--out", required=True, help="directory for <scenario>-s<seed>.parquet")
+    p.add_argument(
+        "--controller",
+        default="fixed_stiff",
+        choices=CONTROLLERS,
+        help="control law (default fixed_stiff: the paper collects normal data stiffly)",
+    )
+    controller_config_arg(p)
+    p.add_argument(
+        "--seed", type=int, default=None, help="seed of the first episode (default: scenario's)"
+    )
+    p.add_argument("--robot", default="panda")
+    p.add_argument("--prefix", default="comply")
+    p.add_argument("--verbose", action="store_true", help="stream the services' logs")
+    detection_args(p, default_detector="none")
+
+
 def main(args) -> int:
     """``comply collect``."""
-    from services.cli import detection_from_args
-
     try:
         code, _ = collect(
             args.scenario,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -29,6 +30,11 @@ def table(paths: list[str]) -> str:
             f"{_fmt(r.get('realtime_factor'), 2)} |"
         )
     return "\n".join(rows)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``comply report``."""
+    p.add_argument("files", nargs="+", help="evaluation JSON files")
 
 
 def main(args) -> int:

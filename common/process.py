@@ -20,10 +20,11 @@ from typing import NamedTuple
 import numpy as np
 import zenoh
 
-from common.auth import load_credentials
+from common.auth import RunCredentials, load_credentials
 from common.errors import ComplyError, ConfigError, TransportError
 from common.keys import Keys
-from common.transport import load_config, open_session
+from common.scenario import load_scenario
+from common.transport import load_config, open_session, router_config
 
 _PR_SET_PDEATHSIG = 1
 _PR_SET_TIMERSLACK = 29
@@ -370,8 +371,6 @@ def start_service(name: str, args: argparse.Namespace) -> ServiceStart | None:
     Returns None after logging the error when the scenario or the session cannot be had; the
     caller then exits with code 2.
     """
-    from common.scenario import load_scenario
-
     log = setup_logging(name)
     stop = StopFlag()
     try:
@@ -393,9 +392,6 @@ def session_and_keys(args: argparse.Namespace):
     keys = Keys(robot=args.robot, prefix=args.prefix)
     listen = getattr(args, "host_router", None)
     if listen:  # this process is the run's router (the sim of comply eval)
-        from common.auth import RunCredentials
-        from common.transport import router_config
-
         if args.zenoh_config:
             raise TransportError("--host-router hosts the embedded router; not with --zenoh-config")
         auth = RunCredentials.open_or_create(args.auth) if args.auth else None

@@ -28,12 +28,20 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from common.errors import ComplyError, ConfigError, ModelError
+from common.forcemodel.net import ForceNet, NetConfig, nll_loss
+from common.forcemodel.onnxnet import CHECK_WINDOWS
+from common.forcemodel.repository import INPUT_SETS, SELECTIONS, check_name, save_model, sha256_of
+from common.forcemodel.windows import sample_ticks
+from comply.training.dataset import read_dataset, split_windows
+from comply.training.evaluate import coverage_3sigma, window_log_probs, window_outputs
 
 if TYPE_CHECKING:
-    from common.forcemodel.dataset import Dataset, Split, Windows
     from common.forcemodel.net import ForceNet, NetConfig
+    from comply.training.dataset import Dataset, Split, Windows
 
 
 def _opt(default: Any, doc: str, lo: float | None = None, hi: float | None = None):
@@ -143,9 +151,6 @@ class TrainConfig:
     )
 
     def __post_init__(self) -> None:
-        from common.forcemodel.dataset import SELECTIONS
-        from common.forcemodel.repository import INPUT_SETS
-
         if self.select not in SELECTIONS:
             raise ConfigError(f"train.select = {self.select!r}; allowed: {', '.join(SELECTIONS)}")
         if self.inputs not in INPUT_SETS:
@@ -164,8 +169,6 @@ class TrainConfig:
     @property
     def input_features(self) -> tuple[str, ...]:
         """The dataset columns of ``inputs``."""
-        from common.forcemodel.repository import INPUT_SETS
-
         return INPUT_SETS[self.inputs]
 
     def input_noise(self) -> np.ndarray:
@@ -178,8 +181,6 @@ class TrainConfig:
 
     def net_config(self) -> NetConfig:
         """The architecture (input: the velocity of ``inputs``, output: the 3-D tool force)."""
-        from common.forcemodel.net import NetConfig
-
         try:
             return NetConfig(
                 input_dim=len(self.input_features),
@@ -225,9 +226,6 @@ def train_epoch(net: ForceNet, opt, v, f, generator, config: TrainConfig) -> flo
     velocities with fresh noise of ``config.input_noise()`` (the validation windows stay
     clean), the gradient norm clipped at ``config.grad_clip_norm``; returns the epoch's mean
     training NLL per step (on the noisy inputs)."""
-    import torch
-
-    from common.forcemodel.net import nll_loss
 
     net.train()
     order = torch.randperm(len(v), generator=generator)
@@ -249,8 +247,6 @@ def train_epoch(net: ForceNet, opt, v, f, generator, config: TrainConfig) -> flo
 
 def mean_nll(net: ForceNet, w: Windows) -> float:
     """Mean NLL per step [nats] of ``net`` over the windows ``w`` (no gradients); NaN if none."""
-    from common.forcemodel.evaluate import window_outputs
-
     if len(w) == 0:
         return float("nan")
     scores, _, _ = window_outputs(net, w)
@@ -273,13 +269,6 @@ def train(
     (train / val counts), ``split`` and ``val_coverage_3sigma`` (share of validation windows
     whose newest force sample lies within mean ± 3σ, per axis and all three at once).
     """
-    import torch
-    from tqdm import tqdm
-
-    from common.forcemodel.dataset import split_windows
-    from common.forcemodel.evaluate import coverage_3sigma, window_log_probs
-    from common.forcemodel.net import ForceNet
-    from common.forcemodel.windows import sample_ticks
 
     config = config or TrainConfig()
     t_start = time.perf_counter()
@@ -459,8 +448,6 @@ def train_command(
 
 def describe_datasets(paths: list[str], datasets: list[Dataset]) -> list[dict]:
     """What the manifest records of each training dataset."""
-    from common.forcemodel.repository import sha256_of
-
     out = []
     for path, ds in zip(paths, datasets, strict=True):
         out.append(
@@ -507,10 +494,6 @@ def fit_and_save(
     same file however it is spelt); default: drawn. The version holds the ONNX graph the
     predictor serves too (``repository.save_model``), with four validation windows spread
     over the held-out ones as its check windows."""
-    from common.forcemodel.dataset import read_dataset
-    from common.forcemodel.onnxnet import CHECK_WINDOWS
-    from common.forcemodel.repository import check_name, save_model
-
     check_name(name)
     val = None if val_paths is None else validation_indices(paths, val_paths)
     datasets = [read_dataset(p) for p in paths]

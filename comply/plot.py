@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from common.errors import ComplyError
 from services.recorder.batches import SeriesStyle
@@ -117,37 +118,30 @@ def _draw_states(ax, tracks: dict[str, Track], t_end: float) -> bool:
 
 def plot_run(rrd: Path, out_dir: Path | None = None) -> list[Path]:
     """Write the PNG figures of one recording; returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     tracks = read_tracks(rrd)
     out_dir = out_dir or rrd.parent / "plots"
     out_dir.mkdir(parents=True, exist_ok=True)
     t_end = max((float(t.t_s[-1]) for t in tracks.values() if len(t)), default=0.0)
     written = []
     for panel in PANELS:
-        fig, ax = plt.subplots(figsize=(10, 3))
+        fig = Figure(figsize=(10, 3))
+        ax = fig.subplots()
         if _draw_panel(ax, panel, tracks):
             ax.set_xlabel("sim time [s]")
             fig.tight_layout()
             written.append(out_dir / f"{panel.key}.png")
             fig.savefig(written[-1], dpi=120)
-        plt.close(fig)
-    fig, ax = plt.subplots(figsize=(10, 2.2))
+    fig = Figure(figsize=(10, 2.2))
+    ax = fig.subplots()
     if _draw_states(ax, tracks, t_end):
         fig.tight_layout()
         written.append(out_dir / "modes.png")
         fig.savefig(written[-1], dpi=120)
-    plt.close(fig)
 
     shown = [p for p in PANELS if panel_tracks(p, tracks)]
     heights = [3 if p.key == "force" else 2 for p in shown] + [1.5]
-    fig, axes = plt.subplots(
-        len(shown) + 1, 1, figsize=(11, sum(heights) * 1.1), sharex=True,
-        gridspec_kw={"height_ratios": heights},
-    )  # fmt: skip
+    fig = Figure(figsize=(11, sum(heights) * 1.1))
+    axes = fig.subplots(len(shown) + 1, 1, sharex=True, gridspec_kw={"height_ratios": heights})
     disturbances = [
         span
         for key, t in tracks.items()
@@ -163,7 +157,6 @@ def plot_run(rrd: Path, out_dir: Path | None = None) -> list[Path]:
     fig.tight_layout()
     written.append(out_dir / "overview.png")
     fig.savefig(written[-1], dpi=120)
-    plt.close(fig)
     return written
 
 
@@ -174,16 +167,10 @@ COMPARE_PANELS = ("abnormal", "adaptation")
 def plot_compare(rrds: list[Path], labels: list[str], out: Path) -> Path:
     """One figure of several runs on one time axis: per run, the abnormal score, the
     stiffness scale and the mode lanes (disturbances shaded); returns ``out``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     panels = [p for p in PANELS if p.key in COMPARE_PANELS]
     rows = len(panels) + 1
-    fig, axes = plt.subplots(
-        rows * len(rrds), 1, figsize=(11, 1.9 * rows * len(rrds)), sharex=True, squeeze=False
-    )
+    fig = Figure(figsize=(11, 1.9 * rows * len(rrds)))
+    axes = fig.subplots(rows * len(rrds), 1, sharex=True, squeeze=False)
     for k, (rrd, label) in enumerate(zip(rrds, labels, strict=True)):
         tracks = read_tracks(rrd)
         t_end = max((float(t.t_s[-1]) for t in tracks.values() if len(t)), default=0.0)
@@ -205,7 +192,6 @@ def plot_compare(rrds: list[Path], labels: list[str], out: Path) -> Path:
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    plt.close(fig)
     return out
 
 

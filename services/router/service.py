@@ -23,8 +23,7 @@ import zenoh
 
 from common.auth import RunCredentials
 from common.errors import ComplyError, TransportError
-from common.transport import DEFAULT_ENDPOINT, load_config, open_session, router_config
-from services.common_loop import (
+from common.process import (
     StopFlag,
     cpus_from_env,
     rt_priority_from_env,
@@ -32,6 +31,7 @@ from services.common_loop import (
     set_rt_priority,
     setup_logging,
 )
+from common.transport import DEFAULT_ENDPOINT, load_config, open_session, router_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

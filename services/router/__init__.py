@@ -1,0 +1,1 @@
+"""The embedded Zenoh router as a process of its own (:mod:`.service`)."""
