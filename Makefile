@@ -8,10 +8,6 @@ KERNELS := $(VENV)/.kernels
 
 .PHONY: setup demo test lint bench results robustness clean
 
-# The controller table of docs/results.md: every surface, constant and sine force, each with the
-# adaptive controller (no disturbances) and the two baselines side by side; two episodes at a time.
-SURFACES := flat slope step half_circle wave
-CONTROLLERS := adaptive fixed_stiff fixed_compliant
 RESULTS := runs/results
 
 setup: $(STAMP) $(KERNELS)
@@ -49,12 +45,10 @@ SEED ?= 0
 robustness: setup
 	$(BIN)/comply robustness --n $(N) --seed $(SEED) --out runs/robustness
 
+# docs/results.md: every table from the lockstep episodes behind it (comply/results.py; about
+# 40 min on 2 cores, two episodes at a time).
 results: setup
-	mkdir -p $(RESULTS)
-	for s in $(SURFACES); do for v in "" _sine; do for c in $(CONTROLLERS); do \
-	  echo "$$s$$v $$c"; done; done; done | xargs -P 2 -n 2 sh -c \
-	  '$(BIN)/comply eval deploy/scenarios/$$0.toml --controller $$1 --detector none --json $(RESULTS)/$$0-$$1.json >/dev/null || exit 255'
-	$(BIN)/comply report $(RESULTS)/*.json
+	$(BIN)/comply results --jobs 2 --out $(RESULTS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

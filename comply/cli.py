@@ -39,6 +39,7 @@ COMMANDS = {
         "sampled normal and disturbed episodes, evaluated, in one table (docs/eval.md)",
     ),
     "report": ("comply.launcher.report", "markdown table of `comply eval` JSON files"),
+    "results": ("comply.results", "run the episodes behind docs/results.md and write it"),
     "models": (
         "comply.models_client",
         "list, load or unload the running predictor's models (hot-swap)",

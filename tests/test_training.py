@@ -4,6 +4,7 @@ on it (comply/training/evaluate.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -15,8 +16,9 @@ import torch
 
 from common.errors import ConfigError
 from common.forcemodel.net import ForceNet
-from common.forcemodel.repository import load_model, resolve, save_model
+from common.forcemodel.repository import load_model, read_manifest, resolve, save_model
 from comply.cli import main as comply
+from comply.paths import MODELS_DIR
 from comply.training.dataset import Dataset, make_meta, table_from_columns, write_dataset
 from comply.training.evaluate import (
     evaluate_models,
@@ -33,6 +35,7 @@ TINY = {
     "learning_rate": 0.01,
     "patience": 6,
     "hop_ticks": 5,
+    "sigma_floor_n": 0.0,  # the fixture's noise is 0.2 N: a 3-N floor would hide what is learned
     "threads": 1,
     "hidden": 8,
     "layers": 1,
@@ -439,3 +442,11 @@ def test_a_floor_share_needs_the_commanded_force_among_the_inputs():
     assert (net.sigma_floor_share, net.target_input) == (0.15, 3)  # vx vy vz f_target_n μ̂
     with pytest.raises(ConfigError, match="sigma_floor_share needs the commanded force"):
         TrainConfig(inputs="twist", sigma_floor_share=0.15)
+
+
+def test_train_without_options_is_the_recipe_of_the_shipped_wiping_model():
+    # `comply train DATA...` trains as the default model of normal wiping was trained: every
+    # option its manifest records has TrainConfig's default value.
+    shipped = read_manifest(resolve(MODELS_DIR, "wipe")).manifest["training"]["config"]
+    defaults = dataclasses.asdict(TrainConfig())
+    assert {k: v for k, v in shipped.items() if defaults[k] != v} == {}

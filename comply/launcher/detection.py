@@ -54,7 +54,7 @@ class Detection:
     rate_hz: float = PredictorConfig.rate_hz
     score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
-    force_threshold_n: float = 5.0
+    force_threshold_n: float = PredictorConfig.force_threshold_n
     momentum_threshold_nm: float = PredictorConfig.momentum_threshold_nm
     supervisor_config: str | None = None
 

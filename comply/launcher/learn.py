@@ -50,9 +50,6 @@ from comply.training.dataset import read_dataset, selection_mask, write_dataset
 from comply.training.train import TrainConfig, fit_and_save, train_command
 from services.predictor.config import PredictorConfig
 
-SHIPPED_TRAINING = {"sigma_floor_n": 3.0, "hop_ticks": 30, "epochs": 25, "inputs": "linear_target"}
-"""Training options of the shipped models (``models/README.md``): learn's defaults."""
-
 
 @dataclass(frozen=True)
 class LearnPlan:
@@ -88,7 +85,7 @@ class LearnPlan:
     rate_hz: float = PredictorConfig.rate_hz
     score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
-    train: TrainConfig = field(default_factory=lambda: TrainConfig(**SHIPPED_TRAINING))
+    train: TrainConfig = field(default_factory=TrainConfig)
     controller_config: str | None = None
 
     def __post_init__(self) -> None:
@@ -407,9 +404,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--inputs",
-        default=SHIPPED_TRAINING["inputs"],
+        default=TrainConfig.inputs,
         choices=tuple(INPUT_SETS),
-        help=f"model inputs ({SHIPPED_TRAINING['inputs']}, as the shipped models)",
+        help=f"model inputs ({TrainConfig.inputs}, as the shipped models)",
     )
     p.add_argument("--episodes", type=int, default=2, help="seeds per normal scenario (2)")
     p.add_argument("--name", default="wipe", help="model 1's name (wipe)")
@@ -435,12 +432,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="supervisor threshold, calibrated for --rate-hz",
     )
-    p.add_argument("--epochs", type=int, default=SHIPPED_TRAINING["epochs"], help="epochs (25)")
+    p.add_argument(
+        "--epochs", type=int, default=TrainConfig.epochs, help=f"epochs ({TrainConfig.epochs})"
+    )
     p.add_argument(
         "--sigma-floor-n",
         type=float,
-        default=SHIPPED_TRAINING["sigma_floor_n"],
-        help="σ floor [N] (3, as the shipped models)",
+        default=TrainConfig.sigma_floor_n,
+        help=f"σ floor [N] ({TrainConfig.sigma_floor_n:g}, as the shipped models)",
     )
     p.add_argument(
         "--sample-period-s",
@@ -474,14 +473,11 @@ def plan_from_args(args: argparse.Namespace) -> LearnPlan:
         threshold=args.threshold,
         controller_config=args.controller_config,
         train=TrainConfig(
-            **{
-                **SHIPPED_TRAINING,
-                "epochs": args.epochs,
-                "sigma_floor_n": args.sigma_floor_n,
-                "inputs": args.inputs,
-                "sample_period_s": args.sample_period_s,
-                "window": args.window,
-            }
+            epochs=args.epochs,
+            sigma_floor_n=args.sigma_floor_n,
+            inputs=args.inputs,
+            sample_period_s=args.sample_period_s,
+            window=args.window,
         ),
     )
 

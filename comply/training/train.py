@@ -52,10 +52,11 @@ def _opt(default: Any, doc: str, lo: float | None = None, hi: float | None = Non
 class TrainConfig:
     """Everything that determines a training run but its datasets and, if named, which of them
     validate (``train(val=...)``, recorded in the manifest's split); each field's ``doc`` says
-    why it exists (``comply train --help`` shows them). Validated on construction: a
-    :class:`ConfigError` names the key and its allowed range."""
+    why it exists (``comply train --help`` shows them). The defaults are the shipped models'
+    recipe (``models/README.md``). Validated on construction: a :class:`ConfigError` names the
+    key and its allowed range."""
 
-    epochs: int = _opt(60, "most epochs to run; early stopping usually ends sooner", 1, 10_000)
+    epochs: int = _opt(25, "most epochs to run; early stopping usually ends sooner", 1, 10_000)
     batch_size: int = _opt(256, "windows per Adam step", 1, 65_536)
     learning_rate: float = _opt(1e-3, "Adam step size", 1e-6, 1.0)
     weight_decay: float = _opt(0.0, "Adam L2 weight decay (the paper allows overfitting)", 0.0, 1.0)
@@ -71,7 +72,7 @@ class TrainConfig:
         10_000,
     )
     hop_ticks: int = _opt(
-        10, "control ticks between successive window ends (10 ticks = 10 ms)", 1, 100_000
+        30, "control ticks between successive window ends (30 ticks = 30 ms)", 1, 100_000
     )
     val_fraction: float = _opt(
         0.2, "share of episodes (≥ 2 datasets) or time blocks (1 dataset) held out", 0.01, 0.9
@@ -97,7 +98,7 @@ class TrainConfig:
     components: int = _opt(5, "Gaussians in the mixture (NetConfig.components)", 1, 64)
     window: int = _opt(20, "samples per window, L (NetConfig.window; paper: 20)", 2, 1000)
     sigma_floor_n: float = _opt(
-        0.0,
+        3.0,
         "least σ of each predicted force component [N] (NetConfig.sigma_floor_n; 0 = none): "
         "a model should not be surer than a real F/T sensor and force loop repeat",
         0.0,
