@@ -300,7 +300,7 @@ def test_without_the_runs_credentials_nothing_reaches_the_robot(tmp_path, host):
         thread = threading.Thread(target=answer, daemon=True)
         thread.start()
         token = declare_alive(rogue, keys, "recorder")
-        reply = query_models(rogue, keys, ModelsRequest("load", ref="wipe@v1"), 3.0)
+        reply = query_models(rogue, keys, ModelsRequest("load", ref="recovery@v6"), 3.0)
         code = launcher.wait("sim")
         stop.set()
         thread.join(5.0)

@@ -116,7 +116,7 @@ def _score(tick: int, per_model: float = 0.0, references=()) -> bytes:
         t_sim=tick * 0.001,
         t_wall=1.0,
         tick=tick,
-        models=("wipe@v1",),
+        models=("wipe@v7",),
         weights=np.ones(1),
         per_model=np.array([per_model]),
         combined=per_model,

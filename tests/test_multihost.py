@@ -5,11 +5,11 @@ one router per namespace from the committed ``deploy/zenoh/<host>/router.json5``
 client certificates, access control), every service with its committed client config:
 
   robot     sim (lockstep) + controller
-  compute   predictor (wipe@v4 at start)
+  compute   predictor (wipe@v7 at start)
   operator  supervisor + recorder, the test's tap, and ``comply models`` with the supervisor's
             identity
 
-The test loads recovery@v5 into the predictor from the operator host through the models
+The test loads recovery@v6 into the predictor from the operator host through the models
 queryable, runs a short episode with a collision, checks that the collision is detected across
 the hosts, then pulls the compute host's cable: the supervisor must go fail-safe and the
 controller become compliant within the routers' lease plus 1.5 s of wall time (far inside the
@@ -69,7 +69,7 @@ kind = "collision"
 at_s = 3.2
 duration_s = 1.0
 """
-DETECTION = Detection(detector="bigru", models="wipe@v4,recovery@v5", rate_hz=30.0)
+DETECTION = Detection(detector="bigru", models="wipe@v7,recovery@v6", rate_hz=30.0)
 CUT_AFTER_TICK = 5000  # the collision is over (4.2 s) and judged
 DECISION_TIMEOUT_S = SimServiceConfig().decision_timeout_s
 LEASE_S = 2.0  # transport/link/tx/lease of deploy/zenoh/*/router.json5
@@ -116,7 +116,7 @@ class Waiter:
 
 def _models(tmp: Path) -> Path:
     out = tmp / "models"
-    for ref in ("wipe/v4", "recovery/v5"):
+    for ref in ("wipe/v7", "recovery/v6"):
         shutil.copytree(REPO / "models" / ref, out / ref)
     return out
 
@@ -194,7 +194,7 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
         waiter.until(lambda e: e.get("tap") == "ready", 60, "tap ready")
         procs = {
             "predictor": tb.spawn("compute", ["-m", "services", "predictor", "--models",
-                                              "wipe@v4", "--models-dir", str(models),
+                                              "wipe@v7", "--models-dir", str(models),
                                               "--rate-hz", "30", "--zenoh-config",
                                               cfg["predictor"]]),
             "supervisor": tb.spawn("operator", ["-m", "services", "supervisor", "--scenario",
@@ -212,13 +212,13 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
             # predictor through the models queryable, with `comply models`.
             load = subprocess.run(
                 ["ip", "netns", "exec", tb.ns["operator"], sys.executable, "-m", "comply",
-                 "models", "load", "recovery@v5", "--json", "--timeout", "120",
+                 "models", "load", "recovery@v6", "--json", "--timeout", "120",
                  "--zenoh-config", cfg["supervisor"]],
                 capture_output=True, text=True, cwd=REPO, timeout=300,
             )  # fmt: skip
             assert load.returncode == 0, load.stdout + load.stderr
             reply = json.loads(load.stdout)
-            assert [m["ref"] for m in reply["models"]] == ["wipe@v4", "recovery@v5"]
+            assert [m["ref"] for m in reply["models"]] == ["wipe@v7", "recovery@v6"]
 
             sim = tb.spawn("robot", ["-m", "services", "sim", "--scenario", str(scenario),
                                      "--await", "controller,supervisor,predictor,recorder",
@@ -302,7 +302,7 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
     assert result["rejected_messages"] == 0
     (event,) = result["events"]
     assert event["kind"] == "collision" and event["detected_s"] is not None, result["events"]
-    assert result["models"] == ["recovery@v5", "wipe@v4"]
+    assert result["models"] == ["recovery@v6", "wipe@v7"]
     # The first ticks computed after the cut's decision barrier are compliant-bound already.
     tick_cut = max(m.tick for _, m in rows["telemetry"] if m.t_wall <= t_cut)
     barrier = (tick_cut // DETECTION.every_ticks + 1) * DETECTION.every_ticks  # sim waits there

@@ -330,7 +330,7 @@ def test_every_shipped_version_passes_the_check_of_its_exported_graph():
     and checked on synthetic windows; a later one (envelope/v1) serves its file, checked on
     the windows its manifest names."""
     refs = [f"{n}@{v}" for n, vs in list_models(MODELS).items() for v in vs]
-    assert len(refs) >= 10
+    assert len(refs) >= 3
     with_file = []
     for ref in refs:
         path = resolve(MODELS, ref)

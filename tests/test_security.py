@@ -201,9 +201,9 @@ def test_rogue_commands_are_not_applied(secured, tmp_path):
 @pytest.fixture(scope="module")
 def predictor(secured):
     models = secured["tmp"] / "models"
-    for ref in ("wipe/v4", "recovery/v5"):
+    for ref in ("wipe/v7", "recovery/v6"):
         shutil.copytree(REPO / "models" / ref, models / ref)
-    proc, log = _spawn(secured, "predictor", "--models", "wipe@v4", "--models-dir", str(models))
+    proc, log = _spawn(secured, "predictor", "--models", "wipe@v7", "--models-dir", str(models))
     yield proc, log
     stop_process(proc)
 
@@ -218,21 +218,21 @@ def _served(secured, who: str, timeout_s: float) -> list[str] | None:
 
 
 def test_rogue_cannot_list_or_load_models(secured, predictor):
-    assert _served(secured, "supervisor", 180) == ["wipe@v4"], "\n".join(predictor[1].lines)
+    assert _served(secured, "supervisor", 180) == ["wipe@v7"], "\n".join(predictor[1].lines)
     for who in ("rogue", "recorder", "controller"):
         s = _session(secured, who)
         try:
             assert query_models(s, KEYS, ModelsRequest("list"), 3.0) is None, who
-            assert query_models(s, KEYS, ModelsRequest("load", ref="recovery@v5"), 3.0) is None
+            assert query_models(s, KEYS, ModelsRequest("load", ref="recovery@v6"), 3.0) is None
         finally:
             s.close()
-    assert _served(secured, "supervisor", 30) == ["wipe@v4"]
+    assert _served(secured, "supervisor", 30) == ["wipe@v7"]
     # The supervisor may: the same load is done.
     s = _session(secured, "supervisor")
     try:
-        reply = query_models(s, KEYS, ModelsRequest("load", ref="recovery@v5"), 60.0)
+        reply = query_models(s, KEYS, ModelsRequest("load", ref="recovery@v6"), 60.0)
     finally:
         s.close()
     assert reply is not None and reply["ok"], reply
-    assert [m["ref"] for m in reply["models"]] == ["wipe@v4", "recovery@v5"]
+    assert [m["ref"] for m in reply["models"]] == ["wipe@v7", "recovery@v6"]
     assert predictor[0].poll() is None

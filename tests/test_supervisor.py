@@ -577,17 +577,17 @@ def test_learn_passes_the_sample_period_and_window_to_every_model_it_trains() ->
     p = argparse.ArgumentParser()
     add_arguments(p)
     demo = "deploy/scenarios/demo.toml"
-    default = plan_from_args(p.parse_args([demo, "--start-models", "wipe@v5"]))
+    default = plan_from_args(p.parse_args([demo, "--start-models", "wipe@v7"]))
     assert (default.train.sample_period_s, default.train.window) == (
         TrainConfig.sample_period_s,
         TrainConfig.window,
     )
-    args = [demo, "--start-models", "wipe@v5", "--sample-period-s", "0.01", "--window", "40"]
+    args = [demo, "--start-models", "wipe@v7", "--sample-period-s", "0.01", "--window", "40"]
     plan = plan_from_args(p.parse_args([*args, "--rate-hz", "100"]))
     assert (plan.train.sample_period_s, plan.train.window, plan.rate_hz) == (0.01, 40, 100.0)
     assert plan.train.sigma_floor_n == 3.0 and plan.train.hop_ticks == 30  # the shipped options
     with pytest.raises(ComplyError, match="window"):
-        plan_from_args(p.parse_args([demo, "--start-models", "wipe@v5", "--window", "1"]))
+        plan_from_args(p.parse_args([demo, "--start-models", "wipe@v7", "--window", "1"]))
 
 
 def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypatch) -> None:
@@ -612,7 +612,7 @@ def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypat
     rounds = LearnPlan(
         normal=(),
         disturbed=(demo,),
-        start_models=("wipe@v6", "recovery@v6"),
+        start_models=("wipe@v7", "recovery@v6"),
         work_dir=str(tmp_path / "a"),
         controller_config=str(config),
     )

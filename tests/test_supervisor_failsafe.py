@@ -29,7 +29,7 @@ def _score(tick: int) -> bytes:
         t_sim=tick * 1e-3,
         t_wall=time.time(),
         tick=tick,
-        models=("wipe@v1",),
+        models=("wipe@v7",),
         weights=[1.0],
         per_model=[-5.0],
         combined=-5.0,
