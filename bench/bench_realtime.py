@@ -65,29 +65,13 @@ from common.process import (
     set_cpus,
     set_rt_priority,
 )
-from common.scenario import load_scenario, scenario_from_dict, scenario_to_dict
-from comply.launcher.collect import scenario_toml
+from common.scenario import load_scenario
+from comply.launcher.episode import cut_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "deploy" / "scenarios" / "demo.toml"
 LOCKSTEP_MARGIN_MS = 11.0
 """The acceptance's margin over the lockstep latency: one scoring period (11 ticks)."""
-
-
-def cut_scenario(path: Path, duration_s: float | None, folder: Path) -> Path:
-    """The scenario at ``path``, cut to ``duration_s`` [s] (None: as it is; disturbances that
-    would not end within it dropped), written into ``folder``."""
-    if duration_s is None:
-        return path
-    data = scenario_to_dict(load_scenario(path))
-    data["duration_s"] = float(duration_s)
-    data["disturbances"] = [
-        d for d in data["disturbances"] if d["at_s"] + d["duration_s"] <= duration_s
-    ]
-    scenario_from_dict(data)  # a ScenarioError naming the key if the cut is not a scenario
-    out = folder / f"{data['name']}.toml"
-    out.write_text(scenario_toml(data), encoding="utf-8")
-    return out
 
 
 EPISODE_START = re.compile(r"^\[sim\s*\].* episode '.*': \d+ ticks")

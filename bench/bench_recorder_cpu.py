@@ -6,7 +6,7 @@ Run: ``.venv/bin/python -m bench.bench_recorder_cpu [--quick] [--duration S] [--
 Part ``stream`` (the default). A Zenoh router in this process, the recorder (``python -m
 services recorder``) as its own process, and this process publishing a synthetic episode: an
 ``EpisodeEvent`` "start", then per tick a State, a Telemetry and a Command
-(``bench/synthetic.py``; no sim, no controller), one tick every ``1 ms / R`` of wall time
+(``tests/support/synthetic.py``; no sim, no controller), one tick every ``1 ms / R`` of wall time
 (``--rate``: 1 is realtime; a lockstep episode on a loaded machine runs at a fraction of it),
 then an "end". The same episode goes to the recorder of this tree and, with ``--against
 REF``, to the recorder of git REF (its tree from ``git archive``), interleaved: new, REF,

@@ -44,7 +44,6 @@ import numpy as np
 
 from bench.bench_recorder import cpu_s
 from bench.stats import OtherLoad, load_average
-from bench.synthetic import synthetic_state, synthetic_telemetry
 from common.bridge_log import BridgeLog
 from common.keys import Keys
 from common.messages import Command, EpisodeEvent, encode_batch
@@ -56,6 +55,7 @@ from common.transport import (
     router_config,
     wait_for_services,
 )
+from tests.support.synthetic import synthetic_state, synthetic_telemetry
 
 REPO = Path(__file__).resolve().parent.parent
 WARMUP_S = 60.0

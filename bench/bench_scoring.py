@@ -57,13 +57,13 @@ import torch
 from bench.bench_loop_jitter import floor_periods
 from bench.osutil import spawn
 from bench.stats import OtherLoad, load_average, percentiles_us
-from bench.synthetic import synthetic_telemetry
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import load_model, save_model
 from common.messages import DecodeStats, Telemetry
 from services.predictor.config import PredictorConfig
 from services.predictor.scorer import ModelSet, served_model
 from services.predictor.stream import ScoringStream
+from tests.support.synthetic import synthetic_telemetry
 
 DT_S = 0.001
 SAMPLE_PERIOD_S = 0.033

@@ -1394,7 +1394,7 @@ class Score(Message):
 
 @message("status")
 class Status(Message):
-    """Supervisor → anyone, one per score it decided on (and 2 Hz while idle); key
+    """Supervisor → anyone, one per score it decided on (and one at start-up); key
     ``Keys.status``.
 
     In lockstep the robot bridge waits at every decision tick for the status of that tick, so

@@ -327,8 +327,7 @@ class Surface:
         lo=0.0,
         hi=0.2,
         doc="`step`: horizontal length of the riser, centred on the step's line; it rises along "
-        "half a cosine, tangent to both treads. 0: a vertical riser, a wall for the rigid sponge "
-        "(docs/results.md).",
+        "half a cosine, tangent to both treads. 0: a vertical riser, a wall for the rigid sponge.",
     )
     radius_m: float = _key(
         0.25,

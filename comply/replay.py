@@ -207,6 +207,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--reference-offset", type=float, default=None, help="deficit measured from this"
     )
+    p.add_argument(
+        "--reference",
+        type=float,
+        default=None,
+        help="one normal-score reference for every model instead of their calibrated ones",
+    )
     p.add_argument("--json", default=None, help="write the report here")
 
 
@@ -220,7 +226,6 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-
     torch.set_num_threads(1)
     sup = SupervisorConfig()
     overrides = {
@@ -229,6 +234,7 @@ def _main(args: argparse.Namespace) -> int:
             ("threshold", args.threshold),
             ("horizon_s", args.horizon_s),
             ("reference_offset", args.reference_offset),
+            ("reference", args.reference),
         )
         if v is not None
     }

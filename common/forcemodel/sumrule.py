@@ -25,7 +25,7 @@ air — was missed there (a surface drop 0.43 s after a resumption seen after 22
 27); the judged sample alone let the model of stiff wiping judge a window holding the landing
 that ended the recovery, and it found that abnormal (a false alarm 33 ms after ``flat_drag``'s
 resumption). Half the window: 27 ms for the drop, no false alarm after the drag, every shipped
-disturbance scenario the same (docs/results.md, "Which models judge after a resumption")."""
+disturbance scenario the same (CHANGELOG.md, 2026-12-22)."""
 
 
 def mode_span(span_ticks: int) -> int:
@@ -59,8 +59,8 @@ def weights_in_mode(
     :data:`common.forcemodel.repository.SELECTION_MODES` of its training selection; None: every
     window). So in stiff wiping (every tick normal) a model trained on compliant and
     recovering data does not judge: it is broad and accepted what the model of stiff wiping
-    rightly finds abnormal (it made a collision's detection 240 ms late instead of 9 ms,
-    docs/results.md); in a window that reaches into adaptive or recovery every model judges.
+    rightly finds abnormal (it made a collision's detection 240 ms late instead of 9 ms);
+    in a window that reaches into adaptive or recovery every model judges.
     The others get weight 0; if no model judges, every model does. The result is
     renormalised to sum 1.
     """

@@ -471,6 +471,22 @@ def scenario_in_mode(scenario: Scenario, mode: str, folder: Path) -> Path:
     return path
 
 
+def cut_scenario(path: Path, duration_s: float | None, folder: Path) -> Path:
+    """The scenario at ``path``, cut to ``duration_s`` [s] (None: as it is; disturbances that
+    would not end within it dropped), written into ``folder``."""
+    if duration_s is None:
+        return path
+    data = scenario_to_dict(load_scenario(path))
+    data["duration_s"] = float(duration_s)
+    data["disturbances"] = [
+        d for d in data["disturbances"] if d["at_s"] + d["duration_s"] <= duration_s
+    ]
+    scenario_from_dict(data)  # a ScenarioError naming the key if the cut is not a scenario
+    out = folder / f"{data['name']}.toml"
+    out.write_text(scenario_toml(data), encoding="utf-8")
+    return out
+
+
 def run_episode(
     scenario_path: str,
     controller: str = "adaptive",

@@ -1,4 +1,4 @@
-"""``comply report``: a markdown table of ``comply eval`` JSON files (for docs/results.md)."""
+"""``comply report``: a markdown table of ``comply eval`` JSON files."""
 
 from __future__ import annotations
 

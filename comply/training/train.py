@@ -138,7 +138,7 @@ class TrainConfig:
         "std of Gaussian noise added to each linear-velocity input sample while training "
         "[m/s] (0 = none): the model may not read the force from velocity differences "
         "smaller than this. Off by default: the linear velocity carries the pattern, and "
-        "5 mm/s made the collision's detection slower (docs/results.md)",
+        "5 mm/s made the collision's detection slower (CHANGELOG.md)",
         0.0,
         1.0,
     )
@@ -146,7 +146,7 @@ class TrainConfig:
         0.05,
         "the same for each angular-velocity input [rad/s]: stiff wiping turns the tool by "
         "a few mrad/s only, and a model trained without it predicted a 6 N different force "
-        "from 0.01–0.03 rad/s more rotation after a recovery (docs/results.md)",
+        "from 0.01–0.03 rad/s more rotation after a recovery (CHANGELOG.md)",
         0.0,
         10.0,
     )

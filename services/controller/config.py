@@ -103,7 +103,7 @@ class ControllerConfig:
         ``workspace_damping_ns_per_m`` pull it back along the line to the anchor, in every
         mode. A compliant arm under a steady push otherwise goes wherever it is pushed: 30 N
         for 2 s threw it 1.2 m, over its base into a stretched elbow, and from there the
-        task-space approach never brought it back (a probe of 2026-12-21, docs/results.md).
+        task-space approach never brought it back.
         0 stiffness and damping: no bound.
 
     Adaptation and posture:

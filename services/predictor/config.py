@@ -62,7 +62,7 @@ MOMENTUM_THRESHOLD_NM = 1.0
 """Default threshold of the ``momentum`` baseline [N·m]: 7 times the largest residual of normal
 wiping in the sim (0.14 N·m over four sampled episodes, ``comply robustness --n 4 --seed 7
 --only normal --detector momentum --momentum-threshold-nm 100``: 100 less the lowest relative
-score; docs/results.md). A real arm's joint friction and model errors are larger: calibrate
+score). A real arm's joint friction and model errors are larger: calibrate
 it the same way there."""
 
 
@@ -213,7 +213,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="comma-separated models to serve, name or name@vN (default: none)",
     )
     parser.add_argument("--models-dir", default=None, help="model repository (default models)")
-    parser.add_argument("--rate-hz", type=float, default=None, help="scoring rate (default 30)")
+    parser.add_argument(
+        "--rate-hz",
+        type=float,
+        default=None,
+        help=f"scoring rate [Hz] (default {PredictorConfig.rate_hz:g})",
+    )
     parser.add_argument(
         "--force-threshold-n",
         type=float,

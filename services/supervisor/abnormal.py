@@ -25,7 +25,8 @@ Why this form:
   collision makes d large at once (a 10σ force costs ~50 nats per axis), so A crosses the
   threshold at the first abnormal score.
 - The threshold θ < 0 is on a scale we calibrate: normal episodes give min A ≈ 0; θ is chosen
-  with a wide margin below the lowest A seen on normal data (docs/results.md).
+  with a wide margin below the lowest A seen on normal data (``comply replay``,
+  docs/supervisor.md).
 
 With several models, each is judged against its own reference before they are combined by the
 sum rule (the "relative score"):
@@ -83,7 +84,7 @@ class AbnormalConfig:
     """The abnormal score and its threshold.
 
     threshold: the supervisor goes adaptive when the abnormal score drops below this (< 0)
-        [log-likelihood · s]. Calibrated on normal data (docs/results.md).
+        [log-likelihood · s]. Calibrated on normal data (docs/supervisor.md).
     horizon_s: τ, the time constant with which past deficits are forgotten [s].
     reference: one normal-score reference r for every model, when the models carry none (or
         to override theirs) [log-likelihood]; None = each model's own (``Score.references``).

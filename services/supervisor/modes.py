@@ -12,8 +12,8 @@
   ``contact_s``). A tool that a drag threw off the surface comes back at full stiffness at the
   controller's approach speed; that approach is not stiff wiping, and the model of stiff wiping
   would find it abnormal. One score is not enough evidence of contact: a tool braking in free
-  air shows its inertia on the wrist sensor (1 N in one 33-ms sample ended a recovery in the air
-  in a probe of 2026-12-21), a surface pressed on keeps showing the force.
+  air shows its inertia on the wrist sensor (1 N in one 33-ms sample can end a recovery in the
+  air), a surface pressed on keeps showing the force.
 - recovery → adaptive: a new anomaly during recovery (unless ``interrupt_recovery`` is off, as
   when ``comply learn`` collects the data of whole recoveries).
 
@@ -21,8 +21,8 @@ A score describes the controller as it was at its tick (``controller_mode``). On
 that had not applied the machine's mode yet (a mode message still on its way, a predictor lagging
 behind) says nothing about that mode: it is judged for anomalies like any other, but it neither
 counts as calm nor ends a recovery. Without that, a late score of stiff wiping from before an
-adaptive phase ended the recovery that followed at once (a realtime run of 2026-12-20 with the
-predictor seconds behind). A score that does not report the mode is taken as current.
+adaptive phase would end the recovery that follows at once (a predictor seconds behind, in
+realtime). A score that does not report the mode is taken as current.
 
 A supervisor that starts while an episode is already running (a restart) begins in adaptive
 (:meth:`ModeMachine.begin`), not normal: it has judged nothing, and only judged scores may make
