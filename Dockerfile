@@ -1,9 +1,9 @@
 # One image for every comply service; docker-compose.yml runs each service as its own
-# container from it (`python -m services <name> ...`). The source is installed editable at
+# container from it (`python -m services <name> ...`); the `comply` command is in it too. The source is installed editable at
 # /opt/comply, so models/, runs/ and deploy/ are where the code looks for them.
 #
 #   docker build -t comply .
-#   docker run --rm comply validate deploy/scenarios/demo.toml
+#   docker run --rm --entrypoint comply comply validate deploy/scenarios/demo.toml
 #
 # torch comes from the default package index: pass --build-arg PIP_EXTRA_INDEX_URL=... for a
 # CPU-only wheel index if you have one.
@@ -24,6 +24,7 @@ WORKDIR /opt/comply
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY services ./services
+COPY comply ./comply
 RUN pip install -e .
 COPY deploy ./deploy
 

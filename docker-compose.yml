@@ -3,7 +3,7 @@
 # all from the one Dockerfile. Across machines: deploy/README.md (one router per host, TLS).
 #
 #   docker compose up --build          # the demo scenario; the recording lands in runs/
-#   docker compose run --rm supervisor models list
+#   docker compose run --rm --entrypoint comply supervisor models list
 #
 # Every service is a Zenoh client of the router (deploy/zenoh/docker/service.json5) and starts
 # only once the router answers its REST health check.

@@ -2,8 +2,9 @@
 
 Run (as root): ``.venv/bin/python -m bench.bench_multihost [--quick] [--trips N] [--blocks B]``.
 
-The testbed (:class:`Testbed`, also used by ``tests/test_multihost.py``) builds what
-``deploy/README.md`` describes for three machines, inside this one:
+The testbed (:class:`tests.support.netns.Testbed`, shared with
+``tests/system/test_multihost.py``) builds what ``deploy/README.md`` describes for three
+machines, inside this one:
 
 - network namespaces ``<tag>-robot``, ``<tag>-compute`` and ``<tag>-operator``, each with a veth
   ``eth0`` (10.77.0.1, .2, .3 /24) plugged into a Linux bridge in a fourth namespace

@@ -29,6 +29,8 @@ from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
+from tqdm import tqdm
+
 from common.errors import ComplyError
 from common.scenario import load_scenario, scenario_file_text
 from comply.launcher.detection import DEFAULT_DETECTION, NO_DETECTION, Detection
@@ -126,9 +128,13 @@ def run_jobs(todo: list[Job], out: Path, jobs_at_once: int, reuse: bool, log) ->
             path.write_text(json.dumps(result, indent=2), encoding="utf-8")
         with lock:
             results[job.key] = result
-            print(f"[{len(results)}/{len(todo)}] {job.key}", file=log, flush=True)
+            bar.write(f"[{len(results)}/{len(todo)}] {job.key}", file=log)
+            bar.update()
 
-    with ThreadPoolExecutor(max_workers=jobs_at_once) as pool:
+    with (
+        tqdm(total=len(todo), desc="episodes", file=sys.stderr, disable=None, leave=False) as bar,
+        ThreadPoolExecutor(max_workers=jobs_at_once) as pool,
+    ):
         list(pool.map(one, range(len(todo)), todo))
     return results
 

@@ -4,6 +4,7 @@ evaluated."""
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 
@@ -33,6 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", default="comply")
     controller_config_arg(p)
     p.add_argument("--no-record", action="store_true", help="do not record runs/demo/recording.rrd")
+    p.add_argument(
+        "--verbose",
+        action="store_true",
+        help="stream the services' logs instead of the progress bar and the events",
+    )
     p.add_argument(
         "--realtime",
         action="store_true",
@@ -72,6 +78,8 @@ def main(args: argparse.Namespace) -> int:
     code, result = run_eval(
         str(DEMO_SCENARIO),
         args.controller,
+        out=sys.stdout if args.verbose else io.StringIO(),
+        progress=None if args.verbose else sys.stdout,
         robot=args.robot,
         prefix=args.prefix,
         record_dir=record_dir,

@@ -79,6 +79,7 @@ from comply.launcher.detection import (
 )
 from comply.launcher.launcher import Launcher, LaunchPlan
 from comply.launcher.outputs import check_outputs, recording_status
+from comply.launcher.progress import EpisodeProgress
 from comply.launcher.streams import (
     EpisodeStreams,
     ScoreSummary,
@@ -502,6 +503,7 @@ def run_episode(
     port: int = 0,
     mode: str | None = None,
     cpu_layout: bool = True,
+    progress=None,
 ) -> tuple[int, EpisodeRecord]:
     """Run one episode with every service as a process; returns (exit code, record).
 
@@ -524,6 +526,8 @@ def run_episode(
     cpu_layout: a lockstep episode gets :func:`lockstep_cpus_env`'s layout when no CPUs were
         chosen; False: it runs unpinned (episodes run side by side would all put their tick's
         chain on the same CPU).
+    progress: a file to show the episode's progress bar and events on
+        (:class:`~comply.launcher.progress.EpisodeProgress`); None: nothing shown.
     """
     scenario = load_scenario(scenario_path)
     check_controller_config(controller_config)
@@ -579,8 +583,12 @@ def run_episode(
         code, reason = 0, None
         try:
             try:
-                with interrupts.armed():
+                with interrupts.armed(), contextlib.ExitStack() as shown:
                     launcher.start(on_bus=tap.connect)
+                    if progress is not None:
+                        shown.enter_context(
+                            EpisodeProgress(streams, scenario.name, scenario.disturbances, progress)
+                        )
                     code = launcher.wait("sim")
                 if code != 0:
                     exited = _exited(launcher)
@@ -715,6 +723,7 @@ def run_eval(
     interrupts: Interrupts | None = None,
     mode: str | None = None,
     cpu_layout: bool = True,
+    progress=None,
 ) -> tuple[int, dict]:
     """Run and evaluate one episode; returns (exit code, evaluation).
 
@@ -725,6 +734,7 @@ def run_eval(
     controller_config: the controller's config TOML; the evaluation names it.
     mode: the scenario's mode, or another (:func:`run_episode`).
     cpu_layout: False: unpinned (:func:`run_episode`).
+    progress: where to show the progress bar and events (:func:`run_episode`).
     """
     code, record = run_episode(
         scenario_path,
@@ -738,6 +748,7 @@ def run_eval(
         interrupts=interrupts,
         mode=mode,
         cpu_layout=cpu_layout,
+        progress=progress,
     )
     result = evaluate_record(record)
     result["controller_config"] = controller_config
@@ -915,6 +926,7 @@ def main(args) -> int:
             controller_config=args.controller_config,
             interrupts=interrupts,
             mode=getattr(args, "mode", None),
+            progress=None if args.verbose else sys.stderr,
         )
         text = json.dumps(result, indent=2)
         if not result["complete"] and not args.verbose:

@@ -22,6 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from common.errors import ConfigError
 from common.scenario import load_scenario, scenario_file_text
@@ -270,14 +271,17 @@ def main(args: argparse.Namespace, detection=None, out=sys.stdout, err=sys.stder
         why = failures(result, args.max_rmse_n)
         with lock:
             done[0] += 1
-            print(
+            bar.write(
                 f"[{done[0]}/{len(scenarios)}] {s.name}: " + ("ok" if not why else "; ".join(why)),
                 file=out,
-                flush=True,
             )
+            bar.update()
         return s, result
 
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+    with (
+        tqdm(total=len(scenarios), desc="episodes", file=err, disable=None, leave=False) as bar,
+        ThreadPoolExecutor(max_workers=args.jobs) as pool,
+    ):
         runs = list(pool.map(run, range(len(scenarios)), scenarios))
     summary = summarize(runs, args.max_rmse_n)
     what = f"{len(args.files)} files" if args.files else f"--n {args.n} --seed {args.seed}"

@@ -1,6 +1,6 @@
 """Three hosts on one machine: an episode across Zenoh routers, a cut cable, a hot-swap.
 
-Network namespaces joined through a bridge (``bench/bench_multihost.py``'s :class:`Testbed`),
+Network namespaces joined through a bridge (:class:`tests.support.netns.Testbed`),
 one router per namespace from the committed ``deploy/zenoh/<host>/router.json5`` (TLS with
 client certificates, access control), every service with its committed client config:
 
