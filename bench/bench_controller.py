@@ -57,7 +57,7 @@ from services.controller.force_impedance import (
     task_spec_from_message,
 )
 from services.controller.safety import TorqueGuard
-from services.controller.service import ControllerService
+from services.controller.service import ControllerService, NullSession
 from services.sim.bridge import SimRobot
 from services.sim.service import state_message
 from services.supervisor.task import task_message
@@ -76,38 +76,6 @@ class _Lane:
     guard: object
     samples: dict[str, list[int]] = field(default_factory=lambda: {m: [] for m in MODES})
     guard_ns: list[int] = field(default_factory=list)
-
-
-class _Bus:
-    """The Zenoh session ControllerService needs, in this process: subscribers that deliver
-    nothing (the bench hands each state to ``handle``), publishers that keep the last payload."""
-
-    class _Subscriber:
-        handler = None
-
-        def try_recv(self):
-            return None
-
-        def undeclare(self) -> None:
-            pass
-
-    class _Publisher:
-        last: bytes = b""
-
-        def put(self, payload: bytes) -> None:
-            self.last = payload
-
-    def __init__(self) -> None:
-        self.publishers: dict[str, _Bus._Publisher] = {}
-
-    def declare_subscriber(self, key, *args, **kwargs):
-        return self._Subscriber()
-
-    def declare_publisher(self, key, **kwargs):
-        return self.publishers.setdefault(key, self._Publisher())
-
-    def get(self, *args, **kwargs):
-        return []
 
 
 def lean_tick(model: RobotModel, q: np.ndarray, dq: np.ndarray, eps: np.ndarray) -> np.ndarray:
@@ -132,7 +100,7 @@ class _Service:
     """One lane's controller service with its stub bus and timings."""
 
     service: ControllerService
-    bus: _Bus
+    bus: NullSession
     command_key: str
     decode_command: object  # Command.decode
     cpu: list[int] = field(default_factory=list)
@@ -178,12 +146,12 @@ class _Ticker:
 
 
 def _ticker(scenario, config: ControllerConfig | None) -> _Ticker:
-    bus = _Bus()
+    bus = NullSession()
     law_config = config or ControllerConfig()
     service = ControllerService(
         "adaptive", bus, Keys(), logging.getLogger("bench"), law_config=law_config
     )
-    service._take_task(task_message(scenario, 0).encode())
+    service.take_task(task_message(scenario, 0).encode())
     return _Ticker([_Service(service, bus, Keys().command, messages.Command.decode)], RobotModel())
 
 

@@ -124,8 +124,8 @@ def latency(iterations: int, blocks: int) -> dict[tuple[str, int], dict[str, dic
     rel = {}
     for n in SET_SIZES:
         a, b = sets["torch", n].score(rows), sets["onnx", n].score(rows)
-        diff = np.abs(np.append(a.per_model - b.per_model, a.combined - b.combined))
-        rel[n] = float(np.max(diff / np.abs(np.append(a.per_model, a.combined))))
+        diff = np.abs(a.per_model - b.per_model)
+        rel[n] = float(np.max(diff / np.abs(a.per_model)))
     per_block = max(1, iterations // blocks)
     gc.disable()
     try:

@@ -1342,16 +1342,17 @@ class Score(Message):
     """Predictor → supervisor, recorder: one per scoring tick; key ``Keys.score``.
 
     The paper's score is log p(F | V): the log-probability of the observed force under the
-    mixture the models predict from the velocity window, combined over models by the sum rule
-    (``common.forcemodel.sumrule``). Physical units: log-density of a 3-D force [log N⁻³],
-    summed over the window's judged samples (the newest ``score_samples`` of the predictor's
-    config; all L for the paper's window score).
+    distribution each model predicts from the velocity window. Physical units: log-density of a
+    3-D force [log N⁻³], summed over the window's judged samples (the newest ``score_samples``
+    of the predictor's config; all L for the paper's window score). The models are combined by
+    the sum rule the supervisor decides on, ``common.forcemodel.sumrule.relative_score`` of
+    ``per_model``, ``references`` and ``weights``; the message carries its terms, not its value
+    (the supervisor may be configured with another reference).
 
     tick: telemetry tick of the window's newest sample.
     models: the models that scored this window, ``name@version``, in a fixed order.
     weights: sum-rule weight of each model, summing to 1  # (n_models,)
     per_model: each model's log-likelihood of the window's judged samples  # (n_models,)
-    combined: log Σ_m w_m p_m(F | V), the score the supervisor integrates.
     f_measured_tool: newest window sample of the measured tool-frame force [N]  # (3,)
     f_mean_tool: predicted mean of that sample, models mixed by their posterior weight [N]  # (3,)
     f_sigma_tool: predicted standard deviation of that sample [N]  # (3,)
@@ -1368,7 +1369,6 @@ class Score(Message):
     models: Annotated[tuple, StrList(lo=1, hi=16)]
     weights: Annotated[np.ndarray, VarVec(lo=1, hi=16)]
     per_model: Annotated[np.ndarray, VarVec(lo=1, hi=16)]
-    combined: float
     f_measured_tool: Vec3
     f_mean_tool: Vec3
     f_sigma_tool: Vec3
@@ -1403,7 +1403,7 @@ class Status(Message):
     tick: the score tick this decision belongs to (the newest telemetry tick scored).
     mode: the mode in force after this decision.
     score: the relative score decided on: the models' window log-likelihoods, each relative to
-        its reference, combined by the sum rule (``supervisor.abnormal.relative_score``).
+        its reference, combined by the sum rule (``common.forcemodel.sumrule.relative_score``).
     reference: the level the deficit is measured from (``detector.reference_offset``).
     abnormal_score: the paper's abnormal score after this score (≤ 0) [log-likelihood·s].
     threshold: the abnormal score below which the supervisor goes adaptive (< 0).

@@ -15,7 +15,7 @@ tick with ``tick % every_ticks == 0`` whose history is complete
 (:func:`common.forcemodel.windows.windows_at`, the one window definition; a live predictor
 missing a multiple's telemetry scores the next tick instead, ``services.predictor.stream``),
 each model's window log-likelihood, and the supervisor's relative score
-(:func:`services.supervisor.abnormal.relative_score`). The abnormal score is the supervisor's
+(:func:`common.forcemodel.sumrule.relative_score`). The abnormal score is the supervisor's
 (:class:`services.supervisor.abnormal.AbnormalScore`). Only normal mode is replayed: an alarm is
 counted and A starts again from 0, as the mode machine does at a transition, but the data after
 an alarm is what the *stiff* robot did, not what the compliant one would have done.
@@ -36,6 +36,7 @@ import torch
 
 from common.errors import ComplyError
 from common.forcemodel.repository import load_model, resolve
+from common.forcemodel.sumrule import relative_score
 from comply.evaluation import EvalConfig
 from comply.training.dataset import read_dataset, window_ends
 from comply.training.evaluate import judging_weights, models_on_windows, window_span
@@ -44,7 +45,6 @@ from services.supervisor.abnormal import (
     AbnormalConfig,
     AbnormalScore,
     period_warning,
-    relative_score,
 )
 from services.supervisor.config import SupervisorConfig
 
@@ -54,7 +54,7 @@ class ScoreTrace:
     """The predictor's scores of one dataset, as the supervisor judges them.
 
     t_s: sim time of each scored tick (B,); relative: the relative score
-    (``abnormal.relative_score``) of the models' window log-likelihoods there (B,).
+    (``sumrule.relative_score``) of the models' window log-likelihoods there (B,).
     """
 
     t_s: np.ndarray

@@ -1,11 +1,16 @@
 """The sum rule: several models' window log-likelihoods combined into one score.
 
-p(F | V) = Σ_m w_m p_m(F | V), so log p = logsumexp_m(log w_m + log p_m) (paper, "sum rule of
-the probability"). Weights are normalised to sum to 1; a set of one model scores exactly as that
-model. With uniform weights a window that any one model finds probable is probable: a model
-trained on recovery data keeps the robot from getting stuck in recovery (paper, Fig. 5). Each
-model judges only the controller modes it was trained in (:func:`weights_in_mode`), seen over
-the newest :data:`MODE_SHARE` of the set's window span (:func:`mode_span`).
+The paper combines the models by the sum rule of probability, p(F | V) = Σ_m w_m p_m(F | V): a
+window that any one model finds probable is probable, so a model trained on recovery data keeps
+the robot from getting stuck in recovery (paper, Fig. 5). The detector decides on
+:func:`relative_score`, the sum rule over each model's likelihood relative to the likelihood it
+gives a normal window (its calibrated reference): models trained on different situations have
+scales tens of nats apart, and a plain mixture compared with one reference would hide what the
+sharp model sees. The supervisor, ``comply replay``, ``comply model-eval`` and the recorder all
+use this one function. :func:`mixture_log_likelihood` is the plain mixture's density, an offline
+metric (the NLL of ``comply model-eval``). Each model judges only the controller modes it was
+trained in (:func:`weights_in_mode`), seen over the newest :data:`MODE_SHARE` of the set's window
+span (:func:`mode_span`).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from collections.abc import Collection, Sequence
 
 import numpy as np
 
-from common.errors import ModelError
+from common.errors import ConfigError, ModelError
 
 MODE_SHARE = 0.5
 """Share of a set's window span, newest ticks first, whose controller modes decide which models
@@ -77,8 +82,37 @@ def weights_in_mode(
     return gated / gated.sum()
 
 
-def combine(log_likelihoods: Sequence[float], weights: Sequence[float] | None = None) -> float:
-    """log Σ_m w_m exp(ℓ_m), computed stably (logsumexp); weights as :func:`normalised_weights`.
+def relative_score(
+    log_likelihoods: Sequence[float], references: Sequence[float], weights: Sequence[float]
+) -> float:
+    """s = log Σ_m (w_m / max w) · exp(ℓ_m − r_m): the sum rule over the models' likelihoods,
+    each relative to its normal reference (module docstring). ≥ 0 when a model of the largest
+    weight is at or above its reference."""
+    n = len(log_likelihoods)
+    if not n or len(references) != n or len(weights) != n:
+        raise ConfigError(
+            f"{n} scores, {len(references)} references and {len(weights)} weights: one each "
+            "per model"
+        )
+    w_max = max(weights)
+    if not (math.isfinite(w_max) and w_max > 0):
+        raise ConfigError(f"weights {list(weights)}: need a finite weight > 0")
+    terms = [
+        math.log(w / w_max) + ll - r
+        for ll, r, w in zip(log_likelihoods, references, weights, strict=True)
+        if w > 0
+    ]
+    top = max(terms)
+    if not math.isfinite(top):
+        return top
+    return top + math.log(sum(math.exp(t - top) for t in terms))
+
+
+def mixture_log_likelihood(
+    log_likelihoods: Sequence[float], weights: Sequence[float] | None = None
+) -> float:
+    """log Σ_m w_m exp(ℓ_m), the mixture's log-density, computed stably (logsumexp); weights as
+    :func:`normalised_weights`.
 
     A model with weight 0 does not contribute; if every ℓ is −inf the result is −inf.
     """

@@ -37,6 +37,7 @@ from functools import partial
 import numpy as np
 
 from common.errors import ConfigError
+from common.forcemodel.sumrule import relative_score
 from common.messages import (
     MODES,
     DecodeStats,
@@ -52,7 +53,6 @@ from common.messages import (
     row_fields,
 )
 from services.sim.world import WorldConfig
-from services.supervisor.abnormal import relative_score
 
 T_SIM_TOLERANCE_S = 1e-6
 """A message's ``t_sim`` may be this much after the episode's end (float round-off) [s]."""
@@ -154,7 +154,7 @@ class TelemetryColumns:
 class ScoreSummary:
     """The predictor's scores: how many, their compute times [µs], every model named, and per
     score with references its tick and relative score (the supervisor's
-    ``abnormal.relative_score``: ≥ 0 when normal, the room the threshold leaves)."""
+    ``sumrule.relative_score``: ≥ 0 when normal, the room the threshold leaves)."""
 
     count: int = 0
     compute_us: np.ndarray = field(default_factory=lambda: np.zeros(0))

@@ -22,8 +22,10 @@ Metrics:
 - ``z_rms``: per model and axis, the RMS of (f − mean) / σ over the same samples: 1 for a
   calibrated Gaussian, below 1 when σ is wider than the errors.
 - ``sigma_p50_n``: per model and axis, the median predicted σ of those samples [N].
-- ``auc``: per disturbance kind, the ROC AUC of the sum-rule window score (``window_score``
-  combined by ``sumrule.combine``) separating normal windows (negatives) from positive windows:
+- ``auc``: per disturbance kind, the ROC AUC of the detector's window score
+  (``sumrule.relative_score`` with the models' references; the mixture's log-likelihood,
+  ``sumrule.mixture_log_likelihood``, for a model without one) separating normal windows
+  (negatives) from positive windows:
   the probability that a random positive window scores lower than a random normal one, ties
   counting one half (rank formula, average ranks for ties). 1 is perfect, 0.5 is chance.
 - ``worst`` (``worst`` > 0): per model, the normal windows whose newest sample is farthest
@@ -45,10 +47,11 @@ from common.errors import ComplyError
 from common.forcemodel.net import judged_score
 from common.forcemodel.repository import load_model, resolve
 from common.forcemodel.sumrule import (
-    combine,
+    mixture_log_likelihood,
     mixture_weights,
     mode_span,
     normalised_weights,
+    relative_score,
     weights_in_mode,
 )
 from common.forcemodel.windows import sample_ticks
@@ -223,7 +226,15 @@ def score_dataset(
     refs = [m.info.ref for m in models]
     ll, mu, sd, f_new = models_on_windows(models, dataset, ends)  # newest: each model's own S
     w = judging_weights(models, dataset, ends, weights)  # (B, M), as the predictor's
-    combined = np.array([combine(row, wk) for row, wk in zip(ll, w, strict=True)])  # (B,)
+    combined = np.array(
+        [mixture_log_likelihood(row, wk) for row, wk in zip(ll, w, strict=True)]
+    )  # (B,) the mixture's log-density
+    model_refs = [m.info.score_reference() for m in models]
+    judged = (
+        np.array([relative_score(row, model_refs, wk) for row, wk in zip(ll, w, strict=True)])
+        if all(r is not None for r in model_refs)
+        else combined
+    )  # (B,) what the detector decides on
     post = np.array([mixture_weights(row, wk) for row, wk in zip(ll, w, strict=True)]).reshape(
         ll.shape
     )  # (B, M)
@@ -255,7 +266,7 @@ def score_dataset(
             if len(set(strides)) == 1
             else dict.fromkeys((*AXES, "all"))
         )
-    auc = {k: roc_auc(-combined[is_pos[k]], -combined[is_normal]) for k in kinds}
+    auc = {k: roc_auc(-judged[is_pos[k]], -judged[is_normal]) for k in kinds}
     return {
         "dataset": Path(dataset.name).name,
         "scenario": dataset.meta["scenario_name"],

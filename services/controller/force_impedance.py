@@ -136,7 +136,7 @@ O_SIZE = O_WORK + 111
 def elapsed_k(ctl, prm, t_s: float) -> float:
     """The time the step at ``t_s`` integrates over [s]: ``dt_s`` times the whole control
     periods since the previous step, at least one and at most ``max_elapsed_ticks``; records
-    ``t_s`` as the previous step's (:meth:`ForceImpedanceController._elapsed_s`)."""
+    ``t_s`` as the previous step's (:meth:`ForceImpedanceController.elapsed_s`)."""
     dt_s = prm[0]
     if ctl[2] != ctl[2]:  # NaN: the first step
         dt = dt_s
@@ -393,21 +393,21 @@ class ForceImpedanceController:
         self.S[S_CTRL] = value
 
     @property
-    def _t_start(self) -> float | None:
+    def t_start(self) -> float | None:
         """Sim time of the first step [s] (None before it)."""
         return float(self.S[S_CTRL + 1]) if self.S[S_CTRL + 3] else None
 
-    @_t_start.setter
-    def _t_start(self, value: float) -> None:
+    @t_start.setter
+    def t_start(self, value: float) -> None:
         self.S[S_CTRL + 1] = value
 
     @property
-    def _q0(self) -> list[float] | None:
+    def q0(self) -> list[float] | None:
         """The start posture (7,) the null space pulls towards (None before the first step)."""
         return self.S[S_CTRL + 5 : S_CTRL + 12].tolist() if self.S[S_CTRL + 3] else None
 
-    @_q0.setter
-    def _q0(self, value) -> None:
+    @q0.setter
+    def q0(self, value) -> None:
         self.S[S_CTRL + 5 : S_CTRL + 12] = value
         self.S[S_CTRL + 3] = 1.0
 
@@ -460,7 +460,7 @@ class ForceImpedanceController:
             mode = "recovery"
         if mode == self.law.mode:
             return
-        if mode == "recovery" and self._q0 is not None and self.law.update(t_s) <= 0.0:
+        if mode == "recovery" and self.q0 is not None and self.law.update(t_s) <= 0.0:
             # Restart from where the released arm is: no pose error, no stale integrals. Not
             # mid-ramp: the arm still holds K·e_x there, and dropping it would step the torque.
             self.ref.reset(self._H[0:3, 3], self._H[0:3, 0:3])
@@ -476,7 +476,7 @@ class ForceImpedanceController:
 
     # -- one tick ------------------------------------------------------------------------------
 
-    def _elapsed_s(self, t_s: float) -> float:
+    def elapsed_s(self, t_s: float) -> float:
         """The time a step at ``t_s`` integrates over [s] (:func:`elapsed_k`): in lockstep
         exactly ``dt_s``; after a stall of a realtime loop the periods that passed."""
         return elapsed_k(self.S[S_CTRL:], self.P[P_CTRL:], float(t_s))

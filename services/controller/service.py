@@ -288,7 +288,7 @@ class ControllerService:
             replies = self.session.get(self.keys.task, timeout=timeout_s)
             for reply in replies:
                 if reply.ok is not None:
-                    self._take_task(reply.ok.payload.to_bytes())
+                    self.take_task(reply.ok.payload.to_bytes())
         except Exception as exc:  # zenoh raises its own errors for an unreachable router
             self.log.warning("task query failed: %s", exc)
         return self.task is not None
@@ -297,7 +297,7 @@ class ControllerService:
         self.stats[what].reject(reason, text)
         self.reject_log(what, self.stats[what])
 
-    def _take_task(self, payload: bytes) -> None:
+    def take_task(self, payload: bytes) -> None:
         task = self.stats["task"].decode(Task, payload)
         if task is None:
             self.reject_log("task", self.stats["task"])
@@ -328,7 +328,7 @@ class ControllerService:
 
     def _poll_task(self) -> None:
         for payload in self.tasks.drain():
-            self._take_task(payload)
+            self.take_task(payload)
         if self.law is None:
             self.fetch_task(timeout_s=0.05)
 
@@ -596,6 +596,47 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+class NullSession:
+    """A Zenoh session that connects to nothing, for running :class:`ControllerService` in
+    one process (the warm-up, benchmarks, tests): its subscribers deliver nothing (the caller
+    hands each state to ``handle``), its publishers keep the last payload put
+    (``publishers[key].last``), and a query gets no reply."""
+
+    class Subscriber:
+        """A subscriber that never receives."""
+
+        handler = None
+
+        def try_recv(self):
+            return None
+
+        def undeclare(self) -> None:
+            pass
+
+    class Publisher:
+        """A publisher that keeps the last payload."""
+
+        last: bytes = b""
+
+        def put(self, payload: bytes) -> None:
+            self.last = payload
+
+        def undeclare(self) -> None:
+            pass
+
+    def __init__(self) -> None:
+        self.publishers: dict[str, NullSession.Publisher] = {}
+
+    def declare_subscriber(self, key, *args, **kwargs) -> Subscriber:
+        return self.Subscriber()
+
+    def declare_publisher(self, key, *args, **kwargs) -> Publisher:
+        return self.publishers.setdefault(key, self.Publisher())
+
+    def get(self, *args, **kwargs) -> list:
+        return []
+
+
 def warm_up() -> float:
     """Compile (or load from the cache) every kernel of the controller service's tick — the
     State decode, the law's tick, the guard and the Command / Telemetry encoding — by running
@@ -603,36 +644,14 @@ def warm_up() -> float:
     services.controller.service``), so the first controller process of a fresh checkout does not
     compile."""
 
-    class _Bus:  # a Zenoh session that connects to nothing
-        class _Endpoint:
-            handler = None
-
-            def try_recv(self):
-                return None
-
-            def put(self, payload: bytes) -> None:
-                pass
-
-            def undeclare(self) -> None:
-                pass
-
-        def declare_subscriber(self, *args, **kwargs):
-            return self._Endpoint()
-
-        def declare_publisher(self, *args, **kwargs):
-            return self._Endpoint()
-
-        def get(self, *args, **kwargs):
-            return []
-
     t0 = time.perf_counter()
-    service = ControllerService("adaptive", _Bus(), Keys(), logging.getLogger("warm_up"))
+    service = ControllerService("adaptive", NullSession(), Keys(), logging.getLogger("warm_up"))
     task = Task(
         seq=0, t_sim=0.0, t_wall=0.0, episode="warm-up", pattern="circle", size_m=0.1,
         period_s=4.0, force_n=10.0, force_amplitude_n=0.0, settle_s=1.0,
         anchor_world=np.array([0.5, 0.0, 0.3]), quat_world_task=np.array([1.0, 0.0, 0.0, 0.0]),
     )  # fmt: skip
-    service._take_task(task.encode())
+    service.take_task(task.encode())
     q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])  # a posture off the singularities
     for k in range(2):
         state = State(

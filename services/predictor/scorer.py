@@ -18,9 +18,9 @@ judged samples only, the mixture's log-likelihood in closed form in float64 nump
 (:func:`torch_model_window`, the path before ONNX Runtime; the bench compares the two and a
 test keeps them equal to 1e-6).
 
-Then the sum rule ``combine(ℓ, w)`` over the models that judge the controller modes of the
-window's newest half (``sumrule.weights_in_mode``, ``mode_span``: a model judges the modes it
-was trained in), and the models' newest-sample predictions mixed by their posterior weight
+Then the weights of the models that judge the controller modes of the window's newest half
+(``sumrule.weights_in_mode``, ``mode_span``: a model judges the modes it was trained in), and the
+models' newest-sample predictions mixed by their posterior weight
 π = ``mixture_weights(ℓ, w)``: mean Σ π_m μ_m and total variance Σ π_m (σ_m² + μ_m²) − mean².
 The network runs once per model and window: log-likelihood, mean and σ all come from that one
 mixture (``model_window``; a test keeps it equal to ``window_score`` and ``predict``).
@@ -41,7 +41,6 @@ from common.forcemodel.net import ForceNet, judged_score
 from common.forcemodel.onnxnet import OnnxForceNet
 from common.forcemodel.repository import OUTPUT_FEATURES, LoadedModel
 from common.forcemodel.sumrule import (
-    combine,
     mixture_weights,
     mode_span,
     normalised_weights,
@@ -215,7 +214,6 @@ class SetScore:
 
     per_model: each model's score, the log-likelihood of its window's judged samples
         [log N⁻³]  # (n,)
-    combined: the sum rule over them [log N⁻³].
     f_measured_tool: newest window sample of the measured force, at the first model's sample
         period [N]  # (3,)
     f_mean_tool, f_sigma_tool: mixed predicted mean and σ of the newest sample [N]  # (3,)
@@ -224,7 +222,6 @@ class SetScore:
     """
 
     per_model: np.ndarray
-    combined: float
     f_measured_tool: np.ndarray
     f_mean_tool: np.ndarray
     f_sigma_tool: np.ndarray
@@ -234,8 +231,7 @@ class SetScore:
     def finite(self) -> bool:
         """True if every number is finite (only finite scores are published)."""
         return bool(
-            math.isfinite(self.combined)
-            and np.all(np.isfinite(self.per_model))
+            np.all(np.isfinite(self.per_model))
             and np.all(np.isfinite(self.f_measured_tool))
             and np.all(np.isfinite(self.f_mean_tool))
             and np.all(np.isfinite(self.f_sigma_tool))
@@ -325,9 +321,8 @@ class ModelSet:
                 f_newest = window[-1, F_COLS]
         codes = np.unique(rows[-mode_span(self.need_ticks) :, MODE_COL]).astype(int)
         w = weights_in_mode(self.weights, [m.modes for m in self.models], [MODES[c] for c in codes])
-        combined = combine(per_model, w)
         f_mean, f_sigma = mix_predictions(per_model, w, means, sigmas)
-        return SetScore(per_model, combined, f_newest, f_mean, f_sigma, w)
+        return SetScore(per_model, f_newest, f_mean, f_sigma, w)
 
     # -- new sets from this one (hot-swap) ------------------------------------------------------
 
@@ -398,5 +393,5 @@ def warm_up(model: ServedModel, rows: np.ndarray | None = None) -> None:
         result = alone.score(trial)
         if not result.finite:
             raise ModelError(
-                f"{model.ref}: non-finite output on {what} (log-likelihood {result.combined})"
+                f"{model.ref}: non-finite output on {what} (log-likelihood {result.per_model[0]})"
             )

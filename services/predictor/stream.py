@@ -322,12 +322,10 @@ class ScoringStream:
             n = self.counters.nonfinite
             if n == 1 or n % self.config.nonfinite_log_every == 0:
                 self.log.warning(
-                    "tick %d: non-finite score from %s (per model %s, combined %s), not "
-                    "published; %d so far",
+                    "tick %d: non-finite score from %s (per model %s), not published; %d so far",
                     msg.tick,
                     ", ".join(model_set.refs),
                     result.per_model.tolist(),
-                    result.combined,
                     n,
                 )
             return None
@@ -339,7 +337,6 @@ class ScoringStream:
             models=model_set.refs,
             weights=result.weights,
             per_model=result.per_model,
-            combined=result.combined,
             f_measured_tool=result.f_measured_tool,
             f_mean_tool=result.f_mean_tool,
             f_sigma_tool=result.f_sigma_tool,

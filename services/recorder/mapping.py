@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.forcemodel.sumrule import relative_score
 from common.messages import (
     MESSAGE_TYPES,
     MODES,
@@ -250,6 +251,16 @@ def _series(entity: str, t_s, ticks, msgs, name: str) -> Scalars:
     return Scalars(entity, t_s, ticks, _column(msgs, name))
 
 
+def _relative_scores(msgs: list[Score]) -> np.ndarray:
+    """``sumrule.relative_score`` of each score with its models' references (NaN for a score
+    whose models carry none, or with every weight 0)."""
+    out = np.full(len(msgs), math.nan)
+    for i, m in enumerate(msgs):
+        if m.references.size == len(m.models) and float(np.max(m.weights)) > 0:
+            out[i] = relative_score(m.per_model.tolist(), m.references.tolist(), m.weights.tolist())
+    return out
+
+
 def _tick_of(m: Message) -> int:
     return m.tick
 
@@ -384,14 +395,15 @@ def map_telemetry(msgs: Block | list[Telemetry], ctx: MapContext) -> list:
 
 
 def map_score(msgs: list[Score], ctx: MapContext) -> list:
-    """Combined and per-model scores; the window's force sample and its prediction.
+    """The relative score (the sum rule the supervisor decides on, with the models' own
+    references), the per-model scores; the window's force sample and its prediction.
 
     ``/predictor/force/*`` is the pressing force along the tool's z (−f_z of the tool-frame
     force: the tool's z points into the surface, the force is the environment's on the tool),
     the quantity of the paper's Fig. 7; ``/predictor/force_tool/*`` has all three axes.
     """
     t_s, ticks = _times(msgs, _tick_of)
-    out: list = [_series("/predictor/score/combined", t_s, ticks, msgs, "combined")]
+    out: list = [Scalars("/predictor/score/relative", t_s, ticks, _relative_scores(msgs))]
     out.append(_series("/predictor/compute_us", t_s, ticks, msgs, "compute_us"))
     f_meas = -_column(msgs, "f_measured_tool")[:, 2]
     f_mean = -_column(msgs, "f_mean_tool")[:, 2]
@@ -632,7 +644,7 @@ def styles() -> list:
         SeriesStyle("/predictor/force_tool/measured", XYZ),
         SeriesStyle("/predictor/force_tool/mean", XYZ),
         SeriesStyle("/predictor/force_tool/sigma", XYZ),
-        SeriesStyle("/predictor/score/combined", ("sum rule",), (SCORE_SUM,), width=2.0),
+        SeriesStyle("/predictor/score/relative", ("sum rule",), (SCORE_SUM,), width=2.0),
         SeriesStyle("/supervisor/abnormal_score", ("abnormal score",), (MEASURED,), width=2.0),
         SeriesStyle("/supervisor/threshold", ("threshold",), (THRESHOLD,)),
     ]

@@ -29,7 +29,7 @@ Why this form:
   docs/supervisor.md).
 
 With several models, each is judged against its own reference before they are combined by the
-sum rule (the "relative score"):
+sum rule (the "relative score", :func:`common.forcemodel.sumrule.relative_score`):
 
     s_k = log Σ_m (w_m / max w) · exp(ℓ_m − r_m)      ℓ_m: model m's score
 
@@ -51,32 +51,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from common.errors import ConfigError
-
-
-def relative_score(
-    log_likelihoods: Sequence[float], references: Sequence[float], weights: Sequence[float]
-) -> float:
-    """s = log Σ_m (w_m / max w) · exp(ℓ_m − r_m): the sum rule over the models' likelihoods,
-    each relative to its normal reference (module docstring). ≥ 0 when a model of the largest
-    weight is at or above its reference."""
-    n = len(log_likelihoods)
-    if not n or len(references) != n or len(weights) != n:
-        raise ConfigError(
-            f"{n} scores, {len(references)} references and {len(weights)} weights: one each "
-            "per model"
-        )
-    w_max = max(weights)
-    if not (math.isfinite(w_max) and w_max > 0):
-        raise ConfigError(f"weights {list(weights)}: need a finite weight > 0")
-    terms = [
-        math.log(w / w_max) + ll - r
-        for ll, r, w in zip(log_likelihoods, references, weights, strict=True)
-        if w > 0
-    ]
-    top = max(terms)
-    if not math.isfinite(top):
-        return top
-    return top + math.log(sum(math.exp(t - top) for t in terms))
 
 
 @dataclass(frozen=True)

@@ -25,13 +25,13 @@ import zenoh
 
 from common.config import load_toml
 from common.errors import ComplyError, ConfigError
+from common.forcemodel.sumrule import relative_score
 from common.messages import TICK_S, DecodeStats, Mode, Reason, Score, State, Status
 from common.process import RejectLog, add_common_arguments, start_service
 from common.transport import Inbox, alive_services, declare_alive
 from services.supervisor.abnormal import (
     PERIOD_SCORES,
     period_warning,
-    relative_score,
     score_period,
 )
 from services.supervisor.config import SupervisorConfig
@@ -185,7 +185,7 @@ class Supervisor:
         self.publish_mode()
 
     def _relative(self, score: Score) -> float | None:
-        """The relative score of ``score`` (``abnormal.relative_score``), None without
+        """The relative score of ``score`` (``sumrule.relative_score``), None without
         references."""
         det = self.config.detector
         if det.reference is not None:

@@ -405,7 +405,6 @@ def _forged_messages() -> dict[str, list[tuple[str, bytes]]]:
         models=["wipe@v7"],
         weights=np.ones(1),
         per_model=np.array([-1e6]),
-        combined=-1e6,
         f_measured_tool=v3,
         f_mean_tool=v3,
         f_sigma_tool=np.ones(3),

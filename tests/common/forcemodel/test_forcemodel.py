@@ -29,7 +29,7 @@ from common.forcemodel.repository import (
     save_model,
     sha256_of,
 )
-from common.forcemodel.sumrule import combine, mode_span, weights_in_mode
+from common.forcemodel.sumrule import mixture_log_likelihood, mode_span, weights_in_mode
 from common.forcemodel.windows import window_of_recent, windows_at
 from comply.training.dataset import Windows
 from comply.training.evaluate import (
@@ -133,13 +133,13 @@ def test_windows_at_rejects_ends_without_a_full_history():
 # --------------------------------------------------------------------------- sum rule
 
 
-def test_combine_equals_the_direct_log_sum_exp():
+def test_mixture_log_likelihood_equals_the_direct_log_sum_exp():
     ll = [-3.2, -1.1, -7.5]
     w = [0.2, 0.5, 0.3]
     direct = math.log(sum(wi * math.exp(li) for wi, li in zip(w, ll, strict=True)))
-    assert combine(ll, w) == pytest.approx(direct, rel=1e-12)
+    assert mixture_log_likelihood(ll, w) == pytest.approx(direct, rel=1e-12)
     uniform = math.log(sum(math.exp(li) for li in ll) / 3)
-    assert combine(ll) == pytest.approx(uniform, rel=1e-12)
+    assert mixture_log_likelihood(ll) == pytest.approx(uniform, rel=1e-12)
 
 
 def test_the_newest_half_of_a_window_decides_who_judges():
@@ -172,11 +172,13 @@ def test_manifest_select_gives_the_model_its_modes(saved):
     assert dataclasses.replace(info, manifest=dict(info.manifest, training=[1])).modes is None
 
 
-def test_combine_is_stable_for_very_negative_scores_and_exact_for_one_model():
+def test_mixture_log_likelihood_is_stable_for_very_negative_scores_and_exact_for_one_model():
     ll = [-5000.0, -5001.0]
-    assert combine(ll) == pytest.approx(-5000.0 + math.log((1 + math.exp(-1.0)) / 2), rel=1e-12)
-    assert combine([-123.456789]) == -123.456789  # exactly, not approximately
-    assert combine([-123.456789], [4.0]) == -123.456789
+    assert mixture_log_likelihood(ll) == pytest.approx(
+        -5000.0 + math.log((1 + math.exp(-1.0)) / 2), rel=1e-12
+    )
+    assert mixture_log_likelihood([-123.456789]) == -123.456789  # exactly, not approximately
+    assert mixture_log_likelihood([-123.456789], [4.0]) == -123.456789
 
 
 # --------------------------------------------------------------------------- repository

@@ -118,7 +118,6 @@ def _score(tick: int, per_model: float = 0.0, references=()) -> bytes:
         models=("wipe@v7",),
         weights=np.ones(1),
         per_model=np.array([per_model]),
-        combined=per_model,
         f_measured_tool=np.zeros(3),
         f_mean_tool=np.zeros(3),
         f_sigma_tool=np.ones(3),

@@ -311,7 +311,7 @@ direction = [-1.0, 0.0, 1.0]
 
 def test_a_stall_is_integrated_as_at_most_the_watchdog_s_periods():
     c = ForceImpedanceController(RobotModel(), flat_task(), CFG, dt_s=DT_S)
-    assert [c._elapsed_s(t) for t in (5.0, 5.001, 5.003, 5.003, 6.0)] == pytest.approx(
+    assert [c.elapsed_s(t) for t in (5.0, 5.001, 5.003, 5.003, 6.0)] == pytest.approx(
         [DT_S, DT_S, 2 * DT_S, DT_S, MAX_ELAPSED_TICKS * DT_S]
     )
 
@@ -568,8 +568,8 @@ def test_the_inertia_feed_forward_is_the_mass_matrix_times_the_least_norm_accele
     for config in (CFG, cfg):
         controller = ForceImpedanceController(model, task, config, kind="fixed_stiff")
         controller.phase = 0.3  # mid-pattern, where the VMP accelerates
-        controller._t_start = state.t_sim - 10.0
-        controller._q0 = state.q.tolist()
+        controller.t_start = state.t_sim - 10.0
+        controller.q0 = state.q.tolist()
         controller.ref.reset(*model.tool_pose(state.q))
         runs.append((controller, controller.step(state.t_sim, state.q, state.dq, np.zeros(6))))
     (c_off, off), (c_on, on) = runs

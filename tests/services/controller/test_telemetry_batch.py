@@ -87,12 +87,11 @@ def test_a_batch_without_a_key_is_refused():
 
 
 def _controller(every: int):
-    from bench.bench_controller import _Bus
     from common.scenario import load_scenario
-    from services.controller.service import ControllerService, ServiceConfig
+    from services.controller.service import ControllerService, NullSession, ServiceConfig
     from services.supervisor.task import task_message
 
-    class Recording(_Bus._Publisher):
+    class Recording(NullSession.Publisher):
         def __init__(self) -> None:
             self.sent: list[bytes] = []
 
@@ -100,11 +99,11 @@ def _controller(every: int):
             self.sent.append(payload)
             self.last = payload
 
-    bus = _Bus()
+    bus = NullSession()
     bus.publishers[Keys().telemetry] = sent = Recording()
     config = ServiceConfig(telemetry_every_ticks=every)
     service = ControllerService("adaptive", bus, Keys(), logging.getLogger("test"), config)
-    service._take_task(task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode())
+    service.take_task(task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode())
     return service, sent.sent
 
 

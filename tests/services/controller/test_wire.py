@@ -199,9 +199,8 @@ def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq):
 
 
 def test_the_service_answers_a_state_the_fast_path_leaves_to_the_codec():
-    from bench.bench_controller import _Bus
     from common.scenario import load_scenario
-    from services.controller.service import ControllerService
+    from services.controller.service import ControllerService, NullSession
     from services.supervisor.task import task_message
 
     task = task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode()
@@ -213,9 +212,9 @@ def test_the_service_answers_a_state_the_fast_path_leaves_to_the_codec():
     assert _fast(single)[0] != 0
     commands = []
     for payload in (plain, single):
-        bus = _Bus()
+        bus = NullSession()
         service = ControllerService("adaptive", bus, Keys(), logging.getLogger("test"))
-        service._take_task(task)
+        service.take_task(task)
         assert service.handle(payload)
         assert service.stats["state"].ok == 1
         commands.append(Command.decode(bus.publishers[Keys().command].last))
@@ -226,20 +225,19 @@ def test_the_service_answers_a_state_the_fast_path_leaves_to_the_codec():
 
 
 def test_a_non_finite_torque_is_replaced_and_logged_as_applied():
-    from bench.bench_controller import _Bus
     from common.scenario import load_scenario
-    from services.controller.service import ControllerService
+    from services.controller.service import ControllerService, NullSession
     from services.supervisor.task import task_message
 
     task = task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode()
     from common.messages import batch_rows
     from services.controller.service import ServiceConfig
 
-    bus = _Bus()
+    bus = NullSession()
     service = ControllerService(
         "adaptive", bus, Keys(), logging.getLogger("test"), ServiceConfig(telemetry_every_ticks=1)
     )
-    service._take_task(task)
+    service.take_task(task)
     law = service.law
     tick = law.tick
 

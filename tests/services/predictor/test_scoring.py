@@ -18,7 +18,7 @@ from common.config import from_dict
 from common.errors import ConfigError, MessageError, ModelError
 from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import load_model, save_model
-from common.forcemodel.sumrule import combine, mixture_weights, mode_span
+from common.forcemodel.sumrule import mixture_weights, mode_span
 from common.forcemodel.windows import window_of_recent, windows_at
 from common.messages import MODES, Telemetry
 from services.predictor import hotswap
@@ -215,7 +215,7 @@ def test_a_served_model_takes_the_reference_of_its_judged_samples(tmp_path):
     w = window_of_recent(rows, 4, 2)
     for scored, k in ((one, 1), (all_, 0)):  # the set scores with the model's judged samples
         assert scored.per_model[0] == model_window(loaded.net, w[:, :6], w[:, 6:9], samples=k)[0]
-    assert one.combined != all_.combined
+    assert one.per_model[0] != all_.per_model[0]
     with pytest.raises(ModelError, match="score_samples = 5"):
         served_model(loaded, DT_S, 5)
     # A model trained before the table: its whole-window reference only, so it cannot be
@@ -254,7 +254,7 @@ def test_one_model_set_scores_exactly_as_the_model(tmp_path):
     s = ModelSet((m,)).score(rows)
     w = window_of_recent(rows, 5, 2)
     ll, mean, sigma = model_window(m.net, w[:, :6], w[:, 6:9])
-    assert s.combined == s.per_model[0] == ll
+    assert s.per_model[0] == ll
     np.testing.assert_array_equal(s.f_mean_tool, mean)
     np.testing.assert_allclose(s.f_sigma_tool, sigma, rtol=1e-12)
     np.testing.assert_array_equal(s.f_measured_tool, w[-1, 6:9])
@@ -281,7 +281,7 @@ def test_set_score_is_window_score_and_sum_rule(tmp_path):
             mean, std = m.net.predict(v)
         preds.append((mean[0, -1].double().numpy(), std[0, -1].double().numpy()))
     np.testing.assert_allclose(s.per_model, per, rtol=1e-5, atol=1e-4)
-    assert s.combined == pytest.approx(combine(per, weights), rel=1e-6)
+    np.testing.assert_allclose(s.weights, weights)  # every model judges stiff wiping
     pi = mixture_weights(per, weights)
     mean = sum(p * mu for p, (mu, _) in zip(pi, preds, strict=True))
     var = sum(p * (sd**2 + mu**2) for p, (mu, sd) in zip(pi, preds, strict=True)) - mean**2
@@ -303,9 +303,7 @@ def test_a_recovery_model_does_not_judge_stiff_wiping(tmp_path):
     s_normal, s_back = model_set.score(normal), model_set.score(back)
     np.testing.assert_array_equal(s_normal.per_model, s_back.per_model)  # same v, f
     np.testing.assert_array_equal(s_normal.weights, [1.0, 0.0])
-    assert s_normal.combined == pytest.approx(s_normal.per_model[0], rel=1e-12)
     np.testing.assert_array_equal(s_back.weights, [0.5, 0.5])
-    assert s_back.combined == pytest.approx(combine(s_back.per_model, [0.5, 0.5]), rel=1e-12)
     assert model_set.need_ticks == 8 and mode_span(8) == 4
     older = normal.copy()
     older[:-4, MODE_COL] = MODES.index("recovery")  # only in the window's older half
@@ -363,7 +361,9 @@ def test_scores_every_due_tick_once_the_window_is_full(tmp_path):
     assert s.models == ("a@v1",) and s.t_sim == pytest.approx(0.010) and s.compute_us > 0
     # The same ticks again (a lockstep re-run) score bit-identically.
     again = feed_each(stream_of(tmp_path / "x"), range(60))
-    assert [(s.tick, s.combined) for s in again] == [(s.tick, s.combined) for s in scores]
+    assert [(s.tick, s.per_model.tolist()) for s in again] == [
+        (s.tick, s.per_model.tolist()) for s in scores
+    ]
     for s, a in zip(scores, again, strict=True):
         np.testing.assert_array_equal(a.f_mean_tool, s.f_mean_tool)
         np.testing.assert_array_equal(a.f_sigma_tool, s.f_sigma_tool)
@@ -373,7 +373,7 @@ def test_score_equals_the_set_on_the_buffered_window(tmp_path):
     stream = stream_of(tmp_path)
     scores = feed_each(stream, range(31))
     want = stream.model_set.score(rows_of(np.arange(23, 31)))
-    assert scores[-1].tick == 30 and scores[-1].combined == want.combined
+    assert scores[-1].tick == 30 and scores[-1].per_model.tolist() == want.per_model.tolist()
 
 
 def test_score_carries_references_and_the_controller_state(tmp_path):
@@ -433,7 +433,7 @@ def test_gaps_are_filled_and_counted_and_a_new_episode_restarts(tmp_path):
     assert [s.tick for s in scores] == [27, 30]
     # tick 27's window: 20..26 are copies of 19, then 27 itself
     want = stream.model_set.score(rows_of(np.array([19] * 7 + [27])))
-    assert scores[0].combined == want.combined
+    assert scores[0].per_model.tolist() == want.per_model.tolist()
     scores = feed_each(stream, range(0, 16))  # backwards: a new episode
     assert stream.buffer.resets == 1
     assert [s.tick for s in scores] == [10, 15]
@@ -452,7 +452,7 @@ def test_a_controller_answering_every_other_state_is_still_scored_every_period(t
     stream = stream_of(tmp_path / "x")
     got = feed_each(stream, [t for t in odd if t <= 21])[-1]
     want = stream.model_set.score(rows_of(np.array([13, 15, 15, 17, 17, 19, 19, 21])))
-    assert got.tick == 21 and got.combined == want.combined
+    assert got.tick == 21 and got.per_model.tolist() == want.per_model.tolist()
 
 
 def test_empty_set_publishes_nothing(tmp_path):
@@ -687,8 +687,8 @@ def test_config_from_toml_and_command_line(tmp_path):
 
 
 def test_force_threshold_baseline_scores_the_force_error_against_its_threshold():
+    from common.forcemodel.sumrule import relative_score
     from services.predictor.baseline import SAMPLE_TICKS
-    from services.supervisor.abnormal import relative_score
 
     config = PredictorConfig(models=("force_threshold",), force_threshold_n=5.0)
     m = load_served(config, "force_threshold", None)
@@ -761,10 +761,10 @@ def test_the_services_telemetry_rows_feed_like_the_messages(tmp_path):
     by_row = stream_of(tmp_path / "r").feed(rows)
     assert len(by_row) == len(by_msg) > 0
     for a, b in zip(by_row, by_msg, strict=True):
-        assert (a.tick, a.t_sim, a.combined, a.controller_mode) == (
+        assert (a.tick, a.t_sim, a.per_model.tolist(), a.controller_mode) == (
             b.tick,
             b.t_sim,
-            b.combined,
+            b.per_model.tolist(),
             b.controller_mode,
         )
         np.testing.assert_array_equal(a.f_mean_tool, b.f_mean_tool)

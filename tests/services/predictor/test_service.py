@@ -283,7 +283,7 @@ def test_hot_swap_while_scoring(tmp_path):
     assert [s.models for s in scores] == expected
     assert all(s.models == ("flat@v2",) for s in scores if s.tick >= tick_after_bad)
     assert max(ticks) > publisher.injected_at[-1]  # scores after the malformed telemetry
-    assert all(np.isfinite(s.combined) for s in scores)
+    assert all(np.all(np.isfinite(s.per_model)) for s in scores)
     assert summary["telemetry"]["rejected"] == {"malformed": 1, "truncated": 1}
     assert summary["skipped_behind"] == 0 and summary["nonfinite"] == 0
     assert summary["requests"]["failed"] == 4  # three bad files and the CLI's ghost

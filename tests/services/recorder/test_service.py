@@ -3,6 +3,7 @@ recorder as its own process, read back from the .rrd file."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -159,17 +160,23 @@ def test_score_maps_per_model_and_the_fig7_force_band():
         models=("normal@1", "recovery@2"),
         weights=[0.25, 0.75],
         per_model=[-10.0, -30.0],
-        combined=-12.0,
         f_measured_tool=[0.0, 0.0, -10.0],
         f_mean_tool=[0.0, 0.0, -9.0],
         f_sigma_tool=[0.1, 0.1, 0.5],
         compute_us=5.0,
+        references=[-9.0, -28.0],
     )
     out = _by_entity(MAPPINGS["score"].fn([score], MapContext()))
     assert out["/predictor/score/normal_1"].values.tolist() == [-10.0]
     assert out["/predictor/score/recovery_2"].values.tolist() == [-30.0]
     assert out["/predictor/weight/recovery_2"].values.tolist() == [0.75]
-    assert out["/predictor/score/combined"].values.tolist() == [-12.0]
+    # The sum rule the supervisor decides on: log Σ (w / max w) exp(ℓ − r), and NaN for a
+    # score whose models carry no reference.
+    relative = math.log(math.exp(-10.0 + 9.0) / 3 + math.exp(-30.0 + 28.0))
+    assert out["/predictor/score/relative"].values.tolist() == pytest.approx([relative])
+    bare = dataclasses.replace(score, references=np.zeros(0))
+    out_bare = _by_entity(MAPPINGS["score"].fn([bare], MapContext()))
+    assert math.isnan(out_bare["/predictor/score/relative"].values[0])
     # The pressing force along the tool's z: −f_z, and the band mean ± 3σ.
     assert out["/predictor/force/measured"].values.tolist() == [10.0]
     assert out["/predictor/force/mean"].values.tolist() == [9.0]

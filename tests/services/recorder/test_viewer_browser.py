@@ -74,7 +74,7 @@ FIG7 = (
     "/predictor/force/mean",
     "/predictor/force/upper_3sigma",
     "/predictor/force/lower_3sigma",
-    "/predictor/score/combined",
+    "/predictor/score/relative",
     "/supervisor/abnormal_score",
     "/supervisor/threshold",
 )

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from common.errors import ComplyError, ConfigError
+from common.forcemodel.sumrule import relative_score
 from common.scenario import load_scenario
 from services.supervisor.abnormal import (
     AbnormalConfig,
     AbnormalScore,
     period_warning,
-    relative_score,
     score_period,
 )
 from services.supervisor.modes import ModeConfig, ModeMachine, Transition

@@ -32,7 +32,6 @@ def _score(tick: int) -> bytes:
         models=("wipe@v7",),
         weights=[1.0],
         per_model=[-5.0],
-        combined=-5.0,
         f_measured_tool=[0.0, 0.0, -10.0],
         f_mean_tool=[0.0, 0.0, -10.0],
         f_sigma_tool=[1.0, 1.0, 1.0],
