@@ -23,6 +23,7 @@ import io
 import json
 import subprocess
 import sys
+import textwrap
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -300,7 +301,18 @@ def render(results: dict[str, dict], args: argparse.Namespace, out: Path) -> str
         parts.append(baselines_text(results))
     if any(k.startswith("sampled/") for k in results):
         parts.append(sampled_text(results, args.n, args.seed))
-    return "\n\n".join("\n".join(p) for p in parts) + "\n"
+    return "\n\n".join("\n".join(_wrapped(p)) for p in parts) + "\n"
+
+
+def _wrapped(lines: list[str], width: int = 100) -> list[str]:
+    """Prose lines wrapped at ``width``; tables, list items and headings as they are."""
+    out = []
+    for line in lines:
+        if len(line) <= width or line.startswith(("|", "-", "#")):
+            out.append(line)
+        else:
+            out += textwrap.wrap(line, width, break_long_words=False, break_on_hyphens=False)
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -159,6 +159,8 @@ def report_text(summary: dict, header: str = "") -> str:
     ]
     for name in ("normal", "disturbed"):
         g = summary[name]
+        if not g["episodes"]:
+            continue  # e.g. --only, or files that all have disturbances
         r = g["force_rmse_n"]
         lines.append(
             f"| {name} | {g['episodes']} | {g['without_false_alarm']} | {g['false_alarms']} | "

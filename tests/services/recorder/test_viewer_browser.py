@@ -7,8 +7,9 @@ serves the .rrd as ``comply view --web`` does (compacted; Rerun's web viewer and
 127.0.0.1), opens the page in Debian's Chromium through Playwright (software WebGL) and checks
 that the viewer loaded the recording: the page is Rerun's viewer, it streams from our gRPC
 server, and the screen shows the controller-mode state track in the blueprint's colours for
-"normal" and for "adaptive" (the detected collision). The last screenshot is saved to
-``docs/img/viewer.png``.
+"normal" and for "adaptive" (the detected collision). With ``COMPLY_UPDATE_SCREENSHOT=1`` the
+last screenshot replaces ``docs/img/viewer.png`` (the README's picture); otherwise it stays in the
+test's temporary folder.
 
 Needs ``pip install -e '.[browser]'`` and ``apt-get install chromium``; skips without them.
 Marked ``browser`` (``-m "not browser"`` leaves it out): it records a 6-s episode and waits up to
@@ -200,8 +201,8 @@ def test_web_viewer_shows_the_blueprint_of_a_real_run(tmp_path):
             browser.close()
     finally:
         stop_server(server)
-    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(shot, SCREENSHOT)
+    if os.environ.get("COMPLY_UPDATE_SCREENSHOT") == "1":
+        shutil.copyfile(shot, SCREENSHOT)
 
 
 def _check_viewer(browser, url: str, grpc_port: str, shot: Path, logs: list[str]) -> None:
