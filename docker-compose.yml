@@ -63,7 +63,7 @@ services:
   predictor:
     <<: *service
     command: ["predictor", "--models", "wipe,recovery", "--models-dir", "models",
-              "--rate-hz", "90.909"]
+              "--score-every-ticks", "11"]
 
   supervisor:
     <<: *service

@@ -117,7 +117,7 @@ def latency(iterations: int, blocks: int) -> dict[tuple[str, int], dict[str, dic
     every = 11
     streams = {}
     for key, s in sets.items():
-        stream = ScoringStream(PredictorConfig(rate_hz=1000.0 / every), s)
+        stream = ScoringStream(PredictorConfig(score_every_ticks=every), s)
         stream.feed([telemetry(k) for k in range(s.need_ticks)])  # a full window
         streams[key] = stream
     rows = streams[keys[-1]].buffer.recent(sets[keys[-1]].need_ticks)
@@ -170,7 +170,8 @@ def scorer_child(
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix="bench-scoring-") as tmp:
         model_set = default_models(Path(tmp), n_models, path)
-    stream = ScoringStream(PredictorConfig(rate_hz=rate_hz, poll_s=poll_s), model_set)
+    every = max(1, round(1.0 / (rate_hz * DT_S)))  # RATES_HZ as whole ticks
+    stream = ScoringStream(PredictorConfig(score_every_ticks=every, poll_s=poll_s), model_set)
     n_ticks = round(duration_s / DT_S)
     warm = model_set.need_ticks
     payloads = [telemetry(k).encode() for k in range(warm + n_ticks)]

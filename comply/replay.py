@@ -194,7 +194,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models", default=SHIPPED_MODELS, help="name or name@version, comma-separated")
     p.add_argument("--models-dir", default="models", help="the model repository")
     p.add_argument(
-        "--rate-hz", type=float, default=None, help="scoring rate (default: predictor's)"
+        "--score-every-ticks",
+        type=int,
+        default=None,
+        help="score every Nth control tick (default: the predictor's)",
     )
     p.add_argument(
         "--score-samples",
@@ -242,12 +245,15 @@ def _main(args: argparse.Namespace) -> int:
     pred = PredictorConfig(
         **{
             k: v
-            for k, v in (("rate_hz", args.rate_hz), ("score_samples", args.score_samples))
+            for k, v in (
+                ("score_every_ticks", args.score_every_ticks),
+                ("score_samples", args.score_samples),
+            )
             if v is not None
         }
     )
     if args.threshold is None:  # a threshold given is taken as calibrated for this rate
-        warning = period_warning(pred.score_period_s, detector)
+        warning = period_warning(pred.score_every_ticks, detector)
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
     refs = [r.strip() for r in args.models.split(",") if r.strip()]

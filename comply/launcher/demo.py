@@ -65,7 +65,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     what = {
-        "bigru": f"models {detection.models} at {detection.rate_hz:g} Hz",
+        "bigru": f"models {detection.models} every {detection.score_every_ticks} ticks",
         "force_threshold": f"the force_threshold baseline ({detection.force_threshold_n:g} N)",
         "momentum": f"the momentum baseline ({detection.momentum_threshold_nm:g} N·m)",
     }.get(detection.detector, "no detector")

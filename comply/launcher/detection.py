@@ -36,12 +36,12 @@ class Detection:
     detector: one of :data:`DETECTORS`.
     models: the predictor's models, ``name`` or ``name@version``, comma-separated.
     models_dir: the model repository.
-    rate_hz: the predictor's scoring rate [Hz]; the lockstep sim waits for a decision every
-        ``round(1000 / rate_hz)`` ticks.
+    score_every_ticks: the predictor's scoring period in control ticks; the lockstep sim waits
+        for a decision at the same ticks.
     score_samples: the predictor's judged samples per window (the newest k; 0: all).
     threshold: the supervisor's abnormal-score threshold (None: its config's; for
         ``force_threshold`` the baseline's ``SUPERVISOR_THRESHOLD``). A threshold given here
-        is taken as calibrated for ``rate_hz`` (the supervisor's ``score_period_s``).
+        is taken as calibrated for ``score_every_ticks`` (the supervisor's own).
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
     momentum_threshold_nm: the ``momentum`` baseline's threshold on a joint's residual [N·m].
     supervisor_config: a supervisor config TOML (``comply supervisor --config``); None: its
@@ -51,7 +51,7 @@ class Detection:
     detector: str = "bigru"
     models: str = SHIPPED_MODELS
     models_dir: str = "models"
-    rate_hz: float = PredictorConfig.rate_hz
+    score_every_ticks: int = PredictorConfig.score_every_ticks
     score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
     force_threshold_n: float = PredictorConfig.force_threshold_n
@@ -63,18 +63,14 @@ class Detection:
             raise ConfigError(
                 f"detector {self.detector!r} is not allowed; allowed: {', '.join(DETECTORS)}"
             )
-        PredictorConfig(rate_hz=self.rate_hz, score_samples=self.score_samples)  # validates
+        PredictorConfig(  # validates
+            score_every_ticks=self.score_every_ticks, score_samples=self.score_samples
+        )
 
     @property
-    def every_ticks(self) -> int:
-        """Scoring / decision period in control ticks: the predictor's own, so the sim waits
-        at exactly the ticks it scores."""
-        return PredictorConfig(rate_hz=self.rate_hz).score_every_ticks
-
-    @property
-    def score_period_s(self) -> float:
-        """The predictor's time between two scores [s]."""
-        return PredictorConfig(rate_hz=self.rate_hz).score_period_s
+    def rate_hz(self) -> float:
+        """The predictor's scoring rate [Hz]."""
+        return PredictorConfig(score_every_ticks=self.score_every_ticks).rate_hz
 
 
 NO_DETECTION = Detection(detector="none")
@@ -126,7 +122,10 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         "--models-dir", default=d.models_dir, help=f"model repository (default {d.models_dir})"
     )
     p.add_argument(
-        "--rate-hz", type=float, default=d.rate_hz, help=f"scoring rate (default {d.rate_hz:g})"
+        "--score-every-ticks",
+        type=int,
+        default=d.score_every_ticks,
+        help=f"score every Nth control tick (default {d.score_every_ticks}; the paper's 30 Hz: 33)",
     )
     p.add_argument(
         "--score-samples",
@@ -139,8 +138,8 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         "--threshold",
         type=float,
         default=None,
-        help="abnormal-score threshold, calibrated for --rate-hz (default: the supervisor's "
-        "config, calibrated for the default rate)",
+        help="abnormal-score threshold, calibrated for --score-every-ticks (default: the "
+        "supervisor's config, calibrated for the default schedule)",
     )
     p.add_argument(
         "--force-threshold-n",
@@ -180,7 +179,7 @@ def detection_from_args(args: argparse.Namespace):
         detector=args.detector,
         models=args.models,
         models_dir=args.models_dir,
-        rate_hz=args.rate_hz,
+        score_every_ticks=args.score_every_ticks,
         score_samples=args.score_samples,
         threshold=args.threshold,
         force_threshold_n=args.force_threshold_n,

@@ -350,16 +350,17 @@ def episode_services(
     if detection.detector in ("bigru", *BASELINES):
         _also_await(services, "predictor")
         if not realtime:
-            services["sim"] += ["--decision-every", str(detection.every_ticks)]
-        services["controller"] += ["--telemetry-every", str(telemetry_every(detection.every_ticks))]
+            services["sim"] += ["--decision-every", str(detection.score_every_ticks)]
+        every = detection.score_every_ticks
+        services["controller"] += ["--telemetry-every", str(telemetry_every(every))]
         baseline = detection.detector in BASELINES
         services["predictor"] = [
             "--models",
             detection.detector if baseline else detection.models,
             "--models-dir",
             detection.models_dir,
-            "--rate-hz",
-            repr(detection.rate_hz),
+            "--score-every-ticks",
+            str(detection.score_every_ticks),
             "--score-samples",
             str(detection.score_samples),
             "--force-threshold-n",
@@ -374,8 +375,8 @@ def episode_services(
             services["supervisor"] += ["--reference-offset", repr(SUPERVISOR_REFERENCE_OFFSET)]
         if threshold is not None:
             services["supervisor"] += ["--threshold", repr(threshold)]
-        if detection.threshold is not None:  # given for this rate: no warning of another period
-            services["supervisor"] += ["--score-period-s", repr(detection.score_period_s)]
+        if detection.threshold is not None:  # given for this schedule: no warning of another
+            services["supervisor"] += ["--score-every-ticks", str(detection.score_every_ticks)]
     if detection.supervisor_config is not None:
         services["supervisor"] += ["--config", detection.supervisor_config]
     return services
@@ -690,7 +691,7 @@ def evaluate_record(record: EpisodeRecord, config: EvalConfig = EvalConfig()) ->
     result["models"] = list(record.scores.models)
     if d.detector != "none":
         result["predictor"] = {
-            "rate_hz": d.rate_hz,
+            "rate_hz": round(d.rate_hz, 3),
             "score_samples": d.score_samples,
             "scores": record.scores.count,
             "compute_us": percentiles(record.scores.compute_us),

@@ -65,8 +65,8 @@ class LearnPlan:
     models_dir: the model repository new versions go to.
     work_dir: datasets, recordings, evaluations and the report.
     rounds: most adaptive rounds.
-    rate_hz, score_samples, threshold: the predictor's scoring rate and judged samples per
-        window, and the supervisor's threshold (None: its config's).
+    score_every_ticks, score_samples, threshold: the predictor's scoring period [ticks] and
+        judged samples per window, and the supervisor's threshold (None: its config's).
     train: the training options (model 1 selects normal windows, the others misbehaviour).
     controller_config: the controller's config TOML for every episode (``comply controller
         --config``), so the models describe the controller that will run with them; None: its
@@ -82,7 +82,7 @@ class LearnPlan:
     models_dir: str = "models"
     work_dir: str = "runs/learn"
     rounds: int = 3
-    rate_hz: float = PredictorConfig.rate_hz
+    score_every_ticks: int = PredictorConfig.score_every_ticks
     score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -180,7 +180,7 @@ def _detection(models: list[str], plan: LearnPlan):
         detector="bigru",
         models=",".join(models),
         models_dir=plan.models_dir,
-        rate_hz=plan.rate_hz,
+        score_every_ticks=plan.score_every_ticks,
         score_samples=plan.score_samples,
         threshold=plan.threshold,
     )
@@ -415,10 +415,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--work-dir", default="runs/learn", help="datasets, recordings, report")
     p.add_argument("--rounds", type=int, default=3, help="most adaptive rounds (3)")
     p.add_argument(
-        "--rate-hz",
-        type=float,
-        default=PredictorConfig.rate_hz,
-        help=f"scoring rate ({PredictorConfig.rate_hz:g} Hz)",
+        "--score-every-ticks",
+        type=int,
+        default=PredictorConfig.score_every_ticks,
+        help=f"score every Nth control tick ({PredictorConfig.score_every_ticks})",
     )
     p.add_argument(
         "--score-samples",
@@ -430,7 +430,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--threshold",
         type=float,
         default=None,
-        help="supervisor threshold, calibrated for --rate-hz",
+        help="supervisor threshold, calibrated for --score-every-ticks",
     )
     p.add_argument(
         "--epochs", type=int, default=TrainConfig.epochs, help=f"epochs ({TrainConfig.epochs})"
@@ -446,7 +446,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=TrainConfig.sample_period_s,
         help=f"period of the models' samples [s] ({TrainConfig.sample_period_s:g}, as the "
-        "shipped models); with one judged sample, score once per sample (--rate-hz)",
+        "shipped models); with one judged sample, score once per sample (--score-every-ticks)",
     )
     p.add_argument(
         "--window",
@@ -468,7 +468,7 @@ def plan_from_args(args: argparse.Namespace) -> LearnPlan:
         models_dir=args.models_dir,
         work_dir=args.work_dir,
         rounds=args.rounds,
-        rate_hz=args.rate_hz,
+        score_every_ticks=args.score_every_ticks,
         score_samples=args.score_samples,
         threshold=args.threshold,
         controller_config=args.controller_config,

@@ -4,7 +4,7 @@ Every key is a field of :class:`PredictorConfig`. A TOML file (``--config FILE``
 keys at top level and is read by :func:`common.config.load_toml` (it must be valid on its own);
 command-line options given explicitly override the file. Validation runs in
 ``__post_init__`` and raises :class:`~common.errors.ConfigError` naming the key and what it
-accepts, e.g. ``predictor.rate_hz = 0: expected a number in (0, 1000] Hz``.
+accepts, e.g. ``predictor.score_every_ticks = 0: expected an integer in [1, 100000]``.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from typing import Any
 
 from common.config import load_toml
 from common.errors import ConfigError
+from common.schedule import SCORE_EVERY_TICKS
 
 MAX_MODELS = 16
 """Most models in one set (the ``Score`` message carries at most 16)."""
@@ -78,11 +79,11 @@ class PredictorConfig:
     momentum_threshold_nm: the ``momentum`` baseline's threshold on a joint's external torque
         (the tool's wrench taken out) [N·m].
     models_dir: the model repository ``<dir>/<name>/<version>/``.
-    rate_hz: scoring rate [Hz] (paper: 30; default 90.909, every 11 ticks: three scores per
-        33-tick model sample, so a force leaving the tolerance is seen up to 22 ms sooner; the
-        supervisor's threshold is calibrated for it, ``docs/supervisor.md``). The predictor
+    score_every_ticks: the scoring period in control ticks
+        (:data:`common.schedule.SCORE_EVERY_TICKS`, 11; the paper's 30 Hz is 33): the predictor
         scores every telemetry tick with ``tick % score_every_ticks == 0``, so lockstep runs
-        score the same ticks every time.
+        score the same ticks every time; the supervisor's threshold is calibrated for it
+        (``docs/supervisor.md``).
     score_samples: the newest samples of each model's window whose log-likelihood is the score
         (the network always sees the whole window); 0 = all L, the paper's window score. Each
         model's reference must be calibrated for it (``metrics.score_reference_by_samples``).
@@ -117,7 +118,7 @@ class PredictorConfig:
 
     models: tuple[str, ...] = ()
     models_dir: str = "models"
-    rate_hz: float = 90.909
+    score_every_ticks: int = SCORE_EVERY_TICKS
     force_threshold_n: float = 5.0
     momentum_threshold_nm: float = MOMENTUM_THRESHOLD_NM
     score_samples: int = 1
@@ -152,8 +153,7 @@ class PredictorConfig:
             raise ConfigError(f"predictor.models_dir = {self.models_dir!r}: expected a path")
         object.__setattr__(self, "models_dir", str(self.models_dir))
         _number("dt_s", self.dt_s, 0.0, 0.1, "s", lo_open=True)
-        rate = _number("rate_hz", self.rate_hz, 0.0, 1.0 / self.dt_s, "Hz", lo_open=True)
-        object.__setattr__(self, "rate_hz", rate)
+        _integer("score_every_ticks", self.score_every_ticks, 1, 100_000)
         _number("force_threshold_n", self.force_threshold_n, 0.0, 1000.0, "N", lo_open=True)
         _number(
             "momentum_threshold_nm", self.momentum_threshold_nm, 0.0, 1000.0, "N·m", lo_open=True
@@ -184,14 +184,13 @@ class PredictorConfig:
         _integer("nonfinite_log_every", self.nonfinite_log_every, 1, 1 << 30)
 
     @property
-    def score_every_ticks(self) -> int:
-        """Scoring period in control ticks, ``round(1 / (rate_hz · dt_s))`` (90.909 Hz → 11,
-        30 Hz → 33)."""
-        return max(1, round(1.0 / (self.rate_hz * self.dt_s)))
+    def rate_hz(self) -> float:
+        """The scoring rate [Hz], 1 / (``score_every_ticks`` · ``dt_s``)."""
+        return 1.0 / (self.score_every_ticks * self.dt_s)
 
     @property
     def score_period_s(self) -> float:
-        """The time between two scores [s]: whole ticks, so 0.011 s at 90.909 Hz."""
+        """The time between two scores [s]: whole ticks, 0.011 s by default."""
         return self.score_every_ticks * self.dt_s
 
     @property
@@ -214,10 +213,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--models-dir", default=None, help="model repository (default models)")
     parser.add_argument(
-        "--rate-hz",
-        type=float,
+        "--score-every-ticks",
+        type=int,
         default=None,
-        help=f"scoring rate [Hz] (default {PredictorConfig.rate_hz:g})",
+        help=f"score every Nth control tick (default {PredictorConfig.score_every_ticks})",
     )
     parser.add_argument(
         "--force-threshold-n",
@@ -260,8 +259,8 @@ def config_from_args(args: argparse.Namespace) -> PredictorConfig:
         overrides["models"] = tuple(_split(args.models))
     if args.models_dir is not None:
         overrides["models_dir"] = args.models_dir
-    if args.rate_hz is not None:
-        overrides["rate_hz"] = args.rate_hz
+    if args.score_every_ticks is not None:
+        overrides["score_every_ticks"] = args.score_every_ticks
     if getattr(args, "score_samples", None) is not None:
         overrides["score_samples"] = args.score_samples
     if getattr(args, "force_threshold_n", None) is not None:

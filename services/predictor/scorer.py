@@ -165,7 +165,7 @@ def schedule_warning(model: ServedModel, every_ticks: int) -> str:
         f"{model.ref}: scores come every {every_ticks} ticks but judge only the newest "
         f"{covered} ({k} sample(s) of {model.stride_ticks} ticks): {every_ticks - covered} of "
         f"every {every_ticks} ticks of force are never judged; score every "
-        f"{model.stride_ticks} ticks (rate_hz) or judge more samples (score_samples)"
+        f"{model.stride_ticks} ticks (score_every_ticks) or judge more samples (score_samples)"
     )
 
 

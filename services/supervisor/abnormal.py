@@ -51,6 +51,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from common.errors import ConfigError
+from common.schedule import SCORE_EVERY_TICKS
 
 
 @dataclass(frozen=True)
@@ -65,18 +66,18 @@ class AbnormalConfig:
     reference_offset: o, the deficit is measured from this relative score instead of 0
         (negative = more tolerant; −½: a deviation of one σ floor on one axis is normal)
         [log-likelihood].
-    score_period_s: the period of the scores the threshold was calibrated for [s] (the
-        predictor's default 90.909 Hz: every 11 ticks). θ does not scale itself: one score of
-        deficit d adds d · Δt, so at another period a single score needs another deficit to
-        cross it; the supervisor warns once when the scores come at another period
-        (:func:`period_warning`).
+    score_every_ticks: the scoring period the threshold was calibrated for, in control ticks
+        (:data:`common.schedule.SCORE_EVERY_TICKS`, the predictor's default). θ does not scale
+        itself: one score of deficit d adds d · Δt, so at another period a single score needs
+        another deficit to cross it; the supervisor warns once when the scores' ticks are
+        another distance apart (:func:`period_warning`).
     """
 
     threshold: float = -0.0033
     horizon_s: float = 1.0
     reference: float | None = None
     reference_offset: float = -0.5
-    score_period_s: float = 0.011
+    score_every_ticks: int = SCORE_EVERY_TICKS
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.threshold) and self.threshold < 0):
@@ -87,32 +88,36 @@ class AbnormalConfig:
             raise ConfigError(f"detector.reference = {self.reference}: must be finite or unset")
         if not math.isfinite(self.reference_offset):
             raise ConfigError("detector.reference_offset must be finite")
-        if not (math.isfinite(self.score_period_s) and self.score_period_s > 0):
-            raise ConfigError(f"detector.score_period_s = {self.score_period_s}: must be > 0 s")
+        every = self.score_every_ticks
+        if type(every) is not int or not 1 <= every <= 100_000:
+            raise ConfigError(
+                f"detector.score_every_ticks = {every!r}: expected an integer in [1, 100000]"
+            )
 
 
 PERIOD_SCORES = 16
 """Scores whose spacing the supervisor measures (the first ones of a run, :func:`score_period`)."""
 
 
-def score_period(t_s: Sequence[float]) -> float | None:
-    """The median spacing of the score times ``t_s`` [s] (the median: a loaded machine skips
-    scores); None without two distinct times."""
-    gaps = [b - a for a, b in itertools.pairwise(t_s) if b > a]
-    return statistics.median(gaps) if gaps else None
+def score_period(ticks: Sequence[int]) -> int | None:
+    """The median spacing of the score ticks ``ticks`` [ticks] (the median: a loaded machine
+    skips scores); None without two distinct ticks."""
+    gaps = [b - a for a, b in itertools.pairwise(ticks) if b > a]
+    return round(statistics.median(gaps)) if gaps else None
 
 
-def period_warning(period_s: float | None, config: AbnormalConfig) -> str:
-    """A warning when scores every ``period_s`` [s] are more than a quarter off
-    ``config.score_period_s``, the period θ was calibrated for; else (or None) ""."""
-    if period_s is None or abs(period_s / config.score_period_s - 1.0) <= 0.25:
+def period_warning(every_ticks: int | None, config: AbnormalConfig) -> str:
+    """A warning when scores every ``every_ticks`` ticks are more than a quarter off
+    ``config.score_every_ticks``, the period θ was calibrated for; else (or None) ""."""
+    calibrated = config.score_every_ticks
+    if every_ticks is None or abs(every_ticks / calibrated - 1.0) <= 0.25:
         return ""
     return (
-        f"scores come every {period_s * 1e3:.0f} ms, but threshold {config.threshold:g} was "
-        f"calibrated for scores every {config.score_period_s * 1e3:.0f} ms "
-        "(detector.score_period_s): one score's deficit weighs "
-        f"{period_s / config.score_period_s:.2g}× as much; calibrate the threshold for this rate "
-        "(comply replay --rate-hz, docs/supervisor.md) and set detector.score_period_s"
+        f"scores come every {every_ticks} ticks, but threshold {config.threshold:g} was "
+        f"calibrated for scores every {calibrated} (detector.score_every_ticks): one score's "
+        f"deficit weighs {every_ticks / calibrated:.2g}× as much; calibrate the threshold for "
+        "this schedule (comply replay --score-every-ticks, docs/supervisor.md) and set "
+        "detector.score_every_ticks"
     )
 
 

@@ -5,7 +5,7 @@ Example::
     score_deadline_s = 0.5
     [detector]
     threshold = -0.0033
-    score_period_s = 0.011
+    score_every_ticks = 11
     reference_offset = -0.5
     horizon_s = 1.0
     [modes]

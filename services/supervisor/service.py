@@ -65,11 +65,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="tolerance the deficit is measured from (overrides detector.reference_offset)",
     )
     parser.add_argument(
-        "--score-period-s",
-        type=float,
+        "--score-every-ticks",
+        type=int,
         default=None,
-        help="scoring period the threshold was calibrated for [s] (overrides "
-        "detector.score_period_s; default 0.011)",
+        help="scoring period the threshold was calibrated for, in control ticks (overrides "
+        "detector.score_every_ticks; default 11)",
     )
     add_common_arguments(parser)
 
@@ -113,7 +113,7 @@ class Supervisor:
         self.predictor_alive = False
         self.last_score_wall: float | None = None
         self.no_reference_logged = False
-        self.score_times: list[float] = []  # the first PERIOD_SCORES scores' t_sim
+        self.score_ticks: list[int] = []  # the first PERIOD_SCORES scores' ticks
         self.transitions: list[Transition] = []
         self._liveliness = session.liveliness().declare_subscriber(
             keys.alive("predictor"), self._on_liveliness, history=True
@@ -200,13 +200,13 @@ class Supervisor:
             self.log.warning("score of tick %d not judged: %s", score.tick, exc)
             return None
 
-    def _check_period(self, t_sim: float) -> None:
+    def _check_period(self, tick: int) -> None:
         """Warn once if the first scores come at another period than θ was calibrated for."""
-        if len(self.score_times) == PERIOD_SCORES:
+        if len(self.score_ticks) == PERIOD_SCORES:
             return
-        self.score_times.append(t_sim)
-        if len(self.score_times) == PERIOD_SCORES:
-            warning = period_warning(score_period(self.score_times), self.config.detector)
+        self.score_ticks.append(tick)
+        if len(self.score_ticks) == PERIOD_SCORES:
+            warning = period_warning(score_period(self.score_ticks), self.config.detector)
             if warning:
                 self.log.warning("%s", warning)
 
@@ -229,7 +229,7 @@ class Supervisor:
         self.predictor_seen = True
         self.last_score_wall = time.monotonic()
         self.last_tick, self.last_t_sim = score.tick, score.t_sim
-        self._check_period(score.t_sim)
+        self._check_period(score.tick)
         if self.failsafe and self.predictor_alive:  # scores from a predictor without its
             self.failsafe = False  # token (a link flapping) do not end the fail-safe
             self.cause = "scores are back"
@@ -353,7 +353,7 @@ HELD_UP_S = 1.0
 
 def config_from_args(args: argparse.Namespace) -> SupervisorConfig:
     """The ``--config`` file (or the defaults), then ``--threshold``, ``--reference-offset`` and
-    ``--score-period-s`` over its ``[detector]``; ConfigError naming the key if a value is not
+    ``--score-every-ticks`` over its ``[detector]``; ConfigError naming the key if a value is not
     allowed."""
     config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
     overrides = {
@@ -361,7 +361,7 @@ def config_from_args(args: argparse.Namespace) -> SupervisorConfig:
         for k, v in (
             ("threshold", args.threshold),
             ("reference_offset", getattr(args, "reference_offset", None)),
-            ("score_period_s", getattr(args, "score_period_s", None)),
+            ("score_every_ticks", getattr(args, "score_every_ticks", None)),
         )
         if v is not None
     }

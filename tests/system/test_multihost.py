@@ -69,7 +69,7 @@ kind = "collision"
 at_s = 3.2
 duration_s = 1.0
 """
-DETECTION = Detection(detector="bigru", models="wipe@v7,recovery@v6", rate_hz=30.0)
+DETECTION = Detection(detector="bigru", models="wipe@v7,recovery@v6", score_every_ticks=33)
 CUT_AFTER_TICK = 5000  # the collision is over (4.2 s) and judged
 DECISION_TIMEOUT_S = SimServiceConfig().decision_timeout_s
 LEASE_S = 2.0  # transport/link/tx/lease of deploy/zenoh/*/router.json5
@@ -85,7 +85,7 @@ linger."""
 # The predictor scores at 30 Hz here, so the supervisor's threshold is the one for 30 Hz.
 SUPERVISOR_CONFIG = (
     f"lockstep_score_deadline_s = {DEADLINE_S}\n"
-    "[detector]\nthreshold = -0.01\nscore_period_s = 0.033\n"
+    "[detector]\nthreshold = -0.01\nscore_every_ticks = 33\n"
 )
 SHUTDOWN_GRACE_S = 20.0  # SIGINT → exit, before SIGTERM
 
@@ -195,7 +195,7 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
         procs = {
             "predictor": tb.spawn("compute", ["-m", "services", "predictor", "--models",
                                               "wipe@v7", "--models-dir", str(models),
-                                              "--rate-hz", "30", "--zenoh-config",
+                                              "--score-every-ticks", "33", "--zenoh-config",
                                               cfg["predictor"]]),
             "supervisor": tb.spawn("operator", ["-m", "services", "supervisor", "--scenario",
                                                 str(scenario), "--config", str(sup_config),
@@ -222,7 +222,7 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
 
             sim = tb.spawn("robot", ["-m", "services", "sim", "--scenario", str(scenario),
                                      "--await", "controller,supervisor,predictor,recorder",
-                                     "--decision-every", str(DETECTION.every_ticks),
+                                     "--decision-every", str(DETECTION.score_every_ticks),
                                      "--zenoh-config", cfg["sim"]])  # fmt: skip
             readers["sim"] = LineReader(sim)
             waiter.until(lambda e: e.get("episode") == "start", 120, "episode start")
@@ -305,7 +305,8 @@ def test_episode_across_hosts_survives_a_cut_cable(tmp_path):
     assert result["models"] == ["recovery@v6", "wipe@v7"]
     # The first ticks computed after the cut's decision barrier are compliant-bound already.
     tick_cut = max(m.tick for _, m in rows["telemetry"] if m.t_wall <= t_cut)
-    barrier = (tick_cut // DETECTION.every_ticks + 1) * DETECTION.every_ticks  # sim waits there
+    every = DETECTION.score_every_ticks
+    barrier = (tick_cut // every + 1) * every  # the sim waits there
     tel = record.telemetry
     after_cut = tel.mode[(tel.tick > barrier) & (tel.tick <= barrier + 50)].tolist()
     assert after_cut and set(after_cut) == {"adaptive"}, after_cut

@@ -45,7 +45,7 @@ def _telemetry(push_body: str | None, ticks: int = 300, gap_at: int | None = Non
 
 def _scores(telemetry, threshold_nm: float = 1.0, as_rows: bool = False):
     config = PredictorConfig(
-        models=("momentum",), rate_hz=100.0, momentum_threshold_nm=threshold_nm
+        models=("momentum",), score_every_ticks=10, momentum_threshold_nm=threshold_nm
     )
     model = load_served(config, "momentum", None)
     stream = ScoringStream(config, ModelSet((model,)))
@@ -91,7 +91,7 @@ def test_a_missing_tick_starts_the_observer_again():
 
 
 def test_no_observer_runs_without_a_momentum_model():
-    config = PredictorConfig(models=("force_threshold",), rate_hz=100.0)
+    config = PredictorConfig(models=("force_threshold",), score_every_ticks=10)
     stream = ScoringStream(config, ModelSet((load_served(config, "force_threshold", None),)))
     stream.feed(_telemetry(None, ticks=30))
     assert stream.momentum is None

@@ -345,8 +345,8 @@ def test_warm_up_rejects_a_non_finite_model(tmp_path):
 # --------------------------------------------------------------------------- schedule
 
 
-def stream_of(tmp_path, rate_hz=200.0, models=("a",), **kw) -> ScoringStream:
-    config = PredictorConfig(rate_hz=rate_hz, models_dir=str(tmp_path), **kw)
+def stream_of(tmp_path, every=5, models=("a",), **kw) -> ScoringStream:
+    config = PredictorConfig(score_every_ticks=every, models_dir=str(tmp_path), **kw)
     ms = ModelSet(tuple(served(tmp_path, n) for n in models))  # L·S = 8 ticks each
     return ScoringStream(config, ms)
 
@@ -377,7 +377,7 @@ def test_score_equals_the_set_on_the_buffered_window(tmp_path):
 
 
 def test_score_carries_references_and_the_controller_state(tmp_path):
-    config = PredictorConfig(rate_hz=200.0, models_dir=str(tmp_path))
+    config = PredictorConfig(score_every_ticks=5, models_dir=str(tmp_path))
     a = served(tmp_path, "a", metrics={"score_reference": -12.5})
     b = served(tmp_path, "b", metrics={"score_reference": -3})
     plain = served(tmp_path, "c")
@@ -456,7 +456,7 @@ def test_a_controller_answering_every_other_state_is_still_scored_every_period(t
 
 
 def test_empty_set_publishes_nothing(tmp_path):
-    config = PredictorConfig(rate_hz=200.0, models_dir=str(tmp_path))
+    config = PredictorConfig(score_every_ticks=5, models_dir=str(tmp_path))
     stream = ScoringStream(config, ModelSet())
     assert feed_each(stream, range(30)) == []
     assert stream.counters.no_models == 6
@@ -627,13 +627,12 @@ def test_watch_loads_a_newer_version(tmp_path, caplog):
 
 def test_config_validation_names_the_key():
     assert PredictorConfig().score_every_ticks == 11
-    assert PredictorConfig(rate_hz=30).score_every_ticks == 33
     assert PredictorConfig().score_period_s == pytest.approx(0.011)  # whole ticks
-    assert PredictorConfig(rate_hz=30).score_period_s == pytest.approx(0.033)
-    assert PredictorConfig(rate_hz=100).score_every_ticks == 10
+    assert PredictorConfig(score_every_ticks=33).score_period_s == pytest.approx(0.033)
+    assert PredictorConfig(score_every_ticks=33).rate_hz == pytest.approx(1000 / 33)
     cases = [
-        ({"rate_hz": 0}, "rate_hz"),
-        ({"rate_hz": 5000}, r"\(0, 1000\]"),
+        ({"score_every_ticks": 0}, "score_every_ticks"),
+        ({"score_every_ticks": 2.5}, "score_every_ticks"),
         ({"models": ("a", "b"), "weights": (1.0,)}, "one per model"),
         ({"models": ("a", "a@v2")}, "one version per name"),
         ({"models": ("a b",)}, "name@vN"),
@@ -645,9 +644,11 @@ def test_config_validation_names_the_key():
     for kw, text in cases:
         with pytest.raises(ConfigError, match=text):
             PredictorConfig(**kw)
-    with pytest.raises(ConfigError, match=r"unknown key rate; allowed .*rate_hz"):
-        from_dict(PredictorConfig, {"rate": 30})
-    c = from_dict(PredictorConfig, {"models": ["a", "b@v2"], "weights": [1, 3], "rate_hz": 50})
+    with pytest.raises(ConfigError, match=r"unknown key rate_hz; allowed .*score_every_ticks"):
+        from_dict(PredictorConfig, {"rate_hz": 30})
+    c = from_dict(
+        PredictorConfig, {"models": ["a", "b@v2"], "weights": [1, 3], "score_every_ticks": 20}
+    )
     assert c.models == ("a", "b@v2") and c.weights == (1.0, 3.0) and c.score_every_ticks == 20
 
 
@@ -657,11 +658,13 @@ def test_config_from_toml_and_command_line(tmp_path):
     from services.predictor.config import add_arguments, config_from_args
 
     path = tmp_path / "predictor.toml"
-    path.write_text('models = ["a", "b@v2"]\nweights = [1, 1]\nrate_hz = 20\nmax_lag_ticks = 7\n')
+    path.write_text(
+        'models = ["a", "b@v2"]\nweights = [1, 1]\nscore_every_ticks = 50\nmax_lag_ticks = 7\n'
+    )
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    c = config_from_args(parser.parse_args(["--config", str(path), "--rate-hz", "50"]))
-    assert c.models == ("a", "b@v2") and c.rate_hz == 50.0 and c.max_lag_ticks == 7
+    c = config_from_args(parser.parse_args(["--config", str(path), "--score-every-ticks", "20"]))
+    assert c.models == ("a", "b@v2") and c.score_every_ticks == 20 and c.max_lag_ticks == 7
     c = config_from_args(parser.parse_args(["--models", "x", "--watch"]))
     assert c.models == ("x",) and c.watch and c.weights is None and c.score_samples == 1
     assert config_from_args(parser.parse_args(["--score-samples", "0"])).score_samples == 0
@@ -669,18 +672,18 @@ def test_config_from_toml_and_command_line(tmp_path):
     with pytest.raises(ConfigError, match=with_options):
         config_from_args(parser.parse_args(["--config", str(path), "--models", "a"]))
     for text, error in (
-        ("rate_hz = -1\n", r"predictor.toml: predictor.rate_hz = -1"),
+        ("score_every_ticks = -1\n", r"predictor.toml: predictor.score_every_ticks = -1"),
         ("rate = 30\n", r"predictor.toml: unknown key rate"),
-        ('rate_hz = "fast"\n', r"predictor.toml: rate_hz: expected a number"),
-        ("rate_hz = \n", r"predictor.toml: invalid TOML"),
+        ('score_every_ticks = "fast"\n', r"predictor.toml: score_every_ticks: expected an int"),
+        ("score_every_ticks = \n", r"predictor.toml: invalid TOML"),
     ):
         path.write_text(text)
         with pytest.raises(ConfigError, match=error):
             config_from_args(parser.parse_args(["--config", str(path)]))
     with pytest.raises(ConfigError, match="no such config file"):
         config_from_args(parser.parse_args(["--config", str(tmp_path / "none.toml")]))
-    with pytest.raises(ConfigError, match=r"command line: predictor\.rate_hz"):
-        config_from_args(parser.parse_args(["--rate-hz", "0"]))
+    with pytest.raises(ConfigError, match=r"command line: predictor\.score_every_ticks"):
+        config_from_args(parser.parse_args(["--score-every-ticks", "0"]))
 
 
 # --- the force_threshold baseline --------------------------------------------------------------
@@ -721,7 +724,9 @@ def test_force_threshold_baseline_config_is_validated():
 
 
 def test_force_threshold_baseline_streams_scores_like_a_model():
-    config = PredictorConfig(models=("force_threshold",), rate_hz=100.0, force_threshold_n=5.0)
+    config = PredictorConfig(
+        models=("force_threshold",), score_every_ticks=10, force_threshold_n=5.0
+    )
     stream = ScoringStream(config, ModelSet((load_served(config, "force_threshold", None),)))
     scores = feed_each(stream, range(0, 41))
     assert [s.tick for s in scores] == [10, 20, 30, 40]

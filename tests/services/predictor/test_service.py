@@ -35,7 +35,7 @@ from services.predictor.requests import ModelsRequest
 from tests.support.synthetic import synthetic_telemetry
 
 pytestmark = pytest.mark.processes
-RATE_HZ = 50.0
+EVERY_TICKS = 20  # 50 Hz
 EVERY = 20  # ticks between scores at 50 Hz and 1 kHz telemetry
 KEYS = Keys()
 
@@ -157,7 +157,7 @@ def test_hot_swap_while_scoring(tmp_path):
     # A busy shared machine can stall the predictor for tens of ms; this test is about the
     # swap, so it lets the loop catch up on up to 2 s of telemetry instead of skipping.
     config = tmp_path / "predictor.toml"
-    config.write_text("max_lag_ticks = 2000\nrate_hz = 10.0\n")
+    config.write_text("max_lag_ticks = 2000\nscore_every_ticks = 100\n")
     port = free_port()
     env = dict(os.environ, COMPLY_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", PYTHONUNBUFFERED="1")
     env.pop("ZENOH_CONFIG", None)
@@ -176,8 +176,8 @@ def test_hot_swap_while_scoring(tmp_path):
                 "flat@v1",
                 "--models-dir",
                 str(models),
-                "--rate-hz",
-                str(RATE_HZ),
+                "--score-every-ticks",
+                str(EVERY_TICKS),
             ],
             env,
         )
@@ -359,7 +359,7 @@ def test_unsafe_model_files_are_refused_before_they_are_read(tmp_path):
         predictor = _start(
             [
                 *("predictor", "--models", "flat@v1", "--models-dir", str(models)),
-                *("--rate-hz", str(RATE_HZ)),
+                *("--score-every-ticks", str(EVERY_TICKS)),
             ],
             env,
         )

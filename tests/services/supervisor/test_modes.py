@@ -107,23 +107,23 @@ def test_relative_score_rejects_mismatched_inputs(args) -> None:
         relative_score(*args)
 
 
-def test_the_period_warning_names_a_rate_the_threshold_was_not_calibrated_for() -> None:
-    cfg = AbnormalConfig(threshold=-0.01, score_period_s=0.033)  # the paper's 30 Hz
-    # The default θ is calibrated for the predictor's default rate: the two defaults agree.
+def test_the_period_warning_names_a_schedule_the_threshold_was_not_calibrated_for() -> None:
+    cfg = AbnormalConfig(threshold=-0.01, score_every_ticks=33)  # the paper's 30 Hz
+    # The default θ is calibrated for the predictor's default schedule: one default for both.
     from services.predictor.config import PredictorConfig
 
-    assert AbnormalConfig().score_period_s == pytest.approx(PredictorConfig().score_period_s)
-    assert score_period([k * 0.033 for k in range(16)]) == pytest.approx(0.033)
-    # a loaded machine skips a score now and then: the median spacing is still 33 ms
-    assert score_period([0.0, 0.033, 0.066, 0.132, 0.165, 0.198, 0.231]) == pytest.approx(0.033)
-    assert score_period([1.0]) is None and score_period([1.0, 1.0]) is None
-    assert period_warning(0.033, cfg) == "" and period_warning(None, cfg) == ""
-    fast = period_warning(0.011, cfg)
-    assert "every 11 ms" in fast and "every 33 ms" in fast and "0.33×" in fast
-    assert "score_period_s" in fast
-    assert "3×" in period_warning(0.1, cfg)
-    assert period_warning(0.011, AbnormalConfig()) == ""
-    assert "every 33 ms" in period_warning(0.033, AbnormalConfig())
+    assert AbnormalConfig().score_every_ticks == PredictorConfig().score_every_ticks == 11
+    assert score_period([k * 33 for k in range(16)]) == 33
+    # a loaded machine skips a score now and then: the median spacing is still 33 ticks
+    assert score_period([0, 33, 66, 132, 165, 198, 231]) == 33
+    assert score_period([1]) is None and score_period([1, 1]) is None
+    assert period_warning(33, cfg) == "" and period_warning(None, cfg) == ""
+    fast = period_warning(11, cfg)
+    assert "every 11 ticks" in fast and "every 33" in fast and "0.33×" in fast
+    assert "score_every_ticks" in fast
+    assert "3×" in period_warning(100, cfg)
+    assert period_warning(11, AbnormalConfig()) == ""
+    assert "every 33 ticks" in period_warning(33, AbnormalConfig())
 
 
 @pytest.mark.parametrize(
@@ -133,8 +133,8 @@ def test_the_period_warning_names_a_rate_the_threshold_was_not_calibrated_for() 
         {"threshold": math.nan},
         {"horizon_s": 0.0},
         {"reference": math.inf},
-        {"score_period_s": 0.0},
-        {"score_period_s": math.inf},
+        {"score_every_ticks": 0},
+        {"score_every_ticks": 1.5},
     ],
 )
 def test_abnormal_config_rejects_bad_values(kw) -> None:
@@ -478,17 +478,17 @@ def test_a_threshold_given_with_a_rate_is_taken_as_calibrated_for_it() -> None:
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    # The rate alone: the default θ, calibrated for 11-ms scores, and a warning of it.
-    rate_only = episode_services("s.toml", "adaptive", Detection(rate_hz=30.0))
-    assert "--score-period-s" not in rate_only["supervisor"]
+    # The schedule alone: the default θ, calibrated for every 11 ticks, and a warning of it.
+    rate_only = episode_services("s.toml", "adaptive", Detection(score_every_ticks=33))
+    assert "--score-every-ticks" not in rate_only["supervisor"]
     args = parser.parse_args(rate_only["supervisor"])
-    assert "every 33 ms" in period_warning(0.033, config_from_args(args).detector)
-    # Rate and threshold: the threshold is for that rate, so no warning.
-    both = episode_services("s.toml", "adaptive", Detection(rate_hz=30.0, threshold=-0.01))
+    assert "every 33 ticks" in period_warning(33, config_from_args(args).detector)
+    # Schedule and threshold: the threshold is for that schedule, so no warning.
+    both = episode_services("s.toml", "adaptive", Detection(score_every_ticks=33, threshold=-0.01))
     detector = config_from_args(parser.parse_args(both["supervisor"])).detector
     assert detector.threshold == -0.01
-    assert detector.score_period_s == pytest.approx(0.033)  # 33 ticks
-    assert period_warning(0.033, detector) == ""
+    assert detector.score_every_ticks == 33
+    assert period_warning(33, detector) == ""
 
 
 def test_a_transition_carries_the_abnormal_score_it_was_decided_on() -> None:
@@ -535,9 +535,10 @@ def test_replay_names_a_missing_model_instead_of_failing(tmp_path, capsys) -> No
     assert "no model 'nosuch'" in capsys.readouterr().err
     # Another rate with the default θ (calibrated for every 11 ticks) is warned of; with a
     # threshold given, that threshold is taken as calibrated for the rate.
-    slow = ["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path), "--rate-hz", "30"]
+    slow = ["x.parquet", "--models", "nosuch", "--models-dir", str(tmp_path)]
+    slow += ["--score-every-ticks", "33"]
     assert replay.main(parser.parse_args(slow)) == 2
-    assert "every 33 ms" in capsys.readouterr().err
+    assert "every 33 ticks" in capsys.readouterr().err
     assert replay.main(parser.parse_args([*slow, "--threshold", "-0.01"])) == 2
     assert "calibrated for" not in capsys.readouterr().err
 
@@ -583,8 +584,8 @@ def test_learn_passes_the_sample_period_and_window_to_every_model_it_trains() ->
         TrainConfig.window,
     )
     args = [demo, "--start-models", "wipe@v7", "--sample-period-s", "0.01", "--window", "40"]
-    plan = plan_from_args(p.parse_args([*args, "--rate-hz", "100"]))
-    assert (plan.train.sample_period_s, plan.train.window, plan.rate_hz) == (0.01, 40, 100.0)
+    plan = plan_from_args(p.parse_args([*args, "--score-every-ticks", "10"]))
+    assert (plan.train.sample_period_s, plan.train.window, plan.score_every_ticks) == (0.01, 40, 10)
     assert plan.train.sigma_floor_n == 3.0 and plan.train.hop_ticks == 30  # the shipped options
     with pytest.raises(ComplyError, match="window"):
         plan_from_args(p.parse_args([demo, "--start-models", "wipe@v7", "--window", "1"]))
