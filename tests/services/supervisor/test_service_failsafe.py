@@ -143,5 +143,5 @@ def test_the_supervisor_warns_once_of_scores_at_another_period_than_its_threshol
     notes = [r.getMessage() for r in caplog.records if "calibrated for scores" in r.getMessage()]
     assert len(notes) == int(warned), notes
     if warned:
-        assert "every 11 ms" in notes[0] and "every 33 ms" in notes[0]
+        assert "every 33 ticks" in notes[0] and "every 11 " in notes[0]
     assert sup.machine.mode == "normal"  # a warning, not a decision
