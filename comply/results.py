@@ -200,13 +200,8 @@ def controller_text(results: dict[str, dict], out: Path) -> list[str]:
         "2 s); path RMSE: the tool point's in-plane distance from the pattern's path "
         "(`docs/eval.md`).",
         "",
-        *_without_rtf(table([str(out / f"{k}.json") for k in keys])).splitlines(),
+        *table([str(out / f"{k}.json") for k in keys], realtime=False).splitlines(),
     ]
-
-
-def _without_rtf(text: str) -> str:
-    """``comply report``'s table without its last column (the realtime factor: the machine's)."""
-    return "\n".join("|".join(line.split("|")[:-2]) + "|" for line in text.splitlines())
 
 
 def _pairs(results: dict[str, dict], prefix: str):

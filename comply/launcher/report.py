@@ -12,12 +12,13 @@ def _fmt(value, digits: int) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
 
-def table(paths: list[str]) -> str:
-    """One row per evaluation file: scenario, controller, force/path RMSE, peak force."""
+def table(paths: list[str], realtime: bool = True) -> str:
+    """One row per evaluation file: scenario, controller, force/path RMSE, peak force; with
+    ``realtime`` also the realtime factor (the machine's, not the episode's)."""
     rows = [
         "| scenario | controller | force RMSE [N] | path RMSE [mm] | peak force [N] | "
-        "contact in normal phases | realtime factor |",
-        "|---|---|---|---|---|---|---|",
+        "contact in normal phases |" + (" realtime factor |" if realtime else ""),
+        "|---|---|---|---|---|---|" + ("---|" if realtime else ""),
     ]
     for p in paths:
         r = json.loads(Path(p).read_text())
@@ -26,8 +27,8 @@ def table(paths: list[str]) -> str:
         rows.append(
             f"| {r['scenario']} | {r['controller']} | {_fmt(r['force_rmse_n'], 3)} | "
             f"{_fmt(path_mm, 2)} | {_fmt(r['peak_contact_force_n'], 1)} | "
-            f"{'—' if share is None else f'{100 * share:.1f} %'} | "
-            f"{_fmt(r.get('realtime_factor'), 2)} |"
+            f"{'—' if share is None else f'{100 * share:.1f} %'} |"
+            + (f" {_fmt(r.get('realtime_factor'), 2)} |" if realtime else "")
         )
     return "\n".join(rows)
 
