@@ -24,7 +24,7 @@ $(KERNELS): $(STAMP) $(wildcard services/controller/*.py) common/messages.py
 	touch $(KERNELS)
 
 demo: setup
-	$(BIN)/comply demo
+	$(BIN)/comply demo --config comply.toml
 
 test: setup
 	$(BIN)/ruff check .

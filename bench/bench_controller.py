@@ -27,8 +27,8 @@ through Jᵀ with C q̇ + g, the null-space projection — without the rules' gl
 itself on this VM) and wall time; the ratio handle / floor per surface. The service's command
 must be its lane's torque to the bit (``identical``).
 
-``--config TOML`` runs the controller with that control-law config (``comply controller
---config``) instead of the defaults. To time two commits against each other, run the bench in a
+``--config TOML`` runs the controller with the ``[controller]`` table of that ``comply.toml``
+instead of the defaults. To time two commits against each other, run the bench in a
 checkout of each (``git worktree add``) at the same time of day.
 """
 
@@ -46,10 +46,10 @@ import pinocchio as pin
 
 from bench.stats import OtherLoad, load_average, percentiles_us
 from common import messages
-from common.config import load_toml
 from common.keys import Keys
 from common.robot import RobotModel
 from common.scenario import load_scenario
+from services.controller.config import load_config
 from services.controller.dynamics import solve
 from services.controller.force_impedance import (
     ControllerConfig,
@@ -270,7 +270,7 @@ def main() -> None:
         help="control-law config of the controller (default: built in)",
     )
     args = p.parse_args()
-    config = None if args.config is None else load_toml(ControllerConfig, args.config)
+    config = None if args.config is None else load_config(args.config)[0]
     ticks = args.ticks or (3000 if args.quick else 30000)
     print(f"load average at start: {load_average()}")
     if args.config is not None:

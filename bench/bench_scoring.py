@@ -34,9 +34,9 @@ at 1 kHz of wall time; the loop takes every payload that is due, decodes it
 test, as the service's loop does minus Zenoh. A rate is *sustained* when at most 1 % of its
 due ticks were skipped (``skipped_behind``, ``max_lag_ticks`` 100) over the run. Floor runs
 alternate with the predictor runs so load changes hit both. The scoring loop sleeps
-``PredictorConfig.poll_s`` (200 µs) between looks at its telemetry, as the service does; one more
-run at 30 Hz polls every 20 µs (``Inbox.recv``'s default, the 1 kHz services') to show what the
-poll costs the loop beside it.
+:data:`POLL_S` (200 µs) between looks at the payloads due (the service blocks in ``Inbox.recv``
+until telemetry comes; without Zenoh there is nothing to wake it); one more run at 30 Hz polls
+every 20 µs to show what a tighter poll costs the loop beside it.
 """
 
 from __future__ import annotations
@@ -70,7 +70,9 @@ SAMPLE_PERIOD_S = 0.033
 SET_SIZES = (1, 2, 4, 8)
 PATHS = ("torch", "onnx")
 RATES_HZ = (30, 100, 200, 300, 500)
-FAST_POLL_S = 20e-6  # Inbox.recv's default poll, the 1 kHz services'
+POLL_S = 0.0002
+"""The scoring loop's sleep between two looks at the payloads due [s]."""
+FAST_POLL_S = 20e-6  # the tighter poll of the one comparison run
 # A rate is sustained if at most this share of its due ticks was skipped. Not 0: one stall of
 # the VM longer than max_lag_ticks (100 ms) skips due ticks at any rate.
 SUSTAINED_SKIP_SHARE = 0.01
@@ -171,7 +173,7 @@ def scorer_child(
     with tempfile.TemporaryDirectory(prefix="bench-scoring-") as tmp:
         model_set = default_models(Path(tmp), n_models, path)
     every = max(1, round(1.0 / (rate_hz * DT_S)))  # RATES_HZ as whole ticks
-    stream = ScoringStream(PredictorConfig(score_every_ticks=every, poll_s=poll_s), model_set)
+    stream = ScoringStream(PredictorConfig(score_every_ticks=every), model_set)
     n_ticks = round(duration_s / DT_S)
     warm = model_set.need_ticks
     payloads = [telemetry(k).encode() for k in range(warm + n_ticks)]
@@ -192,7 +194,7 @@ def scorer_child(
     while next_tick < len(payloads):
         due = min(len(payloads), warm + int((time.perf_counter() - t0) / DT_S) + 1)
         if due <= next_tick:
-            time.sleep(stream.config.poll_s)  # the service's Inbox.recv poll
+            time.sleep(poll_s)  # between looks at the payloads due
             continue
         max_lag = max(max_lag, due - next_tick)
         batch = [stats.decode(Telemetry, p) for p in payloads[next_tick:due]]
@@ -238,10 +240,10 @@ def beside_loop(duration_s: float, model_counts: tuple[int, ...], path: str = "o
     """Part 2: the 1 kHz floor alone and beside the scoring loop at every rate.
 
     Also one run at 30 Hz with one model polling every 20 µs (the 1 kHz services' poll)
-    instead of the predictor's ``poll_s``, for what the poll costs the loop beside it.
+    instead of :data:`POLL_S`, for what the poll costs the loop beside it.
     """
     n_ticks = round(duration_s / DT_S)
-    poll_s = PredictorConfig().poll_s
+    poll_s = POLL_S
     floors = [floor_periods(n_ticks, slack_ns=1)]
     runs = []
     for n in model_counts:

@@ -237,10 +237,18 @@ def _rt_priority(text: str) -> int:
 def add_common_arguments(
     parser: argparse.ArgumentParser, realtime_path: bool = False, service: bool = True
 ) -> None:
-    """Arguments of every service: robot name, key prefix, Zenoh config, its CPUs (unless not
-    a ``service``: a tool); with ``realtime_path`` (the sim, the controller) also
-    ``--rt-priority``."""
+    """Arguments of every service: robot name, key prefix, Zenoh config, its CPUs and its
+    ``--config`` (unless not a ``service``: a tool); with ``realtime_path`` (the sim, the
+    controller) also ``--rt-priority``."""
     if service:
+        parser.add_argument(
+            "--config",
+            default=None,
+            metavar="TOML",
+            help="configuration file (comply.toml): the service reads its own table, e.g. "
+            "[controller] (default: the built-in defaults, docs/configuration.md); its options "
+            "here override the file",
+        )
         env = f"${ENV_RT_CPUS}, " if realtime_path else ""
         parser.add_argument(
             "--cpus",

@@ -6,4 +6,4 @@ SCORE_EVERY_TICKS = 11
 tolerance is seen up to 22 ms sooner than at the paper's 30 Hz); the lockstep sim waits for a
 decision at those ticks, and the supervisor's threshold is calibrated for scores that far apart.
 The default of ``PredictorConfig.score_every_ticks`` and of the supervisor's
-``[detector] score_every_ticks``."""
+``[supervisor.detector] score_every_ticks`` (``comply.toml``)."""

@@ -10,6 +10,10 @@ from services import SERVICE_MODULES
 
 COMMANDS = {
     "validate": ("comply.validate", "check scenario files; exit 1 naming the first bad key"),
+    "config": (
+        "comply.config",
+        "print comply.toml checked, or its defaults (docs/configuration.md)",
+    ),
     "up": ("comply.launcher.up", "start the services as processes and run one episode"),
     "eval": ("comply.launcher.episode", "run one episode over Zenoh and print its evaluation"),
     "demo": ("comply.launcher.demo", "the main job: the demo episode, recorded and evaluated"),

@@ -26,11 +26,11 @@ from common.scenario import (
     scenario_to_dict,
     scenario_toml,
 )
+from comply.config import load
 from comply.evaluation import EvalConfig, normal_mask
 from comply.launcher.detection import (
     CONTROLLERS,
-    check_controller_config,
-    controller_config_arg,
+    config_arg,
     detection_args,
     detection_from_args,
 )
@@ -125,19 +125,19 @@ def collect(
     robot: str = "panda",
     prefix: str = "comply",
     detection=None,
-    controller_config: str | None = None,
+    config_file: str | None = None,
 ) -> tuple[int, list[Path]]:
     """Run ``episodes`` episodes with seeds seed0, seed0 + 1, ... (default: the scenario's).
 
     detection: a :class:`~comply.launcher.episode.Detection` to run the predictor and the
     supervisor (the data of an adaptive robot, e.g. for a second model); None: no detection.
-    controller_config: the controller's config TOML (``comply controller --config``).
+    config_file: the configuration file (``comply.toml``) of every service.
 
     Writes ``out_dir/<scenario>-s<seed>.parquet`` per episode and prints one line per file.
     Returns (exit code, files written); stops at the first failed episode.
     """
     scenario = load_scenario(scenario_path)
-    check_controller_config(controller_config)
+    load(config_file)
     if episodes < 1:
         raise ComplyError(f"--episodes {episodes}: expected an int ≥ 1")
     first = scenario.seed if seed0 is None else seed0
@@ -158,7 +158,7 @@ def collect(
                 out=episode_log,
                 robot=robot,
                 prefix=prefix,
-                controller_config=controller_config,
+                config_file=config_file,
                 dataset=True,
                 **({} if detection is None else {"detection": detection}),
             )
@@ -188,7 +188,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=CONTROLLERS,
         help="control law (default fixed_stiff: the paper collects normal data stiffly)",
     )
-    controller_config_arg(p)
+    config_arg(p)
     p.add_argument(
         "--seed", type=int, default=None, help="seed of the first episode (default: scenario's)"
     )
@@ -211,7 +211,7 @@ def main(args) -> int:
             robot=args.robot,
             prefix=args.prefix,
             detection=detection_from_args(args),
-            controller_config=args.controller_config,
+            config_file=args.config,
         )
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -12,9 +12,8 @@ from common.errors import ComplyError
 from common.process import check_cpus_env, rt_priority_from_env
 from comply.launcher.detection import (
     CONTROLLERS,
-    check_controller_config,
     check_models,
-    controller_config_arg,
+    config_arg,
     detection_args,
     detection_from_args,
 )
@@ -32,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--robot", default="panda")
     p.add_argument("--prefix", default="comply")
-    controller_config_arg(p)
+    config_arg(p)
     p.add_argument("--no-record", action="store_true", help="do not record runs/demo/recording.rrd")
     p.add_argument(
         "--verbose",
@@ -49,14 +48,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """The demo episode over Zenoh, its logs streamed, then its evaluation."""
-    detection = detection_from_args(args)
+    try:
+        detection = detection_from_args(args)  # the config file checked with it
+    except ComplyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         check_models(detection)
     except ComplyError as exc:
         print(f"error: {exc}\nhint: see models/README.md, or --detector none", file=sys.stderr)
         return 2
     try:
-        check_controller_config(args.controller_config)
         rt_priority_from_env()  # $COMPLY_RT_PRIORITY, read again by the router and the services
         check_cpus_env()  # and their CPUs
 
@@ -84,7 +86,7 @@ def main(args: argparse.Namespace) -> int:
         prefix=args.prefix,
         record_dir=record_dir,
         detection=detection,
-        controller_config=args.controller_config,
+        config_file=args.config,
         mode="realtime" if args.realtime else None,
     )
     # Written and printed also when the episode was cut short ("complete": false; exit codes

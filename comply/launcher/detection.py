@@ -1,5 +1,5 @@
-"""How an episode detects anomalies and which control-law config it runs: :class:`Detection`,
-and the command-line options that choose both (``eval``, ``demo``, ``collect``, ``learn``,
+"""How an episode detects anomalies: :class:`Detection`, and the command-line options that
+choose it and the configuration file (``eval``, ``demo``, ``collect``, ``learn``,
 ``robustness``, ``up``).
 """
 
@@ -9,10 +9,9 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.config import load_toml
 from common.errors import ConfigError
 from common.forcemodel.repository import resolve
-from services.controller.config import ControllerConfig
+from comply.config import load
 from services.predictor.config import SHIPPED_MODELS, PredictorConfig
 
 CONTROLLERS = ("hold", "adaptive", "fixed_stiff", "fixed_compliant")
@@ -44,8 +43,6 @@ class Detection:
         is taken as calibrated for ``score_every_ticks`` (the supervisor's own).
     force_threshold_n: the ``force_threshold`` baseline's threshold on |F − F_d| [N].
     momentum_threshold_nm: the ``momentum`` baseline's threshold on a joint's residual [N·m].
-    supervisor_config: a supervisor config TOML (``comply supervisor --config``); None: its
-        defaults.
     """
 
     detector: str = "bigru"
@@ -56,7 +53,6 @@ class Detection:
     threshold: float | None = None
     force_threshold_n: float = PredictorConfig.force_threshold_n
     momentum_threshold_nm: float = PredictorConfig.momentum_threshold_nm
-    supervisor_config: str | None = None
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
@@ -86,17 +82,17 @@ def check_models(detection: Detection) -> None:
         resolve(Path(detection.models_dir), ref.strip())
 
 
-def check_controller_config(path: str | None):
-    """The :class:`ControllerConfig` of TOML ``path`` (None: the defaults), or a ConfigError
-    naming the file and key (checked before any service starts, so a typo does not surface as
-    a controller that exits)."""
-    return ControllerConfig() if path is None else load_toml(ControllerConfig, path)
-
-
-def controller_config_args(path: str | None) -> list[str]:
-    """The controller service's arguments for config TOML ``path`` ([] for None): the path made
-    absolute, so the service need not share our working directory."""
-    return [] if path is None else ["--config", str(Path(path).resolve())]
+def config_arg(p: argparse.ArgumentParser) -> None:
+    """``--config`` (up, eval, demo, collect, learn, robustness): the ``comply.toml`` every
+    service of the episode reads."""
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="TOML",
+        help="configuration of every service (comply.toml, docs/configuration.md; default: the "
+        "built-in defaults, which the repository's comply.toml lists); the options here "
+        "override its keys",
+    )
 
 
 def detection_args(p: argparse.ArgumentParser, default_detector: str | None = None) -> None:
@@ -119,70 +115,64 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
         help=f"the predictor's models, name[@version],... (default {d.models})",
     )
     p.add_argument(
-        "--models-dir", default=d.models_dir, help=f"model repository (default {d.models_dir})"
+        "--models-dir",
+        default=None,
+        help=f"model repository (default [predictor] models_dir, {d.models_dir})",
     )
     p.add_argument(
         "--score-every-ticks",
         type=int,
-        default=d.score_every_ticks,
-        help=f"score every Nth control tick (default {d.score_every_ticks}; the paper's 30 Hz: 33)",
+        default=None,
+        help="score every Nth control tick (default [predictor] score_every_ticks, "
+        f"{d.score_every_ticks}; the paper's 30 Hz: 33)",
     )
     p.add_argument(
         "--score-samples",
         type=int,
-        default=d.score_samples,
+        default=None,
         help="newest samples of each window the models judge, 0 = the whole window (the "
-        f"paper's window score) (default {d.score_samples})",
+        f"paper's window score) (default [predictor] score_samples, {d.score_samples})",
     )
     p.add_argument(
         "--threshold",
         type=float,
         default=None,
-        help="abnormal-score threshold, calibrated for --score-every-ticks (default: the "
-        "supervisor's config, calibrated for the default schedule)",
+        help="abnormal-score threshold, calibrated for --score-every-ticks (default: "
+        "[supervisor.detector] threshold, calibrated for its score_every_ticks)",
     )
     p.add_argument(
         "--force-threshold-n",
         type=float,
-        default=d.force_threshold_n,
-        help=f"threshold of --detector force_threshold [N] (default {d.force_threshold_n:g})",
+        default=None,
+        help="threshold of --detector force_threshold [N] (default [predictor] "
+        f"force_threshold_n, {d.force_threshold_n:g})",
     )
     p.add_argument(
         "--momentum-threshold-nm",
         type=float,
-        default=d.momentum_threshold_nm,
+        default=None,
         help="threshold of --detector momentum on a joint's external torque [N·m] (default "
-        f"{d.momentum_threshold_nm:g})",
-    )
-    p.add_argument(
-        "--supervisor-config",
-        default=None,
-        help="supervisor config TOML ([detector] threshold, reference_offset, ...; [modes] ...)",
+        f"[predictor] momentum_threshold_nm, {d.momentum_threshold_nm:g})",
     )
 
 
-def controller_config_arg(p: argparse.ArgumentParser) -> None:
-    """``--controller-config`` (up, eval, demo, collect, learn): passed to the controller
-    service."""
-    p.add_argument(
-        "--controller-config",
-        default=None,
-        metavar="TOML",
-        help="control-law config of the controller service (ControllerConfig keys, e.g. "
-        "feedforward_inertia = 1.0; default: built in, docs/controller.md)",
-    )
+def detection_from_args(args: argparse.Namespace) -> Detection:
+    """The :class:`Detection` of parsed ``detection_args``: each option not given takes the key
+    of the ``--config`` file's ``[predictor]`` table (or its default); ConfigError naming the
+    file and key of a bad config."""
+    predictor = load(getattr(args, "config", None)).predictor
 
+    def given(name: str, key: str):
+        value = getattr(args, name)
+        return getattr(predictor, key) if value is None else value
 
-def detection_from_args(args: argparse.Namespace):
-    """The :class:`Detection` of parsed ``detection_args``."""
     return Detection(
         detector=args.detector,
         models=args.models,
-        models_dir=args.models_dir,
-        score_every_ticks=args.score_every_ticks,
-        score_samples=args.score_samples,
+        models_dir=given("models_dir", "models_dir"),
+        score_every_ticks=given("score_every_ticks", "score_every_ticks"),
+        score_samples=given("score_samples", "score_samples"),
         threshold=args.threshold,
-        force_threshold_n=args.force_threshold_n,
-        momentum_threshold_nm=args.momentum_threshold_nm,
-        supervisor_config=args.supervisor_config,
+        force_threshold_n=given("force_threshold_n", "force_threshold_n"),
+        momentum_threshold_nm=given("momentum_threshold_nm", "momentum_threshold_nm"),
     )

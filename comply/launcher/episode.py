@@ -53,6 +53,7 @@ from common.scenario import (
 )
 from common.task_spec import task_spec_from_message
 from common.transport import embedded_config, free_port, open_session, router_config
+from comply.config import load, service_args
 from comply.evaluation import (
     EvalConfig,
     ModeSwitch,
@@ -70,10 +71,8 @@ from comply.launcher.detection import (
     CONTROLLERS,
     NO_DETECTION,
     Detection,
-    check_controller_config,
     check_models,
-    controller_config_arg,
-    controller_config_args,
+    config_arg,
     detection_args,
     detection_from_args,
 )
@@ -331,13 +330,13 @@ def episode_services(
     scenario_path: str,
     controller: str,
     detection: Detection,
-    controller_config: str | None = None,
+    config_file: str | None = None,
     realtime: bool = False,
 ) -> dict[str, list[str]]:
     """The services of one episode (without the recorder) with their arguments.
 
-    controller_config: a control-law config TOML (``comply controller --config``); None: its
-    defaults.
+    config_file: the configuration file (``comply.toml``) every service reads its table of;
+    None: their defaults. The options derived from ``detection`` override its keys.
     realtime: the scenario runs in realtime: the sim does not wait for the supervisor's
     decisions (no ``--decision-every``).
     """
@@ -346,7 +345,8 @@ def episode_services(
         "controller": ["--controller", controller],
         "supervisor": ["--scenario", scenario_path],
     }
-    services["controller"] += controller_config_args(controller_config)
+    for args in services.values():
+        args += service_args(config_file)
     if detection.detector in ("bigru", *BASELINES):
         _also_await(services, "predictor")
         if not realtime:
@@ -377,8 +377,8 @@ def episode_services(
             services["supervisor"] += ["--threshold", repr(threshold)]
         if detection.threshold is not None:  # given for this schedule: no warning of another
             services["supervisor"] += ["--score-every-ticks", str(detection.score_every_ticks)]
-    if detection.supervisor_config is not None:
-        services["supervisor"] += ["--config", detection.supervisor_config]
+    if "predictor" in services:
+        services["predictor"] += service_args(config_file)
     return services
 
 
@@ -497,7 +497,7 @@ def run_episode(
     prefix: str = "comply",
     record_dir: str | None = None,
     detection: Detection = NO_DETECTION,
-    controller_config: str | None = None,
+    config_file: str | None = None,
     dataset: bool = False,
     interrupts: Interrupts | None = None,
     auth: RunCredentials | None = None,
@@ -516,7 +516,7 @@ def run_episode(
     record_dir: also run the recorder, writing ``<record_dir>/<scenario>/recording.rrd``;
         ``record.recording`` says whether it did (:func:`outputs.recording_status`).
     detection: the predictor's models and rate, or :data:`NO_DETECTION`.
-    controller_config: the controller's config TOML (:func:`episode_services`).
+    config_file: the configuration file of every service (:func:`episode_services`).
     dataset: also keep what ``comply collect``'s datasets need (``collect.episode_dataset``).
     interrupts: the caller's :class:`Interrupts` (entered); None: its own, for this episode.
     auth: the run's credentials, which the router this process hosts admits (None: fresh ones,
@@ -531,7 +531,7 @@ def run_episode(
         (:class:`~comply.launcher.progress.EpisodeProgress`); None: nothing shown.
     """
     scenario = load_scenario(scenario_path)
-    check_controller_config(controller_config)
+    load(config_file)
     rt_priority_from_env()  # a ConfigError naming it, before anything starts
     check_cpus_env()
     keys = Keys(robot=robot, prefix=prefix)
@@ -544,12 +544,13 @@ def run_episode(
             scenario_path,
             controller,
             detection,
-            controller_config,
+            config_file,
             realtime=scenario.mode == "realtime",
         )
         if record_dir is not None:
             _also_await(services, "recorder")
             services["recorder"] = ["--scenario", scenario_path, "--out", record_dir]
+            services["recorder"] += service_args(config_file)
         if interrupts is None:
             interrupts = stack.enter_context(Interrupts())
         streams = EpisodeStreams(scenario, dataset=dataset)  # its columns: taken now
@@ -720,7 +721,7 @@ def run_eval(
     prefix: str = "comply",
     record_dir: str | None = None,
     detection: Detection = NO_DETECTION,
-    controller_config: str | None = None,
+    config_file: str | None = None,
     interrupts: Interrupts | None = None,
     mode: str | None = None,
     cpu_layout: bool = True,
@@ -732,7 +733,8 @@ def run_eval(
     code 0, or :func:`run_episode`'s, or :data:`EXIT_RECORDING` for a complete episode whose
     recording failed.
     record_dir: also record the episode with the recorder (see :func:`run_episode`).
-    controller_config: the controller's config TOML; the evaluation names it.
+    config_file: the configuration file of every service; the evaluation names it
+        (``controller_config``).
     mode: the scenario's mode, or another (:func:`run_episode`).
     cpu_layout: False: unpinned (:func:`run_episode`).
     progress: where to show the progress bar and events (:func:`run_episode`).
@@ -745,14 +747,14 @@ def run_eval(
         prefix=prefix,
         record_dir=record_dir,
         detection=detection,
-        controller_config=controller_config,
+        config_file=config_file,
         interrupts=interrupts,
         mode=mode,
         cpu_layout=cpu_layout,
         progress=progress,
     )
     result = evaluate_record(record)
-    result["controller_config"] = controller_config
+    result["controller_config"] = config_file  # the file every service read (the key is older)
     if code == 0 and record.recording is not None and not record.recording["ok"]:
         code = EXIT_RECORDING
     return code, result
@@ -877,7 +879,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="adaptive",
         choices=CONTROLLERS,
     )
-    controller_config_arg(p)
+    config_arg(p)
     p.add_argument("--json", default=None, help="also write the evaluation to this file")
     p.add_argument("--verbose", action="store_true", help="stream the services' logs")
     p.add_argument(
@@ -903,10 +905,9 @@ def main(args) -> int:
     try:
         scenario = load_scenario(args.scenario)
         check_outputs(args.json, args.record, scenario.name)
-        check_controller_config(args.controller_config)
         rt_priority_from_env()  # $COMPLY_RT_PRIORITY, read again by the router and the services
         check_cpus_env()  # and their CPUs
-        detection = detection_from_args(args)
+        detection = detection_from_args(args)  # the config file checked with it
         check_models(detection)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -924,7 +925,7 @@ def main(args) -> int:
             out=log,
             record_dir=args.record,
             detection=detection,
-            controller_config=args.controller_config,
+            config_file=args.config,
             interrupts=interrupts,
             mode=getattr(args, "mode", None),
             progress=None if args.verbose else sys.stderr,

@@ -42,9 +42,10 @@ from pathlib import Path
 from common.errors import ComplyError
 from common.forcemodel.repository import INPUT_SETS
 from common.scenario import load_scenario
+from comply.config import ComplyConfig, load, render
 from comply.evaluation import acted
 from comply.launcher.collect import collect, episode_dataset, scenario_toml, with_seed
-from comply.launcher.detection import Detection, check_controller_config, controller_config_arg
+from comply.launcher.detection import Detection, config_arg
 from comply.launcher.episode import evaluate_record, run_episode
 from comply.training.dataset import read_dataset, selection_mask, write_dataset
 from comply.training.train import TrainConfig, fit_and_save, train_command
@@ -68,9 +69,8 @@ class LearnPlan:
     score_every_ticks, score_samples, threshold: the predictor's scoring period [ticks] and
         judged samples per window, and the supervisor's threshold (None: its config's).
     train: the training options (model 1 selects normal windows, the others misbehaviour).
-    controller_config: the controller's config TOML for every episode (``comply controller
-        --config``), so the models describe the controller that will run with them; None: its
-        defaults.
+    config_file: the configuration file (``comply.toml``) of every episode's services, so the
+        models describe the controller that will run with them; None: the defaults.
     """
 
     normal: tuple[str, ...]
@@ -86,7 +86,7 @@ class LearnPlan:
     score_samples: int = PredictorConfig.score_samples
     threshold: float | None = None
     train: TrainConfig = field(default_factory=TrainConfig)
-    controller_config: str | None = None
+    config_file: str | None = None
 
     def __post_init__(self) -> None:
         if not self.normal and not self.start_models:
@@ -134,7 +134,7 @@ def verdict(evaluation: dict) -> list[str]:
     return list(dict.fromkeys(problems))
 
 
-def _normal_dataset(path: str, seed: int, out_dir: Path, out, controller_config=None) -> Path:
+def _normal_dataset(path: str, seed: int, out_dir: Path, out, config_file=None) -> Path:
     """The stiff, undisturbed dataset of scenario ``path`` with ``seed`` (reused if present)."""
     scenario = load_scenario(path)
     target = out_dir / f"{scenario.name}-s{seed}.parquet"
@@ -153,7 +153,7 @@ def _normal_dataset(path: str, seed: int, out_dir: Path, out, controller_config=
         controller="fixed_stiff",
         seed0=seed,
         out=out,
-        controller_config=controller_config,
+        config_file=config_file,
     )
     if code != 0 or not written:
         raise ComplyError(f"learn: collecting {path} (seed {seed}) failed (exit {code})")
@@ -187,7 +187,7 @@ def _detection(models: list[str], plan: LearnPlan):
 
 
 def _episode(
-    path: str, detection, dataset: Path, out, what: str, record_dir=None, controller_config=None
+    path: str, detection, dataset: Path, out, what: str, record_dir=None, config_file=None
 ):
     """One adaptive episode of scenario ``path``: its record, and its dataset written to
     ``dataset``; ComplyError naming ``what`` if it fails."""
@@ -197,7 +197,7 @@ def _episode(
         out=out,
         record_dir=record_dir,
         detection=detection,
-        controller_config=controller_config,
+        config_file=config_file,
         dataset=True,
     )
     if code != 0 or record is None or not record.complete:
@@ -218,7 +218,7 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
         record, data = _episode(
             path, detection, round_dir / f"{name}.parquet", out, f"round {k}, episode",
             record_dir=str(round_dir),
-            controller_config=plan.controller_config,
+            config_file=plan.config_file,
         )  # fmt: skip
         evaluation = evaluate_record(record)
         problems = verdict(evaluation)
@@ -247,25 +247,28 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
     return results
 
 
-COLLECT_SUPERVISOR = "[modes]\ninterrupt_recovery = false\n"
-"""The supervisor config of the recovery-collection episodes: every recovery runs to the end."""
+def collect_config(config_file: str | None) -> ComplyConfig:
+    """The configuration of the recovery-collection episodes: ``config_file``'s (or the
+    defaults) with ``[supervisor.modes] interrupt_recovery = false``: every recovery runs to
+    the end."""
+    config = load(config_file)
+    modes = replace(config.supervisor.modes, interrupt_recovery=False)
+    return replace(config, supervisor=replace(config.supervisor, modes=modes))
 
 
 def _collect_recoveries(k: int, models: list[str], paths: list[str], plan: LearnPlan, out):
     """Run ``paths`` again with uninterruptible recovery; their dataset files."""
     round_dir = Path(plan.work_dir) / f"round{k}"
-    config = round_dir / "collect-supervisor.toml"
-    config.write_text(COLLECT_SUPERVISOR, encoding="utf-8")
-    detection = replace(_detection(models, plan), supervisor_config=str(config))
+    config = round_dir / "collect.toml"
+    config.write_text(render(collect_config(plan.config_file)), encoding="utf-8")
+    detection = _detection(models, plan)
     files = []
     for path in paths:
         name = load_scenario(path).name
         print(f"round {k}: {name}: collecting whole recoveries", file=out, flush=True)
         dataset = round_dir / f"{name}-recoveries.parquet"
         what = f"round {k}, collecting"
-        _, data = _episode(
-            path, detection, dataset, out, what, controller_config=plan.controller_config
-        )
+        _, data = _episode(path, detection, dataset, out, what, config_file=str(config))
         files.append(data)
     return files
 
@@ -305,7 +308,7 @@ def _collect_surfaces(k: int, paths: list[str], plan: LearnPlan, out) -> list[Pa
         first = scenario.seed + k * plan.episodes
         print(f"round {k}: {scenario.name}: collecting stiff normal wiping", file=out, flush=True)
         files += [
-            _normal_dataset(path, first + i, normal_dir, out, plan.controller_config)
+            _normal_dataset(path, first + i, normal_dir, out, plan.config_file)
             for i in range(plan.episodes)
         ]
     return files
@@ -317,7 +320,7 @@ def _misbehaviour_rows(path: str) -> int:
 
 def learn(plan: LearnPlan, out=sys.stdout) -> dict:
     """Run the procedure of the module docstring; returns the report (also ``learn.json``)."""
-    check_controller_config(plan.controller_config)  # before the first episode
+    load(plan.config_file)  # before the first episode
     work = Path(plan.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     report: dict = {"plan": {**asdict(plan), "train": asdict(plan.train)}, "rounds": []}
@@ -335,7 +338,7 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
         for path in plan.normal:
             first = load_scenario(path).seed
             files += [
-                _normal_dataset(path, first + i, normal_dir, out, plan.controller_config)
+                _normal_dataset(path, first + i, normal_dir, out, plan.config_file)
                 for i in range(plan.episodes)
             ]
         models = [_train(files, plan.name, replace(plan.train, select="normal"), plan, out)]
@@ -393,7 +396,7 @@ def learn(plan: LearnPlan, out=sys.stdout) -> dict:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("disturbed", nargs="+", help="scenario files the adaptive robot must pass")
-    controller_config_arg(p)
+    config_arg(p)
     p.add_argument(
         "--normal", nargs="+", default=(), help="scenario files of normal wiping (model 1)"
     )
@@ -411,20 +414,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=2, help="seeds per normal scenario (2)")
     p.add_argument("--name", default="wipe", help="model 1's name (wipe)")
     p.add_argument("--extra-name", default="recovery", help="name of later models (recovery)")
-    p.add_argument("--models-dir", default="models", help="model repository (models)")
+    p.add_argument(
+        "--models-dir",
+        default=None,
+        help="model repository (default [predictor] models_dir of --config, models)",
+    )
     p.add_argument("--work-dir", default="runs/learn", help="datasets, recordings, report")
     p.add_argument("--rounds", type=int, default=3, help="most adaptive rounds (3)")
     p.add_argument(
         "--score-every-ticks",
         type=int,
-        default=PredictorConfig.score_every_ticks,
-        help=f"score every Nth control tick ({PredictorConfig.score_every_ticks})",
+        default=None,
+        help="score every Nth control tick (default [predictor] score_every_ticks, "
+        f"{PredictorConfig.score_every_ticks})",
     )
     p.add_argument(
         "--score-samples",
         type=int,
-        default=PredictorConfig.score_samples,
-        help=f"judged samples per window, 0 = all ({PredictorConfig.score_samples})",
+        default=None,
+        help="judged samples per window, 0 = all (default [predictor] score_samples, "
+        f"{PredictorConfig.score_samples})",
     )
     p.add_argument(
         "--threshold",
@@ -457,7 +466,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def plan_from_args(args: argparse.Namespace) -> LearnPlan:
-    """The LearnPlan of parsed ``comply learn`` arguments; ComplyError if one is invalid."""
+    """The LearnPlan of parsed ``comply learn`` arguments (the detection options not given from
+    the ``--config`` file's ``[predictor]`` table); ComplyError if one is invalid."""
+    predictor = load(args.config).predictor
+
+    def given(name: str):
+        value = getattr(args, name)
+        return getattr(predictor, name) if value is None else value
+
     return LearnPlan(
         normal=tuple(args.normal),
         disturbed=tuple(args.disturbed),
@@ -465,13 +481,13 @@ def plan_from_args(args: argparse.Namespace) -> LearnPlan:
         episodes=args.episodes,
         name=args.name,
         extra_name=args.extra_name,
-        models_dir=args.models_dir,
+        models_dir=given("models_dir"),
         work_dir=args.work_dir,
         rounds=args.rounds,
-        score_every_ticks=args.score_every_ticks,
-        score_samples=args.score_samples,
+        score_every_ticks=given("score_every_ticks"),
+        score_samples=given("score_samples"),
         threshold=args.threshold,
-        controller_config=args.controller_config,
+        config_file=args.config,
         train=TrainConfig(
             epochs=args.epochs,
             sigma_floor_n=args.sigma_floor_n,

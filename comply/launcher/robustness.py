@@ -27,7 +27,7 @@ from tqdm import tqdm
 from common.errors import ConfigError
 from common.scenario import load_scenario, scenario_file_text
 from comply.evaluation import acted
-from comply.launcher.detection import detection_args, detection_from_args
+from comply.launcher.detection import config_arg, detection_args, detection_from_args
 from comply.launcher.episode import run_eval
 from comply.sampler import Envelope, envelope_from_toml, sample_scenarios
 
@@ -218,15 +218,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "with more than 1 and no COMPLY_*CPUS variable set, the episodes are not pinned)",
     )
     detection_args(p)
+    config_arg(p)
 
 
 def main(args: argparse.Namespace, detection=None, out=sys.stdout, err=sys.stderr) -> int:
     """Run the episodes with ``detection`` (a :class:`~comply.launcher.detection.Detection`;
     None: the one of ``args``, ``comply eval``'s detector options) and print the report; 0 when
     every episode passed, 1 if one failed, 2 on bad arguments."""
-    if detection is None:
-        detection = detection_from_args(args)
     try:
+        if detection is None:
+            detection = detection_from_args(args)
         env = envelope_from_toml(args.ranges) if args.ranges else Envelope()
         if not 1 <= args.n <= 1000:
             raise ConfigError(f"--n must be 1 to 1000, got {args.n}")
@@ -263,6 +264,7 @@ def main(args: argparse.Namespace, detection=None, out=sys.stdout, err=sys.stder
             args.controller,
             out=io.StringIO(),
             detection=detection,
+            config_file=getattr(args, "config", None),
             robot=f"job{i % args.jobs}",
             cpu_layout=args.jobs == 1,  # side by side, every episode's tick on one CPU: unpinned
         )

@@ -8,11 +8,10 @@ import sys
 
 from common.errors import ComplyError
 from common.scenario import load_scenario
+from comply.config import load, service_args
 from comply.launcher.detection import (
     CONTROLLERS,
-    check_controller_config,
-    controller_config_arg,
-    controller_config_args,
+    config_arg,
 )
 from comply.launcher.launcher import SERVICE_ORDER, LaunchPlan, run
 from comply.paths import DEMO_SCENARIO, MODELS_DIR
@@ -56,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``comply up``."""
     p.add_argument("--scenario", default=str(DEMO_SCENARIO), help="scenario TOML file")
     launch_args(p)
-    controller_config_arg(p)
+    config_arg(p)
     p.add_argument(
         "--viewer",
         action="store_true",
@@ -96,7 +95,7 @@ def main(args: argparse.Namespace) -> int:
     """``comply up``: the services as processes, one episode, the sim's summary."""
     try:
         scenario = load_scenario(args.scenario)  # fail before any process starts
-        check_controller_config(args.controller_config)
+        load(args.config)
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -104,15 +103,8 @@ def main(args: argparse.Namespace) -> int:
     if (args.viewer or args.connect) and "recorder" not in args.services.split(","):
         args.services += ",recorder"
     services = _parse_services(args.services, args.scenario, args.controller, args.models)
-    if args.controller_config is not None:
-        if "controller" not in services:
-            print(
-                "error: --controller-config is for the controller service, which --services "
-                f"does not start ({args.services})",
-                file=sys.stderr,
-            )
-            return 2
-        services["controller"] += controller_config_args(args.controller_config)
+    for service_argv in services.values():
+        service_argv += service_args(args.config)
     if args.viewer and "recorder" in services:
         services["recorder"] += ["--spawn"]
     elif args.connect and "recorder" in services:

@@ -1,18 +1,20 @@
 """Every gain and threshold of the force-impedance controller: :class:`ControllerConfig`.
 
-One flat frozen dataclass, read from TOML by ``comply controller --config`` (unknown keys and bad
-values are errors naming the key). The rule modules (:mod:`sources`, :mod:`normal`,
-:mod:`impedance`, :mod:`dynamics`, :mod:`adaptive`) take their numbers from here; none is a
-constant of the code. The only literals left in them are numerical guards that are no gains
-(a norm below 1e-12 has no direction; a stiffness floor of 1e-9 N/m against division by zero).
+One flat frozen dataclass: the ``[controller]`` table of ``comply.toml`` (unknown keys and bad
+values are errors naming the key, :mod:`common.config`). The rule modules (:mod:`sources`,
+:mod:`normal`, :mod:`impedance`, :mod:`dynamics`, :mod:`adaptive`) take their numbers from here;
+none is a constant of the code. The only literals left in them are numerical guards that are no
+gains (a norm below 1e-12 has no direction; a stiffness floor of 1e-9 N/m against division by
+zero).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
+from common.config import check, from_dict, setting, table_data
 from common.errors import ConfigError
+from common.messages import BATCH_MAX_ROWS
 
 
 @dataclass(frozen=True)
@@ -123,116 +125,122 @@ class ControllerConfig:
         the pattern the VMP is fitted to, per kernel.
     """
 
-    k_trans_n_per_m: float = 2000.0
-    k_rot_nm_per_rad: float = 60.0
-    d_trans_ns_per_m: float = 90.0
-    d_rot_nms_per_rad: float = 3.0
-    m_trans_kg: float = 0.0
-    m_rot_kgm2: float = 0.0
-    velocity_error_filter_s: float = 0.005
-    max_pose_error_m: float = 0.03
-    max_pose_error_rad: float = 0.3
-    feedforward_inertia: float = 0.0
-    feedforward_friction: float = 0.0
-    d_floor_fraction: float = 0.1
-    kp_force: float = 0.03
-    ki_force: float = 0.05
-    kd_force: float = 0.0
-    force_integral_limit_ns: float = 20.0
-    pid_derivative_filter_s: float = 0.01
-    force_velocity_limit_m_s: float = 0.15
-    approach_speed_m_s: float = 0.05
-    far_approach_speed_m_s: float = 0.2
-    approach_near_m: float = 0.05
-    contact_ramp_s: float = 0.3
-    kp_dir: float = 2.0
-    ki_dir: float = 0.0
-    kd_dir: float = 0.0
-    dir_integral_limit_rad_s: float = 0.5
-    dir_velocity_limit_rad_s: float = 1.0
-    kp_torque: float = 0.5
-    ki_torque: float = 0.0
-    kd_torque: float = 0.0
-    torque_integral_limit_nms: float = 1.0
-    torque_velocity_limit_rad_s: float = 0.5
-    moment_target_nm: tuple[float, ...] = (0.0, 0.0)
-    k_track_per_s: float = 4.0
-    track_velocity_limit_m_s: float = 0.05
-    n_filter_s: float = 0.1
-    n_relax_s: float = 0.5
-    max_tilt_deg: float = 30.0
-    cop_filter_s: float = 0.02
-    cop_min_force_n: float = 2.0
-    sliding_min_speed_m_s: float = 1e-4
-    slide_max_normal_share: float = 0.866
-    slip_speed_m_s: float = 0.02
-    friction_mu_init: float = 0.3
-    friction_prior_weight_n2: float = 10.0
-    friction_forgetting: float = 0.999
-    friction_min_normal_n: float = 2.0
-    friction_max_ratio: float = 1.5
-    contact_force_n: float = 1.0
-    press_margin_n: float = 5.0
-    ramp_hold_force: float = 1.0
-    integrate_force_in_recovery: bool = False
-    workspace_margin_m: float = 0.1
-    workspace_stiffness_n_per_m: float = 1000.0
-    workspace_damping_ns_per_m: float = 100.0
-    drop_s: float = 0.25
-    recover_s: float = 3.0
-    compliant_fraction: float = 0.1
-    null_stiffness_nm_per_rad: float = 5.0
-    null_damping_nms_per_rad: float = 1.0
-    pinv_damping: float = 1e-6
-    max_elapsed_ticks: int = 20
-    vmp_kernels: int = 40
-    vmp_width: float = 1.0
-    vmp_ridge: float = 1e-8
-    vmp_fit_samples_per_kernel: int = 8
+    k_trans_n_per_m: float = setting(2000.0, ge=0, unit="N/m")
+    k_rot_nm_per_rad: float = setting(60.0, ge=0, unit="N·m/rad")
+    d_trans_ns_per_m: float = setting(90.0, ge=0, unit="N·s/m")
+    d_rot_nms_per_rad: float = setting(3.0, ge=0, unit="N·m·s/rad")
+    m_trans_kg: float = setting(0.0, ge=0, unit="kg")
+    m_rot_kgm2: float = setting(0.0, ge=0, unit="kg·m²")
+    velocity_error_filter_s: float = setting(0.005, ge=0, unit="s")
+    max_pose_error_m: float = setting(0.03, ge=0, unit="m")
+    max_pose_error_rad: float = setting(0.3, ge=0, unit="rad")
+    feedforward_inertia: float = setting(0.0, ge=0, le=1)
+    feedforward_friction: float = setting(0.0, ge=0, le=1)
+    d_floor_fraction: float = setting(0.1, ge=0, le=1)
+    kp_force: float = setting(0.03, ge=0)
+    ki_force: float = setting(0.05, ge=0)
+    kd_force: float = setting(0.0, ge=0)
+    force_integral_limit_ns: float = setting(20.0, ge=0, unit="N·s")
+    pid_derivative_filter_s: float = setting(0.01, ge=0, unit="s")
+    force_velocity_limit_m_s: float = setting(0.15, ge=0, unit="m/s")
+    approach_speed_m_s: float = setting(0.05, ge=0, unit="m/s")
+    far_approach_speed_m_s: float = setting(0.2, ge=0, unit="m/s")
+    approach_near_m: float = setting(0.05, gt=0, unit="m")
+    contact_ramp_s: float = setting(0.3, gt=0, unit="s")
+    kp_dir: float = setting(2.0, ge=0)
+    ki_dir: float = setting(0.0, ge=0)
+    kd_dir: float = setting(0.0, ge=0)
+    dir_integral_limit_rad_s: float = setting(0.5, ge=0, unit="rad·s")
+    dir_velocity_limit_rad_s: float = setting(1.0, ge=0, unit="rad/s")
+    kp_torque: float = setting(0.5, ge=0)
+    ki_torque: float = setting(0.0, ge=0)
+    kd_torque: float = setting(0.0, ge=0)
+    torque_integral_limit_nms: float = setting(1.0, ge=0, unit="N·m·s")
+    torque_velocity_limit_rad_s: float = setting(0.5, ge=0, unit="rad/s")
+    moment_target_nm: tuple[float, ...] = setting((0.0, 0.0))
+    k_track_per_s: float = setting(4.0, ge=0, unit="1/s")
+    track_velocity_limit_m_s: float = setting(0.05, ge=0, unit="m/s")
+    n_filter_s: float = setting(0.1, ge=0, unit="s")
+    n_relax_s: float = setting(0.5, ge=0, unit="s")
+    max_tilt_deg: float = setting(30.0, gt=0, le=90, unit="deg")
+    cop_filter_s: float = setting(0.02, ge=0, unit="s")
+    cop_min_force_n: float = setting(2.0, ge=0, unit="N")
+    sliding_min_speed_m_s: float = setting(1e-4, ge=0, unit="m/s")
+    slide_max_normal_share: float = setting(0.866, ge=0, le=1)
+    slip_speed_m_s: float = setting(0.02, ge=0, unit="m/s")
+    friction_mu_init: float = setting(0.3, ge=0)
+    friction_prior_weight_n2: float = setting(10.0, ge=0, unit="N²")
+    friction_forgetting: float = setting(0.999, gt=0, le=1)
+    friction_min_normal_n: float = setting(2.0, ge=0, unit="N")
+    friction_max_ratio: float = setting(1.5, ge=0)
+    contact_force_n: float = setting(1.0, ge=0, unit="N")
+    press_margin_n: float = setting(5.0, ge=0, unit="N")
+    ramp_hold_force: float = setting(1.0, ge=0, le=1)
+    integrate_force_in_recovery: bool = setting(False)
+    workspace_margin_m: float = setting(0.1, ge=0, unit="m")
+    workspace_stiffness_n_per_m: float = setting(1000.0, ge=0, unit="N/m")
+    workspace_damping_ns_per_m: float = setting(100.0, ge=0, unit="N·s/m")
+    drop_s: float = setting(0.25, gt=0, unit="s")
+    recover_s: float = setting(3.0, gt=0, unit="s")
+    compliant_fraction: float = setting(0.1, ge=0, le=1)
+    null_stiffness_nm_per_rad: float = setting(5.0, ge=0, unit="N·m/rad")
+    null_damping_nms_per_rad: float = setting(1.0, ge=0, unit="N·m·s/rad")
+    pinv_damping: float = setting(1e-6, ge=0)
+    max_elapsed_ticks: int = setting(20, ge=1)
+    vmp_kernels: int = setting(40, ge=2)
+    vmp_width: float = setting(1.0, gt=0)
+    vmp_ridge: float = setting(1e-8, ge=0)
+    vmp_fit_samples_per_kernel: int = setting(8, ge=1)
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool):
-                continue
-            if isinstance(v, tuple):
-                if len(v) != 2 or not all(
-                    isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-                    for x in v
-                ):
-                    raise ConfigError(f"controller.{f.name} = {v!r} must be 2 finite numbers")
-                object.__setattr__(self, f.name, tuple(float(x) for x in v))
-                continue
-            if not math.isfinite(v) or v < 0:
-                raise ConfigError(f"controller.{f.name} = {v!r} must be finite and >= 0")
-        for name in (
-            "d_floor_fraction",
-            "compliant_fraction",
-            "feedforward_inertia",
-            "feedforward_friction",
-            "ramp_hold_force",
-            "friction_forgetting",
-            "slide_max_normal_share",
-        ):
-            if getattr(self, name) > 1:
-                raise ConfigError(f"controller.{name} must be in [0, 1]")
-        for name in (
-            "drop_s",
-            "recover_s",
-            "contact_ramp_s",
-            "approach_near_m",
-            "friction_forgetting",
-            "vmp_width",
-        ):
-            if getattr(self, name) <= 0:
-                unit = {"approach_near_m": " m", "friction_forgetting": "", "vmp_width": ""}
-                raise ConfigError(f"controller.{name} must be > 0{unit.get(name, ' s')}")
-        if not 0 < self.max_tilt_deg <= 90:
-            raise ConfigError(f"controller.max_tilt_deg = {self.max_tilt_deg} must be in (0, 90]")
-        for name, least in (
-            ("max_elapsed_ticks", 1),
-            ("vmp_kernels", 2),
-            ("vmp_fit_samples_per_kernel", 1),
-        ):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < least:
-                raise ConfigError(f"controller.{name} must be an integer >= {least}")
+        check(self)
+        if len(self.moment_target_nm) != 2:
+            raise ConfigError(
+                f"moment_target_nm = {list(self.moment_target_nm)}: expected 2 numbers (about "
+                "the tool's x and y) [N·m]"
+            )
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Timing of the controller service: the ``[controller.timing]`` table of ``comply.toml``.
+
+    state_timeout_s: longest wait for a state [s] (it blocks, no polling; also how often stop
+        is checked).
+    mode_timeout_s: after the first mode message, go compliant if none came for this long [s].
+    max_state_jump_ticks: a state this many ticks past the newest one answered is refused as
+        from the future (a stalled realtime loop skips far fewer); a tick that goes back starts
+        a new timeline (the bridge restarted).
+    task_lead_s: a task stamped more than this past the newest state's ``t_sim`` is refused as
+        from the future [s] (the supervisor stamps its task 0).
+    telemetry_every_ticks: the telemetry of the ticks ``(k − 1)·E + 1 … k·E`` goes out in one
+        ``telemetry_batch``, published with the command of tick ``k·E`` (1 to
+        ``BATCH_MAX_ROWS``; set it to the predictor's scoring period, 11 ticks by default, or a
+        divisor of it: each due tick's telemetry then reaches the predictor with that tick's
+        command, as one message per tick would).
+    telemetry_flush_s: a batch not yet full goes out when no state came for this long [s]
+        (a bridge that paused, the episode's end; with ``telemetry_every_ticks`` a divisor of
+        the scoring period, a lockstep bridge waiting for a decision has nothing pending).
+    """
+
+    state_timeout_s: float = setting(0.2, gt=0, le=10, unit="s")
+    mode_timeout_s: float = setting(2.0, gt=0, le=60, unit="s")
+    max_state_jump_ticks: int = setting(10_000, ge=1)
+    task_lead_s: float = setting(1.0, ge=0, unit="s")
+    telemetry_every_ticks: int = setting(11, ge=1, le=BATCH_MAX_ROWS)
+    telemetry_flush_s: float = setting(0.02, gt=0, le=10, unit="s")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+def load_config(path: str | None) -> tuple[ControllerConfig, TimingConfig]:
+    """The control law's gains (table ``[controller]`` of config file ``path``) and the
+    service's timing (its sub-table ``[controller.timing]``); the defaults for ``path`` None or
+    a table the file lacks. ConfigError naming the file and the key."""
+    data = table_data(path, "controller")
+    try:
+        timing = from_dict(TimingConfig, data.pop("timing", {}), "controller.timing.")
+        return from_dict(ControllerConfig, data, "controller."), timing
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from common.errors import ConfigError
+from common.config import check, setting
 from common.robot import N_JOINTS, RobotModel
 
 
@@ -34,18 +34,16 @@ class HoldConfig:
     null_stiffness_nm_per_rad / null_damping_nms_per_rad: posture K_q, D_q in the null space.
     """
 
-    push_n: float = 10.0
-    stiffness_n_per_m: float = 1500.0
-    damping_ns_per_m: float = 60.0
-    rot_stiffness_nm_per_rad: float = 40.0
-    rot_damping_nms_per_rad: float = 2.0
-    null_stiffness_nm_per_rad: float = 5.0
-    null_damping_nms_per_rad: float = 1.0
+    push_n: float = setting(10.0, ge=0, unit="N")
+    stiffness_n_per_m: float = setting(1500.0, ge=0, unit="N/m")
+    damping_ns_per_m: float = setting(60.0, ge=0, unit="N·s/m")
+    rot_stiffness_nm_per_rad: float = setting(40.0, ge=0, unit="N·m/rad")
+    rot_damping_nms_per_rad: float = setting(2.0, ge=0, unit="N·m·s/rad")
+    null_stiffness_nm_per_rad: float = setting(5.0, ge=0, unit="N·m/rad")
+    null_damping_nms_per_rad: float = setting(1.0, ge=0, unit="N·m·s/rad")
 
     def __post_init__(self) -> None:
-        for name, value in self.__dict__.items():
-            if not np.isfinite(value) or value < 0:
-                raise ConfigError(f"HoldConfig.{name} = {value!r} must be finite and >= 0")
+        check(self)
 
 
 class HoldController:

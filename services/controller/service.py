@@ -17,11 +17,11 @@ import argparse
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import replace
 
 import numpy as np
 
-from common.config import load_toml, non_default
+from common.config import non_default
 from common.errors import ComplyError, ConfigError
 from common.keys import Keys
 from common.messages import (
@@ -44,9 +44,9 @@ from common.robot import RobotModel
 from common.samples import Durations
 from common.spatial import all_finite
 from common.transport import Inbox, declare_alive
+from services.controller.config import ControllerConfig, TimingConfig, load_config
 from services.controller.force_impedance import (
     CONTROLLERS,
-    ControllerConfig,
     ForceImpedanceController,
     Output,
     task_spec_from_message,
@@ -78,43 +78,6 @@ KINDS = ("hold", *CONTROLLERS)
 DT_S = 0.001
 
 
-@dataclass(frozen=True)
-class ServiceConfig:
-    """Timing of the controller service.
-
-    state_timeout_s: longest wait for a state [s] (it blocks, no polling; also how often stop
-        is checked).
-    mode_timeout_s: after the first mode message, go compliant if none came for this long [s].
-    max_state_jump_ticks: a state this many ticks past the newest one answered is refused as
-        from the future (a stalled realtime loop skips far fewer); a tick that goes back starts
-        a new timeline (the bridge restarted).
-    task_lead_s: a task stamped more than this past the newest state's ``t_sim`` is refused as
-        from the future [s] (the supervisor stamps its task 0).
-    telemetry_every_ticks: the telemetry of the ticks ``(k − 1)·E + 1 … k·E`` goes out in one
-        ``telemetry_batch``, published with the command of tick ``k·E`` (1 to
-        ``BATCH_MAX_ROWS``; set it to the predictor's scoring period, 11 ticks by default, or a
-        divisor of it: each due tick's telemetry then reaches the predictor with that tick's
-        command, as one message per tick would).
-    telemetry_flush_s: a batch not yet full goes out when no state came for this long [s]
-        (a bridge that paused, the episode's end; with ``telemetry_every_ticks`` a divisor of
-        the scoring period, a lockstep bridge waiting for a decision has nothing pending).
-    """
-
-    state_timeout_s: float = 0.2
-    mode_timeout_s: float = 2.0
-    max_state_jump_ticks: int = 10_000
-    task_lead_s: float = 1.0
-    telemetry_every_ticks: int = 11
-    telemetry_flush_s: float = 0.02
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.telemetry_every_ticks <= BATCH_MAX_ROWS:
-            raise ConfigError(
-                f"telemetry_every_ticks must be 1 to {BATCH_MAX_ROWS} ticks, got "
-                f"{self.telemetry_every_ticks}"
-            )
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply controller``."""
     parser.add_argument(
@@ -124,18 +87,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="control law (default adaptive); hold only presses and holds",
     )
     parser.add_argument(
-        "--config",
-        default=None,
-        help="control-law config TOML: ControllerConfig keys, e.g. k_trans_n_per_m = 1500.0 "
-        "(default: built in, docs/controller.md)",
-    )
-    parser.add_argument(
         "--telemetry-every",
         type=int,
-        default=ServiceConfig.telemetry_every_ticks,
+        default=None,
         metavar="N",
         help="publish the telemetry of N ticks in one batch, with the command of every N-th "
-        f"tick (1 to {BATCH_MAX_ROWS}; default %(default)s: the predictor's scoring period)",
+        f"tick (1 to {BATCH_MAX_ROWS}; default [controller.timing] telemetry_every_ticks, "
+        f"{TimingConfig.telemetry_every_ticks}: the predictor's scoring period)",
     )
     add_common_arguments(parser, realtime_path=True)
 
@@ -236,7 +194,7 @@ class ControllerService:
         session,
         keys,
         log,
-        config: ServiceConfig = ServiceConfig(),
+        config: TimingConfig = TimingConfig(),
         law_config: ControllerConfig = ControllerConfig(),
     ):
         """``law_config``: the gains and options of the force-impedance law of every task."""
@@ -529,10 +487,12 @@ class ControllerService:
 def main(args: argparse.Namespace) -> int:
     """Serve commands until SIGINT / SIGTERM."""
     try:  # a bad config is named before anything connects
-        law_config = (
-            ControllerConfig() if args.config is None else load_toml(ControllerConfig, args.config)
-        )
-        config = ServiceConfig(telemetry_every_ticks=args.telemetry_every)
+        law_config, config = load_config(args.config)
+        if args.telemetry_every is not None:
+            try:
+                config = replace(config, telemetry_every_ticks=args.telemetry_every)
+            except ConfigError as exc:
+                raise ConfigError(f"command line: controller.timing.{exc}") from None
     except ComplyError as exc:
         setup_logging("controller").error("%s", exc)
         return 2

@@ -1,22 +1,18 @@
-"""The predictor's configuration: one frozen dataclass, from command-line arguments or TOML.
-
-Every key is a field of :class:`PredictorConfig`. A TOML file (``--config FILE``) holds the same
-keys at top level and is read by :func:`common.config.load_toml` (it must be valid on its own);
-command-line options given explicitly override the file. Validation runs in
-``__post_init__`` and raises :class:`~common.errors.ConfigError` naming the key and what it
-accepts, e.g. ``predictor.score_every_ticks = 0: expected an integer in [1, 100000]``.
+"""The predictor's configuration: :class:`PredictorConfig`, the ``[predictor]`` table of
+``comply.toml`` (``--config FILE``); command-line options given explicitly override the file.
+Errors name the key and what it accepts (:mod:`common.config`), e.g.
+``predictor.score_every_ticks = 0: expected an integer in [1, 100000]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from common.config import load_toml
+from common.config import check, load_table, setting
 from common.errors import ConfigError
 from common.schedule import SCORE_EVERY_TICKS
 
@@ -38,25 +34,6 @@ def check_ref(ref: object, key: str = "ref") -> str:
             "'_' or '-'; N: a version number)"
         )
     return ref
-
-
-def _number(key: str, value: object, lo: float, hi: float, unit: str, lo_open: bool) -> float:
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    if ok:
-        value = float(value)
-        ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and value <= hi
-    if not ok:
-        bracket = "(" if lo_open else "["
-        raise ConfigError(
-            f"predictor.{key} = {value!r}: expected a number in {bracket}{lo:g}, {hi:g}] {unit}"
-        )
-    return value
-
-
-def _integer(key: str, value: object, lo: int, hi: int) -> int:
-    if type(value) is not int or not lo <= value <= hi:
-        raise ConfigError(f"predictor.{key} = {value!r}: expected an int in [{lo}, {hi}]")
-    return value
 
 
 MOMENTUM_THRESHOLD_NM = 1.0
@@ -109,79 +86,49 @@ class PredictorConfig:
         taken effect this long after it was handed to the loop [s].
     idle_swap_s: with no telemetry for this long [s] a waiting set is swapped in at once (there
         is no tick boundary to wait for).
-    poll_s: not read by the service any more: its loop blocks in ``Inbox.recv`` until telemetry
-        comes. ``bench/bench_scoring.py`` still models the former polling loop with it (a sleep
-        of this long between two looks at the inbox) [s].
     nonfinite_log_every: a non-finite score is logged the
         first time and then once per this many.
     """
 
-    models: tuple[str, ...] = ()
-    models_dir: str = "models"
-    score_every_ticks: int = SCORE_EVERY_TICKS
-    force_threshold_n: float = 5.0
-    momentum_threshold_nm: float = MOMENTUM_THRESHOLD_NM
-    score_samples: int = 1
-    weights: tuple[float, ...] | None = None
-    watch: bool = False
-    watch_period_s: float = 2.0
-    dt_s: float = 0.001
-    inbox_capacity: int = 4096
-    max_fill_ticks: int = 100
-    max_jump_ticks: int = 10_000
-    max_lag_ticks: int = 100
-    swap_timeout_s: float = 5.0
-    idle_swap_s: float = 0.05
-    poll_s: float = 0.0002
-    nonfinite_log_every: int = 100
+    models: tuple[str, ...] = setting(())
+    models_dir: str = setting("models")
+    score_every_ticks: int = setting(SCORE_EVERY_TICKS, ge=1, le=100_000)
+    force_threshold_n: float = setting(5.0, gt=0, le=1000, unit="N")
+    momentum_threshold_nm: float = setting(MOMENTUM_THRESHOLD_NM, gt=0, le=1000, unit="N·m")
+    score_samples: int = setting(1, ge=0, le=10_000)
+    weights: tuple[float, ...] | None = setting(None, ge=0, le=1e9)
+    watch: bool = setting(False)
+    watch_period_s: float = setting(2.0, gt=0, le=3600, unit="s")
+    dt_s: float = setting(0.001, gt=0, le=0.1, unit="s")
+    inbox_capacity: int = setting(4096, ge=16, le=1 << 20)
+    max_fill_ticks: int = setting(100, ge=0, le=100_000)
+    max_jump_ticks: int = setting(10_000, ge=1, le=1 << 40)
+    max_lag_ticks: int = setting(100, ge=0, le=1_000_000)
+    swap_timeout_s: float = setting(5.0, gt=0, le=600, unit="s")
+    idle_swap_s: float = setting(0.05, gt=0, le=10, unit="s")
+    nonfinite_log_every: int = setting(100, ge=1, le=1 << 30)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.models, tuple | list):
-            raise ConfigError(f"predictor.models = {self.models!r}: expected a list of refs")
-        refs = tuple(check_ref(r, "predictor.models[]") for r in self.models)
-        object.__setattr__(self, "models", refs)
+        check(self)
+        refs = tuple(check_ref(r, f"models[{i}]") for i, r in enumerate(self.models))
         if len(refs) > MAX_MODELS:
-            raise ConfigError(f"predictor.models: {len(refs)} models, at most {MAX_MODELS}")
+            raise ConfigError(f"models: {len(refs)} models, at most {MAX_MODELS}")
         names = [r.partition("@")[0] for r in refs]
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise ConfigError(
-                f"predictor.models: {', '.join(dup)} listed twice; the predictor serves one "
-                "version per name"
+                f"models: {', '.join(dup)} listed twice; the predictor serves one version per name"
             )
-        if not isinstance(self.models_dir, str | Path) or not str(self.models_dir):
-            raise ConfigError(f"predictor.models_dir = {self.models_dir!r}: expected a path")
-        object.__setattr__(self, "models_dir", str(self.models_dir))
-        _number("dt_s", self.dt_s, 0.0, 0.1, "s", lo_open=True)
-        _integer("score_every_ticks", self.score_every_ticks, 1, 100_000)
-        _number("force_threshold_n", self.force_threshold_n, 0.0, 1000.0, "N", lo_open=True)
-        _number(
-            "momentum_threshold_nm", self.momentum_threshold_nm, 0.0, 1000.0, "N·m", lo_open=True
-        )
-        _integer("score_samples", self.score_samples, 0, 10_000)
+        if not self.models_dir:
+            raise ConfigError("models_dir = '': expected a path")
         if self.weights is not None:
-            if not isinstance(self.weights, tuple | list):
-                raise ConfigError(f"predictor.weights = {self.weights!r}: expected a list")
-            w = tuple(_number("weights[]", x, 0.0, 1e9, "", lo_open=False) for x in self.weights)
-            if len(w) != len(refs):
+            if len(self.weights) != len(refs):
                 raise ConfigError(
-                    f"predictor.weights: {len(w)} weights for {len(refs)} models; give one "
+                    f"weights: {len(self.weights)} weights for {len(refs)} models; give one "
                     "per model, in the order of models"
                 )
-            if w and sum(w) <= 0:
-                raise ConfigError("predictor.weights: all 0; at least one must be > 0")
-            object.__setattr__(self, "weights", w)
-        if type(self.watch) is not bool:
-            raise ConfigError(f"predictor.watch = {self.watch!r}: expected true or false")
-        _number("watch_period_s", self.watch_period_s, 0.0, 3600.0, "s", lo_open=True)
-        _integer("inbox_capacity", self.inbox_capacity, 16, 1 << 20)
-        _integer("max_fill_ticks", self.max_fill_ticks, 0, 100_000)
-        _integer("max_lag_ticks", self.max_lag_ticks, 0, 1_000_000)
-        _integer("max_jump_ticks", self.max_jump_ticks, 1, 1 << 40)
-        _number("swap_timeout_s", self.swap_timeout_s, 0.0, 600.0, "s", lo_open=True)
-        _number("idle_swap_s", self.idle_swap_s, 0.0, 10.0, "s", lo_open=True)
-        _number("poll_s", self.poll_s, 0.0, 0.01, "s", lo_open=True)
-        _integer("nonfinite_log_every", self.nonfinite_log_every, 1, 1 << 30)
+            if self.weights and sum(self.weights) <= 0:
+                raise ConfigError("weights: all 0; at least one must be > 0")
 
     @property
     def rate_hz(self) -> float:
@@ -205,7 +152,6 @@ def _split(text: str) -> list[str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``comply predictor`` (each overrides the same key of ``--config``)."""
-    parser.add_argument("--config", default=None, help="predictor TOML file (keys: see docs)")
     parser.add_argument(
         "--models",
         default=None,
@@ -253,7 +199,7 @@ def config_from_args(args: argparse.Namespace) -> PredictorConfig:
 
     Errors name the file (or the command line) and the key.
     """
-    config = load_toml(PredictorConfig, args.config) if args.config else PredictorConfig()
+    config = load_table(PredictorConfig, args.config, "predictor")
     overrides: dict[str, Any] = {}
     if args.models is not None:
         overrides["models"] = tuple(_split(args.models))
@@ -282,4 +228,4 @@ def config_from_args(args: argparse.Namespace) -> PredictorConfig:
     try:
         return replace(config, **overrides)
     except ConfigError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
+        raise ConfigError(f"{source}: predictor.{exc}") from None

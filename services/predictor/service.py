@@ -30,7 +30,13 @@ from common.messages import (
     batch_rows,
     decode_values,
 )
-from common.process import RejectLog, add_common_arguments, percentiles_us, start_service
+from common.process import (
+    RejectLog,
+    add_common_arguments,
+    percentiles_us,
+    setup_logging,
+    start_service,
+)
 from common.transport import Inbox, declare_alive
 from services.predictor import config as predictor_config
 from services.predictor.config import PredictorConfig
@@ -127,6 +133,11 @@ def rows_of(payloads: list[bytes], stats: DecodeStats, reject_log) -> list[bytes
 
 def main(args: argparse.Namespace) -> int:
     """Serve scores until SIGINT / SIGTERM."""
+    try:  # a bad config is named before anything connects
+        config = predictor_config.config_from_args(args)
+    except ComplyError as exc:
+        setup_logging("predictor").error("%s", exc)
+        return 2
     started = start_service("predictor", args)
     if started is None:
         return 2
@@ -135,7 +146,6 @@ def main(args: argparse.Namespace) -> int:
     # 1 kHz controller and sim.
     torch.set_num_threads(1)
     try:
-        config = predictor_config.config_from_args(args)
         model_set = initial_set(config)
     except ComplyError as exc:
         log.error("%s", exc)

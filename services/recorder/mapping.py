@@ -64,6 +64,7 @@ from services.recorder.batches import (
     Texts,
 )
 from services.recorder.columns import Block, as_block
+from services.recorder.config import MappingConfig
 from services.recorder.scene import ArmScene, estimate_obstacle, quat_wxyz_to_matrix, scene_statics
 
 JOINTS = tuple(f"joint {i + 1}" for i in range(7))
@@ -94,32 +95,6 @@ TOOL_PATH: RGB = (230, 60, 60)
 def entity_part(name: str) -> str:
     """A free-form name (a model's ``name@version``) as one entity path segment."""
     return re.sub(r"[^A-Za-z0-9_\-]", "_", name) or "_"
-
-
-@dataclass(frozen=True)
-class MappingConfig:
-    """How the recorder samples what it logs.
-
-    dt_s: control period [s], for the tick of messages that carry none.
-    scene_hz: rate of the 3-D scene (link poses, force arrow, reference points) [Hz]; the
-        1 kHz signals are all logged, the scene is decimated to keep the file small.
-    path_every_s: how often the tool's path so far is re-logged as one line strip [sim s].
-    path_max_points: the path keeps at most this many points: when it has more, every other
-        one is dropped (the older parts get coarser), so memory and the strip stay bounded
-        over a long episode (2000: 67 s at 30 Hz before the first thinning).
-    force_arrow_m_per_n: length of the contact force arrow per newton [m/N].
-    """
-
-    dt_s: float = 0.001
-    scene_hz: float = 30.0
-    path_every_s: float = 0.5
-    path_max_points: int = 2000
-    force_arrow_m_per_n: float = 0.01
-
-    @property
-    def scene_every_ticks(self) -> int:
-        """Ticks between two 3-D frames (≥ 1)."""
-        return max(1, round(1.0 / (self.scene_hz * self.dt_s)))
 
 
 @dataclass

@@ -41,11 +41,12 @@ import shutil
 import sys
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from common.config import load_table
 from common.errors import ComplyError, ConfigError
 from common.messages import (
     MESSAGE_TYPES,
@@ -61,17 +62,17 @@ from common.messages import (
     decode_row,
     row_of,
 )
-from common.process import add_common_arguments, start_service
+from common.process import add_common_arguments, setup_logging, start_service
 from common.samples import Reservoir
 from common.transport import declare_alive
 from services.recorder.blueprint import blueprint
 from services.recorder.columns import ROW_TAGS, Block, RowBuffer, field_index, message_of
+from services.recorder.config import RecorderConfig
 from services.recorder.inbox import KeyedInbox
 from services.recorder.layout import RECORDING, SEGMENTS, SUMMARY, os_error_text
 from services.recorder.mapping import (
     MAPPINGS,
     MapContext,
-    MappingConfig,
     keep_new,
     mapping_for,
     styles,
@@ -107,52 +108,6 @@ def _malloc_trim() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # not glibc
         pass
-
-
-@dataclass(frozen=True)
-class RecorderConfig:
-    """How the recorder records.
-
-    out_dir: runs are written to ``<out_dir>/<run>/recording.rrd``.
-    run_name: the run folder; None = the episode's scenario name (a new run of the same
-        scenario replaces the old one, as ``comply demo`` does with its evaluation).
-    recording_id: Rerun recording id to use instead of the one derived from the episode.
-    grpc_url: also stream every recording to this Rerun viewer, or None.
-    mapping: sampling of what is logged (scene rate, ...).
-    flush_s: batching period: every entity is sent at most once per period [s]; the default is
-        the segment period (one ``send_columns`` per entity and segment: Rerun's cost is
-        mostly per call); ``--flush-s`` is 0.1 s when streaming to a viewer.
-    min_rows: a flush waits until some type has this many new messages, or ``max_flush_s``
-        passed: in a lockstep episode slower than real time, chunks stay as large as at 1 kHz
-        realtime (fewer, larger chunks make a smaller file).
-    max_flush_s: longest time between two flushes [s].
-    linger_s: after the episode's "end", keep recording late samples this long [s].
-    late_start_s: with no "start" event, begin recording once states flowed this long [s].
-    ring_capacity: payloads the Zenoh ring holds between two drains (an episode at 1 kHz
-        sends the recorder ~500 a second: the bridge's log, telemetry batches, scores and
-        statuses; 8192 is 16 s of backlog).
-    max_waiting: messages kept while no recording is open (before the "start" event).
-    segment_s: every this long [wall s] what was logged is written as one more segment file.
-    resume_within_s: a restarted recorder continues an unclosed recording only if that one's
-        ``recording.json`` was updated at most this long ago [s].
-    lag_samples: lags kept for the percentiles of ``lag_ms`` (a uniform sample beyond that).
-    """
-
-    out_dir: Path = Path("runs")
-    run_name: str | None = None
-    recording_id: str | None = None
-    grpc_url: str | None = None
-    mapping: MappingConfig = field(default_factory=MappingConfig)
-    flush_s: float = 0.5
-    min_rows: int = 100
-    max_flush_s: float = 1.0
-    linger_s: float = 0.5
-    late_start_s: float = 2.0
-    ring_capacity: int = 1 << 13
-    max_waiting: int = 200_000
-    segment_s: float = 0.5
-    resume_within_s: float = 300.0
-    lag_samples: int = 100_000
 
 
 @dataclass
@@ -698,7 +653,9 @@ class Recorder:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply recorder``."""
-    parser.add_argument("--out", default="runs", help="runs folder (default runs)")
+    parser.add_argument(
+        "--out", default=None, help="runs folder (default [recorder] out_dir, runs)"
+    )
     parser.add_argument(
         "--run-name", default=None, help="run folder under --out (default: the scenario's name)"
     )
@@ -720,7 +677,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--spawn", action="store_true", help="start a native Rerun viewer and stream to it"
     )
     parser.add_argument(
-        "--scene-hz", type=float, default=30.0, help="rate of the 3-D scene [Hz] (default 30)"
+        "--scene-hz",
+        type=float,
+        default=None,
+        help="rate of the 3-D scene [Hz] (default [recorder.mapping] scene_hz, 30)",
     )
     parser.add_argument(
         "--flush-s",
@@ -733,32 +693,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _config(args: argparse.Namespace, grpc_url: str | None) -> RecorderConfig:
-    if not 1.0 <= args.scene_hz <= 1000.0:
-        raise ConfigError(f"--scene-hz = {args.scene_hz}: use a rate in [1, 1000] Hz")
+    """Table ``[recorder]`` of ``--config`` (or the defaults), then the options given."""
+    config = load_table(RecorderConfig, args.config, "recorder")
     flush_s = args.flush_s
-    if flush_s is None:
-        flush_s = VIEWER_FLUSH_S if grpc_url else RecorderConfig.flush_s
-    if not 0.005 <= flush_s <= 5.0:
-        raise ConfigError(f"--flush-s = {flush_s}: use a period in [0.005, 5] s")
-    return RecorderConfig(
-        out_dir=Path(args.out),
-        run_name=args.run_name,
-        recording_id=args.recording_id,
-        grpc_url=grpc_url,
-        mapping=MappingConfig(scene_hz=args.scene_hz),
-        flush_s=flush_s,
-    )
+    if flush_s is None and grpc_url:
+        flush_s = VIEWER_FLUSH_S
+    options = {
+        "out_dir": None if args.out is None else Path(args.out),
+        "run_name": args.run_name,
+        "recording_id": args.recording_id,
+        "grpc_url": grpc_url,
+        "flush_s": flush_s,
+    }
+    given = {k: v for k, v in options.items() if v is not None}
+    if args.scene_hz is not None:
+        try:
+            given["mapping"] = replace(config.mapping, scene_hz=args.scene_hz)
+        except ConfigError as exc:
+            raise ConfigError(f"command line: recorder.mapping.{exc}") from None
+    try:
+        return replace(config, **given) if given else config
+    except ConfigError as exc:
+        raise ConfigError(f"command line: recorder.{exc}") from None
 
 
 def main(args: argparse.Namespace) -> int:
     """Record every episode until SIGINT / SIGTERM."""
+    try:  # a bad config is named before anything connects
+        config = _config(args, args.connect)
+    except ComplyError as exc:
+        setup_logging("recorder").error("%s", exc)
+        return 2
     started = start_service("recorder", args)
     if started is None:
         return 2
     log, stop, session, keys, scenario = started
     try:
-        grpc_url = spawn_viewer() if args.spawn else args.connect
-        config = _config(args, grpc_url)
+        if args.spawn:
+            config = _config(args, spawn_viewer())
         scene = ArmScene()
     except ComplyError as exc:
         log.error("%s", exc)

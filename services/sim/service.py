@@ -16,13 +16,14 @@ import json
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
 
 from common.bridge_log import DEFAULT_EVERY_TICKS, BridgeLog
-from common.errors import ComplyError
+from common.config import load_table
+from common.errors import ComplyError, ConfigError
 from common.messages import (
     BATCH_MAX_ROWS,
     Command,
@@ -43,53 +44,8 @@ from common.process import (
 from common.samples import Durations
 from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
 from services.sim.bridge import N_STATE_VALUES, STATE_SLICES, RobotState, SimRobot
+from services.sim.config import SimServiceConfig
 from services.sim.wire import StateEncoder, Taken, decode_command
-
-
-@dataclass(frozen=True)
-class SimServiceConfig:
-    """Timing of the bridge.
-
-    await_services: services whose liveliness the bridge waits for before the first tick.
-    start_timeout_s: how long to wait for them [s].
-    resend_after_s: lockstep: re-publish the state if no command came for this long [s] (the
-        controller answers nothing before it has a task).
-    max_stall_s: lockstep: give up the episode after waiting this long for one command [s].
-    watchdog_ticks: realtime: hold when the newest command is older than this many ticks.
-    first_command_s: realtime with the controller awaited: before the clock starts, wait this
-        long at most for the controller's answer to the state of tick 0 [s] (then start
-        anyway, holding), so the episode does not begin with ticks the controller could not
-        answer yet (its first state costs it more than the others).
-    decision_every_ticks: lockstep: at every tick that is a multiple of this, wait for the
-        supervisor's ``Status`` of that tick before publishing the next state (the step to it
-        runs meanwhile; 0 = never; set it to the predictor's scoring period). Only while the
-        supervisor reports it is detecting.
-    decision_timeout_s: lockstep: go on without a decision after waiting this long [s].
-    log_every_ticks: the bridge's log (``common.bridge_log``) goes out every this many states.
-    command_window_s: realtime: after publishing the state of a tick the bridge waits this long
-        [s] (a part of the period; 0: not at all) before it takes the commands that came and
-        steps, so that the controller's answer to that very state is applied at its tick (age
-        0); an answer that comes later is taken at the next tick (age 1).
-    """
-
-    await_services: tuple[str, ...] = ("controller",)
-    start_timeout_s: float = 60.0
-    resend_after_s: float = 0.2
-    max_stall_s: float = 30.0
-    watchdog_ticks: int = 20
-    first_command_s: float = 30.0
-    decision_every_ticks: int = 0
-    decision_timeout_s: float = 10.0
-    log_every_ticks: int = DEFAULT_EVERY_TICKS
-    command_window_s: float = 0.0006
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.command_window_s <= 0.0009:
-            raise ValueError(
-                f"command_window_s must be 0 to 0.9 ms (the step needs the rest of the 1-ms "
-                f"period), got {self.command_window_s * 1e3:g} ms"
-            )
-
 
 _FZ = STATE_SLICES[6].start + 2  # wrench_tool's fz in the report's values
 
@@ -595,30 +551,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--await",
         dest="await_services",
-        default="controller",
-        help="comma-separated services to wait for before the first tick ('' = none)",
+        default=None,
+        help="comma-separated services to wait for before the first tick ('' = none; default "
+        "[sim] await_services, controller)",
     )
     parser.add_argument(
         "--decision-every",
         type=int,
-        default=0,
+        default=None,
         help="lockstep: wait for the supervisor's decision every N ticks (the predictor's "
-        "scoring period; default 0 = never)",
+        "scoring period; default [sim] decision_every_ticks, 0 = never)",
     )
     parser.add_argument(
         "--log-every",
         type=int,
-        default=DEFAULT_EVERY_TICKS,
+        default=None,
         help="publish the bridge's log (the states published and commands taken, for the "
-        "recorder and comply eval) every N states (1-64; default %(default)s)",
+        f"recorder and comply eval) every N states (1-{BATCH_MAX_ROWS}; default [sim] "
+        f"log_every_ticks, {DEFAULT_EVERY_TICKS})",
     )
     parser.add_argument(
         "--command-window-us",
         type=float,
-        default=SimServiceConfig.command_window_s * 1e6,
+        default=None,
         help="realtime: after publishing a state, wait this long [µs] before taking the commands "
         "that came and stepping, so the answer to that state is applied at its tick (0-900; "
-        "default %(default)g)",
+        f"default [sim] command_window_s, {SimServiceConfig.command_window_s * 1e6:g} µs)",
     )
     parser.add_argument(
         "--host-router",
@@ -638,33 +596,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser, realtime_path=True)
 
 
+def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
+    """Table ``[sim]`` of ``--config`` (or the defaults), then the options given; ConfigError
+    naming the key (or the option) of a value that is not allowed."""
+    config = load_table(SimServiceConfig, args.config, "sim")
+    options = {
+        "await_services": (
+            None
+            if args.await_services is None
+            else tuple(s for s in args.await_services.split(",") if s)
+        ),
+        "decision_every_ticks": args.decision_every,
+        "log_every_ticks": args.log_every,
+        "command_window_s": (
+            None if args.command_window_us is None else args.command_window_us * 1e-6
+        ),
+    }
+    given = {k: v for k, v in options.items() if v is not None}
+    try:
+        return replace(config, **given) if given else config
+    except ConfigError as exc:
+        raise ConfigError(f"command line: sim.{exc}") from None
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the bridge alone for one episode; exit 0 when it completed."""
     if args.auth and not args.host_router:
         setup_logging("sim").error("--auth is for --host-router (the router's credentials)")
+        return 2
+    try:  # a bad config is named before anything connects
+        config = config_from_args(args)
+    except ConfigError as exc:
+        setup_logging("sim").error("%s", exc)
         return 2
     started = start_service("sim", args)
     if started is None:
         return 2
     log, stop, session, keys, scenario = started
     mode = args.mode or scenario.mode
-    awaited = tuple(s for s in args.await_services.split(",") if s)
-    if args.decision_every < 0:
-        log.error("--decision-every must be ≥ 0 ticks, got %d", args.decision_every)
-        return 2
-    if not 1 <= args.log_every <= BATCH_MAX_ROWS:
-        log.error("--log-every must be 1 to %d states, got %d", BATCH_MAX_ROWS, args.log_every)
-        return 2
-    try:
-        config = SimServiceConfig(
-            await_services=awaited,
-            decision_every_ticks=args.decision_every,
-            log_every_ticks=args.log_every,
-            command_window_s=args.command_window_us * 1e-6,
-        )
-    except ValueError as exc:
-        log.error("--command-window-us: %s", exc)
-        return 2
     token = declare_alive(session, keys, "sim")
     try:
         service = SimService(scenario, session, keys, config, log)

@@ -50,13 +50,13 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from common.errors import ConfigError
+from common.config import check, setting
 from common.schedule import SCORE_EVERY_TICKS
 
 
 @dataclass(frozen=True)
 class AbnormalConfig:
-    """The abnormal score and its threshold.
+    """The abnormal score and its threshold: the ``[supervisor.detector]`` table.
 
     threshold: the supervisor goes adaptive when the abnormal score drops below this (< 0)
         [log-likelihood · s]. Calibrated on normal data (docs/supervisor.md).
@@ -73,26 +73,14 @@ class AbnormalConfig:
         another distance apart (:func:`period_warning`).
     """
 
-    threshold: float = -0.0033
-    horizon_s: float = 1.0
-    reference: float | None = None
-    reference_offset: float = -0.5
-    score_every_ticks: int = SCORE_EVERY_TICKS
+    threshold: float = setting(-0.0033, lt=0)
+    horizon_s: float = setting(1.0, gt=0, unit="s")
+    reference: float | None = setting(None)
+    reference_offset: float = setting(-0.5)
+    score_every_ticks: int = setting(SCORE_EVERY_TICKS, ge=1, le=100_000)
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.threshold) and self.threshold < 0):
-            raise ConfigError(f"detector.threshold = {self.threshold}: must be a finite value < 0")
-        if not (math.isfinite(self.horizon_s) and self.horizon_s > 0):
-            raise ConfigError(f"detector.horizon_s = {self.horizon_s}: must be > 0 s")
-        if self.reference is not None and not math.isfinite(self.reference):
-            raise ConfigError(f"detector.reference = {self.reference}: must be finite or unset")
-        if not math.isfinite(self.reference_offset):
-            raise ConfigError("detector.reference_offset must be finite")
-        every = self.score_every_ticks
-        if type(every) is not int or not 1 <= every <= 100_000:
-            raise ConfigError(
-                f"detector.score_every_ticks = {every!r}: expected an integer in [1, 100000]"
-            )
+        check(self)
 
 
 PERIOD_SCORES = 16

@@ -1,24 +1,22 @@
-"""The supervisor's typed config (TOML: ``comply supervisor --config FILE``).
+"""The supervisor's typed config: the ``[supervisor]`` table of ``comply.toml``.
 
 Example::
 
+    [supervisor]
     score_deadline_s = 0.5
-    [detector]
+    [supervisor.detector]
     threshold = -0.0033
     score_every_ticks = 11
-    reference_offset = -0.5
-    horizon_s = 1.0
-    [modes]
+    [supervisor.modes]
     hold_s = 0.5
     probe_s = 2.0
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
-from common.errors import ConfigError
+from common.config import check, setting
 from services.supervisor.abnormal import AbnormalConfig
 from services.supervisor.modes import ModeConfig
 
@@ -41,18 +39,10 @@ class SupervisorConfig:
 
     detector: AbnormalConfig = field(default_factory=AbnormalConfig)
     modes: ModeConfig = field(default_factory=ModeConfig)
-    score_deadline_s: float = 0.5
-    lockstep_score_deadline_s: float = 30.0
-    task_period_s: float = 1.0
-    mode_period_s: float = 0.5
+    score_deadline_s: float = setting(0.5, gt=0, le=60, unit="s")
+    lockstep_score_deadline_s: float = setting(30.0, gt=0, le=60, unit="s")
+    task_period_s: float = setting(1.0, gt=0, le=60, unit="s")
+    mode_period_s: float = setting(0.5, gt=0, le=60, unit="s")
 
     def __post_init__(self) -> None:
-        for name in (
-            "score_deadline_s",
-            "lockstep_score_deadline_s",
-            "task_period_s",
-            "mode_period_s",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0 < v <= 60):
-                raise ConfigError(f"{name} = {v}: must be in (0, 60] s")
+        check(self)

@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from common.config import check, setting
 from common.errors import ConfigError
 from common.messages import MODES
 from services.supervisor.abnormal import AbnormalConfig, AbnormalScore
@@ -54,7 +55,7 @@ def lasted(since_s: float | None, t_s: float, need_s: float) -> bool:
 
 @dataclass(frozen=True)
 class ModeConfig:
-    """Timing of the mode machine.
+    """Timing of the mode machine: the ``[supervisor.modes]`` table.
 
     hold_s: least time in adaptive before recovery may start [s].
     calm_s: adaptive → recovery once no score had a deficit for this long [s].
@@ -74,36 +75,19 @@ class ModeConfig:
         stiff wiping finds a recovery abnormal within a fraction of a second).
     """
 
-    hold_s: float = 0.5
-    calm_s: float = 0.3
-    probe_s: float = 2.0
-    full_scale: float = 0.999
-    contact_force_n: float = 1.0
-    contact_s: float = 0.03
-    ignore_before_s: float = 3.0
-    interrupt_recovery: bool = True
+    hold_s: float = setting(0.5, ge=0, unit="s")
+    calm_s: float = setting(0.3, ge=0, unit="s")
+    probe_s: float = setting(2.0, ge=0, unit="s")
+    full_scale: float = setting(0.999, gt=0, le=1)
+    contact_force_n: float = setting(1.0, ge=0, unit="N")
+    contact_s: float = setting(0.03, ge=0, unit="s")
+    ignore_before_s: float = setting(3.0, ge=0, unit="s")
+    interrupt_recovery: bool = setting(True)
 
     def __post_init__(self) -> None:
-        for name in (
-            "hold_s",
-            "calm_s",
-            "probe_s",
-            "ignore_before_s",
-            "contact_force_n",
-            "contact_s",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                unit = "force ≥ 0 N" if name == "contact_force_n" else "time ≥ 0 s"
-                raise ConfigError(f"modes.{name} = {v}: must be a finite {unit}")
+        check(self)
         if self.probe_s < self.hold_s:
-            raise ConfigError(f"modes.probe_s = {self.probe_s} must be ≥ hold_s = {self.hold_s}")
-        if not 0 < self.full_scale <= 1:
-            raise ConfigError(f"modes.full_scale = {self.full_scale}: must be in (0, 1]")
-        if not isinstance(self.interrupt_recovery, bool):
-            raise ConfigError(
-                f"modes.interrupt_recovery = {self.interrupt_recovery!r}: must be true or false"
-            )
+            raise ConfigError(f"probe_s = {self.probe_s}: must be ≥ hold_s = {self.hold_s}")
 
 
 @dataclass(frozen=True)

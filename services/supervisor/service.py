@@ -23,11 +23,11 @@ from dataclasses import replace
 
 import zenoh
 
-from common.config import load_toml
+from common.config import load_table
 from common.errors import ComplyError, ConfigError
 from common.forcemodel.sumrule import relative_score
 from common.messages import TICK_S, DecodeStats, Mode, Reason, Score, State, Status
-from common.process import RejectLog, add_common_arguments, start_service
+from common.process import RejectLog, add_common_arguments, setup_logging, start_service
 from common.transport import Inbox, alive_services, declare_alive
 from services.supervisor.abnormal import (
     PERIOD_SCORES,
@@ -54,7 +54,6 @@ JOIN_ROUND_TRIP_S = 2.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply supervisor``."""
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
-    parser.add_argument("--config", default=None, help="supervisor config TOML (default: built in)")
     parser.add_argument(
         "--threshold", type=float, default=None, help="abnormal-score threshold (overrides config)"
     )
@@ -352,10 +351,10 @@ HELD_UP_S = 1.0
 
 
 def config_from_args(args: argparse.Namespace) -> SupervisorConfig:
-    """The ``--config`` file (or the defaults), then ``--threshold``, ``--reference-offset`` and
-    ``--score-every-ticks`` over its ``[detector]``; ConfigError naming the key if a value is not
-    allowed."""
-    config = load_toml(SupervisorConfig, args.config) if args.config else SupervisorConfig()
+    """Table ``[supervisor]`` of ``--config`` (or the defaults), then ``--threshold``,
+    ``--reference-offset`` and ``--score-every-ticks`` over its ``[supervisor.detector]``;
+    ConfigError naming the key if a value is not allowed."""
+    config = load_table(SupervisorConfig, args.config, "supervisor")
     overrides = {
         k: v
         for k, v in (
@@ -365,23 +364,25 @@ def config_from_args(args: argparse.Namespace) -> SupervisorConfig:
         )
         if v is not None
     }
-    if overrides:
-        config = replace(config, detector=replace(config.detector, **overrides))
-    return config
+    if not overrides:
+        return config
+    try:
+        return replace(config, detector=replace(config.detector, **overrides))
+    except ConfigError as exc:
+        raise ConfigError(f"command line: supervisor.detector.{exc}") from None
 
 
 def main(args: argparse.Namespace) -> int:
     """Publish the task, judge scores and publish modes until SIGINT / SIGTERM."""
+    try:  # a bad config is named before anything connects
+        config = config_from_args(args)
+    except ComplyError as exc:
+        setup_logging("supervisor").error("%s", exc)
+        return 2
     started = start_service("supervisor", args)
     if started is None:
         return 2
     log, stop, session, keys, scenario = started
-    try:
-        config = config_from_args(args)
-    except ComplyError as exc:
-        log.error("%s", exc)
-        session.close()
-        return 2
     task = scenario.task
     sup = Supervisor(
         config,

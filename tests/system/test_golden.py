@@ -60,3 +60,35 @@ def test_the_timed_fields_are_the_only_ones_left_out():
     assert kept["events"][0]["latency_ms"] is not None  # the collision was seen
     assert set(recorded) - set(kept) == {"realtime_factor"}
     assert set(recorded["loop"]) - set(kept["loop"]) == {"compute_us", "compute_over_1ms"}
+
+
+@pytest.mark.processes
+def test_the_shipped_config_file_gives_the_golden_episode_and_a_changed_key_reaches_its_service(
+    tmp_path,
+):
+    # The shipped comply.toml is the defaults: the same evaluation. A threshold no score can
+    # cross, set in the file's [supervisor.detector], reaches the supervisor process: nothing
+    # is detected, and the evaluation names the file.
+    from comply.config import SHIPPED
+
+    lenient = tmp_path / "lenient.toml"
+    lenient.write_text(
+        SHIPPED.read_text().replace("threshold = -0.0033\n", "threshold = -1000000.0\n")
+    )
+    want = _untimed(json.loads((GOLDEN / "collision.json").read_text()))
+    for config in (SHIPPED, lenient):
+        out = tmp_path / f"{config.stem}.json"
+        proc = subprocess.run(
+            [sys.executable, "-m", "comply", "eval", str(GOLDEN / "collision.toml"),
+             "--config", str(config), "--json", str(out)],
+            capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        got = _untimed(json.loads(out.read_text()))
+        assert got["controller_config"] == str(config)
+        if config == SHIPPED:
+            assert got | {"controller_config": None} == want
+        else:
+            assert [t["mode"] for t in got["transitions"]] == ["normal"]  # the start alone
+            assert got["false_alarms"] == 0
+            assert got["events"][0]["latency_ms"] is None  # the collision went unseen

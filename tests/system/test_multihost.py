@@ -52,7 +52,7 @@ from common.scenario import load_scenario
 from comply.launcher.detection import Detection
 from comply.launcher.episode import RECORDED, EpisodeRecord, evaluate_record
 from comply.launcher.streams import EpisodeStreams
-from services.sim.service import SimServiceConfig
+from services.sim.config import SimServiceConfig
 from tests.support.netns import LineReader, Testbed, stop_process, unavailable
 from tests.support.paths import REPO
 
@@ -84,8 +84,8 @@ default, 30 s, is for one loaded machine): a second way to the fail-safe, should
 linger."""
 # The predictor scores at 30 Hz here, so the supervisor's threshold is the one for 30 Hz.
 SUPERVISOR_CONFIG = (
-    f"lockstep_score_deadline_s = {DEADLINE_S}\n"
-    "[detector]\nthreshold = -0.01\nscore_every_ticks = 33\n"
+    f"[supervisor]\nlockstep_score_deadline_s = {DEADLINE_S}\n"
+    "[supervisor.detector]\nthreshold = -0.01\nscore_every_ticks = 33\n"
 )
 SHUTDOWN_GRACE_S = 20.0  # SIGINT → exit, before SIGTERM
 

@@ -322,37 +322,41 @@ def test_comply_up_rejects_a_bad_scenario_before_starting_anything(tmp_path):
         ["up", "--scenario", "deploy/scenarios/flat.toml"],
     ],
 )
-def test_a_bad_controller_config_is_named_before_any_service_starts(tmp_path, command):
+def test_a_bad_config_file_is_named_before_any_service_starts(tmp_path, command):
     args = [a.replace("{tmp}", str(tmp_path)) for a in command]
-    text = "feedforward_inertia = 1.0\nkp_forse = 0.03\n"
-    stderr = _refused(tmp_path / "c.toml", text, *args, "--controller-config", "{bad}")
-    assert "unknown key kp_forse" in stderr
+    text = "[controller]\nfeedforward_inertia = 1.0\nkp_forse = 0.03\n"
+    stderr = _refused(tmp_path / "c.toml", text, *args, "--config", "{bad}")
+    assert "unknown key controller.kp_forse" in stderr
     assert "kp_force" in stderr  # the allowed keys are listed
     assert not (tmp_path / "data").exists()
+    text = "[recorder]\nflush_s = 0\n"  # a table of a service the command may not even start
+    stderr = _refused(tmp_path / "c.toml", text, *args, "--config", "{bad}")
+    assert "recorder.flush_s = 0.0: expected a finite number in [0.005, 5] s" in stderr
 
 
-def test_the_controller_service_refuses_a_bad_config(tmp_path):
-    text = "feedforward_friction = 2.0\n"
-    stderr = _refused(tmp_path / "c.toml", text, "controller", "--config", "{bad}")
-    assert "feedforward_friction must be in [0, 1]" in stderr
+@pytest.mark.parametrize("service", ["sim", "controller", "predictor", "supervisor", "recorder"])
+def test_every_service_refuses_a_bad_config_file(tmp_path, service):
+    text = "[controller]\nfeedforward_friction = 2.0\n[sim]\nwatchdog_ticks = 0\n"
+    text += "[predictor]\nscore_every_ticks = 0\n[supervisor.modes]\nhold_s = -1\n"
+    text += "[recorder.mapping]\nscene_hz = 0\n"
+    scenario = ["--scenario", str(ROOT / "deploy/scenarios/flat.toml")]
+    args = [service, *(scenario if service in ("sim", "supervisor") else [])]
+    stderr = _refused(tmp_path / "c.toml", text, *args, "--config", "{bad}")
+    expected = {
+        "sim": "sim.watchdog_ticks = 0: expected an integer in [1, 1000]",
+        "controller": "controller.feedforward_friction = 2.0: expected a finite number in [0, 1]",
+        "predictor": "predictor.score_every_ticks = 0: expected an integer in [1, 100000]",
+        "supervisor": "supervisor.modes.hold_s = -1.0: expected a finite number ≥ 0 s",
+        "recorder": "recorder.mapping.scene_hz = 0.0: expected a finite number in [1, 1000] Hz",
+    }
+    assert f"c.toml: {expected[service]}" in stderr
 
 
-def test_the_controller_config_is_passed_to_the_controller_service(tmp_path, monkeypatch):
-    from comply.launcher.detection import NO_DETECTION
-    from comply.launcher.episode import episode_services
-
-    monkeypatch.chdir(tmp_path)  # a relative path is made absolute: services may run elsewhere
-    services = episode_services("s.toml", "adaptive", NO_DETECTION, "c.toml")
-    expected = ["--controller", "adaptive", "--config", str(tmp_path.resolve() / "c.toml")]
-    assert services["controller"] == expected
-    assert "--config" not in episode_services("s.toml", "adaptive", NO_DETECTION)["controller"]
-
-
-def test_comply_up_passes_the_controller_config_to_the_controller(tmp_path, monkeypatch):
+def test_comply_up_passes_the_config_file_to_every_service(tmp_path, monkeypatch):
     import comply.launcher.up as up_module
     from comply import cli
 
-    (tmp_path / "c.toml").write_text("feedforward_inertia = 1.0\n")
+    (tmp_path / "c.toml").write_text("[controller]\nfeedforward_inertia = 1.0\n")
     plans = []
 
     class NoLauncher:
@@ -364,12 +368,10 @@ def test_comply_up_passes_the_controller_config_to_the_controller(tmp_path, monk
         return 0, NoLauncher()
 
     monkeypatch.setattr(up_module, "run", run)
-    monkeypatch.chdir(tmp_path)
+    monkeypatch.chdir(tmp_path)  # a relative path is made absolute: services may run elsewhere
     scenario = str(ROOT / "deploy/scenarios/flat.toml")
-    assert cli.main(["up", "--scenario", scenario, "--controller-config", "c.toml"]) == 0
-    controller = plans[0].services["controller"]
-    assert controller[-2:] == ["--config", str(tmp_path.resolve() / "c.toml")]
-    # a config for a controller that is not started is refused, not ignored
-    args = ["up", "--scenario", scenario, "--services", "sim,supervisor"]
-    assert cli.main([*args, "--controller-config", "c.toml"]) == 2
-    assert len(plans) == 1
+    assert cli.main(["up", "--scenario", scenario, "--config", "c.toml"]) == 0
+    for argv in plans[0].services.values():
+        assert argv[-2:] == ["--config", str(tmp_path.resolve() / "c.toml")]
+    assert cli.main(["up", "--scenario", scenario]) == 0
+    assert all("--config" not in argv for argv in plans[1].services.values())

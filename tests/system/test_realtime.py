@@ -13,7 +13,8 @@ from common.scenario import load_scenario
 from comply.cli import build_parser
 from comply.launcher.detection import Detection
 from comply.launcher.episode import run_eval, scenario_in_mode
-from services.sim.service import AGE_BUCKETS, FRESH_TICKS, CommandAges, SimServiceConfig
+from services.sim.config import SimServiceConfig
+from services.sim.service import AGE_BUCKETS, FRESH_TICKS, CommandAges
 from tests.support.paths import MODELS
 
 MODELS = str(MODELS)

@@ -594,14 +594,14 @@ def test_the_friction_feed_forward_pushes_mu_n_along_the_pattern_velocity():
 
 @pytest.mark.parametrize("name", ["feedforward_inertia", "feedforward_friction"])
 def test_a_feed_forward_share_beyond_one_is_refused(name):
-    with pytest.raises(ConfigError, match=rf"{name} must be in \[0, 1\]"):
+    with pytest.raises(ConfigError, match=rf"{name} = 1.5: expected a finite number in \[0, 1\]"):
         ControllerConfig(**{name: 1.5})
 
 
 def test_every_gain_of_the_tick_is_a_config_key(tmp_path):
     # The numbers the tick used as literals before it was split into rules are config keys
     # with those values as defaults (so the defaults change nothing), read from TOML as any.
-    from common.config import load_toml
+    from services.controller.config import load_config
 
     defaults = {
         "force_integral_limit_ns": 20.0,
@@ -630,8 +630,8 @@ def test_every_gain_of_the_tick_is_a_config_key(tmp_path):
     for key, value in defaults.items():
         assert getattr(CFG, key) == value, key
     path = tmp_path / "controller.toml"
-    path.write_text("moment_target_nm = [0.1, -0.2]\nmax_pose_error_m = 0.02\n")
-    cfg = load_toml(ControllerConfig, path)
+    path.write_text("[controller]\nmoment_target_nm = [0.1, -0.2]\nmax_pose_error_m = 0.02\n")
+    cfg, _ = load_config(path)
     assert cfg.moment_target_nm == (0.1, -0.2) and cfg.max_pose_error_m == 0.02
     c = ForceImpedanceController(RobotModel(), flat_task(), cfg)
     assert c.ref.max_error_m == 0.02

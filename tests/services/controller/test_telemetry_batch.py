@@ -88,7 +88,8 @@ def test_a_batch_without_a_key_is_refused():
 
 def _controller(every: int):
     from common.scenario import load_scenario
-    from services.controller.service import ControllerService, NullSession, ServiceConfig
+    from services.controller.config import TimingConfig
+    from services.controller.service import ControllerService, NullSession
     from services.supervisor.task import task_message
 
     class Recording(NullSession.Publisher):
@@ -101,7 +102,7 @@ def _controller(every: int):
 
     bus = NullSession()
     bus.publishers[Keys().telemetry] = sent = Recording()
-    config = ServiceConfig(telemetry_every_ticks=every)
+    config = TimingConfig(telemetry_every_ticks=every)
     service = ControllerService("adaptive", bus, Keys(), logging.getLogger("test"), config)
     service.take_task(task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode())
     return service, sent.sent
@@ -135,11 +136,11 @@ def test_a_tick_of_another_block_first_sends_the_pending_one():
 
 def test_every_must_fit_a_batch():
     from common.errors import ConfigError
-    from services.controller.service import ServiceConfig
+    from services.controller.config import TimingConfig
 
     for bad in (0, BATCH_MAX_ROWS + 1):
         with pytest.raises(ConfigError, match="telemetry_every_ticks"):
-            ServiceConfig(telemetry_every_ticks=bad)
+            TimingConfig(telemetry_every_ticks=bad)
 
 
 def test_the_launcher_batches_by_the_scoring_period_or_a_divisor_of_it():
@@ -179,7 +180,8 @@ def test_the_evaluation_keeps_every_row_of_a_batch():
 
 
 def test_the_recorder_records_every_row_of_a_batch():
-    from services.recorder.service import Recorder, RecorderConfig
+    from services.recorder.config import RecorderConfig
+    from services.recorder.service import Recorder
 
     recorder = Recorder(RecorderConfig(out_dir="/nonexistent"), None, logging.getLogger("t"))
     recorder.handle("comply/robot/control/telemetry", _state(5), 0.0)

@@ -231,11 +231,11 @@ def test_a_non_finite_torque_is_replaced_and_logged_as_applied():
 
     task = task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode()
     from common.messages import batch_rows
-    from services.controller.service import ServiceConfig
+    from services.controller.config import TimingConfig
 
     bus = NullSession()
     service = ControllerService(
-        "adaptive", bus, Keys(), logging.getLogger("test"), ServiceConfig(telemetry_every_ticks=1)
+        "adaptive", bus, Keys(), logging.getLogger("test"), TimingConfig(telemetry_every_ticks=1)
     )
     service.take_task(task)
     law = service.law

@@ -638,7 +638,7 @@ def test_config_validation_names_the_key():
         ({"models": ("a b",)}, "name@vN"),
         ({"max_fill_ticks": -1}, "max_fill_ticks"),
         ({"watch": "yes"}, "watch"),
-        ({"score_samples": -1}, r"score_samples = -1: expected an int"),
+        ({"score_samples": -1}, r"score_samples = -1: expected an integer in \[0, 10000\]"),
         ({"score_samples": 1.5}, "score_samples"),
     ]
     for kw, text in cases:
@@ -659,23 +659,29 @@ def test_config_from_toml_and_command_line(tmp_path):
 
     path = tmp_path / "predictor.toml"
     path.write_text(
-        'models = ["a", "b@v2"]\nweights = [1, 1]\nscore_every_ticks = 50\nmax_lag_ticks = 7\n'
+        '[predictor]\nmodels = ["a", "b@v2"]\nweights = [1, 1]\nscore_every_ticks = 50\n'
+        "max_lag_ticks = 7\n"
     )
     parser = argparse.ArgumentParser()
     add_arguments(parser)
+    parser.add_argument("--config")  # every service's (common.process.add_common_arguments)
     c = config_from_args(parser.parse_args(["--config", str(path), "--score-every-ticks", "20"]))
     assert c.models == ("a", "b@v2") and c.score_every_ticks == 20 and c.max_lag_ticks == 7
     c = config_from_args(parser.parse_args(["--models", "x", "--watch"]))
     assert c.models == ("x",) and c.watch and c.weights is None and c.score_samples == 1
     assert config_from_args(parser.parse_args(["--score-samples", "0"])).score_samples == 0
-    with_options = r"predictor.toml with the command-line options: .*weights"
+    with_options = r"predictor.toml with the command-line options: predictor.weights"
     with pytest.raises(ConfigError, match=with_options):
         config_from_args(parser.parse_args(["--config", str(path), "--models", "a"]))
     for text, error in (
-        ("score_every_ticks = -1\n", r"predictor.toml: predictor.score_every_ticks = -1"),
-        ("rate = 30\n", r"predictor.toml: unknown key rate"),
-        ('score_every_ticks = "fast"\n', r"predictor.toml: score_every_ticks: expected an int"),
-        ("score_every_ticks = \n", r"predictor.toml: invalid TOML"),
+        ("[predictor]\nscore_every_ticks = -1\n", r"toml: predictor.score_every_ticks = -1"),
+        ("[predictor]\nrate = 30\n", r"predictor.toml: unknown key predictor.rate"),
+        (
+            '[predictor]\nscore_every_ticks = "fast"\n',
+            r"predictor.toml: predictor.score_every_ticks = 'fast': expected an integer",
+        ),
+        ("[predictor]\nscore_every_ticks = \n", r"predictor.toml: invalid TOML"),
+        ("score_every_ticks = 11\n", r"top-level key 'score_every_ticks' is not allowed"),
     ):
         path.write_text(text)
         with pytest.raises(ConfigError, match=error):

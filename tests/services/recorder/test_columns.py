@@ -103,7 +103,8 @@ class ListSink:
 
 
 def _recorder(tmp_path, **kw):
-    from services.recorder.service import Recorder, RecorderConfig
+    from services.recorder.config import RecorderConfig
+    from services.recorder.service import Recorder
 
     sinks: list[ListSink] = []
 

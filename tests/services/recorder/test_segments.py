@@ -396,7 +396,8 @@ def test_a_full_disk_is_reported_and_the_recorder_goes_on(tmp_path):
 def _real_recorder(tmp_path, reports: list):
     import logging
 
-    from services.recorder.service import Recorder, RecorderConfig
+    from services.recorder.config import RecorderConfig
+    from services.recorder.service import Recorder
     from services.recorder.sink import RecordingSink
 
     def open_sink(rid, path, name, properties, start_wall_s):
@@ -451,7 +452,8 @@ def test_a_failed_segment_is_counted_and_the_next_one_written(tmp_path, monkeypa
 
 def test_the_lag_sample_and_the_tool_path_stay_bounded():
     from common.samples import Reservoir
-    from services.recorder.mapping import MAPPINGS, MapContext, MappingConfig
+    from services.recorder.config import MappingConfig
+    from services.recorder.mapping import MAPPINGS, MapContext
 
     r = Reservoir(10_000)
     x = np.random.default_rng(1).exponential(size=1_000_000)

@@ -523,7 +523,8 @@ class FakeSink:
 def _recorder(tmp_path, **kw):
     import logging
 
-    from services.recorder.service import Recorder, RecorderConfig
+    from services.recorder.config import RecorderConfig
+    from services.recorder.service import Recorder
 
     sinks: list[FakeSink] = []
 

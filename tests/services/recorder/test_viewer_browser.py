@@ -68,7 +68,7 @@ duration_s = 1.5
 # The supervisor's lockstep fail-safe (no score for 5 s of wall time) tripped before the box in
 # 2 of 4 runs on this 2-core machine at load 30: a starved predictor, and a picture of the
 # fail-safe instead of the detection. The picture is of the detection, so the test waits longer.
-SUPERVISOR = "lockstep_score_deadline_s = 60.0\n"
+SUPERVISOR = "[supervisor]\nlockstep_score_deadline_s = 60.0\n"
 DETECTION = Detection(detector="bigru", models_dir=str(REPO / "models"))  # the shipped set
 FIG7 = (
     "/predictor/force/measured",

@@ -12,7 +12,8 @@ import logging
 from common.keys import Keys
 from common.messages import Reason, Status
 from common.scenario import load_scenario
-from services.sim.service import SimService, SimServiceConfig
+from services.sim.config import SimServiceConfig
+from services.sim.service import SimService
 from tests.support.paths import SCENARIOS
 
 FLAT = SCENARIOS / "flat.toml"

@@ -138,7 +138,8 @@ def test_the_period_warning_names_a_schedule_the_threshold_was_not_calibrated_fo
     ],
 )
 def test_abnormal_config_rejects_bad_values(kw) -> None:
-    with pytest.raises(ConfigError, match="detector"):
+    (key,) = kw
+    with pytest.raises(ConfigError, match=rf"^{key} = .*: expected"):
         AbnormalConfig(**kw)
 
 
@@ -147,9 +148,9 @@ def test_mode_config_rejects_bad_values() -> None:
         ModeConfig(hold_s=3.0, probe_s=1.0)
     with pytest.raises(ConfigError, match="full_scale"):
         ModeConfig(full_scale=0.0)
-    with pytest.raises(ConfigError, match=r"contact_force_n.*force"):
+    with pytest.raises(ConfigError, match=r"contact_force_n = -1.0: expected .* ≥ 0 N"):
         ModeConfig(contact_force_n=-1.0)
-    with pytest.raises(ConfigError, match=r"contact_s.*time"):
+    with pytest.raises(ConfigError, match=r"contact_s = nan: expected .* ≥ 0 s"):
         ModeConfig(contact_s=float("nan"))
 
 
@@ -452,15 +453,17 @@ def test_learn_notes_detections_slower_than_the_papers_70_ms() -> None:
     assert verdict(evaluation) == ["friction at 25 s not detected"]  # slow is not a failure
 
 
-def test_an_episode_passes_its_supervisor_config_on() -> None:
+def test_an_episode_passes_its_config_file_to_every_service() -> None:
     from comply.launcher.detection import Detection
     from comply.launcher.episode import episode_services
 
     plain = episode_services("s.toml", "adaptive", Detection())
-    assert "--config" not in plain["supervisor"]
-    given = episode_services("s.toml", "adaptive", Detection(supervisor_config="sup.toml"))
-    i = given["supervisor"].index("--config")
-    assert given["supervisor"][i + 1] == "sup.toml"
+    assert all("--config" not in args for args in plain.values())
+    given = episode_services("s.toml", "adaptive", Detection(), config_file="comply.toml")
+    assert set(given) == {"sim", "controller", "supervisor", "predictor"}
+    for args in given.values():
+        i = args.index("--config")
+        assert args[i + 1] == str(Path("comply.toml").resolve())  # the services' cwd may differ
     i = plain["predictor"].index("--score-samples")
     assert plain["predictor"][i + 1] == "1" and "--reference-offset" not in plain["supervisor"]
     # The force_threshold baseline: |F − F_d| over its threshold, no tolerance beyond it.
@@ -509,18 +512,19 @@ def test_the_cause_shows_the_abnormal_score_beside_a_threshold_of_the_same_size(
     assert tr.cause == "abnormal score -0.0125 < -0.01"
 
 
-def test_learns_collection_config_is_a_supervisor_config_with_uninterruptible_recovery(
-    tmp_path,
-) -> None:
-    from common.config import load_toml
-    from comply.launcher.learn import COLLECT_SUPERVISOR
-    from services.supervisor.config import SupervisorConfig
+def test_learns_collection_config_is_the_users_with_uninterruptible_recovery(tmp_path) -> None:
+    from comply.config import load, render
+    from comply.launcher.learn import collect_config
 
+    user = tmp_path / "comply.toml"
+    user.write_text("[controller]\nkp_force = 0.02\n[supervisor.detector]\nthreshold = -0.01\n")
     path = tmp_path / "collect.toml"
-    path.write_text(COLLECT_SUPERVISOR)
-    config = load_toml(SupervisorConfig, path)
-    assert config.modes.interrupt_recovery is False
-    assert config.detector == SupervisorConfig().detector  # judged as in the rounds otherwise
+    path.write_text(render(collect_config(str(user))))
+    config = load(path)
+    assert config.supervisor.modes.interrupt_recovery is False
+    # Judged and controlled as in the rounds otherwise.
+    assert config.supervisor.detector == load(user).supervisor.detector
+    assert config.controller.kp_force == 0.02 and config.sim == load(user).sim
 
 
 def test_replay_names_a_missing_model_instead_of_failing(tmp_path, capsys) -> None:
@@ -554,8 +558,10 @@ def test_the_supervisors_command_line_overrides_its_config_file(tmp_path) -> Non
     base = ["--scenario", "s.toml"]
     default = config_from_args(parser.parse_args(base))
     assert (default.detector.threshold, default.detector.reference_offset) == (-0.0033, -0.5)
-    path = tmp_path / "sup.toml"
-    path.write_text("[detector]\nthreshold = -0.2\nreference_offset = -1.0\nhorizon_s = 2.0\n")
+    path = tmp_path / "comply.toml"
+    path.write_text(
+        "[supervisor.detector]\nthreshold = -0.2\nreference_offset = -1.0\nhorizon_s = 2.0\n"
+    )
     from_file = config_from_args(parser.parse_args([*base, "--config", str(path)]))
     assert (from_file.detector.threshold, from_file.detector.reference_offset) == (-0.2, -1.0)
     both = config_from_args(
@@ -563,10 +569,13 @@ def test_the_supervisors_command_line_overrides_its_config_file(tmp_path) -> Non
     )
     assert both.detector.reference_offset == 0.0 and both.detector.threshold == -0.2
     assert both.detector.horizon_s == 2.0  # the rest of the file stays
-    with pytest.raises(ConfigError, match="threshold"):
+    with pytest.raises(ConfigError, match=r"command line: supervisor.detector.threshold = 0.5"):
         config_from_args(parser.parse_args([*base, "--threshold", "0.5"]))
-    with pytest.raises(ConfigError, match="reference_offset"):
+    with pytest.raises(ConfigError, match=r"supervisor\.detector\.reference_offset = nan"):
         config_from_args(parser.parse_args([*base, "--reference-offset", "nan"]))
+    path.write_text("[detector]\nthreshold = -0.2\n")  # the supervisor's keys need their table
+    with pytest.raises(ConfigError, match=r"comply.toml: top-level key 'detector'"):
+        config_from_args(parser.parse_args([*base, "--config", str(path)]))
 
 
 def test_learn_passes_the_sample_period_and_window_to_every_model_it_trains() -> None:
@@ -591,7 +600,7 @@ def test_learn_passes_the_sample_period_and_window_to_every_model_it_trains() ->
         plan_from_args(p.parse_args([demo, "--start-models", "wipe@v7", "--window", "1"]))
 
 
-def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypatch) -> None:
+def test_learn_runs_every_episode_with_its_config_file(tmp_path, monkeypatch) -> None:
     import io
     from dataclasses import replace
 
@@ -602,20 +611,20 @@ def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypat
     seen = []
 
     def failing_episode(path, controller="adaptive", **kw):
-        seen.append((controller, kw.get("controller_config")))
+        seen.append((controller, kw.get("config_file")))
         return 1, None
 
     monkeypatch.setattr(learn_module, "run_episode", failing_episode)
     monkeypatch.setattr(collect, "run_episode", failing_episode)
-    config = tmp_path / "controller.toml"
-    config.write_text("feedforward_inertia = 1.0\n")
+    config = tmp_path / "comply.toml"
+    config.write_text("[controller]\nfeedforward_inertia = 1.0\n")
     demo, flat = "deploy/scenarios/demo.toml", "deploy/scenarios/flat.toml"
     rounds = LearnPlan(
         normal=(),
         disturbed=(demo,),
         start_models=("wipe@v7", "recovery@v6"),
         work_dir=str(tmp_path / "a"),
-        controller_config=str(config),
+        config_file=str(config),
     )
     with pytest.raises(ComplyError, match="round 1"):
         learn(rounds, out=io.StringIO())
@@ -623,8 +632,8 @@ def test_learn_runs_every_episode_with_its_controller_config(tmp_path, monkeypat
     with pytest.raises(ComplyError, match="collecting"):
         learn(normal, out=io.StringIO())
     assert seen == [("adaptive", str(config)), ("fixed_stiff", str(config))]
-    config.write_text("feedforward_inertia = 3.0\n")
-    with pytest.raises(ComplyError, match="feedforward_inertia"):
+    config.write_text("[controller]\nfeedforward_inertia = 3.0\n")
+    with pytest.raises(ComplyError, match=r"controller\.feedforward_inertia"):
         learn(replace(rounds, work_dir=str(tmp_path / "c")), out=io.StringIO())
     assert not (tmp_path / "c").exists()  # refused before anything ran
 
