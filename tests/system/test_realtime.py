@@ -9,6 +9,7 @@ import json
 
 import pytest
 
+from common.errors import ConfigError
 from common.scenario import load_scenario
 from comply.cli import build_parser
 from comply.launcher.detection import Detection
@@ -72,7 +73,7 @@ def test_command_ages_fold_into_buckets_that_sum_to_the_ticks():
 
 @pytest.mark.parametrize("window_s", [-1e-6, 0.00091, 0.002])
 def test_a_command_window_beyond_the_period_is_refused(window_s):
-    with pytest.raises(ValueError, match=r"0 to 0\.9 ms"):
+    with pytest.raises(ConfigError, match=r"command_window_s = .*: expected .* \[0, 0\.0009\] s"):
         SimServiceConfig(command_window_s=window_s)
     assert SimServiceConfig(command_window_s=0.0).command_window_s == 0.0  # the window off
 

@@ -157,7 +157,7 @@ def test_hot_swap_while_scoring(tmp_path):
     # A busy shared machine can stall the predictor for tens of ms; this test is about the
     # swap, so it lets the loop catch up on up to 2 s of telemetry instead of skipping.
     config = tmp_path / "predictor.toml"
-    config.write_text("max_lag_ticks = 2000\nscore_every_ticks = 100\n")
+    config.write_text("[predictor]\nmax_lag_ticks = 2000\nscore_every_ticks = 100\n")
     port = free_port()
     env = dict(os.environ, COMPLY_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", PYTHONUNBUFFERED="1")
     env.pop("ZENOH_CONFIG", None)
