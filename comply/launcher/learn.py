@@ -34,6 +34,7 @@ than the paper's 70 ms: another model cannot make the model of stiff wiping see 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 from dataclasses import asdict, dataclass, field, replace
@@ -71,6 +72,7 @@ class LearnPlan:
     train: the training options (model 1 selects normal windows, the others misbehaviour).
     config_file: the configuration file (``comply.toml``) of every episode's services, so the
         models describe the controller that will run with them; None: the defaults.
+    verbose: stream the services' logs of the judged episodes instead of a progress bar.
     """
 
     normal: tuple[str, ...]
@@ -87,6 +89,7 @@ class LearnPlan:
     threshold: float | None = None
     train: TrainConfig = field(default_factory=TrainConfig)
     config_file: str | None = None
+    verbose: bool = False
 
     def __post_init__(self) -> None:
         if not self.normal and not self.start_models:
@@ -187,20 +190,33 @@ def _detection(models: list[str], plan: LearnPlan):
 
 
 def _episode(
-    path: str, detection, dataset: Path, out, what: str, record_dir=None, config_file=None
+    path: str,
+    detection,
+    dataset: Path,
+    out,
+    what: str,
+    record_dir=None,
+    config_file=None,
+    verbose: bool = False,
 ):
     """One adaptive episode of scenario ``path``: its record, and its dataset written to
-    ``dataset``; ComplyError naming ``what`` if it fails."""
+    ``dataset``; ComplyError naming ``what`` if it fails. The services' logs go to ``out`` when
+    ``verbose``; else a progress bar of the episode and its events show on stderr, and the logs
+    only if it fails."""
+    logs = out if verbose else io.StringIO()
     code, record = run_episode(
         path,
         "adaptive",
-        out=out,
+        out=logs,
         record_dir=record_dir,
         detection=detection,
         config_file=config_file,
         dataset=True,
+        progress=None if verbose else sys.stderr,
     )
     if code != 0 or record is None or not record.complete:
+        if not verbose:
+            print(logs.getvalue()[-LOG_TAIL_CHARS:], file=sys.stderr)
         why = "" if record is None else f": {record.incomplete_reason}"
         raise ComplyError(f"learn: {what} {path} failed (exit {code}){why}")
     return record, write_dataset(dataset, episode_dataset(record, scenario_path=path))
@@ -219,6 +235,7 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
             path, detection, round_dir / f"{name}.parquet", out, f"round {k}, episode",
             record_dir=str(round_dir),
             config_file=plan.config_file,
+            verbose=plan.verbose,
         )  # fmt: skip
         evaluation = evaluate_record(record)
         problems = verdict(evaluation)
@@ -247,6 +264,10 @@ def _round(k: int, models: list[str], plan: LearnPlan, out) -> list[dict]:
     return results
 
 
+LOG_TAIL_CHARS = 6000
+"""Of a failed episode's service logs, this much of the end is printed."""
+
+
 def collect_config(config_file: str | None) -> ComplyConfig:
     """The configuration of the recovery-collection episodes: ``config_file``'s (or the
     defaults) with ``[supervisor.modes] interrupt_recovery = false``: every recovery runs to
@@ -268,7 +289,9 @@ def _collect_recoveries(k: int, models: list[str], paths: list[str], plan: Learn
         print(f"round {k}: {name}: collecting whole recoveries", file=out, flush=True)
         dataset = round_dir / f"{name}-recoveries.parquet"
         what = f"round {k}, collecting"
-        _, data = _episode(path, detection, dataset, out, what, config_file=str(config))
+        _, data = _episode(
+            path, detection, dataset, out, what, config_file=str(config), verbose=plan.verbose
+        )
         files.append(data)
     return files
 
@@ -398,6 +421,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("disturbed", nargs="+", help="scenario files the adaptive robot must pass")
     config_arg(p)
     p.add_argument(
+        "--verbose",
+        action="store_true",
+        help="stream the services' logs of the judged episodes instead of a progress bar",
+    )
+    p.add_argument(
         "--normal", nargs="+", default=(), help="scenario files of normal wiping (model 1)"
     )
     p.add_argument(
@@ -488,6 +516,7 @@ def plan_from_args(args: argparse.Namespace) -> LearnPlan:
         score_samples=given("score_samples"),
         threshold=args.threshold,
         config_file=args.config,
+        verbose=args.verbose,
         train=TrainConfig(
             epochs=args.epochs,
             sigma_floor_n=args.sigma_floor_n,
