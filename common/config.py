@@ -215,22 +215,6 @@ def load_table(cls: type[C], path: str | Path | None, table: str) -> C:
         raise ConfigError(f"{path}: {e}") from None
 
 
-def load_toml(cls: type[C], path: str | Path) -> C:
-    """Config ``cls`` from a TOML file whose top level is ``cls``'s keys (a scenario's tables,
-    a training recipe); errors name the file and the key."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: invalid TOML ({e})") from None
-    try:
-        return from_dict(cls, data)
-    except ConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
-
-
 def to_dict(config: Any) -> dict:
     """A config as plain values (for logs and evaluation files)."""
     return dataclasses.asdict(config)

@@ -438,10 +438,6 @@ class ForceImpedanceController:
         return self._H[0:3, 3].copy()
 
     @property
-    def _p(self) -> list[float]:
-        return self._H[0:3, 3].tolist()
-
-    @property
     def R_tool(self) -> np.ndarray:
         """The tool's rotation (3, 3) world of the last step."""
         return self._H[0:3, 0:3].copy()

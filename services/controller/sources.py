@@ -183,20 +183,16 @@ class PatternSource:
         """Keep the parameters in ``prm`` (a view of the controller's buffer) from now on."""
         _bind(self, st, prm, None)
 
-    def track_limit(self, free_air: float) -> float:
-        """Bound of the pull back [m/s]: ``track_velocity_limit_m_s`` in contact, blending up to
-        the far approach speed with ``free_air`` ((1 − contact ramp) · :func:`far_blend`), so
-        a tall surface is never wiped at the free-air speed."""
-        return free_air_bound(self._track_limit, free_air, self._fast)
-
     def velocity(
         self, phase: float, rate: float, p: list[float], k_src: float, free_air: float
     ) -> tuple[list[float], list[float], np.ndarray, np.ndarray | None]:
         """``(V_VMP, the pattern's own velocity, the path point (3,), its acceleration)``.
 
-        phase [loops], rate = d phase / dt [1/s], p the tool point (world), ``free_air`` as in
-        :meth:`track_limit`. The pattern's velocity and acceleration (in the task's axes, (2,);
-        None unless the inertia feed-forward is on) are returned for the feed-forward terms.
+        phase [loops], rate = d phase / dt [1/s], p the tool point (world), ``free_air`` the
+        share of free air ((1 − contact ramp) · :func:`far_blend`) with which the pull back's
+        bound blends up to the far approach speed. The pattern's velocity and acceleration (in
+        the task's axes, (2,); None unless the inertia feed-forward is on) are returned for the
+        feed-forward terms.
         """
         y = np.zeros((3, 2))
         vmp_eval_k(float(phase), float(rate), *self.vmp.kernel_args(), y, self.with_acceleration)
