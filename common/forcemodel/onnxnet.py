@@ -378,7 +378,7 @@ class OnnxForceNet:
         logits, mu, log_sigma = self.session.run(None, {"v": x, "judged": k})
         return logits, mu, log_sigma
 
-    def _scale_correction(self, v_judged: np.ndarray) -> float:
+    def scale_correction(self, v_judged: np.ndarray) -> float:
         """``ForceNet.scale_correction`` summed over the judged samples (k, input_dim)."""
         c = self.config
         if c.sigma_floor_share <= 0:
@@ -405,7 +405,7 @@ class OnnxForceNet:
         with np.errstate(all="ignore"):  # :func:`mixture_log_prob`, :func:`mixture_moments`
             log_w = _log_softmax(logits)
             score = float(_log_prob(log_w, mu, log_sigma, f_n).sum()) - k * self._log_std_sum
-            score += self._scale_correction(v[-k:])
+            score += self.scale_correction(v[-k:])
             mean, var = _moments(log_w[-1], mu[-1], log_sigma[-1])
             return score, mean * self.out_std + self.out_mean, np.sqrt(var) * self.out_std
 

@@ -78,6 +78,11 @@ class KeyedInbox:
                 out = [ready.popleft() for _ in range(limit)]
         return out
 
+    @property
+    def reading(self) -> bool:
+        """Whether the reader thread still runs (False once :meth:`close` returned)."""
+        return self._reader.is_alive()
+
     def close(self) -> None:
         """Undeclare the subscriber and wait for the reader thread to end (it must not wake in
         Zenoh after the interpreter finalized: see ``common.transport._end_readers``)."""

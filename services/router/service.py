@@ -119,7 +119,7 @@ class DeadPeerGuard:
         self._seen &= open_now
 
 
-def _user_timeout_ms(args: argparse.Namespace, conf) -> int:
+def user_timeout_ms(args: argparse.Namespace, conf) -> int:
     """``--tcp-user-timeout-ms``, or 3/4 of the deployment config's lease; 0: none."""
     if args.tcp_user_timeout_ms is not None:
         return max(0, args.tcp_user_timeout_ms)
@@ -153,7 +153,7 @@ def main(args: argparse.Namespace) -> int:
     stop = StopFlag()
     try:
         conf, listen = _config(args)
-        timeout_ms = _user_timeout_ms(args, conf)
+        timeout_ms = user_timeout_ms(args, conf)
         set_cpus(cpus_from_env("router"), log)  # it forwards the 1 kHz path
         set_rt_priority(rt_priority_from_env(), log)
         session = open_session(conf)

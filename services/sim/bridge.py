@@ -149,6 +149,21 @@ class SimRobot:
         self.disturbances = DisturbanceSchedule(w, scenario)
 
     @property
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model of the world."""
+        return self._m
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MuJoCo data of the world (its state)."""
+        return self._d
+
+    @property
+    def dof_index(self) -> np.ndarray:
+        """The MuJoCo dof addresses of the arm's joints, in joint order (7,)."""
+        return self._dof_idx
+
+    @property
     def t_sim(self) -> float:
         """Sim time of the current tick [s]."""
         return self.tick * self.dt_s

@@ -234,7 +234,8 @@ class SimService:
         self.episode_seq += 1
         self.pub_episode.put(msg.encode())
 
-    def _publish_state(self) -> Published:
+    def publish_state(self) -> Published:
+        """Publish the state of the robot's current tick (and log it for the bridge's log)."""
         robot, values = self.robot, self._values
         contact, held = robot.read_state(values)
         tick = robot.tick
@@ -299,7 +300,9 @@ class SimService:
         self.log_batches.command(row)
         return cmd
 
-    def _step(self, tau: np.ndarray | None) -> None:
+    def advance(self, tau: np.ndarray | None) -> None:
+        """Step the robot one tick with ``tau`` (None: hold), publishing the disturbances' events
+        it crossed."""
         for event, index in self.robot.step(tau):
             kind = self.scenario.disturbances[index].kind
             self.log.info("t=%.3f s %s %d (%s)", self.robot.t_sim, event, index, kind)
@@ -326,7 +329,7 @@ class SimService:
         self._publish_episode("start")
         return not stop
 
-    def _poll_statuses(self, first: bytes | None = None) -> None:
+    def take_statuses(self, first: bytes | None = None) -> None:
         """Take the waiting statuses (``first``, one already taken from the inbox, before
         them)."""
         waiting = self.statuses.drain()
@@ -356,7 +359,7 @@ class SimService:
 
     def _await_decision(self, tick: int, stop: StopFlag) -> None:
         """Lockstep barrier: the supervisor's status of ``tick`` (or a time-out)."""
-        self._poll_statuses()
+        self.take_statuses()
         if not self.decisions_live or self.decision_tick >= tick:
             return
         self.decision_waits += 1
@@ -381,7 +384,7 @@ class SimService:
             # Blocks until a status comes (no polling); wakes at least every STOP_CHECK_S.
             payload = self.statuses.recv(min(left, STOP_CHECK_S))
             if payload is not None:
-                self._poll_statuses(payload)
+                self.take_statuses(payload)
 
     def run_lockstep(self, n_ticks: int, stop: StopFlag) -> bool:
         """Lockstep episode; False if the controller stalled past ``max_stall_s``."""
@@ -389,7 +392,7 @@ class SimService:
         for _ in range(n_ticks):
             if stop:
                 return False
-            msg = self._publish_state()
+            msg = self.publish_state()
             t_sent = time.monotonic()
             waited = 0.0
             while True:
@@ -411,7 +414,7 @@ class SimService:
             # The step applies the command of this tick, whatever the decision on it: it runs
             # while the predictor and the supervisor judge the tick, and the next state goes
             # out once their decision has (the controller gets the mode first).
-            self._step(cmd.tau)
+            self.advance(cmd.tau)
             every = cfg.decision_every_ticks
             if every and msg.tick % every == 0:
                 self._await_decision(msg.tick, stop)
@@ -425,7 +428,7 @@ class SimService:
         t0 = time.monotonic()
         deadline = t0 + cfg.first_command_s
         resend = t0 + cfg.resend_after_s
-        msg = self._publish_state()
+        msg = self.publish_state()
         try:
             while not stop and (now := time.monotonic()) < deadline:
                 if now >= resend:  # lost, or the controller has no task yet: ask again
@@ -473,7 +476,7 @@ class SimService:
             if t_prev is not None:
                 self.periods_s.append(now - t_prev)
             t_prev = now
-            msg = self._publish_state()
+            msg = self.publish_state()
             self._remember_published(msg, now)
             if window:
                 pause = t_next + window - time.perf_counter()
@@ -486,11 +489,11 @@ class SimService:
                     self._time_command(cmd, time.perf_counter())
             if latest is None:
                 ages.count_none()
-                self._step(None)
+                self.advance(None)
                 continue
             age = msg.tick - latest.tick  # ≥ 0: a command ahead of the state was rejected
             ages.count(age)
-            self._step(latest.tau if age <= watchdog else None)
+            self.advance(latest.tau if age <= watchdog else None)
         return True
 
     def summary(self, wall_s: float) -> dict:

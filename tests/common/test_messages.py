@@ -34,6 +34,7 @@ from common.messages import (
     Vec,
     decode_any,
     message,
+    row_fields,
 )
 from tests.support.paths import REPO
 
@@ -98,9 +99,7 @@ def _example_value(spec: messages.Spec, i: int) -> Any:
 
 def derived_example(cls: type[Message]) -> Message:
     """An instance of ``cls`` with every field (defaults included) set from its spec."""
-    return cls(
-        **{name: _example_value(spec, i) for i, (name, spec) in enumerate(cls._codec.fields)}
-    )  # type: ignore[call-arg]
+    return cls(**{name: _example_value(spec, i) for i, (name, spec) in enumerate(row_fields(cls))})  # type: ignore[call-arg]
 
 
 # Hand-written where a realistic message reads better; every other class gets derived_example.
@@ -181,7 +180,7 @@ def _field_strategy(spec: messages.Spec) -> st.SearchStrategy[Any]:
 
 
 def messages_of(cls: type[Message]) -> st.SearchStrategy[Message]:
-    return st.builds(cls, **{name: _field_strategy(spec) for name, spec in cls._codec.fields})  # type: ignore[call-arg]
+    return st.builds(cls, **{name: _field_strategy(spec) for name, spec in row_fields(cls)})  # type: ignore[call-arg]
 
 
 _scalars = (
@@ -232,7 +231,7 @@ def _bits(value: Any) -> Any:
 
 def _assert_bit_identical(a: Message, b: Message) -> None:
     assert type(a) is type(b)
-    for name in a._codec.names:
+    for name in tuple(n for n, _ in row_fields(a)):
         assert _bits(getattr(a, name)) == _bits(getattr(b, name)), name
 
 
@@ -267,7 +266,7 @@ def test_payload_layout() -> None:
     assert list(m)[:5] == ["v", "type", "seq", "t_sim", "t_wall"]
     assert m["v"] == SCHEMA_VERSION and m["type"] == "state"
     assert m["q"] == np.linspace(-1.0, 1.0, 7).astype("<f8").tobytes()
-    assert set(m) == {"v", "type", *State._codec.names}
+    assert set(m) == {"v", "type", *tuple(n for n, _ in row_fields(State))}
 
 
 def test_equality() -> None:
@@ -498,7 +497,7 @@ def test_each_field_removed_or_non_finite(cls: type[Message]) -> None:
     for key in m:
         e = _rejected(cls.decode, _pack({k: v for k, v in m.items() if k != key}))
         assert e.reason is Reason.MISSING_FIELD and key in str(e)
-    for name, spec in cls._codec.fields:
+    for name, spec in row_fields(cls):
         for bad in (math.nan, math.inf, -math.inf):
             if isinstance(spec, Float):
                 wire: Any = bad
@@ -559,7 +558,7 @@ def test_wrong_type_tag(cls: type[Message], tag: Any) -> None:
             assert _rejected(other.decode, EXAMPLES[cls].encode()).reason is Reason.TYPE_TAG
 
 
-_KEYS = sorted({"v", "type", *(n for c in CLASSES for n in c._codec.names)})
+_KEYS = sorted({"v", "type", *(n for c in CLASSES for n in tuple(n for n, _ in row_fields(c)))})
 
 
 @settings(max_examples=300, deadline=None)
@@ -649,7 +648,7 @@ def test_protocol_doc_lists_every_message_and_field() -> None:
         assert heading in doc, heading
         # The class's own section, up to the next heading: a field named elsewhere does not count.
         section = doc.split(heading, 1)[1].split("\n#", 1)[0]
-        for name in cls._codec.names:
+        for name in tuple(n for n, _ in row_fields(cls)):
             if name not in header:
                 assert f"\n| `{name}` |" in section, (cls.TAG, name)
         assert f"| `{cls.__name__}` | yes |" in doc, f"{cls.TAG}: key table row not marked built"

@@ -81,7 +81,7 @@ def field_values(spec: messages.Spec, raw: bool) -> st.SearchStrategy[Any]:
 
 
 def fields_of(cls: type[Message], raw: bool) -> st.SearchStrategy[dict[str, Any]]:
-    strategies = {name: field_values(spec, raw) for name, spec in cls._codec.fields}
+    strategies = {name: field_values(spec, raw) for name, spec in row_fields(cls)}
     if cls is messages.Score:  # models, weights and per-model scores of one length
         strategies["references"] = st.just(())
     return st.fixed_dictionaries(strategies)
@@ -203,7 +203,7 @@ def outcome(decoder, payload: Any) -> Any:
         msg = decoder(payload)
     except InvalidMessage as e:
         return ("rejected", e.reason, str(e))
-    return (type(msg), tuple(_bits(getattr(msg, n)) for n in msg._codec.names))
+    return (type(msg), tuple(_bits(getattr(msg, n)) for n in tuple(n for n, _ in row_fields(msg))))
 
 
 def row_outcome(decoder, payload: Any) -> Any:
@@ -240,7 +240,7 @@ def example(cls: type[Message]) -> Message:
     overflows: test_finite_values_whose_sum_overflows_are_accepted)."""
     rng = np.random.default_rng(len(cls.TAG))
     fields: dict[str, Any] = {}
-    for name, spec in cls._codec.fields:
+    for name, spec in row_fields(cls):
         if isinstance(spec, messages.Int):
             fields[name] = min(max(5, spec.ge), spec.le)
         elif isinstance(spec, messages.Float):
@@ -267,7 +267,7 @@ def test_the_fast_path_decodes_the_common_case(cls: type[Message]) -> None:
     m = msgpack.unpackb(msg.encode(), raw=False)
     fast = cls._codec.fast_decode(m)
     assert fast is not None and fast == msg
-    for name in cls._codec.names:
+    for name in tuple(n for n, _ in row_fields(cls)):
         value = getattr(fast, name)
         if isinstance(value, np.ndarray):
             assert not value.flags.writeable and value.dtype == np.float64

@@ -87,14 +87,14 @@ def test_router_user_timeout_is_below_the_lease(host):
     conf = _parse(ZENOH_DIR / host / "router.json5")
     deployed = argparse.Namespace(zenoh_config="router.json5", tcp_user_timeout_ms=None)
     assert (
-        router._user_timeout_ms(deployed, conf)
+        router.user_timeout_ms(deployed, conf)
         == 1500
         == _json(conf, "transport/link/tx/lease") * 3 // 4
     )
     embedded = argparse.Namespace(zenoh_config=None, tcp_user_timeout_ms=None)
-    assert router._user_timeout_ms(embedded, conf) == 0  # loopback only: left alone
+    assert router.user_timeout_ms(embedded, conf) == 0  # loopback only: left alone
     deployed.tcp_user_timeout_ms = 0
-    assert router._user_timeout_ms(deployed, conf) == 0  # off on request
+    assert router.user_timeout_ms(deployed, conf) == 0  # off on request
 
 
 @pytest.mark.parametrize("host", HOSTS)

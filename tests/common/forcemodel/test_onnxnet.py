@@ -144,7 +144,7 @@ def test_the_exported_graph_is_the_torch_network(arch):
             got, want = served.window(v, f, k), torch_model_window(net, v, f, k)
             # The floor share's correction is the same float64 number on both paths; the
             # log-density it is added to is what float32 rounds (relative to it).
-            corr = served._scale_correction(v[-(k or net.config.window) :])
+            corr = served.scale_correction(v[-(k or net.config.window) :])
             assert got[0] - corr == pytest.approx(want[0] - corr, rel=1e-6)
             np.testing.assert_allclose(got[1], want[1], rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(got[2], want[2], rtol=1e-6, atol=1e-6)
@@ -163,7 +163,7 @@ def test_the_floor_share_bounds_each_samples_sigma_by_its_commanded_force():
     corr = net.scale_correction(v)[0]
     np.testing.assert_allclose(corr.numpy(), 3 * np.log(np.maximum(want.numpy(), 1.0)), rtol=1e-6)
     served = OnnxForceNet(export_onnx(net), net, "test")
-    assert served._scale_correction(v[0, -2:].numpy()) == pytest.approx(float(corr[-2:].sum()))
+    assert served.scale_correction(v[0, -2:].numpy()) == pytest.approx(float(corr[-2:].sum()))
     with pytest.raises(ModelError, match="sigma_floor_share needs the commanded force"):
         NetConfig(input_dim=4, sigma_floor_share=0.1)
     with pytest.raises(ModelError, match="target_input"):

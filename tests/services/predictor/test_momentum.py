@@ -28,7 +28,7 @@ def _telemetry(push_body: str | None, ticks: int = 300, gap_at: int | None = Non
     150 on; the state's q, dq, tau_measured and wrench in each message. ``gap_at``: that tick's
     message is left out."""
     sim = SimRobot(scenario_from_dict(FREE))
-    m, d = sim._m, sim._d
+    m, d = sim.model, sim.data
     body = None if push_body is None else m.body(push_body).id
     q0 = sim.state().q
     out = []
@@ -39,7 +39,7 @@ def _telemetry(push_body: str | None, ticks: int = 300, gap_at: int | None = Non
             out.append(dataclasses.replace(tel, q=s.q, dq=s.dq, tau_measured=s.tau_measured))
         if body is not None and k >= 150:
             d.xfrc_applied[body, :3] = PUSH_N
-        sim.step(d.qfrc_bias[sim._dof_idx] + 200.0 * (q0 - s.q) - 20.0 * s.dq)
+        sim.step(d.qfrc_bias[sim.dof_index] + 200.0 * (q0 - s.q) - 20.0 * s.dq)
     return out
 
 
@@ -111,7 +111,7 @@ def test_a_scenario_drag_on_a_link_is_what_the_baseline_sees(body):
     drag = {"kind": "drag", "at_s": 0.1, "duration_s": 0.4, "force_n": 20.0,
             "direction": [0.0, 1.0, 0.0], "ramp_s": 0.05, "body": body}  # fmt: skip
     sim = SimRobot(scenario_from_dict({**FREE, "disturbances": [drag]}))
-    d = sim._d
+    d = sim.data
     q0 = sim.state().q
     telemetry, wrench = [], []
     for k in range(400):
@@ -119,7 +119,7 @@ def test_a_scenario_drag_on_a_link_is_what_the_baseline_sees(body):
         tel = synthetic_telemetry(k, np.zeros(6), s.wrench_tool)
         telemetry.append(dataclasses.replace(tel, q=s.q, dq=s.dq, tau_measured=s.tau_measured))
         wrench.append(np.linalg.norm(s.wrench_tool[:3]))
-        sim.step(d.qfrc_bias[sim._dof_idx] + 200.0 * (q0 - s.q) - 20.0 * s.dq)
+        sim.step(d.qfrc_bias[sim.dof_index] + 200.0 * (q0 - s.q) - 20.0 * s.dq)
     _, scores = _scores(telemetry)
     during = [v for t, v in scores.items() if 200 <= t < 450]
     if body == "tool":

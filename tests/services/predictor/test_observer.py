@@ -33,7 +33,7 @@ def _run(
     observer's residual, its residual without the tool's wrench, and the push's joint torques
     Jᵀ F, at the last tick. ``swing`` scales the swing (0: the arm holds still)."""
     sim = SimRobot(scenario_from_dict(FREE))
-    m, d = sim._m, sim._d
+    m, d = sim.model, sim.data
     observer = MomentumObserver(RobotModel(sim.world.tool), gain_per_s=gain)
     q0 = sim.state().q
     body = None if force_body is None else m.body(force_body).id
@@ -46,13 +46,13 @@ def _run(
         if body is not None and k >= 100:
             d.xfrc_applied[body, :3] = force_n
         q_ref = q0 + swing * WAVE * np.sin(2.0 * np.pi * k * sim.dt_s)
-        tau = d.qfrc_bias[sim._dof_idx] + 200.0 * (q_ref - s.q) - 20.0 * s.dq
+        tau = d.qfrc_bias[sim.dof_index] + 200.0 * (q_ref - s.q) - 20.0 * s.dq
         sim.step(tau)
     expected = np.zeros(7)
     if body is not None:
         mujoco.mj_forward(m, d)
         mujoco.mj_jac(m, d, jacp, jacr, d.xipos[body], body)
-        expected = jacp[:, sim._dof_idx].T @ force_n
+        expected = jacp[:, sim.dof_index].T @ force_n
     return residual, without_tool, expected
 
 

@@ -257,7 +257,7 @@ def test_a_sample_wakes_a_waiting_loop(session):
 def test_close_ends_the_reader_thread(session):
     inbox = KeyedInbox(session, "test/keyed/close/**", capacity=16)
     inbox.close()
-    assert not inbox._reader.is_alive()
+    assert not inbox.reading
     assert inbox.wait(0.01) == []
 
 

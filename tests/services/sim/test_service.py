@@ -40,16 +40,16 @@ def test_a_status_is_judged_against_the_newest_published_state(session):
     config = SimServiceConfig(await_services=(), decision_every_ticks=11)
     sim = SimService(load_scenario(FLAT), session, keys, config, logging.getLogger("test"))
     try:
-        sim._publish_state()  # tick 0
-        sim._step(None)  # simulated tick 1, not yet published
+        sim.publish_state()  # tick 0
+        sim.advance(None)  # simulated tick 1, not yet published
         assert sim.robot.tick == 1 and sim.published_tick == 0
-        sim._poll_statuses(status(1))  # a decision on a state nobody has seen
+        sim.take_statuses(status(1))  # a decision on a state nobody has seen
         assert sim.status_stats.rejected.get(Reason.FUTURE) == 1
         assert sim.decision_tick == -1 and not sim.decisions_live
-        sim._poll_statuses(status(0))
+        sim.take_statuses(status(0))
         assert sim.decision_tick == 0 and sim.decisions_live
-        sim._publish_state()  # tick 1 published: now its decision is taken
-        sim._poll_statuses(status(1))
+        sim.publish_state()  # tick 1 published: now its decision is taken
+        sim.take_statuses(status(1))
         assert sim.decision_tick == 1
         assert sim.status_stats.total_rejected == 1
     finally:
