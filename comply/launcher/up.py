@@ -13,6 +13,7 @@ from comply.launcher.detection import (
     CONTROLLERS,
     config_arg,
 )
+from comply.launcher.episode import telemetry_every
 from comply.launcher.launcher import SERVICE_ORDER, LaunchPlan, run
 from comply.paths import DEMO_SCENARIO, MODELS_DIR
 
@@ -71,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _parse_services(
-    text: str, scenario: str, controller: str, models: str = ""
+    text: str, scenario: str, controller: str, models: str = "", score_every_ticks: int = 11
 ) -> dict[str, list[str]]:
     names = [s.strip() for s in text.split(",") if s.strip()]
     unknown = [n for n in names if n not in SERVICE_ORDER]
@@ -88,6 +89,10 @@ def _parse_services(
         "recorder": ["--scenario", scenario],
         "predictor": ["--models", models, "--models-dir", str(MODELS_DIR)],
     }
+    if "predictor" in names:  # as comply eval: the decision barrier at every score's tick
+        args["sim"] += ["--decision-every", str(score_every_ticks)]
+        args["controller"] += ["--telemetry-every", str(telemetry_every(score_every_ticks))]
+        args["predictor"] += ["--score-every-ticks", str(score_every_ticks)]
     return {n: args[n] for n in names}
 
 
@@ -95,14 +100,16 @@ def main(args: argparse.Namespace) -> int:
     """``comply up``: the services as processes, one episode, the sim's summary."""
     try:
         scenario = load_scenario(args.scenario)  # fail before any process starts
-        load(args.config)
+        every = load(args.config).predictor.score_every_ticks
     except ComplyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     del scenario  # validated; every service loads it itself
     if (args.viewer or args.connect) and "recorder" not in args.services.split(","):
         args.services += ",recorder"
-    services = _parse_services(args.services, args.scenario, args.controller, args.models)
+    services = _parse_services(
+        args.services, args.scenario, args.controller, args.models, score_every_ticks=every
+    )
     for service_argv in services.values():
         service_argv += service_args(args.config)
     if args.viewer and "recorder" in services:

@@ -155,42 +155,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--models",
         default=None,
-        help="comma-separated models to serve, name or name@vN (default: none)",
+        help="comma-separated models to serve, name or name@vN (default [predictor] models: none)",
     )
-    parser.add_argument("--models-dir", default=None, help="model repository (default models)")
+    parser.add_argument(
+        "--models-dir",
+        default=None,
+        help="model repository (default [predictor] models_dir, models)",
+    )
     parser.add_argument(
         "--score-every-ticks",
         type=int,
         default=None,
-        help=f"score every Nth control tick (default {PredictorConfig.score_every_ticks})",
+        help="score every Nth control tick (default [predictor] score_every_ticks, "
+        f"{PredictorConfig.score_every_ticks})",
     )
     parser.add_argument(
         "--force-threshold-n",
         type=float,
         default=None,
-        help="threshold of the force_threshold baseline on |F - F_d| (default 5 N)",
+        help="threshold of the force_threshold baseline on |F - F_d| (default [predictor] "
+        f"force_threshold_n, {PredictorConfig.force_threshold_n:g} N)",
     )
     parser.add_argument(
         "--momentum-threshold-nm",
         type=float,
         default=None,
         help="threshold of the momentum baseline on a joint's external torque, the tool's "
-        f"wrench taken out (default {MOMENTUM_THRESHOLD_NM:g} N·m)",
+        "wrench taken out (default [predictor] momentum_threshold_nm, "
+        f"{MOMENTUM_THRESHOLD_NM:g} N·m)",
     )
     parser.add_argument(
         "--score-samples",
         type=int,
         default=None,
-        help="newest samples of each window that are judged, 0 = the whole window (default 1)",
+        help="newest samples of each window that are judged, 0 = the whole window (default "
+        "[predictor] score_samples, 1)",
     )
     parser.add_argument(
-        "--weights", default=None, help="comma-separated sum-rule weights (default uniform)"
+        "--weights",
+        default=None,
+        help="comma-separated sum-rule weights (default [predictor] weights: uniform)",
     )
     parser.add_argument(
         "--watch",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="load newer versions of served models from the repository by themselves",
+        help="load newer versions of served models from the repository by themselves (default "
+        "[predictor] watch, off)",
     )
 
 

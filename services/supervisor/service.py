@@ -55,20 +55,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply supervisor``."""
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
     parser.add_argument(
-        "--threshold", type=float, default=None, help="abnormal-score threshold (overrides config)"
+        "--threshold",
+        type=float,
+        default=None,
+        help="abnormal-score threshold (default [supervisor.detector] threshold, -0.0033)",
     )
     parser.add_argument(
         "--reference-offset",
         type=float,
         default=None,
-        help="tolerance the deficit is measured from (overrides detector.reference_offset)",
+        help="tolerance the deficit is measured from (default [supervisor.detector] "
+        "reference_offset, -0.5)",
     )
     parser.add_argument(
         "--score-every-ticks",
         type=int,
         default=None,
-        help="scoring period the threshold was calibrated for, in control ticks (overrides "
-        "detector.score_every_ticks; default 11)",
+        help="scoring period the threshold was calibrated for, in control ticks (default "
+        "[supervisor.detector] score_every_ticks, 11)",
     )
     add_common_arguments(parser)
 

@@ -375,3 +375,31 @@ def test_comply_up_passes_the_config_file_to_every_service(tmp_path, monkeypatch
         assert argv[-2:] == ["--config", str(tmp_path.resolve() / "c.toml")]
     assert cli.main(["up", "--scenario", scenario]) == 0
     assert all("--config" not in argv for argv in plans[1].services.values())
+    assert "--decision-every" not in plans[1].services["sim"]  # no predictor: no barrier
+
+
+def test_comply_up_with_a_predictor_sets_the_decision_barrier_as_eval_does(tmp_path, monkeypatch):
+    import comply.launcher.up as up_module
+    from comply import cli
+
+    plans = []
+
+    class NoLauncher:
+        def lines_of(self, name):
+            return []
+
+    monkeypatch.setattr(up_module, "run", lambda plan: (plans.append(plan), (0, NoLauncher()))[1])
+    scenario = str(ROOT / "deploy/scenarios/flat.toml")
+    services = ["--services", "sim,controller,supervisor,predictor"]
+    assert cli.main(["up", "--scenario", scenario, *services]) == 0
+    sim, controller = plans[0].services["sim"], plans[0].services["controller"]
+    assert sim[sim.index("--decision-every") + 1] == "11"
+    assert controller[controller.index("--telemetry-every") + 1] == "11"
+    (tmp_path / "c.toml").write_text("[predictor]\nscore_every_ticks = 33\n")
+    assert (
+        cli.main(["up", "--scenario", scenario, *services, "--config", str(tmp_path / "c.toml")])
+        == 0
+    )
+    sim, controller = plans[1].services["sim"], plans[1].services["controller"]
+    assert sim[sim.index("--decision-every") + 1] == "33"
+    assert controller[controller.index("--telemetry-every") + 1] == "33"
