@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 from dataclasses import fields, replace
 
 import pytest
@@ -150,3 +151,22 @@ def test_the_detection_options_default_to_the_files_predictor_table(tmp_path) ->
     path.write_text("[predictor]\nscore_every_ticks = 0\n")
     with pytest.raises(ConfigError, match=r"predictor\.score_every_ticks = 0"):
         detection_from_args(parser.parse_args(["--config", str(path)]))
+
+
+def test_every_key_is_documented_where_it_is_defined() -> None:
+    import inspect
+
+    def undocumented(config, path: str) -> list[str]:
+        doc = inspect.getdoc(type(config)) or ""
+        missing = []
+        for f in fields(config):
+            value = getattr(config, f.name)
+            if not re.search(rf"\b{f.name}\b", doc):
+                missing.append(f"{path}.{f.name}")
+            if hasattr(value, "__dataclass_fields__"):
+                missing += undocumented(value, f"{path}.{f.name}")
+        return missing
+
+    c = ComplyConfig()
+    missing = [key for f in fields(c) for key in undocumented(getattr(c, f.name), f.name)]
+    assert missing == []
