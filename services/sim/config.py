@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 from common.bridge_log import DEFAULT_EVERY_TICKS
 from common.config import check, setting
+from common.errors import ConfigError
+from common.keys import SERVICES
 from common.messages import BATCH_MAX_ROWS
 
 
@@ -50,3 +52,10 @@ class SimServiceConfig:
 
     def __post_init__(self) -> None:
         check(self)
+        for name in self.await_services:
+            if name not in SERVICES or name == "sim":
+                allowed = ", ".join(s for s in SERVICES if s != "sim")
+                raise ConfigError(
+                    f"await_services: {name!r} is no service the bridge can wait for; "
+                    f"allowed: {allowed}"
+                )

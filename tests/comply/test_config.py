@@ -84,6 +84,10 @@ def test_a_file_may_leave_out_tables_and_keys(tmp_path) -> None:
         ("[controller.timing]\nmode_timeout_s = 0\n", "controller.timing.mode_timeout_s = 0"),
         ("[controller]\ntiming = 3\n", "controller.timing: expected a table"),
         ("[sim]\nawait_services = 'controller'\n", "sim.await_services = 'controller': expected a"),
+        (
+            "[sim]\nawait_services = ['controler']\n",
+            "sim.await_services: 'controler' is no service",
+        ),
         ("[predictor]\nmodels = ['a', 'a@v2']\n", "predictor.models: a listed twice"),
         ("[supervisor.detector]\nthreshold = 0.1\n", "supervisor.detector.threshold = 0.1"),
         ("[supervisor.modes]\nprobe_s = 0.1\n", "supervisor.modes.probe_s = 0.1: must be ≥ hold_s"),
