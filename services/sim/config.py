@@ -37,6 +37,10 @@ class SimServiceConfig:
         before it takes the commands that came and steps, so that the controller's answer to
         that very state is applied at its tick (age 0); an answer that comes later is taken at
         the next tick (age 1).
+    command_delay_ticks: lockstep: apply at each tick the command answered to the state this
+        many ticks earlier (the bridge holds for the first ones), as a robot whose command path
+        lags by that many control periods; the measure of the control law's latency tolerance
+        (``docs/bridge.md``). 0: each tick's own command.
     """
 
     await_services: tuple[str, ...] = setting(("controller",))
@@ -49,6 +53,7 @@ class SimServiceConfig:
     decision_timeout_s: float = setting(10.0, gt=0, unit="s")
     log_every_ticks: int = setting(DEFAULT_EVERY_TICKS, ge=1, le=BATCH_MAX_ROWS)
     command_window_s: float = setting(0.0006, ge=0, le=0.0009, unit="s")
+    command_delay_ticks: int = setting(0, ge=0, le=1000)
 
     def __post_init__(self) -> None:
         check(self)

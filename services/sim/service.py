@@ -389,6 +389,8 @@ class SimService:
     def run_lockstep(self, n_ticks: int, stop: StopFlag) -> bool:
         """Lockstep episode; False if the controller stalled past ``max_stall_s``."""
         cfg = self.config
+        delay = cfg.command_delay_ticks
+        answered: deque[np.ndarray] = deque(maxlen=delay + 1)  # the newest commands' torques
         for _ in range(n_ticks):
             if stop:
                 return False
@@ -410,11 +412,17 @@ class SimService:
                 if cmd is not None:
                     self.late_commands += 1  # an answer to a state already answered
             self.command_wait_s.append(time.monotonic() - t_sent)
-            self.ages.count(0)  # the command of this very tick
-            # The step applies the command of this tick, whatever the decision on it: it runs
-            # while the predictor and the supervisor judge the tick, and the next state goes
-            # out once their decision has (the controller gets the mode first).
-            self.advance(cmd.tau)
+            # The step applies the command of this tick (with a command delay, of the tick that
+            # many before), whatever the decision on it: it runs while the predictor and the
+            # supervisor judge the tick, and the next state goes out once their decision has
+            # (the controller gets the mode first).
+            answered.append(cmd.tau)
+            if len(answered) > delay:
+                self.ages.count(delay)
+                self.advance(answered[0])
+            else:
+                self.ages.count_none()  # no command of that age yet: hold
+                self.advance(None)
             every = cfg.decision_every_ticks
             if every and msg.tick % every == 0:
                 self._await_decision(msg.tick, stop)

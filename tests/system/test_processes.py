@@ -17,6 +17,8 @@ import pytest
 from common.keys import Keys
 from common.messages import State
 from common.transport import free_port, open_session, router_config
+from comply.launcher.detection import NO_DETECTION
+from comply.launcher.episode import cut_scenario, run_eval
 from comply.launcher.launcher import Launcher, LaunchPlan, run
 from tests.support.paths import REPO
 
@@ -403,3 +405,25 @@ def test_comply_up_with_a_predictor_sets_the_decision_barrier_as_eval_does(tmp_p
     sim, controller = plans[1].services["sim"], plans[1].services["controller"]
     assert sim[sim.index("--decision-every") + 1] == "33"
     assert controller[controller.index("--telemetry-every") + 1] == "33"
+
+
+@pytest.mark.processes
+def test_a_command_delay_applies_at_each_tick_the_command_of_that_many_ticks_before(tmp_path):
+    scenario = cut_scenario(ROOT / "deploy/scenarios/flat.toml", 3.0, tmp_path)
+    config = tmp_path / "delay.toml"
+    config.write_text("[sim]\ncommand_delay_ticks = 4\n")
+    runs = {}
+    for name, file in (("delayed", config), ("prompt", None)):
+        code, runs[name] = run_eval(
+            str(scenario),
+            out=io.StringIO(),
+            detection=NO_DETECTION,
+            config_file=None if file is None else str(file),
+        )
+        assert code == 0 and runs[name]["complete"]
+    ages = runs["delayed"]["loop"]["command_age"]
+    assert ages["by_age"]["none"] == 4  # held until the first command is 4 ticks old
+    assert ages["by_age"]["3-5"] == ages["ticks"] - 4 and ages["max_ticks"] == 4
+    assert runs["prompt"]["loop"]["command_age"]["by_age"]["0"] == ages["ticks"]
+    # The same law on a lagging robot moves otherwise: the peak force of the landing differs.
+    assert runs["delayed"]["peak_contact_force_n"] != runs["prompt"]["peak_contact_force_n"]
