@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         hop_ticks=cfg.hop_ticks,
         val_fraction=cfg.val_fraction,
         seed=cfg.seed,
+        inputs=cfg.input_features,
     )
     v, f = torch.from_numpy(split.train.v), torch.from_numpy(split.train.f)
     print(
@@ -105,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     for t in threads:
         torch.manual_seed(0)
         net = ForceNet(cfg.net_config())
-        net.set_normalisation(v.reshape(-1, 6), f.reshape(-1, 3))
+        net.set_normalisation(v.reshape(-1, v.shape[-1]), f.reshape(-1, 3))
         opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
         variants[t] = (net, opt, torch.Generator().manual_seed(0), [], [])
     load = OtherLoad().start()
