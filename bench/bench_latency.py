@@ -25,8 +25,8 @@ from comply.launcher.detection import NO_DETECTION
 from comply.launcher.episode import cut_scenario, run_eval
 
 ROOT = Path(__file__).resolve().parent.parent
-DELAYS = (0, 1, 2, 3, 4, 5, 6, 8, 10, 12)
-QUICK_DELAYS = (0, 2, 4)
+DELAYS = (0, 2, 4, 8, 12, 14, 16, 18, 20, 30, 50)
+QUICK_DELAYS = (0, 14, 18)
 
 
 def episode(scenario: Path, delay: int, controller: str, folder: Path) -> dict:
