@@ -75,12 +75,19 @@ def setting(
     le: float | None = None,
     lt: float | None = None,
     unit: str = "",
+    doc: str = "",
 ) -> Any:
     """A config field: its ``default`` and, for numbers (and each number of a tuple), the range
-    :func:`check` enforces. Numbers are always finite. (A nested table is a plain
-    ``field(default_factory=...)``.)"""
+    :func:`check` enforces. Numbers are always finite. ``doc``: the key's one-line help, for a
+    class whose command line is built from its fields (:func:`field_doc`). (A nested table is a
+    plain ``field(default_factory=...)``.)"""
     bounds = Bounds(ge=ge, gt=gt, le=le, lt=lt, unit=unit)
-    return dataclasses.field(default=default, metadata={_BOUNDS: bounds})
+    return dataclasses.field(default=default, metadata={_BOUNDS: bounds, "doc": doc})
+
+
+def field_doc(f: dataclasses.Field) -> str:
+    """The ``doc`` a :func:`setting` field was declared with ("" if none)."""
+    return f.metadata.get("doc", "")
 
 
 @functools.cache

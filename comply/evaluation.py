@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.config import check, setting
 from common.pattern import pattern_uv
 
 
@@ -31,10 +32,13 @@ class EvalConfig:
         counts as its detection [s] (a lost contact is noticed when the surface comes back).
     """
 
-    warmup_s: float = 2.0
-    after_disturbance_s: float = 5.0
-    path_samples: int = 2000
-    detect_after_s: float = 0.5
+    warmup_s: float = setting(2.0, ge=0, unit="s")
+    after_disturbance_s: float = setting(5.0, ge=0, unit="s")
+    path_samples: int = setting(2000, ge=16, le=1_000_000)
+    detect_after_s: float = setting(0.5, ge=0, unit="s")
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 def normal_mask(

@@ -23,7 +23,7 @@ import math
 import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.config import check, field_doc, setting
 from common.errors import ComplyError, ConfigError, ModelError
 from common.forcemodel.net import ForceNet, NetConfig, nll_loss
 from common.forcemodel.onnxnet import CHECK_WINDOWS
@@ -45,7 +46,8 @@ if TYPE_CHECKING:
 
 
 def _opt(default: Any, doc: str, lo: float | None = None, hi: float | None = None):
-    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi})
+    """A :func:`~common.config.setting` in [lo, hi] with its help text."""
+    return setting(default, ge=lo, le=hi, doc=doc)
 
 
 @dataclass(frozen=True)
@@ -156,15 +158,10 @@ class TrainConfig:
             raise ConfigError(f"train.select = {self.select!r}; allowed: {', '.join(SELECTIONS)}")
         if self.inputs not in INPUT_SETS:
             raise ConfigError(f"train.inputs = {self.inputs!r}; allowed: {', '.join(INPUT_SETS)}")
-        for f in fields(self):
-            if f.name in ("select", "inputs"):
-                continue
-            v, lo, hi = getattr(self, f.name), f.metadata["lo"], f.metadata["hi"]
-            want = type(f.default)
-            ok_type = type(v) is want or (want is float and type(v) is int)
-            if not ok_type or not (lo <= v <= hi) or (want is float and not math.isfinite(v)):
-                kind = "an int" if want is int else "a number"
-                raise ConfigError(f"train.{f.name} = {v!r}: expected {kind} in [{lo}, {hi}]")
+        try:
+            check(self)
+        except ConfigError as exc:
+            raise ConfigError(f"train.{exc}") from None
         self.net_config()  # architecture limits of the model itself
 
     @property
@@ -419,7 +416,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             _flag(f.name),
             type=type(f.default),
             default=None,
-            help=f"{f.metadata['doc']} (default {f.default})",
+            help=f"{field_doc(f)} (default {f.default})",
         )
 
 

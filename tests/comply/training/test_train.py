@@ -182,7 +182,7 @@ def test_training_is_deterministic_for_a_seed(trained):
 
 
 def test_train_config_names_the_bad_key():
-    with pytest.raises(ConfigError, match=r"train\.batch_size = 0: expected an int in \[1, "):
+    with pytest.raises(ConfigError, match=r"train\.batch_size = 0: expected an integer in \[1, "):
         TrainConfig(batch_size=0)
     with pytest.raises(ConfigError, match=r"train\.learning_rate = 'x'"):
         TrainConfig(learning_rate="x")
