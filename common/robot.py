@@ -208,6 +208,13 @@ def urdf_effort_limits(urdf: str) -> np.ndarray:
     return np.array([float(joints[name].find("limit").get("effort")) for name in ARM_JOINTS])
 
 
+def urdf_velocity_limits(urdf: str) -> np.ndarray:
+    """Joint velocity limits (7,) [rad/s] of the arm joints, from the URDF's ``<limit velocity>``
+    (the model's ``velocityLimit``)."""
+    joints = {j.get("name"): j for j in ET.fromstring(urdf).findall("joint")}
+    return np.array([float(joints[name].find("limit").get("velocity")) for name in ARM_JOINTS])
+
+
 @dataclass(frozen=True)
 class Limits:
     """Joint limits read from the URDF. Units: rad, rad/s, N·m; torque rate [N·m/s]."""

@@ -235,6 +235,8 @@ def evaluate(
         "force_rmse_n": rms(f_err[tel_mask]),
         "path_rmse_m": rms(path_d),
         "peak_contact_force_n": states.peak_force_n,
+        "joint_speed_share_max": states.joint_speed_share,
+        "joint_speed_over_limit_ticks": states.over_speed_ticks,
         "contact_share_normal": float(np.mean(states.contact[state_mask]))
         if state_mask.any()
         else None,
@@ -777,6 +779,11 @@ def print_evaluation(result: dict, out=sys.stdout) -> None:
             " mm",
         ),
         ("peak contact force", f"{num(result['peak_contact_force_n'], '.1f')} N"),
+        (
+            "fastest joint",
+            f"{num(result.get('joint_speed_share_max'), '.0%')} of its velocity limit, "
+            f"{result.get('joint_speed_over_limit_ticks', 0)} ticks over",
+        ),
         (
             "controller compute p50/p99",
             f"{num(compute['p50'], '.0f')} / {num(compute['p99'], '.0f')} µs",

@@ -52,6 +52,7 @@ from common.messages import (
     decode_values,
     row_fields,
 )
+from common.robot import build_urdf, urdf_velocity_limits
 from services.sim.world import WorldConfig
 
 T_SIM_TOLERANCE_S = 1e-6
@@ -69,9 +70,10 @@ def _slots(cls, *names: str) -> tuple[int, ...]:
     return tuple(order.index(name) for name in names)
 
 
-_S_TICK, _S_T, _S_P, _S_WRENCH, _S_CONTACT = _slots(
-    State, "tick", "t_sim", "p_world_tool", "wrench_tool", "contact"
+_S_TICK, _S_T, _S_P, _S_WRENCH, _S_CONTACT, _S_DQ = _slots(
+    State, "tick", "t_sim", "p_world_tool", "wrench_tool", "contact", "dq"
 )
+_UNPACK7 = struct.Struct("<7d").unpack
 _T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W, _T_MU = _slots(
     Telemetry,
     "tick",
@@ -103,6 +105,9 @@ class StateColumns:
 
     tick (N,) int64; t_sim (N,) [s]; p_world_tool (N, 3) [m]; contact (N,) bool;
     peak_force_n: the largest |f| of the wrench over every state (None: no state).
+    joint_speed_share: the largest |dq_i| / dq_max_i over every state and joint, dq_max the
+        arm's velocity limits (the URDF's; None: no state); over_speed_ticks: the states with a
+        joint beyond its limit.
     """
 
     tick: np.ndarray
@@ -110,6 +115,8 @@ class StateColumns:
     p_world_tool: np.ndarray
     contact: np.ndarray
     peak_force_n: float | None = None
+    joint_speed_share: float | None = None
+    over_speed_ticks: int = 0
 
     def __len__(self) -> int:
         return int(self.tick.size)
@@ -214,6 +221,9 @@ class EpisodeStreams:
         self._s_contact = np.full(n, False)
         self._peak_force: float | None = None
         self._peak_sq = 0.0  # a little below the peak's sum of squares (_state)
+        self._dq_max = tuple(urdf_velocity_limits(build_urdf()).tolist())
+        self._speed_share: float | None = None  # the largest |dq_i| / dq_max_i of any state
+        self._over_speed = 0  # states with a joint beyond its velocity limit
         self.t_reached_s: float | None = None  # newest state time
         self._t_seen = np.full(n, False)
         self._t_t = np.full(n, math.nan)
@@ -321,6 +331,10 @@ class EpisodeStreams:
             if self._peak_force is None or f > self._peak_force:
                 self._peak_force = f
                 self._peak_sq = (1.0 - 1e-9) * sq
+        share = max(abs(x) / m for x, m in zip(_UNPACK7(v[_S_DQ]), self._dq_max, strict=True))
+        if self._speed_share is None or share > self._speed_share:
+            self._speed_share = share
+        self._over_speed += share > 1.0
         if self.t_reached_s is None or t_sim > self.t_reached_s:
             self.t_reached_s = t_sim
         return True
@@ -407,6 +421,8 @@ class EpisodeStreams:
                 p_world_tool=self._s_p[seen],
                 contact=self._s_contact[seen],
                 peak_force_n=self._peak_force,
+                joint_speed_share=self._speed_share,
+                over_speed_ticks=self._over_speed,
             )
 
     def telemetry(self) -> TelemetryColumns:

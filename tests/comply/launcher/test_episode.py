@@ -18,6 +18,7 @@ import pytest
 
 from common.errors import ConfigError
 from common.messages import EpisodeEvent, Mode, Score, State, Status, Telemetry
+from common.robot import RobotModel, build_urdf, urdf_velocity_limits
 from common.scenario import scenario_from_dict
 from comply.launcher.episode import (
     EXIT_INCOMPLETE,
@@ -43,14 +44,16 @@ shape = "flat"
 # --------------------------------------------------------------------------- streams
 
 
-def _state(tick: int, t_sim: float | None = None, fz: float = -10.0) -> bytes:
+def _state(
+    tick: int, t_sim: float | None = None, fz: float = -10.0, dq: np.ndarray | None = None
+) -> bytes:
     return State(
         seq=tick,
         t_sim=tick * 0.001 if t_sim is None else t_sim,
         t_wall=1.0,
         tick=tick,
         q=np.zeros(7),
-        dq=np.zeros(7),
+        dq=np.zeros(7) if dq is None else dq,
         tau_measured=np.zeros(7),
         p_world_tool=np.array([0.5, 0.0, 0.2]),
         quat_world_tool=np.array([1.0, 0.0, 0.0, 0.0]),
@@ -192,6 +195,24 @@ def test_messages_beyond_the_episode_clock_are_rejected_and_never_used():
     assert result["force_rmse_n"] == 0.0
 
 
+def test_the_fastest_joint_is_measured_against_its_velocity_limit():
+    limits = RobotModel().limits.dq_max
+    np.testing.assert_array_equal(urdf_velocity_limits(build_urdf()), limits)
+    streams = EpisodeStreams(_scenario(), dt_s=0.001)
+    for k in range(3000):
+        dq = np.zeros(7)
+        if k in (100, 101):  # joint 4 beyond its limit for two ticks
+            dq[3] = -1.2 * limits[3]
+        elif k == 200:
+            dq[6] = 0.9 * limits[6]
+        streams.add("state", _state(k, dq=dq))
+        streams.add("telemetry", _telemetry(k))
+    streams.add("state", _state(3001, dq=np.full(7, 100.0)))  # forged: after the episode
+    result = evaluate_record(EpisodeRecord.from_streams(streams, _scenario(), "adaptive"))
+    assert result["joint_speed_share_max"] == pytest.approx(1.2)
+    assert result["joint_speed_over_limit_ticks"] == 2
+
+
 def test_an_episode_with_nothing_recorded_is_still_evaluated():
     from comply.launcher.detection import Detection
 
@@ -210,6 +231,7 @@ def test_an_episode_with_nothing_recorded_is_still_evaluated():
     assert result["complete"] is False and "sim exited" in result["incomplete_reason"]
     assert result["samples"] == {"states": 0, "telemetry": 0, "ticks": None}
     assert result["force_rmse_n"] is None and result["peak_contact_force_n"] is None
+    assert result["joint_speed_share_max"] is None and result["joint_speed_over_limit_ticks"] == 0
     assert result["predictor"]["scores"] == 0 and result["transitions"] == []
     assert result["events"][0]["detected_s"] is None
 
