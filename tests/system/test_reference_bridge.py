@@ -6,42 +6,16 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from common.process import die_with_parent
 from common.transport import free_port
 from tests.support.paths import REPO
+from tests.support.processes import end, start
 
 SCENARIO = REPO / "deploy/scenarios/flat.toml"
 SECONDS = 8.0
-
-
-def _start(argv: list[str], env: dict) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", *argv],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=env,
-        cwd=REPO,
-        preexec_fn=die_with_parent,
-    )
-
-
-def _stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    return proc.stdout.read() if proc.stdout else ""
 
 
 def _episode(mode: str, robot: str, delay: int = 0) -> dict:
@@ -49,23 +23,24 @@ def _episode(mode: str, robot: str, delay: int = 0) -> dict:
     env = dict(os.environ, COMPLY_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1")
     env.pop("ZENOH_CONFIG", None)
     common = ["--robot", robot]
-    procs = [_start(["services", "router", "--listen", endpoint], env)]
+    procs = [start(["router", "--listen", endpoint], env)]
     try:
-        procs.append(_start(["services", "controller", *common], env))
-        procs.append(_start(["services", "supervisor", "--scenario", str(SCENARIO), *common], env))
-        bridge = _start(
-            ["tests.support.reference_bridge", "--scenario", str(SCENARIO), "--mode", mode,
+        procs.append(start(["controller", *common], env))
+        procs.append(start(["supervisor", "--scenario", str(SCENARIO), *common], env))
+        bridge = start(
+            ["--scenario", str(SCENARIO), "--mode", mode,
              "--robot", robot, "--connect", endpoint, "--seconds", str(SECONDS),
              "--delay", str(delay)],
             env,
+            module="tests.support.reference_bridge",
         )  # fmt: skip
         out, _ = bridge.communicate(timeout=300)
         assert bridge.returncode == 0, out[-3000:]
         (line,) = [x for x in out.splitlines() if x.startswith("RESULT ")]
         return json.loads(line[len("RESULT ") :])
     finally:
-        logs = [_stop(p) for p in reversed(procs)]
-        del logs
+        for proc in reversed(procs):
+            end(proc, timeout_s=20.0)
 
 
 def _pressing(result: dict) -> np.ndarray:

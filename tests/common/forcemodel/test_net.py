@@ -8,20 +8,8 @@ import pytest
 import torch
 
 from common.errors import ModelError
-from common.forcemodel.net import ForceNet, NetConfig
-
-
-def _tiny_net(output_dim: int = 3, seed: int = 0) -> ForceNet:
-    torch.manual_seed(seed)
-    net = ForceNet(NetConfig(output_dim=output_dim, hidden=4, layers=1, components=3, window=4))
-    g = torch.Generator().manual_seed(seed + 1)
-    v = torch.randn(200, 6, generator=g) * torch.tensor([0.1, 0.2, 0.01, 0.5, 0.3, 0.2]) + 0.05
-    f = torch.randn(200, output_dim, generator=g) * 4.0 + 10.0  # out_std ≈ 4: correction ≠ 0
-    net.set_normalisation(v, f)
-    with torch.no_grad():  # larger head weights: components that differ visibly
-        net.head.weight.mul_(3.0)
-    net.eval()
-    return net
+from common.forcemodel.net import NetConfig
+from tests.support.forcemodel import tiny_net
 
 
 @pytest.mark.parametrize(
@@ -34,7 +22,7 @@ def test_net_config_rejects_bad_values_naming_the_key_and_range(key, value):
 
 
 def test_log_prob_equals_a_direct_mixture_computation_in_physical_units():
-    net = _tiny_net()
+    net = tiny_net()
     c = net.config
     g = torch.Generator().manual_seed(7)
     v = torch.randn(5, c.window, 6, generator=g) * 0.1
@@ -64,7 +52,7 @@ def test_log_prob_equals_a_direct_mixture_computation_in_physical_units():
 
 def test_log_prob_integrates_to_one_over_the_physical_force():
     """exp(log_prob) is a density in N⁻¹ (1-D output): its integral over f is 1."""
-    net = _tiny_net(output_dim=1)
+    net = tiny_net(output_dim=1)
     v = torch.randn(1, net.config.window, 6, generator=torch.Generator().manual_seed(3)) * 0.1
     grid = torch.linspace(-60.0, 80.0, 40001)  # f [N]; out_std ≈ 4 N, mixture well inside
     with torch.no_grad():

@@ -15,7 +15,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from common.errors import ModelError, ModelFileError
-from common.forcemodel.net import ForceNet, NetConfig
+from common.forcemodel.net import ForceNet
 from common.forcemodel.repository import (
     MANIFEST_FILE,
     MAX_MANIFEST_BYTES,
@@ -26,24 +26,12 @@ from common.forcemodel.repository import (
     save_model,
     sha256_of,
 )
-
-
-def _tiny_net(output_dim: int = 3, seed: int = 0) -> ForceNet:
-    torch.manual_seed(seed)
-    net = ForceNet(NetConfig(output_dim=output_dim, hidden=4, layers=1, components=3, window=4))
-    g = torch.Generator().manual_seed(seed + 1)
-    v = torch.randn(200, 6, generator=g) * torch.tensor([0.1, 0.2, 0.01, 0.5, 0.3, 0.2]) + 0.05
-    f = torch.randn(200, output_dim, generator=g) * 4.0 + 10.0  # out_std ≈ 4: correction ≠ 0
-    net.set_normalisation(v, f)
-    with torch.no_grad():  # larger head weights: components that differ visibly
-        net.head.weight.mul_(3.0)
-    net.eval()
-    return net
+from tests.support.forcemodel import tiny_net
 
 
 @pytest.fixture
 def saved(tmp_path: Path) -> tuple[Path, ForceNet]:
-    net = _tiny_net()
+    net = tiny_net()
     d = save_model(
         tmp_path, "tiny", net, sample_period_s=0.033, training={"x": 1}, metrics={"val": -1.0}
     )

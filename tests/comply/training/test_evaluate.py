@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from common.forcemodel.net import ForceNet, NetConfig
 from comply.training.dataset import Windows
 from comply.training.evaluate import (
     average_ranks,
@@ -15,24 +14,12 @@ from comply.training.evaluate import (
     standardised_rms,
     window_outputs,
 )
-
-
-def _tiny_net(output_dim: int = 3, seed: int = 0) -> ForceNet:
-    torch.manual_seed(seed)
-    net = ForceNet(NetConfig(output_dim=output_dim, hidden=4, layers=1, components=3, window=4))
-    g = torch.Generator().manual_seed(seed + 1)
-    v = torch.randn(200, 6, generator=g) * torch.tensor([0.1, 0.2, 0.01, 0.5, 0.3, 0.2]) + 0.05
-    f = torch.randn(200, output_dim, generator=g) * 4.0 + 10.0  # out_std ≈ 4: correction ≠ 0
-    net.set_normalisation(v, f)
-    with torch.no_grad():  # larger head weights: components that differ visibly
-        net.head.weight.mul_(3.0)
-    net.eval()
-    return net
+from tests.support.forcemodel import tiny_net
 
 
 def test_window_outputs_equal_the_nets_window_score_and_predict():
     """The one-pass helper of training and model-eval gives what ForceNet's own methods give."""
-    net = _tiny_net()
+    net = tiny_net()
     g = torch.Generator().manual_seed(5)
     v = torch.randn(7, net.config.window, 6, generator=g) * 0.1
     f = torch.randn(7, net.config.window, 3, generator=g) * 3.0 + 10.0

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -28,10 +27,10 @@ from common.forcemodel.net import ForceNet, NetConfig
 from common.forcemodel.repository import FORMAT, save_model, sha256_of
 from common.keys import Keys
 from common.messages import Score, Telemetry
-from common.process import die_with_parent
 from common.transport import alive_services, embedded_config, free_port, open_session, router_config
 from comply.models_client import query_models
 from services.predictor.requests import ModelsRequest
+from tests.support.processes import end, start
 from tests.support.synthetic import synthetic_telemetry
 
 pytestmark = pytest.mark.processes
@@ -117,34 +116,11 @@ class Publisher:
         self.thread.join()
 
 
-def _start(argv: list[str], env: dict) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "services", *argv],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=env,
-        preexec_fn=die_with_parent,
-    )
-
-
-def _end(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.stdout.read() if proc.stdout else ""
-
-
 def _wait(cond, timeout_s: float, what: str, proc: subprocess.Popen | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while not cond():
         if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"{what}: the process exited:\n{_end(proc)}")
+            raise AssertionError(f"{what}: the process exited:\n{end(proc)}")
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.02)
@@ -165,9 +141,9 @@ def test_hot_swap_while_scoring(tmp_path):
     session = publisher = None
     payloads: list[bytes] = []
     try:
-        procs.append(_start(["router", "--listen", env["COMPLY_ZENOH_CONNECT"]], env))
+        procs.append(start(["router", "--listen", env["COMPLY_ZENOH_CONNECT"]], env))
         time.sleep(0.3)
-        predictor = _start(
+        predictor = start(
             [
                 "predictor",
                 "--config",
@@ -256,12 +232,12 @@ def test_hot_swap_while_scoring(tmp_path):
         publisher.stop()
         time.sleep(0.3)
         sub.undeclare()
-        summary_out = _end(predictor)
+        summary_out = end(predictor)
     finally:
         if publisher is not None and publisher.thread.is_alive():
             publisher.stop()
         for p in reversed(procs):
-            _end(p)
+            end(p)
         if session is not None:
             session.close()
 
@@ -354,9 +330,9 @@ def test_unsafe_model_files_are_refused_before_they_are_read(tmp_path):
     session = publisher = None
     payloads: list[bytes] = []
     try:
-        procs.append(_start(["router", "--listen", env["COMPLY_ZENOH_CONNECT"]], env))
+        procs.append(start(["router", "--listen", env["COMPLY_ZENOH_CONNECT"]], env))
         time.sleep(0.3)
-        predictor = _start(
+        predictor = start(
             [
                 *("predictor", "--models", "flat@v1", "--models-dir", str(models)),
                 *("--score-every-ticks", str(EVERY_TICKS)),
@@ -393,6 +369,6 @@ def test_unsafe_model_files_are_refused_before_they_are_read(tmp_path):
         if publisher is not None and publisher.thread.is_alive():
             publisher.stop()
         for p in reversed(procs):
-            _end(p)
+            end(p)
         if session is not None:
             session.close()
