@@ -222,6 +222,19 @@ def load_table(cls: type[C], path: str | Path | None, table: str) -> C:
         raise ConfigError(f"{path}: {e}") from None
 
 
+def with_options(config: C, table: str, source: str = "command line", **options: Any) -> C:
+    """``config`` with the command-line ``options`` that were given (None: not given) in place of
+    its keys, checked as the file's are; ConfigError ``SOURCE: table.key = ...`` naming the table
+    (e.g. ``"supervisor.detector"``) and the key of a value that is not allowed."""
+    given = {k: v for k, v in options.items() if v is not None}
+    if not given:
+        return config
+    try:
+        return dataclasses.replace(config, **given)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {table}.{e}") from None
+
+
 def to_dict(config: Any) -> dict:
     """A config as plain values (for logs and evaluation files)."""
     return dataclasses.asdict(config)

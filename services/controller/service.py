@@ -17,12 +17,11 @@ import argparse
 import json
 import logging
 import time
-from dataclasses import replace
 
 import numpy as np
 
-from common.config import non_default
-from common.errors import ComplyError, ConfigError
+from common.config import non_default, with_options
+from common.errors import ComplyError
 from common.keys import Keys
 from common.messages import (
     BATCH_MAX_ROWS,
@@ -488,11 +487,9 @@ def main(args: argparse.Namespace) -> int:
     """Serve commands until SIGINT / SIGTERM."""
     try:  # a bad config is named before anything connects
         law_config, config = load_config(args.config)
-        if args.telemetry_every is not None:
-            try:
-                config = replace(config, telemetry_every_ticks=args.telemetry_every)
-            except ConfigError as exc:
-                raise ConfigError(f"command line: controller.timing.{exc}") from None
+        config = with_options(
+            config, "controller.timing", telemetry_every_ticks=args.telemetry_every
+        )
     except ComplyError as exc:
         setup_logging("controller").error("%s", exc)
         return 2

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import argparse
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from common.config import check, load_table, setting
+from common.config import check, load_table, setting, with_options
 from common.errors import ConfigError
 from common.schedule import SCORE_EVERY_TICKS
 
@@ -211,32 +210,24 @@ def config_from_args(args: argparse.Namespace) -> PredictorConfig:
     Errors name the file (or the command line) and the key.
     """
     config = load_table(PredictorConfig, args.config, "predictor")
-    overrides: dict[str, Any] = {}
-    if args.models is not None:
-        overrides["models"] = tuple(_split(args.models))
-    if args.models_dir is not None:
-        overrides["models_dir"] = args.models_dir
-    if args.score_every_ticks is not None:
-        overrides["score_every_ticks"] = args.score_every_ticks
-    if getattr(args, "score_samples", None) is not None:
-        overrides["score_samples"] = args.score_samples
-    if getattr(args, "force_threshold_n", None) is not None:
-        overrides["force_threshold_n"] = args.force_threshold_n
-    if getattr(args, "momentum_threshold_nm", None) is not None:
-        overrides["momentum_threshold_nm"] = args.momentum_threshold_nm
+    weights = None
     if args.weights is not None:
         try:
-            overrides["weights"] = tuple(float(x) for x in _split(args.weights))
+            weights = tuple(float(x) for x in _split(args.weights))
         except ValueError:
             raise ConfigError(
                 f"--weights {args.weights!r}: expected comma-separated numbers"
             ) from None
-    if args.watch is not None:
-        overrides["watch"] = args.watch
-    if not overrides:
-        return config
-    source = f"{args.config} with the command-line options" if args.config else "command line"
-    try:
-        return replace(config, **overrides)
-    except ConfigError as exc:
-        raise ConfigError(f"{source}: predictor.{exc}") from None
+    return with_options(
+        config,
+        "predictor",
+        source=f"{args.config} with the command-line options" if args.config else "command line",
+        models=None if args.models is None else tuple(_split(args.models)),
+        models_dir=args.models_dir,
+        score_every_ticks=args.score_every_ticks,
+        score_samples=getattr(args, "score_samples", None),
+        force_threshold_n=getattr(args, "force_threshold_n", None),
+        momentum_threshold_nm=getattr(args, "momentum_threshold_nm", None),
+        weights=weights,
+        watch=args.watch,
+    )

@@ -41,13 +41,13 @@ import shutil
 import sys
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from common.config import load_table
-from common.errors import ComplyError, ConfigError
+from common.config import load_table, with_options
+from common.errors import ComplyError
 from common.messages import (
     MESSAGE_TYPES,
     DecodeStats,
@@ -698,23 +698,17 @@ def _config(args: argparse.Namespace, grpc_url: str | None) -> RecorderConfig:
     flush_s = args.flush_s
     if flush_s is None and grpc_url:
         flush_s = VIEWER_FLUSH_S
-    options = {
-        "out_dir": None if args.out is None else Path(args.out),
-        "run_name": args.run_name,
-        "recording_id": args.recording_id,
-        "grpc_url": grpc_url,
-        "flush_s": flush_s,
-    }
-    given = {k: v for k, v in options.items() if v is not None}
-    if args.scene_hz is not None:
-        try:
-            given["mapping"] = replace(config.mapping, scene_hz=args.scene_hz)
-        except ConfigError as exc:
-            raise ConfigError(f"command line: recorder.mapping.{exc}") from None
-    try:
-        return replace(config, **given) if given else config
-    except ConfigError as exc:
-        raise ConfigError(f"command line: recorder.{exc}") from None
+    mapping = with_options(config.mapping, "recorder.mapping", scene_hz=args.scene_hz)
+    return with_options(
+        config,
+        "recorder",
+        out_dir=None if args.out is None else Path(args.out),
+        run_name=args.run_name,
+        recording_id=args.recording_id,
+        grpc_url=grpc_url,
+        flush_s=flush_s,
+        mapping=None if mapping is config.mapping else mapping,
+    )
 
 
 def main(args: argparse.Namespace) -> int:

@@ -16,13 +16,12 @@ import json
 import math
 import time
 from collections import deque
-from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
 
 from common.bridge_log import DEFAULT_EVERY_TICKS, BridgeLog
-from common.config import load_table
+from common.config import load_table, with_options
 from common.errors import ComplyError, ConfigError
 from common.messages import (
     BATCH_MAX_ROWS,
@@ -611,23 +610,16 @@ def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
     """Table ``[sim]`` of ``--config`` (or the defaults), then the options given; ConfigError
     naming the key (or the option) of a value that is not allowed."""
     config = load_table(SimServiceConfig, args.config, "sim")
-    options = {
-        "await_services": (
-            None
-            if args.await_services is None
-            else tuple(s for s in args.await_services.split(",") if s)
-        ),
-        "decision_every_ticks": args.decision_every,
-        "log_every_ticks": args.log_every,
-        "command_window_s": (
-            None if args.command_window_us is None else args.command_window_us * 1e-6
-        ),
-    }
-    given = {k: v for k, v in options.items() if v is not None}
-    try:
-        return replace(config, **given) if given else config
-    except ConfigError as exc:
-        raise ConfigError(f"command line: sim.{exc}") from None
+    awaited = args.await_services
+    window_us = args.command_window_us
+    return with_options(
+        config,
+        "sim",
+        await_services=None if awaited is None else tuple(x for x in awaited.split(",") if x),
+        decision_every_ticks=args.decision_every,
+        log_every_ticks=args.log_every,
+        command_window_s=None if window_us is None else window_us * 1e-6,
+    )
 
 
 def main(args: argparse.Namespace) -> int:

@@ -23,7 +23,7 @@ from dataclasses import replace
 
 import zenoh
 
-from common.config import load_table
+from common.config import load_table, with_options
 from common.errors import ComplyError, ConfigError
 from common.forcemodel.sumrule import relative_score
 from common.messages import TICK_S, DecodeStats, Mode, Reason, Score, State, Status
@@ -359,21 +359,14 @@ def config_from_args(args: argparse.Namespace) -> SupervisorConfig:
     ``--reference-offset`` and ``--score-every-ticks`` over its ``[supervisor.detector]``;
     ConfigError naming the key if a value is not allowed."""
     config = load_table(SupervisorConfig, args.config, "supervisor")
-    overrides = {
-        k: v
-        for k, v in (
-            ("threshold", args.threshold),
-            ("reference_offset", getattr(args, "reference_offset", None)),
-            ("score_every_ticks", getattr(args, "score_every_ticks", None)),
-        )
-        if v is not None
-    }
-    if not overrides:
-        return config
-    try:
-        return replace(config, detector=replace(config.detector, **overrides))
-    except ConfigError as exc:
-        raise ConfigError(f"command line: supervisor.detector.{exc}") from None
+    detector = with_options(
+        config.detector,
+        "supervisor.detector",
+        threshold=args.threshold,
+        reference_offset=getattr(args, "reference_offset", None),
+        score_every_ticks=getattr(args, "score_every_ticks", None),
+    )
+    return config if detector is config.detector else replace(config, detector=detector)
 
 
 def main(args: argparse.Namespace) -> int:
