@@ -202,17 +202,11 @@ def build_urdf(tool: ToolSpec = ToolSpec()) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def urdf_effort_limits(urdf: str) -> np.ndarray:
-    """Torque limits (7,) [N·m] of the arm joints, from the URDF's ``<limit effort>``."""
+def urdf_joint_limits(urdf: str, attribute: str) -> np.ndarray:
+    """One ``<limit>`` attribute (7,) of the arm joints from the URDF: ``effort`` [N·m],
+    ``velocity`` [rad/s], ``lower`` / ``upper`` [rad]."""
     joints = {j.get("name"): j for j in ET.fromstring(urdf).findall("joint")}
-    return np.array([float(joints[name].find("limit").get("effort")) for name in ARM_JOINTS])
-
-
-def urdf_velocity_limits(urdf: str) -> np.ndarray:
-    """Joint velocity limits (7,) [rad/s] of the arm joints, from the URDF's ``<limit velocity>``
-    (the model's ``velocityLimit``)."""
-    joints = {j.get("name"): j for j in ET.fromstring(urdf).findall("joint")}
-    return np.array([float(joints[name].find("limit").get("velocity")) for name in ARM_JOINTS])
+    return np.array([float(joints[name].find("limit").get(attribute)) for name in ARM_JOINTS])
 
 
 @dataclass(frozen=True)

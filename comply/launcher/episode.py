@@ -226,6 +226,7 @@ def evaluate(
         contact if len(states) else None,
     )
     add_interaction(events["events"], summary.get("drags"))
+    speed = states.joint_speed_shares()
     return {
         "scenario": scenario.name,
         "seed": scenario.seed,
@@ -235,8 +236,8 @@ def evaluate(
         "force_rmse_n": rms(f_err[tel_mask]),
         "path_rmse_m": rms(path_d),
         "peak_contact_force_n": states.peak_force_n,
-        "joint_speed_share_max": states.joint_speed_share,
-        "joint_speed_over_limit_ticks": states.over_speed_ticks,
+        "joint_speed_share_max": float(np.max(speed)) if speed.size else None,
+        "joint_speed_over_limit_ticks": int(np.sum(speed > 1.0)),
         "contact_share_normal": float(np.mean(states.contact[state_mask]))
         if state_mask.any()
         else None,

@@ -52,7 +52,7 @@ from common.messages import (
     decode_values,
     row_fields,
 )
-from common.robot import build_urdf, urdf_velocity_limits
+from common.robot import build_urdf, urdf_joint_limits
 from services.sim.world import WorldConfig
 
 T_SIM_TOLERANCE_S = 1e-6
@@ -73,7 +73,6 @@ def _slots(cls, *names: str) -> tuple[int, ...]:
 _S_TICK, _S_T, _S_P, _S_WRENCH, _S_CONTACT, _S_DQ = _slots(
     State, "tick", "t_sim", "p_world_tool", "wrench_tool", "contact", "dq"
 )
-_UNPACK7 = struct.Struct("<7d").unpack
 _T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W, _T_MU = _slots(
     Telemetry,
     "tick",
@@ -104,19 +103,21 @@ class StateColumns:
     """The states of one episode: the first of each tick, in tick order.
 
     tick (N,) int64; t_sim (N,) [s]; p_world_tool (N, 3) [m]; contact (N,) bool;
+    dq (N, 7) joint velocities [rad/s];
     peak_force_n: the largest |f| of the wrench over every state (None: no state).
-    joint_speed_share: the largest |dq_i| / dq_max_i over every state and joint, dq_max the
-        arm's velocity limits (the URDF's; None: no state); over_speed_ticks: the states with a
-        joint beyond its limit.
     """
 
     tick: np.ndarray
     t_sim: np.ndarray
     p_world_tool: np.ndarray
     contact: np.ndarray
+    dq: np.ndarray
     peak_force_n: float | None = None
-    joint_speed_share: float | None = None
-    over_speed_ticks: int = 0
+
+    def joint_speed_shares(self) -> np.ndarray:
+        """Per state, the fastest joint's |dq_i| / dq_max_i (N,), dq_max the arm's velocity
+        limits (the URDF's)."""
+        return np.max(np.abs(self.dq) / urdf_joint_limits(build_urdf(), "velocity"), axis=1)
 
     def __len__(self) -> int:
         return int(self.tick.size)
@@ -221,9 +222,7 @@ class EpisodeStreams:
         self._s_contact = np.full(n, False)
         self._peak_force: float | None = None
         self._peak_sq = 0.0  # a little below the peak's sum of squares (_state)
-        self._dq_max = tuple(urdf_velocity_limits(build_urdf()).tolist())
-        self._speed_share: float | None = None  # the largest |dq_i| / dq_max_i of any state
-        self._over_speed = 0  # states with a joint beyond its velocity limit
+        self._s_dq = np.full((n, 7), math.nan)
         self.t_reached_s: float | None = None  # newest state time
         self._t_seen = np.full(n, False)
         self._t_t = np.full(n, math.nan)
@@ -331,10 +330,7 @@ class EpisodeStreams:
             if self._peak_force is None or f > self._peak_force:
                 self._peak_force = f
                 self._peak_sq = (1.0 - 1e-9) * sq
-        share = max(abs(x) / m for x, m in zip(_UNPACK7(v[_S_DQ]), self._dq_max, strict=True))
-        if self._speed_share is None or share > self._speed_share:
-            self._speed_share = share
-        self._over_speed += share > 1.0
+        self._s_dq[k] = np.frombuffer(v[_S_DQ], _F8)
         if self.t_reached_s is None or t_sim > self.t_reached_s:
             self.t_reached_s = t_sim
         return True
@@ -420,9 +416,8 @@ class EpisodeStreams:
                 t_sim=self._s_t[seen],
                 p_world_tool=self._s_p[seen],
                 contact=self._s_contact[seen],
+                dq=self._s_dq[seen],
                 peak_force_n=self._peak_force,
-                joint_speed_share=self._speed_share,
-                over_speed_ticks=self._over_speed,
             )
 
     def telemetry(self) -> TelemetryColumns:

@@ -22,7 +22,7 @@ from common.robot import (
     JointSpec,
     ToolSpec,
     build_urdf,
-    urdf_effort_limits,
+    urdf_joint_limits,
 )
 from common.surface import SurfaceGeometry
 
@@ -220,7 +220,7 @@ def build_world(
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
 
     arm_joints = ARM_JOINTS
-    tau_max = urdf_effort_limits(build_urdf(tool))
+    tau_max = urdf_joint_limits(build_urdf(tool), "effort")
     for i, name in enumerate(arm_joints):
         j = spec.joint(name)
         j.armature = joints.armature[i]

@@ -22,7 +22,7 @@ from common.robot import (
     RobotModel,
     ToolSpec,
     build_urdf,
-    urdf_effort_limits,
+    urdf_joint_limits,
 )
 from common.scenario import Scenario
 from services.sim.world import build_world
@@ -194,6 +194,6 @@ def test_tool_frame_sits_at_the_sponge_face(robot):
 
 
 def test_urdf_effort_limits_are_the_pandas():
-    tau_max = urdf_effort_limits(build_urdf())
+    tau_max = urdf_joint_limits(build_urdf(), "effort")
     np.testing.assert_array_equal(tau_max, [87, 87, 87, 87, 12, 12, 12])
     np.testing.assert_array_equal(RobotModel().limits.tau_max, tau_max)

@@ -18,7 +18,7 @@ import pytest
 
 from common.errors import ConfigError
 from common.messages import EpisodeEvent, Mode, Score, State, Status, Telemetry
-from common.robot import RobotModel, build_urdf, urdf_velocity_limits
+from common.robot import RobotModel, build_urdf, urdf_joint_limits
 from common.scenario import scenario_from_dict
 from comply.launcher.episode import (
     EXIT_INCOMPLETE,
@@ -197,7 +197,7 @@ def test_messages_beyond_the_episode_clock_are_rejected_and_never_used():
 
 def test_the_fastest_joint_is_measured_against_its_velocity_limit():
     limits = RobotModel().limits.dq_max
-    np.testing.assert_array_equal(urdf_velocity_limits(build_urdf()), limits)
+    np.testing.assert_array_equal(urdf_joint_limits(build_urdf(), "velocity"), limits)
     streams = EpisodeStreams(_scenario(), dt_s=0.001)
     for k in range(3000):
         dq = np.zeros(7)
