@@ -156,23 +156,28 @@ def detection_args(p: argparse.ArgumentParser, default_detector: str | None = No
     )
 
 
-def detection_from_args(args: argparse.Namespace) -> Detection:
-    """The :class:`Detection` of parsed ``detection_args``: each option not given takes the key
-    of the ``--config`` file's ``[predictor]`` table (or its default); ConfigError naming the
-    file and key of a bad config."""
+def predictor_options(args: argparse.Namespace, *names: str) -> dict:
+    """The options ``names`` of parsed arguments (each named as its ``[predictor]`` key), each
+    one not given taken from the ``--config`` file's ``[predictor]`` table (or its default);
+    ConfigError naming the file and key of a bad config."""
     predictor = load(getattr(args, "config", None)).predictor
+    values = {name: getattr(args, name) for name in names}
+    return {k: getattr(predictor, k) if v is None else v for k, v in values.items()}
 
-    def given(name: str, key: str):
-        value = getattr(args, name)
-        return getattr(predictor, key) if value is None else value
 
+def detection_from_args(args: argparse.Namespace) -> Detection:
+    """The :class:`Detection` of parsed ``detection_args``, the options not given from the
+    ``--config`` file (:func:`predictor_options`)."""
     return Detection(
         detector=args.detector,
         models=args.models,
-        models_dir=given("models_dir", "models_dir"),
-        score_every_ticks=given("score_every_ticks", "score_every_ticks"),
-        score_samples=given("score_samples", "score_samples"),
         threshold=args.threshold,
-        force_threshold_n=given("force_threshold_n", "force_threshold_n"),
-        momentum_threshold_nm=given("momentum_threshold_nm", "momentum_threshold_nm"),
+        **predictor_options(
+            args,
+            "models_dir",
+            "score_every_ticks",
+            "score_samples",
+            "force_threshold_n",
+            "momentum_threshold_nm",
+        ),
     )

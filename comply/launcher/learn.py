@@ -46,7 +46,7 @@ from common.scenario import load_scenario
 from comply.config import ComplyConfig, load, render
 from comply.evaluation import acted
 from comply.launcher.collect import collect, episode_dataset, scenario_toml, with_seed
-from comply.launcher.detection import Detection, config_arg
+from comply.launcher.detection import Detection, config_arg, predictor_options
 from comply.launcher.episode import evaluate_record, run_episode
 from comply.training.dataset import read_dataset, selection_mask, write_dataset
 from comply.training.train import TrainConfig, fit_and_save, train_command
@@ -496,12 +496,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def plan_from_args(args: argparse.Namespace) -> LearnPlan:
     """The LearnPlan of parsed ``comply learn`` arguments (the detection options not given from
     the ``--config`` file's ``[predictor]`` table); ComplyError if one is invalid."""
-    predictor = load(args.config).predictor
-
-    def given(name: str):
-        value = getattr(args, name)
-        return getattr(predictor, name) if value is None else value
-
+    detection = predictor_options(args, "models_dir", "score_every_ticks", "score_samples")
     return LearnPlan(
         normal=tuple(args.normal),
         disturbed=tuple(args.disturbed),
@@ -509,11 +504,11 @@ def plan_from_args(args: argparse.Namespace) -> LearnPlan:
         episodes=args.episodes,
         name=args.name,
         extra_name=args.extra_name,
-        models_dir=given("models_dir"),
+        models_dir=detection["models_dir"],
         work_dir=args.work_dir,
         rounds=args.rounds,
-        score_every_ticks=given("score_every_ticks"),
-        score_samples=given("score_samples"),
+        score_every_ticks=detection["score_every_ticks"],
+        score_samples=detection["score_samples"],
         threshold=args.threshold,
         config_file=args.config,
         verbose=args.verbose,
