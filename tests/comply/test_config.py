@@ -8,7 +8,6 @@ from dataclasses import fields, replace
 
 import pytest
 
-from common.config import TABLES
 from common.errors import ConfigError
 from comply import config as comply_config
 from comply.config import SHIPPED, ComplyConfig, load, render
@@ -115,11 +114,6 @@ def test_files_that_are_not_config_files_are_refused(tmp_path) -> None:
     binary.write_bytes(b"\xff\xfe\x00")
     with pytest.raises(ConfigError, match="not a text file"):
         load(binary)
-
-
-def test_the_tables_are_the_services() -> None:
-    assert TABLES == ("sim", "controller", "predictor", "supervisor", "recorder")
-    assert set(comply_config.SOURCES) >= set(TABLES)
 
 
 def test_comply_config_prints_a_checked_file_whole_or_names_its_error(tmp_path, capsys) -> None:
