@@ -13,7 +13,8 @@ one run, interleaved in blocks of ticks so that a change in the machine's load h
                        block's start, as a ``mode`` message would)
   <surface> recovery   the stiffness ramping back up
 
-and ``TorqueGuard.apply`` (the clamps and NaN guard the service runs after ``step``) on flat.
+and ``TorqueSafety.apply`` (the joint limits, the clamps and the NaN guard the service runs
+after ``step``) on flat.
 Surfaces: flat and wave (the most contact geometry). The garbage collector is off while timing.
 
 The tick: on every timed state, the controller service's whole answer,
@@ -56,7 +57,7 @@ from services.controller.force_impedance import (
     ForceImpedanceController,
     task_spec_from_message,
 )
-from services.controller.safety import TorqueGuard
+from services.controller.safety import TorqueSafety
 from services.controller.service import ControllerService, NullSession
 from services.sim.bridge import SimRobot
 from services.sim.service import state_message
@@ -79,9 +80,10 @@ class _Lane:
 
 
 def lean_tick(model: RobotModel, q: np.ndarray, dq: np.ndarray, eps: np.ndarray) -> np.ndarray:
-    """The floor a tick is measured against: Pinocchio's kinematics, Jacobian and C q̇ + g, the
-    twist, one pseudo-inverse solve, a damping wrench through Jᵀ and the null-space projection
-    of a posture torque — a handful of numpy operations, no glue."""
+    """The floor a tick is measured against: Pinocchio's kinematics, Jacobian, C q̇ + g and
+    M, M⁻¹ (the joint limits'), the twist, one pseudo-inverse solve, a damping wrench through
+    Jᵀ and the null-space projection of a posture torque — a handful of numpy operations, no
+    glue."""
     m, d, tool = model.model, model.data, model.tool_id
     pin.computeJointJacobians(m, d, q)
     pin.updateFramePlacement(m, d, tool)
@@ -92,6 +94,8 @@ def lean_tick(model: RobotModel, q: np.ndarray, dq: np.ndarray, eps: np.ndarray)
     J_pinv_T = solve(JJt, J)
     posture = -dq
     posture -= J.T.dot(J_pinv_T.dot(posture))
+    pin.crba(m, d, q)
+    pin.computeMinverse(m, d, q)
     return J.T.dot(-90.0 * v) + pin.nonLinearEffects(m, d, q, dq) + posture
 
 
@@ -180,7 +184,7 @@ class _World:
         t0 = time.perf_counter_ns()
         out = lane.controller.step(state.t_sim, state.q, state.dq, state.wrench_tool)
         t1 = time.perf_counter_ns()
-        tau = lane.guard.apply(out.tau, fallback=gravity)
+        tau = lane.guard.apply(state.q, state.dq, lane.controller.nle, out.tau, gravity)
         t2 = time.perf_counter_ns()
         if timed is not None:
             lane.samples[timed].append(t1 - t0)
@@ -199,7 +203,7 @@ def _world(surface: str, config: ControllerConfig | None = None, tick: bool = Tr
         ForceImpedanceController(
             model, task, config or ControllerConfig(), kind="adaptive", dt_s=sim.dt_s
         ),
-        TorqueGuard(model.limits.tau_max, model.limits.dtau_max, sim.dt_s),
+        TorqueSafety(RobotModel(), config or ControllerConfig(), sim.dt_s),
     )
     ticker = _ticker(scenario, config) if tick else None
     return _World(surface, sim, model, lane, ticker)
@@ -236,7 +240,7 @@ def run(
     for w in worlds:
         for mode in MODES:
             rows[f"{w.surface} {mode}"] = _row(w.lane.samples[mode])
-    rows["TorqueGuard.apply (flat)"] = _row(worlds[0].lane.guard_ns)
+    rows["TorqueSafety.apply (flat)"] = _row(worlds[0].lane.guard_ns)
     if tick:
         rows["tick"] = {w.surface: _tick_row(w.ticker) for w in worlds}
     return rows

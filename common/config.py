@@ -28,8 +28,9 @@ from common.errors import ConfigError
 
 C = TypeVar("C")
 
-TABLES = ("sim", "controller", "predictor", "supervisor", "recorder")
-"""The tables of ``comply.toml``, one per service process."""
+TABLES = ("robot", "sim", "controller", "predictor", "supervisor", "recorder")
+"""The tables of ``comply.toml``: the robot every service serves (``[robot]``, read by the
+controller and the predictor), then one per service process."""
 
 _BOUNDS = "bounds"
 

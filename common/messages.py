@@ -1176,6 +1176,17 @@ class Task(Message):
     quat_world_task: Vec4
 
 
+TELEMETRY_LIMITS = {
+    "position": 1,
+    "velocity": 2,
+    "velocity_clamp": 4,
+    "torque": 8,
+    "torque_rate": 16,
+}
+"""The bits of ``Telemetry.limits`` by name: a joint inside its position margin, velocity
+damping, velocity clamp, torque limit, torque-rate limit."""
+
+
 @message("telemetry")
 class Telemetry(Message):
     """Controller → predictor, recorder; one per control tick, in batches (:func:`encode_batch`);
@@ -1201,6 +1212,9 @@ class Telemetry(Message):
     compute_us: controller compute time of this tick [µs].
     q, dq, tau_measured: the joint state of the answered State (``State.q``, ``dq``,
         ``tau_measured``): what a momentum observer on the telemetry needs  # (7,) each
+    limits: the limits that acted on this tick's torque, bits: 1 a joint's position margin,
+        2 velocity damping, 4 velocity clamp, 8 torque limit, 16 torque-rate limit (0: none;
+        ``services.controller.safety.LIMIT_*``).
     """
 
     tick: Tick
@@ -1224,6 +1238,7 @@ class Telemetry(Message):
     q: Vec7
     dq: Vec7
     tau_measured: Vec7
+    limits: Annotated[int, Int(ge=0, le=31)] = 0
 
 
 BATCH_ROW_TYPES = ("telemetry", "state", "command")
@@ -1363,6 +1378,9 @@ class Score(Message):
         (from the same telemetry), so the supervisor sees when recovery has finished, and
         which scores describe a controller that had not applied its last mode yet;
         ``"unknown"`` (the default) for a predictor that does not report the mode.
+    phase: the pattern's phase at ``tick`` (``Telemetry.phase``: 0 until the wiping starts,
+        after the planned approach and the settling), so the supervisor judges wiping only;
+        −1 (the default) for a predictor that does not report it.
     """
 
     tick: Tick
@@ -1376,6 +1394,7 @@ class Score(Message):
     references: Annotated[np.ndarray, VarVec(lo=0, hi=16)] = ()
     controller_mode: Annotated[str, Str(choices=(*MODES, UNKNOWN_MODE))] = UNKNOWN_MODE
     stiffness_scale: Annotated[float, Float(ge=0.0, le=1.0)] = 1.0
+    phase: Annotated[float, Float(ge=-1.0)] = -1.0
 
     def check(self) -> None:
         n = len(self.models)

@@ -1,15 +1,16 @@
 """The arm and its wiping tool: one URDF, loaded by Pinocchio here and by MuJoCo in the sim.
 
-The Franka Panda URDF of ``example-robot-data`` is the single source of truth. :func:`build_urdf`
-rewrites it once: the gripper (hand and fingers) is replaced by the wiping tool — a force/torque
-sensor body on the flange and a sponge holder with the sponge below it — and mesh paths are made
-absolute. Pinocchio (controller kinematics and dynamics) and MuJoCo (the simulated robot) both
-load that same text, so their gravity torques and mass matrices agree to round-off; joint armature
-and damping are set from :class:`JointSpec` in both.
+The robot description (:mod:`common.robot_description`, ``deploy/robots/panda.toml`` by
+default) names the arm's URDF; :func:`build_urdf` rewrites it once: the links the tool replaces
+(a gripper) are removed, the wiping tool is mounted on the flange — a force/torque sensor body,
+then a sponge holder with the sponge below it — and mesh paths are made absolute. Pinocchio
+(controller kinematics and dynamics) and MuJoCo (the simulated robot) both load that same text,
+so their gravity torques and mass matrices agree to round-off; joint armature and damping come
+from the description in both.
 
 Frames (all right-handed):
-- ``world``: the robot base frame (``panda_link0``), z up.
-- ``flange``: ``panda_link8``, z out of the flange.
+- ``world``: the robot base frame (the URDF's root), z up.
+- ``flange``: the description's flange link, z out of the flange.
 - ``tool_body``: the measuring frame of the F/T sensor (the origin of the tool link, between
   sensor body and tool), z along the flange z.
 - ``tool``: the tool point, centre of the sponge's contact face, axes parallel to ``tool_body``;
@@ -23,94 +24,38 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cmeel  # shipped with example-robot-data
 import numpy as np
 import pinocchio as pin
 
+from common.config import load_table
 from common.errors import ConfigError
+from common.robot_description import (
+    RobotConfig,
+    RobotDescription,
+    ToolSpec,
+    example_robot_data_dir,
+    load_description,
+)
+from common.scenario import ScenarioError
 
+PANDA = load_description("panda")
+"""The default robot's description (``deploy/robots/panda.toml``)."""
 N_JOINTS = 7
-ARM_JOINTS = tuple(f"panda_joint{i + 1}" for i in range(N_JOINTS))
-FLANGE_FRAME = "panda_link8"
+"""The joints every joint vector on the wire carries (``common.messages``: ``State.q``, ...)."""
+ARM_JOINTS = PANDA.joints
+FLANGE_FRAME = PANDA.flange
 TOOL_FRAME = "tool"
 TOOL_BODY = "tool_body"
 FT_BODY = "ft_body"
 SPONGE_GEOM = "sponge"
 
-# A comfortable wiping posture (rad): elbow up, flange pointing down. IK starts from here.
-Q_READY = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, np.pi / 4])
+Q_READY = np.array(PANDA.ready_rad)
+"""The default robot's ready posture (rad): elbow up, flange pointing down. IK starts here."""
 
 
-@dataclass(frozen=True)
-class ToolSpec:
-    """Geometry and inertia of the wiping tool that replaces the gripper.
-
-    The sensor is a cylinder on the flange; the tool body below it holds a box sponge. Masses
-    matter: the controller compensates their gravity through Pinocchio, the bridge removes the
-    tool's static load from the raw F/T reading as a calibrated real sensor would.
-    """
-
-    ft_mass_kg: float = 0.25  # F/T sensor housing (about an ATI Mini45 with adapter)
-    ft_radius_m: float = 0.035
-    ft_length_m: float = 0.03  # flange → measuring frame
-    holder_mass_kg: float = 0.12  # sponge holder plate (rigid)
-    holder_size_m: tuple[float, float, float] = (0.09, 0.07, 0.015)
-    sponge_mass_kg: float = 0.03
-    sponge_size_m: tuple[float, float, float] = (0.09, 0.07, 0.03)  # x, y, thickness
-
-    @property
-    def tool_length_m(self) -> float:
-        """Distance from the F/T measuring frame to the sponge face [m]."""
-        return self.holder_size_m[2] + self.sponge_size_m[2]
-
-    @property
-    def tool_mass_kg(self) -> float:
-        """Mass below the F/T measuring frame [kg]: what the sensor carries."""
-        return self.holder_mass_kg + self.sponge_mass_kg
-
-    @property
-    def tool_com_ft(self) -> np.ndarray:
-        """Centre of mass of the carried tool in the measuring (``tool_body``) frame [m], (3,)."""
-        z_holder = self.holder_size_m[2] / 2
-        z_sponge = self.holder_size_m[2] + self.sponge_size_m[2] / 2
-        z = (self.holder_mass_kg * z_holder + self.sponge_mass_kg * z_sponge) / self.tool_mass_kg
-        return np.array([0.0, 0.0, z])
-
-
-@dataclass(frozen=True)
-class JointSpec:
-    """Joint parameters added to the URDF's, identical in both models.
-
-    armature: reflected rotor inertia per joint [kg·m²]; stabilises the stiff 1 ms loop.
-    damping: viscous joint friction per joint [N·m·s/rad], seen only by the simulated robot's
-        physics; the controller does not model it (as on a real arm).
-    """
-
-    armature: tuple[float, ...] = (0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05)
-    damping: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5, 0.2, 0.2, 0.2)
-
-    def __post_init__(self) -> None:
-        for name in ("armature", "damping"):
-            values = getattr(self, name)
-            if len(values) != N_JOINTS or any(v < 0 for v in values):
-                raise ConfigError(f"JointSpec.{name} must be {N_JOINTS} values >= 0, got {values}")
-
-
-@functools.cache
 def panda_description_dir() -> Path:
     """Folder of example-robot-data's ``panda_description`` (URDF and meshes)."""
-    base = Path(cmeel.__file__).resolve().parent
-    candidates = [
-        base.parent / "cmeel.prefix/share/example-robot-data/robots/panda_description",
-        *Path(base.parent).glob("**/example-robot-data/robots/panda_description"),
-    ]
-    for c in candidates:
-        if (c / "urdf" / "panda.urdf").is_file():
-            return c
-    raise ConfigError(
-        "example-robot-data's panda_description was not found; install example-robot-data "
-        "(make setup does)"
-    )
+    return example_robot_data_dir() / "panda_description"
 
 
 def _num(*values: float) -> str:
@@ -146,30 +91,59 @@ def _fixed_joint(root: ET.Element, name: str, parent: str, child: str, xyz: tupl
     ET.SubElement(joint, "child", link=child)
 
 
-@functools.cache
-def build_urdf(tool: ToolSpec = ToolSpec()) -> str:
-    """The arm-with-tool URDF text, shared by Pinocchio and MuJoCo.
+def _mesh_path(filename: str, urdf_dir: Path) -> str:
+    """The absolute path of a URDF mesh reference: ``package://example-robot-data/robots/...``
+    or a path relative to the URDF's folder."""
+    package = "package://example-robot-data/robots/"
+    if filename.startswith(package):
+        return str(example_robot_data_dir() / filename[len(package) :])
+    if filename.startswith("package://"):
+        raise ConfigError(f"mesh {filename!r}: only example-robot-data packages are known")
+    return str((urdf_dir / filename.removeprefix("file://")).resolve())
 
-    Removes the gripper, adds the F/T sensor link, the tool link (holder + sponge) and the
-    massless ``tool`` frame at the sponge face, and makes mesh paths absolute. Only collision
-    geometry is kept (MuJoCo cannot read the visual .dae meshes).
+
+@functools.cache
+def build_urdf(description: RobotDescription = PANDA) -> str:
+    """The arm-with-tool URDF text of ``description``, shared by Pinocchio and MuJoCo.
+
+    Removes the links the tool replaces (with their joints), adds the F/T sensor link, the tool
+    link (holder + sponge) and the massless ``tool`` frame at the sponge face on the flange, and
+    makes mesh paths absolute. Only collision geometry is kept (MuJoCo cannot read the visual
+    .dae meshes). ConfigError if the flange or a joint is not in the URDF.
     """
-    desc = panda_description_dir()
-    root = ET.parse(desc / "urdf" / "panda.urdf").getroot()
-    gripper = {"panda_hand", "panda_hand_tcp", "panda_leftfinger", "panda_rightfinger"}
+    path = description.urdf_path()
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise ConfigError(f"{description.source}: urdf {path}: not valid XML ({e})") from None
+    links = {link.get("name") for link in root.findall("link")}
+    joints = {j.get("name") for j in root.findall("joint")}
+    for kind, names, have in (
+        ("flange", (description.flange,), links),
+        ("joints", description.joints, joints),
+        ("remove_links", description.remove_links, links),
+    ):
+        missing = [n for n in names if n not in have]
+        if missing:
+            raise ConfigError(f"{description.source}: {kind}: {missing[0]!r} is not in {path}")
+    removed = set(description.remove_links)
     for link in list(root.findall("link")):
-        if link.get("name") in gripper:
+        if link.get("name") in removed:
             root.remove(link)
     for joint in list(root.findall("joint")):
-        if joint.find("child").get("link") in gripper:
+        if joint.find("child").get("link") in removed:
             root.remove(joint)
     for link in root.findall("link"):
         for visual in link.findall("visual"):
             link.remove(visual)
     for mesh in root.iter("mesh"):
-        rel = mesh.get("filename").split("panda_description/", 1)[1]
-        mesh.set("filename", str(desc / rel))
+        mesh.set("filename", _mesh_path(mesh.get("filename"), path.parent))
+    _add_tool(root, description.tool, description.flange)
+    return ET.tostring(root, encoding="unicode")
 
+
+def _add_tool(root: ET.Element, tool: ToolSpec, flange: str) -> None:
+    """Mount the F/T sensor, the tool link and the ``tool`` frame on ``flange``."""
     ft = ET.SubElement(root, "link", name=FT_BODY)
     _inertial(
         ft,
@@ -185,7 +159,7 @@ def build_urdf(tool: ToolSpec = ToolSpec()) -> str:
         radius=_num(tool.ft_radius_m),
         length=_num(tool.ft_length_m),
     )
-    _fixed_joint(root, "ft_mount", FLANGE_FRAME, FT_BODY, (0.0, 0.0, 0.0))
+    _fixed_joint(root, "ft_mount", flange, FT_BODY, (0.0, 0.0, 0.0))
 
     # The tool link's origin is the F/T measuring frame, so a MuJoCo site there measures the
     # interaction between sensor and tool, like the real sensor's measuring plane.
@@ -199,51 +173,60 @@ def build_urdf(tool: ToolSpec = ToolSpec()) -> str:
 
     ET.SubElement(root, "link", name=TOOL_FRAME)
     _fixed_joint(root, "tool_joint", TOOL_BODY, TOOL_FRAME, (0.0, 0.0, tool.tool_length_m))
-    return ET.tostring(root, encoding="unicode")
 
 
-def urdf_joint_limits(urdf: str, attribute: str) -> np.ndarray:
-    """One ``<limit>`` attribute (7,) of the arm joints from the URDF: ``effort`` [N·m],
+def urdf_joint_limits(urdf: str, attribute: str, names: tuple[str, ...] = ARM_JOINTS) -> np.ndarray:
+    """One ``<limit>`` attribute (n,) of the joints ``names`` from the URDF: ``effort`` [N·m],
     ``velocity`` [rad/s], ``lower`` / ``upper`` [rad]."""
     joints = {j.get("name"): j for j in ET.fromstring(urdf).findall("joint")}
-    return np.array([float(joints[name].find("limit").get(attribute)) for name in ARM_JOINTS])
+    return np.array([float(joints[name].find("limit").get(attribute)) for name in names])
 
 
 @dataclass(frozen=True)
 class Limits:
-    """Joint limits read from the URDF. Units: rad, rad/s, N·m; torque rate [N·m/s]."""
+    """Joint limits: position, velocity and torque from the URDF, the torque rate from the
+    description (the URDF has none). Units: rad, rad/s, N·m; torque rate [N·m/s]."""
 
     q_min: np.ndarray
     q_max: np.ndarray
     dq_max: np.ndarray
     tau_max: np.ndarray
-    # Franka's documented torque-rate limit; the URDF has none.
-    dtau_max: np.ndarray = field(default_factory=lambda: np.full(N_JOINTS, 1000.0))
+    dtau_max: np.ndarray = field(default_factory=lambda: np.array(PANDA.torque_rate_nm_per_s))
 
 
 class RobotModel:
-    """Pinocchio kinematics and dynamics of the arm with its tool.
+    """Pinocchio kinematics and dynamics of the arm with its tool, from its description.
 
-    All methods take joint positions ``q`` (7,) [rad] and, where needed, velocities ``dq`` (7,)
-    [rad/s]. Jacobians are 6×7 with rows (linear, angular) in the world-aligned tool frame.
+    All methods take joint positions ``q`` (n,) [rad] and, where needed, velocities ``dq``
+    (n,) [rad/s]. Jacobians are 6×n with rows (linear, angular) in the world-aligned tool frame.
     """
 
-    def __init__(self, tool: ToolSpec = ToolSpec(), joints: JointSpec = JointSpec()) -> None:
+    def __init__(self, description: RobotDescription = PANDA) -> None:
         self._pin = pin
-        self.tool = tool
-        self.joints = joints
-        self.urdf = build_urdf(tool)
+        self.description = description
+        self.tool = description.tool
+        self.urdf = build_urdf(description)
         self.model = pin.buildModelFromXML(self.urdf)
-        if self.model.nq != N_JOINTS:
-            raise ConfigError(f"expected a {N_JOINTS}-joint arm, the URDF has {self.model.nq}")
-        self.model.armature = np.array(joints.armature, dtype=float)
+        names = tuple(self.model.names)[1:]
+        if names != description.joints:
+            raise ConfigError(
+                f"{description.source}: joints: the URDF's actuated joints are "
+                f"{', '.join(names)} in that order, the description names "
+                f"{', '.join(description.joints)}"
+            )
+        if self.model.nq != description.dof:
+            raise ConfigError(f"{description.source}: only revolute and prismatic joints")
+        self.dof = description.dof
+        self.model.armature = np.array(description.armature_kgm2, dtype=float)
         self.data = self.model.createData()
         self.tool_id = self.model.getFrameId(TOOL_FRAME)
+        self.ready = np.array(description.ready_rad)
         self.limits = Limits(
             q_min=self.model.lowerPositionLimit.copy(),
             q_max=self.model.upperPositionLimit.copy(),
             dq_max=self.model.velocityLimit.copy(),
             tau_max=self.model.effortLimit.copy(),
+            dtau_max=np.array(description.torque_rate_nm_per_s),
         )
 
     def forward(self, q: np.ndarray) -> None:
@@ -260,22 +243,22 @@ class RobotModel:
         return T.translation.copy(), T.rotation.copy()
 
     def tool_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """Jacobian of the tool point, world-aligned, shape (6, 7): v_world_tool = J @ dq."""
+        """Jacobian of the tool point, world-aligned, shape (6, n): v_world_tool = J @ dq."""
         self.forward(q)
         return self._pin.getFrameJacobian(
             self.model, self.data, self.tool_id, self._pin.LOCAL_WORLD_ALIGNED
         )
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
-        """Gravity torques g(q) (7,) [N·m]."""
+        """Gravity torques g(q) (n,) [N·m]."""
         return self._pin.computeGeneralizedGravity(self.model, self.data, q).copy()
 
     def nonlinear_effects(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """Coriolis, centrifugal and gravity torques C(q, dq)·dq + g(q), shape (7,) [N·m]."""
+        """Coriolis, centrifugal and gravity torques C(q, dq)·dq + g(q), shape (n,) [N·m]."""
         return self._pin.nonLinearEffects(self.model, self.data, q, dq).copy()
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """Joint-space inertia M(q) (7, 7) [kg·m²], armature included, symmetric."""
+        """Joint-space inertia M(q) (n, n) [kg·m²], armature included, symmetric."""
         M = self._pin.crba(self.model, self.data, q)
         return np.triu(M) + np.triu(M, 1).T
 
@@ -283,17 +266,19 @@ class RobotModel:
         self,
         p_world_tool: np.ndarray,
         R_world_tool: np.ndarray,
-        q0: np.ndarray = Q_READY,
+        q0: np.ndarray | None = None,
         iters: int = 500,
         tol: float = 1e-10,
     ) -> np.ndarray:
         """Joint positions that put the tool at the given pose (damped least squares).
 
-        Starts from ``q0`` and stays within the joint limits. Raises ConfigError if the pose is
-        not reached to 1e-6 m / rad, naming the residual (the target is out of reach).
+        Starts from ``q0`` (the ready posture if None) and stays within the joint limits.
+        Raises ConfigError if the pose is not reached to 1e-6 m / rad, naming the residual (the
+        target is out of reach).
         """
         pin = self._pin
         target = pin.SE3(np.asarray(R_world_tool, float), np.asarray(p_world_tool, float))
+        q0 = self.ready if q0 is None else np.asarray(q0, dtype=float)
         q = np.array(q0, dtype=float)
         damping = 1e-6
         err = np.full(6, np.inf)
@@ -310,7 +295,7 @@ class RobotModel:
             # Null-space pull towards q0 keeps the elbow in the ready posture's branch.
             JJt = J @ J.T + damping * np.eye(6)
             J_pinv = J.T @ np.linalg.solve(JJt, np.eye(6))
-            dq = J_pinv @ err + (np.eye(N_JOINTS) - J_pinv @ J) @ (0.1 * (q0 - q))
+            dq = J_pinv @ err + (np.eye(self.dof) - J_pinv @ J) @ (0.1 * (q0 - q))
             q = np.clip(q + dq, self.limits.q_min, self.limits.q_max)
         if np.linalg.norm(err[:3]) > 1e-6 or np.linalg.norm(err[3:]) > 1e-6:
             raise ConfigError(
@@ -318,3 +303,56 @@ class RobotModel:
                 f"{np.linalg.norm(err[:3]):.2e} m, {np.linalg.norm(err[3:]):.2e} rad"
             )
         return q
+
+
+def served(description: RobotDescription) -> RobotDescription:
+    """``description`` if the services can serve it today, else ConfigError saying why: the
+    messages carry ``N_JOINTS`` joint values, the controller sends g(q) in ``Command.tau`` and
+    expects a compensated F/T wrench."""
+    src = description.source
+    if description.dof != N_JOINTS:
+        raise ConfigError(
+            f"{src}: the arm has {description.dof} joints, and the messages carry {N_JOINTS} "
+            "joint values today"
+        )
+    if description.gravity != "controller":
+        raise ConfigError(
+            f"{src}: gravity = {description.gravity!r} is not served: the controller sends "
+            "g(q) in Command.tau (the bridge subtracts it for an arm that adds it)"
+        )
+    if not description.ft.compensated:
+        raise ConfigError(
+            f"{src}: ft.compensated = false is not served: the bridge removes the tool's weight"
+        )
+    return description
+
+
+def scenario_robot(scenario) -> RobotDescription:
+    """The description of the scenario's ``[robot] description``: a shipped name, or a path
+    relative to the scenario file's folder; ScenarioError naming the key. The wire carries
+    ``N_JOINTS`` joints: an arm with another count is refused here."""
+    name = scenario.robot.description
+    source = Path(scenario.source)
+    if ("/" in name or name.endswith(".toml")) and not Path(name).is_absolute():
+        if source.suffix == ".toml":
+            name = str(source.parent / name)
+    try:
+        return served(load_description(name))
+    except ConfigError as e:
+        raise ScenarioError(f"{scenario.source}: [robot].description: {e}") from None
+
+
+def configured_robot(
+    config_path: str | Path | None, description: str | None = None
+) -> RobotDescription:
+    """The robot a service serves: ``description`` (a shipped name or a path, the command
+    line's) or else the ``[robot]`` table of config file ``config_path`` (the Panda without
+    one); ConfigError naming the file and the key. The wire carries ``N_JOINTS`` joints: an arm
+    with another count is refused."""
+    robot = load_table(RobotConfig, config_path, "robot")
+    source = f"{config_path}: robot.description" if description is None else "--description"
+    name = robot.description if description is None else description
+    try:
+        return served(load_description(name))
+    except ConfigError as e:
+        raise ConfigError(f"{source} = {name!r}: {e}") from None

@@ -280,7 +280,23 @@ def _as_vector(obj: object, key: str, value: object, spec: KeySpec) -> VEC3:
     return vector  # (3,)
 
 
+JOINTS = tuple[float, ...]
+"""The type of a scenario key holding one number per joint."""
+_MAX_JOINTS = 12
+
+
+def _as_joints(obj: object, key: str, value: object, spec: KeySpec) -> tuple[float, ...]:
+    if not isinstance(value, list | tuple) or len(value) > _MAX_JOINTS:
+        raise ScenarioError(f" must be a list of at most {_MAX_JOINTS} numbers, {_got(value)}", key)
+    return tuple(
+        _in_range(obj, f"{key}[{i}]", _as_float(f"{key}[{i}]", x), spec, spec.lo, spec.hi)
+        for i, x in enumerate(value)
+    )
+
+
 def _checked(obj: object, key: str, kind: Any, value: object, spec: KeySpec) -> object:
+    if kind == JOINTS:
+        return _as_joints(obj, key, value, spec)
     if kind is float:
         return _in_range(obj, key, _as_float(key, value), spec, spec.lo, spec.hi)
     if kind is int:
@@ -576,6 +592,45 @@ DISTURBANCE_TYPES: dict[str, type[Disturbance]] = {
 DISTURBANCE_KINDS = tuple(DISTURBANCE_TYPES)
 
 
+ROBOT_STARTS = ("path", "ready", "joints")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Robot:
+    """The simulated arm and its start. The table is optional; a scenario file written by the
+    project has it only when it differs from the default."""
+
+    description: str = _key(
+        "panda",
+        doc="The simulated arm: a shipped robot description (`panda`; `deploy/robots/`) or the "
+        "path of a description file, relative to the scenario's folder (`docs/robots.md`).",
+    )
+    start: str = _key(
+        "path",
+        choices=ROBOT_STARTS,
+        doc="Where the arm starts: `path`, the sponge 2 mm above the pattern's first point (the "
+        "inverse kinematics of that pose from the ready posture); `ready`, the arm's ready "
+        "posture (`common.robot.Q_READY`); `joints`, the joint positions `start_joints_rad`. "
+        "Away from the path the controller plans its approach first (`docs/controller.md`).",
+    )
+    start_joints_rad: tuple[float, ...] = _key(
+        (),
+        lo=-2.0 * math.pi,
+        hi=2.0 * math.pi,
+        doc='`start = "joints"`: the joint positions at the start, one per joint of the arm, '
+        "each within its joint's limits (checked by the sim) [rad].",
+    )
+
+    def __post_init__(self) -> None:
+        _validate(self)
+        if self.start == "joints" and not self.start_joints_rad:
+            raise ScenarioError(
+                ' is missing: start = "joints" needs the joint positions',
+                "start_joints_rad",
+                "Robot",
+            )
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Scenario:
     """One episode: surface, task, disturbances, length and how time runs."""
@@ -604,6 +659,7 @@ class Scenario:
     )
     surface: Surface = field(default_factory=Surface)
     task: Task = field(default_factory=Task)
+    robot: Robot = field(default_factory=Robot)
     # In file order, so error messages and logs can refer to disturbances[i].
     disturbances: tuple[Disturbance, ...] = ()
     # Where the scenario came from, for messages only: not part of its identity.
@@ -611,7 +667,7 @@ class Scenario:
 
     def __post_init__(self) -> None:
         _validate(self)
-        for name, cls in (("surface", Surface), ("task", Task)):
+        for name, cls in (("surface", Surface), ("task", Task), ("robot", Robot)):
             if not isinstance(getattr(self, name), cls):
                 raise ScenarioError(
                     f" must be a {cls.__name__}, {_got(getattr(self, name))}", name, "Scenario"
@@ -650,7 +706,7 @@ class Scenario:
 
 # --- Loading ----------------------------------------------------------------------------------
 
-_TABLES = ("surface", "task", "disturbances")
+_TABLES = ("surface", "task", "robot", "disturbances")
 
 
 def _check_keys(table: dict, allowed: tuple[str, ...], prefix: str, what: str = "") -> None:
@@ -699,8 +755,10 @@ def _scenario(data: object, source: str) -> Scenario:
     _check_keys(data, (*key_names(Scenario), *_TABLES), "")
     surface = _table(data, "surface", "[surface]")
     task = _table(data, "task", "[task]")
+    robot = _table(data, "robot", "[robot]")
     _check_keys(surface, key_names(Surface), "[surface].")
     _check_keys(task, key_names(Task), "[task].")
+    _check_keys(robot, key_names(Robot), "[robot].")
     entries = data.get("disturbances", [])
     if not isinstance(entries, list | tuple):
         raise ScenarioError(
@@ -715,6 +773,7 @@ def _scenario(data: object, source: str) -> Scenario:
             **scalars,
             "surface": _build(Surface, surface, "[surface]."),
             "task": _build(Task, task, "[task]."),
+            "robot": _build(Robot, robot, "[robot]."),
             "disturbances": tuple(
                 _disturbance(entry, f"disturbances[{i}].") for i, entry in enumerate(entries)
             ),
@@ -763,7 +822,8 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
 def scenario_to_dict(scenario: Scenario) -> dict:
     """The scenario as plain dicts, lists, str, int and float (TOML- and msgpack-ready).
 
-    ``scenario_from_dict(scenario_to_dict(s)) == s`` holds exactly.
+    ``scenario_from_dict(scenario_to_dict(s)) == s`` holds exactly. The ``robot`` table is
+    there only when it differs from the default.
     """
 
     def section(obj: object) -> dict:
@@ -773,10 +833,12 @@ def scenario_to_dict(scenario: Scenario) -> dict:
             for value in (getattr(obj, name),)
         }
 
+    robot = {"robot": section(scenario.robot)} if scenario.robot != Robot() else {}
     return {
         **section(scenario),
         "surface": section(scenario.surface),
         "task": section(scenario.task),
+        **robot,
         "disturbances": [{"kind": d.kind, **section(d)} for d in scenario.disturbances],
     }
 
@@ -816,8 +878,10 @@ def scenario_file_text(scenario: Scenario, comment: str = "") -> str:
     data = scenario_to_dict(scenario)
     lines = [f"# {line}" if line else "#" for line in comment.splitlines()]
     lines += [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)]
-    for table in ("surface", "task"):
-        lines += ["", f"[{table}]"] + [f"{k} = {toml_value(v)}" for k, v in data[table].items()]
+    for table in ("surface", "task", "robot"):
+        if table in data:
+            lines += ["", f"[{table}]"]
+            lines += [f"{k} = {toml_value(v)}" for k, v in data[table].items()]
     for d in data["disturbances"]:
         lines += ["", "[[disturbances]]"] + [f"{k} = {toml_value(v)}" for k, v in d.items()]
     return "\n".join(lines) + "\n"
@@ -853,6 +917,8 @@ def _type_text(kind: Any, spec: KeySpec) -> str:
         return "int"
     if kind is str:
         return "string"
+    if kind == JOINTS:
+        return "[float, ...]"
     return "[float, float, float]"
 
 
@@ -919,6 +985,7 @@ def format_reference() -> str:
         "### Top level\n\n" + _reference_table(Scenario),
         "### `[surface]`\n\n" + _reference_table(Surface),
         "### `[task]`\n\n" + _reference_table(Task),
+        "### `[robot]`\n\n" + _reference_table(Robot),
         "### `[[disturbances]]`: keys of every kind\n\n"
         + _reference_table(Disturbance, first_rows=(kind_row,)),
     ]

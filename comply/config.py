@@ -1,7 +1,8 @@
 """``comply.toml``, the one configuration file of a deployment: :class:`ComplyConfig`, and
 ``comply config``, which prints it (checked) or writes the defaults.
 
-A table per service — ``[sim]``, ``[controller]`` (with ``[controller.timing]``),
+The robot — ``[robot]`` (its description, read by the controller and the predictor) — and a
+table per service — ``[sim]``, ``[controller]`` (with ``[controller.timing]``),
 ``[predictor]``, ``[supervisor]`` (with ``[supervisor.detector]``, ``[supervisor.modes]``),
 ``[recorder]`` (with ``[recorder.mapping]``) — each the config class documented in that
 service's package (:data:`SOURCES`). Every service reads its own table (``--config FILE``);
@@ -21,6 +22,8 @@ import tomli_w
 
 from common.config import load_table, read_tables, to_toml_values
 from common.errors import ConfigError
+from common.robot import configured_robot
+from common.robot_description import RobotConfig
 from services.controller.config import ControllerConfig, TimingConfig, load_config
 from services.predictor.config import PredictorConfig
 from services.recorder.config import RecorderConfig
@@ -31,6 +34,7 @@ SHIPPED = Path(__file__).resolve().parent.parent / "comply.toml"
 """The repository's ``comply.toml``: every key at its default (``comply config --defaults``)."""
 
 SOURCES = {
+    "robot": "common/robot_description.py RobotConfig (docs/robots.md)",
     "sim": "services/sim/config.py SimServiceConfig",
     "controller": "services/controller/config.py ControllerConfig (docs/controller.md)",
     "controller.timing": "services/controller/config.py TimingConfig",
@@ -48,6 +52,7 @@ SOURCES = {
 class ComplyConfig:
     """Every service's table of ``comply.toml``."""
 
+    robot: RobotConfig = field(default_factory=RobotConfig)
     sim: SimServiceConfig = field(default_factory=SimServiceConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     controller_timing: TimingConfig = field(default_factory=TimingConfig)
@@ -64,6 +69,7 @@ def load(path: str | Path | None) -> ComplyConfig:
     read_tables(path)  # a missing file or a foreign table named before any table's keys
     controller, timing = load_config(path)
     return ComplyConfig(
+        robot=load_robot(path),
         sim=load_table(SimServiceConfig, path, "sim"),
         controller=controller,
         controller_timing=timing,
@@ -71,6 +77,14 @@ def load(path: str | Path | None) -> ComplyConfig:
         supervisor=load_table(SupervisorConfig, path, "supervisor"),
         recorder=load_table(RecorderConfig, path, "recorder"),
     )
+
+
+def load_robot(path: str | Path | None) -> RobotConfig:
+    """The ``[robot]`` table of config file ``path``, its description loaded and checked (a
+    shipped name or a path, an arm the wire carries; ConfigError naming the file and the
+    key)."""
+    configured_robot(path)
+    return load_table(RobotConfig, path, "robot")
 
 
 def service_args(path: str | Path | None) -> list[str]:
@@ -113,6 +127,7 @@ def render(config: ComplyConfig) -> str:
         "# Written by `comply config --defaults`: every key at its default. A key or table left",
         "# out keeps its default; `comply config --config FILE` checks a file.",
     ]
+    out += _table_text("robot", config.robot)
     out += _table_text("sim", config.sim)
     out += _table_text("controller", config.controller, extra=config.controller_timing)
     out += _table_text("predictor", config.predictor)

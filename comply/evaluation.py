@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import check, setting
+from common.messages import TELEMETRY_LIMITS
 from common.pattern import pattern_uv
 
 
@@ -26,6 +27,8 @@ class EvalConfig:
     """Windows of the evaluation.
 
     warmup_s: time from the episode start excluded from normal phases [s].
+    wiping_warmup_s: ... and time from the start of the pattern (its phase leaving 0, after a
+        planned approach and the settling) [s]; at the default start the same moment.
     after_disturbance_s: time after a disturbance's end still excluded [s].
     path_samples: points on the closed path for the nearest-point distance.
     detect_after_s: a switch to adaptive up to this long after a disturbance's end still
@@ -33,6 +36,7 @@ class EvalConfig:
     """
 
     warmup_s: float = setting(2.0, ge=0, unit="s")
+    wiping_warmup_s: float = setting(1.0, ge=0, unit="s")
     after_disturbance_s: float = setting(5.0, ge=0, unit="s")
     path_samples: int = setting(2000, ge=16, le=1_000_000)
     detect_after_s: float = setting(0.5, ge=0, unit="s")
@@ -46,10 +50,14 @@ def normal_mask(
     disturbances,
     config: EvalConfig = EvalConfig(),
     modes: np.ndarray | None = None,
+    wiping_start_s: float | None = None,
 ) -> np.ndarray:
-    """Boolean mask (N,) of the samples at times ``t_s`` (N,) that lie in normal phases."""
+    """Boolean mask (N,) of the samples at times ``t_s`` (N,) that lie in normal phases;
+    ``wiping_start_s``: when the pattern started (None: not known, ``warmup_s`` alone)."""
     t = np.asarray(t_s, dtype=float)
     mask = t >= config.warmup_s
+    if wiping_start_s is not None:
+        mask &= t >= wiping_start_s + config.wiping_warmup_s
     for d in disturbances:
         mask &= ~((t >= d.at_s) & (t < d.end_s + config.after_disturbance_s))
     if modes is not None:
@@ -271,3 +279,10 @@ def compliant_without_cause_s(
     soft = np.asarray(stiffness_scale, dtype=float)[:-1] < FULL_SCALE
     outside = normal_mask(t[:-1], disturbances, config)
     return round(float(np.sum(np.diff(t)[soft & outside])), 3)
+
+
+def limit_ticks(limits: np.ndarray) -> dict[str, int]:
+    """Per joint limit (``TELEMETRY_LIMITS``), the ticks it acted on, from the telemetry's
+    ``limits`` bits (N,)."""
+    bits = np.asarray(limits, dtype=np.int64)
+    return {name: int(np.count_nonzero(bits & bit)) for name, bit in TELEMETRY_LIMITS.items()}

@@ -13,7 +13,9 @@ Sections (:data:`SECTIONS`):
 - ``shipped``: the shipped files with a disturbance, the default detector and models;
 - ``baselines``: the same files with the ``force_threshold`` and ``momentum`` detectors;
 - ``sampled``: ``--n`` normal and ``--n`` disturbed files drawn from the envelope
-  (``comply sample``), with the default models and with ``envelope,recovery``.
+  (``comply sample``), with the default models and with ``envelope,recovery``;
+- ``starts``: the shipped files that start the arm away from the path (``start_*.toml``), the
+  planned approach and the joint limits.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from comply.sampler import Envelope, sample_scenarios
 SCENARIOS = REPO / "deploy" / "scenarios"
 SURFACES = ("flat", "slope", "step", "half_circle", "wave")
 CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
-SECTIONS = ("demo", "controller", "shipped", "baselines", "sampled")
+SECTIONS = ("demo", "controller", "shipped", "baselines", "sampled", "starts")
 MAX_RMSE_N = 1.0
 """The force RMSE a robustness episode may have (``comply robustness --max-rmse-n``)."""
 
@@ -102,6 +104,8 @@ def jobs(section: str, out: Path, n: int, seed: int) -> list[Job]:
         return [Job(f"sampled/default/{p.stem}", p) for p in files] + [
             Job(f"sampled/envelope/{p.stem}", p, detection=envelope) for p in files
         ]
+    if section == "starts":
+        return [Job(f"starts/{p.stem}", p) for p in sorted(SCENARIOS.glob("start_*.toml"))]
     raise ComplyError(f"no section {section!r}; sections: {', '.join(SECTIONS)}")
 
 
@@ -269,6 +273,38 @@ def sampled_text(results: dict[str, dict], n: int, seed: int) -> list[str]:
     return lines
 
 
+def starts_text(results: dict[str, dict]) -> list[str]:
+    """The starts away from the path: the approach, the joints' speeds and limits, wiping."""
+    rows = [
+        "| file | start | wiping from [s] | fastest joint [% of limit] | limits acted [ticks] "
+        "| false alarms | force RMSE [N] | path RMSE [mm] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for s, r in _pairs(results, "starts/"):
+        start = s.robot.start
+        if start == "joints":
+            start = "[" + ", ".join(f"{q:g}" for q in s.robot.start_joints_rad) + "]"
+        acted = ", ".join(f"{k} {v}" for k, v in r["limit_ticks"].items() if v) or "none"
+        rows.append(
+            f"| `{s.name}` | {start} | {_s(r['wiping_start_s'])} | "
+            f"{100 * r['joint_speed_share_max']:.0f} | {acted} | {r['false_alarms']} | "
+            f"{r['force_rmse_n']:.3f} | {1000 * r['path_rmse_m']:.2f} |"
+        )
+    return [
+        "## Starts away from the path",
+        "",
+        "`deploy/scenarios/start_*.toml`: the flat table's circle at 10 N for 20 s, the arm "
+        "starting in the ready posture or at other joint positions 0.4 to 0.8 m from the path, "
+        "the defaults (`comply eval deploy/scenarios/start_ready.toml`). The controller plans "
+        'its approach, lands and wipes (`docs/controller.md`, "The planned approach"); '
+        "wiping from: the pattern's start; fastest joint: the largest |q̇ᵢ| / q̇ᵢ,max of the "
+        "episode; limits acted: the ticks each joint limit changed the torque "
+        "(`limit_ticks`, `docs/eval.md`).",
+        "",
+        *rows,
+    ]
+
+
 def header(args: argparse.Namespace) -> list[str]:
     commit = subprocess.run(
         ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
@@ -296,6 +332,8 @@ def render(results: dict[str, dict], args: argparse.Namespace, out: Path) -> str
         parts.append(baselines_text(results))
     if any(k.startswith("sampled/") for k in results):
         parts.append(sampled_text(results, args.n, args.seed))
+    if any(k.startswith("starts/") for k in results):
+        parts.append(starts_text(results))
     return "\n\n".join("\n".join(_wrapped(p)) for p in parts) + "\n"
 
 

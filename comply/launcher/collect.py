@@ -92,7 +92,7 @@ def episode_dataset(
         "friction_mu": data["friction_mu"],
         "contact": contact,
         "disturbance": disturbance_labels(t_s, record.scenario.disturbances).tolist(),
-        "normal": normal_mask(t_s, record.scenario.disturbances, config, modes),
+        "normal": normal_mask(t_s, record.scenario.disturbances, config, modes, tel.wiping_start_s),
     }
     meta = make_meta(
         scenario_to_dict(record.scenario),

@@ -44,6 +44,7 @@ from common.process import (
     off_the_1khz_path,
     rt_priority_from_env,
 )
+from common.robot import scenario_robot
 from common.scenario import (
     Scenario,
     load_scenario,
@@ -61,6 +62,7 @@ from comply.evaluation import (
     decision_false_alarms,
     disturbance_events,
     false_alarm_origins,
+    limit_ticks,
     normal_mask,
     path_distance_m,
     percentiles,
@@ -193,9 +195,10 @@ def evaluate(
     f_err = telemetry.f_error_n
     compute_us = telemetry.compute_us
 
-    tel_mask = normal_mask(t_tel, scenario.disturbances, config, modes)
+    wiping = telemetry.wiping_start_s
+    tel_mask = normal_mask(t_tel, scenario.disturbances, config, modes, wiping)
     state_modes = telemetry.mode_at(states.tick)  # "normal" where the tick has no telemetry
-    state_mask = normal_mask(t_state, scenario.disturbances, config, state_modes)
+    state_mask = normal_mask(t_state, scenario.disturbances, config, state_modes, wiping)
     path_d = path_distance_m(
         p_tool[state_mask], scenario.task, spec.anchor_world, spec.R_world_task, config.path_samples
     )
@@ -238,6 +241,8 @@ def evaluate(
         "peak_contact_force_n": states.peak_force_n,
         "joint_speed_share_max": float(np.max(speed)) if speed.size else None,
         "joint_speed_over_limit_ticks": int(np.sum(speed > 1.0)),
+        "limit_ticks": limit_ticks(telemetry.limits),
+        "wiping_start_s": wiping,
         "contact_share_normal": float(np.mean(states.contact[state_mask]))
         if state_mask.any()
         else None,
@@ -350,6 +355,9 @@ def episode_services(
     }
     for args in services.values():
         args += service_args(config_file)
+    robot = scenario_robot(load_scenario(scenario_path))  # the scenario's arm, for every model
+    described = ["--description", str(robot.source)]
+    services["controller"] += described
     if detection.detector in ("bigru", *BASELINES):
         _also_await(services, "predictor")
         if not realtime:
@@ -381,7 +389,7 @@ def episode_services(
         if detection.threshold is not None:  # given for this schedule: no warning of another
             services["supervisor"] += ["--score-every-ticks", str(detection.score_every_ticks)]
     if "predictor" in services:
-        services["predictor"] += service_args(config_file)
+        services["predictor"] += service_args(config_file) + described
     return services
 
 
@@ -652,7 +660,9 @@ def normal_relative_scores(record: EpisodeRecord, config: EvalConfig) -> dict | 
     if not sc.ticks.size:
         return None
     t = sc.ticks * tick_period_s()
-    keep = normal_mask(t, record.scenario.disturbances, config)
+    keep = normal_mask(
+        t, record.scenario.disturbances, config, wiping_start_s=record.telemetry.wiping_start_s
+    )
     rel = sc.relative[keep]
     if not rel.size:
         return None

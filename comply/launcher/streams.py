@@ -73,7 +73,20 @@ def _slots(cls, *names: str) -> tuple[int, ...]:
 _S_TICK, _S_T, _S_P, _S_WRENCH, _S_CONTACT, _S_DQ = _slots(
     State, "tick", "t_sim", "p_world_tool", "wrench_tool", "contact", "dq"
 )
-_T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W, _T_MU = _slots(
+(
+    _T_TICK,
+    _T_T,
+    _T_MODE,
+    _T_FT,
+    _T_FM,
+    _T_SCALE,
+    _T_COMPUTE,
+    _T_PHASE,
+    _T_V,
+    _T_W,
+    _T_MU,
+    _T_LIMITS,
+) = _slots(
     Telemetry,
     "tick",
     "t_sim",
@@ -86,6 +99,7 @@ _T_TICK, _T_T, _T_MODE, _T_FT, _T_FM, _T_SCALE, _T_COMPUTE, _T_PHASE, _T_V, _T_W
     "v_tool",
     "wrench_tool",
     "friction_mu",
+    "limits",
 )
 
 
@@ -134,7 +148,9 @@ class TelemetryColumns:
     """The telemetry of one episode: the first of each tick, in tick order.
 
     tick (N,) int64; t_sim (N,) [s]; mode (N,) str; f_error_n (N,): measured − target force
-    [N]; stiffness_scale (N,); compute_us (N,) [µs]. ``dataset``: for ``comply collect``, the
+    [N]; stiffness_scale (N,); compute_us (N,) [µs]; limits (N,) int64, the joint limits that
+    acted (``Telemetry.limits`` bits); wiping_start_s: the first time with a phase > 0 (None:
+    the pattern never started). ``dataset``: for ``comply collect``, the
     columns ``phase``, ``f_target_n``, ``f_measured_n`` (N,), ``v_tool`` and ``wrench_tool``
     (N, 6); None when the episode was not recorded for a dataset.
     """
@@ -145,6 +161,8 @@ class TelemetryColumns:
     f_error_n: np.ndarray
     stiffness_scale: np.ndarray
     compute_us: np.ndarray
+    limits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    wiping_start_s: float | None = None
     dataset: dict[str, np.ndarray] | None = None
 
     def __len__(self) -> int:
@@ -230,6 +248,8 @@ class EpisodeStreams:
         self._t_ferr = np.full(n, math.nan)
         self._t_scale = np.full(n, math.nan)
         self._t_compute = np.full(n, math.nan)
+        self._t_limits = np.zeros(n, dtype=np.int64)
+        self._wiping_start_s: float | None = None
         self._dataset: dict[str, np.ndarray] | None = None
         if dataset:
             self._dataset = {
@@ -348,6 +368,9 @@ class EpisodeStreams:
         self._t_ferr[k] = v[_T_FM] - v[_T_FT]
         self._t_scale[k] = v[_T_SCALE]
         self._t_compute[k] = v[_T_COMPUTE]
+        self._t_limits[k] = v[_T_LIMITS]
+        if v[_T_PHASE] > 0.0 and (self._wiping_start_s is None or t_sim < self._wiping_start_s):
+            self._wiping_start_s = t_sim
         d = self._dataset
         if d is not None:
             d["phase"][k] = v[_T_PHASE]
@@ -434,6 +457,8 @@ class EpisodeStreams:
                 f_error_n=self._t_ferr[seen],
                 stiffness_scale=self._t_scale[seen],
                 compute_us=self._t_compute[seen],
+                limits=self._t_limits[seen],
+                wiping_start_s=self._wiping_start_s,
                 dataset=dataset,
             )
 

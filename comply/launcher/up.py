@@ -7,6 +7,7 @@ import json
 import sys
 
 from common.errors import ComplyError
+from common.robot import scenario_robot
 from common.scenario import load_scenario
 from comply.config import load, service_args
 from comply.launcher.detection import (
@@ -89,6 +90,10 @@ def _parse_services(
         "recorder": ["--scenario", scenario],
         "predictor": ["--models", models, "--models-dir", str(MODELS_DIR)],
     }
+    if "sim" in names:  # the simulated arm is the scenario's: the models are built of it
+        described = ["--description", str(scenario_robot(load_scenario(scenario)).source)]
+        args["controller"] += described
+        args["predictor"] += described
     if "predictor" in names:  # as comply eval: the decision barrier at every score's tick
         args["sim"] += ["--decision-every", str(score_every_ticks)]
         args["controller"] += ["--telemetry-every", str(telemetry_every(score_every_ticks))]

@@ -119,6 +119,38 @@ class ControllerConfig:
         commands anyway, and integrating a long stall in one step would jump the reference
         pose and the PID integrals.
 
+    Planned approach (:mod:`~services.controller.approach`), before the law starts:
+    approach_hover_m: the approach ends this far above the pattern's first point on the task
+        plane, in the wiping orientation [m]; the law's own slow landing follows.
+    approach_skip_m, approach_skip_rad: no approach when the tool starts within this distance
+        of that point across the task plane, between this distance below the task plane and
+        this much above the hover height, and within this angle of the wiping orientation
+        [m, rad]: the sim's start, a few millimetres above the first point, turned to the
+        surface's normal there (0.56 rad from the task plane's on
+        ``deploy/scenarios/wave_sharp.toml``).
+    approach_speed_max_m_s, approach_rate_max_rad_s: peak tool speed and turn rate of the
+        approach [m/s, rad/s].
+    approach_joint_speed_share: peak joint speed of the approach, as a share of each joint's
+        velocity limit (estimated along the path by differential inverse kinematics) [-].
+    approach_min_s: the shortest segment [s].
+    approach_done_m, approach_timeout_s: the law takes over once the plan is over and the tool
+        within approach_done_m of its end, or approach_timeout_s after the plan's end [m, s].
+
+    Joint limits (every tick, every law, before the torque guard; the limits are the arm's):
+    joint_margin_rad: inside this distance of a joint's position limit a spring pushes the
+        joint back, reaching ``joint_margin_torque_share`` of its torque limit at the limit
+        itself; joint_margin_damping_nms_per_rad damps its motion towards the limit there
+        [rad, -, N·m·s/rad].
+    velocity_damping_from: from this share of a joint's velocity limit its motion is damped,
+        reaching ``velocity_damping_torque_share`` of its torque limit at
+        ``velocity_clamp_from`` [-, -];
+    velocity_clamp_from: above ``velocity_damping_from`` the joint's acceleration is also
+        bounded (through the arm's mass matrix) so that its speed only approaches this share
+        of the velocity limit, within velocity_clamp_horizon_s, and comes down if above [-, s];
+        it counts on velocity_clamp_rate_share of the joint's torque-rate limit to brake (the
+        other joints' torques ramp too, and the mass matrix couples them: with a share of 1
+        joint 3 of the Panda overshot its limit by 18 % from a far start, with 0.3 it held) [-].
+
     Pattern (VMP):
     vmp_kernels: kernels of the pattern's VMP; vmp_width: their width relative to their
         spacing; vmp_ridge: the fit's regularisation; vmp_fit_samples_per_kernel: samples of
@@ -187,6 +219,23 @@ class ControllerConfig:
     null_damping_nms_per_rad: float = setting(1.0, ge=0, unit="N·m·s/rad")
     pinv_damping: float = setting(1e-6, ge=0)
     max_elapsed_ticks: int = setting(20, ge=1)
+    approach_hover_m: float = setting(0.03, ge=0, unit="m")
+    approach_skip_m: float = setting(0.02, ge=0, unit="m")
+    approach_skip_rad: float = setting(0.6, ge=0, unit="rad")
+    approach_speed_max_m_s: float = setting(0.25, gt=0, unit="m/s")
+    approach_rate_max_rad_s: float = setting(0.5, gt=0, unit="rad/s")
+    approach_joint_speed_share: float = setting(0.4, gt=0, le=1)
+    approach_min_s: float = setting(0.5, gt=0, unit="s")
+    approach_done_m: float = setting(0.005, gt=0, unit="m")
+    approach_timeout_s: float = setting(2.0, ge=0, unit="s")
+    joint_margin_rad: float = setting(0.1, ge=0, unit="rad")
+    joint_margin_torque_share: float = setting(0.3, ge=0, le=1)
+    joint_margin_damping_nms_per_rad: float = setting(5.0, ge=0, unit="N·m·s/rad")
+    velocity_damping_from: float = setting(0.6, gt=0, lt=1)
+    velocity_clamp_from: float = setting(0.9, gt=0, le=1)
+    velocity_damping_torque_share: float = setting(0.5, ge=0, le=1)
+    velocity_clamp_horizon_s: float = setting(0.01, gt=0, unit="s")
+    velocity_clamp_rate_share: float = setting(0.3, gt=0, le=1)
     vmp_kernels: int = setting(40, ge=2)
     vmp_width: float = setting(1.0, gt=0)
     vmp_ridge: float = setting(1e-8, ge=0)
@@ -198,6 +247,11 @@ class ControllerConfig:
             raise ConfigError(
                 f"moment_target_nm = {list(self.moment_target_nm)}: expected 2 numbers (about "
                 "the tool's x and y) [N·m]"
+            )
+        if self.velocity_clamp_from <= self.velocity_damping_from:
+            raise ConfigError(
+                f"velocity_clamp_from = {self.velocity_clamp_from}: expected more than "
+                f"velocity_damping_from = {self.velocity_damping_from}"
             )
 
 

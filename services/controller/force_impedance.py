@@ -44,6 +44,7 @@ from common.pattern import pattern_uv
 from common.robot import RobotModel
 from common.task_spec import TaskSpec, task_spec_from_message
 from services.controller.adaptive import AdaptationLaw, adaptation_scales
+from services.controller.approach import Approach, plan_approach
 from services.controller.config import ControllerConfig
 from services.controller.dynamics import ArmDynamics, jt_dot_k, pinv_T_k, posture_k
 from services.controller.friction import FrictionEstimator, sliding_force_k
@@ -350,10 +351,18 @@ class ForceImpedanceController:
         S[S_CTRL + 2] = math.nan  # no step yet
         self._out = np.zeros(O_SIZE)
         self._zeros7 = np.zeros(7)
+        self.nle = np.zeros(7)  # C q̇ + g of the last tick [N·m]
         self._with_acc = self.pattern.with_acceleration
         self._integrate_in_recovery = c.integrate_force_in_recovery
         self._vmp = self.pattern.vmp
         self._pin = (model.model, model.data, model.tool_id)
+        # The planned approach (:mod:`approach`): planned at the first tick, None once done or
+        # when the tool starts at the wiping's start; ``notes`` what the service logs.
+        self._plan_pending = True
+        self.approach: Approach | None = None
+        self.planned: Approach | None = None
+        self._approach_t0 = 0.0
+        self.notes: list[str] = []
 
     def _ctrl_params(self) -> list[float]:
         c, task = self.config, self.task
@@ -479,29 +488,66 @@ class ForceImpedanceController:
 
     def tick(self, t_s: float, x: np.ndarray) -> tuple[float, float]:
         """:meth:`step` on ``x`` = (q, q̇, F/T) (20,) float64, C-contiguous, for the service:
-        the output row is left in :attr:`row` (``O_*``; overwritten by the next tick); returns
-        the adaptation factors (impedance, velocity sources)."""
+        the output row is left in :attr:`row` (``O_*``; overwritten by the next tick) and
+        C q̇ + g in :attr:`nle`; returns the adaptation factors (impedance, velocity
+        sources)."""
         m, d, tool = self._pin
         qa = x[0:7]
+        if self._plan_pending:
+            self._plan_pending = False
+            self.planned = self.approach = plan_approach(self.model, qa, self.task, self.config)
+            self._approach_t0 = t_s
+            if self.approach is not None:
+                self.notes.append(self.approach.describe())
         # The forward kinematics and the tool's Jacobian in one call, then the tool frame only.
         J = pin.computeFrameJacobian(m, d, qa, tool, pin.LOCAL_WORLD_ALIGNED)
         H = pin.updateFramePlacement(m, d, tool).homogeneous
         self._H = H
         with_acc = self._with_acc
-        nle = self._zeros7 if with_acc else pin.nonLinearEffects(m, d, qa, x[7:14])
+        self.nle = nle = pin.nonLinearEffects(m, d, qa, x[7:14])  # the joint limits' too
         law = self.law
         if self.kind == "adaptive":
             k_imp = k_src = law.update(t_s)
         else:
             k_imp, k_src = adaptation_scales(self.kind, law, t_s, self.config.compliant_fraction)
-        may_integrate = self._integrate_in_recovery or law.mode != "recovery"
         out = self._out
-        tick_k(self.S, self.P, self._vmp.packed(), x, J, H, nle, t_s, k_imp, k_src,
-               may_integrate, out)  # fmt: skip
+        if self.approach is not None:
+            t_rel = t_s - self._approach_t0
+            if not self.approach.done(t_rel, H[0:3, 3]):
+                self._approach_row(t_rel, x, J, H, nle, k_imp)
+                return k_imp, k_src
+            self.approach = None
+            self.notes.append(f"approach done after {t_rel:.2f} s: wiping starts")
+        may_integrate = self._integrate_in_recovery or law.mode != "recovery"
+        tick_k(self.S, self.P, self._vmp.packed(), x, J, H, self._zeros7 if with_acc else nle,
+               t_s, k_imp, k_src, may_integrate, out)  # fmt: skip
         if with_acc:  # M(q) q̈ + C q̇ + g (RNEA) for the pattern's acceleration
             dyn = pin.rnea(m, d, qa, x[7:14], out[O_DDQ : O_DDQ + 7])
             out[O_TAU : O_TAU + 7] = out[O_JTF : O_JTF + 7] + dyn + out[O_POSTURE : O_POSTURE + 7]
         return k_imp, k_src
+
+    def _approach_row(self, t_rel, x, J, H, nle, scale) -> None:
+        """The output row of an approach tick: its torque, the plan's point as the reference
+        and the path point, its pose error, no phase and no target force."""
+        out = self._out
+        q, dq, w = x[0:7], x[7:14], x[14:20]
+        p_d, e, v = self.approach.torque(t_rel, q, dq, J, H, nle, scale, out[O_TAU : O_TAU + 7])
+        R = H[0:3, 0:3]
+        n = self.task.R_world_task[:, 2]
+        out[O_N : O_N + 3] = n
+        out[O_V : O_V + 3] = R.T @ v[0:3]
+        out[O_V + 3 : O_V + 6] = R.T @ v[3:6]
+        out[O_PREF : O_PREF + 3] = p_d
+        out[O_PATH : O_PATH + 3] = p_d
+        out[O_EX : O_EX + 6] = e
+        f_world = R @ (w[0:3] if np.isfinite(w[0:3]).all() else np.zeros(3))
+        out[O_SCALARS : O_SCALARS + 5] = (
+            0.0,
+            0.0,
+            float(f_world @ n),
+            self.config.k_trans_n_per_m * scale,
+            self.config.friction_mu_init,
+        )
 
     @property
     def row(self) -> np.ndarray:

@@ -19,6 +19,7 @@ import logging
 import time
 
 import numpy as np
+import pinocchio as pin
 
 from common.config import non_default, with_options
 from common.errors import ComplyError
@@ -39,19 +40,21 @@ from common.process import (
     setup_logging,
     start_service,
 )
-from common.robot import RobotModel
+from common.robot import PANDA, RobotModel, configured_robot
+from common.robot_description import RobotDescription
 from common.samples import Durations
 from common.spatial import all_finite
 from common.transport import Inbox, declare_alive
 from services.controller.config import ControllerConfig, TimingConfig, load_config
 from services.controller.force_impedance import (
     CONTROLLERS,
+    O_TAU,
     ForceImpedanceController,
     Output,
     task_spec_from_message,
 )
 from services.controller.hold import HoldConfig, HoldController
-from services.controller.safety import NEEDS_FALLBACK, TorqueGuard
+from services.controller.safety import NEEDS_FALLBACK, TorqueSafety, joint_limits_k
 from services.controller.wire import (
     COMMAND_KEYS,
     COMMAND_OFFSETS,
@@ -94,6 +97,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"tick (1 to {BATCH_MAX_ROWS}; default [controller.timing] telemetry_every_ticks, "
         f"{TimingConfig.telemetry_every_ticks}: the predictor's scoring period)",
     )
+    parser.add_argument(
+        "--description",
+        default=None,
+        metavar="NAME|TOML",
+        help="the robot's description: a shipped name (panda) or a file (default [robot] "
+        "description, panda; docs/robots.md)",
+    )
     add_common_arguments(parser, realtime_path=True)
 
 
@@ -105,8 +115,10 @@ def telemetry_message(
     compute_s: float,
     seq: int,
     t_wall: float,
+    limits: int = 0,
 ) -> Telemetry:
-    """The ``Telemetry`` of one tick: the controller's output, the state it answered, the guard.
+    """The ``Telemetry`` of one tick: the controller's output, the state it answered, the guard
+    (``limits``: the ``LIMIT_*`` bits of what acted).
 
     A non-finite computed torque (the guard replaced it) is logged as the applied one: a wire
     message carries no NaN.
@@ -137,6 +149,7 @@ def telemetry_message(
         q=state.q,
         dq=state.dq,
         tau_measured=state.tau_measured,
+        limits=limits,
     )
 
 
@@ -149,6 +162,7 @@ def telemetry_payload(
     seq: int,
     t_wall: float,
     computed_finite: bool | None = None,
+    limits: int = 0,
 ) -> bytes:
     """``telemetry_message(...).encode()`` without building and validating the message again
     (``Telemetry.encode_trusted``): every field is the controller's own number or the decoded
@@ -181,6 +195,7 @@ def telemetry_payload(
         q=state.q,
         dq=state.dq,
         tau_measured=state.tau_measured,
+        limits=limits,
     )
 
 
@@ -195,15 +210,20 @@ class ControllerService:
         log,
         config: TimingConfig = TimingConfig(),
         law_config: ControllerConfig = ControllerConfig(),
+        description: RobotDescription = PANDA,
     ):
-        """``law_config``: the gains and options of the force-impedance law of every task."""
+        """``law_config``: the gains and options of the force-impedance law of every task;
+        ``description``: the robot (its arm, tool and limits)."""
         self.kind = kind
         self.law_config = law_config
         self.session, self.keys = session, keys
         self.log = log
         self.config = config
-        self.model = RobotModel()
-        self.guard = TorqueGuard(self.model.limits.tau_max, self.model.limits.dtau_max, DT_S)
+        self.model = RobotModel(description)
+        self.safety = TorqueSafety(self.model, law_config, DT_S)
+        self.guard, self.joint_limits = self.safety.guard, self.safety.limits
+        self._limited = np.empty(7)  # the tick's torque after the joint limits
+        self._pin = (self.model.model, self.model.data)  # M and M⁻¹ for the joint limits
         self.states = Inbox(session, keys.state, capacity=8)
         self.tasks = Inbox(session, keys.task, capacity=4)
         self.modes = Inbox(session, keys.mode, capacity=32)
@@ -358,19 +378,32 @@ class ControllerService:
         calls (:meth:`ForceImpedanceController.tick`, :func:`answer_k`); False, with nothing
         sent, if the guard needs its fallback torque (the caller's slow path then)."""
         self._scales = k_imp, k_src = law.tick(t_sim, self._x)
+        if law.notes:  # the planned approach: planned, done
+            for note in law.notes:
+                self.log.info("%s", note)
+            law.notes.clear()
         compute_s = time.perf_counter() - t0  # the step; the guard runs with the encoding
         now = time.time()
         g = self.guard
-        applied = np.empty(7)
-        code, n_c, n_t = answer_k(
-            law.row, g._tau_max_arr, g._step_arr, g._prev_arr, g._has_prev, applied,
-            self._buf, self._scratch, MODE_INDEX[law.law.mode], self.seq,
-            t_sim, now, tick, self._wrench, k_imp, law.config.kp_force * k_src,
-            compute_s * 1e6, self._joints, True,
+        applied, limited, lim = np.empty(7), self._limited, self.joint_limits
+        sv = self._sv
+        q, dq = sv[SV_Q : SV_Q + 7], sv[SV_DQ : SV_DQ + 7]
+        m, d = self._pin
+        g.start_from(law.nle)
+        bits = joint_limits_k(
+            q, dq, law.nle, law.row[O_TAU : O_TAU + 7], pin.crba(m, d, q),
+            pin.computeMinverse(m, d, q), lim.params, lim.horizon_s, limited,
+        )  # fmt: skip
+        code, bits, n_c, n_t = answer_k(
+            law.row, limited, bits, g._tau_max_arr, g._step_arr, g._prev_arr, g._has_prev,
+            applied, self._buf, self._scratch, MODE_INDEX[law.law.mode], self.seq, t_sim, now,
+            tick, self._wrench, k_imp, law.config.kp_force * k_src, compute_s * 1e6,
+            self._joints, True,
         )  # fmt: skip
         if code == NEEDS_FALLBACK:
             return False
         g.count(code, applied)
+        self.joint_limits.count(bits)
         self.compute_s.append(compute_s)
         buf = self._buf
         self.last_payload = buf[:n_c].tobytes()
@@ -444,9 +477,12 @@ class ControllerService:
             tau = law.row[0:7].copy()
         else:
             tau = law.torque(q.copy(), sv[SV_DQ : SV_DQ + 7].copy())
+        dq = sv[SV_DQ : SV_DQ + 7]
+        nle = self.model.nonlinear_effects(q, dq)
         replaced = self.guard.nonfinite
-        applied = self.guard.apply(tau, fallback=lambda: self.model.gravity(q.copy()))
+        applied = self.safety.apply(q, dq, nle, tau, lambda: self.model.gravity(q.copy()))
         finite = self.guard.nonfinite == replaced  # the guard replaced no non-finite torque
+        bits = self.safety.bits
         compute_s = time.perf_counter() - t0
         self.compute_s.append(compute_s)
         now = time.time()
@@ -464,7 +500,7 @@ class ControllerService:
                 buf, TELEMETRY_KEYS, TELEMETRY_OFFSETS, MODE_BYTES, MODE_OFFSETS,
                 MODE_INDEX[law.law.mode], self.seq, t_sim, now, tick, law.row, self._wrench,
                 tau if finite else applied, applied, k_imp, law.config.kp_force * k_src,
-                compute_s * 1e6, self._joints, scratch,
+                compute_s * 1e6, self._joints, bits, scratch,
             )  # fmt: skip
             self._queue_telemetry(buf[:n].tobytes(), tick, t_sim)
         self.seq += 1
@@ -480,6 +516,7 @@ class ControllerService:
             "inputs": {k: v.as_dict() for k, v in self.stats.items()},
             "nonfinite": self.guard.nonfinite,
             "clamped": self.guard.clamped,
+            "limits": dict(self.joint_limits.counts),
         }
 
 
@@ -490,6 +527,7 @@ def main(args: argparse.Namespace) -> int:
         config = with_options(
             config, "controller.timing", telemetry_every_ticks=args.telemetry_every
         )
+        description = configured_robot(args.config, args.description)
     except ComplyError as exc:
         setup_logging("controller").error("%s", exc)
         return 2
@@ -499,8 +537,9 @@ def main(args: argparse.Namespace) -> int:
     log, stop, session, keys = started.log, started.stop, started.session, started.keys
     try:
         service = ControllerService(
-            args.controller, session, keys, log, config=config, law_config=law_config
+            args.controller, session, keys, log, config, law_config, description
         )
+        log.info("robot: %s (%s)", description.name, description.source)
         changed = non_default(law_config)
         log.info(
             "control law: %s",

@@ -26,7 +26,7 @@ import numpy as np
 from common.messages import MODES, SCHEMA_VERSION, Command, State, Telemetry
 from services.controller.force_impedance import O_EX, O_N, O_PATH, O_PREF, O_SCALARS, O_TAU, O_V
 from services.controller.jit import kernel
-from services.controller.safety import NEEDS_FALLBACK, guard_k
+from services.controller.safety import NEEDS_FALLBACK, guard_k, limit_bits
 
 # State values, where decode_state_k writes them: float64 row ``sv`` and int64 row ``si``.
 SV_Q, SV_DQ, SV_WRENCH = 0, 7, 14  # q, dq, wrench_tool contiguous: the tick's input
@@ -352,12 +352,12 @@ def encode_command_k(out, keys, offsets, seq, t_sim, t_wall, tick, tau, scratch)
 @kernel
 def encode_telemetry_k(
     out, keys, offsets, modes, mode_offsets, mode, seq, t_sim, t_wall, tick, row, wrench,
-    tau_computed, tau_applied, stiffness_scale, kp_force, compute_us, joints, scratch
+    tau_computed, tau_applied, stiffness_scale, kp_force, compute_us, joints, limits, scratch
 ) -> int:  # fmt: skip
     """The bytes of ``Telemetry.encode_trusted`` of one tick into ``out``: ``row`` the tick's
     output row (``force_impedance.O_*``), ``mode`` an index into
-    :data:`MODE_INDEX`, ``joints`` the state's row (``SV_*``: q, dq, tau_measured); returns
-    their length."""
+    :data:`MODE_INDEX`, ``joints`` the state's row (``SV_*``: q, dq, tau_measured), ``limits``
+    the ``LIMIT_*`` bits; returns their length."""
     i = _key(out, 0, keys, offsets, 0)
     out[i] = SCHEMA_VERSION
     i = _key(out, i + 1, keys, offsets, 1)
@@ -384,32 +384,35 @@ def encode_telemetry_k(
     i = _float(out, _key(out, i, keys, offsets, 22), compute_us, scratch)
     i = _vec(out, _key(out, i, keys, offsets, 23), joints[SV_Q : SV_Q + 7], scratch)
     i = _vec(out, _key(out, i, keys, offsets, 24), joints[SV_DQ : SV_DQ + 7], scratch)
-    return _vec(out, _key(out, i, keys, offsets, 25), joints[SV_TAU : SV_TAU + 7], scratch)
+    i = _vec(out, _key(out, i, keys, offsets, 25), joints[SV_TAU : SV_TAU + 7], scratch)
+    return _int(out, _key(out, i, keys, offsets, 26), limits)
 
 
 @kernel
 def answer_k(
-    row, tau_max, step, prev, has_prev, applied, buf, scratch, mode, seq, t_sim, t_wall, tick,
-    wrench, stiffness_scale, kp_force, compute_us, joints, with_telemetry
+    row, limited, bits, tau_max, step, prev, has_prev, applied, buf, scratch, mode, seq, t_sim,
+    t_wall, tick, wrench, stiffness_scale, kp_force, compute_us, joints, with_telemetry
 ):  # fmt: skip
-    """The service's answer to one tick in one call: the torque guard on the tick's torque
-    ``row[O_TAU:O_TAU + 7]`` into ``applied`` (:func:`~services.controller.safety.guard_k`),
-    then the Command's bytes at ``buf[0:n_c]`` and (``with_telemetry``) the Telemetry's after
-    them (the key tables are this module's constants, compiled in). Returns
-    ``(guard code, n_c, n_t)``; with the guard's ``NEEDS_FALLBACK`` nothing is
-    encoded (the caller guards with its fallback torque)."""
+    """The service's answer to one tick in one call: the torque guard
+    (:func:`~services.controller.safety.guard_k`) on ``limited``, the tick's torque
+    ``row[O_TAU:O_TAU + 7]`` after the joint limits (``bits`` what they did, ``LIMIT_*``), into
+    ``applied``, then the Command's bytes at ``buf[0:n_c]`` and (``with_telemetry``) the
+    Telemetry's after them (the key tables are this module's constants, compiled in). Returns
+    ``(guard code, LIMIT_* bits with the guard's, n_c, n_t)``; with the guard's
+    ``NEEDS_FALLBACK`` nothing is encoded (the caller guards with its fallback torque)."""
     tau = row[O_TAU : O_TAU + 7]
-    code = guard_k(tau, tau_max, step, prev, has_prev, applied)
+    code = guard_k(limited, tau_max, step, prev, has_prev, applied)
     if code == NEEDS_FALLBACK:
-        return code, 0, 0
+        return code, bits, 0, 0
+    bits |= limit_bits(code)
     n_c = encode_command_k(buf, COMMAND_KEYS, COMMAND_OFFSETS, seq, t_sim, t_wall, tick,
                            applied, scratch)  # fmt: skip
     if not with_telemetry:
-        return code, n_c, 0
+        return code, bits, n_c, 0
     computed = tau if code & 2 == 0 else applied  # a non-finite torque is logged as applied
     n_t = encode_telemetry_k(
         buf[n_c:], TELEMETRY_KEYS, TELEMETRY_OFFSETS, MODE_BYTES, MODE_OFFSETS, mode, seq, t_sim,
         t_wall, tick, row, wrench, computed, applied, stiffness_scale, kp_force, compute_us,
-        joints, scratch,
+        joints, bits, scratch,
     )  # fmt: skip
-    return code, n_c, n_t
+    return code, bits, n_c, n_t

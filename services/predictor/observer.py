@@ -40,7 +40,7 @@ class MomentumObserver:
     gain_per_s: K [1/s], one for every joint or (7,); 1/K is the residual's time constant.
     dt_s: the period of :meth:`update` [s] (K·dt must be below 1).
     damping: the joints' viscous friction D [N·m·s/rad] (7,) known to the model (default the
-        :class:`~common.robot.JointSpec` of ``robot``); what the model does not know shows as
+        robot description's ``damping_nms_per_rad``); what the model does not know shows as
         external torque.
     """
 
@@ -59,7 +59,7 @@ class MomentumObserver:
                 f"gain_per_s must be > 0 and below 1/dt_s = {1.0 / dt_s:g} /s, got {self.gain}"
             )
         self.dt_s = float(dt_s)
-        d = robot.joints.damping if damping is None else damping
+        d = robot.description.damping_nms_per_rad if damping is None else damping
         self.damping = np.asarray(d, dtype=float).reshape(N_JOINTS)
         self._data = robot.model.createData()
         self.residual = np.zeros(N_JOINTS)

@@ -37,6 +37,7 @@ from common.process import (
     setup_logging,
     start_service,
 )
+from common.robot import RobotModel, configured_robot
 from common.transport import Inbox, declare_alive
 from services.predictor import config as predictor_config
 from services.predictor.config import PredictorConfig
@@ -50,6 +51,13 @@ ADMIN_POLL_S = 0.01
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comply predictor``."""
     predictor_config.add_arguments(parser)
+    parser.add_argument(
+        "--description",
+        default=None,
+        metavar="NAME|TOML",
+        help="the robot's description, for the momentum baseline: a shipped name (panda) or a "
+        "file (default [robot] description, panda; docs/robots.md)",
+    )
     add_common_arguments(parser)
 
 
@@ -135,6 +143,7 @@ def main(args: argparse.Namespace) -> int:
     """Serve scores until SIGINT / SIGTERM."""
     try:  # a bad config is named before anything connects
         config = predictor_config.config_from_args(args)
+        description = configured_robot(args.config, args.description)
     except ComplyError as exc:
         setup_logging("predictor").error("%s", exc)
         return 2
@@ -151,7 +160,7 @@ def main(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         session.close()
         return 2
-    stream = ScoringStream(config, model_set, log)
+    stream = ScoringStream(config, model_set, log, robot=RobotModel(description))
     stats = DecodeStats()
     inbox = Inbox(session, keys.telemetry, capacity=config.inbox_capacity)
     # Block rather than drop on congestion: the supervisor integrates every score, and a

@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numpy as np
 
 from common.messages import MODES, Score, Telemetry, row_fields
+from common.robot import RobotModel
 from services.predictor.baseline import MomentumThreshold
 from services.predictor.buffer import (
     F_COLS,
@@ -114,7 +115,8 @@ def joints_of(msg: Telemetry) -> np.ndarray:
 
 class TelemetryRow(NamedTuple):
     """What the stream takes of one telemetry: its tick, time, mode, adaptation factor, buffer
-    row (:func:`row_of`) and the momentum observer's input (:func:`joints_of`). The service
+    row (:func:`row_of`), the momentum observer's input (:func:`joints_of`) and the pattern's
+    phase. The service
     builds it from the decoded field values (:func:`telemetry_row`) instead of a Telemetry
     object; :meth:`ScoringStream.feed` takes either."""
 
@@ -124,6 +126,7 @@ class TelemetryRow(NamedTuple):
     stiffness_scale: float
     row: np.ndarray
     joints: np.ndarray
+    phase: float
 
 
 _MODE_INDEX = {m: i for i, m in enumerate(MODES)}
@@ -131,7 +134,7 @@ _F8 = np.dtype("<f8")
 _UNPACK6 = struct.Struct("<6d").unpack
 _UNPACK3 = struct.Struct("<3d").unpack_from
 _NAMES = [name for name, _ in row_fields(Telemetry)]
-_TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT, _MU, _Q, _DQ, _TAU = (
+_TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT, _MU, _Q, _DQ, _TAU, _PHASE = (
     _NAMES.index(n)
     for n in (
         "tick",
@@ -146,6 +149,7 @@ _TICK, _T_SIM, _MODE, _SCALE, _V, _W, _FM, _FT, _MU, _Q, _DQ, _TAU = (
         "q",
         "dq",
         "tau_measured",
+        "phase",
     )
 )
 
@@ -164,7 +168,9 @@ def telemetry_row(values: tuple) -> TelemetryRow:
     row[FRICTION_COL] = values[_MU]
     row[MOMENTUM_COLS] = 0.0
     joints = np.frombuffer(b"".join((values[_Q], values[_DQ], values[_TAU], values[_W])), _F8)
-    return TelemetryRow(values[_TICK], values[_T_SIM], mode, values[_SCALE], row, joints)
+    return TelemetryRow(
+        values[_TICK], values[_T_SIM], mode, values[_SCALE], row, joints, values[_PHASE]
+    )
 
 
 def has_momentum(model_set: ModelSet) -> bool:
@@ -182,8 +188,11 @@ class ScoringStream:
         model_set: ModelSet,
         log: logging.Logger | None = None,
         clock: Callable[[], float] = time.perf_counter,
+        robot: RobotModel | None = None,
     ) -> None:
+        """``robot``: the arm the ``momentum`` baseline observes (the Panda if None)."""
         self.config = config
+        self.robot = robot
         self.every = config.score_every_ticks
         self.log = log or logging.getLogger("predictor")
         self.clock = clock
@@ -277,7 +286,7 @@ class ScoringStream:
         newest_tick = batch[-1].tick
         scores = []
         if self._observe and self.momentum is None:
-            self.momentum = MomentumFeed(self.config.dt_s)
+            self.momentum = MomentumFeed(self.config.dt_s, self.robot)
         feed = self.momentum
         for i, msg in enumerate(batch):
             prev = self.buffer.last_tick
@@ -344,6 +353,7 @@ class ScoringStream:
             references=np.asarray(model_set.references, dtype=float),
             controller_mode=msg.mode,
             stiffness_scale=msg.stiffness_scale,
+            phase=msg.phase,
         )
         self.seq += 1
         self.counters.published += 1

@@ -47,7 +47,7 @@ from common.messages import (
     Task,
     Telemetry,
 )
-from common.robot import ToolSpec
+from common.robot_description import ToolSpec
 from common.surface import SurfaceGeometry
 from services.recorder.batches import (
     RGB,

@@ -16,7 +16,8 @@ import numpy as np
 import pinocchio as pin
 
 from common.pattern import pattern_uv
-from common.robot import RobotModel, ToolSpec
+from common.robot import PANDA, RobotModel
+from common.robot_description import RobotDescription, ToolSpec
 from common.surface import SurfaceGeometry
 from services.recorder.batches import (
     RGB,
@@ -62,9 +63,9 @@ class ArmScene:
     the world is logged per frame (:meth:`poses`) and its geometry once (:meth:`statics`).
     """
 
-    def __init__(self, tool: ToolSpec = ToolSpec()) -> None:
+    def __init__(self, description: RobotDescription = PANDA) -> None:
         self._pin = pin
-        self.robot = RobotModel(tool)
+        self.robot = RobotModel(description)
         self._geometry: dict[str, list[ET.Element]] = {}
         for link in ET.fromstring(self.robot.urdf).findall("link"):
             collisions = link.findall("collision")

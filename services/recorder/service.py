@@ -63,6 +63,7 @@ from common.messages import (
     row_of,
 )
 from common.process import add_common_arguments, setup_logging, start_service
+from common.robot import scenario_robot
 from common.samples import Reservoir
 from common.transport import declare_alive
 from services.recorder.blueprint import blueprint
@@ -725,7 +726,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         if args.spawn:
             config = _config(args, spawn_viewer())
-        scene = ArmScene()
+        scene = ArmScene(scenario_robot(scenario)) if scenario is not None else ArmScene()
     except ComplyError as exc:
         log.error("%s", exc)
         session.close()

@@ -13,7 +13,8 @@ import mujoco
 import numpy as np
 
 from common.pattern import pattern_uv
-from common.robot import N_JOINTS, RobotModel
+from common.robot import N_JOINTS, RobotModel, build_urdf, scenario_robot, urdf_joint_limits
+from common.scenario import ScenarioError
 from services.sim.disturbances import DisturbanceSchedule
 from services.sim.world import WorldConfig, build_world
 
@@ -118,7 +119,8 @@ class SimRobot:
     ) -> None:
         self.scenario = scenario
         self.config = robot_config
-        self.world = build_world(scenario, config=world_config)
+        self.description = scenario_robot(scenario)
+        self.world = build_world(scenario, self.description, config=world_config)
         self.dt_s = world_config.dt_s
         self.rng = np.random.default_rng(scenario.seed)
         self.tick = 0
@@ -169,20 +171,46 @@ class SimRobot:
         return self.tick * self.dt_s
 
     def _reset(self) -> None:
-        """Place the arm by IK with the sponge just above the pattern's start point.
+        """Place the arm where the scenario's ``[robot] start`` says: by IK with the sponge
+        just above the pattern's start point (``path``), in the ready posture, or at the given
+        joint positions (checked against the joints' limits: ScenarioError naming the key).
 
         The gap is measured from the surface's highest point under the sponge, so a flat sponge
         on a curved surface does not start with its edges inside it.
         """
         w = self.world
-        p, R = start_pose(w.geometry, self.scenario.task)
-        u0 = float(pattern_uv(self.scenario.task.pattern, self.scenario.task.size_m, 0.0)[0])
-        lift = bridging_gap(w.geometry, u0, 0.5 * w.tool.sponge_size_m[0])
-        p = p - R[:, 2] * (self.config.start_clearance_m + lift)
-        q0 = RobotModel(w.tool).inverse_kinematics(p, R)
+        robot = self.scenario.robot
+        if robot.start == "ready":
+            q0 = np.array(w.description.ready_rad)
+        elif robot.start == "joints":
+            q0 = self._start_joints(np.array(robot.start_joints_rad, dtype=float))
+        else:
+            p, R = start_pose(w.geometry, self.scenario.task)
+            u0 = float(pattern_uv(self.scenario.task.pattern, self.scenario.task.size_m, 0.0)[0])
+            lift = bridging_gap(w.geometry, u0, 0.5 * w.tool.sponge_size_m[0])
+            p = p - R[:, 2] * (self.config.start_clearance_m + lift)
+            q0 = RobotModel(w.description).inverse_kinematics(p, R)
         mujoco.mj_resetData(self._m, self._d)
         self._d.qpos[w.qpos_adr] = q0
         mujoco.mj_forward(self._m, self._d)
+
+    def _start_joints(self, q: np.ndarray) -> np.ndarray:
+        """``[robot] start_joints_rad`` checked against the arm: one value per joint, each
+        within its joint's position limits."""
+        key = f"{self.scenario.source}: [robot].start_joints_rad"
+        d = self.world.description
+        if q.shape != (d.dof,):
+            raise ScenarioError(f"{key} has {q.size} values: the arm has {d.dof} joints")
+        urdf = build_urdf(d)
+        lo = urdf_joint_limits(urdf, "lower", d.joints)
+        hi = urdf_joint_limits(urdf, "upper", d.joints)
+        for i in range(d.dof):
+            if not lo[i] <= q[i] <= hi[i]:
+                raise ScenarioError(
+                    f"{key}[{i}] = {q[i]:g} is out of joint {i + 1}'s limits "
+                    f"[{lo[i]:g}, {hi[i]:g}] rad"
+                )
+        return q
 
     def step(self, tau: np.ndarray | None) -> list[tuple[str, int]]:
         """Advance one tick with joint torques ``tau`` (7,) [N·m], or hold if None.

@@ -8,22 +8,22 @@ move in (obstacles, the hand). Geometry of the surfaces comes from :mod:`common.
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from common.robot import (
-    ARM_JOINTS,
     FT_BODY,
+    PANDA,
     SPONGE_GEOM,
     TOOL_BODY,
     TOOL_FRAME,
-    JointSpec,
-    ToolSpec,
     build_urdf,
     urdf_joint_limits,
 )
+from common.robot_description import RobotDescription, ToolSpec
 from common.surface import SurfaceGeometry
 
 # Collision groups: robot geoms touch the environment, never each other; environment geoms
@@ -67,10 +67,10 @@ class World:
     model: mujoco.MjModel
     data: mujoco.MjData
     geometry: SurfaceGeometry
-    tool: ToolSpec
-    qpos_adr: np.ndarray  # (7,) qpos addresses of the arm joints
-    dof_adr: np.ndarray  # (7,) dof addresses
-    tau_max: np.ndarray  # (7,) [N·m]
+    description: RobotDescription
+    qpos_adr: np.ndarray  # (n,) qpos addresses of the arm joints
+    dof_adr: np.ndarray  # (n,) dof addresses
+    tau_max: np.ndarray  # (n,) [N·m]
     ft_force_adr: int
     ft_torque_adr: int
     tool_body: int
@@ -84,10 +84,15 @@ class World:
     robot_geoms: frozenset[int]
     obstacle_mocap: dict[str, int]  # body name → mocap index
 
+    @property
+    def tool(self) -> ToolSpec:
+        """The arm's wiping tool."""
+        return self.description.tool
 
-def _mujoco_urdf(tool: ToolSpec) -> str:
+
+def _mujoco_urdf(description: RobotDescription) -> str:
     """The shared URDF plus MuJoCo's compiler options (ignored by Pinocchio)."""
-    urdf = build_urdf(tool)
+    urdf = build_urdf(description)
     extra = '<mujoco><compiler discardvisual="true" fusestatic="false"/></mujoco>'
     return urdf.replace("</robot>", extra + "</robot>")
 
@@ -209,22 +214,23 @@ def _add_obstacles(spec: mujoco.MjSpec, disturbances) -> None:
 
 def build_world(
     scenario,
-    tool: ToolSpec = ToolSpec(),
-    joints: JointSpec = JointSpec(),
+    description: RobotDescription = PANDA,
     config: WorldConfig = WorldConfig(),
 ) -> World:
-    """Compile the MuJoCo world of ``scenario`` (a :class:`common.scenario.Scenario`)."""
-    spec = mujoco.MjSpec.from_string(_mujoco_urdf(tool))
+    """Compile the MuJoCo world of ``scenario`` (a :class:`common.scenario.Scenario`) with the
+    arm of ``description``."""
+    urdf = build_urdf(description)
+    spec = mujoco.MjSpec.from_string(_mujoco_urdf(description))
     spec.option.timestep = config.dt_s
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
 
-    arm_joints = ARM_JOINTS
-    tau_max = urdf_joint_limits(build_urdf(tool), "effort")
+    arm_joints = description.joints
+    tau_max = urdf_joint_limits(urdf, "effort", arm_joints)
     for i, name in enumerate(arm_joints):
         j = spec.joint(name)
-        j.armature = joints.armature[i]
-        j.damping = [joints.damping[i], 0.0, 0.0]  # linear viscous term only
+        j.armature = description.armature_kgm2[i]
+        j.damping = [description.damping_nms_per_rad[i], 0.0, 0.0]  # linear viscous term only
         act = spec.add_actuator(name=f"tau_{i + 1}", target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_motor()
         act.ctrllimited = True
@@ -268,8 +274,9 @@ def build_world(
     model = spec.compile()
     data = mujoco.MjData(model)
     jid = [model.joint(n).id for n in arm_joints]
-    robot_bodies = {model.body(n).id for n in (FT_BODY, TOOL_BODY)}
-    robot_bodies |= {model.body(f"panda_link{i}").id for i in range(9)}
+    links = {link.get("name") for link in ET.fromstring(urdf).findall("link")}
+    robot_bodies = {model.body(i).id for i in range(1, model.nbody) if model.body(i).name in links}
+    robot_bodies -= {model.body(TOOL_FRAME).id}  # the massless tool point has no geom
     surface_body = model.body(SURFACE_BODY).id
     obstacle_mocap = {
         model.body(i).name: int(model.body_mocapid[i])
@@ -280,7 +287,7 @@ def build_world(
         model=model,
         data=data,
         geometry=geo,
-        tool=tool,
+        description=description,
         qpos_adr=np.array([model.jnt_qposadr[j] for j in jid]),
         dof_adr=np.array([model.jnt_dofadr[j] for j in jid]),
         tau_max=tau_max,

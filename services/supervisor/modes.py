@@ -29,8 +29,9 @@ A supervisor that starts while an episode is already running (a restart) begins 
 the robot stiff again, through recovery like after any anomaly.
 
 The abnormal score starts from 0 at every transition, so the evidence that caused one transition
-is not counted again for the next. No anomaly is judged before ``ignore_before_s`` (settling and
-the first approach are not wiping). Pure logic over (time, score, deficit): no Zenoh here.
+is not counted again for the next. No anomaly is judged before ``ignore_before_s``, nor before
+the pattern has run ``ignore_wiping_s`` (the planned approach, the landing and the settling are
+not wiping). Pure logic over (time, score, deficit): no Zenoh here.
 """
 
 from __future__ import annotations
@@ -69,6 +70,12 @@ class ModeConfig:
     ignore_before_s: no detection before this sim time [s]: settling and the approach are
         not wiping, and a window reaches back L·S (0.66 s) — the training data's windows start
         after the evaluation's 2 s warm-up, so they end after 2.66 s.
+    ignore_wiping_s: ... nor before this long after the pattern started (the first score with
+        a phase > 0, less the phase times the pattern's period) [s]: a controller that planned
+        an approach starts wiping later, and the models know the wiping, not the approach.
+        2 s: at the default start the same moment as ``ignore_before_s``. Meanwhile a
+        compliant arm still recovers (calm, probe); scores without a phase:
+        ``ignore_before_s`` alone.
     interrupt_recovery: recovery → adaptive on a new anomaly (the default). False lets every
         recovery run to full stiffness whatever the scores say: ``comply learn`` collects the
         data of whole recoveries that way, which the judged episodes cut short (a model of
@@ -82,6 +89,7 @@ class ModeConfig:
     contact_force_n: float = setting(1.0, ge=0, unit="N")
     contact_s: float = setting(0.03, ge=0, unit="s")
     ignore_before_s: float = setting(3.0, ge=0, unit="s")
+    ignore_wiping_s: float = setting(2.0, ge=0, unit="s")
     interrupt_recovery: bool = setting(True)
 
     def __post_init__(self) -> None:
@@ -119,6 +127,7 @@ class ModeMachine:
         self._calm_since_s: float | None = None  # start of the current run of no-deficit scores
         self._pressing_since_s: float | None = None  # start of the current run of pressing ones
         self.stale_scores = 0  # scores of a controller in another mode than the machine's
+        self.wiping_start_s: float | None = None  # when the pattern started (score time)
 
     def begin(self, mode: str, t_s: float) -> None:
         """Start in ``mode`` at score time ``t_s`` [s] instead of in normal, with no transition.
@@ -155,18 +164,29 @@ class ModeMachine:
         stiffness_scale: float,
         pressing_n: float = math.inf,
         controller_mode: str | None = None,
+        wiping_s: float | None = None,
     ) -> Transition | None:
         """Judge one score of time ``t_s`` [s] (combined log-likelihood vs ``reference``).
 
         ``stiffness_scale`` is the controller's adaptation factor at that time (1 = full);
         ``pressing_n`` the force with which the sponge presses on the surface then [N];
-        ``controller_mode`` the controller's mode then (None or ``"unknown"``: not reported).
+        ``controller_mode`` the controller's mode then (None or ``"unknown"``: not reported);
+        ``wiping_s`` the score's phase times the pattern's period [s] (None: not reported).
         """
         a = self.abnormal
         if t_s < self.config.ignore_before_s:
             a.reset(t_s)
             return None
-        a.update(score, reference, t_s)
+        if self.wiping_start_s is None and wiping_s is not None and wiping_s > 0.0:
+            self.wiping_start_s = t_s - wiping_s  # the phase's time, exact in normal mode
+        early = wiping_s is not None and (
+            self.wiping_start_s is None
+            or t_s - self.wiping_start_s < self.config.ignore_wiping_s - CLOCK_EPS_S
+        )
+        if early:  # no anomaly judged yet; a compliant arm still recovers (calm, probe)
+            a.reset(t_s)
+        else:
+            a.update(score, reference, t_s)
         if self.contact_force_n > 0 and not pressing_n >= self.contact_force_n:
             self._pressing_since_s = None
         elif self._pressing_since_s is None:

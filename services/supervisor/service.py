@@ -89,9 +89,12 @@ class Supervisor:
         lockstep: bool = False,
         min_target_force_n: float | None = None,
         episode_ticks: int | None = None,
+        period_s: float | None = None,
     ) -> None:
         """episode_ticks: the episode's last tick; a score of a later tick is refused as from
-        the future (None: no bound)."""
+        the future (None: no bound). period_s: the task's pattern period, which turns a
+        score's phase into the time the wiping has run (None: not known, the phase is not
+        used)."""
         self.config = config
         self.episode_ticks = episode_ticks
         self.score_tick = -1  # tick of the newest score judged: scores come in tick order
@@ -100,6 +103,7 @@ class Supervisor:
         self.log = log
         self.keys = keys
         self.machine = ModeMachine(config.modes, config.detector, min_target_force_n)
+        self.period_s = period_s
         self.pub_mode = session.declare_publisher(keys.mode)
         self.pub_status = session.declare_publisher(keys.status, express=True)
         self.scores = Inbox(session, keys.score, capacity=1024)
@@ -255,6 +259,9 @@ class Supervisor:
         self.last_reference = self.config.detector.reference_offset
         # The tool frame's z points into the surface: the surface pushes the sponge along −z.
         pressing_n = -float(score.f_measured_tool[2])
+        wiping_s = None
+        if self.period_s is not None and score.phase >= 0.0:
+            wiping_s = score.phase * self.period_s
         tr = self.machine.step(
             score.t_sim,
             relative,
@@ -262,6 +269,7 @@ class Supervisor:
             score.stiffness_scale,
             pressing_n,
             score.controller_mode,
+            wiping_s,
         )
         if tr is not None:
             self._transition(tr, score.tick)
@@ -389,6 +397,7 @@ def main(args: argparse.Namespace) -> int:
         lockstep=scenario.mode == "lockstep",
         min_target_force_n=task.force_n - task.force_amplitude_n,
         episode_ticks=round(scenario.duration_s / TICK_S),
+        period_s=task.period_s,
     )
     pub_task = session.declare_publisher(keys.task)
     task_payload = task_message(scenario, 0).encode()

@@ -86,7 +86,8 @@ def test_mass_matrices_agree(robot, world, configs):
         np.testing.assert_allclose(M_mj, M_pin, rtol=0, atol=TOL)
         np.testing.assert_array_equal(M_pin, M_pin.T)
     # Armature is on the diagonal of both (else they would differ by it).
-    np.testing.assert_allclose(world.model.dof_armature[world.dof_adr], robot.joints.armature)
+    armature = robot.description.armature_kgm2
+    np.testing.assert_allclose(world.model.dof_armature[world.dof_adr], armature)
 
 
 def test_coriolis_and_gravity_agree_at_speed(robot, world, configs):

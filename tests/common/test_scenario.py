@@ -531,3 +531,61 @@ def test_names_that_make_good_folders_are_accepted(name: str):
 def test_a_name_of_a_lone_surrogate_is_a_scenario_error():
     with pytest.raises(ScenarioError, match=r"U\+D800 at position 0"):
         scenario_from_dict({"name": "\ud800"})
+
+
+# --- [robot]: where the arm starts ------------------------------------------------------------
+
+
+def test_the_robot_table_is_optional_and_round_trips(tmp_path: Path):
+    s = load_scenario(write(tmp_path, "", "empty.toml"))
+    assert s.robot.start == "path" and "robot" not in scenario_to_dict(s)
+    text = '[robot]\nstart = "joints"\nstart_joints_rad = [0, -0.3, 0, -2.2, 0, 1.9, 0.78]\n'
+    s = load_scenario(write(tmp_path, text))
+    assert s.robot.start_joints_rad == (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.78)
+    assert scenario_from_dict(scenario_to_dict(s)) == s
+    from common.scenario import scenario_file_text
+
+    assert load_scenario(write(tmp_path, scenario_file_text(s), "again.toml")).robot == s.robot
+
+
+@pytest.mark.parametrize(
+    ("text", "error"),
+    [
+        ('[robot]\nstart = "home"\n', "[robot].start = 'home' is not allowed"),
+        ('[robot]\nstart = "joints"\n', "[robot].start_joints_rad is missing"),
+        ("[robot]\nstart_joints_rad = [0, 7.0]\n", "[robot].start_joints_rad[1] = 7.0 is out"),
+        ('[robot]\nstart_joints_rad = "up"\n', "[robot].start_joints_rad must be a list"),
+        ("[robot]\nspeed = 1\n", "[robot].speed is not a known key"),
+    ],
+)
+def test_a_bad_robot_table_is_one_clear_error(tmp_path: Path, text: str, error: str):
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(write(tmp_path, text))
+    assert error in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("joints", "error"),
+    [
+        ([0.0] * 6, "has 6 values: the arm has 7 joints"),
+        ([0.0, 0.0, 0.0, 0.0, 0.0, 1.9, 0.0], "[robot].start_joints_rad[3] = 0 is out of joint 4"),
+    ],
+)
+def test_the_sim_refuses_start_joints_the_arm_does_not_have(joints, error):
+    from services.sim.bridge import SimRobot
+
+    s = scenario_from_dict({"robot": {"start": "joints", "start_joints_rad": joints}})
+    with pytest.raises(ScenarioError) as info:
+        SimRobot(s)
+    assert error in str(info.value)
+
+
+def test_the_sim_starts_where_the_robot_table_says():
+    from common.robot import Q_READY
+    from services.sim.bridge import SimRobot
+
+    ready = SimRobot(scenario_from_dict({"robot": {"start": "ready"}})).state().q
+    np.testing.assert_array_equal(ready, Q_READY)
+    joints = [1.2, 0.2, 0.3, -1.6, 0.4, 1.4, 0.0]
+    s = scenario_from_dict({"robot": {"start": "joints", "start_joints_rad": joints}})
+    np.testing.assert_allclose(SimRobot(s).state().q, joints)

@@ -19,6 +19,8 @@ def test_each_section_runs_the_episodes_it_names(tmp_path):
     sampled = results.jobs("sampled", tmp_path, 2, 5)  # 2 normal + 2 disturbed, two model sets
     assert len(sampled) == 8
     assert {j.detection.models for j in sampled} == {"wipe,recovery", "envelope,recovery"}
+    starts = results.jobs("starts", tmp_path, 1, 0)
+    assert len(starts) >= 4 and all(j.scenario.stem.startswith("start_") for j in starts)
 
 
 def test_the_demo_section_is_rendered_from_its_evaluation(tmp_path):
@@ -35,3 +37,19 @@ def test_the_demo_section_is_rendered_from_its_evaluation(tmp_path):
     assert "| collision | 10 | 9 | 246 | 15.82 |" in text
     assert "False alarms: 0." in text and "1.01 mm" in text
     assert all(len(line) <= 100 for line in text.splitlines() if not line.startswith("|"))
+
+
+def test_the_starts_section_names_each_start_and_what_the_limits_did(tmp_path):
+    from tests.support.paths import SCENARIOS
+
+    evaluation = {
+        "wiping_start_s": 7.539, "joint_speed_share_max": 0.2545, "false_alarms": 0,
+        "force_rmse_n": 0.059, "path_rmse_m": 0.00101,
+        "limit_ticks": {"position": 0, "velocity": 0, "velocity_clamp": 0, "torque": 0,
+                        "torque_rate": 4},
+        "_scenario_path": str(SCENARIOS / "start_left.toml"),
+    }  # fmt: skip
+    args = argparse.Namespace(n=10, seed=0)
+    text = results.render({"starts/start_left": evaluation}, args, tmp_path)
+    row = "| `start_left` | [1.2, 0.2, 0.3, -1.6, 0.4, 1.4, 0] | 7.54 | 25 | torque_rate 4 | 0 |"
+    assert row in text

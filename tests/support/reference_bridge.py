@@ -26,7 +26,7 @@ import pinocchio as pin
 from common.keys import Keys
 from common.messages import Command, DecodeStats, EpisodeEvent, State
 from common.pattern import pattern_uv
-from common.robot import JointSpec, RobotModel
+from common.robot import RobotModel
 from common.scenario import load_scenario
 from common.surface import SurfaceGeometry
 from common.transport import (
@@ -51,7 +51,7 @@ class PenaltyArm:
         self.robot = RobotModel()
         self.model, self.data = self.robot.model, self.robot.data
         self.tool = self.robot.tool_id
-        self.friction = np.array(JointSpec().damping)
+        self.friction = np.array(self.robot.description.damping_nms_per_rad)
         self.tau_max = self.robot.limits.tau_max
         uv0 = pattern_uv(task.pattern, task.size_m, 0.0)
         p0, R_task = geometry.task_frame(uv0)

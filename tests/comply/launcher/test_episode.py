@@ -30,7 +30,7 @@ from comply.launcher.streams import EpisodeStreams
 from services.supervisor.abnormal import (
     period_warning,
 )
-from tests.support.paths import REPO
+from tests.support.paths import REPO, SCENARIOS
 
 SHORT = """
 name = "short"
@@ -42,6 +42,9 @@ shape = "flat"
 
 
 # --------------------------------------------------------------------------- streams
+
+
+FLAT = str(SCENARIOS / "flat.toml")
 
 
 def _state(
@@ -494,9 +497,12 @@ def test_an_episode_passes_its_config_file_to_every_service() -> None:
     from comply.launcher.detection import Detection
     from comply.launcher.episode import episode_services
 
-    plain = episode_services("s.toml", "adaptive", Detection())
+    plain = episode_services(FLAT, "adaptive", Detection())
     assert all("--config" not in args for args in plain.values())
-    given = episode_services("s.toml", "adaptive", Detection(), config_file="comply.toml")
+    panda = str(REPO / "deploy" / "robots" / "panda.toml")  # the scenario's arm, for the models
+    for name in ("controller", "predictor"):
+        assert plain[name][plain[name].index("--description") + 1] == panda
+    given = episode_services(FLAT, "adaptive", Detection(), config_file="comply.toml")
     assert set(given) == {"sim", "controller", "supervisor", "predictor"}
     for args in given.values():
         i = args.index("--config")
@@ -504,7 +510,7 @@ def test_an_episode_passes_its_config_file_to_every_service() -> None:
     i = plain["predictor"].index("--score-samples")
     assert plain["predictor"][i + 1] == "1" and "--reference-offset" not in plain["supervisor"]
     # The force_threshold baseline: |F − F_d| over its threshold, no tolerance beyond it.
-    base = episode_services("s.toml", "adaptive", Detection(detector="force_threshold"))
+    base = episode_services(FLAT, "adaptive", Detection(detector="force_threshold"))
     i = base["supervisor"].index("--reference-offset")
     assert float(base["supervisor"][i + 1]) == 0.0
 
@@ -519,12 +525,12 @@ def test_a_threshold_given_with_a_rate_is_taken_as_calibrated_for_it() -> None:
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     # The schedule alone: the default θ, calibrated for every 11 ticks, and a warning of it.
-    rate_only = episode_services("s.toml", "adaptive", Detection(score_every_ticks=33))
+    rate_only = episode_services(FLAT, "adaptive", Detection(score_every_ticks=33))
     assert "--score-every-ticks" not in rate_only["supervisor"]
     args = parser.parse_args(rate_only["supervisor"])
     assert "every 33 ticks" in period_warning(33, config_from_args(args).detector)
     # Schedule and threshold: the threshold is for that schedule, so no warning.
-    both = episode_services("s.toml", "adaptive", Detection(score_every_ticks=33, threshold=-0.01))
+    both = episode_services(FLAT, "adaptive", Detection(score_every_ticks=33, threshold=-0.01))
     detector = config_from_args(parser.parse_args(both["supervisor"])).detector
     assert detector.threshold == -0.01
     assert detector.score_every_ticks == 33

@@ -88,7 +88,8 @@ def test_the_pull_back_onto_the_path_is_fast_only_far_above_the_task_plane(heigh
     start_uv = np.array([0.5 * task.size_m, 0.0])  # the circle's point at phase 0
     path_start = p_tool + 0.10 * R_t[:, 0] - height_m * R_t[:, 2]
     task = dataclasses.replace(task, anchor_world=path_start - R_t[:, :2] @ start_uv)
-    c = ForceImpedanceController(model, task, CFG)
+    # The law's own pull (after a drag threw the arm off), not the approach planned at a start.
+    c = ForceImpedanceController(model, task, dataclasses.replace(CFG, approach_skip_m=1.0))
     refs = [
         c.step(k * DT_S, state.q, np.zeros(N_JOINTS), np.zeros(6)).p_ref_world for k in range(41)
     ]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.keys import Keys
-from common.messages import MODES, Command, InvalidMessage, State, Telemetry
+from common.messages import MODES, Command, InvalidMessage, State, Telemetry, batch_rows
 from services.controller import wire
 from services.controller.force_impedance import O_SIZE
 
@@ -153,7 +153,8 @@ def test_the_command_s_bytes_are_the_codec_s(seq):
 
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("seq", [0, 200, 2**20])
-def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq):
+@pytest.mark.parametrize("limits", [0, 5, 31])
+def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq, limits):
     from services.controller import force_impedance as fi
 
     row = RNG.standard_normal(O_SIZE)
@@ -165,7 +166,7 @@ def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq):
     n = wire.encode_telemetry_k(
         buf, wire.TELEMETRY_KEYS, wire.TELEMETRY_OFFSETS, wire.MODE_BYTES, wire.MODE_OFFSETS,
         wire.MODE_INDEX[mode], seq, 2.5, 1.7e9, seq + 3, row, wrench, computed, applied, 0.5,
-        0.03, 123.4, joints, np.zeros(64, np.uint8),
+        0.03, 123.4, joints, limits, np.zeros(64, np.uint8),
     )  # fmt: skip
     s = fi.O_SCALARS
     ref = Telemetry.encode_trusted(
@@ -193,6 +194,7 @@ def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq):
         q=joints[wire.SV_Q : wire.SV_Q + 7].copy(),
         dq=joints[wire.SV_DQ : wire.SV_DQ + 7].copy(),
         tau_measured=joints[wire.SV_TAU : wire.SV_TAU + 7].copy(),
+        limits=limits,
     )
     assert buf[:n].tobytes() == ref
     Telemetry.decode(ref)  # and the codec takes it back
@@ -247,7 +249,7 @@ def test_a_non_finite_torque_is_replaced_and_logged_as_applied():
         return scales
 
     law.tick = nan_tick
-    for k in range(2):  # the first has no previous command (the gravity fallback), then it
+    for k in range(2):  # the first has no previous command (C q̇ + g replaces it), then it
         state = _state(tick=k, t_sim=0.001 * k)  # holds the previous one
         assert service.handle(state.encode())
         command = Command.decode(bus.publishers[Keys().command].last)
@@ -258,9 +260,33 @@ def test_a_non_finite_torque_is_replaced_and_logged_as_applied():
         np.testing.assert_array_equal(telemetry.tau_computed, command.tau)
         np.testing.assert_array_equal(telemetry.tau_applied, command.tau)
         assert service.guard.nonfinite == k + 1
-        if k == 0:  # no command before: the state's gravity torque, within the limits
+        if k == 0:  # no command before: the arm's own C q̇ + g of the state, within limits
             limit = service.model.limits.tau_max
-            gravity = np.clip(service.model.gravity(state.q.copy()), -limit, limit)
-            np.testing.assert_array_equal(command.tau, gravity)
+            nle = service.model.nonlinear_effects(state.q.copy(), state.dq.copy())
+            np.testing.assert_allclose(command.tau, np.clip(nle, -limit, limit), atol=1e-12)
             first = command.tau
     np.testing.assert_array_equal(command.tau, first)  # then the previous command again
+
+
+def test_the_telemetry_names_the_limits_that_acted_and_the_service_counts_them():
+    from common.robot import Q_READY
+    from common.scenario import load_scenario
+    from services.controller.config import TimingConfig
+    from services.controller.safety import LIMIT_VELOCITY
+    from services.controller.service import ControllerService, NullSession
+    from services.supervisor.task import task_message
+
+    bus = NullSession()
+    service = ControllerService(
+        "adaptive", bus, Keys(), logging.getLogger("test"), TimingConfig(telemetry_every_ticks=1)
+    )
+    service.take_task(task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode())
+    fast = np.zeros(7)
+    fast[0] = 0.8 * service.model.limits.dq_max[0]  # above the soft velocity
+    for k, dq in enumerate((np.zeros(7), fast)):
+        state = _state(tick=k, t_sim=0.001 * k, q=Q_READY.copy(), dq=dq)
+        assert service.handle(state.encode())
+        (row,) = batch_rows(bus.publishers[Keys().telemetry].last)
+        bits = Telemetry.decode(row).limits
+        assert bool(bits & LIMIT_VELOCITY) == (k == 1)
+    assert service.summary()["limits"]["velocity"] == 1

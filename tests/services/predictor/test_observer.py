@@ -34,7 +34,7 @@ def _run(
     Jᵀ F, at the last tick. ``swing`` scales the swing (0: the arm holds still)."""
     sim = SimRobot(scenario_from_dict(FREE))
     m, d = sim.model, sim.data
-    observer = MomentumObserver(RobotModel(sim.world.tool), gain_per_s=gain)
+    observer = MomentumObserver(RobotModel(sim.world.description), gain_per_s=gain)
     q0 = sim.state().q
     body = None if force_body is None else m.body(force_body).id
     tau = np.zeros(7)

@@ -440,3 +440,24 @@ def test_non_default_names_only_the_keys_a_config_changed() -> None:
     assert non_default(changed) == {"feedforward_inertia": 1.0, "kp_force": 0.02}
     nested = SupervisorConfig(modes=ModeConfig(hold_s=1.0))
     assert set(non_default(nested)) == {"modes"}  # a nested table is one key
+
+
+def test_nothing_is_judged_until_the_wiping_has_run_and_a_compliant_arm_still_recovers() -> None:
+    """A start away from the path: the pattern starts at 6 s (after the approach). Abnormal
+    scores before 8 s change nothing; after, they do. A machine that begins compliant (a
+    restart) while the wiping is young still probes its way to recovery."""
+    m = ModeMachine(ModeConfig(), AbnormalConfig(threshold=-1.0))
+    for k in range(1, 795):  # to 7.94 s
+        t = k * DT
+        wiping = max(0.0, t - 6.0)  # the score's phase times the pattern's period
+        assert m.step(t, REF - 500, REF, 1.0, 10.0, "normal", wiping) is None
+    assert m.wiping_start_s == pytest.approx(6.0, abs=1e-9)
+    t = 8.01
+    assert m.step(t, REF - 500, REF, 1.0, 10.0, "normal", t - 6.0).to_mode == "adaptive"
+    young = ModeMachine(ModeConfig(), AbnormalConfig(threshold=-1.0))
+    young.begin("adaptive", 3.2)
+    seen = []
+    for k in range(321, 600):  # 3.21 to 5.99 s, the wiping 0.1 s old and paused (compliant)
+        tr = young.step(k * DT, REF + 1, REF, 0.0, 0.0, "adaptive", 0.1)
+        seen += [tr.to_mode] if tr else []
+    assert seen == ["recovery"]
