@@ -305,24 +305,24 @@ class RobotModel:
         return q
 
 
+def tool_weight_wrench(tool: ToolSpec, R_world_tool: np.ndarray, gravity: np.ndarray) -> np.ndarray:
+    """What the carried tool's weight adds to an F/T wrench that is not compensated for it:
+    (force, moment) (6,) in the tool frame at the tool point, for the tool's rotation
+    ``R_world_tool`` (3, 3) and ``gravity`` (3,) world [m/s²]. A compensated wrench is the
+    uncompensated one minus this."""
+    f = tool.tool_mass_kg * (np.asarray(R_world_tool).T @ np.asarray(gravity, float))
+    com = tool.tool_com_ft - np.array([0.0, 0.0, tool.tool_length_m])  # from the tool point
+    return np.concatenate((f, np.cross(com, f)))
+
+
 def served(description: RobotDescription) -> RobotDescription:
     """``description`` if the services can serve it today, else ConfigError saying why: the
-    messages carry ``N_JOINTS`` joint values, the controller sends g(q) in ``Command.tau`` and
-    expects a compensated F/T wrench."""
+    messages carry ``N_JOINTS`` joint values."""
     src = description.source
     if description.dof != N_JOINTS:
         raise ConfigError(
             f"{src}: the arm has {description.dof} joints, and the messages carry {N_JOINTS} "
             "joint values today"
-        )
-    if description.gravity != "controller":
-        raise ConfigError(
-            f"{src}: gravity = {description.gravity!r} is not served: the controller sends "
-            "g(q) in Command.tau (the bridge subtracts it for an arm that adds it)"
-        )
-    if not description.ft.compensated:
-        raise ConfigError(
-            f"{src}: ft.compensated = false is not served: the bridge removes the tool's weight"
         )
     return description
 

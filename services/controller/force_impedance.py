@@ -41,7 +41,7 @@ import pinocchio as pin
 
 from common.errors import ConfigError
 from common.pattern import pattern_uv
-from common.robot import RobotModel
+from common.robot import RobotModel, tool_weight_wrench
 from common.task_spec import TaskSpec, task_spec_from_message
 from services.controller.adaptive import AdaptationLaw, adaptation_scales
 from services.controller.approach import Approach, plan_approach
@@ -358,6 +358,11 @@ class ForceImpedanceController:
         self._pin = (model.model, model.data, model.tool_id)
         # The planned approach (:mod:`approach`): planned at the first tick, None once done or
         # when the tool starts at the wiping's start; ``notes`` what the service logs.
+        # A wrench not compensated for the tool's weight (the description's ft.compensated):
+        # the law removes it at every tick.
+        self._weight = None
+        if not model.description.ft.compensated:
+            self._weight = (model.tool, model.model.gravity.linear.copy())
         self._plan_pending = True
         self.approach: Approach | None = None
         self.planned: Approach | None = None
@@ -490,7 +495,8 @@ class ForceImpedanceController:
         """:meth:`step` on ``x`` = (q, q̇, F/T) (20,) float64, C-contiguous, for the service:
         the output row is left in :attr:`row` (``O_*``; overwritten by the next tick) and
         C q̇ + g in :attr:`nle`; returns the adaptation factors (impedance, velocity
-        sources)."""
+        sources). A wrench the robot description says is not compensated for the tool's
+        weight is compensated in ``x`` itself."""
         m, d, tool = self._pin
         qa = x[0:7]
         if self._plan_pending:
@@ -503,6 +509,8 @@ class ForceImpedanceController:
         J = pin.computeFrameJacobian(m, d, qa, tool, pin.LOCAL_WORLD_ALIGNED)
         H = pin.updateFramePlacement(m, d, tool).homogeneous
         self._H = H
+        if self._weight is not None:  # the caller's F/T sample, compensated in place
+            x[14:20] -= tool_weight_wrench(self._weight[0], H[0:3, 0:3], self._weight[1])
         with_acc = self._with_acc
         self.nle = nle = pin.nonLinearEffects(m, d, qa, x[7:14])  # the joint limits' too
         law = self.law

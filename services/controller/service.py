@@ -223,6 +223,10 @@ class ControllerService:
         self.safety = TorqueSafety(self.model, law_config, DT_S)
         self.guard, self.joint_limits = self.safety.guard, self.safety.limits
         self._limited = np.empty(7)  # the tick's torque after the joint limits
+        # An arm that adds gravity itself (the description's gravity = "bridge") gets the
+        # applied torque less g(q) in its Command; else the whole torque (offset zeros).
+        self._bridge_gravity = description.gravity == "bridge"
+        self._offset, self._sent = np.zeros(7), np.empty(7)
         self._pin = (self.model.model, self.model.data)  # M and M⁻¹ for the joint limits
         self.states = Inbox(session, keys.state, capacity=8)
         self.tasks = Inbox(session, keys.task, capacity=4)
@@ -394,11 +398,13 @@ class ControllerService:
             q, dq, law.nle, law.row[O_TAU : O_TAU + 7], pin.crba(m, d, q),
             pin.computeMinverse(m, d, q), lim.params, lim.horizon_s, limited,
         )  # fmt: skip
+        if self._bridge_gravity:
+            self._offset[:] = pin.computeGeneralizedGravity(m, d, q)
         code, bits, n_c, n_t = answer_k(
             law.row, limited, bits, g._tau_max_arr, g._step_arr, g._prev_arr, g._has_prev,
-            applied, self._buf, self._scratch, MODE_INDEX[law.law.mode], self.seq, t_sim, now,
-            tick, self._wrench, k_imp, law.config.kp_force * k_src, compute_s * 1e6,
-            self._joints, True,
+            applied, self._offset, self._sent, self._buf, self._scratch,
+            MODE_INDEX[law.law.mode], self.seq, t_sim, now, tick, self._wrench, k_imp,
+            law.config.kp_force * k_src, compute_s * 1e6, self._joints, True,
         )  # fmt: skip
         if code == NEEDS_FALLBACK:
             return False
@@ -489,8 +495,9 @@ class ControllerService:
         # Command and telemetry from the controller's own numbers, encoded by the compiled
         # codec (the bytes of Message.encode_trusted; the torque is the guard's, finite).
         buf, scratch = self._buf, self._scratch
+        sent = applied - self.model.gravity(q) if self._bridge_gravity else applied
         n = encode_command_k(
-            buf, COMMAND_KEYS, COMMAND_OFFSETS, self.seq, t_sim, now, tick, applied, scratch
+            buf, COMMAND_KEYS, COMMAND_OFFSETS, self.seq, t_sim, now, tick, sent, scratch
         )
         self.last_payload = buf[:n].tobytes()
         self.last_tick = tick

@@ -390,14 +390,17 @@ def encode_telemetry_k(
 
 @kernel
 def answer_k(
-    row, limited, bits, tau_max, step, prev, has_prev, applied, buf, scratch, mode, seq, t_sim,
-    t_wall, tick, wrench, stiffness_scale, kp_force, compute_us, joints, with_telemetry
+    row, limited, bits, tau_max, step, prev, has_prev, applied, offset, sent, buf, scratch, mode,
+    seq, t_sim, t_wall, tick, wrench, stiffness_scale, kp_force, compute_us, joints,
+    with_telemetry
 ):  # fmt: skip
     """The service's answer to one tick in one call: the torque guard
     (:func:`~services.controller.safety.guard_k`) on ``limited``, the tick's torque
     ``row[O_TAU:O_TAU + 7]`` after the joint limits (``bits`` what they did, ``LIMIT_*``), into
-    ``applied``, then the Command's bytes at ``buf[0:n_c]`` and (``with_telemetry``) the
-    Telemetry's after them (the key tables are this module's constants, compiled in). Returns
+    ``applied``, then the Command's bytes at ``buf[0:n_c]`` (its torque ``sent`` = ``applied``
+    − ``offset``: g(q) for an arm that adds gravity itself, else zeros) and
+    (``with_telemetry``) the Telemetry's after them (the key tables are this module's
+    constants, compiled in). Returns
     ``(guard code, LIMIT_* bits with the guard's, n_c, n_t)``; with the guard's
     ``NEEDS_FALLBACK`` nothing is encoded (the caller guards with its fallback torque)."""
     tau = row[O_TAU : O_TAU + 7]
@@ -405,8 +408,10 @@ def answer_k(
     if code == NEEDS_FALLBACK:
         return code, bits, 0, 0
     bits |= limit_bits(code)
+    for i in range(applied.shape[0]):
+        sent[i] = applied[i] - offset[i]
     n_c = encode_command_k(buf, COMMAND_KEYS, COMMAND_OFFSETS, seq, t_sim, t_wall, tick,
-                           applied, scratch)  # fmt: skip
+                           sent, scratch)  # fmt: skip
     if not with_telemetry:
         return code, bits, n_c, 0
     computed = tau if code & 2 == 0 else applied  # a non-finite torque is logged as applied

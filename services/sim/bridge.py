@@ -145,6 +145,10 @@ class SimRobot:
             raise ValueError("the F/T sensor's force and torque must be adjacent sensor data")
         self._ft_slice = slice(w.ft_force_adr, w.ft_force_adr + 6)
         self._neg_tau_max = -w.tau_max
+        # The robot description's bridge: an arm that adds gravity to the command itself (from
+        # its own model: Pinocchio's of the same URDF), a wrench with or without the tool's weight.
+        self._arm_gravity = RobotModel(w.description) if w.description.gravity == "bridge" else None
+        self._compensated = w.description.ft.compensated
         self._quat = np.zeros(4)
         self._forward_fresh = False  # mj_forward ran at the current state (read_state)
         self._reset()
@@ -213,7 +217,9 @@ class SimRobot:
         return q
 
     def step(self, tau: np.ndarray | None) -> list[tuple[str, int]]:
-        """Advance one tick with joint torques ``tau`` (7,) [N·m], or hold if None.
+        """Advance one tick with joint torques ``tau`` (7,) [N·m], or hold if None; for a
+        description whose bridge compensates gravity (``gravity = "bridge"``) the arm adds its
+        g(q) to ``tau`` first, as such an arm's own controller does.
 
         Torques are clipped to the arm's limits, as the real arm's driver does; a non-finite
         command is never applied (the bridge holds instead). Returns the disturbance
@@ -227,6 +233,8 @@ class SimRobot:
             tau = self._qfrc_bias[dof] - self.config.hold_damping_nms * self._qvel[dof]
         else:
             self.held = False
+            if self._arm_gravity is not None:  # the command is what the arm adds g(q) to
+                tau = tau + self._arm_gravity.gravity(self._qpos[self._qpos_idx])
         np.clip(tau, self._neg_tau_max, self.world.tau_max, out=self._ctrl)
         if self._forward_fresh and not self.disturbances.moved:
             # read_state's mj_forward ran at this very state and only the control (and a force
@@ -265,6 +273,8 @@ class SimRobot:
         R_ft = self._site_xmat[w.ft_site].reshape(3, 3)
         fx, fy, fz, tx, ty, tz = self._sensordata[self._ft_slice].tolist()
         w0, w1, w2 = (R_ft.T @ self._tool_weight_world).tolist()  # weight_ft
+        if not self._compensated:  # the sensor's raw reading: the weight stays in it
+            w0 = w1 = w2 = 0.0
         f0, f1, f2 = -fx - w0, -fy - w1, -fz - w2  # f_env
         c0, c1, c2 = self._tool_com_ft_l
         # m_env = -raw_m - com × weight_ft

@@ -122,19 +122,3 @@ def test_a_deployment_names_its_robot_in_the_config_file(tmp_path: Path):
     config.write_text('[robot]\ndescription = "kuka"\n', encoding="utf-8")
     with pytest.raises(ConfigError, match="'kuka' is not shipped; shipped: panda, ur5"):
         configured_robot(config)
-
-
-@pytest.mark.parametrize(
-    ("old", "new", "error"),
-    [
-        ('gravity = "controller"', 'gravity = "bridge"', "gravity = 'bridge' is not served"),
-        ("compensated = true", "compensated = false", "ft.compensated = false is not served"),
-    ],
-)
-def test_what_the_services_do_not_serve_yet_is_refused(tmp_path: Path, old, new, error):
-    from common.robot import configured_robot
-
-    path = tmp_path / "arm.toml"
-    path.write_text(PANDA_FILE.replace(old, new), encoding="utf-8")
-    with pytest.raises(ConfigError, match=error):
-        configured_robot(None, str(path))

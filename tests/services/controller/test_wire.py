@@ -290,3 +290,48 @@ def test_the_telemetry_names_the_limits_that_acted_and_the_service_counts_them()
         bits = Telemetry.decode(row).limits
         assert bool(bits & LIMIT_VELOCITY) == (k == 1)
     assert service.summary()["limits"]["velocity"] == 1
+
+
+def test_an_arm_that_adds_gravity_gets_the_torque_less_g_and_a_raw_wrench_is_compensated(
+    tmp_path,
+):
+    from common.robot import Q_READY, RobotModel, tool_weight_wrench
+    from common.robot_description import load_description
+    from common.scenario import load_scenario
+    from services.controller.config import TimingConfig
+    from services.controller.service import ControllerService, NullSession
+    from services.supervisor.task import task_message
+    from tests.support.descriptions import franka_like
+
+    task = task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode()
+    answers = {}
+    for name, description in (("panda", None), ("franka", franka_like(tmp_path))):
+        bus = NullSession()
+        kw = {} if description is None else {"description": load_description(description)}
+        service = ControllerService(
+            "adaptive",
+            bus,
+            Keys(),
+            logging.getLogger("t"),
+            TimingConfig(telemetry_every_ticks=1),
+            **kw,
+        )
+        service.take_task(task)
+        model = RobotModel()
+        wrench = np.array([0.3, -0.2, -8.0, 0.01, 0.02, 0.0])  # as compensated
+        if description is not None:  # the raw sensor: the tool's weight stays in it
+            R = model.tool_pose(Q_READY)[1]
+            wrench = wrench + tool_weight_wrench(model.tool, R, model.model.gravity.linear)
+        state = _state(tick=0, t_sim=0.0, q=Q_READY.copy(), dq=np.zeros(7), wrench_tool=wrench)
+        assert service.handle(state.encode())
+        (row,) = batch_rows(bus.publishers[Keys().telemetry].last)
+        answers[name] = (
+            Command.decode(bus.publishers[Keys().command].last).tau,
+            Telemetry.decode(row),
+            model.gravity(Q_READY),
+        )
+    (tau_p, tel_p, g), (tau_f, tel_f, _) = answers["panda"], answers["franka"]
+    np.testing.assert_allclose(tel_f.wrench_tool, tel_p.wrench_tool, atol=1e-12)
+    np.testing.assert_allclose(tel_f.tau_applied, tel_p.tau_applied, atol=1e-9)
+    np.testing.assert_array_equal(tau_p, tel_p.tau_applied)  # the whole torque
+    np.testing.assert_allclose(tau_f, tel_f.tau_applied - g, atol=1e-12)  # less g(q)

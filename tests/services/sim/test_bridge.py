@@ -702,3 +702,37 @@ def test_the_bridges_command_decode_accepts_nothing_the_codec_refuses():
     # Finite torques whose sum overflows: the codec takes them, decode_command leaves them to it.
     huge = msgpack.packb({**m, "tau": struct.pack("<7d", 1e308, 1e308, 0, 0, 0, 0, 0)})
     assert decode_command(huge) is None and _codec_outcome(huge) is not None
+
+
+# --- what the robot description says the bridge does -------------------------------------------
+
+
+def test_an_arm_that_adds_gravity_holds_still_on_a_zero_command_and_one_that_does_not_falls(
+    tmp_path,
+):
+    from tests.support.descriptions import franka_like
+
+    moved = {}
+    for name, robot in (("panda", "panda"), ("franka", str(franka_like(tmp_path)))):
+        sim = SimRobot(scenario_from_dict({"robot": {"description": robot}}))
+        q0 = sim.state().q
+        for _ in range(200):
+            sim.step(np.zeros(N_JOINTS))
+        moved[name] = float(np.max(np.abs(sim.state().q - q0)))
+    assert moved["franka"] < 1e-3 < 0.05 < moved["panda"]
+
+
+def test_an_uncompensated_wrench_holds_the_tool_s_weight(tmp_path):
+    from common.robot import tool_weight_wrench
+    from tests.support.descriptions import franka_like
+
+    scenario = {"robot": {"start": "ready"}}  # the tool in free air
+    plain = SimRobot(scenario_from_dict(scenario), robot_config=NOISE_FREE)
+    scenario["robot"]["description"] = str(franka_like(tmp_path))
+    raw = SimRobot(scenario_from_dict(scenario), robot_config=NOISE_FREE)
+    a, b = plain.state(), raw.state()
+    np.testing.assert_array_equal(a.q, b.q)
+    R = RobotModel().tool_pose(a.q)[1]
+    weight = tool_weight_wrench(RobotModel().tool, R, plain.model.opt.gravity)
+    np.testing.assert_allclose(b.wrench_tool - a.wrench_tool, weight, atol=1e-9)
+    assert abs(weight[2]) > 1.0  # the 0.15-kg tool: 1.5 N, not lost in round-off

@@ -1,0 +1,47 @@
+"""A robot description other than the default, end to end: the Panda as a torque-controlled
+Franka with a raw F/T sensor presents it (the arm adds gravity itself, the wrench holds the tool's
+weight), every service its own process, the scenario naming the description."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.support.descriptions import franka_like
+
+SCENARIO = """\
+name = "franka"
+duration_s = 12.0
+[task]
+pattern = "circle"
+force_n = 10.0
+[[disturbances]]
+kind = "collision"
+at_s = 6.0
+duration_s = 2.0
+size_m = 0.04
+lead_s = 0.3
+[robot]
+description = "franka.toml"
+"""
+
+
+@pytest.mark.processes
+def test_an_arm_that_adds_gravity_with_a_raw_sensor_wipes_and_detects_as_the_default(tmp_path):
+    franka_like(tmp_path)
+    scenario = tmp_path / "franka_flat.toml"
+    scenario.write_text(SCENARIO, encoding="utf-8")
+    out = tmp_path / "eval.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "comply", "eval", str(scenario), "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["force_rmse_n"] < 0.2 and result["path_rmse_m"] < 0.002
+    (collision,) = result["events"]
+    assert collision["latency_ms"] is not None and collision["latency_ms"] <= 70
+    assert result["false_alarms"] == 0 and result["resumed"]
