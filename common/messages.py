@@ -470,6 +470,11 @@ Vec3 = Annotated[np.ndarray, Vec(3)]
 Vec4 = Annotated[np.ndarray, Vec(4)]
 Vec6 = Annotated[np.ndarray, Vec(6)]
 Vec7 = Annotated[np.ndarray, Vec(7)]
+MAX_JOINTS = 12
+"""The most joints a joint vector carries."""
+Joints = Annotated[np.ndarray, VarVec(lo=1, hi=MAX_JOINTS)]
+"""One value per joint of the arm (1 to :data:`MAX_JOINTS`, the robot description's count)."""
+
 
 _DEFAULT_SPECS: dict[Any, Spec] = {int: Int(), float: Float(), bool: Bool(), str: Str()}
 
@@ -756,8 +761,8 @@ def row_fields(cls: type[Message]) -> tuple[tuple[str, Spec], ...]:
 def decode_row(data: bytes, tags: typing.Container[str]) -> Message | Row:
     """Decode a payload of any registered type, as :func:`decode_any` does; for a type whose tag
     is in ``tags``, return its :class:`Row` instead of the message object: the field values in
-    :func:`row_fields` order, each ``Vec`` field as its ``8·n`` little-endian bytes, not an
-    array. For a consumer that gathers the fields of many messages into columns (the
+    :func:`row_fields` order, each ``Vec`` and ``VarVec`` field as its ``8·n`` little-endian
+    bytes, not an array. For a consumer that gathers the fields of many messages into columns (the
     recorder): no object, no array per field.
 
     Accepts and rejects exactly what :func:`decode_any` does: the compiled checks of the fast
@@ -798,7 +803,7 @@ def row_of(msg: Message) -> Row:
     return Row(
         type(msg),
         tuple(
-            getattr(msg, name).tobytes() if type(spec) is Vec else getattr(msg, name)
+            getattr(msg, name).tobytes() if type(spec) in (Vec, VarVec) else getattr(msg, name)
             for name, spec in msg._codec.fields
         ),
     )
@@ -847,7 +852,8 @@ def _float_test(var: str, spec: Float) -> str:
 def _compile_fast_decode(cls: type, codec: _Codec, values: bool = False) -> Callable[[dict], Any]:
     """``fast_decode(m)``: the message of unpacked map ``m``, or None to leave it to the
     spec-by-spec path (see the comment above). ``values``: ``fast_values(m)`` instead, which
-    checks the same and returns the field values (a ``Vec``'s as its bytes) as a tuple."""
+    checks the same and returns the field values (a ``Vec``'s and a ``VarVec``'s as its bytes)
+    as a tuple."""
     env: dict[str, Any] = {
         "cls": cls,
         "keyset": codec.keyset,
@@ -887,11 +893,13 @@ def _compile_fast_decode(cls: type, codec: _Codec, values: bool = False) -> Call
             test = f"type({x}) is not bytes or len({x}) != {spec.nbytes}"
             vec_vars.append(x)
             vec_count += spec.n
-        else:  # any other rule: its own from_wire
+        else:  # any other rule: its own from_wire (a row keeps a VarVec's bytes, as a Vec's)
             env[f"spec{i}"] = spec
+            check = f"spec{i}.from_wire({x})"
+            keep = values and kind is VarVec
             lines += [
                 "    try:",
-                f"        {x} = spec{i}.from_wire({x})",
+                f"        {check}" if keep else f"        {x} = {check}",
                 "    except FieldInvalid:",
                 "        return None",
             ]
@@ -942,6 +950,16 @@ def _vec_bytes(value: Any, n: int | None, what: str) -> bytes:
     return b
 
 
+def _varvec_bytes(value: Any, lo: int, hi: int, what: str) -> bytes:
+    """The ``<f8`` bytes of an array-like of ``lo`` to ``hi`` values."""
+    b = np.asarray(value, dtype=_F8).tobytes()
+    if not 8 * lo <= len(b) <= 8 * hi:
+        raise InvalidMessage(
+            Reason.LENGTH, f"{what}: expected {lo}..{hi} float64 values, got {len(b) // 8}"
+        )
+    return b
+
+
 def _compile_trusted_encode(cls: type, codec: _Codec) -> Callable[..., bytes]:
     """``encode_trusted(**fields)`` of ``cls`` (:meth:`Message.encode_trusted`)."""
     # The function's parameters are the field names; its globals start with "_t_" so that no
@@ -950,6 +968,7 @@ def _compile_trusted_encode(cls: type, codec: _Codec) -> Callable[..., bytes]:
         "_t_pack": _pack_trusted,
         "_t_index": operator.index,
         "_t_vec": _vec_bytes,
+        "_t_varvec": _varvec_bytes,
         "_t_str": str.__str__,
         "_t_ndarray": np.ndarray,
         "_t_f8": _F8,
@@ -979,7 +998,8 @@ def _compile_trusted_encode(cls: type, codec: _Codec) -> Callable[..., bytes]:
                 f" and {name}.shape == ({spec.n},) else _t_vec({name}, {spec.n}, {what!r}))"
             )
         elif kind is VarVec:
-            wire = f"_t_vec({name}, None, '')"
+            what = f"{codec.tag}.{name}"
+            wire = f"_t_varvec({name}, {spec.lo}, {spec.hi}, {what!r})"
         else:  # other rules (StrList): their wire form of the checked value
             env[f"_t_spec{i}"] = spec
             wire = f"_t_spec{i}.check({name})"
@@ -1069,9 +1089,9 @@ class State(Message):
     """Robot bridge → controller, every control tick (1 kHz); key ``Keys.state``.
 
     tick: control tick index, ``t_sim = tick * dt``.
-    q: joint positions [rad]  # (7,)
-    dq: joint velocities [rad/s]  # (7,)
-    tau_measured: joint torques actually applied / measured [N·m]  # (7,)
+    q: joint positions [rad]  # (n,): one per joint, 1 to MAX_JOINTS
+    dq: joint velocities [rad/s]  # (n,)
+    tau_measured: joint torques actually applied / measured [N·m]  # (n,)
     p_world_tool: tool point position in the world frame [m]  # (3,)
     quat_world_tool: tool orientation in the world frame, unit quaternion (w, x, y, z)  # (4,)
     v_world_tool: twist of the tool at the tool point, world frame,
@@ -1084,9 +1104,9 @@ class State(Message):
     """
 
     tick: Tick
-    q: Vec7
-    dq: Vec7
-    tau_measured: Vec7
+    q: Joints
+    dq: Joints
+    tau_measured: Joints
     p_world_tool: Vec3
     quat_world_tool: Vec4
     v_world_tool: Vec6
@@ -1100,11 +1120,11 @@ class Command(Message):
     """Controller → robot bridge, one per :class:`State`; key ``Keys.command``.
 
     tick: the state tick this command was computed for.
-    tau: joint torque command, after the controller's clamps [N·m]  # (7,)
+    tau: joint torque command, after the controller's clamps [N·m]  # (n,)
     """
 
     tick: Tick
-    tau: Vec7
+    tau: Joints
 
 
 @message("mode")
@@ -1207,11 +1227,11 @@ class Telemetry(Message):
     k_trans_n_per_m: current translational stiffness K_c [N/m].
     kp_force: current proportional gain of the force PID [m/s/N].
     friction_mu: online estimate of the friction coefficient.
-    tau_computed: torque the control law computed [N·m]  # (7,)
-    tau_applied: torque sent after the torque guard's clamps [N·m]  # (7,)
+    tau_computed: torque the control law computed [N·m]  # (n,)
+    tau_applied: torque sent after the torque guard's clamps [N·m]  # (n,)
     compute_us: controller compute time of this tick [µs].
     q, dq, tau_measured: the joint state of the answered State (``State.q``, ``dq``,
-        ``tau_measured``): what a momentum observer on the telemetry needs  # (7,) each
+        ``tau_measured``): what a momentum observer on the telemetry needs  # (n,) each
     limits: the limits that acted on this tick's torque, bits: 1 a joint's position margin,
         2 velocity damping, 4 velocity clamp, 8 torque limit, 16 torque-rate limit (0: none;
         ``services.controller.safety.LIMIT_*``).
@@ -1232,12 +1252,12 @@ class Telemetry(Message):
     k_trans_n_per_m: Annotated[float, Float(ge=0.0)]
     kp_force: Annotated[float, Float(ge=0.0)]
     friction_mu: Annotated[float, Float(ge=0.0)]
-    tau_computed: Vec7
-    tau_applied: Vec7
+    tau_computed: Joints
+    tau_applied: Joints
     compute_us: Annotated[float, Float(ge=0.0)]
-    q: Vec7
-    dq: Vec7
-    tau_measured: Vec7
+    q: Joints
+    dq: Joints
+    tau_measured: Joints
     limits: Annotated[int, Int(ge=0, le=31)] = 0
 
 

@@ -40,8 +40,8 @@ from common.scenario import ScenarioError
 
 PANDA = load_description("panda")
 """The default robot's description (``deploy/robots/panda.toml``)."""
-N_JOINTS = 7
-"""The joints every joint vector on the wire carries (``common.messages``: ``State.q``, ...)."""
+N_JOINTS = PANDA.dof
+"""The default arm's (the Panda's) joints."""
 ARM_JOINTS = PANDA.joints
 FLANGE_FRAME = PANDA.flange
 TOOL_FRAME = "tool"
@@ -315,29 +315,16 @@ def tool_weight_wrench(tool: ToolSpec, R_world_tool: np.ndarray, gravity: np.nda
     return np.concatenate((f, np.cross(com, f)))
 
 
-def served(description: RobotDescription) -> RobotDescription:
-    """``description`` if the services can serve it today, else ConfigError saying why: the
-    messages carry ``N_JOINTS`` joint values."""
-    src = description.source
-    if description.dof != N_JOINTS:
-        raise ConfigError(
-            f"{src}: the arm has {description.dof} joints, and the messages carry {N_JOINTS} "
-            "joint values today"
-        )
-    return description
-
-
 def scenario_robot(scenario) -> RobotDescription:
     """The description of the scenario's ``[robot] description``: a shipped name, or a path
-    relative to the scenario file's folder; ScenarioError naming the key. The wire carries
-    ``N_JOINTS`` joints: an arm with another count is refused here."""
+    relative to the scenario file's folder; ScenarioError naming the key."""
     name = scenario.robot.description
     source = Path(scenario.source)
     if ("/" in name or name.endswith(".toml")) and not Path(name).is_absolute():
         if source.suffix == ".toml":
             name = str(source.parent / name)
     try:
-        return served(load_description(name))
+        return load_description(name)
     except ConfigError as e:
         raise ScenarioError(f"{scenario.source}: [robot].description: {e}") from None
 
@@ -347,12 +334,11 @@ def configured_robot(
 ) -> RobotDescription:
     """The robot a service serves: ``description`` (a shipped name or a path, the command
     line's) or else the ``[robot]`` table of config file ``config_path`` (the Panda without
-    one); ConfigError naming the file and the key. The wire carries ``N_JOINTS`` joints: an arm
-    with another count is refused."""
+    one); ConfigError naming the file and the key."""
     robot = load_table(RobotConfig, config_path, "robot")
     source = f"{config_path}: robot.description" if description is None else "--description"
     name = robot.description if description is None else description
     try:
-        return served(load_description(name))
+        return load_description(name)
     except ConfigError as e:
         raise ConfigError(f"{source} = {name!r}: {e}") from None

@@ -15,7 +15,9 @@ Sections (:data:`SECTIONS`):
 - ``sampled``: ``--n`` normal and ``--n`` disturbed files drawn from the envelope
   (``comply sample``), with the default models and with ``envelope,recovery``;
 - ``starts``: the shipped files that start the arm away from the path (``start_*.toml``), the
-  planned approach and the joint limits.
+  planned approach and the joint limits;
+- ``ur5``: the demo and every shipped surface's files on the UR5 (copies with
+  ``[robot] description = "ur5"``), the default detection.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ from comply.sampler import Envelope, sample_scenarios
 SCENARIOS = REPO / "deploy" / "scenarios"
 SURFACES = ("flat", "slope", "step", "half_circle", "wave")
 CONTROLLERS = ("adaptive", "fixed_stiff", "fixed_compliant")
-SECTIONS = ("demo", "controller", "shipped", "baselines", "sampled", "starts")
+SECTIONS = ("demo", "controller", "shipped", "baselines", "sampled", "starts", "ur5")
 MAX_RMSE_N = 1.0
 """The force RMSE a robustness episode may have (``comply robustness --max-rmse-n``)."""
 
@@ -79,6 +81,29 @@ def sampled_files(out: Path, n: int, seed: int) -> list[Path]:
     return paths
 
 
+def arm_files(out: Path, description: str) -> list[Path]:
+    """The demo and every surface's constant and sine file with ``[robot] description`` set to
+    ``description``, written under ``out/<description>-scenarios``."""
+    folder = out / f"{description}-scenarios"
+    folder.mkdir(parents=True, exist_ok=True)
+    sources = [
+        DEMO_SCENARIO,
+        *(SCENARIOS / f"{s}{v}.toml" for s in SURFACES for v in ("", "_sine")),
+    ]
+    paths = []
+    for source in sources:
+        s = load_scenario(source)
+        s = replace(
+            s, name=f"{description}_{s.name}", robot=replace(s.robot, description=description)
+        )
+        path = folder / f"{s.name}.toml"
+        path.write_text(
+            scenario_file_text(s, f"{source.name} on the {description}."), encoding="utf-8"
+        )
+        paths.append(path)
+    return paths
+
+
 def jobs(section: str, out: Path, n: int, seed: int) -> list[Job]:
     """The episodes of ``section``."""
     if section == "demo":
@@ -106,6 +131,8 @@ def jobs(section: str, out: Path, n: int, seed: int) -> list[Job]:
         ]
     if section == "starts":
         return [Job(f"starts/{p.stem}", p) for p in sorted(SCENARIOS.glob("start_*.toml"))]
+    if section == "ur5":
+        return [Job(f"ur5/{p.stem}", p) for p in arm_files(out, "ur5")]
     raise ComplyError(f"no section {section!r}; sections: {', '.join(SECTIONS)}")
 
 
@@ -305,6 +332,31 @@ def starts_text(results: dict[str, dict]) -> list[str]:
     ]
 
 
+def arm_text(results: dict[str, dict], name: str) -> list[str]:
+    """The demo and the surfaces on another arm: tracking, speeds, detection."""
+    rows = [
+        "| file | force RMSE [N] | path RMSE [mm] | fastest joint [% of limit] | false alarms "
+        "| disturbances |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s, r in _pairs(results, f"{name}/"):
+        rows.append(
+            f"| `{s.name}` | {r['force_rmse_n']:.3f} | {1000 * r['path_rmse_m']:.2f} | "
+            f"{100 * r['joint_speed_share_max']:.0f} | {r['false_alarms']} | "
+            f"{_events_text(r) if r['events'] else '—'} |"
+        )
+    return [
+        f"## The {name.upper()}",
+        "",
+        f"`deploy/robots/{name}.toml` (docs/robots.md) with the same sponge: the demo and every "
+        "shipped surface, constant and sine force, the defaults and the shipped models, not "
+        f'retrained (copies of the files with `[robot] description = "{name}"`; `comply '
+        f"results --sections {name}`).",
+        "",
+        *rows,
+    ]
+
+
 def header(args: argparse.Namespace) -> list[str]:
     commit = subprocess.run(
         ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
@@ -334,6 +386,8 @@ def render(results: dict[str, dict], args: argparse.Namespace, out: Path) -> str
         parts.append(sampled_text(results, args.n, args.seed))
     if any(k.startswith("starts/") for k in results):
         parts.append(starts_text(results))
+    if any(k.startswith("ur5/") for k in results):
+        parts.append(arm_text(results, "ur5"))
     return "\n\n".join("\n".join(_wrapped(p)) for p in parts) + "\n"
 
 

@@ -52,7 +52,7 @@ from common.messages import (
     decode_values,
     row_fields,
 )
-from common.robot import build_urdf, urdf_joint_limits
+from common.robot import build_urdf, scenario_robot, urdf_joint_limits
 from services.sim.world import WorldConfig
 
 T_SIM_TOLERANCE_S = 1e-6
@@ -117,7 +117,7 @@ class StateColumns:
     """The states of one episode: the first of each tick, in tick order.
 
     tick (N,) int64; t_sim (N,) [s]; p_world_tool (N, 3) [m]; contact (N,) bool;
-    dq (N, 7) joint velocities [rad/s];
+    dq (N, n) joint velocities [rad/s]; dq_max (n,) the arm's velocity limits [rad/s];
     peak_force_n: the largest |f| of the wrench over every state (None: no state).
     """
 
@@ -127,11 +127,15 @@ class StateColumns:
     contact: np.ndarray
     dq: np.ndarray
     peak_force_n: float | None = None
+    dq_max: np.ndarray | None = None
 
     def joint_speed_shares(self) -> np.ndarray:
         """Per state, the fastest joint's |dq_i| / dq_max_i (N,), dq_max the arm's velocity
-        limits (the URDF's)."""
-        return np.max(np.abs(self.dq) / urdf_joint_limits(build_urdf(), "velocity"), axis=1)
+        limits (its URDF's; the Panda's if not given)."""
+        dq_max = self.dq_max
+        if dq_max is None:
+            dq_max = urdf_joint_limits(build_urdf(), "velocity")
+        return np.max(np.abs(self.dq) / dq_max, axis=1)
 
     def __len__(self) -> int:
         return int(self.tick.size)
@@ -240,7 +244,9 @@ class EpisodeStreams:
         self._s_contact = np.full(n, False)
         self._peak_force: float | None = None
         self._peak_sq = 0.0  # a little below the peak's sum of squares (_state)
-        self._s_dq = np.full((n, 7), math.nan)
+        robot = scenario_robot(scenario)  # the simulated arm: its joints and velocity limits
+        self._dq_max = urdf_joint_limits(build_urdf(robot), "velocity", robot.joints)
+        self._s_dq = np.full((n, robot.dof), math.nan)
         self.t_reached_s: float | None = None  # newest state time
         self._t_seen = np.full(n, False)
         self._t_t = np.full(n, math.nan)
@@ -350,7 +356,11 @@ class EpisodeStreams:
             if self._peak_force is None or f > self._peak_force:
                 self._peak_force = f
                 self._peak_sq = (1.0 - 1e-9) * sq
-        self._s_dq[k] = np.frombuffer(v[_S_DQ], _F8)
+        dq = np.frombuffer(v[_S_DQ], _F8)
+        if dq.size != self._s_dq.shape[1]:
+            n = self._s_dq.shape[1]
+            raise ValueError(f"state.dq: {dq.size} joints, the scenario's arm has {n}")
+        self._s_dq[k] = dq
         if self.t_reached_s is None or t_sim > self.t_reached_s:
             self.t_reached_s = t_sim
         return True
@@ -440,6 +450,7 @@ class EpisodeStreams:
                 p_world_tool=self._s_p[seen],
                 contact=self._s_contact[seen],
                 dq=self._s_dq[seen],
+                dq_max=self._dq_max,
                 peak_force_n=self._peak_force,
             )
 

@@ -103,7 +103,7 @@ class ArmDynamics:
         self._d_null = config.null_damping_nms_per_rad
 
     def kinematics(self, q: np.ndarray) -> tuple[list[float], np.ndarray, np.ndarray]:
-        """``(p (3,) list, R (3, 3), J (6, 7))`` of the tool point at ``q``: world position,
+        """``(p (3,) list, R (3, 3), J (6, n))`` of the tool point at ``q``: world position,
         rotation and the world-aligned Jacobian (rows linear, angular)."""
         m, d, tool = self._pin_model, self._pin_data, self._tool
         pin.computeJointJacobians(m, d, q)
@@ -112,7 +112,7 @@ class ArmDynamics:
         return T.translation.tolist(), T.rotation.copy(), J
 
     def pinv_T(self, J: np.ndarray) -> np.ndarray:
-        """(J⁺)ᵀ = (J Jᵀ + εI)⁻¹ J, (6, 7)."""
+        """(J⁺)ᵀ = (J Jᵀ + εI)⁻¹ J, (6, n)."""
         out = np.empty((6, J.shape[1]))
         pinv_T_k(np.asarray(J, float), self._eps, out)
         return out

@@ -40,6 +40,7 @@ import numpy as np
 import pinocchio as pin
 
 from common.errors import ConfigError
+from common.messages import MAX_JOINTS
 from common.pattern import pattern_uv
 from common.robot import RobotModel, tool_weight_wrench
 from common.task_spec import TaskSpec, task_spec_from_message
@@ -113,8 +114,11 @@ S_DIR = S_FORCE + FORCE_STATE
 S_MOM = S_DIR + DIRECTION_STATE
 S_REF = S_MOM + MOMENT_STATE
 S_RATE = S_REF + REF_STATE
-S_CTRL = S_RATE + RATE_STATE  # phase, t_start, t_last, has q0, k_t_prev, q0 (7), last wrench (6)
-S_SIZE = S_CTRL + 18
+MAXJ = MAX_JOINTS  # the buffers hold this many joints; a tick uses the arm's (J's columns)
+S_CTRL = S_RATE + RATE_STATE  # phase, t_start, t_last, has q0, k_t_prev, q0 (MAXJ), wrench (6)
+S_Q0 = 5  # offsets in the S_CTRL block
+S_WRENCH = S_Q0 + MAXJ
+S_SIZE = S_CTRL + S_WRENCH + 6
 P_NORMAL = 0
 P_PATTERN = P_NORMAL + NORMAL_PARAMS
 P_FORCE = P_PATTERN + PATTERN_PARAMS
@@ -124,13 +128,17 @@ P_REF = P_MOM + MOMENT_PARAMS
 P_GAINS = P_REF + REF_PARAMS
 P_CTRL = P_GAINS + GAINS_PARAMS  # see ForceImpedanceController._ctrl_params
 P_SIZE = P_CTRL + 27
-# The output row of one tick: tau (7), n̂ (3), the tool's twist in the tool frame (6), p_ref (3),
-# the path point (3), e_x (6), phase, F_d, f·n̂, K_c translational, μ̂; Jᵀ F_m, the posture
-# torque and q̈ of the inertia feed-forward (7 each).
-O_TAU, O_N, O_V, O_PREF, O_PATH, O_EX, O_SCALARS = 0, 7, 10, 16, 19, 22, 28
-O_JTF, O_POSTURE, O_DDQ = 33, 40, 47
-O_WORK = 54  # the tick's scratch after the row
-O_SIZE = O_WORK + 111
+# The output row of one tick: tau (n of MAXJ), n̂ (3), the tool's twist in the tool frame (6),
+# p_ref (3), the path point (3), e_x (6), phase, F_d, f·n̂, K_c translational, μ̂; Jᵀ F_m, the
+# posture torque and q̈ of the inertia feed-forward (n of MAXJ each).
+O_TAU = 0
+O_N = O_TAU + MAXJ
+O_V, O_PREF, O_PATH, O_EX, O_SCALARS = O_N + 3, O_N + 9, O_N + 12, O_N + 15, O_N + 21
+O_JTF = O_SCALARS + 5
+O_POSTURE, O_DDQ = O_JTF + MAXJ, O_JTF + 2 * MAXJ
+O_WORK = O_DDQ + MAXJ  # the tick's scratch after the row
+W_PINV = 69  # (J⁺)ᵀ (6, n) in the scratch
+O_SIZE = O_WORK + W_PINV + 6 * MAXJ
 
 
 @kernel
@@ -155,10 +163,11 @@ def tick_k(S, P, V, x, J, H, nle, t_s, k_imp, k_src, may_integrate, out) -> None
     ``nle`` C q̇ + g; writes the output row ``out``."""
     vmp_c, vmp_w, kappa, inv_var, periodic, vmp_hx, vmp_hy = vmp_unpack_k(V)
     ctl, prm = S[S_CTRL:], P[P_CTRL:]
-    q, dq, w_in = x[0:7], x[7:14], x[14:20]
+    n_j = J.shape[1]
+    q, dq, w_in = x[0:n_j], x[n_j : 2 * n_j], x[2 * n_j : 2 * n_j + 6]
     dt = elapsed_k(ctl, prm, t_s)
     # A non-finite F/T sample would stay in the filters and integrals for good: hold the last.
-    w_last = ctl[12:18]
+    w_last = ctl[S_WRENCH : S_WRENCH + 6]
     finite = True
     for i in range(6):
         if not np.isfinite(w_in[i]):
@@ -168,7 +177,7 @@ def tick_k(S, P, V, x, J, H, nle, t_s, k_imp, k_src, may_integrate, out) -> None
     w = w_last
     p = H[0:3, 3]
     R = H[0:3, 0:3]
-    q0 = ctl[5:12]
+    q0 = ctl[S_Q0 : S_Q0 + n_j]
     if ctl[3] == 0.0:
         q0[:] = q
         ctl[1] = t_s
@@ -179,7 +188,7 @@ def tick_k(S, P, V, x, J, H, nle, t_s, k_imp, k_src, may_integrate, out) -> None
     v = work[0:6]
     for r in range(6):
         a = 0.0
-        for i in range(7):
+        for i in range(n_j):
             a += J[r, i] * dq[i]
         v[r] = a
     # Pattern phase: advances after the settling time, at the adapted speed.
@@ -251,20 +260,20 @@ def tick_k(S, P, V, x, J, H, nle, t_s, k_imp, k_src, may_integrate, out) -> None
         F[2] += c * push[2]
     workspace_pull_k(F, from_anchor, v, prm[17], prm[18], prm[19])
     # Null-space posture and inverse dynamics.
-    J_pinv_T = work[69:111].reshape((6, 7))
+    J_pinv_T = work[W_PINV : W_PINV + 6 * n_j].reshape((6, n_j))
     pinv_T_k(J, prm[20], J_pinv_T)
-    posture = out[O_POSTURE : O_POSTURE + 7]
+    posture = out[O_POSTURE : O_POSTURE + n_j]
     posture_k(q, dq, q0, J, J_pinv_T, prm[21], prm[22], posture)
-    jtf = out[O_JTF : O_JTF + 7]
+    jtf = out[O_JTF : O_JTF + n_j]
     jt_dot_k(J, F, jtf)
     if with_acc:
         s = prm[26]
-        for i in range(7):
+        for i in range(n_j):
             a = 0.0
             for r in range(3):
                 a += (s * pv[3, r]) * J_pinv_T[r, i]
             out[O_DDQ + i] = a
-    for i in range(7):
+    for i in range(n_j):
         out[O_TAU + i] = jtf[i] + nle[i] + posture[i]
     for i in range(3):
         out[O_N + i] = n[i]
@@ -283,7 +292,7 @@ def tick_k(S, P, V, x, J, H, nle, t_s, k_imp, k_src, may_integrate, out) -> None
 class Output:
     """What one tick computed: the torque and the telemetry fields."""
 
-    tau: np.ndarray  # (7,) [N·m]
+    tau: np.ndarray  # (n,) [N·m]
     phase: float
     f_target_n: float
     f_measured_n: float
@@ -350,8 +359,9 @@ class ForceImpedanceController:
         P[P_CTRL:] = self._ctrl_params()
         S[S_CTRL + 2] = math.nan  # no step yet
         self._out = np.zeros(O_SIZE)
-        self._zeros7 = np.zeros(7)
-        self.nle = np.zeros(7)  # C q̇ + g of the last tick [N·m]
+        self.dof = n = model.dof
+        self._zeros = np.zeros(n)
+        self.nle = np.zeros(n)  # C q̇ + g of the last tick [N·m]
         self._with_acc = self.pattern.with_acceleration
         self._integrate_in_recovery = c.integrate_force_in_recovery
         self._vmp = self.pattern.vmp
@@ -417,12 +427,13 @@ class ForceImpedanceController:
 
     @property
     def q0(self) -> list[float] | None:
-        """The start posture (7,) the null space pulls towards (None before the first step)."""
-        return self.S[S_CTRL + 5 : S_CTRL + 12].tolist() if self.S[S_CTRL + 3] else None
+        """The start posture (n,) the null space pulls towards (None before the first step)."""
+        start = S_CTRL + S_Q0
+        return self.S[start : start + self.dof].tolist() if self.S[S_CTRL + 3] else None
 
     @q0.setter
     def q0(self, value) -> None:
-        self.S[S_CTRL + 5 : S_CTRL + 12] = value
+        self.S[S_CTRL + S_Q0 : S_CTRL + S_Q0 + self.dof] = value
         self.S[S_CTRL + 3] = 1.0
 
     # -- views for tests and tools --------------------------------------------------------------
@@ -492,13 +503,14 @@ class ForceImpedanceController:
         return elapsed_k(self.S[S_CTRL:], self.P[P_CTRL:], float(t_s))
 
     def tick(self, t_s: float, x: np.ndarray) -> tuple[float, float]:
-        """:meth:`step` on ``x`` = (q, q̇, F/T) (20,) float64, C-contiguous, for the service:
+        """:meth:`step` on ``x`` = (q, q̇, F/T) (2n + 6,) float64, C-contiguous, for the service:
         the output row is left in :attr:`row` (``O_*``; overwritten by the next tick) and
         C q̇ + g in :attr:`nle`; returns the adaptation factors (impedance, velocity
         sources). A wrench the robot description says is not compensated for the tool's
         weight is compensated in ``x`` itself."""
         m, d, tool = self._pin
-        qa = x[0:7]
+        n = self.dof
+        qa, dqa = x[0:n], x[n : 2 * n]
         if self._plan_pending:
             self._plan_pending = False
             self.planned = self.approach = plan_approach(self.model, qa, self.task, self.config)
@@ -510,9 +522,10 @@ class ForceImpedanceController:
         H = pin.updateFramePlacement(m, d, tool).homogeneous
         self._H = H
         if self._weight is not None:  # the caller's F/T sample, compensated in place
-            x[14:20] -= tool_weight_wrench(self._weight[0], H[0:3, 0:3], self._weight[1])
+            tool_w, gravity = self._weight
+            x[2 * n : 2 * n + 6] -= tool_weight_wrench(tool_w, H[0:3, 0:3], gravity)
         with_acc = self._with_acc
-        self.nle = nle = pin.nonLinearEffects(m, d, qa, x[7:14])  # the joint limits' too
+        self.nle = nle = pin.nonLinearEffects(m, d, qa, dqa)  # the joint limits' too
         law = self.law
         if self.kind == "adaptive":
             k_imp = k_src = law.update(t_s)
@@ -527,19 +540,20 @@ class ForceImpedanceController:
             self.approach = None
             self.notes.append(f"approach done after {t_rel:.2f} s: wiping starts")
         may_integrate = self._integrate_in_recovery or law.mode != "recovery"
-        tick_k(self.S, self.P, self._vmp.packed(), x, J, H, self._zeros7 if with_acc else nle,
+        tick_k(self.S, self.P, self._vmp.packed(), x, J, H, self._zeros if with_acc else nle,
                t_s, k_imp, k_src, may_integrate, out)  # fmt: skip
         if with_acc:  # M(q) q̈ + C q̇ + g (RNEA) for the pattern's acceleration
-            dyn = pin.rnea(m, d, qa, x[7:14], out[O_DDQ : O_DDQ + 7])
-            out[O_TAU : O_TAU + 7] = out[O_JTF : O_JTF + 7] + dyn + out[O_POSTURE : O_POSTURE + 7]
+            dyn = pin.rnea(m, d, qa, dqa, out[O_DDQ : O_DDQ + n])
+            out[O_TAU : O_TAU + n] = out[O_JTF : O_JTF + n] + dyn + out[O_POSTURE : O_POSTURE + n]
         return k_imp, k_src
 
     def _approach_row(self, t_rel, x, J, H, nle, scale) -> None:
         """The output row of an approach tick: its torque, the plan's point as the reference
         and the path point, its pose error, no phase and no target force."""
         out = self._out
-        q, dq, w = x[0:7], x[7:14], x[14:20]
-        p_d, e, v = self.approach.torque(t_rel, q, dq, J, H, nle, scale, out[O_TAU : O_TAU + 7])
+        n = self.dof
+        q, dq, w = x[0:n], x[n : 2 * n], x[2 * n : 2 * n + 6]
+        p_d, e, v = self.approach.torque(t_rel, q, dq, J, H, nle, scale, out[O_TAU : O_TAU + n])
         R = H[0:3, 0:3]
         n = self.task.R_world_task[:, 2]
         out[O_N : O_N + 3] = n
@@ -563,7 +577,7 @@ class ForceImpedanceController:
         return self._out
 
     def step(self, t_s: float, q: np.ndarray, dq: np.ndarray, wrench_tool: np.ndarray) -> Output:
-        """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (7,), F/T (6,).
+        """Torque for the state at sim time ``t_s`` [s]: joints ``q``, ``dq`` (n,), F/T (6,).
 
         Called once per control period. A realtime loop that fell behind answers the newest
         state only, so a step may come two or more periods after the last one: it integrates
@@ -578,7 +592,7 @@ class ForceImpedanceController:
         o = self._out.copy()
         phase, f_target, f_measured, k_t, mu = o[O_SCALARS : O_SCALARS + 5].tolist()
         return Output(
-            o[O_TAU : O_TAU + 7],
+            o[O_TAU : O_TAU + self.dof],
             phase,
             f_target,
             f_measured,

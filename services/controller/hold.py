@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from common.config import check, setting
-from common.robot import N_JOINTS, RobotModel
+from common.robot import RobotModel
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class HoldController:
         self.R0 = np.eye(3)
 
     def torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """Joint torques (7,) [N·m] for joint positions ``q`` and velocities ``dq``."""
+        """Joint torques (n,) [N·m] for joint positions ``q`` and velocities ``dq``."""
         cfg, model = self.config, self.model
         p, R = model.tool_pose(q)
         if self.q0 is None:
@@ -71,6 +71,6 @@ class HoldController:
         m = cfg.rot_stiffness_nm_per_rad * pin.log3(self.R0 @ R.T)
         m -= cfg.rot_damping_nms_per_rad * v[3:]
         J_pinv = J.T @ np.linalg.inv(J @ J.T + 1e-6 * np.eye(6))  # (7, 6)
-        N = np.eye(N_JOINTS) - J.T @ J_pinv.T
+        N = np.eye(model.dof) - J.T @ J_pinv.T
         posture = cfg.null_stiffness_nm_per_rad * (self.q0 - q) - cfg.null_damping_nms_per_rad * dq
         return J.T @ np.r_[f, m] + model.nonlinear_effects(q, dq) + N @ posture

@@ -62,11 +62,6 @@ from services.controller.wire import (
     MODE_INDEX,
     MODE_OFFSETS,
     SI_TICK,
-    SV_DQ,
-    SV_Q,
-    SV_SIZE,
-    SV_T_SIM,
-    SV_WRENCH,
     TELEMETRY_KEYS,
     TELEMETRY_OFFSETS,
     answer_k,
@@ -74,6 +69,7 @@ from services.controller.wire import (
     encode_command_k,
     encode_telemetry_k,
     state_rows,
+    state_tables,
 )
 
 KINDS = ("hold", *CONTROLLERS)
@@ -222,11 +218,12 @@ class ControllerService:
         self.model = RobotModel(description)
         self.safety = TorqueSafety(self.model, law_config, DT_S)
         self.guard, self.joint_limits = self.safety.guard, self.safety.limits
-        self._limited = np.empty(7)  # the tick's torque after the joint limits
+        self.dof = n = self.model.dof
+        self._limited = np.empty(n)  # the tick's torque after the joint limits
         # An arm that adds gravity itself (the description's gravity = "bridge") gets the
         # applied torque less g(q) in its Command; else the whole torque (offset zeros).
         self._bridge_gravity = description.gravity == "bridge"
-        self._offset, self._sent = np.zeros(7), np.empty(7)
+        self._offset, self._sent = np.zeros(n), np.empty(n)
         self._pin = (self.model.model, self.model.data)  # M and M⁻¹ for the joint limits
         self.states = Inbox(session, keys.state, capacity=8)
         self.tasks = Inbox(session, keys.task, capacity=4)
@@ -253,11 +250,14 @@ class ControllerService:
         self.compute_s = Durations()
         # The compiled codec's buffers (services/controller/wire.py): the decoded state's
         # integers and floats, scratch, the encoded bytes.
+        self._tables = tables = state_tables(n)  # the State's key table for this arm
+        L = self._layout = tables.layout
         self._si = np.zeros(2, dtype=np.int64)
-        self._sv = np.zeros(SV_SIZE)
-        self._x = self._sv[SV_Q : SV_WRENCH + 6]  # (q, q̇, F/T): the tick's input
-        self._wrench = self._sv[SV_WRENCH : SV_WRENCH + 6]
-        self._joints = self._sv  # q, dq, tau_measured at SV_Q, SV_DQ, SV_TAU: the telemetry's
+        self._sv = sv = np.zeros(L.SIZE)
+        self._x = sv[L.Q : L.WRENCH + 6]  # (q, q̇, F/T): the tick's input
+        self._wrench = sv[L.WRENCH : L.WRENCH + 6]
+        self._q, self._dq = sv[L.Q : L.Q + n], sv[L.DQ : L.DQ + n]
+        self._taum = sv[L.TAU : L.TAU + n]
         self._scratch = np.zeros(1024, dtype=np.uint8)
         self._buf = np.zeros(4096, dtype=np.uint8)
 
@@ -370,11 +370,21 @@ class ControllerService:
         """Decode a state payload that is not the plain case of the compiled decoder
         (:func:`decode_state_k`) with ``State.decode``, which has the last word, into the
         service's rows; False (counted) if rejected."""
-        state = self.stats["state"].decode(State, payload)
+        stats = self.stats["state"]
+        state = stats.decode(State, payload)
+        if state is not None:
+            counts = {len(state.q), len(state.dq), len(state.tau_measured)}
+            if counts != {self.dof}:
+                stats.reject(
+                    Reason.LENGTH,
+                    f"state.q, dq, tau_measured: {len(state.q)}, {len(state.dq)}, "
+                    f"{len(state.tau_measured)} values, the robot has {self.dof} joints",
+                )
+                state = None
         if state is None:
-            self.reject_log("state", self.stats["state"])
+            self.reject_log("state", stats)
             return False
-        state_rows(state, self._si, self._sv)
+        state_rows(state, self._si, self._sv, self._layout)
         return True
 
     def _answer(self, law: ForceImpedanceController, tick: int, t_sim: float, t0: float) -> bool:
@@ -389,13 +399,12 @@ class ControllerService:
         compute_s = time.perf_counter() - t0  # the step; the guard runs with the encoding
         now = time.time()
         g = self.guard
-        applied, limited, lim = np.empty(7), self._limited, self.joint_limits
-        sv = self._sv
-        q, dq = sv[SV_Q : SV_Q + 7], sv[SV_DQ : SV_DQ + 7]
+        applied, limited, lim = np.empty(self.dof), self._limited, self.joint_limits
+        q, dq = self._q, self._dq
         m, d = self._pin
         g.start_from(law.nle)
         bits = joint_limits_k(
-            q, dq, law.nle, law.row[O_TAU : O_TAU + 7], pin.crba(m, d, q),
+            q, dq, law.nle, law.row[O_TAU : O_TAU + self.dof], pin.crba(m, d, q),
             pin.computeMinverse(m, d, q), lim.params, lim.horizon_s, limited,
         )  # fmt: skip
         if self._bridge_gravity:
@@ -404,7 +413,7 @@ class ControllerService:
             law.row, limited, bits, g._tau_max_arr, g._step_arr, g._prev_arr, g._has_prev,
             applied, self._offset, self._sent, self._buf, self._scratch,
             MODE_INDEX[law.law.mode], self.seq, t_sim, now, tick, self._wrench, k_imp,
-            law.config.kp_force * k_src, compute_s * 1e6, self._joints, True,
+            law.config.kp_force * k_src, compute_s * 1e6, q, dq, self._taum, True,
         )  # fmt: skip
         if code == NEEDS_FALLBACK:
             return False
@@ -447,11 +456,14 @@ class ControllerService:
         """Answer one state payload with a command (and telemetry); False if the payload was
         rejected (malformed, or from the future), True if it was a state of this timeline."""
         si, sv = self._si, self._sv
-        if type(payload) is bytes and not decode_state_k(payload, si, sv, self._scratch):
+        t = self._tables
+        if type(payload) is bytes and not decode_state_k(
+            payload, si, sv, self._scratch, t.rows, t.bounds, t.keys
+        ):
             self._state_stats.ok += 1  # the plain case, decoded by the compiled codec
         elif not self._decode_state(payload):
             return False
-        tick, t_sim = int(si[SI_TICK]), float(sv[SV_T_SIM])
+        tick, t_sim = int(si[SI_TICK]), float(sv[self._layout.T_SIM])
         if tick == self.last_tick:
             self.pub_command.put(self.last_payload)
             return True
@@ -476,14 +488,13 @@ class ControllerService:
         if isinstance(law, ForceImpedanceController) and self._answer(law, tick, t_sim, t0):
             return True
         sv = self._sv
-        q = sv[SV_Q : SV_Q + 7]
+        q, dq = self._q, self._dq
         out = law if isinstance(law, ForceImpedanceController) else None
         if out is not None:  # the guard needs the fallback torque: no command was sent yet
             k_imp, k_src = self._scales
-            tau = law.row[0:7].copy()
+            tau = law.row[0 : self.dof].copy()
         else:
-            tau = law.torque(q.copy(), sv[SV_DQ : SV_DQ + 7].copy())
-        dq = sv[SV_DQ : SV_DQ + 7]
+            tau = law.torque(q.copy(), dq.copy())
         nle = self.model.nonlinear_effects(q, dq)
         replaced = self.guard.nonfinite
         applied = self.safety.apply(q, dq, nle, tau, lambda: self.model.gravity(q.copy()))
@@ -507,7 +518,7 @@ class ControllerService:
                 buf, TELEMETRY_KEYS, TELEMETRY_OFFSETS, MODE_BYTES, MODE_OFFSETS,
                 MODE_INDEX[law.law.mode], self.seq, t_sim, now, tick, law.row, self._wrench,
                 tau if finite else applied, applied, k_imp, law.config.kp_force * k_src,
-                compute_s * 1e6, self._joints, bits, scratch,
+                compute_s * 1e6, q, dq, self._taum, bits, scratch,
             )  # fmt: skip
             self._queue_telemetry(buf[:n].tobytes(), tick, t_sim)
         self.seq += 1

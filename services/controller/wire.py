@@ -21,6 +21,8 @@ of every tick, and never the last word on an input:
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from common.messages import MODES, SCHEMA_VERSION, Command, State, Telemetry
@@ -28,28 +30,43 @@ from services.controller.force_impedance import O_EX, O_N, O_PATH, O_PREF, O_SCA
 from services.controller.jit import kernel
 from services.controller.safety import NEEDS_FALLBACK, guard_k, limit_bits
 
-# State values, where decode_state_k writes them: float64 row ``sv`` and int64 row ``si``.
-SV_Q, SV_DQ, SV_WRENCH = 0, 7, 14  # q, dq, wrench_tool contiguous: the tick's input
-SV_TAU, SV_P, SV_QUAT, SV_V = 20, 27, 30, 34
-SV_T_SIM, SV_T_WALL, SV_CONTACT, SV_HELD = 40, 41, 42, 43
-SV_SIZE = 44
+
+class StateLayout(NamedTuple):
+    """Where :func:`decode_state_k` writes a State's floats for an arm of ``n`` joints: the
+    offsets of q, dq, wrench_tool (contiguous: the tick's input), tau_measured, p_world_tool,
+    quat_world_tool, v_world_tool, t_sim, t_wall, contact, held in the float row, and its size.
+    """
+
+    n: int
+    Q: int
+    DQ: int
+    WRENCH: int
+    TAU: int
+    P: int
+    QUAT: int
+    V: int
+    T_SIM: int
+    T_WALL: int
+    CONTACT: int
+    HELD: int
+    SIZE: int
+
+
+def state_layout(n: int) -> StateLayout:
+    """The :class:`StateLayout` of an arm of ``n`` joints."""
+    return StateLayout(n, 0, n, 2 * n, 2 * n + 6, 3 * n + 6, 3 * n + 9, 3 * n + 13, 3 * n + 19,
+                       3 * n + 20, 3 * n + 21, 3 * n + 22, 3 * n + 23)  # fmt: skip
+
+
+PANDA_LAYOUT = state_layout(7)
+# The default arm's offsets (the Panda's 7 joints), for tests and tools.
+SV_Q, SV_DQ, SV_WRENCH = PANDA_LAYOUT.Q, PANDA_LAYOUT.DQ, PANDA_LAYOUT.WRENCH
+SV_TAU, SV_P, SV_QUAT, SV_V = PANDA_LAYOUT.TAU, PANDA_LAYOUT.P, PANDA_LAYOUT.QUAT, PANDA_LAYOUT.V
+SV_T_SIM, SV_T_WALL = PANDA_LAYOUT.T_SIM, PANDA_LAYOUT.T_WALL
+SV_CONTACT, SV_HELD, SV_SIZE = PANDA_LAYOUT.CONTACT, PANDA_LAYOUT.HELD, PANDA_LAYOUT.SIZE
 SI_SEQ, SI_TICK = 0, 1
-_STATE_SLOTS = {
-    "seq": SI_SEQ,
-    "tick": SI_TICK,
-    "t_sim": SV_T_SIM,
-    "t_wall": SV_T_WALL,
-    "q": SV_Q,
-    "dq": SV_DQ,
-    "tau_measured": SV_TAU,
-    "p_world_tool": SV_P,
-    "quat_world_tool": SV_QUAT,
-    "v_world_tool": SV_V,
-    "wrench_tool": SV_WRENCH,
-    "contact": SV_CONTACT,
-    "held": SV_HELD,
-}
 K_VERSION, K_TYPE, K_INT, K_FLOAT, K_VEC, K_BOOL = 0, 1, 2, 3, 4, 5
+JOINT_FIELDS = ("q", "dq", "tau_measured")
 
 
 def _msgpack_str(s: str) -> bytes:
@@ -59,9 +76,35 @@ def _msgpack_str(s: str) -> bytes:
     return bytes([0xD9, len(b)]) + b
 
 
-def _state_tables() -> tuple[np.ndarray, np.ndarray, bytes]:
-    """The key table of State for :func:`decode_state_k`: rows (key offset, key length, kind,
-    slot, n), bounds (ge, le) per row, and the key bytes (then the type tag)."""
+class StateTables(NamedTuple):
+    """The key table of State for :func:`decode_state_k` for an arm of ``layout.n`` joints:
+    rows (key offset, key length, kind, slot, n), bounds (ge, le) per row, the key bytes
+    (then the type tag) as uint8, and the layout."""
+
+    rows: np.ndarray
+    bounds: np.ndarray
+    keys: np.ndarray
+    layout: StateLayout
+
+
+def state_tables(n: int) -> StateTables:
+    """The :class:`StateTables` of an arm of ``n`` joints."""
+    layout = state_layout(n)
+    slots = {
+        "seq": SI_SEQ,
+        "tick": SI_TICK,
+        "t_sim": layout.T_SIM,
+        "t_wall": layout.T_WALL,
+        "q": layout.Q,
+        "dq": layout.DQ,
+        "tau_measured": layout.TAU,
+        "p_world_tool": layout.P,
+        "quat_world_tool": layout.QUAT,
+        "v_world_tool": layout.V,
+        "wrench_tool": layout.WRENCH,
+        "contact": layout.CONTACT,
+        "held": layout.HELD,
+    }
     codec = State._codec
     names = ["v", "type", *codec.names]
     specs = dict(codec.fields)
@@ -74,23 +117,27 @@ def _state_tables() -> tuple[np.ndarray, np.ndarray, bytes]:
         spec = specs.get(name)
         kind = {"v": K_VERSION, "type": K_TYPE}.get(name)
         if kind is None:
-            kind = {"Int": K_INT, "Float": K_FLOAT, "Vec": K_VEC, "Bool": K_BOOL}[
+            kind = {"Int": K_INT, "Float": K_FLOAT, "Vec": K_VEC, "VarVec": K_VEC, "Bool": K_BOOL}[
                 type(spec).__name__
             ]
         lo, hi = -np.inf, np.inf
         if kind in (K_INT, K_FLOAT):
             lo, hi = float(spec.ge), float(spec.le)
-        n = spec.n if kind == K_VEC else 0
-        rows.append([off, len(raw), kind, _STATE_SLOTS.get(name, 0), n])
+        length = (n if name in JOINT_FIELDS else spec.n) if kind == K_VEC else 0
+        rows.append([off, len(raw), kind, slots.get(name, 0), length])
         bounds.append([lo, hi])
     tag = codec.tag.encode()
     rows.append([len(key_bytes), len(tag), 0, 0, 0])  # the expected type tag
     key_bytes += tag
-    return np.array(rows, dtype=np.int64), np.array(bounds, dtype=np.float64), key_bytes
+    return StateTables(
+        np.array(rows, dtype=np.int64),
+        np.array(bounds, dtype=np.float64),
+        np.frombuffer(key_bytes, dtype=np.uint8).copy(),
+        layout,
+    )
 
 
-STATE_ROWS, STATE_BOUNDS, _STATE_KEY_BYTES = _state_tables()
-STATE_KEYS = np.frombuffer(_STATE_KEY_BYTES, dtype=np.uint8).copy()
+PANDA_TABLES = state_tables(7)
 _INT64_MAX = (1 << 63) - 1
 
 
@@ -113,12 +160,12 @@ def _uint(b, i: int, n: int) -> int:
 
 
 @kernel
-def decode_state_k(b, si, sv, scratch) -> int:
+def decode_state_k(b, si, sv, scratch, rows, bounds, keys) -> int:
     """Decode the State payload ``b`` (bytes) into ``si`` (seq, tick) and ``sv`` (the floats,
-    ``SV_*``) if it is the plain case (module docstring); 0 if so, else a non-zero code and the
-    caller decodes with ``State.decode``. ``scratch``: uint8, at least 8 × the longest array.
-    The key table is this module's (``STATE_ROWS``, compiled in)."""
-    rows, bounds, keys = STATE_ROWS, STATE_BOUNDS, STATE_KEYS
+    at the slots of the tables' :class:`StateLayout`) if it is the plain case (module
+    docstring) for the arm's joint count; 0 if so, else a non-zero code and the caller decodes
+    with ``State.decode``. ``scratch``: uint8, at least 8 × the longest array. ``rows``,
+    ``bounds``, ``keys``: the arm's :class:`StateTables`."""
     n_b = len(b)
     n_keys = rows.shape[0] - 1
     if n_b < 1:
@@ -236,18 +283,22 @@ def decode_state_k(b, si, sv, scratch) -> int:
     return 0
 
 
-def state_rows(state: State, si: np.ndarray, sv: np.ndarray) -> None:
-    """Fill ``si``, ``sv`` from a decoded State (after the codec's own decode)."""
+def state_rows(
+    state: State, si: np.ndarray, sv: np.ndarray, layout: StateLayout = PANDA_LAYOUT
+) -> None:
+    """Fill ``si``, ``sv`` from a decoded State of ``layout.n`` joints (after the codec's own
+    decode)."""
+    L, n = layout, layout.n
     si[SI_SEQ], si[SI_TICK] = state.seq, state.tick
-    sv[SV_T_SIM], sv[SV_T_WALL] = state.t_sim, state.t_wall
-    sv[SV_Q : SV_Q + 7] = state.q
-    sv[SV_DQ : SV_DQ + 7] = state.dq
-    sv[SV_TAU : SV_TAU + 7] = state.tau_measured
-    sv[SV_P : SV_P + 3] = state.p_world_tool
-    sv[SV_QUAT : SV_QUAT + 4] = state.quat_world_tool
-    sv[SV_V : SV_V + 6] = state.v_world_tool
-    sv[SV_WRENCH : SV_WRENCH + 6] = state.wrench_tool
-    sv[SV_CONTACT], sv[SV_HELD] = float(state.contact), float(state.held)
+    sv[L.T_SIM], sv[L.T_WALL] = state.t_sim, state.t_wall
+    sv[L.Q : L.Q + n] = state.q
+    sv[L.DQ : L.DQ + n] = state.dq
+    sv[L.TAU : L.TAU + n] = state.tau_measured
+    sv[L.P : L.P + 3] = state.p_world_tool
+    sv[L.QUAT : L.QUAT + 4] = state.quat_world_tool
+    sv[L.V : L.V + 6] = state.v_world_tool
+    sv[L.WRENCH : L.WRENCH + 6] = state.wrench_tool
+    sv[L.CONTACT], sv[L.HELD] = float(state.contact), float(state.held)
 
 
 # -- encoding ---------------------------------------------------------------------------------
@@ -352,12 +403,12 @@ def encode_command_k(out, keys, offsets, seq, t_sim, t_wall, tick, tau, scratch)
 @kernel
 def encode_telemetry_k(
     out, keys, offsets, modes, mode_offsets, mode, seq, t_sim, t_wall, tick, row, wrench,
-    tau_computed, tau_applied, stiffness_scale, kp_force, compute_us, joints, limits, scratch
+    tau_computed, tau_applied, stiffness_scale, kp_force, compute_us, q, dq, taum, limits, scratch
 ) -> int:  # fmt: skip
     """The bytes of ``Telemetry.encode_trusted`` of one tick into ``out``: ``row`` the tick's
     output row (``force_impedance.O_*``), ``mode`` an index into
-    :data:`MODE_INDEX`, ``joints`` the state's row (``SV_*``: q, dq, tau_measured), ``limits``
-    the ``LIMIT_*`` bits; returns their length."""
+    :data:`MODE_INDEX`, ``q``, ``dq``, ``taum`` the state's joint vectors, ``limits`` the
+    ``LIMIT_*`` bits; returns their length."""
     i = _key(out, 0, keys, offsets, 0)
     out[i] = SCHEMA_VERSION
     i = _key(out, i + 1, keys, offsets, 1)
@@ -382,28 +433,28 @@ def encode_telemetry_k(
     i = _vec(out, _key(out, i, keys, offsets, 20), tau_computed, scratch)
     i = _vec(out, _key(out, i, keys, offsets, 21), tau_applied, scratch)
     i = _float(out, _key(out, i, keys, offsets, 22), compute_us, scratch)
-    i = _vec(out, _key(out, i, keys, offsets, 23), joints[SV_Q : SV_Q + 7], scratch)
-    i = _vec(out, _key(out, i, keys, offsets, 24), joints[SV_DQ : SV_DQ + 7], scratch)
-    i = _vec(out, _key(out, i, keys, offsets, 25), joints[SV_TAU : SV_TAU + 7], scratch)
+    i = _vec(out, _key(out, i, keys, offsets, 23), q, scratch)
+    i = _vec(out, _key(out, i, keys, offsets, 24), dq, scratch)
+    i = _vec(out, _key(out, i, keys, offsets, 25), taum, scratch)
     return _int(out, _key(out, i, keys, offsets, 26), limits)
 
 
 @kernel
 def answer_k(
     row, limited, bits, tau_max, step, prev, has_prev, applied, offset, sent, buf, scratch, mode,
-    seq, t_sim, t_wall, tick, wrench, stiffness_scale, kp_force, compute_us, joints,
+    seq, t_sim, t_wall, tick, wrench, stiffness_scale, kp_force, compute_us, q, dq, taum,
     with_telemetry
 ):  # fmt: skip
     """The service's answer to one tick in one call: the torque guard
     (:func:`~services.controller.safety.guard_k`) on ``limited``, the tick's torque
     ``row[O_TAU:O_TAU + 7]`` after the joint limits (``bits`` what they did, ``LIMIT_*``), into
-    ``applied``, then the Command's bytes at ``buf[0:n_c]`` (its torque ``sent`` = ``applied``
+    ``applied`` (n,), then the Command's bytes at ``buf[0:n_c]`` (its torque ``sent`` = ``applied``
     − ``offset``: g(q) for an arm that adds gravity itself, else zeros) and
     (``with_telemetry``) the Telemetry's after them (the key tables are this module's
     constants, compiled in). Returns
     ``(guard code, LIMIT_* bits with the guard's, n_c, n_t)``; with the guard's
     ``NEEDS_FALLBACK`` nothing is encoded (the caller guards with its fallback torque)."""
-    tau = row[O_TAU : O_TAU + 7]
+    tau = row[O_TAU : O_TAU + applied.shape[0]]
     code = guard_k(limited, tau_max, step, prev, has_prev, applied)
     if code == NEEDS_FALLBACK:
         return code, bits, 0, 0
@@ -418,6 +469,6 @@ def answer_k(
     n_t = encode_telemetry_k(
         buf[n_c:], TELEMETRY_KEYS, TELEMETRY_OFFSETS, MODE_BYTES, MODE_OFFSETS, mode, seq, t_sim,
         t_wall, tick, row, wrench, computed, applied, stiffness_scale, kp_force, compute_us,
-        joints, bits, scratch,
+        q, dq, taum, bits, scratch,
     )  # fmt: skip
     return code, bits, n_c, n_t

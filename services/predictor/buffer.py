@@ -22,12 +22,15 @@ from enum import Enum
 
 import numpy as np
 
-ROW_WIDTH = 20
+from common.messages import MAX_JOINTS
+
+ROW_WIDTH = 13 + MAX_JOINTS
 """Columns of a row: v_tool (6), the force f_tool (3), then the force along the target
 direction, measured and target (``f_measured_n``, ``f_target_n``: the ``force_threshold``
 baseline's input), then the controller mode's index in ``MODES`` (which models judge the
 window: ``sumrule.weights_in_mode``), then the friction estimate ``friction_mu``, then the
-momentum residual (7: the ``momentum`` baseline's input)."""
+momentum residual (one per joint, zeros after the arm's last: the ``momentum`` baseline's
+input)."""
 V_COLS = slice(0, 6)
 F_COLS = slice(6, 9)
 F_MEASURED_COL = 9
@@ -35,7 +38,7 @@ F_TARGET_COL = 10
 E_COLS = slice(F_MEASURED_COL, F_TARGET_COL + 1)
 MODE_COL = 11
 FRICTION_COL = 12
-MOMENTUM_COLS = slice(13, 20)
+MOMENTUM_COLS = slice(13, 13 + MAX_JOINTS)
 INPUT_COLUMNS = {
     **{name: i for i, name in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))},
     "f_target_n": F_TARGET_COL,

@@ -16,11 +16,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.messages import MAX_JOINTS
 from common.robot import RobotModel
 from services.predictor.observer import MomentumObserver
 
-JOINT_INPUT = 27
-"""Floats of one tick's observer input: q, dq, tau_measured (7 each), wrench_tool (6)."""
+
+def joint_input(n: int) -> int:
+    """Floats of one tick's observer input for an arm of ``n`` joints: q, dq, tau_measured
+    (n each), wrench_tool (6)."""
+    return 3 * n + 6
+
+
+JOINT_INPUT = joint_input(7)
+"""The Panda's :func:`joint_input`."""
 
 GAIN_PER_S = 100.0
 """The observer's K [1/s]: the residual follows an external torque with a 10-ms time constant."""
@@ -37,14 +45,23 @@ class MomentumFeed:
         self.observer = MomentumObserver(robot or RobotModel(), GAIN_PER_S, dt_s)
         self.last_tick: int | None = None
         self.restarts = 0  # the observer started again (first tick, gaps, new episodes)
+        self.mismatched = 0  # telemetry whose joint count is not the robot's (not observed)
 
     def step(self, tick: int, joints: np.ndarray) -> np.ndarray:
-        """The residual (7,) [N·m] at ``tick`` from its input ``joints`` (:data:`JOINT_INPUT`,)."""
-        q, dq, tau, wrench = joints[0:7], joints[7:14], joints[14:21], joints[21:27]
+        """The residual (MAX_JOINTS,) [N·m] at ``tick`` from its input ``joints``
+        (:func:`joint_input` of the arm's n,): the arm's n joints, zeros after."""
+        n = self.observer.robot.dof
+        if len(joints) != joint_input(n):  # telemetry of another arm: nothing to observe
+            self.mismatched += 1
+            self.last_tick = None
+            return np.zeros(MAX_JOINTS)
+        q, dq, tau, wrench = joints[0:n], joints[n : 2 * n], joints[2 * n : 3 * n], joints[3 * n :]
         follows = self.last_tick is not None and tick == self.last_tick + 1
         self.last_tick = tick
         if not follows:
             self.restarts += 1
             self.observer.reset(q, dq)
-            return np.zeros(7)
-        return self.observer.update(q, dq, tau, wrench_tool=wrench)
+            return np.zeros(MAX_JOINTS)
+        out = np.zeros(MAX_JOINTS)
+        out[:n] = self.observer.update(q, dq, tau, wrench_tool=wrench)
+        return out

@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from common.robot import N_JOINTS, RobotModel
+from common.robot import RobotModel
 
 
 class MomentumObserver:
@@ -53,19 +53,20 @@ class MomentumObserver:
     ) -> None:
         self._pin = pin
         self.robot = robot
-        self.gain = np.broadcast_to(np.asarray(gain_per_s, dtype=float), (N_JOINTS,)).copy()
+        n = robot.dof
+        self.gain = np.broadcast_to(np.asarray(gain_per_s, dtype=float), (n,)).copy()
         if not np.all(self.gain > 0) or not np.all(self.gain * dt_s < 1.0):
             raise ValueError(
                 f"gain_per_s must be > 0 and below 1/dt_s = {1.0 / dt_s:g} /s, got {self.gain}"
             )
         self.dt_s = float(dt_s)
         d = robot.description.damping_nms_per_rad if damping is None else damping
-        self.damping = np.asarray(d, dtype=float).reshape(N_JOINTS)
+        self.damping = np.asarray(d, dtype=float).reshape(n)
         self._data = robot.model.createData()
-        self.residual = np.zeros(N_JOINTS)
+        self.residual = np.zeros(n)
         self._p0: np.ndarray | None = None
-        self._integral = np.zeros(N_JOINTS)
-        self._tool = np.zeros(N_JOINTS)  # τ̃_tool, the tool's joint torques through r's filter
+        self._integral = np.zeros(n)
+        self._tool = np.zeros(n)  # τ̃_tool, the tool's joint torques through r's filter
 
     def momentum(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """p = M(q) q̇ (7,)."""

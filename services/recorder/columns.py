@@ -10,16 +10,33 @@ and viewed as an ``(n, k)`` float64 array), which the mapping slices into its ba
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Sequence
 
 import numpy as np
 
-from common.messages import Bool, Float, Int, Message, Row, Vec, row_fields, row_of
+from common.messages import Bool, Float, Int, Joints, Message, Row, Vec, row_fields, row_of
 
 ROW_TAGS = frozenset({"state", "command", "telemetry"})
 """The message types the recorder gathers as rows (1 kHz each); the others stay messages."""
 
 _F8 = np.dtype("<f8")
+JOINT_SPEC = typing.get_args(Joints)[1]
+"""The spec of every joint vector (``common.messages.Joints``)."""
+
+
+def _joint_columns(col: Sequence, n: int) -> np.ndarray:
+    """(n, joints) of the joint vectors ``col`` (their bytes, or arrays); shorter ones padded
+    with NaN."""
+    rows = [np.frombuffer(b, dtype=_F8) if isinstance(b, bytes) else np.asarray(b, float)
+            for b in col]  # fmt: skip
+    widths = {r.size for r in rows}
+    if len(widths) <= 1:
+        return np.array(rows, dtype=float).reshape(n, widths.pop() if widths else 0)
+    out = np.full((n, max(widths)), np.nan)
+    for i, r in enumerate(rows):
+        out[i, : r.size] = r
+    return out
 
 
 class Block:
@@ -63,7 +80,9 @@ class Block:
 
     @classmethod
     def of_rows(cls, msg_cls: type[Message], rows: Sequence[tuple]) -> Block:
-        """The block of rows (``Row.values``) of one message class."""
+        """The block of rows (``Row.values``) of one message class: a joint vector is a column
+        per joint (an arm's rows have one length; rows of arms with fewer joints padded with
+        NaN)."""
         n = len(rows)
         fields = row_fields(msg_cls)
         transposed = list(zip(*rows, strict=True)) if n else [() for _ in fields]
@@ -72,6 +91,8 @@ class Block:
             kind = type(spec)
             if kind is Vec:
                 columns[name] = np.frombuffer(b"".join(col), dtype=_F8).reshape(n, spec.n)
+            elif spec is JOINT_SPEC:  # one value per joint: a column per joint
+                columns[name] = _joint_columns(col, n)
             elif kind is Float:
                 columns[name] = np.array(col, dtype=np.float64)
             elif kind is Int:

@@ -35,6 +35,7 @@ import numpy as np
 
 from common.forcemodel.sumrule import relative_score
 from common.messages import (
+    MAX_JOINTS,
     MESSAGE_TYPES,
     MODES,
     Command,
@@ -67,7 +68,7 @@ from services.recorder.columns import Block, as_block
 from services.recorder.config import MappingConfig
 from services.recorder.scene import ArmScene, estimate_obstacle, quat_wxyz_to_matrix, scene_statics
 
-JOINTS = tuple(f"joint {i + 1}" for i in range(7))
+JOINTS = tuple(f"joint {i + 1}" for i in range(MAX_JOINTS))  # an arm's first n name its series
 XYZ = ("x", "y", "z")
 QUAT = ("w", "x", "y", "z")
 TWIST = ("vx", "vy", "vz", "wx", "wy", "wz")

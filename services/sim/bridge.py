@@ -7,6 +7,7 @@ driver would report. The service in :mod:`services.sim.service` puts it on Zenoh
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import mujoco
@@ -41,9 +42,9 @@ class RobotState:
 
     tick: int
     t_sim: float
-    q: np.ndarray  # (7,) [rad]
-    dq: np.ndarray  # (7,) [rad/s]
-    tau_measured: np.ndarray  # (7,) [N·m]
+    q: np.ndarray  # (n,) [rad]
+    dq: np.ndarray  # (n,) [rad/s]
+    tau_measured: np.ndarray  # (n,) [N·m]
     p_world_tool: np.ndarray  # (3,) [m]
     quat_world_tool: np.ndarray  # (4,) w, x, y, z
     v_world_tool: np.ndarray  # (6,) linear, angular [m/s, rad/s]
@@ -52,25 +53,25 @@ class RobotState:
     held: bool
 
 
-N_STATE_VALUES = 40
-"""Floats of one robot report (:meth:`SimRobot.read_state`): q, dq, tau_measured (7 each),
-p_world_tool (3), quat_world_tool (4), v_world_tool (6), wrench_tool (6), in the order of the
-State message's fields."""
+def state_slices(n: int) -> tuple[slice, ...]:
+    """Where :meth:`SimRobot.read_state` writes each array of :class:`RobotState` for an arm of
+    ``n`` joints, in field order (q, dq, tau_measured, p_world_tool, quat_world_tool,
+    v_world_tool, wrench_tool)."""
+    ends = np.cumsum([0, n, n, n, 3, 4, 6, 6]).tolist()
+    return tuple(slice(a, b) for a, b in itertools.pairwise(ends))
 
-STATE_SLICES = (
-    slice(0, 7),
-    slice(7, 14),
-    slice(14, 21),
-    slice(21, 24),
-    slice(24, 28),
-    slice(28, 34),
-    slice(34, 40),
-)
-"""Where :meth:`SimRobot.read_state` writes each array of :class:`RobotState`, in field order
-(q, dq, tau_measured, p_world_tool, quat_world_tool, v_world_tool, wrench_tool)."""
 
-_Q, _DQ, _TAU, _P, _QUAT, _V, _WRENCH = STATE_SLICES
-_V_LIN, _V_ANG = slice(28, 31), slice(31, 34)
+def state_size(n: int) -> int:
+    """Floats of one robot report of an arm of ``n`` joints (:meth:`SimRobot.read_state`):
+    q, dq, tau_measured (n each), p_world_tool (3), quat_world_tool (4), v_world_tool (6),
+    wrench_tool (6)."""
+    return 3 * n + 19
+
+
+STATE_SLICES = state_slices(N_JOINTS)
+"""The default arm's (the Panda's) :func:`state_slices`."""
+N_STATE_VALUES = state_size(N_JOINTS)
+"""The default arm's :func:`state_size`."""
 
 
 def _index(adr: np.ndarray) -> slice | np.ndarray:
@@ -145,6 +146,11 @@ class SimRobot:
             raise ValueError("the F/T sensor's force and torque must be adjacent sensor data")
         self._ft_slice = slice(w.ft_force_adr, w.ft_force_adr + 6)
         self._neg_tau_max = -w.tau_max
+        self.dof = w.description.dof
+        self.slices = state_slices(self.dof)
+        self.state_size = state_size(self.dof)
+        v = self.slices[5]
+        self._v_lin, self._v_ang = slice(v.start, v.start + 3), slice(v.start + 3, v.stop)
         # The robot description's bridge: an arm that adds gravity to the command itself (from
         # its own model: Pinocchio's of the same URDF), a wrench with or without the tool's weight.
         self._arm_gravity = RobotModel(w.description) if w.description.gravity == "bridge" else None
@@ -217,7 +223,7 @@ class SimRobot:
         return q
 
     def step(self, tau: np.ndarray | None) -> list[tuple[str, int]]:
-        """Advance one tick with joint torques ``tau`` (7,) [N·m], or hold if None; for a
+        """Advance one tick with joint torques ``tau`` (n,) [N·m], or hold if None; for a
         description whose bridge compensates gravity (``gravity = "bridge"``) the arm adds its
         g(q) to ``tau`` first, as such an arm's own controller does.
 
@@ -226,7 +232,7 @@ class SimRobot:
         transitions of this tick.
         """
         events = self.disturbances.step(self.t_sim)
-        if tau is None or tau.shape != (N_JOINTS,) or not np.isfinite(tau).all():
+        if tau is None or tau.shape != (self.dof,) or not np.isfinite(tau).all():
             self.held = True
             # Damped gravity compensation: the arm keeps its pose and bleeds off velocity.
             dof = self._dof_idx
@@ -255,10 +261,11 @@ class SimRobot:
 
     def read_state(self, out: np.ndarray) -> tuple[bool, bool]:
         """The robot's report for the current tick (after the last step), written into ``out``
-        (float64 (:data:`N_STATE_VALUES`,), the arrays of :class:`RobotState` one after the
-        other in the order of :data:`STATE_SLICES`); returns ``(contact, held)``. The same
+        (float64 (:attr:`state_size`,), the arrays of :class:`RobotState` one after the
+        other in the order of :attr:`slices`); returns ``(contact, held)``. The same
         numbers as :meth:`state`, without an array per field: the service's 1 kHz path."""
         m, d, w = self._m, self._d, self.world
+        _Q, _DQ, _TAU, _P, _QUAT, _V, _WRENCH = self.slices
         # Sensors are computed in mj_step before integration; refresh them at the new state.
         mujoco.mj_forward(m, d)
         self._forward_fresh = True
@@ -297,15 +304,15 @@ class SimRobot:
         out[_QUAT] = quat
         twist = self._twist
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, w.tool_site, twist, 0)
-        out[_V_LIN] = twist[3:]  # MuJoCo: (angular, linear)
-        out[_V_ANG] = twist[:3]
+        out[self._v_lin] = twist[3:]  # MuJoCo: (angular, linear)
+        out[self._v_ang] = twist[:3]
         return self._contact(), self.held
 
     def state(self) -> RobotState:
         """The robot's report for the current tick (after the last step)."""
-        v = np.empty(N_STATE_VALUES)
+        v = np.empty(self.state_size)
         contact, held = self.read_state(v)
-        q, dq, tau, p, quat, twist, wrench = (v[sl].copy() for sl in STATE_SLICES)
+        q, dq, tau, p, quat, twist, wrench = (v[sl].copy() for sl in self.slices)
         return RobotState(
             tick=self.tick,
             t_sim=self.t_sim,

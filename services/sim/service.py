@@ -42,11 +42,9 @@ from common.process import (
 )
 from common.samples import Durations
 from common.transport import Inbox, declare_alive, wait_for_services, wait_for_subscriber
-from services.sim.bridge import N_STATE_VALUES, STATE_SLICES, RobotState, SimRobot
+from services.sim.bridge import RobotState, SimRobot, state_size
 from services.sim.config import SimServiceConfig
 from services.sim.wire import StateEncoder, Taken, decode_command
-
-_FZ = STATE_SLICES[6].start + 2  # wrench_tool's fz in the report's values
 
 STOP_CHECK_S = 0.2
 """Longest a lockstep wait blocks before it looks at the stop flag again [s]."""
@@ -216,8 +214,10 @@ class SimService:
         self._published_clock = [0.0] * _PUBLISHED_RING
         self.first_command_wait_s: float | None = None  # realtime: the wait before tick 0
         self.normal_force_n: deque[float] = deque(maxlen=1000)  # the last second's
-        self._values = np.empty(N_STATE_VALUES)  # the robot's report of the tick
-        self._encode_state = StateEncoder().encode
+        dof = self.robot.dof
+        self._values = np.empty(state_size(dof))  # the robot's report of the tick
+        self._fz = self.robot.slices[6].start + 2  # wrench_tool's fz in the report's values
+        self._encode_state = StateEncoder(dof).encode
 
     def _publish_episode(self, event: str, detail: str = "", index: int = -1) -> None:
         msg = EpisodeEvent(
@@ -244,7 +244,7 @@ class SimService:
         self.seq += 1
         self.pub_state.put(payload)
         self.log_batches.state(payload, robot.t_sim)
-        self.normal_force_n.append(-values[_FZ])
+        self.normal_force_n.append(-values[self._fz])
         return Published(tick, t_wall, payload)
 
     def _remember_published(self, msg: Published, clock: float) -> None:
@@ -273,13 +273,20 @@ class SimService:
         counted (a future tick as rejected, an older one as late). The plain form is read
         without a message object (:func:`~services.sim.wire.decode_command`); anything else
         goes through ``Command.decode``, which counts its rejections."""
-        cmd = decode_command(payload)
+        cmd = decode_command(payload, self.robot.dof)
         row = payload  # the log's row: the plain form starts with v and type
         if cmd is not None:
             self.stats.ok += 1
         else:
             cmd = self.stats.decode(Command, payload)
             if cmd is None:
+                self.reject_log("command", self.stats)
+                return None
+            if len(cmd.tau) != self.robot.dof:
+                self.stats.reject(
+                    Reason.LENGTH,
+                    f"command.tau: {len(cmd.tau)} values, the arm has {self.robot.dof} joints",
+                )
                 self.reject_log("command", self.stats)
                 return None
             if not starts_canonical(payload, "command"):  # valid in another key order

@@ -19,14 +19,16 @@ anything else; the bridge then decodes with ``Command.decode``, whose reasons it
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from typing import NamedTuple
 
 import numpy as np
 
-from common.messages import SCHEMA_VERSION, Command, InvalidMessage, Reason, State, Vec
-from services.sim.bridge import N_STATE_VALUES, STATE_SLICES
+from common.messages import SCHEMA_VERSION, Command, InvalidMessage, Reason, State, VarVec, Vec
+from common.robot import N_JOINTS
+from services.sim.bridge import state_size, state_slices
 
 _F8_BE = struct.Struct(">Bd").pack  # msgpack's float 64: 0xcb, big-endian
 
@@ -57,12 +59,14 @@ _TRUE, _FALSE = b"\xc3", b"\xc2"
 class StateEncoder:
     """``encode(values, seq, t_sim, t_wall, tick, contact, held)``: the State payload.
 
-    values: float64 (:data:`~services.sim.bridge.N_STATE_VALUES`,), the arrays q, dq,
+    values: float64 (:func:`~services.sim.bridge.state_size` of ``n``,), the arrays q, dq,
         tau_measured, p_world_tool, quat_world_tool, v_world_tool, wrench_tool one after the
-        other (:data:`~services.sim.bridge.STATE_SLICES`).
+        other (:func:`~services.sim.bridge.state_slices`), for an arm of ``n`` joints.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, n: int = N_JOINTS) -> None:
+        slices = self._slices = state_slices(n)
+        self._size = state_size(n)
         codec = State._codec
         names = codec.names
         specs = dict(codec.fields)
@@ -84,10 +88,11 @@ class StateEncoder:
         if names != expected:
             raise ValueError(f"State's fields changed: {names}; update services/sim/wire.py")
         vec_names = names[4:11]
-        for name, sl in zip(vec_names, STATE_SLICES, strict=True):
-            spec = specs[name]
-            if type(spec) is not Vec or spec.n != sl.stop - sl.start:
-                raise ValueError(f"State.{name}: not a Vec of {sl.stop - sl.start}")
+        for name, sl in zip(vec_names, slices, strict=True):
+            spec, m = specs[name], sl.stop - sl.start
+            fits = spec.n == m if type(spec) is Vec else spec.lo <= m <= spec.hi
+            if type(spec) not in (Vec, VarVec) or not fits:
+                raise ValueError(f"State.{name}: not an array of {m}")
         n = len(names) + 2
         self._head = bytes([0x80 | n]) + _str("v") + bytes((SCHEMA_VERSION,))
         self._head += _str("type") + _str(codec.tag) + _str("seq")
@@ -95,7 +100,7 @@ class StateEncoder:
         # Each array's key and bin header, then the byte range of its values.
         self._vec = tuple(
             (_str(name) + bytes((0xC4, 8 * (sl.stop - sl.start))), 8 * sl.start, 8 * sl.stop)
-            for name, sl in zip(vec_names, STATE_SLICES, strict=True)
+            for name, sl in zip(vec_names, slices, strict=True)
         )
         self._k_contact, self._k_held = _str("contact"), _str("held")
 
@@ -110,12 +115,12 @@ class StateEncoder:
         held: bool,
     ) -> bytes:
         """The payload (module docstring); :class:`InvalidMessage` if a value is not finite."""
-        if values.shape != (N_STATE_VALUES,) or values.dtype != np.float64:
-            raise ValueError(f"values: expected float64 ({N_STATE_VALUES},)")
+        if values.shape != (self._size,) or values.dtype != np.float64:
+            raise ValueError(f"values: expected float64 ({self._size},)")
         if not math.isfinite(sum(values.tolist())) and not np.isfinite(values).all():
             bad = [
                 name
-                for name, sl in zip(State._codec.names[4:11], STATE_SLICES, strict=True)
+                for name, sl in zip(State._codec.names[4:11], self._slices, strict=True)
                 if not np.isfinite(values[sl]).all()
             ]
             raise InvalidMessage(
@@ -144,7 +149,7 @@ class StateEncoder:
 
 class Taken(NamedTuple):
     """What the bridge uses of a command: its tick, its ``t_wall`` and its torques (a
-    read-only float64 (7,) view of the payload's bytes, as ``Command.decode`` gives)."""
+    read-only float64 (n,) view of the payload's bytes, as ``Command.decode`` gives)."""
 
     tick: int
     t_wall: float
@@ -156,21 +161,21 @@ _BE_F8 = struct.Struct(">d").unpack_from
 _UINT = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
 
 
-def _command_layout() -> tuple[bytes, bytes, bytes, bytes, bytes, int]:
+@functools.cache
+def _command_layout(n: int) -> tuple[bytes, bytes, bytes, bytes, bytes, int]:
+    """The fixed pieces of a Command of ``n`` torques in its plain form."""
     codec = Command._codec
     if codec.names != ("seq", "t_sim", "t_wall", "tick", "tau"):
         raise ValueError(f"Command's fields changed: {codec.names}; update services/sim/wire.py")
-    spec = dict(codec.fields)["tau"]
     head = bytes([0x80 | (len(codec.names) + 2)]) + _str("v") + bytes((SCHEMA_VERSION,))
     head += _str("type") + _str(codec.tag) + _str("seq")
     t_sim = _str("t_sim") + b"\xcb"
     t_wall = _str("t_wall") + b"\xcb"
-    tau = _str("tau") + bytes((0xC4, 8 * spec.n))
-    return head, t_sim, t_wall, _str("tick"), tau, spec.n
+    tau = _str("tau") + bytes((0xC4, 8 * n))
+    return head, t_sim, t_wall, _str("tick"), tau, n
 
 
-_C_HEAD, _C_T_SIM, _C_T_WALL, _C_TICK, _C_TAU, _C_N = _command_layout()
-_C_TAIL = len(_C_TAU) + 8 * _C_N
+_C_HEAD, _C_T_SIM, _C_T_WALL, _C_TICK = _command_layout(N_JOINTS)[:4]
 
 
 def _uint(b: bytes, i: int) -> tuple[int, int]:
@@ -186,11 +191,12 @@ def _uint(b: bytes, i: int) -> tuple[int, int]:
     return (v, i + 1 + w) if v < 1 << 63 else (-1, 0)
 
 
-def decode_command(payload: bytes) -> Taken | None:
+def decode_command(payload: bytes, n: int = N_JOINTS) -> Taken | None:
     """The command of ``payload`` in its plain form — the map ``Command.encode`` writes: its
     keys in the codec's order, the smallest integer encodings, float64 times that are finite
-    and ≥ 0, 7 finite torques, nothing after — or None for anything else, which the caller
-    decodes with ``Command.decode`` (that accepts or rejects it with its own reason). Accepts a
+    and ≥ 0, ``n`` finite torques (the arm's joints), nothing after — or None for anything
+    else, which the caller decodes with ``Command.decode`` (that accepts or rejects it with its
+    own reason). Accepts a
     subset of what ``Command.decode`` accepts, with the same values
     (``tests/test_sim_bridge.py``)."""
     if type(payload) is not bytes or not payload.startswith(_C_HEAD):
@@ -210,11 +216,13 @@ def decode_command(payload: bytes) -> Taken | None:
         tick, i = _uint(payload, i + 5)
     except (IndexError, struct.error):  # truncated
         return None
-    if tick < 0 or len(payload) - i != _C_TAIL or payload[i : i + len(_C_TAU)] != _C_TAU:
+    c_tau = _command_layout(n)[4]
+    tail = len(c_tau) + 8 * n
+    if tick < 0 or len(payload) - i != tail or payload[i : i + len(c_tau)] != c_tau:
         return None
     if not (0.0 <= t_sim < math.inf and 0.0 <= t_wall < math.inf):
         return None
-    tau = np.frombuffer(payload, _F8, _C_N, i + len(_C_TAU))
+    tau = np.frombuffer(payload, _F8, n, i + len(c_tau))
     if not math.isfinite(sum(tau.tolist())):
         return None  # a non-finite torque (or finite ones whose sum overflows): the codec says
     return Taken(tick, t_wall, tau)

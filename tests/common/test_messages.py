@@ -314,7 +314,7 @@ def test_construction_normalises_types() -> None:
 @pytest.mark.parametrize(
     ("over", "reason", "text"),
     [
-        ({"q": np.zeros(6)}, Reason.LENGTH, "state.q: expected 7 float64 values (56 bytes)"),
+        ({"q": np.zeros(13)}, Reason.LENGTH, "state.q: expected 1..12 float64 values"),
         ({"q": np.zeros((7, 1))}, Reason.LENGTH, "state.q:"),
         ({"dq": [0.0] * 6 + [math.nan]}, Reason.NON_FINITE, "state.dq: non-finite"),
         ({"tau_measured": np.full(7, np.inf)}, Reason.NON_FINITE, "state.tau_measured"),
@@ -358,7 +358,9 @@ def test_replace_validates() -> None:
     s = _state()
     assert dataclasses.replace(s, tick=8).tick == 8
     with pytest.raises(InvalidMessage):
-        dataclasses.replace(s, q=np.zeros(3))
+        dataclasses.replace(s, q=np.zeros(13))  # more joints than a joint vector carries
+    with pytest.raises(InvalidMessage):
+        dataclasses.replace(s, p_world_tool=np.zeros(2))
 
 
 # --------------------------------------------------------------------------- decode: specific
@@ -366,9 +368,11 @@ def test_replace_validates() -> None:
 
 def test_decode_error_texts() -> None:
     m = _wire_map(EXAMPLES[State])
-    e = _rejected(State.decode, _pack({**m, "q": m["q"][:48]}))
-    assert str(e) == "state.q: expected 7 float64 values (56 bytes), got 48 bytes"
+    e = _rejected(State.decode, _pack({**m, "p_world_tool": m["p_world_tool"][:16]}))
+    assert str(e) == "state.p_world_tool: expected 3 float64 values (24 bytes), got 16 bytes"
     assert e.reason is Reason.LENGTH
+    e = _rejected(State.decode, _pack({**m, "q": m["q"][:44]}))  # 5.5 joints
+    assert str(e) == "state.q: 44 bytes is not a whole float64 count" and e.reason is Reason.LENGTH
     e = _rejected(State.decode, _pack({**m, "v": 2}))
     assert str(e) == "state: schema version 2, this build speaks 1"
     assert e.reason is Reason.VERSION

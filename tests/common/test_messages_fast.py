@@ -152,11 +152,13 @@ def test_trusted_encode_of_the_controller_s_command_and_telemetry() -> None:
 
 
 def test_trusted_encode_checks_the_array_lengths_only() -> None:
-    with pytest.raises(InvalidMessage, match=r"command.tau: expected 7 float64 values, got 6"):
-        Command.encode_trusted(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=np.zeros(6))
+    with pytest.raises(InvalidMessage, match=r"command.tau: expected 1..12 float64 values, got 13"):
+        Command.encode_trusted(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=np.zeros(13))
     with pytest.raises(InvalidMessage) as info:
-        Command.encode_trusted(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=[0.0] * 8)
+        Command.encode_trusted(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=[])
     assert info.value.reason is Reason.LENGTH
+    six = Command.encode_trusted(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=np.zeros(6))
+    assert Command.decode(six).tau.shape == (6,)  # an arm of six joints
     # No other validation: a non-finite torque goes out as given (the controller replaces it
     # before; a receiver's decode rejects it).
     bad = Command.encode_trusted(seq=0, t_sim=0.0, t_wall=0.0, tick=0, tau=np.full(7, np.nan))
@@ -344,10 +346,10 @@ def test_each_kind_of_bad_state_field_is_judged_alike(name: str, value: Any) -> 
 
 
 def test_finite_values_whose_sum_overflows_are_accepted() -> None:
-    # The fast path checks the arrays' finiteness on their sum; 7 × 1e308 overflows it, so it
+    # The fast path checks the arrays' finiteness on their sum; 3 × 1e308 overflows it, so it
     # leaves the decision to the spec-by-spec path, which accepts.
     state = EXAMPLES[State]
-    big = dataclasses_replace(state, q=np.full(7, 1e308))
+    big = dataclasses_replace(state, p_world_tool=np.full(3, 1e308))
     m = msgpack.unpackb(big.encode(), raw=False)
     assert State._codec.fast_decode(m) is None
     assert State.decode(big.encode()) == big
@@ -378,7 +380,7 @@ def test_a_row_holds_the_fields_in_order_with_vectors_as_their_bytes() -> None:
     row = decode_row(state.encode(), {"state"})
     assert row.cls is State
     for (name, spec), value in zip(row_fields(State), row.values, strict=True):
-        if isinstance(spec, messages.Vec):
+        if isinstance(spec, messages.Vec | messages.VarVec):  # the joint vectors too
             assert value == getattr(state, name).tobytes()
         else:
             assert value == getattr(state, name)

@@ -65,15 +65,14 @@ def test_the_tool_is_the_description_s(tmp_path: Path):
     np.testing.assert_allclose(p_thick - p_panda, 0.02 * R[:, 2], atol=1e-12)  # 2 cm longer
 
 
-def test_a_scenario_picks_its_arm_and_the_wire_s_joint_count_is_checked(tmp_path: Path):
+def test_a_scenario_picks_its_arm(tmp_path: Path):
     (tmp_path / "mine.toml").write_text(PANDA_FILE, encoding="utf-8")
     scenario_file = tmp_path / "s.toml"
     scenario_file.write_text('[robot]\ndescription = "mine.toml"\n', encoding="utf-8")
     from common.scenario import load_scenario
 
     assert scenario_robot(load_scenario(scenario_file)).source == tmp_path / "mine.toml"
-    with pytest.raises(ScenarioError, match="the arm has 6 joints, and the messages carry 7"):
-        scenario_robot(scenario_from_dict({"robot": {"description": "ur5"}}))
+    assert scenario_robot(scenario_from_dict({"robot": {"description": "ur5"}})).dof == 6
     with pytest.raises(ScenarioError, match=r"\[robot\].description: .*'kuka' is not shipped"):
         scenario_robot(scenario_from_dict({"robot": {"description": "kuka"}}))
 
@@ -116,8 +115,7 @@ def test_a_deployment_names_its_robot_in_the_config_file(tmp_path: Path):
     assert configured_robot(None).name == "panda"
     config = tmp_path / "comply.toml"
     config.write_text('[robot]\ndescription = "ur5"\n', encoding="utf-8")
-    with pytest.raises(ConfigError, match=r"comply.toml: robot.description = 'ur5': .*has 6"):
-        configured_robot(config)
+    assert configured_robot(config).name == "ur5"
     assert configured_robot(config, "panda").name == "panda"  # the command line's wins
     config.write_text('[robot]\ndescription = "kuka"\n', encoding="utf-8")
     with pytest.raises(ConfigError, match="'kuka' is not shipped; shipped: panda, ur5"):

@@ -45,3 +45,21 @@ def test_an_arm_that_adds_gravity_with_a_raw_sensor_wipes_and_detects_as_the_def
     (collision,) = result["events"]
     assert collision["latency_ms"] is not None and collision["latency_ms"] <= 70
     assert result["false_alarms"] == 0 and result["resumed"]
+
+
+@pytest.mark.processes
+def test_the_ur5_wipes_and_the_shipped_models_detect_a_collision_on_it(tmp_path):
+    scenario = tmp_path / "ur5_flat.toml"
+    scenario.write_text(SCENARIO.replace('"franka.toml"', '"ur5"'), encoding="utf-8")
+    out = tmp_path / "eval.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "comply", "eval", str(scenario), "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["force_rmse_n"] < 0.2 and result["path_rmse_m"] < 0.002
+    assert result["joint_speed_over_limit_ticks"] == 0
+    (collision,) = result["events"]
+    assert collision["latency_ms"] is not None and collision["latency_ms"] <= 70
+    assert result["false_alarms"] == 0 and result["resumed"]

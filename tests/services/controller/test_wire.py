@@ -37,7 +37,8 @@ def _state(tick: int = 1234, seq: int = 56, t_sim: float = 1.234, **kw) -> State
 
 def _fast(payload):
     si, sv = np.zeros(2, np.int64), np.full(wire.SV_SIZE, np.nan)
-    code = wire.decode_state_k(payload, si, sv, np.zeros(1024, np.uint8))
+    t = wire.PANDA_TABLES
+    code = wire.decode_state_k(payload, si, sv, np.zeros(1024, np.uint8), t.rows, t.bounds, t.keys)
     return code, si, sv
 
 
@@ -166,7 +167,8 @@ def test_the_telemetry_s_bytes_are_the_codec_s(mode, seq, limits):
     n = wire.encode_telemetry_k(
         buf, wire.TELEMETRY_KEYS, wire.TELEMETRY_OFFSETS, wire.MODE_BYTES, wire.MODE_OFFSETS,
         wire.MODE_INDEX[mode], seq, 2.5, 1.7e9, seq + 3, row, wrench, computed, applied, 0.5,
-        0.03, 123.4, joints, limits, np.zeros(64, np.uint8),
+        0.03, 123.4, joints[wire.SV_Q : wire.SV_Q + 7], joints[wire.SV_DQ : wire.SV_DQ + 7],
+        joints[wire.SV_TAU : wire.SV_TAU + 7], limits, np.zeros(64, np.uint8),
     )  # fmt: skip
     s = fi.O_SCALARS
     ref = Telemetry.encode_trusted(
@@ -335,3 +337,46 @@ def test_an_arm_that_adds_gravity_gets_the_torque_less_g_and_a_raw_wrench_is_com
     np.testing.assert_allclose(tel_f.tau_applied, tel_p.tau_applied, atol=1e-9)
     np.testing.assert_array_equal(tau_p, tel_p.tau_applied)  # the whole torque
     np.testing.assert_allclose(tau_f, tel_f.tau_applied - g, atol=1e-12)  # less g(q)
+
+
+def test_a_six_joint_state_decodes_on_the_fast_path_as_the_codec_decodes_it():
+    state = _state(q=RNG.standard_normal(6), dq=RNG.standard_normal(6),
+                   tau_measured=RNG.standard_normal(6))  # fmt: skip
+    t = wire.state_tables(6)
+    L = t.layout
+    si, sv = np.zeros(2, np.int64), np.full(L.SIZE, np.nan)
+    payload = state.encode()
+    assert wire.decode_state_k(payload, si, sv, np.zeros(1024, np.uint8), *t[:3]) == 0
+    np.testing.assert_array_equal(sv[L.Q : L.Q + 6], state.q)
+    np.testing.assert_array_equal(sv[L.TAU : L.TAU + 6], state.tau_measured)
+    np.testing.assert_array_equal(sv[L.WRENCH : L.WRENCH + 6], state.wrench_tool)
+    assert sv[L.HELD] == 0.0 and sv[L.T_SIM] == state.t_sim
+    p = wire.PANDA_TABLES  # the Panda's tables leave a six-joint state to the codec
+    assert wire.decode_state_k(payload, si, np.zeros(p.layout.SIZE), np.zeros(1024, np.uint8),
+                               *p[:3]) != 0  # fmt: skip
+
+
+def test_a_ur5_controller_answers_six_torques_and_refuses_a_seven_joint_state():
+    from common.robot_description import load_description
+    from common.scenario import load_scenario
+    from services.controller.config import TimingConfig
+    from services.controller.service import ControllerService, NullSession
+    from services.supervisor.task import task_message
+
+    ur5 = load_description("ur5")
+    bus = NullSession()
+    service = ControllerService(
+        "adaptive", bus, Keys(), logging.getLogger("t"), TimingConfig(telemetry_every_ticks=1),
+        description=ur5,
+    )  # fmt: skip
+    service.take_task(task_message(load_scenario("deploy/scenarios/flat.toml"), 0).encode())
+    q = np.array(ur5.ready_rad)
+    state = _state(tick=0, t_sim=0.0, q=q, dq=np.zeros(6), tau_measured=np.zeros(6))
+    assert service.handle(state.encode())
+    command = Command.decode(bus.publishers[Keys().command].last)
+    (row,) = batch_rows(bus.publishers[Keys().telemetry].last)
+    assert command.tau.shape == (6,) and Telemetry.decode(row).q.shape == (6,)
+    seven = _state(tick=1, t_sim=0.001, q=np.zeros(7), dq=np.zeros(7), tau_measured=np.zeros(7))
+    assert not service.handle(seven.encode())
+    assert service.stats["state"].rejected["length"] == 1
+    assert "7, 7, 7 values, the robot has 6 joints" in service.stats["state"].last_error

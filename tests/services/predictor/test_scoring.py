@@ -22,7 +22,7 @@ from common.forcemodel.sumrule import mixture_weights, mode_span
 from common.forcemodel.windows import window_of_recent, windows_at
 from common.messages import MODES, Telemetry
 from services.predictor import hotswap
-from services.predictor.buffer import MODE_COL, Push, TickBuffer
+from services.predictor.buffer import MODE_COL, MOMENTUM_COLS, Push, TickBuffer
 from services.predictor.config import PredictorConfig
 from services.predictor.hotswap import ModelAdmin, load_served
 from services.predictor.requests import ModelsRequest, parse_reply, parse_request
@@ -86,7 +86,7 @@ def rows_of(ticks: np.ndarray) -> np.ndarray:
     v = 0.05 * np.sin(2 * np.pi * t * np.arange(1, 7) / 3.0)  # (n, 6)
     f = np.concatenate([np.sin(t), np.cos(t), -10 + np.sin(5 * t)], axis=1)  # (n, 3)
     ten, mode, mu = np.full_like(t, 10.0), np.zeros_like(t), np.full_like(t, 0.5)
-    momentum = np.zeros((t.shape[0], 7))
+    momentum = np.zeros((t.shape[0], MOMENTUM_COLS.stop - MOMENTUM_COLS.start))
     return np.concatenate([v, f, -f[:, 2:], ten, mode, mu, momentum], axis=1)
 
 

@@ -53,7 +53,7 @@ def test_a_block_of_telemetry_keeps_the_modes_as_text():
 
 def test_an_empty_buffer_is_an_empty_block():
     b = RowBuffer(Command).block()
-    assert len(b) == 0 and b["tau"].shape == (0, 7) and b["tick"].shape == (0,)
+    assert len(b) == 0 and b["tau"].shape[0] == 0 and b["tick"].shape == (0,)
     assert len(keep_new(MAPPINGS["command"], b, MapContext())) == 0
 
 

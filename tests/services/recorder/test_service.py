@@ -24,6 +24,7 @@ from common.transport import free_port
 from comply.launcher.episode import Tap
 from comply.launcher.launcher import LaunchPlan, run
 from services.recorder.mapping import (
+    JOINTS,
     MAPPINGS,
     STATE_VECTORS,
     TELEMETRY_SCALARS,
@@ -127,7 +128,8 @@ def test_state_mapping_logs_every_field_on_both_timelines():
     ctx = MapContext()
     out = _by_entity(MAPPINGS["state"].fn([_state(k) for k in range(66)], ctx))
     for entity, _, names in STATE_VECTORS:
-        assert out[entity].values.shape == (66, len(names))
+        width = 7 if names is JOINTS else len(names)  # the Panda's joints of the names
+        assert out[entity].values.shape == (66, width)
         np.testing.assert_array_equal(out[entity].tick, np.arange(66))
         np.testing.assert_allclose(out[entity].t_s, np.arange(66) * DT)
     assert out["/state/contact"].values.tolist() == [1.0] * 66
@@ -146,7 +148,8 @@ def test_mode_transitions_become_a_state_track_with_markers():
     for entity, _ in TELEMETRY_SCALARS:
         assert len(out[entity]) == 6
     for entity, _, names in TELEMETRY_VECTORS:
-        assert out[entity].values.shape == (6, len(names))
+        width = 7 if names is JOINTS else len(names)
+        assert out[entity].values.shape == (6, width)
     more = _by_entity(MAPPINGS["telemetry"].fn([_telemetry(6, "adaptive")], ctx))
     assert "/control/mode" not in more  # no transition, no row
 
