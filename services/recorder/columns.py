@@ -15,7 +15,18 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from common.messages import Bool, Float, Int, Joints, Message, Row, Vec, row_fields, row_of
+from common.messages import (
+    Bool,
+    Float,
+    Int,
+    Joints,
+    Message,
+    Row,
+    VarVec,
+    Vec,
+    row_fields,
+    row_of,
+)
 
 ROW_TAGS = frozenset({"state", "command", "telemetry"})
 """The message types the recorder gathers as rows (1 kHz each); the others stay messages."""
@@ -136,7 +147,7 @@ def message_of(row: Row) -> Message:
     """The message object of a row (validated again: only for the few messages that wait
     before an episode's start)."""
     fields = {
-        name: np.frombuffer(value, dtype=_F8) if type(spec) is Vec else value
+        name: np.frombuffer(value, dtype=_F8) if type(spec) in (Vec, VarVec) else value
         for (name, spec), value in zip(row_fields(row.cls), row.values, strict=True)
     }
     return row.cls(**fields)
