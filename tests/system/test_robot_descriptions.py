@@ -29,18 +29,22 @@ description = "franka.toml"
 """
 
 
-@pytest.mark.processes
-def test_an_arm_that_adds_gravity_with_a_raw_sensor_wipes_and_detects_as_the_default(tmp_path):
-    franka_like(tmp_path)
-    scenario = tmp_path / "franka_flat.toml"
-    scenario.write_text(SCENARIO, encoding="utf-8")
-    out = tmp_path / "eval.json"
+def _evaluate(folder, text: str) -> dict:
+    """``comply eval`` of the scenario ``text`` written to ``folder``: its evaluation."""
+    scenario, out = folder / "scenario.toml", folder / "eval.json"
+    scenario.write_text(text, encoding="utf-8")
     proc = subprocess.run(
         [sys.executable, "-m", "comply", "eval", str(scenario), "--json", str(out)],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    result = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+@pytest.mark.processes
+def test_an_arm_that_adds_gravity_with_a_raw_sensor_wipes_and_detects_as_the_default(tmp_path):
+    franka_like(tmp_path)
+    result = _evaluate(tmp_path, SCENARIO)
     assert result["force_rmse_n"] < 0.2 and result["path_rmse_m"] < 0.002
     (collision,) = result["events"]
     assert collision["latency_ms"] is not None and collision["latency_ms"] <= 70
@@ -49,15 +53,7 @@ def test_an_arm_that_adds_gravity_with_a_raw_sensor_wipes_and_detects_as_the_def
 
 @pytest.mark.processes
 def test_the_ur5_wipes_and_the_shipped_models_detect_a_collision_on_it(tmp_path):
-    scenario = tmp_path / "ur5_flat.toml"
-    scenario.write_text(SCENARIO.replace('"franka.toml"', '"ur5"'), encoding="utf-8")
-    out = tmp_path / "eval.json"
-    proc = subprocess.run(
-        [sys.executable, "-m", "comply", "eval", str(scenario), "--json", str(out)],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    result = json.loads(out.read_text())
+    result = _evaluate(tmp_path, SCENARIO.replace('"franka.toml"', '"ur5"'))
     assert result["force_rmse_n"] < 0.2 and result["path_rmse_m"] < 0.002
     assert result["joint_speed_over_limit_ticks"] == 0
     (collision,) = result["events"]
